@@ -1,0 +1,32 @@
+"""ToothSeg: automatic tooth segmentation of intraoral scans.
+
+>>> import toothseg
+>>> seg = toothseg.segment("examples/lower_jaw.ply")     # doctest: +SKIP
+>>> seg.labels.shape, seg.jaw                             # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+__version__ = "0.1.0"
+
+if TYPE_CHECKING:
+    from toothseg.segmentation import Segmentation
+
+
+def segment(*args: Any, **kwargs: Any) -> Segmentation:
+    """Segment one scan; see :func:`toothseg.pipeline.segment`."""
+    from toothseg.pipeline import segment as _segment
+
+    return _segment(*args, **kwargs)
+
+
+def load_mesh(*args: Any, **kwargs: Any) -> Any:
+    """Load a mesh file; see :func:`toothseg.mesh_io.load_mesh`."""
+    from toothseg.mesh_io import load_mesh as _load
+
+    return _load(*args, **kwargs)
+
+
+__all__ = ["__version__", "load_mesh", "segment"]

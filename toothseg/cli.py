@@ -1,0 +1,186 @@
+"""Command line: ``toothseg segment | evaluate | train | serve``.
+
+Errors on bad input print one readable line to stderr (``toothseg: error: ...``)
+and exit with status 2; no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from toothseg import __version__
+from toothseg.errors import ToothSegError
+
+MESH_SUFFIXES = (".ply", ".stl", ".obj", ".off", ".glb")
+
+
+def _fail(msg: str, code: int = 2) -> int:
+    print(f"toothseg: error: {msg}", file=sys.stderr)
+    return code
+
+
+def _load_labels(path: Path) -> dict:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except FileNotFoundError:
+        raise ToothSegError(f"{path}: no such file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ToothSegError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or "labels" not in doc:
+        raise ToothSegError(f"{path}: not a Teeth3DS label file (no 'labels' key)")
+    return doc
+
+
+def _find_mesh_beside(label_path: Path) -> Path:
+    for suffix in MESH_SUFFIXES:
+        cand = label_path.with_suffix(suffix)
+        if cand.exists():
+            return cand
+    raise ToothSegError(
+        f"no scan found beside {label_path} (looked for {', '.join(MESH_SUFFIXES)}); pass --mesh"
+    )
+
+
+def cmd_segment(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from toothseg.config import PipelineSettings
+    from toothseg.export import to_glb_bytes, to_json_bytes
+    from toothseg.pipeline import segment
+
+    settings = PipelineSettings()
+    overrides = {}
+    if args.threads:
+        overrides["onnx_threads"] = args.threads
+    if args.capacity:
+        overrides["capacity"] = args.capacity
+    if args.no_refine:
+        overrides["refine"] = False
+    if overrides:
+        settings = settings.model_copy(update=overrides)
+    oracle = None
+    if args.oracle:
+        doc = _load_labels(Path(args.oracle))
+        if "face_labels" not in doc:
+            raise ToothSegError(f"{args.oracle}: oracle needs per-face 'face_labels'")
+        oracle = np.asarray(doc["face_labels"], np.int64)
+    out = Path(args.output) if args.output else Path(args.scan).with_suffix(".labels.json")
+    if out.suffix.lower() not in (".json", ".glb"):
+        raise ToothSegError(f"output must end in .json or .glb, got {out.name}")
+    t0 = time.perf_counter()
+    seg = segment(
+        Path(args.scan), jaw=args.jaw, model=args.model, settings=settings, oracle_face_labels=oracle
+    )
+    data = to_glb_bytes(seg) if out.suffix.lower() == ".glb" else to_json_bytes(seg, Path(args.scan).stem)
+    out.write_bytes(data)
+    teeth = sorted(int(t) for t in np.unique(seg.labels[seg.labels > 0]))
+    print(
+        f"{args.scan}: {seg.jaw} jaw, {len(teeth)} teeth {teeth}, "
+        f"{(time.perf_counter() - t0):.2f} s -> {out}"
+    )
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from toothseg.mesh_io import load_mesh
+    from toothseg.metrics import evaluate_labels
+
+    truth_p, pred_p = Path(args.truth), Path(args.pred)
+    truth, pred = _load_labels(truth_p), _load_labels(pred_p)
+    mesh_path = Path(args.mesh) if args.mesh else _find_mesh_beside(truth_p)
+    mesh = load_mesh(mesh_path)
+    for name, doc in (("truth", truth), ("prediction", pred)):
+        if len(doc["labels"]) != mesh.n_vertices:
+            raise ToothSegError(
+                f"{name} has {len(doc['labels'])} vertex labels, {mesh_path.name} has {mesh.n_vertices} vertices"
+            )
+    scores = evaluate_labels(mesh.vertices, mesh.faces, truth, pred)
+    if args.json:
+        print(json.dumps(scores, indent=2, default=float))
+    else:
+        for key, val in scores.items():
+            if isinstance(val, dict):
+                continue
+            print(f"{key:>20}: {val:.4f}" if isinstance(val, float) else f"{key:>20}: {val}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace, rest: Sequence[str]) -> int:
+    try:
+        from toothseg.training.train import main as train_main
+    except ImportError as exc:
+        return _fail(
+            f"training needs the 'train' extra (pip install 'toothseg[train]'): {exc}"
+        )
+    return int(train_main(list(rest)) or 0)
+
+
+def cmd_serve(rest: Sequence[str]) -> int:
+    try:
+        from toothseg.serve import main as serve_main
+    except ImportError as exc:
+        return _fail(f"serving needs the 'server' extra (pip install 'toothseg[server]'): {exc}")
+    return int(serve_main(list(rest)) or 0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="toothseg", description="Tooth segmentation of intraoral scans.")
+    p.add_argument("--version", action="version", version=f"toothseg {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("segment", help="segment one scan into FDI-labelled teeth")
+    s.add_argument("scan", help="STL, PLY, OBJ, OFF or GLB file, in millimetres")
+    s.add_argument("--jaw", choices=["auto", "upper", "lower"], default="auto")
+    s.add_argument("-o", "--output", help="OUT.json (Teeth3DS) or OUT.glb; default SCAN.labels.json")
+    s.add_argument("--model", help="ONNX model (default: the shipped one, or TOOTHSEG_MODEL_PATH)")
+    s.add_argument("--threads", type=int, default=0, help="onnxruntime threads")
+    s.add_argument("--capacity", choices=["curvature", "fcc"], help="max-flow capacity formula")
+    s.add_argument("--no-refine", action="store_true", help="skip the max-flow refinement")
+    s.add_argument(
+        "--oracle", metavar="TRUTH.json", help="render the mask from known face labels instead of the model"
+    )
+
+    e = sub.add_parser("evaluate", help="score a prediction against the truth")
+    e.add_argument("truth", help="Teeth3DS JSON of the truth")
+    e.add_argument("pred", help="Teeth3DS JSON of the prediction")
+    e.add_argument("--mesh", help="the scan (default: the file beside TRUTH with a mesh suffix)")
+    e.add_argument("--json", action="store_true", help="print all scores as JSON")
+
+    sub.add_parser("train", help="train a U-Net on labelled scans (see 'toothseg train -h')", add_help=False)
+    sub.add_parser("serve", help="run the HTTP API (see 'toothseg serve -h')", add_help=False)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if argv and argv[0] in ("train", "serve"):
+        try:
+            return cmd_train(argparse.Namespace(), argv[1:]) if argv[0] == "train" else cmd_serve(argv[1:])
+        except ToothSegError as exc:
+            return _fail(str(exc))
+        except KeyboardInterrupt:
+            return 130
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "segment":
+            return cmd_segment(args)
+        if args.command == "evaluate":
+            return cmd_evaluate(args)
+    except ToothSegError as exc:
+        return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+    except MemoryError:
+        return _fail("out of memory while processing the scan")
+    except OSError as exc:
+        return _fail(f"{exc.filename or ''}: {exc.strerror or exc}".strip(": "))
+    return _fail(f"unknown command {args.command}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

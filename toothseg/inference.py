@@ -1,0 +1,288 @@
+"""Image segmentation: the ONNX U-Net, the oracle mask, and mask post-processing.
+
+The model contract is in ``docs/ARCHITECTURE.md``: input ``image`` ``(N, 1, h, w)``
+float32, output ``logits`` ``(N, C, h, w)``.  Channel 1 after a softmax is the
+tooth probability; :func:`toothseg.decode.decode_logits` (when present) turns the
+logits into instances, otherwise the tooth probability is thresholded and split
+into connected components, as paper 000 does.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from toothseg.errors import ModelError
+
+__all__ = [
+    "OnnxSegmenter",
+    "default_model_path",
+    "file_sha256",
+    "mask_to_instances",
+    "oracle_instances",
+    "remove_small_islands",
+    "shrink_instances",
+]
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file, read in 1 MiB chunks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def default_model_path() -> Path | None:
+    """The ONNX model shipped with the installed package, or ``None`` if absent."""
+    try:
+        import toothseg_models
+    except ImportError:
+        return None
+    path = Path(getattr(toothseg_models, "MODEL_PATH", ""))
+    return path if path.is_file() else None
+
+
+@dataclass
+class OnnxSegmenter:
+    """A U-Net loaded into onnxruntime, checked at load time.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.onnx`` file.
+    threads : int
+        onnxruntime intra-op thread count.
+    expected_sha256 : str, optional
+        When given, the file's sha256 must match.
+
+    Raises
+    ------
+    ModelError
+        Missing, corrupt or foreign file (wrong inputs/outputs), or checksum mismatch.
+    """
+
+    path: Path
+    threads: int = 2
+    expected_sha256: str | None = None
+    sha256: str = field(init=False, default="")
+    name: str = field(init=False, default="")
+    input_shape: tuple[int, int] = field(init=False, default=(256, 1024))
+    outputs: str = field(init=False, default="background,tooth")
+
+    def __post_init__(self) -> None:
+        self.path = Path(self.path)
+        if not self.path.is_file():
+            raise ModelError(f"model file not found: {self.path}")
+        self.sha256 = file_sha256(self.path)
+        if self.expected_sha256 and self.expected_sha256.lower() != self.sha256:
+            raise ModelError(
+                f"model {self.path.name} has sha256 {self.sha256[:12]}…, "
+                f"expected {self.expected_sha256[:12]}…"
+            )
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = int(self.threads)
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        try:
+            self._session = ort.InferenceSession(
+                str(self.path), sess_options=opts, providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # onnxruntime raises its own exception zoo
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ModelError(f"cannot load ONNX model {self.path.name}: {first}") from None
+        inputs = self._session.get_inputs()
+        outs = self._session.get_outputs()
+        if len(inputs) != 1 or inputs[0].name != "image" or len(inputs[0].shape) != 4:
+            raise ModelError(
+                f"{self.path.name} is not a ToothSeg model: expected one 4-D input named 'image'"
+            )
+        if not outs or outs[0].name != "logits":
+            raise ModelError(f"{self.path.name} is not a ToothSeg model: no 'logits' output")
+        meta = self._session.get_modelmeta().custom_metadata_map
+        try:
+            h = int(meta.get("input_height", inputs[0].shape[2]))
+            w = int(meta.get("input_width", inputs[0].shape[3]))
+        except (TypeError, ValueError):
+            raise ModelError(
+                f"{self.path.name}: input size unknown (no input_height/input_width metadata)"
+            ) from None
+        self.input_shape = (h, w)
+        self.outputs = meta.get("outputs", "background,tooth")
+        self.name = meta.get("name", self.path.stem)
+        self.metadata = dict(meta)
+
+    def logits(self, image: np.ndarray) -> np.ndarray:
+        """Raw model output at the model's resolution.
+
+        Parameters
+        ----------
+        image : (H, W) float32
+            Contrast-normalised geometry image at any resolution.
+
+        Returns
+        -------
+        (C, h, w) float32
+        """
+        image = np.asarray(image, dtype=np.float32)
+        if image.ndim != 2:
+            raise ValueError(f"image must be 2-D, got shape {image.shape}")
+        x = _resize(image, self.input_shape, order=1)[None, None]
+        out = self._session.run(["logits"], {"image": x.astype(np.float32)})[0]
+        return np.asarray(out[0], dtype=np.float32)
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        """Tooth instances at the resolution of ``image``.
+
+        Returns
+        -------
+        (H, W) int32
+            0 background, 1..k teeth (connected components, islands removed).
+        """
+        logits = self.logits(image)
+        try:
+            from toothseg.decode import decode_logits
+        except ImportError:
+            decode_logits = None
+        if decode_logits is not None:
+            inst_small = np.asarray(decode_logits(logits, outputs=self.outputs), dtype=np.int32)
+        else:
+            inst_small = mask_to_instances(_softmax(logits)[1])
+        inst = _resize(inst_small, image.shape, order=0).astype(np.int32)
+        return remove_small_islands(inst)
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    z = logits - logits.max(axis=0, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=0, keepdims=True)
+
+
+def _resize(a: np.ndarray, shape: tuple[int, int], order: int) -> np.ndarray:
+    """Resize a 2-D array to ``shape`` (nearest for ``order=0``, bilinear for 1)."""
+    if tuple(a.shape) == tuple(shape):
+        return a
+    zoom = (shape[0] / a.shape[0], shape[1] / a.shape[1])
+    return ndimage.zoom(a, zoom, order=order, mode="nearest", grid_mode=True)
+
+
+def mask_to_instances(prob: np.ndarray, threshold: float = 0.5) -> np.ndarray:
+    """Connected components (4-connected) of ``prob > threshold``.
+
+    Parameters
+    ----------
+    prob : (H, W) float
+        Tooth probability.
+
+    Returns
+    -------
+    (H, W) int32
+        0 background, 1..k components.
+    """
+    lab, _ = ndimage.label(np.asarray(prob) > threshold)
+    return lab.astype(np.int32)
+
+
+def remove_small_islands(instances: np.ndarray, fraction: float = 0.1, top: int = 16) -> np.ndarray:
+    """Drop mask islands smaller than ``fraction`` × the mean area of the ``top`` largest.
+
+    Paper 000 §4.1: a jaw has at most 16 teeth; regions smaller than a tenth of the
+    mean area of the 16 largest are noise.  Components are relabelled 1..k in
+    order of their first pixel (row-major).
+
+    Parameters
+    ----------
+    instances : (H, W) int
+        0 background, positive ids for teeth (an id may have several components).
+
+    Returns
+    -------
+    (H, W) int32
+    """
+    instances = np.asarray(instances)
+    if instances.ndim != 2:
+        raise ValueError(f"instances must be 2-D, got shape {instances.shape}")
+    out = np.zeros(instances.shape, np.int32)
+    # Split every id into its 4-connected components, so a stray blob with the
+    # id of a real tooth is treated as an island too.
+    comp = np.zeros(instances.shape, np.int64)
+    offset = 0
+    comp_owner = [0]
+    for tid in np.unique(instances[instances > 0]):
+        lab, n = ndimage.label(instances == tid)
+        sel = lab > 0
+        comp[sel] = lab[sel] + offset
+        comp_owner.extend([int(tid)] * n)
+        offset += n
+    if offset == 0:
+        return out
+    areas = np.bincount(comp.ravel(), minlength=offset + 1)[1:]
+    largest = np.sort(areas)[::-1][:top]
+    keep = areas >= fraction * largest.mean()
+    owner = np.asarray(comp_owner)
+    keep_ids = np.flatnonzero(keep) + 1
+    # relabel the kept components' owning ids consecutively 1..k
+    kept_owner = owner[keep_ids]
+    uniq = np.unique(kept_owner)
+    new_id = np.zeros(offset + 1, np.int32)
+    new_id[keep_ids] = np.searchsorted(uniq, kept_owner) + 1
+    out = new_id[comp]
+    return out.astype(np.int32)
+
+
+def shrink_instances(instances: np.ndarray, px: int = 2) -> np.ndarray:
+    """Shrink every tooth mask away from the background and from its neighbours.
+
+    A pixel stays tooth ``i`` only if every pixel within ``px`` (square
+    neighbourhood) is tooth ``i`` too, so two shrunk teeth are at least
+    ``2·px`` apart and never touch.  Used both for training targets and for
+    the oracle mask, so the two cannot drift.
+
+    Parameters
+    ----------
+    instances : (H, W) int
+        0 background, 1..k teeth.
+    px : int
+        Shrink radius in pixels (0 keeps the masks as they are).
+
+    Returns
+    -------
+    (H, W) int32
+    """
+    instances = np.asarray(instances).astype(np.int32)
+    if px <= 0:
+        return instances
+    size = 2 * px + 1
+    lo = ndimage.minimum_filter(instances, size=size, mode="nearest")
+    hi = ndimage.maximum_filter(instances, size=size, mode="nearest")
+    return np.where((lo == hi) & (instances > 0), instances, 0).astype(np.int32)
+
+
+def oracle_instances(
+    face_instances: np.ndarray, pix2face: np.ndarray, shrink_px: int = 2
+) -> np.ndarray:
+    """Render known per-face instances into the image and shrink them.
+
+    Parameters
+    ----------
+    face_instances : (l,) int
+        Instance id of every face of the working mesh (0 = gum).
+    pix2face : (H, W) int64
+        Face index per pixel, ``-1`` where no face.
+    shrink_px : int
+        See :func:`shrink_instances`.
+
+    Returns
+    -------
+    (H, W) int32
+    """
+    face_instances = np.asarray(face_instances)
+    img = np.where(pix2face >= 0, face_instances[np.clip(pix2face, 0, None)], 0)
+    return remove_small_islands(shrink_instances(img, shrink_px))

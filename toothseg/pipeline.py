@@ -1,0 +1,279 @@
+"""The automatic segmentation pipeline: a scan in, FDI labels out."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from toothseg import __version__
+from toothseg.config import PipelineSettings
+from toothseg.errors import ModelError
+from toothseg.segmentation import Segmentation
+from toothseg.types import Mesh, WorkMesh
+
+ProgressFn = Callable[[str, float], None]
+
+#: the stages, in order, with their share of the progress bar
+STAGES: tuple[tuple[str, float], ...] = (
+    ("load", 0.05),
+    ("repair", 0.15),
+    ("curvature", 0.20),
+    ("parameterize", 0.40),
+    ("geometry_image", 0.45),
+    ("inference", 0.60),
+    ("backproject", 0.65),
+    ("refine", 0.85),
+    ("fdi", 0.95),
+    ("labels", 1.00),
+)
+_PROGRESS = dict(STAGES)
+
+
+@dataclass
+class PreparedScan:
+    """Everything before inference; the training set is built from exactly this.
+
+    Attributes
+    ----------
+    mesh : Mesh
+        The input, unchanged.
+    work : WorkMesh
+        Repaired, trimmed disk.
+    curvature : (k,) float64
+        Signed mean curvature of the working vertices (1/mm).
+    param : toothseg.parameterize.Parameterization
+    gimage : toothseg.geometry_image.GeometryImage
+    timings_ms : dict
+    """
+
+    mesh: Mesh
+    work: WorkMesh
+    curvature: np.ndarray
+    param: Any
+    gimage: Any
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class _Clock:
+    def __init__(self, progress: ProgressFn | None) -> None:
+        self.timings: dict[str, float] = {}
+        self.progress = progress
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        yield
+        self.timings[name] = round(self.timings.get(name, 0.0) + (time.perf_counter() - t0) * 1e3, 3)
+        if self.progress is not None:
+            self.progress(name, _PROGRESS.get(name, 0.0))
+
+
+def _as_mesh(source: Mesh | str | Path | bytes, settings: PipelineSettings, file_type: str | None) -> Mesh:
+    if isinstance(source, Mesh):
+        return source
+    from toothseg.mesh_io import load_mesh
+
+    return load_mesh(source, file_type=file_type, max_faces=settings.max_faces)
+
+
+def prepare_scan(
+    source: Mesh | str | Path | bytes,
+    settings: PipelineSettings | None = None,
+    *,
+    file_type: str | None = None,
+    progress: ProgressFn | None = None,
+    _clock: _Clock | None = None,
+) -> PreparedScan:
+    """Load, validate, repair, trim, map and rasterise one scan.
+
+    Parameters
+    ----------
+    source : Mesh, path or bytes
+    settings : PipelineSettings, optional
+    file_type : str, optional
+        Format when ``source`` is bytes (``"stl"``, ``"ply"``, ...).
+
+    Returns
+    -------
+    PreparedScan
+    """
+    from toothseg.curvature import mean_curvature
+    from toothseg.geometry_image import build_geometry_image
+    from toothseg.parameterize import harmonic_rectangle
+    from toothseg.repair import repair_topology, validate_scan
+    from toothseg.trim import trim_to_arch
+
+    settings = settings or PipelineSettings()
+    clock = _clock or _Clock(progress)
+    with clock.stage("load"):
+        mesh = _as_mesh(source, settings, file_type)
+    with clock.stage("repair"):
+        validate_scan(mesh)
+        work = repair_topology(mesh)
+        if settings.trim:
+            work = trim_to_arch(work)
+    with clock.stage("curvature"):
+        curv = mean_curvature(work.vertices, work.faces)
+    with clock.stage("parameterize"):
+        param = harmonic_rectangle(work.vertices, work.faces)
+    with clock.stage("geometry_image"):
+        gimage = build_geometry_image(
+            work.vertices,
+            work.faces,
+            param.uv,
+            curv,
+            shape=(settings.image_height, settings.image_width),
+        )
+    return PreparedScan(mesh, work, curv, param, gimage, clock.timings)
+
+
+def load_model(
+    model: str | Path | Any | None = None, settings: PipelineSettings | None = None
+) -> Any:
+    """Load (and check) the segmentation model once, for reuse across scans.
+
+    Parameters
+    ----------
+    model : path, loaded model or None
+        ``None`` takes ``settings.model_path``, then the model shipped in the package.
+
+    Raises
+    ------
+    ModelError
+        No model available, or it is corrupt / foreign / fails its checksum.
+    """
+    from toothseg.inference import OnnxSegmenter, default_model_path
+
+    settings = settings or PipelineSettings()
+    if model is not None and not isinstance(model, (str, Path)):
+        return model
+    path = Path(model) if model is not None else (settings.model_path or default_model_path())
+    if path is None:
+        raise ModelError(
+            "no segmentation model: none is shipped in this install; pass --model PATH "
+            "or set TOOTHSEG_MODEL_PATH"
+        )
+    return OnnxSegmenter(path, threads=settings.onnx_threads, expected_sha256=settings.model_sha256)
+
+
+def work_face_labels(work: WorkMesh, face_labels: np.ndarray) -> np.ndarray:
+    """Map per-face labels of the original mesh onto the working mesh (hole fill -> 0).
+
+    Parameters
+    ----------
+    work : WorkMesh
+    face_labels : (m,) int
+        Labels of the ORIGINAL faces.
+
+    Returns
+    -------
+    (l,) int32
+    """
+    face_labels = np.asarray(face_labels)
+    fm = work.face_map
+    return np.where(fm >= 0, face_labels[np.clip(fm, 0, None)], 0).astype(np.int32)
+
+
+def segment(
+    source: Mesh | str | Path | bytes,
+    jaw: str = "auto",
+    model: str | Path | Any | None = None,
+    settings: PipelineSettings | None = None,
+    progress: ProgressFn | None = None,
+    *,
+    file_type: str | None = None,
+    oracle_face_labels: np.ndarray | None = None,
+    oracle_shrink_px: int = 2,
+) -> Segmentation:
+    """Segment one intraoral scan into teeth with FDI numbers.
+
+    Parameters
+    ----------
+    source : Mesh, path or bytes
+        The scan (STL, PLY, OBJ, OFF or GLB), in millimetres.
+    jaw : {"auto", "upper", "lower"}
+    model : path or loaded model, optional
+        See :func:`load_model`.
+    settings : PipelineSettings, optional
+    progress : callable(stage, fraction), optional
+        Called after each stage.
+    oracle_face_labels : (m,) int, optional
+        Known per-face labels of the input: the mask is rendered from them
+        (shrunk by ``oracle_shrink_px``) instead of running the model, through
+        the same back-projection and refinement path.  For evaluation.
+
+    Returns
+    -------
+    Segmentation
+    """
+    from toothseg.backproject import image_to_vertices
+    from toothseg.fdi import assign_fdi
+    from toothseg.inference import oracle_instances
+    from toothseg.refine import refine
+    from toothseg.repair import face_labels_from_vertices, propagate_labels
+
+    if jaw not in ("auto", "upper", "lower"):
+        raise ValueError(f"jaw must be 'auto', 'upper' or 'lower', got {jaw!r}")
+    settings = settings or PipelineSettings()
+    clock = _Clock(progress)
+    if oracle_face_labels is None:
+        net = load_model(model, settings)
+        model_info = {"name": net.name, "sha256": net.sha256}
+    else:
+        net = None
+        model_info = {"name": "oracle", "sha256": ""}
+    prep = prepare_scan(source, settings, file_type=file_type, _clock=clock)
+    mesh, work, gimg = prep.mesh, prep.work, prep.gimage
+    if oracle_face_labels is not None and len(oracle_face_labels) != mesh.n_faces:
+        raise ValueError(
+            f"oracle_face_labels has {len(oracle_face_labels)} entries, the mesh {mesh.n_faces} faces"
+        )
+
+    with clock.stage("inference"):
+        if net is None:
+            assert oracle_face_labels is not None
+            wl = work_face_labels(work, oracle_face_labels)
+            _, wl_inst = np.unique(wl, return_inverse=True)  # 0 stays 0 (gum is the smallest)
+            if not np.any(wl == 0):
+                wl_inst = wl_inst + 1
+            mask = oracle_instances(wl_inst.reshape(-1), gimg.pix2face, oracle_shrink_px)
+        else:
+            mask = net.predict(gimg.image)
+    with clock.stage("backproject"):
+        inst = image_to_vertices(mask, gimg.pix2face, work.faces, len(work.vertices))
+    with clock.stage("refine"):
+        if settings.refine and inst.max() > 0:
+            inst = refine(work.vertices, work.faces, inst, prep.curvature, capacity=settings.capacity)
+    with clock.stage("fdi"):
+        inst_full = propagate_labels(mesh, work, inst)
+        jaw_found, fdi_of = assign_fdi(mesh.vertices, mesh.faces, inst_full, jaw=jaw)
+    with clock.stage("labels"):
+        lut = np.zeros(int(inst_full.max()) + 1, np.int32)
+        for k, v in fdi_of.items():
+            lut[int(k)] = int(v)
+        labels = lut[inst_full]
+        face_labels = face_labels_from_vertices(mesh.faces, labels)
+        # instances 1..k in FDI order, 0 = gum
+        codes = np.unique(labels[labels > 0])
+        instances = np.zeros_like(labels)
+        if codes.size:
+            instances = np.where(labels > 0, np.searchsorted(codes, labels) + 1, 0).astype(np.int32)
+    timings = dict(clock.timings)
+    timings["total"] = round(sum(timings.values()), 3)
+    return Segmentation(
+        mesh=mesh,
+        jaw=jaw_found,
+        labels=labels.astype(np.int32),
+        instances=instances.astype(np.int32),
+        face_labels=np.asarray(face_labels, np.int32),
+        repairs=[r.to_dict() for r in work.repairs],
+        timings_ms=timings,
+        model=model_info,
+        version=__version__,
+    )
