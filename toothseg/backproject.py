@@ -1,0 +1,136 @@
+"""Back-projection of the image-space instance mask onto the mesh vertices (paper 000 §3.3).
+
+Every pixel that shows a face votes for that face's three vertices (optionally
+weighted by its barycentric coordinates); a vertex takes the instance with the
+largest vote.  Vertices that received no vote (their faces are smaller than a
+pixel) take the label of their labelled neighbours by iterative sparse label
+spreading over the mesh graph.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from toothseg.errors import InvalidMeshError, ToothSegError
+
+__all__ = ["image_to_vertices", "propagate_over_mesh"]
+
+
+def propagate_over_mesh(labels: np.ndarray, known: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Fill unknown vertex labels from their labelled mesh neighbours.
+
+    Each round, every unknown vertex with at least one known neighbour takes the
+    most frequent label among its known neighbours (ties: the smallest label).
+    Rounds repeat until nothing changes; vertices of components without any known
+    vertex stay 0.
+
+    Parameters
+    ----------
+    labels : (n,) int
+    known : (n,) bool
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    (n,) int32
+    """
+    lab = np.asarray(labels).astype(np.int64).copy()
+    kn = np.asarray(known, dtype=bool).copy()
+    n = lab.shape[0]
+    f = np.asarray(faces, dtype=np.int64)
+    i = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    j = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    adj = sp.csr_matrix((np.ones(len(i), np.int8), (i, j)), shape=(n, n))
+    adj.data[:] = 1
+    lab[~kn] = 0
+    uniq = np.unique(lab[kn]) if kn.any() else np.zeros(1, np.int64)
+    while not kn.all():
+        # one-hot of known labels, (n, c); votes of neighbours per label
+        code = np.searchsorted(uniq, lab)
+        onehot = sp.csr_matrix(
+            (np.ones(int(kn.sum())), (np.flatnonzero(kn), code[kn])), shape=(n, len(uniq))
+        )
+        votes = (adj @ onehot).tocsr()
+        got = np.asarray(votes.sum(axis=1)).ravel() > 0
+        new = got & ~kn
+        if not new.any():
+            break
+        sub = votes[np.flatnonzero(new)].toarray()
+        lab[new] = uniq[np.argmax(sub, axis=1)]
+        kn[new] = True
+    return lab.astype(np.int32)
+
+
+def image_to_vertices(
+    instances_img: np.ndarray,
+    pix2face: np.ndarray,
+    faces: np.ndarray,
+    n_vertices: int,
+    bary: np.ndarray | None = None,
+) -> np.ndarray:
+    """Per-vertex instance from an image-space instance mask.
+
+    Parameters
+    ----------
+    instances_img : (H, W) int
+        Instance per pixel, 0 = background (gum).
+    pix2face : (H, W) int64
+        Face shown by each pixel, -1 where no face.
+    faces : (m, 3) int64
+    n_vertices : int
+    bary : (H, W, 3) float, optional
+        Barycentric coordinates of the pixel centre in its face; when given each
+        pixel's vote for a vertex is weighted by the vertex's coordinate.
+
+    Returns
+    -------
+    (n_vertices,) int32
+        Instance per vertex, 0 = gum.  Vertices with no pixel vote take the
+        majority label of their neighbours (iterated); a mesh component without
+        any vote is gum.
+    """
+    img = np.asarray(instances_img)
+    p2f = np.asarray(pix2face)
+    f = np.asarray(faces)
+    if img.ndim != 2:
+        raise ToothSegError(f"instances_img must be 2-D (H, W), got shape {img.shape}")
+    if p2f.shape != img.shape:
+        raise ToothSegError(f"pix2face shape {p2f.shape} differs from instances_img shape {img.shape}")
+    if not np.issubdtype(img.dtype, np.integer) or not np.issubdtype(p2f.dtype, np.integer):
+        raise ToothSegError("instances_img and pix2face must be integer arrays")
+    if img.size and img.min() < 0:
+        raise ToothSegError("instances_img must be >= 0 (0 = background)")
+    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
+        raise InvalidMeshError(f"faces must have shape (m, 3) with m > 0, got {f.shape}")
+    n = int(n_vertices)
+    if n <= 0 or f.min() < 0 or f.max() >= n:
+        raise InvalidMeshError(f"face indices must lie in [0, {n - 1}]")
+    m = f.shape[0]
+    if p2f.size and (p2f.min() < -1 or p2f.max() >= m):
+        raise ToothSegError(f"pix2face values must lie in [-1, {m - 1}]")
+    valid = p2f.ravel() >= 0
+    pf = p2f.ravel()[valid]
+    pl = img.ravel()[valid].astype(np.int64)
+    if bary is None:
+        w = np.ones((len(pf), 3))
+    else:
+        bc = np.asarray(bary, dtype=np.float64)
+        if bc.shape != img.shape + (3,):
+            raise ToothSegError(f"bary must have shape {img.shape + (3,)}, got {bc.shape}")
+        w = np.clip(bc.reshape(-1, 3)[valid], 0.0, None)
+        w = w + 1e-9  # a pixel always votes a little for all three corners
+    uniq, code = np.unique(pl, return_inverse=True)
+    c = len(uniq)
+    lab = np.zeros(n, np.int64)
+    known = np.zeros(n, bool)
+    if len(pf):
+        vid = f[pf].astype(np.int64)  # (p, 3)
+        votes = np.bincount(
+            (vid * c + code[:, None]).ravel(), weights=w.ravel(), minlength=n * c
+        ).reshape(n, c)
+        known = votes.sum(axis=1) > 0
+        lab[known] = uniq[np.argmax(votes[known], axis=1)]
+    if known.all():
+        return lab.astype(np.int32)
+    return propagate_over_mesh(lab, known, f)
