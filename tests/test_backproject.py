@@ -35,7 +35,6 @@ def test_one_pixel_per_face_recovers_face_majority() -> None:
 
 def test_barycentric_weights_decide_between_two_pixels() -> None:
     # a single triangle seen by two pixels with different labels
-    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
     f = np.array([[0, 1, 2]])
     img = np.array([[1, 2]], np.int32)
     p2f = np.array([[0, 0]], np.int64)
@@ -49,7 +48,6 @@ def test_barycentric_weights_decide_between_two_pixels() -> None:
 
 def test_unvoted_vertices_take_neighbour_labels() -> None:
     v, f = grid(10, 3)
-    m = len(f)
     cx = v[f].mean(axis=1)[:, 0]
     # only faces near the two ends are seen by pixels
     seen = np.flatnonzero((cx < 2) | (cx > 8))
