@@ -1,0 +1,497 @@
+"""Harmonic map of a disk-like scan onto a 4:1 rectangle (paper 000, Sec. 3.1).
+
+Conventions
+-----------
+* The boundary loop is ordered as the face winding runs along it (interior on
+  the left, i.e. counter-clockwise seen from the side the normals point to).
+* The two arch ends (Eq. 2, farthest geodesic pair on the boundary, found by
+  a double Dijkstra sweep over the edge graph) are pinned to the midpoints of
+  the short sides: ``ends[0]`` -> (0, 0.5), ``ends[1]`` -> (aspect, 0.5).
+* The other boundary vertices are placed by arc length along the rectangle's
+  perimeter: each boundary half (end to end) walks half a short side, a long
+  side and half a short side.  The LONGER half (the buccal / labial rim of an
+  arch) goes along ``v = 0``, the shorter (lingual) half along ``v = 1``; the
+  direction of ``u`` follows so that the loop's orientation is preserved,
+  i.e. the uv triangles have positive signed area.
+* Interior vertices solve the harmonic system of Eq. 3-5 with the Eq. 4 spring
+  constants, which are proportional to the cotangent weights
+  (``kappa = 4 (cot a + cot b)``; the factor does not matter).  Interior edges
+  with a non-positive cotangent weight (obtuse opposite angles) are switched,
+  per edge, to a symmetrised mean-value weight (Floater), which is always
+  positive.  All weights being positive and the boundary convex, the discrete
+  map is an embedding (Tutte / Floater) and the matrix is symmetric positive
+  definite.
+* Degeneracies: a triangle with all three vertices on the same rectangle side
+  (an "ear", or a fan whose rim is all boundary) necessarily collapses to zero
+  area.  Such triangles only exist across a *chord*, an interior edge joining
+  two boundary vertices.  :func:`toothseg.trim.trim_to_arch` cuts the small
+  side of every chord away, so on its output this cannot happen;
+  ``Parameterization.same_side_chords`` counts the chords whose two ends
+  landed on the same side (each gives collapsed triangles, counted in
+  ``flipped``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import csgraph
+from scipy.sparse.linalg import splu
+
+from toothseg.curvature import _check, cotangent_laplacian
+from toothseg.errors import InvalidMeshError, NotAJawError
+
+__all__ = [
+    "Parameterization",
+    "harmonic_rectangle",
+    "count_flipped",
+    "boundary_loop",
+    "arch_ends",
+    "rectangle_boundary",
+    "signed_areas",
+]
+
+
+@dataclass
+class Parameterization:
+    """Result of :func:`harmonic_rectangle`.
+
+    Attributes
+    ----------
+    uv : (n, 2) float64
+        ``u`` in [0, aspect], ``v`` in [0, 1].
+    ends : (2,) int64
+        Vertex ids pinned to (0, 0.5) and (aspect, 0.5).
+    boundary : (b,) int64
+        Ordered boundary loop, starting at ``ends[0]``, in face-winding order.
+    solver : str
+        ``"superlu-colamd"``, ``"pyamg-cg"`` (or ``"pyamg-cg+superlu"`` when
+        the iterative solution was re-done directly).
+    weights : str
+        ``"cotan"`` or ``"cotan+mvc(k)"`` with ``k`` edges switched.
+    flipped : int
+        Triangles with non-positive signed area in uv (see :func:`count_flipped`).
+    ends_method : str
+        ``"eq2"`` (farthest geodesic pair, agrees with the arch) or
+        ``"arch-extremes"`` (Eq. 2 disagreed with the arch and was replaced).
+    same_side_chords : int
+        Interior edges with both ends on the same rectangle side.
+    """
+
+    uv: np.ndarray
+    ends: np.ndarray
+    boundary: np.ndarray
+    solver: str
+    weights: str
+    flipped: int
+    ends_method: str = "eq2"
+    same_side_chords: int = 0
+
+
+# --------------------------------------------------------------------------- utilities
+
+
+def signed_areas(uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Signed areas (m,) float64 of the uv triangles (positive = counter-clockwise)."""
+    uv = np.asarray(uv, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    a, b, c = uv[f[:, 0]], uv[f[:, 1]], uv[f[:, 2]]
+    return 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+
+
+def count_flipped(uv: np.ndarray, faces: np.ndarray) -> int:
+    """Number of uv triangles that are flipped or collapsed.
+
+    The orientation of the majority (by count) is taken as correct; a face is
+    counted when its signed area is ``<= 0`` relative to that orientation, so
+    zero-area (collapsed) triangles count too.
+
+    Parameters
+    ----------
+    uv : (n, 2) float64
+    faces : (m, 3) int64
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    if uv.ndim != 2 or uv.shape[1] != 2:
+        raise InvalidMeshError(f"uv must have shape (n, 2), got {uv.shape}")
+    s = signed_areas(uv, faces)
+    sign = 1.0 if (s > 0).sum() >= (s < 0).sum() else -1.0
+    return int(((s * sign) <= 0).sum())
+
+
+def _edge_graph(v: np.ndarray, f: np.ndarray) -> sp.csr_matrix:
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    e = np.unique(e, axis=0)
+    w = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+    w = np.maximum(w, 1e-12)  # csgraph treats explicit zeros as missing edges
+    n = v.shape[0]
+    g = sp.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    return g + g.T
+
+
+def boundary_loop(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """The single boundary loop of a disk, ordered along the face winding.
+
+    Parameters
+    ----------
+    faces : (m, 3) int64
+    n_vertices : int
+
+    Returns
+    -------
+    loop : (b,) int64
+        Vertex ids; consecutive entries (cyclically) are boundary edges
+        oriented as in their face.
+
+    Raises
+    ------
+    NotAJawError
+        No boundary (closed surface), several loops, or a non-manifold
+        boundary (a vertex with more than one outgoing boundary edge).
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    he = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    n = np.int64(n_vertices)
+    key = he[:, 0] * n + he[:, 1]
+    rkey = he[:, 1] * n + he[:, 0]
+    bnd = he[~np.isin(key, rkey)]
+    if len(bnd) == 0:
+        raise NotAJawError("the surface is closed (no boundary); an intraoral scan must be open")
+    src, dst = bnd[:, 0], bnd[:, 1]
+    if len(np.unique(src)) != len(src) or len(np.unique(dst)) != len(dst):
+        raise NotAJawError("non-manifold boundary: a vertex has several boundary edges (repair first)")
+    # list ranking by pointer jumping (vectorised walk along the loop)
+    b = len(src)
+    pos = -np.ones(n_vertices, dtype=np.int64)
+    pos[src] = np.arange(b)
+    nxt = pos[dst]
+    if (nxt < 0).any():
+        raise NotAJawError("open boundary chain (inconsistent face winding?)")
+    start = int(np.argmin(src))
+    # break the cycle before `start`: find the edge whose next is start
+    nx = nxt.copy()
+    last = int(np.flatnonzero(nx == start)[0])
+    nx[last] = -1
+    rank = np.where(nx >= 0, 1, 0).astype(np.int64)  # distance to the end of the chain
+    ptr = nx.copy()
+    while (ptr >= 0).any():
+        ok = ptr >= 0
+        rank[ok] += rank[ptr[ok]]
+        p2 = np.full_like(ptr, -1)
+        p2[ok] = ptr[ptr[ok]]
+        ptr = p2
+    # start has rank b-1 iff all b edges form one chain
+    if rank[start] != b - 1:
+        raise NotAJawError("the mesh boundary has several loops (holes must be filled first)")
+    order = np.empty(b, dtype=np.int64)
+    order[b - 1 - rank] = src
+    return order
+
+
+def _lateral_axis(points2: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Left-right axis of a U-shaped arch in its occlusal plane (2-D, unit).
+
+    The symmetry axis of a U crosses the arch once (at the incisors), the
+    lateral axis twice; of the two principal directions, the lateral axis is
+    the one for which the points near the perpendicular line through the
+    centroid lie on one side only.
+    """
+    c = (points2 * weights[:, None]).sum(0) / weights.sum()
+    p = points2 - c
+    cov = (p * weights[:, None]).T @ p / weights.sum()
+    _, vec = np.linalg.eigh(cov)
+    best, score_best = vec[:, 1], -1.0
+    for k in (1, 0):
+        lat, other = vec[:, k], vec[:, 1 - k]
+        x, y = p @ lat, p @ other
+        band = np.abs(x) < 0.1 * (np.ptp(x) + 1e-12)
+        if band.sum() < 3:
+            continue
+        score = abs(float(np.average(np.sign(y[band]), weights=weights[band])))
+        if score > score_best + 0.2 or (k == 1 and score_best < 0):
+            best, score_best = lat, score
+    return best
+
+
+def arch_ends(
+    vertices: np.ndarray, faces: np.ndarray, loop: np.ndarray, graph: sp.csr_matrix | None = None
+) -> tuple[np.ndarray, str, np.ndarray]:
+    """The two arch ends on the boundary: Eq. 2, checked against the arch.
+
+    Eq. 2 (farthest geodesic pair on the boundary) is approximated by a double
+    Dijkstra sweep on the edge graph.  The pair is accepted when its two
+    vertices project onto opposite extremes of the arch's lateral axis in the
+    occlusal plane (each within 25 % of the lateral extent of the boundary
+    from its extreme).  Otherwise the boundary vertices extreme along the
+    lateral axis are returned instead.
+
+    Returns
+    -------
+    ends : (2,) int64
+    method : str
+        ``"eq2"`` or ``"arch-extremes"``.
+    radial : (n,) float64
+        Distance of each vertex from the area-weighted centroid in the
+        occlusal plane (large on the buccal rim of an arch).
+    """
+    from toothseg.trim import occlusal_axis  # local import: trim imports this module
+
+    v, f = vertices, faces
+    g = _edge_graph(v, f) if graph is None else graph
+    d0 = csgraph.dijkstra(g, indices=int(loop[0]))
+    a = int(loop[np.argmax(d0[loop])])
+    da = csgraph.dijkstra(g, indices=a)
+    b = int(loop[np.argmax(da[loop])])
+    db = csgraph.dijkstra(g, indices=b)
+    a2 = int(loop[np.argmax(db[loop])])
+    if db[a2] > da[b] * (1 + 1e-9):
+        a = a2
+    ends = np.array([a, b], dtype=np.int64)
+
+    z = occlusal_axis(v, f)
+    tmp = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(z, tmp)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(z, e1)
+    p2 = np.stack([v @ e1, v @ e2], axis=1)
+    fa = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    w = np.bincount(f.ravel(), weights=np.repeat(fa, 3), minlength=len(v)) + 1e-12
+    lat = _lateral_axis(p2, w)
+    radial = np.linalg.norm(p2 - (p2 * w[:, None]).sum(0) / w.sum(), axis=1)
+    x = p2[loop] @ lat
+    lo, hi = x.min(), x.max()
+    ext = hi - lo
+    xa, xb = p2[a] @ lat, p2[b] @ lat
+    ok = ext > 0 and (
+        (xa - lo < 0.25 * ext and hi - xb < 0.25 * ext) or (xb - lo < 0.25 * ext and hi - xa < 0.25 * ext)
+    )
+    if ok:
+        return ends, "eq2", radial
+    ext_ends = np.array([int(loop[np.argmin(x)]), int(loop[np.argmax(x)])], dtype=np.int64)
+    return ext_ends, "arch-extremes", radial
+
+
+def rectangle_boundary(
+    vertices: np.ndarray,
+    loop: np.ndarray,
+    ends: np.ndarray,
+    aspect: float = 4.0,
+    buccal_score: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Place the boundary loop on the rectangle by arc length.
+
+    The boundary half with the larger mean ``buccal_score`` (per vertex, e.g.
+    the distance from the arch centre in the occlusal plane) goes to
+    ``v = 0``; without scores, the longer half does.
+
+    Returns
+    -------
+    loop : (b,) int64
+        The loop rotated to start at the returned ``ends[0]``.
+    ends : (2,) int64
+        Possibly swapped so that the longer half goes along ``v = 0``.
+    uv : (b, 2) float64
+        Positions of ``loop`` on the rectangle boundary.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    a, b = int(ends[0]), int(ends[1])
+    seg = np.linalg.norm(v[np.roll(loop, -1)] - v[loop], axis=1)
+    seg_by_vertex = np.zeros(len(v))
+    seg_by_vertex[loop] = seg + 1e-12
+
+    def seg_of(ids: np.ndarray) -> np.ndarray:
+        return seg_by_vertex[ids]
+
+    def halves(start: int, stop: int) -> tuple[np.ndarray, int, float, float]:
+        i0 = int(np.flatnonzero(loop == start)[0])
+        lp = np.roll(loop, -i0)
+        sg = np.roll(seg, -i0)
+        k = int(np.flatnonzero(lp == stop)[0])
+        return lp, k, float(sg[:k].sum()), float(sg[k:].sum())
+
+    lp, k, l1, l2 = halves(a, b)
+    if buccal_score is None:
+        first_is_buccal = l1 >= l2
+    else:
+        s1 = float(np.average(buccal_score[lp[:k]], weights=seg_of(lp[:k]))) if k else 0.0
+        s2 = float(np.average(buccal_score[lp[k:]], weights=seg_of(lp[k:])))
+        first_is_buccal = s1 >= s2
+    if not first_is_buccal:  # the half walked first (a -> b along the winding) goes to v = 0
+        a, b = b, a
+        lp, k, l1, l2 = halves(a, b)
+    sg = np.linalg.norm(v[np.roll(lp, -1)] - v[lp], axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(sg)])[:-1]
+    per = aspect + 1.0  # half perimeter: 0.5 + aspect + 0.5
+    s = np.empty(len(lp))
+    s[:k] = cum[:k] / max(l1, 1e-300) * per
+    s[k:] = (cum[k:] - l1) / max(l2, 1e-300) * per
+    uv = np.empty((len(lp), 2))
+    # first half: (0, .5) -> (0, 0) -> (A, 0) -> (A, .5)
+    t = s[:k]
+    uv[:k, 0] = np.clip(t - 0.5, 0.0, aspect)
+    uv[:k, 1] = np.where(t < 0.5, 0.5 - t, np.where(t > 0.5 + aspect, t - 0.5 - aspect, 0.0))
+    # second half: (A, .5) -> (A, 1) -> (0, 1) -> (0, .5)
+    t = s[k:]
+    uv[k:, 0] = aspect - np.clip(t - 0.5, 0.0, aspect)
+    uv[k:, 1] = np.where(t < 0.5, 0.5 + t, np.where(t > 0.5 + aspect, 1.0 - (t - 0.5 - aspect), 1.0))
+    return lp, np.array([a, b], dtype=np.int64), uv
+
+
+def _side_id(uvb: np.ndarray, aspect: float) -> np.ndarray:
+    """(b, 4) bool: boundary point lies on side [u=0, v=0, u=A, v=1]."""
+    eps = 1e-12
+    return np.stack(
+        [uvb[:, 0] <= eps, uvb[:, 1] <= eps, uvb[:, 0] >= aspect - eps, uvb[:, 1] >= 1 - eps], axis=1
+    )
+
+
+def _mvc_edge_weights(v: np.ndarray, f: np.ndarray, n: int) -> sp.csr_matrix:
+    """Symmetrised, dimensionless mean-value weights: mean of tan(theta/2) over the
+    (up to four) corner angles adjacent to each edge at its two end points."""
+    p = [v[f[:, k]] for k in range(3)]
+    tanh_ = np.empty((len(f), 3))
+    for k in range(3):
+        e1 = p[(k + 1) % 3] - p[k]
+        e2 = p[(k + 2) % 3] - p[k]
+        cr = np.linalg.norm(np.cross(e1, e2), axis=1)
+        dt = np.einsum("ij,ij->i", e1, e2)
+        nn = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+        # tan(theta/2) = sin / (1 + cos) = |cross| / (|e1||e2| + dot)
+        tanh_[:, k] = cr / np.maximum(nn + dt, 1e-300)
+    rows, cols, vals = [], [], []
+    for k in range(3):
+        i, j, m = f[:, k], f[:, (k + 1) % 3], f[:, (k + 2) % 3]
+        # corner k touches edges (k, k+1) and (k, k+2)
+        rows += [i, i]
+        cols += [j, m]
+        vals += [tanh_[:, k], tanh_[:, k]]
+    r, c, x = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    W = sp.coo_matrix((x, (r, c)), shape=(n, n)).tocsr()
+    W = W + W.T
+    # count corners per edge to turn the sum into a mean
+    C = sp.coo_matrix((np.ones_like(x), (r, c)), shape=(n, n)).tocsr()
+    C = C + C.T
+    W.data = W.data / np.maximum(C.data, 1.0) if W.nnz == C.nnz else W.data
+    return W
+
+
+def _solve(A: sp.csr_matrix, rhs: np.ndarray, method: str) -> tuple[np.ndarray, str]:
+    if method == "pyamg":
+        import pyamg
+
+        ml = pyamg.smoothed_aggregation_solver(A, symmetry="symmetric", max_coarse=500)
+        out = np.empty_like(rhs)
+        for k in range(rhs.shape[1]):
+            out[:, k] = ml.solve(rhs[:, k], tol=1e-12, accel="cg", maxiter=500)
+        return out, "pyamg-cg"
+    lu = splu(A.tocsc(), permc_spec="COLAMD")
+    return lu.solve(rhs), "superlu-colamd"
+
+
+def harmonic_rectangle(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    aspect: float = 4.0,
+    solver: str = "auto",
+) -> Parameterization:
+    """Harmonic map of a disk onto ``[0, aspect] x [0, 1]`` (paper 000, Eq. 2-5).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+        A single disk: one boundary loop, consistently wound, holes filled.
+        Vertices not referenced by any face are placed at (aspect/2, 0.5).
+    aspect : float
+        Width / height of the rectangle.
+    solver : str
+        ``"auto"`` (SuperLU-COLAMD below 60k interior vertices, pyamg CG
+        above), ``"superlu"`` or ``"pyamg"``.  An iterative solution that
+        leaves flipped triangles is re-done with SuperLU.
+
+    Returns
+    -------
+    Parameterization
+
+    Raises
+    ------
+    NotAJawError
+        The mesh is not a disk with a single boundary loop.
+    InvalidMeshError
+        Malformed arrays.
+    """
+    v, f = _check(vertices, faces)
+    if not aspect > 0:
+        raise InvalidMeshError(f"aspect must be positive, got {aspect}")
+    if solver not in ("auto", "superlu", "pyamg"):
+        raise InvalidMeshError(f"solver must be 'auto', 'superlu' or 'pyamg', got {solver!r}")
+    n = v.shape[0]
+    loop = boundary_loop(f, n)
+    g = _edge_graph(v, f)
+    ends, ends_method, radial = arch_ends(v, f, loop, g)
+    loop, ends, uvb = rectangle_boundary(v, loop, ends, aspect, buccal_score=radial)
+
+    # weights: -L_ij = (cot a + cot b) / 2, Eq. 4 up to a factor 8
+    L, _ = cotangent_laplacian(v, f)
+    W = -L.tocoo()
+    off = W.row != W.col
+    r, c, w = W.row[off], W.col[off], W.data[off]
+    isb = np.zeros(n, dtype=bool)
+    isb[loop] = True
+    interior_edge = ~(isb[r] & isb[c])
+    bad = (w <= 1e-8) & interior_edge
+    n_bad = int(bad.sum() // 2)
+    weights = "cotan"
+    if n_bad:
+        M = _mvc_edge_weights(v, f, n).tocsr()
+        w = w.copy()
+        w[bad] = np.asarray(M[r[bad], c[bad]]).ravel()
+        w = np.maximum(w, 1e-8)  # never zero: keeps the graph connected and A SPD
+        weights = f"cotan+mvc({n_bad})"
+    Wp = sp.coo_matrix((w, (r, c)), shape=(n, n)).tocsr()
+    K = sp.diags(np.asarray(Wp.sum(axis=1)).ravel()) - Wp  # SPD on the interior block
+
+    used = np.zeros(n, dtype=bool)
+    used[f.ravel()] = True
+    inner = np.flatnonzero(used & ~isb)
+    uv = np.empty((n, 2))
+    uv[:] = (aspect / 2.0, 0.5)
+    uv[loop] = uvb
+    solver_used = "none"
+    if len(inner):
+        K = K.tocsr()
+        A = K[inner][:, inner].tocsr()
+        B = K[inner][:, loop]
+        rhs = -(B @ uvb)
+        method = solver
+        if method == "auto":
+            method = "superlu" if len(inner) < 60000 else "pyamg"
+        x, solver_used = _solve(A, rhs, method)
+        uv[inner] = x
+        if method == "pyamg" and count_flipped(uv, f) > 0:
+            x, _ = _solve(A, rhs, "superlu")
+            uv[inner] = x
+            solver_used = "pyamg-cg+superlu"
+    uv[:, 0] = np.clip(uv[:, 0], 0.0, aspect)
+    uv[:, 1] = np.clip(uv[:, 1], 0.0, 1.0)
+
+    # chords with both ends on the same side collapse their triangles
+    side = _side_id(uvb, aspect)
+    sid = np.zeros((n, 4), dtype=bool)
+    sid[loop] = side
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    ue, cnt = np.unique(e, axis=0, return_counts=True)
+    ch = ue[(cnt == 2) & isb[ue[:, 0]] & isb[ue[:, 1]]]
+    same = int((sid[ch[:, 0]] & sid[ch[:, 1]]).any(axis=1).sum()) if len(ch) else 0
+    return Parameterization(
+        uv=uv,
+        ends=ends,
+        boundary=loop,
+        solver=solver_used,
+        weights=weights,
+        flipped=count_flipped(uv, f),
+        ends_method=ends_method,
+        same_side_chords=same,
+    )

@@ -1,0 +1,386 @@
+"""Trim a repaired scan to the dental arch (palate, tongue flaps, deep gum).
+
+Why: on an untrimmed upper jaw the farthest geodesic boundary pair (paper 000,
+Eq. 2) can land on the palate rim and the teeth then fold into a U inside the
+rectangle.  Keeping a band of gum around the crowns makes the boundary run
+around the arch, so the two arch ends are the distal ends of the last teeth.
+
+Method (:func:`trim_to_arch`)
+-----------------------------
+1. Occlusal axis ``z`` (:func:`occlusal_axis`), height ``h = x . z``.
+2. Local cusp envelope: the scan is cut into angular sectors around the
+   centroid of its highest points (seen along ``z``); the envelope of a sector
+   is the highest point of it and its two neighbours, but never lower than
+   ``global top - envelope_drop_mm`` (sectors without teeth, e.g. the posterior
+   palate rim, do not define a low envelope).  This follows occlusal planes
+   that are tilted, curved (curve of Spee) or not exactly along ``z``.
+3. Crown seeds: vertices within ``seed_mm`` below their sector envelope.
+4. Keep vertices within ``geodesic_mm`` of the seeds (Dijkstra over the edge
+   graph) and at most ``band_mm`` below their envelope.  The palate vault and
+   the tongue / floor of the mouth are far from every crown along the surface;
+   deep buccal gum is far below the envelope.
+5. Topological clean-up so that the result is again one disk (chi = 1, one
+   boundary loop): removed regions that do not reach the original boundary
+   (they would be holes) are put back, only the largest edge-connected part is
+   kept, removed faces around pinch vertices are put back, and every chord
+   (interior edge joining two boundary vertices) cuts off its smaller side when
+   that side is small (ears, flaps).  If clean-up does not reach a disk the
+   input is returned unchanged with a ``trim_skipped`` repair step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import csgraph
+
+from toothseg.curvature import _check, boundary_vertex_mask
+from toothseg.errors import InvalidMeshError
+from toothseg.types import RepairStep, WorkMesh
+
+__all__ = ["occlusal_axis", "trim_to_arch", "arch_keep_mask", "is_disk"]
+
+
+def _vertex_areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    fa = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    return np.bincount(f.ravel(), weights=np.repeat(fa / 3.0, 3), minlength=len(v))
+
+
+def occlusal_axis(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit vector from the gum / base of the scan toward the cusp tips.
+
+    The axis is the smallest-variance principal direction of the
+    area-weighted vertices (an arch is wide and deep but shallow).  Its sign
+    is chosen so that the open boundary (which runs along the gum base) lies
+    "below" the area centroid; for a closed surface, or when the boundary
+    test is inconclusive, the area-weighted mean face normal decides.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    z : (3,) float64, unit length
+    """
+    v, f = _check(vertices, faces)
+    w = _vertex_areas(v, f)
+    if w.sum() <= 0:
+        raise InvalidMeshError("all faces have zero area")
+    c = (v * w[:, None]).sum(0) / w.sum()
+    p = v - c
+    cov = (p * w[:, None]).T @ p / w.sum()
+    _, vec = np.linalg.eigh(cov)
+    z = vec[:, 0].copy()
+    bnd = boundary_vertex_mask(f, len(v))
+    score = 0.0
+    if bnd.any():
+        score = float(np.dot(c - v[bnd].mean(0), z))
+        spread = float(np.sqrt(max(float(z @ cov @ z), 1e-30)))
+        if abs(score) < 0.05 * spread:
+            score = 0.0
+    if score == 0.0:
+        fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        score = float(fn.sum(0) @ z)
+    if score < 0:
+        z = -z
+    return z / np.linalg.norm(z)
+
+
+def _plane_basis(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    tmp = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(z, tmp)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(z, e1)
+
+
+def _edges(f: np.ndarray) -> np.ndarray:
+    return np.unique(np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+
+
+def arch_keep_mask(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    n_sectors: int = 24,
+    seed_mm: float = 4.0,
+    geodesic_mm: float = 12.0,
+    band_mm: float = 16.0,
+    envelope_drop_mm: float = 6.0,
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Vertices to keep (before topological clean-up) and diagnostics.
+
+    Returns
+    -------
+    keep : (n,) bool
+    info : dict
+        ``height`` (n,), ``envelope`` (n,), ``depth`` (n,) = envelope - height,
+        ``geodesic`` (n,) distance to the crown seeds in mm, ``seeds`` (n,) bool,
+        ``lingual`` (n,) bool (closer to the arch centre than the crowns of its
+        sector), ``axis`` (3,).
+    """
+    v, f = _check(vertices, faces)
+    n = len(v)
+    z = occlusal_axis(v, f)
+    h = v @ z
+    e1, e2 = _plane_basis(z)
+    p = np.stack([v @ e1, v @ e2], axis=1)
+    used = np.zeros(n, dtype=bool)
+    used[f.ravel()] = True
+    top = float(np.percentile(h[used], 99.5))
+    high = used & (h >= top - 3.0)
+    centre = p[high].mean(0)
+    d = p - centre
+    ang = np.arctan2(d[:, 1], d[:, 0])
+    sec = np.minimum(((ang + np.pi) / (2 * np.pi) * n_sectors).astype(np.int64), n_sectors - 1)
+    smax = np.full(n_sectors, -np.inf)
+    np.maximum.at(smax, sec[used], h[used])
+    env_s = np.maximum(np.maximum(smax, np.roll(smax, 1)), np.roll(smax, -1))
+    env_s = np.minimum(env_s, top + 1.0)  # stray spikes above the robust top do not count
+    env_s = np.maximum(env_s, top - envelope_drop_mm)
+    env = env_s[sec]
+    depth = env - h
+    seeds = used & (depth <= seed_mm)
+    e = _edges(f)
+    w = np.maximum(np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1), 1e-12)
+    g = sp.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    g = g + g.T
+    src = np.flatnonzero(seeds)
+    geo = csgraph.dijkstra(g, indices=src, min_only=True)
+    keep = used & (geo <= geodesic_mm) & (depth <= band_mm)
+    r = np.linalg.norm(d, axis=1)
+    rs = np.zeros(n_sectors)
+    for s in range(n_sectors):  # loop over 24 sectors, not vertices
+        m = seeds & (sec == s)
+        rs[s] = np.median(r[m]) if m.any() else np.inf
+    lingual = r < rs[sec]
+    info = {
+        "height": h,
+        "envelope": env,
+        "depth": depth,
+        "geodesic": geo,
+        "seeds": seeds,
+        "lingual": lingual,
+        "axis": z,
+    }
+    return keep, info
+
+
+# ----------------------------------------------------------------------- topology
+
+
+def _face_graph(f: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Edge keys per half-edge and face pairs across interior edges.
+
+    Returns
+    -------
+    fa, fb : (k,) int64
+        Faces sharing an (interior, manifold) edge.
+    ekey : (3m,) int64
+        Undirected edge key of each half-edge (face-major order).
+    ecount : (3m,) int64
+        How many faces use that edge.
+    """
+    m = len(f)
+    he = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    ekey = he[:, 0] * np.int64(n_vertices) + he[:, 1]
+    order = np.argsort(ekey, kind="stable")
+    ks = ekey[order]
+    uniq, start, cnt = np.unique(ks, return_index=True, return_counts=True)
+    two = cnt == 2
+    fa = order[start[two]] // 3
+    fb = order[start[two] + 1] // 3
+    ecount = np.empty(3 * m, dtype=np.int64)
+    ecount[order] = np.repeat(cnt, cnt)
+    return fa, fb, ekey, ecount
+
+
+def _components(mask: np.ndarray, fa: np.ndarray, fb: np.ndarray) -> tuple[int, np.ndarray]:
+    m = len(mask)
+    ok = mask[fa] & mask[fb]
+    g = sp.coo_matrix((np.ones(ok.sum()), (fa[ok], fb[ok])), shape=(m, m))
+    k, lab = csgraph.connected_components(g, directed=False)
+    lab = np.where(mask, lab, -1)
+    return k, lab
+
+
+def _boundary_stats(f: np.ndarray, n: int) -> tuple[int, int, int]:
+    """(euler characteristic, boundary loops, non-manifold boundary vertices) of faces f."""
+    if len(f) == 0:
+        return 0, 0, 0
+    used = np.unique(f)
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    key = e[:, 0] * np.int64(n) + e[:, 1]
+    uk, cnt = np.unique(key, return_counts=True)
+    chi = len(used) - len(uk) + len(f)
+    be = uk[cnt == 1]
+    bv = np.concatenate([be // n, be % n])
+    deg = np.bincount(bv, minlength=n)
+    pinch = int((deg > 2).sum())
+    if len(be) == 0:
+        return chi, 0, pinch
+    g = sp.coo_matrix((np.ones(len(be)), (be // n, be % n)), shape=(n, n))
+    k, lab = csgraph.connected_components(g, directed=False)
+    loops = len(np.unique(lab[np.unique(bv)]))
+    return chi, loops, pinch
+
+
+def is_disk(faces: np.ndarray, n_vertices: int) -> bool:
+    """True when the faces form one manifold disk: chi = 1, one boundary loop, no pinches,
+    every edge used by at most two faces."""
+    f = np.asarray(faces, dtype=np.int64)
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, cnt = np.unique(e[:, 0] * np.int64(n_vertices) + e[:, 1], return_counts=True)
+    if (cnt > 2).any():
+        return False
+    chi, loops, pinch = _boundary_stats(f, n_vertices)
+    return chi == 1 and loops == 1 and pinch == 0
+
+
+def _clean_faces(
+    f: np.ndarray, n: int, keep_f: np.ndarray, max_chord_part: float = 0.1, max_iter: int = 12
+) -> np.ndarray:
+    """Grow / shrink a face selection of a disk until it is a disk itself."""
+    fa, fb, ekey, ecount = _face_graph(f, n)
+    on_bnd_face = (ecount == 1).reshape(-1, 3).any(axis=1)
+    vb = boundary_vertex_mask(f, n)
+    keep = keep_f.copy()
+    for _ in range(max_iter):
+        changed = False
+        # 1. removed regions that never reach the outer boundary are holes: put back
+        k, lab = _components(~keep, fa, fb)
+        if k:
+            reach = np.zeros(k + 1, dtype=bool)
+            reach[lab[(~keep) & (on_bnd_face | vb[f].any(axis=1))]] = True
+            hole = (~keep) & ~reach[lab]
+            if hole.any():
+                keep |= hole
+                changed = True
+        # 2. largest edge-connected part
+        k, lab = _components(keep, fa, fb)
+        if k:
+            sizes = np.bincount(lab[keep], minlength=k)
+            big = int(np.argmax(sizes))
+            drop = keep & (lab != big)
+            if drop.any():
+                keep &= ~drop
+                changed = True
+        # 3. pinch vertices (boundary passes twice): put their removed faces back
+        sub = f[keep]
+        he = np.sort(sub[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        key = he[:, 0] * np.int64(n) + he[:, 1]
+        uk, cnt = np.unique(key, return_counts=True)
+        be = uk[cnt == 1]
+        deg = np.bincount(np.concatenate([be // n, be % n]), minlength=n)
+        pinch = deg > 2
+        if pinch.any():
+            add = (~keep) & pinch[f].any(axis=1)
+            if add.any():
+                keep |= add
+                changed = True
+                continue
+        # 4. chords: interior edges of the selection joining two of its boundary vertices
+        bmask = np.zeros(n, dtype=bool)
+        bmask[be // n] = True
+        bmask[be % n] = True
+        inter = uk[cnt == 2]
+        chords = inter[bmask[inter // n] & bmask[inter % n]]
+        if len(chords):
+            ok = keep[fa] & keep[fb] & ~np.isin(ekey[3 * fa + _which(f, fa, fb, ekey)], chords)
+            m = len(f)
+            g = sp.coo_matrix((np.ones(ok.sum()), (fa[ok], fb[ok])), shape=(m, m))
+            kk, lab2 = csgraph.connected_components(g, directed=False)
+            lab2 = np.where(keep, lab2, -1)
+            sizes = np.bincount(lab2[keep], minlength=kk)
+            big = int(np.argmax(sizes))
+            small = keep & (lab2 != big) & (sizes[np.maximum(lab2, 0)] < max_chord_part * keep.sum())
+            if small.any():
+                keep &= ~small
+                changed = True
+        if not changed:
+            break
+    return keep
+
+
+def _which(f: np.ndarray, fa: np.ndarray, fb: np.ndarray, ekey: np.ndarray) -> np.ndarray:
+    """Corner slot (0..2) in face fa of the edge it shares with fb."""
+    ka = ekey.reshape(-1, 3)[fa]
+    kb = ekey.reshape(-1, 3)[fb]
+    hit = (ka[:, :, None] == kb[:, None, :]).any(axis=2)
+    return np.argmax(hit, axis=1)
+
+
+def trim_to_arch(work: WorkMesh, **params: float) -> WorkMesh:
+    """Remove palate, tongue flaps and deep gum so the boundary runs around the arch.
+
+    Parameters
+    ----------
+    work : WorkMesh
+        A repaired disk (one boundary loop, holes filled).
+    **params
+        Overrides of :func:`arch_keep_mask` (``seed_mm``, ``geodesic_mm``,
+        ``band_mm``, ``envelope_drop_mm``, ``n_sectors``).
+
+    Returns
+    -------
+    WorkMesh
+        The trimmed disk.  ``vertex_map`` / ``face_map`` still point into the
+        original mesh; removed original vertices are appended to
+        ``trimmed_vertices``; repair steps ``trim_palate`` (removed vertices on
+        the lingual side of the crowns: palate, tongue) and ``trim_gum``
+        (buccal / deep gum) and ``trim_clip`` (ears / flaps cut at chords) are
+        added with their vertex counts.  When the input is not a disk or the
+        clean-up fails, the input comes back unchanged plus a ``trim_skipped``
+        step.
+    """
+    v, f = _check(work.vertices, work.faces)
+    n = len(v)
+    if not is_disk(f, n):
+        return _with_step(work, RepairStep("trim_skipped", 0, "input is not a single disk"))
+    keep_v, info = arch_keep_mask(v, f, **params)  # type: ignore[arg-type]
+    keep_f0 = keep_v[f].any(axis=1)
+    keep_f = _clean_faces(f, n, keep_f0)
+    if not keep_f.any() or not is_disk(f[keep_f], n):
+        return _with_step(work, RepairStep("trim_skipped", 0, "clean-up did not give a disk"))
+    if keep_f.all():
+        return _with_step(work, RepairStep("trim_gum", 0, "nothing to trim"))
+    nf = f[keep_f]
+    used = np.zeros(n, dtype=bool)
+    used[nf.ravel()] = True
+    remap = -np.ones(n, dtype=np.int64)
+    remap[used] = np.arange(int(used.sum()))
+    removed = ~used
+    by_mask = removed & ~keep_v
+    clipped = removed & keep_v
+    orig = np.asarray(work.vertex_map, dtype=np.int64)
+    trimmed = orig[removed]
+    trimmed = trimmed[trimmed >= 0]
+    steps = list(work.repairs)
+    lp = int((by_mask & info["lingual"]).sum())
+    lg = int((by_mask & ~info["lingual"]).sum())
+    if lp:
+        steps.append(RepairStep("trim_palate", lp, "palate / tongue side, far from the crowns"))
+    if lg:
+        steps.append(RepairStep("trim_gum", lg, "gum far below or away from the crowns"))
+    if clipped.any():
+        steps.append(RepairStep("trim_clip", int(clipped.sum()), "ears / flaps cut off at boundary chords"))
+    return WorkMesh(
+        vertices=v[used],
+        faces=remap[nf],
+        vertex_map=orig[used],
+        face_map=np.asarray(work.face_map, dtype=np.int64)[keep_f],
+        trimmed_vertices=np.unique(np.concatenate([np.asarray(work.trimmed_vertices, np.int64), trimmed])),
+        repairs=steps,
+    )
+
+
+def _with_step(work: WorkMesh, step: RepairStep) -> WorkMesh:
+    return WorkMesh(
+        vertices=work.vertices,
+        faces=work.faces,
+        vertex_map=work.vertex_map,
+        face_map=work.face_map,
+        trimmed_vertices=work.trimmed_vertices,
+        repairs=[*work.repairs, step],
+    )
