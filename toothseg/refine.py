@@ -51,10 +51,9 @@ from toothseg.errors import InvalidMeshError, ToothSegError
 __all__ = ["refine", "mesh_edges", "edge_capacities", "DEFAULT_BAND_MM"]
 
 #: default width of the outward fuzzy band in mm (tuned by benchmarks/bench_refine.py)
-DEFAULT_BAND_MM = 3.0
+DEFAULT_BAND_MM = 4.0
 
 _INT_BUDGET = 2**30
-_DEBUG: list | None = None
 
 
 def _check_inputs(
@@ -349,8 +348,6 @@ def refine(
             side = np.ones(len(nodes), bool)
         else:
             side = _min_cut_source_side(len(nodes), local[a[sel]], local[b[sel]], cap, src, snk)
-        if _DEBUG is not None:
-            _DEBUG.append((tooth, nodes, sel, cap, src, snk, side))
         won = np.zeros(n, bool)
         won[nodes[side]] = True
         won &= band

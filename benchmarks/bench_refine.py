@@ -1,0 +1,168 @@
+"""ORACLE experiment for the max-flow refinement (paper 000 §3.3 / §4.2).
+
+For each real scan the ground-truth teeth are SHRUNK inward (the preliminary
+regions the U-Net is trained to produce), refined with both capacity formulas,
+and scored against the scan's ground-truth per-face labels (Eq. 14 accuracy, DCD).
+
+Two ways to make the preliminary regions:
+
+* ``--mode mesh`` (default): remove every tooth vertex within ``--shrink-mm``
+  (geodesic, over same-label edges) of the tooth's boundary, directly on the mesh.
+* ``--mode image``: the real pipeline path -- ``pipeline.prepare_scan`` (repair,
+  trim, harmonic map, geometry image), ``inference.oracle_instances`` (the GT mask
+  shrunk by ``--shrink-px`` pixels, island removal), ``backproject.image_to_vertices``;
+  scored on the working mesh.
+
+Run::
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_refine.py            # 20 scans
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_refine.py --split tune --band-mm 2 3 4
+
+Scans: the first 10 patients of the data folder, both jaws; patients 1-5 are the
+tuning split, patients 6-10 the report split.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from toothseg.curvature import mean_curvature  # noqa: E402
+from toothseg.metrics import area_accuracy, dcd, face_labels_from_vertex_labels  # noqa: E402
+from toothseg.refine import mesh_edges, refine  # noqa: E402
+
+DATA = Path(os.environ.get("TOOTHSEG_SHARED", ROOT.parent / "shared")) / "data" / "iosseg-train"
+
+
+def shrink_on_mesh(v: np.ndarray, f: np.ndarray, inst: np.ndarray, mm: float) -> np.ndarray:
+    """Set to 0 every tooth vertex within ``mm`` (geodesic) of its region's boundary."""
+    e, _ = mesh_edges(f)
+    a, b = e[:, 0], e[:, 1]
+    n = len(v)
+    length = np.linalg.norm(v[a] - v[b], axis=1)
+    diff = inst[a] != inst[b]
+    bd = np.zeros(n, bool)
+    bd[a[diff]] = True
+    bd[b[diff]] = True
+    same = ~diff
+    g = sp.csr_matrix(
+        (np.r_[length[same], length[same]], (np.r_[a[same], b[same]], np.r_[b[same], a[same]])),
+        shape=(n, n),
+    )
+    d = dijkstra(g, indices=np.flatnonzero(bd), min_only=True, limit=mm + 1e-9)
+    out = inst.copy()
+    out[np.isfinite(d) & (inst > 0)] = 0
+    return out
+
+
+def load(name: str) -> tuple[np.ndarray, np.ndarray, dict]:
+    import trimesh
+
+    m = trimesh.load(DATA / f"{name}.ply", process=False)
+    with open(DATA / f"{name}.json") as fh:
+        d = json.load(fh)
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64), d
+
+
+def case_mesh(name: str, shrink_mm: float) -> tuple:
+    v, f, d = load(name)
+    inst = np.asarray(d["instances"], np.int64)
+    lab = np.asarray(d["labels"], np.int64)
+    lut = np.zeros(inst.max() + 1, np.int64)
+    lut[inst] = lab
+    pre = shrink_on_mesh(v, f, inst, shrink_mm)
+    return v, f, np.asarray(d["face_labels"], np.int64), pre, lut, mean_curvature(v, f)
+
+
+def case_image(name: str, shrink_px: int) -> tuple:
+    from toothseg.backproject import image_to_vertices
+    from toothseg.inference import oracle_instances
+    from toothseg.pipeline import prepare_scan, work_face_labels
+
+    _, _, d = load(name)
+    prep = prepare_scan(DATA / f"{name}.ply")
+    w = prep.work
+    wl = work_face_labels(w, np.asarray(d["face_labels"]))
+    uniq, wl_inst = np.unique(wl, return_inverse=True)
+    if uniq[0] != 0:
+        uniq, wl_inst = np.r_[0, uniq], wl_inst + 1
+    mask = oracle_instances(wl_inst.reshape(-1), prep.gimage.pix2face, shrink_px)
+    pre = image_to_vertices(mask, prep.gimage.pix2face, w.faces, len(w.vertices), bary=prep.gimage.bary)
+    return w.vertices, w.faces, wl.astype(np.int64), pre.astype(np.int64), uniq, prep.curvature
+
+
+def run(names: list[str], args: argparse.Namespace) -> list[dict]:
+    rows = []
+    for name in names:
+        if args.mode == "mesh":
+            v, f, fl, pre, lut, H = case_mesh(name, args.shrink_mm)
+        else:
+            v, f, fl, pre, lut, H = case_image(name, args.shrink_px)
+        row: dict = {"scan": name, "faces": len(f)}
+        pl = lut[pre]
+        row["pre_acc"] = area_accuracy(v, f, fl, pl, true_on="faces", pred_on="vertices")
+        for cap in args.capacity:
+            for bw in args.band_mm:
+                t0 = time.perf_counter()
+                out = refine(v, f, pre, H, capacity=cap, band_mm=bw)
+                dt = time.perf_counter() - t0
+                pf = face_labels_from_vertex_labels(f, lut[out])
+                key = f"{cap}@{bw:g}"
+                row[key] = {
+                    "acc": area_accuracy(v, f, fl, pf, true_on="faces", pred_on="faces"),
+                    "dcd": float(dcd(v, f, fl, pf, true_on="faces", pred_on="faces")),
+                    "s": dt,
+                }
+        rows.append(row)
+        cells = " ".join(
+            f"{k}: {r['acc'] * 100:.2f}% {r['dcd']:.3f}mm {r['s']:.2f}s"
+            for k, r in row.items()
+            if isinstance(r, dict)
+        )
+        print(f"{name} ({len(f)} faces) pre {row['pre_acc'] * 100:.2f}% | {cells}", flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--mode", choices=["mesh", "image"], default="mesh")
+    ap.add_argument("--split", choices=["tune", "report", "all"], default="all")
+    ap.add_argument("--shrink-mm", type=float, default=1.0)
+    ap.add_argument("--shrink-px", type=int, default=2)
+    ap.add_argument("--band-mm", type=float, nargs="+", default=[3.0])
+    ap.add_argument("--capacity", nargs="+", default=["curvature", "fcc"])
+    ap.add_argument("--json", type=Path, default=None, help="write the per-scan rows here")
+    args = ap.parse_args(argv)
+    if not (DATA / "007_U.ply").exists():
+        print(f"real scans not found in {DATA}", file=sys.stderr)
+        return 2
+    patients = sorted({p.stem.split("_")[0] for p in DATA.glob("*_U.ply")})[:10]
+    split = {"tune": patients[:5], "report": patients[5:], "all": patients}[args.split]
+    names = [f"{p}_{j}" for p in split for j in ("L", "U")]
+    rows = run(names, args)
+    print("\nmean over", len(rows), "scans:")
+    for k in rows[0]:
+        if isinstance(rows[0][k], dict):
+            acc = np.mean([r[k]["acc"] for r in rows]) * 100
+            dc = np.mean([r[k]["dcd"] for r in rows])
+            s = np.mean([r[k]["s"] for r in rows])
+            print(f"  {k:16s} accuracy {acc:6.2f}%  DCD {dc:.3f} mm  refine {s:.3f} s/scan")
+    print(f"  preliminary      accuracy {np.mean([r['pre_acc'] for r in rows]) * 100:6.2f}%")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
