@@ -1,0 +1,486 @@
+"""FDI numbering of segmented teeth, and upper / lower jaw detection.
+
+:func:`assign_fdi` maps tooth instances (``0`` = gum, ``1..k`` = teeth) of one
+intraoral scan, in any pose, to FDI codes (11–18, 21–28, 31–38, 41–48).
+
+Steps
+-----
+1. **Occlusal direction** (:func:`occlusal_and_anterior`).  The tooth
+   centroids lie near a plane (the occlusal plane); its normal is the
+   smallest-variance axis of the centroids (of the whole scan when there are
+   fewer than four teeth or they are nearly collinear).  The sign is chosen so
+   that the teeth stick out away from the open boundary of the scan (the gum
+   base): tooth vertices are "higher" than boundary vertices.
+2. **Arch.**  The centroids, projected on the occlusal plane, form a U.  For
+   every in-plane angle (1 degree steps) a parabola ``y = a x^2 + b x + c`` is
+   fitted in the rotated frame; the best fit with ``a < 0`` gives the arch, its
+   apex (the midline, between the central incisors) and the anterior direction
+   ``+y`` (from the open side of the U toward the incisors).  Each vertex of a
+   tooth is projected to its nearest point on the parabola, which gives the
+   tooth's signed arc-length interval along the arch (mesial / distal extent,
+   centre, mesio-distal width).
+3. **Numbering** per side of the midline.  The teeth of a side, ordered by arc
+   length from the midline, get increasing positions ``1..8`` by dynamic
+   programming against a table of average mesio-distal widths: the cost of a
+   labelling adds squared errors of (a) the first tooth's centre against its
+   expected distance from the midline, (b) each gap between consecutive tooth
+   centres against the expected gap (a gap about one tooth wider than expected
+   is a missing tooth), (c) each tooth's width against its expected width, and
+   a small penalty per skipped position (a missing tooth is rarer than an
+   absent third molar).  A global scale of the width table (0.85–1.2) and a
+   shift of the midline (±3 mm) are searched jointly.
+4. **Upper or lower** (``jaw="auto"``).  The tables of the two jaws differ
+   strongly in the anterior teeth (upper central incisor about 8.6 mm wide and
+   wider than the lateral; lower central about 5.4 mm and narrower than the
+   lateral; upper first molar narrower than the lower one), so step 3 is run
+   with both tables and the jaw whose table explains the widths and gaps at the
+   lower cost wins.  This depends only on intrinsic distances, so it does not
+   depend on the pose.
+5. **Sides.**  ``superior`` is the occlusal direction for a lower jaw and its
+   opposite for an upper jaw; the patient's right is
+   ``anterior x superior``.  Quadrants: upper right 1, upper left 2, lower
+   left 3, lower right 4.
+
+:func:`fdi_color` gives the fixed legend colour of each FDI code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from toothseg.errors import InvalidMeshError
+
+__all__ = [
+    "ArchFrame",
+    "FdiDetails",
+    "MD_WIDTH",
+    "assign_fdi",
+    "assign_fdi_details",
+    "fdi_color",
+    "occlusal_and_anterior",
+    "valid_fdi_codes",
+]
+
+#: Median mesio-distal crown widths (mm) of positions 1..8 per jaw, measured as in
+#: :func:`_tooth_intervals` on the 120 labelled scans of 3D-IOSSeg (close to textbook
+#: averages: upper 8.6 6.6 7.6 7.1 6.7 10.4 9.8 8.8, lower 5.4 5.9 6.9 7.0 7.1 11.2 10.5 10.0).
+MD_WIDTH: dict[str, np.ndarray] = {
+    "upper": np.array([8.22, 6.97, 7.71, 7.26, 6.82, 10.13, 9.58, 8.52]),
+    "lower": np.array([5.27, 5.94, 6.83, 7.17, 7.13, 10.79, 10.35, 9.5]),
+}
+
+#: Median arc-length distance (mm) from the arch apex to the centre of positions 1..8,
+#: measured the same way (the centroid parabola runs slightly behind the incisors, so the
+#: centrals sit farther from the apex than half their width).
+ARCH_CENTRE: dict[str, np.ndarray] = {
+    "upper": np.array([6.1, 13.8, 20.9, 28.5, 35.6, 44.4, 54.1, 61.1]),
+    "lower": np.array([4.0, 9.9, 15.6, 22.8, 29.9, 39.0, 49.7, 58.5]),
+}
+
+# Cost model of the numbering (step 3); module-level so experiments can tune it.
+TAU_FIRST = 2.5  # mm, first tooth centre vs its expected distance from the midline
+TAU_GAP = 1.6  # mm, gap between consecutive centres vs the expected gap
+TAU_WIDTH = 1.2  # mm, tooth width vs the expected width
+WIDTH_CAP = 12.0  # cap of one tooth's width cost (robust to fragments / deciduous molars)
+#: cost of leaving position p (1..8) empty before the last tooth of a side: premolars
+#: (orthodontic extractions) are the most often missing interior teeth
+SKIP_COST = np.array([4.0, 3.0, 3.0, 1.0, 2.0, 4.0, 3.0, 0.0])
+EIGHT_COST = 1.0  # extra cost of position 8 (third molars are often absent)
+SCALES = np.arange(0.88, 1.1201, 0.02)
+MIDLINE_RANGE = 8.0  # mm, candidate midlines around the apex
+TAU_SHIFT = 2.5  # mm, prior on the midline's distance from the apex
+
+
+@dataclass
+class ArchFrame:
+    """Pose of the dental arch of a scan.
+
+    Attributes
+    ----------
+    occlusal : (3,) float64
+        Unit vector from the gum base toward the cusp tips.
+    anterior : (3,) float64
+        Unit vector in the occlusal plane toward the incisors.
+    origin : (3,) float64
+        A point on the occlusal plane at the arch apex (midline).
+    coeffs : (3,) float64
+        Parabola ``y = a x^2 + b x + c`` in the frame (``x`` along
+        ``anterior x occlusal``, ``y`` along ``anterior``) centred at the
+        centroid mean, before the apex shift.
+    x0 : float
+        ``x`` of the apex in that frame.
+    """
+
+    occlusal: np.ndarray
+    anterior: np.ndarray
+    origin: np.ndarray
+    coeffs: np.ndarray
+    x0: float
+    centre: np.ndarray
+    ex: np.ndarray
+
+
+@dataclass
+class FdiDetails:
+    """Everything :func:`assign_fdi_details` found (for debugging and tests)."""
+
+    jaw: str
+    fdi: dict[int, int]
+    frame: ArchFrame
+    costs: dict[str, float] = field(default_factory=dict)
+    arc: dict[int, tuple[float, float]] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _validate(vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    inst = np.asarray(instances)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise InvalidMeshError(f"vertices must be (n, 3) with n > 0, got shape {v.shape}")
+    if not np.isfinite(v).all():
+        raise InvalidMeshError("vertices contain NaN or infinite values")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise InvalidMeshError(f"faces must be (m, 3) with m > 0, got shape {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise InvalidMeshError(f"faces must be integers, got {f.dtype}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise InvalidMeshError(f"face indices must be in [0, {len(v) - 1}]")
+    if inst.shape != (len(v),):
+        raise InvalidMeshError(f"instances must be ({len(v)},), got shape {inst.shape}")
+    if not np.issubdtype(inst.dtype, np.integer) or (len(inst) and inst.min() < 0):
+        raise InvalidMeshError("instances must be non-negative integers (0 = gum)")
+    return v, f.astype(np.int64), inst.astype(np.int64)
+
+
+def valid_fdi_codes(jaw: str, third_molars: bool = True) -> set[int]:
+    """FDI codes of the teeth of ``jaw`` (``"upper"`` or ``"lower"``)."""
+    quads = (1, 2) if jaw == "upper" else (3, 4)
+    top = 8 if third_molars else 7
+    return {10 * q + p for q in quads for p in range(1, top + 1)}
+
+
+# ----------------------------------------------------------------------------- step 1 + 2
+
+
+def _boundary_vertices(faces: np.ndarray) -> np.ndarray:
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    key = e[:, 0] * (int(faces.max()) + 1) + e[:, 1]
+    uniq, counts = np.unique(key, return_counts=True)
+    b = uniq[counts == 1]
+    n1 = int(faces.max()) + 1
+    return np.unique(np.concatenate([b // n1, b % n1]))
+
+
+def _fit_arch(p2: np.ndarray, weights: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """Best parabola over in-plane angles: (angle, coeffs, residual) with a < 0."""
+    angles = np.deg2rad(np.arange(0.0, 360.0, 1.0))
+    best = (0.0, np.array([-0.02, 0.0, 0.0]), np.inf)
+    sw = np.sqrt(weights)
+    for th in angles:
+        c, s = np.cos(th), np.sin(th)
+        x = p2[:, 0] * c + p2[:, 1] * s
+        y = -p2[:, 0] * s + p2[:, 1] * c
+        a_mat = np.stack([x * x, x, np.ones_like(x)], axis=1) * sw[:, None]
+        coef, *_ = np.linalg.lstsq(a_mat, y * sw, rcond=None)
+        if coef[0] >= 0:
+            continue
+        res = float(np.sum((a_mat @ coef - y * sw) ** 2))
+        if res < best[2] - 1e-9:
+            best = (float(th), coef, res)
+    return best
+
+
+def occlusal_and_anterior(
+    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray
+) -> ArchFrame:
+    """Occlusal direction, anterior direction and arch of a segmented scan (steps 1–2).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    instances : (n,) int
+        0 = gum, 1..k = teeth.
+
+    Returns
+    -------
+    ArchFrame
+    """
+    v, f, inst = _validate(vertices, faces, instances)
+    ids = np.unique(inst[inst > 0])
+    if ids.size == 0:
+        cents = v.mean(axis=0, keepdims=True)
+    else:
+        sums = np.zeros((int(inst.max()) + 1, 3))
+        np.add.at(sums, inst, v)
+        cnt = np.bincount(inst, minlength=sums.shape[0])
+        cents = sums[ids] / cnt[ids, None]
+    centre = cents.mean(axis=0)
+
+    # step 1: occlusal axis = normal of the plane of the centroids
+    normal = None
+    if len(cents) >= 4:
+        _, sv, vt = np.linalg.svd(cents - centre, full_matrices=False)
+        if sv[1] > 0.15 * sv[0]:
+            normal = vt[2]
+    if normal is None:
+        vc = v - v.mean(axis=0)
+        _, _, vt = np.linalg.svd(vc[:: max(1, len(vc) // 20000)], full_matrices=False)
+        normal = vt[2]
+    bnd = _boundary_vertices(f)
+    tooth = inst > 0
+    base = v[bnd] if bnd.size else v[~tooth] if (~tooth).any() else v
+    top = v[tooth] if tooth.any() else v
+    if np.median(top @ normal) < np.median(base @ normal):
+        normal = -normal
+
+    # step 2: the arch in the occlusal plane
+    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(normal, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    p2 = np.stack([(cents - centre) @ e1, (cents - centre) @ e2], axis=1)
+    if len(p2) >= 3:
+        th, coef, _ = _fit_arch(p2, np.ones(len(p2)))
+    else:
+        th, coef = 0.0, np.array([-0.02, 0.0, 0.0])
+    # frame: y = anterior, x = anterior x occlusal (so x, y, occlusal is right-handed... up to sign)
+    ey = -np.sin(th) * e1 + np.cos(th) * e2
+    ex = np.cos(th) * e1 + np.sin(th) * e2
+    x0 = float(-coef[1] / (2 * coef[0]))
+    y0 = float(coef[0] * x0 * x0 + coef[1] * x0 + coef[2])
+    origin = centre + x0 * ex + y0 * ey
+    return ArchFrame(occlusal=normal, anterior=ey, origin=origin, coeffs=coef, x0=x0, centre=centre, ex=ex)
+
+
+def _arc_coordinates(frame: ArchFrame, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed arc length (mm from the apex, positive toward ``+x``) of the nearest parabola
+    point of each point, and the unit tangent (3D) of the parabola there."""
+    a, b, c = frame.coeffs
+    rel = pts - frame.centre
+    x = rel @ frame.ex
+    y = rel @ frame.anterior
+    span = max(60.0, float(np.abs(x - frame.x0).max()) * 1.5 + 10.0)
+    xs = np.linspace(frame.x0 - span, frame.x0 + span, 4001)
+    ys = a * xs * xs + b * xs + c
+    seg = np.hypot(np.diff(xs), np.diff(ys))
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    arc -= np.interp(frame.x0, xs, arc)
+    _, idx = cKDTree(np.stack([xs, ys], axis=1)).query(np.stack([x, y], axis=1))
+    slope = 2 * a * xs[idx] + b
+    tan = frame.ex[None, :] + slope[:, None] * frame.anterior[None, :]
+    tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+    return np.asarray(arc[idx]), tan
+
+
+def _tooth_intervals(
+    frame: ArchFrame, v: np.ndarray, inst: np.ndarray, ids: np.ndarray
+) -> dict[int, tuple[float, float]]:
+    """Arc-length interval (centre -/+ half the mesio-distal width) of every tooth.
+
+    The centre is the arc coordinate of the tooth centroid; the width is the
+    2nd-98th percentile extent of the tooth's vertices along the arch tangent at
+    that point (robust to the tight curvature of the arch at the incisors).
+    """
+    cents = np.array([v[inst == i].mean(axis=0) for i in ids.tolist()])
+    s, tan = _arc_coordinates(frame, cents)
+    out: dict[int, tuple[float, float]] = {}
+    for k, i in enumerate(ids.tolist()):
+        proj = (v[inst == i] - cents[k]) @ tan[k]
+        lo, hi = np.percentile(proj, [2.0, 98.0])
+        half = 0.5 * float(hi - lo)
+        out[int(i)] = (float(s[k]) - half, float(s[k]) + half)
+    return out
+
+
+# ----------------------------------------------------------------------------- step 3
+
+
+def _side_dp(
+    centres: np.ndarray, widths: np.ndarray, jaw: str, scale: float
+) -> tuple[float, list[int]]:
+    """Positions (1..8, increasing) of one side's teeth ordered from the midline, and the cost.
+
+    Parameters
+    ----------
+    centres : (t,) float64
+        Arc-length distance of each tooth centre from the midline, increasing.
+    widths : (t,) float64
+        Mesio-distal widths.
+    jaw : str
+    scale : float
+        Scale of the expected centres and widths.
+    """
+    n = len(centres)
+    if n == 0:
+        return 0.0, []
+    wt = MD_WIDTH[jaw] * scale
+    expect = ARCH_CENTRE[jaw] * scale  # expected centre of position p (index p-1)
+    pos = np.arange(8)
+    skip_cum = np.concatenate([[0.0], np.cumsum(SKIP_COST)])  # cost of skipping positions < p
+    wcost = np.minimum(((widths[:, None] - wt[None, :]) / TAU_WIDTH) ** 2, WIDTH_CAP)
+    unary = wcost + EIGHT_COST * (pos[None, :] == 7)
+    dp = ((centres[0] - expect) / TAU_FIRST) ** 2 + skip_cum[pos] + unary[0]
+    back = np.zeros((n, 8), dtype=np.int64)
+    # cost of skipping the positions strictly between p and p'
+    between = skip_cum[pos[None, :]] - skip_cum[np.minimum(pos[:, None] + 1, 8)]
+    exp_gap = expect[None, :] - expect[:, None]  # [p, p']
+    valid = pos[None, :] > pos[:, None]
+    for i in range(1, n):
+        gap = centres[i] - centres[i - 1]
+        trans = ((gap - exp_gap) / TAU_GAP) ** 2 + between
+        trans = np.where(valid, trans, np.inf)
+        tot = dp[:, None] + trans
+        back[i] = np.argmin(tot, axis=0)
+        dp = tot[back[i], pos] + unary[i]
+    last = int(np.argmin(dp))
+    best = float(dp[last])
+    seq = [last]
+    for i in range(n - 1, 0, -1):
+        seq.append(int(back[i, seq[-1]]))
+    return best, [p + 1 for p in seq[::-1]]
+
+
+def _number(
+    arcs: dict[int, tuple[float, float]], jaw: str
+) -> tuple[float, dict[int, tuple[int, int]]]:
+    """Best (cost, {instance: (side, position)}) over scales and midlines; side +1 = +x.
+
+    Candidate midlines are the apex of the arch and every point halfway between two
+    consecutive teeth within ``MIDLINE_RANGE`` mm of it, with a Gaussian prior
+    on the distance to the apex.
+    """
+    ids = np.array(sorted(arcs))
+    lo = np.array([arcs[i][0] for i in ids])
+    hi = np.array([arcs[i][1] for i in ids])
+    mid = (lo + hi) / 2.0
+    width = hi - lo
+    srt = np.sort(mid)
+    contacts = (srt[1:] + srt[:-1]) / 2.0
+    shifts = np.concatenate([[0.0], contacts[np.abs(contacts) < MIDLINE_RANGE]])
+    best_cost = np.inf
+    best: dict[int, tuple[int, int]] = {}
+    for shift in shifts:
+        c = mid - shift
+        prior = (shift / TAU_SHIFT) ** 2
+        sides = []
+        for sgn in (1.0, -1.0):
+            sel = np.where(sgn * c > 0)[0]
+            order = sel[np.argsort(sgn * c[sel])]
+            sides.append((sgn, order))
+        for scale in SCALES:
+            total = prior
+            assign: dict[int, tuple[int, int]] = {}
+            for sgn, order in sides:
+                cost, posn = _side_dp(sgn * c[order], width[order], jaw, float(scale))
+                total += cost
+                for k, p in zip(order.tolist(), posn, strict=True):
+                    assign[int(ids[k])] = (int(sgn), p)
+            if total < best_cost:
+                best_cost = total
+                best = assign
+    return float(best_cost), best
+
+
+# ----------------------------------------------------------------------------- public API
+
+
+def assign_fdi_details(
+    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray, jaw: str = "auto"
+) -> FdiDetails:
+    """Like :func:`assign_fdi`, returning the frame and the costs as well."""
+    if jaw not in ("auto", "upper", "lower"):
+        raise InvalidMeshError(f"jaw must be 'auto', 'upper' or 'lower', got {jaw!r}")
+    v, f, inst = _validate(vertices, faces, instances)
+    frame = occlusal_and_anterior(v, f, inst)
+    ids = np.unique(inst[inst > 0])
+    if ids.size == 0:
+        return FdiDetails(jaw="lower" if jaw == "auto" else jaw, fdi={}, frame=frame)
+    arcs = _tooth_intervals(frame, v, inst, ids)
+    jaws = ("upper", "lower") if jaw == "auto" else (jaw,)
+    results = {j: _number(arcs, j) for j in jaws}
+    chosen = min(results, key=lambda j: results[j][0])
+    _, assign = results[chosen]
+    # step 5: which side of +x is the patient's right
+    superior = frame.occlusal if chosen == "lower" else -frame.occlusal
+    right = np.cross(frame.anterior, superior)
+    plus_x_is_right = float(right @ frame.ex) > 0
+    q_right, q_left = (1, 2) if chosen == "upper" else (4, 3)
+    fdi: dict[int, int] = {}
+    for i, (side, p) in assign.items():
+        on_right = (side > 0) == plus_x_is_right
+        fdi[i] = 10 * (q_right if on_right else q_left) + p
+    return FdiDetails(
+        jaw=chosen,
+        fdi=fdi,
+        frame=frame,
+        costs={j: r[0] for j, r in results.items()},
+        arc=arcs,
+    )
+
+
+def assign_fdi(
+    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray, jaw: str = "auto"
+) -> tuple[str, dict[int, int]]:
+    """FDI code of every tooth instance of one scan (see the module docstring for the method).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+        In millimetres, any pose.
+    faces : (m, 3) int64
+    instances : (n,) int
+        0 = gum, 1..k = teeth (ids need not be contiguous).
+    jaw : {"auto", "upper", "lower"}
+        ``"auto"`` detects the jaw from the tooth widths.
+
+    Returns
+    -------
+    jaw : str
+        ``"upper"`` or ``"lower"`` (``"lower"`` for ``"auto"`` when there are no teeth).
+    fdi : dict of int to int
+        FDI code per instance id (each code used at most once per side and position).
+
+    Raises
+    ------
+    InvalidMeshError
+        On malformed arrays or an unknown ``jaw``.
+    """
+    d = assign_fdi_details(vertices, faces, instances, jaw)
+    return d.jaw, d.fdi
+
+
+def fdi_color(fdi: int) -> tuple[int, int, int]:
+    """Fixed legend colour (8-bit RGB) of an FDI code; gum (0) is pink.
+
+    Position 1..8 sets the hue (incisors blue … molars red-orange), the
+    quadrant sets the lightness, so antagonists and neighbours differ.
+    Unknown codes are grey.
+
+    Parameters
+    ----------
+    fdi : int
+
+    Returns
+    -------
+    (r, g, b) : tuple of int in 0..255
+    """
+    fdi = int(fdi)
+    if fdi == 0:
+        return (236, 160, 170)
+    quad, pos = divmod(fdi, 10)
+    if quad not in (1, 2, 3, 4) or not 1 <= pos <= 8:
+        return (128, 128, 128)
+    import colorsys
+
+    hue = [0.60, 0.52, 0.42, 0.30, 0.20, 0.10, 0.02, 0.85][pos - 1]
+    light = {1: 0.45, 2: 0.62, 3: 0.45, 4: 0.62}[quad]
+    sat = 0.75 if quad in (1, 3) else 0.6
+    r, g, b = colorsys.hls_to_rgb(hue, light, sat)
+    return (int(round(r * 255)), int(round(g * 255)), int(round(b * 255)))
