@@ -1,0 +1,1 @@
+"""ToothSeg HTTP service: FastAPI app, job store, storage layout (see docs/SERVICE.md)."""

@@ -1,0 +1,152 @@
+"""The FastAPI application: ``create_app(settings)``; uvicorn target ``service.app:create_app``
+(factory) for either mode."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+from starlette.middleware.gzip import GZipMiddleware
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.context import ServiceContext
+from service.dispatch import make_dispatcher
+from service.metrics import ServiceMetrics
+from service.problems import install_handlers
+from service.routes import health, jobs, metrics
+from service.settings import ServiceSettings
+from service.storage import Storage
+from service.store import open_store
+from service.sweeper import Sweeper
+
+log = logging.getLogger("toothseg.service")
+
+DESCRIPTION = """
+Upload an intraoral scan (one jaw, STL/PLY/OBJ/OFF/GLB, millimetres); get the FDI label of
+every vertex and face as Teeth3DS-compatible JSON or as a coloured GLB.
+
+Flow: `POST /v1/jobs` (multipart) → 202 + `Location` → poll `GET /v1/jobs/{id}` until
+`succeeded` → `GET /v1/jobs/{id}/result?format=json|glb`.  Every error is RFC 9457
+`application/problem+json`.
+"""
+
+
+class RequestMetrics:
+    """Pure ASGI middleware counting requests by route template and status."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        status = [500]
+        t0 = time.perf_counter()
+
+        async def _send(msg: Message) -> None:
+            if msg["type"] == "http.response.start":
+                status[0] = int(msg["status"])
+            await send(msg)
+
+        try:
+            await self.app(scope, receive, _send)
+        finally:
+            ctx: ServiceContext | None = getattr(scope["app"].state, "ctx", None)
+            if ctx is not None:
+                route = scope.get("route")
+                name = getattr(route, "path", None) or "unmatched"
+                ctx.metrics.requests.labels(scope["method"], name, str(status[0])).inc()
+                ctx.metrics.latency.labels(name).observe(time.perf_counter() - t0)
+
+
+def build_context(settings: ServiceSettings) -> ServiceContext:
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    store = open_store(settings.resolved_store_url, settings.redis_prefix)
+    storage = Storage(settings.data_dir)
+    return ServiceContext(
+        settings=settings,
+        store=store,
+        storage=storage,
+        dispatcher=make_dispatcher(settings, store),
+        metrics=ServiceMetrics(store),
+    )
+
+
+def create_app(settings: ServiceSettings | None = None, start_workers: bool = True) -> FastAPI:
+    """The app.  ``start_workers=False`` builds it without starting pools or sweepers
+    (OpenAPI export)."""
+    settings = settings or ServiceSettings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        ctx = build_context(settings)
+        app.state.ctx = ctx
+        sweeper = Sweeper(ctx.store, ctx.storage, settings.sweep_interval_s)
+        if start_workers:
+            ctx.dispatcher.start()
+            sweeper.start()
+        log.info(
+            "toothseg service ready: mode=%s store=%s data_dir=%s workers=%s",
+            ctx.dispatcher.mode, ctx.store.kind, settings.data_dir, settings.workers if settings.embedded else "celery",
+        )
+        try:
+            yield
+        finally:
+            if start_workers:
+                sweeper.stop()
+                ctx.dispatcher.stop()
+            ctx.store.close()
+
+    from toothseg import __version__
+
+    app = FastAPI(
+        title="ToothSeg",
+        version=__version__,
+        summary="Tooth segmentation of intraoral scans over HTTP",
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        openapi_tags=[
+            {"name": "jobs", "description": "Submit scans and fetch their labels."},
+            {"name": "health", "description": "Liveness, readiness and Prometheus metrics."},
+        ],
+    )
+    install_handlers(app)
+    app.include_router(jobs.router)
+    app.include_router(health.router)
+    app.include_router(metrics.router)
+    app.add_middleware(GZipMiddleware, minimum_size=1024)
+    app.add_middleware(RequestMetrics)
+    _add_security_scheme(app)
+    return app
+
+
+def _add_security_scheme(app: FastAPI) -> None:
+    base = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = base()
+        schema.setdefault("components", {}).setdefault("securitySchemes", {})["bearerAuth"] = {
+            "type": "http",
+            "scheme": "bearer",
+            "description": "API key (when the server runs with TOOTHSEG_AUTH_ENABLED=true).",
+        }
+        for path, ops in schema.get("paths", {}).items():
+            if path.startswith("/v1/"):
+                for op in ops.values():
+                    op["security"] = [{"bearerAuth": []}]
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+def app_factory() -> FastAPI:
+    """``uvicorn --factory service.app:app_factory`` (settings from the environment)."""
+    return create_app()

@@ -1,0 +1,125 @@
+"""RFC 9457 problem details: one exception type, one builder, the app's exception handlers."""
+
+from __future__ import annotations
+
+import logging
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger("toothseg.service")
+
+PROBLEM_BASE = "https://toothseg.dev/problems/"
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+
+#: HTTP status of each toothseg error code
+STATUS_OF_CODE = {
+    "unsupported-format": 415,
+    "mesh-format": 422,
+    "invalid-mesh": 422,
+    "mesh-too-large": 422,
+    "not-a-jaw": 422,
+    "unit-mismatch": 422,
+    "model-error": 500,
+    "toothseg-error": 422,
+}
+
+_GENERIC_CODES = {
+    400: "bad-request",
+    401: "unauthorized",
+    403: "forbidden",
+    404: "not-found",
+    405: "method-not-allowed",
+    406: "not-acceptable",
+    409: "conflict",
+    413: "payload-too-large",
+    415: "unsupported-media-type",
+    422: "validation-error",
+    429: "too-many-requests",
+    500: "internal-error",
+    503: "unavailable",
+}
+
+
+def problem(
+    status: int, detail: str, code: str | None = None, title: str | None = None, **extra: Any
+) -> dict[str, Any]:
+    """A problem document (``type``, ``title``, ``status``, ``detail`` + extensions)."""
+    code = code or _GENERIC_CODES.get(status, f"http-{status}")
+    doc: dict[str, Any] = {
+        "type": PROBLEM_BASE + code,
+        "title": title or HTTPStatus(status).phrase,
+        "status": status,
+        "detail": detail,
+    }
+    doc.update({k: v for k, v in extra.items() if v is not None})
+    return doc
+
+
+class ProblemError(Exception):
+    """Raise anywhere in a request to answer with a problem document."""
+
+    def __init__(
+        self,
+        status: int,
+        detail: str,
+        code: str | None = None,
+        title: str | None = None,
+        headers: dict[str, str] | None = None,
+        **extra: Any,
+    ) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.doc = problem(status, detail, code, title, **extra)
+        self.headers = headers or {}
+
+
+def problem_response(
+    doc: dict[str, Any], headers: dict[str, str] | None = None, instance: str | None = None
+) -> JSONResponse:
+    if instance and "instance" not in doc:
+        doc = {**doc, "instance": instance}
+    return JSONResponse(doc, status_code=int(doc["status"]), headers=headers, media_type=PROBLEM_MEDIA_TYPE)
+
+
+def install_handlers(app: FastAPI) -> None:
+    """Make every error — routing, validation, ours, unhandled — a problem+json answer."""
+
+    @app.exception_handler(ProblemError)
+    async def _ours(request: Request, exc: ProblemError) -> JSONResponse:
+        return problem_response(exc.doc, exc.headers, request.url.path)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
+        if exc.status_code == 404 and detail == "Not Found":
+            detail = f"no route {request.method} {request.url.path}"
+        if exc.status_code == 405:
+            detail = f"{request.method} is not allowed on {request.url.path}"
+        return problem_response(
+            problem(exc.status_code, detail), dict(exc.headers or {}), request.url.path
+        )
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [
+            {
+                "loc": [str(p) for p in e.get("loc", ())],
+                "msg": str(e.get("msg", "")),
+                "type": str(e.get("type", "")),
+            }
+            for e in exc.errors()
+        ]
+        detail = "; ".join(f"{'.'.join(e['loc'])}: {e['msg']}" for e in errors) or "invalid request"
+        return problem_response(problem(422, detail, errors=errors), None, request.url.path)
+
+    @app.exception_handler(Exception)
+    async def _unhandled(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return problem_response(
+            problem(500, "internal server error; the incident was logged"), None, request.url.path
+        )

@@ -1,0 +1,1 @@
+"""HTTP routes: jobs (/v1/jobs...), health (/livez, /readyz), metrics (/metrics)."""

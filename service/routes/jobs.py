@@ -1,0 +1,473 @@
+"""/v1/jobs: submit, poll, list, fetch results, cancel / delete."""
+
+from __future__ import annotations
+
+import asyncio
+import gzip
+import hashlib
+import json
+import re
+import time
+from typing import Any, Literal
+
+from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, JSONResponse
+
+from service.context import ServiceContext, get_ctx
+from service.problems import STATUS_OF_CODE, ProblemError
+from service.routes.common import problem_responses, require_key
+from service.schemas import Job, JobList
+from service.storage import MEDIA_TYPES, RESULT_FORMATS
+from service.store import new_job_id
+from service.upload import Upload, parse_upload
+from service.views import public_job
+
+router = APIRouter(prefix="/v1", tags=["jobs"])
+
+JAWS = ("auto", "upper", "lower")
+ALLOWED_FIELDS = {"jaw", "formats", "callback_url"}
+_ID_RE = re.compile(r"^[0-9a-f]{24}$")
+_IDEM_RE = re.compile(r"^[\x21-\x7e]{1,255}$")
+
+_SUBMIT_BODY = {
+    "required": True,
+    "content": {
+        "multipart/form-data": {
+            "schema": {
+                "type": "object",
+                "required": ["file"],
+                "properties": {
+                    "file": {
+                        "type": "string",
+                        "format": "binary",
+                        "description": "The scan: STL, PLY, OBJ, OFF or GLB, in millimetres.",
+                    },
+                    "jaw": {"type": "string", "enum": list(JAWS), "default": "auto"},
+                    "formats": {
+                        "type": "string",
+                        "default": "json,glb",
+                        "description": "Comma separated result formats to produce: json, glb.",
+                        "example": "json,glb",
+                    },
+                    "callback_url": {
+                        "type": "string",
+                        "format": "uri",
+                        "description": "POSTed the job when it finishes (host must be in the allowlist); "
+                        "signed with X-ToothSeg-Signature: sha256=HMAC(secret, body).",
+                    },
+                },
+            },
+            "encoding": {"file": {"contentType": "application/octet-stream"}},
+        }
+    },
+}
+
+
+def _base(ctx: ServiceContext) -> str:
+    return (ctx.settings.public_url or "").rstrip("/")
+
+
+def _json(doc: dict[str, Any], status: int = 200, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse(Job.model_validate(doc).model_dump(mode="json"), status_code=status, headers=headers)
+
+
+def _get_job(ctx: ServiceContext, job_id: str) -> dict[str, Any]:
+    job = ctx.store.get(job_id) if _ID_RE.match(job_id) else None
+    if job is None:
+        raise ProblemError(404, f"no job {job_id}", code="job-not-found")
+    return job
+
+
+def _queue_full(ctx: ServiceContext) -> None:
+    queued = ctx.store.counts().get("queued", 0)
+    if queued >= ctx.settings.max_queue_depth:
+        ctx.metrics.uploads.labels("queue_full").inc()
+        raise ProblemError(
+            503,
+            f"the queue is full ({queued} jobs waiting, limit {ctx.settings.max_queue_depth}); retry later",
+            code="queue-full",
+            headers={"Retry-After": str(ctx.settings.retry_after_s)},
+            queue_depth=queued,
+        )
+
+
+def _one(up: Upload, name: str, default: str) -> str:
+    vals = up.fields.get(name)
+    if not vals:
+        return default
+    if len(vals) > 1 and name != "formats":
+        raise ProblemError(422, f"field {name!r} given {len(vals)} times", code="validation-error")
+    return vals[0].strip()
+
+
+def _validate_fields(ctx: ServiceContext, up: Upload) -> tuple[str, list[str], str | None]:
+    unknown = sorted(set(up.fields) - ALLOWED_FIELDS)
+    if unknown:
+        raise ProblemError(
+            422, f"unknown form field(s) {', '.join(map(repr, unknown))}; allowed: file, jaw, formats, callback_url",
+            code="validation-error",
+        )
+    if up.path is None:
+        raise ProblemError(422, "the scan is missing: send it as the multipart part 'file'", code="validation-error")
+    if up.size == 0:
+        raise ProblemError(422, "the uploaded file is empty", code="mesh-format")
+    jaw = _one(up, "jaw", "auto").lower() or "auto"
+    if jaw not in JAWS:
+        raise ProblemError(422, f"jaw must be one of {', '.join(JAWS)}, got {jaw!r}", code="validation-error")
+    formats: list[str] = []
+    for raw in up.fields.get("formats", ["json,glb"]):
+        for f in raw.split(","):
+            f = f.strip().lower()
+            if not f:
+                continue
+            if f not in RESULT_FORMATS:
+                raise ProblemError(422, f"unknown result format {f!r}; use json and/or glb", code="validation-error")
+            if f not in formats:
+                formats.append(f)
+    if not formats:
+        formats = list(RESULT_FORMATS)
+    callback = _one(up, "callback_url", "") or None
+    if callback is not None:
+        from worker.callbacks import check_callback_url
+
+        why = check_callback_url(callback, ctx.settings.callback_allowlist)
+        if why:
+            raise ProblemError(422, why, code="callback-not-allowed")
+    return jaw, formats, callback
+
+
+def _extension(up: Upload) -> str:
+    from toothseg.mesh_io import SUPPORTED_FORMATS
+
+    name = (up.filename or "").lower()
+    ext = name.rsplit(".", 1)[-1] if "." in name else ""
+    if ext not in SUPPORTED_FORMATS:
+        shown = f"'.{ext}'" if ext else "(no extension)"
+        raise ProblemError(
+            415,
+            f"unsupported file type {shown} of {up.filename!r}; send "
+            + ", ".join(f.upper() for f in SUPPORTED_FORMATS),
+            code="unsupported-format",
+        )
+    return ext
+
+
+def _inspect(path: str, ext: str, max_faces: int) -> dict[str, Any]:
+    from toothseg.errors import ToothSegError
+    from toothseg.mesh_io import load_mesh
+
+    try:
+        mesh = load_mesh(path, file_type=ext, max_faces=max_faces)
+    except ToothSegError as exc:
+        raise ProblemError(
+            STATUS_OF_CODE.get(exc.code, 422), str(exc), code=exc.code, title=type(exc).__name__
+        ) from None
+    return {"n_vertices": int(mesh.n_vertices), "n_faces": int(mesh.n_faces), "format": mesh.source_format or ext}
+
+
+@router.post(
+    "/jobs",
+    status_code=202,
+    response_model=Job,
+    summary="Submit a scan for segmentation",
+    openapi_extra={
+        "requestBody": _SUBMIT_BODY,
+        "parameters": [
+            {
+                "name": "Idempotency-Key",
+                "in": "header",
+                "required": False,
+                "schema": {"type": "string", "maxLength": 255},
+                "description": "Same key + same payload returns the same job; a different payload gets 422.",
+                "example": "scan-2026-05-09-0001",
+            }
+        ],
+    },
+    responses={
+        202: {
+            "description": "Accepted; poll the Location.",
+            "headers": {
+                "Location": {"schema": {"type": "string"}, "description": "The job's URL."},
+                "Retry-After": {"schema": {"type": "integer"}, "description": "Seconds until a poll is useful."},
+            },
+        },
+        **problem_responses(400, 401, 413, 415, 422, 503),
+    },
+)
+async def submit_job(
+    request: Request, ctx: ServiceContext = Depends(get_ctx), principal: str = Depends(require_key)
+) -> JSONResponse:
+    """Upload a scan (multipart) with optional `jaw`, `formats` and `callback_url`."""
+    settings = ctx.settings
+    idem = request.headers.get("idempotency-key")
+    if idem is not None and not _IDEM_RE.match(idem):
+        raise ProblemError(422, "Idempotency-Key must be 1-255 visible ASCII characters", code="validation-error")
+    if idem is None:
+        await run_in_threadpool(_queue_full, ctx)
+    up = await parse_upload(request, ctx.storage, settings.max_upload_bytes)
+    try:
+        ctx.metrics.upload_bytes.inc(up.size)
+        jaw, formats, callback = _validate_fields(ctx, up)
+        ext = _extension(up)
+        assert up.path is not None
+        summary = await run_in_threadpool(_inspect, str(up.path), ext, settings.max_faces)
+        payload_hash = hashlib.sha256(
+            json.dumps([up.sha256, jaw, formats, callback]).encode()
+        ).hexdigest()
+        job_id = new_job_id()
+        headers = {"Retry-After": str(settings.retry_after_s)}
+        if idem is not None:
+            key = f"{principal}:{idem}"
+            stored_hash, stored_id = await run_in_threadpool(
+                ctx.store.idempotency_put, key, payload_hash, job_id, settings.result_ttl_s
+            )
+            if stored_id != job_id:
+                if stored_hash != payload_hash:
+                    raise ProblemError(
+                        422,
+                        "this Idempotency-Key was already used with a different payload",
+                        code="idempotency-key-reused",
+                        job_id=stored_id,
+                    )
+                existing = None
+                for _ in range(40):  # the first request may still be creating it
+                    existing = await run_in_threadpool(ctx.store.get, stored_id)
+                    if existing is not None:
+                        break
+                    await asyncio.sleep(0.05)
+                if existing is not None:
+                    up.discard()
+                    ctx.metrics.uploads.labels("replayed").inc()
+                    headers.update(Location=f"{_base(ctx)}/v1/jobs/{stored_id}", **{"Idempotent-Replayed": "true"})
+                    return _json(public_job(existing, _base(ctx)), 202, headers)
+                await run_in_threadpool(ctx.store.idempotency_drop, key)
+                stored_hash, stored_id = await run_in_threadpool(
+                    ctx.store.idempotency_put, key, payload_hash, job_id, settings.result_ttl_s
+                )
+            try:
+                await run_in_threadpool(_queue_full, ctx)
+            except ProblemError:
+                await run_in_threadpool(ctx.store.idempotency_drop, key)
+                raise
+        scan = ctx.storage.adopt_upload(up.path, job_id, ext)
+        up.path = None
+        now = time.time()
+        job = {
+            "id": job_id,
+            "state": "queued",
+            "stage": None,
+            "progress": 0.0,
+            "cancel_requested": False,
+            "created_at": now,
+            "updated_at": now,
+            "started_at": None,
+            "finished_at": None,
+            "expires_at": None,
+            "ttl_s": settings.result_ttl_s,
+            "jaw": jaw,
+            "formats": formats,
+            "attempts": 0,
+            "owner": None,
+            "principal": principal,
+            "idempotency_key": idem,
+            "scan_file": str(scan.relative_to(ctx.storage.root)),
+            "input": {
+                "filename": up.filename,
+                "format": summary["format"],
+                "bytes": up.size,
+                "sha256": up.sha256,
+                "n_vertices": summary["n_vertices"],
+                "n_faces": summary["n_faces"],
+            },
+            "callback_url": callback,
+            "callback": None if callback is None else {"url": callback, "state": "pending", "attempts": 0},
+            "result": None,
+            "repairs": [],
+            "timings_ms": {},
+            "error": None,
+        }
+        await run_in_threadpool(ctx.store.create, job)
+        try:
+            await run_in_threadpool(ctx.dispatcher.submit, job_id)
+        except Exception as exc:
+            await run_in_threadpool(ctx.store.delete, job_id)
+            ctx.storage.delete_job_files(job_id)
+            if idem is not None:
+                await run_in_threadpool(ctx.store.idempotency_drop, f"{principal}:{idem}")
+            raise ProblemError(
+                503, f"the job queue is unreachable: {type(exc).__name__}", code="queue-unavailable",
+                headers={"Retry-After": str(settings.retry_after_s)},
+            ) from None
+        ctx.metrics.uploads.labels("accepted").inc()
+        headers["Location"] = f"{_base(ctx)}/v1/jobs/{job_id}"
+        return _json(public_job(job, _base(ctx)), 202, headers)
+    except ProblemError as exc:
+        if exc.status != 503:
+            ctx.metrics.uploads.labels("rejected").inc()
+        raise
+    finally:
+        up.discard()
+
+
+@router.get(
+    "/jobs",
+    response_model=JobList,
+    summary="List jobs, newest first (cursor pagination)",
+    responses=problem_responses(401, 422),
+)
+def list_jobs(
+    limit: int = Query(20, ge=1, le=1000, description="Page size (capped by the server's list_page_max)."),
+    cursor: str | None = Query(None, pattern=r"^[0-9a-f]{24}$", description="next_cursor of the previous page."),
+    state: Literal["queued", "running", "succeeded", "failed", "canceled"] | None = Query(None),
+    ctx: ServiceContext = Depends(get_ctx),
+    _: str = Depends(require_key),
+) -> dict[str, Any]:
+    limit = min(limit, ctx.settings.list_page_max)
+    jobs, nxt = ctx.store.page(limit, cursor, state)
+    base = _base(ctx)
+    links = {"self": f"{base}/v1/jobs?limit={limit}" + (f"&cursor={cursor}" if cursor else "") + (f"&state={state}" if state else "")}
+    if nxt:
+        links["next"] = f"{base}/v1/jobs?limit={limit}&cursor={nxt}" + (f"&state={state}" if state else "")
+    return {"items": [public_job(j, base) for j in jobs], "next_cursor": nxt, "links": links}
+
+
+@router.get(
+    "/jobs/{job_id}",
+    response_model=Job,
+    summary="Job state, progress, timings, repairs, error",
+    responses=problem_responses(401, 404),
+)
+def get_job(job_id: str, ctx: ServiceContext = Depends(get_ctx), _: str = Depends(require_key)) -> JSONResponse:
+    job = _get_job(ctx, job_id)
+    headers = {"Retry-After": str(ctx.settings.retry_after_s)} if job["state"] in ("queued", "running") else None
+    return _json(public_job(job, _base(ctx)), 200, headers)
+
+
+def _etag_matches(header: str | None, sha: str) -> bool:
+    if not header:
+        return False
+    for tag in header.split(","):
+        tag = tag.strip()
+        if tag == "*":
+            return True
+        if tag.startswith("W/"):
+            tag = tag[2:]
+        if tag.strip('"') in (sha, sha + "-gzip"):
+            return True
+    return False
+
+
+def _accepts_gzip(header: str | None) -> bool:
+    for item in (header or "").split(","):
+        name, _, params = item.strip().partition(";")
+        if name.strip().lower() in ("gzip", "*"):
+            q = params.strip()
+            if q.startswith("q="):
+                try:
+                    return float(q[2:]) > 0
+                except ValueError:
+                    return False
+            return True
+    return False
+
+
+@router.get(
+    "/jobs/{job_id}/result",
+    summary="The segmentation as Teeth3DS JSON or GLB",
+    response_class=Response,
+    responses={
+        200: {
+            "description": "The result. `ETag` is the sha256 of the file; gzip on `Accept-Encoding: gzip`.",
+            "content": {
+                "application/json": {
+                    "example": {"id_patient": "", "jaw": "lower", "labels": [0, 0, 31, 31], "instances": [0, 0, 1, 1]}
+                },
+                "model/gltf-binary": {"schema": {"type": "string", "format": "binary"}},
+            },
+            "headers": {"ETag": {"schema": {"type": "string"}}},
+        },
+        304: {"description": "Not modified (If-None-Match matched the ETag)."},
+        **problem_responses(401, 404, 409, 422),
+    },
+)
+def get_result(
+    job_id: str,
+    request: Request,
+    format: Literal["json", "glb"] = Query("json", description="json (Teeth3DS labels) or glb (coloured mesh)."),
+    ctx: ServiceContext = Depends(get_ctx),
+    _: str = Depends(require_key),
+) -> Response:
+    job = _get_job(ctx, job_id)
+    if job["state"] != "succeeded":
+        extra: dict[str, Any] = {"state": job["state"]}
+        if job["state"] == "failed" and job.get("error"):
+            extra["job_error"] = job["error"]
+        raise ProblemError(
+            409,
+            f"the job is {job['state']}; "
+            + ("its result is not ready" if job["state"] in ("queued", "running") else "it has no result"),
+            code="job-not-finished" if job["state"] in ("queued", "running") else "job-has-no-result",
+            headers={"Retry-After": str(ctx.settings.retry_after_s)} if job["state"] in ("queued", "running") else None,
+            **extra,
+        )
+    files = (job.get("result") or {}).get("files", {})
+    if format not in files:
+        raise ProblemError(404, f"the job was submitted without the {format!r} format", code="format-not-requested")
+    sha = files[format]["sha256"]
+    path = ctx.storage.result_path(job_id, format)
+    if not path.exists():
+        raise ProblemError(404, f"the {format} result of job {job_id} is gone (expired?)", code="result-gone")
+    cache = {"Cache-Control": "private, no-cache", "Vary": "Accept-Encoding"}
+    use_gzip = _accepts_gzip(request.headers.get("accept-encoding"))
+    etag = f'W/"{sha}-gzip"' if use_gzip else f'"{sha}"'
+    if _etag_matches(request.headers.get("if-none-match"), sha):
+        return Response(status_code=304, headers={"ETag": etag, **cache})
+    filename = f"{job_id}.{format}"
+    if use_gzip:
+        gz = path.with_name(path.name + ".gz")
+        if not gz.exists():
+            ctx.storage.write_atomic(gz, gzip.compress(path.read_bytes(), compresslevel=6, mtime=0))
+        return FileResponse(
+            gz, media_type=MEDIA_TYPES[format], filename=filename,
+            headers={"ETag": etag, "Content-Encoding": "gzip", **cache},
+        )
+    return FileResponse(path, media_type=MEDIA_TYPES[format], filename=filename, headers={"ETag": etag, **cache})
+
+
+@router.delete(
+    "/jobs/{job_id}",
+    summary="Cancel a queued or running job; delete a finished one with its files",
+    status_code=204,
+    responses={
+        200: {"model": Job, "description": "A queued job was canceled."},
+        202: {"model": Job, "description": "A running job will stop at its next stage boundary."},
+        204: {"description": "The finished job and its files were deleted."},
+        **problem_responses(401, 404),
+    },
+)
+def delete_job(job_id: str, ctx: ServiceContext = Depends(get_ctx), _: str = Depends(require_key)) -> Response:
+    job = _get_job(ctx, job_id)
+    store = ctx.store
+    now = time.time()
+    if job["state"] == "queued":
+        done = store.update(
+            job_id,
+            {"state": "canceled", "finished_at": now, "updated_at": now,
+             "expires_at": now + float(job.get("ttl_s") or ctx.settings.result_ttl_s)},
+            expect_states=("queued",),
+        )
+        if done is not None:
+            ctx.storage.delete_scan(job_id)
+            return _json(public_job(done, _base(ctx)), 200)
+        job = _get_job(ctx, job_id)
+    if job["state"] == "running":
+        done = store.update(job_id, {"cancel_requested": True, "updated_at": now}, expect_states=("running",))
+        if done is not None:
+            return _json(public_job(done, _base(ctx)), 202)
+        job = _get_job(ctx, job_id)
+    if job["state"] in ("succeeded", "failed", "canceled"):
+        store.delete(job_id)
+        ctx.storage.delete_job_files(job_id)
+        return Response(status_code=204)
+    raise ProblemError(409, f"the job is {job['state']}; try again", code="conflict")

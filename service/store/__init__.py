@@ -1,0 +1,27 @@
+"""Job stores: one interface (:class:`JobStore`), SQLite (embedded) and Redis (scale-out)."""
+
+from __future__ import annotations
+
+from service.store.base import (
+    ACTIVE_STATES,
+    STATES,
+    TERMINAL_STATES,
+    JobStore,
+    new_job_id,
+)
+
+
+def open_store(url: str, prefix: str = "toothseg:") -> JobStore:
+    """Open the store named by ``url`` (``sqlite:///path`` or ``redis://host:port/db``)."""
+    if url.startswith("sqlite://"):
+        from service.store.sqlite import SQLiteJobStore
+
+        return SQLiteJobStore("/" + url[len("sqlite:///") :].lstrip("/"))
+    if url.startswith(("redis://", "rediss://", "unix://")):
+        from service.store.redis import RedisJobStore
+
+        return RedisJobStore(url, prefix=prefix)
+    raise ValueError(f"unsupported store url {url!r}: use sqlite:///path or redis://host:port/db")
+
+
+__all__ = ["ACTIVE_STATES", "STATES", "TERMINAL_STATES", "JobStore", "new_job_id", "open_store"]

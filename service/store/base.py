@@ -1,0 +1,181 @@
+"""The job-store interface shared by the SQLite and Redis implementations.
+
+A job is a JSON document (a ``dict``) with at least ``id``, ``state``,
+``created_at`` and ``owner``.  All state changes go through :meth:`JobStore.update`,
+a compare-and-set on the current state (and optionally the owner), so API
+processes and workers never overwrite each other's transitions.  Nothing about a
+job is kept in API memory.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from abc import ABC, abstractmethod
+from typing import Any
+
+STATES = ("queued", "running", "succeeded", "failed", "canceled")
+ACTIVE_STATES = ("queued", "running")
+TERMINAL_STATES = ("succeeded", "failed", "canceled")
+
+#: upper bounds (seconds) of the stage-duration histogram
+STAGE_BUCKETS = (0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, float("inf"))
+
+Job = dict[str, Any]
+
+
+def new_job_id() -> str:
+    """A 24-hex-digit id that sorts by creation time (ns clock + 32 random bits)."""
+    return f"{time.time_ns():016x}{os.urandom(4).hex()}"
+
+
+def bucket_label(le: float) -> str:
+    return "+Inf" if le == float("inf") else repr(le)
+
+
+class JobStore(ABC):
+    """Persistent job state; safe to use from several threads and processes."""
+
+    kind = "abstract"
+
+    # --- jobs ----------------------------------------------------------------------------------
+    @abstractmethod
+    def create(self, job: Job) -> None:
+        """Insert a new job (its ``id`` must be new)."""
+
+    @abstractmethod
+    def get(self, job_id: str) -> Job | None:
+        """The job document, or None when unknown."""
+
+    @abstractmethod
+    def update(
+        self,
+        job_id: str,
+        fields: dict[str, Any],
+        expect_states: tuple[str, ...] | None = None,
+        expect_owner: str | None = None,
+    ) -> Job | None:
+        """Merge ``fields`` into the job if its state is in ``expect_states`` (and its owner is
+        ``expect_owner``, when given).  Returns the updated job, or None if the job is unknown
+        or the condition failed."""
+
+    @abstractmethod
+    def delete(self, job_id: str) -> bool:
+        """Remove the job record; True if it existed."""
+
+    @abstractmethod
+    def page(
+        self, limit: int, cursor: str | None = None, state: str | None = None
+    ) -> tuple[list[Job], str | None]:
+        """Newest first; returns (jobs, next cursor or None)."""
+
+    @abstractmethod
+    def counts(self) -> dict[str, int]:
+        """Number of jobs in each state (every state present)."""
+
+    @abstractmethod
+    def ids_in_state(self, state: str) -> list[str]:
+        """Ids of the jobs in ``state``, oldest first."""
+
+    @abstractmethod
+    def expired(self, now: float) -> list[str]:
+        """Ids of finished jobs whose ``expires_at`` is before ``now``."""
+
+    def claim(self, job_id: str, owner: str) -> Job | None:
+        """Move a queued job to running under ``owner``; None if it is not queued."""
+        job = self.get(job_id)
+        if job is None:
+            return None
+        now = time.time()
+        return self.update(
+            job_id,
+            {
+                "state": "running",
+                "owner": owner,
+                "attempts": int(job.get("attempts", 0)) + 1,
+                "started_at": now,
+                "updated_at": now,
+                "stage": "starting",
+                "progress": 0.0,
+            },
+            expect_states=("queued",),
+        )
+
+    # --- idempotency ---------------------------------------------------------------------------
+    @abstractmethod
+    def idempotency_put(self, key: str, payload_hash: str, job_id: str, ttl_s: float) -> tuple[str, str]:
+        """Record ``key -> (payload_hash, job_id)`` unless the key exists; returns the stored pair
+        (the existing one if the key was already used)."""
+
+    @abstractmethod
+    def idempotency_drop(self, key: str) -> None:
+        """Forget a key (used when the job it points to could not be created)."""
+
+    # --- workers -------------------------------------------------------------------------------
+    @abstractmethod
+    def heartbeat(self, worker_id: str, info: dict[str, Any], ttl_s: float) -> None:
+        """Record that ``worker_id`` is alive for the next ``ttl_s`` seconds."""
+
+    @abstractmethod
+    def workers(self) -> list[dict[str, Any]]:
+        """Workers whose heartbeat has not expired (each with ``id`` and its info)."""
+
+    @abstractmethod
+    def forget_worker(self, worker_id: str) -> None:
+        """Drop a worker's heartbeat (clean shutdown)."""
+
+    # --- metrics -------------------------------------------------------------------------------
+    @abstractmethod
+    def record_stage_timings(self, timings_ms: dict[str, float]) -> None:
+        """Add one job's stage durations to the histograms."""
+
+    @abstractmethod
+    def stage_stats(self) -> dict[str, dict[str, Any]]:
+        """``{stage: {"count": n, "sum": seconds, "buckets": {le_label: cumulative n}}}``."""
+
+    # --- plumbing ------------------------------------------------------------------------------
+    @abstractmethod
+    def ping(self) -> None:
+        """Raise if the store cannot be reached."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release connections."""
+
+    def dead_owner_jobs(self) -> list[Job]:
+        """Running jobs whose owner has no live heartbeat."""
+        alive = {w["id"] for w in self.workers()}
+        out = []
+        for jid in self.ids_in_state("running"):
+            job = self.get(jid)
+            if job is not None and job.get("state") == "running" and job.get("owner") not in alive:
+                out.append(job)
+        return out
+
+
+def histogram_increments(timings_ms: dict[str, float]) -> list[tuple[str, str, float]]:
+    """(stage, field, increment) triples for one job: ``count``, ``sum`` and bucket fields."""
+    out: list[tuple[str, str, float]] = []
+    for stage, ms in timings_ms.items():
+        if stage == "total":
+            continue
+        s = float(ms) / 1e3
+        out.append((stage, "count", 1))
+        out.append((stage, "sum", s))
+        for le in STAGE_BUCKETS:
+            if s <= le:
+                out.append((stage, "le:" + bucket_label(le), 1))
+    return out
+
+
+def stats_from_fields(rows: list[tuple[str, str, float]]) -> dict[str, dict[str, Any]]:
+    """Fold (stage, field, value) rows into :meth:`JobStore.stage_stats` form."""
+    out: dict[str, dict[str, Any]] = {}
+    for stage, fld, val in rows:
+        st = out.setdefault(stage, {"count": 0, "sum": 0.0, "buckets": {bucket_label(le): 0 for le in STAGE_BUCKETS}})
+        if fld == "count":
+            st["count"] = int(val)
+        elif fld == "sum":
+            st["sum"] = float(val)
+        elif fld.startswith("le:"):
+            st["buckets"][fld[3:]] = int(val)
+    return out

@@ -1,0 +1,209 @@
+"""Redis job store for the scale-out mode: no job state lives in API memory.
+
+Keys (all under ``prefix``):
+
+- ``job:<id>``            string, the job document (JSON)
+- ``jobs``                sorted set of every id, all scores 0, ordered by id (= creation time)
+- ``state:<state>``       sorted set of the ids in each state (lexicographic, oldest first)
+- ``expiry``              sorted set id -> expires_at of finished jobs
+- ``idem:<key>``          JSON ``[payload_hash, job_id]`` with a TTL
+- ``worker:<id>``         JSON heartbeat info with a TTL; ``workers`` set of ids seen
+- ``stagestats``          hash ``<stage>|<field>`` -> count / sum / cumulative bucket counts
+
+State transitions are optimistic transactions (``WATCH`` / ``MULTI``) on ``job:<id>``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import redis
+
+from service.store.base import (
+    STATES,
+    Job,
+    JobStore,
+    histogram_increments,
+    stats_from_fields,
+)
+
+
+class RedisJobStore(JobStore):
+    kind = "redis"
+
+    def __init__(self, url: str, prefix: str = "toothseg:") -> None:
+        self.url = url
+        self.prefix = prefix
+        self.r = redis.Redis.from_url(
+            url, decode_responses=True, socket_timeout=5.0, socket_connect_timeout=3.0,
+            health_check_interval=30,
+        )
+
+    def _k(self, *parts: str) -> str:
+        return self.prefix + ":".join(parts)
+
+    # --- jobs ----------------------------------------------------------------------------------
+    def create(self, job: Job) -> None:
+        jid = job["id"]
+        ok = self.r.set(self._k("job", jid), json.dumps(job), nx=True)
+        if not ok:
+            raise ValueError(f"job {jid} exists")
+        pipe = self.r.pipeline()
+        pipe.zadd(self._k("jobs"), {jid: 0})
+        pipe.zadd(self._k("state", job["state"]), {jid: 0})
+        pipe.execute()
+
+    def get(self, job_id: str) -> Job | None:
+        raw = self.r.get(self._k("job", job_id))
+        return None if raw is None else json.loads(raw)
+
+    def update(
+        self,
+        job_id: str,
+        fields: dict[str, Any],
+        expect_states: tuple[str, ...] | None = None,
+        expect_owner: str | None = None,
+    ) -> Job | None:
+        key = self._k("job", job_id)
+        with self.r.pipeline() as pipe:
+            while True:
+                try:
+                    pipe.watch(key)
+                    raw = pipe.get(key)
+                    if raw is None:
+                        pipe.unwatch()
+                        return None
+                    job = json.loads(raw)
+                    if expect_states is not None and job["state"] not in expect_states:
+                        pipe.unwatch()
+                        return None
+                    if expect_owner is not None and job.get("owner") != expect_owner:
+                        pipe.unwatch()
+                        return None
+                    old_state = job["state"]
+                    job.update(fields)
+                    pipe.multi()
+                    pipe.set(key, json.dumps(job))
+                    if job["state"] != old_state:
+                        pipe.zrem(self._k("state", old_state), job_id)
+                        pipe.zadd(self._k("state", job["state"]), {job_id: 0})
+                    if job.get("expires_at") is not None:
+                        pipe.zadd(self._k("expiry"), {job_id: float(job["expires_at"])})
+                    pipe.execute()
+                    return job
+                except redis.WatchError:
+                    continue
+
+    def delete(self, job_id: str) -> bool:
+        job = self.get(job_id)
+        pipe = self.r.pipeline()
+        pipe.delete(self._k("job", job_id))
+        pipe.zrem(self._k("jobs"), job_id)
+        for s in STATES:
+            pipe.zrem(self._k("state", s), job_id)
+        pipe.zrem(self._k("expiry"), job_id)
+        pipe.execute()
+        return job is not None
+
+    def page(
+        self, limit: int, cursor: str | None = None, state: str | None = None
+    ) -> tuple[list[Job], str | None]:
+        zkey = self._k("state", state) if state else self._k("jobs")
+        hi = f"({cursor}" if cursor else "+"
+        ids = [str(i) for i in self.r.zrevrangebylex(zkey, hi, "-", start=0, num=limit + 1)]
+        page = ids[:limit]
+        docs = self.r.mget([self._k("job", i) for i in page]) if page else []
+        jobs = [json.loads(d) for d in docs if d is not None]
+        nxt = page[-1] if len(ids) > limit and page else None
+        return jobs, nxt
+
+    def counts(self) -> dict[str, int]:
+        pipe = self.r.pipeline()
+        for s in STATES:
+            pipe.zcard(self._k("state", s))
+        return {s: int(n) for s, n in zip(STATES, pipe.execute(), strict=True)}
+
+    def ids_in_state(self, state: str) -> list[str]:
+        return [str(i) for i in self.r.zrangebylex(self._k("state", state), "-", "+")]
+
+    def expired(self, now: float) -> list[str]:
+        return [str(i) for i in self.r.zrangebyscore(self._k("expiry"), "-inf", f"({now}")]
+
+    # --- idempotency ---------------------------------------------------------------------------
+    def idempotency_put(self, key: str, payload_hash: str, job_id: str, ttl_s: float) -> tuple[str, str]:
+        k = self._k("idem", key)
+        if self.r.set(k, json.dumps([payload_hash, job_id]), nx=True, px=int(ttl_s * 1000)):
+            return payload_hash, job_id
+        raw = self.r.get(k)
+        if raw is None:  # expired in between: try once more
+            self.r.set(k, json.dumps([payload_hash, job_id]), nx=True, px=int(ttl_s * 1000))
+            return payload_hash, job_id
+        h, j = json.loads(raw)
+        return str(h), str(j)
+
+    def idempotency_drop(self, key: str) -> None:
+        self.r.delete(self._k("idem", key))
+
+    # --- workers -------------------------------------------------------------------------------
+    def heartbeat(self, worker_id: str, info: dict[str, Any], ttl_s: float) -> None:
+        pipe = self.r.pipeline()
+        pipe.set(self._k("worker", worker_id), json.dumps(info), px=int(ttl_s * 1000))
+        pipe.sadd(self._k("workers"), worker_id)
+        pipe.execute()
+
+    def workers(self) -> list[dict[str, Any]]:
+        ids = sorted(str(i) for i in self.r.smembers(self._k("workers")))
+        if not ids:
+            return []
+        docs = self.r.mget([self._k("worker", i) for i in ids])
+        out, gone = [], []
+        for wid, d in zip(ids, docs, strict=True):
+            if d is None:
+                gone.append(wid)
+            else:
+                out.append({"id": wid, **json.loads(d)})
+        if gone:
+            self.r.srem(self._k("workers"), *gone)
+        return out
+
+    def forget_worker(self, worker_id: str) -> None:
+        pipe = self.r.pipeline()
+        pipe.delete(self._k("worker", worker_id))
+        pipe.srem(self._k("workers"), worker_id)
+        pipe.execute()
+
+    # --- metrics -------------------------------------------------------------------------------
+    def record_stage_timings(self, timings_ms: dict[str, float]) -> None:
+        pipe = self.r.pipeline()
+        for stage, fld, inc in histogram_increments(timings_ms):
+            if fld == "sum":
+                pipe.hincrbyfloat(self._k("stagestats"), f"{stage}|{fld}", inc)
+            else:
+                pipe.hincrby(self._k("stagestats"), f"{stage}|{fld}", int(inc))
+        pipe.execute()
+
+    def stage_stats(self) -> dict[str, dict[str, Any]]:
+        raw = self.r.hgetall(self._k("stagestats"))
+        rows = []
+        for k, v in raw.items():
+            stage, _, fld = str(k).partition("|")
+            rows.append((stage, fld, float(v)))
+        return stats_from_fields(rows)
+
+    def ping(self) -> None:
+        self.r.ping()
+
+    def close(self) -> None:
+        self.r.close()
+
+    def wipe(self) -> int:
+        """Delete every key under the prefix (tests)."""
+        n = 0
+        for k in self.r.scan_iter(match=self.prefix + "*", count=500):
+            n += int(self.r.delete(k))
+        return n
+
+    def now(self) -> float:
+        return time.time()

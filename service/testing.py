@@ -1,0 +1,201 @@
+"""Test and benchmark support: real servers and workers as subprocesses, scans, a tiny model.
+
+Nothing here is mocked: :class:`ServerProcess` runs ``python -m toothseg.serve`` (uvicorn +
+the embedded pool, or the API alone in scale-out mode), :class:`CeleryWorkerProcess` runs
+``celery -A worker worker``.  :func:`make_threshold_model` writes a small but genuine ONNX
+model obeying the ToothSeg model contract (input ``image``, output ``logits``) for installs
+where no trained model is shipped yet.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def make_threshold_model(path: Path, height: int = 64, width: int = 256, gain: float = 4.0) -> Path:
+    """A tiny ONNX "segmenter": tooth logit = gain * (image - 0.25), gum logit = its negative.
+
+    The geometry image is contrast-normalised mean curvature, so convex (tooth) regions
+    come out as tooth.  Not accurate — but a real model file through the real runtime.
+    """
+    import onnx
+    from onnx import TensorProto, helper
+
+    x = helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 1, height, width])
+    y = helper.make_tensor_value_info("logits", TensorProto.FLOAT, ["N", 2, height, width])
+    nodes = [
+        helper.make_node("Sub", ["image", "bias"], ["centered"]),
+        helper.make_node("Mul", ["centered", "gain"], ["tooth"]),
+        helper.make_node("Neg", ["tooth"], ["gum"]),
+        helper.make_node("Concat", ["gum", "tooth"], ["logits"], axis=1),
+    ]
+    inits = [
+        helper.make_tensor("bias", TensorProto.FLOAT, [], [0.25]),
+        helper.make_tensor("gain", TensorProto.FLOAT, [], [gain]),
+    ]
+    graph = helper.make_graph(nodes, "threshold", [x], [y], initializer=inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    model.ir_version = 8
+    for k, v in {"input_height": str(height), "input_width": str(width), "name": "threshold-test"}.items():
+        e = model.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.checker.check_model(model)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, str(path))
+    return path
+
+
+def write_scan(path: Path, n_faces: int = 12000, seed: int = 0, jaw: str = "lower") -> Path:
+    """A synthetic jaw scan as binary PLY (vertex order preserved)."""
+    import trimesh
+
+    from toothseg.synthetic import make_jaw
+
+    sj = make_jaw(jaw=jaw, n_faces=n_faces, seed=seed)
+    mesh = trimesh.Trimesh(sj.mesh.vertices, sj.mesh.faces, process=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = mesh.export(file_type="ply")
+    path.write_bytes(data if isinstance(data, bytes) else str(data).encode())
+    return path
+
+
+def base_env(extra: dict[str, Any]) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("TOOTHSEG_")}
+    env.update({"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                "PYTHONUNBUFFERED": "1", "TOOTHSEG_ONNX_THREADS": "1"})
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.update({k: str(v) for k, v in extra.items()})
+    return env
+
+
+class _Proc:
+    log_path: Path
+    proc: subprocess.Popen[bytes] | None = None
+
+    def log(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-8000:]
+        except OSError:
+            return ""
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        """Signal the whole process group (the server and its worker children)."""
+        if self.proc is not None and self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, sig)
+            except ProcessLookupError:
+                pass
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(5)
+
+    def stop(self) -> None:
+        self.kill(signal.SIGTERM)
+
+
+class ServerProcess(_Proc):
+    """``python -m toothseg.serve`` on 127.0.0.1 and a free port, with the given env."""
+
+    def __init__(self, env: dict[str, Any], log_path: Path, port: int | None = None) -> None:
+        self.port = port or free_port()
+        self.env = base_env({"TOOTHSEG_HOST": "127.0.0.1", "TOOTHSEG_PORT": self.port, **env})
+        self.log_path = log_path
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def start(self, wait_ready: bool = True, timeout_s: float = 90.0) -> ServerProcess:
+        fh = open(self.log_path, "ab")  # noqa: SIM115 - handed to the child
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "toothseg.serve"], env=self.env, stdout=fh, stderr=subprocess.STDOUT,
+            cwd=ROOT, start_new_session=True,
+        )
+        fh.close()
+        self.wait(path="/readyz" if wait_ready else "/livez", timeout_s=timeout_s)
+        return self
+
+    def wait(self, path: str = "/readyz", timeout_s: float = 90.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        last = ""
+        while time.monotonic() < deadline:
+            if self.proc is not None and self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
+            try:
+                r = httpx.get(self.url + path, timeout=2.0)
+                if r.status_code == 200:
+                    return
+                last = r.text
+            except httpx.HTTPError as exc:
+                last = repr(exc)
+            time.sleep(0.2)
+        raise RuntimeError(f"server not ready at {path} after {timeout_s}s: {last}\n{self.log()}")
+
+    def __enter__(self) -> ServerProcess:
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+
+class CeleryWorkerProcess(_Proc):
+    """``celery -A worker worker`` with the given env (solo pool unless told otherwise)."""
+
+    def __init__(self, env: dict[str, Any], log_path: Path, name: str, pool: str = "solo") -> None:
+        self.env = base_env(env)
+        self.log_path = log_path
+        self.name = name
+        self.pool = pool
+
+    def start(self) -> CeleryWorkerProcess:
+        fh = open(self.log_path, "ab")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "celery", "-A", "worker", "worker", "--loglevel=INFO",
+             f"--pool={self.pool}", "--concurrency=1", "-n", f"{self.name}@%h", "--without-gossip",
+             "--without-mingle", "-Q", "toothseg"],
+            env=self.env, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT, start_new_session=True,
+        )
+        fh.close()
+        return self
+
+
+def upload(
+    client: httpx.Client, path: Path, *, jaw: str | None = None, formats: str | None = None,
+    callback_url: str | None = None, headers: dict[str, str] | None = None, filename: str | None = None,
+) -> httpx.Response:
+    data = {k: v for k, v in {"jaw": jaw, "formats": formats, "callback_url": callback_url}.items() if v is not None}
+    with open(path, "rb") as fh:
+        return client.post(
+            "/v1/jobs", files={"file": (filename or path.name, fh, "application/octet-stream")},
+            data=data, headers=headers or {},
+        )
+
+
+def poll(client: httpx.Client, job_id: str, until: tuple[str, ...] = ("succeeded", "failed", "canceled"),
+         timeout_s: float = 60.0, interval_s: float = 0.1) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    job: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        r = client.get(f"/v1/jobs/{job_id}")
+        r.raise_for_status()
+        job = r.json()
+        if job["state"] in until:
+            return job
+        time.sleep(interval_s)
+    raise TimeoutError(f"job {job_id} still {job.get('state')} after {timeout_s}s: {job}")

@@ -1,0 +1,49 @@
+"""The public representation of a job (GET /v1/jobs/{id}, lists, callbacks)."""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from typing import Any
+
+from service.store.base import Job
+
+_INTERNAL = {"owner", "idempotency_key", "scan_file", "payload_hash", "principal"}
+
+
+def iso(ts: float | None) -> str | None:
+    if ts is None:
+        return None
+    return datetime.fromtimestamp(float(ts), tz=timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def public_job(job: Job, base_url: str = "") -> dict[str, Any]:
+    """Strip internal fields, render timestamps as RFC 3339 and add links."""
+    jid = job["id"]
+    state = job["state"]
+    out: dict[str, Any] = {
+        "id": jid,
+        "state": state,
+        "stage": job.get("stage") if state == "running" else None,
+        "progress": float(job.get("progress") or 0.0) if state != "succeeded" else 1.0,
+        "cancel_requested": bool(job.get("cancel_requested", False)),
+        "jaw": job.get("jaw", "auto"),
+        "formats": list(job.get("formats", [])),
+        "created_at": iso(job.get("created_at")),
+        "updated_at": iso(job.get("updated_at")),
+        "started_at": iso(job.get("started_at")),
+        "finished_at": iso(job.get("finished_at")),
+        "expires_at": iso(job.get("expires_at")),
+        "attempts": int(job.get("attempts", 0)),
+        "input": job.get("input"),
+        "result": job.get("result"),
+        "repairs": job.get("repairs") or [],
+        "timings_ms": job.get("timings_ms") or {},
+        "error": job.get("error"),
+        "callback": job.get("callback"),
+    }
+    links = {"self": f"{base_url}/v1/jobs/{jid}"}
+    if state == "succeeded":
+        for fmt in out["formats"]:
+            links[f"result_{fmt}"] = f"{base_url}/v1/jobs/{jid}/result?format={fmt}"
+    out["links"] = links
+    return out

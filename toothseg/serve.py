@@ -1,0 +1,72 @@
+"""``toothseg serve``: the HTTP service with its embedded worker pool (or the API of a
+scale-out deployment when ``TOOTHSEG_BROKER_URL`` is set).
+
+This launcher is the one place where :mod:`toothseg` reaches into :mod:`service`, and it
+does so lazily inside the functions: importing ``toothseg`` never imports the server.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = parser or argparse.ArgumentParser(prog="toothseg serve", description=__doc__)
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1, TOOTHSEG_HOST)")
+    p.add_argument("--port", type=int, default=None, help="port (default 8000, TOOTHSEG_PORT)")
+    p.add_argument("--data-dir", type=Path, default=None, help="jobs, results and the SQLite store (TOOTHSEG_DATA_DIR)")
+    p.add_argument("--workers", type=int, default=None, help="embedded worker processes (TOOTHSEG_WORKERS)")
+    p.add_argument("--model", type=Path, default=None, help="ONNX model (TOOTHSEG_MODEL_PATH)")
+    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    return p
+
+
+def run_server(
+    host: str | None = None,
+    port: int | None = None,
+    data_dir: str | Path | None = None,
+    workers: int | None = None,
+    model: str | Path | None = None,
+    log_level: str = "info",
+    **overrides: Any,
+) -> None:
+    """Run uvicorn with the ToothSeg app until interrupted; arguments override ``TOOTHSEG_*``."""
+    import logging
+
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import ServiceSettings
+
+    given = {"host": host, "port": port, "data_dir": data_dir, "workers": workers, "model_path": model}
+    settings = ServiceSettings(**{k: v for k, v in {**given, **overrides}.items() if v is not None})
+    logging.basicConfig(
+        level=getattr(logging, log_level.upper()), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    app = create_app(settings)
+    uvicorn.run(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=log_level,
+        access_log=log_level == "debug",
+        timeout_graceful_shutdown=10,
+        proxy_headers=True,
+        server_header=False,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        run_server(args.host, args.port, args.data_dir, args.workers, args.model, args.log_level)
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,169 @@
+"""The embedded worker pool: worker processes inside `toothseg serve`, fed from SQLite.
+
+The API process owns an :class:`EmbeddedPool`.  It spawns ``settings.workers`` child
+processes; each loads the model once, then loops: claim the oldest queued job from the
+store, run it, repeat (recycling itself after ``max_jobs_per_child`` jobs).  A
+supervisor thread in the API process restarts children that exit and hands the job of a
+child that died back to the queue (or fails it after ``max_attempts``).  At start-up every
+job left ``running`` by a previous process is recovered the same way, and ``queued``
+jobs simply wait for the new children: a restart loses no job.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import signal
+import threading
+import time
+import uuid
+from typing import Any
+
+from service.settings import ServiceSettings
+from service.storage import Storage
+from service.store import open_store
+from service.store.sqlite import SQLiteJobStore
+from worker.runner import (
+    deliver_job_callback,
+    load_model_or_error,
+    recover_dead_job,
+    run_job,
+)
+
+log = logging.getLogger("toothseg.worker.pool")
+_CTX = mp.get_context("spawn")
+
+
+def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any) -> None:
+    """Entry point of one embedded worker process."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when we stop
+    settings = ServiceSettings.model_validate_json(settings_json)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    store = open_store(settings.resolved_store_url, settings.redis_prefix)
+    assert isinstance(store, SQLiteJobStore)
+    storage = Storage(settings.data_dir)
+    state: dict[str, Any] = {"jobs_done": 0, "current_job": None, "pid": os.getpid(), "kind": "embedded"}
+    model, model_error = load_model_or_error(settings)
+    state["model_loaded"] = model is not None
+    state["model_error"] = model_error
+    state["model"] = getattr(model, "name", None)
+    beat_stop = threading.Event()
+
+    def beat() -> None:
+        while not beat_stop.is_set():
+            try:
+                store.heartbeat(worker_id, dict(state), settings.worker_dead_after_s)
+            except Exception:
+                log.exception("heartbeat failed")
+            beat_stop.wait(settings.worker_heartbeat_s)
+
+    threading.Thread(target=beat, name="heartbeat", daemon=True).start()
+
+    def finished(job: dict[str, Any]) -> None:
+        if job.get("callback_url"):
+            threading.Thread(
+                target=deliver_job_callback, args=(job["id"], store, settings), daemon=False
+            ).start()
+
+    try:
+        while not stop.is_set():
+            job = store.claim_next(worker_id)
+            if job is None:
+                if doorbell.wait(0.5):
+                    doorbell.clear()
+                continue
+            state["current_job"] = job["id"]
+            store.heartbeat(worker_id, dict(state), settings.worker_dead_after_s)
+            run_job(job, worker_id, store, storage, settings, model, model_error, on_finished=finished)
+            state["current_job"] = None
+            state["jobs_done"] += 1
+            if state["jobs_done"] >= settings.max_jobs_per_child:
+                log.info("worker %s recycles after %d jobs", worker_id, state["jobs_done"])
+                break
+    finally:
+        beat_stop.set()
+        store.forget_worker(worker_id)
+        store.close()
+
+
+class EmbeddedPool:
+    """Supervised worker processes sharing the SQLite store with the API."""
+
+    def __init__(self, settings: ServiceSettings, store: SQLiteJobStore) -> None:
+        self.settings = settings
+        self.store = store
+        self.doorbell = _CTX.Event()
+        self.stop_event = _CTX.Event()
+        self.children: dict[str, Any] = {}
+        self._supervisor: threading.Thread | None = None
+        self._halt = threading.Event()
+        self.recovered: list[dict[str, Any]] = []
+
+    # --- lifecycle -----------------------------------------------------------------------------
+    def start(self) -> None:
+        self.store.forget_all_workers()
+        for job in self.store.dead_owner_jobs():
+            done = recover_dead_job(
+                self.store, job, "the server restarted while the job was running", self.settings.max_attempts
+            )
+            if done is not None:
+                self.recovered.append({"id": job["id"], "state": done["state"]})
+                log.warning("recovered job %s left running by a previous process -> %s", job["id"], done["state"])
+        for _ in range(self.settings.workers):
+            self._spawn()
+        self._supervisor = threading.Thread(target=self._supervise, name="pool-supervisor", daemon=True)
+        self._supervisor.start()
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        self._halt.set()
+        self.stop_event.set()
+        self.doorbell.set()
+        deadline = time.monotonic() + grace_s
+        for proc in self.children.values():
+            proc.join(max(0.0, deadline - time.monotonic()))
+        for wid, proc in self.children.items():
+            if proc.is_alive():
+                log.warning("worker %s did not stop in %.0fs; terminating (its job is resumed at next start)", wid, grace_s)
+                proc.terminate()
+                proc.join(2.0)
+        if self._supervisor is not None:
+            self._supervisor.join(2.0)
+
+    def notify(self) -> None:
+        """Wake idle workers (a job was queued)."""
+        self.doorbell.set()
+
+    def alive(self) -> int:
+        return sum(1 for p in self.children.values() if p.is_alive())
+
+    # --- internals -----------------------------------------------------------------------------
+    def _spawn(self) -> None:
+        wid = f"embedded-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        proc = _CTX.Process(
+            target=_child_main,
+            args=(self.settings.model_dump_json(), wid, self.doorbell, self.stop_event),
+            name=wid,
+            daemon=True,
+        )
+        proc.start()
+        self.children[wid] = proc
+
+    def _supervise(self) -> None:
+        while not self._halt.wait(0.5):
+            for wid, proc in list(self.children.items()):
+                if proc.is_alive():
+                    continue
+                proc.join(0)
+                code = proc.exitcode
+                del self.children[wid]
+                self.store.forget_worker(wid)
+                for jid in self.store.ids_in_state("running"):
+                    job = self.store.get(jid)
+                    if job is not None and job.get("owner") == wid:
+                        reason = f"worker process exited with code {code}"
+                        done = recover_dead_job(self.store, job, reason, self.settings.max_attempts)
+                        log.warning("job %s: %s -> %s", jid, reason, done and done["state"])
+                if not self._halt.is_set():
+                    self._spawn()
+                    self.notify()

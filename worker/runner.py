@@ -1,0 +1,242 @@
+"""Run one job through :func:`toothseg.pipeline.segment`; the same code in both modes.
+
+The runner owns every transition out of ``running``: it claims a job, reports stage and
+progress to the store, honours a cancel request at the next stage boundary, writes the
+result files and records ``succeeded`` / ``failed`` / ``canceled``.  All writes are
+compare-and-set on (state, owner), so a job that was canceled, deleted or handed to
+another worker meanwhile is left alone.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import traceback
+from collections.abc import Callable
+from typing import Any
+
+from service.problems import STATUS_OF_CODE, problem
+from service.settings import ServiceSettings
+from service.storage import Storage
+from service.store.base import Job, JobStore
+from service.views import public_job
+
+log = logging.getLogger("toothseg.worker")
+
+
+class JobCanceled(Exception):
+    """The job was canceled while running."""
+
+
+class JobLost(Exception):
+    """The job is no longer ours (deleted, or reassigned after we were presumed dead)."""
+
+
+def _stage_order() -> list[str]:
+    try:
+        from toothseg.pipeline import STAGES
+
+        return [s for s, _ in STAGES]
+    except (ImportError, AttributeError):
+        return []
+
+
+def load_model_or_error(settings: ServiceSettings) -> tuple[Any, str | None]:
+    """Load the model once per worker process; (model, None) or (None, reason)."""
+    try:
+        from toothseg.pipeline import load_model
+
+        return load_model(settings.model_path, settings), None
+    except Exception as exc:  # a broken model must not kill the worker: jobs fail with a reason
+        log.error("model could not be loaded: %s", exc)
+        return None, f"{type(exc).__name__}: {exc}"
+
+
+def recover_dead_job(store: JobStore, job: Job, reason: str, max_attempts: int) -> Job | None:
+    """A job's worker died: requeue it, or fail it once it has used up ``max_attempts``."""
+    now = time.time()
+    attempts = int(job.get("attempts", 0))
+    if job.get("cancel_requested"):
+        fields: dict[str, Any] = {"state": "canceled", "finished_at": now, "updated_at": now, "stage": None}
+    elif attempts >= max_attempts:
+        fields = {
+            "state": "failed",
+            "finished_at": now,
+            "updated_at": now,
+            "stage": None,
+            "error": problem(
+                500,
+                f"the worker running this job died {attempts} time(s); last: {reason}",
+                code="worker-lost",
+                title="Worker lost",
+            ),
+        }
+    else:
+        fields = {
+            "state": "queued",
+            "owner": None,
+            "stage": None,
+            "progress": 0.0,
+            "updated_at": now,
+            "requeued_reason": reason,
+        }
+    if fields["state"] != "queued":
+        fields["expires_at"] = now + float(job.get("ttl_s") or 86400.0)
+    return store.update(job["id"], fields, expect_states=("running",), expect_owner=job.get("owner"))
+
+
+def run_job(
+    job: Job,
+    owner: str,
+    store: JobStore,
+    storage: Storage,
+    settings: ServiceSettings,
+    model: Any,
+    model_error: str | None = None,
+    on_finished: Callable[[Job], None] | None = None,
+) -> Job | None:
+    """Execute a job already claimed by ``owner`` (state ``running``).
+
+    Returns the final job document, or None when the job stopped being ours.
+    """
+    jid = job["id"]
+    order = _stage_order()
+    last_write = [0.0]
+
+    def progress(stage: str, fraction: float) -> None:
+        nxt = stage
+        if stage in order and order.index(stage) + 1 < len(order):
+            nxt = order[order.index(stage) + 1]
+        now = time.time()
+        cur = store.update(
+            jid,
+            {"stage": nxt, "progress": round(float(fraction), 4), "updated_at": now},
+            expect_states=("running",),
+            expect_owner=owner,
+        )
+        last_write[0] = now
+        if cur is None:
+            raise JobLost(jid)
+        if cur.get("cancel_requested"):
+            raise JobCanceled(jid)
+
+    final: dict[str, Any]
+    started = time.time()
+    try:
+        if model is None:
+            from toothseg.errors import ModelError
+
+            raise ModelError(f"the worker has no usable model: {model_error}")
+        from toothseg.export import to_glb_bytes, to_json_bytes
+        from toothseg.pipeline import segment
+
+        scan = storage.root / job["scan_file"]
+        seg = segment(
+            str(scan),
+            jaw=job.get("jaw", "auto"),
+            model=model,
+            settings=settings,
+            progress=progress,
+            file_type=job.get("input", {}).get("format"),
+        )
+        t0 = time.perf_counter()
+        files = {}
+        for fmt in job.get("formats", ["json", "glb"]):
+            data = to_json_bytes(seg) if fmt == "json" else to_glb_bytes(seg)
+            sha = storage.write_atomic(storage.result_path(jid, fmt), data)
+            files[fmt] = {"bytes": len(data), "sha256": sha}
+        timings = dict(seg.timings_ms)
+        timings["export"] = round((time.perf_counter() - t0) * 1e3, 3)
+        try:
+            teeth = seg.teeth()
+        except Exception:  # the summary is a convenience; never fail a job for it
+            teeth = []
+        labels = sorted({int(v) for v in seg.labels.tolist() if v})
+        final = {
+            "state": "succeeded",
+            "result": {
+                "jaw": seg.jaw,
+                "n_teeth": len(labels),
+                "fdi": labels,
+                "teeth": teeth,
+                "model": dict(seg.model),
+                "version": seg.version,
+                "files": files,
+            },
+            "repairs": list(seg.repairs),
+            "timings_ms": timings,
+        }
+    except JobLost:
+        log.warning("job %s is no longer owned by %s; dropping it", jid, owner)
+        return None
+    except JobCanceled:
+        final = {"state": "canceled"}
+    except Exception as exc:
+        final = {"state": "failed", "error": _problem_of(exc)}
+        if final["error"]["status"] >= 500:
+            log.error("job %s failed:\n%s", jid, traceback.format_exc())
+    now = time.time()
+    final.update(
+        finished_at=now,
+        updated_at=now,
+        stage=None,
+        expires_at=now + float(job.get("ttl_s") or settings.result_ttl_s),
+        wall_ms=round((now - started) * 1e3, 3),
+    )
+    if final["state"] == "succeeded":
+        final["progress"] = 1.0
+    done = store.update(jid, final, expect_states=("running",), expect_owner=owner)
+    if done is None:
+        # canceled-and-deleted or reassigned meanwhile: don't leave orphan files
+        if store.get(jid) is None:
+            storage.delete_job_files(jid)
+        return None
+    storage.delete_scan(jid)
+    if done["state"] == "succeeded" and done.get("timings_ms"):
+        try:
+            store.record_stage_timings(done["timings_ms"])
+        except Exception:
+            log.exception("could not record stage timings")
+    if on_finished is not None:
+        on_finished(done)
+    return done
+
+
+def _problem_of(exc: Exception) -> dict[str, Any]:
+    from toothseg.errors import ToothSegError
+
+    if isinstance(exc, ToothSegError):
+        status = STATUS_OF_CODE.get(exc.code, 422)
+        return problem(status, str(exc), code=exc.code, title=type(exc).__name__)
+    name = type(exc).__name__
+    if name in ("SoftTimeLimitExceeded", "TimeLimitExceeded"):
+        return problem(500, "the job ran past the worker's time limit", code="time-limit", title="Time limit exceeded")
+    if isinstance(exc, MemoryError):
+        return problem(500, "the worker ran out of memory on this scan", code="out-of-memory", title="Out of memory")
+    return problem(500, "internal error while segmenting; the incident was logged", code="internal-error")
+
+
+def callback_payload(job: Job, settings: ServiceSettings) -> bytes:
+    from worker.callbacks import callback_body
+
+    return callback_body(public_job(job, (settings.public_url or "").rstrip("/")))
+
+
+def deliver_job_callback(job_id: str, store: JobStore, settings: ServiceSettings) -> dict[str, Any] | None:
+    """Deliver the finished-job callback (blocking, with retries) and record the outcome."""
+    from worker.callbacks import deliver
+
+    job = store.get(job_id)
+    if job is None or not job.get("callback_url"):
+        return None
+    outcome = deliver(
+        job["callback_url"],
+        callback_payload(job, settings),
+        settings.callback_secret,
+        settings.callback_allowlist,
+        settings.callback_attempts,
+        settings.callback_backoff_s,
+        settings.callback_timeout_s,
+    )
+    store.update(job_id, {"callback": outcome})
+    return outcome
