@@ -1,0 +1,764 @@
+"""Scan validation, topological repair into a disk, and label propagation.
+
+* :func:`validate_scan` rejects input that is evidently not an intraoral scan
+  of one jaw in millimetres.
+* :func:`repair_topology` turns the loaded mesh into a working copy that is a
+  topological disk (one component, edge- and vertex-manifold, one boundary
+  loop, Euler characteristic 1), recording every change as a
+  :class:`~toothseg.types.RepairStep`.  The input :class:`Mesh` is untouched.
+* :func:`propagate_labels` maps labels of the working copy back to every
+  original vertex; :func:`face_labels_from_vertices` derives face labels.
+
+Everything is vectorised over faces / edges (numpy, scipy.sparse); the only
+Python loops run over handles and over the vertices of a cut cycle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import breadth_first_order, connected_components
+from scipy.spatial import cKDTree
+
+from toothseg.errors import InvalidMeshError, NotAJawError, UnitMismatchError
+from toothseg.types import Mesh, RepairStep, WorkMesh
+
+__all__ = [
+    "MIN_FACES",
+    "face_labels_from_vertices",
+    "propagate_labels",
+    "repair_topology",
+    "topology_summary",
+    "validate_scan",
+]
+
+#: fewest faces an intraoral scan of one jaw can plausibly have
+MIN_FACES = 1000
+#: smallest bounding-box diagonal (mm) of a plausible jaw scan
+MIN_DIAGONAL_MM = 20.0
+#: largest bounding-box diagonal (mm) of a plausible jaw scan
+MAX_DIAGONAL_MM = 400.0
+#: minimum of the positive and negative integrated mean curvature, divided by
+#: sqrt(area); smooth shapes (sphere caps, open cylinders, planes) give 0.00,
+#: the 120 real training scans 10.6 .. 17 (median 13.0), a grid with gaussian bumps ~3.6
+MIN_CURVATURE_BALANCE = 1.0
+
+_MAX_HANDLE_ROUNDS = 60
+
+
+# =========================================================================== helpers
+
+
+def _face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) float64 triangle areas."""
+    p = vertices[faces]
+    return 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+
+
+class _Edges:
+    """Half-edge bookkeeping of a triangle list.
+
+    Attributes
+    ----------
+    u, v : (3m,) int64
+        Half-edge ``k`` of face ``f`` is at index ``k * m + f`` and runs
+        ``faces[f, k] -> faces[f, (k + 1) % 3]``.
+    face : (3m,) int64
+    order : (3m,) int64
+        Half-edges sorted by undirected edge.
+    key_sorted : (3m,) int64
+    start, count : (E,) int64
+        Start (in ``order``) and multiplicity of each undirected edge.
+    """
+
+    def __init__(self, faces: np.ndarray, n_vertices: int) -> None:
+        m = faces.shape[0]
+        self.m = m
+        self.u = faces.T.ravel()
+        self.v = faces[:, [1, 2, 0]].T.ravel()
+        self.face = np.tile(np.arange(m, dtype=np.int64), 3)
+        lo = np.minimum(self.u, self.v)
+        hi = np.maximum(self.u, self.v)
+        key = lo * np.int64(n_vertices) + hi
+        k = key.size
+        if k and float(n_vertices) ** 2 * k < 2.0**62:
+            # one plain sort of (edge key, half-edge index) packed into int64
+            packed = np.sort(key * np.int64(k) + np.arange(k, dtype=np.int64))
+            self.order = packed % np.int64(k)
+            ks = packed // np.int64(k)
+        else:
+            self.order = np.argsort(key)
+            ks = key[self.order]
+        self.key_sorted = ks
+        if ks.size:
+            new = np.empty(ks.size, bool)
+            new[0] = True
+            np.not_equal(ks[1:], ks[:-1], out=new[1:])
+            self.start = np.flatnonzero(new)
+        else:
+            self.start = np.zeros(0, np.int64)
+        self.count = np.diff(np.append(self.start, ks.size))
+        self._pairs: tuple[np.ndarray, np.ndarray] | None = None
+
+    def twin(self) -> np.ndarray:
+        """(3m,) int64 opposite half-edge of consistently oriented interior edges, else -1."""
+        a, b = self.pairs()
+        ok = self.u[a] == self.v[b]
+        t = np.full(self.u.size, -1, np.int64)
+        t[a[ok]] = b[ok]
+        t[b[ok]] = a[ok]
+        return t
+
+    @property
+    def n_edges(self) -> int:
+        return int(self.start.size)
+
+    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Half-edge indices ``(a, b)`` of every edge with exactly two faces."""
+        if self._pairs is None:
+            s = self.start[self.count == 2]
+            self._pairs = (self.order[s], self.order[s + 1])
+        return self._pairs
+
+    def boundary(self) -> np.ndarray:
+        """Half-edge indices of edges with exactly one face."""
+        return self.order[self.start[self.count == 1]]
+
+
+def _n_components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
+    g = sp.coo_matrix((np.ones(a.size, np.int8), (a, b)), shape=(n, n)).tocsr()
+    return connected_components(g, directed=False)
+
+
+def _boundary_loops(faces: np.ndarray, n_vertices: int, edges: _Edges) -> tuple[np.ndarray, np.ndarray, int]:
+    """Boundary half-edges and the loop id of each.
+
+    Returns
+    -------
+    he : (b,) int64
+        Boundary half-edge indices.
+    loop : (b,) int64
+        Loop id of each boundary half-edge, ``0 .. n_loops - 1``.
+    n_loops : int
+    """
+    he = edges.boundary()
+    if he.size == 0:
+        return he, np.zeros(0, np.int64), 0
+    u, v = edges.u[he], edges.v[he]
+    verts, inv = np.unique(np.concatenate([u, v]), return_inverse=True)
+    k = he.size
+    n_loops, lab = _n_components(verts.size, inv[:k], inv[k:])
+    return he, lab[inv[:k]].astype(np.int64), int(n_loops)
+
+
+def topology_summary(vertices: np.ndarray, faces: np.ndarray) -> dict[str, int]:
+    """Counts that decide whether a triangle mesh is a topological disk.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    dict
+        ``components`` (edge-connected, over referenced vertices),
+        ``non_manifold_edges`` (edges with > 2 faces or two faces of the same
+        orientation), ``non_manifold_vertices`` (vertices with more than one
+        fan of faces), ``boundary_loops``, ``euler`` (V - E + F over referenced
+        vertices), ``unreferenced_vertices``.  A disk has 1, 0, 0, 1, 1.
+    """
+    n = int(vertices.shape[0])
+    faces = np.asarray(faces, np.int64)
+    e = _Edges(faces, n)
+    used = np.unique(faces)
+    a, b = e.pairs()
+    flipped = int((e.u[a] == e.u[b]).sum())
+    fa, fb = e.face[a], e.face[b]
+    n_comp, _ = _n_components(faces.shape[0], fa, fb)
+    nm_vertices = int(_bowtie_vertices(faces, _fan_labels(faces, e), n).sum())
+    _, _, n_loops = _boundary_loops(faces, n, e)
+    return {
+        "components": int(n_comp),
+        "non_manifold_edges": int((e.count > 2).sum()) + flipped,
+        "non_manifold_vertices": nm_vertices,
+        "boundary_loops": n_loops,
+        "euler": int(used.size - e.n_edges + faces.shape[0]),
+        "unreferenced_vertices": int(n - used.size),
+    }
+
+
+def _fan_labels(faces: np.ndarray, e: _Edges) -> np.ndarray:
+    """Fan id of every corner (corner index ``k * m + f``), for vertex manifoldness.
+
+    Two corners at the same vertex are in one fan when their faces share an
+    edge through that vertex (an edge with exactly two oppositely oriented
+    faces).  Corner ``k * m + f`` is also the half-edge leaving the vertex in
+    face ``f``; rotating around the vertex maps it to the twin of the half-edge
+    entering the vertex in ``f``.  Fans are the orbits of this rotation (cycles
+    for interior fans, chains ending at a boundary for the others); orbits are
+    labelled by pointer jumping.
+    """
+    m = faces.shape[0]
+    c = np.arange(3 * m, dtype=np.int64)
+    k, f = c // m, c % m
+    prev = ((k + 2) % 3) * m + f
+    nxt = e.twin()[prev]
+    end = nxt < 0
+    nxt[end] = c[end]
+    rep = c.copy()
+    max_fan = int(np.bincount(faces.ravel()).max()) if m else 1
+    for _ in range(int(np.ceil(np.log2(max(max_fan, 2)))) + 1):
+        rep = np.minimum(rep, rep[nxt])
+        nxt = nxt[nxt]
+    # chains: label by their end corner; cycles: by their smallest corner
+    chain = end[nxt]
+    return np.where(chain, nxt, rep)
+
+
+def _bowtie_vertices(faces: np.ndarray, fans: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(n,) bool: vertices whose corners lie in more than one fan."""
+    corner_v = faces.T.ravel()
+    some = np.full(n_vertices, -1, np.int64)
+    some[corner_v] = fans
+    bad = np.zeros(n_vertices, bool)
+    bad[corner_v[fans != some[corner_v]]] = True
+    return bad
+
+
+class _Acc:
+    """Accumulates repair counts per action, in first-seen order."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+        self.details: dict[str, str] = {}
+
+    def add(self, action: str, count: int, detail: str) -> None:
+        if count <= 0:
+            return
+        self.counts[action] = self.counts.get(action, 0) + int(count)
+        self.details[action] = detail
+
+    def steps(self) -> list[RepairStep]:
+        return [RepairStep(a, c, self.details[a]) for a, c in self.counts.items()]
+
+
+# =========================================================================== validation
+
+
+def _curvature_balance(vertices: np.ndarray, faces: np.ndarray) -> tuple[float, float]:
+    """Positive and negative integrated mean curvature, each divided by sqrt(area).
+
+    Uses the edge formula ``integral H dA ~= sum_e theta_e * l_e / 2`` (signed
+    dihedral angle ``theta_e``), which is invariant under midpoint subdivision.
+
+    Returns
+    -------
+    (pos, neg) : float, float
+        Both >= 0, dimensionless.
+    """
+    e = _Edges(faces, vertices.shape[0])
+    a, b = e.pairs()
+    ok = e.u[a] == e.v[b]
+    a, b = a[ok], b[ok]
+    fa, fb = e.face[a], e.face[b]
+    p = vertices[faces]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    area2 = np.linalg.norm(n, axis=1)
+    area = 0.5 * float(area2.sum())
+    good = area2 > 0
+    n[good] /= area2[good, None]
+    u = e.u[a]
+    m = faces.shape[0]
+    kb = b // m
+    w = faces[fb, (kb + 2) % 3]  # vertex of face b opposite the shared edge
+    cosang = np.clip(np.einsum("ij,ij->i", n[fa], n[fb]), -1.0, 1.0)
+    theta = np.arccos(cosang)
+    side = np.einsum("ij,ij->i", n[fa], vertices[w] - vertices[u])
+    length = np.linalg.norm(vertices[e.v[a]] - vertices[u], axis=1)
+    contrib = 0.5 * theta * length * (good[fa] & good[fb])
+    scale = np.sqrt(area) if area > 0 else 1.0
+    pos = float(contrib[side < 0].sum()) / scale
+    neg = float(contrib[side > 0].sum()) / scale
+    return pos, neg
+
+
+def validate_scan(mesh: Mesh) -> None:
+    """Reject input that is evidently not an open scan of one jaw in millimetres.
+
+    Checks, in order: units (bounding-box diagonal and median edge length),
+    size (at least :data:`MIN_FACES` faces), openness (some boundary edge), and
+    shape (a jaw has both strongly convex cusps and strongly concave grooves;
+    smooth caps, cylinders and planes do not).
+
+    Parameters
+    ----------
+    mesh : Mesh
+
+    Raises
+    ------
+    UnitMismatchError
+        The scan looks like metres, centimetres / inches or micrometres.
+    NotAJawError
+        Too small, too few faces, closed, or lacking the curvature of a jaw.
+    InvalidMeshError
+        The mesh has no faces.
+    """
+    v = np.asarray(mesh.vertices, np.float64)
+    f = np.asarray(mesh.faces, np.int64)
+    if f.shape[0] == 0 or v.shape[0] == 0:
+        raise InvalidMeshError("mesh has no faces")
+    used = v[np.unique(f)]
+    diag = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0)))
+    e = _Edges(f, v.shape[0])
+    first = e.order[e.start]
+    elen = np.linalg.norm(v[e.u[first]] - v[e.v[first]], axis=1)
+    med_edge = float(np.median(elen[elen > 0])) if (elen > 0).any() else 0.0
+    if diag < 1.0:
+        raise UnitMismatchError(
+            f"scan is {diag:.3g} units across, a jaw is ~40-90 mm: "
+            "looks like metres, multiply by 1000"
+        )
+    if diag < MIN_DIAGONAL_MM:
+        if med_edge < 0.2:
+            raise UnitMismatchError(
+                f"scan is {diag:.3g} units across with {med_edge:.3g}-unit edges, a jaw is "
+                "~40-90 mm with 0.1-1.5 mm edges: looks like inches (multiply by 25.4) "
+                "or centimetres (multiply by 10)"
+            )
+        raise NotAJawError(
+            f"surface is only {diag:.3g} mm across; an intraoral scan of one jaw is ~40-90 mm"
+        )
+    if diag > MAX_DIAGONAL_MM:
+        raise UnitMismatchError(
+            f"scan is {diag:.4g} units across, a jaw is ~40-90 mm: looks like micrometres "
+            "(divide by 1000) or another unit smaller than a millimetre"
+        )
+    if f.shape[0] < MIN_FACES:
+        raise NotAJawError(
+            f"surface has only {f.shape[0]} faces; an intraoral scan of one jaw has at least {MIN_FACES}"
+        )
+    if not (e.count == 1).any():
+        raise NotAJawError("closed surface without boundary, expected an open scan of one jaw")
+    pos, neg = _curvature_balance(v, f)
+    if min(pos, neg) < MIN_CURVATURE_BALANCE:
+        raise NotAJawError(
+            "surface lacks the convex cusps and concave grooves of teeth "
+            f"(curvature balance {min(pos, neg):.2f} < {MIN_CURVATURE_BALANCE}); "
+            "expected an intraoral scan of one jaw"
+        )
+
+
+# =========================================================================== repair
+
+
+def _duplicate_vertex_representatives(v: np.ndarray) -> np.ndarray:
+    """(n,) int64 lowest index of the vertex at exactly the same position."""
+    n = v.shape[0]
+    c = np.ascontiguousarray(v, np.float64) + 0.0  # -0.0 == 0.0
+    bits = c.view(np.uint64)
+    h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)) ^ (
+        bits[:, 2] * np.uint64(0x165667B19E3779F9)
+    )
+    hs = np.sort(h)
+    rep = np.arange(n, dtype=np.int64)
+    dup_h = hs[1:][hs[1:] == hs[:-1]]
+    if dup_h.size == 0:
+        return rep
+    cand = np.flatnonzero(np.isin(h, dup_h))
+    rows = c[cand].view(np.dtype((np.void, 24))).ravel()
+    _, first, inv = np.unique(rows, return_index=True, return_inverse=True)
+    rep[cand] = cand[first[inv.ravel()]]
+    return rep
+
+
+class _State:
+    """Mutable working copy during repair."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        self.V = vertices  # original vertices, then added ones
+        self.src = np.arange(vertices.shape[0], dtype=np.int64)  # original index or -1
+        self.F = faces
+        self.fmap = np.arange(faces.shape[0], dtype=np.int64)
+        self.area = _face_areas(vertices, faces)
+
+    def keep(self, mask: np.ndarray) -> int:
+        dropped = int(mask.size - mask.sum())
+        if dropped:
+            self.F = self.F[mask]
+            self.fmap = self.fmap[mask]
+            self.area = self.area[mask]
+        return dropped
+
+    @property
+    def n(self) -> int:
+        return int(self.V.shape[0])
+
+
+def _drop_nonmanifold_edges(st: _State, e: _Edges, acc: _Acc) -> int:
+    """Edges with > 2 faces keep their two largest faces; flipped pairs lose the smaller."""
+    m = st.F.shape[0]
+    drop = np.zeros(m, bool)
+    multi = e.count > 2
+    if multi.any():
+        grp = np.repeat(np.arange(e.n_edges), e.count)
+        sel = multi[grp]
+        he = e.order[sel]
+        g = grp[sel]
+        # rank the faces of each offending edge by area, largest first
+        o = np.lexsort((-st.area[e.face[he]], g))
+        he, g = he[o], g[o]
+        starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+        rank = np.arange(he.size) - np.repeat(starts, np.diff(np.r_[starts, he.size]))
+        drop[e.face[he[rank >= 2]]] = True
+    n_multi = int(drop.sum())
+    a, b = e.pairs()
+    flipped = e.u[a] == e.u[b]
+    if flipped.any():
+        fa, fb = e.face[a[flipped]], e.face[b[flipped]]
+        smaller = np.where(st.area[fa] <= st.area[fb], fa, fb)
+        drop[smaller] = True
+    n_flip = int(drop.sum()) - n_multi
+    acc.add("remove_non_manifold_edge_faces", n_multi, "faces beyond the two largest at edges shared by more than two faces")
+    acc.add("remove_flipped_faces", n_flip, "smaller face of edges whose two faces have opposite orientation")
+    return st.keep(~drop)
+
+
+def _drop_nonmanifold_vertices(st: _State, e: _Edges, acc: _Acc) -> int:
+    """At vertices with several fans keep the fan of largest area, drop the others."""
+    m = st.F.shape[0]
+    fans = _fan_labels(st.F, e)
+    corner_v = st.F.T.ravel()
+    corner_f = np.tile(np.arange(m, dtype=np.int64), 3)
+    bad_v = _bowtie_vertices(st.F, fans, st.n)
+    if not bad_v.any():
+        return 0
+    sel = np.flatnonzero(bad_v[corner_v])
+    cv, cf, cl = corner_v[sel], corner_f[sel], fans[sel]
+    fan_area = np.bincount(fans[sel], weights=st.area[cf], minlength=3 * m)
+    o = np.lexsort((-fan_area[cl], cv))
+    cv, cf, cl = cv[o], cf[o], cl[o]
+    first = np.r_[True, cv[1:] != cv[:-1]]
+    best = np.repeat(cl[first], np.diff(np.r_[np.flatnonzero(first), cv.size]))
+    drop = np.zeros(m, bool)
+    drop[cf[cl != best]] = True
+    n = st.keep(~drop)
+    acc.add("remove_non_manifold_vertex_faces", n, f"smaller fans at {int(bad_v.sum())} bow-tie vertices")
+    return n
+
+
+def _keep_largest_component(st: _State, e: _Edges, acc: _Acc) -> int:
+    a, b = e.pairs()
+    m = st.F.shape[0]
+    n_comp, lab = _n_components(m, e.face[a], e.face[b])
+    if n_comp <= 1:
+        return 0
+    comp_area = np.bincount(lab, weights=st.area, minlength=n_comp)
+    best = int(np.argmax(comp_area))
+    n = st.keep(lab == best)
+    acc.add("remove_small_components", n_comp - 1, f"kept the largest of {n_comp} components by area, dropped {n} faces")
+    return n
+
+
+def _clean(st: _State, acc: _Acc) -> _Edges:
+    """Make the face list edge- and vertex-manifold and connected; return its edges."""
+    for _ in range(50):
+        if st.F.shape[0] == 0:
+            raise NotAJawError("no usable surface left after removing non-manifold parts")
+        e = _Edges(st.F, st.n)
+        if _drop_nonmanifold_edges(st, e, acc):
+            e = _Edges(st.F, st.n)
+        changed = _drop_nonmanifold_vertices(st, e, acc)
+        if changed:
+            e = _Edges(st.F, st.n)
+        changed += _keep_largest_component(st, e, acc)
+        if not changed:
+            return e
+    raise NotAJawError("could not make the surface manifold")  # pragma: no cover
+
+
+def _fill_holes(st: _State, e: _Edges, acc: _Acc) -> int:
+    """Fill every boundary loop except the longest with a centroid fan.
+
+    Returns the number of boundary loops before filling (0: closed surface).
+    """
+    he, loop, n_loops = _boundary_loops(st.F, st.n, e)
+    if n_loops <= 1:
+        return n_loops
+    u, v = e.u[he], e.v[he]
+    length = np.bincount(loop, weights=np.linalg.norm(st.V[u] - st.V[v], axis=1), minlength=n_loops)
+    outer = int(np.argmax(length))
+    fill = loop != outer
+    u, v, lp = u[fill], v[fill], loop[fill]
+    ids, lp = np.unique(lp, return_inverse=True)
+    cnt = np.bincount(lp)
+    centroid = np.stack([np.bincount(lp, weights=st.V[u, k]) for k in range(3)], axis=1) / cnt[:, None]
+    base = st.n
+    st.V = np.vstack([st.V, centroid])
+    st.src = np.concatenate([st.src, np.full(ids.size, -1, np.int64)])
+    new_f = np.stack([v, u, base + lp], axis=1)
+    st.F = np.vstack([st.F, new_f])
+    st.fmap = np.concatenate([st.fmap, np.full(new_f.shape[0], -1, np.int64)])
+    st.area = np.concatenate([st.area, _face_areas(st.V, new_f)])
+    acc.add("fill_holes", int(ids.size), "boundary loops other than the longest closed with a centroid fan (new faces and vertices map to -1)")
+    return n_loops
+
+
+def _genus(st: _State, e: _Edges) -> int:
+    """Genus of the cleaned, connected surface with one boundary loop."""
+    used = int(np.count_nonzero(np.bincount(st.F.ravel(), minlength=st.n)))
+    chi = used - e.n_edges + st.F.shape[0]
+    return (1 - chi) // 2
+
+
+def _tree_depth(pred: np.ndarray) -> np.ndarray:
+    """(n,) int64 depth of every node of a BFS tree, by pointer jumping."""
+    n = pred.size
+    par = np.where(pred >= 0, pred, np.arange(n))
+    d = (pred >= 0).astype(np.int64)
+    for _ in range(64):
+        pp = par[par]
+        if np.array_equal(pp, par):
+            break
+        d = d + d[par]
+        par = pp
+    return d
+
+
+def _tree_path(pred: np.ndarray, depth: np.ndarray, a: int, b: int) -> list[int]:
+    """Vertices of the tree path a -> lca -> b (python loop over path length only)."""
+    left, right = [a], [b]
+    while depth[a] > depth[b]:
+        a = int(pred[a])
+        left.append(a)
+    while depth[b] > depth[a]:
+        b = int(pred[b])
+        right.append(b)
+    while a != b:
+        a, b = int(pred[a]), int(pred[b])
+        left.append(a)
+        right.append(b)
+    return left + right[-2::-1]
+
+
+def _cut_handles(st: _State, e: _Edges, genus: int, acc: _Acc) -> None:
+    """Remove a strip of faces along short non-separating cycles (tree-cotree).
+
+    The primal tree is a BFS tree of the vertex graph; the cotree spans the
+    faces plus one virtual face capping the boundary, through edges not in the
+    primal tree.  Each edge in neither tree closes a non-separating cycle; the
+    shortest, mutually far-apart ones are cut.
+    """
+    n, m = st.n, st.F.shape[0]
+    eu = e.u[e.order[e.start]]
+    ev = e.v[e.order[e.start]]
+    g = sp.coo_matrix((np.ones(eu.size, np.int8), (eu, ev)), shape=(n, n)).tocsr()
+    root = int(eu[0])
+    bfs, pred = breadth_first_order(g, root, directed=False, return_predecessors=True)
+    depth = _tree_depth(pred)
+    # edges of the primal tree
+    child = bfs[1:]
+    tkey = np.minimum(child, pred[child]) * np.int64(n) + np.maximum(child, pred[child])
+    ekey = np.minimum(eu, ev) * np.int64(n) + np.maximum(eu, ev)
+    in_tree = np.isin(ekey, tkey)
+    # dual graph: faces 0..m-1 plus virtual face m for the boundary
+    f1 = e.face[e.order[e.start]]
+    f2 = np.full(e.n_edges, m, np.int64)
+    two = e.count == 2
+    f2[two] = e.face[e.order[e.start[two] + 1]]
+    cand = ~in_tree
+    dg = sp.coo_matrix(
+        (np.ones(int(cand.sum()), np.int8), (f1[cand], f2[cand])), shape=(m + 1, m + 1)
+    ).tocsr()
+    dbfs, dpred = breadth_first_order(dg, m, directed=False, return_predecessors=True)
+    dchild = dbfs[1:]
+    dkeys = np.minimum(dchild, dpred[dchild]) * np.int64(m + 1) + np.maximum(dchild, dpred[dchild])
+    ekey_d = np.minimum(f1, f2) * np.int64(m + 1) + np.maximum(f1, f2)
+    in_cotree = np.zeros(e.n_edges, bool)
+    in_cotree[cand] = np.isin(ekey_d[cand], dkeys)
+    gens = np.flatnonzero(cand & ~in_cotree & two)
+    if gens.size == 0:
+        raise NotAJawError("could not locate the handles of the surface")
+    cycles = [_tree_path(pred, depth, int(eu[i]), int(ev[i])) for i in gens]
+    order = np.argsort([len(c) for c in cycles], kind="stable")
+    # vertex -> faces incidence to collect strips
+    corner_v = st.F.T.ravel()
+    corner_f = np.tile(np.arange(m, dtype=np.int64), 3)
+    inc = sp.csr_matrix((np.ones(corner_v.size, np.int8), (corner_v, corner_f)), shape=(n, m))
+    blocked = np.zeros(n, bool)
+    drop = np.zeros(m, bool)
+    cut = 0
+    for i in order:
+        cyc = np.asarray(cycles[i], np.int64)
+        if blocked[cyc].any():
+            continue
+        faces_i = inc[cyc].indices
+        drop[faces_i] = True
+        # keep later cycles away from this strip's two-ring
+        ring = np.unique(st.F[faces_i])
+        ring2 = np.unique(st.F[inc[ring].indices])
+        blocked[ring2] = True
+        cut += 1
+        if cut >= genus:
+            break
+    st.keep(~drop)
+    acc.add("cut_handles", cut, "strips of faces along short non-separating cycles removed (then capped)")
+
+
+def repair_topology(mesh: Mesh) -> WorkMesh:
+    """Repair a copy of ``mesh`` into a topological disk.
+
+    Steps, each recorded in ``WorkMesh.repairs`` only when it changed something:
+    merge exactly-duplicate vertices, remove degenerate and duplicate faces,
+    remove faces at non-manifold edges and bow-tie vertices, keep the largest
+    connected component (by area), cut handles along short non-separating
+    cycles, and fill every boundary loop except the longest (the outer boundary)
+    with a fan around a new centroid vertex.
+
+    Parameters
+    ----------
+    mesh : Mesh
+
+    Returns
+    -------
+    WorkMesh
+        One component, edge- and vertex-manifold, exactly one boundary loop,
+        Euler characteristic 1.  ``vertex_map`` / ``face_map`` give original
+        indices, ``-1`` for vertices / faces added by hole filling;
+        ``trimmed_vertices`` is empty.
+
+    Raises
+    ------
+    NotAJawError
+        The surface is closed or nothing disk-like is left.
+    InvalidMeshError
+        The mesh has no faces.
+    """
+    v0 = np.asarray(mesh.vertices, np.float64)
+    f0 = np.asarray(mesh.faces, np.int64)
+    if f0.shape[0] == 0:
+        raise InvalidMeshError("mesh has no faces")
+    acc = _Acc()
+    n0 = v0.shape[0]
+
+    # merge exactly-equal positions (working copy only); representative = lowest index
+    rep = _duplicate_vertex_representatives(v0)
+    n_merged = int((rep != np.arange(n0)).sum())
+    f = rep[f0] if n_merged else f0
+    acc.add("merge_duplicate_vertices", n_merged, "vertices at exactly the same position merged")
+    st = _State(v0, f)
+
+    degenerate = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+    acc.add("remove_degenerate_faces", st.keep(~degenerate), "faces with a repeated vertex")
+    srt = np.sort(st.F, axis=1)
+    if float(n0) ** 3 < 2.0**62:
+        fkey = (srt[:, 0] * np.int64(n0) + srt[:, 1]) * np.int64(n0) + srt[:, 2]
+    else:  # pragma: no cover - > 2M vertices
+        fkey = np.unique(srt, axis=0, return_inverse=True)[1].ravel()
+    sk = np.sort(fkey)
+    if (sk[1:] == sk[:-1]).any():
+        _, firstf = np.unique(fkey, return_index=True)
+        keep = np.zeros(st.F.shape[0], bool)
+        keep[firstf] = True
+        acc.add("remove_duplicate_faces", st.keep(keep), "faces with the same three vertices as an earlier face")
+
+    e = _clean(st, acc)
+    for _ in range(_MAX_HANDLE_ROUNDS):
+        n_loops = _fill_holes(st, e, acc)
+        if n_loops == 0:
+            raise NotAJawError("closed surface without boundary, expected an open scan of one jaw")
+        if n_loops > 1:
+            e = _Edges(st.F, st.n)
+        genus = _genus(st, e)
+        if genus <= 0:
+            if genus < 0:  # pragma: no cover - impossible for a connected manifold
+                raise NotAJawError("could not repair the surface into a disk")
+            break
+        _cut_handles(st, e, genus, acc)
+        e = _clean(st, acc)
+    else:
+        raise NotAJawError("could not cut the handles of the surface")
+
+    # compact: referenced vertices only, in original order (added ones last)
+    used = np.flatnonzero(np.bincount(st.F.ravel(), minlength=st.n))
+    remap = np.full(st.n, -1, np.int64)
+    remap[used] = np.arange(used.size)
+    faces = remap[st.F]
+    vertex_map = st.src[used]
+    unref = n0 - int((vertex_map >= 0).sum()) - n_merged
+    acc.add("drop_unreferenced_vertices", unref, "original vertices not in the working surface (labelled by nearest neighbour)")
+    work = WorkMesh(
+        vertices=st.V[used],
+        faces=faces,
+        vertex_map=vertex_map,
+        face_map=st.fmap.copy(),
+        repairs=acc.steps(),
+    )
+    return work
+
+
+# =========================================================================== labels
+
+
+def propagate_labels(mesh: Mesh, work: WorkMesh, work_labels: np.ndarray) -> np.ndarray:
+    """Label every original vertex from labels of the working mesh.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The original mesh (``n`` vertices).
+    work : WorkMesh
+        Working copy with ``k`` vertices.
+    work_labels : (k,) int
+        Label per working vertex.
+
+    Returns
+    -------
+    (n,) int32
+        Working vertices give their label to their original vertex; original
+        vertices in ``work.trimmed_vertices`` get 0 (this wins over a working
+        label); every other original vertex (stray islands, removed
+        non-manifold parts, unreferenced or merged duplicates) takes the label
+        of the nearest labelled original vertex.
+    """
+    work_labels = np.asarray(work_labels)
+    k = work.vertex_map.shape[0]
+    if work_labels.shape != (k,):
+        raise InvalidMeshError(f"work_labels must have shape ({k},), got {work_labels.shape}")
+    n = mesh.n_vertices
+    labels = np.zeros(n, np.int32)
+    known = np.zeros(n, bool)
+    vm = np.asarray(work.vertex_map, np.int64)
+    ok = vm >= 0
+    labels[vm[ok]] = work_labels[ok]
+    known[vm[ok]] = True
+    tv = np.asarray(work.trimmed_vertices, np.int64)
+    labels[tv] = 0
+    known[tv] = True
+    rest = np.flatnonzero(~known)
+    if rest.size and known.any():
+        src = np.flatnonzero(known)
+        _, nn = cKDTree(mesh.vertices[src]).query(mesh.vertices[rest])
+        labels[rest] = labels[src[nn]]
+    return labels
+
+
+def face_labels_from_vertices(faces: np.ndarray, vertex_labels: np.ndarray) -> np.ndarray:
+    """Face labels: majority of the three vertex labels; on a three-way tie the tooth wins.
+
+    Parameters
+    ----------
+    faces : (m, 3) int64
+    vertex_labels : (n,) int
+
+    Returns
+    -------
+    (m,) int32
+        The label held by at least two corners; when all three differ, the
+        first non-zero label in corner order.
+    """
+    lab = np.asarray(vertex_labels)[np.asarray(faces, np.int64)]
+    a, b, c = lab[:, 0], lab[:, 1], lab[:, 2]
+    tie = np.where(a != 0, a, np.where(b != 0, b, c))
+    out = np.where((a == b) | (a == c), a, np.where(b == c, b, tie))
+    return out.astype(np.int32)
