@@ -32,7 +32,9 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from scipy import ndimage
 from scipy.sparse import csgraph
+from scipy.spatial import cKDTree
 
 from toothseg.curvature import _check, boundary_vertex_mask
 from toothseg.errors import InvalidMeshError
@@ -108,6 +110,10 @@ def arch_keep_mask(
     geodesic_mm: float = 12.0,
     band_mm: float = 16.0,
     envelope_drop_mm: float = 6.0,
+    local_mm: float = 6.0,
+    seed_far_mm: float = 10.0,
+    seed_reach_mm: float = 12.0,
+    palate_mm: float = 9.0,
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Vertices to keep (before topological clean-up) and diagnostics.
 
@@ -129,8 +135,18 @@ def arch_keep_mask(
     used = np.zeros(n, dtype=bool)
     used[f.ravel()] = True
     top = float(np.percentile(h[used], 99.5))
-    high = used & (h >= top - 3.0)
-    centre = p[high].mean(0)
+    area = _vertex_areas(v, f)
+    centre = (p * area[:, None]).sum(0) / area.sum()
+    for _ in range(2):  # sectors around the area centroid, then around the crowns' centroid
+        d = p - centre
+        ang = np.arctan2(d[:, 1], d[:, 0])
+        sec = np.minimum(((ang + np.pi) / (2 * np.pi) * n_sectors).astype(np.int64), n_sectors - 1)
+        smax = np.full(n_sectors, -np.inf)
+        np.maximum.at(smax, sec[used], h[used])
+        env_s = np.maximum(np.maximum(smax, np.roll(smax, 1)), np.roll(smax, -1))
+        env_s = np.clip(env_s, top - envelope_drop_mm, top + 1.0)
+        crowns = used & (h >= env_s[sec] - seed_mm)
+        centre = p[crowns].mean(0)
     d = p - centre
     ang = np.arctan2(d[:, 1], d[:, 0])
     sec = np.minimum(((ang + np.pi) / (2 * np.pi) * n_sectors).astype(np.int64), n_sectors - 1)
@@ -141,7 +157,44 @@ def arch_keep_mask(
     env_s = np.maximum(env_s, top - envelope_drop_mm)
     env = env_s[sec]
     depth = env - h
-    seeds = used & (depth <= seed_mm)
+    # local envelope: highest point within local_mm in the occlusal projection
+    # (a 1 mm grid and a disk-shaped maximum filter), so that teeth lower than
+    # the sector envelope (tilted molars, curve of Spee) still have seeds
+    cell = 1.0
+    ij = np.floor((p - p[used].min(0)) / cell).astype(np.int64)
+    ij = np.clip(ij, 0, None)
+    shp = tuple(int(x) for x in ij[used].max(0) + 1)
+    grid = np.full(shp, -np.inf)
+    np.maximum.at(grid, (ij[used, 0], ij[used, 1]), h[used])
+    rad = int(np.ceil(local_mm / cell))
+    yy, xx = np.mgrid[-rad : rad + 1, -rad : rad + 1]
+    grid_max = ndimage.maximum_filter(grid, footprint=(xx**2 + yy**2) <= rad * rad, mode="constant", cval=-np.inf)
+    local_env = grid_max[np.minimum(ij[:, 0], shp[0] - 1), np.minimum(ij[:, 1], shp[1] - 1)]
+    strong = used & (depth <= seed_mm)
+    # ring radius of the crowns per sector (distance from the arch centre); the
+    # region well inside the ring is palate / tongue
+    r = np.linalg.norm(d, axis=1)
+    rs = np.full(n_sectors, np.nan)
+    for s in range(n_sectors):  # loop over sectors, not vertices
+        m = strong & (sec == s)
+        if m.sum() >= 3:
+            rs[s] = np.median(r[m])
+    ok = np.isfinite(rs)
+    if ok.any() and not ok.all():  # sectors without crowns take the nearest crown sector's ring
+        idx = np.flatnonzero(ok)
+        k = np.arange(n_sectors)
+        dist = np.abs(k[:, None] - idx[None, :])
+        dist = np.minimum(dist, n_sectors - dist)
+        rs = rs[idx[np.argmin(dist, axis=1)]]
+    ring = rs[sec]
+    palatal = np.isfinite(ring) & (r < ring - palate_mm)
+    lingual = np.isfinite(ring) & (r < ring)
+    weak = used & (local_env - h <= seed_mm) & (depth <= seed_far_mm) & ~palatal
+    if strong.any() and weak.any():
+        near, _ = cKDTree(p[strong]).query(p[weak], distance_upper_bound=seed_reach_mm)
+        w_ids = np.flatnonzero(weak)
+        weak[w_ids[~np.isfinite(near)]] = False
+    seeds = strong | weak
     e = _edges(f)
     w = np.maximum(np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1), 1e-12)
     g = sp.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
@@ -149,12 +202,6 @@ def arch_keep_mask(
     src = np.flatnonzero(seeds)
     geo = csgraph.dijkstra(g, indices=src, min_only=True)
     keep = used & (geo <= geodesic_mm) & (depth <= band_mm)
-    r = np.linalg.norm(d, axis=1)
-    rs = np.zeros(n_sectors)
-    for s in range(n_sectors):  # loop over 24 sectors, not vertices
-        m = seeds & (sec == s)
-        rs[s] = np.median(r[m]) if m.any() else np.inf
-    lingual = r < rs[sec]
     info = {
         "height": h,
         "envelope": env,
