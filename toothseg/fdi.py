@@ -49,6 +49,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import minimize_scalar
 from scipy.spatial import cKDTree
 
 from toothseg.errors import InvalidMeshError
@@ -80,18 +81,20 @@ ARCH_CENTRE: dict[str, np.ndarray] = {
     "lower": np.array([4.0, 9.9, 15.6, 22.8, 29.9, 39.0, 49.7, 58.5]),
 }
 
-# Cost model of the numbering (step 3); module-level so experiments can tune it.
-TAU_FIRST = 2.5  # mm, first tooth centre vs its expected distance from the midline
-TAU_GAP = 1.6  # mm, gap between consecutive centres vs the expected gap
-TAU_WIDTH = 1.2  # mm, tooth width vs the expected width
-WIDTH_CAP = 12.0  # cap of one tooth's width cost (robust to fragments / deciduous molars)
+# Cost model of the numbering (step 3); module-level so experiments can tune it.  The
+# values were chosen by a small random search on the 120 labelled 3D-IOSSeg scans
+# (ground-truth instances); they hold on both halves of an odd / even patient split.
+TAU_FIRST = 1.5  # mm, first tooth centre vs its expected distance from the midline
+TAU_GAP = 3.2  # mm, gap between consecutive centres vs the expected gap
+TAU_WIDTH = 1.05  # mm, tooth width vs the expected width
+WIDTH_CAP = 8.8  # cap of one tooth's width cost (robust to fragments / deciduous molars)
 #: cost of leaving position p (1..8) empty before the last tooth of a side: premolars
 #: (orthodontic extractions) are the most often missing interior teeth
-SKIP_COST = np.array([4.0, 3.0, 3.0, 1.0, 2.0, 4.0, 3.0, 0.0])
+SKIP_COST = np.array([3.6, 3.2, 3.9, 1.3, 1.3, 7.3, 4.0, 0.0])
 EIGHT_COST = 1.0  # extra cost of position 8 (third molars are often absent)
 SCALES = np.arange(0.88, 1.1201, 0.02)
 MIDLINE_RANGE = 8.0  # mm, candidate midlines around the apex
-TAU_SHIFT = 2.5  # mm, prior on the midline's distance from the apex
+TAU_SHIFT = 4.2  # mm, prior on the midline's distance from the apex
 
 
 @dataclass
@@ -178,22 +181,35 @@ def _boundary_vertices(faces: np.ndarray) -> np.ndarray:
 
 
 def _fit_arch(p2: np.ndarray, weights: np.ndarray) -> tuple[float, np.ndarray, float]:
-    """Best parabola over in-plane angles: (angle, coeffs, residual) with a < 0."""
-    angles = np.deg2rad(np.arange(0.0, 360.0, 1.0))
-    best = (0.0, np.array([-0.02, 0.0, 0.0]), np.inf)
+    """Best parabola over in-plane angles: (angle, coeffs, residual) with a < 0.
+
+    A 1-degree grid search followed by a bounded scalar refinement, so the result does
+    not depend on where the angle grid starts (i.e. on the pose of the scan).
+    """
     sw = np.sqrt(weights)
-    for th in angles:
+
+    def fit(th: float) -> tuple[np.ndarray, float]:
         c, s = np.cos(th), np.sin(th)
         x = p2[:, 0] * c + p2[:, 1] * s
         y = -p2[:, 0] * s + p2[:, 1] * c
         a_mat = np.stack([x * x, x, np.ones_like(x)], axis=1) * sw[:, None]
         coef, *_ = np.linalg.lstsq(a_mat, y * sw, rcond=None)
-        if coef[0] >= 0:
-            continue
         res = float(np.sum((a_mat @ coef - y * sw) ** 2))
-        if res < best[2] - 1e-9:
-            best = (float(th), coef, res)
-    return best
+        return coef, (res if coef[0] < 0 else np.inf)
+
+    step = np.deg2rad(1.0)
+    grid = np.arange(360) * step
+    scores = np.array([fit(float(th))[1] for th in grid])
+    k = int(np.argmin(scores))
+    if not np.isfinite(scores[k]):
+        return 0.0, np.array([-0.02, 0.0, 0.0]), np.inf
+    opt = minimize_scalar(
+        lambda th: min(fit(th)[1], 1e300), bounds=(grid[k] - step, grid[k] + step),
+        method="bounded", options={"xatol": 1e-10},
+    )
+    th = float(opt.x) if opt.fun <= scores[k] else float(grid[k])
+    coef, res = fit(th)
+    return th, coef, res
 
 
 def occlusal_and_anterior(
@@ -460,7 +476,7 @@ def fdi_color(fdi: int) -> tuple[int, int, int]:
     """Fixed legend colour (8-bit RGB) of an FDI code; gum (0) is pink.
 
     Position 1..8 sets the hue (incisors blue … molars red-orange), the
-    quadrant sets the lightness, so antagonists and neighbours differ.
+    quadrant sets lightness and saturation, so all 32 codes differ.
     Unknown codes are grey.
 
     Parameters
@@ -480,7 +496,7 @@ def fdi_color(fdi: int) -> tuple[int, int, int]:
     import colorsys
 
     hue = [0.60, 0.52, 0.42, 0.30, 0.20, 0.10, 0.02, 0.85][pos - 1]
-    light = {1: 0.45, 2: 0.62, 3: 0.45, 4: 0.62}[quad]
-    sat = 0.75 if quad in (1, 3) else 0.6
+    light = {1: 0.40, 2: 0.60, 3: 0.48, 4: 0.68}[quad]
+    sat = {1: 0.80, 2: 0.65, 3: 0.70, 4: 0.60}[quad]
     r, g, b = colorsys.hls_to_rgb(hue, light, sat)
     return (int(round(r * 255)), int(round(g * 255)), int(round(b * 255)))
