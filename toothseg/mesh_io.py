@@ -231,9 +231,14 @@ def _merge_stl_corners(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     faces : (m, 3) int64
     """
     c = np.ascontiguousarray(corners, dtype=np.float64) + 0.0  # -0.0 -> 0.0
-    # exact equality via the raw bytes of the three float64 coordinates
-    rows = c.view(np.dtype((np.void, c.dtype.itemsize * 3))).ravel()
-    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    bits = c.view(np.uint64)
+    h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)) ^ (
+        bits[:, 2] * np.uint64(0x165667B19E3779F9)
+    )
+    _, first, inverse = np.unique(h, return_index=True, return_inverse=True)
+    if not np.array_equal(c[first[inverse.ravel()]], c):  # hash collision: exact fallback
+        rows = c.view(np.dtype((np.void, c.dtype.itemsize * 3))).ravel()
+        _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
     order = np.argsort(first, kind="stable")
     rank = np.empty(order.size, np.int64)
     rank[order] = np.arange(order.size)

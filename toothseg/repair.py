@@ -246,7 +246,7 @@ class _Acc:
 # =========================================================================== validation
 
 
-def _curvature_balance(vertices: np.ndarray, faces: np.ndarray) -> tuple[float, float]:
+def _curvature_balance(vertices: np.ndarray, faces: np.ndarray, e: _Edges | None = None) -> tuple[float, float]:
     """Positive and negative integrated mean curvature, each divided by sqrt(area).
 
     Uses the edge formula ``integral H dA ~= sum_e theta_e * l_e / 2`` (signed
@@ -257,7 +257,8 @@ def _curvature_balance(vertices: np.ndarray, faces: np.ndarray) -> tuple[float, 
     (pos, neg) : float, float
         Both >= 0, dimensionless.
     """
-    e = _Edges(faces, vertices.shape[0])
+    if e is None:
+        e = _Edges(faces, vertices.shape[0])
     a, b = e.pairs()
     ok = e.u[a] == e.v[b]
     a, b = a[ok], b[ok]
@@ -308,11 +309,10 @@ def validate_scan(mesh: Mesh) -> None:
     f = np.asarray(mesh.faces, np.int64)
     if f.shape[0] == 0 or v.shape[0] == 0:
         raise InvalidMeshError("mesh has no faces")
-    used = v[np.unique(f)]
+    used = v[np.bincount(f.ravel(), minlength=v.shape[0]) > 0]
     diag = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0)))
-    e = _Edges(f, v.shape[0])
-    first = e.order[e.start]
-    elen = np.linalg.norm(v[e.u[first]] - v[e.v[first]], axis=1)
+    # median over half-edges (interior edges counted twice: same median for a scan)
+    elen = np.linalg.norm(v[f] - v[f[:, [1, 2, 0]]], axis=2).ravel()
     med_edge = float(np.median(elen[elen > 0])) if (elen > 0).any() else 0.0
     if diag < 1.0:
         raise UnitMismatchError(
@@ -338,9 +338,10 @@ def validate_scan(mesh: Mesh) -> None:
         raise NotAJawError(
             f"surface has only {f.shape[0]} faces; an intraoral scan of one jaw has at least {MIN_FACES}"
         )
+    e = _Edges(f, v.shape[0])
     if not (e.count == 1).any():
         raise NotAJawError("closed surface without boundary, expected an open scan of one jaw")
-    pos, neg = _curvature_balance(v, f)
+    pos, neg = _curvature_balance(v, f, e)
     if min(pos, neg) < MIN_CURVATURE_BALANCE:
         raise NotAJawError(
             "surface lacks the convex cusps and concave grooves of teeth "
