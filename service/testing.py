@@ -199,3 +199,51 @@ def poll(client: httpx.Client, job_id: str, until: tuple[str, ...] = ("succeeded
             return job
         time.sleep(interval_s)
     raise TimeoutError(f"job {job_id} still {job.get('state')} after {timeout_s}s: {job}")
+
+
+def model_for_tests(tmp_dir: Path) -> Path:
+    """The shipped model when this install has one, else a tiny threshold model in ``tmp_dir``."""
+    try:
+        from toothseg.inference import default_model_path
+
+        shipped = default_model_path()
+    except ImportError:
+        shipped = None
+    if shipped is not None:
+        return Path(shipped)
+    return make_threshold_model(tmp_dir / "threshold.onnx")
+
+
+class CallbackSink:
+    """A loopback HTTP server recording POSTs; answers the statuses in ``script`` in turn, then 200."""
+
+    def __init__(self, script: list[int] | None = None) -> None:
+        import http.server
+        import threading
+
+        self.requests: list[dict[str, Any]] = []
+        self.script = list(script or [])
+        sink = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_POST(self) -> None:  # noqa: N802 - http.server API
+                n = int(self.headers.get("content-length", "0"))
+                body = self.rfile.read(n)
+                sink.requests.append({"path": self.path, "headers": {k.lower(): v for k, v in self.headers.items()}, "body": body})
+                status = sink.script.pop(0) if sink.script else 200
+                self.send_response(status)
+                self.send_header("content-length", "0")
+                self.end_headers()
+
+            def log_message(self, *args: Any) -> None:
+                pass
+
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.port = int(self.server.server_address[1])
+        self.url = f"http://127.0.0.1:{self.port}/hook"
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()

@@ -37,7 +37,11 @@ _CTX = mp.get_context("spawn")
 
 def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any) -> None:
     """Entry point of one embedded worker process."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when we stop
+    # the parent decides when we stop (stop event, then SIGKILL for stragglers), so a
+    # SIGTERM/Ctrl-C sent to the whole process group lets the current job finish
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    parent = os.getppid()
     settings = ServiceSettings.model_validate_json(settings_json)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     store = open_store(settings.resolved_store_url, settings.redis_prefix)
@@ -68,6 +72,8 @@ def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any) ->
 
     try:
         while not stop.is_set():
+            if os.getppid() != parent:  # the server died without stopping us: exit, the
+                break  # next server start resumes whatever is left
             job = store.claim_next(worker_id)
             if job is None:
                 if doorbell.wait(0.5):
@@ -125,7 +131,7 @@ class EmbeddedPool:
         for wid, proc in self.children.items():
             if proc.is_alive():
                 log.warning("worker %s did not stop in %.0fs; terminating (its job is resumed at next start)", wid, grace_s)
-                proc.terminate()
+                proc.kill()
                 proc.join(2.0)
         if self._supervisor is not None:
             self._supervisor.join(2.0)

@@ -1,0 +1,160 @@
+"""Embedded mode lifecycle over real HTTP: auth, readiness, backpressure, cancel of a queued
+job, retention (TTL + sweeper), and restarts that lose no job (queued and running)."""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from service.settings import hash_api_key
+from service.testing import ServerProcess, model_for_tests, poll, upload, write_scan
+
+KEY = "test-key-0123456789"
+
+
+def assert_problem(r: httpx.Response, status: int, code: str | None = None) -> dict:
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    doc = r.json()
+    assert doc["status"] == status
+    if code:
+        assert doc["type"].endswith("/" + code), doc
+    return doc
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    d = tmp_path_factory.mktemp("lifecycle")
+    return {
+        "dir": d,
+        "data": d / "data",
+        "scan": write_scan(d / "s.ply", n_faces=3000, seed=5),
+        "large": write_scan(d / "l.ply", n_faces=30000, seed=6),
+        "env": {
+            "TOOTHSEG_DATA_DIR": d / "data",
+            "TOOTHSEG_MODEL_PATH": model_for_tests(d),
+            "TOOTHSEG_AUTH_ENABLED": "true",
+            "TOOTHSEG_API_KEYS": hash_api_key(KEY),
+            "TOOTHSEG_MAX_QUEUE_DEPTH": 3,
+            "TOOTHSEG_RESULT_TTL_S": 6,
+            "TOOTHSEG_SWEEP_INTERVAL_S": 0.5,
+        },
+    }
+
+
+def authed(url: str) -> httpx.Client:
+    return httpx.Client(base_url=url, timeout=30, headers={"Authorization": f"Bearer {KEY}"})
+
+
+def test_idle_server_auth_backpressure_cancel_expiry(env: dict) -> None:
+    srv = ServerProcess({**env["env"], "TOOTHSEG_WORKERS": 0}, env["dir"] / "idle.log")
+    srv.start(wait_ready=False)
+    try:
+        with httpx.Client(base_url=srv.url, timeout=30) as anon, authed(srv.url) as c:
+            # auth: no key / wrong key -> 401 problem with WWW-Authenticate; health stays open
+            r = anon.get("/v1/jobs")
+            assert_problem(r, 401, "unauthorized")
+            assert r.headers["www-authenticate"].startswith("Bearer")
+            assert_problem(anon.get("/v1/jobs", headers={"Authorization": "Bearer wrong"}), 401)
+            assert_problem(upload(anon, env["scan"]), 401)
+            assert anon.get("/livez").status_code == 200
+            assert anon.get("/metrics").status_code == 200
+            # not ready: no worker
+            ready = anon.get("/readyz")
+            assert ready.status_code == 503
+            assert ready.json()["checks"]["workers"]["ok"] is False
+            assert "no worker" in ready.json()["checks"]["workers"]["detail"]
+            assert ready.json()["checks"]["storage"]["ok"] is True
+
+            # fill the queue: 3 accepted, the 4th gets 503 + Retry-After
+            ids = []
+            for _ in range(3):
+                r = upload(c, env["scan"])
+                assert r.status_code == 202, r.text
+                ids.append(r.json()["id"])
+            r = upload(c, env["scan"])
+            doc = assert_problem(r, 503, "queue-full")
+            assert int(r.headers["retry-after"]) >= 1 and doc["queue_depth"] == 3
+            assert c.get(f"/v1/jobs/{ids[0]}").json()["state"] == "queued"
+            assert "retry-after" in c.get(f"/v1/jobs/{ids[0]}").headers
+            # a queued job has no result yet
+            assert_problem(c.get(f"/v1/jobs/{ids[0]}/result"), 409, "job-not-finished")
+
+            # cancel a queued job -> 200 canceled, scan removed, then it expires (TTL 6 s)
+            r = c.delete(f"/v1/jobs/{ids[2]}")
+            assert r.status_code == 200 and r.json()["state"] == "canceled"
+            assert r.json()["expires_at"] is not None
+            job_dir = env["data"] / "jobs" / ids[2]
+            assert not list(job_dir.glob("scan.*"))
+            assert upload(c, env["scan"]).status_code == 202  # room again in the queue
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and c.get(f"/v1/jobs/{ids[2]}").status_code != 404:
+                time.sleep(0.2)
+            assert_problem(c.get(f"/v1/jobs/{ids[2]}"), 404)
+            assert not job_dir.exists()
+            env["queued"] = [ids[0], ids[1]]
+    finally:
+        srv.kill(signal.SIGKILL)  # crash with jobs still queued
+
+
+def test_restart_resumes_queued_and_running_jobs(env: dict) -> None:
+    queued = env["queued"]
+    srv = ServerProcess({**env["env"], "TOOTHSEG_WORKERS": 1}, env["dir"] / "r1.log")
+    srv.start()
+    try:
+        with authed(srv.url) as c:
+            for jid in queued:  # jobs queued before the crash complete after the restart
+                job = poll(c, jid, timeout_s=60)
+                assert job["state"] == "succeeded", job
+                assert len(c.get(f"/v1/jobs/{jid}/result").json()["labels"]) == job["input"]["n_vertices"]
+            # now crash the server while a job is running
+            jid = upload(c, env["large"]).json()["id"]
+            job = poll(c, jid, until=("running", "succeeded", "failed"), interval_s=0.02)
+            assert job["state"] == "running", job
+    finally:
+        srv.kill(signal.SIGKILL)
+    srv2 = ServerProcess({**env["env"], "TOOTHSEG_WORKERS": 1}, env["dir"] / "r2.log")
+    srv2.start()
+    try:
+        with authed(srv2.url) as c:
+            job = poll(c, jid, timeout_s=90)
+            assert job["state"] == "succeeded", job
+            assert job["attempts"] == 2  # resumed: started once before the crash, once after
+            # retention: succeeded jobs expire after the TTL (6 s here, fixed at submit) and the sweeper deletes them
+            assert job["expires_at"] is not None
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and c.get(f"/v1/jobs/{jid}").status_code != 404:
+                time.sleep(0.2)
+            assert_problem(c.get(f"/v1/jobs/{jid}"), 404)
+            assert not (env["data"] / "jobs" / jid).exists()
+    finally:
+        srv2.stop()
+
+
+def test_failed_job_reports_problem(env: dict, tmp_path: Path) -> None:
+    """A scan that parses but is not a jaw fails asynchronously with a problem object."""
+    import trimesh
+
+    flat = tmp_path / "plate.ply"
+    plate = trimesh.creation.box(extents=(40.0, 30.0, 2.0)).subdivide().subdivide()
+    flat.write_bytes(plate.export(file_type="ply"))
+    srv = ServerProcess({**env["env"], "TOOTHSEG_WORKERS": 1, "TOOTHSEG_AUTH_ENABLED": "false"}, env["dir"] / "f.log")
+    srv.start()
+    try:
+        with httpx.Client(base_url=srv.url, timeout=30) as c:
+            r = upload(c, flat)
+            if r.status_code == 422:  # rejected up front: also a correct answer
+                assert r.headers["content-type"].startswith("application/problem+json")
+                return
+            job = poll(c, r.json()["id"], timeout_s=60)
+            assert job["state"] == "failed", job
+            err = job["error"]
+            assert err["status"] in (422, 500) and err["type"].startswith("https://toothseg.dev/problems/")
+            assert "Traceback" not in err["detail"]
+            assert_problem(c.get(f"/v1/jobs/{job['id']}/result"), 409, "job-has-no-result")
+    finally:
+        srv.stop()
