@@ -1,0 +1,150 @@
+"""Scale-out mode end to end: the API (no embedded pool) + the real Redis on 127.0.0.1:6379
++ real `celery -A worker worker` processes.  Includes SIGKILL of a worker mid-job."""
+
+from __future__ import annotations
+
+import os
+import signal
+import struct
+import time
+import uuid
+
+import httpx
+import pytest
+
+from service.testing import (
+    CeleryWorkerProcess,
+    ServerProcess,
+    model_for_tests,
+    poll,
+    upload,
+    write_scan,
+)
+
+pytestmark = pytest.mark.redis
+
+REDIS_DB = 14
+
+
+def _redis():
+    import redis
+
+    r = redis.Redis(host="127.0.0.1", port=6379, db=REDIS_DB, socket_connect_timeout=1)
+    try:
+        r.ping()
+    except redis.RedisError:
+        pytest.skip("no Redis server on 127.0.0.1:6379")
+    return r
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory):
+    r = _redis()
+    d = tmp_path_factory.mktemp("celery")
+    prefix = f"tstest-{uuid.uuid4().hex[:8]}:"
+    env = {
+        "TOOTHSEG_BROKER_URL": f"redis://127.0.0.1:6379/{REDIS_DB}",
+        "TOOTHSEG_REDIS_PREFIX": prefix,
+        "TOOTHSEG_DATA_DIR": d / "data",
+        "TOOTHSEG_MODEL_PATH": model_for_tests(d),
+        "TOOTHSEG_WORKER_HEARTBEAT_S": 0.5,
+        "TOOTHSEG_WORKER_DEAD_AFTER_S": 3,
+        "TOOTHSEG_TASK_SOFT_TIME_LIMIT_S": 50,
+        "TOOTHSEG_TASK_TIME_LIMIT_S": 60,
+        "TOOTHSEG_VISIBILITY_TIMEOUT_S": 90,
+    }
+    api = ServerProcess(env, d / "api.log")
+    api.start(wait_ready=False)
+    worker = CeleryWorkerProcess(env, d / "worker-a.log", name=f"a-{uuid.uuid4().hex[:6]}").start()
+    state = {"dir": d, "env": env, "api": api, "workers": [worker], "prefix": prefix}
+    try:
+        api.wait("/readyz", timeout_s=90)
+        yield state
+    finally:
+        for w in state["workers"]:
+            w.kill(signal.SIGKILL)
+        api.stop()
+        n = 0
+        for k in r.scan_iter(match=prefix + "*", count=500):
+            n += r.delete(k)
+        r.close()
+
+
+def test_scale_out_flow(stack) -> None:
+    d = stack["dir"]
+    scan = write_scan(d / "s.ply", n_faces=6000, seed=11)
+    with httpx.Client(base_url=stack["api"].url, timeout=30) as c:
+        ready = c.get("/readyz").json()
+        assert ready["status"] == "ok", ready
+        assert "celery" in ready["checks"]["queue"]["detail"]
+        r = upload(c, scan, jaw="lower")
+        assert r.status_code == 202, r.text
+        jid = r.json()["id"]
+        job = poll(c, jid, timeout_s=90)
+        assert job["state"] == "succeeded", job
+        labels = c.get(f"/v1/jobs/{jid}/result").json()["labels"]
+        assert len(labels) == job["input"]["n_vertices"]
+        glb = c.get(f"/v1/jobs/{jid}/result", params={"format": "glb"}).content
+        assert struct.unpack("<4sI", glb[:8]) == (b"glTF", 2)
+        # state lives in Redis, not in the API process: the store has the job document
+        import redis
+
+        rr = redis.Redis(host="127.0.0.1", port=6379, db=REDIS_DB)
+        assert rr.exists(f"{stack['prefix']}job:{jid}") == 1
+        # an unknown id is 404, never Celery's PENDING
+        r404 = c.get("/v1/jobs/0123456789abcdef01234567")
+        assert r404.status_code == 404 and r404.headers["content-type"].startswith("application/problem+json")
+        # metrics read from the shared store
+        text = c.get("/metrics").text
+        assert 'toothseg_jobs{state="succeeded"} 1.0' in text
+        assert 'toothseg_stage_duration_seconds_count{stage="inference"} 1.0' in text
+        # delete: record and files gone
+        assert c.delete(f"/v1/jobs/{jid}").status_code == 204
+        assert rr.exists(f"{stack['prefix']}job:{jid}") == 0
+        assert not (stack["env"]["TOOTHSEG_DATA_DIR"] / "jobs" / jid).exists()
+        rr.close()
+
+
+def test_sigkill_worker_mid_job_is_redelivered(stack) -> None:
+    d = stack["dir"]
+    big = write_scan(d / "big.ply", n_faces=40000, seed=12)
+    with httpx.Client(base_url=stack["api"].url, timeout=30) as c:
+        jid = upload(c, big).json()["id"]
+        job = poll(c, jid, until=("running", "succeeded", "failed"), interval_s=0.02, timeout_s=90)
+        assert job["state"] == "running", job
+        victim = stack["workers"][0]
+        victim.kill(signal.SIGKILL)
+        assert victim.proc is not None and victim.proc.returncode == -signal.SIGKILL
+        assert c.get(f"/v1/jobs/{jid}").json()["state"] == "running"  # nobody has noticed yet
+        fresh = CeleryWorkerProcess(stack["env"], d / "worker-b.log", name=f"b-{uuid.uuid4().hex[:6]}").start()
+        stack["workers"].append(fresh)
+        job = poll(c, jid, timeout_s=120, interval_s=0.25)
+        # redelivered and finished by the second worker (or failed with a reason): never stuck
+        assert job["state"] in ("succeeded", "failed"), job
+        if job["state"] == "succeeded":
+            assert job["attempts"] == 2, job
+            assert len(c.get(f"/v1/jobs/{jid}/result").json()["labels"]) == job["input"]["n_vertices"]
+        else:
+            assert job["error"]["type"].endswith("/worker-lost")
+        log = (d / "worker-b.log").read_text()
+        assert jid in log or job["attempts"] == 2
+        # the job ran exactly once more: no duplicate run after Celery's own redelivery
+        time.sleep(1.0)
+        assert c.get(f"/v1/jobs/{jid}").json()["attempts"] == job["attempts"]
+
+
+def test_cancel_queued_in_scale_out(stack) -> None:
+    """With the worker busy on a long job, a second job waits queued and can be canceled."""
+    d = stack["dir"]
+    big = d / "big.ply"
+    small = write_scan(d / "s2.ply", n_faces=3000, seed=13)
+    with httpx.Client(base_url=stack["api"].url, timeout=30) as c:
+        a = upload(c, big).json()["id"]
+        poll(c, a, until=("running", "succeeded"), interval_s=0.02, timeout_s=60)
+        b = upload(c, small).json()["id"]
+        r = c.delete(f"/v1/jobs/{b}")
+        assert r.status_code == 200 and r.json()["state"] == "canceled", r.text
+        assert poll(c, a, timeout_s=90)["state"] == "succeeded"
+        time.sleep(1.0)  # the canceled job's message is consumed and skipped
+        assert c.get(f"/v1/jobs/{b}").json()["state"] == "canceled"
+        assert os.path.exists(stack["env"]["TOOTHSEG_DATA_DIR"] / "jobs" / a / "result.json")
