@@ -127,7 +127,7 @@ def test_boundary_loop_order_and_errors() -> None:
     v, f = _grid(4, 3, 3.0, 2.0)
     loop = boundary_loop(f, len(v))
     assert len(loop) == 10
-    nxt = {int(a): int(b) for a, b in zip(loop, np.roll(loop, -1))}
+    nxt = {int(a): int(b) for a, b in zip(loop, np.roll(loop, -1), strict=True)}
     he = {(int(a), int(b)) for a, b in f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)}
     assert all((a, b) in he for a, b in nxt.items())  # follows the face winding
     s = trimesh.creation.icosphere(subdivisions=1)

@@ -123,8 +123,8 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.csr
     for k in range(3):
         a, b = (k + 1) % 3, (k + 2) % 3
         vor[:, k] = (l2[:, a] * cot[:, a] + l2[:, b] * cot[:, b]) / 8.0
-    obtuse = cot < 0  # angle > 90 deg at that corner
-    any_obtuse = obtuse.any(axis=1)
+    obtuse: np.ndarray = np.asarray(cot < 0)  # angle > 90 deg at that corner
+    any_obtuse: np.ndarray = np.asarray(obtuse.any(axis=1))
     corner_area = np.where(
         any_obtuse[:, None], np.where(obtuse, area[:, None] / 2.0, area[:, None] / 4.0), vor
     )

@@ -121,9 +121,20 @@ def count_flipped(uv: np.ndarray, faces: np.ndarray) -> int:
     return int(((s * sign) <= 0).sum())
 
 
-def _edge_graph(v: np.ndarray, f: np.ndarray) -> sp.csr_matrix:
+def _edge_keys(f: np.ndarray, n: int) -> np.ndarray:
+    """(3m,) int64 undirected edge key per half-edge (face-major order)."""
     e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    e = np.unique(e, axis=0)
+    return e[:, 0] * np.int64(n) + e[:, 1]
+
+
+def _unique_edges(f: np.ndarray, n: int) -> np.ndarray:
+    """(k, 2) int64 unique undirected edges, smaller index first."""
+    k = np.unique(_edge_keys(f, n))
+    return np.stack([k // n, k % n], axis=1)
+
+
+def _edge_graph(v: np.ndarray, f: np.ndarray) -> sp.csr_matrix:
+    e = _unique_edges(f, v.shape[0])
     w = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
     w = np.maximum(w, 1e-12)  # csgraph treats explicit zeros as missing edges
     n = v.shape[0]
@@ -153,10 +164,9 @@ def boundary_loop(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """
     f = np.asarray(faces, dtype=np.int64)
     he = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    n = np.int64(n_vertices)
-    key = he[:, 0] * n + he[:, 1]
-    rkey = he[:, 1] * n + he[:, 0]
-    bnd = he[~np.isin(key, rkey)]
+    key = _edge_keys(f, n_vertices)
+    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    bnd = he[cnt[inv] == 1]
     if len(bnd) == 0:
         raise NotAJawError("the surface is closed (no boundary); an intraoral scan must be open")
     src, dst = bnd[:, 0], bnd[:, 1]
@@ -407,7 +417,7 @@ def harmonic_rectangle(
     aspect : float
         Width / height of the rectangle.
     solver : str
-        ``"auto"`` (SuperLU-COLAMD below 60k interior vertices, pyamg CG
+        ``"auto"`` (SuperLU-COLAMD below 250k interior vertices, pyamg CG
         above), ``"superlu"`` or ``"pyamg"``.  An iterative solution that
         leaves flipped triangles is re-done with SuperLU.
 
@@ -467,7 +477,7 @@ def harmonic_rectangle(
         rhs = -(B @ uvb)
         method = solver
         if method == "auto":
-            method = "superlu" if len(inner) < 60000 else "pyamg"
+            method = "superlu" if len(inner) < 250_000 else "pyamg"
         x, solver_used = _solve(A, rhs, method)
         uv[inner] = x
         if method == "pyamg" and count_flipped(uv, f) > 0:
@@ -481,8 +491,8 @@ def harmonic_rectangle(
     side = _side_id(uvb, aspect)
     sid = np.zeros((n, 4), dtype=bool)
     sid[loop] = side
-    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    ue, cnt = np.unique(e, axis=0, return_counts=True)
+    uk, cnt = np.unique(_edge_keys(f, n), return_counts=True)
+    ue = np.stack([uk // n, uk % n], axis=1)
     ch = ue[(cnt == 2) & isb[ue[:, 0]] & isb[ue[:, 1]]]
     same = int((sid[ch[:, 0]] & sid[ch[:, 1]]).any(axis=1).sum()) if len(ch) else 0
     return Parameterization(

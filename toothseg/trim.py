@@ -98,7 +98,10 @@ def _plane_basis(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _edges(f: np.ndarray) -> np.ndarray:
-    return np.unique(np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    n = np.int64(f.max() + 1)
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    k = np.unique(e[:, 0] * n + e[:, 1])
+    return np.stack([k // n, k % n], axis=1)
 
 
 def arch_keep_mask(
@@ -109,11 +112,12 @@ def arch_keep_mask(
     seed_mm: float = 4.0,
     geodesic_mm: float = 12.0,
     band_mm: float = 16.0,
-    envelope_drop_mm: float = 6.0,
+    envelope_drop_mm: float = 4.5,
     local_mm: float = 6.0,
-    seed_far_mm: float = 10.0,
+    seed_far_mm: float = 7.0,
     seed_reach_mm: float = 12.0,
     palate_mm: float = 9.0,
+    neighbour_max: bool = False,
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Vertices to keep (before topological clean-up) and diagnostics.
 
@@ -152,7 +156,7 @@ def arch_keep_mask(
     sec = np.minimum(((ang + np.pi) / (2 * np.pi) * n_sectors).astype(np.int64), n_sectors - 1)
     smax = np.full(n_sectors, -np.inf)
     np.maximum.at(smax, sec[used], h[used])
-    env_s = np.maximum(np.maximum(smax, np.roll(smax, 1)), np.roll(smax, -1))
+    env_s = smax if not neighbour_max else np.maximum(np.maximum(smax, np.roll(smax, 1)), np.roll(smax, -1))
     env_s = np.minimum(env_s, top + 1.0)  # stray spikes above the robust top do not count
     env_s = np.maximum(env_s, top - envelope_drop_mm)
     env = env_s[sec]
