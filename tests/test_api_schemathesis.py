@@ -41,7 +41,7 @@ def test_no_server_errors(live: ServerProcess) -> None:
                 ctype = response.headers.get("content-type", "")
                 ctype = ctype[0] if isinstance(ctype, list) else ctype
                 assert ctype.startswith("application/problem+json"), (
-                    op.label, response.status_code, response.text[:300],
+                    case.operation.label, response.status_code, response.text[:300],
                 )
 
         run()
