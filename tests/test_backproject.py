@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from toothseg.backproject import image_to_vertices, propagate_over_mesh
+from toothseg.backproject import image_to_faces, image_to_vertices, propagate_over_mesh
 from toothseg.errors import ToothSegError
 
 
@@ -14,7 +14,12 @@ def grid(nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
     xs, ys = np.meshgrid(np.arange(nx + 1.0), np.arange(ny + 1.0), indexing="ij")
     v = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
     idx = np.arange((nx + 1) * (ny + 1)).reshape(nx + 1, ny + 1)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    a, b, c, d = (
+        idx[:-1, :-1].ravel(),
+        idx[1:, :-1].ravel(),
+        idx[1:, 1:].ravel(),
+        idx[:-1, 1:].ravel(),
+    )
     f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
     return v, f
 
@@ -89,3 +94,35 @@ def test_bad_inputs_raise() -> None:
         image_to_vertices(np.zeros((1, 2), np.int32), np.zeros((1, 2), np.int64), f, 3)
     with pytest.raises(ToothSegError):
         image_to_vertices(-np.ones((1, 2), np.int32), np.zeros((1, 2), np.int64), f, len(v))
+
+
+def test_image_to_faces_majority_of_pixels_and_unseen_faces() -> None:
+    v, f = grid(10, 3)
+    m = len(f)
+    cx = v[f].mean(axis=1)[:, 0]
+    # faces with centroid x < 5 are tooth 3; each seen face gets 3 pixels, one of them wrong
+    seen = np.flatnonzero((cx < 2) | (cx > 8))
+    lab = np.where(cx[seen] < 5, 3, 0)
+    img = np.stack([lab, lab, np.where(lab == 3, 0, 3)]).astype(np.int32)
+    p2f = np.stack([seen, seen, seen]).astype(np.int64)
+    out = image_to_faces(img, p2f, f)
+    assert out.dtype == np.int32 and out.shape == (m,)
+    assert np.array_equal(out[seen], lab)
+    # unseen faces take their neighbours' labels
+    assert np.all(out[cx < 4] == 3) and np.all(out[cx > 6] == 0)
+
+
+def test_image_to_faces_one_pixel_per_face_is_exact() -> None:
+    v, f = grid(6, 4)
+    rng = np.random.default_rng(1)
+    lab = rng.integers(0, 5, len(f)).astype(np.int32)
+    out = image_to_faces(lab[None, :], np.arange(len(f), dtype=np.int64)[None, :], f)
+    assert np.array_equal(out, lab)
+
+
+def test_image_to_faces_bad_inputs_raise() -> None:
+    _, f = grid(2, 2)
+    with pytest.raises(ToothSegError):
+        image_to_faces(np.zeros((1, 2), np.int32), np.array([[0, 99]]), f)
+    with pytest.raises(ToothSegError):
+        image_to_faces(-np.ones((1, 2), np.int32), np.zeros((1, 2), np.int64), f)

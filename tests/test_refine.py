@@ -7,7 +7,13 @@ import pytest
 
 from toothseg.curvature import mean_curvature
 from toothseg.errors import ToothSegError
-from toothseg.refine import mesh_edges, refine
+from toothseg.refine import (
+    dual_graph,
+    mesh_edges,
+    refine,
+    refine_faces,
+    vertex_labels_from_face_labels,
+)
 
 
 def bump_grid(
@@ -26,12 +32,19 @@ def bump_grid(
         z = np.where(inside, np.maximum(z, 2.0 * (1.0 - r2)), z)
         inst[inside] = i
     idx = np.arange((k + 1) ** 2).reshape(k + 1, k + 1)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    a, b, c, d = (
+        idx[:-1, :-1].ravel(),
+        idx[1:, :-1].ravel(),
+        idx[1:, 1:].ravel(),
+        idx[:-1, 1:].ravel(),
+    )
     f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
     return np.stack([x, y, z], axis=1), f, inst
 
 
-def shrink(v: np.ndarray, inst: np.ndarray, centres: list[tuple[float, float]], r: float) -> np.ndarray:
+def shrink(
+    v: np.ndarray, inst: np.ndarray, centres: list[tuple[float, float]], r: float
+) -> np.ndarray:
     out = np.zeros_like(inst)
     for i, (cx, cy) in enumerate(centres, start=1):
         out[(inst == i) & (np.hypot(v[:, 0] - cx, v[:, 1] - cy) < r)] = i
@@ -141,3 +154,184 @@ def test_bad_inputs_raise() -> None:
         refine(v, f, -truth - 1, H)
     with pytest.raises(ToothSegError):
         refine(v, f, truth, np.full(len(v), np.nan))
+
+
+# --------------------------------------------------------------------------- face level
+
+
+def square_teeth(
+    boxes: list[tuple[float, float, float, float]], h: float = 0.25, size: float = 16.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Height field with pyramid-like 'teeth' z = 2 min(1 - u^2, 1 - w^2) on axis-aligned
+    boxes (x0, x1, y0, y1) whose sides lie on grid lines, so the concave crease where a
+    tooth meets the flat gum runs exactly along mesh edges.  Returns vertices, faces and
+    the true instance per FACE (1.. per box, 0 gum)."""
+    k = int(round(size / h))
+    xs, ys = np.meshgrid(np.arange(k + 1) * h, np.arange(k + 1) * h, indexing="ij")
+    x, y = xs.ravel(), ys.ravel()
+    z = np.zeros_like(x)
+    for x0, x1, y0, y1 in boxes:
+        u = (x - (x0 + x1) / 2) / ((x1 - x0) / 2)
+        w = (y - (y0 + y1) / 2) / ((y1 - y0) / 2)
+        inside = (np.abs(u) < 1) & (np.abs(w) < 1)
+        z = np.where(inside, np.maximum(z, 2.0 * np.minimum(1 - u**2, 1 - w**2)), z)
+    idx = np.arange((k + 1) ** 2).reshape(k + 1, k + 1)
+    a, b, c, d = (
+        idx[:-1, :-1].ravel(),
+        idx[1:, :-1].ravel(),
+        idx[1:, 1:].ravel(),
+        idx[:-1, 1:].ravel(),
+    )
+    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    v = np.stack([x, y, z], axis=1)
+    cen = v[f].mean(axis=1)
+    truth = np.zeros(len(f), np.int64)
+    for i, (x0, x1, y0, y1) in enumerate(boxes, start=1):
+        truth[(cen[:, 0] > x0) & (cen[:, 0] < x1) & (cen[:, 1] > y0) & (cen[:, 1] < y1)] = i
+    return v, f, truth
+
+
+def shrink_faces(
+    v: np.ndarray, f: np.ndarray, boxes: list[tuple[float, float, float, float]], by: float
+) -> np.ndarray:
+    cen = v[f].mean(axis=1)
+    out = np.zeros(len(f), np.int64)
+    for i, (x0, x1, y0, y1) in enumerate(boxes, start=1):
+        inside = (
+            (cen[:, 0] > x0 + by)
+            & (cen[:, 0] < x1 - by)
+            & (cen[:, 1] > y0 + by)
+            & (cen[:, 1] < y1 - by)
+        )
+        out[inside] = i
+    return out
+
+
+BOX = [(5.0, 11.0, 5.0, 11.0)]
+
+
+@pytest.mark.parametrize("capacity", ["curvature", "fcc"])
+def test_face_cut_recovers_the_true_face_labels_on_a_crease_along_edges(capacity: str) -> None:
+    v, f, truth = square_teeth(BOX)
+    H = mean_curvature(v, f)
+    pre = shrink_faces(v, f, BOX, 1.0)
+    assert np.sum(pre != truth) > 300
+    out = refine_faces(v, f, pre, H, capacity=capacity, band_mm=3.5, on="faces")
+    assert out.dtype == np.int32 and out.shape == (len(f),)
+    # the two box-corner triangles lie flat on the gum plane: either label is right
+    flat = (truth > 0) & (v[f][:, :, 2] == 0).all(axis=1)
+    assert flat.sum() == 2
+    assert np.array_equal(out[~flat], truth[~flat])
+
+
+def test_face_cut_is_exact_where_the_vertex_cut_is_not() -> None:
+    v, f, truth = square_teeth(BOX)
+    H = mean_curvature(v, f)
+    pre_f = shrink_faces(v, f, BOX, 1.0)
+    pre_v = vertex_labels_from_face_labels(f, pre_f, len(v))
+    from toothseg.metrics import face_labels_from_vertex_labels
+
+    by_vertices = face_labels_from_vertex_labels(f, refine(v, f, pre_v, H, band_mm=3.5))
+    by_faces = refine_faces(v, f, pre_v, H, band_mm=3.5, on="vertices")
+    flat = (truth > 0) & (v[f][:, :, 2] == 0).all(axis=1)
+    assert np.sum((by_vertices != truth) & ~flat) > 20  # vertex labels cannot express the face cut
+    assert np.array_equal(by_faces[~flat], truth[~flat])
+
+
+def test_face_cut_two_touching_teeth_no_overlap_and_connected() -> None:
+    boxes = [(3.0, 8.0, 5.0, 11.0), (8.0, 13.0, 5.0, 11.0)]  # share the side x = 8
+    v, f, truth = square_teeth(boxes)
+    H = mean_curvature(v, f)
+    pre = shrink_faces(v, f, boxes, 1.0)
+    out = refine_faces(v, f, pre, H, band_mm=3.5, on="faces")
+    assert set(np.unique(out).tolist()) == {0, 1, 2}
+    flat = (truth > 0) & (v[f][:, :, 2] == 0).all(axis=1)  # box corners lying on the gum plane
+    assert np.sum(out[~flat] != truth[~flat]) <= 4
+    g = dual_graph(v, f)
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    for t in (1, 2):
+        s = (out[g.fa] == t) & (out[g.fb] == t)
+        adj = csr_matrix((np.ones(s.sum()), (g.fa[s], g.fb[s])), shape=(len(f), len(f)))
+        _, cc = connected_components(adj, directed=False)
+        assert len(np.unique(cc[out == t])) == 1
+
+
+@pytest.mark.parametrize("capacity", ["curvature", "fcc"])
+def test_face_cut_on_a_paraboloid_bump(capacity: str) -> None:
+    centres = [(8.0, 8.0)]
+    v, f, truth_v = bump_grid(centres)
+    H = mean_curvature(v, f)
+    cen = v[f].mean(axis=1)
+    r = np.hypot(cen[:, 0] - 8.0, cen[:, 1] - 8.0)
+    truth = (r < 3.0).astype(np.int64)
+    free = np.abs(r - 3.0) < 0.3  # faces straddling the circular crease: either label
+    pre = np.where(r < 1.8, 1, 0)
+    out = refine_faces(v, f, pre, H, capacity=capacity, band_mm=2.5)
+    assert np.sum((pre != truth) & ~free) > 300
+    assert np.array_equal(out[~free], truth[~free])
+    # the vertex-label input path gives the same cut
+    out_v = refine_faces(v, f, shrink(v, truth_v, centres, 1.8), H, capacity=capacity, band_mm=2.5)
+    assert np.array_equal(out_v[~free], truth[~free])
+
+
+def test_one_face_holes_and_spikes_are_filled() -> None:
+    v, f, truth = square_teeth(BOX)
+    H = mean_curvature(v, f)
+    g = dual_graph(v, f)
+    pre = truth.copy()
+    # a gum face deep inside the tooth
+    inner = np.flatnonzero(
+        (truth == 1) & (g.nbr >= 0).all(axis=1) & (truth[g.nbr] == 1).all(axis=1)
+    )
+    pre[inner[len(inner) // 2]] = 0
+    out = refine_faces(v, f, pre, H, on="faces", band_mm=1.0)
+    assert np.array_equal(out, truth)
+
+
+def test_vertex_labels_from_face_labels_majority_and_ties() -> None:
+    # a fan of 4 faces around vertex 0, vertices 1..4 on the rim, vertex 5 unused
+    f = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]])
+    out = vertex_labels_from_face_labels(f, np.array([0, 0, 7, 7]), 6)
+    assert out.dtype == np.int32 and out.shape == (6,)
+    assert out[0] == 7  # 2 gum vs 2 tooth: the tooth wins
+    assert out[2] == 0 and out[4] == 7  # vertex 2: faces 0, 1 (gum); vertex 4: faces 2, 3
+    assert out[1] == 7 and out[3] == 7  # 1 gum vs 1 tooth ties
+    assert out[5] == 0
+    assert vertex_labels_from_face_labels(f, np.array([0, 3, 3, 0]), 6)[0] == 3
+    assert vertex_labels_from_face_labels(f, np.array([0, 0, 0, 3]), 6)[0] == 0  # majority
+    assert vertex_labels_from_face_labels(f, np.array([5, 3, 3, 5]), 6)[0] == 5  # larger tooth
+
+
+def test_vertex_labels_from_face_labels_matches_brute_force() -> None:
+    v, f, _ = square_teeth(BOX, size=4.0)
+    rng = np.random.default_rng(0)
+    fl = rng.integers(0, 4, len(f))
+    out = vertex_labels_from_face_labels(f, fl, len(v))
+    for i in range(len(v)):
+        labs = fl[np.any(f == i, axis=1)]
+        cnt = np.bincount(labs, minlength=4)
+        best = np.flatnonzero(cnt == cnt.max())
+        assert out[i] == best.max()
+
+
+def test_refine_faces_bad_inputs_raise() -> None:
+    v, f, truth = square_teeth(BOX, size=4.0)
+    H = np.zeros(len(v))
+    with pytest.raises(ToothSegError):
+        refine_faces(v, f, truth, H, capacity="bogus")
+    with pytest.raises(ToothSegError):
+        refine_faces(v, f, truth[:-1], H)
+    with pytest.raises(ToothSegError):
+        refine_faces(v, f, truth, H[:-1])
+    with pytest.raises(ToothSegError):
+        refine_faces(v, f, truth, H, band_mm=0.0)
+    with pytest.raises(ToothSegError):
+        refine_faces(v, f, -truth - 1, H)
+    with pytest.raises(ToothSegError):
+        refine_faces(v, f, truth, H, on="edges")
+    with pytest.raises(ToothSegError):
+        vertex_labels_from_face_labels(f, -np.ones(len(f), int), len(v))
+    with pytest.raises(ToothSegError):
+        vertex_labels_from_face_labels(f, np.zeros(3, int), len(v))

@@ -35,6 +35,16 @@ region.  Where two teeth's cuts claim the same gum vertex, the tooth whose
 preliminary region is geodesically nearer wins.  Finally every tooth keeps only
 the connected pieces that touch its preliminary region; the rest become gum.
 
+Face level
+----------
+:func:`refine_faces` runs the same cut on the dual graph (nodes = faces, arcs
+between faces sharing a mesh edge, capacity = the Eq. 12-13 / FCC term of that
+shared edge), so the boundary lands on mesh edges like the ground truth's
+per-face labels.  On the real-scan oracle (benchmarks/bench_refine.py) it beats
+the vertex cut by about 0.8 points of Eq. 14 accuracy and halves the DCD; the
+vertex cut cannot beat the vertex-label ceiling (~99 %).
+:func:`vertex_labels_from_face_labels` gives vertex labels by the Teeth3DS rule.
+
 ``scipy.sparse.csgraph.maximum_flow`` (Dinic) needs integer capacities: the float
 capacities are scaled so that their sum stays below 2**30 (no int32 overflow) and
 clipped to at least 1; the infinite terminal edges get that sum + 1.
@@ -42,13 +52,25 @@ clipped to at least 1; the infinite terminal edges get that sum + 1.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components, dijkstra, maximum_flow
 
 from toothseg.errors import InvalidMeshError, ToothSegError
 
-__all__ = ["refine", "mesh_edges", "edge_capacities", "DEFAULT_BAND_MM"]
+__all__ = [
+    "refine",
+    "refine_faces",
+    "vertex_labels_from_face_labels",
+    "DualGraph",
+    "dual_graph",
+    "mesh_edges",
+    "edge_capacities",
+    "DEFAULT_BAND_MM",
+    "DEFAULT_FACE_BAND_MM",
+]
 
 #: default width of the outward fuzzy band in mm (tuned by benchmarks/bench_refine.py)
 DEFAULT_BAND_MM = 4.0
@@ -88,6 +110,32 @@ def _check_inputs(
     return v, f, inst.astype(np.int64), cur
 
 
+def _edges_and_inverse(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`mesh_edges` plus, for half-edge ``k * m + f`` (edge ``k`` of face ``f``,
+    corners ``(0,1), (1,2), (2,0)``), the index of its undirected edge."""
+    f = np.asarray(faces, dtype=np.int64)
+    m = f.shape[0]
+    p = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    q = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    lo, hi = np.minimum(p, q), np.maximum(p, q)
+    key = lo * (int(f.max()) + 1) + hi
+    order = np.argsort(key, kind="stable")
+    key_s = key[order]
+    first = np.ones(len(key_s), bool)
+    first[1:] = key_s[1:] != key_s[:-1]
+    start = np.flatnonzero(first)
+    edges = np.stack([lo[order[start]], hi[order[start]]], axis=1)
+    count = np.diff(np.append(start, len(key_s)))
+    fid = order % m
+    ef = np.full((len(start), 2), -1, np.int64)
+    ef[:, 0] = fid[start]
+    two = count >= 2
+    ef[two, 1] = fid[start[two] + 1]
+    inv = np.empty(len(key_s), np.int64)
+    inv[order] = np.cumsum(first) - 1
+    return edges, ef, inv
+
+
 def mesh_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unique undirected edges and, for each, its (up to) two incident faces.
 
@@ -103,22 +151,7 @@ def mesh_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         Two incident faces per edge, ``-1`` for a border edge (for non-manifold
         edges two arbitrary incident faces).
     """
-    f = np.asarray(faces, dtype=np.int64)
-    m = f.shape[0]
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    fid = np.tile(np.arange(m), 3)
-    key = e[:, 0] * (int(f.max()) + 1) + e[:, 1]
-    order = np.argsort(key, kind="stable")
-    key_s = key[order]
-    first = np.ones(len(key_s), bool)
-    first[1:] = key_s[1:] != key_s[:-1]
-    start = np.flatnonzero(first)
-    edges = e[order[start]]
-    count = np.diff(np.append(start, len(key_s)))
-    ef = np.full((len(start), 2), -1, np.int64)
-    ef[:, 0] = fid[order[start]]
-    two = count >= 2
-    ef[two, 1] = fid[order[start[two] + 1]]
+    edges, ef, _ = _edges_and_inverse(faces)
     return edges, ef
 
 
@@ -128,7 +161,9 @@ def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return n / np.where(ln > 0, ln, 1.0)
 
 
-def _fcc_angular_distance(v: np.ndarray, f: np.ndarray, edges: np.ndarray, ef: np.ndarray) -> np.ndarray:
+def _fcc_angular_distance(
+    v: np.ndarray, f: np.ndarray, edges: np.ndarray, ef: np.ndarray
+) -> np.ndarray:
     """Katz-Tal angular distance ``eta (1 - cos a)`` per edge (0 on border edges)."""
     out = np.zeros(len(edges))
     inner = ef[:, 1] >= 0
@@ -306,7 +341,9 @@ def refine(
         core = mi
         if inward_mm > 0:
             inner = sp.csr_matrix(both.multiply(mi[:, None]).multiply(mi[None, :]))
-            rim = np.flatnonzero(mi & (np.asarray(both.multiply(~mi[None, :]).sum(axis=1)).ravel() > 0))
+            rim = np.flatnonzero(
+                mi & (np.asarray(both.multiply(~mi[None, :]).sum(axis=1)).ravel() > 0)
+            )
             if len(rim):
                 din = _band_distance(inner, rim, float(inward_mm) + 1e-9)
                 core = mi & ~np.isfinite(din)
@@ -362,7 +399,9 @@ def refine(
     return _drop_fragments(res, inst, a, b, n)
 
 
-def _drop_fragments(labels: np.ndarray, prelim: np.ndarray, a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
+def _drop_fragments(
+    labels: np.ndarray, prelim: np.ndarray, a: np.ndarray, b: np.ndarray, n: int
+) -> np.ndarray:
     """Keep, per tooth, only the connected pieces that touch its preliminary region."""
     same = (labels[a] == labels[b]) & (labels[a] > 0)
     g = sp.csr_matrix((np.ones(int(same.sum()), np.int8), (a[same], b[same])), shape=(n, n))
@@ -373,3 +412,455 @@ def _drop_fragments(labels: np.ndarray, prelim: np.ndarray, a: np.ndarray, b: np
     out = labels.copy()
     out[(labels > 0) & ~good[comp]] = 0
     return out.astype(np.int32)
+
+
+# =========================================================================== face level
+#
+# The same cut on the DUAL graph: nodes are faces, arcs join faces that share a
+# mesh edge, and the capacity of an arc is the paper's edge term evaluated on that
+# shared edge.  The cut then runs exactly along mesh edges, as the ground truth
+# (per-face labels) does.
+
+#: default width of the outward fuzzy band of :func:`refine_faces` in mm (tuned on 007-011)
+DEFAULT_FACE_BAND_MM = 4.0
+
+
+@dataclass(frozen=True)
+class DualGraph:
+    """Face adjacency of a triangle mesh across shared edges (its dual graph).
+
+    Attributes
+    ----------
+    fa, fb : (k,) int64
+        The two faces of each interior mesh edge (one arc per edge).
+    ea, eb : (k,) int64
+        The endpoints (vertices) of that shared edge.
+    step : (k,) float64
+        Distance between the two face centroids in mm (the arc length used for
+        the geodesic band).
+    nbr : (m, 3) int64
+        Neighbouring face across each face's edges, ``-1`` padded (border edge).
+    arc_of : (m, 3) int64
+        Arc index of each entry of ``nbr``, ``-1`` padded.
+    centroids : (m, 3) float64
+    """
+
+    fa: np.ndarray
+    fb: np.ndarray
+    ea: np.ndarray
+    eb: np.ndarray
+    step: np.ndarray
+    nbr: np.ndarray
+    arc_of: np.ndarray
+    centroids: np.ndarray
+
+    @property
+    def n_faces(self) -> int:
+        return int(self.nbr.shape[0])
+
+
+def dual_graph(vertices: np.ndarray, faces: np.ndarray) -> DualGraph:
+    """Build the dual graph of a mesh (see :class:`DualGraph`).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    DualGraph
+        Non-manifold edges contribute one arc between two of their faces;
+        degenerate faces (a repeated corner) no self-arc.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    m = f.shape[0]
+    edges, ef, inv = _edges_and_inverse(f)
+    inner = (ef[:, 1] >= 0) & (ef[:, 0] != ef[:, 1])
+    fa, fb = ef[inner, 0], ef[inner, 1]
+    ea, eb = edges[inner, 0], edges[inner, 1]
+    cen = (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0
+    step = np.linalg.norm(cen[fa] - cen[fb], axis=1)
+    arc_id = np.where(inner, np.cumsum(inner) - 1, -1)
+    own = np.tile(np.arange(m), 3)
+    e_of = inv
+    a0, a1 = ef[e_of, 0], ef[e_of, 1]
+    other = np.where(a0 == own, a1, a0)
+    ok = inner[e_of] & (other != own)
+    nbr = np.where(ok, other, -1).reshape(3, m).T.copy()
+    arc_of = np.where(ok, arc_id[e_of], -1).reshape(3, m).T.copy()
+    return DualGraph(fa, fb, ea, eb, step, nbr, arc_of, cen)
+
+
+def vertex_labels_from_face_labels(
+    faces: np.ndarray, face_labels: np.ndarray, n_vertices: int
+) -> np.ndarray:
+    """Vertex labels from face labels (the Teeth3DS rule).
+
+    Every vertex takes the label held by most of its incident faces; on a tie a
+    tooth (non-zero label) wins over gum, and between teeth the larger label wins
+    (as :func:`toothseg.synthetic.vertex_labels_from_faces`).  Vertices in no face
+    get 0.  Sparse: only the ``3 m`` (vertex, label) incidences are counted.
+
+    Parameters
+    ----------
+    faces : (m, 3) int64
+    face_labels : (m,) int
+        Non-negative labels, 0 = gum.
+    n_vertices : int
+
+    Returns
+    -------
+    (n_vertices,) int32
+    """
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise InvalidMeshError(f"faces must have shape (m, 3), got {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise InvalidMeshError(f"faces must be integer indices, got dtype {f.dtype}")
+    n = int(n_vertices)
+    if f.size and (f.min() < 0 or f.max() >= n):
+        raise InvalidMeshError(f"face indices must lie in [0, {n - 1}]")
+    fl = np.asarray(face_labels)
+    if fl.shape != (f.shape[0],):
+        raise ToothSegError(f"face_labels must have shape ({f.shape[0]},), got {fl.shape}")
+    if fl.size and not np.issubdtype(fl.dtype, np.integer):
+        raise ToothSegError(f"face_labels must be integers, got dtype {fl.dtype}")
+    if fl.size and fl.min() < 0:
+        raise ToothSegError("face_labels must be >= 0 (0 = gum)")
+    out = np.zeros(n, np.int32)
+    if f.size == 0:
+        return out
+    uniq, code = np.unique(fl.astype(np.int64), return_inverse=True)
+    kk = len(uniq)
+    key = f.astype(np.int64).ravel() * kk + np.repeat(code.reshape(-1), 3)
+    ukey, cnt = np.unique(key, return_counts=True)
+    vv, cc = ukey // kk, ukey % kk
+    # per vertex the most frequent label; ties -> larger code (0 = gum is the smallest)
+    order = np.lexsort((cc, cnt, vv))
+    vs = vv[order]
+    last = np.ones(len(vs), bool)
+    last[:-1] = vs[1:] != vs[:-1]
+    out[vs[last]] = uniq[cc[order][last]]
+    return out
+
+
+def _arc_capacities(
+    capacity: str,
+    cs: np.ndarray | None,
+    l2: np.ndarray | None,
+    ad: np.ndarray | None,
+    arcs: np.ndarray,
+) -> np.ndarray:
+    """Eq. 12-13 (or FCC Eq. 10-11) on the selected dual arcs, normalised over them."""
+    if capacity == "curvature":
+        assert cs is not None and l2 is not None
+        c = cs[arcs]
+        total = c.sum()
+        curij = len(c) * c / total if total > 0 else np.ones(len(c))
+        return np.asarray(curij * l2[arcs])
+    assert ad is not None
+    a = ad[arcs]
+    avg = a.mean() if len(a) else 0.0
+    if avg <= 0:
+        return np.ones(len(a))
+    return np.asarray(1.0 / (1.0 + a / avg))
+
+
+def _local_arcs(
+    nodes: np.ndarray, local: np.ndarray, g: DualGraph
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Directed arcs among ``nodes`` (both directions): local row, local col, arc id."""
+    nb = g.nbr[nodes]
+    ok = nb >= 0
+    lc = np.where(ok, local[np.where(ok, nb, 0)], -1)
+    ok &= lc >= 0
+    rows = np.broadcast_to(np.arange(len(nodes))[:, None], nb.shape)[ok]
+    return rows, lc[ok], g.arc_of[nodes][ok]
+
+
+def _fill_spikes(lab: np.ndarray, nbr: np.ndarray, rounds: int = 3) -> np.ndarray:
+    """A face whose three neighbours all carry one other label takes that label."""
+    out = lab.copy()
+    full = (nbr >= 0).all(axis=1)
+    idx = np.flatnonzero(full)
+    nb = nbr[idx]
+    for _ in range(rounds):
+        ln = out[nb]
+        flip = (ln[:, 0] == ln[:, 1]) & (ln[:, 1] == ln[:, 2]) & (ln[:, 0] != out[idx])
+        if not flip.any():
+            break
+        out[idx[flip]] = ln[flip, 0]
+    return out
+
+
+def _drop_face_fragments(labels: np.ndarray, prelim: np.ndarray, g: DualGraph) -> np.ndarray:
+    """Keep, per tooth, only the face-connected pieces that touch its preliminary region."""
+    m = g.n_faces
+    same = (labels[g.fa] == labels[g.fb]) & (labels[g.fa] > 0)
+    adj = sp.csr_matrix((np.ones(int(same.sum()), np.int8), (g.fa[same], g.fb[same])), shape=(m, m))
+    _, comp = connected_components(adj, directed=False)
+    good = np.zeros(int(comp.max()) + 1, bool)
+    good[comp[(labels > 0) & (labels == prelim)]] = True
+    out = labels.copy()
+    out[(labels > 0) & ~good[comp]] = 0
+    return out
+
+
+def refine_faces(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    instances: np.ndarray,
+    curvature: np.ndarray,
+    capacity: str = "curvature",
+    band_mm: float | None = None,
+    band_rings: int | None = None,
+    inward_mm: float = 0.0,
+    *,
+    on: str = "auto",
+    smooth: bool = True,
+    graph: DualGraph | None = None,
+) -> np.ndarray:
+    """Refine the tooth boundaries by a max-flow min-cut per tooth on the DUAL graph.
+
+    Like :func:`refine`, but the nodes are faces and the cut runs along mesh
+    edges: an arc joins two faces sharing an edge ``(i, j)`` and its capacity is
+    Eq. 12-13 on that edge, ``Cur(i,j) ||l_ij||^2`` with ``Cur'`` of the edge's two
+    endpoints normalised over the arcs of the fuzzy region (``"fcc"``: Eq. 10-11
+    with the dihedral angle of that edge).  The band grows over gum faces up to
+    ``band_mm`` (centroid-to-centroid geodesic) from the preliminary region; the
+    source is tied to the preliminary faces next to the band, the sink to band
+    faces next to anything outside ``M_i'``.  Faces claimed by two teeth go to the
+    geodesically nearer preliminary region; each tooth keeps only the pieces that
+    touch its preliminary region; with ``smooth`` a face whose three neighbours
+    all carry another label takes that label.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    instances : (n,) or (m,) int
+        Preliminary instances per vertex (turned into faces by the Eq. 14
+        majority vote) or per face; 0 = gum.
+    curvature : (n,) float64
+        Signed mean curvature per vertex (1/mm).
+    capacity : {"curvature", "fcc"}
+    band_mm : float, optional
+        Band width in mm (default :data:`DEFAULT_FACE_BAND_MM`).
+    band_rings : int, optional
+        Band width in face rings instead (overrides ``band_mm``).
+    inward_mm : float
+        Also let the cut move up to this far inside the preliminary region.
+    on : {"auto", "vertices", "faces"}
+        What ``instances`` is given on; "auto" decides by length (raises if
+        ``n == m``).
+    smooth : bool
+        Fill one-face holes and spikes at the end.
+    graph : DualGraph, optional
+        Precomputed :func:`dual_graph` of the mesh, for reuse.
+
+    Returns
+    -------
+    (m,) int32
+        Refined instance per face, same ids as the input; every face has exactly
+        one label.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
+        raise InvalidMeshError(f"faces must have shape (m, 3) with m > 0, got {f.shape}")
+    n, m = v.shape[0] if v.ndim == 2 else -1, f.shape[0]
+    inst_in = np.asarray(instances)
+    if on == "auto":
+        if n == m and inst_in.shape == (n,):
+            raise ToothSegError(
+                "instances length matches both n and m; pass on='vertices' or on='faces'"
+            )
+        on = "faces" if inst_in.shape == (m,) else "vertices"
+    if on not in ("vertices", "faces"):
+        raise ToothSegError(f"on must be 'auto', 'vertices' or 'faces', got {on!r}")
+    if on == "faces":
+        if inst_in.shape != (m,):
+            raise ToothSegError(f"face instances must have shape ({m},), got {inst_in.shape}")
+        v, f, _, cur = _check_inputs(v, f, np.zeros(len(v), np.int64), curvature)
+        if inst_in.size and not np.issubdtype(inst_in.dtype, np.integer):
+            raise ToothSegError(f"instances must be integers, got dtype {inst_in.dtype}")
+        if inst_in.min() < 0:
+            raise ToothSegError("instances must be >= 0 (0 = gum)")
+        pre = inst_in.astype(np.int64)
+    else:
+        v, f, inst_v, cur = _check_inputs(v, f, inst_in, curvature)
+        from toothseg.metrics import face_labels_from_vertex_labels
+
+        pre = face_labels_from_vertex_labels(f, inst_v).astype(np.int64)
+    if capacity not in ("curvature", "fcc"):
+        raise ToothSegError(f"capacity must be 'curvature' or 'fcc', got {capacity!r}")
+    if band_rings is not None and int(band_rings) < 1:
+        raise ToothSegError(f"band_rings must be >= 1, got {band_rings}")
+    width = DEFAULT_FACE_BAND_MM if band_mm is None else float(band_mm)
+    if not width > 0:
+        raise ToothSegError(f"band_mm must be positive, got {band_mm}")
+    if not inward_mm >= 0:
+        raise ToothSegError(f"inward_mm must be >= 0, got {inward_mm}")
+    out = pre.astype(np.int32)
+    teeth = np.unique(pre[pre > 0])
+    if len(teeth) == 0:
+        return out
+    g = dual_graph(v, f) if graph is None else graph
+    if g.n_faces != m:
+        raise ToothSegError(f"graph has {g.n_faces} faces, the mesh {m}")
+
+    # per-arc terms, computed once for all teeth
+    cs = l2 = ad = None
+    if capacity == "curvature":
+        enc = 255.0 * (np.tanh(cur) + 1.0) / 2.0
+        cs = enc[g.ea] + enc[g.eb]
+        l2 = np.sum((v[g.ea] - v[g.eb]) ** 2, axis=1)
+    else:
+        e2 = np.stack([g.ea, g.eb], axis=1)
+        ad = _fcc_angular_distance(v, f, e2, np.stack([g.fa, g.fb], axis=1))
+    step = np.ones_like(g.step) if band_rings is not None else np.maximum(g.step, 1e-12)
+    limit = float(band_rings) if band_rings is not None else width
+
+    gum = pre == 0
+    has_nbr = g.nbr >= 0
+    nb_lab = np.where(has_nbr, pre[np.where(has_nbr, g.nbr, 0)], -1)
+    seed_all = np.flatnonzero(~gum & (nb_lab == 0).any(axis=1))
+    # one multi-source Dijkstra over the gum (arcs into gum faces only) gives every
+    # gum face within the band of some tooth, and its nearest tooth ("owner")
+    owner = np.full(m, -1, np.int64)
+    owner[~gum] = pre[~gum]
+    if len(seed_all):
+        into_b, into_a = gum[g.fb], gum[g.fa]
+        grow = sp.csr_matrix(
+            (
+                np.concatenate([step[into_b], step[into_a]]),
+                (
+                    np.concatenate([g.fa[into_b], g.fb[into_a]]),
+                    np.concatenate([g.fb[into_b], g.fa[into_a]]),
+                ),
+            ),
+            shape=(m, m),
+        )
+        _, _, srcs = dijkstra(
+            grow,
+            directed=True,
+            indices=seed_all,
+            min_only=True,
+            limit=limit,
+            return_predecessors=True,
+        )
+        reached = gum & (srcs >= 0)
+        owner[reached] = pre[srcs[reached]]
+    # teeth whose owned areas touch: the band of a tooth is searched in its own area
+    # and its neighbours' (a geodesic band cannot reach further without crossing them)
+    oa, ob = owner[g.fa], owner[g.fb]
+    touch = (oa != ob) & (oa > 0) & (ob > 0)
+    tid = np.searchsorted(teeth, np.stack([oa[touch], ob[touch]], axis=1))
+    near = np.eye(len(teeth), dtype=bool)
+    near[tid[:, 0], tid[:, 1]] = True
+    near[tid[:, 1], tid[:, 0]] = True
+    band_pool = np.flatnonzero(gum & (owner > 0))
+    pool_tid = np.searchsorted(teeth, owner[band_pool])
+    porder = np.argsort(pool_tid, kind="stable")
+    band_pool, pool_tid = band_pool[porder], pool_tid[porder]
+    pool_at = np.searchsorted(pool_tid, np.arange(len(teeth) + 1))
+    seed_tid = np.searchsorted(teeth, pre[seed_all])
+    sorder = np.argsort(seed_tid, kind="stable")
+    seed_all, seed_tid = seed_all[sorder], seed_tid[sorder]
+    seed_at = np.searchsorted(seed_tid, np.arange(len(teeth) + 1))
+    mi_order = np.argsort(pre, kind="stable")
+    mi_at = np.asarray(np.searchsorted(pre[mi_order], np.r_[teeth, teeth[-1] + 1]))
+
+    local = np.full(m, -1, np.int64)
+    in_band = np.zeros(m, bool)
+    best = np.full(m, np.inf)
+    claim = np.zeros(m, np.int32)
+    tooth_of = out.copy()
+    for t_i, tooth in enumerate(teeth.tolist()):
+        seeds = seed_all[seed_at[t_i] : seed_at[t_i + 1]]
+        inner_idx = np.zeros(0, np.int64)
+        if inward_mm > 0:
+            mi_idx = mi_order[mi_at[t_i] : mi_at[t_i + 1]]
+            rim = mi_idx[((nb_lab[mi_idx] != tooth) & (nb_lab[mi_idx] >= 0)).any(axis=1)]
+            if len(rim):
+                local[mi_idx] = np.arange(len(mi_idx))
+                r, c, arc = _local_arcs(mi_idx, local, g)
+                adj = sp.csr_matrix((step[arc], (r, c)), shape=(len(mi_idx), len(mi_idx)))
+                din = dijkstra(
+                    adj,
+                    directed=True,
+                    indices=local[rim],
+                    min_only=True,
+                    limit=float(inward_mm) + 1e-9,
+                )
+                local[mi_idx] = -1
+                close = np.isfinite(din)
+                if not close.all():
+                    inner_idx = mi_idx[close]
+        if len(seeds) == 0 and len(inner_idx) == 0:
+            continue
+        band_idx = inner_idx
+        dist_band = np.zeros(len(inner_idx))
+        if len(seeds):
+            cand = np.concatenate(
+                [band_pool[pool_at[j] : pool_at[j + 1]] for j in np.flatnonzero(near[t_i])]
+            )
+            nodes = np.concatenate([seeds, cand])
+            local[nodes] = np.arange(len(nodes))
+            r, c, arc = _local_arcs(nodes, local, g)
+            local[nodes] = -1
+            into_gum = c >= len(seeds)
+            adj = sp.csr_matrix(
+                (step[arc[into_gum]], (r[into_gum], c[into_gum])), shape=(len(nodes), len(nodes))
+            )
+            d = dijkstra(
+                adj, directed=True, indices=np.arange(len(seeds)), min_only=True, limit=limit
+            )
+            dc = d[len(seeds) :]
+            ok = np.isfinite(dc)
+            band_idx = np.concatenate([band_idx, cand[ok]])
+            dist_band = np.concatenate([dist_band, dc[ok]])
+        if len(band_idx) == 0:
+            continue
+        in_band[band_idx] = True
+        # source: core faces next to the band; sink: band faces next to outside M_i'
+        nbb = g.nbr[band_idx]
+        okb = nbb >= 0
+        nbb0 = np.where(okb, nbb, 0)
+        is_core = (pre[nbb0] == tooth) & ~in_band[nbb0]
+        snk_l = (okb & ~in_band[nbb0] & ~is_core).any(axis=1)
+        src = np.unique(nbb0[okb & is_core])
+        nodes = np.concatenate([band_idx, src])
+        local[nodes] = np.arange(len(nodes))
+        r, c, arc = _local_arcs(nodes, local, g)
+        local[nodes] = -1
+        in_band[band_idx] = False
+        nb_ = len(band_idx)
+        und = (r < c) & (r < nb_)  # one direction per arc, at least one end in the band
+        r, c, arc = r[und], c[und], arc[und]
+        if len(arc) == 0:
+            continue
+        if not snk_l.any():
+            side = np.ones(len(nodes), bool)
+        else:
+            cap = _arc_capacities(capacity, cs, l2, ad, arc)
+            side = _min_cut_source_side(
+                len(nodes), r, c, cap, np.arange(nb_, len(nodes)), np.flatnonzero(snk_l)
+            )
+        won = side[:nb_]
+        lost = band_idx[~won & (pre[band_idx] == tooth)]
+        tooth_of[lost] = 0
+        gained = won & (pre[band_idx] == 0)
+        gf = band_idx[gained]
+        gd = dist_band[gained]
+        take = gd < best[gf]
+        claim[gf[take]] = tooth
+        best[gf[take]] = gd[take]
+    res = tooth_of.copy()
+    res[claim > 0] = claim[claim > 0]
+    res = _drop_face_fragments(res, out, g)
+    if smooth:
+        res = _fill_spikes(res, g.nbr)
+    return res.astype(np.int32)
