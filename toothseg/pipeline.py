@@ -212,10 +212,10 @@ def segment(
     -------
     Segmentation
     """
-    from toothseg.backproject import image_to_vertices
+    from toothseg.backproject import image_to_faces
     from toothseg.fdi import assign_fdi
     from toothseg.inference import oracle_instances
-    from toothseg.refine import refine
+    from toothseg.refine import refine_faces, vertex_labels_from_face_labels
     from toothseg.repair import face_labels_from_vertices, propagate_labels
 
     if jaw not in ("auto", "upper", "lower"):
@@ -246,10 +246,14 @@ def segment(
         else:
             mask = net.predict(gimg.image)
     with clock.stage("backproject"):
-        inst = image_to_vertices(mask, gimg.pix2face, work.faces, len(work.vertices))
+        finst = image_to_faces(mask, gimg.pix2face, work.faces)
     with clock.stage("refine"):
-        if settings.refine and inst.max() > 0:
-            inst = refine(work.vertices, work.faces, inst, prep.curvature, capacity=settings.capacity)
+        # the cut runs on the dual graph, so it lands on mesh edges as the truth does
+        if settings.refine and finst.max() > 0:
+            finst = refine_faces(
+                work.vertices, work.faces, finst, prep.curvature, capacity=settings.capacity, on="faces"
+            )
+        inst = vertex_labels_from_face_labels(work.faces, finst, len(work.vertices))
     with clock.stage("fdi"):
         inst_full = propagate_labels(mesh, work, inst)
         jaw_found, fdi_of = assign_fdi(mesh.vertices, mesh.faces, inst_full, jaw=jaw)
@@ -258,7 +262,11 @@ def segment(
         for k, v in fdi_of.items():
             lut[int(k)] = int(v)
         labels = lut[inst_full]
+        # faces outside the working mesh (islands, trimmed, degenerate) follow their
+        # vertices; every other face takes the refined face cut directly
         face_labels = face_labels_from_vertices(mesh.faces, labels)
+        ok = work.face_map >= 0
+        face_labels[work.face_map[ok]] = lut[finst[ok]]
         # instances 1..k in FDI order, 0 = gum
         codes = np.unique(labels[labels > 0])
         instances = np.zeros_like(labels)

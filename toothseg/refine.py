@@ -830,7 +830,9 @@ def refine_faces(
         okb = nbb >= 0
         nbb0 = np.where(okb, nbb, 0)
         is_core = (pre[nbb0] == tooth) & ~in_band[nbb0]
-        snk_l = (okb & ~in_band[nbb0] & ~is_core).any(axis=1)
+        # the scan's open border is never tooth: band faces on it are sinks too,
+        # otherwise a band that reaches the border lets the cut escape for free
+        snk_l = (okb & ~in_band[nbb0] & ~is_core).any(axis=1) | (~okb).any(axis=1)
         src = np.unique(nbb0[okb & is_core])
         nodes = np.concatenate([band_idx, src])
         local[nodes] = np.arange(len(nodes))

@@ -24,9 +24,11 @@ Construction
    the face winding flipped so normals still point out of the tissue.
 5. A rigid pose ``v -> R v + t`` is applied last.
 
-Labels: a face is tooth ``k`` when tooth ``k``'s crown is the largest crown
-term and is positive at the face centroid (i.e. the centroid lies inside the
-footprint, where the crown rises above the gum).  Vertex labels follow the
+Labels: the surface is piecewise linear, so a face belongs to a crown as soon as
+one of its vertices is raised by it (the concave fold between crown and gum runs
+along mesh edges, at the rim of the faces that stay flat on the gum).  The tooth
+is the dominant crown at the face centroid, or that of the face's highest vertex
+when the centroid falls just outside every footprint.  Vertex labels follow the
 Teeth3DS convention: the majority label of the incident faces, a tooth wins a
 tie.
 
@@ -462,11 +464,20 @@ def make_jaw(
             arg[take] = t["fdi"]
         return best, arg
 
-    crown_h, _ = crowns(s, w)
+    crown_h, vert_arg = crowns(s, w)
     z = gum + crown_h
     cs = s[faces].mean(axis=1)
     cw = w[faces].mean(axis=1)
-    _, face_labels = crowns(cs, cw)
+    cent_h, cent_arg = crowns(cs, cw)
+    # The mesh is piecewise linear: a face with any vertex raised by a crown is part of
+    # that crown's wall, and the concave fold runs along the edges of the faces that
+    # stay flat on the gum.  The tooth a face belongs to is the dominant crown at its
+    # centroid, or (when the centroid is just outside every footprint) the crown of
+    # its highest vertex.
+    fv_h = crown_h[faces]
+    lifted = (fv_h > 0).any(axis=1)
+    top = vert_arg[faces][np.arange(len(faces)), fv_h.argmax(axis=1)]
+    face_labels = np.where(lifted, np.where(cent_h > 0, cent_arg, top), 0)
 
     # --- bend along the arch
     table = _arch_table(s_end + 1.0, arch_width / 2.0, arch_depth, 2.6)
