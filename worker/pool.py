@@ -20,6 +20,7 @@ import time
 import uuid
 from typing import Any
 
+from service.problems import problem
 from service.settings import ServiceSettings
 from service.storage import Storage
 from service.store import open_store
@@ -155,8 +156,45 @@ class EmbeddedPool:
         proc.start()
         self.children[wid] = proc
 
+    def _enforce_time_limit(self) -> None:
+        """Fail a job that ran past ``task_time_limit_s`` and kill its worker (it is respawned)."""
+        limit = float(self.settings.task_time_limit_s)
+        now = time.time()
+        for jid in self.store.ids_in_state("running"):
+            job = self.store.get(jid)
+            if job is None or job.get("owner") not in self.children:
+                continue
+            if now - float(job.get("started_at") or now) <= limit:
+                continue
+            done = self.store.update(
+                jid,
+                {
+                    "state": "failed",
+                    "finished_at": now,
+                    "updated_at": now,
+                    "stage": None,
+                    "expires_at": now + float(job.get("ttl_s") or self.settings.result_ttl_s),
+                    "error": problem(
+                        500, f"the job ran past the worker's time limit of {limit:.0f} s",
+                        code="time-limit", title="Time limit exceeded",
+                    ),
+                },
+                expect_states=("running",),
+                expect_owner=job["owner"],
+            )
+            if done is not None:
+                log.error("job %s exceeded %.0f s; killing worker %s", jid, limit, job["owner"])
+                self.children[job["owner"]].kill()
+
     def _supervise(self) -> None:
+        n = 0
         while not self._halt.wait(0.5):
+            n += 1
+            if n % 4 == 0:
+                try:
+                    self._enforce_time_limit()
+                except Exception:
+                    log.exception("time-limit check failed")
             for wid, proc in list(self.children.items()):
                 if proc.is_alive():
                     continue
