@@ -21,6 +21,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components
 from scipy.spatial import cKDTree
 
 from toothseg.errors import InvalidMeshError, NotAJawError, UnitMismatchError
+from toothseg.mesh_io import row_hash
 from toothseg.types import Mesh, RepairStep, WorkMesh
 
 __all__ = [
@@ -71,24 +72,27 @@ class _Edges:
         Start (in ``order``) and multiplicity of each undirected edge.
     """
 
-    def __init__(self, faces: np.ndarray, n_vertices: int) -> None:
+    def __init__(self, faces: np.ndarray, n_vertices: int, _sorted: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         m = faces.shape[0]
         self.m = m
         self.u = faces.T.ravel()
         self.v = faces[:, [1, 2, 0]].T.ravel()
-        self.face = np.tile(np.arange(m, dtype=np.int64), 3)
-        lo = np.minimum(self.u, self.v)
-        hi = np.maximum(self.u, self.v)
-        key = lo * np.int64(n_vertices) + hi
-        k = key.size
-        if k and float(n_vertices) ** 2 * k < 2.0**62:
-            # one plain sort of (edge key, half-edge index) packed into int64
-            packed = np.sort(key * np.int64(k) + np.arange(k, dtype=np.int64))
-            self.order = packed % np.int64(k)
-            ks = packed // np.int64(k)
+        self._face: np.ndarray | None = None
+        if _sorted is not None:
+            self.order, ks = _sorted
         else:
-            self.order = np.argsort(key)
-            ks = key[self.order]
+            lo = np.minimum(self.u, self.v)
+            hi = np.maximum(self.u, self.v)
+            key = lo * np.int64(n_vertices) + hi
+            k = key.size
+            if k and float(n_vertices) ** 2 * k < 2.0**62:
+                # one plain sort of (edge key, half-edge index) packed into int64
+                packed = np.sort(key * np.int64(k) + np.arange(k, dtype=np.int64))
+                self.order = packed % np.int64(k)
+                ks = packed // np.int64(k)
+            else:
+                self.order = np.argsort(key, kind="stable")
+                ks = key[self.order]
         self.key_sorted = ks
         if ks.size:
             new = np.empty(ks.size, bool)
@@ -99,15 +103,40 @@ class _Edges:
             self.start = np.zeros(0, np.int64)
         self.count = np.diff(np.append(self.start, ks.size))
         self._pairs: tuple[np.ndarray, np.ndarray] | None = None
+        self._twin: np.ndarray | None = None
+
+    @property
+    def face(self) -> np.ndarray:
+        """(3m,) int64 face of every half-edge."""
+        if self._face is None:
+            self._face = np.tile(np.arange(self.m, dtype=np.int64), 3)
+        return self._face
+
+    def subset(self, faces: np.ndarray, keep: np.ndarray) -> _Edges:
+        """Edges of ``faces = old_faces[keep]`` without sorting again.
+
+        Removing faces keeps the relative order of the remaining half-edges
+        (sorted by edge key, then by half-edge index, both unchanged up to a
+        monotone renumbering), so the sorted arrays are filtered and renumbered.
+        """
+        m = self.m
+        new_f = np.cumsum(keep) - 1
+        he_f = self.order % m
+        sel = keep[he_f]
+        o = self.order[sel]
+        o = (o // m) * int(faces.shape[0]) + new_f[he_f[sel]]
+        return _Edges(faces, 0, _sorted=(o, self.key_sorted[sel]))
 
     def twin(self) -> np.ndarray:
         """(3m,) int64 opposite half-edge of consistently oriented interior edges, else -1."""
-        a, b = self.pairs()
-        ok = self.u[a] == self.v[b]
-        t = np.full(self.u.size, -1, np.int64)
-        t[a[ok]] = b[ok]
-        t[b[ok]] = a[ok]
-        return t
+        if self._twin is None:
+            a, b = self.pairs()
+            ok = self.u[a] == self.v[b]
+            t = np.full(self.u.size, -1, np.int64)
+            t[a[ok]] = b[ok]
+            t[b[ok]] = a[ok]
+            self._twin = t
+        return self._twin
 
     @property
     def n_edges(self) -> int:
@@ -196,24 +225,22 @@ def _fan_labels(faces: np.ndarray, e: _Edges) -> np.ndarray:
     faces).  Corner ``k * m + f`` is also the half-edge leaving the vertex in
     face ``f``; rotating around the vertex maps it to the twin of the half-edge
     entering the vertex in ``f``.  Fans are the orbits of this rotation (cycles
-    for interior fans, chains ending at a boundary for the others); orbits are
-    labelled by pointer jumping.
+    for interior fans, chains ending at a boundary for the others), found as
+    connected components of the graph ``corner -> rotated corner`` (at most one
+    out-edge per corner, so its CSR form is built without sorting).
     """
     m = faces.shape[0]
-    c = np.arange(3 * m, dtype=np.int64)
-    k, f = c // m, c % m
-    prev = ((k + 2) % 3) * m + f
+    if m == 0:
+        return np.zeros(0, np.int64)
+    # the half-edge entering the corner's vertex in the same face: (k + 2) % 3
+    prev = np.concatenate([np.arange(2 * m, 3 * m), np.arange(0, 2 * m)])
     nxt = e.twin()[prev]
-    end = nxt < 0
-    nxt[end] = c[end]
-    rep = c.copy()
-    max_fan = int(np.bincount(faces.ravel()).max()) if m else 1
-    for _ in range(int(np.ceil(np.log2(max(max_fan, 2)))) + 1):
-        rep = np.minimum(rep, rep[nxt])
-        nxt = nxt[nxt]
-    # chains: label by their end corner; cycles: by their smallest corner
-    chain = end[nxt]
-    return np.where(chain, nxt, rep)
+    has = nxt >= 0
+    indptr = np.zeros(3 * m + 1, np.int64)
+    np.cumsum(has, out=indptr[1:])
+    g = sp.csr_matrix((np.ones(int(indptr[-1]), np.int8), nxt[has], indptr), shape=(3 * m, 3 * m))
+    _, lab = connected_components(g, directed=True, connection="weak")
+    return lab.astype(np.int64)
 
 
 def _bowtie_vertices(faces: np.ndarray, fans: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -246,11 +273,28 @@ class _Acc:
 # =========================================================================== validation
 
 
-def _curvature_balance(vertices: np.ndarray, faces: np.ndarray, e: _Edges | None = None) -> tuple[float, float]:
+def _half_edge_vectors(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(3m, 3) float64 vector of half-edge ``k * m + f``: ``v[faces[f, k+1]] - v[faces[f, k]]``."""
+    p = vertices[faces.T]  # (3, m, 3)
+    return (p[[1, 2, 0]] - p).reshape(-1, 3)
+
+
+def _curvature_balance(
+    vertices: np.ndarray, faces: np.ndarray, e: _Edges | None = None, hev: np.ndarray | None = None
+) -> tuple[float, float]:
     """Positive and negative integrated mean curvature, each divided by sqrt(area).
 
     Uses the edge formula ``integral H dA ~= sum_e theta_e * l_e / 2`` (signed
     dihedral angle ``theta_e``), which is invariant under midpoint subdivision.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    e : _Edges, optional
+        Edges of ``faces`` (computed when omitted).
+    hev : (3m, 3) float64, optional
+        :func:`_half_edge_vectors` of the mesh (computed when omitted).
 
     Returns
     -------
@@ -259,24 +303,27 @@ def _curvature_balance(vertices: np.ndarray, faces: np.ndarray, e: _Edges | None
     """
     if e is None:
         e = _Edges(faces, vertices.shape[0])
+    if hev is None:
+        hev = _half_edge_vectors(vertices, faces)
+    m = faces.shape[0]
     a, b = e.pairs()
     ok = e.u[a] == e.v[b]
     a, b = a[ok], b[ok]
-    fa, fb = e.face[a], e.face[b]
-    p = vertices[faces]
-    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    area2 = np.linalg.norm(n, axis=1)
+    fa, fb = a % m, b % m
+    # face normal: (p1 - p0) x (p2 - p0), with p2 - p0 = -(p0 - p2)
+    n = np.cross(hev[:m], -hev[2 * m :])
+    area2 = np.sqrt(np.einsum("ij,ij->i", n, n))
     area = 0.5 * float(area2.sum())
     good = area2 > 0
     n[good] /= area2[good, None]
-    u = e.u[a]
-    m = faces.shape[0]
-    kb = b // m
-    w = faces[fb, (kb + 2) % 3]  # vertex of face b opposite the shared edge
-    cosang = np.clip(np.einsum("ij,ij->i", n[fa], n[fb]), -1.0, 1.0)
+    na = n[fa]
+    cosang = np.clip(np.einsum("ij,ij->i", na, n[fb]), -1.0, 1.0)
     theta = np.arccos(cosang)
-    side = np.einsum("ij,ij->i", n[fa], vertices[w] - vertices[u])
-    length = np.linalg.norm(vertices[e.v[a]] - vertices[u], axis=1)
+    # the half-edge after b in face b runs from u(a) to the vertex opposite the edge
+    nb = ((b // m + 1) % 3) * m + fb
+    side = np.einsum("ij,ij->i", na, hev[nb])
+    da = hev[a]
+    length = np.sqrt(np.einsum("ij,ij->i", da, da))
     contrib = 0.5 * theta * length * (good[fa] & good[fb])
     scale = np.sqrt(area) if area > 0 else 1.0
     pos = float(contrib[side < 0].sum()) / scale
@@ -312,8 +359,10 @@ def validate_scan(mesh: Mesh) -> None:
     used = v[np.bincount(f.ravel(), minlength=v.shape[0]) > 0]
     diag = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0)))
     # median over half-edges (interior edges counted twice: same median for a scan)
-    elen = np.linalg.norm(v[f] - v[f[:, [1, 2, 0]]], axis=2).ravel()
-    med_edge = float(np.median(elen[elen > 0])) if (elen > 0).any() else 0.0
+    hev = _half_edge_vectors(v, f)
+    elen = np.sqrt(np.einsum("ij,ij->i", hev, hev))
+    pos_len = elen[elen > 0]
+    med_edge = float(np.median(pos_len)) if pos_len.size else 0.0
     if diag < 1.0:
         raise UnitMismatchError(
             f"scan is {diag:.3g} units across, a jaw is ~40-90 mm: "
@@ -341,7 +390,7 @@ def validate_scan(mesh: Mesh) -> None:
     e = _Edges(f, v.shape[0])
     if not (e.count == 1).any():
         raise NotAJawError("closed surface without boundary, expected an open scan of one jaw")
-    pos, neg = _curvature_balance(v, f, e)
+    pos, neg = _curvature_balance(v, f, e, hev)
     if min(pos, neg) < MIN_CURVATURE_BALANCE:
         raise NotAJawError(
             "surface lacks the convex cusps and concave grooves of teeth "
@@ -357,10 +406,7 @@ def _duplicate_vertex_representatives(v: np.ndarray) -> np.ndarray:
     """(n,) int64 lowest index of the vertex at exactly the same position."""
     n = v.shape[0]
     c = np.ascontiguousarray(v, np.float64) + 0.0  # -0.0 == 0.0
-    bits = c.view(np.uint64)
-    h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)) ^ (
-        bits[:, 2] * np.uint64(0x165667B19E3779F9)
-    )
+    h = row_hash(c)
     hs = np.sort(h)
     rep = np.arange(n, dtype=np.int64)
     dup_h = hs[1:][hs[1:] == hs[:-1]]
@@ -381,14 +427,22 @@ class _State:
         self.src = np.arange(vertices.shape[0], dtype=np.int64)  # original index or -1
         self.F = faces
         self.fmap = np.arange(faces.shape[0], dtype=np.int64)
-        self.area = _face_areas(vertices, faces)
+        self._area: np.ndarray | None = None
+
+    @property
+    def area(self) -> np.ndarray:
+        """(m,) float64 face areas, computed when first needed."""
+        if self._area is None:
+            self._area = _face_areas(self.V, self.F)
+        return self._area
 
     def keep(self, mask: np.ndarray) -> int:
         dropped = int(mask.size - mask.sum())
         if dropped:
             self.F = self.F[mask]
             self.fmap = self.fmap[mask]
-            self.area = self.area[mask]
+            if self._area is not None:
+                self._area = self._area[mask]
         return dropped
 
     @property
@@ -396,11 +450,18 @@ class _State:
         return int(self.V.shape[0])
 
 
-def _drop_nonmanifold_edges(st: _State, e: _Edges, acc: _Acc) -> int:
-    """Edges with > 2 faces keep their two largest faces; flipped pairs lose the smaller."""
+def _drop_nonmanifold_edges(st: _State, e: _Edges, acc: _Acc) -> _Edges | None:
+    """Edges with > 2 faces keep their two largest faces; flipped pairs lose the smaller.
+
+    Returns the edges of the remaining faces, or ``None`` when nothing changed.
+    """
     m = st.F.shape[0]
-    drop = np.zeros(m, bool)
     multi = e.count > 2
+    a, b = e.pairs()
+    flipped = e.u[a] == e.u[b]
+    if not multi.any() and not flipped.any():
+        return None
+    drop = np.zeros(m, bool)
     if multi.any():
         grp = np.repeat(np.arange(e.n_edges), e.count)
         sel = multi[grp]
@@ -413,8 +474,6 @@ def _drop_nonmanifold_edges(st: _State, e: _Edges, acc: _Acc) -> int:
         rank = np.arange(he.size) - np.repeat(starts, np.diff(np.r_[starts, he.size]))
         drop[e.face[he[rank >= 2]]] = True
     n_multi = int(drop.sum())
-    a, b = e.pairs()
-    flipped = e.u[a] == e.u[b]
     if flipped.any():
         fa, fb = e.face[a[flipped]], e.face[b[flipped]]
         smaller = np.where(st.area[fa] <= st.area[fb], fa, fb)
@@ -422,18 +481,21 @@ def _drop_nonmanifold_edges(st: _State, e: _Edges, acc: _Acc) -> int:
     n_flip = int(drop.sum()) - n_multi
     acc.add("remove_non_manifold_edge_faces", n_multi, "faces beyond the two largest at edges shared by more than two faces")
     acc.add("remove_flipped_faces", n_flip, "smaller face of edges whose two faces have opposite orientation")
-    return st.keep(~drop)
+    return _keep(st, e, ~drop)
 
 
-def _drop_nonmanifold_vertices(st: _State, e: _Edges, acc: _Acc) -> int:
-    """At vertices with several fans keep the fan of largest area, drop the others."""
+def _drop_nonmanifold_vertices(st: _State, e: _Edges, acc: _Acc) -> _Edges | None:
+    """At vertices with several fans keep the fan of largest area, drop the others.
+
+    Returns the edges of the remaining faces, or ``None`` when nothing changed.
+    """
     m = st.F.shape[0]
     fans = _fan_labels(st.F, e)
-    corner_v = st.F.T.ravel()
-    corner_f = np.tile(np.arange(m, dtype=np.int64), 3)
+    corner_v = e.u
+    corner_f = e.face
     bad_v = _bowtie_vertices(st.F, fans, st.n)
     if not bad_v.any():
-        return 0
+        return None
     sel = np.flatnonzero(bad_v[corner_v])
     cv, cf, cl = corner_v[sel], corner_f[sel], fans[sel]
     fan_area = np.bincount(fans[sel], weights=st.area[cf], minlength=3 * m)
@@ -443,36 +505,51 @@ def _drop_nonmanifold_vertices(st: _State, e: _Edges, acc: _Acc) -> int:
     best = np.repeat(cl[first], np.diff(np.r_[np.flatnonzero(first), cv.size]))
     drop = np.zeros(m, bool)
     drop[cf[cl != best]] = True
-    n = st.keep(~drop)
-    acc.add("remove_non_manifold_vertex_faces", n, f"smaller fans at {int(bad_v.sum())} bow-tie vertices")
-    return n
+    acc.add("remove_non_manifold_vertex_faces", int(drop.sum()), f"smaller fans at {int(bad_v.sum())} bow-tie vertices")
+    return _keep(st, e, ~drop)
 
 
-def _keep_largest_component(st: _State, e: _Edges, acc: _Acc) -> int:
+def _keep_largest_component(st: _State, e: _Edges, acc: _Acc) -> _Edges | None:
+    """Keep the largest edge-connected component (by area); ``None`` when already connected."""
     a, b = e.pairs()
     m = st.F.shape[0]
     n_comp, lab = _n_components(m, e.face[a], e.face[b])
     if n_comp <= 1:
-        return 0
+        return None
     comp_area = np.bincount(lab, weights=st.area, minlength=n_comp)
     best = int(np.argmax(comp_area))
-    n = st.keep(lab == best)
-    acc.add("remove_small_components", n_comp - 1, f"kept the largest of {n_comp} components by area, dropped {n} faces")
-    return n
+    keep = lab == best
+    acc.add("remove_small_components", n_comp - 1, f"kept the largest of {n_comp} components by area, dropped {int(m - keep.sum())} faces")
+    return _keep(st, e, keep)
 
 
-def _clean(st: _State, acc: _Acc) -> _Edges:
-    """Make the face list edge- and vertex-manifold and connected; return its edges."""
+def _keep(st: _State, e: _Edges, keep: np.ndarray) -> _Edges:
+    """Keep the faces ``keep`` (bool mask) and return their edges (no new sort)."""
+    st.keep(keep)
+    return e.subset(st.F, keep)
+
+
+def _clean(st: _State, acc: _Acc, e: _Edges | None = None) -> _Edges:
+    """Make the face list edge- and vertex-manifold and connected; return its edges.
+
+    ``e``, when given, must be the edges of the current ``st.F``.
+    """
     for _ in range(50):
         if st.F.shape[0] == 0:
             raise NotAJawError("no usable surface left after removing non-manifold parts")
-        e = _Edges(st.F, st.n)
-        if _drop_nonmanifold_edges(st, e, acc):
+        if e is None:
             e = _Edges(st.F, st.n)
-        changed = _drop_nonmanifold_vertices(st, e, acc)
-        if changed:
-            e = _Edges(st.F, st.n)
-        changed += _keep_largest_component(st, e, acc)
+        e = _drop_nonmanifold_edges(st, e, acc) or e
+        if st.F.shape[0] == 0:
+            raise NotAJawError("no usable surface left after removing non-manifold parts")
+        e2 = _drop_nonmanifold_vertices(st, e, acc)
+        changed = e2 is not None
+        e = e2 or e
+        if st.F.shape[0] == 0:
+            raise NotAJawError("no usable surface left after removing non-manifold parts")
+        e3 = _keep_largest_component(st, e, acc)
+        changed = changed or e3 is not None
+        e = e3 or e
         if not changed:
             return e
     raise NotAJawError("could not make the surface manifold")  # pragma: no cover
@@ -500,7 +577,8 @@ def _fill_holes(st: _State, e: _Edges, acc: _Acc) -> int:
     new_f = np.stack([v, u, base + lp], axis=1)
     st.F = np.vstack([st.F, new_f])
     st.fmap = np.concatenate([st.fmap, np.full(new_f.shape[0], -1, np.int64)])
-    st.area = np.concatenate([st.area, _face_areas(st.V, new_f)])
+    if st._area is not None:
+        st._area = np.concatenate([st._area, _face_areas(st.V, new_f)])
     acc.add("fill_holes", int(ids.size), "boundary loops other than the longest closed with a centroid fan (new faces and vertices map to -1)")
     return n_loops
 
@@ -512,37 +590,21 @@ def _genus(st: _State, e: _Edges) -> int:
     return (1 - chi) // 2
 
 
-def _tree_depth(pred: np.ndarray) -> np.ndarray:
-    """(n,) int64 depth of every node of a BFS tree, by pointer jumping."""
-    n = pred.size
-    par = np.where(pred >= 0, pred, np.arange(n))
-    d = (pred >= 0).astype(np.int64)
-    for _ in range(64):
-        pp = par[par]
-        if np.array_equal(pp, par):
-            break
-        d = d + d[par]
-        par = pp
-    return d
-
-
-def _tree_path(pred: np.ndarray, depth: np.ndarray, a: int, b: int) -> list[int]:
-    """Vertices of the tree path a -> lca -> b (python loop over path length only)."""
-    left, right = [a], [b]
-    while depth[a] > depth[b]:
+def _tree_path(pred: np.ndarray, a: int, b: int) -> list[int]:
+    """Vertices of the tree path a -> lca -> b (python loop over the path length only)."""
+    up = [a]
+    while pred[a] >= 0:
         a = int(pred[a])
-        left.append(a)
-    while depth[b] > depth[a]:
+        up.append(a)
+    on_up = {x: i for i, x in enumerate(up)}
+    right = [b]
+    while b not in on_up:
         b = int(pred[b])
         right.append(b)
-    while a != b:
-        a, b = int(pred[a]), int(pred[b])
-        left.append(a)
-        right.append(b)
-    return left + right[-2::-1]
+    return up[: on_up[b] + 1] + right[-2::-1]
 
 
-def _cut_handles(st: _State, e: _Edges, genus: int, acc: _Acc) -> None:
+def _cut_handles(st: _State, e: _Edges, genus: int, acc: _Acc) -> _Edges:
     """Remove a strip of faces along short non-separating cycles (tree-cotree).
 
     The primal tree is a BFS tree of the vertex graph; the cotree spans the
@@ -555,13 +617,9 @@ def _cut_handles(st: _State, e: _Edges, genus: int, acc: _Acc) -> None:
     ev = e.v[e.order[e.start]]
     g = sp.coo_matrix((np.ones(eu.size, np.int8), (eu, ev)), shape=(n, n)).tocsr()
     root = int(eu[0])
-    bfs, pred = breadth_first_order(g, root, directed=False, return_predecessors=True)
-    depth = _tree_depth(pred)
-    # edges of the primal tree
-    child = bfs[1:]
-    tkey = np.minimum(child, pred[child]) * np.int64(n) + np.maximum(child, pred[child])
-    ekey = np.minimum(eu, ev) * np.int64(n) + np.maximum(eu, ev)
-    in_tree = np.isin(ekey, tkey)
+    _, pred = breadth_first_order(g, root, directed=False, return_predecessors=True)
+    # edges of the primal tree: one endpoint is the BFS parent of the other
+    in_tree = (pred[eu] == ev) | (pred[ev] == eu)
     # dual graph: faces 0..m-1 plus virtual face m for the boundary
     f1 = e.face[e.order[e.start]]
     f2 = np.full(e.n_edges, m, np.int64)
@@ -571,20 +629,17 @@ def _cut_handles(st: _State, e: _Edges, genus: int, acc: _Acc) -> None:
     dg = sp.coo_matrix(
         (np.ones(int(cand.sum()), np.int8), (f1[cand], f2[cand])), shape=(m + 1, m + 1)
     ).tocsr()
-    dbfs, dpred = breadth_first_order(dg, m, directed=False, return_predecessors=True)
-    dchild = dbfs[1:]
-    dkeys = np.minimum(dchild, dpred[dchild]) * np.int64(m + 1) + np.maximum(dchild, dpred[dchild])
-    ekey_d = np.minimum(f1, f2) * np.int64(m + 1) + np.maximum(f1, f2)
-    in_cotree = np.zeros(e.n_edges, bool)
-    in_cotree[cand] = np.isin(ekey_d[cand], dkeys)
+    _, dpred = breadth_first_order(dg, m, directed=False, return_predecessors=True)
+    # cotree membership by face pair (a face with two boundary edges has both
+    # of them in the cotree when its link to the virtual face is)
+    in_cotree = cand & ((dpred[f1] == f2) | (dpred[f2] == f1))
     gens = np.flatnonzero(cand & ~in_cotree & two)
     if gens.size == 0:
         raise NotAJawError("could not locate the handles of the surface")
-    cycles = [_tree_path(pred, depth, int(eu[i]), int(ev[i])) for i in gens]
+    cycles = [_tree_path(pred, int(eu[i]), int(ev[i])) for i in gens]
     order = np.argsort([len(c) for c in cycles], kind="stable")
     # vertex -> faces incidence to collect strips
-    corner_v = st.F.T.ravel()
-    corner_f = np.tile(np.arange(m, dtype=np.int64), 3)
+    corner_v, corner_f = e.u, e.face
     inc = sp.csr_matrix((np.ones(corner_v.size, np.int8), (corner_v, corner_f)), shape=(n, m))
     blocked = np.zeros(n, bool)
     drop = np.zeros(m, bool)
@@ -602,8 +657,8 @@ def _cut_handles(st: _State, e: _Edges, genus: int, acc: _Acc) -> None:
         cut += 1
         if cut >= genus:
             break
-    st.keep(~drop)
     acc.add("cut_handles", cut, "strips of faces along short non-separating cycles removed (then capped)")
+    return _keep(st, e, ~drop)
 
 
 def repair_topology(mesh: Mesh) -> WorkMesh:
@@ -675,8 +730,7 @@ def repair_topology(mesh: Mesh) -> WorkMesh:
             if genus < 0:  # pragma: no cover - impossible for a connected manifold
                 raise NotAJawError("could not repair the surface into a disk")
             break
-        _cut_handles(st, e, genus, acc)
-        e = _clean(st, acc)
+        e = _clean(st, acc, _cut_handles(st, e, genus, acc))
     else:
         raise NotAJawError("could not cut the handles of the surface")
 
