@@ -40,14 +40,19 @@ def run(cases, capacity: str, shrink: int) -> list[dict]:
         s = score(mesh, truth, seg)
         s["name"], s["seconds"] = name, time.perf_counter() - t0
         rows.append(s)
-        print(f"{capacity:9s} {name:12s} acc={s['accuracy']:.4f} dcd={s['dcd_mm']:.3f} t={s['seconds']:.2f}s", flush=True)
+        print(f"{capacity:9s} {name:12s} acc_inst={s['accuracy_instances']:.4f} acc={s['accuracy']:.4f} dcd={s['dcd_mm']:.3f} t={s['seconds']:.2f}s", flush=True)
     return rows
 
 
 def summarise(rows: list[dict]) -> str:
     acc = np.array([r["accuracy"] for r in rows])
+    acc_i = np.array([r["accuracy_instances"] for r in rows])
     dcd = np.array([r["dcd_mm"] for r in rows])
-    return f"{acc.mean() * 100:.2f}% (worst {acc.min() * 100:.2f}%) | {dcd.mean():.3f} mm (worst {dcd.max():.3f})"
+    return (
+        f"{acc_i.mean() * 100:.2f}% (worst {acc_i.min() * 100:.2f}%) / "
+        f"{acc.mean() * 100:.2f}% (worst {acc.min() * 100:.2f}%) / "
+        f"{dcd.mean():.3f} mm (worst {dcd.max():.3f})"
+    )
 
 
 def main() -> None:
@@ -71,6 +76,8 @@ def main() -> None:
     lines = ["# Oracle-mask accuracy (area-weighted accuracy, Eq. 14; DCD)", "",
              f"Shrink {args.shrink} px, then back-projection + refinement. Rerun: "
              f"`.venv/bin/python benchmarks/bench_oracle.py --limit {args.limit} --synthetic {args.synthetic}`", "",
+             "Each cell: area accuracy with each tooth matched to its true tooth (the segmentation "
+             "itself) / area accuracy with our FDI numbering (Eq. 14 as is) / DCD; mean (worst scan).", "",
              "| set | curvature capacity (Eq. 12-13) | FCC capacity (Eq. 10-11) |", "|---|---|---|"]
     for label, cases in ((f"real scans ({len(real)})", real), (f"synthetic {args.faces // 1000}k ({len(syn)})", syn)):
         if not cases:

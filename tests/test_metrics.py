@@ -151,6 +151,7 @@ def test_swapped_fdi_changes_identification_only() -> None:
     assert res["TIR"] == pytest.approx(1 / 3)
     assert res["TSA"] == 1.0 and res["TLA"] == pytest.approx(1.0)
     assert res["accuracy"] < 1.0  # Eq. 14 compares FDI labels
+    assert res["accuracy_instances"] == pytest.approx(1.0)  # the regions are right
 
 
 def test_teeth3ds_official_quirks() -> None:

@@ -604,8 +604,17 @@ def evaluate_labels(
         fdi_ok = float(np.mean(p_fdi[matched[found]] == t_fdi[found]))
     else:
         fdi_ok = 0.0
+    # segmentation accuracy independent of the numbering: each predicted tooth takes
+    # the label of the true tooth it is matched to (unmatched predicted teeth are wrong)
+    remap = np.full(len(pred_ids) + 1, -1, np.int64)
+    remap[0] = 0
+    has = matched >= 0
+    remap[matched[has] + 1] = t_fdi[has]
+    pidx = np.where(pfi != 0, np.searchsorted(pred_ids, pfi) + 1, 0)
+    acc_inst = area_accuracy(v, f, tf, remap[pidx], true_on="faces", pred_on="faces")
     out: dict[str, Any] = {
         "accuracy": acc,
+        "accuracy_instances": acc_inst,
         "dcd_mm": float(dcd_mm),
         "iou": iou_d,
         "mean_iou": float(iou.mean()) if len(iou) else 1.0,
