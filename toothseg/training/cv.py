@@ -1,0 +1,231 @@
+"""Cross-validation of the tooth U-Net, split by patient (paper 000 §4.1).
+
+The upper and lower scan of one patient (``NNN_U`` / ``NNN_L``) are always in the
+same fold.  Each fold trains on the other folds' real scans (plus optional
+synthetic jaws, which never enter validation), then reports
+
+* pixel metrics at the training resolution against the shrunk masks
+  (:func:`toothseg.training.train.evaluate`), and
+* end-to-end metrics on the original meshes through back-projection, max-flow
+  refinement and FDI numbering (:func:`toothseg.pipeline.segment` with the fold's
+  exported ONNX model, scored by :func:`toothseg.metrics.evaluate_labels`), when
+  those modules are importable.
+
+Usage::
+
+    python -m toothseg.training.cv DATA_DIR --folds 5 --minutes 6 --out benchmarks/results/training_cv.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from toothseg.training.dataset import (
+    Arrays,
+    build_cache,
+    build_synthetic_cache,
+    default_cache_dir,
+    list_scans,
+    load_arrays,
+    read_labels,
+)
+from toothseg.training.train import TrainConfig, train_arrays
+
+
+def patient_folds(patients: list[str], k: int = 5, seed: int = 0) -> np.ndarray:
+    """Fold index of every scan, whole patients per fold.
+
+    Parameters
+    ----------
+    patients : list of str
+        Patient id of every scan.
+    k : int
+    seed : int
+
+    Returns
+    -------
+    (len(patients),) int64 in [0, k)
+    """
+    uniq = sorted(set(patients))
+    if len(uniq) < k:
+        raise ValueError(f"{len(uniq)} patients cannot make {k} folds")
+    order = np.random.default_rng(seed).permutation(len(uniq))
+    fold_of = {uniq[j]: i % k for i, j in enumerate(order)}
+    return np.asarray([fold_of[p] for p in patients], np.int64)
+
+
+def subset(arr: Arrays, idx: np.ndarray) -> Arrays:
+    """Rows ``idx`` of ``arr``."""
+    return Arrays(
+        arr.image[idx], arr.targets[idx], arr.instances[idx], arr.fill[idx],
+        [arr.names[i] for i in idx], [arr.patients[i] for i in idx],
+    )
+
+
+def end_to_end(onnx_path: Path, data_dir: Path, names: list[str]) -> list[dict[str, Any]]:
+    """Segment each named scan with the model and score it against its labels."""
+    from toothseg.metrics import evaluate_labels
+    from toothseg.pipeline import segment
+    from toothseg.training.dataset import load_scan_mesh
+
+    recs = {r.name: r for r in list_scans(data_dir)}
+    rows = []
+    for name in names:
+        rec = recs[name]
+        mesh = load_scan_mesh(rec.mesh_path)
+        lab = read_labels(rec.label_path, mesh.n_vertices, mesh.n_faces)
+        t0 = time.perf_counter()
+        seg = segment(mesh, model=onnx_path)
+        dt = time.perf_counter() - t0
+        truth = {"labels": lab["labels"], "face_labels": lab["face_labels"]}
+        doc = json.loads(Path(rec.label_path).read_text())
+        if "instances" in doc:
+            truth["instances"] = np.asarray(doc["instances"], np.int64)
+        pred = {"labels": seg.labels, "instances": seg.instances, "face_labels": seg.face_labels}
+        m = evaluate_labels(mesh.vertices, mesh.faces, truth, pred)
+        rows.append(
+            {
+                "name": name,
+                "accuracy": float(m["accuracy"]),
+                "dcd_mm": float(m["dcd_mm"]),
+                "teeth_found_iou50": float(m["teeth_found_iou50"]),
+                "fdi_correct": float(m["fdi_correct"]),
+                "n_true_teeth": int(m["n_true_teeth"]),
+                "seconds": round(dt, 2),
+            }
+        )
+    return rows
+
+
+def run_cv(
+    data_dir: str | Path,
+    k: int = 5,
+    run_folds: list[int] | None = None,
+    minutes: float = 6.0,
+    cache: str | Path | None = None,
+    synthetic: int = 0,
+    seed: int = 0,
+    e2e: bool = True,
+    cfg_overrides: dict[str, Any] | None = None,
+    log: Any = None,
+) -> dict[str, Any]:
+    """Patient-wise k-fold CV; returns per-fold and summary metrics."""
+    log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+    data_dir = Path(data_dir)
+    cdir = Path(cache) if cache is not None else default_cache_dir()
+    paths = build_cache(data_dir, cdir)
+    arr = load_arrays(paths)
+    syn = load_arrays(build_synthetic_cache(synthetic, cdir, seed=seed)) if synthetic else None
+    folds = patient_folds(arr.patients, k, seed)
+    res: dict[str, Any] = {"k": k, "minutes_per_fold": minutes, "synthetic": synthetic, "folds": []}
+    for f in run_folds if run_folds is not None else list(range(k)):
+        tr_idx, va_idx = np.nonzero(folds != f)[0], np.nonzero(folds == f)[0]
+        tr = subset(arr, tr_idx)
+        if syn is not None:
+            tr = Arrays(
+                np.concatenate([tr.image, syn.image]), np.concatenate([tr.targets, syn.targets]),
+                np.concatenate([tr.instances, syn.instances]), np.concatenate([tr.fill, syn.fill]),
+                tr.names + syn.names, tr.patients + syn.patients,
+            )
+        va = subset(arr, va_idx)
+        assert not set(tr.patients) & set(va.patients), "patient leak between train and validation"
+        cfg = TrainConfig(minutes=minutes, seed=seed + f, progress=False, **(cfg_overrides or {}))
+        log(f"fold {f}: {len(tr_idx)} real train scans, {len(va_idx)} validation scans")
+        net, summ = train_arrays(tr, va, cfg, log=log)
+        row: dict[str, Any] = {"fold": f, "val_names": va.names, **summ}
+        if e2e:
+            try:
+                from toothseg.training.export import export_onnx
+
+                with tempfile.TemporaryDirectory() as td:
+                    onnx_path = Path(td) / f"fold{f}.onnx"
+                    export_onnx(net, onnx_path, cfg.outputs, scale=cfg.scale, verify=False)
+                    row["e2e"] = end_to_end(onnx_path, data_dir, va.names)
+            except ImportError as exc:
+                log(f"end-to-end metrics unavailable: {exc}")
+        res["folds"].append(row)
+        log(json.dumps({k_: v for k_, v in row.items() if k_ not in ("val_names", "e2e")}, default=str))
+    return res
+
+
+def summarize(res: dict[str, Any]) -> dict[str, Any]:
+    """Mean and worst fold of the main metrics."""
+    out: dict[str, Any] = {}
+    px = [r["val"]["pixel_acc"] for r in res["folds"]]
+    out["pixel_acc_mean"], out["pixel_acc_worst_fold"] = float(np.mean(px)), float(np.min(px))
+    for dec in ("cc", "ws"):
+        if all(dec in r["val"] for r in res["folds"]):
+            teeth = sum(r["val"][dec]["teeth"] for r in res["folds"])
+            out[f"{dec}_found"] = sum(r["val"][dec]["found"] for r in res["folds"]) / max(teeth, 1)
+            out[f"{dec}_merged"] = sum(r["val"][dec]["merged"] for r in res["folds"])
+            out[f"{dec}_teeth"] = teeth
+    if all("e2e" in r for r in res["folds"]) and res["folds"]:
+        for key in ("accuracy", "dcd_mm", "teeth_found_iou50", "fdi_correct"):
+            per_fold = [float(np.mean([s[key] for s in r["e2e"]])) for r in res["folds"]]
+            allv = [s[key] for r in res["folds"] for s in r["e2e"]]
+            worst = min(per_fold) if key != "dcd_mm" else max(per_fold)
+            out[f"e2e_{key}_mean"] = float(np.mean(allv))
+            out[f"e2e_{key}_worst_fold"] = worst
+            out[f"e2e_{key}_worst_scan"] = min(allv) if key != "dcd_mm" else max(allv)
+        out["e2e_scans_below_93"] = sum(s["accuracy"] < 0.93 for r in res["folds"] for s in r["e2e"])
+    return out
+
+
+def to_markdown(res: dict[str, Any], summary: dict[str, Any], command: str) -> str:
+    """A results page."""
+    lines = ["# Tooth U-Net cross-validation (split by patient)", "", f"Command: `{command}`", ""]
+    lines += [f"- folds: {res['k']} (ran {len(res['folds'])}), {res['minutes_per_fold']} min CPU per fold, "
+              f"{res['synthetic']} synthetic jaws added to training", ""]
+    lines += ["| fold | steps | pixel acc | teeth | found cc | merged cc | found ws | merged ws | e2e acc | e2e DCD mm | e2e IoU>0.5 | FDI ok |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in res["folds"]:
+        v = r["val"]
+        ws = v.get("ws", {"found": "-", "merged": "-"})
+        e = r.get("e2e")
+        ecols = ["-"] * 4
+        if e:
+            ecols = [f"{np.mean([s['accuracy'] for s in e]):.4f}", f"{np.mean([s['dcd_mm'] for s in e]):.3f}",
+                     f"{np.mean([s['teeth_found_iou50'] for s in e]):.4f}", f"{np.mean([s['fdi_correct'] for s in e]):.4f}"]
+        lines.append(
+            f"| {r['fold']} | {r['steps']} | {v['pixel_acc']:.4f} | {v['cc']['teeth']} | {v['cc']['found']} | "
+            f"{v['cc']['merged']} | {ws['found']} | {ws['merged']} | " + " | ".join(ecols) + " |"
+        )
+    lines += ["", "Summary:", "", "```", json.dumps(summary, indent=1), "```", ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI: ``python -m toothseg.training.cv DATA_DIR [--folds 5] [--run 0 1] [--minutes 6]``."""
+    p = argparse.ArgumentParser(prog="toothseg-cv")
+    p.add_argument("data_dir")
+    p.add_argument("--folds", type=int, default=5)
+    p.add_argument("--run", type=int, nargs="*", default=None, help="fold indices to run (default all)")
+    p.add_argument("--minutes", type=float, default=6.0, help="training minutes per fold")
+    p.add_argument("--cache", default=None)
+    p.add_argument("--synthetic", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-e2e", action="store_true")
+    p.add_argument("--out", default=None, help="markdown results file")
+    p.add_argument("--json", default=None, help="raw results JSON")
+    a = p.parse_args(argv)
+    res = run_cv(a.data_dir, a.folds, a.run, a.minutes, a.cache, a.synthetic, a.seed, not a.no_e2e)
+    summ = summarize(res)
+    print(json.dumps(summ, indent=1))
+    cmd = "python -m toothseg.training.cv " + " ".join(argv if argv is not None else sys.argv[1:])
+    if a.out:
+        Path(a.out).write_text(to_markdown(res, summ, cmd))
+    if a.json:
+        Path(a.json).write_text(json.dumps({"results": res, "summary": summ}, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
