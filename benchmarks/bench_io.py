@@ -6,7 +6,13 @@ Usage::
 
 Times a real 16k-face scan (binary PLY as released) and a ~256k-face surface
 made by subdividing it twice (trimesh.remesh.subdivide), written as binary STL
-and binary PLY to a temporary folder.  Prints the median of ``--repeat`` runs.
+and binary PLY to a temporary folder, plus the 200k-face synthetic lower jaw
+(``make_jaw("lower", n_faces=200000, seed=1)``).  Prints the minimum and the
+median of ``--repeat`` runs, in process CPU time (``--wall`` for wall-clock):
+the machine is shared, so minima of CPU time are the stable numbers.
+``shared ms`` is validate + repair with one :func:`edge_topology` passed to both.
+
+Before / after numbers of the speed-up are in ``benchmarks/results/io.md``.
 """
 
 from __future__ import annotations
@@ -21,25 +27,41 @@ import numpy as np
 import trimesh
 
 from toothseg.mesh_io import load_mesh
-from toothseg.repair import repair_topology, validate_scan
+from toothseg.repair import edge_topology, repair_topology, validate_scan
+from toothseg.synthetic import make_jaw
+from toothseg.types import Mesh
 
 DATA = Path(os.environ.get("TOOTHSEG_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data" / "iosseg-train"
 
 
-def _median_ms(fn, repeat: int) -> float:
+CLOCK = time.process_time
+
+
+def _ms(fn, repeat: int) -> str:
+    """'min/median' in ms over ``repeat`` runs."""
     times = []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = CLOCK()
         fn()
-        times.append(time.perf_counter() - t)
-    return 1000.0 * float(np.median(times))
+        times.append(CLOCK() - t)
+    return f"{1000.0 * min(times):.0f}/{1000.0 * float(np.median(times)):.0f}"
+
+
+def _shared(mesh: Mesh) -> None:
+    e = edge_topology(mesh)
+    validate_scan(mesh, edges=e)
+    repair_topology(mesh, edges=e)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--scan", action="append", help="scan name(s), default 087_U and 088_L")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--wall", action="store_true", help="wall-clock instead of process CPU time")
     args = ap.parse_args()
+    global CLOCK
+    if args.wall:
+        CLOCK = time.perf_counter
     scans = args.scan or ["087_U", "088_L"]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -54,17 +76,26 @@ def main() -> None:
             ply = Path(tmp) / f"{name}_big.ply"
             stl.write_bytes(trimesh.exchange.stl.export_stl(big))
             ply.write_bytes(trimesh.exchange.ply.export_ply(big, encoding="binary"))
-            for label, path in [(f"{name} ply", src), (f"{name} x16 stl", stl), (f"{name} x16 ply", ply)]:
+            jaw = Path(tmp) / "jaw200k.stl"
+            cases = [(f"{name} ply", src), (f"{name} x16 stl", stl), (f"{name} x16 ply", ply)]
+            if name == scans[0]:
+                j = make_jaw("lower", n_faces=200000, seed=1).mesh
+                jaw.write_bytes(trimesh.exchange.stl.export_stl(trimesh.Trimesh(j.vertices, j.faces, process=False)))
+                cases.append(("jaw200k stl", jaw))
+            for label, path in cases:
                 mesh = load_mesh(path)
                 repair_topology(mesh)  # warm-up
-                t_load = _median_ms(lambda p=path: load_mesh(p), args.repeat)
-                t_val = _median_ms(lambda m=mesh: validate_scan(m), args.repeat)
-                t_rep = _median_ms(lambda m=mesh: repair_topology(m), args.repeat)
+                t_load = _ms(lambda p=path: load_mesh(p), args.repeat)
+                t_val = _ms(lambda m=mesh: validate_scan(m), args.repeat)
+                t_rep = _ms(lambda m=mesh: repair_topology(m), args.repeat)
+                t_sh = _ms(lambda m=mesh: _shared(m), args.repeat)
                 steps = ",".join(f"{r.action}:{r.count}" for r in repair_topology(mesh).repairs)
-                rows.append((label, mesh.n_faces, t_load, t_val, t_rep, steps))
-    print(f"{'mesh':<18}{'faces':>8}{'load ms':>10}{'validate ms':>13}{'repair ms':>11}  repairs")
-    for label, nf, a, b, c, steps in rows:
-        print(f"{label:<18}{nf:>8}{a:>10.1f}{b:>13.1f}{c:>11.1f}  {steps}")
+                rows.append((label, mesh.n_faces, t_load, t_val, t_rep, t_sh, steps))
+    clock = "wall" if args.wall else "CPU"
+    print(f"min/median {clock} ms over {args.repeat} runs")
+    print(f"{'mesh':<16}{'faces':>8}{'load':>10}{'validate':>10}{'repair':>10}{'shared':>10}  repairs")
+    for label, nf, a, b, c, d, steps in rows:
+        print(f"{label:<16}{nf:>8}{a:>10}{b:>10}{c:>10}{d:>10}  {steps}")
 
 
 if __name__ == "__main__":

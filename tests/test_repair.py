@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 import trimesh
 
+from toothseg.errors import InvalidMeshError
 from toothseg.mesh_io import load_mesh
 from toothseg.repair import (
+    edge_topology,
     face_labels_from_vertices,
     propagate_labels,
     repair_topology,
@@ -174,6 +176,23 @@ def test_bowtie_vertex_is_resolved():
     _check_maps(m, w)
     assert {r.action for r in w.repairs} >= {"remove_non_manifold_vertex_faces"}
     assert w.faces.shape[0] == len(f)
+
+
+def test_shared_edge_topology_gives_the_same_result():
+    v, f = _with_handle()
+    clean = Mesh(*bumpy_grid())
+    for m in (Mesh(v, f), clean):
+        e = edge_topology(m)
+        validate_scan(m, edges=e)
+        a, b = repair_topology(m), repair_topology(m, edges=e)
+        for x, y in [(a.vertices, b.vertices), (a.faces, b.faces), (a.vertex_map, b.vertex_map), (a.face_map, b.face_map)]:
+            np.testing.assert_array_equal(x, y)
+        assert a.repairs == b.repairs
+    # edges of another mesh are refused
+    with pytest.raises(InvalidMeshError):
+        repair_topology(clean, edges=edge_topology(Mesh(v, f)))
+    with pytest.raises(InvalidMeshError):
+        validate_scan(clean, edges=edge_topology(Mesh(clean.vertices, clean.faces[::-1].copy())))
 
 
 def test_propagate_labels_islands_and_trimmed():

@@ -26,6 +26,8 @@ from toothseg.types import Mesh, RepairStep, WorkMesh
 
 __all__ = [
     "MIN_FACES",
+    "EdgeTopology",
+    "edge_topology",
     "face_labels_from_vertices",
     "propagate_labels",
     "repair_topology",
@@ -75,6 +77,7 @@ class _Edges:
     def __init__(self, faces: np.ndarray, n_vertices: int, _sorted: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         m = faces.shape[0]
         self.m = m
+        self.n_vertices = int(n_vertices)
         self.u = faces.T.ravel()
         self.v = faces[:, [1, 2, 0]].T.ravel()
         self._face: np.ndarray | None = None
@@ -125,7 +128,15 @@ class _Edges:
         sel = keep[he_f]
         o = self.order[sel]
         o = (o // m) * int(faces.shape[0]) + new_f[he_f[sel]]
-        return _Edges(faces, 0, _sorted=(o, self.key_sorted[sel]))
+        return _Edges(faces, self.n_vertices, _sorted=(o, self.key_sorted[sel]))
+
+    def matches(self, faces: np.ndarray, n_vertices: int) -> bool:
+        """Whether these are the edges of ``faces`` over ``n_vertices`` vertices."""
+        return (
+            self.n_vertices == int(n_vertices)
+            and self.m == faces.shape[0]
+            and np.array_equal(self.u.reshape(3, -1), faces.T)
+        )
 
     def twin(self) -> np.ndarray:
         """(3m,) int64 opposite half-edge of consistently oriented interior edges, else -1."""
@@ -152,6 +163,10 @@ class _Edges:
     def boundary(self) -> np.ndarray:
         """Half-edge indices of edges with exactly one face."""
         return self.order[self.start[self.count == 1]]
+
+
+#: opaque edge topology of a mesh, see :func:`edge_topology`
+EdgeTopology = _Edges
 
 
 def _n_components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
@@ -331,7 +346,31 @@ def _curvature_balance(
     return pos, neg
 
 
-def validate_scan(mesh: Mesh) -> None:
+def edge_topology(mesh: Mesh) -> EdgeTopology:
+    """Edge topology of ``mesh`` (one sort of its half-edges), to share between
+    :func:`validate_scan` and :func:`repair_topology`.
+
+    Parameters
+    ----------
+    mesh : Mesh
+
+    Returns
+    -------
+    EdgeTopology
+        Opaque; pass it as ``edges=`` to both functions for the same, unchanged mesh.
+    """
+    return _Edges(np.asarray(mesh.faces, np.int64), mesh.n_vertices)
+
+
+def _given_edges(edges: EdgeTopology | None, faces: np.ndarray, n_vertices: int) -> _Edges | None:
+    if edges is None:
+        return None
+    if not isinstance(edges, _Edges) or not edges.matches(faces, n_vertices):
+        raise InvalidMeshError("edges= was computed for a different mesh; use edge_topology(mesh)")
+    return edges
+
+
+def validate_scan(mesh: Mesh, edges: EdgeTopology | None = None) -> None:
     """Reject input that is evidently not an open scan of one jaw in millimetres.
 
     Checks, in order: units (bounding-box diagonal and median edge length),
@@ -342,6 +381,8 @@ def validate_scan(mesh: Mesh) -> None:
     Parameters
     ----------
     mesh : Mesh
+    edges : EdgeTopology, optional
+        :func:`edge_topology` of ``mesh``, to reuse (also in :func:`repair_topology`).
 
     Raises
     ------
@@ -387,7 +428,7 @@ def validate_scan(mesh: Mesh) -> None:
         raise NotAJawError(
             f"surface has only {f.shape[0]} faces; an intraoral scan of one jaw has at least {MIN_FACES}"
         )
-    e = _Edges(f, v.shape[0])
+    e = _given_edges(edges, f, v.shape[0]) or _Edges(f, v.shape[0])
     if not (e.count == 1).any():
         raise NotAJawError("closed surface without boundary, expected an open scan of one jaw")
     pos, neg = _curvature_balance(v, f, e, hev)
@@ -463,10 +504,11 @@ def _drop_nonmanifold_edges(st: _State, e: _Edges, acc: _Acc) -> _Edges | None:
         return None
     drop = np.zeros(m, bool)
     if multi.any():
-        grp = np.repeat(np.arange(e.n_edges), e.count)
-        sel = multi[grp]
-        he = e.order[sel]
-        g = grp[sel]
+        # half-edges of the offending edges only, grouped by edge, in sorted order
+        ms, mc = e.start[multi], e.count[multi]
+        g = np.repeat(np.arange(ms.size), mc)
+        offs = np.arange(g.size) - np.repeat(np.cumsum(mc) - mc, mc)
+        he = e.order[ms[g] + offs]
         # rank the faces of each offending edge by area, largest first
         o = np.lexsort((-st.area[e.face[he]], g))
         he, g = he[o], g[o]
@@ -661,7 +703,7 @@ def _cut_handles(st: _State, e: _Edges, genus: int, acc: _Acc) -> _Edges:
     return _keep(st, e, ~drop)
 
 
-def repair_topology(mesh: Mesh) -> WorkMesh:
+def repair_topology(mesh: Mesh, edges: EdgeTopology | None = None) -> WorkMesh:
     """Repair a copy of ``mesh`` into a topological disk.
 
     Steps, each recorded in ``WorkMesh.repairs`` only when it changed something:
@@ -674,6 +716,9 @@ def repair_topology(mesh: Mesh) -> WorkMesh:
     Parameters
     ----------
     mesh : Mesh
+    edges : EdgeTopology, optional
+        :func:`edge_topology` of ``mesh``, to reuse (e.g. from :func:`validate_scan`);
+        used as is when no vertex is merged and no face is dropped before cleaning.
 
     Returns
     -------
@@ -718,7 +763,8 @@ def repair_topology(mesh: Mesh) -> WorkMesh:
         keep[firstf] = True
         acc.add("remove_duplicate_faces", st.keep(keep), "faces with the same three vertices as an earlier face")
 
-    e = _clean(st, acc)
+    given = _given_edges(edges, f0, n0)
+    e = _clean(st, acc, given if given is not None and st.F is f0 else None)
     for _ in range(_MAX_HANDLE_ROUNDS):
         n_loops = _fill_holes(st, e, acc)
         if n_loops == 0:
