@@ -53,7 +53,15 @@ def make_threshold_model(path: Path, height: int = 64, width: int = 256, gain: f
     graph = helper.make_graph(nodes, "threshold", [x], [y], initializer=inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
     model.ir_version = 8
-    for k, v in {"input_height": str(height), "input_width": str(width), "name": "threshold-test"}.items():
+    meta = {
+        "producer": "toothseg",
+        "model_format": "toothseg-unet-v1",
+        "outputs": "background,tooth",
+        "input_height": str(height),
+        "input_width": str(width),
+        "name": "threshold-test",
+    }
+    for k, v in meta.items():
         e = model.metadata_props.add()
         e.key, e.value = k, v
     onnx.checker.check_model(model)

@@ -315,7 +315,7 @@ def test_twenty_concurrent_uploads(server: ServerProcess, scans, tmp_path: Path)
     with httpx.Client(base_url=server.url, timeout=60) as c:
         for p, jid in submitted:
             job = poll(c, jid, timeout_s=180, interval_s=0.25)
-            assert job["state"] == "succeeded", job
+            assert job["state"] == "succeeded", job.get("problem", job)
             assert job["input"]["sha256"] == hashlib.sha256(p.read_bytes()).hexdigest()
             labels = c.get(f"/v1/jobs/{jid}/result").json()["labels"]
             assert len(labels) == job["input"]["n_vertices"]

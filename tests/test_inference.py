@@ -33,7 +33,13 @@ def _tiny_model(path, h=32, w=128, name_in="image", name_out="logits", meta=True
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     if meta:
-        for k, v in {"input_height": h, "input_width": w, "outputs": "background,tooth"}.items():
+        for k, v in {
+            "producer": "toothseg",
+            "model_format": "toothseg-unet-v1",
+            "input_height": h,
+            "input_width": w,
+            "outputs": "background,tooth",
+        }.items():
             entry = model.metadata_props.add()
             entry.key, entry.value = k, str(v)
     onnx.save(model, str(path))
@@ -105,6 +111,9 @@ def test_corrupt_or_foreign_model_fails_at_load(tmp_path):
     foreign = _tiny_model(tmp_path / "foreign.onnx", name_in="input", name_out="output")
     with pytest.raises(ModelError, match="not a ToothSeg model"):
         OnnxSegmenter(foreign)
+    no_meta = _tiny_model(tmp_path / "nometa.onnx", meta=False)
+    with pytest.raises(ModelError, match="metadata"):
+        OnnxSegmenter(no_meta)
     with pytest.raises(ModelError, match="not found"):
         OnnxSegmenter(tmp_path / "missing.onnx")
 

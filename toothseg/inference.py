@@ -1,10 +1,9 @@
 """Image segmentation: the ONNX U-Net, the oracle mask, and mask post-processing.
 
 The model contract is in ``docs/ARCHITECTURE.md``: input ``image`` ``(N, 1, h, w)``
-float32, output ``logits`` ``(N, C, h, w)``.  Channel 1 after a softmax is the
-tooth probability; :func:`toothseg.decode.decode_logits` (when present) turns the
-logits into instances, otherwise the tooth probability is thresholded and split
-into connected components, as paper 000 does.
+float32, output ``logits`` ``(N, C, h, w)``; the metadata is checked at load by
+:func:`toothseg.decode.check_metadata` and the logits are turned into instances by
+:func:`toothseg.decode.decode_logits`.
 """
 
 from __future__ import annotations
@@ -106,16 +105,13 @@ class OnnxSegmenter:
             )
         if not outs or outs[0].name != "logits":
             raise ModelError(f"{self.path.name} is not a ToothSeg model: no 'logits' output")
-        meta = self._session.get_modelmeta().custom_metadata_map
-        try:
-            h = int(meta.get("input_height", inputs[0].shape[2]))
-            w = int(meta.get("input_width", inputs[0].shape[3]))
-        except (TypeError, ValueError):
-            raise ModelError(
-                f"{self.path.name}: input size unknown (no input_height/input_width metadata)"
-            ) from None
-        self.input_shape = (h, w)
-        self.outputs = meta.get("outputs", "background,tooth")
+        from toothseg.decode import check_metadata
+
+        meta = check_metadata(
+            dict(self._session.get_modelmeta().custom_metadata_map), self.path.name
+        )
+        self.input_shape = (int(meta["input_height"]), int(meta["input_width"]))
+        self.outputs = meta["outputs"]
         self.name = meta.get("name", self.path.stem)
         self.metadata = dict(meta)
 
@@ -146,17 +142,15 @@ class OnnxSegmenter:
         (H, W) int32
             0 background, 1..k teeth (connected components, islands removed).
         """
+        from toothseg.decode import decode_logits
+
+        image = np.asarray(image, dtype=np.float32)
         logits = self.logits(image)
-        try:
-            from toothseg.decode import decode_logits
-        except ImportError:
-            decode_logits = None
-        if decode_logits is not None:
-            inst_small = np.asarray(decode_logits(logits, outputs=self.outputs), dtype=np.int32)
-        else:
-            inst_small = mask_to_instances(_softmax(logits)[1])
-        inst = _resize(inst_small, image.shape, order=0).astype(np.int32)
-        return remove_small_islands(inst)
+        # decode_logits upsamples the probabilities to the image, then splits teeth
+        # (core-seeded watershed) and drops islands as paper 000 §4.1 does
+        return np.asarray(
+            decode_logits(logits, outputs=self.outputs, out_shape=image.shape), dtype=np.int32
+        )
 
 
 def _softmax(logits: np.ndarray) -> np.ndarray:

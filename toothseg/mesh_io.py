@@ -28,6 +28,7 @@ import io
 import json
 import re
 import struct
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,23 @@ from toothseg.errors import (
     UnsupportedFormatError,
 )
 from toothseg.types import Mesh
+
+_TRIMESH_LOCK = threading.Lock()
+
+
+def _import_trimesh() -> None:
+    """Import trimesh's loaders once, under a lock.
+
+    trimesh imports its exchange modules lazily; two threads loading files at the
+    same time can see a half-initialised module (``cannot import name
+    '_ply_exporters' from partially initialized module``).  Every loader calls this
+    first, so the first import happens in one thread only.
+    """
+    with _TRIMESH_LOCK:
+        import trimesh  # noqa: F401
+        import trimesh.exchange.gltf  # noqa: F401
+        import trimesh.exchange.ply  # noqa: F401
+        import trimesh.exchange.stl  # noqa: F401
 
 __all__ = ["SUPPORTED_FORMATS", "load_mesh", "row_hash", "sniff_format"]
 
@@ -290,6 +308,7 @@ def _merge_stl_corners(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _load_stl(data: bytes, max_faces: int) -> Mesh:
     if _looks_ascii_stl(data) and not _binary_stl_size_ok(data):
+        _import_trimesh()
         from trimesh.exchange import stl
 
         n_est = data.lower().count(b"endfacet")
@@ -366,6 +385,7 @@ def _ply_polygons(raw: object) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _load_ply(data: bytes, max_faces: int) -> Mesh:
+    _import_trimesh()
     from trimesh.exchange import ply
 
     counts, encoding = _ply_header(data)
@@ -569,6 +589,7 @@ def _glb_face_count(data: bytes) -> int:
 
 
 def _load_glb(data: bytes, max_faces: int) -> Mesh:
+    _import_trimesh()
     import trimesh
 
     declared = _glb_face_count(data)

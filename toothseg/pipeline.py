@@ -106,7 +106,7 @@ def prepare_scan(
     from toothseg.curvature import mean_curvature
     from toothseg.geometry_image import build_geometry_image
     from toothseg.parameterize import harmonic_rectangle
-    from toothseg.repair import repair_topology, validate_scan
+    from toothseg.repair import edge_topology, repair_topology, validate_scan
     from toothseg.trim import trim_to_arch
 
     settings = settings or PipelineSettings()
@@ -114,8 +114,9 @@ def prepare_scan(
     with clock.stage("load"):
         mesh = _as_mesh(source, settings, file_type)
     with clock.stage("repair"):
-        validate_scan(mesh)
-        work = repair_topology(mesh)
+        edges = edge_topology(mesh)  # shared by validation and repair
+        validate_scan(mesh, edges=edges)
+        work = repair_topology(mesh, edges=edges)
         if settings.trim:
             work = trim_to_arch(work)
     with clock.stage("curvature"):
@@ -258,7 +259,8 @@ def segment(
         inst_full = propagate_labels(mesh, work, inst)
         jaw_found, fdi_of = assign_fdi(mesh.vertices, mesh.faces, inst_full, jaw=jaw)
     with clock.stage("labels"):
-        lut = np.zeros(int(inst_full.max()) + 1, np.int32)
+        # a tiny tooth may own faces but no vertex (vertex majority): size for both
+        lut = np.zeros(int(max(inst_full.max(), finst.max())) + 1, np.int32)
         for k, v in fdi_of.items():
             lut[int(k)] = int(v)
         labels = lut[inst_full]
