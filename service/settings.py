@@ -118,8 +118,8 @@ class ServiceSettings(PipelineSettings):
     max_jobs_per_child: int = Field(
         default=200, ge=1, description="Recycle a worker process after this many jobs."
     )
-    task_soft_time_limit_s: int = Field(default=300, ge=1, description="Celery soft time limit.")
-    task_time_limit_s: int = Field(default=360, ge=1, description="Celery hard time limit.")
+    task_soft_time_limit_s: float = Field(default=300, gt=0, description="Celery soft time limit (s).")
+    task_time_limit_s: float = Field(default=360, gt=0, description="Hard time limit per job (s), Celery and embedded.")
     visibility_timeout_s: int = Field(
         default=420, ge=1, description="Redis visibility timeout; must exceed the hard time limit."
     )

@@ -163,10 +163,11 @@ def test_failed_job_reports_problem(env: dict, tmp_path: Path) -> None:
 def test_embedded_time_limit_fails_job_and_respawns_worker(env: dict, tmp_path: Path) -> None:
     """A job past TOOTHSEG_TASK_TIME_LIMIT_S is failed with a time-limit problem, its worker
     process is killed and replaced, and the next job still runs."""
-    huge = write_scan(tmp_path / "huge.ply", n_faces=80000, seed=9)
+    # 200k faces take well over 0.5 s on any machine (load + repair + map alone)
+    huge = write_scan(tmp_path / "huge.ply", n_faces=200000, seed=9)
     srv = ServerProcess(
         {**env["env"], "TOOTHSEG_WORKERS": 1, "TOOTHSEG_AUTH_ENABLED": "false",
-         "TOOTHSEG_TASK_SOFT_TIME_LIMIT_S": 1, "TOOTHSEG_TASK_TIME_LIMIT_S": 2},
+         "TOOTHSEG_TASK_SOFT_TIME_LIMIT_S": 0.25, "TOOTHSEG_TASK_TIME_LIMIT_S": 0.5},
         env["dir"] / "tl.log",
     )
     srv.start()
@@ -174,11 +175,11 @@ def test_embedded_time_limit_fails_job_and_respawns_worker(env: dict, tmp_path: 
         with httpx.Client(base_url=srv.url, timeout=30) as c:
             job = poll(c, upload(c, huge).json()["id"], timeout_s=60)
             assert job["state"] == "failed", job
-            assert job["error"]["type"].endswith("/time-limit") and "2 s" in job["error"]["detail"]
+            assert job["error"]["type"].endswith("/time-limit") and "0.5 s" in job["error"]["detail"]
             srv.wait("/readyz", timeout_s=60)  # a fresh worker process took over
             nxt = poll(c, upload(c, env["scan"]).json()["id"], timeout_s=60)
             assert nxt["state"] in ("succeeded", "failed"), nxt
-            if nxt["state"] == "failed":  # only acceptable if this small job also hit the 2 s limit
+            if nxt["state"] == "failed":  # only acceptable if this small job also hit the limit
                 assert nxt["error"]["type"].endswith("/time-limit")
     finally:
         srv.stop()

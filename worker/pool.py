@@ -175,7 +175,7 @@ class EmbeddedPool:
                     "stage": None,
                     "expires_at": now + float(job.get("ttl_s") or self.settings.result_ttl_s),
                     "error": problem(
-                        500, f"the job ran past the worker's time limit of {limit:.0f} s",
+                        500, f"the job ran past the worker's time limit of {limit:g} s",
                         code="time-limit", title="Time limit exceeded",
                     ),
                 },
@@ -183,7 +183,7 @@ class EmbeddedPool:
                 expect_owner=job["owner"],
             )
             if done is not None:
-                log.error("job %s exceeded %.0f s; killing worker %s", jid, limit, job["owner"])
+                log.error("job %s exceeded %g s; killing worker %s", jid, limit, job["owner"])
                 self.children[job["owner"]].kill()
 
     def _supervise(self) -> None:
