@@ -56,9 +56,10 @@ def main() -> None:
     ap.add_argument("--faces", type=int, default=200_000)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "pipeline.md"))
     args = ap.parse_args()
+    import trimesh
+
     from toothseg.inference import default_model_path
     from toothseg.synthetic import make_jaw, to_teeth3ds
-    import trimesh
 
     use_model = default_model_path() is not None
     cases = []

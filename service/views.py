@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 from service.store.base import Job
@@ -13,7 +13,7 @@ _INTERNAL = {"owner", "idempotency_key", "scan_file", "payload_hash", "principal
 def iso(ts: float | None) -> str | None:
     if ts is None:
         return None
-    return datetime.fromtimestamp(float(ts), tz=timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return datetime.fromtimestamp(float(ts), tz=UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def public_job(job: Job, base_url: str = "") -> dict[str, Any]:
