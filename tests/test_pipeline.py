@@ -33,6 +33,8 @@ def test_oracle_pipeline_is_accurate_on_synthetic(jaw, seg):
     assert seg.jaw == "lower"
     assert seg.instances.max() == len(np.unique(jaw.labels)) - 1
     assert set(seg.timings_ms) >= {"load", "repair", "parameterize", "inference", "refine", "total"}
+    assert seg.parameterization["flipped_triangles"] == 0
+    assert seg.parameterization["solver"]
 
 
 def test_prepared_scan_image_and_maps(jaw):

@@ -68,6 +68,7 @@ def to_json_dict(seg: Segmentation, id_patient: str = "") -> dict[str, Any]:
         "timings_ms": dict(seg.timings_ms),
         "model": dict(seg.model),
         "version": seg.version,
+        "parameterization": dict(seg.parameterization),
         "vertex_order": seg.mesh.vertex_order,
         "n_vertices": seg.mesh.n_vertices,
         "n_faces": seg.mesh.n_faces,

@@ -286,4 +286,13 @@ def segment(
         timings_ms=timings,
         model=model_info,
         version=__version__,
+        parameterization={
+            "solver": prep.param.solver,
+            "weights": prep.param.weights,
+            "ends_method": getattr(prep.param, "ends_method", "eq2"),
+            "flipped_triangles": int(prep.param.flipped),
+            "work_vertices": len(work.vertices),
+            "work_faces": len(work.faces),
+            "trimmed_vertices": len(work.trimmed_vertices),
+        },
     )

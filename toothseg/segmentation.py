@@ -30,6 +30,9 @@ class Segmentation:
     timings_ms : dict of str to float
     model : dict
         ``{"name": ..., "sha256": ...}``.
+    parameterization : dict
+        How the harmonic map was made: sparse solver, weights, how the arch ends
+        were found, flipped triangles, size of the working disk.
     """
 
     mesh: Mesh
@@ -41,6 +44,7 @@ class Segmentation:
     timings_ms: dict[str, float] = field(default_factory=dict)
     model: dict[str, str] = field(default_factory=dict)
     version: str = ""
+    parameterization: dict[str, Any] = field(default_factory=dict)
 
     def teeth(self) -> list[dict[str, Any]]:
         """Summary per tooth: FDI, vertex count, area, centroid, bounding box."""
