@@ -93,3 +93,23 @@ def test_bad_input() -> None:
         mean_curvature(np.zeros((3, 3)), np.array([[0, 1, 5]]))
     with pytest.raises(InvalidMeshError):
         cotangent_laplacian(np.full((3, 3), np.nan), np.array([[0, 1, 2]]))
+
+
+def test_edge_topology_matches_a_unique_reference() -> None:
+    from toothseg.curvature import edge_topology
+
+    s = trimesh.creation.icosphere(subdivisions=3)
+    rng = np.random.default_rng(0)
+    f = s.faces[rng.random(len(s.faces)) < 0.7]  # holes, boundary edges, some isolated faces
+    n = len(s.vertices)
+    topo = edge_topology(f, n)
+    he = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    uniq, inv, cnt = np.unique(he[:, 0] * n + he[:, 1], return_inverse=True, return_counts=True)
+    assert np.array_equal(topo.edges, np.stack([uniq // n, uniq % n], 1))
+    assert np.array_equal(topo.he_edge, inv.ravel()) and np.array_equal(topo.count, cnt)
+    assert np.array_equal(topo.boundary_vertices(n), boundary_vertex_mask(f, n))
+    fa, fb, e = topo.face_pairs()
+    assert (topo.count[e] == 2).all() and len(e) == (cnt == 2).sum()
+    # the two faces really share that edge
+    for a, b, k in zip(fa[:50], fb[:50], e[:50], strict=True):
+        assert set(topo.edges[k]) <= set(f[a]) & set(f[b]) and a != b

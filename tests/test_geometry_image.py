@@ -76,3 +76,33 @@ def test_build_geometry_image_interpolates_and_normalises() -> None:
     assert np.allclose(g.raw, expect, atol=1e-3)
     assert abs(g.image[g.valid].mean()) < 1e-5 and abs(g.image[g.valid].std() - 1) < 1e-4
     assert g.raw.dtype == np.float32 and g.image.dtype == np.float32 and g.pix2face.dtype == np.int64
+
+
+def test_rasterize_matches_brute_force_point_in_triangle() -> None:
+    # mixed sizes: a coarse Delaunay (large faces, row spans) and a fine patch (small boxes)
+    rng = np.random.default_rng(5)
+    pts = np.vstack([rng.uniform([0, 0], [4, 1], (60, 2)), rng.uniform([1, 0.2], [1.5, 0.5], (800, 2))])
+    pts = np.vstack([pts, [[0, 0], [4, 0], [4, 1], [0, 1]]])
+    f = Delaunay(pts).simplices.astype(np.int64)
+    H, W = 48, 192
+    p2f, bary = rasterize(pts, f, shape=(H, W), aspect=4.0)
+    # brute force: the largest face id whose barycentric coordinates are all >= -1e-9
+    cx = (np.arange(W) + 0.5) * 4.0 / W
+    cy = (np.arange(H) + 0.5) / H
+    X, Y = np.meshgrid(cx, cy)
+    q = np.stack([X.ravel(), Y.ravel()], 1)
+    a, b, c = pts[f[:, 0]], pts[f[:, 1]], pts[f[:, 2]]
+    d1, d2 = b - a, c - a
+    det = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    best = np.full(len(q), -1)
+    for t in range(len(f)):
+        rel = q - a[t]
+        b1 = (rel[:, 0] * d2[t, 1] - rel[:, 1] * d2[t, 0]) / det[t]
+        b2 = (d1[t, 0] * rel[:, 1] - d1[t, 1] * rel[:, 0]) / det[t]
+        ins = (b1 >= -1e-9) & (b2 >= -1e-9) & (1 - b1 - b2 >= -1e-9)
+        best[ins] = t
+    assert (p2f.ravel() >= 0).all()
+    assert np.array_equal(p2f.ravel(), best)
+    # the barycentric coordinates reproduce the pixel centres
+    rec = (bary.reshape(-1, 3)[:, :, None] * pts[f[p2f.ravel()]]).sum(1)
+    assert np.abs(rec - q).max() < 1e-5

@@ -85,7 +85,10 @@ def test_solvers_agree() -> None:
     a = harmonic_rectangle(h.vertices, h.faces, solver="superlu")
     b = harmonic_rectangle(h.vertices, h.faces, solver="pyamg")
     assert a.solver == "superlu-colamd" and b.solver.startswith("pyamg-cg")
-    assert np.abs(a.uv - b.uv).max() < 1e-7
+    # the ears below are all-boundary triangles, fixed by the boundary map: they do not
+    # send the CG solution (relative residual 1e-6) to the SuperLU fallback
+    assert b.solver == "pyamg-cg"
+    assert np.abs(a.uv - b.uv).max() < 5e-6
     # this cut sphere has boundary ears (triangles with 3 boundary vertices on one
     # side), which collapse; nothing else may
     assert a.flipped == b.flipped == a.same_side_chords

@@ -28,12 +28,115 @@ vertex to the mean H of its interior neighbours (0 if it has none).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 
 from toothseg.errors import InvalidMeshError
 
-__all__ = ["cotangent_laplacian", "mean_curvature", "vertex_normals", "boundary_vertex_mask"]
+__all__ = [
+    "cotangent_laplacian",
+    "mean_curvature",
+    "vertex_normals",
+    "boundary_vertex_mask",
+    "EdgeTopology",
+    "edge_topology",
+    "sorted_unique",
+]
+
+
+def sorted_unique(a: np.ndarray) -> np.ndarray:
+    """Sorted unique values of a 1-D array (sort + mask).
+
+    ``np.unique`` without ``return_*`` arguments takes a hash-based path in
+    numpy 2.x that is about 30x slower than sorting for the int64 edge keys
+    used here (330 ms vs 10 ms for 700k keys).
+    """
+    s = np.sort(np.asarray(a).ravel())
+    if len(s) < 2:
+        return s
+    keep = np.empty(len(s), dtype=bool)
+    keep[0] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    return s[keep]
+
+
+@dataclass
+class EdgeTopology:
+    """Undirected edges of a triangle mesh and the half-edge -> edge map.
+
+    Attributes
+    ----------
+    edges : (k, 2) int64
+        Unique undirected edges, smaller vertex first, sorted by ``(i, j)``.
+    he_edge : (3m,) int64
+        Edge of each half-edge, face-major order ``(0,1), (1,2), (2,0)``
+        (half-edge ``3 t + c`` runs from ``faces[t, c]`` to ``faces[t, (c+1) % 3]``).
+    count : (k,) int64
+        Number of faces using each edge (1 = boundary, 2 = interior).
+    he_order : (3m,) int64
+        Half-edges sorted by edge: those of edge ``e`` are
+        ``he_order[start[e] : start[e] + count[e]]`` with ``start = cumsum(count) - count``.
+    """
+
+    edges: np.ndarray
+    he_edge: np.ndarray
+    count: np.ndarray
+    he_order: np.ndarray
+
+    def face_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Faces across each two-face edge: ``(fa, fb, edge)``, all (k2,) int64."""
+        start = np.cumsum(self.count) - self.count
+        e2 = np.flatnonzero(self.count == 2)
+        s0 = start[e2]
+        return self.he_order[s0] // 3, self.he_order[s0 + 1] // 3, e2
+
+    def boundary_vertices(self, n_vertices: int) -> np.ndarray:
+        """(n,) bool: vertex on an edge used by exactly one face."""
+        be = self.edges[self.count == 1]
+        mask = np.zeros(n_vertices, dtype=bool)
+        mask[be.ravel()] = True
+        return mask
+
+
+def edge_topology(faces: np.ndarray, n_vertices: int) -> EdgeTopology:
+    """Edges, half-edge map and edge use counts with one argsort of the edge keys.
+
+    Parameters
+    ----------
+    faces : (m, 3) int64
+    n_vertices : int
+
+    Returns
+    -------
+    EdgeTopology
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    n = np.int64(n_vertices)
+    a = f.ravel()
+    b = f[:, [1, 2, 0]].ravel()
+    key = np.minimum(a, b) * n + np.maximum(a, b)
+    sh = max(int(len(key) - 1).bit_length(), 1)
+    if len(key) and int(n) * int(n) < (1 << (62 - sh)):
+        # sort (key, half-edge) packed in one int64: about 2x faster than argsort
+        packed = (key << sh) | np.arange(len(key), dtype=np.int64)
+        packed.sort()
+        order = packed & ((1 << sh) - 1)
+        ks = packed >> sh
+    else:
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+    new = np.empty(len(ks), dtype=bool)
+    if len(ks):
+        new[0] = True
+        np.not_equal(ks[1:], ks[:-1], out=new[1:])
+    eid = np.cumsum(new) - 1
+    he_edge = np.empty(len(ks), dtype=np.int64)
+    he_edge[order] = eid
+    uk = ks[new]
+    count = np.diff(np.append(np.flatnonzero(new), len(ks)))
+    return EdgeTopology(np.stack([uk // n, uk % n], axis=1), he_edge, count, order)
 
 
 def _check(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -53,8 +156,15 @@ def _check(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndar
     return v, f
 
 
-def _cotangents(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-face corner cotangents, squared edge lengths and areas.
+def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of (3, m) component-major arrays (faster than np.cross on (m, 3))."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _cotangents_and_normals(
+    v: np.ndarray, f: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-face corner cotangents, squared edge lengths, areas and normals.
 
     Returns
     -------
@@ -63,35 +173,76 @@ def _cotangents(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     l2 : (m, 3) float64
         squared length of the edge opposite corner k.
     area : (m,) float64
+    normal : (3, m) float64
+        Face normal as wound, length 2 * area (component-major).
     """
-    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    vt = np.ascontiguousarray(v.T)
+    p0, p1, p2 = vt[:, f[:, 0]], vt[:, f[:, 1]], vt[:, f[:, 2]]
     e0 = p2 - p1  # opposite corner 0
     e1 = p0 - p2  # opposite corner 1
     e2 = p1 - p0  # opposite corner 2
-    l2 = np.stack([np.einsum("ij,ij->i", e, e) for e in (e0, e1, e2)], axis=1)
-    dbl = np.linalg.norm(np.cross(e2, -e1), axis=1)  # 2 * area
+    def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+    l2 = np.stack([dot(e0, e0), dot(e1, e1), dot(e2, e2)], axis=1)
+    nrm = _cross_rows(e2, -e1)  # (p1-p0) x (p2-p0)
+    dbl = np.sqrt(dot(nrm, nrm))  # 2 * area
     area = 0.5 * dbl
     # cot at corner k = dot of the two edges leaving k / |cross|
-    dots = np.stack(
-        [
-            -np.einsum("ij,ij->i", e2, e1),  # corner 0: (p1-p0).(p2-p0)
-            -np.einsum("ij,ij->i", e0, e2),  # corner 1: (p2-p1).(p0-p1)
-            -np.einsum("ij,ij->i", e1, e0),  # corner 2: (p0-p2).(p1-p2)
-        ],
-        axis=1,
-    )
+    dots = -np.stack([dot(e2, e1), dot(e0, e2), dot(e1, e0)], axis=1)
     safe = np.where(dbl > 1e-300, dbl, np.inf)
     cot = dots / safe[:, None]
+    return cot, l2, area, nrm
+
+
+def _cotangents(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(cot, l2, area)`` of :func:`_cotangents_and_normals`."""
+    cot, l2, area, _ = _cotangents_and_normals(v, f)
     return cot, l2, area
 
 
-def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+def _edge_cotan_weights(cot: np.ndarray, topo: EdgeTopology) -> np.ndarray:
+    """(k,) float64 ``(cot a + cot b) / 2`` per edge (one term on boundary edges)."""
+    # half-edge (c, c+1) is opposite corner c+2
+    return 0.5 * np.bincount(topo.he_edge, weights=cot[:, [2, 0, 1]].ravel(), minlength=len(topo.edges))
+
+
+def _laplacian_from_edges(w: np.ndarray, edges: np.ndarray, n: int) -> sp.csr_matrix:
+    """PSD graph Laplacian, ``L_ij = -w_ij`` and rows summing to zero, as CSR."""
+    i, j = edges[:, 0], edges[:, 1]
+    diag = np.bincount(i, weights=w, minlength=n) + np.bincount(j, weights=w, minlength=n)
+    ar = np.arange(n)
+    rows = np.concatenate([i, j, ar])
+    cols = np.concatenate([j, i, ar])
+    vals = np.concatenate([-w, -w, diag])
+    L = sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
+    L.sort_indices()
+    return L
+
+
+def _mixed_areas(f: np.ndarray, cot: np.ndarray, l2: np.ndarray, area: np.ndarray, n: int) -> np.ndarray:
+    # Voronoi part at corner k: (l2_{k+1} cot_{k+1} + l2_{k+2} cot_{k+2}) / 8
+    lc = l2 * cot
+    vor = (lc[:, [1, 2, 0]] + lc[:, [2, 0, 1]]) / 8.0
+    obtuse: np.ndarray = np.asarray(cot < 0)  # angle > 90 deg at that corner
+    any_obtuse: np.ndarray = obtuse[:, 0] | obtuse[:, 1] | obtuse[:, 2]
+    corner_area = np.where(
+        any_obtuse[:, None], np.where(obtuse, area[:, None] / 2.0, area[:, None] / 4.0), vor
+    )
+    return np.bincount(f.ravel(), weights=corner_area.ravel(), minlength=n)
+
+
+def cotangent_laplacian(
+    vertices: np.ndarray, faces: np.ndarray, topology: EdgeTopology | None = None
+) -> tuple[sp.csr_matrix, np.ndarray]:
     """Cotangent Laplacian and mixed Voronoi vertex areas.
 
     Parameters
     ----------
     vertices : (n, 3) float64
     faces : (m, 3) int64
+    topology : EdgeTopology, optional
+        :func:`edge_topology` of ``faces``, when the caller has it already.
 
     Returns
     -------
@@ -108,61 +259,53 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.csr
     """
     v, f = _check(vertices, faces)
     n = v.shape[0]
+    topo = edge_topology(f, n) if topology is None else topology
     cot, l2, area = _cotangents(v, f)
-    i = f[:, [1, 2, 0]].ravel()  # edge opposite corner k is (k+1, k+2)
-    j = f[:, [2, 0, 1]].ravel()
-    w = 0.5 * cot.ravel()
-    rows = np.concatenate([i, j, i, j])
-    cols = np.concatenate([j, i, i, j])
-    vals = np.concatenate([-w, -w, w, w])
-    L = sp.coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsr()
+    L = _laplacian_from_edges(_edge_cotan_weights(cot, topo), topo.edges, n)
+    return L, _mixed_areas(f, cot, l2, area, n)
 
-    # mixed Voronoi area
-    # Voronoi part at corner k: (l2_{k+1} cot_{k+1} + l2_{k+2} cot_{k+2}) / 8
-    vor = np.empty_like(cot)
-    for k in range(3):
-        a, b = (k + 1) % 3, (k + 2) % 3
-        vor[:, k] = (l2[:, a] * cot[:, a] + l2[:, b] * cot[:, b]) / 8.0
-    obtuse: np.ndarray = np.asarray(cot < 0)  # angle > 90 deg at that corner
-    any_obtuse: np.ndarray = np.asarray(obtuse.any(axis=1))
-    corner_area = np.where(
-        any_obtuse[:, None], np.where(obtuse, area[:, None] / 2.0, area[:, None] / 4.0), vor
-    )
-    mass = np.bincount(f.ravel(), weights=corner_area.ravel(), minlength=n)
-    return L, mass
+
+def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(3, m) float64 face normals as wound, length = 2 * area (component-major)."""
+    vt = np.ascontiguousarray(v.T)
+    p0 = vt[:, f[:, 0]]
+    return _cross_rows(vt[:, f[:, 1]] - p0, vt[:, f[:, 2]] - p0)
+
+
+def _accumulate(f: np.ndarray, per_face: np.ndarray, n: int) -> np.ndarray:
+    """(n, 3) sum of a per-face (3, m) vector over the faces around each vertex."""
+    idx = f.ravel()
+    out = np.empty((n, 3))
+    for c in range(3):  # three bincounts: much faster than np.add.at
+        out[:, c] = np.bincount(idx, weights=np.repeat(per_face[c], 3), minlength=n)
+    return out
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals, (n, 3) float64 (zero for isolated vertices)."""
     v, f = _check(vertices, faces)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2 area
-    vn = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(vn, f[:, k], fn)
-    norm = np.linalg.norm(vn, axis=1)
+    vn = _accumulate(f, _face_normals(v, f), len(v))
+    norm = np.sqrt(np.einsum("ij,ij->i", vn, vn))
     return vn / np.where(norm > 0, norm, 1.0)[:, None]
 
 
 def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """(n,) bool: vertex lies on an edge used by exactly one face."""
     f = np.asarray(faces, dtype=np.int64)
-    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    key = e[:, 0] * np.int64(n_vertices) + e[:, 1]
-    uniq, cnt = np.unique(key, return_counts=True)
-    be = uniq[cnt == 1]
-    mask = np.zeros(n_vertices, dtype=bool)
-    mask[be // n_vertices] = True
-    mask[be % n_vertices] = True
-    return mask
+    return edge_topology(f, n_vertices).boundary_vertices(n_vertices)
 
 
-def mean_curvature(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def mean_curvature(
+    vertices: np.ndarray, faces: np.ndarray, topology: EdgeTopology | None = None
+) -> np.ndarray:
     """Signed mean curvature per vertex in 1/(mesh unit), i.e. 1/mm for scans.
 
     Parameters
     ----------
     vertices : (n, 3) float64
     faces : (m, 3) int64
+    topology : EdgeTopology, optional
+        :func:`edge_topology` of ``faces``, when the caller has it already.
 
     Returns
     -------
@@ -174,22 +317,32 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """
     v, f = _check(vertices, faces)
     n = v.shape[0]
-    L, mass = cotangent_laplacian(v, f)
-    lx = L @ v
-    normals = vertex_normals(v, f)
+    topo = edge_topology(f, n) if topology is None else topology
+    cot, l2, area, fn = _cotangents_and_normals(v, f)
+    w = _edge_cotan_weights(cot, topo)
+    mass = _mixed_areas(f, cot, l2, area, n)
+    # (L x)_i = sum_j w_ij (x_i - x_j), per edge
+    i, j = topo.edges[:, 0], topo.edges[:, 1]
+    lx = np.empty((n, 3))
+    for c in range(3):
+        d = (v[i, c] - v[j, c]) * w
+        lx[:, c] = np.bincount(i, weights=d, minlength=n) - np.bincount(j, weights=d, minlength=n)
+    vn = _accumulate(f, fn, n)
+    norm = np.sqrt(np.einsum("ij,ij->i", vn, vn))
+    normals = vn / np.where(norm > 0, norm, 1.0)[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
         H = 0.5 * np.einsum("ij,ij->i", lx, normals) / mass
     H[~np.isfinite(H) | (mass <= 0)] = 0.0
-    bnd = boundary_vertex_mask(f, n)
+    bnd = topo.boundary_vertices(n)
     if bnd.any():
-        # adjacency restricted to boundary rows, interior columns
-        e = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-        A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-        A = ((A + A.T) > 0).astype(np.float64)
-        inner = (~bnd).astype(np.float64)
-        cnt = A @ inner
-        s = A @ (H * inner)
+        # mean of the interior neighbours, over the edges with one boundary end
+        bi, bj = bnd[i], bnd[j]
+        inner = ~bnd
+        cnt = np.bincount(i, weights=inner[j], minlength=n) + np.bincount(j, weights=inner[i], minlength=n)
+        sm = np.bincount(i, weights=np.where(bj, 0.0, H[j]), minlength=n) + np.bincount(
+            j, weights=np.where(bi, 0.0, H[i]), minlength=n
+        )
         with np.errstate(divide="ignore", invalid="ignore"):
-            hb = np.where(cnt > 0, s / np.where(cnt > 0, cnt, 1.0), 0.0)
+            hb = np.where(cnt > 0, sm / np.where(cnt > 0, cnt, 1.0), 0.0)
         H[bnd] = hb[bnd]
     return H

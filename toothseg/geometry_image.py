@@ -103,46 +103,115 @@ def rasterize(
     # pixel coordinates in which pixel centres are integers
     px = uv[:, 0] * (Ww / aspect) - 0.5
     py = uv[:, 1] * Hh - 0.5
-    X, Y = px[f], py[f]  # (m, 3)
-    c0 = np.clip(np.ceil(X.min(1) - 1e-9), 0, Ww - 1).astype(np.int64)
-    c1 = np.clip(np.floor(X.max(1) + 1e-9), 0, Ww - 1).astype(np.int64)
-    r0 = np.clip(np.ceil(Y.min(1) - 1e-9), 0, Hh - 1).astype(np.int64)
-    r1 = np.clip(np.floor(Y.max(1) + 1e-9), 0, Hh - 1).astype(np.int64)
+    x0, x1, x2 = px[f[:, 0]], px[f[:, 1]], px[f[:, 2]]
+    y0, y1, y2 = py[f[:, 0]], py[f[:, 1]], py[f[:, 2]]
+    c0 = np.clip(np.ceil(np.minimum(np.minimum(x0, x1), x2) - 1e-9), 0, Ww - 1).astype(np.int64)
+    c1 = np.clip(np.floor(np.maximum(np.maximum(x0, x1), x2) + 1e-9), 0, Ww - 1).astype(np.int64)
+    r0 = np.clip(np.ceil(np.minimum(np.minimum(y0, y1), y2) - 1e-9), 0, Hh - 1).astype(np.int64)
+    r1 = np.clip(np.floor(np.maximum(np.maximum(y0, y1), y2) + 1e-9), 0, Hh - 1).astype(np.int64)
     nc = np.maximum(c1 - c0 + 1, 0)
     nr = np.maximum(r1 - r0 + 1, 0)
     # the clip can make a box outside the image non-empty; the inside test rejects those
-    x0, y0 = X[:, 0], Y[:, 0]
-    d1x, d1y = X[:, 1] - x0, Y[:, 1] - y0
-    d2x, d2y = X[:, 2] - x0, Y[:, 2] - y0
+    d1x, d1y = x1 - x0, y1 - y0
+    d2x, d2y = x2 - x0, y2 - y0
     det = d1x * d2y - d1y * d2x
-    good = np.abs(det) > 1e-14
-    cnt = np.where(good, nc * nr, 0)
-    total = int(cnt.sum())
-    if total == 0:
-        return pix2face, bary
-    fid = np.repeat(np.arange(len(f)), cnt)
-    start = np.cumsum(cnt) - cnt
-    k = np.arange(total) - np.repeat(start, cnt)
+    cnt = np.where(np.abs(det) > 1e-14, nc * nr, 0)
+    inv = np.zeros_like(det)
+    np.divide(1.0, det, out=inv, where=cnt > 0)
+    tri = (x0, y0, d1x, d1y, d2x, d2y, inv)
+    # small boxes: test every pixel of the box; larger ones: only each row's span
+    small = np.flatnonzero((cnt > 0) & (cnt <= _BOX_MAX))
+    large = np.flatnonzero(cnt > _BOX_MAX)
+    flat_pix = pix2face.reshape(-1)
+    flat_bary = bary.reshape(-1, 3)
+    for fid, rr, cc in (
+        _box_candidates(small, c0, r0, nc, cnt),
+        _span_candidates(large, X=(x0, x1, x2), Y=(y0, y1, y2), c0=c0, c1=c1, r0=r0, nr=nr),
+    ):
+        if len(fid) == 0:
+            continue
+        fid, flat, bb = _inside(fid, rr, cc, tri, Ww)
+        # a centre on a shared edge goes to the face with the larger id (candidates are
+        # face-major, and the fancy assignment keeps the last write for both arrays)
+        win = fid > flat_pix[flat]
+        flat_pix[flat[win]] = fid[win]
+        flat_bary[flat[win]] = bb[win]
+    return pix2face, bary
+
+
+_BOX_MAX = 6  # faces with at most this many pixel centres in their box test the whole box
+
+
+def _box_candidates(
+    ids: np.ndarray, c0: np.ndarray, r0: np.ndarray, nc: np.ndarray, cnt: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every pixel centre of each face's box: (face, row, col), face-major then row-major."""
+    cn = cnt[ids]
+    loc = np.repeat(np.arange(len(ids)), cn)
+    k = np.arange(len(loc)) - (np.cumsum(cn) - cn)[loc]
+    fid = ids[loc]
     ncf = nc[fid]
-    cc = c0[fid] + k % ncf
-    rr = r0[fid] + k // ncf
-    qx = cc - x0[fid]
-    qy = rr - y0[fid]
-    inv = 1.0 / det[fid]
-    b1 = (qx * d2y[fid] - qy * d2x[fid]) * inv
-    b2 = (d1x[fid] * qy - d1y[fid] * qx) * inv
+    dr = k // ncf
+    return fid, r0[fid] + dr, c0[fid] + (k - dr * ncf)
+
+
+def _span_candidates(
+    ids: np.ndarray,
+    X: tuple[np.ndarray, np.ndarray, np.ndarray],
+    Y: tuple[np.ndarray, np.ndarray, np.ndarray],
+    c0: np.ndarray,
+    c1: np.ndarray,
+    r0: np.ndarray,
+    nr: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per (face, pixel row), the pixel centres within the triangle's span on that row
+    (0.01 px margin; the barycentric test decides): (face, row, col), face-major."""
+    nrg = nr[ids]
+    lr = np.repeat(np.arange(len(ids)), nrg)
+    fr = ids[lr]
+    row = r0[fr] + (np.arange(len(lr)) - (np.cumsum(nrg) - nrg)[lr])
+    xs = [x[fr] for x in X]
+    ys = [y[fr] for y in Y]
+    ymin = np.minimum(np.minimum(ys[0], ys[1]), ys[2])
+    ymax = np.maximum(np.maximum(ys[0], ys[1]), ys[2])
+    yq = np.clip(row, ymin, ymax)  # rows just outside the y-range (tolerance) use its end
+    xl = np.full(len(lr), np.inf)
+    xr = np.full(len(lr), -np.inf)
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        xa, ya, xb, yb = xs[a], ys[a], xs[b], ys[b]
+        dy = yb - ya
+        on = (yq >= np.minimum(ya, yb)) & (yq <= np.maximum(ya, yb))
+        flat = dy == 0
+        xe = xa + (yq - ya) / np.where(flat, 1.0, dy) * (xb - xa)
+        xl = np.where(on, np.minimum(xl, np.where(flat, np.minimum(xa, xb), xe)), xl)
+        xr = np.where(on, np.maximum(xr, np.where(flat, np.maximum(xa, xb), xe)), xr)
+    ok = np.isfinite(xl) & np.isfinite(xr)
+    cs = np.maximum(np.ceil(np.where(ok, xl, 0.0) - 0.01), c0[fr]).astype(np.int64)
+    ce = np.minimum(np.floor(np.where(ok, xr, -1.0) + 0.01), c1[fr]).astype(np.int64)
+    ns = np.where(ok, np.maximum(ce - cs + 1, 0), 0)
+    lp = np.repeat(np.arange(len(lr)), ns)
+    cc = cs[lp] + (np.arange(len(lp)) - (np.cumsum(ns) - ns)[lp])
+    return fr[lp], row[lp], cc
+
+
+def _inside(
+    fid: np.ndarray, rr: np.ndarray, cc: np.ndarray, tri: tuple[np.ndarray, ...], width: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Keep the candidates whose barycentric coordinates are all >= -1e-9.
+
+    Returns (face, flat pixel index, bary (k, 3) float32)."""
+    x0, y0, d1x, d1y, d2x, d2y, inv = (t[fid] for t in tri)
+    qx = cc - x0
+    qy = rr - y0
+    b1 = (qx * d2y - qy * d2x) * inv
+    b2 = (d1x * qy - d1y * qx) * inv
     b0 = 1.0 - b1 - b2
     tol = -1e-9
     inside = (b0 >= tol) & (b1 >= tol) & (b2 >= tol)
-    rr, cc, fid = rr[inside], cc[inside], fid[inside]
-    pix2face[rr, cc] = fid
     bb = np.stack([b0[inside], b1[inside], b2[inside]], axis=1)
     bb = np.clip(bb, 0.0, 1.0)
     bb /= bb.sum(axis=1, keepdims=True)
-    bary[rr, cc] = bb.astype(np.float32)
-    # duplicate hits (centre on a shared edge): fancy assignment keeps the last write for
-    # both arrays in the same order, so pix2face and bary stay consistent
-    return pix2face, bary
+    return fid[inside], rr[inside] * width + cc[inside], bb.astype(np.float32)
 
 
 def build_geometry_image(

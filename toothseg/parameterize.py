@@ -34,13 +34,14 @@ Conventions
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
 from scipy.sparse.linalg import splu
 
-from toothseg.curvature import _check, cotangent_laplacian
+from toothseg.curvature import EdgeTopology, _check, _cotangents, _edge_cotan_weights, edge_topology
 from toothseg.errors import InvalidMeshError, NotAJawError
 
 __all__ = [
@@ -67,8 +68,11 @@ class Parameterization:
     boundary : (b,) int64
         Ordered boundary loop, starting at ``ends[0]``, in face-winding order.
     solver : str
-        ``"superlu-colamd"``, ``"pyamg-cg"`` (or ``"pyamg-cg+superlu"`` when
-        the iterative solution was re-done directly).
+        ``"superlu-colamd"``, ``"pyamg-cg"`` (smoothed-aggregation V-cycle
+        preconditioned CG to a relative residual of 1e-6), ``"pyamg-cg(tight)"``
+        (the first CG pass left flipped triangles and was continued to 1e-11)
+        or ``"pyamg-cg+superlu"`` (even that did not remove them; solved
+        directly).
     weights : str
         ``"cotan"`` or ``"cotan+mvc(k)"`` with ``k`` edges switched.
     flipped : int
@@ -97,8 +101,9 @@ def signed_areas(uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Signed areas (m,) float64 of the uv triangles (positive = counter-clockwise)."""
     uv = np.asarray(uv, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    a, b, c = uv[f[:, 0]], uv[f[:, 1]], uv[f[:, 2]]
-    return 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    u, w = np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1])
+    ua, wa = u[f[:, 0]], w[f[:, 0]]
+    return 0.5 * ((u[f[:, 1]] - ua) * (w[f[:, 2]] - wa) - (w[f[:, 1]] - wa) * (u[f[:, 2]] - ua))
 
 
 def count_flipped(uv: np.ndarray, faces: np.ndarray) -> int:
@@ -127,28 +132,30 @@ def _edge_keys(f: np.ndarray, n: int) -> np.ndarray:
     return e[:, 0] * np.int64(n) + e[:, 1]
 
 
-def _unique_edges(f: np.ndarray, n: int) -> np.ndarray:
-    """(k, 2) int64 unique undirected edges, smaller index first."""
-    k = np.unique(_edge_keys(f, n))
-    return np.stack([k // n, k % n], axis=1)
+def _graph_from_edges(v: np.ndarray, e: np.ndarray) -> sp.csr_matrix:
+    """Symmetric (n, n) CSR edge graph weighted by 3-D edge length."""
+    n = v.shape[0]
+    d = v[e[:, 0]] - v[e[:, 1]]
+    w = np.sqrt(np.einsum("ij,ij->i", d, d))
+    w = np.maximum(w, 1e-12)  # csgraph treats explicit zeros as missing edges
+    rows = np.concatenate([e[:, 0], e[:, 1]])
+    cols = np.concatenate([e[:, 1], e[:, 0]])
+    return sp.csr_matrix((np.concatenate([w, w]), (rows, cols)), shape=(n, n))
 
 
 def _edge_graph(v: np.ndarray, f: np.ndarray) -> sp.csr_matrix:
-    e = _unique_edges(f, v.shape[0])
-    w = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
-    w = np.maximum(w, 1e-12)  # csgraph treats explicit zeros as missing edges
-    n = v.shape[0]
-    g = sp.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-    return g + g.T
+    return _graph_from_edges(v, edge_topology(f, v.shape[0]).edges)
 
 
-def boundary_loop(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+def boundary_loop(faces: np.ndarray, n_vertices: int, topology: EdgeTopology | None = None) -> np.ndarray:
     """The single boundary loop of a disk, ordered along the face winding.
 
     Parameters
     ----------
     faces : (m, 3) int64
     n_vertices : int
+    topology : EdgeTopology, optional
+        :func:`toothseg.curvature.edge_topology` of ``faces``, if known.
 
     Returns
     -------
@@ -163,14 +170,13 @@ def boundary_loop(faces: np.ndarray, n_vertices: int) -> np.ndarray:
         boundary (a vertex with more than one outgoing boundary edge).
     """
     f = np.asarray(faces, dtype=np.int64)
-    he = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    key = _edge_keys(f, n_vertices)
-    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
-    bnd = he[cnt[inv] == 1]
-    if len(bnd) == 0:
+    topo = edge_topology(f, n_vertices) if topology is None else topology
+    hb = np.flatnonzero(topo.count[topo.he_edge] == 1)
+    if len(hb) == 0:
         raise NotAJawError("the surface is closed (no boundary); an intraoral scan must be open")
-    src, dst = bnd[:, 0], bnd[:, 1]
-    if len(np.unique(src)) != len(src) or len(np.unique(dst)) != len(dst):
+    src = f.ravel()[hb]
+    dst = f[:, [1, 2, 0]].ravel()[hb]
+    if np.bincount(src, minlength=n_vertices).max() > 1 or np.bincount(dst, minlength=n_vertices).max() > 1:
         raise NotAJawError("non-manifold boundary: a vertex has several boundary edges (repair first)")
     # list ranking by pointer jumping (vectorised walk along the loop)
     b = len(src)
@@ -226,7 +232,11 @@ def _lateral_axis(points2: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 
 def arch_ends(
-    vertices: np.ndarray, faces: np.ndarray, loop: np.ndarray, graph: sp.csr_matrix | None = None
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    loop: np.ndarray,
+    graph: sp.csr_matrix | None = None,
+    boundary_mask: np.ndarray | None = None,
 ) -> tuple[np.ndarray, str, np.ndarray]:
     """The two arch ends on the boundary: Eq. 2, checked against the arch.
 
@@ -260,13 +270,14 @@ def arch_ends(
         a = a2
     ends = np.array([a, b], dtype=np.int64)
 
-    z = occlusal_axis(v, f)
+    z = occlusal_axis(v, f, boundary_mask=boundary_mask)
     tmp = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = np.cross(z, tmp)
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(z, e1)
     p2 = np.stack([v @ e1, v @ e2], axis=1)
-    fa = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    c = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    fa = np.sqrt(np.einsum("ij,ij->i", c, c))
     w = np.bincount(f.ravel(), weights=np.repeat(fa, 3), minlength=len(v)) + 1e-12
     lat = _lateral_axis(p2, w)
     radial = np.linalg.norm(p2 - (p2 * w[:, None]).sum(0) / w.sum(), axis=1)
@@ -357,47 +368,102 @@ def _side_id(uvb: np.ndarray, aspect: float) -> np.ndarray:
     )
 
 
-def _mvc_edge_weights(v: np.ndarray, f: np.ndarray, n: int) -> sp.csr_matrix:
-    """Symmetrised, dimensionless mean-value weights: mean of tan(theta/2) over the
-    (up to four) corner angles adjacent to each edge at its two end points."""
-    p = [v[f[:, k]] for k in range(3)]
-    tanh_ = np.empty((len(f), 3))
-    for k in range(3):
-        e1 = p[(k + 1) % 3] - p[k]
-        e2 = p[(k + 2) % 3] - p[k]
-        cr = np.linalg.norm(np.cross(e1, e2), axis=1)
-        dt = np.einsum("ij,ij->i", e1, e2)
-        nn = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
-        # tan(theta/2) = sin / (1 + cos) = |cross| / (|e1||e2| + dot)
-        tanh_[:, k] = cr / np.maximum(nn + dt, 1e-300)
-    rows, cols, vals = [], [], []
-    for k in range(3):
-        i, j, m = f[:, k], f[:, (k + 1) % 3], f[:, (k + 2) % 3]
-        # corner k touches edges (k, k+1) and (k, k+2)
-        rows += [i, i]
-        cols += [j, m]
-        vals += [tanh_[:, k], tanh_[:, k]]
-    r, c, x = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-    W = sp.coo_matrix((x, (r, c)), shape=(n, n)).tocsr()
-    W = W + W.T
-    # count corners per edge to turn the sum into a mean
-    C = sp.coo_matrix((np.ones_like(x), (r, c)), shape=(n, n)).tocsr()
-    C = C + C.T
-    W.data = W.data / np.maximum(C.data, 1.0) if W.nnz == C.nnz else W.data
-    return W
+def _mvc_edge_weights(cot: np.ndarray, l2: np.ndarray, area: np.ndarray, topo: EdgeTopology) -> np.ndarray:
+    """(k,) symmetrised, dimensionless mean-value weight per edge: mean of
+    tan(theta/2) over the (up to four) corner angles adjacent to the edge at
+    its two end points.
+
+    ``tan(theta/2) = sin / (1 + cos) = |cross| / (|e1||e2| + dot)``; at corner
+    ``k`` the two edges are those opposite corners ``k+1`` and ``k+2``.
+    """
+    dbl = 2.0 * area
+    dots = cot * dbl[:, None]
+    ln = np.sqrt(l2)
+    nn = ln[:, [1, 2, 0]] * ln[:, [2, 0, 1]]
+    t = dbl[:, None] / np.maximum(nn + dots, 1e-300)
+    # half-edge (c, c+1) touches corners c and c+1
+    per_he = (t + t[:, [1, 2, 0]]).ravel()
+    k = len(topo.edges)
+    return np.bincount(topo.he_edge, weights=per_he, minlength=k) / (2.0 * np.maximum(topo.count, 1))
 
 
-def _solve(A: sp.csr_matrix, rhs: np.ndarray, method: str) -> tuple[np.ndarray, str]:
+_AMG_TOL = 1e-6  # relative residual of the first pyamg-CG pass (flips are checked after it)
+_AMG_TOL_TIGHT = 1e-11  # warm-started second pass when the first leaves flips
+
+
+def _solve(
+    A: sp.csr_matrix, rhs: np.ndarray, method: str, x0: np.ndarray | None = None, tol: float = _AMG_TOL
+) -> tuple[np.ndarray, str, Any]:
+    """Solve ``A x = rhs`` (two columns).  Returns ``(x, solver name, pyamg hierarchy or None)``."""
     if method == "pyamg":
         import pyamg
 
-        ml = pyamg.smoothed_aggregation_solver(A, symmetry="symmetric", max_coarse=500)
-        out = np.empty_like(rhs)
-        for k in range(rhs.shape[1]):
-            out[:, k] = ml.solve(rhs[:, k], tol=1e-12, accel="cg", maxiter=500)
-        return out, "pyamg-cg"
+        # "local" Jacobi weighting of the prolongation smoother: a Gershgorin bound instead
+        # of an Arnoldi estimate of the spectral radius (setup 0.12 s instead of 0.36 s at
+        # 114k unknowns, one more CG iteration)
+        ml = pyamg.smoothed_aggregation_solver(A, smooth=("jacobi", {"weighting": "local"}))
+        for lvl in ml.levels:  # coarse levels come as 1x1-block BSR: CSR kernels are faster
+            for name in ("A", "P", "R"):
+                M = getattr(lvl, name, None)
+                if M is not None and sp.issparse(M) and M.format == "bsr":
+                    setattr(lvl, name, M.tocsr())
+        return _amg_solve(ml, rhs, x0, tol), "pyamg-cg", ml
     lu = splu(A.tocsc(), permc_spec="COLAMD")
-    return lu.solve(rhs), "superlu-colamd"
+    return lu.solve(rhs), "superlu-colamd", None
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    # einsum, not np.dot: a multi-threaded OpenBLAS ddot costs a thread hand-off per call,
+    # which on a busy machine made pyamg's own CG 3x slower with OMP_NUM_THREADS=2
+    return float(np.einsum("i,i->", a, b))
+
+
+def _vcycle(ml: Any, lvl: int, b: np.ndarray) -> np.ndarray:
+    """One V-cycle of the pyamg hierarchy from a zero guess (pyamg's own cycle, without
+    its residual-norm bookkeeping)."""
+    levels = ml.levels
+    A = levels[lvl].A
+    if lvl == len(levels) - 1:
+        return np.asarray(ml.coarse_solver(A, b)).reshape(b.shape)
+    L = levels[lvl]
+    x = np.zeros_like(b)
+    L.presmoother(A, x, b)
+    xc = _vcycle(ml, lvl + 1, L.R @ (b - A @ x))
+    x += L.P @ xc
+    L.postsmoother(A, x, b)
+    return x
+
+
+def _amg_solve(ml: Any, rhs: np.ndarray, x0: np.ndarray | None, tol: float, maxiter: int = 300) -> np.ndarray:
+    """Preconditioned CG (one V-cycle as preconditioner) per column of ``rhs``, to a
+    relative residual ``||b - A x|| <= tol ||b||``."""
+    A = ml.levels[0].A
+    out = np.zeros_like(rhs) if x0 is None else np.array(x0, dtype=np.float64)
+    for k in range(rhs.shape[1]):
+        b = np.ascontiguousarray(rhs[:, k])
+        x = np.ascontiguousarray(out[:, k])
+        r = b - A @ x
+        stop = tol * np.sqrt(_dot(b, b))
+        z = _vcycle(ml, 0, r)
+        pdir = z.copy()
+        rz = _dot(r, z)
+        for _ in range(maxiter):
+            if np.sqrt(_dot(r, r)) <= stop or rz == 0.0:
+                break
+            Ap = A @ pdir
+            alpha = rz / _dot(pdir, Ap)
+            x += alpha * pdir
+            r -= alpha * Ap
+            z = _vcycle(ml, 0, r)
+            rz_new = _dot(r, z)
+            pdir *= rz_new / rz
+            pdir += z
+            rz = rz_new
+        out[:, k] = x
+    return out
+
+
+_SUPERLU_MAX_INNER = 20_000  # "auto": SuperLU up to here, pyamg CG above (pyamg wins from ~28k)
 
 
 def harmonic_rectangle(
@@ -405,6 +471,7 @@ def harmonic_rectangle(
     faces: np.ndarray,
     aspect: float = 4.0,
     solver: str = "auto",
+    topology: EdgeTopology | None = None,
 ) -> Parameterization:
     """Harmonic map of a disk onto ``[0, aspect] x [0, 1]`` (paper 000, Eq. 2-5).
 
@@ -417,9 +484,13 @@ def harmonic_rectangle(
     aspect : float
         Width / height of the rectangle.
     solver : str
-        ``"auto"`` (SuperLU-COLAMD below 250k interior vertices, pyamg CG
+        ``"auto"`` (SuperLU-COLAMD up to 20k interior vertices, pyamg CG
         above), ``"superlu"`` or ``"pyamg"``.  An iterative solution that
-        leaves flipped triangles is re-done with SuperLU.
+        leaves flipped triangles (with an interior vertex) is refined to a
+        tighter tolerance from where it stopped, and re-done with SuperLU if
+        that does not remove them.
+    topology : EdgeTopology, optional
+        :func:`toothseg.curvature.edge_topology` of ``faces``, if known.
 
     Returns
     -------
@@ -438,30 +509,26 @@ def harmonic_rectangle(
     if solver not in ("auto", "superlu", "pyamg"):
         raise InvalidMeshError(f"solver must be 'auto', 'superlu' or 'pyamg', got {solver!r}")
     n = v.shape[0]
-    loop = boundary_loop(f, n)
-    g = _edge_graph(v, f)
-    ends, ends_method, radial = arch_ends(v, f, loop, g)
-    loop, ends, uvb = rectangle_boundary(v, loop, ends, aspect, buccal_score=radial)
-
-    # weights: -L_ij = (cot a + cot b) / 2, Eq. 4 up to a factor 8
-    L, _ = cotangent_laplacian(v, f)
-    W = -L.tocoo()
-    off = W.row != W.col
-    r, c, w = W.row[off], W.col[off], W.data[off]
+    topo = edge_topology(f, n) if topology is None else topology
+    loop = boundary_loop(f, n, topo)
     isb = np.zeros(n, dtype=bool)
     isb[loop] = True
-    interior_edge = ~(isb[r] & isb[c])
-    bad = (w <= 1e-8) & interior_edge
-    n_bad = int(bad.sum() // 2)
+    e = topo.edges
+    g = _graph_from_edges(v, e)
+    ends, ends_method, radial = arch_ends(v, f, loop, g, boundary_mask=isb)
+    loop, ends, uvb = rectangle_boundary(v, loop, ends, aspect, buccal_score=radial)
+
+    # weights per edge: (cot a + cot b) / 2, Eq. 4 up to a factor 8
+    cot, l2, area = _cotangents(v, f)
+    w = _edge_cotan_weights(cot, topo)
+    i, j = e[:, 0], e[:, 1]
+    bad = (w <= 1e-8) & ~(isb[i] & isb[j])
+    n_bad = int(bad.sum())
     weights = "cotan"
     if n_bad:
-        M = _mvc_edge_weights(v, f, n).tocsr()
-        w = w.copy()
-        w[bad] = np.asarray(M[r[bad], c[bad]]).ravel()
+        w[bad] = _mvc_edge_weights(cot, l2, area, topo)[bad]
         w = np.maximum(w, 1e-8)  # never zero: keeps the graph connected and A SPD
         weights = f"cotan+mvc({n_bad})"
-    Wp = sp.coo_matrix((w, (r, c)), shape=(n, n)).tocsr()
-    K = sp.diags(np.asarray(Wp.sum(axis=1)).ravel()) - Wp  # SPD on the interior block
 
     used = np.zeros(n, dtype=bool)
     used[f.ravel()] = True
@@ -471,19 +538,20 @@ def harmonic_rectangle(
     uv[loop] = uvb
     solver_used = "none"
     if len(inner):
-        K = K.tocsr()
-        A = K[inner][:, inner].tocsr()
-        B = K[inner][:, loop]
-        rhs = -(B @ uvb)
+        A, rhs = _dirichlet_system(w, e, isb, inner, uv)
         method = solver
         if method == "auto":
-            method = "superlu" if len(inner) < 250_000 else "pyamg"
-        x, solver_used = _solve(A, rhs, method)
+            method = "superlu" if len(inner) <= _SUPERLU_MAX_INNER else "pyamg"
+        x, solver_used, ml = _solve(A, rhs, method)
         uv[inner] = x
-        if method == "pyamg" and count_flipped(uv, f) > 0:
-            x, _ = _solve(A, rhs, "superlu")
+        if method == "pyamg" and _solver_flips(uv, f, isb) > 0:
+            x = _amg_solve(ml, rhs, x, _AMG_TOL_TIGHT)
             uv[inner] = x
-            solver_used = "pyamg-cg+superlu"
+            solver_used = "pyamg-cg(tight)"
+            if _solver_flips(uv, f, isb) > 0:
+                x, _, _ = _solve(A, rhs, "superlu")
+                uv[inner] = x
+                solver_used = "pyamg-cg+superlu"
     uv[:, 0] = np.clip(uv[:, 0], 0.0, aspect)
     uv[:, 1] = np.clip(uv[:, 1], 0.0, 1.0)
 
@@ -491,9 +559,7 @@ def harmonic_rectangle(
     side = _side_id(uvb, aspect)
     sid = np.zeros((n, 4), dtype=bool)
     sid[loop] = side
-    uk, cnt = np.unique(_edge_keys(f, n), return_counts=True)
-    ue = np.stack([uk // n, uk % n], axis=1)
-    ch = ue[(cnt == 2) & isb[ue[:, 0]] & isb[ue[:, 1]]]
+    ch = e[(topo.count == 2) & isb[i] & isb[j]]
     same = int((sid[ch[:, 0]] & sid[ch[:, 1]]).any(axis=1).sum()) if len(ch) else 0
     return Parameterization(
         uv=uv,
@@ -505,3 +571,46 @@ def harmonic_rectangle(
         ends_method=ends_method,
         same_side_chords=same,
     )
+
+
+def _dirichlet_system(
+    w: np.ndarray, e: np.ndarray, isb: np.ndarray, inner: np.ndarray, uv: np.ndarray
+) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Interior block ``A`` (SPD) and right-hand side of the harmonic system.
+
+    ``A = diag(sum_j w_ij) - W[inner, inner]`` and ``rhs = W[inner, boundary] @ uv_boundary``.
+    """
+    n = len(isb)
+    ni = len(inner)
+    ii = np.full(n, -1, dtype=np.int64)
+    ii[inner] = np.arange(ni)
+    i, j = e[:, 0], e[:, 1]
+    diag = np.bincount(i, weights=w, minlength=n) + np.bincount(j, weights=w, minlength=n)
+    both = (ii[i] >= 0) & (ii[j] >= 0)
+    ai, aj, aw = ii[i[both]], ii[j[both]], w[both]
+    ar = np.arange(ni)
+    A = sp.csr_matrix(
+        (np.concatenate([-aw, -aw, diag[inner]]), (np.concatenate([ai, aj, ar]), np.concatenate([aj, ai, ar]))),
+        shape=(ni, ni),
+    )
+    A.sort_indices()
+    if ni < 2**31 - 1 and A.nnz < 2**31 - 1:
+        # int32 indices: scipy re-checks int64 index arrays on every product (about 1.5 ms
+        # per matvec at 114k rows, more than the product itself)
+        A.indices = A.indices.astype(np.int32)
+        A.indptr = A.indptr.astype(np.int32)
+    rhs = np.zeros((ni, 2))
+    for a, b in ((i, j), (j, i)):  # inner end a, boundary end b
+        m = (ii[a] >= 0) & isb[b]
+        for c in range(2):
+            rhs[:, c] += np.bincount(ii[a[m]], weights=w[m] * uv[b[m], c], minlength=ni)
+    return A, rhs
+
+
+def _solver_flips(uv: np.ndarray, f: np.ndarray, isb: np.ndarray) -> int:
+    """Flipped / collapsed uv triangles with at least one interior vertex (those the
+    solver decides; all-boundary triangles are fixed by the boundary map)."""
+    s = signed_areas(uv, f)
+    sign = 1.0 if (s > 0).sum() >= (s < 0).sum() else -1.0
+    free = ~(isb[f[:, 0]] & isb[f[:, 1]] & isb[f[:, 2]])
+    return int(((s * sign <= 0) & free).sum())

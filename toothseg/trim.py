@@ -36,7 +36,13 @@ from scipy import ndimage
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
-from toothseg.curvature import _check, boundary_vertex_mask
+from toothseg.curvature import (
+    EdgeTopology,
+    _check,
+    boundary_vertex_mask,
+    edge_topology,
+    sorted_unique,
+)
 from toothseg.errors import InvalidMeshError
 from toothseg.types import RepairStep, WorkMesh
 
@@ -44,11 +50,14 @@ __all__ = ["occlusal_axis", "trim_to_arch", "arch_keep_mask", "is_disk"]
 
 
 def _vertex_areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    fa = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    c = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    fa = 0.5 * np.sqrt(np.einsum("ij,ij->i", c, c))
     return np.bincount(f.ravel(), weights=np.repeat(fa / 3.0, 3), minlength=len(v))
 
 
-def occlusal_axis(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def occlusal_axis(
+    vertices: np.ndarray, faces: np.ndarray, boundary_mask: np.ndarray | None = None
+) -> np.ndarray:
     """Unit vector from the gum / base of the scan toward the cusp tips.
 
     The axis is the smallest-variance principal direction of the
@@ -61,6 +70,8 @@ def occlusal_axis(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     ----------
     vertices : (n, 3) float64
     faces : (m, 3) int64
+    boundary_mask : (n,) bool, optional
+        Boundary vertices of ``faces``, when the caller has them already.
 
     Returns
     -------
@@ -75,7 +86,7 @@ def occlusal_axis(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     cov = (p * w[:, None]).T @ p / w.sum()
     _, vec = np.linalg.eigh(cov)
     z = vec[:, 0].copy()
-    bnd = boundary_vertex_mask(f, len(v))
+    bnd = boundary_vertex_mask(f, len(v)) if boundary_mask is None else np.asarray(boundary_mask, dtype=bool)
     score = 0.0
     if bnd.any():
         score = float(np.dot(c - v[bnd].mean(0), z))
@@ -98,10 +109,7 @@ def _plane_basis(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _edges(f: np.ndarray) -> np.ndarray:
-    n = np.int64(f.max() + 1)
-    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    k = np.unique(e[:, 0] * n + e[:, 1])
-    return np.stack([k // n, k % n], axis=1)
+    return edge_topology(f, int(f.max()) + 1).edges
 
 
 def arch_keep_mask(
@@ -118,8 +126,12 @@ def arch_keep_mask(
     seed_reach_mm: float = 12.0,
     palate_mm: float = 9.0,
     neighbour_max: bool = False,
+    topology: EdgeTopology | None = None,
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Vertices to keep (before topological clean-up) and diagnostics.
+
+    ``topology`` is :func:`toothseg.curvature.edge_topology` of ``faces`` when the
+    caller has it already.
 
     Returns
     -------
@@ -132,7 +144,8 @@ def arch_keep_mask(
     """
     v, f = _check(vertices, faces)
     n = len(v)
-    z = occlusal_axis(v, f)
+    topo = edge_topology(f, n) if topology is None else topology
+    z = occlusal_axis(v, f, boundary_mask=topo.boundary_vertices(n))
     h = v @ z
     e1, e2 = _plane_basis(z)
     p = np.stack([v @ e1, v @ e2], axis=1)
@@ -199,10 +212,11 @@ def arch_keep_mask(
         w_ids = np.flatnonzero(weak)
         weak[w_ids[~np.isfinite(near)]] = False
     seeds = strong | weak
-    e = _edges(f)
-    w = np.maximum(np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1), 1e-12)
-    g = sp.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-    g = g + g.T
+    e = topo.edges
+    dv = v[e[:, 0]] - v[e[:, 1]]
+    w = np.maximum(np.sqrt(np.einsum("ij,ij->i", dv, dv)), 1e-12)
+    w2 = np.concatenate([w, w])
+    g = sp.csr_matrix((w2, (np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n))
     src = np.flatnonzero(seeds)
     geo = csgraph.dijkstra(g, indices=src, min_only=True)
     keep = used & (geo <= geodesic_mm) & (depth <= band_mm)
@@ -221,32 +235,6 @@ def arch_keep_mask(
 # ----------------------------------------------------------------------- topology
 
 
-def _face_graph(f: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Edge keys per half-edge and face pairs across interior edges.
-
-    Returns
-    -------
-    fa, fb : (k,) int64
-        Faces sharing an (interior, manifold) edge.
-    ekey : (3m,) int64
-        Undirected edge key of each half-edge (face-major order).
-    ecount : (3m,) int64
-        How many faces use that edge.
-    """
-    m = len(f)
-    he = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    ekey = he[:, 0] * np.int64(n_vertices) + he[:, 1]
-    order = np.argsort(ekey, kind="stable")
-    ks = ekey[order]
-    uniq, start, cnt = np.unique(ks, return_index=True, return_counts=True)
-    two = cnt == 2
-    fa = order[start[two]] // 3
-    fb = order[start[two] + 1] // 3
-    ecount = np.empty(3 * m, dtype=np.int64)
-    ecount[order] = np.repeat(cnt, cnt)
-    return fa, fb, ekey, ecount
-
-
 def _components(mask: np.ndarray, fa: np.ndarray, fb: np.ndarray) -> tuple[int, np.ndarray]:
     m = len(mask)
     ok = mask[fa] & mask[fb]
@@ -256,46 +244,58 @@ def _components(mask: np.ndarray, fa: np.ndarray, fb: np.ndarray) -> tuple[int, 
     return k, lab
 
 
-def _boundary_stats(f: np.ndarray, n: int) -> tuple[int, int, int]:
+def _boundary_stats(f: np.ndarray, n: int, topology: EdgeTopology | None = None) -> tuple[int, int, int]:
     """(euler characteristic, boundary loops, non-manifold boundary vertices) of faces f."""
     if len(f) == 0:
         return 0, 0, 0
-    used = np.unique(f)
-    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    key = e[:, 0] * np.int64(n) + e[:, 1]
-    uk, cnt = np.unique(key, return_counts=True)
-    chi = len(used) - len(uk) + len(f)
-    be = uk[cnt == 1]
-    bv = np.concatenate([be // n, be % n])
+    topo = edge_topology(f, n) if topology is None else topology
+    n_used = len(sorted_unique(f))
+    chi = n_used - len(topo.edges) + len(f)
+    be = topo.edges[topo.count == 1]
+    bv = be.ravel()
     deg = np.bincount(bv, minlength=n)
     pinch = int((deg > 2).sum())
     if len(be) == 0:
         return chi, 0, pinch
-    g = sp.coo_matrix((np.ones(len(be)), (be // n, be % n)), shape=(n, n))
+    g = sp.coo_matrix((np.ones(len(be)), (be[:, 0], be[:, 1])), shape=(n, n))
     k, lab = csgraph.connected_components(g, directed=False)
-    loops = len(np.unique(lab[np.unique(bv)]))
+    loops = len(sorted_unique(lab[bv]))
     return chi, loops, pinch
 
 
-def is_disk(faces: np.ndarray, n_vertices: int) -> bool:
+def is_disk(faces: np.ndarray, n_vertices: int, topology: EdgeTopology | None = None) -> bool:
     """True when the faces form one manifold disk: chi = 1, one boundary loop, no pinches,
-    every edge used by at most two faces."""
+    every edge used by at most two faces.  ``topology``: :func:`edge_topology` of ``faces``,
+    if known."""
     f = np.asarray(faces, dtype=np.int64)
-    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    _, cnt = np.unique(e[:, 0] * np.int64(n_vertices) + e[:, 1], return_counts=True)
-    if (cnt > 2).any():
+    if len(f) == 0:
         return False
-    chi, loops, pinch = _boundary_stats(f, n_vertices)
+    topo = edge_topology(f, n_vertices) if topology is None else topology
+    if (topo.count > 2).any():
+        return False
+    chi, loops, pinch = _boundary_stats(f, n_vertices, topo)
     return chi == 1 and loops == 1 and pinch == 0
 
 
 def _clean_faces(
-    f: np.ndarray, n: int, keep_f: np.ndarray, max_chord_part: float = 0.1, max_iter: int = 12
+    f: np.ndarray,
+    n: int,
+    keep_f: np.ndarray,
+    topo: EdgeTopology,
+    max_chord_part: float = 0.1,
+    max_iter: int = 12,
 ) -> np.ndarray:
-    """Grow / shrink a face selection of a disk until it is a disk itself."""
-    fa, fb, ekey, ecount = _face_graph(f, n)
-    on_bnd_face = (ecount == 1).reshape(-1, 3).any(axis=1)
-    vb = boundary_vertex_mask(f, n)
+    """Grow / shrink a face selection of a disk until it is a disk itself.
+
+    Edge use counts of the selection are bincounts over the disk's half-edge -> edge
+    map (no sorting per iteration)."""
+    fa, fb, pair_edge = topo.face_pairs()
+    he_edge = topo.he_edge.reshape(-1, 3)
+    E = topo.edges
+    k_e = len(E)
+    on_bnd_face = (topo.count[he_edge] == 1).any(axis=1)
+    vb = topo.boundary_vertices(n)
+    touches_bnd = on_bnd_face | vb[f].any(axis=1)
     keep = keep_f.copy()
     for _ in range(max_iter):
         changed = False
@@ -303,7 +303,7 @@ def _clean_faces(
         k, lab = _components(~keep, fa, fb)
         if k:
             reach = np.zeros(k + 1, dtype=bool)
-            reach[lab[(~keep) & (on_bnd_face | vb[f].any(axis=1))]] = True
+            reach[lab[(~keep) & touches_bnd]] = True
             hole = (~keep) & ~reach[lab]
             if hole.any():
                 keep |= hole
@@ -318,12 +318,9 @@ def _clean_faces(
                 keep &= ~drop
                 changed = True
         # 3. pinch vertices (boundary passes twice): put their removed faces back
-        sub = f[keep]
-        he = np.sort(sub[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        key = he[:, 0] * np.int64(n) + he[:, 1]
-        uk, cnt = np.unique(key, return_counts=True)
-        be = uk[cnt == 1]
-        deg = np.bincount(np.concatenate([be // n, be % n]), minlength=n)
+        cnt = np.bincount(he_edge[keep].ravel(), minlength=k_e)
+        be = E[cnt == 1]
+        deg = np.bincount(be.ravel(), minlength=n)
         pinch = deg > 2
         if pinch.any():
             add = (~keep) & pinch[f].any(axis=1)
@@ -333,12 +330,10 @@ def _clean_faces(
                 continue
         # 4. chords: interior edges of the selection joining two of its boundary vertices
         bmask = np.zeros(n, dtype=bool)
-        bmask[be // n] = True
-        bmask[be % n] = True
-        inter = uk[cnt == 2]
-        chords = inter[bmask[inter // n] & bmask[inter % n]]
-        if len(chords):
-            ok = keep[fa] & keep[fb] & ~np.isin(ekey[3 * fa + _which(f, fa, fb, ekey)], chords)
+        bmask[be.ravel()] = True
+        chord = (cnt == 2) & bmask[E[:, 0]] & bmask[E[:, 1]]
+        if chord.any():
+            ok = keep[fa] & keep[fb] & ~chord[pair_edge]
             m = len(f)
             g = sp.coo_matrix((np.ones(ok.sum()), (fa[ok], fb[ok])), shape=(m, m))
             kk, lab2 = csgraph.connected_components(g, directed=False)
@@ -352,14 +347,6 @@ def _clean_faces(
         if not changed:
             break
     return keep
-
-
-def _which(f: np.ndarray, fa: np.ndarray, fb: np.ndarray, ekey: np.ndarray) -> np.ndarray:
-    """Corner slot (0..2) in face fa of the edge it shares with fb."""
-    ka = ekey.reshape(-1, 3)[fa]
-    kb = ekey.reshape(-1, 3)[fb]
-    hit = (ka[:, :, None] == kb[:, None, :]).any(axis=2)
-    return np.argmax(hit, axis=1)
 
 
 def trim_to_arch(work: WorkMesh, **params: float) -> WorkMesh:
@@ -387,11 +374,12 @@ def trim_to_arch(work: WorkMesh, **params: float) -> WorkMesh:
     """
     v, f = _check(work.vertices, work.faces)
     n = len(v)
-    if not is_disk(f, n):
+    topo = edge_topology(f, n)
+    if not is_disk(f, n, topo):
         return _with_step(work, RepairStep("trim_skipped", 0, "input is not a single disk"))
-    keep_v, info = arch_keep_mask(v, f, **params)  # type: ignore[arg-type]
+    keep_v, info = arch_keep_mask(v, f, topology=topo, **params)  # type: ignore[arg-type]
     keep_f0 = keep_v[f].any(axis=1)
-    keep_f = _clean_faces(f, n, keep_f0)
+    keep_f = _clean_faces(f, n, keep_f0, topo)
     if not keep_f.any() or not is_disk(f[keep_f], n):
         return _with_step(work, RepairStep("trim_skipped", 0, "clean-up did not give a disk"))
     if keep_f.all():
@@ -421,7 +409,7 @@ def trim_to_arch(work: WorkMesh, **params: float) -> WorkMesh:
         faces=remap[nf],
         vertex_map=orig[used],
         face_map=np.asarray(work.face_map, dtype=np.int64)[keep_f],
-        trimmed_vertices=np.unique(np.concatenate([np.asarray(work.trimmed_vertices, np.int64), trimmed])),
+        trimmed_vertices=sorted_unique(np.concatenate([np.asarray(work.trimmed_vertices, np.int64), trimmed])),
         repairs=steps,
     )
 
