@@ -103,10 +103,12 @@ def prepare_scan(
     -------
     PreparedScan
     """
+    from toothseg.curvature import edge_topology as work_edges
     from toothseg.curvature import mean_curvature
     from toothseg.geometry_image import build_geometry_image
     from toothseg.parameterize import harmonic_rectangle
-    from toothseg.repair import edge_topology, repair_topology, validate_scan
+    from toothseg.repair import edge_topology as input_edges
+    from toothseg.repair import repair_topology, validate_scan
     from toothseg.trim import trim_to_arch
 
     settings = settings or PipelineSettings()
@@ -114,15 +116,16 @@ def prepare_scan(
     with clock.stage("load"):
         mesh = _as_mesh(source, settings, file_type)
     with clock.stage("repair"):
-        edges = edge_topology(mesh)  # shared by validation and repair
+        edges = input_edges(mesh)  # shared by validation and repair
         validate_scan(mesh, edges=edges)
         work = repair_topology(mesh, edges=edges)
         if settings.trim:
             work = trim_to_arch(work)
     with clock.stage("curvature"):
-        curv = mean_curvature(work.vertices, work.faces)
+        topo = work_edges(work.faces, len(work.vertices))  # shared by curvature and the map
+        curv = mean_curvature(work.vertices, work.faces, topology=topo)
     with clock.stage("parameterize"):
-        param = harmonic_rectangle(work.vertices, work.faces)
+        param = harmonic_rectangle(work.vertices, work.faces, topology=topo)
     with clock.stage("geometry_image"):
         gimage = build_geometry_image(
             work.vertices,
@@ -132,6 +135,21 @@ def prepare_scan(
             shape=(settings.image_height, settings.image_width),
         )
     return PreparedScan(mesh, work, curv, param, gimage, clock.timings)
+
+
+def warm_up() -> None:
+    """Import the heavy numerical modules now, so the first job does not pay for it.
+
+    Workers call this at start-up (pyamg alone costs ~0.15 s to import).
+    """
+    import onnxruntime  # noqa: F401
+    import pyamg  # noqa: F401
+    import scipy.sparse.csgraph  # noqa: F401
+    import scipy.spatial  # noqa: F401
+
+    from toothseg import backproject, fdi, geometry_image, mesh_io, parameterize, refine, trim  # noqa: F401
+
+    mesh_io._import_trimesh()
 
 
 def load_model(

@@ -44,9 +44,11 @@ def _stage_order() -> list[str]:
 def load_model_or_error(settings: ServiceSettings) -> tuple[Any, str | None]:
     """Load the model once per worker process; (model, None) or (None, reason)."""
     try:
-        from toothseg.pipeline import load_model
+        from toothseg.pipeline import load_model, warm_up
 
-        return load_model(settings.model_path, settings), None
+        model = load_model(settings.model_path, settings)
+        warm_up()  # heavy imports now, not in the first job
+        return model, None
     except Exception as exc:  # a broken model must not kill the worker: jobs fail with a reason
         log.error("model could not be loaded: %s", exc)
         return None, f"{type(exc).__name__}: {exc}"
