@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from toothseg.errors import InvalidMeshError
+from toothseg.types import check_mesh_arrays
 
 __all__ = [
     "cotangent_laplacian",
@@ -139,21 +139,7 @@ def edge_topology(faces: np.ndarray, n_vertices: int) -> EdgeTopology:
     return EdgeTopology(np.stack([uk // n, uk % n], axis=1), he_edge, count, order)
 
 
-def _check(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise InvalidMeshError(f"vertices must have shape (n, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
-        raise InvalidMeshError(f"faces must have shape (m, 3) with m > 0, got {f.shape}")
-    if not np.issubdtype(f.dtype, np.integer):
-        raise InvalidMeshError(f"faces must be integers, got dtype {f.dtype}")
-    f = f.astype(np.int64, copy=False)
-    if f.min() < 0 or f.max() >= v.shape[0]:
-        raise InvalidMeshError(f"face indices must lie in [0, {v.shape[0]}), got [{f.min()}, {f.max()}]")
-    if not np.isfinite(v).all():
-        raise InvalidMeshError("vertices contain NaN or infinite coordinates")
-    return v, f
+_check = check_mesh_arrays  # kept under this name for parameterize / trim
 
 
 def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:

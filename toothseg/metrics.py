@@ -21,6 +21,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from toothseg.errors import InvalidMeshError, ToothSegError
+from toothseg.types import check_mesh_arrays
 
 __all__ = [
     "face_labels_from_vertex_labels",
@@ -38,22 +39,7 @@ __all__ = [
 # --------------------------------------------------------------------------- validation
 
 
-def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise InvalidMeshError(f"vertices must have shape (n, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
-        raise InvalidMeshError(f"faces must have shape (m, 3) with m > 0, got {f.shape}")
-    if not np.issubdtype(f.dtype, np.integer):
-        raise InvalidMeshError(f"faces must be integer indices, got dtype {f.dtype}")
-    if f.min() < 0 or f.max() >= v.shape[0]:
-        raise InvalidMeshError(
-            f"face indices must lie in [0, {v.shape[0] - 1}], got [{f.min()}, {f.max()}]"
-        )
-    if not np.all(np.isfinite(v)):
-        raise InvalidMeshError("vertices contain NaN or infinite coordinates")
-    return v, f.astype(np.int64, copy=False)
+_check_mesh = check_mesh_arrays
 
 
 def _check_labels(labels: Any, length: int, name: str) -> np.ndarray:

@@ -59,6 +59,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components, dijkstra, maximum_flow
 
 from toothseg.errors import InvalidMeshError, ToothSegError
+from toothseg.types import check_mesh_arrays
 
 __all__ = [
     "refine",
@@ -81,20 +82,8 @@ _INT_BUDGET = 2**30
 def _check_inputs(
     vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray, curvature: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise InvalidMeshError(f"vertices must have shape (n, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
-        raise InvalidMeshError(f"faces must have shape (m, 3) with m > 0, got {f.shape}")
-    if not np.issubdtype(f.dtype, np.integer):
-        raise InvalidMeshError(f"faces must be integer indices, got dtype {f.dtype}")
-    f = f.astype(np.int64, copy=False)
+    v, f = check_mesh_arrays(vertices, faces)
     n = v.shape[0]
-    if f.min() < 0 or f.max() >= n:
-        raise InvalidMeshError(f"face indices must lie in [0, {n - 1}], got [{f.min()}, {f.max()}]")
-    if not np.isfinite(v).all():
-        raise InvalidMeshError("vertices contain NaN or infinite coordinates")
     inst = np.asarray(instances)
     if inst.shape != (n,):
         raise ToothSegError(f"instances must have shape ({n},), got {inst.shape}")

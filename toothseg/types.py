@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from toothseg.errors import InvalidMeshError
+
 
 @dataclass
 class Mesh:
@@ -76,3 +78,39 @@ class WorkMesh:
     face_map: np.ndarray
     trimmed_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     repairs: list[RepairStep] = field(default_factory=list)
+
+
+def check_mesh_arrays(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a triangle mesh given as arrays; the one check every stage uses.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int
+        ``m > 0``, every index in ``[0, n)``.
+
+    Returns
+    -------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+
+    Raises
+    ------
+    InvalidMeshError
+        Wrong shapes or dtype, out-of-range indices, NaN or infinite coordinates.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise InvalidMeshError(f"vertices must have shape (n, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
+        raise InvalidMeshError(f"faces must have shape (m, 3) with m > 0, got {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise InvalidMeshError(f"faces must be integer indices, got dtype {f.dtype}")
+    f = f.astype(np.int64, copy=False)
+    n = v.shape[0]
+    if f.min() < 0 or f.max() >= n:
+        raise InvalidMeshError(f"face indices must lie in [0, {n - 1}], got [{f.min()}, {f.max()}]")
+    if not np.isfinite(v).all():
+        raise InvalidMeshError("vertices contain NaN or infinite coordinates")
+    return v, f
