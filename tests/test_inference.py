@@ -124,3 +124,24 @@ def test_checksum_mismatch(tmp_path):
         OnnxSegmenter(path, expected_sha256="0" * 64)
     ok = OnnxSegmenter(path)
     assert OnnxSegmenter(path, expected_sha256=ok.sha256).sha256 == ok.sha256
+
+
+def test_islands_measured_by_surface_area():
+    from toothseg.inference import pixel_areas
+
+    # two faces: face 0 is tiny on the surface but covers many pixels, face 1 the reverse
+    v = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [10, 0, 0], [20, 0, 0], [10, 10, 0]], float)
+    f = np.array([[0, 1, 2], [3, 4, 5]])
+    pix2face = np.full((10, 40), -1, np.int64)
+    pix2face[:, :30] = 0  # 300 px for 0.005 mm²
+    pix2face[:, 32:36] = 1  # 40 px for 50 mm²
+    area = pixel_areas(pix2face, v, f)
+    assert area[pix2face == 0].sum() == pytest.approx(0.005)
+    assert area[pix2face == 1].sum() == pytest.approx(50.0)
+    inst = np.where(pix2face == 0, 1, np.where(pix2face == 1, 2, 0)).astype(np.int32)
+    by_pixels = remove_small_islands(inst)
+    by_area = remove_small_islands(inst, weights=area)
+    assert (by_pixels[pix2face == 1] > 0).all() and (by_pixels[pix2face == 0] > 0).all()
+    assert (by_area[pix2face == 0] == 0).all() and (by_area[pix2face == 1] > 0).all()
+    with pytest.raises(ValueError, match="weights"):
+        remove_small_islands(inst, weights=area[:5])

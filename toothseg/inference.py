@@ -23,6 +23,7 @@ __all__ = [
     "file_sha256",
     "mask_to_instances",
     "oracle_instances",
+    "pixel_areas",
     "remove_small_islands",
     "shrink_instances",
 ]
@@ -134,22 +135,31 @@ class OnnxSegmenter:
         out = self._session.run(["logits"], {"image": x.astype(np.float32)})[0]
         return np.asarray(out[0], dtype=np.float32)
 
-    def predict(self, image: np.ndarray) -> np.ndarray:
+    def predict(self, image: np.ndarray, pixel_area: np.ndarray | None = None) -> np.ndarray:
         """Tooth instances at the resolution of ``image``.
+
+        Parameters
+        ----------
+        image : (H, W) float32
+        pixel_area : (H, W) float, optional
+            Area per pixel (:func:`pixel_areas`); islands are then measured in mm².
 
         Returns
         -------
         (H, W) int32
-            0 background, 1..k teeth (connected components, islands removed).
+            0 background, 1..k teeth, islands removed (paper 000 §4.1).
         """
         from toothseg.decode import decode_logits
 
         image = np.asarray(image, dtype=np.float32)
         logits = self.logits(image)
-        # decode_logits upsamples the probabilities to the image, then splits teeth
-        # (core-seeded watershed) and drops islands as paper 000 §4.1 does
-        return np.asarray(
-            decode_logits(logits, outputs=self.outputs, out_shape=image.shape), dtype=np.int32
+        # decode_logits upsamples the probabilities to the image and splits teeth
+        # (core-seeded watershed); islands are removed here, by area
+        inst = decode_logits(logits, outputs=self.outputs, out_shape=image.shape, min_fraction=0)
+        if pixel_area is None:
+            return remove_small_islands(np.asarray(inst, np.int32))
+        return remove_small_islands(
+            np.asarray(inst, np.int32), fraction=AREA_ISLAND_FRACTION, weights=pixel_area
         )
 
 
@@ -184,7 +194,46 @@ def mask_to_instances(prob: np.ndarray, threshold: float = 0.5) -> np.ndarray:
     return lab.astype(np.int32)
 
 
-def remove_small_islands(instances: np.ndarray, fraction: float = 0.1, top: int = 16) -> np.ndarray:
+#: island threshold when regions are measured in mm² (see :func:`remove_small_islands`):
+#: a lower incisor next to a repaired handle kept only ~5 % of the mean tooth area
+#: after shrinking (015_L), while model noise islands are a few pixels of flat gum
+AREA_ISLAND_FRACTION = 0.03
+
+
+def pixel_areas(pix2face: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Surface area (mm²) each pixel stands for: its face's area shared by the face's pixels.
+
+    The harmonic map shrinks some teeth (lower incisors, teeth next to a repaired
+    hole) far more than others, so pixel counts are a poor measure of size; the
+    sum of these weights over a mask region is the mesh area it covers.
+
+    Parameters
+    ----------
+    pix2face : (H, W) int64
+        Face per pixel, -1 where none.
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    (H, W) float64
+    """
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces)]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    valid = pix2face >= 0
+    pf = pix2face[valid]
+    count = np.bincount(pf, minlength=len(area))
+    out = np.zeros(pix2face.shape)
+    out[valid] = area[pf] / count[pf]
+    return out
+
+
+def remove_small_islands(
+    instances: np.ndarray,
+    fraction: float = 0.1,
+    top: int = 16,
+    weights: np.ndarray | None = None,
+) -> np.ndarray:
     """Drop mask islands smaller than ``fraction`` × the mean area of the ``top`` largest.
 
     Paper 000 §4.1: a jaw has at most 16 teeth; regions smaller than a tenth of the
@@ -195,6 +244,11 @@ def remove_small_islands(instances: np.ndarray, fraction: float = 0.1, top: int 
     ----------
     instances : (H, W) int
         0 background, positive ids for teeth (an id may have several components).
+    fraction, top : float, int
+    weights : (H, W) float, optional
+        Area of each pixel (see :func:`pixel_areas`); the paper counts pixels, which
+        removes real but strongly shrunk teeth (a lower incisor can cover 20× fewer
+        pixels than a molar), so the pipeline measures regions in mm² instead.
 
     Returns
     -------
@@ -203,6 +257,8 @@ def remove_small_islands(instances: np.ndarray, fraction: float = 0.1, top: int 
     instances = np.asarray(instances)
     if instances.ndim != 2:
         raise ValueError(f"instances must be 2-D, got shape {instances.shape}")
+    if weights is not None and np.shape(weights) != instances.shape:
+        raise ValueError(f"weights must have shape {instances.shape}, got {np.shape(weights)}")
     out = np.zeros(instances.shape, np.int32)
     # Split every id into its 4-connected components, so a stray blob with the
     # id of a real tooth is treated as an island too.
@@ -217,7 +273,8 @@ def remove_small_islands(instances: np.ndarray, fraction: float = 0.1, top: int 
         offset += n
     if offset == 0:
         return out
-    areas = np.bincount(comp.ravel(), minlength=offset + 1)[1:]
+    w = None if weights is None else np.asarray(weights, np.float64).ravel()
+    areas = np.bincount(comp.ravel(), weights=w, minlength=offset + 1)[1:]
     largest = np.sort(areas)[::-1][:top]
     keep = areas >= fraction * largest.mean()
     owner = np.asarray(comp_owner)
@@ -260,7 +317,10 @@ def shrink_instances(instances: np.ndarray, px: int = 2) -> np.ndarray:
 
 
 def oracle_instances(
-    face_instances: np.ndarray, pix2face: np.ndarray, shrink_px: int = 2
+    face_instances: np.ndarray,
+    pix2face: np.ndarray,
+    shrink_px: int = 2,
+    pixel_area: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render known per-face instances into the image and shrink them.
 
@@ -272,6 +332,8 @@ def oracle_instances(
         Face index per pixel, ``-1`` where no face.
     shrink_px : int
         See :func:`shrink_instances`.
+    pixel_area : (H, W) float, optional
+        See :func:`remove_small_islands`.
 
     Returns
     -------
@@ -279,4 +341,7 @@ def oracle_instances(
     """
     face_instances = np.asarray(face_instances)
     img = np.where(pix2face >= 0, face_instances[np.clip(pix2face, 0, None)], 0)
-    return remove_small_islands(shrink_instances(img, shrink_px))
+    shrunk = shrink_instances(img, shrink_px)
+    if pixel_area is None:
+        return remove_small_islands(shrunk)
+    return remove_small_islands(shrunk, fraction=AREA_ISLAND_FRACTION, weights=pixel_area)

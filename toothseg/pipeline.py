@@ -233,7 +233,7 @@ def segment(
     """
     from toothseg.backproject import image_to_faces
     from toothseg.fdi import assign_fdi
-    from toothseg.inference import oracle_instances
+    from toothseg.inference import oracle_instances, pixel_areas
     from toothseg.refine import refine_faces, vertex_labels_from_face_labels
     from toothseg.repair import face_labels_from_vertices, propagate_labels
 
@@ -255,15 +255,16 @@ def segment(
         )
 
     with clock.stage("inference"):
+        area = pixel_areas(gimg.pix2face, work.vertices, work.faces)
         if net is None:
             assert oracle_face_labels is not None
             wl = work_face_labels(work, oracle_face_labels)
             _, wl_inst = np.unique(wl, return_inverse=True)  # 0 stays 0 (gum is the smallest)
             if not np.any(wl == 0):
                 wl_inst = wl_inst + 1
-            mask = oracle_instances(wl_inst.reshape(-1), gimg.pix2face, oracle_shrink_px)
+            mask = oracle_instances(wl_inst.reshape(-1), gimg.pix2face, oracle_shrink_px, area)
         else:
-            mask = net.predict(gimg.image)
+            mask = net.predict(gimg.image, pixel_area=area)
     with clock.stage("backproject"):
         finst = image_to_faces(mask, gimg.pix2face, work.faces)
     with clock.stage("refine"):
