@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -116,12 +115,20 @@ def run_cv(
     e2e: bool = True,
     cfg_overrides: dict[str, Any] | None = None,
     log: Any = None,
+    models_dir: str | Path | None = None,
+    reuse_stale: bool = False,
 ) -> dict[str, Any]:
-    """Patient-wise k-fold CV; returns per-fold and summary metrics."""
+    """Patient-wise k-fold CV; returns per-fold and summary metrics.
+
+    Each fold's model is saved as ``models_dir/fold{f}.onnx`` (default
+    ``<cache>/../cv``) so the end-to-end evaluation can be rerun with
+    :func:`end_to_end`.
+    """
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
     data_dir = Path(data_dir)
     cdir = Path(cache) if cache is not None else default_cache_dir()
-    paths = build_cache(data_dir, cdir)
+    paths = build_cache(data_dir, cdir, reuse_stale=reuse_stale)
+    mdir = Path(models_dir) if models_dir is not None else cdir.parent / "cv"
     arr = load_arrays(paths)
     syn = load_arrays(build_synthetic_cache(synthetic, cdir, seed=seed)) if synthetic else None
     folds = patient_folds(arr.patients, k, seed)
@@ -141,16 +148,17 @@ def run_cv(
         log(f"fold {f}: {len(tr_idx)} real train scans, {len(va_idx)} validation scans")
         net, summ = train_arrays(tr, va, cfg, log=log)
         row: dict[str, Any] = {"fold": f, "val_names": va.names, **summ}
+        from toothseg.training.export import export_onnx
+
+        onnx_path = mdir / f"fold{f}.onnx"
+        export_onnx(net, onnx_path, cfg.outputs, scale=cfg.scale, verify=False,
+                    extra={"cv_fold": f"{f}/{k}", "cv_val": ",".join(va.names)})
+        row["model"] = str(onnx_path)
         if e2e:
             try:
-                from toothseg.training.export import export_onnx
-
-                with tempfile.TemporaryDirectory() as td:
-                    onnx_path = Path(td) / f"fold{f}.onnx"
-                    export_onnx(net, onnx_path, cfg.outputs, scale=cfg.scale, verify=False)
-                    row["e2e"] = end_to_end(onnx_path, data_dir, va.names)
-            except ImportError as exc:
-                log(f"end-to-end metrics unavailable: {exc}")
+                row["e2e"] = end_to_end(onnx_path, data_dir, va.names)
+            except Exception as exc:  # the pipeline may be mid-change; keep the pixel metrics
+                log(f"end-to-end metrics unavailable: {type(exc).__name__}: {exc}")
         res["folds"].append(row)
         log(json.dumps({k_: v for k_, v in row.items() if k_ not in ("val_names", "e2e")}, default=str))
     return res
@@ -212,11 +220,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cache", default=None)
     p.add_argument("--synthetic", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-e2e", action="store_true")
+    p.add_argument("--models-dir", default=None, help="where fold models are saved")
+    p.add_argument("--reuse-stale-cache", action="store_true",
+                   help="reuse cached images built by older pipeline code (development only)")
     p.add_argument("--out", default=None, help="markdown results file")
     p.add_argument("--json", default=None, help="raw results JSON")
     a = p.parse_args(argv)
-    res = run_cv(a.data_dir, a.folds, a.run, a.minutes, a.cache, a.synthetic, a.seed, not a.no_e2e)
+    res = run_cv(
+        a.data_dir, a.folds, a.run, a.minutes, a.cache, a.synthetic, a.seed, not a.no_e2e,
+        cfg_overrides={"threads": a.threads}, models_dir=a.models_dir, reuse_stale=a.reuse_stale_cache,
+    )
     summ = summarize(res)
     print(json.dumps(summ, indent=1))
     cmd = "python -m toothseg.training.cv " + " ".join(argv if argv is not None else sys.argv[1:])

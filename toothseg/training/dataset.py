@@ -372,12 +372,21 @@ def build_example(mesh: Any, face_labels: np.ndarray, settings: Any = None) -> d
     return {"image": image, "fdi": fdi, "fill": np.asarray(fill, np.float32), **tg}
 
 
-def cache_scan(rec: ScanRecord, cache_dir: Path, settings: Any = None) -> Path:
-    """Build (or reuse) the cache file of one scan; returns its path."""
+def cache_scan(rec: ScanRecord, cache_dir: Path, settings: Any = None, reuse_stale: bool = False) -> Path:
+    """Build (or reuse) the cache file of one scan; returns its path.
+
+    ``reuse_stale`` takes the newest cache file of the same scan name even when the
+    pipeline code changed since (development convenience; the default rebuilds).
+    """
     key = _sha([rec.mesh_path, rec.label_path])
     out = Path(cache_dir) / f"{rec.name}-{key}.npz"
     if out.exists():
         return out
+    if reuse_stale:
+        old = sorted(Path(cache_dir).glob(f"{rec.name}-*.npz"), key=lambda p: p.stat().st_mtime)
+        old = [p for p in old if ".tmp." not in p.name]
+        if old:
+            return old[-1]
     mesh = load_scan_mesh(rec.mesh_path)
     lab = read_labels(rec.label_path, mesh.n_vertices, mesh.n_faces)
     fl = lab["face_labels"]
@@ -410,6 +419,7 @@ def build_cache(
     settings: Any = None,
     progress: Callable[[int, int, str], None] | None = None,
     skip_failures: bool = False,
+    reuse_stale: bool = False,
 ) -> list[Path]:
     """Cache every scan of a folder (validated first, so bad labels fail fast).
 
@@ -420,6 +430,8 @@ def build_cache(
         Default :func:`default_cache_dir`.
     settings : PipelineSettings or None
     progress : callable(done, total, name) or None
+    reuse_stale : bool
+        See :func:`cache_scan`.
     skip_failures : bool
         If True, scans the pipeline rejects are skipped (reported through
         ``progress`` with name ``"FAILED:<name>"``) instead of raising.
@@ -433,7 +445,7 @@ def build_cache(
     paths = []
     for i, rec in enumerate(recs):
         try:
-            paths.append(cache_scan(rec, cdir, settings))
+            paths.append(cache_scan(rec, cdir, settings, reuse_stale))
             tag = rec.name
         except DatasetError:
             if not skip_failures:
