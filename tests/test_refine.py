@@ -335,3 +335,26 @@ def test_refine_faces_bad_inputs_raise() -> None:
         vertex_labels_from_face_labels(f, -np.ones(len(f), int), len(v))
     with pytest.raises(ToothSegError):
         vertex_labels_from_face_labels(f, np.zeros(3, int), len(v))
+
+
+def test_merge_fragments_joins_slivers_and_caps_tooth_count() -> None:
+    from toothseg.refine import merge_fragments
+
+    # a strip of 40 unit squares (80 faces) in a row: teeth of 4 squares each,
+    # tooth 4 split into a big part and a one-square sliver with its own id
+    nx = 40
+    xs, ys = np.meshgrid(np.arange(nx + 1, dtype=float), [0.0, 1.0], indexing="ij")
+    v = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)])
+    idx = np.arange((nx + 1) * 2).reshape(nx + 1, 2)
+    f = np.concatenate(
+        [np.column_stack([idx[:-1, 0], idx[1:, 0], idx[1:, 1]]), np.column_stack([idx[:-1, 0], idx[1:, 1], idx[:-1, 1]])]
+    )
+    square = np.concatenate([np.arange(nx), np.arange(nx)])
+    lab = (square // 8 + 1).astype(np.int32)  # 5 teeth of 8 squares
+    lab[square == 31] = 99  # one-square sliver of tooth 4 (squares 24..31)
+    out = merge_fragments(v, f, lab)
+    assert (out[square == 31] == 4).all()
+    assert set(np.unique(out)) == set(range(1, 6))
+    capped = merge_fragments(v, f, lab, max_teeth=4)
+    assert len(np.unique(capped[capped > 0])) == 4
+    assert (capped[square == 31] == 4).all()  # merged before the cap

@@ -234,7 +234,7 @@ def segment(
     from toothseg.backproject import image_to_faces
     from toothseg.fdi import assign_fdi
     from toothseg.inference import oracle_instances, pixel_areas
-    from toothseg.refine import refine_faces, vertex_labels_from_face_labels
+    from toothseg.refine import merge_fragments, refine_faces, vertex_labels_from_face_labels
     from toothseg.repair import face_labels_from_vertices, propagate_labels
 
     if jaw not in ("auto", "upper", "lower"):
@@ -273,6 +273,7 @@ def segment(
             finst = refine_faces(
                 work.vertices, work.faces, finst, prep.curvature, capacity=settings.capacity, on="faces"
             )
+        finst = merge_fragments(work.vertices, work.faces, finst)
         inst = vertex_labels_from_face_labels(work.faces, finst, len(work.vertices))
     with clock.stage("fdi"):
         inst_full = propagate_labels(mesh, work, inst)

@@ -855,3 +855,68 @@ def refine_faces(
     if smooth:
         res = _fill_spikes(res, g.nbr)
     return res.astype(np.int32)
+
+
+def merge_fragments(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    face_instances: np.ndarray,
+    fraction: float = 0.2,
+    max_teeth: int = 16,
+) -> np.ndarray:
+    """Merge tooth fragments into their neighbour, and keep at most ``max_teeth`` teeth.
+
+    An instance whose surface area is below ``fraction`` × the median tooth area is
+    a fragment (an over-split molar, a sliver the mask left behind): it joins the
+    tooth it shares the most mesh edges with, or becomes gum when it touches no
+    tooth.  If more than ``max_teeth`` instances remain (one jaw has at most 16
+    teeth), the smallest become gum.  Numbering needs this: a side can hold at
+    most 8 teeth.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    face_instances : (m,) int
+        0 = gum, positive ids for teeth.
+    fraction : float
+    max_teeth : int
+
+    Returns
+    -------
+    (m,) int32
+        Same ids (a merged fragment takes its neighbour's id).
+    """
+    v, f = check_mesh_arrays(vertices, faces)
+    lab = np.asarray(face_instances).astype(np.int64).copy()
+    if lab.shape != (len(f),):
+        raise ToothSegError(f"face_instances must have shape ({len(f)},), got {lab.shape}")
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    g = dual_graph(v, f)
+    for _ in range(4):  # a fragment may merge into another fragment first
+        ids = np.unique(lab[lab > 0])
+        if ids.size == 0:
+            break
+        size = np.bincount(lab, weights=area, minlength=int(ids.max()) + 1)
+        small = ids[size[ids] < fraction * float(np.median(size[ids]))]
+        if small.size == 0:
+            break
+        la, lb = lab[g.fa], lab[g.fb]
+        cross = (la != lb) & (la > 0) & (lb > 0)
+        a = np.concatenate([la[cross], lb[cross]])
+        b = np.concatenate([lb[cross], la[cross]])
+        changed = False
+        for s in small.tolist():
+            nb = b[a == s]
+            nb = nb[~np.isin(nb, small)] if np.any(~np.isin(nb, small)) else nb
+            lab[lab == s] = int(np.bincount(nb).argmax()) if nb.size else 0
+            changed = True
+        if not changed:
+            break
+    ids = np.unique(lab[lab > 0])
+    if ids.size > max_teeth:
+        size = np.bincount(lab, weights=area, minlength=int(ids.max()) + 1)
+        drop = ids[np.argsort(size[ids])[: ids.size - max_teeth]]
+        lab[np.isin(lab, drop)] = 0
+    return lab.astype(np.int32)
