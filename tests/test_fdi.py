@@ -11,7 +11,15 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from toothseg.errors import InvalidMeshError
-from toothseg.fdi import assign_fdi, fdi_color, occlusal_and_anterior, valid_fdi_codes
+from toothseg.fdi import (
+    PALATE_THRESHOLD,
+    assign_fdi,
+    assign_fdi_details,
+    fdi_color,
+    occlusal_and_anterior,
+    palate_coverage,
+    valid_fdi_codes,
+)
 from toothseg.synthetic import SyntheticJaw, make_jaw
 
 
@@ -122,7 +130,8 @@ def test_fdi_colors() -> None:
 
 
 def _load(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, str]:
-    m = trimesh.load(path, process=False)
+    m = trimesh.load(path, process=False, force="mesh")
+    assert isinstance(m, trimesh.Trimesh)
     d = json.loads(path.with_suffix(".json").read_text())
     return (
         np.asarray(m.vertices, np.float64),
@@ -136,7 +145,7 @@ def _load(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, s
 @pytest.mark.real_data
 @pytest.mark.slow
 def test_real_scans_accuracy(iosseg_dir: Path) -> None:
-    """Ground-truth instances of all 120 scans -> FDI; measured 96.4 % teeth, 120/120 jaws."""
+    """Ground-truth instances of all 120 scans -> FDI; measured 97.3 % teeth, 108/120 scans, 120/120 jaws."""
     n_ok = n_teeth = n_jaw = n_scans = 0
     for ply in sorted(iosseg_dir.glob("*.ply")):
         v, f, inst, lab, jaw = _load(ply)
@@ -163,3 +172,52 @@ def test_real_scans_rotation_invariant(iosseg_dir: Path, name: str) -> None:
         rot = Rotation.random(random_state=100 + k).as_matrix()
         moved = v @ rot.T + np.array([30.0, -12.0, 5.0]) * (k + 1)
         assert assign_fdi(moved, f, inst) == ref
+
+
+def test_palate_cue_synthetic_lower_has_open_tongue_space() -> None:
+    """make_jaw has no palate: the inside of the arch is empty in any pose."""
+    for which in ("lower", "upper"):
+        j = make_jaw(which, n_faces=12000, seed=2, rotate=True)
+        cov = palate_coverage(j.mesh.vertices, j.mesh.faces, j.instances)
+        assert 0.0 <= cov < PALATE_THRESHOLD
+    j = make_jaw("lower", n_faces=5000, seed=0)
+    assert np.isnan(palate_coverage(j.mesh.vertices, j.mesh.faces, np.zeros(j.mesh.n_vertices, np.int64)))
+
+
+def test_fragment_instance_is_dropped_not_shifting() -> None:
+    """A tiny extra instance (a fragment on the gum) must not renumber the real teeth."""
+    j = make_jaw("lower", n_faces=12000, seed=1, rotate=True)
+    truth = _truth(j)
+    inst = j.instances.copy()
+    gum = np.where(inst == 0)[0]
+    # a small gum patch (10 vertices nearest a gum vertex beside a central incisor)
+    t31 = [k for k, v in truth.items() if v == 31][0]
+    c = j.mesh.vertices[inst == t31].mean(axis=0)
+    g = gum[np.argsort(np.linalg.norm(j.mesh.vertices[gum] - c, axis=1))[:10]]
+    inst[g] = inst.max() + 1
+    got_jaw, fdi = assign_fdi(j.mesh.vertices, j.mesh.faces, inst)
+    assert got_jaw == "lower"
+    assert {k: fdi.get(k) for k in truth} == truth
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("name", ["009_L", "009_U", "071_L", "071_U", "078_L", "019_U"])
+def test_palate_cue_real_scans(iosseg_dir: Path, name: str) -> None:
+    """Upper scans cover the inside of the arch (palate), lower ones leave it open; any pose."""
+    v, f, inst, _, jaw = _load(iosseg_dir / f"{name}.ply")
+    cov = palate_coverage(v, f, inst)
+    assert (cov > PALATE_THRESHOLD) == (jaw == "upper")
+    rot = Rotation.random(random_state=7).as_matrix()
+    assert palate_coverage(v @ rot.T + 11.0, f, inst) == pytest.approx(cov, abs=0.03)
+    d = assign_fdi_details(v, f, inst)
+    assert d.jaw == jaw and d.costs["palate"] == pytest.approx(cov)
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("name", ["009_L", "069_L", "072_L"])
+def test_real_scans_numbered_in_order(iosseg_dir: Path, name: str) -> None:
+    """Mixed dentition (molar-shaped tooth 5) is numbered in order like the annotators do."""
+    v, f, inst, lab, jaw = _load(iosseg_dir / f"{name}.ply")
+    got_jaw, fdi = assign_fdi(v, f, inst)
+    truth = {int(i): int(np.bincount(lab[inst == i]).argmax()) for i in np.unique(inst[inst > 0])}
+    assert got_jaw == jaw and fdi == truth

@@ -27,15 +27,28 @@ Steps
    centres against the expected gap (a gap about one tooth wider than expected
    is a missing tooth), (c) each tooth's width against its expected width, and
    a small penalty per skipped position (a missing tooth is rarer than an
-   absent third molar).  A global scale of the width table (0.85–1.2) and a
-   shift of the midline (±3 mm) are searched jointly.
-4. **Upper or lower** (``jaw="auto"``).  The tables of the two jaws differ
-   strongly in the anterior teeth (upper central incisor about 8.6 mm wide and
-   wider than the lateral; lower central about 5.4 mm and narrower than the
-   lateral; upper first molar narrower than the lower one), so step 3 is run
-   with both tables and the jaw whose table explains the widths and gaps at the
-   lower cost wins.  This depends only on intrinsic distances, so it does not
-   depend on the pose.
+   absent third molar).  An instance may also be left unnumbered at
+   ``DROP_COST`` (fragments and extra instances of a predicted segmentation,
+   which would otherwise shift the numbering or leave no feasible labelling
+   with nine "teeth" on a side).  A global scale of the width table and a
+   shift of the midline are searched jointly.
+   A second, whole-scan hypothesis numbers every side **in order** (1, 2, 3, …
+   without gaps, at most ``IN_ORDER_MAX`` teeth) against a mixed-dentition
+   table whose position 5 is molar-shaped (deciduous second molar), at a prior
+   cost ``IN_ORDER_COST``: the 3D-IOSSeg annotators number children's teeth
+   (and some missing premolars) this way, so a molar right after one premolar
+   is 5, not 6 after an inserted gap.
+4. **Upper or lower** (``jaw="auto"``), two cues combined in one vote:
+   (a) the tables of the two jaws differ strongly in the anterior teeth
+   (upper central incisor about 8.6 mm wide and wider than the lateral; lower
+   central about 5.4 mm and narrower than the lateral), so step 3 is run with
+   both tables and the cost difference is one term; (b) the **palate**
+   (:func:`palate_coverage`): upper scans cover the inside of the arch, lower
+   scans leave the tongue space open, so ``PALATE_WEIGHT * (PALATE_THRESHOLD -
+   coverage)`` is added (positive = lower).  Both depend only on intrinsic
+   distances and the arch frame, not on the pose.  On the 120 labelled scans
+   each cue alone is 120/120 with ground-truth, oracle-mask and model instances
+   (palate coverage: upper >= 0.82, lower <= 0.72).
 5. **Sides.**  ``superior`` is the occlusal direction for a lower jaw and its
    opposite for an upper jaw; the patient's right is
    ``anterior x superior``.  Quadrants: upper right 1, upper left 2, lower
@@ -46,6 +59,7 @@ Steps
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -62,6 +76,7 @@ __all__ = [
     "assign_fdi_details",
     "fdi_color",
     "occlusal_and_anterior",
+    "palate_coverage",
     "valid_fdi_codes",
 ]
 
@@ -93,6 +108,23 @@ WIDTH_CAP = 8.8  # cap of one tooth's width cost (robust to fragments / deciduou
 SKIP_COST = np.array([3.6, 3.2, 3.9, 1.3, 1.3, 7.3, 4.0, 0.0])
 EIGHT_COST = 1.0  # extra cost of position 8 (third molars are often absent)
 SCALES = np.arange(0.88, 1.1201, 0.02)
+
+#: Widths (mm) of positions 1..8 when a side is numbered in order with a molar-shaped
+#: tooth at position 5: the mixed dentition of children (deciduous first / second
+#: molars in positions 4 / 5, textbook lower 7.7 / 9.9, upper 7.3 / 9.0 mm), which the
+#: 3D-IOSSeg annotators number 1..6 like permanent teeth (also used for a missing
+#: premolar numbered in order).  Positions 1-3 and 6-8 are the permanent table.
+IN_ORDER_WIDTH: dict[str, np.ndarray] = {
+    "upper": np.array([8.22, 6.97, 7.71, 7.3, 9.6, 10.13, 9.58, 8.52]),
+    "lower": np.array([5.27, 5.94, 6.83, 7.5, 10.4, 10.79, 10.35, 9.5]),
+}
+PALATE_MARGIN = 8.0  # mm lingual of the arch parabola where the palate cue starts
+PALATE_THRESHOLD = 0.77  # palate coverage between the lower (<= 0.72) and upper (>= 0.82) scans
+PALATE_WEIGHT = 40.0  # numbering-cost units per unit of palate coverage in the jaw vote
+DROP_COST = 12.0  # cost of leaving an instance unnumbered (a fragment or an extra instance)
+IN_ORDER_MAX = 6  # the in-order hypothesis numbers at most this many teeth per side
+IN_ORDER_COST = 4.0  # prior cost of the in-order hypothesis for the whole scan
+
 MIDLINE_RANGE = 8.0  # mm, candidate midlines around the apex
 TAU_SHIFT = 4.2  # mm, prior on the midline's distance from the apex
 
@@ -315,13 +347,72 @@ def _tooth_intervals(
     return out
 
 
+def palate_coverage(
+    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray, frame: ArchFrame | None = None
+) -> float:
+    """Fraction (0..1) of the area inside the dental arch that the scan's surface covers.
+
+    Upper scans include the palate, which spans the inside of the U between the
+    molars; lower scans have an open tongue space there (at most a thin lingual gum
+    rim).  The region is the part of the occlusal plane more than
+    ``PALATE_MARGIN`` mm lingual of the arch parabola and anterior to the most
+    posterior tooth centroid; it is sampled on a 1 mm grid, and a cell counts as
+    covered when a face centroid projects into it.  Uses only the pose of the arch,
+    so it does not depend on the orientation of the scan or on tooth widths.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    instances : (n,) int
+    frame : ArchFrame, optional
+        From :func:`occlusal_and_anterior` (computed when omitted).
+
+    Returns
+    -------
+    float
+        NaN when there are fewer than four teeth (no arch to look inside).
+    """
+    v, f, inst = _validate(vertices, faces, instances)
+    ids = np.unique(inst[inst > 0])
+    if ids.size < 4:
+        return float("nan")
+    fr = frame if frame is not None else occlusal_and_anterior(v, f, inst)
+    a, b, c = fr.coeffs
+    sums = np.zeros((int(inst.max()) + 1, 3))
+    np.add.at(sums, inst, v)
+    cents = sums[ids] / np.bincount(inst, minlength=sums.shape[0])[ids, None]
+    y_back = float(((cents - fr.centre) @ fr.anterior).min())
+    fc = v[f].mean(axis=1) - fr.centre
+    fx, fy = fc @ fr.ex, fc @ fr.anterior
+    xs = np.arange(fr.x0 - 40.0, fr.x0 + 40.0, 1.0)
+    ys = np.arange(y_back, float(a * fr.x0**2 + b * fr.x0 + c), 1.0)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    inside = gy < a * gx * gx + b * gx + c - PALATE_MARGIN
+    if not inside.any():
+        return float("nan")
+    ix = np.floor(fx - xs[0]).astype(np.int64)
+    iy = np.floor(fy - ys[0]).astype(np.int64) if ys.size else ix
+    ok = (ix >= 0) & (ix < xs.size) & (iy >= 0) & (iy < ys.size)
+    hit = np.zeros(gx.shape, dtype=bool)
+    hit[ix[ok], iy[ok]] = True
+    return float((hit & inside).sum() / inside.sum())
+
+
 # ----------------------------------------------------------------------------- step 3
 
 
+def _in_order_centres(jaw: str) -> np.ndarray:
+    """Expected centres of :data:`IN_ORDER_WIDTH`: the permanent spacing rescaled by widths."""
+    wad, win, cad = MD_WIDTH[jaw], IN_ORDER_WIDTH[jaw], ARCH_CENTRE[jaw]
+    steps = np.diff(cad) * (win[1:] + win[:-1]) / (wad[1:] + wad[:-1])
+    return np.concatenate([[cad[0]], cad[0] + np.cumsum(steps)])
+
+
 def _side_dp(
-    centres: np.ndarray, widths: np.ndarray, jaw: str, scale: float
+    centres: np.ndarray, widths: np.ndarray, jaw: str, scale: float, in_order: bool = False
 ) -> tuple[float, list[int]]:
-    """Positions (1..8, increasing) of one side's teeth ordered from the midline, and the cost.
+    """Positions (1..8, increasing; 0 = dropped) of one side's teeth ordered from the midline, and the cost.
 
     Parameters
     ----------
@@ -332,35 +423,55 @@ def _side_dp(
     jaw : str
     scale : float
         Scale of the expected centres and widths.
+    in_order : bool
+        Number the teeth 1, 2, 3, ... without gaps against :data:`IN_ORDER_WIDTH`.
     """
     n = len(centres)
     if n == 0:
         return 0.0, []
-    wt = MD_WIDTH[jaw] * scale
-    expect = ARCH_CENTRE[jaw] * scale  # expected centre of position p (index p-1)
+    if in_order:
+        wt = IN_ORDER_WIDTH[jaw] * scale
+        expect = _in_order_centres(jaw) * scale
+        skip = np.full(8, 1e6)
+    else:
+        wt = MD_WIDTH[jaw] * scale
+        expect = ARCH_CENTRE[jaw] * scale  # expected centre of position p (index p-1)
+        skip = SKIP_COST
     pos = np.arange(8)
-    skip_cum = np.concatenate([[0.0], np.cumsum(SKIP_COST)])  # cost of skipping positions < p
+    skip_cum = np.concatenate([[0.0], np.cumsum(skip)])  # cost of skipping positions < p
     wcost = np.minimum(((widths[:, None] - wt[None, :]) / TAU_WIDTH) ** 2, WIDTH_CAP)
     unary = wcost + EIGHT_COST * (pos[None, :] == 7)
-    dp = ((centres[0] - expect) / TAU_FIRST) ** 2 + skip_cum[pos] + unary[0]
-    back = np.zeros((n, 8), dtype=np.int64)
+    if in_order:
+        unary = unary + np.where(pos[None, :] >= IN_ORDER_MAX, 1e6, 0.0)
+    # dp[i, p]: best cost with tooth i kept at position p; teeth between kept ones are
+    # dropped (fragments, extra instances) at DROP_COST each
+    first = ((centres[:, None] - expect[None, :]) / TAU_FIRST) ** 2
+    dp = DROP_COST * np.arange(n)[:, None] + first + skip_cum[pos][None, :] + unary
+    back = np.full((n, 8, 2), -1, dtype=np.int64)  # (previous kept tooth, its position)
     # cost of skipping the positions strictly between p and p'
     between = skip_cum[pos[None, :]] - skip_cum[np.minimum(pos[:, None] + 1, 8)]
     exp_gap = expect[None, :] - expect[:, None]  # [p, p']
     valid = pos[None, :] > pos[:, None]
     for i in range(1, n):
-        gap = centres[i] - centres[i - 1]
-        trans = ((gap - exp_gap) / TAU_GAP) ** 2 + between
-        trans = np.where(valid, trans, np.inf)
-        tot = dp[:, None] + trans
-        back[i] = np.argmin(tot, axis=0)
-        dp = tot[back[i], pos] + unary[i]
-    last = int(np.argmin(dp))
-    best = float(dp[last])
-    seq = [last]
-    for i in range(n - 1, 0, -1):
-        seq.append(int(back[i, seq[-1]]))
-    return best, [p + 1 for p in seq[::-1]]
+        for j in range(i):
+            gap = centres[i] - centres[j]
+            trans = ((gap - exp_gap) / TAU_GAP) ** 2 + between + DROP_COST * (i - j - 1)
+            tot = np.where(valid, dp[j][:, None] + trans, np.inf)
+            arg = np.argmin(tot, axis=0)
+            cand = tot[arg, pos] + unary[i]
+            better = cand < dp[i]
+            dp[i] = np.where(better, cand, dp[i])
+            back[i, better, 0] = j
+            back[i, better, 1] = arg[better]
+    final = dp + DROP_COST * (n - 1 - np.arange(n))[:, None]
+    ti, tp = np.unravel_index(int(np.argmin(final)), final.shape)
+    k, q = int(ti), int(tp)
+    best = float(final[k, q])
+    out = [0] * n
+    while k >= 0:
+        out[k] = q + 1
+        k, q = int(back[k, q, 0]), int(back[k, q, 1])
+    return best, out
 
 
 def _number(
@@ -390,14 +501,15 @@ def _number(
             sel = np.where(sgn * c > 0)[0]
             order = sel[np.argsort(sgn * c[sel])]
             sides.append((sgn, order))
-        for scale in SCALES:
-            total = prior
+        for scale, in_order in itertools.product(SCALES, (False, True)):
+            total = prior + (IN_ORDER_COST if in_order else 0.0)
             assign: dict[int, tuple[int, int]] = {}
             for sgn, order in sides:
-                cost, posn = _side_dp(sgn * c[order], width[order], jaw, float(scale))
+                cost, posn = _side_dp(sgn * c[order], width[order], jaw, float(scale), in_order)
                 total += cost
                 for k, p in zip(order.tolist(), posn, strict=True):
-                    assign[int(ids[k])] = (int(sgn), p)
+                    if p > 0:
+                        assign[int(ids[k])] = (int(sgn), p)
             if total < best_cost:
                 best_cost = total
                 best = assign
@@ -421,7 +533,15 @@ def assign_fdi_details(
     arcs = _tooth_intervals(frame, v, inst, ids)
     jaws = ("upper", "lower") if jaw == "auto" else (jaw,)
     results = {j: _number(arcs, j) for j in jaws}
-    chosen = min(results, key=lambda j: results[j][0])
+    palate = palate_coverage(v, f, inst, frame) if jaw == "auto" else float("nan")
+    if jaw == "auto":
+        # width / gap fit margin (positive favours lower) plus the palate cue
+        vote = results["upper"][0] - results["lower"][0]
+        if np.isfinite(palate):
+            vote += PALATE_WEIGHT * (PALATE_THRESHOLD - palate)
+        chosen = "lower" if vote > 0 else "upper"
+    else:
+        chosen = jaw
     _, assign = results[chosen]
     # step 5: which side of +x is the patient's right
     superior = frame.occlusal if chosen == "lower" else -frame.occlusal
@@ -436,7 +556,7 @@ def assign_fdi_details(
         jaw=chosen,
         fdi=fdi,
         frame=frame,
-        costs={j: r[0] for j, r in results.items()},
+        costs={**{j: r[0] for j, r in results.items()}, "palate": palate},
         arc=arcs,
     )
 
@@ -454,14 +574,15 @@ def assign_fdi(
     instances : (n,) int
         0 = gum, 1..k = teeth (ids need not be contiguous).
     jaw : {"auto", "upper", "lower"}
-        ``"auto"`` detects the jaw from the tooth widths.
+        ``"auto"`` detects the jaw from the tooth widths and the palate.
 
     Returns
     -------
     jaw : str
         ``"upper"`` or ``"lower"`` (``"lower"`` for ``"auto"`` when there are no teeth).
     fdi : dict of int to int
-        FDI code per instance id (each code used at most once per side and position).
+        FDI code per instance id (each code used at most once); instances judged to be
+        fragments / extras are left out (callers treat them as gum).
 
     Raises
     ------
