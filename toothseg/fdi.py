@@ -453,16 +453,22 @@ def _side_dp(
     exp_gap = expect[None, :] - expect[:, None]  # [p, p']
     valid = pos[None, :] > pos[:, None]
     for i in range(1, n):
-        for j in range(i):
-            gap = centres[i] - centres[j]
-            trans = ((gap - exp_gap) / TAU_GAP) ** 2 + between + DROP_COST * (i - j - 1)
-            tot = np.where(valid, dp[j][:, None] + trans, np.inf)
-            arg = np.argmin(tot, axis=0)
-            cand = tot[arg, pos] + unary[i]
-            better = cand < dp[i]
-            dp[i] = np.where(better, cand, dp[i])
-            back[i, better, 0] = j
-            back[i, better, 1] = arg[better]
+        # all previous kept teeth j < i at once: tot[j, p, p'] (earliest j, then p, wins ties)
+        js = np.arange(i)
+        gap = centres[i] - centres[js]
+        trans = (
+            ((gap[:, None, None] - exp_gap[None]) / TAU_GAP) ** 2
+            + between[None]
+            + DROP_COST * (i - js - 1)[:, None, None]
+        )
+        tot = np.where(valid[None], dp[js][:, :, None] + trans, np.inf).reshape(i * 8, 8)
+        arg = np.argmin(tot, axis=0)
+        cand = tot[arg, pos] + unary[i]
+        better = cand < dp[i]
+        dp[i] = np.where(better, cand, dp[i])
+        jb, pb = np.divmod(arg, 8)
+        back[i, better, 0] = jb[better]
+        back[i, better, 1] = pb[better]
     final = dp + DROP_COST * (n - 1 - np.arange(n))[:, None]
     ti, tp = np.unravel_index(int(np.argmin(final)), final.shape)
     k, q = int(ti), int(tp)
