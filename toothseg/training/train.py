@@ -200,6 +200,20 @@ def train_arrays(
     last_ckpt = time.perf_counter()
     t_start = time.perf_counter() - elapsed
     ema = None
+
+    def snapshot() -> dict[str, Any]:
+        """Everything a resumed run needs (read at call time)."""
+        return {
+            "net": net.state_dict(),
+            "opt": opt.state_dict(),
+            "step": step,
+            "elapsed": elapsed,
+            "history": history,
+            "gen": gen.get_state(),
+            "rng": rng.bit_generator.state,
+            "cfg_key": cfg_key,
+        }
+
     net.train()
     while True:
         frac = step / total_steps if total_steps else elapsed / float(budget_s or 1.0)
@@ -239,36 +253,12 @@ def train_arrays(
             bar.set_postfix(loss=f"{ema:.4f}", step=step)
             history.append({"step": step, "elapsed_s": round(elapsed, 1), "loss": round(ema, 5)})
         if ckpt is not None and now - last_ckpt > cfg.checkpoint_every_s:
-            _save_ckpt(
-                ckpt,
-                {
-                    "net": net.state_dict(),
-                    "opt": opt.state_dict(),
-                    "step": step,
-                    "elapsed": elapsed,
-                    "history": history,
-                    "gen": gen.get_state(),
-                    "rng": rng.bit_generator.state,
-                    "cfg_key": cfg_key,
-                },
-            )
+            _save_ckpt(ckpt, snapshot())
             last_ckpt = now
     bar.close()
     net = net.to(memory_format=torch.contiguous_format).float().eval()  # type: ignore[call-overload]
     if ckpt is not None:
-        _save_ckpt(
-            ckpt,
-            {
-                "net": net.state_dict(),
-                "opt": opt.state_dict(),
-                "step": step,
-                "elapsed": elapsed,
-                "history": history,
-                "gen": gen.get_state(),
-                "rng": rng.bit_generator.state,
-                "cfg_key": cfg_key,
-            },
-        )
+        _save_ckpt(ckpt, snapshot())
     summary: dict[str, Any] = {
         "steps": step,
         "epochs": round(step * cfg.batch / n, 2),
