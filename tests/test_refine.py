@@ -358,3 +358,29 @@ def test_merge_fragments_joins_slivers_and_caps_tooth_count() -> None:
     capped = merge_fragments(v, f, lab, max_teeth=4)
     assert len(np.unique(capped[capped > 0])) == 4
     assert (capped[square == 31] == 4).all()  # merged before the cap
+
+
+def test_crease_curvature_widens_concavity_only_on_fine_meshes() -> None:
+    from toothseg.refine import crease_curvature
+
+    def grid(step: float):
+        n = 21
+        xs, ys = np.meshgrid(np.arange(n) * step, np.arange(n) * step, indexing="ij")
+        v = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)])
+        idx = np.arange(n * n).reshape(n, n)
+        a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+        return v, np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+
+    v, f = grid(0.9)
+    h = np.zeros(len(v))
+    h[220] = -2.0  # one concave vertex in the middle
+    assert np.array_equal(crease_curvature(v, f, h), h)  # coarse: unchanged
+    v, f = grid(0.2)
+    out = crease_curvature(v, f, h)
+    assert out[220] == -2.0  # never less concave than itself
+    ring = np.unique(f[(f == 220).any(axis=1)])
+    ring = ring[ring != 220]
+    assert (out[ring] < 0).all()  # the valley widened to its one-ring
+    far = np.setdiff1d(np.arange(len(v)), np.append(ring, 220))
+    assert (out[far] == 0).all()
+    assert (out <= h).all()

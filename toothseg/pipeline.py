@@ -234,7 +234,12 @@ def segment(
     from toothseg.backproject import image_to_faces
     from toothseg.fdi import assign_fdi
     from toothseg.inference import oracle_instances, pixel_areas
-    from toothseg.refine import merge_fragments, refine_faces, vertex_labels_from_face_labels
+    from toothseg.refine import (
+        crease_curvature,
+        merge_fragments,
+        refine_faces,
+        vertex_labels_from_face_labels,
+    )
     from toothseg.repair import face_labels_from_vertices, propagate_labels
 
     if jaw not in ("auto", "upper", "lower"):
@@ -270,8 +275,9 @@ def segment(
     with clock.stage("refine"):
         # the cut runs on the dual graph, so it lands on mesh edges as the truth does
         if settings.refine and finst.max() > 0:
+            crease = crease_curvature(work.vertices, work.faces, prep.curvature)
             finst = refine_faces(
-                work.vertices, work.faces, finst, prep.curvature, capacity=settings.capacity, on="faces"
+                work.vertices, work.faces, finst, crease, capacity=settings.capacity, on="faces"
             )
         finst = merge_fragments(work.vertices, work.faces, finst)
         inst = vertex_labels_from_face_labels(work.faces, finst, len(work.vertices))

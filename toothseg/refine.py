@@ -920,3 +920,42 @@ def merge_fragments(
         drop = ids[np.argsort(size[ids])[: ids.size - max_teeth]]
         lab[np.isin(lab, drop)] = 0
     return lab.astype(np.int32)
+
+
+def crease_curvature(
+    vertices: np.ndarray, faces: np.ndarray, curvature: np.ndarray, scale_mm: float = 0.5
+) -> np.ndarray:
+    """Mean curvature as the cut should see it: concavity at a physical scale, not per vertex.
+
+    On fine meshes (median edge below ``scale_mm``) the per-vertex estimate is noisy
+    across the one-ring and the cut wobbles by a ring along a crease.  There each
+    vertex takes the more concave of its own value and its one-ring mean, which
+    widens the crease valley to about ``scale_mm``.  Coarser meshes are returned
+    unchanged (measured: at 16k faces / 0.9 mm edges this would cost 0.05 points of
+    oracle accuracy; at 200k faces / 0.25 mm it lowers DCD from 0.040 to 0.028 mm).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    curvature : (n,) float64
+        Signed mean curvature, negative in concavities.
+    scale_mm : float
+
+    Returns
+    -------
+    (n,) float64
+    """
+    v, f = check_mesh_arrays(vertices, faces)
+    h = np.asarray(curvature, np.float64)
+    if h.shape != (len(v),):
+        raise ToothSegError(f"curvature must have shape ({len(v)},), got {h.shape}")
+    edges, _ = mesh_edges(f)
+    length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+    if length.size == 0 or float(np.median(length)) >= scale_mm:
+        return h.copy()
+    a, b = edges[:, 0], edges[:, 1]
+    total = np.bincount(a, weights=h[b], minlength=len(v)) + np.bincount(b, weights=h[a], minlength=len(v))
+    count = np.bincount(a, minlength=len(v)) + np.bincount(b, minlength=len(v))
+    ring = np.divide(total, count, out=h.copy(), where=count > 0)
+    return np.minimum(h, ring)
