@@ -26,6 +26,8 @@ def main() -> None:
     ap.add_argument("--models", default=str(Path.home() / ".cache" / "toothseg" / "cv"))
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--run", type=int, nargs="*", default=None, help="fold indices (default: all with a model)")
+    ap.add_argument("--json", default=None, help="also write the per-scan rows as JSON")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "heldout.md"))
     args = ap.parse_args()
     from toothseg.training.cv import end_to_end, patient_folds
@@ -39,11 +41,14 @@ def main() -> None:
         "",
         f"Rerun: `.venv/bin/python benchmarks/bench_heldout.py` (models from `{args.models}`).",
         "",
-        "| fold | scans | accuracy mean | median | worst | DCD mm mean | teeth found | FDI correct | scans < 93 % |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "Accuracy is Eq. 14 with our FDI numbers; 'segmentation' is the same after matching each",
+        "predicted tooth to its true tooth (what the model + refinement got right, whatever the numbering).",
+        "",
+        "| fold | scans | accuracy mean | median | worst | segmentation mean | worst | DCD mm mean | teeth found | FDI correct | scans < 93 % |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     allrows = []
-    for k in range(args.folds):
+    for k in args.run if args.run is not None else range(args.folds):
         model = Path(args.models) / f"fold{k}.onnx"
         if not model.exists():
             continue
@@ -51,21 +56,35 @@ def main() -> None:
         rows = end_to_end(model, Path(args.data), val)
         allrows += rows
         acc = np.array([r["accuracy"] for r in rows])
+        seg = np.array([r["accuracy_instances"] for r in rows])
         dcd = np.array([r["dcd_mm"] for r in rows if np.isfinite(r["dcd_mm"])])
         found = np.mean([r["teeth_found_iou50"] for r in rows])
         fdi = np.mean([r["fdi_correct"] for r in rows])
         bad = ", ".join(f"{r['name']} {r['accuracy'] * 100:.1f}" for r in rows if r["accuracy"] < 0.93)
         lines.append(
             f"| {k} | {len(rows)} | {acc.mean() * 100:.2f} % | {np.median(acc) * 100:.2f} % | "
-            f"{acc.min() * 100:.2f} % | {dcd.mean():.3f} | {found * 100:.1f} % | {fdi * 100:.1f} % | {bad or '-'} |"
+            f"{acc.min() * 100:.2f} % | {seg.mean() * 100:.2f} % | {seg.min() * 100:.2f} % | "
+            f"{dcd.mean():.3f} | {found * 100:.1f} % | {fdi * 100:.1f} % | {bad or '-'} |"
         )
         for r in rows:
             print(f"fold {k} {r['name']} acc={r['accuracy']:.4f} dcd={r['dcd_mm']:.3f} fdi={r['fdi_correct']:.2f}", flush=True)
     if allrows:
         acc = np.array([r["accuracy"] for r in allrows])
-        lines.append(f"| all | {len(allrows)} | {acc.mean() * 100:.2f} % | {np.median(acc) * 100:.2f} % | {acc.min() * 100:.2f} % | | | | |")
+        seg = np.array([r["accuracy_instances"] for r in allrows])
+        dcd = np.array([r["dcd_mm"] for r in allrows if np.isfinite(r["dcd_mm"])])
+        found = np.mean([r["teeth_found_iou50"] for r in allrows])
+        fdi = np.mean([r["fdi_correct"] for r in allrows])
+        lines.append(
+            f"| all | {len(allrows)} | {acc.mean() * 100:.2f} % | {np.median(acc) * 100:.2f} % | "
+            f"{acc.min() * 100:.2f} % | {seg.mean() * 100:.2f} % | {seg.min() * 100:.2f} % | "
+            f"{dcd.mean():.3f} | {found * 100:.1f} % | {fdi * 100:.1f} % | |"
+        )
     text = "\n".join(lines) + "\n"
     Path(args.out).write_text(text)
+    if args.json:
+        import json
+
+        Path(args.json).write_text(json.dumps(allrows, indent=1))
     print(text)
 
 

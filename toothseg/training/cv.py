@@ -94,6 +94,7 @@ def end_to_end(onnx_path: Path, data_dir: Path, names: list[str]) -> list[dict[s
             {
                 "name": name,
                 "accuracy": float(m["accuracy"]),
+                "accuracy_instances": float(m["accuracy_instances"]),
                 "dcd_mm": float(m["dcd_mm"]),
                 "teeth_found_iou50": float(m["teeth_found_iou50"]),
                 "fdi_correct": float(m["fdi_correct"]),
