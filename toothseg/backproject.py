@@ -9,6 +9,8 @@ spreading over the mesh graph.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -108,7 +110,7 @@ def _check_image(instances_img: np.ndarray, pix2face: np.ndarray, faces: np.ndar
 
 
 def image_to_faces(
-    instances_img: np.ndarray, pix2face: np.ndarray, faces: np.ndarray
+    instances_img: np.ndarray, pix2face: np.ndarray, faces: np.ndarray, graph: Any = None
 ) -> np.ndarray:
     """Per-face instance from an image-space instance mask.
 
@@ -125,6 +127,8 @@ def image_to_faces(
     pix2face : (H, W) int64
         Face shown by each pixel, -1 where no face.
     faces : (m, 3) int64
+    graph : toothseg.refine.DualGraph, optional
+        The mesh's dual graph when the caller has it (saves recomputing the edges).
 
     Returns
     -------
@@ -145,12 +149,16 @@ def image_to_faces(
         lab[known] = uniq[np.argmax(votes[known], axis=1)]
     if known.all():
         return lab.astype(np.int32)
-    from toothseg.refine import mesh_edges
+    if graph is None:
+        from toothseg.refine import mesh_edges
 
-    _, ef = mesh_edges(f)
-    ef = ef[(ef[:, 1] >= 0) & (ef[:, 0] != ef[:, 1])]
+        _, ef = mesh_edges(f)
+        ef = ef[(ef[:, 1] >= 0) & (ef[:, 0] != ef[:, 1])]
+        fa, fb = ef[:, 0], ef[:, 1]
+    else:
+        fa, fb = graph.fa, graph.fb  # the same interior, non-degenerate arcs
     adj = sp.csr_matrix(
-        (np.ones(2 * len(ef), np.int8), (np.r_[ef[:, 0], ef[:, 1]], np.r_[ef[:, 1], ef[:, 0]])),
+        (np.ones(2 * len(fa), np.int8), (np.r_[fa, fb], np.r_[fb, fa])),
         shape=(m, m),
     )
     return propagate_over_graph(lab, known, adj)

@@ -50,6 +50,8 @@ class PreparedScan:
     param : toothseg.parameterize.Parameterization
     gimage : toothseg.geometry_image.GeometryImage
     timings_ms : dict
+    topology : toothseg.curvature.EdgeTopology
+        Edges of the working mesh, computed once.
     """
 
     mesh: Mesh
@@ -58,6 +60,7 @@ class PreparedScan:
     param: Any
     gimage: Any
     timings_ms: dict[str, float] = field(default_factory=dict)
+    topology: Any = None
 
 
 class _Clock:
@@ -134,7 +137,7 @@ def prepare_scan(
             curv,
             shape=(settings.image_height, settings.image_width),
         )
-    return PreparedScan(mesh, work, curv, param, gimage, clock.timings)
+    return PreparedScan(mesh, work, curv, param, gimage, clock.timings, topo)
 
 
 def warm_up() -> None:
@@ -236,6 +239,7 @@ def segment(
     from toothseg.inference import oracle_instances, pixel_areas
     from toothseg.refine import (
         crease_curvature,
+        dual_graph,
         merge_fragments,
         refine_faces,
         vertex_labels_from_face_labels,
@@ -271,15 +275,24 @@ def segment(
         else:
             mask = net.predict(gimg.image, pixel_area=area)
     with clock.stage("backproject"):
-        finst = image_to_faces(mask, gimg.pix2face, work.faces)
+        graph = dual_graph(work.vertices, work.faces)  # shared by the face-level stages
+        finst = image_to_faces(mask, gimg.pix2face, work.faces, graph=graph)
     with clock.stage("refine"):
         # the cut runs on the dual graph, so it lands on mesh edges as the truth does
         if settings.refine and finst.max() > 0:
-            crease = crease_curvature(work.vertices, work.faces, prep.curvature)
-            finst = refine_faces(
-                work.vertices, work.faces, finst, crease, capacity=settings.capacity, on="faces"
+            crease = crease_curvature(
+                work.vertices, work.faces, prep.curvature, edges=prep.topology.edges
             )
-        finst = merge_fragments(work.vertices, work.faces, finst)
+            finst = refine_faces(
+                work.vertices,
+                work.faces,
+                finst,
+                crease,
+                capacity=settings.capacity,
+                on="faces",
+                graph=graph,
+            )
+        finst = merge_fragments(work.vertices, work.faces, finst, graph=graph)
         inst = vertex_labels_from_face_labels(work.faces, finst, len(work.vertices))
     with clock.stage("fdi"):
         inst_full = propagate_labels(mesh, work, inst)

@@ -863,6 +863,7 @@ def merge_fragments(
     face_instances: np.ndarray,
     fraction: float = 0.2,
     max_teeth: int = 16,
+    graph: DualGraph | None = None,
 ) -> np.ndarray:
     """Merge tooth fragments into their neighbour, and keep at most ``max_teeth`` teeth.
 
@@ -881,6 +882,8 @@ def merge_fragments(
         0 = gum, positive ids for teeth.
     fraction : float
     max_teeth : int
+    graph : DualGraph, optional
+        Precomputed :func:`dual_graph` of the mesh.
 
     Returns
     -------
@@ -893,7 +896,7 @@ def merge_fragments(
         raise ToothSegError(f"face_instances must have shape ({len(f)},), got {lab.shape}")
     tri = v[f]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    g = dual_graph(v, f)
+    g = dual_graph(v, f) if graph is None else graph
     for _ in range(4):  # a fragment may merge into another fragment first
         ids = np.unique(lab[lab > 0])
         if ids.size == 0:
@@ -923,7 +926,11 @@ def merge_fragments(
 
 
 def crease_curvature(
-    vertices: np.ndarray, faces: np.ndarray, curvature: np.ndarray, scale_mm: float = 0.5
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    curvature: np.ndarray,
+    scale_mm: float = 0.5,
+    edges: np.ndarray | None = None,
 ) -> np.ndarray:
     """Mean curvature as the cut should see it: concavity at a physical scale, not per vertex.
 
@@ -941,6 +948,8 @@ def crease_curvature(
     curvature : (n,) float64
         Signed mean curvature, negative in concavities.
     scale_mm : float
+    edges : (e, 2) int64, optional
+        The mesh's unique edges, when the caller has them.
 
     Returns
     -------
@@ -950,7 +959,8 @@ def crease_curvature(
     h = np.asarray(curvature, np.float64)
     if h.shape != (len(v),):
         raise ToothSegError(f"curvature must have shape ({len(v)},), got {h.shape}")
-    edges, _ = mesh_edges(f)
+    if edges is None:
+        edges, _ = mesh_edges(f)
     length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
     if length.size == 0 or float(np.median(length)) >= scale_mm:
         return h.copy()
