@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from meshes import grid_faces
 
 from toothseg.backproject import image_to_faces, image_to_vertices, propagate_over_mesh
 from toothseg.errors import ToothSegError
@@ -13,15 +14,7 @@ def grid(nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
     """Regular triangulated (nx+1) x (ny+1) grid on [0, nx] x [0, ny]."""
     xs, ys = np.meshgrid(np.arange(nx + 1.0), np.arange(ny + 1.0), indexing="ij")
     v = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
-    idx = np.arange((nx + 1) * (ny + 1)).reshape(nx + 1, ny + 1)
-    a, b, c, d = (
-        idx[:-1, :-1].ravel(),
-        idx[1:, :-1].ravel(),
-        idx[1:, 1:].ravel(),
-        idx[:-1, 1:].ravel(),
-    )
-    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    return v, f
+    return v, grid_faces(nx, ny)
 
 
 def test_one_pixel_per_face_recovers_face_majority() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from meshes import grid_faces
 
 from toothseg.errors import ToothSegError
 from toothseg.metrics import (
@@ -22,10 +23,7 @@ def strip(nx: int = 40, ny: int = 10, h: float = 0.25) -> tuple[np.ndarray, np.n
     """Flat strip [0, nx*h] x [0, ny*h] triangulated on a regular grid of step h."""
     xs, ys = np.meshgrid(np.arange(nx + 1) * h, np.arange(ny + 1) * h, indexing="ij")
     v = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
-    idx = np.arange((nx + 1) * (ny + 1)).reshape(nx + 1, ny + 1)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    return v, f
+    return v, grid_faces(nx, ny)
 
 
 def cut_at(v: np.ndarray, f: np.ndarray, x0: float, label: int = 11) -> np.ndarray:

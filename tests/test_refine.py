@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from meshes import grid_faces
 
 from toothseg.curvature import mean_curvature
 from toothseg.errors import ToothSegError
@@ -31,14 +32,7 @@ def bump_grid(
         inside = r2 < 1.0
         z = np.where(inside, np.maximum(z, 2.0 * (1.0 - r2)), z)
         inst[inside] = i
-    idx = np.arange((k + 1) ** 2).reshape(k + 1, k + 1)
-    a, b, c, d = (
-        idx[:-1, :-1].ravel(),
-        idx[1:, :-1].ravel(),
-        idx[1:, 1:].ravel(),
-        idx[:-1, 1:].ravel(),
-    )
-    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    f = grid_faces(k, k)
     return np.stack([x, y, z], axis=1), f, inst
 
 
@@ -175,14 +169,7 @@ def square_teeth(
         w = (y - (y0 + y1) / 2) / ((y1 - y0) / 2)
         inside = (np.abs(u) < 1) & (np.abs(w) < 1)
         z = np.where(inside, np.maximum(z, 2.0 * np.minimum(1 - u**2, 1 - w**2)), z)
-    idx = np.arange((k + 1) ** 2).reshape(k + 1, k + 1)
-    a, b, c, d = (
-        idx[:-1, :-1].ravel(),
-        idx[1:, :-1].ravel(),
-        idx[1:, 1:].ravel(),
-        idx[:-1, 1:].ravel(),
-    )
-    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    f = grid_faces(k, k)
     v = np.stack([x, y, z], axis=1)
     cen = v[f].mean(axis=1)
     truth = np.zeros(len(f), np.int64)
@@ -367,9 +354,7 @@ def test_crease_curvature_widens_concavity_only_on_fine_meshes() -> None:
         n = 21
         xs, ys = np.meshgrid(np.arange(n) * step, np.arange(n) * step, indexing="ij")
         v = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)])
-        idx = np.arange(n * n).reshape(n, n)
-        a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-        return v, np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+        return v, grid_faces(n - 1, n - 1)
 
     v, f = grid(0.9)
     h = np.zeros(len(v))
