@@ -43,6 +43,8 @@ __all__ = [
     "EdgeTopology",
     "edge_topology",
     "sorted_unique",
+    "edge_cotan_weights",
+    "laplacian_from_edge_weights",
 ]
 
 
@@ -204,6 +206,49 @@ def _laplacian_from_edges(w: np.ndarray, edges: np.ndarray, n: int) -> sp.csr_ma
     L = sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
     L.sort_indices()
     return L
+
+
+def edge_cotan_weights(
+    vertices: np.ndarray, faces: np.ndarray, topology: EdgeTopology | None = None
+) -> np.ndarray:
+    """Cotangent weight ``(cot a + cot b) / 2`` of every edge (one term on boundary edges).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    topology : EdgeTopology, optional
+        :func:`edge_topology` of ``faces``; its ``edges`` give the order of the result.
+
+    Returns
+    -------
+    w : (k,) float64
+        One weight per ``topology.edges`` row; negative across obtuse pairs.
+    """
+    v, f = _check(vertices, faces)
+    topo = edge_topology(f, v.shape[0]) if topology is None else topology
+    cot, _, _ = _cotangents(v, f)
+    return _edge_cotan_weights(cot, topo)
+
+
+def laplacian_from_edge_weights(weights: np.ndarray, edges: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+    """Graph Laplacian ``L_ij = -w_ij``, rows summing to zero, as sorted CSR.
+
+    Parameters
+    ----------
+    weights : (k,) float64
+    edges : (k, 2) int64
+    n_vertices : int
+
+    Returns
+    -------
+    (n, n) scipy.sparse.csr_matrix
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    e = np.asarray(edges, dtype=np.int64)
+    if e.ndim != 2 or e.shape[1] != 2 or len(w) != len(e):
+        raise ValueError(f"weights {w.shape} and edges {e.shape} must be (k,) and (k, 2)")
+    return _laplacian_from_edges(w, e, int(n_vertices))
 
 
 def _mixed_areas(f: np.ndarray, cot: np.ndarray, l2: np.ndarray, area: np.ndarray, n: int) -> np.ndarray:

@@ -61,3 +61,15 @@ class DatasetError(ToothSegError):
     """A training folder is malformed (missing/mismatched labels, bad FDI codes)."""
 
     code = "dataset-error"
+
+
+class ClickError(ToothSegError):
+    """The clicks of an interactive partition are unusable (off the mesh, too far apart, ...)."""
+
+    code = "invalid-clicks"
+
+
+class PartitionError(ToothSegError):
+    """The interactive partition found no closed tooth boundary for these clicks."""
+
+    code = "partition-failed"

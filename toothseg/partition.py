@@ -1,0 +1,380 @@
+"""Interactive two-click tooth partition by a tooth-target harmonic field (paper 001).
+
+>>> ctx = prepare_partition("scan.ply")                          # once per mesh
+>>> part = partition_tooth(ctx, [[x0, y0, z0], [x1, y1, z1]])    # per click pair
+>>> part.to_dict()   # {"boundary": [[x, y, z], ...], "vertices": [...], "fdi": 36, "elapsed_ms": 41.2}
+
+Per click pair: snap and check the clicks, find the feature (FS) and background
+(BS) points, solve the damped harmonic field on the local region around the
+tooth, extract the closed iso-loops inside the local sphere (centre: mean of the
+FS points, radius: mean distance to the BS points), vote, optionally replace a
+flat lingual part by a planar spline, and cut the tooth off with the implicit
+field (the boundary runs through the mesh's edges, not along them).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from toothseg.errors import PartitionError, ToothSegError
+from toothseg.harmonic_field import (
+    DEFAULT_F_L,
+    DEFAULT_F_S,
+    DEFAULT_LAMBDA,
+    DEFAULT_WEIGHT,
+    solve_local_field,
+)
+from toothseg.isoloops import candidate_loops, local_mesh, order_loop
+from toothseg.partition_constraints import (
+    background_points,
+    border_points,
+    click_frame,
+    feature_points,
+    neighbour_points,
+)
+from toothseg.partition_context import PartitionContext, prepare_partition
+
+__all__ = [
+    "Partition",
+    "PartitionParams",
+    "partition_tooth",
+    "prepare_partition",
+    "PartitionContext",
+    "merge_labels",
+]
+
+
+@dataclass(frozen=True)
+class PartitionParams:
+    """Parameters of paper 001 (§4.2) and of the local solve.
+
+    Attributes
+    ----------
+    f_s, f_l, lam : float
+        Eq. 5–6: weight factor of edges with a concave end, of the others, and the
+        concavity threshold.
+    weight : float
+        Soft-constraint weight ``w`` (Eq. 8–9).
+    solve_margin : float
+        The field is solved on the vertices within ``solve_margin`` times the
+        sphere radius (a free rim; 1.0 = the sphere itself).
+    snap : bool
+        Move the chosen loop onto the nearby curvature crease with the automatic
+        pipeline's max-flow min-cut (paper 000, Eq. 12–13) before the cut.
+    snap_band_mm : float
+        How far (mm) that cut may move the loop, outward and inward.
+    region_scale, region_pad_mm : float
+        The solve region is at most ``region_scale * r + region_pad_mm`` around the
+        feature points (``r``: half the click distance); the extraction sphere
+        shrinks with it.
+    """
+
+    f_s: float = DEFAULT_F_S
+    f_l: float = DEFAULT_F_L
+    lam: float = DEFAULT_LAMBDA
+    weight: float = DEFAULT_WEIGHT
+    solve_margin: float = 1.25
+    region_scale: float = 2.0
+    region_pad_mm: float = 6.0
+    snap: bool = True
+    snap_band_mm: float = 2.0
+
+
+@dataclass
+class Partition:
+    """One tooth cut off by two clicks.
+
+    Attributes
+    ----------
+    boundary : (k, 3) float64
+        Closed boundary polyline (first point not repeated).
+    vertices : (t,) int64
+        Input vertex ids of the tooth.
+    fdi : int
+        Suggested FDI number (0 when unknown).
+    elapsed_ms : float
+    level : float
+        Iso-level of the chosen loop.
+    refined_lingual : bool
+        Whether the lingual part was replaced by the planar spline.
+    work_member : (k_work,) bool
+        The tooth on the working mesh (for evaluation).
+    work_field : dict
+        ``{"ids", "phi"}``: the local field, for evaluation and debugging.
+    timings_ms : dict
+    """
+
+    boundary: np.ndarray
+    vertices: np.ndarray
+    fdi: int
+    elapsed_ms: float
+    level: float
+    refined_lingual: bool = False
+    work_member: np.ndarray | None = field(default=None, repr=False)
+    work_field: dict[str, Any] = field(default_factory=dict, repr=False)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The document the CLI writes and the API returns."""
+        return {
+            "boundary": np.round(self.boundary, 4).tolist(),
+            "vertices": [int(i) for i in self.vertices],
+            "fdi": int(self.fdi),
+            "elapsed_ms": round(float(self.elapsed_ms), 3),
+            "level": round(float(self.level), 3),
+            "refined_lingual": bool(self.refined_lingual),
+        }
+
+
+def _suggest_fdi(ctx: PartitionContext, member: np.ndarray) -> int:
+    if ctx.auto_labels is None:
+        return 0
+    lab = ctx.auto_labels[member]
+    lab = lab[lab > 0]
+    if lab.size == 0:
+        return 0
+    vals, cnt = np.unique(lab, return_counts=True)
+    return int(vals[np.argmax(cnt)])
+
+
+def _snap_to_crease(
+    ctx: PartitionContext, lm: Any, vloc: np.ndarray, member: np.ndarray, band_mm: float
+) -> np.ndarray:
+    """(r,) bool: the tooth after the dual-graph min-cut of the automatic pipeline."""
+    from toothseg.refine import dual_graph, refine_faces, vertex_labels_from_face_labels
+
+    flab = (member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
+    if flab.sum() == 0:
+        return member
+    g = dual_graph(vloc, lm.tri)
+    out = refine_faces(
+        vloc, lm.tri, flab, ctx.crease[lm.ids], band_mm=band_mm, inward_mm=band_mm, on="faces", graph=g
+    )
+    vl = vertex_labels_from_face_labels(lm.tri, out, len(vloc)) > 0
+    if not vl.any():
+        return member
+    return np.asarray(vl)
+
+
+def _edge_boundary(lm: Any, vloc: np.ndarray, member: np.ndarray) -> np.ndarray:
+    """(k, 3) the longest closed cycle of mesh edges between tooth and non-tooth faces."""
+    fm = member[lm.tri].sum(axis=1) >= 2
+    e = np.concatenate([lm.tri[:, [0, 1]], lm.tri[:, [1, 2]], lm.tri[:, [2, 0]]])
+    owner = np.tile(fm, 3)
+    key = np.sort(e, axis=1)
+    uk, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    tooth_side = np.bincount(inv, weights=owner, minlength=len(uk))
+    bnd = uk[(tooth_side == 1) & ((cnt == 2) | (cnt == 1))]
+    if len(bnd) == 0:
+        return np.zeros((0, 3))
+    nbr: dict[int, list[int]] = {}
+    for a, b in bnd.tolist():
+        nbr.setdefault(a, []).append(b)
+        nbr.setdefault(b, []).append(a)
+    seen: set[int] = set()
+    best: list[int] = []
+    for start in nbr:
+        if start in seen:
+            continue
+        path, prev, cur = [start], -1, start
+        seen.add(start)
+        while True:
+            nxt = [w for w in nbr[cur] if w != prev and (w not in seen or w == start)]
+            if not nxt or nxt[0] == start:
+                break
+            prev, cur = cur, nxt[0]
+            seen.add(cur)
+            path.append(cur)
+        if len(path) > len(best):
+            best = path
+    return np.asarray(vloc[np.asarray(best, dtype=np.int64)])
+
+
+def partition_tooth(
+    ctx: PartitionContext,
+    points: Any,
+    refine_lingual: bool = False,
+    params: PartitionParams | None = None,
+) -> Partition:
+    """Cut one tooth off with two clicks at its interproximal gaps.
+
+    Parameters
+    ----------
+    ctx : PartitionContext
+        From :func:`prepare_partition`.
+    points : (2, 3) float
+        The clicks, on the mesh, at the two gaps either side of the tooth.
+    refine_lingual : bool
+        Replace a flat, indistinct lingual part of the loop by a spline in the plane
+        through its ends and a lingual background point (paper 001 §3.3).
+    params : PartitionParams, optional
+
+    Returns
+    -------
+    Partition
+
+    Raises
+    ------
+    ClickError
+        Clicks off the mesh, too far apart or too close, or on the same side.
+    PartitionError
+        The field has no iso-loop that closes around the tooth.
+    """
+    prm = params or PartitionParams()
+    t0 = time.perf_counter()
+    tm: dict[str, float] = {}
+
+    def lap(name: str, since: float) -> float:
+        now = time.perf_counter()
+        tm[name] = round((now - since) * 1e3, 3)
+        return now
+
+    L = ctx.laplacian(prm.f_s, prm.f_l, prm.lam)
+    t = lap("setup", t0)
+    frame = click_frame(ctx, points)
+    fs = feature_points(ctx, frame)
+    bs, lingual = background_points(ctx, frame, fs)
+    nb = np.setdiff1d(neighbour_points(ctx, frame, fs), np.union1d(fs, bs))
+    t = lap("constraints", t)
+
+    centre = ctx.vertices[fs].mean(axis=0)
+    radius = float(np.linalg.norm(ctx.vertices[bs] - centre, axis=1).mean())
+    cons = np.concatenate([frame.ids, fs, bs, nb])
+    # the solve region: the sphere and a margin, but no further out than a tooth's
+    # size around the clicks needs (constraints beyond it are replaced by its rim at 0)
+    near_r = prm.region_scale * frame.r + prm.region_pad_mm
+    solve_r = min(prm.solve_margin * radius, max(near_r, float(np.linalg.norm(frame.points - centre, axis=1).max()) + 1.0))
+    radius = min(radius, solve_r / prm.solve_margin)
+    keep = np.linalg.norm(ctx.vertices[bs] - centre, axis=1) < solve_r - 2.0 * ctx.median_edge
+    keep_nb = np.linalg.norm(ctx.vertices[nb] - centre, axis=1) < solve_r - 2.0 * ctx.median_edge
+    bs, lingual, nb = bs[keep], lingual[keep], nb[keep_nb]
+    cons = np.concatenate([frame.ids, fs, bs, nb])
+    region = np.sort(np.asarray(ctx.kdtree().query_ball_point(centre, r=solve_r), dtype=np.int64))
+    inside = np.linalg.norm(ctx.vertices[region] - centre, axis=1) <= radius
+    border_points(ctx, region)  # caches the scan border
+    lm = local_mesh(ctx.faces, ctx.vertex_faces(), region, inside, ctx._cache["border"], len(ctx.vertices))
+    # the region's rim and the scan border in it are background too: the sphere holds
+    # the tooth, so whatever lies beyond 1.25 radii is gum or another tooth
+    bd = np.setdiff1d(region[lm.rim], cons)
+    t = lap("region", t)
+
+    zero = np.concatenate([bs, nb, bd])
+    cons = np.concatenate([frame.ids, fs, zero])
+    vals = np.concatenate([np.full(2, 0.5), np.ones(len(fs)), np.zeros(len(zero))])
+    phi = solve_local_field(L, region, cons, vals, weight=prm.weight)
+    t = lap("solve", t)
+
+    pos = np.full(len(ctx.vertices), -1, dtype=np.int64)
+    pos[region] = np.arange(len(region))
+    vloc = ctx.vertices[region]
+    loops = candidate_loops(lm, vloc, phi, pos[fs], pos[np.concatenate([bs, nb])], crease=ctx.crease[region])
+    if not loops:
+        raise PartitionError(
+            "the partition did not close a loop around the tooth inside the local sphere "
+            f"(radius {radius:.1f} mm): check that the clicks sit in the two gaps either side of one tooth"
+        )
+    # the vote: every segment votes with its length times the crease's concavity; the
+    # loop with the highest mean wins (measured against the field's gradient and
+    # the middle level in benchmarks/results/partition.md)
+    best = max(loops, key=lambda lp: (lp.concavity, lp.score))
+    boundary, closed = order_loop(best)
+    if not closed:
+        raise PartitionError("the chosen tooth boundary does not close; try clicking deeper in the gaps")
+    member_local = best.member
+    if prm.snap:
+        member_local = _snap_to_crease(ctx, lm, vloc, member_local, prm.snap_band_mm)
+        boundary = _edge_boundary(lm, vloc, member_local)
+    refined = False
+    if refine_lingual:
+        from toothseg.lingual import refine_lingual_boundary
+
+        res = refine_lingual_boundary(ctx, lm, vloc, phi, best, boundary, bs[lingual], pos)
+        if res is not None:
+            boundary, member_local = res
+            refined = True
+    t = lap("loops", t)
+
+    member = np.zeros(len(ctx.vertices), dtype=bool)
+    member[region[member_local]] = True
+    vm = ctx.vertex_map[member]
+    vertices = np.sort(vm[vm >= 0])
+    fdi = _suggest_fdi(ctx, member)
+    lap("cut", t)
+    elapsed = (time.perf_counter() - t0) * 1e3
+    return Partition(
+        boundary=boundary,
+        vertices=vertices,
+        fdi=fdi,
+        elapsed_ms=elapsed,
+        level=best.level,
+        refined_lingual=refined,
+        work_member=member,
+        work_field={"ids": region, "phi": phi, "fs": fs, "bs": bs, "nb": nb, "radius": radius, "centre": centre,
+                    "loops": loops},
+        timings_ms=tm,
+    )
+
+
+def merge_labels(
+    n_vertices: int,
+    teeth: list[tuple[int, Any]],
+    base: np.ndarray | None = None,
+) -> np.ndarray:
+    """Merge interactive teeth into a labelling, without overlaps.
+
+    Each interactive tooth replaces the base labelling's tooth of the same FDI
+    number (which is cleared first) and overwrites whatever else lies under it.
+
+    Parameters
+    ----------
+    n_vertices : int
+    teeth : list of (fdi, vertex ids)
+    base : (n,) int, optional
+        Automatic labels; all gum when omitted.
+
+    Returns
+    -------
+    (n,) int32
+
+    Raises
+    ------
+    ToothSegError
+        A bad FDI number, a vertex id out of range, one FDI number given twice, or
+        two interactive teeth sharing vertices.
+    """
+    from toothseg.fdi import valid_fdi_codes
+
+    valid = valid_fdi_codes("upper") | valid_fdi_codes("lower")
+    out = np.zeros(n_vertices, np.int32) if base is None else np.asarray(base, np.int32).copy()
+    if out.shape != (n_vertices,):
+        raise ToothSegError(f"base labels must have {n_vertices} entries, got {out.shape}")
+    owner = np.zeros(n_vertices, np.int32)
+    seen: set[int] = set()
+    for fdi, ids in teeth:
+        fdi = int(fdi)
+        if fdi not in valid:
+            raise ToothSegError(f"{fdi} is not an FDI tooth number (11-18, 21-28, 31-38, 41-48)")
+        if fdi in seen:
+            raise ToothSegError(f"tooth {fdi} is given twice")
+        seen.add(fdi)
+        idx = np.asarray(ids, dtype=np.int64).ravel()
+        if idx.size and (idx.min() < 0 or idx.max() >= n_vertices):
+            raise ToothSegError(f"tooth {fdi}: vertex ids must lie in [0, {n_vertices - 1}]")
+        clash = owner[idx]
+        if (clash > 0).any():
+            other = int(clash[clash > 0][0])
+            raise ToothSegError(
+                f"teeth {other} and {fdi} overlap on {int((clash > 0).sum())} vertices; "
+                "partition them again or drop one"
+            )
+        owner[idx] = fdi
+    for fdi in seen:
+        out[out == fdi] = 0
+    hit = owner > 0
+    out[hit] = owner[hit]
+    return out
