@@ -17,7 +17,7 @@ from service.context import ServiceContext
 from service.dispatch import make_dispatcher
 from service.metrics import ServiceMetrics
 from service.problems import install_handlers
-from service.routes import health, jobs, metrics
+from service.routes import health, jobs, meshes, metrics
 from service.settings import ServiceSettings
 from service.storage import Storage
 from service.store import open_store
@@ -30,8 +30,11 @@ Upload an intraoral scan (one jaw, STL/PLY/OBJ/OFF/GLB, millimetres); get the FD
 every vertex and face as Teeth3DS-compatible JSON or as a coloured GLB.
 
 Flow: `POST /v1/jobs` (multipart) → 202 + `Location` → poll `GET /v1/jobs/{id}` until
-`succeeded` → `GET /v1/jobs/{id}/result?format=json|glb`.  Every error is RFC 9457
-`application/problem+json`.
+`succeeded` → `GET /v1/jobs/{id}/result?format=json|glb`.
+
+Interactive partition: `POST /v1/meshes` (multipart) → poll `GET /v1/meshes/{id}` → two clicks per
+tooth with `POST /v1/meshes/{id}/partitions` → save with `PUT /v1/meshes/{id}/labels`.
+Every error is RFC 9457 `application/problem+json`.
 """
 
 
@@ -112,11 +115,17 @@ def create_app(settings: ServiceSettings | None = None, start_workers: bool = Tr
         lifespan=lifespan,
         openapi_tags=[
             {"name": "jobs", "description": "Submit scans and fetch their labels."},
+            {
+                "name": "meshes",
+                "description": "Interactive partition: upload a scan once, then cut teeth off with two clicks each.",
+            },
             {"name": "health", "description": "Liveness, readiness and Prometheus metrics."},
         ],
     )
     install_handlers(app)
+    app.state.partition_contexts = meshes.ContextCache()
     app.include_router(jobs.router)
+    app.include_router(meshes.router)
     app.include_router(health.router)
     app.include_router(metrics.router)
     app.add_middleware(GZipMiddleware, minimum_size=1024)

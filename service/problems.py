@@ -24,6 +24,8 @@ STATUS_OF_CODE = {
     "mesh-too-large": 422,
     "not-a-jaw": 422,
     "unit-mismatch": 422,
+    "invalid-clicks": 422,
+    "partition-failed": 422,
     "model-error": 500,
     "toothseg-error": 422,
 }

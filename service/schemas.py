@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
 
 JobState = Literal["queued", "running", "succeeded", "failed", "canceled"]
+JobKind = Literal["segment", "mesh"]
 
 _JOB_EXAMPLE: dict[str, Any] = {
     "id": "18f0b6ad6958a3fb0331592b",
+    "kind": "segment",
     "state": "succeeded",
     "stage": None,
     "progress": 1.0,
@@ -100,6 +102,20 @@ class ResultSummary(BaseModel):
     files: dict[str, ResultFile]
 
 
+class MeshResultSummary(BaseModel):
+    """What a mesh job (``kind: mesh``) pre-computed for the interactive partition."""
+
+    model_config = ConfigDict(protected_namespaces=())
+    n_vertices: int = Field(description="Vertices of the uploaded scan (the ids partitions and labels use).")
+    n_faces: int
+    jaw: str = Field(description="upper, lower, or unknown when no automatic segmentation ran.")
+    auto_teeth: list[int] = Field(description="FDI numbers the automatic segmentation found (the FDI suggestions).")
+    auto_error: str | None = Field(description="Why there are no automatic labels, if there are none.")
+    model: dict[str, str] | None
+    version: str
+    context: ResultFile = Field(description="The partition context file shared by every API process.")
+
+
 class CallbackStatus(BaseModel):
     url: str
     state: Literal["pending", "delivered", "failed"]
@@ -109,10 +125,12 @@ class CallbackStatus(BaseModel):
 
 
 class Job(BaseModel):
-    """A segmentation job."""
+    """A job: a segmentation (``kind: segment``) or a mesh prepared for interactive partition
+    (``kind: mesh``)."""
 
     model_config = ConfigDict(json_schema_extra={"examples": [_JOB_EXAMPLE]})
     id: str
+    kind: JobKind = Field(default="segment", description="segment (POST /v1/jobs) or mesh (POST /v1/meshes).")
     state: JobState
     stage: str | None = Field(description="Current pipeline stage while running.")
     progress: float = Field(ge=0.0, le=1.0)
@@ -126,7 +144,7 @@ class Job(BaseModel):
     expires_at: str | None = Field(description="When the job and its files are deleted.")
     attempts: int = Field(description="How many times a worker started the job.")
     input: InputSummary | None
-    result: ResultSummary | None
+    result: ResultSummary | MeshResultSummary | None
     repairs: list[dict[str, Any]]
     timings_ms: dict[str, float] = Field(description="Per-stage wall time in milliseconds.")
     error: Problem | None = Field(description="Why the job failed.")
@@ -169,3 +187,120 @@ class Health(BaseModel):
     )
     status: Literal["ok", "unavailable"]
     checks: dict[str, dict[str, Any]] = Field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- interactive partition
+
+_MESH_EXAMPLE: dict[str, Any] = {
+    **_JOB_EXAMPLE,
+    "kind": "mesh",
+    "formats": [],
+    "result": {
+        "n_vertices": 10012,
+        "n_faces": 20000,
+        "jaw": "lower",
+        "auto_teeth": [31, 32, 33, 34, 35, 36, 37, 41, 42, 43, 44, 45, 46, 47],
+        "auto_error": None,
+        "model": {"name": "unet-v1", "sha256": "ab12..."},
+        "version": "0.1.0",
+        "context": {"bytes": 265000, "sha256": "77af..."},
+    },
+    "timings_ms": {"load": 20.1, "segment_inference": 180.2, "prepare_partition": 40.3, "write": 2.1},
+    "links": {
+        "self": "/v1/meshes/18f0b6ad6958a3fb0331592b",
+        "job": "/v1/jobs/18f0b6ad6958a3fb0331592b",
+        "partitions": "/v1/meshes/18f0b6ad6958a3fb0331592b/partitions",
+        "labels": "/v1/meshes/18f0b6ad6958a3fb0331592b/labels",
+    },
+}
+
+Point = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+
+
+class PartitionRequest(BaseModel):
+    """Two clicks, at the interproximal gaps either side of one tooth (mm, scan frame)."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [{"points": [[-10.63, 17.5, 4.91], [-15.3, 14.84, 4.81]], "refine_lingual": False}]
+        },
+    )
+    points: list[Point] = Field(min_length=2, max_length=2, description="Exactly two [x, y, z] clicks.")
+    refine_lingual: bool = Field(
+        default=False, description="Replace a flat, indistinct lingual part of the boundary by a planar spline."
+    )
+
+
+class PartitionDoc(BaseModel):
+    """One tooth cut off by two clicks (the document ``toothseg partition`` writes)."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "boundary": [[-12.1, 16.2, 3.9], [-12.8, 15.1, 3.7], [-13.9, 15.6, 3.8]],
+                    "vertices": [1021, 1022, 1088],
+                    "fdi": 44,
+                    "elapsed_ms": 35.2,
+                    "level": 0.42,
+                    "refined_lingual": False,
+                }
+            ]
+        }
+    )
+    boundary: list[list[float]] = Field(description="Closed boundary polyline (first point not repeated), mm.")
+    vertices: list[int] = Field(description="Vertex ids of the tooth in the uploaded scan.")
+    fdi: int = Field(description="Suggested FDI number from the automatic labels (0 when unknown).")
+    elapsed_ms: float
+    level: float = Field(description="Iso-level of the harmonic field the boundary follows.")
+    refined_lingual: bool
+
+
+VertexId = Annotated[int, Field(ge=0, le=2**31 - 1)]
+
+
+class ToothLabel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    fdi: int = Field(ge=0, le=99, description="FDI tooth number (11-48).")
+    vertices: list[VertexId] = Field(description="Vertex ids of the tooth in the uploaded scan.")
+
+
+class LabelsRequest(BaseModel):
+    """Teeth cut off interactively, merged over the automatic labels (or over all gum)."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [{"teeth": [{"fdi": 44, "vertices": [1021, 1022, 1088]}], "keep_automatic": True}]
+        },
+    )
+    teeth: list[ToothLabel] = Field(max_length=64)
+    keep_automatic: bool = Field(
+        default=True,
+        description="Start from the automatic labels (each given tooth replaces the automatic tooth of its "
+        "number); false starts from all gum.",
+    )
+
+
+class LabelsSummary(BaseModel):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "n_teeth": 14,
+                    "fdi": [31, 32, 33, 34, 35, 36, 37, 41, 42, 43, 44, 45, 46, 47],
+                    "interactive": [44],
+                    "n_vertices": 10012,
+                    "sha256": "5e88...",
+                    "links": {"self": "/v1/meshes/18f0b6ad6958a3fb0331592b/labels"},
+                }
+            ]
+        }
+    )
+    n_teeth: int
+    fdi: list[int] = Field(description="FDI numbers in the saved labelling.")
+    interactive: list[int] = Field(description="FDI numbers given in this request.")
+    n_vertices: int
+    sha256: str = Field(description="sha256 of the saved document (also its ETag).")
+    links: dict[str, str]

@@ -4,6 +4,8 @@
 ``<data_dir>/jobs/<id>/result.json``       Teeth3DS-compatible labels
 ``<data_dir>/jobs/<id>/result.json.gz``    cached gzip of it (made on first gzip request)
 ``<data_dir>/jobs/<id>/result.glb``        coloured GLB
+``<data_dir>/jobs/<id>/partition.npz``     pre-computed partition context of a mesh job
+``<data_dir>/jobs/<id>/labels.json``       labels saved with PUT /v1/meshes/<id>/labels
 ``<data_dir>/tmp/``                        uploads while they stream
 """
 
@@ -39,6 +41,14 @@ class Storage:
         if fmt not in RESULT_FORMATS:
             raise ValueError(f"unknown result format {fmt!r}")
         return self.job_dir(job_id) / f"result.{fmt}"
+
+    def partition_path(self, job_id: str) -> Path:
+        """The serialised :class:`~toothseg.partition_context.PartitionContext` of a mesh job."""
+        return self.job_dir(job_id) / "partition.npz"
+
+    def labels_path(self, job_id: str) -> Path:
+        """The labelling saved for a mesh job (Teeth3DS-style JSON)."""
+        return self.job_dir(job_id) / "labels.json"
 
     def temp_file(self) -> tuple[int, Path]:
         fd, name = tempfile.mkstemp(prefix="upload-", dir=self.tmp)

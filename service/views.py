@@ -20,8 +20,10 @@ def public_job(job: Job, base_url: str = "") -> dict[str, Any]:
     """Strip internal fields, render timestamps as RFC 3339 and add links."""
     jid = job["id"]
     state = job["state"]
+    kind = job.get("kind", "segment")
     out: dict[str, Any] = {
         "id": jid,
+        "kind": kind,
         "state": state,
         "stage": job.get("stage") if state == "running" else None,
         "progress": float(job.get("progress") or 0.0) if state != "succeeded" else 1.0,
@@ -41,6 +43,13 @@ def public_job(job: Job, base_url: str = "") -> dict[str, Any]:
         "error": job.get("error"),
         "callback": job.get("callback"),
     }
+    if kind == "mesh":
+        links = {"self": f"{base_url}/v1/meshes/{jid}", "job": f"{base_url}/v1/jobs/{jid}"}
+        if state == "succeeded":
+            links["partitions"] = f"{base_url}/v1/meshes/{jid}/partitions"
+            links["labels"] = f"{base_url}/v1/meshes/{jid}/labels"
+        out["links"] = links
+        return out
     links = {"self": f"{base_url}/v1/jobs/{jid}"}
     if state == "succeeded":
         for fmt in out["formats"]:

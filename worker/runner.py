@@ -1,4 +1,8 @@
-"""Run one job through :func:`toothseg.pipeline.segment`; the same code in both modes.
+"""Run one job; the same code in both modes.
+
+A job of ``kind`` ``"segment"`` (the default) goes through :func:`toothseg.pipeline.segment`
+and writes the result files; a ``"mesh"`` job pre-computes the interactive partition
+(:func:`toothseg.partition_context.prepare_partition`) and writes its context file.
 
 The runner owns every transition out of ``running``: it claims a job, reports stage and
 progress to the store, honours a cancel request at the next stage boundary, writes the
@@ -105,14 +109,12 @@ def run_job(
     order = _stage_order()
     last_write = [0.0]
 
-    def progress(stage: str, fraction: float) -> None:
-        nxt = stage
-        if stage in order and order.index(stage) + 1 < len(order):
-            nxt = order[order.index(stage) + 1]
+    def report(stage: str, fraction: float) -> None:
+        """Record that ``stage`` is now running at ``fraction``; stop if canceled or lost."""
         now = time.time()
         cur = store.update(
             jid,
-            {"stage": nxt, "progress": round(float(fraction), 4), "updated_at": now},
+            {"stage": stage, "progress": round(float(fraction), 4), "updated_at": now},
             expect_states=("running",),
             expect_owner=owner,
         )
@@ -122,52 +124,20 @@ def run_job(
         if cur.get("cancel_requested"):
             raise JobCanceled(jid)
 
+    def progress(stage: str, fraction: float) -> None:
+        """The pipeline's callback: ``stage`` just finished, so the next one runs."""
+        nxt = stage
+        if stage in order and order.index(stage) + 1 < len(order):
+            nxt = order[order.index(stage) + 1]
+        report(nxt, fraction)
+
     final: dict[str, Any]
     started = time.time()
     try:
-        if model is None:
-            from toothseg.errors import ModelError
-
-            raise ModelError(f"the worker has no usable model: {model_error}")
-        from toothseg.export import to_glb_bytes, to_json_bytes
-        from toothseg.pipeline import segment
-
-        scan = storage.root / job["scan_file"]
-        seg = segment(
-            str(scan),
-            jaw=job.get("jaw", "auto"),
-            model=model,
-            settings=settings,
-            progress=progress,
-            file_type=job.get("input", {}).get("format"),
-        )
-        t0 = time.perf_counter()
-        files = {}
-        for fmt in job.get("formats", ["json", "glb"]):
-            data = to_json_bytes(seg) if fmt == "json" else to_glb_bytes(seg)
-            sha = storage.write_atomic(storage.result_path(jid, fmt), data)
-            files[fmt] = {"bytes": len(data), "sha256": sha}
-        timings = dict(seg.timings_ms)
-        timings["export"] = round((time.perf_counter() - t0) * 1e3, 3)
-        try:
-            teeth = seg.teeth()
-        except Exception:  # the summary is a convenience; never fail a job for it
-            teeth = []
-        labels = sorted({int(v) for v in seg.labels.tolist() if v})
-        final = {
-            "state": "succeeded",
-            "result": {
-                "jaw": seg.jaw,
-                "n_teeth": len(labels),
-                "fdi": labels,
-                "teeth": teeth,
-                "model": dict(seg.model),
-                "version": seg.version,
-                "files": files,
-            },
-            "repairs": list(seg.repairs),
-            "timings_ms": timings,
-        }
+        if job.get("kind", "segment") == "mesh":
+            final = _run_mesh(job, storage, settings, model, model_error, progress, report)
+        else:
+            final = _run_segment(job, storage, settings, model, model_error, progress)
     except JobLost:
         log.warning("job %s is no longer owned by %s; dropping it", jid, owner)
         return None
@@ -202,6 +172,149 @@ def run_job(
     if on_finished is not None:
         on_finished(done)
     return done
+
+
+def _run_segment(
+    job: Job,
+    storage: Storage,
+    settings: ServiceSettings,
+    model: Any,
+    model_error: str | None,
+    progress: Callable[[str, float], None],
+) -> dict[str, Any]:
+    """The automatic segmentation of a ``kind: segment`` job: result files + summary."""
+    jid = job["id"]
+    if model is None:
+        from toothseg.errors import ModelError
+
+        raise ModelError(f"the worker has no usable model: {model_error}")
+    from toothseg.export import to_glb_bytes, to_json_bytes
+    from toothseg.pipeline import segment
+
+    scan = storage.root / job["scan_file"]
+    seg = segment(
+        str(scan),
+        jaw=job.get("jaw", "auto"),
+        model=model,
+        settings=settings,
+        progress=progress,
+        file_type=job.get("input", {}).get("format"),
+    )
+    t0 = time.perf_counter()
+    files = {}
+    for fmt in job.get("formats", ["json", "glb"]):
+        data = to_json_bytes(seg) if fmt == "json" else to_glb_bytes(seg)
+        sha = storage.write_atomic(storage.result_path(jid, fmt), data)
+        files[fmt] = {"bytes": len(data), "sha256": sha}
+    timings = dict(seg.timings_ms)
+    timings["export"] = round((time.perf_counter() - t0) * 1e3, 3)
+    try:
+        teeth = seg.teeth()
+    except Exception:  # the summary is a convenience; never fail a job for it
+        teeth = []
+    labels = sorted({int(v) for v in seg.labels.tolist() if v})
+    return {
+        "state": "succeeded",
+        "result": {
+            "jaw": seg.jaw,
+            "n_teeth": len(labels),
+            "fdi": labels,
+            "teeth": teeth,
+            "model": dict(seg.model),
+            "version": seg.version,
+            "files": files,
+        },
+        "repairs": list(seg.repairs),
+        "timings_ms": timings,
+    }
+
+
+#: share of the progress bar a mesh job gives the automatic segmentation
+_MESH_SEGMENT_SHARE = 0.8
+
+
+def _run_mesh(
+    job: Job,
+    storage: Storage,
+    settings: ServiceSettings,
+    model: Any,
+    model_error: str | None,
+    progress: Callable[[str, float], None],
+    report: Callable[[str, float], None],
+) -> dict[str, Any]:
+    """The pre-computation of a ``kind: mesh`` job (interactive partition).
+
+    Runs the automatic segmentation when the worker has a model (for the FDI
+    suggestion and the labels kept by ``PUT /v1/meshes/{id}/labels``; a scan it
+    cannot segment still gets a context, without automatic labels), then
+    :func:`~toothseg.partition_context.prepare_partition`, and writes the context
+    to ``storage.partition_path(id)``, where every API process finds it.
+    """
+    import numpy as np
+
+    from toothseg import __version__
+    from toothseg.errors import ToothSegError
+    from toothseg.mesh_io import load_mesh
+    from toothseg.partition_context import prepare_partition
+
+    jid = job["id"]
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    mesh = load_mesh(
+        str(storage.root / job["scan_file"]),
+        file_type=job.get("input", {}).get("format"),
+        max_faces=settings.max_faces,
+    )
+    timings["load"] = round((time.perf_counter() - t0) * 1e3, 3)
+    requested_jaw = job.get("jaw", "auto")
+    auto_labels = None
+    jaw = None if requested_jaw == "auto" else requested_jaw
+    auto_error: str | None = None
+    model_info: dict[str, str] | None = None
+    if model is None:
+        auto_error = f"no automatic labels: the worker has no usable model ({model_error})"
+    else:
+        from toothseg.pipeline import segment
+
+        def seg_progress(stage: str, fraction: float) -> None:
+            progress(stage, _MESH_SEGMENT_SHARE * fraction)
+
+        try:
+            seg = segment(mesh, jaw=requested_jaw, model=model, settings=settings, progress=seg_progress)
+        except ToothSegError as exc:
+            auto_error = f"no automatic labels: {type(exc).__name__}: {exc}"
+            log.warning("mesh job %s: automatic segmentation failed: %s", jid, exc)
+        else:
+            auto_labels, jaw = seg.labels, seg.jaw
+            model_info = dict(seg.model)
+            timings.update({f"segment_{k}": v for k, v in seg.timings_ms.items()})
+    report("prepare_partition", _MESH_SEGMENT_SHARE if model is not None else 0.1)
+    t0 = time.perf_counter()
+    ctx = prepare_partition(mesh, auto_labels=auto_labels, jaw=jaw, max_faces=settings.max_faces)
+    data = ctx.to_bytes()
+    timings["prepare_partition"] = round((time.perf_counter() - t0) * 1e3, 3)
+    report("write", 0.95)
+    t0 = time.perf_counter()
+    sha = storage.write_atomic(storage.partition_path(jid), data)
+    timings["write"] = round((time.perf_counter() - t0) * 1e3, 3)
+    teeth: list[int] = []
+    if auto_labels is not None:
+        teeth = [int(c) for c in np.unique(auto_labels) if c > 0]
+    return {
+        "state": "succeeded",
+        "result": {
+            "n_vertices": int(ctx.n_input_vertices),
+            "n_faces": int(mesh.n_faces),
+            "jaw": ctx.jaw,
+            "auto_teeth": teeth,
+            "auto_error": auto_error,
+            "model": model_info,
+            "version": __version__,
+            "context": {"bytes": len(data), "sha256": sha},
+        },
+        "repairs": list(ctx.repairs),
+        "timings_ms": timings,
+    }
 
 
 def _problem_of(exc: Exception) -> dict[str, Any]:

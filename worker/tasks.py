@@ -144,7 +144,8 @@ def _claim(store: JobStore, job_id: str, owner: str, max_attempts: int) -> tuple
 
 @app.task(name=SEGMENT_TASK, bind=True, max_retries=None)
 def segment_job(self: Any, job_id: str) -> dict[str, str] | None:
-    """Segment one job; returns the result file paths (relative to the storage root)."""
+    """Run one job (segmentation, or a mesh's partition pre-computation); returns the
+    files it wrote (relative to the storage root)."""
     st = _process_state(self.request.hostname)
     settings, store, storage = st["settings"], st["store"], st["storage"]
     verdict, job = _claim(store, job_id, st["owner"], settings.max_attempts)
@@ -168,6 +169,8 @@ def segment_job(self: Any, job_id: str) -> dict[str, str] | None:
         deliver_callback.apply_async(args=[job_id])
     if done["state"] != "succeeded":
         return None
+    if done.get("kind") == "mesh":
+        return {"partition": str(storage.partition_path(job_id).relative_to(storage.root))}
     return {
         fmt: str(storage.result_path(job_id, fmt).relative_to(storage.root))
         for fmt in done.get("formats", [])

@@ -27,6 +27,10 @@ router = APIRouter(prefix="/v1", tags=["jobs"])
 
 JAWS = ("auto", "upper", "lower")
 ALLOWED_FIELDS = {"jaw", "formats", "callback_url"}
+#: form fields (besides ``file``) each kind of job takes
+ALLOWED_FIELDS_OF_KIND = {"segment": ALLOWED_FIELDS, "mesh": {"jaw", "callback_url"}}
+#: the collection each kind of job is submitted to (and found at)
+COLLECTION_OF_KIND = {"segment": "jobs", "mesh": "meshes"}
 _ID_RE = re.compile(r"^[0-9a-f]{24}$")
 _IDEM_RE = re.compile(r"^[\x21-\x7e]{1,255}$")
 
@@ -101,11 +105,13 @@ def _one(up: Upload, name: str, default: str) -> str:
     return vals[0].strip()
 
 
-def _validate_fields(ctx: ServiceContext, up: Upload) -> tuple[str, list[str], str | None]:
-    unknown = sorted(set(up.fields) - ALLOWED_FIELDS)
+def _validate_fields(ctx: ServiceContext, up: Upload, kind: str = "segment") -> tuple[str, list[str], str | None]:
+    allowed = ALLOWED_FIELDS_OF_KIND[kind]
+    unknown = sorted(set(up.fields) - allowed)
     if unknown:
+        shown = ", ".join(f for f in ("file", "jaw", "formats", "callback_url") if f == "file" or f in allowed)
         raise ProblemError(
-            422, f"unknown form field(s) {', '.join(map(repr, unknown))}; allowed: file, jaw, formats, callback_url",
+            422, f"unknown form field(s) {', '.join(map(repr, unknown))}; allowed: {shown}",
             code="validation-error",
         )
     if up.path is None:
@@ -116,6 +122,8 @@ def _validate_fields(ctx: ServiceContext, up: Upload) -> tuple[str, list[str], s
     if jaw not in JAWS:
         raise ProblemError(422, f"jaw must be one of {', '.join(JAWS)}, got {jaw!r}", code="validation-error")
     formats: list[str] = []
+    if kind == "mesh":  # a mesh job writes its partition context, no result files
+        return jaw, formats, _callback(ctx, up)
     for raw in up.fields.get("formats", ["json,glb"]):
         for f in raw.split(","):
             f = f.strip().lower()
@@ -127,6 +135,10 @@ def _validate_fields(ctx: ServiceContext, up: Upload) -> tuple[str, list[str], s
                 formats.append(f)
     if not formats:
         formats = list(RESULT_FORMATS)
+    return jaw, formats, _callback(ctx, up)
+
+
+def _callback(ctx: ServiceContext, up: Upload) -> str | None:
     callback = _one(up, "callback_url", "") or None
     if callback is not None:
         from worker.callbacks import check_callback_url
@@ -134,7 +146,7 @@ def _validate_fields(ctx: ServiceContext, up: Upload) -> tuple[str, list[str], s
         why = check_callback_url(callback, ctx.settings.callback_allowlist)
         if why:
             raise ProblemError(422, why, code="callback-not-allowed")
-    return jaw, formats, callback
+    return callback
 
 
 def _extension(up: Upload) -> str:
@@ -199,7 +211,14 @@ async def submit_job(
     request: Request, ctx: ServiceContext = Depends(get_ctx), principal: str = Depends(require_key)
 ) -> JSONResponse:
     """Upload a scan (multipart) with optional `jaw`, `formats` and `callback_url`."""
+    return await accept_upload(request, ctx, principal, "segment")
+
+
+async def accept_upload(request: Request, ctx: ServiceContext, principal: str, kind: str) -> JSONResponse:
+    """Stream, check and queue an uploaded scan as a job of ``kind`` (``segment`` or ``mesh``):
+    the whole of ``POST /v1/jobs`` and ``POST /v1/meshes`` (limits, Idempotency-Key, 202)."""
     settings = ctx.settings
+    collection = COLLECTION_OF_KIND[kind]
     idem = request.headers.get("idempotency-key")
     if idem is not None and not _IDEM_RE.match(idem):
         raise ProblemError(422, "Idempotency-Key must be 1-255 visible ASCII characters", code="validation-error")
@@ -208,13 +227,14 @@ async def submit_job(
     up = await parse_upload(request, ctx.storage, settings.max_upload_bytes)
     try:
         ctx.metrics.upload_bytes.inc(up.size)
-        jaw, formats, callback = _validate_fields(ctx, up)
+        jaw, formats, callback = _validate_fields(ctx, up, kind)
         ext = _extension(up)
         assert up.path is not None
         summary = await run_in_threadpool(_inspect, str(up.path), ext, settings.max_faces)
-        payload_hash = hashlib.sha256(
-            json.dumps([up.sha256, jaw, formats, callback]).encode()
-        ).hexdigest()
+        payload: list[Any] = [up.sha256, jaw, formats, callback]
+        if kind != "segment":  # the same key on another collection is another payload
+            payload.append(kind)
+        payload_hash = hashlib.sha256(json.dumps(payload).encode()).hexdigest()
         job_id = new_job_id()
         headers = {"Retry-After": str(settings.retry_after_s)}
         if idem is not None:
@@ -239,7 +259,9 @@ async def submit_job(
                 if existing is not None:
                     up.discard()
                     ctx.metrics.uploads.labels("replayed").inc()
-                    headers.update(Location=f"{_base(ctx)}/v1/jobs/{stored_id}", **{"Idempotent-Replayed": "true"})
+                    headers.update(
+                        Location=f"{_base(ctx)}/v1/{collection}/{stored_id}", **{"Idempotent-Replayed": "true"}
+                    )
                     return _json(public_job(existing, _base(ctx)), 202, headers)
                 await run_in_threadpool(ctx.store.idempotency_drop, key)
                 stored_hash, stored_id = await run_in_threadpool(
@@ -255,6 +277,7 @@ async def submit_job(
         now = time.time()
         job = {
             "id": job_id,
+            "kind": kind,
             "state": "queued",
             "stage": None,
             "progress": 0.0,
@@ -300,7 +323,7 @@ async def submit_job(
                 headers={"Retry-After": str(settings.retry_after_s)},
             ) from None
         ctx.metrics.uploads.labels("accepted").inc()
-        headers["Location"] = f"{_base(ctx)}/v1/jobs/{job_id}"
+        headers["Location"] = f"{_base(ctx)}/v1/{collection}/{job_id}"
         return _json(public_job(job, _base(ctx)), 202, headers)
     except ProblemError as exc:
         if exc.status != 503:
