@@ -238,7 +238,8 @@ def partition_tooth(
     t = lap("setup", t0)
     frame = click_frame(ctx, points)
     fs = feature_points(ctx, frame)
-    bs, lingual = background_points(ctx, frame, fs)
+    near_r = prm.region_scale * frame.r + prm.region_pad_mm
+    bs, lingual = background_points(ctx, frame, fs, radius=near_r - 2.0 * ctx.median_edge)
     nb = np.setdiff1d(neighbour_points(ctx, frame, fs), np.union1d(fs, bs))
     t = lap("constraints", t)
 
@@ -247,7 +248,6 @@ def partition_tooth(
     cons = np.concatenate([frame.ids, fs, bs, nb])
     # the solve region: the sphere and a margin, but no further out than a tooth's
     # size around the clicks needs (constraints beyond it are replaced by its rim at 0)
-    near_r = prm.region_scale * frame.r + prm.region_pad_mm
     solve_r = min(prm.solve_margin * radius, max(near_r, float(np.linalg.norm(frame.points - centre, axis=1).max()) + 1.0))
     radius = min(radius, solve_r / prm.solve_margin)
     keep = np.linalg.norm(ctx.vertices[bs] - centre, axis=1) < solve_r - 2.0 * ctx.median_edge
@@ -293,7 +293,12 @@ def partition_tooth(
     if refine_lingual:
         from toothseg.lingual import refine_lingual_boundary
 
-        res = refine_lingual_boundary(ctx, lm, vloc, phi, best, boundary, bs[lingual], pos)
+        lbs = bs[lingual]
+        if lbs.size == 0:  # the paper's lingual points fell outside the region: its lingual rim
+            rim_ids = region[lm.rim]
+            lr = frame.local(ctx.vertices[rim_ids])
+            lbs = rim_ids[(lr[:, 1] > frame.r) & (np.abs(lr[:, 0]) < frame.r)]
+        res = refine_lingual_boundary(ctx, lm, vloc, member_local, boundary, lbs, pos[fs])
         if res is not None:
             boundary, member_local = res
             refined = True

@@ -215,9 +215,13 @@ def _line_hits(
 
 
 def background_points(
-    ctx: PartitionContext, frame: ClickFrame, fs: np.ndarray
+    ctx: PartitionContext, frame: ClickFrame, fs: np.ndarray, radius: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """BS: working vertex ids around the tooth, and which of them are lingual.
+
+    ``H`` is the model's height where the tooth stands: from the occlusal plane to
+    the lowest point within ``radius`` of the clicks' midpoint (the whole model when
+    ``radius`` is None), so the points land in the region the field is solved on.
 
     Returns
     -------
@@ -234,6 +238,13 @@ def background_points(
     y_ref = float(np.median(lf[:, 1]))
     allloc = frame.local(ctx.vertices)
     h_mid = float(frame.mid @ frame.z)
+    z_top, height = ctx.z_top, ctx.height
+    if radius is not None:
+        near_ids = np.asarray(ctx.kdtree().query_ball_point(frame.mid, r=radius), np.int64)
+        if near_ids.size:
+            hh = ctx.heights()[near_ids]
+            z_top = float(min(ctx.z_top, hh.max()))
+            height = max(z_top - float(hh.min()), 1e-6)
     # a background point stands clear of the crown: at least this far across the arch
     clear = max(1.1 * frame.r, 3.5) + 2.0
     # ... and not across the arch (a lower jaw has no floor under the tongue)
@@ -244,7 +255,7 @@ def background_points(
         for xk in xs:
             # from 2H/3 below the occlusal plane (§4.2) upward, until the line meets the scan
             for frac in (1.0, 0.85, 0.7, 0.55, 0.45):
-                zk = (ctx.z_top - BS_DEPTH_FRACTION * frac * ctx.height) - h_mid
+                zk = (z_top - BS_DEPTH_FRACTION * frac * height) - h_mid
                 near = np.flatnonzero((np.abs(allloc[:, 0] - xk) < band) & (np.abs(allloc[:, 2] - zk) < band))
                 if near.size == 0:
                     continue
