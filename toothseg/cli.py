@@ -1,4 +1,4 @@
-"""Command line: ``toothseg segment | evaluate | train | serve``.
+"""Command line: ``toothseg segment | partition | evaluate | train | serve``.
 
 Errors on bad input print one readable line to stderr (``toothseg: error: ...``)
 and exit with status 2; no traceback.
@@ -111,6 +111,96 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+class _UsageError(Exception):
+    """A bad ``toothseg partition`` command line (reported as one line, exit 2)."""
+
+
+def _raise_usage(message: str) -> None:
+    raise _UsageError(message)
+
+
+def _points_as_options(argv: list[str]) -> list[str]:
+    """``--points A B`` -> ``--points=A --points=B``, so that negative coordinates
+    (``-10.5,2,3``) are not taken for options."""
+    out: list[str] = []
+    taking = False
+    for tok in argv:
+        if tok == "--points":
+            taking = True
+            continue
+        if taking and "," in tok and not tok.startswith("--"):
+            out.append("--points=" + tok)
+            continue
+        if taking and not any(o.startswith("--points=") for o in out):
+            out.append("--points")  # nothing point-like followed: let argparse say so
+        taking = False
+        out.append(tok)
+    if taking and not any(o.startswith("--points=") for o in out):
+        out.append("--points")
+    return out
+
+
+def _parse_point(text: str) -> list[float]:
+    import math
+
+    parts = text.split(",")
+    try:
+        xyz = [float(p) for p in parts]
+    except ValueError:
+        xyz = []
+    if len(xyz) != 3 or not all(math.isfinite(c) for c in xyz):
+        raise ToothSegError(f"--points: {text!r} is not x,y,z (three finite numbers separated by commas)")
+    return xyz
+
+
+def cmd_partition(args: argparse.Namespace) -> int:
+    from toothseg.errors import ModelError
+    from toothseg.mesh_io import load_mesh
+    from toothseg.partition import partition_tooth
+    from toothseg.partition_context import prepare_partition
+
+    given = args.points or []
+    if len(given) != 2:
+        raise ToothSegError(
+            f"--points takes exactly two clicks (x,y,z x,y,z, at the gaps either side of one tooth), got {len(given)}"
+        )
+    points = [_parse_point(p) for p in given]
+    out = Path(args.output) if args.output else None
+    if out is not None and out.suffix.lower() != ".json":
+        raise ToothSegError(f"output must end in .json, got {out.name}")
+    t0 = time.perf_counter()
+    mesh = load_mesh(Path(args.scan))
+    auto_labels, jaw = None, None
+    if not args.no_auto:
+        from toothseg.pipeline import load_model, segment
+
+        try:
+            model = load_model(args.model)
+        except ModelError as exc:
+            if args.model:
+                raise
+            print(f"toothseg: note: no FDI suggestion ({exc})", file=sys.stderr)
+            model = None
+        if model is not None:
+            try:
+                seg = segment(mesh, model=model)
+                auto_labels, jaw = seg.labels, seg.jaw
+            except ToothSegError as exc:  # the partition may still work; the scan check below decides
+                print(f"toothseg: note: no FDI suggestion (automatic segmentation failed: {exc})", file=sys.stderr)
+    ctx = prepare_partition(mesh, auto_labels=auto_labels, jaw=jaw)
+    part = partition_tooth(ctx, points, refine_lingual=args.refine_lingual)
+    text = json.dumps(part.to_dict())
+    if out is None:
+        print(text)
+        return 0
+    out.write_text(text + "\n", encoding="utf-8")
+    print(
+        f"{args.scan}: tooth {part.fdi or '?'}, {len(part.vertices)} vertices, "
+        f"{(time.perf_counter() - t0):.2f} s -> {out}"
+    )
+    return 0
+
+
 def cmd_train(args: argparse.Namespace, rest: Sequence[str]) -> int:
     try:
         from toothseg.training.train import main as train_main
@@ -146,6 +236,23 @@ def build_parser() -> argparse.ArgumentParser:
         "--oracle", metavar="TRUTH.json", help="render the mask from known face labels instead of the model"
     )
 
+    pt = sub.add_parser(
+        "partition",
+        help="cut one tooth off a scan with two clicks at its interproximal gaps",
+        description="Cut one tooth off with two clicks (x,y,z in mm, on the scan) at the gaps either "
+        "side of it; writes {boundary, vertices, fdi, elapsed_ms, level, refined_lingual} as JSON.",
+    )
+    pt.add_argument("scan", help="STL, PLY, OBJ, OFF or GLB file, in millimetres")
+    pt.add_argument(
+        "--points", action="append", metavar="X,Y,Z", required=True,
+        help="the two clicks, e.g. --points -10.6,17.5,4.9 -15.3,14.8,4.8",
+    )
+    pt.add_argument("-o", "--output", help="OUT.json (default: stdout)")
+    pt.add_argument("--refine-lingual", action="store_true", help="replace a flat lingual boundary by a spline")
+    pt.add_argument("--no-auto", action="store_true", help="skip the automatic segmentation (no FDI suggestion)")
+    pt.add_argument("--model", help="ONNX model for the FDI suggestion (default: the shipped one)")
+    pt.error = _raise_usage  # type: ignore[method-assign,assignment]
+
     e = sub.add_parser("evaluate", help="score a prediction against the truth")
     e.add_argument("truth", help="Teeth3DS JSON of the truth")
     e.add_argument("pred", help="Teeth3DS JSON of the prediction")
@@ -167,10 +274,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _fail(str(exc))
         except KeyboardInterrupt:
             return 130
-    args = parser.parse_args(argv)
+    if argv and argv[0] == "partition":
+        try:
+            args, extra = parser.parse_known_args(_points_as_options(argv))
+            if extra:
+                raise _UsageError(f"unrecognized arguments: {' '.join(extra)}")
+        except _UsageError as exc:
+            return _fail(f"partition: {exc}")
+    else:
+        args = parser.parse_args(argv)
     try:
         if args.command == "segment":
             return cmd_segment(args)
+        if args.command == "partition":
+            return cmd_partition(args)
         if args.command == "evaluate":
             return cmd_evaluate(args)
     except ToothSegError as exc:
