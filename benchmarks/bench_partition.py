@@ -1,0 +1,154 @@
+"""Interactive partition (issue 5): accuracy with simulated clicks, and speed per click pair.
+
+The simulated user clicks the two interproximal gaps of every tooth (from ground
+truth, :func:`toothseg.click_simulation.simulated_clicks`).  Per tooth:
+
+* accuracy: area-weighted fraction of correctly classified faces (tooth / not
+  tooth) among the faces within 1.5 tooth radii of the true tooth's centroid;
+* IoU of the tooth's faces; DCD (mm) of that tooth's cut (binary labelling);
+* elapsed time of the click pair (p50 / p95).
+
+Per scan the partitions are merged into one labelling (each tooth its true FDI
+number, in click order, later teeth not overwriting earlier ones) and scored with
+Eq. 14 and DCD, the automatic pipeline's figures.
+
+    .venv/bin/python benchmarks/bench_partition.py [--limit 20] [--synthetic 2] [--faces 200000]
+        [--literal-weights] [--no-snap] [--refine-lingual] [--out benchmarks/results/partition.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
+
+
+def score_scan(name, mesh, labels, face_labels, params, refine):
+    from toothseg.click_simulation import simulated_clicks
+    from toothseg.metrics import area_accuracy, dcd, face_areas
+    from toothseg.partition import partition_tooth, prepare_partition
+
+    v, f = mesh.vertices, mesh.faces
+    t0 = time.perf_counter()
+    ctx = prepare_partition(mesh)
+    ctx.warm(params.f_s, params.f_l, params.lam)
+    prep_ms = (time.perf_counter() - t0) * 1e3
+    area = face_areas(v, f)
+    cent = v[f].mean(axis=1)
+    merged = np.zeros(len(v), np.int32)
+    rows = []
+    for tooth in sorted(set(labels[labels > 0].tolist())):
+        pts = simulated_clicks(v, f, labels, tooth)
+        if pts is None:
+            continue
+        tf = face_labels == tooth
+        try:
+            p = partition_tooth(ctx, pts, refine_lingual=refine, params=params)
+        except ValueError as exc:
+            rows.append({"scan": name, "tooth": tooth, "error": str(exc)[:120], "acc": 0.0, "iou": 0.0})
+            continue
+        pv = np.zeros(len(v), bool)
+        pv[p.vertices] = True
+        pf = pv[f].sum(axis=1) >= 2
+        tv = labels == tooth
+        c = v[tv].mean(axis=0)
+        rad = float(np.linalg.norm(v[tv] - c, axis=1).max())
+        loc = np.linalg.norm(cent - c, axis=1) < 1.5 * rad
+        acc = 1.0 - float(area[loc & (pf != tf)].sum() / area[loc].sum())
+        iou = float(area[pf & tf].sum() / max(area[pf | tf].sum(), 1e-12))
+        d = dcd(v, f, tf.astype(int), pf.astype(int), true_on="faces", pred_on="faces")
+        free = pv & (merged == 0)
+        merged[free] = tooth
+        rows.append({"scan": name, "tooth": tooth, "acc": acc, "iou": iou, "dcd": float(d),
+                     "ms": p.elapsed_ms, "fdi_ok": p.fdi == tooth})
+    jaw_acc = area_accuracy(v, f, face_labels, merged, true_on="faces", pred_on="vertices")
+    jaw_dcd = dcd(v, f, face_labels, merged, true_on="faces", pred_on="vertices")
+    return rows, {"scan": name, "eq14": jaw_acc, "dcd": float(jaw_dcd), "prep_ms": prep_ms}
+
+
+def summarise(rows, jaws):
+    ok = [r for r in rows if "error" not in r]
+    ms = np.array([r["ms"] for r in ok]) if ok else np.zeros(1)
+    acc = np.array([r["acc"] for r in rows])
+    return {
+        "teeth": len(rows),
+        "failed": len(rows) - len(ok),
+        "acc_mean": float(acc.mean()) if len(acc) else 0.0,
+        "acc_median": float(np.median(acc)) if len(acc) else 0.0,
+        "acc_ge_97": float((acc >= 0.97).mean()) if len(acc) else 0.0,
+        "iou_mean": float(np.mean([r["iou"] for r in rows])) if rows else 0.0,
+        "dcd_mean": float(np.mean([r["dcd"] for r in ok])) if ok else float("nan"),
+        "dcd_median": float(np.median([r["dcd"] for r in ok])) if ok else float("nan"),
+        "ms_p50": float(np.percentile(ms, 50)),
+        "ms_p95": float(np.percentile(ms, 95)),
+        "jaw_eq14": float(np.mean([j["eq14"] for j in jaws])) if jaws else 0.0,
+        "jaw_dcd": float(np.mean([j["dcd"] for j in jaws])) if jaws else 0.0,
+        "prep_ms": float(np.mean([j["prep_ms"] for j in jaws])) if jaws else 0.0,
+    }
+
+
+def main() -> None:
+    from toothseg.mesh_io import load_mesh
+    from toothseg.partition import PartitionParams
+    from toothseg.synthetic import make_jaw
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--limit", type=int, default=20)
+    ap.add_argument("--synthetic", type=int, default=2)
+    ap.add_argument("--faces", type=int, default=200000)
+    ap.add_argument("--literal-weights", action="store_true", help="f_S=1 on concave edges, f_L=0.001 elsewhere")
+    ap.add_argument("--no-snap", action="store_true")
+    ap.add_argument("--refine-lingual", action="store_true")
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args()
+    prm = PartitionParams(snap=not a.no_snap)
+    if a.literal_weights:
+        prm = PartitionParams(f_s=1.0, f_l=0.001, snap=not a.no_snap)
+    out = {}
+    if DATA.is_dir() and a.limit > 0:
+        names = sorted(p.stem for p in DATA.glob("*.ply"))
+        step = max(1, len(names) // a.limit)
+        names = names[::step][: a.limit]
+        rows, jaws = [], []
+        for nm in names:
+            truth = json.loads((DATA / f"{nm}.json").read_text())
+            mesh = load_mesh(DATA / f"{nm}.ply")
+            r, j = score_scan(nm, mesh, np.asarray(truth["labels"]), np.asarray(truth["face_labels"]), prm,
+                              a.refine_lingual)
+            rows += r
+            jaws.append(j)
+            print(nm, f"eq14 {j['eq14']:.4f} dcd {j['dcd']:.3f}", flush=True)
+        out["real"] = (summarise(rows, jaws), names, rows)
+    srows, sjaws = [], []
+    for k in range(a.synthetic):
+        jaw = make_jaw("lower" if k % 2 == 0 else "upper", n_faces=a.faces, seed=11 + k)
+        r, j = score_scan(f"synthetic-{k}", jaw.mesh, jaw.labels, jaw.face_labels, prm, a.refine_lingual)
+        srows += r
+        sjaws.append(j)
+        print(j["scan"], f"eq14 {j['eq14']:.4f} dcd {j['dcd']:.3f}", flush=True)
+    if a.synthetic:
+        out["synthetic"] = (summarise(srows, sjaws), [j["scan"] for j in sjaws], srows)
+    for key, (s, names, _) in out.items():
+        print(key, json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in s.items()}))
+    if a.out:
+        lines = [f"# Interactive partition, simulated clicks ({time.strftime('%Y-%m-%d')})", "",
+                 f"Command: `.venv/bin/python benchmarks/bench_partition.py --limit {a.limit} --synthetic "
+                 f"{a.synthetic} --faces {a.faces}" + (" --literal-weights" if a.literal_weights else "")
+                 + (" --no-snap" if a.no_snap else "") + (" --refine-lingual" if a.refine_lingual else "") + "`",
+                 f"Parameters: {prm}", ""]
+        for key, (s, names, rows) in out.items():
+            lines += [f"## {key}: {len(names)} scans", "", "| metric | value |", "|---|---|"]
+            lines += [f"| {k} | {v:.4f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in s.items()]
+            worst = sorted(rows, key=lambda r: r["acc"])[:8]
+            lines += ["", "Worst teeth: " + ", ".join(f"{r['scan']}/{r['tooth']} {r['acc']:.3f}" for r in worst), ""]
+        a.out.write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
