@@ -145,6 +145,13 @@ def test_two_clicks_cut_off_the_tooth(client: httpx.Client, mesh, jaw) -> None:
         assert doc["refined_lingual"] is False and doc["elapsed_ms"] > 0
     # the first click pair loaded the context from the shared storage, the others reused it
     assert caches == ["miss", "hit", "hit"]
+    # the lingual refinement is a flag of the same request
+    body = {"points": [gap_point(jaw, 47, 46), gap_point(jaw, 46, 45)], "refine_lingual": True}
+    r = client.post(url, json=body)
+    assert r.status_code == 200, r.text
+    doc = r.json()
+    assert isinstance(doc["refined_lingual"], bool)
+    assert (jaw.labels[np.asarray(doc["vertices"])] == 46).mean() > 0.6
 
 
 def test_bad_clicks_and_bodies_are_422(client: httpx.Client, mesh, jaw) -> None:
