@@ -134,7 +134,7 @@ def main() -> None:
         print(j["scan"], f"eq14 {j['eq14']:.4f} dcd {j['dcd']:.3f}", flush=True)
     if a.synthetic:
         out["synthetic"] = (summarise(srows, sjaws), [j["scan"] for j in sjaws], srows)
-    for key, (s, names, _) in out.items():
+    for key, (s, _names, _) in out.items():
         print(key, json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in s.items()}))
     if a.out:
         lines = [f"# Interactive partition, simulated clicks ({time.strftime('%Y-%m-%d')})", "",

@@ -12,7 +12,12 @@ from toothseg.click_simulation import arch_neighbours, simulated_clicks
 from toothseg.errors import ClickError, PartitionError, ToothSegError
 from toothseg.harmonic_field import concave_vertices, damped_laplacian, solve_local_field
 from toothseg.lingual import planar_nurbs
-from toothseg.partition import PartitionContext, PartitionParams, merge_labels, partition_tooth, prepare_partition
+from toothseg.partition import (
+    PartitionContext,
+    merge_labels,
+    partition_tooth,
+    prepare_partition,
+)
 from toothseg.synthetic import make_jaw
 
 

@@ -123,7 +123,7 @@ def implicit_cut(
     member = lab == comp
     if (member & lm.rim).any():
         return None
-    return np.asarray(member | (near & (side > 0) & np.isin(lab, [comp, -1])))
+    return np.asarray(member | (near & (side > 0) & np.isin(lab, np.array([int(comp), -1]))))
 
 
 def refine_lingual_boundary(

@@ -83,7 +83,7 @@ class PartitionContext:
     auto_labels: np.ndarray | None = None
     jaw: str = "unknown"
     repairs: list[dict[str, Any]] = field(default_factory=list)
-    _cache: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    _cache: dict[Any, Any] = field(default_factory=dict, repr=False, compare=False)
 
     # ------------------------------------------------------------------ derived
     @property
@@ -177,7 +177,7 @@ class PartitionContext:
         if self.auto_labels is not None:
             arrays["auto_labels"] = self.auto_labels.astype(np.int16)
         buf = io.BytesIO()
-        np.savez_compressed(buf, **arrays)
+        np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
         return buf.getvalue()
 
     @classmethod
