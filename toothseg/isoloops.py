@@ -21,7 +21,7 @@ from scipy.sparse.csgraph import connected_components
 __all__ = ["LocalMesh", "local_mesh", "Loop", "candidate_loops", "order_loop", "LEVELS"]
 
 #: iso-levels sampled between the background (0) and the tooth (1)
-LEVELS = tuple(np.round(np.arange(0.1, 0.951, 0.05), 3))
+LEVELS = tuple(np.round(np.arange(0.1, 0.91, 0.1), 3))
 
 
 @dataclass
@@ -62,20 +62,20 @@ class LocalMesh:
 
 def local_mesh(
     faces: np.ndarray,
-    vertex_faces: sp.csr_matrix,
+    edges: np.ndarray,
     region: np.ndarray,
     inside: np.ndarray,
     border: np.ndarray,
     n_vertices: int,
 ) -> LocalMesh:
-    """Cut a region out of the working mesh.
+    """Cut a region out of the working mesh (masks over the whole mesh, no sorting).
 
     Parameters
     ----------
     faces : (l, 3) int64
         Working faces.
-    vertex_faces : (k, l) csr_matrix
-        Vertex-face incidence.
+    edges : (e, 2) int64
+        Unique edges of the working mesh.
     region : (r,) int64
         Sorted working vertex ids.
     inside : (r,) bool
@@ -86,17 +86,16 @@ def local_mesh(
     """
     pos = np.full(n_vertices, -1, dtype=np.int64)
     pos[region] = np.arange(len(region))
-    touched = np.unique(vertex_faces[region].indices)
-    tri_all = pos[faces[touched]]
+    tri_all = pos[faces]
     full = (tri_all >= 0).all(axis=1)
-    fids = touched[full]
-    tri = tri_all[full]
+    fids = np.flatnonzero(full)
+    tri = tri_all[fids]
+    pe = pos[edges]
+    ina, inb = pe[:, 0] >= 0, pe[:, 1] >= 0
     rim = border[region].copy()
-    partial = tri_all[~full]
-    rim[partial[partial >= 0]] = True
-    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
-    return LocalMesh(ids=region, faces=fids, tri=tri, edges=e, rim=rim, inside=np.asarray(inside, bool))
+    rim[pe[ina & ~inb, 0]] = True
+    rim[pe[inb & ~ina, 1]] = True
+    return LocalMesh(ids=region, faces=fids, tri=tri, edges=pe[ina & inb], rim=rim, inside=np.asarray(inside, bool))
 
 
 @dataclass

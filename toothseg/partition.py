@@ -59,9 +59,6 @@ class PartitionParams:
         concavity threshold.
     weight : float
         Soft-constraint weight ``w`` (Eq. 8–9).
-    solve_margin : float
-        The field is solved on the vertices within ``solve_margin`` times the
-        sphere radius (a free rim; 1.0 = the sphere itself).
     snap : bool
         Move the chosen loop onto the nearby curvature crease with the automatic
         pipeline's max-flow min-cut (paper 000, Eq. 12–13) before the cut.
@@ -69,17 +66,19 @@ class PartitionParams:
         How far (mm) that cut may move the loop, outward and inward.
     region_scale, region_pad_mm : float
         The solve region is at most ``region_scale * r + region_pad_mm`` around the
-        feature points (``r``: half the click distance); the extraction sphere
-        shrinks with it.
+        solve centre (``r``: half the click distance); the extraction sphere is
+        that ball less two edge lengths.
+    region_drop_mm : float
+        The solve centre lies this far below the mean of the feature points.
     """
 
     f_s: float = DEFAULT_F_S
     f_l: float = DEFAULT_F_L
     lam: float = DEFAULT_LAMBDA
     weight: float = DEFAULT_WEIGHT
-    solve_margin: float = 1.25
     region_scale: float = 2.0
     region_pad_mm: float = 6.0
+    region_drop_mm: float = 3.0
     snap: bool = True
     snap_band_mm: float = 2.0
 
@@ -141,41 +140,48 @@ def _suggest_fdi(ctx: PartitionContext, member: np.ndarray) -> int:
     return int(vals[np.argmax(cnt)])
 
 
-def _snap_to_crease(
-    ctx: PartitionContext, lm: Any, vloc: np.ndarray, member: np.ndarray, band_mm: float
+def _snap_faces(
+    ctx: PartitionContext, lm: Any, vloc: np.ndarray, member: np.ndarray, band_mm: float, graph: Any
 ) -> np.ndarray:
-    """(r,) bool: the tooth after the dual-graph min-cut of the automatic pipeline."""
-    from toothseg.refine import dual_graph, refine_faces, vertex_labels_from_face_labels
+    """(q,) int32 face labels (1 = tooth) after the automatic pipeline's dual-graph min-cut."""
+    from toothseg.refine import refine_faces
 
     flab = (member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
     if flab.sum() == 0:
-        return member
-    g = dual_graph(vloc, lm.tri)
-    out = refine_faces(
-        vloc, lm.tri, flab, ctx.crease[lm.ids], band_mm=band_mm, inward_mm=band_mm, on="faces", graph=g
-    )
-    vl = vertex_labels_from_face_labels(lm.tri, out, len(vloc)) > 0
-    if not vl.any():
-        return member
-    return np.asarray(vl)
+        return flab
+    return np.asarray(refine_faces(
+        vloc, lm.tri, flab, ctx.crease[lm.ids], band_mm=band_mm, inward_mm=band_mm, on="faces", graph=graph
+    ))
 
 
-def _edge_boundary(lm: Any, vloc: np.ndarray, member: np.ndarray) -> np.ndarray:
-    """(k, 3) the longest closed cycle of mesh edges between tooth and non-tooth faces."""
-    fm = member[lm.tri].sum(axis=1) >= 2
-    e = np.concatenate([lm.tri[:, [0, 1]], lm.tri[:, [1, 2]], lm.tri[:, [2, 0]]])
-    owner = np.tile(fm, 3)
-    key = np.sort(e, axis=1)
-    uk, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    tooth_side = np.bincount(inv, weights=owner, minlength=len(uk))
-    bnd = uk[(tooth_side == 1) & ((cnt == 2) | (cnt == 1))]
-    if len(bnd) == 0:
+def _members_of(lm: Any, vloc: np.ndarray, faces_in: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """(r,) bool tooth vertices from tooth faces (Teeth3DS majority rule)."""
+    from toothseg.refine import vertex_labels_from_face_labels
+
+    vl = vertex_labels_from_face_labels(lm.tri, faces_in, len(vloc)) > 0
+    return np.asarray(vl) if vl.any() else fallback
+
+
+def _edge_boundary(graph: Any, faces_in: np.ndarray, vloc: np.ndarray) -> np.ndarray:
+    """(k, 3) the longest closed cycle of mesh edges between tooth and non-tooth faces.
+
+    Parameters
+    ----------
+    graph : toothseg.refine.DualGraph
+        Of the local mesh.
+    faces_in : (q,) int or bool
+        Tooth faces.
+    vloc : (r, 3) float64
+    """
+    fi = np.asarray(faces_in) > 0
+    cut = fi[graph.fa] != fi[graph.fb]
+    a, b = graph.ea[cut], graph.eb[cut]
+    if a.size == 0:
         return np.zeros((0, 3))
     nbr: dict[int, list[int]] = {}
-    for a, b in bnd.tolist():
-        nbr.setdefault(a, []).append(b)
-        nbr.setdefault(b, []).append(a)
+    for x, y in zip(a.tolist(), b.tolist()):  # the loop's edges (hundreds), not the mesh
+        nbr.setdefault(x, []).append(y)
+        nbr.setdefault(y, []).append(x)
     seen: set[int] = set()
     best: list[int] = []
     for start in nbr:
@@ -244,20 +250,26 @@ def partition_tooth(
     t = lap("constraints", t)
 
     centre = ctx.vertices[fs].mean(axis=0)
-    radius = float(np.linalg.norm(ctx.vertices[bs] - centre, axis=1).mean())
-    cons = np.concatenate([frame.ids, fs, bs, nb])
-    # the solve region: the sphere and a margin, but no further out than a tooth's
-    # size around the clicks needs (constraints beyond it are replaced by its rim at 0)
-    solve_r = min(prm.solve_margin * radius, max(near_r, float(np.linalg.norm(frame.points - centre, axis=1).max()) + 1.0))
-    radius = min(radius, solve_r / prm.solve_margin)
-    keep = np.linalg.norm(ctx.vertices[bs] - centre, axis=1) < solve_r - 2.0 * ctx.median_edge
-    keep_nb = np.linalg.norm(ctx.vertices[nb] - centre, axis=1) < solve_r - 2.0 * ctx.median_edge
+    # paper 001's sphere: centre at the FS mean, radius the mean distance to the BS
+    paper_radius = float(np.linalg.norm(ctx.vertices[bs] - centre, axis=1).mean()) if bs.size else float("nan")
+    # the solve region: a ball about a tooth's size around the clicks, centred a little
+    # below the cusp tips (a tooth hangs down from them); constraints beyond it are
+    # replaced by its rim, held at 0
+    solve_c = centre - prm.region_drop_mm * ctx.occlusal
+    solve_r = max(near_r, float(np.linalg.norm(frame.points - solve_c, axis=1).max()) + 1.0)
+    lim = solve_r - 2.0 * ctx.median_edge
+    keep = np.linalg.norm(ctx.vertices[bs] - solve_c, axis=1) < lim
+    keep_nb = np.linalg.norm(ctx.vertices[nb] - solve_c, axis=1) < lim
     bs, lingual, nb = bs[keep], lingual[keep], nb[keep_nb]
     cons = np.concatenate([frame.ids, fs, bs, nb])
-    region = np.sort(np.asarray(ctx.kdtree().query_ball_point(centre, r=solve_r), dtype=np.int64))
-    inside = np.linalg.norm(ctx.vertices[region] - centre, axis=1) <= radius
+    region = np.sort(np.asarray(ctx.kdtree().query_ball_point(solve_c, r=solve_r), dtype=np.int64))
+    # loops are extracted inside the sphere; with the rim held at 0 a loop closes
+    # before the rim, so the sphere reaches to just inside it (paper 001's radius,
+    # measured from the cusp tips, is shorter than a lower incisor)
+    radius = lim
+    inside = np.linalg.norm(ctx.vertices[region] - solve_c, axis=1) <= radius
     border_points(ctx, region)  # caches the scan border
-    lm = local_mesh(ctx.faces, ctx.vertex_faces(), region, inside, ctx._cache["border"], len(ctx.vertices))
+    lm = local_mesh(ctx.faces, ctx.topology().edges, region, inside, ctx._cache["border"], len(ctx.vertices))
     # the region's rim and the scan border in it are background too: the sphere holds
     # the tooth, so whatever lies beyond 1.25 radii is gum or another tooth
     bd = np.setdiff1d(region[lm.rim], cons)
@@ -278,17 +290,40 @@ def partition_tooth(
             "the partition did not close a loop around the tooth inside the local sphere "
             f"(radius {radius:.1f} mm): check that the clicks sit in the two gaps either side of one tooth"
         )
-    # the vote: every segment votes with its length times the crease's concavity; the
-    # loop with the highest mean wins (measured against the field's gradient and
-    # the middle level in benchmarks/results/partition.md)
-    best = max(loops, key=lambda lp: (lp.concavity, lp.score))
-    boundary, closed = order_loop(best)
-    if not closed:
-        raise PartitionError("the chosen tooth boundary does not close; try clicking deeper in the gaps")
-    member_local = best.member
+    # the vote: every segment of a loop votes with its length times the crease's
+    # concavity there.  With the snap, each distinct candidate is also moved onto the
+    # crease first and the concavity of the snapped boundary is added: a loop whose
+    # snapped version runs in creases all the way round wins (benchmarks/results/
+    # partition.md compares the votes)
     if prm.snap:
-        member_local = _snap_to_crease(ctx, lm, vloc, member_local, prm.snap_band_mm)
-        boundary = _edge_boundary(lm, vloc, member_local)
+        from toothseg.refine import dual_graph
+
+        graph = dual_graph(vloc, lm.tri)
+        conc = np.maximum(-ctx.crease[region], 0.0)
+        arc_len = np.linalg.norm(vloc[graph.ea] - vloc[graph.eb], axis=1)
+        arc_conc = 0.5 * (conc[graph.ea] + conc[graph.eb])
+        best_score, best, last = -np.inf, loops[0], None
+        best_faces = (loops[0].member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
+        for lp in loops:
+            key = lp.member.tobytes()
+            if key == last:
+                continue
+            last = key
+            snapped = _snap_faces(ctx, lm, vloc, lp.member, prm.snap_band_mm, graph)
+            cut = snapped[graph.fa] != snapped[graph.fb]
+            post = float((arc_len[cut] * arc_conc[cut]).sum() / max(arc_len[cut].sum(), 1e-12))
+            if lp.concavity + post > best_score:
+                best_score, best, best_faces = lp.concavity + post, lp, snapped
+        member_local = _members_of(lm, vloc, best_faces, best.member)
+        boundary = _edge_boundary(graph, best_faces, vloc)
+        if len(boundary) < 3:
+            raise PartitionError("the tooth boundary does not close; try clicking deeper in the gaps")
+    else:
+        best = max(loops, key=lambda lp: (lp.concavity, lp.score))
+        boundary, closed = order_loop(best)
+        if not closed:
+            raise PartitionError("the chosen tooth boundary does not close; try clicking deeper in the gaps")
+        member_local = best.member
     refined = False
     if refine_lingual:
         from toothseg.lingual import refine_lingual_boundary
@@ -319,7 +354,7 @@ def partition_tooth(
         level=best.level,
         refined_lingual=refined,
         work_member=member,
-        work_field={"ids": region, "phi": phi, "fs": fs, "bs": bs, "nb": nb, "radius": radius, "centre": centre,
+        work_field={"ids": region, "phi": phi, "fs": fs, "bs": bs, "nb": nb, "radius": radius, "paper_radius": paper_radius, "centre": centre,
                     "loops": loops},
         timings_ms=tm,
     )

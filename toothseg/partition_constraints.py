@@ -228,15 +228,16 @@ def background_points(
     bs : (b,) int64
     lingual : (b,) bool
 
-    Raises
-    ------
-    PartitionError
-        No background point on either side of the tooth.
+    Both are empty when no line meets the scan within reach.
     """
     lf = frame.local(ctx.vertices[fs])
     xs = np.unique(np.round(np.quantile(lf[:, 0], [0.15, 0.5, 0.85]), 3))
     y_ref = float(np.median(lf[:, 1]))
-    allloc = frame.local(ctx.vertices)
+    if radius is None:
+        pool = np.arange(len(ctx.vertices))
+    else:  # only what the solve region can hold matters
+        pool = np.asarray(ctx.kdtree().query_ball_point(frame.mid, r=radius + 2.0), np.int64)
+    allloc = frame.local(ctx.vertices[pool])
     h_mid = float(frame.mid @ frame.z)
     z_top, height = ctx.z_top, ctx.height
     if radius is not None:
@@ -256,7 +257,7 @@ def background_points(
             # from 2H/3 below the occlusal plane (§4.2) upward, until the line meets the scan
             for frac in (1.0, 0.85, 0.7, 0.55, 0.45):
                 zk = (z_top - BS_DEPTH_FRACTION * frac * height) - h_mid
-                near = np.flatnonzero((np.abs(allloc[:, 0] - xk) < band) & (np.abs(allloc[:, 2] - zk) < band))
+                near = pool[(np.abs(allloc[:, 0] - xk) < band) & (np.abs(allloc[:, 2] - zk) < band)]
                 if near.size == 0:
                     continue
                 faces = np.unique(ctx.vertex_faces()[near].indices)
@@ -277,11 +278,11 @@ def background_points(
             sel = (np.abs(allloc[:, 0]) < frame.r) & (off >= clear) & (off < clear + reach)
             idx = np.flatnonzero(sel)
             if idx.size:
-                found[lingual].append(int(idx[np.argmin(allloc[idx, 2])]))
+                found[lingual].append(int(pool[idx[np.argmin(allloc[idx, 2])]]))
     bs = np.array(found[True] + found[False], dtype=np.int64)
     lingual_mask = np.array([True] * len(found[True]) + [False] * len(found[False]), dtype=bool)
-    if bs.size == 0:
-        raise PartitionError("no background point found around the tooth (the scan has no gum below it)")
+    if bs.size == 0:  # none within reach: the solve region's rim (held at 0) stands in
+        return bs, lingual_mask
     bs, first = np.unique(bs, return_index=True)
     return bs, lingual_mask[first]
 
