@@ -30,6 +30,8 @@ __all__ = [
     "concave_vertices",
     "damped_laplacian",
     "solve_local_field",
+    "cluster_mesh",
+    "solve_coarse_field",
     "DEFAULT_F_S",
     "DEFAULT_F_L",
     "DEFAULT_LAMBDA",
@@ -194,3 +196,79 @@ def solve_local_field(
     lu = spla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     phi = lu.solve(rhs)
     return np.asarray(phi, dtype=np.float64)
+
+
+def cluster_mesh(vertices: np.ndarray, faces: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertex clustering on a voxel grid: a coarser mesh of the same surface.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    size : float
+        Voxel edge in mesh units.
+
+    Returns
+    -------
+    cluster : (n,) int64
+        Coarse vertex of each fine vertex.
+    coarse_vertices : (c, 3) float64
+        Mean position of each cluster.
+    coarse_faces : (q, 3) int64
+        Fine faces whose corners fall in three different clusters, deduplicated,
+        winding kept.
+    """
+    if not size > 0:
+        raise ValueError(f"size must be positive, got {size}")
+    v, f = check_mesh_arrays(vertices, faces)
+    key = np.floor((v - v.min(axis=0)) / size).astype(np.int64)
+    _, cluster = np.unique(key, axis=0, return_inverse=True)
+    cluster = cluster.ravel()
+    c = int(cluster.max()) + 1
+    cnt = np.bincount(cluster, minlength=c).astype(np.float64)
+    cv = np.stack([np.bincount(cluster, weights=v[:, k], minlength=c) for k in range(3)], axis=1) / cnt[:, None]
+    cf = cluster[f]
+    ok = (cf[:, 0] != cf[:, 1]) & (cf[:, 1] != cf[:, 2]) & (cf[:, 0] != cf[:, 2])
+    cf = cf[ok]
+    # dedupe faces regardless of rotation, keeping the first winding
+    _, first = np.unique(np.sort(cf, axis=1), axis=0, return_index=True)
+    return cluster, cv, cf[np.sort(first)]
+
+
+def solve_coarse_field(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    size: float,
+    constrained: np.ndarray,
+    values: np.ndarray,
+    *,
+    f_s: float = DEFAULT_F_S,
+    f_l: float = DEFAULT_F_L,
+    lam: float = DEFAULT_LAMBDA,
+    weight: float = DEFAULT_WEIGHT,
+) -> np.ndarray:
+    """The field of :func:`solve_local_field` on a voxel-clustered copy of a (local) mesh.
+
+    On meshes much finer than the creases need (0.25 mm edges at 200k faces), the
+    field is solved on clusters of about ``size`` mm and each fine vertex takes its
+    cluster's value; the boundary is then placed at full resolution by the caller.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    size : float
+    constrained : (c,) int
+        Fine vertex ids (a cluster's constraints add up).
+    values : (c,) float
+
+    Returns
+    -------
+    (n,) float64
+    """
+    cluster, cv, cf = cluster_mesh(vertices, faces, size)
+    if len(cf) == 0:
+        raise ValueError("the clustered mesh has no faces; use a smaller size")
+    Lc, _ = damped_laplacian(cv, cf, f_s=f_s, f_l=f_l, lam=lam)
+    phi_c = solve_local_field(Lc, np.arange(len(cv)), cluster[np.asarray(constrained, np.int64)], values, weight)
+    return np.asarray(phi_c[cluster])

@@ -26,6 +26,7 @@ from toothseg.harmonic_field import (
     DEFAULT_F_S,
     DEFAULT_LAMBDA,
     DEFAULT_WEIGHT,
+    solve_coarse_field,
     solve_local_field,
 )
 from toothseg.isoloops import candidate_loops, local_mesh, order_loop
@@ -70,6 +71,13 @@ class PartitionParams:
         that ball less two edge lengths.
     region_drop_mm : float
         The solve centre lies this far below the mean of the feature points.
+    snap_skip : float
+        A candidate loop whose tooth differs from the last snapped one by less than
+        this fraction of its vertices is not snapped again.
+    coarse_mm : float
+        On meshes with a median edge under ``0.6 * coarse_mm`` the field is solved on
+        voxel clusters of this size (:func:`~toothseg.harmonic_field.solve_coarse_field`);
+        0 turns it off.
     """
 
     f_s: float = DEFAULT_F_S
@@ -79,6 +87,8 @@ class PartitionParams:
     region_scale: float = 2.0
     region_pad_mm: float = 6.0
     region_drop_mm: float = 3.0
+    coarse_mm: float = 0.8
+    snap_skip: float = 0.1
     snap: bool = True
     snap_band_mm: float = 2.0
 
@@ -278,12 +288,16 @@ def partition_tooth(
     zero = np.concatenate([bs, nb, bd])
     cons = np.concatenate([frame.ids, fs, zero])
     vals = np.concatenate([np.full(2, 0.5), np.ones(len(fs)), np.zeros(len(zero))])
-    phi = solve_local_field(L, region, cons, vals, weight=prm.weight)
-    t = lap("solve", t)
-
     pos = np.full(len(ctx.vertices), -1, dtype=np.int64)
     pos[region] = np.arange(len(region))
     vloc = ctx.vertices[region]
+    if prm.coarse_mm and ctx.median_edge < 0.6 * prm.coarse_mm:
+        # fine scan: the field on ~coarse_mm clusters; the snap places the boundary
+        phi = solve_coarse_field(vloc, lm.tri, prm.coarse_mm, pos[cons], vals,
+                                 f_s=prm.f_s, f_l=prm.f_l, lam=prm.lam, weight=prm.weight)
+    else:
+        phi = solve_local_field(L, region, cons, vals, weight=prm.weight)
+    t = lap("solve", t)
     loops = candidate_loops(lm, vloc, phi, pos[fs], pos[np.concatenate([bs, nb])], crease=ctx.crease[region])
     if not loops:
         raise PartitionError(
@@ -305,10 +319,10 @@ def partition_tooth(
         best_score, best, last = -np.inf, loops[0], None
         best_faces = (loops[0].member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
         for lp in loops:
-            key = lp.member.tobytes()
-            if key == last:
+            # a candidate within a few per cent of the last one snaps to the same crease
+            if last is not None and (lp.member != last).sum() < prm.snap_skip * last.sum():
                 continue
-            last = key
+            last = lp.member
             snapped = _snap_faces(ctx, lm, vloc, lp.member, prm.snap_band_mm, graph)
             cut = snapped[graph.fa] != snapped[graph.fb]
             post = float((arc_len[cut] * arc_conc[cut]).sum() / max(arc_len[cut].sum(), 1e-12))
