@@ -102,19 +102,30 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=20)
     ap.add_argument("--synthetic", type=int, default=2)
     ap.add_argument("--faces", type=int, default=200000)
+    ap.add_argument("--offset", type=int, default=0, help="shift the scan selection by this many patients")
     ap.add_argument("--literal-weights", action="store_true", help="f_S=1 on concave edges, f_L=0.001 elsewhere")
     ap.add_argument("--no-snap", action="store_true")
     ap.add_argument("--refine-lingual", action="store_true")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="override a PartitionParams field (float), e.g. --set lam=0.01")
     a = ap.parse_args()
     prm = PartitionParams(snap=not a.no_snap)
     if a.literal_weights:
         prm = PartitionParams(f_s=1.0, f_l=0.001, snap=not a.no_snap)
+    import dataclasses
+
+    over = {kv.split("=")[0]: float(kv.split("=")[1]) for kv in a.set}
+    if over:
+        prm = dataclasses.replace(prm, **over)
     out = {}
     if DATA.is_dir() and a.limit > 0:
         names = sorted(p.stem for p in DATA.glob("*.ply"))
-        step = max(1, len(names) // a.limit)
-        names = names[::step][: a.limit]
+        if a.limit < len(names):
+            # every step-th patient, alternating lower and upper jaws (names sort L, U)
+            step = max(1, len(names) // a.limit)
+            names = list(dict.fromkeys(
+                names[min(k * step + (k % 2) + 2 * a.offset, len(names) - 1)] for k in range(a.limit)))
         rows, jaws = [], []
         for nm in names:
             truth = json.loads((DATA / f"{nm}.json").read_text())
@@ -138,9 +149,10 @@ def main() -> None:
         print(key, json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in s.items()}))
     if a.out:
         lines = [f"# Interactive partition, simulated clicks ({time.strftime('%Y-%m-%d')})", "",
-                 f"Command: `.venv/bin/python benchmarks/bench_partition.py --limit {a.limit} --synthetic "
+                 f"Command: `.venv/bin/python benchmarks/bench_partition.py --limit {a.limit} --offset {a.offset} --synthetic "
                  f"{a.synthetic} --faces {a.faces}" + (" --literal-weights" if a.literal_weights else "")
-                 + (" --no-snap" if a.no_snap else "") + (" --refine-lingual" if a.refine_lingual else "") + "`",
+                 + (" --no-snap" if a.no_snap else "") + (" --refine-lingual" if a.refine_lingual else "")
+                 + "".join(f" --set {kv}" for kv in a.set) + "`",
                  f"Parameters: {prm}", ""]
         for key, (s, names, rows) in out.items():
             lines += [f"## {key}: {len(names)} scans", "", "| metric | value |", "|---|---|"]

@@ -30,7 +30,7 @@ def _groove(n: int = 20) -> tuple[np.ndarray, np.ndarray]:
 
 def test_concave_vertices_are_the_groove_bottom() -> None:
     v, f = _groove()
-    conc = concave_vertices(v, f)
+    conc = concave_vertices(v, f, lam=1e-6)
     bottom = np.isclose(v[:, 0], 0.5)
     interior = (v[:, 0] > 0) & (v[:, 0] < 1) & (v[:, 1] > 0) & (v[:, 1] < 1)
     assert conc[bottom & interior].all()
@@ -41,8 +41,8 @@ def test_concave_vertices_are_the_groove_bottom() -> None:
 
 def test_damped_laplacian_multiplies_concave_edges() -> None:
     v, f = _groove()
-    L1, conc = damped_laplacian(v, f, f_s=1.0, f_l=1.0)
-    L2, _ = damped_laplacian(v, f, f_s=0.001, f_l=1.0)
+    L1, conc = damped_laplacian(v, f, f_s=1.0, f_l=1.0, lam=1e-6)
+    L2, _ = damped_laplacian(v, f, f_s=0.001, f_l=1.0, lam=1e-6)
     assert np.allclose(np.asarray(L2.sum(axis=1)).ravel(), 0.0, atol=1e-12)
     i = int(np.flatnonzero(conc)[len(np.flatnonzero(conc)) // 2])
     # every edge at a concave vertex is damped by f_s
@@ -56,7 +56,7 @@ def test_damped_laplacian_multiplies_concave_edges() -> None:
 def test_local_field_steps_across_the_damped_groove() -> None:
     """Constraints 1 left of the groove, 0 right: the damped field drops in the groove."""
     v, f = _groove(24)
-    L, _ = damped_laplacian(v, f, f_s=0.001, f_l=1.0)
+    L, _ = damped_laplacian(v, f, f_s=0.001, f_l=1.0, lam=1e-6)
     region = np.arange(len(v))
     left = np.flatnonzero(np.isclose(v[:, 0], 0.0))
     right = np.flatnonzero(np.isclose(v[:, 0], 1.0))
@@ -67,7 +67,7 @@ def test_local_field_steps_across_the_damped_groove() -> None:
     # almost the whole drop happens within one cell of the groove
     assert phi[np.isclose(xs, 0.5 - 2 / 24)].mean() > 0.9
     assert phi[np.isclose(xs, 0.5 + 2 / 24)].mean() < 0.1
-    Lu, _ = damped_laplacian(v, f, f_s=1.0, f_l=1.0)
+    Lu, _ = damped_laplacian(v, f, f_s=1.0, f_l=1.0, lam=1e-6)
     phu = solve_local_field(Lu, region, np.concatenate([left, right]),
                             np.concatenate([np.ones(len(left)), np.zeros(len(right))]))
     assert phu[np.isclose(xs, 0.5 - 2 / 24)].mean() < 0.8  # undamped: a gentle ramp

@@ -46,8 +46,11 @@ __all__ = [
 DEFAULT_F_S = 0.001
 #: ... and of all other edges
 DEFAULT_F_L = 1.0
-#: concavity threshold of Eq. 6 (mm)
-DEFAULT_LAMBDA = 1e-6
+#: concavity threshold of Eq. 6 (mm).  Paper 001 uses 1e-6, i.e. any dent; on scans
+#: with 0.8–0.9 mm edges (and on the 0.8 mm clusters the field is solved on for finer
+#: scans) scanner noise then damps flat crown faces too.  0.03 mm was measured best
+#: among 1e-6, 0.01, 0.03, 0.06 and 0.1 (benchmarks/results/partition.md)
+DEFAULT_LAMBDA = 0.03
 #: soft-constraint weight ``w`` of Eq. 8–9
 DEFAULT_WEIGHT = 1000.0
 

@@ -219,11 +219,15 @@ def candidate_loops(
         if (member & ~lm.inside).any() or (member & lm.rim).any():
             continue  # the set leaks out of the sphere: the iso-line does not close there
         # fill holes: complement components that touch neither the rim nor the background
-        comp = lm.components(~member)
-        outer = np.unique(comp[(lm.rim | ~lm.inside) & ~member])
-        outer = np.union1d(outer, comp[outside])
-        hole = (~member) & ~np.isin(comp, outer)
-        member = member | hole
+        # (a connected set with Euler characteristic V - E + F = 1 is a disk: none)
+        e_in = member[lm.edges[:, 0]] & member[lm.edges[:, 1]]
+        f_in = member[lm.tri].all(axis=1)
+        if int(member.sum()) - int(e_in.sum()) + int(f_in.sum()) != 1:
+            comp = lm.components(~member)
+            outer = np.unique(comp[(lm.rim | ~lm.inside) & ~member])
+            outer = np.union1d(outer, comp[outside])
+            hole = (~member) & ~np.isin(comp, outer)
+            member = member | hole
         pa, pb, fidx, edges = _segments(v, lm.tri, phi, member, t)
         if fidx.size < 3:
             continue

@@ -74,6 +74,10 @@ class PartitionParams:
     snap_skip : float
         A candidate loop whose tooth differs from the last snapped one by less than
         this fraction of its vertices is not snapped again.
+    max_snaps, max_snaps_large, large_region : int
+        Snap at most ``max_snaps`` distinct candidates (the most concave ones), and
+        ``max_snaps_large`` when the solve region has more than ``large_region``
+        vertices (fine scans: each snap costs ~20 ms there).
     coarse_mm : float
         On meshes with a median edge under ``0.6 * coarse_mm`` the field is solved on
         voxel clusters of this size (:func:`~toothseg.harmonic_field.solve_coarse_field`);
@@ -89,8 +93,12 @@ class PartitionParams:
     region_drop_mm: float = 3.0
     coarse_mm: float = 0.8
     snap_skip: float = 0.1
+    max_snaps: int = 9
+    max_snaps_large: int = 3
+    large_region: int = 8000
+    fs_depth: float = 0.5
     snap: bool = True
-    snap_band_mm: float = 2.0
+    snap_band_mm: float = 3.0
 
 
 @dataclass
@@ -253,7 +261,7 @@ def partition_tooth(
     L = ctx.laplacian(prm.f_s, prm.f_l, prm.lam)
     t = lap("setup", t0)
     frame = click_frame(ctx, points)
-    fs = feature_points(ctx, frame)
+    fs = feature_points(ctx, frame, depth=prm.fs_depth)
     near_r = prm.region_scale * frame.r + prm.region_pad_mm
     bs, lingual = background_points(ctx, frame, fs, radius=near_r - 2.0 * ctx.median_edge)
     nb = np.setdiff1d(neighbour_points(ctx, frame, fs), np.union1d(fs, bs))
@@ -318,11 +326,18 @@ def partition_tooth(
         arc_conc = 0.5 * (conc[graph.ea] + conc[graph.eb])
         best_score, best, last = -np.inf, loops[0], None
         best_faces = (loops[0].member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
+        distinct = []
         for lp in loops:
             # a candidate within a few per cent of the last one snaps to the same crease
             if last is not None and (lp.member != last).sum() < prm.snap_skip * last.sum():
                 continue
             last = lp.member
+            distinct.append(lp)
+        cap = int(prm.max_snaps if len(region) <= prm.large_region else prm.max_snaps_large)
+        if len(distinct) > cap:  # the most concave ones, in level order
+            keep = sorted(sorted(distinct, key=lambda lp: -lp.concavity)[:cap], key=lambda lp: lp.level)
+            distinct = keep
+        for lp in distinct:
             snapped = _snap_faces(ctx, lm, vloc, lp.member, prm.snap_band_mm, graph)
             cut = snapped[graph.fa] != snapped[graph.fb]
             post = float((arc_len[cut] * arc_conc[cut]).sum() / max(arc_len[cut].sum(), 1e-12))

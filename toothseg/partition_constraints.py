@@ -156,8 +156,12 @@ def click_frame(ctx: PartitionContext, points: np.ndarray) -> ClickFrame:
                       r=0.5 * float(np.linalg.norm(dxy)))
 
 
-def feature_points(ctx: PartitionContext, frame: ClickFrame) -> np.ndarray:
+def feature_points(ctx: PartitionContext, frame: ClickFrame, depth: float = 0.25) -> np.ndarray:
     """FS: working vertex ids of cusp / incisal-edge points of the target tooth.
+
+    The highest points in the disc of radius ``0.6 r`` between the clicks, down to
+    ``depth * r`` (clipped to 0.5–1.5 mm... ``depth`` scales it) below the top, and
+    the feature candidates in the disc of radius ``0.7 r``.
 
     Raises
     ------
@@ -177,7 +181,7 @@ def feature_points(ctx: PartitionContext, frame: ClickFrame) -> np.ndarray:
     if disc.size == 0:
         raise PartitionError("no mesh between the clicks")
     top = float(h[disc].max())
-    delta = float(np.clip(0.25 * r, 0.5, 1.5))
+    delta = float(np.clip(depth * r, 0.5, 6.0 * depth))
     fs = disc[h[disc] >= top - delta]
     feats = ctx.features
     if feats.size:
@@ -252,26 +256,29 @@ def background_points(
     reach = 10.0
     found: dict[bool, list[int]] = {True: [], False: []}
     band = 3.0 * ctx.median_edge
-    for lingual in (True, False):
-        for xk in xs:
-            # from 2H/3 below the occlusal plane (§4.2) upward, until the line meets the scan
-            for frac in (1.0, 0.85, 0.7, 0.55, 0.45):
-                zk = (z_top - BS_DEPTH_FRACTION * frac * height) - h_mid
-                near = pool[(np.abs(allloc[:, 0] - xk) < band) & (np.abs(allloc[:, 2] - zk) < band)]
-                if near.size == 0:
-                    continue
-                faces = np.unique(ctx.vertex_faces()[near].indices)
-                hits = _line_hits(ctx, frame, float(xk), float(zk), faces)
+    xslab = {float(xk): np.abs(allloc[:, 0] - xk) < band for xk in xs}
+    for xk in xs:
+        todo = {True, False}
+        # from 2H/3 below the occlusal plane (§4.2) upward, until the line meets the scan
+        for frac in (1.0, 0.85, 0.7, 0.55, 0.45):
+            if not todo:
+                break
+            zk = (z_top - BS_DEPTH_FRACTION * frac * height) - h_mid
+            near = pool[xslab[float(xk)] & (np.abs(allloc[:, 2] - zk) < band)]
+            if near.size == 0:
+                continue
+            faces = np.unique(ctx.vertex_faces()[near].indices)
+            hits = _line_hits(ctx, frame, float(xk), float(zk), faces)
+            for lingual in sorted(todo):
                 off = hits[:, 0] - y_ref if lingual else y_ref - hits[:, 0]
                 ok = (off >= clear) & (off <= clear + reach)
                 if not ok.any():
                     continue
                 k = int(np.flatnonzero(ok)[np.argmin(off[ok])])
-                face = int(hits[k, 1])
-                fv = ctx.faces[face]
+                fv = ctx.faces[int(hits[k, 1])]
                 p = frame.mid + float(xk) * frame.x + hits[k, 0] * frame.y + zk * frame.z
                 found[lingual].append(int(fv[np.argmin(np.linalg.norm(ctx.vertices[fv] - p, axis=1))]))
-                break
+                todo.discard(lingual)
     for lingual in (True, False):  # last resort: the lowest vertex clear of the crown on that side
         if not found[lingual]:
             off = (allloc[:, 1] - y_ref) if lingual else (y_ref - allloc[:, 1])
