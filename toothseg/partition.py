@@ -71,6 +71,8 @@ class PartitionParams:
         that ball less two edge lengths.
     region_drop_mm : float
         The solve centre lies this far below the mean of the feature points.
+    region_min_mm : float
+        ... and the region's radius is at least this (incisors are narrow but tall).
     snap_skip : float
         A candidate loop whose tooth differs from the last snapped one by less than
         this fraction of its vertices is not snapped again.
@@ -91,6 +93,7 @@ class PartitionParams:
     region_scale: float = 2.0
     region_pad_mm: float = 6.0
     region_drop_mm: float = 3.0
+    region_min_mm: float = 12.0
     coarse_mm: float = 0.8
     snap_skip: float = 0.1
     max_snaps: int = 9
@@ -262,7 +265,7 @@ def partition_tooth(
     t = lap("setup", t0)
     frame = click_frame(ctx, points)
     fs = feature_points(ctx, frame, depth=prm.fs_depth)
-    near_r = prm.region_scale * frame.r + prm.region_pad_mm
+    near_r = max(prm.region_scale * frame.r + prm.region_pad_mm, prm.region_min_mm)
     bs, lingual = background_points(ctx, frame, fs, radius=near_r - 2.0 * ctx.median_edge)
     nb = np.setdiff1d(neighbour_points(ctx, frame, fs), np.union1d(fs, bs))
     t = lap("constraints", t)

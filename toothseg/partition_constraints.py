@@ -33,7 +33,7 @@ MAX_TOOTH_WIDTH_MM = 16.0
 #: no tooth is narrower than this (mm)
 MIN_TOOTH_WIDTH_MM = 2.0
 #: the click segment must run within this angle of the arch (degrees)
-MAX_ARCH_ANGLE_DEG = 60.0
+MAX_ARCH_ANGLE_DEG = 65.0
 #: BS lines are pushed this fraction of the model height below the occlusal plane (§4.2)
 BS_DEPTH_FRACTION = 2.0 / 3.0
 #: at most this many FS points (a spread-out subset beyond)
@@ -137,7 +137,7 @@ def click_frame(ctx: PartitionContext, points: np.ndarray) -> ClickFrame:
     mid = 0.5 * (p[0] + p[1])
     radial = ctx.arch_centre - mid
     radial = radial - (radial @ z) * z
-    tangent = _arch_tangent(ctx, mid, z, radius=max(8.0, 2.0 * float(np.linalg.norm(dxy))))
+    tangent = _arch_tangent(ctx, mid, z, radius=max(12.0, 2.5 * float(np.linalg.norm(dxy))))
     if tangent is None and np.linalg.norm(radial) > 1e-6:
         rr = radial / np.linalg.norm(radial)
         tangent = np.cross(z, rr)
