@@ -29,14 +29,19 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 
 
-def score_scan(name, mesh, labels, face_labels, params, refine):
+def score_scan(name, mesh, labels, face_labels, params, refine, model=None):
     from toothseg.click_simulation import simulated_clicks
     from toothseg.metrics import area_accuracy, dcd, face_areas
     from toothseg.partition import partition_tooth, prepare_partition
 
     v, f = mesh.vertices, mesh.faces
+    auto = None
+    if model is not None:
+        from toothseg.pipeline import segment
+
+        auto = segment(mesh, model=model).labels
     t0 = time.perf_counter()
-    ctx = prepare_partition(mesh)
+    ctx = prepare_partition(mesh, auto_labels=auto)
     ctx.warm(params.f_s, params.f_l, params.lam)
     prep_ms = (time.perf_counter() - t0) * 1e3
     area = face_areas(v, f)
@@ -90,6 +95,7 @@ def summarise(rows, jaws):
         "jaw_eq14": float(np.mean([j["eq14"] for j in jaws])) if jaws else 0.0,
         "jaw_dcd": float(np.mean([j["dcd"] for j in jaws])) if jaws else 0.0,
         "prep_ms": float(np.mean([j["prep_ms"] for j in jaws])) if jaws else 0.0,
+        "fdi_correct": float(np.mean([r["fdi_ok"] for r in ok])) if ok else 0.0,
     }
 
 
@@ -106,6 +112,8 @@ def main() -> None:
     ap.add_argument("--literal-weights", action="store_true", help="f_S=1 on concave edges, f_L=0.001 elsewhere")
     ap.add_argument("--no-snap", action="store_true")
     ap.add_argument("--refine-lingual", action="store_true")
+    ap.add_argument("--auto", action="store_true",
+                    help="run the shipped model first, for the suggested FDI numbers (in-sample on these scans)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="override a PartitionParams field (float), e.g. --set lam=0.01")
@@ -118,6 +126,11 @@ def main() -> None:
     over = {kv.split("=")[0]: float(kv.split("=")[1]) for kv in a.set}
     if over:
         prm = dataclasses.replace(prm, **over)
+    model = None
+    if a.auto:
+        from toothseg.pipeline import load_model
+
+        model = load_model()
     out = {}
     if DATA.is_dir() and a.limit > 0:
         names = sorted(p.stem for p in DATA.glob("*.ply"))
@@ -131,7 +144,7 @@ def main() -> None:
             truth = json.loads((DATA / f"{nm}.json").read_text())
             mesh = load_mesh(DATA / f"{nm}.ply")
             r, j = score_scan(nm, mesh, np.asarray(truth["labels"]), np.asarray(truth["face_labels"]), prm,
-                              a.refine_lingual)
+                              a.refine_lingual, model)
             rows += r
             jaws.append(j)
             print(nm, f"eq14 {j['eq14']:.4f} dcd {j['dcd']:.3f}", flush=True)
@@ -139,7 +152,7 @@ def main() -> None:
     srows, sjaws = [], []
     for k in range(a.synthetic):
         jaw = make_jaw("lower" if k % 2 == 0 else "upper", n_faces=a.faces, seed=11 + k)
-        r, j = score_scan(f"synthetic-{k}", jaw.mesh, jaw.labels, jaw.face_labels, prm, a.refine_lingual)
+        r, j = score_scan(f"synthetic-{k}", jaw.mesh, jaw.labels, jaw.face_labels, prm, a.refine_lingual, model)
         srows += r
         sjaws.append(j)
         print(j["scan"], f"eq14 {j['eq14']:.4f} dcd {j['dcd']:.3f}", flush=True)
@@ -152,7 +165,7 @@ def main() -> None:
                  f"Command: `.venv/bin/python benchmarks/bench_partition.py --limit {a.limit} --offset {a.offset} --synthetic "
                  f"{a.synthetic} --faces {a.faces}" + (" --literal-weights" if a.literal_weights else "")
                  + (" --no-snap" if a.no_snap else "") + (" --refine-lingual" if a.refine_lingual else "")
-                 + "".join(f" --set {kv}" for kv in a.set) + "`",
+                 + "".join(f" --set {kv}" for kv in a.set) + (" --auto" if a.auto else "") + "`",
                  f"Parameters: {prm}", ""]
         for key, (s, names, rows) in out.items():
             lines += [f"## {key}: {len(names)} scans", "", "| metric | value |", "|---|---|"]

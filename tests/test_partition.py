@@ -10,7 +10,7 @@ import pytest
 from tests.meshes import grid_faces
 from toothseg.click_simulation import arch_neighbours, simulated_clicks
 from toothseg.errors import ClickError, PartitionError, ToothSegError
-from toothseg.harmonic_field import concave_vertices, damped_laplacian, solve_local_field
+from toothseg.harmonic_field import cluster_mesh, concave_vertices, damped_laplacian, solve_local_field
 from toothseg.lingual import planar_nurbs
 from toothseg.partition import (
     PartitionContext,
@@ -73,6 +73,32 @@ def test_local_field_steps_across_the_damped_groove() -> None:
     assert phu[np.isclose(xs, 0.5 - 2 / 24)].mean() < 0.8  # undamped: a gentle ramp
     with pytest.raises(ValueError):
         solve_local_field(L, region[:10], left, np.ones(len(left)))
+
+
+def test_cluster_mesh_keeps_the_surface() -> None:
+    n = 40
+    x, y = np.meshgrid(np.linspace(0, 10, n + 1), np.linspace(0, 10, n + 1), indexing="ij")
+    v = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    f = grid_faces(n, n)
+    cluster, cv, cf = cluster_mesh(v, f, 1.0)
+    assert cluster.shape == (len(v),) and cluster.max() + 1 == len(cv)
+    assert len(cv) < len(v) / 10
+    # every fine vertex lies within its voxel of its cluster's mean
+    assert np.abs(v - cv[cluster]).max() <= 1.0
+    # same winding (normals up) and about the same area
+    nrm = np.cross(cv[cf[:, 1]] - cv[cf[:, 0]], cv[cf[:, 2]] - cv[cf[:, 0]])
+    assert (nrm[:, 2] > 0).all()
+    assert 0.8 * 100 < 0.5 * nrm[:, 2].sum() <= 100.0 + 1e-9
+    with pytest.raises(ValueError):
+        cluster_mesh(v, f, 0.0)
+
+
+def test_concavity_threshold_is_a_length() -> None:
+    v, f = _groove(20)
+    dent = concave_vertices(v, f, lam=1e-6).sum()
+    assert dent > 0
+    # the groove bottom sits 0.025 below its neighbours' mean here: lam above that finds none
+    assert concave_vertices(v, f, lam=0.05).sum() == 0
 
 
 def test_planar_nurbs_passes_through_its_points_in_their_plane() -> None:

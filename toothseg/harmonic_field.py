@@ -31,7 +31,6 @@ __all__ = [
     "damped_laplacian",
     "solve_local_field",
     "cluster_mesh",
-    "solve_coarse_field",
     "DEFAULT_F_S",
     "DEFAULT_F_L",
     "DEFAULT_LAMBDA",
@@ -236,42 +235,3 @@ def cluster_mesh(vertices: np.ndarray, faces: np.ndarray, size: float) -> tuple[
     # dedupe faces regardless of rotation, keeping the first winding
     _, first = np.unique(np.sort(cf, axis=1), axis=0, return_index=True)
     return cluster, cv, cf[np.sort(first)]
-
-
-def solve_coarse_field(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    size: float,
-    constrained: np.ndarray,
-    values: np.ndarray,
-    *,
-    f_s: float = DEFAULT_F_S,
-    f_l: float = DEFAULT_F_L,
-    lam: float = DEFAULT_LAMBDA,
-    weight: float = DEFAULT_WEIGHT,
-) -> np.ndarray:
-    """The field of :func:`solve_local_field` on a voxel-clustered copy of a (local) mesh.
-
-    On meshes much finer than the creases need (0.25 mm edges at 200k faces), the
-    field is solved on clusters of about ``size`` mm and each fine vertex takes its
-    cluster's value; the boundary is then placed at full resolution by the caller.
-
-    Parameters
-    ----------
-    vertices : (n, 3) float64
-    faces : (m, 3) int64
-    size : float
-    constrained : (c,) int
-        Fine vertex ids (a cluster's constraints add up).
-    values : (c,) float
-
-    Returns
-    -------
-    (n,) float64
-    """
-    cluster, cv, cf = cluster_mesh(vertices, faces, size)
-    if len(cf) == 0:
-        raise ValueError("the clustered mesh has no faces; use a smaller size")
-    Lc, _ = damped_laplacian(cv, cf, f_s=f_s, f_l=f_l, lam=lam)
-    phi_c = solve_local_field(Lc, np.arange(len(cv)), cluster[np.asarray(constrained, np.int64)], values, weight)
-    return np.asarray(phi_c[cluster])

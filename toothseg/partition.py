@@ -4,16 +4,21 @@
 >>> part = partition_tooth(ctx, [[x0, y0, z0], [x1, y1, z1]])    # per click pair
 >>> part.to_dict()   # {"boundary": [[x, y, z], ...], "vertices": [...], "fdi": 36, "elapsed_ms": 41.2}
 
-Per click pair: snap and check the clicks, find the feature (FS) and background
-(BS) points, solve the damped harmonic field on the local region around the
-tooth, extract the closed iso-loops inside the local sphere (centre: mean of the
-FS points, radius: mean distance to the BS points), vote, optionally replace a
-flat lingual part by a planar spline, and cut the tooth off with the implicit
-field (the boundary runs through the mesh's edges, not along them).
+Per click pair: snap and check the clicks; find the feature (FS) points on the
+tooth and the background points around it (paper 001's BS lines, the crowns of the
+two neighbours, the scan border and the rim of the local region); solve the
+damped harmonic field on that region (on ~0.8 mm voxel clusters for finer scans);
+extract the closed iso-loops of nine levels; snap each distinct candidate onto the
+curvature crease with the automatic pipeline's dual-graph min-cut; vote by the
+concavity along the loop before and after the snap.  Optionally the lingual part
+is replaced by a planar NURBS and the tooth is cut off with the implicit
+signed-distance field (that boundary need not run along mesh edges).  Where this
+departs from the paper, and why, is measured in benchmarks/results/partition.md.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -26,7 +31,8 @@ from toothseg.harmonic_field import (
     DEFAULT_F_S,
     DEFAULT_LAMBDA,
     DEFAULT_WEIGHT,
-    solve_coarse_field,
+    cluster_mesh,
+    damped_laplacian,
     solve_local_field,
 )
 from toothseg.isoloops import candidate_loops, local_mesh, order_loop
@@ -81,9 +87,10 @@ class PartitionParams:
         ``max_snaps_large`` when the solve region has more than ``large_region``
         vertices (fine scans: each snap costs ~20 ms there).
     coarse_mm : float
-        On meshes with a median edge under ``0.6 * coarse_mm`` the field is solved on
-        voxel clusters of this size (:func:`~toothseg.harmonic_field.solve_coarse_field`);
-        0 turns it off.
+        On meshes with a median edge under ``0.6 * coarse_mm`` the field and its
+        iso-loops are computed on voxel clusters of this size
+        (:func:`~toothseg.harmonic_field.cluster_mesh`); the candidates are then
+        snapped and voted on at full resolution.  0 turns it off.
     """
 
     f_s: float = DEFAULT_F_S
@@ -97,7 +104,7 @@ class PartitionParams:
     coarse_mm: float = 0.8
     snap_skip: float = 0.1
     max_snaps: int = 9
-    max_snaps_large: int = 3
+    max_snaps_large: int = 4
     large_region: int = 8000
     fs_depth: float = 0.5
     snap: bool = True
@@ -162,17 +169,72 @@ def _suggest_fdi(ctx: PartitionContext, member: np.ndarray) -> int:
 
 
 def _snap_faces(
-    ctx: PartitionContext, lm: Any, vloc: np.ndarray, member: np.ndarray, band_mm: float, graph: Any
+    crease: np.ndarray, lm: Any, vloc: np.ndarray, member: np.ndarray, band_mm: float, graph: Any
 ) -> np.ndarray:
-    """(q,) int32 face labels (1 = tooth) after the automatic pipeline's dual-graph min-cut."""
+    """(q,) int32 face labels (1 = tooth) after the automatic pipeline's dual-graph min-cut.
+
+    ``crease`` : (r,) float64 — mean curvature of the local vertices.
+    """
     from toothseg.refine import refine_faces
 
     flab = (member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
     if flab.sum() == 0:
         return flab
     return np.asarray(refine_faces(
-        vloc, lm.tri, flab, ctx.crease[lm.ids], band_mm=band_mm, inward_mm=band_mm, on="faces", graph=graph
+        vloc, lm.tri, flab, crease, band_mm=band_mm, inward_mm=band_mm, on="faces", graph=graph
     ))
+
+
+def _vote(
+    lm: Any, vloc: np.ndarray, crease: np.ndarray, loops: list[Any], prm: PartitionParams, cap: int
+) -> tuple[Any, np.ndarray, Any]:
+    """The vote over candidate loops: ``(best loop, its snapped tooth faces, dual graph)``.
+
+    Every segment of a loop votes with its length times the crease's concavity there.
+    Each distinct candidate (at most ``cap``, the most concave) is also moved onto the
+    crease by the snap, and the concavity along the snapped boundary is added: the
+    loop whose snapped version runs in creases all the way round wins
+    (benchmarks/results/partition.md compares the votes).
+    """
+    from toothseg.refine import dual_graph
+
+    graph = dual_graph(vloc, lm.tri)
+    conc = np.maximum(-crease, 0.0)
+    arc_len = np.linalg.norm(vloc[graph.ea] - vloc[graph.eb], axis=1)
+    arc_conc = 0.5 * (conc[graph.ea] + conc[graph.eb])
+    distinct: list[Any] = []
+    last = None
+    for lp in loops:
+        # a candidate within a few per cent of the last one snaps to the same crease
+        if last is not None and (lp.member != last).sum() < prm.snap_skip * last.sum():
+            continue
+        last = lp.member
+        distinct.append(lp)
+    if len(distinct) > cap:  # the most concave ones, in level order
+        distinct = sorted(sorted(distinct, key=lambda lp: -lp.concavity)[:cap], key=lambda lp: lp.level)
+    best, best_faces, best_score = distinct[0], None, -np.inf
+    for lp in distinct:
+        snapped = _snap_faces(crease, lm, vloc, lp.member, prm.snap_band_mm, graph)
+        cut = snapped[graph.fa] != snapped[graph.fb]
+        post = float((arc_len[cut] * arc_conc[cut]).sum() / max(arc_len[cut].sum(), 1e-12))
+        if lp.concavity + post > best_score:
+            best_score, best, best_faces = lp.concavity + post, lp, snapped
+    assert best_faces is not None
+    return best, best_faces, graph
+
+
+def _coarse_local_mesh(lm: Any, cluster: np.ndarray, vc: np.ndarray, fc: np.ndarray, centre: np.ndarray,
+                       radius: float) -> Any:
+    """The :class:`~toothseg.isoloops.LocalMesh` of the voxel-clustered region."""
+    from toothseg.isoloops import LocalMesh
+
+    nc = len(vc)
+    e = np.concatenate([fc[:, [0, 1]], fc[:, [1, 2]], fc[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    rim = np.zeros(nc, bool)
+    rim[cluster[lm.rim]] = True
+    inside = np.linalg.norm(vc - centre, axis=1) <= radius
+    return LocalMesh(ids=np.arange(nc), faces=np.arange(len(fc)), tri=fc, edges=e, rim=rim, inside=inside)
 
 
 def _members_of(lm: Any, vloc: np.ndarray, faces_in: np.ndarray, fallback: np.ndarray) -> np.ndarray:
@@ -200,7 +262,7 @@ def _edge_boundary(graph: Any, faces_in: np.ndarray, vloc: np.ndarray) -> np.nda
     if a.size == 0:
         return np.zeros((0, 3))
     nbr: dict[int, list[int]] = {}
-    for x, y in zip(a.tolist(), b.tolist()):  # the loop's edges (hundreds), not the mesh
+    for x, y in zip(a.tolist(), b.tolist(), strict=True):  # the loop's edges (hundreds), not the mesh
         nbr.setdefault(x, []).append(y)
         nbr.setdefault(y, []).append(x)
     seen: set[int] = set()
@@ -302,60 +364,57 @@ def partition_tooth(
     pos = np.full(len(ctx.vertices), -1, dtype=np.int64)
     pos[region] = np.arange(len(region))
     vloc = ctx.vertices[region]
+    crease = ctx.crease[region]
+    outside = pos[np.concatenate([bs, nb])]
+    no_loop = PartitionError(
+        "the partition did not close a loop around the tooth inside the local sphere "
+        f"(radius {radius:.1f} mm): check that the clicks sit in the two gaps either side of one tooth"
+    )
     if prm.coarse_mm and ctx.median_edge < 0.6 * prm.coarse_mm:
-        # fine scan: the field on ~coarse_mm clusters; the snap places the boundary
-        phi = solve_coarse_field(vloc, lm.tri, prm.coarse_mm, pos[cons], vals,
-                                 f_s=prm.f_s, f_l=prm.f_l, lam=prm.lam, weight=prm.weight)
-    else:
-        phi = solve_local_field(L, region, cons, vals, weight=prm.weight)
-    t = lap("solve", t)
-    loops = candidate_loops(lm, vloc, phi, pos[fs], pos[np.concatenate([bs, nb])], crease=ctx.crease[region])
-    if not loops:
-        raise PartitionError(
-            "the partition did not close a loop around the tooth inside the local sphere "
-            f"(radius {radius:.1f} mm): check that the clicks sit in the two gaps either side of one tooth"
-        )
-    # the vote: every segment of a loop votes with its length times the crease's
-    # concavity there.  With the snap, each distinct candidate is also moved onto the
-    # crease first and the concavity of the snapped boundary is added: a loop whose
-    # snapped version runs in creases all the way round wins (benchmarks/results/
-    # partition.md compares the votes)
-    if prm.snap:
-        from toothseg.refine import dual_graph
+        # fine scan: field, loops and vote on ~coarse_mm voxel clusters; then one snap
+        # at full resolution places the boundary on the fine mesh's creases
+        cluster, vc, fc = cluster_mesh(vloc, lm.tri, prm.coarse_mm)
+        Lc, _ = damped_laplacian(vc, fc, f_s=prm.f_s, f_l=prm.f_l, lam=prm.lam)
+        phi_c = solve_local_field(Lc, np.arange(len(vc)), cluster[pos[cons]], vals, weight=prm.weight)
+        phi = phi_c[cluster]
+        t = lap("solve", t)
+        lmc = _coarse_local_mesh(lm, cluster, vc, fc, solve_c, radius)
+        cnt = np.maximum(np.bincount(cluster, minlength=len(vc)), 1)
+        crease_c = np.bincount(cluster, weights=crease, minlength=len(vc)) / cnt
+        loops = candidate_loops(lmc, vc, phi_c, cluster[pos[fs]], cluster[outside], crease=crease_c)
+        if not loops:
+            raise no_loop
+        # the candidates, carried to the fine vertices, are snapped and voted on there
+        fine = [dataclasses.replace(lp, member=lp.member[cluster]) for lp in loops]
+        if prm.snap:
+            best, best_faces, graph = _vote(lm, vloc, crease, fine, prm, int(prm.max_snaps_large))
+        else:
+            from toothseg.refine import dual_graph
 
-        graph = dual_graph(vloc, lm.tri)
-        conc = np.maximum(-ctx.crease[region], 0.0)
-        arc_len = np.linalg.norm(vloc[graph.ea] - vloc[graph.eb], axis=1)
-        arc_conc = 0.5 * (conc[graph.ea] + conc[graph.eb])
-        best_score, best, last = -np.inf, loops[0], None
-        best_faces = (loops[0].member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
-        distinct = []
-        for lp in loops:
-            # a candidate within a few per cent of the last one snaps to the same crease
-            if last is not None and (lp.member != last).sum() < prm.snap_skip * last.sum():
-                continue
-            last = lp.member
-            distinct.append(lp)
-        cap = int(prm.max_snaps if len(region) <= prm.large_region else prm.max_snaps_large)
-        if len(distinct) > cap:  # the most concave ones, in level order
-            keep = sorted(sorted(distinct, key=lambda lp: -lp.concavity)[:cap], key=lambda lp: lp.level)
-            distinct = keep
-        for lp in distinct:
-            snapped = _snap_faces(ctx, lm, vloc, lp.member, prm.snap_band_mm, graph)
-            cut = snapped[graph.fa] != snapped[graph.fb]
-            post = float((arc_len[cut] * arc_conc[cut]).sum() / max(arc_len[cut].sum(), 1e-12))
-            if lp.concavity + post > best_score:
-                best_score, best, best_faces = lp.concavity + post, lp, snapped
+            best = max(fine, key=lambda lp: (lp.concavity, lp.score))
+            graph = dual_graph(vloc, lm.tri)
+            best_faces = (best.member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
         member_local = _members_of(lm, vloc, best_faces, best.member)
         boundary = _edge_boundary(graph, best_faces, vloc)
-        if len(boundary) < 3:
-            raise PartitionError("the tooth boundary does not close; try clicking deeper in the gaps")
     else:
-        best = max(loops, key=lambda lp: (lp.concavity, lp.score))
-        boundary, closed = order_loop(best)
-        if not closed:
-            raise PartitionError("the chosen tooth boundary does not close; try clicking deeper in the gaps")
-        member_local = best.member
+        phi = solve_local_field(L, region, cons, vals, weight=prm.weight)
+        t = lap("solve", t)
+        loops = candidate_loops(lm, vloc, phi, pos[fs], outside, crease=crease)
+        if not loops:
+            raise no_loop
+        if prm.snap:
+            cap = int(prm.max_snaps if len(region) <= prm.large_region else prm.max_snaps_large)
+            best, best_faces, graph = _vote(lm, vloc, crease, loops, prm, cap)
+            member_local = _members_of(lm, vloc, best_faces, best.member)
+            boundary = _edge_boundary(graph, best_faces, vloc)
+        else:
+            best = max(loops, key=lambda lp: (lp.concavity, lp.score))
+            boundary, closed = order_loop(best)
+            if not closed:
+                raise PartitionError("the chosen tooth boundary does not close; try clicking deeper in the gaps")
+            member_local = best.member
+    if len(boundary) < 3:
+        raise PartitionError("the tooth boundary does not close; try clicking deeper in the gaps")
     refined = False
     if refine_lingual:
         from toothseg.lingual import refine_lingual_boundary
