@@ -10,7 +10,12 @@ import pytest
 from tests.meshes import grid_faces
 from toothseg.click_simulation import arch_neighbours, simulated_clicks
 from toothseg.errors import ClickError, PartitionError, ToothSegError
-from toothseg.harmonic_field import cluster_mesh, concave_vertices, damped_laplacian, solve_local_field
+from toothseg.harmonic_field import (
+    cluster_mesh,
+    concave_vertices,
+    damped_laplacian,
+    solve_local_field,
+)
 from toothseg.lingual import planar_nurbs
 from toothseg.partition import (
     PartitionContext,
