@@ -62,7 +62,7 @@ async def parse_upload(request: Request, storage: Storage, limit: int, file_fiel
     if ctype != b"multipart/form-data":
         raise ProblemError(
             415,
-            "POST /v1/jobs takes multipart/form-data with the scan in the 'file' part",
+            f"POST {request.url.path} takes multipart/form-data with the scan in the 'file' part",
             code="unsupported-media-type",
         )
     boundary = params.get(b"boundary")

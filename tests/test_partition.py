@@ -160,6 +160,7 @@ def test_context_round_trip_gives_the_same_partition(jaw, ctx) -> None:
     again = PartitionContext.from_bytes(ctx.to_bytes())
     b = partition_tooth(again, pts)
     assert np.array_equal(a.vertices, b.vertices) and a.fdi == b.fdi
+    assert np.array_equal(again.input_auto_labels(), jaw.labels)
     with pytest.raises(ToothSegError):
         PartitionContext.from_bytes(b"not a context")
 

@@ -66,7 +66,21 @@ class PartitionContext:
     jaw : str
         ``"upper"``, ``"lower"`` or ``"unknown"``.
     repairs : list of dict
+    auto_labels_input : (n,) int32 or None
+        The automatic labels of the INPUT vertices, as given (vertices the repair
+        dropped keep theirs).
     """
+
+    def input_auto_labels(self) -> np.ndarray | None:
+        """(n,) int32 automatic labels per input vertex, or None without a model run."""
+        if self.auto_labels_input is not None:
+            return self.auto_labels_input
+        if self.auto_labels is None:
+            return None
+        out = np.zeros(self.n_input_vertices, np.int32)
+        ok = self.vertex_map >= 0
+        out[self.vertex_map[ok]] = self.auto_labels[ok]
+        return out
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -83,6 +97,7 @@ class PartitionContext:
     auto_labels: np.ndarray | None = None
     jaw: str = "unknown"
     repairs: list[dict[str, Any]] = field(default_factory=list)
+    auto_labels_input: np.ndarray | None = None
     _cache: dict[Any, Any] = field(default_factory=dict, repr=False, compare=False)
 
     # ------------------------------------------------------------------ derived
@@ -176,6 +191,8 @@ class PartitionContext:
         }
         if self.auto_labels is not None:
             arrays["auto_labels"] = self.auto_labels.astype(np.int16)
+        if self.auto_labels_input is not None:
+            arrays["auto_labels_input"] = self.auto_labels_input.astype(np.int16)
         buf = io.BytesIO()
         np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
         return buf.getvalue()
@@ -214,6 +231,8 @@ class PartitionContext:
             auto_labels=np.asarray(z["auto_labels"], np.int32) if "auto_labels" in z.files else None,
             jaw=str(meta.get("jaw", "unknown")),
             repairs=list(meta.get("repairs", [])),
+            auto_labels_input=(np.asarray(z["auto_labels_input"], np.int32)
+                               if "auto_labels_input" in z.files else None),
         )
 
 
@@ -343,6 +362,7 @@ def prepare_partition(
         auto_labels=labels_w,
         jaw=jaw or "unknown",
         repairs=[r.to_dict() for r in work.repairs],
+        auto_labels_input=None if auto_labels is None else np.asarray(auto_labels, np.int32),
     )
     ctx._cache["topo"] = topo
     ctx._cache["adj"] = adj

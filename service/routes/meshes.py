@@ -356,11 +356,8 @@ def _save_labels(ctx: ServiceContext, mesh_id: str, entry: CachedContext, body: 
     pctx = entry.ctx
     n = int(pctx.n_input_vertices)
     base = None
-    if body.keep_automatic and pctx.auto_labels is not None:
-        base = np.zeros(n, np.int32)
-        vm = np.asarray(pctx.vertex_map)
-        ok = vm >= 0
-        base[vm[ok]] = pctx.auto_labels[ok]
+    if body.keep_automatic:
+        base = pctx.input_auto_labels()  # per input vertex, as the model labelled them
     teeth = [(t.fdi, t.vertices) for t in body.teeth]
     try:
         labels = merge_labels(n, teeth, base=base)
