@@ -61,6 +61,9 @@ def score_scan(name, mesh, labels, face_labels, params, refine, model=None):
         pv = np.zeros(len(v), bool)
         pv[p.vertices] = True
         pf = pv[f].sum(axis=1) >= 2
+        if not pf.any():
+            rows.append({"scan": name, "tooth": tooth, "error": "empty tooth", "acc": 0.0, "iou": 0.0})
+            continue
         tv = labels == tooth
         c = v[tv].mean(axis=0)
         rad = float(np.linalg.norm(v[tv] - c, axis=1).max())
