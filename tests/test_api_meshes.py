@@ -14,21 +14,17 @@ import numpy as np
 import pytest
 
 from service.testing import ServerProcess, model_for_tests, poll, upload, write_scan
+from toothseg.click_simulation import interproximal_point
 from toothseg.synthetic import SyntheticJaw, make_jaw
 
 N_FACES, SEED = 12000, 0
 
 
 def gap_point(jaw: SyntheticJaw, a: int, b: int) -> list[float]:
-    """The interproximal click between teeth ``a`` and ``b``: of the vertices on edges joining
-    the two labels, the one nearest to their mean."""
-    f, lab, v = jaw.mesh.faces, jaw.labels, jaw.mesh.vertices
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    la, lb = lab[e[:, 0]], lab[e[:, 1]]
-    ids = np.unique(e[((la == a) & (lb == b)) | ((la == b) & (lb == a))].ravel())
-    assert ids.size, f"teeth {a} and {b} do not touch"
-    c = v[ids].mean(axis=0)
-    return [float(x) for x in v[ids[np.argmin(np.linalg.norm(v[ids] - c, axis=1))]]]
+    """The interproximal click between teeth ``a`` and ``b`` (from the exact labels)."""
+    p = interproximal_point(jaw.mesh.vertices, jaw.mesh.faces, jaw.labels, a, b)
+    assert p is not None, f"teeth {a} and {b} do not touch"
+    return [float(x) for x in p]
 
 
 def assert_problem(r: httpx.Response, status: int, code: str | None = None) -> dict[str, Any]:

@@ -13,7 +13,7 @@ import numpy as np
 
 from toothseg.types import check_mesh_arrays
 
-__all__ = ["arch_neighbours", "simulated_clicks"]
+__all__ = ["arch_neighbours", "interproximal_point", "simulated_clicks"]
 
 
 def arch_neighbours(fdi: int) -> tuple[int, int]:
@@ -27,6 +27,35 @@ def arch_neighbours(fdi: int) -> tuple[int, int]:
     else:
         mesial = fdi - 1
     return mesial, fdi + 1
+
+
+def _edges(faces: np.ndarray) -> np.ndarray:
+    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+
+
+def interproximal_point(
+    vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, a: int, b: int
+) -> np.ndarray | None:
+    """(3,) the gap between teeth ``a`` and ``b``: of the vertices on edges joining the two
+    labels, the one nearest to their mean; None when they do not touch.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    labels : (n,) int
+    a, b : int
+    """
+    v, f = check_mesh_arrays(vertices, faces)
+    lab = np.asarray(labels)
+    e = _edges(f)
+    la, lb = lab[e[:, 0]], lab[e[:, 1]]
+    m = ((la == a) & (lb == b)) | ((lb == a) & (la == b))
+    if m.sum() < 2:
+        return None
+    ids = np.unique(e[m].ravel())
+    c = v[ids].mean(axis=0)
+    return np.asarray(v[ids[np.argmin(np.linalg.norm(v[ids] - c, axis=1))]])
 
 
 def simulated_clicks(
@@ -54,17 +83,9 @@ def simulated_clicks(
     tooth = lab == fdi
     if not tooth.any():
         return None
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = _edges(f)
     la, lb = lab[e[:, 0]], lab[e[:, 1]]
-    pts: list[np.ndarray | None] = []
-    for nb in arch_neighbours(fdi):
-        m = ((la == fdi) & (lb == nb)) | ((lb == fdi) & (la == nb))
-        if m.sum() < 2:
-            pts.append(None)
-            continue
-        ids = np.unique(e[m].ravel())
-        c = v[ids].mean(axis=0)
-        pts.append(v[ids[np.argmin(np.linalg.norm(v[ids] - c, axis=1))]])
+    pts = [interproximal_point(v, f, lab, fdi, nb) for nb in arch_neighbours(fdi)]
     if pts[0] is None and pts[1] is None:
         return None
     cross = (la == fdi) != (lb == fdi)
