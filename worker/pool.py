@@ -187,14 +187,13 @@ class EmbeddedPool:
                 self.children[job["owner"]].kill()
 
     def _supervise(self) -> None:
-        n = 0
         while not self._halt.wait(0.5):
-            n += 1
-            if n % 4 == 0:
-                try:
-                    self._enforce_time_limit()
-                except Exception:
-                    log.exception("time-limit check failed")
+            # every tick: a job is failed at most half a second past its limit (checking
+            # every 2 s let a 2 s job beat a 0.5 s limit)
+            try:
+                self._enforce_time_limit()
+            except Exception:
+                log.exception("time-limit check failed")
             for wid, proc in list(self.children.items()):
                 if proc.is_alive():
                     continue
