@@ -369,3 +369,31 @@ def test_crease_curvature_widens_concavity_only_on_fine_meshes() -> None:
     far = np.setdiff1d(np.arange(len(v)), np.append(ring, 220))
     assert (out[far] == 0).all()
     assert (out <= h).all()
+
+
+def test_both_max_flow_backends_cut_the_same(monkeypatch: pytest.MonkeyPatch) -> None:
+    """PyMaxflow (Boykov-Kolmogorov) when installed, scipy's Dinic otherwise: same minimum cut."""
+    from toothseg.refine import _min_cut_source_side, _pymaxflow
+
+    rng = np.random.default_rng(0)
+    side = 60
+    idx = np.arange(side * side).reshape(side, side)
+    ei = np.concatenate([idx[:, :-1].ravel(), idx[:-1, :].ravel()])
+    ej = np.concatenate([idx[:, 1:].ravel(), idx[1:, :].ravel()])
+    cap = rng.random(len(ei)) + 0.01
+    monkeypatch.setenv("TOOTHSEG_MAXFLOW", "scipy")
+    assert _pymaxflow() is None
+    a = _min_cut_source_side(side * side, ei, ej, cap, idx[:, 0], idx[:, -1])
+    monkeypatch.delenv("TOOTHSEG_MAXFLOW")
+    b = _min_cut_source_side(side * side, ei, ej, cap, idx[:, 0], idx[:, -1])
+    assert a[idx[:, 0]].all() and not a[idx[:, -1]].any()
+    assert b[idx[:, 0]].all() and not b[idx[:, -1]].any()
+    assert np.isclose(cap[a[ei] != a[ej]].sum(), cap[b[ei] != b[ej]].sum(), rtol=1e-5)
+    # and the refinement built on it gives the same teeth either way
+    v, f, truth = square_teeth(BOX)
+    H = mean_curvature(v, f)
+    pre = shrink_faces(v, f, BOX, 1.0)
+    fast = refine_faces(v, f, pre, H, band_mm=3.5, on="faces")
+    monkeypatch.setenv("TOOTHSEG_MAXFLOW", "scipy")
+    slow = refine_faces(v, f, pre, H, band_mm=3.5, on="faces")
+    assert np.mean(fast == slow) > 0.999

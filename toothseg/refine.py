@@ -214,6 +214,20 @@ def edge_capacities(
     raise ToothSegError(f"capacity must be 'curvature' or 'fcc', got {capacity!r}")
 
 
+def _pymaxflow() -> object | None:
+    """PyMaxflow (Boykov–Kolmogorov), when installed and not disabled by
+    ``TOOTHSEG_MAXFLOW=scipy``: an optional speed-up of the cuts (the ``fast`` extra)."""
+    import os
+
+    if os.environ.get("TOOTHSEG_MAXFLOW", "").lower() == "scipy":
+        return None
+    try:
+        import maxflow
+    except ImportError:
+        return None
+    return maxflow
+
+
 def _min_cut_source_side(
     n_nodes: int, ei: np.ndarray, ej: np.ndarray, cap: np.ndarray, src: np.ndarray, snk: np.ndarray
 ) -> np.ndarray:
@@ -221,12 +235,28 @@ def _min_cut_source_side(
 
     ``ei, ej, cap`` are undirected edges between local nodes ``0..n_nodes-1``;
     ``src`` / ``snk`` are tied to the super source / sink with infinite capacity.
+    Capacities are scaled to integers.  With PyMaxflow installed the cut is computed
+    by Boykov–Kolmogorov (several times faster on these band graphs), else by scipy's
+    Dinic; both return a minimum cut (where several exist, nodes tied to neither side
+    may fall differently).
     """
     s, t = n_nodes, n_nodes + 1
     cmax = float(cap.max()) if len(cap) else 1.0
     scale = min(1e6 / cmax, (_INT_BUDGET / 4) / max(float(cap.sum()), 1e-300))
     ci = np.maximum(1, np.rint(cap * scale)).astype(np.int64)
     inf = int(min(ci.sum() + 1, _INT_BUDGET))
+    mf = _pymaxflow()
+    if mf is not None:
+        g_bk = mf.Graph[int](n_nodes, len(ci))  # type: ignore[attr-defined]
+        nodes = g_bk.add_nodes(n_nodes)
+        g_bk.add_edges(ei.astype(np.int32), ej.astype(np.int32), ci, ci)
+        tsrc = np.zeros(n_nodes, np.int64)
+        tsnk = np.zeros(n_nodes, np.int64)
+        tsrc[src] = inf
+        tsnk[snk] = inf
+        g_bk.add_grid_tedges(np.asarray(nodes), tsrc, tsnk)
+        g_bk.maxflow()
+        return ~np.asarray(g_bk.get_grid_segments(np.asarray(nodes)), dtype=bool)
     rows = np.concatenate([ei, ej, np.full(len(src), s), snk])
     cols = np.concatenate([ej, ei, src, np.full(len(snk), t)])
     data = np.concatenate([ci, ci, np.full(len(src) + len(snk), inf)]).astype(np.int32)
