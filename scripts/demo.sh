@@ -13,7 +13,7 @@ python3 -m venv .venv
 DATA=$(mktemp -d)
 .venv/bin/toothseg serve --port "$PORT" --data-dir "$DATA" --log-level warning &
 SERVER=$!
-trap 'kill $SERVER 2>/dev/null; wait $SERVER 2>/dev/null; rm -rf "$DATA"' EXIT
+trap 'kill $SERVER 2>/dev/null; wait $SERVER 2>/dev/null || true; rm -rf "$DATA"' EXIT
 
 URL="http://127.0.0.1:$PORT"
 for _ in $(seq 1 120); do
