@@ -38,7 +38,6 @@ from toothseg.harmonic_field import (
 from toothseg.isoloops import candidate_loops, local_mesh, order_loop
 from toothseg.partition_constraints import (
     background_points,
-    border_points,
     click_frame,
     feature_points,
     neighbour_points,
@@ -351,8 +350,7 @@ def partition_tooth(
     # measured from the cusp tips, is shorter than a lower incisor)
     radius = lim
     inside = np.linalg.norm(ctx.vertices[region] - solve_c, axis=1) <= radius
-    border_points(ctx, region)  # caches the scan border
-    lm = local_mesh(ctx.faces, ctx.topology().edges, region, inside, ctx._cache["border"], len(ctx.vertices))
+    lm = local_mesh(ctx.faces, ctx.topology().edges, region, inside, ctx.border(), len(ctx.vertices))
     # the region's rim and the scan border in it are background too: the sphere holds
     # the tooth, so whatever lies beyond 1.25 radii is gum or another tooth
     bd = np.setdiff1d(region[lm.rim], cons)

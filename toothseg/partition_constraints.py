@@ -24,7 +24,6 @@ __all__ = [
     "feature_points",
     "background_points",
     "neighbour_points",
-    "border_points",
     "MAX_TOOTH_WIDTH_MM",
 ]
 
@@ -327,21 +326,3 @@ def neighbour_points(ctx: PartitionContext, frame: ClickFrame, fs: np.ndarray) -
             keep = order[np.linspace(0, len(order) - 1, min(10, len(order))).round().astype(int)]
             out.extend(keep.tolist())
     return np.unique(np.asarray(out, dtype=np.int64))
-
-
-def border_points(ctx: PartitionContext, region: np.ndarray) -> np.ndarray:
-    """More BS: the scan's open border inside the region (an intraoral scan ends in the gum).
-
-    Parameters
-    ----------
-    region : (r,) int64
-        Working vertex ids.
-
-    Returns
-    -------
-    (q,) int64
-    """
-    if "border" not in ctx._cache:
-        ctx._cache["border"] = ctx.topology().boundary_vertices(len(ctx.vertices))
-    border = ctx._cache["border"]
-    return np.asarray(region[border[region]], dtype=np.int64)

@@ -61,26 +61,14 @@ class PartitionContext:
     crease : (k,) float64
         Mean curvature as the boundary cut sees it
         (:func:`toothseg.refine.crease_curvature`), negative in creases.
-    auto_labels : (k,) int32 or None
-        Automatic FDI label per working vertex, when a model was run.
     jaw : str
         ``"upper"``, ``"lower"`` or ``"unknown"``.
     repairs : list of dict
     auto_labels_input : (n,) int32 or None
-        The automatic labels of the INPUT vertices, as given (vertices the repair
-        dropped keep theirs).
+        The automatic FDI labels of the INPUT vertices, as given, when a model was
+        run (vertices the repair dropped keep theirs); :attr:`auto_labels` derives the
+        working vertices' from them.
     """
-
-    def input_auto_labels(self) -> np.ndarray | None:
-        """(n,) int32 automatic labels per input vertex, or None without a model run."""
-        if self.auto_labels_input is not None:
-            return self.auto_labels_input
-        if self.auto_labels is None:
-            return None
-        out = np.zeros(self.n_input_vertices, np.int32)
-        ok = self.vertex_map >= 0
-        out[self.vertex_map[ok]] = self.auto_labels[ok]
-        return out
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -94,13 +82,32 @@ class PartitionContext:
     features: np.ndarray
     median_edge: float
     crease: np.ndarray
-    auto_labels: np.ndarray | None = None
     jaw: str = "unknown"
     repairs: list[dict[str, Any]] = field(default_factory=list)
     auto_labels_input: np.ndarray | None = None
     _cache: dict[Any, Any] = field(default_factory=dict, repr=False, compare=False)
 
     # ------------------------------------------------------------------ derived
+    def input_auto_labels(self) -> np.ndarray | None:
+        """(n,) int32 automatic labels per input vertex, or None without a model run."""
+        return self.auto_labels_input
+
+    @property
+    def auto_labels(self) -> np.ndarray | None:
+        """(k,) int32 automatic label per working vertex (hole-fill vertices 0), or None."""
+        if self.auto_labels_input is None:
+            return None
+        if "auto_w" not in self._cache:
+            vm = self.vertex_map
+            self._cache["auto_w"] = np.where(vm >= 0, self.auto_labels_input[np.clip(vm, 0, None)], 0).astype(np.int32)
+        return self._cache["auto_w"]  # type: ignore[no-any-return]
+
+    def border(self) -> np.ndarray:
+        """(k,) bool: working vertices on the scan's open border (cached)."""
+        if "border" not in self._cache:
+            self._cache["border"] = self.topology().boundary_vertices(len(self.vertices))
+        return self._cache["border"]  # type: ignore[no-any-return]
+
     @property
     def height(self) -> float:
         """Model height ``H``: occlusal plane to the lowest point (mm)."""
@@ -189,8 +196,6 @@ class PartitionContext:
             "crease": self.crease.astype(np.float32),
             "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
         }
-        if self.auto_labels is not None:
-            arrays["auto_labels"] = self.auto_labels.astype(np.int16)
         if self.auto_labels_input is not None:
             arrays["auto_labels_input"] = self.auto_labels_input.astype(np.int16)
         buf = io.BytesIO()
@@ -228,7 +233,6 @@ class PartitionContext:
             features=np.asarray(z["features"], np.int64),
             median_edge=float(meta["median_edge"]),
             crease=np.asarray(z["crease"], np.float64),
-            auto_labels=np.asarray(z["auto_labels"], np.int32) if "auto_labels" in z.files else None,
             jaw=str(meta.get("jaw", "unknown")),
             repairs=list(meta.get("repairs", [])),
             auto_labels_input=(np.asarray(z["auto_labels_input"], np.int32)
@@ -339,13 +343,8 @@ def prepare_partition(
     crease = crease_curvature(v, f, mean_curvature(v, f, topology=topo), edges=topo.edges)
     crown = h >= z_top - 0.4 * height
     centre = v[crown].mean(axis=0) if crown.any() else v.mean(axis=0)
-    labels_w = None
-    if auto_labels is not None:
-        al = np.asarray(auto_labels)
-        if al.shape != (mesh.n_vertices,):
-            raise ValueError(f"auto_labels must have shape ({mesh.n_vertices},), got {al.shape}")
-        vm = work.vertex_map
-        labels_w = np.where(vm >= 0, al[np.clip(vm, 0, None)], 0).astype(np.int32)
+    if auto_labels is not None and np.shape(auto_labels) != (mesh.n_vertices,):
+        raise ValueError(f"auto_labels must have shape ({mesh.n_vertices},), got {np.shape(auto_labels)}")
     ctx = PartitionContext(
         vertices=v,
         faces=f,
@@ -359,7 +358,6 @@ def prepare_partition(
         features=feats,
         median_edge=median_edge,
         crease=crease,
-        auto_labels=labels_w,
         jaw=jaw or "unknown",
         repairs=[r.to_dict() for r in work.repairs],
         auto_labels_input=None if auto_labels is None else np.asarray(auto_labels, np.int32),
