@@ -12,6 +12,7 @@ import uuid
 import httpx
 import numpy as np
 import pytest
+from services import redis_or_skip
 from test_api_meshes import assert_problem, gap_point, poll_mesh, upload_mesh
 
 from service.testing import CeleryWorkerProcess, ServerProcess, model_for_tests, write_scan
@@ -23,19 +24,8 @@ pytestmark = pytest.mark.redis
 REDIS_DB = 12
 
 
-def _redis():
-    import redis
-
-    r = redis.Redis(host="127.0.0.1", port=6379, db=REDIS_DB, socket_connect_timeout=1)
-    try:
-        r.ping()
-    except redis.RedisError:
-        pytest.skip("no Redis server on 127.0.0.1:6379")
-    return r
-
-
 def test_mesh_from_celery_is_partitioned_by_any_api_process(tmp_path) -> None:
-    r = _redis()
+    r = redis_or_skip(REDIS_DB)
     prefix = f"tsmesh-{uuid.uuid4().hex[:8]}:"
     env = {
         "TOOTHSEG_BROKER_URL": f"redis://127.0.0.1:6379/{REDIS_DB}",

@@ -11,6 +11,7 @@ import uuid
 
 import httpx
 import pytest
+from services import redis_or_skip
 
 from service.testing import (
     CeleryWorkerProcess,
@@ -26,20 +27,9 @@ pytestmark = pytest.mark.redis
 REDIS_DB = 14
 
 
-def _redis():
-    import redis
-
-    r = redis.Redis(host="127.0.0.1", port=6379, db=REDIS_DB, socket_connect_timeout=1)
-    try:
-        r.ping()
-    except redis.RedisError:
-        pytest.skip("no Redis server on 127.0.0.1:6379")
-    return r
-
-
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory):
-    r = _redis()
+    r = redis_or_skip(REDIS_DB)
     d = tmp_path_factory.mktemp("celery")
     prefix = f"tstest-{uuid.uuid4().hex[:8]}:"
     env = {
