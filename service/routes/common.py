@@ -38,6 +38,26 @@ def problem_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
     return out
 
 
+def idempotency_parameter(thing: str, example: str) -> dict[str, Any]:
+    """OpenAPI of the ``Idempotency-Key`` header every upload route takes (see ``accept_upload``)."""
+    return {
+        "name": "Idempotency-Key",
+        "in": "header",
+        "required": False,
+        "schema": {"type": "string", "maxLength": 255},
+        "description": f"Same key + same payload returns the same {thing}; a different payload gets 422.",
+        "example": example,
+    }
+
+
+def accepted_headers(thing: str) -> dict[str, Any]:
+    """OpenAPI headers of an upload route's 202 answer."""
+    return {
+        "Location": {"schema": {"type": "string"}, "description": f"The {thing}'s URL."},
+        "Retry-After": {"schema": {"type": "integer"}, "description": "Seconds until a poll is useful."},
+    }
+
+
 def require_key(request: Request, ctx: ServiceContext = Depends(get_ctx)) -> str:
     """Dependency: the caller's principal (401 unless a valid key is sent, when auth is on)."""
     return principal_of(request, ctx.settings)

@@ -16,7 +16,12 @@ from fastapi.responses import FileResponse, JSONResponse
 
 from service.context import ServiceContext, get_ctx
 from service.problems import STATUS_OF_CODE, ProblemError
-from service.routes.common import problem_responses, require_key
+from service.routes.common import (
+    accepted_headers,
+    idempotency_parameter,
+    problem_responses,
+    require_key,
+)
 from service.schemas import Job, JobList
 from service.storage import MEDIA_TYPES, RESULT_FORMATS
 from service.store import new_job_id
@@ -185,24 +190,12 @@ def _inspect(path: str, ext: str, max_faces: int) -> dict[str, Any]:
     summary="Submit a scan for segmentation",
     openapi_extra={
         "requestBody": _SUBMIT_BODY,
-        "parameters": [
-            {
-                "name": "Idempotency-Key",
-                "in": "header",
-                "required": False,
-                "schema": {"type": "string", "maxLength": 255},
-                "description": "Same key + same payload returns the same job; a different payload gets 422.",
-                "example": "scan-2026-05-09-0001",
-            }
-        ],
+        "parameters": [idempotency_parameter("job", "scan-2026-05-09-0001")],
     },
     responses={
         202: {
             "description": "Accepted; poll the Location.",
-            "headers": {
-                "Location": {"schema": {"type": "string"}, "description": "The job's URL."},
-                "Retry-After": {"schema": {"type": "integer"}, "description": "Seconds until a poll is useful."},
-            },
+            "headers": accepted_headers("job"),
         },
         **problem_responses(400, 401, 413, 415, 422, 503),
     },

@@ -26,7 +26,12 @@ from fastapi.responses import FileResponse, JSONResponse
 
 from service.context import ServiceContext, get_ctx
 from service.problems import STATUS_OF_CODE, ProblemError
-from service.routes.common import problem_responses, require_key
+from service.routes.common import (
+    accepted_headers,
+    idempotency_parameter,
+    problem_responses,
+    require_key,
+)
 from service.routes.jobs import _ID_RE, _SUBMIT_BODY, _base, _json, accept_upload
 from service.schemas import (
     _MESH_EXAMPLE,
@@ -239,25 +244,13 @@ def _library_problem(exc: Exception) -> ProblemError:
     summary="Upload a scan for interactive partition",
     openapi_extra={
         "requestBody": _MESH_BODY,
-        "parameters": [
-            {
-                "name": "Idempotency-Key",
-                "in": "header",
-                "required": False,
-                "schema": {"type": "string", "maxLength": 255},
-                "description": "Same key + same payload returns the same mesh; a different payload gets 422.",
-                "example": "mesh-2026-05-09-0001",
-            }
-        ],
+        "parameters": [idempotency_parameter("mesh", "mesh-2026-05-09-0001")],
     },
     responses={
         202: {
             "description": "Accepted; poll the Location until `succeeded`, then send clicks.",
             "content": _MESH_CONTENT,
-            "headers": {
-                "Location": {"schema": {"type": "string"}, "description": "The mesh's URL."},
-                "Retry-After": {"schema": {"type": "integer"}, "description": "Seconds until a poll is useful."},
-            },
+            "headers": accepted_headers("mesh"),
         },
         **problem_responses(400, 401, 413, 415, 422, 503),
     },
