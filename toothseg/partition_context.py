@@ -8,7 +8,8 @@ height ``H`` (§4.2), the cusp / incisal-edge feature candidates, the arch centr
 
 The context serialises to one compressed ``.npz`` blob (:meth:`PartitionContext.to_bytes`)
 so any process that can read it answers clicks; the Laplacian, the KD-tree and the
-adjacency are rebuilt from it on first use and cached on the object.
+incidence are rebuilt from it on first use (or by :meth:`PartitionContext.warm`) and
+cached on the object.
 """
 
 from __future__ import annotations
@@ -156,22 +157,13 @@ class PartitionContext:
             )
         return self._cache["vf"]  # type: ignore[no-any-return]
 
-    def adjacency(self) -> sp.csr_matrix:
-        """(k, k) symmetric vertex adjacency (bool)."""
-        if "adj" not in self._cache:
-            e = self.topology().edges
-            n = len(self.vertices)
-            a = sp.csr_matrix((np.ones(len(e), bool), (e[:, 0], e[:, 1])), shape=(n, n))
-            self._cache["adj"] = (a + a.T).tocsr()
-        return self._cache["adj"]  # type: ignore[no-any-return]
-
     def warm(self, f_s: float, f_l: float, lam: float) -> None:
         """Build every cached structure now (so the first click is as fast as the rest)."""
         self.heights()
         self.laplacian(f_s, f_l, lam)
         self.kdtree()
         self.vertex_faces()
-        self.adjacency()
+        self.border()
 
     # ------------------------------------------------------------------ (de)serialisation
     def to_bytes(self) -> bytes:
@@ -363,6 +355,5 @@ def prepare_partition(
         auto_labels_input=None if auto_labels is None else np.asarray(auto_labels, np.int32),
     )
     ctx._cache["topo"] = topo
-    ctx._cache["adj"] = adj
     ctx._cache["h"] = h
     return ctx
