@@ -218,3 +218,21 @@ def test_corrupt_onnx_gives_model_error(tmp_path) -> None:
         read_metadata(bad)
     with pytest.raises(ModelError, match="does not exist"):
         read_metadata(tmp_path / "missing.onnx")
+
+
+def test_bf16_defaults_to_what_the_cpu_runs_natively() -> None:
+    from toothseg.training.train import TrainConfig, build_parser, cpu_bf16_is_fast, resolve_bf16
+
+    # on an AVX2-only CPU bf16 autocast was measured 8x slower than fp32, so "auto"
+    # must follow the CPU; explicit choices are kept
+    cap = str(torch.backends.cpu.get_cpu_capability()).upper()
+    assert cpu_bf16_is_fast() == (cap.startswith("AVX512") or "AMX" in cap)
+    assert resolve_bf16(TrainConfig()).bf16 is cpu_bf16_is_fast()
+    assert resolve_bf16(TrainConfig(bf16=True)).bf16 is True
+    assert resolve_bf16(TrainConfig(bf16=False)).bf16 is False
+    p = build_parser()
+    assert p.parse_args(["d", "--out", "m.onnx"]).bf16 is None
+    assert p.parse_args(["d", "--out", "m.onnx", "--fp32"]).bf16 is False
+    assert p.parse_args(["d", "--out", "m.onnx", "--bf16"]).bf16 is True
+    with pytest.raises(SystemExit):
+        p.parse_args(["d", "--out", "m.onnx", "--bf16", "--fp32"])

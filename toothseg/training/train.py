@@ -55,7 +55,7 @@ class TrainConfig:
     outputs: str = "background,tooth,core"
     core_weight: float = 0.5
     dice_weight: float = 0.0
-    bf16: bool = True
+    bf16: bool | None = None  # None: bf16 autocast only where the CPU runs it natively
     channels_last: bool = True
     threads: int = 2
     seed: int = 0
@@ -70,6 +70,27 @@ class TrainConfig:
     @property
     def n_out(self) -> int:
         return len(self.outputs.split(","))
+
+
+def cpu_bf16_is_fast() -> bool:
+    """Whether bf16 autocast speeds up CPU training here.
+
+    oneDNN runs bf16 convolutions with AVX-512 (natively with AVX512-BF16 / AMX);
+    on an AVX2-only CPU it falls back to a reference path that was measured 8x
+    *slower* than fp32 (38.6 vs 4.6 s per batch-8 step at 128x512, 1 thread, AMD
+    EPYC Zen 1), so a wall-clock budget then buys a fraction of the steps.
+    """
+    cap = str(torch.backends.cpu.get_cpu_capability()).upper()
+    return cap.startswith("AVX512") or "AMX" in cap
+
+
+def resolve_bf16(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` with ``bf16=None`` replaced by :func:`cpu_bf16_is_fast`."""
+    if cfg.bf16 is not None:
+        return cfg
+    from dataclasses import replace
+
+    return replace(cfg, bf16=cpu_bf16_is_fast())
 
 
 def build_net(cfg: TrainConfig) -> UNet:
@@ -157,6 +178,7 @@ def train_arrays(
     from tqdm import tqdm
 
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+    cfg = resolve_bf16(cfg)
     torch.set_num_threads(max(1, int(cfg.threads)))
     n = train.image.shape[0]
     if n == 0:
@@ -313,7 +335,7 @@ def run_training(
     base: int = 16,
     outputs: str = "background,tooth,core",
     threads: int = 2,
-    bf16: bool = True,
+    bf16: bool | None = None,
     checkpoint: str | Path | None = None,
     progress: bool = True,
     lr: float = 3e-3,
@@ -335,7 +357,9 @@ def run_training(
     resume : bool
         Continue from the checkpoint (default ``<cache>/../checkpoints/<out stem>.pt``).
     seed, synthetic, batch, base, outputs, threads, bf16, lr
-        See :class:`TrainConfig`; ``synthetic`` = number of synthetic jaws to add.
+        See :class:`TrainConfig`; ``synthetic`` = number of synthetic jaws to add;
+        ``bf16=None`` uses bf16 autocast only where the CPU has AVX-512
+        (:func:`cpu_bf16_is_fast`).
 
     Returns
     -------
@@ -353,10 +377,10 @@ def run_training(
     scale = parse_resolution(resolution)
     arr = load_arrays(paths + syn, scale=scale)
     ck = Path(checkpoint) if checkpoint else cdir.parent / "checkpoints" / f"{Path(out).stem}.pt"
-    cfg = TrainConfig(
+    cfg = resolve_bf16(TrainConfig(
         minutes=minutes, epochs=epochs, batch=batch, base=base, outputs=outputs, threads=threads,
         bf16=bf16, seed=seed, scale=scale, checkpoint=str(ck), progress=progress, lr=lr,
-    )
+    ))
     net, summary = train_arrays(arr, None, cfg, resume=resume)
     from toothseg.training.export import export_onnx
 
@@ -387,7 +411,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-3)
     p.add_argument("--outputs", default="background,tooth,core", choices=["background,tooth", "background,tooth,core"])
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--fp32", action="store_true", help="disable bf16 autocast")
+    prec = p.add_mutually_exclusive_group()
+    prec.add_argument("--fp32", dest="bf16", action="store_false", default=None,
+                      help="no bf16 autocast (default: bf16 only where the CPU has AVX-512)")
+    prec.add_argument("--bf16", dest="bf16", action="store_true", help="force bf16 autocast")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -399,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = run_training(
         a.data_dir, a.out, cache=a.cache, minutes=minutes, epochs=a.epochs, resolution=a.resolution,
         resume=a.resume, seed=a.seed, synthetic=a.synthetic, batch=a.batch, base=a.base,
-        outputs=a.outputs, threads=a.threads, bf16=not a.fp32, checkpoint=a.checkpoint,
+        outputs=a.outputs, threads=a.threads, bf16=a.bf16, checkpoint=a.checkpoint,
         progress=not a.no_progress, lr=a.lr,
     )
     print(json.dumps(summary, indent=1, default=str))
