@@ -255,7 +255,7 @@ def train_arrays(
             yb = torch.stack([yb[i, :, :, o : o + cw] for i, o in enumerate(x0)])
         if cfg.channels_last:
             xb = xb.contiguous(memory_format=torch.channels_last)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bool(cfg.bf16)):
             logits = net(xb)
         loss = boundary_weighted_loss(
             logits.float(), yb[:, 0], yb[:, 2], yb[:, 1], cfg.core_weight, cfg.dice_weight
