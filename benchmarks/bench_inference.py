@@ -38,6 +38,26 @@ def _image() -> tuple[np.ndarray, str]:
     return np.asarray(prep.gimage.image, np.float32), "synthetic lower jaw (16k faces)"
 
 
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _time_predict(seg, img: np.ndarray, repeat: int) -> tuple[list[float], np.ndarray]:
+    seg.predict(img)
+    full = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        inst = seg.predict(img)
+        full.append((time.perf_counter() - t0) * 1e3)
+    return full, inst
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--model", default=None, help="ONNX file (default: the shipped model)")
@@ -65,22 +85,20 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         sess.run(["logits"], {"image": x})
         raw.append((time.perf_counter() - t0) * 1e3)
-    seg.predict(img)
-    full = []
-    for _ in range(a.repeat):
-        t0 = time.perf_counter()
-        inst = seg.predict(img)
-        full.append((time.perf_counter() - t0) * 1e3)
+    full, inst = _time_predict(seg, img, a.repeat)
+    tta, inst_tta = _time_predict(OnnxSegmenter(path, threads=a.threads, flip_tta=True), img, a.repeat)
     size_mb = path.stat().st_size / 1e6
     rows = [
         f"| {path.name} | {size_mb:.2f} | {seg.metadata.get('outputs')} | {a.threads} | "
-        f"{statistics.median(raw):.1f} | {min(raw):.1f} | {statistics.median(full):.1f} | {int(inst.max())} |"
+        f"{statistics.median(raw):.1f} | {min(raw):.1f} | {statistics.median(full):.1f} | "
+        f"{statistics.median(tta):.1f} | {int(inst.max())} / {int(inst_tta.max())} |"
     ]
     head = (
-        f"\n## {time.strftime('%Y-%m-%d %H:%M')} on {platform.processor() or platform.machine()}, "
+        f"\n## {time.strftime('%Y-%m-%d %H:%M')} on {_cpu_name()}, "
         f"{os.cpu_count()} CPUs visible (shared machine), input: {src}\n\n"
-        "| model | MB | outputs | threads | onnxruntime median ms | min ms | predict() median ms | teeth |\n"
-        "|---|---|---|---|---|---|---|---|"
+        "| model | MB | outputs | threads | onnxruntime median ms | min ms | predict() median ms "
+        "| predict() with flip TTA median ms | teeth (plain / TTA) |\n"
+        "|---|---|---|---|---|---|---|---|---|"
     )
     text = head + "\n" + "\n".join(rows) + "\n"
     print(text)

@@ -103,6 +103,17 @@ def test_onnx_segmenter_runs_and_resizes(tmp_path):
     assert inst[30, 60] != inst[30, 180]
 
 
+def test_flip_tta_flips_back(tmp_path):
+    # the tiny model is a per-pixel map, so averaging with the flipped image's logits,
+    # flipped back, must give exactly the plain logits; forgetting to flip back would not
+    path = _tiny_model(tmp_path / "tiny.onnx")
+    img = np.random.default_rng(0).normal(size=(32, 128)).astype(np.float32)
+    plain = OnnxSegmenter(path, threads=1).logits(img)
+    tta = OnnxSegmenter(path, threads=1, flip_tta=True).logits(img)
+    assert tta.shape == plain.shape == (2, 32, 128)
+    np.testing.assert_allclose(tta, plain, atol=1e-6)
+
+
 def test_corrupt_or_foreign_model_fails_at_load(tmp_path):
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"this is not a protobuf" * 10)

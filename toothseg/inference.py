@@ -60,6 +60,10 @@ class OnnxSegmenter:
         onnxruntime intra-op thread count.
     expected_sha256 : str, optional
         When given, the file's sha256 must match.
+    flip_tta : bool
+        Average the logits of the image and of the image flipped along the arch (its
+        width axis), flipped back: test-time augmentation with the flip the model was
+        trained with. One batch of two, so about twice the model's time.
 
     Raises
     ------
@@ -70,6 +74,7 @@ class OnnxSegmenter:
     path: Path
     threads: int = 2
     expected_sha256: str | None = None
+    flip_tta: bool = False
     sha256: str = field(init=False, default="")
     name: str = field(init=False, default="")
     input_shape: tuple[int, int] = field(init=False, default=(256, 1024))
@@ -131,9 +136,12 @@ class OnnxSegmenter:
         image = np.asarray(image, dtype=np.float32)
         if image.ndim != 2:
             raise ValueError(f"image must be 2-D, got shape {image.shape}")
-        x = _resize(image, self.input_shape, order=1)[None, None]
-        out = self._session.run(["logits"], {"image": x.astype(np.float32)})[0]
-        return np.asarray(out[0], dtype=np.float32)
+        x = _resize(image, self.input_shape, order=1)[None, None].astype(np.float32)
+        if not self.flip_tta:
+            return np.asarray(self._session.run(["logits"], {"image": x})[0][0], dtype=np.float32)
+        both = np.concatenate([x, x[..., ::-1]], axis=0)
+        out = self._session.run(["logits"], {"image": both})[0]
+        return np.asarray(0.5 * (out[0] + out[1][..., ::-1]), dtype=np.float32)
 
     def predict(self, image: np.ndarray, pixel_area: np.ndarray | None = None) -> np.ndarray:
         """Tooth instances at the resolution of ``image``.

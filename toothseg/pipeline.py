@@ -181,7 +181,9 @@ def load_model(
             "no segmentation model: none is shipped in this install; pass --model PATH "
             "or set TOOTHSEG_MODEL_PATH"
         )
-    return OnnxSegmenter(path, threads=settings.onnx_threads, expected_sha256=settings.model_sha256)
+    return OnnxSegmenter(
+        path, threads=settings.onnx_threads, expected_sha256=settings.model_sha256, flip_tta=settings.flip_tta
+    )
 
 
 def work_face_labels(work: WorkMesh, face_labels: np.ndarray) -> np.ndarray:
