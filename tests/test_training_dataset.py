@@ -164,6 +164,17 @@ def test_patient_folds_keep_jaws_together() -> None:
         patient_folds(["a", "b"], 5)
 
 
+def test_cv_schedule_in_minutes_or_epochs() -> None:
+    from toothseg.training.cv import build_parser
+
+    p = build_parser()
+    a = p.parse_args(["data", "--epochs", "39.3"])
+    assert a.epochs == 39.3 and a.minutes is None
+    assert p.parse_args(["data", "--minutes", "12"]).minutes == 12.0
+    with pytest.raises(SystemExit):
+        p.parse_args(["data", "--minutes", "12", "--epochs", "3"])
+
+
 def test_instance_scores_merged_split_found() -> None:
     truth = np.zeros((10, 40), int)
     truth[2:8, 2:10], truth[2:8, 12:20], truth[2:8, 22:30] = 11, 12, 13

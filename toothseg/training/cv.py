@@ -109,7 +109,7 @@ def run_cv(
     data_dir: str | Path,
     k: int = 5,
     run_folds: list[int] | None = None,
-    minutes: float = 6.0,
+    minutes: float | None = 6.0,
     cache: str | Path | None = None,
     synthetic: int = 0,
     seed: int = 0,
@@ -133,7 +133,8 @@ def run_cv(
     arr = load_arrays(paths)
     syn = load_arrays(build_synthetic_cache(synthetic, cdir, seed=seed)) if synthetic else None
     folds = patient_folds(arr.patients, k, seed)
-    res: dict[str, Any] = {"k": k, "minutes_per_fold": minutes, "synthetic": synthetic, "folds": []}
+    res: dict[str, Any] = {"k": k, "minutes_per_fold": minutes, "synthetic": synthetic, "folds": [],
+                           "epochs_per_fold": (cfg_overrides or {}).get("epochs")}
     for f in run_folds if run_folds is not None else list(range(k)):
         tr_idx, va_idx = np.nonzero(folds != f)[0], np.nonzero(folds == f)[0]
         tr = subset(arr, tr_idx)
@@ -191,7 +192,9 @@ def summarize(res: dict[str, Any]) -> dict[str, Any]:
 def to_markdown(res: dict[str, Any], summary: dict[str, Any], command: str) -> str:
     """A results page."""
     lines = ["# Tooth U-Net cross-validation (split by patient)", "", f"Command: `{command}`", ""]
-    lines += [f"- folds: {res['k']} (ran {len(res['folds'])}), {res['minutes_per_fold']} min CPU per fold, "
+    budget = (f"{res['epochs_per_fold']} epochs" if res.get("epochs_per_fold")
+              else f"{res['minutes_per_fold']} min CPU")
+    lines += [f"- folds: {res['k']} (ran {len(res['folds'])}), {budget} per fold, "
               f"{res['synthetic']} synthetic jaws added to training", ""]
     lines += ["| fold | steps | pixel acc | teeth | found cc | merged cc | found ws | merged ws | e2e acc | e2e DCD mm | e2e IoU>0.5 | FDI ok |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -211,13 +214,16 @@ def to_markdown(res: dict[str, Any], summary: dict[str, Any], command: str) -> s
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """CLI: ``python -m toothseg.training.cv DATA_DIR [--folds 5] [--run 0 1] [--minutes 6]``."""
+def build_parser() -> argparse.ArgumentParser:
+    """Arguments of ``python -m toothseg.training.cv``."""
     p = argparse.ArgumentParser(prog="toothseg-cv")
     p.add_argument("data_dir")
     p.add_argument("--folds", type=int, default=5)
     p.add_argument("--run", type=int, nargs="*", default=None, help="fold indices to run (default all)")
-    p.add_argument("--minutes", type=float, default=6.0, help="training minutes per fold")
+    sched = p.add_mutually_exclusive_group()
+    sched.add_argument("--minutes", type=float, default=None, help="training minutes per fold (default 6)")
+    sched.add_argument("--epochs", type=float, default=None,
+                       help="epochs per fold instead of minutes: the same steps on any CPU")
     p.add_argument("--cache", default=None)
     p.add_argument("--synthetic", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
@@ -228,10 +234,19 @@ def main(argv: list[str] | None = None) -> int:
                    help="reuse cached images built by older pipeline code (development only)")
     p.add_argument("--out", default=None, help="markdown results file")
     p.add_argument("--json", default=None, help="raw results JSON")
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI: ``python -m toothseg.training.cv DATA_DIR [--folds 5] [--run 0 1] [--minutes 6]``."""
+    a = build_parser().parse_args(argv)
+    overrides: dict[str, Any] = {"threads": a.threads}
+    if a.epochs is not None:
+        overrides["epochs"] = a.epochs
+    minutes = None if a.epochs is not None else (a.minutes if a.minutes is not None else 6.0)
     res = run_cv(
-        a.data_dir, a.folds, a.run, a.minutes, a.cache, a.synthetic, a.seed, not a.no_e2e,
-        cfg_overrides={"threads": a.threads}, models_dir=a.models_dir, reuse_stale=a.reuse_stale_cache,
+        a.data_dir, a.folds, a.run, minutes, a.cache, a.synthetic, a.seed, not a.no_e2e,
+        cfg_overrides=overrides, models_dir=a.models_dir, reuse_stale=a.reuse_stale_cache,
     )
     summ = summarize(res)
     print(json.dumps(summ, indent=1))
