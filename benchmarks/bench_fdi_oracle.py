@@ -23,17 +23,16 @@ DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 def number_truth(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, face_labels: np.ndarray) -> dict:
     """Our codes for the true teeth of one scan, and the Eq. 14 accuracy they give."""
     from toothseg.fdi import assign_fdi_details
+    from toothseg.metrics import area_accuracy
 
     ids = np.unique(labels[labels > 0])
     inst = np.where(labels > 0, np.searchsorted(ids, labels) + 1, 0)
     d = assign_fdi_details(vertices, faces, inst)
     ours = {int(ids[i - 1]): int(c) for i, c in d.fdi.items()}  # true code -> our code
-    tri = vertices[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    lut = {0: 0, **{int(t): ours.get(int(t), 0) for t in ids}}
-    pred = np.array([lut.get(int(t), 0) for t in np.unique(face_labels)])
-    pred_f = pred[np.searchsorted(np.unique(face_labels), face_labels)]
-    acc = float(area[pred_f == face_labels].sum() / area.sum())
+    lut = np.zeros(max(int(face_labels.max()), int(ids.max())) + 1, np.int64)  # true code -> our code, 0 = gum
+    for t, c in ours.items():
+        lut[t] = c
+    acc = area_accuracy(vertices, faces, face_labels, lut[face_labels], true_on="faces", pred_on="faces")
     widths = {int(ids[i - 1]): float(hi - lo) for i, (lo, hi) in d.arc.items()}
     return {"jaw": d.jaw, "ours": ours, "truth": [int(t) for t in ids], "accuracy": acc, "widths": widths}
 

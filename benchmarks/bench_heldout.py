@@ -21,18 +21,19 @@ DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 
 
 def main() -> None:
+    from toothseg.training.cv import (
+        add_fold_model_arguments,
+        end_to_end,
+        patient_folds,
+        saved_fold_models,
+    )
+    from toothseg.training.dataset import list_scans
+
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", default=str(DATA))
-    ap.add_argument("--models", default=str(Path.home() / ".cache" / "toothseg" / "cv"))
-    ap.add_argument("--folds", type=int, default=5)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--run", type=int, nargs="*", default=None, help="fold indices (default: all with a model)")
+    add_fold_model_arguments(ap, str(DATA))
     ap.add_argument("--json", default=None, help="also write the per-scan rows as JSON")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "heldout.md"))
     args = ap.parse_args()
-    from toothseg.training.cv import end_to_end, patient_folds
-    from toothseg.training.dataset import list_scans
-
     recs = list_scans(Path(args.data))
     names = [r.name for r in recs]
     fold = patient_folds([n.split("_")[0] for n in names], args.folds, args.seed)
@@ -48,10 +49,7 @@ def main() -> None:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     allrows = []
-    for k in args.run if args.run is not None else range(args.folds):
-        model = Path(args.models) / f"fold{k}.onnx"
-        if not model.exists():
-            continue
+    for k, model in saved_fold_models(args):
         val = [n for n, f in zip(names, fold, strict=True) if f == k]
         rows = end_to_end(model, Path(args.data), val)
         allrows += rows

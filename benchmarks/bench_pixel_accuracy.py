@@ -29,28 +29,21 @@ DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--data", default=str(DATA))
-    ap.add_argument("--models", default=str(Path.home() / ".cache" / "toothseg" / "cv"))
-    ap.add_argument("--folds", type=int, default=5)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--run", type=int, nargs="*", default=None, help="fold indices (default: all with a model)")
-    ap.add_argument("--out", default=None, help="append a markdown table here")
-    args = ap.parse_args()
     from toothseg.inference import OnnxSegmenter
-    from toothseg.training.cv import patient_folds
-    from toothseg.training.dataset import build_cache, load_arrays
+    from toothseg.training.cv import add_fold_model_arguments, patient_folds, saved_fold_models
+    from toothseg.training.dataset import build_cache, list_scans, load_arrays
     from toothseg.training.pixel_metrics import pixel_accuracy
 
-    # images cached by an older pipeline revision are fine for scoring a model trained on them
+    ap = argparse.ArgumentParser()
+    add_fold_model_arguments(ap, str(DATA))
+    ap.add_argument("--out", default=None, help="append a markdown table here")
+    args = ap.parse_args()
+    # images cached by an older pipeline revision are fine for scoring a model trained on them;
+    # build_cache returns one path per scan in list_scans order
     paths = build_cache(args.data, reuse_stale=True)
-    patients = load_arrays(paths, scale=2).patients
-    fold = patient_folds(patients, args.folds, args.seed)
+    fold = patient_folds([r.patient for r in list_scans(args.data)], args.folds, args.seed)
     rows = []
-    for k in args.run if args.run is not None else range(args.folds):
-        model = Path(args.models) / f"fold{k}.onnx"
-        if not model.exists():
-            continue
+    for k, model in saved_fold_models(args):
         val = [p for p, f in zip(paths, fold, strict=True) if f == k]
         full, half = load_arrays(val, scale=1), load_arrays(val, scale=2)
         acc: dict[str, list[float]] = {"128": [], "256": [], "128 tta": [], "256 tta": []}

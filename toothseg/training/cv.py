@@ -214,6 +214,22 @@ def to_markdown(res: dict[str, Any], summary: dict[str, Any], command: str) -> s
     return "\n".join(lines)
 
 
+def add_fold_model_arguments(p: argparse.ArgumentParser, data_default: str) -> None:
+    """The arguments of the benchmarks that re-score saved fold models (``--data --models --folds --seed --run``)."""
+    p.add_argument("--data", default=data_default)
+    p.add_argument("--models", default=str(default_cache_dir().parent / "cv"))
+    p.add_argument("--folds", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--run", type=int, nargs="*", default=None, help="fold indices (default: all with a model)")
+
+
+def saved_fold_models(args: argparse.Namespace) -> list[tuple[int, Path]]:
+    """``(fold, model path)`` of the folds asked for in ``args`` whose ``fold{k}.onnx`` exists."""
+    folds = args.run if args.run is not None else range(args.folds)
+    paths = [(k, Path(args.models) / f"fold{k}.onnx") for k in folds]
+    return [(k, path) for k, path in paths if path.exists()]
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Arguments of ``python -m toothseg.training.cv``."""
     p = argparse.ArgumentParser(prog="toothseg-cv")

@@ -19,7 +19,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -86,11 +86,7 @@ def cpu_bf16_is_fast() -> bool:
 
 def resolve_bf16(cfg: TrainConfig) -> TrainConfig:
     """``cfg`` with ``bf16=None`` replaced by :func:`cpu_bf16_is_fast`."""
-    if cfg.bf16 is not None:
-        return cfg
-    from dataclasses import replace
-
-    return replace(cfg, bf16=cpu_bf16_is_fast())
+    return cfg if cfg.bf16 is not None else replace(cfg, bf16=cpu_bf16_is_fast())
 
 
 def build_net(cfg: TrainConfig) -> UNet:
