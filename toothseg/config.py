@@ -12,6 +12,8 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from toothseg import proxy as _px
+
 
 class PipelineSettings(BaseSettings):
     """Knobs of :func:`toothseg.segment`.
@@ -42,3 +44,25 @@ class PipelineSettings(BaseSettings):
     )
     refine: bool = Field(default=True, description="Run the max-flow boundary refinement.")
     trim: bool = Field(default=True, description="Trim palate / tongue flaps before mapping.")
+    proxy: bool = Field(
+        default=True,
+        description="Segment scans finer than the training scans on a decimated proxy at the "
+        "training scale, then cut the boundaries again at full resolution (toothseg.proxy).",
+    )
+    proxy_trigger_mm: float = Field(
+        default=_px.PROXY_TRIGGER_MM, gt=0, description="Scans whose median edge is below this (mm) use the proxy."
+    )
+    proxy_edge_mm: float = Field(
+        default=_px.PROXY_EDGE_MM, gt=0, description="Median edge of the proxy (mm); the training scans' scale."
+    )
+    crease_scale_mm: float = Field(
+        default=_px.CREASE_SCALE_MM,
+        gt=0,
+        description="Gaussian radius (mm) of the curvature averaging for the full-resolution cut.",
+    )
+    full_band_mm: float = Field(
+        default=_px.FULL_BAND_MM, gt=0, description="Outward band of the full-resolution cut (mm)."
+    )
+    full_inward_mm: float = Field(
+        default=_px.FULL_INWARD_MM, ge=0, description="How far the full-resolution cut may move into a tooth (mm)."
+    )

@@ -55,7 +55,8 @@ def to_json_dict(seg: Segmentation, id_patient: str = "") -> dict[str, Any]:
 
     Keys: ``id_patient``, ``jaw``, ``labels`` and ``instances`` (per vertex),
     ``face_labels`` (per face), ``teeth``, ``repairs``, ``timings_ms``,
-    ``model`` (name, sha256), ``version``, ``vertex_order``.
+    ``model`` (name, sha256), ``version``, ``parameterization``, ``scale`` (the
+    physical scales used, mm: :class:`toothseg.proxy.ScaleInfo`), ``vertex_order``.
     """
     return {
         "id_patient": id_patient,
@@ -69,6 +70,7 @@ def to_json_dict(seg: Segmentation, id_patient: str = "") -> dict[str, Any]:
         "model": dict(seg.model),
         "version": seg.version,
         "parameterization": dict(seg.parameterization),
+        "scale": dict(seg.scale),
         "vertex_order": seg.mesh.vertex_order,
         "n_vertices": seg.mesh.n_vertices,
         "n_faces": seg.mesh.n_faces,

@@ -22,14 +22,16 @@ ProgressFn = Callable[[str, float], None]
 #: the stages, in order, with their share of the progress bar
 STAGES: tuple[tuple[str, float], ...] = (
     ("load", 0.05),
+    ("proxy", 0.10),
     ("repair", 0.15),
     ("curvature", 0.20),
     ("parameterize", 0.40),
     ("geometry_image", 0.45),
     ("inference", 0.60),
     ("backproject", 0.65),
-    ("refine", 0.85),
-    ("fdi", 0.95),
+    ("refine", 0.80),
+    ("fdi", 0.85),
+    ("full_resolution", 0.95),
     ("labels", 1.00),
 )
 _PROGRESS = dict(STAGES)
@@ -248,6 +250,8 @@ def segment(
     )
     from toothseg.repair import face_labels_from_vertices, propagate_labels
 
+    from toothseg import proxy as px
+
     if jaw not in ("auto", "upper", "lower"):
         raise ValueError(f"jaw must be 'auto', 'upper' or 'lower', got {jaw!r}")
     settings = settings or PipelineSettings()
@@ -258,18 +262,31 @@ def segment(
     else:
         net = None
         model_info = {"name": "oracle", "sha256": ""}
-    prep = prepare_scan(source, settings, file_type=file_type, _clock=clock)
-    mesh, work, gimg = prep.mesh, prep.work, prep.gimage
+    with clock.stage("load"):
+        mesh = _as_mesh(source, settings, file_type)
     if oracle_face_labels is not None and len(oracle_face_labels) != mesh.n_faces:
         raise ValueError(
             f"oracle_face_labels has {len(oracle_face_labels)} entries, the mesh {mesh.n_faces} faces"
         )
+    # a scan finer than the training scans is segmented on a proxy at their scale
+    # (toothseg.proxy), then its boundaries are cut again at full resolution
+    med_edge = px.median_edge_mm(mesh.vertices, mesh.faces)
+    use_proxy = settings.proxy and px.needs_proxy(med_edge, settings.proxy_trigger_mm)
+    image_mesh, oracle_image = mesh, oracle_face_labels
+    if use_proxy:
+        with clock.stage("proxy"):
+            pv, pf = px.decimate_to_edge(mesh.vertices, mesh.faces, settings.proxy_edge_mm, med_edge)
+            image_mesh = Mesh(pv, pf, mesh.source_format, mesh.vertex_order)
+            if oracle_face_labels is not None:
+                oracle_image = px.transfer_face_labels(mesh.vertices, mesh.faces, oracle_face_labels, pv, pf)
+    prep = prepare_scan(image_mesh, settings, _clock=clock)
+    work, gimg = prep.work, prep.gimage
 
     with clock.stage("inference"):
         area = pixel_areas(gimg.pix2face, work.vertices, work.faces)
         if net is None:
-            assert oracle_face_labels is not None
-            wl = work_face_labels(work, oracle_face_labels)
+            assert oracle_image is not None
+            wl = work_face_labels(work, oracle_image)
             _, wl_inst = np.unique(wl, return_inverse=True)  # 0 stays 0 (gum is the smallest)
             if not np.any(wl == 0):
                 wl_inst = wl_inst + 1
@@ -297,24 +314,56 @@ def segment(
         finst = merge_fragments(work.vertices, work.faces, finst, graph=graph)
         inst = vertex_labels_from_face_labels(work.faces, finst, len(work.vertices))
     with clock.stage("fdi"):
-        inst_full = propagate_labels(mesh, work, inst)
-        jaw_found, fdi_of = assign_fdi(mesh.vertices, mesh.faces, inst_full, jaw=jaw)
+        inst_img = propagate_labels(image_mesh, work, inst)
+        jaw_found, fdi_of = assign_fdi(image_mesh.vertices, image_mesh.faces, inst_img, jaw=jaw)
+    # instances per face of the image mesh: faces outside the working mesh (islands,
+    # trimmed, degenerate) follow their vertices, every other face the refined cut
+    face_inst = face_labels_from_vertices(image_mesh.faces, inst_img)
+    ok = work.face_map >= 0
+    face_inst[work.face_map[ok]] = finst[ok]
+    crease_scale = None
+    if use_proxy:
+        with clock.stage("full_resolution"):
+            near = px.nearest_face(pv, pf, mesh.vertices[mesh.faces].mean(axis=1))
+            if settings.refine and face_inst.max() > 0:
+                crease_scale = settings.crease_scale_mm
+                # the faces near a boundary, found on the proxy (cheap), cut again at full size
+                margin = settings.full_band_mm + settings.full_inward_mm + 1.0
+                band = px.boundary_band(pv, pf, face_inst, margin)[near]
+                face_inst = px.refine_full_resolution(
+                    mesh.vertices,
+                    mesh.faces,
+                    face_inst[near],
+                    band,
+                    scale_mm=crease_scale,
+                    band_mm=settings.full_band_mm,
+                    inward_mm=settings.full_inward_mm,
+                    capacity=settings.capacity,
+                )
+            else:
+                face_inst = face_inst[near]
+            inst_full = vertex_labels_from_face_labels(mesh.faces, face_inst, mesh.n_vertices)
+    else:
+        inst_full = inst_img
     with clock.stage("labels"):
         # a tiny tooth may own faces but no vertex (vertex majority): size for both
-        lut = np.zeros(int(max(inst_full.max(), finst.max())) + 1, np.int32)
+        lut = np.zeros(int(max(inst_full.max(), face_inst.max())) + 1, np.int32)
         for k, v in fdi_of.items():
             lut[int(k)] = int(v)
         labels = lut[inst_full]
-        # faces outside the working mesh (islands, trimmed, degenerate) follow their
-        # vertices; every other face takes the refined face cut directly
-        face_labels = face_labels_from_vertices(mesh.faces, labels)
-        ok = work.face_map >= 0
-        face_labels[work.face_map[ok]] = lut[finst[ok]]
+        face_labels = lut[face_inst]
         # instances 1..k in FDI order, 0 = gum
         codes = np.unique(labels[labels > 0])
         instances = np.zeros_like(labels)
         if codes.size:
             instances = np.where(labels > 0, np.searchsorted(codes, labels) + 1, 0).astype(np.int32)
+    scale = px.ScaleInfo(
+        input_median_edge_mm=med_edge,
+        proxy=use_proxy,
+        image_median_edge_mm=px.median_edge_mm(image_mesh.vertices, image_mesh.faces) if use_proxy else med_edge,
+        proxy_faces=image_mesh.n_faces,
+        crease_scale_mm=crease_scale,
+    )
     timings = dict(clock.timings)
     timings["total"] = round(sum(timings.values()), 3)
     return Segmentation(
@@ -336,4 +385,5 @@ def segment(
             "work_faces": len(work.faces),
             "trimmed_vertices": len(work.trimmed_vertices),
         },
+        scale=scale.to_dict(),
     )

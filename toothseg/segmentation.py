@@ -33,6 +33,10 @@ class Segmentation:
     parameterization : dict
         How the harmonic map was made: sparse solver, weights, how the arch ends
         were found, flipped triangles, size of the working disk.
+    scale : dict
+        The physical scales used (:class:`toothseg.proxy.ScaleInfo`): the input's
+        median edge, whether the image came from a proxy and at what edge length, and
+        the radius of the curvature of the full-resolution cut, all in mm.
     """
 
     mesh: Mesh
@@ -45,6 +49,7 @@ class Segmentation:
     model: dict[str, str] = field(default_factory=dict)
     version: str = ""
     parameterization: dict[str, Any] = field(default_factory=dict)
+    scale: dict[str, Any] = field(default_factory=dict)
 
     def teeth(self) -> list[dict[str, Any]]:
         """Summary per tooth: FDI, vertex count, area, centroid, bounding box."""

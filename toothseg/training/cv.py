@@ -31,6 +31,7 @@ from toothseg.training.dataset import (
     Arrays,
     build_cache,
     build_synthetic_cache,
+    build_variant_cache,
     default_cache_dir,
     list_scans,
     load_arrays,
@@ -118,6 +119,7 @@ def run_cv(
     log: Any = None,
     models_dir: str | Path | None = None,
     reuse_stale: bool = False,
+    variants: int = 0,
 ) -> dict[str, Any]:
     """Patient-wise k-fold CV; returns per-fold and summary metrics.
 
@@ -132,8 +134,9 @@ def run_cv(
     mdir = Path(models_dir) if models_dir is not None else cdir.parent / "cv"
     arr = load_arrays(paths)
     syn = load_arrays(build_synthetic_cache(synthetic, cdir, seed=seed)) if synthetic else None
+    var = load_arrays(build_variant_cache(data_dir, cdir, variants, seed=seed)) if variants else None
     folds = patient_folds(arr.patients, k, seed)
-    res: dict[str, Any] = {"k": k, "minutes_per_fold": minutes, "synthetic": synthetic, "folds": [],
+    res: dict[str, Any] = {"k": k, "minutes_per_fold": minutes, "synthetic": synthetic, "variants": variants, "folds": [],
                            "epochs_per_fold": (cfg_overrides or {}).get("epochs")}
     for f in run_folds if run_folds is not None else list(range(k)):
         tr_idx, va_idx = np.nonzero(folds != f)[0], np.nonzero(folds == f)[0]
@@ -145,6 +148,14 @@ def run_cv(
                 tr.names + syn.names, tr.patients + syn.patients,
             )
         va = subset(arr, va_idx)
+        if var is not None:  # resolution / noise variants of the training patients only
+            keep = np.array([p not in set(va.patients) for p in var.patients])
+            tv = subset(var, np.flatnonzero(keep))
+            tr = Arrays(
+                np.concatenate([tr.image, tv.image]), np.concatenate([tr.targets, tv.targets]),
+                np.concatenate([tr.instances, tv.instances]), np.concatenate([tr.fill, tv.fill]),
+                tr.names + tv.names, tr.patients + tv.patients,
+            )
         assert not set(tr.patients) & set(va.patients), "patient leak between train and validation"
         cfg = TrainConfig(minutes=minutes, seed=seed + f, progress=False, **(cfg_overrides or {}))
         log(f"fold {f}: {len(tr_idx)} real train scans, {len(va_idx)} validation scans")

@@ -491,6 +491,88 @@ def build_synthetic_cache(
     return out
 
 
+def build_variant_cache(
+    data_dir: str | Path,
+    cache_dir: str | Path | None = None,
+    per_scan: int = 1,
+    seed: int = 0,
+    settings: Any = None,
+    names: Iterable[str] | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> list[Path]:
+    """Cache resolution / noise variants of the real scans, through the proxy path.
+
+    Each variant (:func:`toothseg.variants.make_variant`) is one of the real scans
+    made finer (Loop or midpoint+Taubin subdivision to 64k or 256k faces) with
+    0-25 µm of Gaussian noise, then decimated to the training scale exactly as the
+    pipeline does for a fine scan (:func:`toothseg.proxy.decimate_to_edge`); its
+    labels follow each step.  A variant keeps the patient of its source scan, so the
+    patient folds never mix a variant of a validation patient into training.
+
+    Parameters
+    ----------
+    data_dir : path
+    cache_dir : path or None
+    per_scan : int
+        Variants per scan.
+    seed : int
+    settings : PipelineSettings or None
+    names : iterable of str, optional
+        Only these scans (default all).
+    progress : callable(done, total, name) or None
+
+    Returns
+    -------
+    list of Path
+    """
+    from toothseg import proxy as px
+    from toothseg.config import PipelineSettings
+    from toothseg.types import Mesh
+    from toothseg.variants import make_variant
+
+    settings = settings or PipelineSettings()
+    cdir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    recs = list_scans(data_dir)
+    if names is not None:
+        keep = set(names)
+        recs = [r for r in recs if r.name in keep]
+    out = []
+    total = len(recs) * per_scan
+    for i, rec in enumerate(recs):
+        for j in range(per_scan):
+            rng = np.random.default_rng([seed, i, j])
+            method = ("loop", "midpoint")[(i + j) % 2]
+            faces = int(rng.choice([64_000, 256_000]))
+            sigma = round(float(rng.uniform(0.0, 25.0)), 1)
+            vname = f"{rec.name}~{method}{faces // 1000}k-{sigma:g}um"
+            tag = f"{_sha([rec.mesh_path, rec.label_path])}-{method}-{faces}-{sigma}-{settings.proxy_edge_mm}"
+            path = cdir / f"{vname}-{hashlib.sha256(tag.encode()).hexdigest()[:16]}.npz"
+            if not path.exists():
+                mesh = load_scan_mesh(rec.mesh_path)
+                lab = read_labels(rec.label_path, mesh.n_vertices, mesh.n_faces)
+                fl = lab["face_labels"]
+                if fl is None:
+                    fl = face_labels_from_vertices(mesh.faces, lab["labels"])
+                var = make_variant(mesh.vertices, mesh.faces, fl, faces, method, sigma, seed=int(rng.integers(1 << 30)))
+                pv, pf = px.decimate_to_edge(var.vertices, var.faces, settings.proxy_edge_mm)
+                plab = px.transfer_face_labels(var.vertices, var.faces, var.face_labels, pv, pf)
+                try:
+                    arrays = build_example(Mesh(pv, pf), plab, settings)
+                except ToothSegError as exc:
+                    if progress is not None:
+                        progress(i * per_scan + j + 1, total, f"FAILED:{vname}: {exc}")
+                    continue
+                cdir.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+                meta = {"name": vname, "patient": str(lab["patient"] or rec.patient), "jaw": str(lab["jaw"])}
+                np.savez_compressed(tmp, **{k: np.asarray(v) for k, v in {**meta, **arrays}.items()})  # type: ignore[arg-type]
+                os.replace(tmp, path)
+            out.append(path)
+            if progress is not None:
+                progress(i * per_scan + j + 1, total, vname)
+    return out
+
+
 # ---------------------------------------------------------------------------- arrays
 @dataclass
 class Arrays:
