@@ -57,10 +57,14 @@ def _parse_glb(data: bytes):
 
 
 def _accessor(doc, body, idx, dtype, width):
+    """Read an accessor, honouring its buffer view's byteStride."""
     acc = doc["accessors"][idx]
     view = doc["bufferViews"][acc["bufferView"]]
-    raw = body[view["byteOffset"] : view["byteOffset"] + acc["count"] * width * np.dtype(dtype).itemsize]
-    return np.frombuffer(raw, dtype).reshape(acc["count"], width)
+    item = width * np.dtype(dtype).itemsize
+    stride = view.get("byteStride", item)
+    start = view["byteOffset"] + acc.get("byteOffset", 0)
+    rows = [np.frombuffer(body, dtype, width, start + i * stride) for i in range(acc["count"])]
+    return np.array(rows, dtype).reshape(acc["count"], width)
 
 
 def test_glb_carries_feature_ids_colors_and_legend(seg):
@@ -75,7 +79,7 @@ def test_glb_carries_feature_ids_colors_and_legend(seg):
     assert np.allclose(pos, seg.mesh.vertices)
     idx = _accessor(doc, body, prim["indices"], np.uint32, 1).reshape(-1, 3)
     assert np.array_equal(idx, seg.mesh.faces)
-    colors = _accessor(doc, body, attrs["COLOR_0"], np.uint8, 4)
+    colors = _accessor(doc, body, attrs["COLOR_0"], np.float32, 3)
     assert not np.array_equal(colors[0], colors[5])  # tooth and gum differ
     assert prim["extensions"]["EXT_mesh_features"]["featureIds"][0]["attribute"] == 0
     assert "EXT_mesh_features" in doc["extensionsUsed"]

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import struct
+from pathlib import PurePosixPath
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 if TYPE_CHECKING:
     from toothseg.segmentation import Segmentation
@@ -50,6 +52,29 @@ def teeth_summary(seg: Segmentation) -> list[dict[str, Any]]:
     return out
 
 
+def patient_id(name: str | None) -> str:
+    """The ``id_patient`` written for a scan named ``name``: its base name without the extension.
+
+    The command line (``toothseg segment SCAN``) and the service (the upload's file
+    name) both use this, so the same file gives the same document either way.
+
+    Parameters
+    ----------
+    name : str or None
+        A path or file name (``/scans/p042_lower.ply``, ``C:\\scans\\p042_lower.ply``).
+
+    Returns
+    -------
+    str
+        ``"p042_lower"``; ``""`` when there is no name.
+    """
+    if not name:
+        return ""
+    base = PurePosixPath(str(name).replace("\\", "/")).name
+    stem = PurePosixPath(base).stem
+    return stem
+
+
 def to_json_dict(seg: Segmentation, id_patient: str = "") -> dict[str, Any]:
     """The Teeth3DS-format document, with ToothSeg's extra keys.
 
@@ -84,26 +109,123 @@ def _pad4(b: bytes, fill: bytes = b"\x00") -> bytes:
     return b + fill * ((4 - len(b) % 4) % 4)
 
 
+def srgb_to_linear(rgb: ArrayLike) -> np.ndarray:
+    """Convert 8-bit sRGB colours to linear-light values in [0, 1].
+
+    glTF defines ``COLOR_0`` (like ``baseColorFactor``) in linear space; a viewer
+    multiplies it into the lighting and encodes the result back to sRGB for display, so
+    an unlit, white-lit surface shows the original 8-bit colour again.
+
+    Parameters
+    ----------
+    rgb : array_like of int, shape (..., 3)
+        sRGB components in 0..255.
+
+    Returns
+    -------
+    numpy.ndarray of float64, shape (..., 3)
+        Linear components (IEC 61966-2-1 transfer function).
+    """
+    c = np.asarray(rgb, np.float64) / 255.0
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(lin: ArrayLike) -> np.ndarray:
+    """Inverse of :func:`srgb_to_linear`: linear values in [0, 1] to 8-bit sRGB.
+
+    Parameters
+    ----------
+    lin : array_like of float, shape (..., 3)
+
+    Returns
+    -------
+    numpy.ndarray of int64, shape (..., 3)
+        Rounded sRGB components in 0..255.
+    """
+    c = np.clip(np.asarray(lin, np.float64), 0.0, 1.0)
+    s = np.where(c <= 0.0031308, c * 12.92, 1.055 * c ** (1 / 2.4) - 0.055)
+    return np.rint(s * 255.0).astype(np.int64)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit area-weighted vertex normals.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int
+
+    Returns
+    -------
+    (n, 3) float32
+        Unit length for every vertex (as glTF requires of ``NORMAL``): a vertex on no
+        face of positive area (unreferenced, or only on degenerate faces) gets the mean
+        normal of the mesh, or +Z when that is zero too.
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    tri = v[f]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
+    vn = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(vn, f[:, k], fn)
+    fallback = fn.sum(0)
+    fl = np.linalg.norm(fallback)
+    fallback = fallback / fl if fl > 0 else np.array([0.0, 0.0, 1.0])
+    length = np.linalg.norm(vn, axis=1)
+    # below this the direction is float noise (a flat fan of slivers); use the fallback
+    ok = length > 1e-12 * max(1.0, float(np.abs(v).max()) ** 2 if v.size else 1.0)
+    vn[ok] /= length[ok, None]
+    vn[~ok] = fallback
+    out = vn.astype(np.float32)
+    # renormalise in float32 so the stored vectors are unit to float32 precision
+    out /= np.linalg.norm(out, axis=1, keepdims=True)
+    return np.ascontiguousarray(out)
+
+
 def to_glb_bytes(seg: Segmentation) -> bytes:
     """The input mesh as binary glTF 2.0 with the labels attached.
 
+    The file passes the Khronos glTF-Validator with 0 errors and 0 warnings
+    (``tests/test_export_validator.py`` runs it).
+
+    * ``POSITION``, ``NORMAL`` (unit, area-weighted) and the triangle indices, in the
+      input's vertex and face order.
     * ``_FEATURE_ID_0``: per-vertex FDI code as an UNSIGNED_SHORT SCALAR accessor
-      (glTF forbids unsigned int for application attributes), referenced by the
-      primitive's ``EXT_mesh_features`` extension.
-    * ``COLOR_0``: the FDI legend colour per vertex, for viewers without the extension.
-    * ``extras.fdi_legend``: ``{"11": {"color": [r, g, b], "vertex_count": n}, ...}``.
+      (glTF forbids unsigned int for application attributes) in a buffer view with
+      ``byteStride`` 4, since vertex attributes must be aligned to 4 bytes; referenced
+      by the primitive's ``EXT_mesh_features`` extension.
+    * ``COLOR_0``: the FDI legend colour per vertex as FLOAT VEC3 in linear space, as
+      glTF defines it, so a viewer displays the legend's sRGB colour; for viewers
+      without the extension.
+    * One double-sided material (white, rough, not metallic), so that an open jaw
+      scan is visible from below as well.
+    * ``extras.fdi_legend``: ``{"11": {"color": [r, g, b], "vertex_count": n}, ...}``,
+      colours in 8-bit sRGB.
+
+    Parameters
+    ----------
+    seg : Segmentation
+
+    Returns
+    -------
+    bytes
+        The GLB file.
     """
     from toothseg.fdi import fdi_color
 
     v = np.ascontiguousarray(seg.mesh.vertices, np.float32)
     f = np.ascontiguousarray(seg.mesh.faces, np.uint32).reshape(-1)
-    fid = np.ascontiguousarray(seg.labels, np.uint16)
+    n = int(v.shape[0])
+    normals = vertex_normals(seg.mesh.vertices, seg.mesh.faces)
+    fid = np.zeros((n, 2), np.uint16)  # value + 2 bytes of padding: byteStride 4
+    fid[:, 0] = seg.labels
     codes = [0, *sorted(int(c) for c in np.unique(seg.labels[seg.labels > 0]))]
-    lut = np.zeros((max(codes) + 1, 4), np.uint8)
+    lut = np.zeros((max(codes) + 1, 3), np.float32)
     legend: dict[str, Any] = {}
     for c in codes:
         rgb = [int(x) for x in fdi_color(c)]
-        lut[c] = [*rgb, 255]
+        lut[c] = srgb_to_linear(rgb)
         legend[str(c)] = {
             "color": rgb,
             "name": "gum" if c == 0 else f"tooth {c}",
@@ -111,15 +233,23 @@ def to_glb_bytes(seg: Segmentation) -> bytes:
         }
     col = np.ascontiguousarray(lut[seg.labels])
 
-    blobs = [v.tobytes(), f.tobytes(), fid.tobytes(), col.tobytes()]
+    # (data, target, byteStride or None)
+    blobs = [
+        (v.tobytes(), 34962, None),
+        (normals.tobytes(), 34962, None),
+        (f.tobytes(), 34963, None),
+        (fid.tobytes(), 34962, 4),
+        (col.tobytes(), 34962, None),
+    ]
     views, offset, body = [], 0, b""
-    targets = [34962, 34963, 34962, 34962]
-    for blob, target in zip(blobs, targets, strict=True):
+    for blob, target, stride in blobs:
+        view: dict[str, Any] = {"buffer": 0, "byteOffset": offset, "byteLength": len(blob), "target": target}
+        if stride is not None:
+            view["byteStride"] = stride
+        views.append(view)
         blob = _pad4(blob)
-        views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(blob), "target": target})
         body += blob
         offset += len(blob)
-    n = int(v.shape[0])
     accessors = [
         {
             "bufferView": 0,
@@ -129,9 +259,10 @@ def to_glb_bytes(seg: Segmentation) -> bytes:
             "min": v.min(0).astype(float).tolist() if n else [0, 0, 0],
             "max": v.max(0).astype(float).tolist() if n else [0, 0, 0],
         },
-        {"bufferView": 1, "componentType": _UINT, "count": int(f.size), "type": "SCALAR"},
-        {"bufferView": 2, "componentType": _USHORT, "count": n, "type": "SCALAR"},
-        {"bufferView": 3, "componentType": _UBYTE, "normalized": True, "count": n, "type": "VEC4"},
+        {"bufferView": 1, "componentType": _FLOAT, "count": n, "type": "VEC3"},
+        {"bufferView": 2, "componentType": _UINT, "count": int(f.size), "type": "SCALAR"},
+        {"bufferView": 3, "componentType": _USHORT, "count": n, "type": "SCALAR"},
+        {"bufferView": 4, "componentType": _FLOAT, "count": n, "type": "VEC3"},
     ]
     doc = {
         "asset": {"version": "2.0", "generator": f"toothseg {seg.version}"},
@@ -139,13 +270,25 @@ def to_glb_bytes(seg: Segmentation) -> bytes:
         "scene": 0,
         "scenes": [{"nodes": [0]}],
         "nodes": [{"mesh": 0, "name": "scan"}],
+        "materials": [
+            {
+                "name": "scan",
+                "doubleSided": True,
+                "pbrMetallicRoughness": {
+                    "baseColorFactor": [1.0, 1.0, 1.0, 1.0],
+                    "metallicFactor": 0.0,
+                    "roughnessFactor": 0.7,
+                },
+            }
+        ],
         "meshes": [
             {
                 "name": "scan",
                 "primitives": [
                     {
-                        "attributes": {"POSITION": 0, "_FEATURE_ID_0": 2, "COLOR_0": 3},
-                        "indices": 1,
+                        "attributes": {"POSITION": 0, "NORMAL": 1, "_FEATURE_ID_0": 3, "COLOR_0": 4},
+                        "indices": 2,
+                        "material": 0,
                         "mode": 4,
                         "extensions": {
                             "EXT_mesh_features": {
