@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -129,6 +131,8 @@ def test_bytes_input_sniffed_and_explicit(fmt):
         data = trimesh.exchange.stl.export_stl(_tm())
     elif fmt == "off":
         data = _off(V, F)
+    elif fmt == "vtp":  # the same mesh, written by VTK (tests/data/vtp/make_vtp.py)
+        data = (Path(__file__).parent / "data" / "vtp" / "default_writer.vtp").read_bytes()
     else:
         d = _tm().export(file_type=fmt)
         data = d.encode() if isinstance(d, str) else d
