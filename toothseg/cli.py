@@ -1,7 +1,10 @@
 """Command line: ``toothseg segment | partition | evaluate | train | serve``.
 
-Errors on bad input print one readable line to stderr (``toothseg: error: ...``)
-and exit with status 2; no traceback.
+Also runs as ``python -m toothseg``.  Errors on bad input print one readable line to
+stderr (``toothseg: error: ...``) and exit with status 2, no traceback; a bad command
+line prints the command's usage first.  ``segment`` reports progress on stderr (one line
+per stage, or a bar on a terminal; ``--quiet`` silences it), reads the scan from
+standard input when it is ``-`` and writes the JSON to standard output with ``-o -``.
 """
 
 from __future__ import annotations
@@ -12,16 +15,118 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NoReturn, TextIO
 
 from toothseg import __version__
 from toothseg.errors import ToothSegError
 
-MESH_SUFFIXES = (".ply", ".stl", ".obj", ".off", ".glb")
+MESH_SUFFIXES = (".ply", ".stl", ".obj", ".off", ".glb", ".vtp")
+STDIO = "-"
 
 
 def _fail(msg: str, code: int = 2) -> int:
     print(f"toothseg: error: {msg}", file=sys.stderr)
     return code
+
+
+class _Parser(argparse.ArgumentParser):
+    """``argparse`` with ToothSeg's error format.
+
+    A bad command line prints the usage of the (sub)command, then one
+    ``toothseg: error: ...`` line, and exits with status 2.
+    """
+
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        sub = self.prog.removeprefix("toothseg").strip()
+        self.exit(2, f"toothseg: error: {sub + ': ' if sub else ''}{message}\n")
+
+
+def _subparser(parser: argparse.ArgumentParser, name: str) -> argparse.ArgumentParser:
+    """The parser of subcommand ``name``."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices[name]
+    raise KeyError(name)
+
+
+class Progress:
+    """Stage progress on stderr, for ``pipeline.segment(progress=...)``.
+
+    Parameters
+    ----------
+    stream : text stream, optional
+        Where to write (default ``sys.stderr``).
+    enabled : bool
+        ``False`` writes nothing (``--quiet``).
+    bar : bool, optional
+        Draw one progress bar redrawn in place (the default when ``stream`` is a
+        terminal) instead of one line per stage.
+    """
+
+    width = 30
+
+    def __init__(self, stream: TextIO | None = None, enabled: bool = True, bar: bool | None = None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.enabled = enabled
+        isatty = getattr(self.stream, "isatty", None)
+        self.bar = bool(isatty and isatty()) if bar is None else bar
+        self.t0 = time.perf_counter()
+        self.open_bar = False
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        """Report that ``stage`` finished, ``fraction`` (0..1) of the work done."""
+        if not self.enabled:
+            return
+        pct = int(round(100 * min(max(fraction, 0.0), 1.0)))
+        elapsed = time.perf_counter() - self.t0
+        if self.bar:
+            filled = int(round(self.width * pct / 100))
+            self.stream.write(
+                f"\r[{'#' * filled}{'.' * (self.width - filled)}] {pct:3d}% {stage:<15} {elapsed:6.1f} s"
+            )
+            self.open_bar = pct < 100
+            if not self.open_bar:
+                self.stream.write("\n")
+        else:
+            self.stream.write(f"toothseg: {stage} done ({pct}%, {elapsed:.1f} s)\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        """End an unfinished bar's line (after an error)."""
+        if self.open_bar:
+            self.stream.write("\n")
+            self.stream.flush()
+            self.open_bar = False
+
+
+def _check_output(out: Path | None) -> None:
+    """Fail before any work when ``out`` cannot be written where it is asked."""
+    if out is None or str(out) == STDIO:
+        return
+    folder = out.parent
+    if not folder.exists():
+        raise ToothSegError(f"output folder {folder} does not exist")
+    if not folder.is_dir():
+        raise ToothSegError(f"output folder {folder} is not a folder")
+    if out.is_dir():
+        raise ToothSegError(f"output {out} is a folder; give a file name")
+
+
+def _read_stdin_scan(file_type: str | None) -> bytes:
+    """The scan piped into standard input (``segment -``)."""
+    from toothseg.mesh_io import SUPPORTED_FORMATS
+
+    if not file_type:
+        raise ToothSegError(
+            f"reading a scan from standard input needs --format ({', '.join(SUPPORTED_FORMATS)})"
+        )
+    if sys.stdin is None or sys.stdin.isatty():
+        raise ToothSegError("standard input is a terminal; pipe a scan in (segment - --format ply < scan.ply)")
+    data = sys.stdin.buffer.read()
+    if not data:
+        raise ToothSegError("no scan on standard input (it was empty)")
+    return data
 
 
 def _load_labels(path: Path) -> dict:
@@ -51,7 +156,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
     import numpy as np
 
     from toothseg.config import PipelineSettings
-    from toothseg.export import to_glb_bytes, to_json_bytes
+    from toothseg.export import patient_id, to_glb_bytes, to_json_bytes
     from toothseg.pipeline import segment
 
     settings = PipelineSettings()
@@ -70,20 +175,39 @@ def cmd_segment(args: argparse.Namespace) -> int:
         if "face_labels" not in doc:
             raise ToothSegError(f"{args.oracle}: oracle needs per-face 'face_labels'")
         oracle = np.asarray(doc["face_labels"], np.int64)
-    out = Path(args.output) if args.output else Path(args.scan).with_suffix(".labels.json")
-    if out.suffix.lower() not in (".json", ".glb"):
-        raise ToothSegError(f"output must end in .json or .glb, got {out.name}")
+    from_stdin = args.scan == STDIO
+    if args.output:
+        out = Path(args.output)
+    else:
+        out = Path(STDIO) if from_stdin else Path(args.scan).with_suffix(".labels.json")
+    to_stdout = str(out) == STDIO
+    if not to_stdout and out.suffix.lower() not in (".json", ".glb"):
+        raise ToothSegError(f"output must end in .json or .glb (or be - for JSON on stdout), got {out.name}")
+    _check_output(out)
+    source: Path | bytes = _read_stdin_scan(args.format) if from_stdin else Path(args.scan)
     t0 = time.perf_counter()
-    seg = segment(
-        Path(args.scan), jaw=args.jaw, model=args.model, settings=settings, oracle_face_labels=oracle
-    )
-    data = to_glb_bytes(seg) if out.suffix.lower() == ".glb" else to_json_bytes(seg, Path(args.scan).stem)
-    out.write_bytes(data)
-    teeth = sorted(int(t) for t in np.unique(seg.labels[seg.labels > 0]))
-    print(
-        f"{args.scan}: {seg.jaw} jaw, {len(teeth)} teeth {teeth}, "
-        f"{(time.perf_counter() - t0):.2f} s -> {out}"
-    )
+    progress = Progress(enabled=not args.quiet)
+    try:
+        seg = segment(
+            source, jaw=args.jaw, model=args.model, settings=settings, progress=progress,
+            file_type=args.format, oracle_face_labels=oracle,
+        )
+    finally:
+        progress.close()
+    pid = "" if from_stdin else patient_id(args.scan)
+    if to_stdout:
+        sys.stdout.buffer.write(to_json_bytes(seg, pid) + b"\n")
+        sys.stdout.flush()
+    else:
+        data = to_glb_bytes(seg) if out.suffix.lower() == ".glb" else to_json_bytes(seg, pid)
+        out.write_bytes(data)
+    if not args.quiet:
+        teeth = sorted(int(t) for t in np.unique(seg.labels[seg.labels > 0]))
+        print(
+            f"{'stdin' if from_stdin else args.scan}: {seg.jaw} jaw, {len(teeth)} teeth {teeth}, "
+            f"{(time.perf_counter() - t0):.2f} s -> {'stdout' if to_stdout else out}",
+            file=sys.stderr if to_stdout else sys.stdout,
+        )
     return 0
 
 
@@ -165,9 +289,10 @@ def cmd_partition(args: argparse.Namespace) -> int:
             f"--points takes exactly two clicks (x,y,z x,y,z, at the gaps either side of one tooth), got {len(given)}"
         )
     points = [_parse_point(p) for p in given]
-    out = Path(args.output) if args.output else None
+    out = Path(args.output) if args.output and args.output != STDIO else None
     if out is not None and out.suffix.lower() != ".json":
         raise ToothSegError(f"output must end in .json, got {out.name}")
+    _check_output(out)
     t0 = time.perf_counter()
     mesh = load_mesh(Path(args.scan))
     auto_labels, jaw = None, None
@@ -213,21 +338,40 @@ def cmd_train(args: argparse.Namespace, rest: Sequence[str]) -> int:
 
 def cmd_serve(rest: Sequence[str]) -> int:
     try:
+        from toothseg.serve import check_server_extra
         from toothseg.serve import main as serve_main
+
+        check_server_extra()
     except ImportError as exc:
-        return _fail(f"serving needs the 'server' extra (pip install 'toothseg[server]'): {exc}")
+        missing = f"no module {exc.name!r}" if exc.name else str(exc).splitlines()[0]
+        return _fail(f"'toothseg serve' needs the 'server' extra ({missing}): pip install 'toothseg[server]'")
     return int(serve_main(list(rest)) or 0)
 
 
+def _formats() -> tuple[str, ...]:
+    from toothseg.mesh_io import SUPPORTED_FORMATS
+
+    return SUPPORTED_FORMATS
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="toothseg", description="Tooth segmentation of intraoral scans.")
+    p = _Parser(prog="toothseg", description="Tooth segmentation of intraoral scans.")
     p.add_argument("--version", action="version", version=f"toothseg {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("segment", help="segment one scan into FDI-labelled teeth")
-    s.add_argument("scan", help="STL, PLY, OBJ, OFF or GLB file, in millimetres")
+    s.add_argument("scan", help="STL, PLY, OBJ, OFF, GLB or VTP file, in millimetres; - reads standard input")
     s.add_argument("--jaw", choices=["auto", "upper", "lower"], default="auto")
-    s.add_argument("-o", "--output", help="OUT.json (Teeth3DS) or OUT.glb; default SCAN.labels.json")
+    s.add_argument(
+        "-o", "--output",
+        help="OUT.json (Teeth3DS) or OUT.glb, or - for the JSON on standard output; "
+        "default SCAN.labels.json (standard output when SCAN is -)",
+    )
+    s.add_argument(
+        "--format", choices=_formats(), type=str.lower,
+        help="the scan's format (needed with -; overrides the file's extension)",
+    )
+    s.add_argument("-q", "--quiet", action="store_true", help="no progress or summary on the terminal")
     s.add_argument("--model", help="ONNX model (default: the shipped one, or TOOTHSEG_MODEL_PATH)")
     s.add_argument("--threads", type=int, default=0, help="onnxruntime threads")
     s.add_argument("--capacity", choices=["curvature", "fcc"], help="max-flow capacity formula")
@@ -242,7 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Cut one tooth off with two clicks (x,y,z in mm, on the scan) at the gaps either "
         "side of it; writes {boundary, vertices, fdi, elapsed_ms, level, refined_lingual} as JSON.",
     )
-    pt.add_argument("scan", help="STL, PLY, OBJ, OFF or GLB file, in millimetres")
+    pt.add_argument("scan", help="STL, PLY, OBJ, OFF, GLB or VTP file, in millimetres")
     pt.add_argument(
         "--points", action="append", metavar="X,Y,Z", required=True,
         help="the two clicks, e.g. --points -10.6,17.5,4.9 -15.3,14.8,4.8",
@@ -282,7 +426,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         except _UsageError as exc:
             return _fail(f"partition: {exc}")
     else:
-        args = parser.parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:
+            # argparse would report it with the top-level usage: use the command's own
+            _subparser(parser, args.command).error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         if args.command == "segment":
             return cmd_segment(args)

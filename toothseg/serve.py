@@ -24,6 +24,23 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     return p
 
 
+def check_server_extra() -> None:
+    """Import what the ``server`` extra installs, before anything starts.
+
+    :func:`run_server` imports uvicorn and the app only when it runs; this lets
+    ``toothseg serve`` report a missing extra as one line instead of a traceback.
+
+    Raises
+    ------
+    ImportError
+        When FastAPI, uvicorn or the service's own imports are missing.
+    """
+    import fastapi  # noqa: F401
+    import uvicorn  # noqa: F401
+
+    import service.app  # noqa: F401
+
+
 def run_server(
     host: str | None = None,
     port: int | None = None,

@@ -188,7 +188,7 @@ def _run_segment(
         from toothseg.errors import ModelError
 
         raise ModelError(f"the worker has no usable model: {model_error}")
-    from toothseg.export import to_glb_bytes, to_json_bytes
+    from toothseg.export import patient_id, to_glb_bytes, to_json_bytes
     from toothseg.pipeline import segment
 
     scan = storage.root / job["scan_file"]
@@ -203,7 +203,9 @@ def _run_segment(
     t0 = time.perf_counter()
     files = {}
     for fmt in job.get("formats", ["json", "glb"]):
-        data = to_json_bytes(seg) if fmt == "json" else to_glb_bytes(seg)
+        # id_patient from the upload's file name, as `toothseg segment FILE` writes it
+        pid = patient_id((job.get("input") or {}).get("filename"))
+        data = to_json_bytes(seg, pid) if fmt == "json" else to_glb_bytes(seg)
         sha = storage.write_atomic(storage.result_path(jid, fmt), data)
         files[fmt] = {"bytes": len(data), "sha256": sha}
     timings = dict(seg.timings_ms)
