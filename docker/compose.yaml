@@ -72,7 +72,10 @@ services:
       api:
         condition: service_started
     healthcheck:
-      test: ["CMD", "celery", "-A", "worker", "inspect", "ping", "--timeout", "5", "-d", "celery@$$HOSTNAME"]
+      # CMD-SHELL: the shell expands $HOSTNAME (the container's, which is the worker's node
+      # name celery@%h); the exec form would pass "celery@$HOSTNAME" literally and never pass.
+      # $$ is compose's escape for a literal $.
+      test: ["CMD-SHELL", "celery -A worker inspect ping --timeout 5 -d \"celery@$$HOSTNAME\""]
       interval: 30s
       timeout: 10s
       start_period: 30s
