@@ -1,4 +1,5 @@
-"""``id_patient`` is the same from the API (the upload's file name) as from the CLI.
+"""``id_patient`` is the same from the API (the upload's file name) as from the CLI,
+and a VTP upload gives the same document as the PLY it was written from.
 
 A real embedded server (uvicorn subprocess, worker process, real pipeline) over HTTP on
 127.0.0.1, against ``python -m toothseg segment`` on the same file with the same model.
@@ -51,6 +52,19 @@ def test_api_and_cli_write_the_same_id_patient(setup):
         assert r.status_code == 202, r.text
         job2 = poll(client, r.json()["id"], timeout_s=120)
         api2 = client.get(f"/v1/jobs/{job2['id']}/result", params={"format": "json"}).json()
+        # the same scan as VTP goes through the API too, with the same labels and id_patient
+        from test_mesh_io_vtp import _ascii_vtp
+
+        from toothseg.mesh_io import load_mesh
+
+        mesh = load_mesh(scan)
+        vtp = d / "p042_lower.vtp"
+        vtp.write_bytes(_ascii_vtp(mesh.vertices, mesh.faces))
+        r = upload(client, vtp, jaw="lower")
+        assert r.status_code == 202, r.text
+        job3 = poll(client, r.json()["id"], timeout_s=120)
+        assert job3["state"] == "succeeded" and job3["input"]["format"] == "vtp", job3
+        api3 = client.get(f"/v1/jobs/{job3['id']}/result", params={"format": "json"}).json()
     proc = subprocess.run(
         [sys.executable, "-m", "toothseg", "segment", str(scan), "--jaw", "lower", "--model", str(model),
          "-o", "-", "-q"],
@@ -59,5 +73,5 @@ def test_api_and_cli_write_the_same_id_patient(setup):
     assert proc.returncode == 0, proc.stderr.decode()
     cli = json.loads(proc.stdout)
     assert cli["id_patient"] == "p042_lower"
-    assert api["id_patient"] == cli["id_patient"] == api2["id_patient"]
-    assert api["labels"] == cli["labels"]  # and the same labels, for good measure
+    assert api["id_patient"] == cli["id_patient"] == api2["id_patient"] == api3["id_patient"]
+    assert api["labels"] == cli["labels"] == api3["labels"]  # and the same labels
