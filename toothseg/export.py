@@ -166,9 +166,11 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     f = np.asarray(faces, np.int64)
     tri = v[f]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
-    vn = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(vn, f[:, k], fn)
+    corners = f.ravel()  # each face's normal goes to its three corners
+    vn = np.stack(
+        [np.bincount(corners, weights=np.repeat(fn[:, c], 3), minlength=len(v)) for c in range(3)],
+        axis=1,
+    )
     fallback = fn.sum(0)
     fl = np.linalg.norm(fallback)
     fallback = fallback / fl if fl > 0 else np.array([0.0, 0.0, 1.0])
