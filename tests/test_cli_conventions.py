@@ -155,3 +155,18 @@ def test_serve_without_the_server_extra_is_one_line(args):
     # the rest of the command line still works without the extra
     proc = subprocess.run([sys.executable, "-c", BLOCK_SERVER, "--version"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and proc.stdout.startswith("toothseg ")
+
+
+def test_reader_leaving_the_pipe_is_not_an_error():
+    """``toothseg segment SCAN -o - | head -c 1``: no traceback, the status a shell expects."""
+    r, w = os.pipe()
+    os.close(r)  # nobody reads: the first write gets EPIPE
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", "toothseg", "segment", str(EXAMPLE), "--oracle", str(TRUTH), "-o", "-", "-q"],
+            stdin=subprocess.DEVNULL, stdout=w, stderr=subprocess.PIPE, timeout=300,
+        )
+    finally:
+        os.close(w)
+    assert proc.returncode == 141, proc.stderr.decode()
+    assert proc.stderr == b""

@@ -441,6 +441,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
     except MemoryError:
         return _fail("out of memory while processing the scan")
+    except BrokenPipeError:  # `-o - | head`: the reader left; say nothing more
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except OSError as exc:
         return _fail(f"{exc.filename or ''}: {exc.strerror or exc}".strip(": "))
     return _fail(f"unknown command {args.command}")
