@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from tests.conftest import ROOT
 from toothseg import proxy as px
 from toothseg.curvature import mean_curvature
 from toothseg.inference import default_model_path
@@ -20,8 +21,6 @@ from toothseg.pipeline import load_model, segment
 from toothseg.synthetic import make_jaw
 from toothseg.types import Mesh
 from toothseg.variants import add_noise, make_variant, subdivide_labelled
-
-from tests.conftest import ROOT
 
 EXAMPLES = ROOT / "examples"
 

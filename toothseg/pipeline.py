@@ -238,6 +238,7 @@ def segment(
     -------
     Segmentation
     """
+    from toothseg import proxy as px
     from toothseg.backproject import image_to_faces
     from toothseg.fdi import assign_fdi
     from toothseg.inference import oracle_instances, pixel_areas
@@ -249,8 +250,6 @@ def segment(
         vertex_labels_from_face_labels,
     )
     from toothseg.repair import face_labels_from_vertices, propagate_labels
-
-    from toothseg import proxy as px
 
     if jaw not in ("auto", "upper", "lower"):
         raise ValueError(f"jaw must be 'auto', 'upper' or 'lower', got {jaw!r}")
