@@ -253,6 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="epochs per fold instead of minutes: the same steps on any CPU")
     p.add_argument("--cache", default=None)
     p.add_argument("--synthetic", type=int, default=0)
+    p.add_argument("--variants", type=int, default=0,
+                   help="resolution / noise variants per real scan (training patients only)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-e2e", action="store_true")
@@ -274,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     res = run_cv(
         a.data_dir, a.folds, a.run, minutes, a.cache, a.synthetic, a.seed, not a.no_e2e,
         cfg_overrides=overrides, models_dir=a.models_dir, reuse_stale=a.reuse_stale_cache,
+        variants=a.variants,
     )
     summ = summarize(res)
     print(json.dumps(summ, indent=1))

@@ -33,6 +33,7 @@ from toothseg.training.dataset import (
     Arrays,
     build_cache,
     build_synthetic_cache,
+    build_variant_cache,
     default_cache_dir,
     load_arrays,
 )
@@ -327,6 +328,7 @@ def run_training(
     resume: bool = False,
     seed: int = 0,
     synthetic: int = 0,
+    variants: int = 0,
     batch: int = 8,
     base: int = 16,
     outputs: str = "background,tooth,core",
@@ -356,6 +358,11 @@ def run_training(
         See :class:`TrainConfig`; ``synthetic`` = number of synthetic jaws to add;
         ``bf16=None`` uses bf16 autocast only where the CPU has AVX-512
         (:func:`cpu_bf16_is_fast`).
+    variants : int
+        Resolution / noise variants per real scan to add
+        (:func:`toothseg.training.dataset.build_variant_cache`: Loop or midpoint
+        subdivision to 64k-256k faces, 0-25 µm noise, decimated back to the training
+        scale exactly as the pipeline does for a fine scan).
 
     Returns
     -------
@@ -368,6 +375,8 @@ def run_training(
             data_dir, cdir, progress=lambda i, n, s: print(f"cache {i}/{n} {s}", file=sys.stderr, flush=True)
         )
     syn = build_synthetic_cache(synthetic, cdir, seed=seed) if synthetic > 0 else []
+    if variants > 0 and data_dir is not None:
+        paths = paths + build_variant_cache(data_dir, cdir, variants, seed=seed)
     if not paths and not syn:
         raise DatasetError("nothing to train on: give DATA_DIR and/or --synthetic N")
     scale = parse_resolution(resolution)
@@ -402,6 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="checkpoint file")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--synthetic", type=int, default=0, help="number of synthetic jaws to add")
+    p.add_argument("--variants", type=int, default=0,
+                   help="resolution / noise variants per real scan to add (scanner-resolution augmentation)")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--base", type=int, default=16, help="U-Net base width")
     p.add_argument("--lr", type=float, default=3e-3)
@@ -421,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
     minutes = a.minutes if a.minutes is not None else (None if a.epochs else 30.0)
     summary = run_training(
         a.data_dir, a.out, cache=a.cache, minutes=minutes, epochs=a.epochs, resolution=a.resolution,
-        resume=a.resume, seed=a.seed, synthetic=a.synthetic, batch=a.batch, base=a.base,
+        resume=a.resume, seed=a.seed, synthetic=a.synthetic, variants=a.variants, batch=a.batch, base=a.base,
         outputs=a.outputs, threads=a.threads, bf16=a.bf16, checkpoint=a.checkpoint,
         progress=not a.no_progress, lr=a.lr,
     )
