@@ -15,6 +15,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.context import ServiceContext
 from service.dispatch import make_dispatcher
+from service.guard import RequestGuard
 from service.metrics import ServiceMetrics
 from service.problems import install_handlers
 from service.routes import health, jobs, meshes, metrics
@@ -90,9 +91,15 @@ def create_app(settings: ServiceSettings | None = None, start_workers: bool = Tr
         ctx = build_context(settings)
         app.state.ctx = ctx
         sweeper = Sweeper(ctx.store, ctx.storage, settings.sweep_interval_s)
+        from worker.maintenance import Maintenance
+
+        # the API's own reaper (by heartbeat) and callback pump, in both modes: jobs of dead
+        # workers never stay running, callbacks are sent even when no worker is alive
+        maintenance = Maintenance(ctx.store, settings, resubmit=ctx.dispatcher.submit)
         if start_workers:
             ctx.dispatcher.start()
             sweeper.start()
+            maintenance.start()
         log.info(
             "toothseg service ready: mode=%s store=%s data_dir=%s workers=%s",
             ctx.dispatcher.mode, ctx.store.kind, settings.data_dir, settings.workers if settings.embedded else "celery",
@@ -101,6 +108,7 @@ def create_app(settings: ServiceSettings | None = None, start_workers: bool = Tr
             yield
         finally:
             if start_workers:
+                maintenance.stop()
                 sweeper.stop()
                 ctx.dispatcher.stop()
             ctx.store.close()
@@ -129,8 +137,10 @@ def create_app(settings: ServiceSettings | None = None, start_workers: bool = Tr
     app.include_router(health.router)
     app.include_router(metrics.router)
     app.add_middleware(GZipMiddleware, minimum_size=1024)
+    app.add_middleware(RequestGuard, settings=settings)  # auth + body limits before any route runs
     app.add_middleware(RequestMetrics)
-    _add_security_scheme(app)
+    if settings.auth_enabled:
+        _add_security_scheme(app)
     return app
 
 

@@ -1,9 +1,12 @@
-"""Bearer API keys, stored as sha256 digests.
+"""Bearer API keys, stored as sha256 digests, and the caller's identity (:class:`Principal`).
 
-Hash a key for ``TOOTHSEG_API_KEYS``::
+Hash a key for ``TOOTHSEG_API_KEYS`` (tenants) or ``TOOTHSEG_ADMIN_API_KEYS`` (ops)::
 
     python -m service.auth hash-key 'my-secret-key'
     # or: python -c "import hashlib,sys; print(hashlib.sha256(sys.argv[1].encode()).hexdigest())" KEY
+
+Authentication runs in :class:`service.guard.RequestGuard`, before any byte of the body
+is read; the routes get the :class:`Principal` it found from ``request.scope["state"]``.
 """
 
 from __future__ import annotations
@@ -11,21 +14,58 @@ from __future__ import annotations
 import hmac
 import secrets
 import sys
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
 
 from fastapi import Request
 
 from service.problems import ProblemError
 from service.settings import ServiceSettings, hash_api_key
 
+#: the principal of every request while auth is off (one tenant, sees everything)
+ANONYMOUS = "anonymous"
 
-def principal_of(request: Request, settings: ServiceSettings) -> str:
-    """The caller's identity: the digest of its key (``anonymous`` when auth is off).
 
-    Raises 401 when auth is on and the bearer token is missing or unknown.
+@dataclass(frozen=True)
+class Principal:
+    """Who is calling.
+
+    Attributes
+    ----------
+    id : str
+        The tenant: the first 16 hex digits of the key's digest (``anonymous`` with auth off).
+        Every job records the ``id`` of the key that created it.
+    admin : bool
+        An admin key (or auth off): sees and manages the jobs of every tenant.
+    """
+
+    id: str
+    admin: bool = False
+
+    def owns(self, job: Mapping[str, Any]) -> bool:
+        """Whether this caller may see ``job`` (its own, or any job for an admin)."""
+        return self.admin or job.get("principal") == self.id
+
+
+def _matches(digest: str, known: list[str]) -> bool:
+    ok = False
+    for k in known:  # constant time in the position of the match
+        ok |= hmac.compare_digest(digest, k)
+    return ok
+
+
+def authenticate(headers: Mapping[str, str], settings: ServiceSettings) -> Principal:
+    """The principal of a request with these (lower-case) headers.
+
+    Raises
+    ------
+    ProblemError
+        401 when auth is on and the bearer token is missing or unknown.
     """
     if not settings.auth_enabled:
-        return "anonymous"
-    header = request.headers.get("authorization", "")
+        return Principal(ANONYMOUS, admin=True)
+    header = headers.get("authorization", "")
     scheme, _, token = header.partition(" ")
     if scheme.lower() != "bearer" or not token.strip():
         raise ProblemError(
@@ -35,17 +75,24 @@ def principal_of(request: Request, settings: ServiceSettings) -> str:
             headers={"WWW-Authenticate": 'Bearer realm="toothseg"'},
         )
     digest = hash_api_key(token.strip())
-    ok = False
-    for known in settings.api_keys:
-        ok |= hmac.compare_digest(digest, known)
-    if not ok:
-        raise ProblemError(
-            401,
-            "invalid API key",
-            code="unauthorized",
-            headers={"WWW-Authenticate": 'Bearer realm="toothseg", error="invalid_token"'},
-        )
-    return digest[:16]
+    if _matches(digest, settings.admin_api_keys):
+        return Principal(digest[:16], admin=True)
+    if _matches(digest, settings.api_keys):
+        return Principal(digest[:16], admin=False)
+    raise ProblemError(
+        401,
+        "invalid API key",
+        code="unauthorized",
+        headers={"WWW-Authenticate": 'Bearer realm="toothseg", error="invalid_token"'},
+    )
+
+
+def principal_of(request: Request, settings: ServiceSettings) -> Principal:
+    """The caller's principal: the one the guard found, or checked now (401 on a bad key)."""
+    found = request.scope.get("state", {}).get("principal")
+    if isinstance(found, Principal):
+        return found
+    return authenticate(request.headers, settings)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,7 +16,10 @@ def render() -> str:
 
     with tempfile.TemporaryDirectory() as tmp:
         # fixed settings: the document must not depend on the exporting machine's env
-        settings = ServiceSettings.model_validate({"data_dir": tmp})
+        # the published document describes a deployment with auth on (bearerAuth declared)
+        settings = ServiceSettings.model_validate(
+            {"data_dir": tmp, "auth_enabled": True, "api_keys": ["0" * 64]}
+        )
         app = create_app(settings, start_workers=False)
         doc = app.openapi()
     return json.dumps(doc, indent=2, sort_keys=True) + "\n"

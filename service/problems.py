@@ -88,6 +88,29 @@ def problem_response(
     return JSONResponse(doc, status_code=int(doc["status"]), headers=headers, media_type=PROBLEM_MEDIA_TYPE)
 
 
+def _flat_routes(routes: Any) -> Any:
+    for route in routes:
+        # FastAPI >= 0.16x wraps included routers; their routes are the "effective candidates"
+        inner = getattr(route, "_effective_candidates", None)
+        if inner is not None:
+            yield from inner
+        else:
+            yield route
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route of the app answers on the request's path (for ``Allow``)."""
+    path = request.url.path
+    methods: set[str] = set()
+    for route in _flat_routes(request.app.router.routes):
+        regex = getattr(route, "path_regex", None)
+        if regex is not None and regex.match(path):
+            methods |= set(getattr(route, "methods", None) or ())
+    if "GET" in methods:
+        methods.add("HEAD")
+    return sorted(methods)
+
+
 def install_handlers(app: FastAPI) -> None:
     """Make every error — routing, validation, ours, unhandled — a problem+json answer."""
 
@@ -100,11 +123,12 @@ def install_handlers(app: FastAPI) -> None:
         detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
         if exc.status_code == 404 and detail == "Not Found":
             detail = f"no route {request.method} {request.url.path}"
+        headers = dict(exc.headers or {})
         if exc.status_code == 405:
-            detail = f"{request.method} is not allowed on {request.url.path}"
-        return problem_response(
-            problem(exc.status_code, detail), dict(exc.headers or {}), request.url.path
-        )
+            allowed = allowed_methods(request)
+            detail = f"{request.method} is not allowed on {request.url.path}; allowed: {', '.join(allowed)}"
+            headers["Allow"] = ", ".join(allowed)
+        return problem_response(problem(exc.status_code, detail), headers, request.url.path)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -32,6 +32,10 @@ def _split_list(value: Any) -> Any:
     return value
 
 
+#: shortest callback secret accepted while callbacks are enabled
+MIN_CALLBACK_SECRET = 16
+
+
 def hash_api_key(key: str) -> str:
     """The sha256 hex digest under which an API key is stored in ``api_keys``."""
     return hashlib.sha256(key.encode("utf-8")).hexdigest()
@@ -67,6 +71,30 @@ class ServiceSettings(PipelineSettings):
     max_upload_bytes: int = Field(
         default=200 * 1024 * 1024, ge=1024, description="Larger request bodies get 413 while streaming."
     )
+    max_json_bytes: int = Field(
+        default=1024 * 1024, ge=1024,
+        description="Body limit of the JSON routes (partitions, everything but uploads and labels); "
+        "checked against Content-Length and while the body streams.",
+    )
+    max_labels_bytes: int = Field(
+        default=16 * 1024 * 1024, ge=1024, description="Body limit of PUT /v1/meshes/{id}/labels."
+    )
+    header_timeout_s: float = Field(
+        default=10.0, gt=0, description="A connection must send a request's complete headers within this."
+    )
+    body_timeout_s: float = Field(
+        default=10.0, gt=0,
+        description="A request body that sends no byte for this long gets 408; also the grace period "
+        "before min_upload_bytes_per_s applies.",
+    )
+    min_upload_bytes_per_s: int = Field(
+        default=8192, ge=0,
+        description="Average rate a request body must keep after body_timeout_s (0 = no minimum); "
+        "slower bodies get 408.",
+    )
+    max_connections: int = Field(
+        default=1000, ge=1, description="Open connections beyond this are answered 503 and closed at once."
+    )
     max_queue_depth: int = Field(
         default=100, ge=1, description="Queued jobs beyond this get 503 with Retry-After."
     )
@@ -78,6 +106,10 @@ class ServiceSettings(PipelineSettings):
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
         description="sha256 hex digests of the accepted API keys (`python -m service.auth hash-key KEY`).",
+    )
+    admin_api_keys: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="sha256 hex digests of admin keys: they see and manage every tenant's jobs (ops).",
     )
     open_health: bool = Field(
         default=True, description="/livez, /readyz and /metrics need no key even with auth on."
@@ -96,7 +128,9 @@ class ServiceSettings(PipelineSettings):
         "Empty = callbacks disabled.",
     )
     callback_secret: str = Field(
-        default="", description="HMAC-SHA256 key of the X-ToothSeg-Signature header."
+        default="",
+        description="HMAC-SHA256 key of the X-ToothSeg-Signature header; at least "
+        f"{MIN_CALLBACK_SECRET} characters whenever callbacks are enabled.",
     )
     callback_attempts: int = Field(default=5, ge=1, le=20, description="Delivery attempts.")
     callback_backoff_s: float = Field(
@@ -127,12 +161,12 @@ class ServiceSettings(PipelineSettings):
         default=2_000_000, ge=1024, description="Celery max_memory_per_child (KiB)."
     )
 
-    @field_validator("api_keys", "callback_allowlist", mode="before")
+    @field_validator("api_keys", "admin_api_keys", "callback_allowlist", mode="before")
     @classmethod
     def _lists(cls, value: Any) -> Any:
         return _split_list(value)
 
-    @field_validator("api_keys")
+    @field_validator("api_keys", "admin_api_keys")
     @classmethod
     def _hex_digests(cls, value: list[str]) -> list[str]:
         out = []
@@ -148,8 +182,14 @@ class ServiceSettings(PipelineSettings):
 
     @model_validator(mode="after")
     def _consistent(self) -> ServiceSettings:
-        if self.auth_enabled and not self.api_keys:
+        if self.auth_enabled and not (self.api_keys or self.admin_api_keys):
             raise ValueError("auth_enabled is set but api_keys is empty")
+        if self.callback_allowlist and len(self.callback_secret) < MIN_CALLBACK_SECRET:
+            raise ValueError(
+                f"callback_allowlist enables callbacks, so callback_secret must be at least "
+                f"{MIN_CALLBACK_SECRET} characters (got {len(self.callback_secret)}); "
+                "generate one with: python -c 'import secrets; print(secrets.token_urlsafe(32))'"
+            )
         if self.visibility_timeout_s <= self.task_time_limit_s:
             raise ValueError("visibility_timeout_s must be greater than task_time_limit_s")
         if self.task_soft_time_limit_s >= self.task_time_limit_s:

@@ -36,9 +36,8 @@ def run_server(
     """Run uvicorn with the ToothSeg app until interrupted; arguments override ``TOOTHSEG_*``."""
     import logging
 
-    import uvicorn
-
     from service.app import create_app
+    from service.server import run
     from service.settings import ServiceSettings
 
     given = {"host": host, "port": port, "data_dir": data_dir, "workers": workers, "model_path": model}
@@ -47,16 +46,7 @@ def run_server(
         level=getattr(logging, log_level.upper()), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
     app = create_app(settings)
-    uvicorn.run(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_level=log_level,
-        access_log=log_level == "debug",
-        timeout_graceful_shutdown=10,
-        proxy_headers=True,
-        server_header=False,
-    )
+    run(app, settings, log_level)  # header/body timeouts, connection cap: service.server
 
 
 def main(argv: list[str] | None = None) -> int:

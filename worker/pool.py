@@ -26,7 +26,6 @@ from service.storage import Storage
 from service.store import open_store
 from service.store.sqlite import SQLiteJobStore
 from worker.runner import (
-    deliver_job_callback,
     load_model_or_error,
     recover_dead_job,
     run_job,
@@ -65,12 +64,6 @@ def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any) ->
 
     threading.Thread(target=beat, name="heartbeat", daemon=True).start()
 
-    def finished(job: dict[str, Any]) -> None:
-        if job.get("callback_url"):
-            threading.Thread(
-                target=deliver_job_callback, args=(job["id"], store, settings), daemon=False
-            ).start()
-
     try:
         while not stop.is_set():
             if os.getppid() != parent:  # the server died without stopping us: exit, the
@@ -82,7 +75,9 @@ def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any) ->
                 continue
             state["current_job"] = job["id"]
             store.heartbeat(worker_id, dict(state), settings.worker_dead_after_s)
-            run_job(job, worker_id, store, storage, settings, model, model_error, on_finished=finished)
+            # the callback (if any) became due in the store with the terminal transition; the
+            # API process's callback pump delivers it (worker.maintenance)
+            run_job(job, worker_id, store, storage, settings, model, model_error)
             state["current_job"] = None
             state["jobs_done"] += 1
             if state["jobs_done"] >= settings.max_jobs_per_child:

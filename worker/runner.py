@@ -337,12 +337,25 @@ def callback_payload(job: Job, settings: ServiceSettings) -> bytes:
     return callback_body(public_job(job, (settings.public_url or "").rstrip("/")))
 
 
+def callback_lease_s(settings: ServiceSettings) -> float:
+    """How long a deliverer holds a claimed callback: every attempt timing out, every backoff,
+    plus a margin.  A deliverer that dies lets the callback become due again after this."""
+    n = int(settings.callback_attempts)
+    backoff = float(settings.callback_backoff_s) * (2 ** max(n - 1, 0) - 1)
+    return n * float(settings.callback_timeout_s) + backoff + 30.0
+
+
 def deliver_job_callback(job_id: str, store: JobStore, settings: ServiceSettings) -> dict[str, Any] | None:
-    """Deliver the finished-job callback (blocking, with retries) and record the outcome."""
+    """Deliver the callback of a finished job (blocking, with retries), record the outcome and
+    take it off the due list.  A callback already delivered or given up is not sent again."""
     from worker.callbacks import deliver
 
     job = store.get(job_id)
-    if job is None or not job.get("callback_url"):
+    if job is None or not job.get("callback_url") or job.get("state") not in ("succeeded", "failed", "canceled"):
+        store.callback_done(job_id)
+        return None
+    if (job.get("callback") or {}).get("state") in ("delivered", "failed"):
+        store.callback_done(job_id)  # done by a deliverer whose lease ran out: never twice
         return None
     outcome = deliver(
         job["callback_url"],
@@ -354,4 +367,5 @@ def deliver_job_callback(job_id: str, store: JobStore, settings: ServiceSettings
         settings.callback_timeout_s,
     )
     store.update(job_id, {"callback": outcome})
+    store.callback_done(job_id)
     return outcome

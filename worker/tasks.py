@@ -22,6 +22,7 @@ from service.settings import get_settings
 from service.storage import Storage
 from service.store import JobStore, open_store
 from worker.celery import CALLBACK_TASK, SEGMENT_TASK, app
+from worker.maintenance import pump_callbacks, reap_dead_jobs
 from worker.runner import (
     deliver_job_callback,
     load_model_or_error,
@@ -80,6 +81,7 @@ def _start_heartbeat(proc: dict[str, Any]) -> None:
                 store.heartbeat(proc["owner"], dict(proc["info"]), settings.worker_dead_after_s)
                 if n % 2 == 0:
                     reap(store)
+                pump_callbacks(store, settings, lambda jid: deliver_callback.apply_async(args=[jid]))
             except Exception:
                 log.exception("heartbeat/reaper failed")
             n += 1
@@ -90,19 +92,7 @@ def _start_heartbeat(proc: dict[str, Any]) -> None:
 
 def reap(store: JobStore) -> list[str]:
     """Requeue (and re-send) or fail the jobs of dead workers; returns the job ids touched."""
-    settings = get_settings()
-    touched = []
-    for job in store.dead_owner_jobs():
-        done = recover_dead_job(
-            store, job, f"worker {job.get('owner')} stopped sending heartbeats", settings.max_attempts
-        )
-        if done is None:
-            continue
-        touched.append(job["id"])
-        log.warning("job %s of dead worker %s -> %s", job["id"], job.get("owner"), done["state"])
-        if done["state"] == "queued":
-            segment_job.apply_async(args=[job["id"]])
-    return touched
+    return reap_dead_jobs(store, get_settings().max_attempts, lambda jid: segment_job.apply_async(args=[jid]))
 
 
 @signals.worker_ready.connect
@@ -165,8 +155,7 @@ def segment_job(self: Any, job_id: str) -> dict[str, str] | None:
         st["info"]["jobs_done"] += 1
     if done is None:
         return None
-    if done.get("callback_url"):
-        deliver_callback.apply_async(args=[job_id])
+    # a callback became due with the terminal transition; a pump (here or in the API) sends it
     if done["state"] != "succeeded":
         return None
     if done.get("kind") == "mesh":
@@ -179,6 +168,7 @@ def segment_job(self: Any, job_id: str) -> dict[str, str] | None:
 
 @app.task(name=CALLBACK_TASK, bind=True, acks_late=True)
 def deliver_callback(self: Any, job_id: str) -> str | None:
+    """Deliver a callback claimed by a pump (the claim's lease covers the retries)."""
     st = _process_state(self.request.hostname)
     outcome = deliver_job_callback(job_id, st["store"], st["settings"])
     return None if outcome is None else str(outcome["state"])

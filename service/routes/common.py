@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import Depends, Request
 
-from service.auth import principal_of
+from service.auth import ANONYMOUS, Principal, principal_of
 from service.context import ServiceContext, get_ctx
 from service.problems import PROBLEM_MEDIA_TYPE, problem
 from service.schemas import Problem
@@ -58,12 +58,12 @@ def accepted_headers(thing: str) -> dict[str, Any]:
     }
 
 
-def require_key(request: Request, ctx: ServiceContext = Depends(get_ctx)) -> str:
+def require_key(request: Request, ctx: ServiceContext = Depends(get_ctx)) -> Principal:
     """Dependency: the caller's principal (401 unless a valid key is sent, when auth is on)."""
     return principal_of(request, ctx.settings)
 
 
-def require_key_unless_open(request: Request, ctx: ServiceContext = Depends(get_ctx)) -> str:
+def require_key_unless_open(request: Request, ctx: ServiceContext = Depends(get_ctx)) -> Principal:
     if ctx.settings.open_health:
-        return "anonymous"
+        return Principal(ANONYMOUS)
     return principal_of(request, ctx.settings)

@@ -34,9 +34,9 @@ def readyz(ctx: ServiceContext = Depends(get_ctx)) -> JSONResponse:
         checks["queue"] = {"ok": False, "detail": f"queue unreachable: {type(exc).__name__}: {exc}"}
     try:
         ctx.storage.check_writable()
-        checks["storage"] = {"ok": True, "detail": f"writable ({ctx.storage.root})"}
-    except OSError as exc:
-        checks["storage"] = {"ok": False, "detail": f"storage not writable: {exc}"}
+        checks["storage"] = {"ok": True, "detail": "writable"}
+    except OSError as exc:  # no paths in the answer: /readyz may be open to anyone
+        checks["storage"] = {"ok": False, "detail": f"storage not writable: {exc.strerror or type(exc).__name__}"}
     try:
         workers = ctx.store.workers()
         store_ok = True

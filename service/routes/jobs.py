@@ -14,6 +14,7 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse
 
+from service.auth import Principal
 from service.context import ServiceContext, get_ctx
 from service.problems import STATUS_OF_CODE, ProblemError
 from service.routes.common import (
@@ -24,7 +25,7 @@ from service.routes.common import (
 )
 from service.schemas import Job, JobList
 from service.storage import MEDIA_TYPES, RESULT_FORMATS
-from service.store import new_job_id
+from service.store import QueueFull, new_job_id
 from service.upload import Upload, parse_upload
 from service.views import public_job
 
@@ -81,24 +82,32 @@ def _json(doc: dict[str, Any], status: int = 200, headers: dict[str, str] | None
     return JSONResponse(Job.model_validate(doc).model_dump(mode="json"), status_code=status, headers=headers)
 
 
-def _get_job(ctx: ServiceContext, job_id: str) -> dict[str, Any]:
+def _get_job(ctx: ServiceContext, job_id: str, principal: Principal) -> dict[str, Any]:
+    """The job, if it exists and ``principal`` may see it; 404 otherwise (another tenant's job
+    is indistinguishable from a job that does not exist)."""
     job = ctx.store.get(job_id) if _ID_RE.match(job_id) else None
-    if job is None:
+    if job is None or not principal.owns(job):
         raise ProblemError(404, f"no job {job_id}", code="job-not-found")
     return job
 
 
+def _queue_full_problem(ctx: ServiceContext, queued: int) -> ProblemError:
+    ctx.metrics.uploads.labels("queue_full").inc()
+    return ProblemError(
+        503,
+        f"the queue is full ({queued} jobs waiting, limit {ctx.settings.max_queue_depth}); retry later",
+        code="queue-full",
+        headers={"Retry-After": str(ctx.settings.retry_after_s)},
+        queue_depth=queued,
+    )
+
+
 def _queue_full(ctx: ServiceContext) -> None:
+    """Early refusal before the body is read (a hint only: admission itself is atomic in
+    :meth:`JobStore.create`)."""
     queued = ctx.store.counts().get("queued", 0)
     if queued >= ctx.settings.max_queue_depth:
-        ctx.metrics.uploads.labels("queue_full").inc()
-        raise ProblemError(
-            503,
-            f"the queue is full ({queued} jobs waiting, limit {ctx.settings.max_queue_depth}); retry later",
-            code="queue-full",
-            headers={"Retry-After": str(ctx.settings.retry_after_s)},
-            queue_depth=queued,
-        )
+        raise _queue_full_problem(ctx, queued)
 
 
 def _one(up: Upload, name: str, default: str) -> str:
@@ -201,13 +210,13 @@ def _inspect(path: str, ext: str, max_faces: int) -> dict[str, Any]:
     },
 )
 async def submit_job(
-    request: Request, ctx: ServiceContext = Depends(get_ctx), principal: str = Depends(require_key)
+    request: Request, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
 ) -> JSONResponse:
     """Upload a scan (multipart) with optional `jaw`, `formats` and `callback_url`."""
     return await accept_upload(request, ctx, principal, "segment")
 
 
-async def accept_upload(request: Request, ctx: ServiceContext, principal: str, kind: str) -> JSONResponse:
+async def accept_upload(request: Request, ctx: ServiceContext, principal: Principal, kind: str) -> JSONResponse:
     """Stream, check and queue an uploaded scan as a job of ``kind`` (``segment`` or ``mesh``):
     the whole of ``POST /v1/jobs`` and ``POST /v1/meshes`` (limits, Idempotency-Key, 202)."""
     settings = ctx.settings
@@ -231,7 +240,7 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: str, k
         job_id = new_job_id()
         headers = {"Retry-After": str(settings.retry_after_s)}
         if idem is not None:
-            key = f"{principal}:{idem}"
+            key = f"{principal.id}:{idem}"
             stored_hash, stored_id = await run_in_threadpool(
                 ctx.store.idempotency_put, key, payload_hash, job_id, settings.result_ttl_s
             )
@@ -285,7 +294,7 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: str, k
             "formats": formats,
             "attempts": 0,
             "owner": None,
-            "principal": principal,
+            "principal": principal.id,
             "idempotency_key": idem,
             "scan_file": str(scan.relative_to(ctx.storage.root)),
             "input": {
@@ -303,14 +312,20 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: str, k
             "timings_ms": {},
             "error": None,
         }
-        await run_in_threadpool(ctx.store.create, job)
+        try:
+            await run_in_threadpool(ctx.store.create, job, settings.max_queue_depth)
+        except QueueFull as full:
+            ctx.storage.delete_job_files(job_id)
+            if idem is not None:
+                await run_in_threadpool(ctx.store.idempotency_drop, f"{principal.id}:{idem}")
+            raise _queue_full_problem(ctx, full.queued) from None
         try:
             await run_in_threadpool(ctx.dispatcher.submit, job_id)
         except Exception as exc:
             await run_in_threadpool(ctx.store.delete, job_id)
             ctx.storage.delete_job_files(job_id)
             if idem is not None:
-                await run_in_threadpool(ctx.store.idempotency_drop, f"{principal}:{idem}")
+                await run_in_threadpool(ctx.store.idempotency_drop, f"{principal.id}:{idem}")
             raise ProblemError(
                 503, f"the job queue is unreachable: {type(exc).__name__}", code="queue-unavailable",
                 headers={"Retry-After": str(settings.retry_after_s)},
@@ -337,10 +352,11 @@ def list_jobs(
     cursor: str | None = Query(None, pattern=r"^[0-9a-f]{24}$", description="next_cursor of the previous page."),
     state: Literal["queued", "running", "succeeded", "failed", "canceled"] | None = Query(None),
     ctx: ServiceContext = Depends(get_ctx),
-    _: str = Depends(require_key),
+    principal: Principal = Depends(require_key),
 ) -> dict[str, Any]:
+    """Only the caller's own jobs (an admin key sees every tenant's)."""
     limit = min(limit, ctx.settings.list_page_max)
-    jobs, nxt = ctx.store.page(limit, cursor, state)
+    jobs, nxt = ctx.store.page(limit, cursor, state, principal=None if principal.admin else principal.id)
     base = _base(ctx)
     links = {"self": f"{base}/v1/jobs?limit={limit}" + (f"&cursor={cursor}" if cursor else "") + (f"&state={state}" if state else "")}
     if nxt:
@@ -354,22 +370,27 @@ def list_jobs(
     summary="Job state, progress, timings, repairs, error",
     responses=problem_responses(401, 404),
 )
-def get_job(job_id: str, ctx: ServiceContext = Depends(get_ctx), _: str = Depends(require_key)) -> JSONResponse:
-    job = _get_job(ctx, job_id)
+def get_job(
+    job_id: str, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
+) -> JSONResponse:
+    job = _get_job(ctx, job_id, principal)
     headers = {"Retry-After": str(ctx.settings.retry_after_s)} if job["state"] in ("queued", "running") else None
     return _json(public_job(job, _base(ctx)), 200, headers)
 
 
-def _etag_matches(header: str | None, sha: str) -> bool:
+def _etag_matches(header: str | None, etag: str) -> bool:
+    """If-None-Match against the ETag of the representation being served (weak comparison):
+    the gzip and the identity encodings have different tags and never match each other."""
     if not header:
         return False
+    want = etag[2:] if etag.startswith("W/") else etag
     for tag in header.split(","):
         tag = tag.strip()
         if tag == "*":
             return True
         if tag.startswith("W/"):
             tag = tag[2:]
-        if tag.strip('"') in (sha, sha + "-gzip"):
+        if tag == want:
             return True
     return False
 
@@ -412,9 +433,9 @@ def get_result(
     request: Request,
     format: Literal["json", "glb"] = Query("json", description="json (Teeth3DS labels) or glb (coloured mesh)."),
     ctx: ServiceContext = Depends(get_ctx),
-    _: str = Depends(require_key),
+    principal: Principal = Depends(require_key),
 ) -> Response:
-    job = _get_job(ctx, job_id)
+    job = _get_job(ctx, job_id, principal)
     if job["state"] != "succeeded":
         extra: dict[str, Any] = {"state": job["state"]}
         if job["state"] == "failed" and job.get("error"):
@@ -437,7 +458,7 @@ def get_result(
     cache = {"Cache-Control": "private, no-cache", "Vary": "Accept-Encoding"}
     use_gzip = _accepts_gzip(request.headers.get("accept-encoding"))
     etag = f'W/"{sha}-gzip"' if use_gzip else f'"{sha}"'
-    if _etag_matches(request.headers.get("if-none-match"), sha):
+    if _etag_matches(request.headers.get("if-none-match"), etag):
         return Response(status_code=304, headers={"ETag": etag, **cache})
     filename = f"{job_id}.{format}"
     if use_gzip:
@@ -462,8 +483,12 @@ def get_result(
         **problem_responses(401, 404),
     },
 )
-def delete_job(job_id: str, ctx: ServiceContext = Depends(get_ctx), _: str = Depends(require_key)) -> Response:
-    job = _get_job(ctx, job_id)
+def delete_job(
+    job_id: str, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
+) -> Response:
+    """Idempotent: a retried DELETE of a queued job finds it canceled and answers 200 again; a
+    canceled job stays readable until it expires.  Succeeded and failed jobs are deleted (204)."""
+    job = _get_job(ctx, job_id, principal)
     store = ctx.store
     now = time.time()
     if job["state"] == "queued":
@@ -476,13 +501,17 @@ def delete_job(job_id: str, ctx: ServiceContext = Depends(get_ctx), _: str = Dep
         if done is not None:
             ctx.storage.delete_scan(job_id)
             return _json(public_job(done, _base(ctx)), 200)
-        job = _get_job(ctx, job_id)
+        job = _get_job(ctx, job_id, principal)
     if job["state"] == "running":
         done = store.update(job_id, {"cancel_requested": True, "updated_at": now}, expect_states=("running",))
         if done is not None:
             return _json(public_job(done, _base(ctx)), 202)
-        job = _get_job(ctx, job_id)
-    if job["state"] in ("succeeded", "failed", "canceled"):
+        job = _get_job(ctx, job_id, principal)
+    if job["state"] == "canceled":
+        # nothing left to delete (no scan, no results); the record expires with its TTL, so a
+        # DELETE retried after a lost 200 gets the same answer instead of a 404
+        return _json(public_job(job, _base(ctx)), 200)
+    if job["state"] in ("succeeded", "failed"):
         store.delete(job_id)
         ctx.storage.delete_job_files(job_id)
         return Response(status_code=204)

@@ -24,6 +24,7 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse
 
+from service.auth import Principal
 from service.context import ServiceContext, get_ctx
 from service.problems import STATUS_OF_CODE, ProblemError
 from service.routes.common import (
@@ -160,10 +161,10 @@ def context_cache(request: Request) -> ContextCache:
 # --------------------------------------------------------------------------- lookups
 
 
-def _mesh_job(ctx: ServiceContext, mesh_id: str, status: int) -> dict[str, Any]:
-    """The mesh job ``mesh_id``; ``status`` (404 or 422) if there is none."""
+def _mesh_job(ctx: ServiceContext, mesh_id: str, status: int, principal: Principal) -> dict[str, Any]:
+    """The mesh job ``mesh_id``; ``status`` (404 or 422) if there is none or it is another tenant's."""
     job = ctx.store.get(mesh_id) if _ID_RE.match(mesh_id) else None
-    if job is None:
+    if job is None or not principal.owns(job):
         raise ProblemError(
             status,
             f"no mesh {mesh_id}: upload the scan with POST /v1/meshes first (meshes expire with their job)",
@@ -180,9 +181,9 @@ def _mesh_job(ctx: ServiceContext, mesh_id: str, status: int) -> dict[str, Any]:
     return job
 
 
-def _ready_mesh(ctx: ServiceContext, mesh_id: str) -> dict[str, Any]:
+def _ready_mesh(ctx: ServiceContext, mesh_id: str, principal: Principal) -> dict[str, Any]:
     """A mesh whose pre-computation succeeded: 422 unknown, 409 not ready / failed / canceled."""
-    job = _mesh_job(ctx, mesh_id, 422)
+    job = _mesh_job(ctx, mesh_id, 422, principal)
     state = job["state"]
     if state in ("queued", "running"):
         raise ProblemError(
@@ -256,7 +257,7 @@ def _library_problem(exc: Exception) -> ProblemError:
     },
 )
 async def submit_mesh(
-    request: Request, ctx: ServiceContext = Depends(get_ctx), principal: str = Depends(require_key)
+    request: Request, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
 ) -> JSONResponse:
     """Upload a scan (multipart, optional `jaw` and `callback_url`); a worker pre-computes its
     partition context (and its automatic labels, for the FDI suggestions)."""
@@ -269,8 +270,10 @@ async def submit_mesh(
     summary="Mesh state, progress and pre-computation summary",
     responses={200: {"content": _MESH_CONTENT, "description": "The mesh job."}, **problem_responses(401, 404)},
 )
-def get_mesh(mesh_id: str, ctx: ServiceContext = Depends(get_ctx), _: str = Depends(require_key)) -> JSONResponse:
-    job = _mesh_job(ctx, mesh_id, 404)
+def get_mesh(
+    mesh_id: str, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
+) -> JSONResponse:
+    job = _mesh_job(ctx, mesh_id, 404, principal)
     headers = {"Retry-After": str(ctx.settings.retry_after_s)} if job["state"] in ("queued", "running") else None
     return _json(public_job(job, _base(ctx)), 200, headers)
 
@@ -293,12 +296,12 @@ async def create_partition(
     body: PartitionRequest,
     request: Request,
     ctx: ServiceContext = Depends(get_ctx),
-    _: str = Depends(require_key),
+    principal: Principal = Depends(require_key),
 ) -> JSONResponse:
     """Two clicks at the interproximal gaps either side of one tooth.  422 for an unknown mesh,
     clicks off the mesh, further apart than a tooth or on the same side (`invalid-clicks`), or no
     closed boundary (`partition-failed`); 409 while the mesh is not ready or if it failed."""
-    await run_in_threadpool(_ready_mesh, ctx, mesh_id)
+    await run_in_threadpool(_ready_mesh, ctx, mesh_id, principal)
     entry, hit = await run_in_threadpool(_context, request, ctx, mesh_id)
     doc = await run_in_threadpool(_partition, entry, body)
     return JSONResponse(doc, headers={"X-Context-Cache": "hit" if hit else "miss"})
@@ -328,12 +331,12 @@ async def put_labels(
     body: LabelsRequest,
     request: Request,
     ctx: ServiceContext = Depends(get_ctx),
-    _: str = Depends(require_key),
+    principal: Principal = Depends(require_key),
 ) -> JSONResponse:
     """Each given tooth replaces the automatic tooth of its FDI number and whatever else lies
     under it (`keep_automatic`, the default) or is laid over all gum.  422 for overlapping
     teeth, a bad FDI number or vertex id, an unknown mesh."""
-    await run_in_threadpool(_ready_mesh, ctx, mesh_id)
+    await run_in_threadpool(_ready_mesh, ctx, mesh_id, principal)
     entry, _hit = await run_in_threadpool(_context, request, ctx, mesh_id)
     summary = await run_in_threadpool(_save_labels, ctx, mesh_id, entry, body)
     return JSONResponse(summary)
@@ -405,8 +408,10 @@ def _save_labels(ctx: ServiceContext, mesh_id: str, entry: CachedContext, body: 
         **problem_responses(401, 404, 409, 422),
     },
 )
-def get_labels(mesh_id: str, ctx: ServiceContext = Depends(get_ctx), _: str = Depends(require_key)) -> FileResponse:
-    _ready_mesh(ctx, mesh_id)
+def get_labels(
+    mesh_id: str, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
+) -> FileResponse:
+    _ready_mesh(ctx, mesh_id, principal)
     path = ctx.storage.labels_path(mesh_id)
     if not path.exists():
         raise ProblemError(

@@ -24,6 +24,14 @@ STAGE_BUCKETS = (0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, fl
 Job = dict[str, Any]
 
 
+class QueueFull(Exception):
+    """:meth:`JobStore.create` refused a queued job: ``queued`` jobs already wait."""
+
+    def __init__(self, queued: int) -> None:
+        super().__init__(f"{queued} jobs queued")
+        self.queued = queued
+
+
 def new_job_id() -> str:
     """A 24-hex-digit id that sorts by creation time (ns clock + 32 random bits)."""
     return f"{time.time_ns():016x}{os.urandom(4).hex()}"
@@ -40,8 +48,18 @@ class JobStore(ABC):
 
     # --- jobs ----------------------------------------------------------------------------------
     @abstractmethod
-    def create(self, job: Job) -> None:
-        """Insert a new job (its ``id`` must be new)."""
+    def create(self, job: Job, max_queued: int | None = None) -> None:
+        """Insert a new job (its ``id`` must be new).
+
+        With ``max_queued``, a ``queued`` job is admitted only while fewer than that many jobs
+        are queued; counting and inserting are one atomic step (a SQLite transaction, a Redis
+        Lua script), so concurrent submissions cannot overshoot the limit.
+
+        Raises
+        ------
+        QueueFull
+            The queue already holds ``max_queued`` jobs.
+        """
 
     @abstractmethod
     def get(self, job_id: str) -> Job | None:
@@ -65,9 +83,25 @@ class JobStore(ABC):
 
     @abstractmethod
     def page(
-        self, limit: int, cursor: str | None = None, state: str | None = None
+        self, limit: int, cursor: str | None = None, state: str | None = None, principal: str | None = None
     ) -> tuple[list[Job], str | None]:
-        """Newest first; returns (jobs, next cursor or None)."""
+        """Newest first; returns (jobs, next cursor or None).  ``principal`` keeps only the jobs
+        that key created (tenancy)."""
+
+    # --- callbacks -----------------------------------------------------------------------------
+    # Every transition of a job with a ``callback_url`` into a terminal state puts its id on the
+    # durable "callback due" list in the same atomic step as the transition (in ``update``), so
+    # whatever finishes a job -- the runner, a cancel, the time limit, the reaper -- exactly
+    # one callback becomes due.  Deliverers claim due ids with a lease.
+
+    @abstractmethod
+    def claim_due_callbacks(self, now: float, lease_s: float, limit: int = 16) -> list[str]:
+        """Ids whose callback is due (not claimed, or whose claim's lease ran out); claims them
+        until ``now + lease_s``, atomically, so two deliverers never get the same id."""
+
+    @abstractmethod
+    def callback_done(self, job_id: str) -> None:
+        """The callback of ``job_id`` was delivered or given up: take it off the due list."""
 
     @abstractmethod
     def counts(self) -> dict[str, int]:

@@ -9,8 +9,12 @@ Keys (all under ``prefix``):
 - ``idem:<key>``          JSON ``[payload_hash, job_id]`` with a TTL
 - ``worker:<id>``         JSON heartbeat info with a TTL; ``workers`` set of ids seen
 - ``stagestats``          hash ``<stage>|<field>`` -> count / sum / cumulative bucket counts
+- ``pjobs:<principal>``, ``pstate:<principal>:<state>``  the same sorted sets per API key (tenancy)
+- ``callbacks:due``       sorted set id -> not-before time of the callbacks to deliver
 
 State transitions are optimistic transactions (``WATCH`` / ``MULTI``) on ``job:<id>``.
+Admission (count the queue, insert) and claiming due callbacks are Lua scripts, each one
+atomic step on the server.
 """
 
 from __future__ import annotations
@@ -23,11 +27,38 @@ import redis
 
 from service.store.base import (
     STATES,
+    TERMINAL_STATES,
     Job,
     JobStore,
+    QueueFull,
     histogram_increments,
     stats_from_fields,
 )
+
+# KEYS: job, jobs, state:<s>, state:queued, pjobs:<p> | "", pstate:<p>:<s> | ""
+# ARGV: doc, id, max_queued (-1 = no limit)   ->   {1, 0} created | {0, n} full | {-1, 0} exists
+_CREATE_LUA = """
+local maxq = tonumber(ARGV[3])
+if maxq >= 0 then
+  local q = redis.call('ZCARD', KEYS[4])
+  if q >= maxq then return {0, q} end
+end
+if not redis.call('SET', KEYS[1], ARGV[1], 'NX') then return {-1, 0} end
+redis.call('ZADD', KEYS[2], 0, ARGV[2])
+redis.call('ZADD', KEYS[3], 0, ARGV[2])
+if KEYS[5] ~= '' then
+  redis.call('ZADD', KEYS[5], 0, ARGV[2])
+  redis.call('ZADD', KEYS[6], 0, ARGV[2])
+end
+return {1, 0}
+"""
+
+# KEYS: callbacks:due   ARGV: now, now + lease, limit   ->   the ids claimed
+_CLAIM_DUE_LUA = """
+local ids = redis.call('ZRANGEBYSCORE', KEYS[1], '-inf', ARGV[1], 'LIMIT', 0, tonumber(ARGV[3]))
+for _, id in ipairs(ids) do redis.call('ZADD', KEYS[1], ARGV[2], id) end
+return ids
+"""
 
 
 class RedisJobStore(JobStore):
@@ -41,19 +72,26 @@ class RedisJobStore(JobStore):
             health_check_interval=30,
         )
 
+        self._create = self.r.register_script(_CREATE_LUA)
+        self._claim_due = self.r.register_script(_CLAIM_DUE_LUA)
+
     def _k(self, *parts: str) -> str:
         return self.prefix + ":".join(parts)
 
     # --- jobs ----------------------------------------------------------------------------------
-    def create(self, job: Job) -> None:
-        jid = job["id"]
-        ok = self.r.set(self._k("job", jid), json.dumps(job), nx=True)
-        if not ok:
+    def create(self, job: Job, max_queued: int | None = None) -> None:
+        jid, state, principal = job["id"], job["state"], job.get("principal")
+        limit = max_queued if max_queued is not None and state == "queued" else -1
+        keys = [
+            self._k("job", jid), self._k("jobs"), self._k("state", state), self._k("state", "queued"),
+            self._k("pjobs", principal) if principal else "",
+            self._k("pstate", principal, state) if principal else "",
+        ]
+        status, queued = self._create(keys=keys, args=[json.dumps(job), jid, limit])
+        if int(status) == 0:
+            raise QueueFull(int(queued))
+        if int(status) < 0:
             raise ValueError(f"job {jid} exists")
-        pipe = self.r.pipeline()
-        pipe.zadd(self._k("jobs"), {jid: 0})
-        pipe.zadd(self._k("state", job["state"]), {jid: 0})
-        pipe.execute()
 
     def get(self, job_id: str) -> Job | None:
         raw = self.r.get(self._k("job", job_id))
@@ -84,11 +122,18 @@ class RedisJobStore(JobStore):
                         return None
                     old_state = job["state"]
                     job.update(fields)
+                    principal = job.get("principal")
                     pipe.multi()
                     pipe.set(key, json.dumps(job))
                     if job["state"] != old_state:
                         pipe.zrem(self._k("state", old_state), job_id)
                         pipe.zadd(self._k("state", job["state"]), {job_id: 0})
+                        if principal:
+                            pipe.zrem(self._k("pstate", principal, old_state), job_id)
+                            pipe.zadd(self._k("pstate", principal, job["state"]), {job_id: 0})
+                        if old_state not in TERMINAL_STATES and job["state"] in TERMINAL_STATES \
+                                and job.get("callback_url"):
+                            pipe.zadd(self._k("callbacks", "due"), {job_id: 0}, nx=True)
                     if job.get("expires_at") is not None:
                         pipe.zadd(self._k("expiry"), {job_id: float(job["expires_at"])})
                     pipe.execute()
@@ -98,19 +143,34 @@ class RedisJobStore(JobStore):
 
     def delete(self, job_id: str) -> bool:
         job = self.get(job_id)
+        principal = (job or {}).get("principal")
         pipe = self.r.pipeline()
         pipe.delete(self._k("job", job_id))
         pipe.zrem(self._k("jobs"), job_id)
         for s in STATES:
             pipe.zrem(self._k("state", s), job_id)
+            if principal:
+                pipe.zrem(self._k("pstate", principal, s), job_id)
+        if principal:
+            pipe.zrem(self._k("pjobs", principal), job_id)
         pipe.zrem(self._k("expiry"), job_id)
         pipe.execute()
         return job is not None
 
+    def claim_due_callbacks(self, now: float, lease_s: float, limit: int = 16) -> list[str]:
+        ids = self._claim_due(keys=[self._k("callbacks", "due")], args=[now, now + lease_s, limit])
+        return [str(i) for i in ids]
+
+    def callback_done(self, job_id: str) -> None:
+        self.r.zrem(self._k("callbacks", "due"), job_id)
+
     def page(
-        self, limit: int, cursor: str | None = None, state: str | None = None
+        self, limit: int, cursor: str | None = None, state: str | None = None, principal: str | None = None
     ) -> tuple[list[Job], str | None]:
-        zkey = self._k("state", state) if state else self._k("jobs")
+        if principal is not None:
+            zkey = self._k("pstate", principal, state) if state else self._k("pjobs", principal)
+        else:
+            zkey = self._k("state", state) if state else self._k("jobs")
         hi = f"({cursor}" if cursor else "+"
         ids = [str(i) for i in self.r.zrevrangebylex(zkey, hi, "-", start=0, num=limit + 1)]
         page = ids[:limit]

@@ -11,8 +11,10 @@ from typing import Any
 
 from service.store.base import (
     STATES,
+    TERMINAL_STATES,
     Job,
     JobStore,
+    QueueFull,
     histogram_increments,
     stats_from_fields,
 )
@@ -38,6 +40,10 @@ CREATE TABLE IF NOT EXISTS workers (
     expires_at REAL NOT NULL,
     info TEXT NOT NULL
 );
+CREATE TABLE IF NOT EXISTS callbacks_due (
+    job_id TEXT PRIMARY KEY,
+    not_before REAL NOT NULL
+);
 CREATE TABLE IF NOT EXISTS stage_stats (
     stage TEXT NOT NULL,
     field TEXT NOT NULL,
@@ -56,7 +62,15 @@ class SQLiteJobStore(JobStore):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._local = threading.local()
-        self._con().executescript(_SCHEMA)
+        con = self._con()
+        con.executescript(_SCHEMA)
+        with self._tx() as tx:  # stores made before tenancy: add the principal column
+            cols = {r[1] for r in tx.execute("PRAGMA table_info(jobs)")}
+            if "principal" not in cols:
+                tx.execute("ALTER TABLE jobs ADD COLUMN principal TEXT")
+                tx.execute("UPDATE jobs SET principal = json_extract(doc, '$.principal')")
+            tx.execute("CREATE INDEX IF NOT EXISTS jobs_principal ON jobs(principal, id)")
+            tx.execute("CREATE INDEX IF NOT EXISTS jobs_principal_state ON jobs(principal, state, id)")
 
     # --- connection handling -------------------------------------------------------------------
     def _con(self) -> sqlite3.Connection:
@@ -90,11 +104,16 @@ class SQLiteJobStore(JobStore):
             self._local.con = None
 
     # --- jobs ----------------------------------------------------------------------------------
-    def create(self, job: Job) -> None:
-        with self._tx() as con:
+    def create(self, job: Job, max_queued: int | None = None) -> None:
+        with self._tx() as con:  # BEGIN IMMEDIATE: the count and the insert are one step
+            if max_queued is not None and job["state"] == "queued":
+                (queued,) = con.execute("SELECT COUNT(*) FROM jobs WHERE state = 'queued'").fetchone()
+                if int(queued) >= max_queued:
+                    raise QueueFull(int(queued))
             con.execute(
-                "INSERT INTO jobs (id, state, owner, expires_at, doc) VALUES (?, ?, ?, ?, ?)",
-                (job["id"], job["state"], job.get("owner"), job.get("expires_at"), json.dumps(job)),
+                "INSERT INTO jobs (id, state, owner, expires_at, principal, doc) VALUES (?, ?, ?, ?, ?, ?)",
+                (job["id"], job["state"], job.get("owner"), job.get("expires_at"), job.get("principal"),
+                 json.dumps(job)),
             )
 
     def get(self, job_id: str) -> Job | None:
@@ -117,7 +136,12 @@ class SQLiteJobStore(JobStore):
                 return None
             if expect_owner is not None and job.get("owner") != expect_owner:
                 return None
+            old_state = job["state"]
             job.update(fields)
+            if old_state not in TERMINAL_STATES and job["state"] in TERMINAL_STATES and job.get("callback_url"):
+                con.execute(
+                    "INSERT OR IGNORE INTO callbacks_due (job_id, not_before) VALUES (?, 0)", (job_id,)
+                )
             con.execute(
                 "UPDATE jobs SET state = ?, owner = ?, expires_at = ?, doc = ? WHERE id = ?",
                 (job["state"], job.get("owner"), job.get("expires_at"), json.dumps(job), job_id),
@@ -154,11 +178,29 @@ class SQLiteJobStore(JobStore):
             cur = con.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
             return cur.rowcount > 0
 
+    def claim_due_callbacks(self, now: float, lease_s: float, limit: int = 16) -> list[str]:
+        with self._tx() as con:
+            rows = con.execute(
+                "SELECT job_id FROM callbacks_due WHERE not_before <= ? ORDER BY job_id LIMIT ?", (now, limit)
+            ).fetchall()
+            ids = [str(r[0]) for r in rows]
+            con.executemany(
+                "UPDATE callbacks_due SET not_before = ? WHERE job_id = ?", [(now + lease_s, i) for i in ids]
+            )
+            return ids
+
+    def callback_done(self, job_id: str) -> None:
+        with self._tx() as con:
+            con.execute("DELETE FROM callbacks_due WHERE job_id = ?", (job_id,))
+
     def page(
-        self, limit: int, cursor: str | None = None, state: str | None = None
+        self, limit: int, cursor: str | None = None, state: str | None = None, principal: str | None = None
     ) -> tuple[list[Job], str | None]:
         q = "SELECT doc FROM jobs WHERE 1=1"
         args: list[Any] = []
+        if principal is not None:
+            q += " AND principal = ?"
+            args.append(principal)
         if cursor:
             q += " AND id < ?"
             args.append(cursor)
