@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
+from pydantic import BaseModel, ConfigDict, Field, Strict, StrictBool, field_validator
 
 JobState = Literal["queued", "running", "succeeded", "failed", "canceled"]
 JobKind = Literal["segment", "mesh"]
@@ -82,8 +82,14 @@ class InputSummary(BaseModel):
     format: str
     bytes: int
     sha256: str
-    n_vertices: int
-    n_faces: int
+    n_vertices: int | None = Field(
+        description="Vertices of the scan: from the header at upload where the format declares them "
+        "(not STL), exact once a worker has parsed it."
+    )
+    n_faces: int = Field(
+        description="Triangles: counted at upload (polygons count as their triangles), exact once a "
+        "worker has parsed the scan."
+    )
 
 
 class ResultFile(BaseModel):
@@ -214,7 +220,12 @@ _MESH_EXAMPLE: dict[str, Any] = {
     },
 }
 
-Point = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+#: a coordinate: a finite JSON number (not a string, not a boolean)
+Coordinate = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+Point = tuple[Coordinate, Coordinate, Coordinate]
+#: the FDI numbers of permanent teeth
+UPPER_FDI = frozenset(q * 10 + i for q in (1, 2) for i in range(1, 9))
+LOWER_FDI = frozenset(q * 10 + i for q in (3, 4) for i in range(1, 9))
 
 
 class PartitionRequest(BaseModel):
@@ -227,7 +238,7 @@ class PartitionRequest(BaseModel):
         },
     )
     points: list[Point] = Field(min_length=2, max_length=2, description="Exactly two [x, y, z] clicks.")
-    refine_lingual: bool = Field(
+    refine_lingual: StrictBool = Field(
         default=False, description="Replace a flat, indistinct lingual part of the boundary by a planar spline."
     )
 
@@ -257,13 +268,22 @@ class PartitionDoc(BaseModel):
     refined_lingual: bool
 
 
-VertexId = Annotated[int, Field(ge=0, le=2**31 - 1)]
+VertexId = Annotated[int, Strict(), Field(ge=0, le=2**31 - 1)]
 
 
 class ToothLabel(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    fdi: int = Field(ge=0, le=99, description="FDI tooth number (11-48).")
+    fdi: Annotated[int, Strict()] = Field(
+        ge=11, le=48, description="FDI tooth number: 11-18, 21-28 (upper jaw), 31-38, 41-48 (lower jaw)."
+    )
     vertices: list[VertexId] = Field(description="Vertex ids of the tooth in the uploaded scan.")
+
+    @field_validator("fdi")
+    @classmethod
+    def _permanent_tooth(cls, value: int) -> int:
+        if value not in UPPER_FDI | LOWER_FDI:
+            raise ValueError(f"{value} is not an FDI tooth number (11-18, 21-28, 31-38, 41-48)")
+        return value
 
 
 class LabelsRequest(BaseModel):
@@ -276,7 +296,7 @@ class LabelsRequest(BaseModel):
         },
     )
     teeth: list[ToothLabel] = Field(max_length=64)
-    keep_automatic: bool = Field(
+    keep_automatic: StrictBool = Field(
         default=True,
         description="Start from the automatic labels (each given tooth replaces the automatic tooth of its "
         "number); false starts from all gum.",

@@ -108,8 +108,16 @@ def test_upload_poll_results_etag_gzip_delete(server: ServerProcess, client: htt
     assert rj.headers["etag"] == f'"{sha}"'
     assert "content-encoding" not in rj.headers
     # conditional GET
-    r304 = client.get(cur["links"]["result_json"], headers={"if-none-match": rj.headers["etag"]})
+    identity = {"accept-encoding": "identity"}
+    r304 = client.get(cur["links"]["result_json"], headers={"if-none-match": rj.headers["etag"], **identity})
     assert r304.status_code == 304 and r304.content == b""
+    # the identity ETag does not match the gzip representation, and the other way round
+    rgz = client.get(cur["links"]["result_json"], headers={"if-none-match": rj.headers["etag"], "accept-encoding": "gzip"})
+    assert rgz.status_code == 200 and rgz.headers["etag"] == f'W/"{sha}-gzip"'
+    assert client.get(cur["links"]["result_json"],
+                      headers={"if-none-match": rgz.headers["etag"], "accept-encoding": "gzip"}).status_code == 304
+    assert client.get(cur["links"]["result_json"],
+                      headers={"if-none-match": rgz.headers["etag"], **identity}).status_code == 200
     r200 = client.get(cur["links"]["result_json"], headers={"if-none-match": '"something-else"'})
     assert r200.status_code == 200
     # gzip: compressed on the wire, same document
@@ -148,7 +156,12 @@ def test_problem_documents(server: ServerProcess, client: httpx.Client, scans, t
     # 404: unknown job, unknown route; 405
     assert_problem(client.get("/v1/jobs/0123456789abcdef01234567"), 404, "job-not-found")
     assert_problem(client.get("/v1/nope"), 404, "not-found")
-    assert_problem(client.put("/v1/jobs"), 405, "method-not-allowed")
+    r405 = client.put("/v1/jobs")
+    assert_problem(r405, 405, "method-not-allowed")
+    assert {m.strip() for m in r405.headers["allow"].split(",")} >= {"GET", "POST"}
+    r405 = client.post("/v1/jobs/0123456789abcdef01234567")
+    assert_problem(r405, 405, "method-not-allowed")
+    assert {m.strip() for m in r405.headers["allow"].split(",")} >= {"GET", "DELETE"}
     # 415: unsupported file type
     bad = tmp_path / "notes.docx"
     bad.write_bytes(b"PK\x03\x04 not a mesh")
@@ -268,7 +281,10 @@ def test_callback_signed_and_retried(client: httpx.Client, scans) -> None:
         assert job["callback"]["attempts"] == 2
         assert len(sink.requests) == 2
         req = sink.requests[-1]
-        expected = "sha256=" + hmac.new(SECRET.encode(), req["body"], hashlib.sha256).hexdigest()
+        ts = req["headers"]["x-toothseg-timestamp"]
+        assert abs(int(ts) - time.time()) < 60
+        signed = ts.encode() + b"." + req["body"]  # the timestamp is signed with the body
+        expected = "sha256=" + hmac.new(SECRET.encode(), signed, hashlib.sha256).hexdigest()
         assert req["headers"]["x-toothseg-signature"] == expected
         body = json.loads(req["body"])
         assert body["event"] == "job.finished" and body["job"]["id"] == jid
@@ -291,8 +307,10 @@ def test_cancel_running_job(client: httpx.Client, scans) -> None:
             if job["state"] == "canceled":
                 assert job["result"] is None
                 assert_problem(client.get(f"/v1/jobs/{jid}/result"), 409, "job-has-no-result")
-                # a canceled job can then be deleted
-                assert client.delete(f"/v1/jobs/{jid}").status_code == 204
+                # a DELETE retried on the canceled job answers the same and deletes nothing
+                again = client.delete(f"/v1/jobs/{jid}")
+                assert again.status_code == 200 and again.json()["state"] == "canceled"
+                assert client.get(f"/v1/jobs/{jid}").json()["state"] == "canceled"
                 break
         else:
             outcomes.append(f"http {r.status_code}")

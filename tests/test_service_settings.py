@@ -15,6 +15,7 @@ def test_subclasses_pipeline_settings(monkeypatch: pytest.MonkeyPatch, tmp_path)
     monkeypatch.setenv("TOOTHSEG_ONNX_THREADS", "3")
     monkeypatch.setenv("TOOTHSEG_DATA_DIR", str(tmp_path))
     monkeypatch.setenv("TOOTHSEG_CALLBACK_ALLOWLIST", "127.0.0.1, hooks.example.com")
+    monkeypatch.setenv("TOOTHSEG_CALLBACK_SECRET", "a-secret-of-24-characters")
     monkeypatch.setenv("TOOTHSEG_API_KEYS", '["' + hash_api_key("k1") + '"]')
     s = ServiceSettings()
     assert s.onnx_threads == 3 and s.data_dir == tmp_path
@@ -38,6 +39,22 @@ def test_rejects_plain_keys_and_inconsistent_limits() -> None:
         ServiceSettings(task_time_limit_s=500, visibility_timeout_s=400)
     with pytest.raises(ValidationError, match="soft"):
         ServiceSettings(task_soft_time_limit_s=400, task_time_limit_s=360)
+
+
+def test_callbacks_need_a_real_secret() -> None:
+    """An empty or short secret is refused as soon as callbacks are enabled (item 4)."""
+    for secret in ("", "short", "x" * 15):
+        with pytest.raises(ValidationError, match="callback_secret must be at least 16"):
+            ServiceSettings(callback_allowlist=["127.0.0.1"], callback_secret=secret)
+    assert ServiceSettings(callback_allowlist=["127.0.0.1"], callback_secret="x" * 16).callback_secret == "x" * 16
+    assert ServiceSettings(callback_secret="").callback_allowlist == []  # callbacks off: no secret needed
+
+
+def test_admin_keys_are_digests_and_enable_auth() -> None:
+    s = ServiceSettings(auth_enabled=True, admin_api_keys=hash_api_key("ops"))
+    assert s.admin_api_keys == [hash_api_key("ops")] and s.api_keys == []
+    with pytest.raises(ValidationError, match="sha256 hex digests"):
+        ServiceSettings(admin_api_keys=["ops"])
 
 
 def test_hash_key_helper(capsys: pytest.CaptureFixture[str]) -> None:

@@ -122,3 +122,92 @@ def test_idempotency_and_workers_and_stats(store: JobStore) -> None:
     assert st["load"]["buckets"]["0.05"] == 2 and st["load"]["buckets"]["0.01"] == 0
     assert st["refine"]["buckets"]["0.5"] == 0 and st["refine"]["buckets"]["1.0"] == 1
     assert st["refine"]["buckets"]["+Inf"] == 1
+
+
+def test_queue_admission_is_atomic(store: JobStore) -> None:
+    """Item 6: 20 concurrent creates against a limit of 5 admit exactly 5 (one atomic step)."""
+    from service.store import QueueFull
+
+    admitted, refused = [], []
+    lock = threading.Lock()
+    barrier = threading.Barrier(20)
+
+    def submit() -> None:
+        j = _job()
+        barrier.wait()
+        try:
+            store.create(j, max_queued=5)
+        except QueueFull as full:
+            with lock:
+                refused.append(full.queued)
+        else:
+            with lock:
+                admitted.append(j["id"])
+
+    threads = [threading.Thread(target=submit) for _ in range(20)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(admitted) == 5 and len(refused) == 15
+    assert all(q == 5 for q in refused)
+    assert store.counts()["queued"] == 5
+    # a claimed job frees a place; jobs that are not queued are never refused
+    store.claim(admitted[0], "w")
+    store.create(_job(), max_queued=5)
+    with pytest.raises(QueueFull):
+        store.create(_job(), max_queued=5)
+    store.create(_job(state="succeeded"), max_queued=5)
+    assert store.counts()["queued"] == 5 and store.counts()["succeeded"] == 1
+
+
+def test_pages_per_principal(store: JobStore) -> None:
+    """Item 5: a tenant's page holds its jobs only, with and without a state filter."""
+    a = [_job(principal="aaaa") for _ in range(4)]
+    b = [_job(principal="bbbb") for _ in range(3)]
+    for j in a + b:
+        store.create(j)
+    store.claim(a[1]["id"], "w")
+    store.update(a[1]["id"], {"state": "succeeded"}, ("running",))
+    seen, cursor = [], None
+    while True:
+        page, cursor = store.page(2, cursor, principal="aaaa")
+        seen += [j["id"] for j in page]
+        if cursor is None:
+            break
+    assert seen == [j["id"] for j in reversed(a)]
+    assert [j["id"] for j in store.page(10, None, "succeeded", principal="aaaa")[0]] == [a[1]["id"]]
+    assert store.page(10, None, "succeeded", principal="bbbb")[0] == []
+    assert [j["id"] for j in store.page(10, principal="bbbb")[0]] == [j["id"] for j in reversed(b)]
+    assert len(store.page(100)[0]) == 7  # no principal: every job (admin)
+    store.delete(a[0]["id"])
+    assert a[0]["id"] not in [j["id"] for j in store.page(10, principal="aaaa")[0]]
+
+
+def test_every_terminal_transition_makes_one_callback_due(store: JobStore) -> None:
+    """Item 7: whatever moves a job with a callback_url into a terminal state (runner, cancel,
+    reaper, time limit) puts it on the due list once, atomically with the transition."""
+    cb = {"callback_url": "http://127.0.0.1:9/x", "callback": {"url": "http://127.0.0.1:9/x", "state": "pending"}}
+    canceled, failed, succeeded, plain = _job(**cb), _job(**cb), _job(**cb), _job()
+    for j in (canceled, failed, succeeded, plain):
+        store.create(j)
+    now = time.time()
+    assert store.claim_due_callbacks(now, 60) == []
+    store.update(canceled["id"], {"state": "canceled"}, ("queued",))  # canceled while queued
+    store.claim(failed["id"], "w")
+    store.update(failed["id"], {"state": "failed"}, ("running",), "w")  # reaper / time limit
+    store.claim(succeeded["id"], "w")
+    store.claim(plain["id"], "w")
+    store.update(plain["id"], {"state": "succeeded"}, ("running",), "w")  # no callback_url: nothing due
+    due = store.claim_due_callbacks(now, 60)
+    assert sorted(due) == sorted([canceled["id"], failed["id"]])
+    assert store.claim_due_callbacks(now, 60) == []  # claimed: nobody else gets them
+    store.update(succeeded["id"], {"state": "succeeded"}, ("running",), "w")
+    store.update(succeeded["id"], {"progress": 1.0})  # a later update of a finished job: not due again
+    assert store.claim_due_callbacks(now, 60) == [succeeded["id"]]
+    store.callback_done(canceled["id"])
+    store.callback_done(succeeded["id"])
+    # the lease of the one not marked done runs out: it is due again (its deliverer died)
+    assert store.claim_due_callbacks(now + 61, 60) == [failed["id"]]
+    store.callback_done(failed["id"])
+    assert store.claim_due_callbacks(now + 1000, 60) == []

@@ -144,7 +144,7 @@ def run_job(
     except JobCanceled:
         final = {"state": "canceled"}
     except Exception as exc:
-        final = {"state": "failed", "error": _problem_of(exc)}
+        final = {"state": "failed", "error": _problem_of(exc, job)}
         if final["error"]["status"] >= 500:
             log.error("job %s failed:\n%s", jid, traceback.format_exc())
     now = time.time()
@@ -215,6 +215,9 @@ def _run_segment(
     labels = sorted({int(v) for v in seg.labels.tolist() if v})
     return {
         "state": "succeeded",
+        # the exact counts of the parsed scan (the upload only counted them from the header)
+        "input": {**(job.get("input") or {}), "n_vertices": int(len(seg.labels)),
+                  "n_faces": int(len(seg.face_labels))},
         "result": {
             "jaw": seg.jaw,
             "n_teeth": len(labels),
@@ -302,6 +305,7 @@ def _run_mesh(
         teeth = [int(c) for c in np.unique(auto_labels) if c > 0]
     return {
         "state": "succeeded",
+        "input": {**(job.get("input") or {}), "n_vertices": int(mesh.n_vertices), "n_faces": int(mesh.n_faces)},
         "result": {
             "n_vertices": int(ctx.n_input_vertices),
             "n_faces": int(mesh.n_faces),
@@ -317,12 +321,24 @@ def _run_mesh(
     }
 
 
-def _problem_of(exc: Exception) -> dict[str, Any]:
+def _user_facing(message: str, job: Job) -> str:
+    """``message`` with the stored scan's path and name replaced by the user's file name."""
+    stored = str(job.get("scan_file") or "")
+    filename = str((job.get("input") or {}).get("filename") or "")
+    if not stored or not filename:
+        return message
+    for internal in sorted({stored, stored.rsplit("/", 1)[-1]}, key=len, reverse=True):
+        message = message.replace(internal, filename)
+    return message
+
+
+def _problem_of(exc: Exception, job: Job | None = None) -> dict[str, Any]:
     from toothseg.errors import ToothSegError
 
     if isinstance(exc, ToothSegError):
         status = STATUS_OF_CODE.get(exc.code, 422)
-        return problem(status, str(exc), code=exc.code, title=type(exc).__name__)
+        detail = _user_facing(str(exc), job) if job is not None else str(exc)
+        return problem(status, detail, code=exc.code, title=type(exc).__name__)
     name = type(exc).__name__
     if name in ("SoftTimeLimitExceeded", "TimeLimitExceeded"):
         return problem(500, "the job ran past the worker's time limit", code="time-limit", title="Time limit exceeded")

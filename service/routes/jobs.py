@@ -16,7 +16,7 @@ from fastapi.responses import FileResponse, JSONResponse
 
 from service.auth import Principal
 from service.context import ServiceContext, get_ctx
-from service.problems import STATUS_OF_CODE, ProblemError
+from service.problems import ProblemError
 from service.routes.common import (
     accepted_headers,
     idempotency_parameter,
@@ -64,7 +64,8 @@ _SUBMIT_BODY = {
                         "type": "string",
                         "format": "uri",
                         "description": "POSTed the job when it finishes (host must be in the allowlist); "
-                        "signed with X-ToothSeg-Signature: sha256=HMAC(secret, body).",
+                        "signed with X-ToothSeg-Signature: sha256=HMAC(secret, timestamp + '.' + body), "
+                        "X-ToothSeg-Timestamp: timestamp.",
                     },
                 },
             },
@@ -179,17 +180,12 @@ def _extension(up: Upload) -> str:
     return ext
 
 
-def _inspect(path: str, ext: str, max_faces: int) -> dict[str, Any]:
-    from toothseg.errors import ToothSegError
-    from toothseg.mesh_io import load_mesh
+def _inspect(path: str, ext: str, filename: str, max_faces: int) -> dict[str, Any]:
+    """Format and triangle count of the upload, in bounded memory (:mod:`service.sniff`);
+    the worker parses it."""
+    from service.sniff import inspect_upload
 
-    try:
-        mesh = load_mesh(path, file_type=ext, max_faces=max_faces)
-    except ToothSegError as exc:
-        raise ProblemError(
-            STATUS_OF_CODE.get(exc.code, 422), str(exc), code=exc.code, title=type(exc).__name__
-        ) from None
-    return {"n_vertices": int(mesh.n_vertices), "n_faces": int(mesh.n_faces), "format": mesh.source_format or ext}
+    return inspect_upload(path, ext, filename, max_faces)
 
 
 @router.post(
@@ -232,7 +228,7 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: Princi
         jaw, formats, callback = _validate_fields(ctx, up, kind)
         ext = _extension(up)
         assert up.path is not None
-        summary = await run_in_threadpool(_inspect, str(up.path), ext, settings.max_faces)
+        summary = await run_in_threadpool(_inspect, str(up.path), ext, up.filename or f"upload.{ext}", settings.max_faces)
         payload: list[Any] = [up.sha256, jaw, formats, callback]
         if kind != "segment":  # the same key on another collection is another payload
             payload.append(kind)

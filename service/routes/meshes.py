@@ -345,12 +345,25 @@ async def put_labels(
 def _save_labels(ctx: ServiceContext, mesh_id: str, entry: CachedContext, body: LabelsRequest) -> dict[str, Any]:
     import numpy as np
 
+    from service.schemas import LOWER_FDI, UPPER_FDI
     from toothseg import __version__
     from toothseg.errors import ToothSegError
     from toothseg.partition import merge_labels
 
     pctx = entry.ctx
     n = int(pctx.n_input_vertices)
+    wrong = sorted(
+        t.fdi for t in body.teeth
+        if (pctx.jaw == "lower" and t.fdi in UPPER_FDI) or (pctx.jaw == "upper" and t.fdi in LOWER_FDI)
+    )
+    if wrong:
+        raise ProblemError(
+            422,
+            f"tooth {', '.join(map(str, wrong))} is not in the {pctx.jaw} jaw, and mesh {mesh_id} is a "
+            f"{pctx.jaw} jaw ({'31-38, 41-48' if pctx.jaw == 'lower' else '11-18, 21-28'})",
+            code="validation-error",
+            jaw=pctx.jaw,
+        )
     base = None
     if body.keep_automatic:
         base = pctx.input_auto_labels()  # per input vertex, as the model labelled them
