@@ -32,8 +32,8 @@ from service.problems import ProblemError
 
 #: read size of the streaming scans (bytes)
 CHUNK = 1 << 20
-#: longest text line accepted (bytes)
-MAX_LINE = 1 << 20
+#: longest text line accepted (bytes): a face line of 16 MiB has millions of corners
+MAX_LINE = 16 << 20
 #: largest PLY header / GLB JSON chunk read (bytes)
 MAX_HEADER = 1 << 16
 MAX_GLB_JSON = 64 << 20
