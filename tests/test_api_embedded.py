@@ -174,6 +174,21 @@ def test_problem_documents(server: ServerProcess, client: httpx.Client, scans, t
     junk.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
     doc = assert_problem(upload(client, junk), 422)
     assert doc["type"].rsplit("/", 1)[1] in ("mesh-format", "invalid-mesh")
+    # a scan that passes the upload checks but does not parse fails its job, with the same
+    # problem document and the user's file name (never the stored file's)
+    garbled = tmp_path / "garbled.ply"
+    garbled.write_bytes(
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        b"element face 1\nproperty list uchar int vertex_indices\nend_header\na b c\n1 0 0\n0 1 0\n3 0 1 2\n"
+    )
+    r = upload(client, garbled, filename="Patient 12 lower.ply")
+    assert r.status_code == 202, r.text
+    assert r.json()["input"]["n_faces"] == 1 and r.json()["input"]["n_vertices"] == 3
+    failed = poll(client, r.json()["id"])
+    assert failed["state"] == "failed" and failed["error"]["type"].endswith("/mesh-format"), failed
+    assert "Patient 12 lower.ply" in failed["error"]["detail"] and "scan.ply" not in failed["error"]["detail"]
+    # auth is off on this server: the OpenAPI document declares no bearer scheme
+    assert "bearerAuth" not in client.get("/openapi.json").text
     # 422: form validation
     assert_problem(upload(client, scans["tiny"], jaw="middle"), 422, "validation-error")
     assert_problem(upload(client, scans["tiny"], formats="json,obj"), 422, "validation-error")

@@ -3,6 +3,8 @@ job, retention (TTL + sweeper), and restarts that lose no job (queued and runnin
 
 from __future__ import annotations
 
+import json
+import os
 import signal
 import time
 from pathlib import Path
@@ -11,9 +13,30 @@ import httpx
 import pytest
 
 from service.settings import hash_api_key
-from service.testing import ServerProcess, model_for_tests, poll, upload, write_scan
+from service.store import open_store
+from service.testing import CallbackSink, ServerProcess, model_for_tests, poll, upload, write_scan
+from worker.callbacks import verify
 
 KEY = "test-key-0123456789"
+SECRET = "lifecycle-callback-secret"
+CALLBACKS = {"TOOTHSEG_CALLBACK_ALLOWLIST": "127.0.0.1", "TOOTHSEG_CALLBACK_SECRET": SECRET,
+             "TOOTHSEG_CALLBACK_BACKOFF_S": 0.2}
+
+
+def wait_callback(c: httpx.Client, sink: CallbackSink, jid: str, state: str) -> dict:
+    """The one callback of job ``jid``, once delivered; checks there is exactly one, signed."""
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and c.get(f"/v1/jobs/{jid}").json()["callback"]["state"] == "pending":
+        time.sleep(0.1)
+    assert c.get(f"/v1/jobs/{jid}").json()["callback"]["state"] == "delivered"
+    time.sleep(1.0)  # a few pump ticks more: still one
+    mine = [q for q in sink.requests if json.loads(q["body"])["job"]["id"] == jid]
+    assert len(mine) == 1, mine
+    q = mine[0]
+    assert verify(q["body"], q["headers"]["x-toothseg-timestamp"], q["headers"]["x-toothseg-signature"], SECRET)
+    doc = json.loads(q["body"])
+    assert doc["event"] == "job.finished" and doc["job"]["state"] == state
+    return doc
 
 
 def assert_problem(r: httpx.Response, status: int, code: str | None = None) -> dict:
@@ -165,17 +188,21 @@ def test_embedded_time_limit_fails_job_and_respawns_worker(env: dict, tmp_path: 
     process is killed and replaced, and the next job still runs."""
     # 200k faces take well over 0.5 s on any machine (load + repair + map alone)
     huge = write_scan(tmp_path / "huge.ply", n_faces=200000, seed=9)
+    sink = CallbackSink()
     srv = ServerProcess(
         {**env["env"], "TOOTHSEG_WORKERS": 1, "TOOTHSEG_AUTH_ENABLED": "false",
-         "TOOTHSEG_TASK_SOFT_TIME_LIMIT_S": 0.25, "TOOTHSEG_TASK_TIME_LIMIT_S": 0.5},
+         "TOOTHSEG_TASK_SOFT_TIME_LIMIT_S": 0.25, "TOOTHSEG_TASK_TIME_LIMIT_S": 0.5, **CALLBACKS},
         env["dir"] / "tl.log",
     )
     srv.start()
     try:
         with httpx.Client(base_url=srv.url, timeout=30) as c:
-            job = poll(c, upload(c, huge).json()["id"], timeout_s=60)
+            job = poll(c, upload(c, huge, callback_url=sink.url).json()["id"], timeout_s=60)
             assert job["state"] == "failed", job
             assert job["error"]["type"].endswith("/time-limit") and "0.5 s" in job["error"]["detail"]
+            # the time limit is a terminal state like any other: exactly one callback (item 7)
+            doc = wait_callback(c, sink, job["id"], "failed")
+            assert doc["job"]["error"]["type"].endswith("/time-limit")
             srv.wait("/readyz", timeout_s=60)  # a fresh worker process took over
             nxt = poll(c, upload(c, env["scan"]).json()["id"], timeout_s=60)
             assert nxt["state"] in ("succeeded", "failed"), nxt
@@ -183,3 +210,42 @@ def test_embedded_time_limit_fails_job_and_respawns_worker(env: dict, tmp_path: 
                 assert nxt["error"]["type"].endswith("/time-limit")
     finally:
         srv.stop()
+        sink.close()
+
+
+def test_api_reaper_fails_the_job_of_a_hung_worker(env: dict, tmp_path: Path) -> None:
+    """Item 9: a worker that stops sending heartbeats (here: SIGSTOP, so it never exits and the
+    pool supervisor sees nothing) has its job taken back by the API's reaper, failed as
+    worker-lost after TOOTHSEG_MAX_ATTEMPTS=1, with its callback (item 7)."""
+    sink = CallbackSink()
+    data = tmp_path / "data"
+    srv = ServerProcess(
+        {**env["env"], "TOOTHSEG_DATA_DIR": data, "TOOTHSEG_WORKERS": 1, "TOOTHSEG_AUTH_ENABLED": "false",
+         "TOOTHSEG_MAX_ATTEMPTS": 1, "TOOTHSEG_WORKER_HEARTBEAT_S": 0.3, "TOOTHSEG_WORKER_DEAD_AFTER_S": 1.5,
+         **CALLBACKS},
+        tmp_path / "reap.log",
+    )
+    srv.start()
+    pid = None
+    store = open_store(f"sqlite:///{data / 'jobs.sqlite3'}")
+    try:
+        with httpx.Client(base_url=srv.url, timeout=30) as c:
+            jid = upload(c, env["large"], callback_url=sink.url).json()["id"]
+            job = poll(c, jid, until=("running", "succeeded", "failed"), interval_s=0.02)
+            assert job["state"] == "running", job
+            (pid,) = [int(w["pid"]) for w in store.workers()]
+            os.kill(pid, signal.SIGSTOP)
+            job = poll(c, jid, timeout_s=30)
+            assert job["state"] == "failed", job
+            assert job["error"]["type"].endswith("/worker-lost") and "heartbeats" in job["error"]["detail"]
+            wait_callback(c, sink, jid, "failed")
+            os.kill(pid, signal.SIGCONT)  # the worker wakes up: its late writes are refused (CAS)
+            pid = None
+            time.sleep(2.0)
+            assert c.get(f"/v1/jobs/{jid}").json()["state"] == "failed"
+    finally:
+        if pid is not None:
+            os.kill(pid, signal.SIGCONT)
+        store.close()
+        srv.stop()
+        sink.close()

@@ -171,6 +171,10 @@ def test_bad_clicks_and_bodies_are_422(client: httpx.Client, mesh, jaw) -> None:
         {"points": [a[:2], b[:2]]},
         {"points": [["x", 1, 2], b]},
         {"points": [a, b], "refine_lingual": "maybe"},
+        {"points": [a, b], "refine_lingual": "yes"},  # no string coercion (issue 15, item 10)
+        {"points": [a, b], "refine_lingual": 1},
+        {"points": [[str(a[0]), a[1], a[2]], b]},
+        {"points": [[True, a[1], a[2]], b]},
         {"points": [a, b], "colour": "red"},
         {},
         [a, b],
@@ -281,8 +285,17 @@ def test_labels_merge_overlap_and_get(server: ServerProcess, client: httpx.Clien
         [{"fdi": 19, "vertices": [1, 2]}],
         [{"fdi": 44, "vertices": [n]}],
         [{"fdi": 44, "vertices": [1]}, {"fdi": 44, "vertices": [2]}],
+        [{"fdi": 11, "vertices": [1, 2]}],  # an upper tooth on this lower jaw
+        [{"fdi": 44, "vertices": [1]}, {"fdi": 26, "vertices": [2]}],
+        [{"fdi": 40, "vertices": [1]}],
+        [{"fdi": "44", "vertices": [1]}],
+        [{"fdi": 44, "vertices": ["1"]}],
     ):
         assert_problem(client.put(f"/v1/meshes/{mid}/labels", json={"teeth": bad}), 422)
+    doc = assert_problem(client.put(f"/v1/meshes/{mid}/labels", json={"teeth": [{"fdi": 11, "vertices": [1]}]}),
+                         422, "validation-error")
+    assert "lower jaw" in doc["detail"]
+    assert_problem(client.put(f"/v1/meshes/{mid}/labels", json={"teeth": teeth, "keep_automatic": "no"}), 422)
     for body in ({"teeth": [{"fdi": 44, "vertices": [-1]}]}, {"teeth": [{"fdi": 44}]}, {"teeth": "all"}, {}):
         assert_problem(client.put(f"/v1/meshes/{mid}/labels", json=body), 422, "validation-error")
     assert client.get(f"/v1/meshes/{mid}/labels").content == before

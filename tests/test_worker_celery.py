@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import struct
@@ -138,3 +139,66 @@ def test_cancel_queued_in_scale_out(stack) -> None:
         time.sleep(1.0)  # the canceled job's message is consumed and skipped
         assert c.get(f"/v1/jobs/{b}").json()["state"] == "canceled"
         assert os.path.exists(stack["env"]["TOOTHSEG_DATA_DIR"] / "jobs" / a / "result.json")
+
+
+def test_api_reaps_and_calls_back_when_no_worker_is_alive(tmp_path) -> None:
+    """Items 7 and 9 in scale-out mode: the only Celery worker is SIGKILLed mid-job, no worker is
+    left, and the API's own reaper fails the job (worker-lost, TOOTHSEG_MAX_ATTEMPTS=1) instead of
+    leaving it running; its callback, and that of a job canceled while queued, are sent by the
+    API's callback pump, exactly once each."""
+    from service.testing import CallbackSink
+    from worker.callbacks import verify
+
+    r = redis_or_skip(REDIS_DB)
+    secret = "celery-callback-secret-0123"
+    prefix = f"tsreap-{uuid.uuid4().hex[:8]}:"
+    env = {
+        "TOOTHSEG_BROKER_URL": f"redis://127.0.0.1:6379/{REDIS_DB}",
+        "TOOTHSEG_REDIS_PREFIX": prefix,
+        "TOOTHSEG_DATA_DIR": tmp_path / "data",
+        "TOOTHSEG_MODEL_PATH": model_for_tests(tmp_path),
+        "TOOTHSEG_WORKER_HEARTBEAT_S": 0.5,
+        "TOOTHSEG_WORKER_DEAD_AFTER_S": 2,
+        "TOOTHSEG_MAX_ATTEMPTS": 1,
+        "TOOTHSEG_CALLBACK_ALLOWLIST": "127.0.0.1",
+        "TOOTHSEG_CALLBACK_SECRET": secret,
+        "TOOTHSEG_CALLBACK_BACKOFF_S": 0.2,
+    }
+    sink = CallbackSink()
+    api = ServerProcess(env, tmp_path / "api.log")
+    api.start(wait_ready=False)
+    worker = CeleryWorkerProcess(env, tmp_path / "worker.log", name=f"r-{uuid.uuid4().hex[:6]}").start()
+    big = write_scan(tmp_path / "big.ply", n_faces=40000, seed=21)
+    small = write_scan(tmp_path / "small.ply", n_faces=3000, seed=22)
+    try:
+        api.wait("/readyz", timeout_s=90)
+        with httpx.Client(base_url=api.url, timeout=30) as c:
+            jid = upload(c, big, callback_url=sink.url).json()["id"]
+            job = poll(c, jid, until=("running", "succeeded", "failed"), interval_s=0.02, timeout_s=90)
+            assert job["state"] == "running", job
+            worker.kill(signal.SIGKILL)
+            job = poll(c, jid, timeout_s=30, interval_s=0.2)
+            assert job["state"] == "failed" and job["error"]["type"].endswith("/worker-lost"), job
+            queued = upload(c, small, callback_url=sink.url).json()["id"]
+            assert c.delete(f"/v1/jobs/{queued}").json()["state"] == "canceled"
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and any(
+                c.get(f"/v1/jobs/{j}").json()["callback"]["state"] == "pending" for j in (jid, queued)
+            ):
+                time.sleep(0.2)
+            time.sleep(1.5)
+            states = {}
+            for q in sink.requests:
+                doc = json.loads(q["body"])
+                assert verify(q["body"], q["headers"]["x-toothseg-timestamp"], q["headers"]["x-toothseg-signature"],
+                              secret)
+                states.setdefault(doc["job"]["id"], []).append(doc["job"]["state"])
+            assert states == {jid: ["failed"], queued: ["canceled"]}, states
+            assert c.get(f"/v1/jobs/{jid}").json()["callback"]["state"] == "delivered"
+    finally:
+        worker.kill(signal.SIGKILL)
+        api.stop()
+        sink.close()
+        for k in r.scan_iter(match=prefix + "*", count=500):
+            r.delete(k)
+        r.close()
