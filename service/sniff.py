@@ -38,13 +38,6 @@ MAX_LINE = 16 << 20
 MAX_HEADER = 1 << 16
 MAX_GLB_JSON = 64 << 20
 
-_PLY_TYPES = {
-    "char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
-    "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8,
-}
-_NP_INT = {1: "u1", 2: "u2", 4: "u4"}
-
-
 def _bad(name: str, detail: str, code: str = "mesh-format") -> ProblemError:
     title = {"mesh-format": "MeshFormatError", "invalid-mesh": "InvalidMeshError",
              "mesh-too-large": "MeshTooLargeError"}.get(code)
@@ -70,17 +63,6 @@ def too_many(name: str, n: int, max_faces: int, at_least: bool = False) -> Probl
         f"max_faces={max_faces}",
         code="mesh-too-large",
     )
-
-
-def _lines(fh: IO[bytes], name: str) -> Any:
-    """The file's lines (without the newline), each at most :data:`MAX_LINE` bytes."""
-    while True:
-        line = fh.readline(MAX_LINE + 1)
-        if not line:
-            return
-        if len(line) > MAX_LINE:
-            raise _bad(name, f"a line is longer than {MAX_LINE} bytes; this is not a scan")
-        yield line.rstrip(b"\r\n")
 
 
 def _sniff(head: bytes, size: int) -> str | None:
@@ -164,181 +146,219 @@ def _stl(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tu
     return budget.n, None
 
 
+# --------------------------------------------------------------------------- text lines
+
+
+def _encoding(fh: IO[bytes]) -> str:
+    """The codec :func:`toothseg.mesh_io.load_mesh` decodes a text file with: UTF-8 if the whole
+    file is valid UTF-8, else Latin-1 (checked in one streaming pass)."""
+    import codecs
+
+    fh.seek(0)
+    dec = codecs.getincrementaldecoder("utf-8")("strict")
+    try:
+        while chunk := fh.read(CHUNK):
+            dec.decode(chunk)
+        dec.decode(b"", final=True)
+    except UnicodeDecodeError:
+        return "latin-1"
+    return "utf-8"
+
+
+def _text_lines(fh: IO[bytes], name: str, start: int = 0, encoding: str = "utf-8") -> Any:
+    """The lines of the text from byte ``start`` on, split as ``str.splitlines`` splits them
+    (every Unicode line break, as the parsers do), each at most :data:`MAX_LINE` characters."""
+    import codecs
+
+    fh.seek(start)
+    dec = codecs.getincrementaldecoder(encoding)("strict")
+    carry = ""
+    while True:
+        chunk = fh.read(CHUNK)
+        text = carry + dec.decode(chunk, final=not chunk)
+        if not chunk:
+            if text:
+                yield from text.splitlines()
+            return
+        parts = text.splitlines(keepends=True)
+        last = parts[-1] if parts else ""
+        # an unfinished last line, or one ending in CR (maybe half a CRLF), waits for the next chunk
+        carry = parts.pop() if last and (last.endswith("\r") or last.splitlines()[0] == last) else ""
+        if len(carry) > MAX_LINE:
+            raise _bad(name, f"a line is longer than {MAX_LINE} characters; this is not a scan")
+        for part in parts:
+            yield part.splitlines()[0]
+
+
+def _decoded_lines(fh: IO[bytes], name: str, fmt: str, head: bytes, start: int = 0, strict_utf8: bool = False) -> Any:
+    if b"\x00" in head:
+        raise _bad(name, f"{fmt.upper()} files are text, but this content is binary")
+    encoding = _encoding(fh)
+    if strict_utf8 and encoding != "utf-8":
+        raise _bad(name, f"{fmt.upper()} text is not valid UTF-8")
+    return _text_lines(fh, name, start, encoding)
+
+
 # --------------------------------------------------------------------------- PLY
+#
+# The PLY parser is trimesh's: it reads the header line by line (an element line names an
+# element and its count, a property line a scalar or a list; a repeated element replaces the
+# first one in place), then
+#   - ASCII: one text line per record, every record a line of its element;
+#   - binary: every record of an element with the list lengths of its *first* record, and
+#     the file must have exactly the size that implies.
+# The counts below follow the same rules, so they are what the parser will produce.
+
+_PLY_SIZES = {"char": 1, "uchar": 1, "short": 2, "ushort": 2, "int": 4, "int8": 1, "int16": 2, "int32": 4,
+              "int64": 8, "uint": 4, "uint8": 1, "uint16": 2, "uint32": 4, "uint64": 8, "float": 4,
+              "float16": 2, "float32": 4, "float64": 8, "double": 8}
+_NP_UINT = {1: "u1", 2: "u2", 4: "u4", 8: "u8"}
 
 
-def _ply(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tuple[int, int | None]:
-    if not (head.startswith(b"ply\n") or head.startswith(b"ply\r")):
+def _ply_header(fh: IO[bytes], name: str) -> tuple[str, dict[str, dict[str, Any]], int]:
+    """(format line, elements {name: {count, props: {field: (size,) | (count size, item size)}}},
+    byte offset of the data)."""
+    fh.seek(0)
+    if b"ply" not in fh.readline(1024).lower():
         raise _bad(name, "not a PLY file: PLY files start with the magic line 'ply'")
-    m = re.search(rb"end_header\r?\n", head)
-    if m is None:
-        raise _bad(name, f"PLY header has no 'end_header' line within {MAX_HEADER} bytes")
-    header = head[: m.end()].decode("latin-1")
-    start = m.end()
-    fmt = None
-    elements: list[dict[str, Any]] = []
-    for line in header.splitlines()[1:]:
-        words = line.split()
-        if not words or words[0] in ("comment", "obj_info", "end_header"):
-            continue
-        if words[0] == "format" and len(words) >= 2:
-            fmt = words[1]
-        elif words[0] == "element" and len(words) == 3:
+    encoding = fh.readline(1024).decode("utf-8", "replace").strip().lower()
+    elements: dict[str, dict[str, Any]] = {}
+    current: str | None = None
+    while True:
+        if fh.tell() > MAX_HEADER:
+            raise _bad(name, f"PLY header has no 'end_header' line within {MAX_HEADER} bytes")
+        raw = fh.readline(MAX_HEADER)
+        if not raw:
+            raise _bad(name, "PLY header is truncated: no 'end_header' line")
+        words = raw.decode("utf-8", "replace").strip().split()
+        if "end_header" in words:
+            break
+        if not words:
+            raise _bad(name, "PLY header has an empty line")
+        if "element" in words[0]:
+            if len(words) != 3:
+                raise _bad(name, f"PLY element line {' '.join(words)[:60]!r} is malformed")
             try:
                 count = int(words[2])
             except ValueError:
                 raise _bad(name, f"PLY element {words[1]!r} has a non-integer count") from None
             if count < 0:
                 raise _bad(name, f"PLY element {words[1]!r} has a negative count")
-            elements.append({"name": words[1], "count": count, "props": []})
-        elif words[0] == "property" and elements:
-            elements[-1]["props"].append(words[1:])
-        else:
-            raise _bad(name, f"PLY header line {line.strip()[:60]!r} is not understood")
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise _bad(name, f"PLY format {fmt!r} is not ascii, binary_little_endian or binary_big_endian")
-    byname = {e["name"]: e for e in elements}
-    n_vertices = byname.get("vertex", {}).get("count")
-    face = byname.get("face")
+            current = words[1]
+            elements[current] = {"count": count, "props": {}}
+        elif "property" in words[0]:
+            if current is None:
+                raise _bad(name, "PLY property before any element")
+            if len(words) < 3:
+                raise _bad(name, f"PLY property line {' '.join(words)[:60]!r} is malformed")
+            if len(words) == 3:
+                if words[1] not in _PLY_SIZES:
+                    raise _bad(name, f"PLY property type {words[1]!r} is unknown")
+                elements[current]["props"][words[2]] = (_PLY_SIZES[words[1]],)
+            elif "list" in words[1]:
+                if len(words) != 5 or words[2] not in _PLY_SIZES or words[3] not in _PLY_SIZES:
+                    raise _bad(name, f"PLY list property {' '.join(words)[:60]!r} is malformed")
+                elements[current]["props"][words[4]] = (_PLY_SIZES[words[2]], _PLY_SIZES[words[3]])
+    return encoding, elements, fh.tell()
+
+
+def _ply(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tuple[int, int | None]:
+    encoding, elements, start = _ply_header(fh, name)
+    n_vertices = elements.get("vertex", {}).get("count")
+    face = elements.get("face")
     if face is None or face["count"] == 0:
         return 0, n_vertices
     if face["count"] > max_faces:  # every face is at least one triangle
         raise too_many(name, face["count"], max_faces, at_least=True)
-    lists = [i for i, p in enumerate(face["props"]) if p and p[0] == "list"]
-    if not lists:
-        raise _bad(name, "PLY face element has no list property")
-    if fmt == "ascii":
-        return _ply_ascii_faces(fh, start, elements, face, name, max_faces), n_vertices
-    return _ply_binary_faces(fh, start, size, elements, face, fmt, name, max_faces), n_vertices
+    key = next((k for k, p in face["props"].items() if len(p) == 2 and "vertex_ind" in k), None)
+    if key is None:
+        raise _bad(name, "PLY face element has no 'vertex_indices' list property")
+    if "ascii" in encoding:
+        return _ply_ascii_faces(fh, head, start, elements, name, max_faces), n_vertices
+    return _ply_binary_faces(fh, start, size, elements, key, "big" in encoding, name, max_faces), n_vertices
 
 
 def _ply_ascii_faces(
-    fh: IO[bytes], start: int, elements: list[dict[str, Any]], face: dict[str, Any], name: str, max_faces: int
+    fh: IO[bytes], head: bytes, start: int, elements: dict[str, dict[str, Any]], name: str, max_faces: int
 ) -> int:
-    fh.seek(start)
-    lines = _lines(fh, name)
-    for e in elements:
-        if e is face:
+    lines = _decoded_lines(fh, name, "ply", b"", start, strict_utf8=True)
+    for ename, e in elements.items():
+        if ename == "face":
             break
         for _ in range(e["count"]):
             if next(lines, None) is None:
-                raise _bad(name, f"PLY file is truncated in its {e['name']!r} element")
+                raise _bad(name, f"PLY file is truncated in its {ename!r} element")
     budget = _Budget(name, max_faces)
-    for _ in range(face["count"]):
+    for _ in range(elements["face"]["count"]):
         line = next(lines, None)
         if line is None:
             raise _bad(name, "PLY file is truncated in its face element")
-        tokens = line.split()
-        if not tokens:
-            continue
-        try:
-            k = int(tokens[0])
-        except ValueError:
-            raise _bad(name, "PLY face line does not start with its corner count") from None
-        budget.add(max(0, min(k, len(tokens) - 1) - 2))
+        budget.add(max(0, len(line.split()) - 3))  # k corners need k + 1 numbers: k - 2 <= numbers - 3
     return budget.n
-
-
-def _scalar_size(prop: list[str], name: str) -> int:
-    if len(prop) != 2 or prop[0] not in _PLY_TYPES:
-        raise _bad(name, f"PLY property {' '.join(prop)!r} has an unknown type")
-    return _PLY_TYPES[prop[0]]
 
 
 def _ply_binary_faces(
-    fh: IO[bytes], start: int, size: int, elements: list[dict[str, Any]], face: dict[str, Any],
-    fmt: str, name: str, max_faces: int,
+    fh: IO[bytes], start: int, size: int, elements: dict[str, dict[str, Any]], key: str, big: bool,
+    name: str, max_faces: int,
 ) -> int:
+    endian = ">" if big else "<"
     offset = start
-    for e in elements:
-        if e is face:
-            break
-        if any(p and p[0] == "list" for p in e["props"]):
-            # an element with lists before the faces: its size is unknown without walking it;
-            # the worker's parser checks it.  Bound by the face count instead.
-            return int(face["count"])
-        offset += e["count"] * sum(_scalar_size(p, name) for p in e["props"])
-    if offset > size:
-        raise _bad(name, "PLY file is truncated before its face element")
-    if len(face["props"]) != 1 or len(face["props"][0]) != 4:
-        return int(face["count"])  # faces with extra properties: bounded by the declared count
-    _, ctype, itype, _ = face["props"][0]
-    if ctype not in _PLY_TYPES or itype not in _PLY_TYPES or _PLY_TYPES[ctype] not in _NP_INT:
-        raise _bad(name, "PLY face list has an unknown type")
-    csize, isize = _PLY_TYPES[ctype], _PLY_TYPES[itype]
-    endian = "<" if fmt == "binary_little_endian" else ">"
-    cdtype = np.dtype(endian + _NP_INT[csize])
-    n = int(face["count"])
-    # fast path: every face has the same corner count k (checked, vectorised, on a memory map)
-    fh.seek(offset)
-    first = fh.read(csize)
-    if len(first) < csize:
-        raise _bad(name, "PLY file is truncated in its face element")
-    k = int(np.frombuffer(first, cdtype)[0])
-    stride = csize + k * isize
-    if k >= 3 and offset + n * stride <= size:
-        mm = np.memmap(fh, dtype=np.uint8, mode="r", offset=offset, shape=(n * stride,))
-        counts = np.ascontiguousarray(mm.reshape(n, stride)[:, :csize]).view(cdtype).ravel()
-        same = bool(np.all(counts == k))
-        del mm, counts
-        if same:
-            total = n * (k - 2)
-            if total > max_faces:
-                raise too_many(name, total, max_faces)
-            return total
-    # general polygons: walk the records (at most max_faces of them, see _ply)
-    budget = _Budget(name, max_faces)
-    fh.seek(offset)
-    buf = b""
-    pos = 0
-    for _ in range(n):
-        if len(buf) - pos < csize:
-            buf = buf[pos:] + fh.read(CHUNK)
-            pos = 0
-            if len(buf) < csize:
-                raise _bad(name, "PLY file is truncated in its face element")
-        k = int(np.frombuffer(buf, cdtype, count=1, offset=pos)[0])
-        pos += csize + k * isize
-        budget.add(max(0, k - 2))
-        while pos > len(buf):  # skip the indices, reading on as needed
-            more = fh.read(CHUNK)
-            if not more:
-                raise _bad(name, "PLY file is truncated in its face element")
-            pos -= len(buf)
-            buf = more
-    return budget.n
+    corners = 0
+    for ename, e in elements.items():
+        record = 0
+        for field, prop in e["props"].items():
+            if len(prop) == 1:
+                record += prop[0]
+                continue
+            csize, isize = prop
+            fh.seek(offset + record)
+            blob = fh.read(csize)
+            if len(blob) < csize:
+                raise _bad(name, f"PLY file is truncated in its {ename!r} element")
+            k = int(np.frombuffer(blob, np.dtype(endian + _NP_UINT[csize]))[0])
+            if ename == "face" and field == key:
+                corners = k
+            record += csize + k * isize
+        offset += e["count"] * record
+        if offset > size:
+            raise _bad(name, f"PLY file is truncated: its {ename!r} element needs more bytes than the file has")
+    if offset != size:
+        raise _bad(name, f"PLY file has {size} bytes, its header and first records imply {offset}")
+    total = elements["face"]["count"] * max(0, corners - 2)
+    if total > max_faces:
+        raise too_many(name, total, max_faces)
+    return total
 
 
 # --------------------------------------------------------------------------- OBJ, OFF
 
 
 def _obj(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tuple[int, int | None]:
-    if b"\x00" in head:
-        raise _bad(name, "OBJ files are text, but this content is binary")
     budget = _Budget(name, max_faces)
     n_vertices = 0
-    for line in _lines(fh, name):
-        s = line.lstrip()
-        if s[:2] == b"v " or s[:2] == b"v\t":
+    for line in _decoded_lines(fh, name, "obj", head):
+        kind = line[:2]
+        if kind in ("v ", "v\t"):
             n_vertices += 1
-        elif s[:2] == b"f " or s[:2] == b"f\t":
-            budget.add(max(0, len(s.split()) - 3))  # "f a b c d" -> 2 triangles
+        elif kind in ("f ", "f\t"):
+            body = _SLASHES.sub("", line[2:].split("#", 1)[0])
+            budget.add(max(0, len(body.split()) - 2))  # "f a b c d" -> 2 triangles
     return budget.n, n_vertices
 
 
-def _off(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tuple[int, int | None]:
-    if b"\x00" in head:
-        raise _bad(name, "OFF files are text, but this content is binary")
+_SLASHES = re.compile(r"/\S*")
 
+
+def _off(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tuple[int, int | None]:
     def tokens() -> Any:
-        for line in _lines(fh, name):
-            body = line.split(b"#", 1)[0].split()
+        for line in _decoded_lines(fh, name, "off", head):
+            body = line.split("#", 1)[0].strip()
             if body:
-                yield body
+                yield body.split()
 
     lines = tokens()
     first = next(lines, None)
-    if first is None or not re.match(rb"^(ST)?C?N?4?OFF$", first[0]):
+    if first is None or not re.match(r"^(ST)?C?N?4?OFF\b", " ".join(first)):
         raise _bad(name, "not an OFF file: OFF files start with the keyword 'OFF'")
     counts = first[1:] or next(lines, None)
     try:

@@ -255,3 +255,41 @@ class CallbackSink:
     def close(self) -> None:
         self.server.shutdown()
         self.server.server_close()
+
+
+def fuzz_seeds() -> dict[str, bytes]:
+    """Seed corpus of the mesh-parser fuzzers: one small open mesh in every format and encoding
+    (STL binary and ASCII, PLY binary and ASCII, OBJ, OFF, GLB), plus polygon (quad) variants of
+    the formats that have polygons.  Keys are ``<format>-<variant>``; the format is the part
+    before the dash."""
+    import numpy as np
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=1, radius=20.0)
+    keep = sphere.vertices[sphere.faces].mean(axis=1)[:, 2] > -5.0  # open it: a cap, like a scan
+    mesh = trimesh.Trimesh(sphere.vertices, sphere.faces[keep], process=False)
+
+    def text(x: Any) -> bytes:
+        return x if isinstance(x, bytes) else str(x).encode()
+
+    seeds = {
+        "stl-binary": text(mesh.export(file_type="stl")),
+        "stl-ascii": text(mesh.export(file_type="stl_ascii")),
+        "ply-binary": text(trimesh.exchange.ply.export_ply(mesh, encoding="binary")),
+        "ply-ascii": text(trimesh.exchange.ply.export_ply(mesh, encoding="ascii")),
+        "obj-tri": text(mesh.export(file_type="obj")),
+        "off-tri": text(mesh.export(file_type="off")),
+        "glb-tri": text(mesh.export(file_type="glb")),
+    }
+    grid = np.array([[x, y, 0.0] for y in range(4) for x in range(4)])
+    quads = [[y * 4 + x, y * 4 + x + 1, (y + 1) * 4 + x + 1, (y + 1) * 4 + x] for y in range(3) for x in range(3)]
+    seeds["obj-quad"] = ("".join(f"v {a:g} {b:g} {c:g}\n" for a, b, c in grid)
+                         + "".join("f " + " ".join(str(i + 1) for i in q) + "\n" for q in quads)).encode()
+    seeds["off-quad"] = (f"OFF\n{len(grid)} {len(quads)} 0\n" + "".join(f"{a:g} {b:g} {c:g}\n" for a, b, c in grid)
+                         + "".join("4 " + " ".join(map(str, q)) + "\n" for q in quads)).encode()
+    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(grid)}\nproperty float x\nproperty float y\n"
+            f"property float z\nelement face {len(quads)}\nproperty list uchar int vertex_indices\nend_header\n")
+    seeds["ply-quad"] = head.encode() + grid.astype("<f4").tobytes() + b"".join(
+        bytes([4]) + np.asarray(q, "<i4").tobytes() for q in quads
+    )
+    return seeds
