@@ -45,6 +45,7 @@ class GuardedH11Protocol(H11Protocol):
     """uvicorn's h11 protocol with a header timeout, a connection cap and problem+json 400s."""
 
     settings: ServiceSettings  # set by :func:`protocol_class`
+    max_connections: int  # the cap in force: ``settings.max_connections``, below the fd limit
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -54,10 +55,10 @@ class GuardedH11Protocol(H11Protocol):
     # --- connection cap and header timeout ------------------------------------------------------
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
-        if len(self.connections) > self.settings.max_connections:
-            self.logger.warning("connection cap (%d) reached; refusing a connection", self.settings.max_connections)
+        if len(self.connections) > self.max_connections:
+            self.logger.warning("connection cap (%d) reached; refusing a connection", self.max_connections)
             transport.write(_raw_problem(
-                503, f"the server has {self.settings.max_connections} open connections; retry later",
+                503, f"the server has {self.max_connections} open connections; retry later",
                 "too-many-connections", [("retry-after", str(self.settings.retry_after_s))],
             ))
             transport.close()
@@ -109,20 +110,52 @@ class GuardedH11Protocol(H11Protocol):
             self.transport.close()
 
 
-def protocol_class(settings: ServiceSettings) -> type[GuardedH11Protocol]:
-    """:class:`GuardedH11Protocol` bound to ``settings``."""
-    return type("ToothSegH11Protocol", (GuardedH11Protocol,), {"settings": settings})
+#: file descriptors kept free of connections (store, logs, uploads, worker pipes)
+FD_RESERVE = 128
+
+
+def connection_cap(settings: ServiceSettings, raise_fd_limit: bool = False) -> int:
+    """``max_connections``, lowered if needed to stay :data:`FD_RESERVE` below the process's
+    file-descriptor limit (raised to its hard limit first when ``raise_fd_limit``), so the
+    cap, not ``EMFILE``, is what refuses a flood of connections."""
+    try:
+        import resource
+
+        soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+        if raise_fd_limit and soft != resource.RLIM_INFINITY and (hard == resource.RLIM_INFINITY or soft < hard):
+            target = 65536 if hard == resource.RLIM_INFINITY else min(hard, 65536)
+            if target > soft:
+                resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+                soft = target
+    except (ImportError, ValueError, OSError):
+        return int(settings.max_connections)
+    if soft == resource.RLIM_INFINITY:
+        return int(settings.max_connections)
+    return max(1, min(int(settings.max_connections), int(soft) - FD_RESERVE))
+
+
+def protocol_class(settings: ServiceSettings, max_connections: int | None = None) -> type[GuardedH11Protocol]:
+    """:class:`GuardedH11Protocol` bound to ``settings`` (and a connection cap)."""
+    cap = int(max_connections if max_connections is not None else settings.max_connections)
+    return type("ToothSegH11Protocol", (GuardedH11Protocol,), {"settings": settings, "max_connections": cap})
 
 
 def uvicorn_config(app: Any, settings: ServiceSettings, log_level: str = "info") -> Any:
     """The uvicorn ``Config`` of ``toothseg serve``."""
+    import logging
+
     import uvicorn
 
+    cap = connection_cap(settings, raise_fd_limit=True)
+    if cap < settings.max_connections:
+        logging.getLogger("toothseg.service").warning(
+            "connection cap lowered from %d to %d by the file-descriptor limit", settings.max_connections, cap
+        )
     return uvicorn.Config(
         app,
         host=settings.host,
         port=settings.port,
-        http=protocol_class(settings),  # type: ignore[arg-type]
+        http=protocol_class(settings, cap),  # type: ignore[arg-type]
         log_level=log_level,
         access_log=log_level == "debug",
         timeout_graceful_shutdown=10,

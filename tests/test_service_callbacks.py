@@ -117,3 +117,19 @@ def test_deliver_gives_up_on_client_error_disallowed_host_and_empty_secret() -> 
     # nobody listening: transport errors are retried, then reported
     out = deliver("http://127.0.0.1:9/x", b"{}", SECRET, ["127.0.0.1"], attempts=2, backoff_s=0.05, timeout_s=2)
     assert out["state"] == "failed" and out["attempts"] == 2 and out["last_error"]
+
+
+def test_the_receiver_snippet_in_the_docs_verifies() -> None:
+    """docs/SERVICE.md's verification snippet accepts a fresh delivery and refuses a stale one."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "SERVICE.md").read_text()
+    code = re.search(r"```python\n(import hashlib, hmac, time\n.*?)```", text, re.S)
+    assert code is not None
+    ns: dict = {}
+    exec(code.group(1), ns)  # noqa: S102 - our own documentation
+    body, now = b'{"event": "job.finished"}', int(time.time())
+    assert ns["verify"](body, str(now), sign(now, body, SECRET), SECRET)
+    assert not ns["verify"](body, str(now - 301), sign(now - 301, body, SECRET), SECRET)
+    assert not ns["verify"](body + b"x", str(now), sign(now, body, SECRET), SECRET)
