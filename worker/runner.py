@@ -144,7 +144,7 @@ def run_job(
     except JobCanceled:
         final = {"state": "canceled"}
     except Exception as exc:
-        final = {"state": "failed", "error": _problem_of(exc)}
+        final = {"state": "failed", "error": _problem_of(exc, job)}
         if final["error"]["status"] >= 500:
             log.error("job %s failed:\n%s", jid, traceback.format_exc())
     now = time.time()
@@ -217,6 +217,9 @@ def _run_segment(
     labels = sorted({int(v) for v in seg.labels.tolist() if v})
     return {
         "state": "succeeded",
+        # the exact counts of the parsed scan (the upload only counted them from the header)
+        "input": {**(job.get("input") or {}), "n_vertices": int(len(seg.labels)),
+                  "n_faces": int(len(seg.face_labels))},
         "result": {
             "jaw": seg.jaw,
             "n_teeth": len(labels),
@@ -304,6 +307,7 @@ def _run_mesh(
         teeth = [int(c) for c in np.unique(auto_labels) if c > 0]
     return {
         "state": "succeeded",
+        "input": {**(job.get("input") or {}), "n_vertices": int(mesh.n_vertices), "n_faces": int(mesh.n_faces)},
         "result": {
             "n_vertices": int(ctx.n_input_vertices),
             "n_faces": int(mesh.n_faces),
@@ -319,12 +323,24 @@ def _run_mesh(
     }
 
 
-def _problem_of(exc: Exception) -> dict[str, Any]:
+def _user_facing(message: str, job: Job) -> str:
+    """``message`` with the stored scan's path and name replaced by the user's file name."""
+    stored = str(job.get("scan_file") or "")
+    filename = str((job.get("input") or {}).get("filename") or "")
+    if not stored or not filename:
+        return message
+    for internal in sorted({stored, stored.rsplit("/", 1)[-1]}, key=len, reverse=True):
+        message = message.replace(internal, filename)
+    return message
+
+
+def _problem_of(exc: Exception, job: Job | None = None) -> dict[str, Any]:
     from toothseg.errors import ToothSegError
 
     if isinstance(exc, ToothSegError):
         status = STATUS_OF_CODE.get(exc.code, 422)
-        return problem(status, str(exc), code=exc.code, title=type(exc).__name__)
+        detail = _user_facing(str(exc), job) if job is not None else str(exc)
+        return problem(status, detail, code=exc.code, title=type(exc).__name__)
     name = type(exc).__name__
     if name in ("SoftTimeLimitExceeded", "TimeLimitExceeded"):
         return problem(500, "the job ran past the worker's time limit", code="time-limit", title="Time limit exceeded")
@@ -339,12 +355,25 @@ def callback_payload(job: Job, settings: ServiceSettings) -> bytes:
     return callback_body(public_job(job, (settings.public_url or "").rstrip("/")))
 
 
+def callback_lease_s(settings: ServiceSettings) -> float:
+    """How long a deliverer holds a claimed callback: every attempt timing out, every backoff,
+    plus a margin.  A deliverer that dies lets the callback become due again after this."""
+    n = int(settings.callback_attempts)
+    backoff = float(settings.callback_backoff_s) * (2 ** max(n - 1, 0) - 1)
+    return n * float(settings.callback_timeout_s) + backoff + 30.0
+
+
 def deliver_job_callback(job_id: str, store: JobStore, settings: ServiceSettings) -> dict[str, Any] | None:
-    """Deliver the finished-job callback (blocking, with retries) and record the outcome."""
+    """Deliver the callback of a finished job (blocking, with retries), record the outcome and
+    take it off the due list.  A callback already delivered or given up is not sent again."""
     from worker.callbacks import deliver
 
     job = store.get(job_id)
-    if job is None or not job.get("callback_url"):
+    if job is None or not job.get("callback_url") or job.get("state") not in ("succeeded", "failed", "canceled"):
+        store.callback_done(job_id)
+        return None
+    if (job.get("callback") or {}).get("state") in ("delivered", "failed"):
+        store.callback_done(job_id)  # done by a deliverer whose lease ran out: never twice
         return None
     outcome = deliver(
         job["callback_url"],
@@ -356,4 +385,5 @@ def deliver_job_callback(job_id: str, store: JobStore, settings: ServiceSettings
         settings.callback_timeout_s,
     )
     store.update(job_id, {"callback": outcome})
+    store.callback_done(job_id)
     return outcome
