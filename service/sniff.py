@@ -110,7 +110,7 @@ def inspect_upload(path: str | Path, ext: str, name: str, max_faces: int) -> dic
         if sniffed is not None and sniffed != ext:
             raise _bad(name, f"content looks like {sniffed.upper()}, not {ext.upper()} as its extension says")
         fh.seek(0)
-        counter = {"stl": _stl, "ply": _ply, "obj": _obj, "off": _off, "glb": _glb}[ext]
+        counter = {"stl": _stl, "ply": _ply, "obj": _obj, "off": _off, "glb": _glb, "vtp": _vtp}[ext]
         n_faces, n_vertices = counter(fh, head, size, name, max_faces)
     if n_faces == 0:
         raise _bad(name, "the mesh has no faces (a point cloud?)", code="invalid-mesh")
@@ -426,4 +426,31 @@ def _glb(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tu
         raise
     except (ValueError, KeyError, IndexError, TypeError, AttributeError):
         raise _bad(name, "GLB JSON chunk is malformed") from None
+    return n_tri, n_vert
+
+
+# --------------------------------------------------------------------------- VTP
+
+_PIECE = re.compile(rb"<Piece\b([^>]*)>")
+_ATTR = re.compile(rb"\b(NumberOfPoints|NumberOfPolys|NumberOfStrips)\s*=\s*[\"'](\d+)[\"']")
+
+
+def _vtp(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tuple[int, int | None]:
+    """Counts from the ``<Piece NumberOfPoints=... NumberOfPolys=...>`` tags of the XML header.
+
+    Polygons of more than three corners make more triangles than ``NumberOfPolys``;
+    the worker's full parse applies ``max_faces`` to what it really reads.
+    """
+    if not re.search(rb"<VTKFile\b[^>]*\btype\s*=\s*[\"']PolyData[\"']", head):
+        raise _bad(name, "not a VTK XML PolyData file: no <VTKFile type=\"PolyData\"> in its header")
+    pieces = _PIECE.findall(head)
+    if not pieces:
+        raise _bad(name, "VTP header has no <Piece> element in its first 64 KiB")
+    n_tri, n_vert = 0, 0
+    for attrs in pieces:
+        vals = {k.decode(): int(v) for k, v in _ATTR.findall(attrs)}
+        n_vert += vals.get("NumberOfPoints", 0)
+        n_tri += vals.get("NumberOfPolys", 0) + vals.get("NumberOfStrips", 0)
+        if n_tri > max_faces:
+            raise too_many(name, n_tri, max_faces, at_least=True)
     return n_tri, n_vert

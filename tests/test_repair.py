@@ -244,3 +244,13 @@ def test_all_real_scans_validate_and_repair_to_disk(iosseg_dir):
         assert (lab == 1).all()
         handles += sum(r.count for r in w.repairs if r.action == "cut_handles")
     assert handles > 0  # some real scans do have handles
+
+
+@pytest.mark.parametrize("scale", [0.0, 1.0])
+def test_degenerate_mesh_is_invalid_not_in_metres(scale):
+    # every vertex at one point: no size at all, which is no unit mistake
+    v = np.zeros((3000, 3)) + scale
+    f = np.arange(3000).reshape(-1, 3)
+    with pytest.raises(InvalidMeshError, match="degenerate") as exc:
+        validate_scan(Mesh(v, np.tile(f, (4, 1))))
+    assert "metres" not in str(exc.value)

@@ -404,6 +404,11 @@ def validate_scan(mesh: Mesh, edges: EdgeTopology | None = None) -> None:
     elen = np.sqrt(np.einsum("ij,ij->i", hev, hev))
     pos_len = elen[elen > 0]
     med_edge = float(np.median(pos_len)) if pos_len.size else 0.0
+    if diag == 0.0 or med_edge == 0.0:
+        raise InvalidMeshError(
+            "mesh is degenerate: all its faces have zero size (every vertex at one point "
+            "or every edge of zero length)"
+        )
     if diag < 1.0:
         raise UnitMismatchError(
             f"scan is {diag:.3g} units across, a jaw is ~40-90 mm: "
