@@ -129,7 +129,6 @@ def decimate_to_edge(
     faces: np.ndarray,
     edge_mm: float = PROXY_EDGE_MM,
     median_edge: float | None = None,
-    precluster: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Quadric decimation of a fine scan to a median edge of about ``edge_mm``.
 
@@ -165,34 +164,12 @@ def decimate_to_edge(
     target = max(4, int(round(len(f) * (med / edge_mm) ** 2)))
     if target >= len(f):
         return v.copy(), f.copy()
-    if precluster and med < 0.5 * edge_mm:
-        # vertex clustering on a grid of half the proxy edge first: quadric decimation
-        # then starts from a quarter of the faces or fewer (it costs in proportion)
-        v, f = _cluster(v, f, 0.5 * edge_mm)
-        target = min(target, len(f))
     # unused vertices would stay in the output; index the used ones only
     used, inv = np.unique(f, return_inverse=True)
     pv, pf = fast_simplification.simplify(
         v[used], inv.reshape(-1, 3).astype(np.int32), target_count=target
     )
     return np.asarray(pv, np.float64), np.asarray(pf, np.int64)
-
-
-def _cluster(v: np.ndarray, f: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
-    """Vertex clustering: one vertex (the mean) per occupied grid cell of size ``cell``."""
-    key = np.floor((v - v.min(axis=0)) / cell).astype(np.int64)
-    flat = (key[:, 0] * (key[:, 1].max() + 1) + key[:, 1]) * (key[:, 2].max() + 1) + key[:, 2]
-    _, cid = np.unique(flat, return_inverse=True)
-    cid = cid.reshape(-1)
-    k = int(cid.max()) + 1
-    cnt = np.bincount(cid, minlength=k).astype(np.float64)
-    cv = np.stack([np.bincount(cid, weights=v[:, c], minlength=k) for c in range(3)], axis=1) / cnt[:, None]
-    cf = cid[f]
-    ok = (cf[:, 0] != cf[:, 1]) & (cf[:, 1] != cf[:, 2]) & (cf[:, 2] != cf[:, 0])
-    cf = np.sort(cf[ok], axis=1)
-    _, first = np.unique(cf[:, 0] * k * k + cf[:, 1] * k + cf[:, 2], return_index=True)
-    keep = np.sort(first)
-    return cv, cid[f][ok][keep]
 
 
 def nearest_face(
