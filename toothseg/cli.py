@@ -219,6 +219,38 @@ def cmd_serve(rest: Sequence[str]) -> int:
     return int(serve_main(list(rest)) or 0)
 
 
+# --- toothseg ct (issue 13): CT / CBCT volume in, one closed mesh per tooth out -------------
+def cmd_ct(args: argparse.Namespace) -> int:
+    from toothseg.ct.pipeline import CTSettings, reconstruct
+
+    settings = CTSettings(threshold_hu=args.threshold, max_voxels=args.max_voxels,
+                          target_faces=args.faces)
+    res = reconstruct(args.volume, jaw=args.jaw, settings=settings)
+    out = Path(args.output) if args.output else Path(str(args.volume).rstrip("/\\") + ".teeth.glb")
+    out.write_bytes(res.to_glb_bytes())
+    if args.json:
+        Path(args.json).write_bytes(res.to_json_bytes())
+    fdis = " ".join(str(t.fdi) for t in sorted(res.teeth, key=lambda t: t.fdi))
+    print(f"{len(res.teeth)} teeth ({fdis}) at {res.threshold_hu:.0f} HU -> {out}", file=sys.stderr)
+    return 0
+
+
+def add_ct_parser(sub: argparse._SubParsersAction) -> None:
+    from toothseg.ct.volume_io import MAX_VOXELS
+
+    c = sub.add_parser("ct", help="CT/CBCT volume -> one closed mesh per tooth (GLB) and JSON",
+                       description="Reconstruct every tooth (crown and root) of a CT volume as its "
+                       "own closed mesh in RAS+ mm, numbered in FDI.")
+    c.add_argument("volume", help="DICOM folder or zip, .nii, .nii.gz or .nrrd")
+    c.add_argument("-o", "--output", help="OUT.glb (default VOLUME.teeth.glb), one node tooth_NN per tooth")
+    c.add_argument("--json", metavar="OUT.json", help="per-tooth measurements, threshold, spacing, timings")
+    c.add_argument("--jaw", choices=["upper", "lower", "both"], default="both")
+    c.add_argument("--threshold", type=float, help="tooth threshold in HU (default: from the histogram)")
+    c.add_argument("--faces", type=int, default=12000, help="target faces per tooth (0: no decimation)")
+    c.add_argument("--max-voxels", type=int, default=MAX_VOXELS, help="refuse bigger volumes")
+# --- end toothseg ct ---------------------------------------------------------------------------
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="toothseg", description="Tooth segmentation of intraoral scans.")
     p.add_argument("--version", action="version", version=f"toothseg {__version__}")
@@ -261,6 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("train", help="train a U-Net on labelled scans (see 'toothseg train -h')", add_help=False)
     sub.add_parser("serve", help="run the HTTP API (see 'toothseg serve -h')", add_help=False)
+    add_ct_parser(sub)  # toothseg ct (issue 13)
     return p
 
 
@@ -290,6 +323,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_partition(args)
         if args.command == "evaluate":
             return cmd_evaluate(args)
+        if args.command == "ct":  # toothseg ct (issue 13)
+            return cmd_ct(args)
     except ToothSegError as exc:
         return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
     except MemoryError:

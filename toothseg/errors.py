@@ -73,3 +73,45 @@ class PartitionError(ToothSegError):
     """The interactive partition found no closed tooth boundary for these clicks."""
 
     code = "partition-failed"
+
+
+class VolumeFormatError(ToothSegError):
+    """A CT volume cannot be read: unknown format, corrupt file, no image data."""
+
+    code = "volume-format"
+
+
+class VolumeSeriesError(VolumeFormatError):
+    """The DICOM slices belong to more than one series or differ in size or orientation."""
+
+    code = "volume-mixed-series"
+
+
+class VolumeSlicesError(VolumeFormatError):
+    """The DICOM slices are missing, duplicated or unevenly spaced."""
+
+    code = "volume-slices"
+
+
+class VolumeDimensionError(VolumeFormatError):
+    """The image is not a 3-D volume (a 2-D image, a single slice, a 4-D series)."""
+
+    code = "volume-not-3d"
+
+
+class ArchiveError(VolumeFormatError):
+    """A zip upload is unsafe: too large when unpacked (zip bomb) or a member escapes the folder."""
+
+    code = "unsafe-archive"
+
+
+class VolumeTooLargeError(ToothSegError):
+    """The volume has more voxels than the configured limit."""
+
+    code = "volume-too-large"
+
+
+class NoTeethError(ToothSegError):
+    """The volume holds no tooth-dense material (nothing near dentin or enamel in HU)."""
+
+    code = "no-teeth"

@@ -1,0 +1,270 @@
+"""Iso-surfaces of a CT volume (paper 002 §3.1): threshold, marching cubes, normals, smoothing.
+
+* :func:`tooth_threshold` picks the tooth iso-value from the histogram.
+* :func:`marching_cubes_mm` runs scikit-image's marching cubes with the voxel spacing and
+  maps the vertices to world millimetres; :func:`gradient_normals` gives each vertex the
+  normalised intensity gradient (Eq. 1-3: central differences, trilinear interpolation).
+* :func:`laplacian_smooth` is the umbrella operator of Eq. 4-5; :func:`taubin_smooth`
+  alternates a shrinking and an inflating umbrella step and keeps the volume;
+  :func:`decimate` reduces the face count with fast-simplification.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy import ndimage as ndi
+
+from toothseg.errors import NoTeethError
+
+#: the smallest HU that counts as tooth-dense (dentin is 1500-2000 HU, enamel above)
+TOOTH_MIN_HU = 1200.0
+#: at least this much tooth-dense material (mm³), about one small incisor crown
+TOOTH_MIN_VOLUME_MM3 = 60.0
+_CLIP = (-1000.0, 3500.0)
+#: mineral (bone, teeth) is above this; soft tissue and water below
+HARD_TISSUE_HU = 300.0
+
+
+def _otsu(values: np.ndarray) -> float:
+    from skimage.filters import threshold_otsu
+
+    return float(threshold_otsu(values, nbins=512))
+
+
+@dataclass
+class Threshold:
+    """How the tooth threshold was chosen (all HU)."""
+
+    value: float
+    hard_tissue: float   # Otsu between soft tissue and mineral
+    otsu_tooth: float    # Otsu between bone and tooth among mineral voxels
+    bone_mean: float
+    tooth_mean: float
+    enamel: float        # Otsu between dentin and enamel among tooth voxels
+
+
+def tooth_threshold(smoothed: np.ndarray, max_samples: int = 4_000_000) -> Threshold:
+    """Tooth iso-value from the volume's histogram.
+
+    1. Values are clipped to [-1000, 3500] HU (metal streaks and fillings saturate) and
+       subsampled to at most ``max_samples`` voxels.
+    2. Otsu over the voxels above -500 HU separates soft tissue from mineral (at most
+       300 HU: with much soft tissue Otsu would split the bone).
+    3. Otsu over the mineral voxels separates bone from tooth (dentin and enamel).
+    4. The threshold is the deepest valley of the histogram (10 HU bins, Gaussian-smoothed,
+       sigma 40 HU) within 150 HU of that split.
+    5. ``enamel`` is Otsu over the voxels above the threshold, below 3500 HU.
+
+    Parameters
+    ----------
+    smoothed : (I, J, K) float32 HU, lightly smoothed.
+
+    Raises
+    ------
+    NoTeethError
+        Fewer than two mineral classes, or the tooth class lies below 1200 HU.
+    """
+    flat = smoothed.reshape(-1)
+    step = max(1, flat.size // max_samples)
+    v = np.clip(flat[::step], *_CLIP)
+    v = v[v > -500.0]
+    if v.size < 100 or float(v.max()) < TOOTH_MIN_HU:
+        raise NoTeethError("no tooth-dense material in the volume (nothing above "
+                           f"{TOOTH_MIN_HU:.0f} HU)")
+    hard = min(_otsu(v), HARD_TISSUE_HU)
+    h = v[v > hard]
+    if h.size < 50 or np.ptp(h) < 1.0:
+        raise NoTeethError("no tooth-dense material in the volume (one tissue class only)")
+    t0 = _otsu(h)
+    lo_mean = float(h[h <= t0].mean())
+    hi_mean = float(h[h > t0].mean())
+    # refine the split to the deepest valley of the histogram within +-150 HU of it
+    bins = np.arange(-500.0, _CLIP[1] + 10.0, 10.0)
+    hist, edges = np.histogram(h, bins=bins)
+    sm = ndi.gaussian_filter1d(hist.astype(np.float64), 4.0)
+    centers = edges[:-1] + 5.0
+    win = np.abs(centers - t0) <= 150.0
+    value = float(centers[win][int(np.argmin(sm[win]))]) if win.sum() > 2 else t0
+    top = h[(h > value) & (h < _CLIP[1])]
+    enamel = _otsu(top) if top.size > 50 and np.ptp(top) > 1.0 else value + 800.0
+    if value < TOOTH_MIN_HU:
+        value = max(value, TOOTH_MIN_HU)
+    return Threshold(value, hard, t0, lo_mean, hi_mean, enamel)
+
+
+def marching_cubes_mm(field: np.ndarray, level: float, affine: np.ndarray,
+                      offset: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes (Lewiner) with the voxel spacing, vertices in world mm.
+
+    Parameters
+    ----------
+    field : (I, J, K) float32, bright inside.
+    level : iso-value.
+    affine : (4, 4) voxel index to world mm of the full volume.
+    offset : (3,) index of ``field[0, 0, 0]`` in the full volume (for crops).
+
+    Returns
+    -------
+    vertices : (n, 3) float64 world mm
+    faces : (m, 3) int64, outward (counter-clockwise seen from outside)
+    """
+    from skimage.measure import marching_cubes
+
+    spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    verts, faces, _, _ = marching_cubes(field, level=level, spacing=tuple(spacing),
+                                        method="lewiner", allow_degenerate=False)
+    rot = affine[:3, :3] / spacing
+    off = np.zeros(3) if offset is None else np.asarray(offset, np.float64)
+    world = (verts.astype(np.float64) + off * spacing) @ rot.T + affine[:3, 3]
+    faces = faces.astype(np.int64)
+    if np.linalg.det(rot) < 0:
+        faces = faces[:, ::-1]
+    if signed_volume(world, faces) < 0:
+        faces = faces[:, ::-1]
+    return world, faces
+
+
+def gradient_normals(field: np.ndarray, vertices: np.ndarray, affine: np.ndarray,
+                     offset: np.ndarray | None = None) -> np.ndarray:
+    """Per-vertex unit normals from the intensity gradient (paper 002 Eq. 1-3).
+
+    The gradient at every voxel is the central difference (Eq. 2) in HU/mm; it is
+    interpolated trilinearly at each vertex (Eq. 3), normalised and negated, so it
+    points from bright (tooth) to dark, outwards.
+
+    Returns
+    -------
+    (n, 3) float64 unit normals in the world frame.
+    """
+    spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    grads = np.gradient(field.astype(np.float32), *spacing)
+    inv = np.linalg.inv(affine)
+    ijk = vertices @ inv[:3, :3].T + inv[:3, 3]
+    if offset is not None:
+        ijk = ijk - np.asarray(offset, np.float64)
+    g = np.stack([ndi.map_coordinates(gc, ijk.T, order=1, mode="nearest") for gc in grads], 1)
+    rot = affine[:3, :3] / spacing
+    g = -(g.astype(np.float64) @ rot.T)
+    norm = np.linalg.norm(g, axis=1, keepdims=True)
+    return g / np.maximum(norm, 1e-12)
+
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Enclosed volume (mm³) by the divergence theorem; positive when faces point outwards."""
+    t = vertices[faces]
+    return float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0)
+
+
+def umbrella_matrix(n: int, faces: np.ndarray) -> sp.csr_matrix:
+    """(n, n) row-stochastic matrix averaging each vertex's 1-ring L¹(V_i) (Eq. 4-5)."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.concatenate([e, e[:, ::-1]])
+    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    a.data[:] = 1.0  # duplicate edges count once
+    deg = np.asarray(a.sum(axis=1)).ravel()
+    return sp.diags(1.0 / np.maximum(deg, 1.0)) @ a
+
+
+def laplacian_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int = 5,
+                     lam: float = 0.5) -> np.ndarray:
+    """Umbrella-operator smoothing V_i <- V_i + lam (U(V_i) - V_i), ``iterations`` times.
+
+    Returns (n, 3) float64 new vertices (the surface shrinks a little each step).
+    """
+    u = umbrella_matrix(len(vertices), faces)
+    v = np.asarray(vertices, np.float64).copy()
+    for _ in range(iterations):
+        v = v + lam * (u @ v - v)
+    return v
+
+
+def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int = 5,
+                  lam: float = 0.5, mu: float = -0.53) -> np.ndarray:
+    """Taubin lambda|mu smoothing: a shrinking step (lam) then an inflating one (mu < -lam).
+
+    Returns (n, 3) float64 new vertices; the volume stays nearly constant.
+    """
+    u = umbrella_matrix(len(vertices), faces)
+    v = np.asarray(vertices, np.float64).copy()
+    for _ in range(iterations):
+        v = v + lam * (u @ v - v)
+        v = v + mu * (u @ v - v)
+    return v
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric decimation to about ``target_faces`` faces with fast-simplification.
+
+    Returns the input unchanged when it is already small enough.
+    """
+    if target_faces <= 0 or len(faces) <= target_faces:
+        return vertices, faces
+    import fast_simplification
+
+    reduction = 1.0 - target_faces / len(faces)
+    v, f = fast_simplification.simplify(np.asarray(vertices, np.float32), np.asarray(faces, np.int32),
+                                        target_reduction=float(reduction))
+    return np.asarray(v, np.float64), np.asarray(f, np.int64)
+
+
+def vertex_fans(faces: np.ndarray) -> int:
+    """Number of face fans around vertices: corners of faces that share an edge at a vertex
+    are joined; a vertex-manifold surface has exactly one fan per used vertex."""
+    from scipy.sparse.csgraph import connected_components
+
+    m = len(faces)
+    corner = np.arange(3 * m).reshape(m, 3)
+    # directed half-edges (a -> b) of face f with the corner ids of a and b
+    a = faces.reshape(-1)
+    b = faces[:, [1, 2, 0]].reshape(-1)
+    ca = corner.reshape(-1)
+    cb = corner[:, [1, 2, 0]].reshape(-1)
+    key = np.minimum(a, b).astype(np.int64) * (int(faces.max()) + 1) + np.maximum(a, b)
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    same = np.flatnonzero(ks[1:] == ks[:-1])
+    h1, h2 = order[same], order[same + 1]
+    # corners at the same vertex across the shared edge
+    src, dst = [], []
+    for x, y in ((h1, h2),):
+        va, vb = a[x], b[x]
+        wa = a[y]
+        # y's start corner holds vertex wa; match vertex ids
+        c_x_a, c_x_b = ca[x], cb[x]
+        c_y_a, c_y_b = ca[y], cb[y]
+        same_dir = wa == va
+        src += [c_x_a, c_x_b]
+        dst += [np.where(same_dir, c_y_a, c_y_b), np.where(same_dir, c_y_b, c_y_a)]
+        del vb
+    src_a = np.concatenate(src)
+    dst_a = np.concatenate(dst)
+    g = sp.coo_matrix((np.ones(len(src_a)), (src_a, dst_a)), shape=(3 * m, 3 * m))
+    n_comp, _ = connected_components(g, directed=False)
+    return int(n_comp)
+
+
+def mesh_checks(vertices: np.ndarray, faces: np.ndarray) -> dict[str, bool | float]:
+    """Closed, manifold, outward.
+
+    ``watertight``: every edge has exactly two faces and the winding is consistent;
+    ``manifold``: edge-manifold and vertex-manifold (one face fan per vertex);
+    ``outward``: positive enclosed volume. Vertices at the same position are merged first.
+    """
+    import trimesh
+
+    m = trimesh.Trimesh(vertices, faces, process=True)
+    f = np.asarray(m.faces, np.int64)
+    edges = np.sort(np.asarray(m.edges, np.int64), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    edge_manifold = bool(len(f) > 0 and np.all(counts == 2))
+    used = np.unique(f).size
+    vertex_manifold = bool(len(f) > 0 and vertex_fans(f) == used)
+    return {
+        "watertight": bool(m.is_watertight and m.is_winding_consistent),
+        "manifold": edge_manifold and vertex_manifold,
+        "outward": bool(m.volume > 0),
+        "volume_mm3": float(m.volume),
+    }
