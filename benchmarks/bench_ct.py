@@ -60,6 +60,7 @@ def own_phantoms(quick: bool) -> tuple[list[dict], list[dict]]:
     from toothseg.ct.evaluate import score_phantom
     from toothseg.ct.phantom import make_phantom, rotation
     from toothseg.ct.pipeline import CTSettings, reconstruct
+    from toothseg.ct.surface import self_intersections
 
     cases = [
         ("A iso 0.3 mm, fillings 16 36 26", dict(spacing=(0.3, 0.3, 0.3), fillings=(16, 36, 26), seed=0)),
@@ -90,6 +91,7 @@ def own_phantoms(quick: bool) -> tuple[list[dict], list[dict]]:
                 "root_length_bias_mm": float(np.mean(errs)) if errs else float("nan"),
                 "root_within_0.5mm": float(np.mean(np.abs(errs) <= 0.5)) if errs else float("nan"),
                 "all_watertight": all(t.watertight and t.manifold for t in res.teeth),
+                "self_intersecting_pairs": sum(self_intersections(t.vertices, t.faces) for t in res.teeth),
                 "worst": sorted(((round(r["dice"], 3), c) for c, r in per.items()))[:3],
                 "threshold_hu": res.threshold_hu,
             })
@@ -169,7 +171,8 @@ t = time.perf_counter()
 from toothseg.ct.pipeline import reconstruct
 res = reconstruct(sys.argv[1])
 el = time.perf_counter() - t
-print(json.dumps({"seconds": el, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+ru = resource.getrusage(resource.RUSAGE_SELF)
+print(json.dumps({"seconds": el, "cpu_seconds": ru.ru_utime + ru.ru_stime, "peak_rss_mb": ru.ru_maxrss / 1024,
                   "teeth": len(res.teeth), "timings_ms": res.timings_ms}))
 """
 
@@ -186,10 +189,12 @@ def speed() -> dict:
         p = Path(d) / "big.nii.gz"
         write_nifti(ph.volume, p)
         del ph
+        load_before = os.getloadavg()
         out = subprocess.run([sys.executable, "-c", CHILD, str(p)], capture_output=True, text=True, check=True)
     row = json.loads(out.stdout.strip().splitlines()[-1])
     row.update({"shape": [400, 400, 300], "spacing_mm": 0.3, "gen_s": round(gen, 1), "cpus": os.cpu_count(),
-                "sched_affinity": len(os.sched_getaffinity(0))})
+                "sched_affinity": len(os.sched_getaffinity(0)), "load_avg_before": load_before,
+                "load_avg_after": os.getloadavg()})
     print(json.dumps(row), flush=True)
     return row
 

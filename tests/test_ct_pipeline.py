@@ -13,7 +13,7 @@ import trimesh
 from toothseg.ct.evaluate import score_phantom
 from toothseg.ct.phantom import ALL_FDI, make_phantom, rotation
 from toothseg.ct.pipeline import CTSettings, reconstruct
-from toothseg.ct.surface import mesh_checks
+from toothseg.ct.surface import mesh_checks, self_intersections
 from toothseg.ct.volume_io import load_volume, write_dicom_series, write_nifti
 
 # the anterior sextants of both jaws: 12 teeth, small enough for a fast test
@@ -78,6 +78,7 @@ def test_every_mesh_closed_manifold_outward(result):
         assert mf.status() == manifold3d.Error.NoError, t.fdi
         assert mf.volume() == pytest.approx(m.volume, rel=1e-3)
         assert t.watertight and t.manifold
+        assert self_intersections(t.vertices, t.faces) == 0, t.fdi
         assert len(t.normals) == len(t.vertices)
 
 
@@ -143,7 +144,7 @@ def test_nifti_and_dicom_of_one_phantom_give_the_same_teeth(tmp_path: Path):
 
 def test_pose_oblique_grid_and_missing_tooth():
     """Head turned and tilted, an oblique anisotropic voxel grid, tooth 12 and 32 missing."""
-    ph = make_phantom(spacing=(0.35, 0.5, 0.4), missing=ANTERIOR_ONLY + (12, 32, 23, 43), pose=(8.0, -6.0, 4.0),
+    ph = make_phantom(spacing=(0.4, 0.5, 0.45), missing=ANTERIOR_ONLY + (12, 32, 23, 43), pose=(8.0, -6.0, 4.0),
                       grid_rotation=rotation(20.0, 10.0, 0.0), seed=5, noise_hu=80.0, supersample=1)
     res = reconstruct(ph.volume)
     sc = score_phantom(res, ph)

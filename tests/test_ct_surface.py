@@ -95,3 +95,18 @@ def test_threshold_from_histogram_lies_between_bone_and_dentin():
     assert 1900 < thr.enamel < 2800
     with pytest.raises(NoTeethError):
         surface.tooth_threshold(rng.normal(300, 100, (50, 50, 4)).astype(np.float32))
+
+
+def test_self_intersections_counts_crossing_faces():
+    s = trimesh.creation.icosphere(3)
+    assert surface.self_intersections(s.vertices, s.faces) == 0
+    v = s.vertices.copy()
+    v[int(np.argmax(v[:, 2]))] = [0.0, 0.0, -1.5]  # one vertex pushed through the far side
+    assert surface.self_intersections(v, s.faces) > 0
+    a, b = trimesh.creation.box(), trimesh.creation.box()
+    b.apply_translation([0.5, 0.3, 0.2])
+    assert surface.self_intersections(np.vstack([a.vertices, b.vertices]),
+                                      np.vstack([a.faces, b.faces + 8])) > 0
+    b.apply_translation([3.0, 0.0, 0.0])  # apart: none
+    assert surface.self_intersections(np.vstack([a.vertices, b.vertices]),
+                                      np.vstack([a.faces, b.faces + 8])) == 0

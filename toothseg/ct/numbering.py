@@ -55,6 +55,24 @@ def _align(pos: np.ndarray, logv: np.ndarray, expected: np.ndarray, exp_logv: np
     return float(dp[n, m]), slots
 
 
+def _arch_positions(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Signed arc length (mm) of each tooth along a parabola v = a + b u + c u² fitted to the
+    centroids, from the parabola's vertex, positive towards +u (patient right)."""
+    if len(u) >= 4:
+        coef = np.polyfit(u, v, 2)
+        if coef[0] < -1e-3:
+            mid = -coef[1] / (2 * coef[0])
+            # arc length of v = c (u - mid)² + ...: integral of sqrt(1 + (2c t)²) dt
+            k = 2 * coef[0]
+
+            def arc(t: np.ndarray) -> np.ndarray:
+                z = k * t
+                return (z * np.sqrt(1 + z * z) + np.arcsinh(z)) / (2 * k)
+
+            return arc(u - mid)
+    return u - float(np.median(u))
+
+
 def _arch_frame(centroids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(R, A, S)-like orthonormal frame of the arch plane: x towards patient right, y anterior."""
     c = centroids - centroids.mean(0)
@@ -115,35 +133,26 @@ def assign_fdi(centroids: np.ndarray, axes: np.ndarray, volumes: np.ndarray,
             continue
         p = centroids[sel] - centroids[sel].mean(0)
         u, v = p @ x, p @ y
-        if sel.size >= 4:
-            coef = np.polyfit(u, v, 2)
-            mid = -coef[1] / (2 * coef[0]) if coef[0] < -1e-4 else float(np.median(u))
-            mid = float(np.clip(mid, u.min(), u.max()))
-            v_mid = float(np.polyval(coef, mid))
-        else:
-            mid, v_mid = float(np.median(u)), float(v.max())
+        pos = _arch_positions(u, v)
         widths = UPPER_WIDTHS if is_upper else LOWER_WIDTHS
         exp_v = np.log(UPPER_VOLUMES if is_upper else LOWER_VOLUMES)
         centers = np.cumsum(widths) - widths / 2.0
-        for right in (True, False):
-            side = sel[(u > mid) == right]
-            if side.size == 0:
-                continue
-            su = u[(u > mid) == right]
-            sv = v[(u > mid) == right]
-            order = np.argsort(np.abs(su - mid))
-            pts = np.stack([su[order], sv[order]], 1)
-            start = np.array([mid, v_mid])
-            steps = np.linalg.norm(np.diff(np.vstack([start, pts]), axis=0), axis=1)
-            pos = np.cumsum(steps)
-            logv = np.log(np.maximum(volumes[side[order]], 1.0))
-            best = (np.inf, [0] * len(order), 1.0)
-            for scale in np.linspace(0.8, 1.25, 19):
-                # volumes scale with the cube of the arch size
-                cst, slots = _align(pos, logv, centers * scale, exp_v + 3 * np.log(scale))
+        # slots along the arch from the patient's right molars to the left ones
+        slot_pos = np.concatenate([centers[::-1], -centers])
+        slot_logv = np.concatenate([exp_v[::-1], exp_v])
+        slot_fdi = np.concatenate([(10 if is_upper else 40) + np.arange(8, 0, -1),
+                                   (20 if is_upper else 30) + np.arange(1, 9)])
+        order = np.argsort(-pos)
+        logv = np.log(np.maximum(volumes[sel[order]], 1.0))
+        best = (np.inf, [0] * len(order))
+        for scale in np.linspace(0.85, 1.2, 8):
+            for shift in np.arange(-30.0, 30.01, 1.0):
+                # the parabola's vertex is the likely midline: a shift costs (shift / 6 mm)²
+                cst, slots = _align(pos[order], logv, slot_pos * scale + shift,
+                                    slot_logv + 3 * np.log(scale))
+                cst += (shift / 6.0) ** 2
                 if cst < best[0]:
-                    best = (cst, slots, scale)
-            quad = (1 if right else 2) if is_upper else (4 if right else 3)
-            for k, slot in enumerate(best[1]):
-                out[side[order[k]]] = quad * 10 + slot + 1
+                    best = (cst, slots)
+        for k, slot in enumerate(best[1]):
+            out[sel[order[k]]] = slot_fdi[slot]
     return out

@@ -162,16 +162,26 @@ def _tooth_mesh(smoothed: np.ndarray, labels: np.ndarray, lab: int, sl: tuple[sl
     parts = m.split(only_watertight=False)
     if len(parts) > 1:
         m = max(parts, key=lambda p: len(p.faces))
-    v, fc = np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
-    if settings.smoothing == "taubin":
-        v = surface.taubin_smooth(v, fc, settings.smoothing_iterations)
-    elif settings.smoothing == "laplacian":
-        v = surface.laplacian_smooth(v, fc, settings.smoothing_iterations)
-    if settings.target_faces:
-        dv, df = surface.decimate(v, fc, settings.target_faces)
-        chk = surface.mesh_checks(dv, df)
-        if chk["watertight"] and chk["manifold"] and chk["outward"]:
-            v, fc = dv, df
+    v0, f0 = np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+    # smoothing can fold a thin spot and decimation can cross faces: fall back to half the
+    # smoothing, then none, then the raw marching-cubes surface, until nothing crosses
+    n_it = settings.smoothing_iterations if settings.smoothing in ("taubin", "laplacian") else 0
+    v, fc = v0, f0
+    for it in dict.fromkeys((n_it, n_it // 2, 0)):
+        vs = v0
+        if it and settings.smoothing == "taubin":
+            vs = surface.taubin_smooth(v0, f0, it)
+        elif it:
+            vs = surface.laplacian_smooth(v0, f0, it)
+        cv, cf = vs, f0
+        if settings.target_faces:
+            dv, df = surface.decimate(vs, f0, settings.target_faces)
+            chk = surface.mesh_checks(dv, df)
+            if chk["watertight"] and chk["manifold"] and chk["outward"]:
+                cv, cf = dv, df
+        if surface.self_intersections(cv, cf) == 0:
+            v, fc = cv, cf
+            break
     n = surface.gradient_normals(f, v, affine, offset=start)
     return v, fc, n
 

@@ -268,3 +268,68 @@ def mesh_checks(vertices: np.ndarray, faces: np.ndarray) -> dict[str, bool | flo
         "outward": bool(m.volume > 0),
         "volume_mm3": float(m.volume),
     }
+
+
+def self_intersections(vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-9) -> int:
+    """Number of pairs of faces that share no vertex and cross each other.
+
+    Candidate pairs are faces whose centroids lie closer than the sum of their
+    circumradii (a k-d tree); each is tested with Möller's interval test (vectorised):
+    each triangle must straddle the other's plane and their intervals on the planes'
+    intersection line must overlap. Coplanar pairs are not counted.
+    """
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    tri = v[f]
+    cen = tri.mean(1)
+    rad = np.linalg.norm(tri - cen[:, None], axis=2).max(1)
+    tree = cKDTree(cen)
+    pairs = tree.query_pairs(2.0 * float(rad.max()), output_type="ndarray")
+    if len(pairs) == 0:
+        return 0
+    a, b = pairs[:, 0], pairs[:, 1]
+    near = np.linalg.norm(cen[a] - cen[b], axis=1) <= rad[a] + rad[b]
+    a, b = a[near], b[near]
+    share = (f[a][:, :, None] == f[b][:, None, :]).any(axis=(1, 2))
+    a, b = a[~share], b[~share]
+    if len(a) == 0:
+        return 0
+    t1, t2 = tri[a], tri[b]
+    n1 = np.cross(t1[:, 1] - t1[:, 0], t1[:, 2] - t1[:, 0])
+    n2 = np.cross(t2[:, 1] - t2[:, 0], t2[:, 2] - t2[:, 0])
+    d1 = np.einsum("pij,pj->pi", t1 - t2[:, :1], n2)  # T1's vertices against T2's plane
+    d2 = np.einsum("pij,pj->pi", t2 - t1[:, :1], n1)
+    scale = np.maximum(np.linalg.norm(n1, axis=1), np.linalg.norm(n2, axis=1))[:, None]
+    e = tol * scale
+    d1 = np.where(np.abs(d1) < e, 0.0, d1)
+    d2 = np.where(np.abs(d2) < e, 0.0, d2)
+    straddle = ~((d1 > 0).all(1) | (d1 < 0).all(1) | (d2 > 0).all(1) | (d2 < 0).all(1))
+    coplanar = (d1 == 0).all(1)
+    keep = straddle & ~coplanar
+    if not keep.any():
+        return 0
+    t1, t2, d1, d2, n1, n2 = t1[keep], t2[keep], d1[keep], d2[keep], n1[keep], n2[keep]
+    direction = np.cross(n1, n2)
+
+    def interval(t: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = np.einsum("pij,pj->pi", t, direction)
+        # crossings of the three edges with the plane; an edge crosses when its ends differ in sign
+        vals = []
+        for i, j in ((0, 1), (1, 2), (2, 0)):
+            di, dj = d[:, i], d[:, j]
+            cross = (di * dj < 0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tt = p[:, i] + (p[:, j] - p[:, i]) * di / (di - dj)
+            vals.append(np.where(cross, tt, np.nan))
+        on = np.where(d == 0, p, np.nan)
+        allv = np.concatenate([np.stack(vals, 1), on], axis=1)
+        return np.nanmin(allv, 1), np.nanmax(allv, 1)
+
+    with np.errstate(invalid="ignore"):
+        lo1, hi1 = interval(t1, d1)
+        lo2, hi2 = interval(t2, d2)
+    eps = 1e-9 * np.linalg.norm(direction, axis=1) * (1.0 + np.abs(lo1) + np.abs(lo2))
+    hit = (np.minimum(hi1, hi2) - np.maximum(lo1, lo2)) > eps
+    return int(np.count_nonzero(hit))
