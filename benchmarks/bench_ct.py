@@ -56,7 +56,7 @@ def cached_phantom(name: str, kw: dict, make):
     return ph
 
 
-def own_phantoms(quick: bool) -> tuple[list[dict], list[dict]]:
+def own_phantoms(quick: bool, stress: bool = False) -> tuple[list[dict], list[dict]]:
     from toothseg.ct.evaluate import score_phantom
     from toothseg.ct.phantom import make_phantom, rotation
     from toothseg.ct.pipeline import CTSettings, reconstruct
@@ -71,6 +71,10 @@ def own_phantoms(quick: bool) -> tuple[list[dict], list[dict]]:
     if not quick:
         cases.append(("C iso 0.4 mm, missing 18 28 38 48 11", dict(spacing=(0.4, 0.4, 0.4),
                       missing=(18, 28, 38, 48, 11), seed=2)))
+    if stress:
+        # broad contacts: crowns overlap 0.8 mm (about 4 % of a molar's half width), 0.4 mm voxels
+        cases.append(("D stress: broad contacts 0.8 mm, iso 0.4 mm", dict(spacing=(0.4, 0.4, 0.4),
+                      contact_mm=0.8, seed=3)))
     rows = []
     smoothing_rows: list[dict] = []
     for name, kw in cases:
@@ -203,13 +207,17 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="two own phantoms instead of three")
     ap.add_argument("--speed-only", action="store_true")
+    ap.add_argument("--stress", action="store_true", help="add phantom D (broad contacts)")
+    ap.add_argument("--own-only", action="store_true", help="own phantoms only (no label maps, no speed)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "ct_raw.json"))
     args = ap.parse_args(argv)
     result: dict = {}
     if not args.speed_only:
-        result["own"], result["smoothing"] = own_phantoms(args.quick)
-        result["label_maps"] = label_map_phantoms()
-    result["speed"] = speed()
+        result["own"], result["smoothing"] = own_phantoms(args.quick, args.stress)
+        if not args.own_only:
+            result["label_maps"] = label_map_phantoms()
+    if not args.own_only:
+        result["speed"] = speed()
     result["rusage_self_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     Path(args.out).write_text(json.dumps(result, indent=1, default=float))
     return 0

@@ -119,7 +119,8 @@ def _arch_point(poly: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _build_teeth(jaws: Sequence[str], missing: Iterable[int], rng: np.random.Generator,
-                 occlusion_gap: float, fillings: Iterable[int], size_jitter: float) -> list[_Tooth]:
+                 occlusion_gap: float, fillings: Iterable[int], size_jitter: float,
+                 contact_mm: float = 0.24) -> list[_Tooth]:
     missing = set(missing)
     fill = set(fillings)
     teeth = []
@@ -156,7 +157,7 @@ def _build_teeth(jaws: Sequence[str], missing: Iterable[int], rng: np.random.Gen
                 if np.dot(v[:2], p2) < 0:
                     v = -v
                 frame = tilt @ np.stack([u, v, wdir], axis=1)
-                a = wmd / 2.0 + 0.12  # neighbouring crowns overlap by ~0.25 mm: they touch
+                a = wmd / 2.0 + contact_mm / 2.0  # neighbouring crowns overlap: they touch
                 b = w_bl * jit[0] / 2.0
                 hcj = hc * jit[1]
                 tip_z = occlusion_gap / 2.0
@@ -244,6 +245,7 @@ def make_phantom(
     seed: int = 0,
     supersample: int = 2,
     hu: dict[str, float] | None = None,
+    contact_mm: float = 0.24,
 ) -> Phantom:
     """Build a dental CBCT phantom with per-tooth truth.
 
@@ -264,6 +266,7 @@ def make_phantom(
     supersample : samples per voxel and axis for partial volume.
     hu : material HU overrides: enamel, dentin, pulp, metal, pdl, lamina, cortical,
         cancellous, soft, air.
+    contact_mm : how far neighbouring crowns overlap along the arch (mm; > 0: they touch).
 
     Returns
     -------
@@ -275,7 +278,7 @@ def make_phantom(
     mats.update(hu or {})
     quadrants = set(quadrants)
     jaws = [j for j in jaws if any(q in quadrants for q in ((1, 2) if j == "upper" else (3, 4)))]
-    teeth = [t for t in _build_teeth(jaws, missing, rng, occlusion_gap, fillings, 0.05)
+    teeth = [t for t in _build_teeth(jaws, missing, rng, occlusion_gap, fillings, 0.05, contact_mm)
              if t.fdi // 10 in quadrants]
     pose_r = rotation(*pose)
     pose_t = np.array([0.0, 0.0, 0.0])

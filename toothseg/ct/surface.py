@@ -270,28 +270,63 @@ def mesh_checks(vertices: np.ndarray, faces: np.ndarray) -> dict[str, bool | flo
     }
 
 
+def _aabb_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(p, 2) int64 index pairs i < j of boxes ``lo[i]..hi[i]`` that overlap (a pair may repeat):
+    a uniform grid of cells (the median box size), every box entered into each cell it covers."""
+    size = float(np.median((hi - lo).max(1)))
+    size = size if size > 0 else 1.0
+    c0 = np.floor(lo / size).astype(np.int64)
+    c1 = np.floor(hi / size).astype(np.int64)
+    span = c1 - c0 + 1
+    count = span.prod(1)
+    box = np.repeat(np.arange(len(lo)), count)
+    # the k-th covered cell of each box
+    start = np.repeat(np.cumsum(count) - count, count)
+    k = np.arange(len(box)) - start
+    sp = span[box]
+    cell = c0[box] + np.stack([k % sp[:, 0], (k // sp[:, 0]) % sp[:, 1], k // (sp[:, 0] * sp[:, 1])], 1)
+    cell -= cell.min(0)
+    dims = cell.max(0) + 1
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    order = np.argsort(key, kind="stable")
+    key, box = key[order], box[order]
+    bounds = np.flatnonzero(np.diff(key)) + 1
+    gstart = np.concatenate([[0], bounds])
+    gsize = np.diff(np.concatenate([gstart, [len(key)]]))
+    # all ordered pairs within each cell: member m with every later member of its cell
+    gid = np.repeat(np.arange(len(gstart)), gsize)
+    pos = np.arange(len(key)) - gstart[gid]
+    later = gsize[gid] - pos - 1
+    first = np.repeat(np.arange(len(key)), later)
+    off = np.arange(len(first)) - np.repeat(np.cumsum(later) - later, later) + 1
+    second = first + off
+    i, j = box[first], box[second]
+    pairs = np.stack([np.minimum(i, j), np.maximum(i, j)], 1)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    if len(pairs) == 0:
+        return pairs
+    a, b = pairs[:, 0], pairs[:, 1]
+    overlap = np.all((lo[a] <= hi[b]) & (lo[b] <= hi[a]), axis=1)
+    return pairs[overlap]
+
+
 def self_intersections(vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-9) -> int:
     """Number of pairs of faces that share no vertex and cross each other.
 
-    Candidate pairs are faces whose centroids lie closer than the sum of their
-    circumradii (a k-d tree); each is tested with Möller's interval test (vectorised):
+    Candidate pairs are faces whose bounding boxes overlap (a uniform grid); each is
+    tested with Möller's interval test (vectorised):
     each triangle must straddle the other's plane and their intervals on the planes'
     intersection line must overlap. Coplanar pairs are not counted.
     """
-    from scipy.spatial import cKDTree
-
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
+    if len(f) < 2:
+        return 0
     tri = v[f]
-    cen = tri.mean(1)
-    rad = np.linalg.norm(tri - cen[:, None], axis=2).max(1)
-    tree = cKDTree(cen)
-    pairs = tree.query_pairs(2.0 * float(rad.max()), output_type="ndarray")
+    pairs = _aabb_pairs(tri.min(1), tri.max(1))
     if len(pairs) == 0:
         return 0
     a, b = pairs[:, 0], pairs[:, 1]
-    near = np.linalg.norm(cen[a] - cen[b], axis=1) <= rad[a] + rad[b]
-    a, b = a[near], b[near]
     share = (f[a][:, :, None] == f[b][:, None, :]).any(axis=(1, 2))
     a, b = a[~share], b[~share]
     if len(a) == 0:
@@ -332,4 +367,7 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-
         lo2, hi2 = interval(t2, d2)
     eps = 1e-9 * np.linalg.norm(direction, axis=1) * (1.0 + np.abs(lo1) + np.abs(lo2))
     hit = (np.minimum(hi1, hi2) - np.maximum(lo1, lo2)) > eps
-    return int(np.count_nonzero(hit))
+    if not hit.any():
+        return 0
+    ha, hb = a[keep][hit], b[keep][hit]
+    return int(np.unique(ha * len(f) + hb).size)
