@@ -32,7 +32,7 @@ class CTSettings:
 
     threshold_hu: float | None = None   # None: from the histogram
     smooth_mm: float = 0.25             # Gaussian sigma before thresholding
-    h_mm: float = 0.6                   # seed depth of the watershed
+    h_mm: float = 0.45                  # seed depth of the watershed
     level_set: str = "slices"           # roots: "slices" (Chan-Vese slice by slice), "gac" (3-D), "none"
     level_set_iterations: int = 6
     smoothing: str = "taubin"           # "taubin", "laplacian" or "none"

@@ -6,11 +6,12 @@
    smoothed Euclidean distance to the mask's border (in mm). Seeds are the h-maxima of
    the distance (one per crown: two crowns meet in a neck at their contact, whose
    distance value is lower than either crown's core by more than ``h_mm``).
-3. Roots: a 3-D morphological geodesic active contour (scikit-image) per tooth, started
-   from the tooth's watershed region, on the inverse-gradient edge map of its own crop,
-   free to move only within ``root_reach_mm`` of the start and never into a neighbour.
-   Its balloon force follows the tooth into the weaker root tip until the edge of the
-   tooth stops it.
+3. Roots (paper 002 §3.4), :func:`slice_level_set_roots` (the default): morphological
+   Chan-Vese in planes across each tooth's long axis, from inside the root towards the
+   apex, each plane started from the previous one's contour; it follows the faint root tip
+   that the threshold loses and stops where the tooth ends. :func:`level_set_roots` is the
+   3-D alternative: a morphological geodesic active contour per tooth, grow only, within
+   ``root_reach_mm`` of the watershed region and never into a neighbour.
 4. Measurements per tooth (world mm): the long axis is the first principal axis of the
    tooth's voxels, pointing from the apex to the enamel; the crown-root junction is the
    cemento-enamel junction, the lowest axial level of the tooth's enamel (HU above the
@@ -72,18 +73,16 @@ def tooth_mask(smoothed: np.ndarray, threshold: float, spacing: np.ndarray,
         mask = keep[lab]
     mask = ndi.binary_fill_holes(mask)
     st = np.zeros((3, 3, 3), bool)
-    idx = [1, 1, 1]
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
             if abs(dx) + abs(dy) <= 1:
                 p = [1 + dx, 1 + dy]
                 p.insert(fill_axis, 1)
                 st[tuple(p)] = True
-    del idx
     return ndi.binary_fill_holes(mask, structure=st)
 
 
-def separate_teeth(mask: np.ndarray, spacing: np.ndarray, h_mm: float = 0.6,
+def separate_teeth(mask: np.ndarray, spacing: np.ndarray, h_mm: float = 0.45,
                    smooth_mm: float = 0.4) -> np.ndarray:
     """Seeded watershed of the tooth mask into teeth.
 
@@ -252,7 +251,6 @@ def measure_teeth(labels: np.ndarray, smoothed: np.ndarray, affine: np.ndarray, 
         depth = ndi.distance_transform_edt(own, sampling=spacing)
         sub_img = smoothed[sl]
         en = own & (depth <= 1.5) & (sub_img > enamel_hu)
-        proj = (pts - c) @ axis
         has_enamel = bool(en.sum() > 0.03 * own.sum())
         if has_enamel:
             en_pts = (np.argwhere(en) + np.array([s.start for s in sl]) + offset) @ affine[:3, :3].T + affine[:3, 3]
@@ -260,7 +258,6 @@ def measure_teeth(labels: np.ndarray, smoothed: np.ndarray, affine: np.ndarray, 
                 axis = -axis
         elif np.dot(center_all - c, axis) < 0:
             axis = -axis
-        proj = (pts - c) @ axis
         surf_pts = vertices[lab] if vertices is not None and lab in vertices else pts
         sp_ = (surf_pts - c) @ axis
         lo_i = int(np.argmin(sp_))
@@ -272,7 +269,6 @@ def measure_teeth(labels: np.ndarray, smoothed: np.ndarray, affine: np.ndarray, 
         else:
             cej_level = lo + 0.6 * (hi - lo)
         cej_level = float(np.clip(cej_level, lo, hi))
-        del proj
         out.append(ToothRegion(
             label=lab,
             bbox=np.array([[s.start for s in sl], [s.stop for s in sl]]),
