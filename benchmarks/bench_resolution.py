@@ -6,7 +6,8 @@ Three parts (each can be run alone):
     For every saved fold model (``python -m toothseg.training.cv``; default
     ``~/.cache/toothseg/cv``), the scans of the patients that fold never saw, as
     released (16k faces) and made finer to 256k faces by two methods (Loop
-    subdivision; midpoint subdivision + Taubin smoothing), each with 0, 10 and 20 µm
+    subdivision; midpoint subdivision + Taubin smoothing; a non-nested quadric remesh),
+    each with 0, 10 and 20 µm
     of Gaussian noise (:mod:`toothseg.variants`).  Scored against the labels carried
     through the subdivision: Eq. 14 with our FDI numbers, the same with the teeth
     matched to the truth, teeth found (IoU > 0.5), DCD.
@@ -52,6 +53,9 @@ CONDITIONS: list[tuple[str, int, float]] = [
     ("midpoint", 256_000, 0.0),
     ("midpoint", 256_000, 10.0),
     ("midpoint", 256_000, 20.0),
+    ("remesh", 256_000, 0.0),
+    ("remesh", 256_000, 10.0),
+    ("remesh", 256_000, 20.0),
 ]
 
 
@@ -86,7 +90,8 @@ def heldout(args: argparse.Namespace) -> str:
     # the patient of a scan as run_cv takes it: the label file's id_patient
     pats = [json.loads(r.label_path.read_text()).get("id_patient") or r.patient for r in recs]
     fold = patient_folds(pats, args.folds, args.seed)
-    rows: dict[str, list[dict[str, float]]] = {f"{c[0]} {c[1] // 1000}k {c[2]:g} µm": [] for c in CONDITIONS}
+    chosen = [CONDITIONS[int(i)] for i in args.conditions.split(",")] if args.conditions else CONDITIONS
+    rows: dict[str, list[dict[str, float]]] = {f"{c[0]} {c[1] // 1000}k {c[2]:g} µm": [] for c in chosen}
     per_scan: list[dict[str, Any]] = []
     done = 0
     for k, model in saved_fold_models(args):
@@ -98,12 +103,12 @@ def heldout(args: argparse.Namespace) -> str:
             mesh = load_scan_mesh(rec.mesh_path)
             lab = read_labels(rec.label_path, mesh.n_vertices, mesh.n_faces)
             fl = np.asarray(lab["face_labels"])
-            for ci, (method, faces, sigma) in enumerate(CONDITIONS):
+            for ci, (method, faces, sigma) in enumerate(chosen):
                 key = list(rows)[ci]
                 if faces == 0:
                     v, f, t = mesh.vertices, mesh.faces, fl
                 else:
-                    var = make_variant(mesh.vertices, mesh.faces, fl, faces, method, sigma, seed=ci)
+                    var = make_variant(mesh.vertices, mesh.faces, fl, faces, method, sigma, seed=CONDITIONS.index((method, faces, sigma)))
                     v, f, t = var.vertices, var.faces, var.face_labels
                 t0 = time.perf_counter()
                 seg = segment(Mesh(v, f), model=net)
@@ -268,6 +273,7 @@ def main() -> None:
     ap.add_argument("--part", choices=["heldout", "synthetic", "speed"], required=True)
     add_fold_model_arguments(ap, str(DATA))
     ap.add_argument("--limit", type=int, default=0, help="held-out scans at most (0 = all)")
+    ap.add_argument("--conditions", default="", help="indices into CONDITIONS, e.g. 0,1,4 (default all)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json", default=None)
     ap.add_argument("--out", default=None)

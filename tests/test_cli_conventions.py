@@ -43,8 +43,8 @@ def test_output_dash_writes_json_to_stdout_and_progress_to_stderr(tmp_path):
     assert len(doc["labels"]) == len(truth["labels"]) and doc["id_patient"] == "lower_jaw"
     err = proc.stderr.decode().splitlines()
     stages = [ln.split()[1] for ln in err if ln.startswith("toothseg: ") and " done (" in ln]
-    # one line per stage, in pipeline order (the oracle run has every stage but inference)
-    names = [name for name, _ in STAGES]
+    # one line per stage, in pipeline order (a 20k-face scan needs no proxy stages)
+    names = [name for name, _ in STAGES if name not in ("proxy", "full_resolution")]
     assert stages == [n for n in names if n in stages] and len(stages) >= len(names) - 1
     assert "load" in stages and "labels" in stages
     assert err[-1].startswith("lower_jaw.ply:") is False and "-> stdout" in err[-1]

@@ -118,8 +118,11 @@ def prepare_scan(
 
     settings = settings or PipelineSettings()
     clock = _clock or _Clock(progress)
-    with clock.stage("load"):
-        mesh = _as_mesh(source, settings, file_type)
+    if isinstance(source, Mesh) and _clock is not None:
+        mesh = source  # segment() loaded it, inside its own "load" stage
+    else:
+        with clock.stage("load"):
+            mesh = _as_mesh(source, settings, file_type)
     with clock.stage("repair"):
         edges = input_edges(mesh)  # shared by validation and repair
         validate_scan(mesh, edges=edges)
