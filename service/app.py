@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from collections.abc import AsyncIterator
@@ -23,6 +24,7 @@ from service.settings import ServiceSettings
 from service.storage import Storage
 from service.store import open_store
 from service.sweeper import Sweeper
+from service.waiting import JobWaiters
 
 log = logging.getLogger("toothseg.service")
 
@@ -90,6 +92,9 @@ def create_app(settings: ServiceSettings | None = None, start_workers: bool = Tr
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         ctx = build_context(settings)
         app.state.ctx = ctx
+        # Prefer: wait -- requests wait on events set by the store's terminal transitions
+        waiters = app.state.job_waiters = JobWaiters(asyncio.get_running_loop(), settings.wait_recheck_s)
+        unwatch = ctx.store.watch_terminal(waiters.notify)
         sweeper = Sweeper(ctx.store, ctx.storage, settings.sweep_interval_s)
         from worker.maintenance import Maintenance
 
@@ -107,6 +112,8 @@ def create_app(settings: ServiceSettings | None = None, start_workers: bool = Tr
         try:
             yield
         finally:
+            waiters.release_all()
+            unwatch()
             if start_workers:
                 maintenance.stop()
                 sweeper.stop()
@@ -139,29 +146,71 @@ def create_app(settings: ServiceSettings | None = None, start_workers: bool = Tr
     app.add_middleware(GZipMiddleware, minimum_size=1024)
     app.add_middleware(RequestGuard, settings=settings)  # auth + body limits before any route runs
     app.add_middleware(RequestMetrics)
-    if settings.auth_enabled:
-        _add_security_scheme(app)
+    _finish_openapi(app, bearer=settings.auth_enabled)
     return app
 
 
-def _add_security_scheme(app: FastAPI) -> None:
+_METHODS = ("get", "put", "post", "delete", "patch", "head", "options")
+
+
+def finish_openapi(schema: dict[str, Any], bearer: bool) -> dict[str, Any]:
+    """Make FastAPI's document what generated clients need (in place; returns it).
+
+    - Every error response (4xx, 5xx) is ``application/problem+json`` with the ``Problem``
+      schema, and every operation that takes parameters or a body documents its 422 as a
+      ``Problem`` (``validation-error``): FastAPI's ``HTTPValidationError`` is gone.
+    - The named document schemas (``ResultDocument``, ``SavedLabels``) are in the components.
+    - With ``bearer``, the ``/v1/`` operations require ``bearerAuth``.
+    """
+    from service.problems import PROBLEM_MEDIA_TYPE, problem
+    from service.schemas import Problem, ResultDocument, SavedLabels, ValidationIssue
+
+    components = schema.setdefault("components", {})
+    schemas = components.setdefault("schemas", {})
+    for model in (Problem, ValidationIssue, ResultDocument, SavedLabels):
+        js = model.model_json_schema(ref_template="#/components/schemas/{model}", mode="serialization")
+        for name, sub in js.pop("$defs", {}).items():
+            schemas.setdefault(name, sub)
+        schemas[model.__name__] = js
+    for name in ("HTTPValidationError", "ValidationError"):
+        schemas.pop(name, None)
+    ref = {"$ref": "#/components/schemas/Problem"}
+    for path, ops in schema.get("paths", {}).items():
+        for method, op in ops.items():
+            if method not in _METHODS:
+                continue
+            responses = op.setdefault("responses", {})
+            if (op.get("parameters") or op.get("requestBody")) and "422" not in responses:
+                responses["422"] = {"description": "Unprocessable Content"}
+            for code, resp in responses.items():
+                if not (code[:1] in ("4", "5") and code[1:].isdigit()):
+                    continue
+                example = None
+                for media in (resp.get("content") or {}).values():
+                    example = example or media.get("example")
+                if example is None:
+                    example = problem(int(code), "jaw: must be one of auto, upper, lower" if code == "422"
+                                      else "see detail", instance=path)
+                resp["content"] = {PROBLEM_MEDIA_TYPE: {"schema": dict(ref), "example": example}}
+            if bearer and path.startswith("/v1/"):
+                op["security"] = [{"bearerAuth": []}]
+    if bearer:
+        components.setdefault("securitySchemes", {})["bearerAuth"] = {
+            "type": "http",
+            "scheme": "bearer",
+            "description": "API key (when the server runs with TOOTHSEG_AUTH_ENABLED=true).",
+        }
+    return schema
+
+
+def _finish_openapi(app: FastAPI, bearer: bool) -> None:
     base = app.openapi
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema:
             return app.openapi_schema
-        schema = base()
-        schema.setdefault("components", {}).setdefault("securitySchemes", {})["bearerAuth"] = {
-            "type": "http",
-            "scheme": "bearer",
-            "description": "API key (when the server runs with TOOTHSEG_AUTH_ENABLED=true).",
-        }
-        for path, ops in schema.get("paths", {}).items():
-            if path.startswith("/v1/"):
-                for op in ops.values():
-                    op["security"] = [{"bearerAuth": []}]
-        app.openapi_schema = schema
-        return schema
+        app.openapi_schema = finish_openapi(base(), bearer)
+        return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
 

@@ -53,6 +53,14 @@ _JOB_EXAMPLE: dict[str, Any] = {
 }
 
 
+class ValidationIssue(BaseModel):
+    """One invalid field or parameter of a ``validation-error`` problem."""
+
+    loc: list[str] = Field(description="Where: e.g. ['query', 'limit'] or ['body', 'points', '0'].")
+    msg: str
+    type: str
+
+
 class Problem(BaseModel):
     """RFC 9457 problem details."""
 
@@ -70,11 +78,81 @@ class Problem(BaseModel):
             ]
         },
     )
-    type: str = Field(description="URI of the problem type.")
+    type: str = Field(description="URI of the problem type: https://toothseg.dev/problems/<code>.")
     title: str
     status: int
     detail: str
     instance: str | None = None
+    errors: list[ValidationIssue] | None = Field(
+        default=None, description="validation-error only: each invalid field or parameter."
+    )
+
+
+class ResultDocument(BaseModel):
+    """The Teeth3DS JSON document of ``GET /v1/jobs/{id}/result?format=json`` (what
+    ``toothseg segment`` writes), with ToothSeg's extra keys."""
+
+    model_config = ConfigDict(
+        extra="allow",
+        protected_namespaces=(),
+        json_schema_extra={
+            "examples": [
+                {
+                    "id_patient": "lower_jaw",
+                    "jaw": "lower",
+                    "labels": [0, 0, 31, 31],
+                    "instances": [0, 0, 1, 1],
+                    "face_labels": [0, 31],
+                    "teeth": [{"fdi": 31, "vertices": 2, "area_mm2": 41.2}],
+                    "repairs": [],
+                    "timings_ms": {"total": 450.0},
+                    "model": {"name": "unet-v1", "sha256": "ab12..."},
+                    "version": "0.1.0",
+                    "n_vertices": 4,
+                    "n_faces": 2,
+                }
+            ]
+        },
+    )
+    id_patient: str = Field(description="The uploaded file's name without its extension.")
+    jaw: Literal["upper", "lower"]
+    labels: list[int] = Field(description="FDI number per vertex of the upload (0 = gum), in the upload's order.")
+    instances: list[int] = Field(description="Per vertex: 0 for gum, 1..k for the teeth ordered by FDI number.")
+    face_labels: list[int] = Field(description="FDI number per face of the upload.")
+    teeth: list[dict[str, Any]] = Field(description="Per-tooth summary (FDI, vertices, area, centroid, bbox).")
+    repairs: list[dict[str, Any]]
+    timings_ms: dict[str, float]
+    model: dict[str, str]
+    version: str
+    parameterization: dict[str, Any] = Field(default_factory=dict)
+    scale: dict[str, Any] = Field(default_factory=dict, description="Physical scales used (mm).")
+    vertex_order: str | None = None
+    n_vertices: int
+    n_faces: int
+
+
+class SavedLabels(BaseModel):
+    """The labelling saved by ``PUT /v1/meshes/{id}/labels`` (Teeth3DS-style)."""
+
+    model_config = ConfigDict(
+        extra="allow",
+        json_schema_extra={
+            "examples": [
+                {"id_patient": "", "jaw": "lower", "labels": [0, 0, 44, 44], "instances": [0, 0, 1, 1],
+                 "teeth": [{"fdi": 44, "vertex_count": 2, "source": "interactive"}], "n_vertices": 4,
+                 "keep_automatic": True, "version": "0.1.0", "mesh_id": "18f0b6ad6958a3fb0331592b"}
+            ]
+        },
+    )
+    id_patient: str
+    jaw: str
+    labels: list[int] = Field(description="FDI number per vertex of the upload (0 = gum).")
+    instances: list[int]
+    teeth: list[dict[str, Any]]
+    n_vertices: int
+    keep_automatic: bool
+    version: str
+    mesh_id: str
 
 
 class InputSummary(BaseModel):

@@ -167,7 +167,18 @@ def uvicorn_config(app: Any, settings: ServiceSettings, log_level: str = "info")
 
 
 def run(app: Any, settings: ServiceSettings, log_level: str = "info") -> None:
-    """Serve ``app`` until interrupted."""
+    """Serve ``app`` until interrupted.
+
+    On shutdown the requests waiting with ``Prefer: wait`` answer at once with their job's
+    current state, before uvicorn waits for open requests (``timeout_graceful_shutdown``).
+    """
     import uvicorn
 
-    uvicorn.Server(uvicorn_config(app, settings, log_level)).run()
+    class _Server(uvicorn.Server):
+        async def shutdown(self, sockets: Any = None) -> None:
+            waiters = getattr(getattr(app, "state", None), "job_waiters", None)
+            if waiters is not None:
+                waiters.release_all()
+            await super().shutdown(sockets)
+
+    _Server(uvicorn_config(app, settings, log_level)).run()

@@ -100,6 +100,11 @@ class ServiceSettings(PipelineSettings):
     )
     retry_after_s: int = Field(default=2, ge=1, description="Retry-After sent with 202 and 503.")
     list_page_max: int = Field(default=100, ge=1, description="Largest page of GET /v1/jobs.")
+    wait_recheck_s: float = Field(
+        default=1.0, gt=0, le=60,
+        description="A request waiting with `Prefer: wait` re-reads its job this often, as a safety net "
+        "for a lost notification (the answer normally comes on the store's notification).",
+    )
 
     # --- auth ----------------------------------------------------------------------------------
     auth_enabled: bool = Field(default=False, description="Require `Authorization: Bearer <key>`.")

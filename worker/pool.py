@@ -35,7 +35,7 @@ log = logging.getLogger("toothseg.worker.pool")
 _CTX = mp.get_context("spawn")
 
 
-def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any) -> None:
+def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any, events: Any = None) -> None:
     """Entry point of one embedded worker process."""
     # the parent decides when we stop (stop event, then SIGKILL for stragglers), so a
     # SIGTERM/Ctrl-C sent to the whole process group lets the current job finish
@@ -46,6 +46,8 @@ def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any) ->
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     store = open_store(settings.resolved_store_url, settings.redis_prefix)
     assert isinstance(store, SQLiteJobStore)
+    if events is not None:  # tell the API process at once when a job ends (Prefer: wait)
+        store.add_terminal_listener(events.put)
     storage = Storage(settings.data_dir)
     state: dict[str, Any] = {"jobs_done": 0, "current_job": None, "pid": os.getpid(), "kind": "embedded"}
     model, model_error = load_model_or_error(settings)
@@ -97,6 +99,10 @@ class EmbeddedPool:
         self.store = store
         self.doorbell = _CTX.Event()
         self.stop_event = _CTX.Event()
+        #: ids of the jobs the children moved to a terminal state, relayed to the API
+        #: process's store listeners by a reader thread (``Prefer: wait`` answers at once)
+        self.events = _CTX.SimpleQueue()
+        self._relay: threading.Thread | None = None
         self.children: dict[str, Any] = {}
         self._supervisor: threading.Thread | None = None
         self._halt = threading.Event()
@@ -112,6 +118,8 @@ class EmbeddedPool:
             if done is not None:
                 self.recovered.append({"id": job["id"], "state": done["state"]})
                 log.warning("recovered job %s left running by a previous process -> %s", job["id"], done["state"])
+        self._relay = threading.Thread(target=self._relay_events, name="pool-events", daemon=True)
+        self._relay.start()
         for _ in range(self.settings.workers):
             self._spawn()
         self._supervisor = threading.Thread(target=self._supervise, name="pool-supervisor", daemon=True)
@@ -131,6 +139,9 @@ class EmbeddedPool:
                 proc.join(2.0)
         if self._supervisor is not None:
             self._supervisor.join(2.0)
+        if self._relay is not None:
+            self.events.put(None)
+            self._relay.join(2.0)
 
     def notify(self) -> None:
         """Wake idle workers (a job was queued)."""
@@ -144,12 +155,22 @@ class EmbeddedPool:
         wid = f"embedded-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         proc = _CTX.Process(
             target=_child_main,
-            args=(self.settings.model_dump_json(), wid, self.doorbell, self.stop_event),
+            args=(self.settings.model_dump_json(), wid, self.doorbell, self.stop_event, self.events),
             name=wid,
             daemon=True,
         )
         proc.start()
         self.children[wid] = proc
+
+    def _relay_events(self) -> None:
+        while True:
+            try:
+                job_id = self.events.get()
+            except (EOFError, OSError):
+                return
+            if job_id is None:
+                return
+            self.store._notify_terminal(str(job_id))
 
     def _enforce_time_limit(self) -> None:
         """Fail a job that ran past ``task_time_limit_s`` and kill its worker (it is respawned)."""

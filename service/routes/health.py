@@ -14,7 +14,7 @@ from service.schemas import Health
 router = APIRouter(tags=["health"], dependencies=[Depends(require_key_unless_open)])
 
 
-@router.get("/livez", response_model=Health, summary="Liveness: the process answers")
+@router.get("/livez", response_model=Health, operation_id="getLiveness", summary="Liveness: the process answers")
 def livez() -> dict[str, Any]:
     """Checks nothing but the process itself."""
     return {"status": "ok", "checks": {}}
@@ -23,6 +23,7 @@ def livez() -> dict[str, Any]:
 @router.get(
     "/readyz",
     response_model=Health,
+    operation_id="getReadiness",
     summary="Readiness: model loaded, queue reachable, storage writable, a worker alive",
     responses={503: {"model": Health, "description": "Not ready; `checks` says why."}},
 )

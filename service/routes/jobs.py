@@ -28,6 +28,7 @@ from service.storage import MEDIA_TYPES, RESULT_FORMATS
 from service.store import QueueFull, new_job_id
 from service.upload import Upload, parse_upload
 from service.views import public_job
+from service.waiting import MAX_WAIT_S, JobWaiters, preferred_wait
 
 router = APIRouter(prefix="/v1", tags=["jobs"])
 
@@ -73,6 +74,53 @@ _SUBMIT_BODY = {
         }
     },
 }
+
+
+def prefer_parameter(thing: str) -> dict[str, Any]:
+    """OpenAPI of the ``Prefer: wait=N`` header (RFC 7240) of the routes that can wait."""
+    return {
+        "name": "Prefer",
+        "in": "header",
+        "required": False,
+        "schema": {"type": "string"},
+        "description": f"`wait=N` (seconds, at most {MAX_WAIT_S}; larger values are capped): answer as soon "
+        f"as the {thing} is terminal (succeeded, failed or canceled), or after N seconds with its current "
+        "state. The answer then carries `Preference-Applied: wait=N`. Other preferences are ignored.",
+        "example": "wait=30",
+    }
+
+
+def waited_headers() -> dict[str, Any]:
+    """OpenAPI headers of an answer that may have waited."""
+    return {
+        "Preference-Applied": {
+            "schema": {"type": "string"},
+            "description": "`wait=N` when the request's `Prefer: wait=N` was honoured (N capped at 60).",
+        },
+    }
+
+
+async def wait_for_job(
+    request: Request, ctx: ServiceContext, job: dict[str, Any]
+) -> tuple[dict[str, Any] | None, dict[str, str]]:
+    """Honour ``Prefer: wait=N``: the job once terminal, or after N s (:mod:`service.waiting`).
+
+    Returns the job as last read (None if it was deleted meanwhile) and the headers to add
+    (``Preference-Applied`` when a wait was asked for, nothing otherwise).
+    """
+    wait = preferred_wait(request.headers.getlist("prefer"))
+    if wait is None:
+        return job, {}
+    waiters: JobWaiters | None = getattr(request.app.state, "job_waiters", None)
+    if waiters is None:  # app built without its lifespan: answer at once
+        return job, {"Preference-Applied": "wait=0"}
+    jid = job["id"]
+
+    async def read() -> dict[str, Any] | None:
+        return await run_in_threadpool(ctx.store.get, jid)
+
+    waited = await waiters.wait_terminal(jid, float(wait), read, first=job)
+    return waited, {"Preference-Applied": f"wait={wait}"}
 
 
 def _base(ctx: ServiceContext) -> str:
@@ -192,15 +240,22 @@ def _inspect(path: str, ext: str, filename: str, max_faces: int) -> dict[str, An
     "/jobs",
     status_code=202,
     response_model=Job,
+    operation_id="submitJob",
     summary="Submit a scan for segmentation",
     openapi_extra={
         "requestBody": _SUBMIT_BODY,
-        "parameters": [idempotency_parameter("job", "scan-2026-05-09-0001")],
+        "parameters": [idempotency_parameter("job", "scan-2026-05-09-0001"), prefer_parameter("job")],
     },
     responses={
+        201: {
+            "model": Job,
+            "description": "With `Prefer: wait=N`: the job reached a terminal state within N seconds "
+            "(succeeded, failed with `error`, or canceled).",
+            "headers": {"Location": accepted_headers("job")["Location"], **waited_headers()},
+        },
         202: {
-            "description": "Accepted; poll the Location.",
-            "headers": accepted_headers("job"),
+            "description": "Accepted; poll the Location (or wait on it with `Prefer: wait=N`).",
+            "headers": {**accepted_headers("job"), **waited_headers()},
         },
         **problem_responses(400, 401, 413, 415, 422, 503),
     },
@@ -260,7 +315,7 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: Princi
                     headers.update(
                         Location=f"{_base(ctx)}/v1/{collection}/{stored_id}", **{"Idempotent-Replayed": "true"}
                     )
-                    return _json(public_job(existing, _base(ctx)), 202, headers)
+                    return await _answer_upload(request, ctx, existing, headers)
                 await run_in_threadpool(ctx.store.idempotency_drop, key)
                 stored_hash, stored_id = await run_in_threadpool(
                     ctx.store.idempotency_put, key, payload_hash, job_id, settings.result_ttl_s
@@ -328,7 +383,8 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: Princi
             ) from None
         ctx.metrics.uploads.labels("accepted").inc()
         headers["Location"] = f"{_base(ctx)}/v1/{collection}/{job_id}"
-        return _json(public_job(job, _base(ctx)), 202, headers)
+        up.discard()
+        return await _answer_upload(request, ctx, job, headers)
     except ProblemError as exc:
         if exc.status != 503:
             ctx.metrics.uploads.labels("rejected").inc()
@@ -337,9 +393,24 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: Princi
         up.discard()
 
 
+async def _answer_upload(
+    request: Request, ctx: ServiceContext, job: dict[str, Any], headers: dict[str, str]
+) -> JSONResponse:
+    """202 with the queued job, or with ``Prefer: wait=N`` 201 once it is terminal (202 if it
+    is still queued or running after N s)."""
+    waited, extra = await wait_for_job(request, ctx, job)
+    job = waited or job  # deleted while waiting (a DELETE of the finished job): the last state seen
+    headers = {**headers, **extra}
+    terminal = job["state"] in ("succeeded", "failed", "canceled")
+    if terminal:
+        headers.pop("Retry-After", None)
+    return _json(public_job(job, _base(ctx)), 201 if terminal and extra else 202, headers)
+
+
 @router.get(
     "/jobs",
     response_model=JobList,
+    operation_id="listJobs",
     summary="List jobs, newest first (cursor pagination)",
     responses=problem_responses(401, 422),
 )
@@ -363,15 +434,33 @@ def list_jobs(
 @router.get(
     "/jobs/{job_id}",
     response_model=Job,
+    operation_id="getJob",
     summary="Job state, progress, timings, repairs, error",
-    responses=problem_responses(401, 404),
+    openapi_extra={"parameters": [prefer_parameter("job")]},
+    responses={
+        200: {
+            "description": "The job (with `Prefer: wait=N`: once terminal, or its state after N seconds).",
+            "headers": {
+                **waited_headers(),
+                "Retry-After": {"schema": {"type": "integer"}, "description": "While queued or running."},
+            },
+        },
+        **problem_responses(401, 404, 422),
+    },
 )
-def get_job(
-    job_id: str, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
+async def get_job(
+    job_id: str, request: Request, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
 ) -> JSONResponse:
-    job = _get_job(ctx, job_id, principal)
-    headers = {"Retry-After": str(ctx.settings.retry_after_s)} if job["state"] in ("queued", "running") else None
-    return _json(public_job(job, _base(ctx)), 200, headers)
+    """`Prefer: wait=N` answers as soon as the job is terminal, or after N seconds; the wait
+    holds no thread and no worker."""
+    job = await run_in_threadpool(_get_job, ctx, job_id, principal)
+    waited, extra = await wait_for_job(request, ctx, job)
+    if waited is None:
+        raise ProblemError(404, f"no job {job_id}", code="job-not-found")
+    headers = {"Vary": "Prefer", **extra}
+    if waited["state"] in ("queued", "running"):
+        headers["Retry-After"] = str(ctx.settings.retry_after_s)
+    return _json(public_job(waited, _base(ctx)), 200, headers)
 
 
 def _etag_matches(header: str | None, etag: str) -> bool:
@@ -407,6 +496,7 @@ def _accepts_gzip(header: str | None) -> bool:
 
 @router.get(
     "/jobs/{job_id}/result",
+    operation_id="getJobResult",
     summary="The segmentation as Teeth3DS JSON or GLB",
     response_class=Response,
     responses={
@@ -414,9 +504,14 @@ def _accepts_gzip(header: str | None) -> bool:
             "description": "The result. `ETag` is the sha256 of the file; gzip on `Accept-Encoding: gzip`.",
             "content": {
                 "application/json": {
-                    "example": {"id_patient": "", "jaw": "lower", "labels": [0, 0, 31, 31], "instances": [0, 0, 1, 1]}
+                    "schema": {"$ref": "#/components/schemas/ResultDocument"},
+                    "example": {"id_patient": "lower_jaw", "jaw": "lower", "labels": [0, 0, 31, 31],
+                                "instances": [0, 0, 1, 1]},
                 },
-                "model/gltf-binary": {"schema": {"type": "string", "format": "binary"}},
+                "model/gltf-binary": {
+                    "schema": {"type": "string", "format": "binary"},
+                    "example": "(binary glTF 2.0: magic 'glTF', version 2)",
+                },
             },
             "headers": {"ETag": {"schema": {"type": "string"}}},
         },
@@ -470,6 +565,7 @@ def get_result(
 
 @router.delete(
     "/jobs/{job_id}",
+    operation_id="cancelJob",
     summary="Cancel a queued or running job; delete a finished one with its files",
     status_code=204,
     responses={

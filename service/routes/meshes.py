@@ -33,7 +33,16 @@ from service.routes.common import (
     problem_responses,
     require_key,
 )
-from service.routes.jobs import _ID_RE, _SUBMIT_BODY, _base, _json, accept_upload
+from service.routes.jobs import (
+    _ID_RE,
+    _SUBMIT_BODY,
+    _base,
+    _json,
+    accept_upload,
+    prefer_parameter,
+    wait_for_job,
+    waited_headers,
+)
 from service.schemas import (
     _MESH_EXAMPLE,
     Job,
@@ -242,16 +251,24 @@ def _library_problem(exc: Exception) -> ProblemError:
     "/meshes",
     status_code=202,
     response_model=Job,
+    operation_id="submitMesh",
     summary="Upload a scan for interactive partition",
     openapi_extra={
         "requestBody": _MESH_BODY,
-        "parameters": [idempotency_parameter("mesh", "mesh-2026-05-09-0001")],
+        "parameters": [idempotency_parameter("mesh", "mesh-2026-05-09-0001"), prefer_parameter("mesh")],
     },
     responses={
-        202: {
-            "description": "Accepted; poll the Location until `succeeded`, then send clicks.",
+        201: {
+            "model": Job,
+            "description": "With `Prefer: wait=N`: the mesh reached a terminal state within N seconds.",
             "content": _MESH_CONTENT,
-            "headers": accepted_headers("mesh"),
+            "headers": {"Location": accepted_headers("mesh")["Location"], **waited_headers()},
+        },
+        202: {
+            "description": "Accepted; poll the Location until `succeeded` (or wait with `Prefer: wait=N`), "
+            "then send clicks.",
+            "content": _MESH_CONTENT,
+            "headers": {**accepted_headers("mesh"), **waited_headers()},
         },
         **problem_responses(400, 401, 413, 415, 422, 503),
     },
@@ -267,20 +284,35 @@ async def submit_mesh(
 @router.get(
     "/meshes/{mesh_id}",
     response_model=Job,
+    operation_id="getMesh",
     summary="Mesh state, progress and pre-computation summary",
-    responses={200: {"content": _MESH_CONTENT, "description": "The mesh job."}, **problem_responses(401, 404)},
+    openapi_extra={"parameters": [prefer_parameter("mesh")]},
+    responses={
+        200: {
+            "content": _MESH_CONTENT,
+            "description": "The mesh job (with `Prefer: wait=N`: once terminal, or after N seconds).",
+            "headers": waited_headers(),
+        },
+        **problem_responses(401, 404, 422),
+    },
 )
-def get_mesh(
-    mesh_id: str, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
+async def get_mesh(
+    mesh_id: str, request: Request, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
 ) -> JSONResponse:
-    job = _mesh_job(ctx, mesh_id, 404, principal)
-    headers = {"Retry-After": str(ctx.settings.retry_after_s)} if job["state"] in ("queued", "running") else None
-    return _json(public_job(job, _base(ctx)), 200, headers)
+    job = await run_in_threadpool(_mesh_job, ctx, mesh_id, 404, principal)
+    waited, extra = await wait_for_job(request, ctx, job)
+    if waited is None:
+        raise ProblemError(404, f"no mesh {mesh_id}", code="mesh-not-found", mesh_id=mesh_id)
+    headers = {"Vary": "Prefer", **extra}
+    if waited["state"] in ("queued", "running"):
+        headers["Retry-After"] = str(ctx.settings.retry_after_s)
+    return _json(public_job(waited, _base(ctx)), 200, headers)
 
 
 @router.post(
     "/meshes/{mesh_id}/partitions",
     response_model=PartitionDoc,
+    operation_id="createPartition",
     summary="Cut one tooth off with two clicks",
     responses={
         200: {
@@ -323,6 +355,7 @@ def _partition(entry: CachedContext, body: PartitionRequest) -> dict[str, Any]:
 @router.put(
     "/meshes/{mesh_id}/labels",
     response_model=LabelsSummary,
+    operation_id="saveLabels",
     summary="Save a labelling: interactive teeth merged over the automatic labels",
     responses=problem_responses(401, 409, 422),
 )
@@ -407,6 +440,7 @@ def _save_labels(ctx: ServiceContext, mesh_id: str, entry: CachedContext, body: 
 
 @router.get(
     "/meshes/{mesh_id}/labels",
+    operation_id="getLabels",
     summary="The saved labelling (Teeth3DS-style JSON)",
     response_class=FileResponse,
     responses={
@@ -414,7 +448,8 @@ def _save_labels(ctx: ServiceContext, mesh_id: str, entry: CachedContext, body: 
             "description": "`{id_patient, jaw, labels, instances, teeth, ...}`, one label per vertex of the upload.",
             "content": {
                 "application/json": {
-                    "example": {"id_patient": "", "jaw": "lower", "labels": [0, 0, 44, 44], "instances": [0, 0, 1, 1]}
+                    "schema": {"$ref": "#/components/schemas/SavedLabels"},
+                    "example": {"id_patient": "", "jaw": "lower", "labels": [0, 0, 44, 44], "instances": [0, 0, 1, 1]},
                 }
             },
         },

@@ -14,6 +14,7 @@ router = APIRouter(tags=["health"], dependencies=[Depends(require_key_unless_ope
 
 @router.get(
     "/metrics",
+    operation_id="getMetrics",
     summary="Prometheus metrics",
     response_class=Response,
     responses={

@@ -9,9 +9,11 @@ job is kept in API memory.
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import Any
 
 STATES = ("queued", "running", "succeeded", "failed", "canceled")
@@ -22,6 +24,11 @@ TERMINAL_STATES = ("succeeded", "failed", "canceled")
 STAGE_BUCKETS = (0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, float("inf"))
 
 Job = dict[str, Any]
+
+#: called with a job id after a transition of that job into a terminal state committed
+TerminalListener = Callable[[str], None]
+
+_log = logging.getLogger("toothseg.service.store")
 
 
 class QueueFull(Exception):
@@ -45,6 +52,40 @@ class JobStore(ABC):
     """Persistent job state; safe to use from several threads and processes."""
 
     kind = "abstract"
+    #: whether :meth:`watch_terminal` sees transitions made by other processes
+    notifies_other_processes = False
+
+    # --- terminal-state notifications ------------------------------------------------------------
+    # ``Prefer: wait`` answers as soon as a job is terminal.  Every transition into a terminal
+    # state goes through :meth:`update`, which calls the listeners added here (in the process
+    # that made the transition) after it committed.  The Redis store also publishes the id, so
+    # :meth:`watch_terminal` sees the transitions of every process; the embedded pool forwards
+    # its children's transitions to the API process itself (``worker.pool``).
+
+    def add_terminal_listener(self, listener: TerminalListener) -> None:
+        """Call ``listener(job_id)`` after each transition into a terminal state made through
+        this store object (any thread)."""
+        self.__dict__.setdefault("_terminal_listeners", []).append(listener)
+
+    def _notify_terminal(self, job_id: str) -> None:
+        for listener in list(self.__dict__.get("_terminal_listeners", ())):
+            try:
+                listener(job_id)
+            except Exception:  # a listener never breaks a state transition
+                _log.exception("terminal listener failed for job %s", job_id)
+
+    def watch_terminal(self, listener: TerminalListener) -> Callable[[], None]:
+        """Call ``listener(job_id)`` for terminal transitions made by any process, where the
+        store can publish them (Redis); else only this object's own (:meth:`add_terminal_listener`).
+        Returns a function that stops watching."""
+        self.add_terminal_listener(listener)
+
+        def stop() -> None:
+            listeners = self.__dict__.get("_terminal_listeners", [])
+            if listener in listeners:
+                listeners.remove(listener)
+
+        return stop
 
     # --- jobs ----------------------------------------------------------------------------------
     @abstractmethod

@@ -11,6 +11,8 @@ Keys (all under ``prefix``):
 - ``stagestats``          hash ``<stage>|<field>`` -> count / sum / cumulative bucket counts
 - ``pjobs:<principal>``, ``pstate:<principal>:<state>``  the same sorted sets per API key (tenancy)
 - ``callbacks:due``       sorted set id -> not-before time of the callbacks to deliver
+- ``events:terminal``     pub/sub channel: the id of each job entering a terminal state,
+  published in the transition's ``MULTI`` (``Prefer: wait``)
 
 State transitions are optimistic transactions (``WATCH`` / ``MULTI``) on ``job:<id>``.
 Admission (count the queue, insert) and claiming due callbacks are Lua scripts, each one
@@ -20,7 +22,10 @@ atomic step on the server.
 from __future__ import annotations
 
 import json
+import logging
+import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import redis
@@ -31,9 +36,12 @@ from service.store.base import (
     Job,
     JobStore,
     QueueFull,
+    TerminalListener,
     histogram_increments,
     stats_from_fields,
 )
+
+_log = logging.getLogger("toothseg.service.store")
 
 # KEYS: job, jobs, state:<s>, state:queued, pjobs:<p> | "", pstate:<p>:<s> | ""
 # ARGV: doc, id, max_queued (-1 = no limit)   ->   {1, 0} created | {0, n} full | {-1, 0} exists
@@ -134,12 +142,55 @@ class RedisJobStore(JobStore):
                         if old_state not in TERMINAL_STATES and job["state"] in TERMINAL_STATES \
                                 and job.get("callback_url"):
                             pipe.zadd(self._k("callbacks", "due"), {job_id: 0}, nx=True)
+                    terminal = old_state not in TERMINAL_STATES and job["state"] in TERMINAL_STATES
+                    if terminal:  # for every API process waiting on it (Prefer: wait)
+                        pipe.publish(self._k("events", "terminal"), job_id)
                     if job.get("expires_at") is not None:
                         pipe.zadd(self._k("expiry"), {job_id: float(job["expires_at"])})
                     pipe.execute()
+                    if terminal:
+                        self._notify_terminal(job_id)
                     return job
                 except redis.WatchError:
                     continue
+
+    notifies_other_processes = True
+
+    def watch_terminal(self, listener: TerminalListener) -> Callable[[], None]:
+        """Subscribe to the ``events:terminal`` channel every :meth:`update` publishes to, in a
+        daemon thread that reconnects after errors; ``listener`` sees the terminal transitions
+        of every process (workers, other API replicas, this one).  Returns the stop function."""
+        stop = threading.Event()
+        channel = self._k("events", "terminal")
+
+        def run() -> None:
+            while not stop.is_set():
+                pubsub = None
+                try:
+                    pubsub = self.r.pubsub(ignore_subscribe_messages=True)
+                    pubsub.subscribe(channel)
+                    while not stop.is_set():
+                        msg = pubsub.get_message(timeout=1.0)
+                        if msg is not None and msg.get("type") == "message":
+                            listener(str(msg["data"]))
+                except Exception:
+                    _log.warning("job-event subscription lost; reconnecting", exc_info=True)
+                    stop.wait(1.0)
+                finally:
+                    if pubsub is not None:
+                        try:
+                            pubsub.close()
+                        except Exception:
+                            pass
+
+        thread = threading.Thread(target=run, name="job-events", daemon=True)
+        thread.start()
+
+        def halt() -> None:
+            stop.set()
+            thread.join(3.0)
+
+        return halt
 
     def delete(self, job_id: str) -> bool:
         job = self.get(job_id)

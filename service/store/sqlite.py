@@ -146,7 +146,9 @@ class SQLiteJobStore(JobStore):
                 "UPDATE jobs SET state = ?, owner = ?, expires_at = ?, doc = ? WHERE id = ?",
                 (job["state"], job.get("owner"), job.get("expires_at"), json.dumps(job), job_id),
             )
-            return job
+        if old_state not in TERMINAL_STATES and job["state"] in TERMINAL_STATES:
+            self._notify_terminal(job_id)  # after COMMIT: a reader woken now sees the new state
+        return job
 
     def claim_next(self, owner: str) -> Job | None:
         """Atomically take the oldest queued job (embedded pool)."""
