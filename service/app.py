@@ -157,7 +157,7 @@ def finish_openapi(schema: dict[str, Any], bearer: bool) -> dict[str, Any]:
     """Make FastAPI's document what generated clients need (in place; returns it).
 
     - Every error response (4xx, 5xx) is ``application/problem+json`` with the ``Problem``
-      schema, and every operation that takes parameters or a body documents its 422 as a
+      schema (except the 503 of ``/readyz``, which is its ``Health`` document), and every operation that takes parameters or a body documents its 422 as a
       ``Problem`` (``validation-error``): FastAPI's ``HTTPValidationError`` is gone.
     - The named document schemas (``ResultDocument``, ``SavedLabels``) are in the components.
     - With ``bearer``, the ``/v1/`` operations require ``bearerAuth``.
@@ -185,8 +185,13 @@ def finish_openapi(schema: dict[str, Any], bearer: bool) -> dict[str, Any]:
             for code, resp in responses.items():
                 if not (code[:1] in ("4", "5") and code[1:].isdigit()):
                     continue
+                content = resp.get("content") or {}
+                refs = {str((m.get("schema") or {}).get("$ref", "")) for m in content.values()} - {""}
+                refs -= {"#/components/schemas/Problem", "#/components/schemas/HTTPValidationError"}
+                if refs:
+                    continue  # a documented non-problem answer (the 503 of /readyz is its Health)
                 example = None
-                for media in (resp.get("content") or {}).values():
+                for media in content.values():
                     example = example or media.get("example")
                 if example is None:
                     example = problem(int(code), "jaw: must be one of auto, upper, lower" if code == "422"
