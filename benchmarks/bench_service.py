@@ -1,7 +1,9 @@
 """Service benchmarks (embedded mode, loopback).  Writes benchmarks/results/service.md.
 
-1. Upload-to-result time for examples/lower_jaw.ply through the HTTP service, next to the
-   CLI (`toothseg segment`, a fresh process) and the warm in-process pipeline on the same file.
+1. Upload-to-result time for examples/lower_jaw.ply through the HTTP service -- polling
+   every 50 ms, one `POST` with `Prefer: wait=60`, and `toothseg.client.Client.segment` --
+   next to the CLI (`toothseg segment`, a fresh process) and the warm in-process pipeline
+   on the same file.
 2. Status-poll latency p50/p99 under an open-loop load of 200 requests/s for a bounded time.
 3. RSS of the embedded worker process after 10 and after 100 jobs.
 
@@ -52,6 +54,31 @@ def upload_to_result(c: httpx.Client, path: Path) -> tuple[float, dict]:
     r = c.get(f"/v1/jobs/{jid}/result", params={"format": "json"})
     r.raise_for_status()
     return time.perf_counter() - t0, job
+
+
+def wait_to_result(c: httpx.Client, path: Path) -> tuple[float, dict]:
+    """One round trip: POST with ``Prefer: wait=60`` (201 once succeeded), then the JSON."""
+    t0 = time.perf_counter()
+    r = upload(c, path, headers={"Prefer": "wait=60"})
+    assert r.status_code == 201 and r.headers["preference-applied"] == "wait=60", (r.status_code, r.text)
+    job = r.json()
+    assert job["state"] == "succeeded", job
+    res = c.get(f"/v1/jobs/{job['id']}/result", params={"format": "json"})
+    res.raise_for_status()
+    return time.perf_counter() - t0, job
+
+
+def client_time(url: str, path: Path) -> float:
+    """``toothseg.client.Client.segment``: upload (JSON only) with ``Prefer: wait``, download,
+    parse the local mesh, build the Segmentation."""
+    from toothseg.client import Client
+
+    with Client(url) as ts:
+        t0 = time.perf_counter()
+        seg = ts.segment(path)
+        elapsed = time.perf_counter() - t0
+    assert len(seg.labels) == seg.mesh.n_vertices
+    return elapsed
 
 
 def cli_time(path: Path, model: Path, out: Path, env: dict[str, str]) -> float:
@@ -143,12 +170,18 @@ def worker_rss_kb(data_dir: Path) -> tuple[int, int]:
     raise RuntimeError("no VmRSS")
 
 
+def _paired(xs: list[float], base: list[float]) -> float:
+    """Median over runs of ``x_i / base_i - 1``, in percent (the runs are interleaved)."""
+    return 100 * statistics.median(x / b - 1 for x, b in zip(xs, base, strict=True))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--poll-seconds", type=float, default=10.0)
     ap.add_argument("--rate", type=float, default=200.0)
     ap.add_argument("--jobs", type=int, default=100)
     ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--skip-cli", action="store_true", help="leave out the fresh-process CLI runs")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "service.md")
     args = ap.parse_args()
 
@@ -167,15 +200,22 @@ def main() -> int:
         with httpx.Client(base_url=srv.url, timeout=60) as c:
             # 1. upload-to-result vs CLI vs warm in-process pipeline
             upload_to_result(c, EXAMPLE)  # warm-up (first job pays lazy imports in the worker)
+            wait_to_result(c, EXAMPLE)
+            client_time(srv.url, EXAMPLE)
             warm_pipeline_time(EXAMPLE, model, 0)  # warm-up of the in-process pipeline
-            svc, cli, warm, inworker = [], [], [], []
+            svc, waited, via_client, cli, warm, inworker = [], [], [], [], [], []
             for _ in range(args.runs):  # interleaved, so load from other tenants hits all alike
                 t, job = upload_to_result(c, EXAMPLE)
                 svc.append(t)
                 inworker.append(_ts(job["finished_at"]) - _ts(job["started_at"]))
                 warm += warm_pipeline_time(EXAMPLE, model, 1)
-                cli.append(cli_time(EXAMPLE, model, tmp / "cli.json", env))
-            svc_m, cli_m, warm_m = statistics.median(svc), statistics.median(cli), statistics.median(warm)
+                waited.append(wait_to_result(c, EXAMPLE)[0])
+                via_client.append(client_time(srv.url, EXAMPLE))
+                if not args.skip_cli:
+                    cli.append(cli_time(EXAMPLE, model, tmp / "cli.json", env))
+            svc_m, warm_m = statistics.median(svc), statistics.median(warm)
+            wait_m, client_m = statistics.median(waited), statistics.median(via_client)
+            cli_m = statistics.median(cli) if cli else float("nan")
 
             # 2. status polls under open-loop load
             jid = job["id"]
@@ -207,18 +247,22 @@ def main() -> int:
         "## Upload to result: `examples/lower_jaw.ply` "
         f"({job['input']['n_vertices']} vertices, {job['input']['n_faces']} faces), median of {args.runs}",
         "",
-        "| path | seconds |",
-        "|---|---|",
-        f"| HTTP service: POST → poll every 50 ms → GET result.json | {svc_m:.3f} |",
-        f"| CLI `toothseg segment` (fresh process) | {cli_m:.3f} |",
-        f"| warm in-process `segment()` + JSON + GLB export | {warm_m:.3f} |",
+        "| path | seconds | over the warm pipeline |",
+        "|---|---|---|",
+        f"| HTTP service: POST → poll every 50 ms → GET result.json | {svc_m:.3f} | {100 * (svc_m / warm_m - 1):+.1f} % |",
+        f"| HTTP service: POST with `Prefer: wait=60` (201) → GET result.json | {wait_m:.3f} | {100 * (wait_m / warm_m - 1):+.1f} % |",
+        f"| `toothseg.client.Client.segment()` (JSON only, local mesh parsed, Segmentation built) | {client_m:.3f} | {100 * (client_m / warm_m - 1):+.1f} % |",
+        f"| CLI `toothseg segment` (fresh process) | {cli_m:.3f} | |",
+        f"| warm in-process `segment()` + JSON + GLB export | {warm_m:.3f} | |",
         "",
-        f"Service vs CLI: {100 * (svc_m / cli_m - 1):+.1f} %.  Service overhead over the warm pipeline "
-        f"(upload, parse check, queue, polling, download): {svc_m - warm_m:+.3f} s "
-        f"({100 * (svc_m / warm_m - 1):+.1f} %).",
+        "Paired (each run against the warm pipeline run next to it, median of the ratios): polling "
+        f"{_paired(svc, warm):+.1f} %, `Prefer: wait` {_paired(waited, warm):+.1f} %, client {_paired(via_client, warm):+.1f} %.  "
+        f"`Prefer: wait` vs polling: {1e3 * (wait_m - svc_m):+.0f} ms ({100 * (wait_m / svc_m - 1):+.1f} %), "
+        f"two requests in all instead of one per 50 ms.  Service vs CLI: {100 * (svc_m / cli_m - 1):+.1f} %.",
         f"Of the service time, the worker itself (claim → result files written) took a median "
         f"{statistics.median(inworker):.3f} s.  "
-        f"Raw: service {[round(x, 3) for x in svc]}, CLI {[round(x, 3) for x in cli]}, warm {[round(x, 3) for x in warm]}.",
+        f"Raw: polling {[round(x, 3) for x in svc]}, wait {[round(x, 3) for x in waited]}, "
+        f"client {[round(x, 3) for x in via_client]}, CLI {[round(x, 3) for x in cli]}, warm {[round(x, 3) for x in warm]}.",
         "",
         f"## Status polls: {args.rate:.0f} req/s open loop for {args.poll_seconds:.0f} s",
         "",
