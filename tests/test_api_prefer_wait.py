@@ -242,3 +242,46 @@ def test_scale_out_wait_is_woken_by_a_celery_worker_through_redis(tmp_path: Path
         for k in r.scan_iter(match=prefix + "*", count=500):
             r.delete(k)
         r.close()
+
+
+def test_mesh_routes_wait_too(server: ServerProcess, scan: Path) -> None:
+    with httpx.Client(base_url=server.url, timeout=90) as c, open(scan, "rb") as fh:
+        r = c.post("/v1/meshes", files={"file": (scan.name, fh, "application/octet-stream")},
+                   headers={"Prefer": "wait=45"})
+        assert r.status_code == 201, r.text
+        assert r.headers["preference-applied"] == "wait=45"
+        mesh = r.json()
+        assert mesh["kind"] == "mesh" and mesh["state"] == "succeeded"
+        assert r.headers["location"] == f"/v1/meshes/{mesh['id']}"
+        r = c.get(f"/v1/meshes/{mesh['id']}", headers={"Prefer": "wait=45"})
+        assert r.status_code == 200 and r.json()["state"] == "succeeded"
+        assert r.headers["preference-applied"] == "wait=45"
+
+
+def test_shutdown_answers_waiting_requests_at_once(tmp_path: Path, scan: Path) -> None:
+    """SIGTERM while a request waits 30 s on a queued job: it is answered with the job's
+    current state before the server exits, not cut off."""
+    srv = ServerProcess({"TOOTHSEG_DATA_DIR": tmp_path / "data", "TOOTHSEG_WORKERS": 0,
+                         "TOOTHSEG_WAIT_RECHECK_S": RECHECK_S}, tmp_path / "server.log")
+    srv.start(wait_ready=False)
+    try:
+        with httpx.Client(base_url=srv.url, timeout=60) as c:
+            jid = upload(c, scan).json()["id"]
+        with cf.ThreadPoolExecutor(1) as pool:
+            def wait() -> tuple[httpx.Response, float]:
+                with httpx.Client(base_url=srv.url, timeout=60) as w:
+                    t0 = time.perf_counter()
+                    return w.get(f"/v1/jobs/{jid}", headers={"Prefer": "wait=30"}), time.perf_counter() - t0
+
+            fut = pool.submit(wait)
+            time.sleep(1.5)
+            assert not fut.done()
+            t0 = time.perf_counter()
+            srv.stop()  # SIGTERM
+            stopped = time.perf_counter() - t0
+            r, elapsed = fut.result(30)
+        assert r.status_code == 200 and r.json()["state"] == "queued"
+        assert r.headers["preference-applied"] == "wait=30"
+        assert elapsed < 10 and stopped < 10, (elapsed, stopped)  # not the 30 s wait, nor the 10 s grace
+    finally:
+        srv.stop()
