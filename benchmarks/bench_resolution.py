@@ -91,7 +91,9 @@ def heldout(args: argparse.Namespace) -> str:
     pats = [json.loads(r.label_path.read_text()).get("id_patient") or r.patient for r in recs]
     fold = patient_folds(pats, args.folds, args.seed)
     chosen = [CONDITIONS[int(i)] for i in args.conditions.split(",")] if args.conditions else CONDITIONS
-    rows: dict[str, list[dict[str, float]]] = {f"{c[0]} {c[1] // 1000}k {c[2]:g} µm": [] for c in chosen}
+    rows: dict[str, list[dict[str, float]]] = {
+        ("as released" if c[1] == 0 else f"{c[0]} {c[1] // 1000}k {c[2]:g} µm"): [] for c in chosen
+    }
     per_scan: list[dict[str, Any]] = []
     done = 0
     for k, model in saved_fold_models(args):
