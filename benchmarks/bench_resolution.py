@@ -195,7 +195,9 @@ for _ in range(repeat):
     seg = segment(mesh, model=net)
     runs.append((time.perf_counter() - t0, seg.timings_ms))
 best = min(runs, key=lambda r: r[0])
-rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+# VmHWM, not ru_maxrss: ru_maxrss keeps the forked parent's size across exec
+hwm = [ln for ln in open("/proc/self/status") if ln.startswith("VmHWM")]
+rss = int(hwm[0].split()[1]) / 1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(json.dumps({"wall_s": best[0], "stages": best[1], "peak_rss_mb": rss, "faces": mesh.n_faces}))
 """
 
