@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -70,13 +69,9 @@ def _score(v: np.ndarray, f: np.ndarray, face_truth: np.ndarray, seg: Any) -> di
 
 
 def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
+    from bench_inference import _cpu_name  # benchmarks/ is on sys.path when run as a script
+
+    return _cpu_name()
 
 
 def heldout(args: argparse.Namespace) -> str:
