@@ -29,11 +29,15 @@ unchanged.  The scales used are written into the result (``scale`` in the JSON).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
 
 from toothseg.errors import InvalidMeshError
+
+if TYPE_CHECKING:
+    from toothseg.refine import DualGraph
 
 __all__ = [
     "PROXY_EDGE_MM",
@@ -285,6 +289,12 @@ def curvature_at_scale(
     return np.asarray(h, np.float64)
 
 
+def _dual_adjacency(g: DualGraph) -> sp.csr_matrix:
+    """Symmetric face-to-face graph of a dual graph, weighted by centroid distance (mm)."""
+    w = np.maximum(g.step, 1e-9)
+    return sp.csr_matrix((np.r_[w, w], (np.r_[g.fa, g.fb], np.r_[g.fb, g.fa])), shape=(g.n_faces, g.n_faces))
+
+
 def boundary_band(
     vertices: np.ndarray, faces: np.ndarray, face_labels: np.ndarray, width_mm: float
 ) -> np.ndarray:
@@ -313,9 +323,7 @@ def boundary_band(
     out = np.zeros(m, bool)
     if seeds.size == 0:
         return out
-    w = np.maximum(g.step, 1e-9)
-    adj = sp.csr_matrix((np.r_[w, w], (np.r_[g.fa, g.fb], np.r_[g.fb, g.fa])), shape=(m, m))
-    d = dijkstra(adj, directed=True, indices=seeds, min_only=True, limit=float(width_mm))
+    d = dijkstra(_dual_adjacency(g), directed=True, indices=seeds, min_only=True, limit=float(width_mm))
     out[np.isfinite(d)] = True
     return out
 
@@ -375,10 +383,7 @@ def refine_full_resolution(
         rim = np.unique(np.r_[g.fa[cross], g.fb[cross]])
         rim = rim[pre[rim] > 0]
         if rim.size:
-            w = np.maximum(g.step, 1e-9)
-            m = len(sf)
-            adj = sp.csr_matrix((np.r_[w, w], (np.r_[g.fa, g.fb], np.r_[g.fb, g.fa])), shape=(m, m))
-            d = dijkstra(adj, directed=True, indices=rim, min_only=True, limit=float(inward_mm))
+            d = dijkstra(_dual_adjacency(g), directed=True, indices=rim, min_only=True, limit=float(inward_mm))
             eroded = np.where(np.isfinite(d) & (pre > 0), 0, pre)
             # a tooth that would vanish keeps its transferred faces
             gone = np.setdiff1d(np.unique(pre[pre > 0]), np.unique(eroded[eroded > 0]))
