@@ -19,7 +19,7 @@ from service.dispatch import make_dispatcher
 from service.guard import RequestGuard
 from service.metrics import ServiceMetrics
 from service.problems import install_handlers
-from service.routes import health, jobs, meshes, metrics
+from service.routes import health, jobs, meshes, metrics, viewer
 from service.settings import ServiceSettings
 from service.storage import Storage
 from service.store import open_store
@@ -143,6 +143,7 @@ def create_app(settings: ServiceSettings | None = None, start_workers: bool = Tr
     app.include_router(meshes.router)
     app.include_router(health.router)
     app.include_router(metrics.router)
+    app.include_router(viewer.router)  # the static page at /viewer (public; its API calls carry the key)
     app.add_middleware(GZipMiddleware, minimum_size=1024)
     app.add_middleware(RequestGuard, settings=settings)  # auth + body limits before any route runs
     app.add_middleware(RequestMetrics)
