@@ -151,6 +151,25 @@ def test_build_cache_through_prepare_scan(tmp_path, jaw) -> None:
     assert cache_scan(rec, cdir) == path and path.stat().st_mtime_ns == mtime  # reused
 
 
+def test_variant_cache_goes_through_the_proxy_and_keeps_the_patient(tmp_path, jaw) -> None:
+    from toothseg.training.dataset import build_variant_cache
+
+    _write_scan(tmp_path / "data", "007_L", jaw)
+    cdir = tmp_path / "cache"
+    (path,) = build_variant_cache(tmp_path / "data", cdir, per_scan=1, seed=0)
+    assert "~" in path.name  # NAME~METHODnk-sigma
+    with np.load(path) as z:
+        assert str(z["patient"]) == "007" and str(z["jaw"]) == "lower"
+        assert z["image"].shape == (256, 1024)
+        teeth = set(np.unique(z["instances"]).tolist()) - {0}
+        present = set(np.unique(jaw.face_labels).tolist()) - {0}
+        # the labels followed subdivision, noise and decimation: the same teeth, 36 missing
+        assert teeth <= present and len(teeth) >= len(present) - 1 and 36 not in teeth
+    mtime = path.stat().st_mtime_ns
+    assert build_variant_cache(tmp_path / "data", cdir, per_scan=1, seed=0) == [path]
+    assert path.stat().st_mtime_ns == mtime  # reused
+
+
 # ------------------------------------------------------------------ folds & metrics
 def test_patient_folds_keep_jaws_together() -> None:
     from toothseg.training.cv import patient_folds

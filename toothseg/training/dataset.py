@@ -324,12 +324,13 @@ PIPELINE_MODULES = (
 )
 
 
-def pipeline_fingerprint() -> str:
-    """sha256 (16 hex) of the source of the modules on the inference path up to the image."""
+def pipeline_fingerprint(modules: Iterable[str] = PIPELINE_MODULES) -> str:
+    """sha256 (16 hex) of the source of ``toothseg.<module>`` for each of ``modules``
+    (default: the modules on the inference path up to the image)."""
     import importlib.util
 
     h = hashlib.sha256()
-    for mod in PIPELINE_MODULES:
+    for mod in modules:
         spec = importlib.util.find_spec(f"toothseg.{mod}")
         if spec is not None and spec.origin and Path(spec.origin).is_file():
             h.update(Path(spec.origin).read_bytes())
@@ -545,7 +546,10 @@ def build_variant_cache(
             faces = int(rng.choice([64_000, 256_000]))
             sigma = round(float(rng.uniform(0.0, 25.0)), 1)
             vname = f"{rec.name}~{method}{faces // 1000}k-{sigma:g}um"
-            tag = f"{_sha([rec.mesh_path, rec.label_path])}-{method}-{faces}-{sigma}-{settings.proxy_edge_mm}"
+            tag = (
+                f"{_sha([rec.mesh_path, rec.label_path])}-{pipeline_fingerprint(('proxy', 'variants'))}"
+                f"-{method}-{faces}-{sigma}-{settings.proxy_edge_mm}"
+            )
             path = cdir / f"{vname}-{hashlib.sha256(tag.encode()).hexdigest()[:16]}.npz"
             if not path.exists():
                 mesh = load_scan_mesh(rec.mesh_path)
