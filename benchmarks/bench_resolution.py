@@ -207,7 +207,7 @@ def speed(args: argparse.Namespace) -> str:
     from toothseg.mesh_io import load_mesh
     from toothseg.synthetic import make_jaw
     from toothseg.training.dataset import read_labels
-    from toothseg.variants import make_variant
+    from toothseg.variants import add_noise, make_variant
 
     sizes = (16_000, 100_000, 250_000, 500_000)
     cases = []
@@ -226,8 +226,6 @@ def speed(args: argparse.Namespace) -> str:
                 cases.append((f"real 007_U remeshed to {var.n_faces // 1000}k, 10 µm", p))
         for n in sizes:
             sj = make_jaw("lower", n_faces=n, seed=1)
-            from toothseg.variants import add_noise
-
             p = Path(tmp) / f"syn{n}.ply"
             _write_ply(p, add_noise(sj.mesh.vertices, 10.0, 1) if n > 20_000 else sj.mesh.vertices, sj.mesh.faces)
             cases.append((f"synthetic lower {n // 1000}k" + (", 10 µm" if n > 20_000 else ""), p))
