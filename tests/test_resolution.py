@@ -82,6 +82,58 @@ def test_decimation_reaches_the_training_scale():
     assert dist.max() < 0.5
 
 
+def test_proxy_face_count_does_not_depend_on_the_tessellation(small_jaw):
+    # the same surface, nested (midpoint) or not (quadric remesh, many short edges):
+    # the proxy gets the training scans' face area, so the same number of faces
+    v, f, lab = small_jaw.mesh.vertices, small_jaw.mesh.faces, small_jaw.face_labels
+    counts = []
+    for method in ("midpoint", "remesh"):
+        var = make_variant(v, f, lab, 16 * len(f), method)
+        counts.append(len(px.decimate_to_edge(var.vertices, var.faces)[1]))
+    area = face_areas(v, f).sum()
+    expected = area / (px.AREA_PER_EDGE2 * px.PROXY_EDGE_MM**2)
+    for c in counts:
+        assert abs(c / expected - 1.0) < 0.05
+    assert abs(counts[0] / counts[1] - 1.0) < 0.05
+
+
+def _spiked(small_jaw, n_spikes=40, mm=8.0):
+    """A 128k-face copy of the jaw with ``n_spikes`` rim vertices thrown ``mm`` outwards."""
+    from toothseg.curvature import edge_topology
+
+    v, f, lab = small_jaw.mesh.vertices, small_jaw.mesh.faces, small_jaw.face_labels
+    fv, ff, fl = subdivide_labelled(v, f, lab, 16 * len(f), "midpoint")
+    topo = edge_topology(ff, len(fv))
+    rim = np.unique(topo.edges[topo.count == 1])
+    spikes = np.random.default_rng(0).choice(rim, n_spikes, replace=False)
+    sv = fv.copy()
+    out = sv[spikes] - sv.mean(axis=0)
+    sv[spikes] += mm * out / np.linalg.norm(out, axis=1, keepdims=True)
+    return fv, sv, ff, fl, np.isin(ff, spikes).any(axis=1)
+
+
+def test_rim_spikes_are_peeled_and_nothing_else(small_jaw):
+    fv, sv, ff, _, touched = _spiked(small_jaw)
+    keep = px.peel_boundary_spikes(sv, ff)
+    assert touched.sum() > 40
+    assert not keep[touched].any()  # every face at a spike goes
+    assert keep[~touched].all()  # and no other
+    assert px.peel_boundary_spikes(fv, ff).all()  # a clean rim is left alone
+
+
+@needs_model
+def test_rim_spikes_do_not_change_the_teeth(small_jaw):
+    fv, sv, ff, fl, touched = _spiked(small_jaw)
+    net = load_model()
+    clean = np.asarray(segment(Mesh(fv, ff), model=net).face_labels)
+    spiked = np.asarray(segment(Mesh(sv, ff), model=net).face_labels)
+    area = face_areas(fv, ff)
+    ok = ~touched
+    agree = area[ok][clean[ok] == spiked[ok]].sum() / area[ok].sum()
+    assert agree >= 0.99
+    assert area[ok][fl[ok] == spiked[ok]].sum() / area[ok].sum() >= 0.98
+
+
 def test_training_scale_scans_are_not_proxied():
     mesh = load_mesh(EXAMPLES / "lower_jaw.ply")
     assert not px.needs_proxy(px.median_edge_mm(mesh.vertices, mesh.faces))

@@ -277,10 +277,12 @@ def segment(
     image_mesh, oracle_image = mesh, oracle_face_labels
     if use_proxy:
         with clock.stage("proxy"):
-            pv, pf = px.decimate_to_edge(mesh.vertices, mesh.faces, settings.proxy_edge_mm, med_edge)
+            # spikes at the rim (meshing artefacts) would pull the arch ends into the gum;
+            # the faces peeled off take their labels from the nearest proxy face below
+            pv, pf, oracle_image = px.make_proxy(
+                mesh.vertices, mesh.faces, settings.proxy_edge_mm, med_edge, oracle_face_labels
+            )
             image_mesh = Mesh(pv, pf, mesh.source_format, mesh.vertex_order)
-            if oracle_face_labels is not None:
-                oracle_image = px.transfer_face_labels(mesh.vertices, mesh.faces, oracle_face_labels, pv, pf)
     prep = prepare_scan(image_mesh, settings, _clock=clock)
     work, gimg = prep.work, prep.gimage
 

@@ -49,6 +49,8 @@ __all__ = [
     "median_edge_mm",
     "needs_proxy",
     "decimate_to_edge",
+    "peel_boundary_spikes",
+    "make_proxy",
     "nearest_face",
     "transfer_face_labels",
     "curvature_at_scale",
@@ -56,6 +58,11 @@ __all__ = [
 
 #: median edge of the proxy, mm (the 120 training scans: 0.75-0.85 mm, median 0.79)
 PROXY_EDGE_MM = 0.8
+#: mean face area / median edge**2 of the training scans (0.254 mm^2 / (0.80 mm)^2): the
+#: proxy gets the training scans' face area at that edge, whatever the input's tessellation
+AREA_PER_EDGE2 = 0.397
+#: a boundary face whose longest edge is this many median edges long is a spike
+SPIKE_EDGE_FACTOR = 5.0
 #: scans whose median edge is below this are segmented on a proxy, mm
 PROXY_TRIGGER_MM = 0.6
 #: geodesic radius (Gaussian sigma) over which the full-resolution curvature is averaged, mm
@@ -137,9 +144,10 @@ def decimate_to_edge(
     """Quadric decimation of a fine scan to a median edge of about ``edge_mm``.
 
     Degenerate faces (a repeated corner) are dropped first.  The face count is
-    chosen as ``m (median_edge / edge_mm)**2`` (face area scales with the square of
-    the edge), so the result's median edge lands within a few per cent of
-    ``edge_mm`` whatever the input's tessellation.
+    the surface area over the training scans' mean face area at that median edge,
+    ``area / (AREA_PER_EDGE2 * edge_mm**2)``: a count derived from the input's own
+    median edge would depend on its tessellation (an anisotropic quadric remesh
+    has many short edges and came out at half the training scans' face count).
 
     Parameters
     ----------
@@ -165,7 +173,9 @@ def decimate_to_edge(
     med = median_edge_mm(v, f) if median_edge is None else float(median_edge)
     if not (edge_mm > 0 and med > 0):
         raise ValueError(f"edge_mm and the median edge must be positive, got {edge_mm}, {med}")
-    target = max(4, int(round(len(f) * (med / edge_mm) ** 2)))
+    tri = v[f]
+    area = 0.5 * float(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
+    target = max(4, int(round(area / (AREA_PER_EDGE2 * edge_mm**2))))
     if target >= len(f):
         return v.copy(), f.copy()
     # unused vertices would stay in the output; index the used ones only
@@ -174,6 +184,103 @@ def decimate_to_edge(
         v[used], inv.reshape(-1, 3).astype(np.int32), target_count=target
     )
     return np.asarray(pv, np.float64), np.asarray(pf, np.int64)
+
+
+def peel_boundary_spikes(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    median_edge: float | None = None,
+    factor: float = SPIKE_EDGE_FACTOR,
+    max_rounds: int = 64,
+) -> np.ndarray:
+    """Faces to keep after peeling long, thin spikes off the open boundary.
+
+    A boundary face whose longest edge is over ``factor`` median edges long is
+    removed, and again on the boundary that removal exposes, until none is left.
+    Such spikes come from meshing artefacts at a scan's rim: trimesh's Loop
+    subdivision, for one, gives a boundary vertex with three boundary neighbours
+    weights that do not sum to one and throws it up to 20 mm off the scan, and
+    the spike then drags the arch ends (paper 000, Eq. 2) out into the gum.  A rim
+    without spikes is left alone (the 120 training scans: longest boundary edge
+    at most 3.4 median edges; nothing peeled).  The test is relative to the tessellation on
+    purpose: it finds faces much larger than their neighbours, at any scale.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int
+    median_edge : float, optional
+        :func:`median_edge_mm` of the mesh, when the caller has it.
+    factor : float
+    max_rounds : int
+        Bound on the peeling rounds (each exposes one more ring).
+
+    Returns
+    -------
+    keep : (m,) bool
+    """
+    from toothseg.curvature import edge_topology
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    keep = np.ones(len(f), dtype=bool)
+    if len(f) == 0:
+        return keep
+    med = median_edge_mm(v, f) if median_edge is None else float(median_edge)
+    tri = v[f]
+    longest = np.linalg.norm(tri - np.roll(tri, -1, axis=1), axis=2).max(axis=1)
+    cand = np.flatnonzero(longest > factor * med)
+    if cand.size == 0:
+        return keep
+    topo = edge_topology(f, len(v))
+    count = topo.count.copy()
+    cand_edges = topo.he_edge.reshape(-1, 3)[cand]
+    alive = np.ones(cand.size, dtype=bool)
+    for _ in range(max_rounds):
+        drop = alive & (count[cand_edges] == 1).any(axis=1)
+        if not drop.any():
+            break
+        alive &= ~drop
+        np.subtract.at(count, cand_edges[drop].ravel(), 1)
+    keep[cand[~alive]] = False
+    return keep
+
+
+def make_proxy(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    edge_mm: float = PROXY_EDGE_MM,
+    median_edge: float | None = None,
+    face_labels: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The proxy a fine scan is segmented on: spikes peeled, then decimated.
+
+    The one recipe for the pipeline and the training variants
+    (:func:`peel_boundary_spikes`, then :func:`decimate_to_edge`).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int
+    edge_mm : float
+    median_edge : float, optional
+    face_labels : (m,) int, optional
+        Labels of ``faces``, carried to the proxy (:func:`transfer_face_labels`).
+
+    Returns
+    -------
+    vertices : (n', 3) float64
+    faces : (m', 3) int64
+    face_labels : (m',) int or None
+    """
+    med = median_edge_mm(vertices, faces) if median_edge is None else float(median_edge)
+    rim = peel_boundary_spikes(vertices, faces, med)
+    src = np.asarray(faces, np.int64)[rim]
+    pv, pf = decimate_to_edge(vertices, src, edge_mm, med)
+    plab = None
+    if face_labels is not None:
+        plab = transfer_face_labels(vertices, src, np.asarray(face_labels)[rim], pv, pf)
+    return pv, pf, plab
 
 
 def nearest_face(

@@ -504,9 +504,9 @@ def build_variant_cache(
     """Cache resolution / noise variants of the real scans, through the proxy path.
 
     Each variant (:func:`toothseg.variants.make_variant`) is one of the real scans
-    made finer (Loop or midpoint+Taubin subdivision to 64k or 256k faces) with
-    0-25 µm of Gaussian noise, then decimated to the training scale exactly as the
-    pipeline does for a fine scan (:func:`toothseg.proxy.decimate_to_edge`); its
+    made finer (Loop or midpoint+Taubin subdivision, or a quadric remesh, to 64k or
+    256k faces) with 0-25 µm of Gaussian noise, then taken to the training scale
+    exactly as the pipeline does for a fine scan (:func:`toothseg.proxy.make_proxy`); its
     labels follow each step.  A variant keeps the patient of its source scan, so the
     patient folds never mix a variant of a validation patient into training.
 
@@ -542,7 +542,7 @@ def build_variant_cache(
     for i, rec in enumerate(recs):
         for j in range(per_scan):
             rng = np.random.default_rng([seed, i, j])
-            method = ("loop", "midpoint")[(i + j) % 2]
+            method = ("loop", "midpoint", "remesh")[(i + j) % 3]
             faces = int(rng.choice([64_000, 256_000]))
             sigma = round(float(rng.uniform(0.0, 25.0)), 1)
             vname = f"{rec.name}~{method}{faces // 1000}k-{sigma:g}um"
@@ -558,8 +558,9 @@ def build_variant_cache(
                 if fl is None:
                     fl = face_labels_from_vertices(mesh.faces, lab["labels"])
                 var = make_variant(mesh.vertices, mesh.faces, fl, faces, method, sigma, seed=int(rng.integers(1 << 30)))
-                pv, pf = px.decimate_to_edge(var.vertices, var.faces, settings.proxy_edge_mm)
-                plab = px.transfer_face_labels(var.vertices, var.faces, var.face_labels, pv, pf)
+                pv, pf, plab = px.make_proxy(
+                    var.vertices, var.faces, settings.proxy_edge_mm, face_labels=var.face_labels
+                )
                 try:
                     arrays = build_example(Mesh(pv, pf), plab, settings)
                 except ToothSegError as exc:
