@@ -216,6 +216,24 @@ def test_labels_agree_with_a_4x_subdivision(example):
 
 
 @needs_model
+@pytest.mark.parametrize("name", ["013_U", "083_L"])
+@pytest.mark.parametrize("method", ["midpoint", "loop"])
+def test_real_scan_labels_agree_with_its_4x_subdivision(iosseg_dir, name, method):
+    from toothseg.training.dataset import load_scan_mesh
+
+    mesh = load_scan_mesh(iosseg_dir / f"{name}.ply")
+    net = load_model()
+    coarse = np.asarray(segment(mesh, model=net).face_labels)
+    fv, ff, parent = subdivide_labelled(
+        mesh.vertices, mesh.faces, np.arange(mesh.n_faces), 4 * mesh.n_faces, method
+    )
+    seg = segment(Mesh(fv, ff), model=net)
+    assert seg.scale["proxy"] is True
+    # the bar; measured 99.4-99.7 % on six real scans (Loop and midpoint)
+    assert area_accuracy(fv, ff, coarse[parent], seg.face_labels) >= 0.99
+
+
+@needs_model
 def test_numbering_does_not_change_at_320k_faces_with_noise(example):
     mesh, net, coarse = example
     fine, parent = _fine(mesh, 2)
