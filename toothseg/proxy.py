@@ -219,22 +219,31 @@ def peel_boundary_spikes(
     -------
     keep : (m,) bool
     """
-    from toothseg.curvature import edge_topology
-
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     keep = np.ones(len(f), dtype=bool)
     if len(f) == 0:
         return keep
     med = median_edge_mm(v, f) if median_edge is None else float(median_edge)
-    tri = v[f]
-    longest = np.linalg.norm(tri - np.roll(tri, -1, axis=1), axis=2).max(axis=1)
-    cand = np.flatnonzero(longest > factor * med)
+    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    longest2 = np.maximum.reduce([np.einsum("ij,ij->i", a - b, a - b) for a, b in ((p1, p0), (p2, p1), (p0, p2))])
+    cand = np.flatnonzero(longest2 > (factor * med) ** 2)
     if cand.size == 0:
         return keep
-    topo = edge_topology(f, len(v))
-    count = topo.count.copy()
-    cand_edges = topo.he_edge.reshape(-1, 3)[cand]
+    # faces per edge, for the candidates' edges only: every face on such an edge has
+    # a corner among the candidates' vertices
+    n = np.int64(len(v))
+
+    def edge_keys(tri: np.ndarray) -> np.ndarray:
+        nxt = np.roll(tri, -1, axis=1)
+        return np.minimum(tri, nxt) * n + np.maximum(tri, nxt)
+
+    mark = np.zeros(len(v), dtype=bool)
+    mark[f[cand].ravel()] = True
+    all_keys = np.sort(edge_keys(f[mark[f].any(axis=1)]).ravel())
+    cand_keys, cand_edges = np.unique(edge_keys(f[cand]), return_inverse=True)
+    cand_edges = cand_edges.reshape(-1, 3)
+    count = np.searchsorted(all_keys, cand_keys, "right") - np.searchsorted(all_keys, cand_keys, "left")
     alive = np.ones(cand.size, dtype=bool)
     for _ in range(max_rounds):
         drop = alive & (count[cand_edges] == 1).any(axis=1)
