@@ -150,6 +150,13 @@ class ServiceSettings(PipelineSettings):
     max_attempts: int = Field(
         default=3, ge=1, description="A job whose worker died this many times is failed."
     )
+    worker_nice: int = Field(
+        default=10,
+        ge=0,
+        le=19,
+        description="Added to each worker process's nice value, so that the API, on the same "
+        "cores, answers status polls first while the workers compute (0 = same priority).",
+    )
     worker_heartbeat_s: float = Field(default=2.0, gt=0, description="Worker heartbeat period.")
     worker_dead_after_s: float = Field(
         default=10.0, gt=0, description="A worker silent this long is dead; its job is requeued."

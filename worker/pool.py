@@ -27,6 +27,7 @@ from service.store import open_store
 from service.store.sqlite import SQLiteJobStore
 from worker.runner import (
     load_model_or_error,
+    lower_priority,
     recover_dead_job,
     run_job,
 )
@@ -43,6 +44,7 @@ def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any, ev
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     parent = os.getppid()
     settings = ServiceSettings.model_validate_json(settings_json)
+    lower_priority(settings)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     store = open_store(settings.resolved_store_url, settings.redis_prefix)
     assert isinstance(store, SQLiteJobStore)

@@ -45,6 +45,17 @@ def _stage_order() -> list[str]:
         return []
 
 
+def lower_priority(settings: ServiceSettings) -> int:
+    """Raise this worker process's nice value by ``settings.worker_nice``; returns the new value.
+
+    Segmentation is CPU-bound; the API shares the cores in the embedded mode (and often in
+    a small scale-out deployment), and a status poll must not wait behind a job.
+    """
+    import os
+
+    return os.nice(settings.worker_nice) if settings.worker_nice > 0 else os.nice(0)
+
+
 def load_model_or_error(settings: ServiceSettings) -> tuple[Any, str | None]:
     """Load the model once per worker process; (model, None) or (None, reason)."""
     try:

@@ -26,6 +26,7 @@ from worker.maintenance import pump_callbacks, reap_dead_jobs
 from worker.runner import (
     deliver_job_callback,
     load_model_or_error,
+    lower_priority,
     recover_dead_job,
     run_job,
 )
@@ -43,6 +44,7 @@ def _process_state(hostname: str | None = None) -> dict[str, Any]:
             return _proc
         _proc.clear()
         settings = get_settings()
+        lower_priority(settings)
         store = open_store(settings.resolved_store_url, settings.redis_prefix)
         model, model_error = load_model_or_error(settings)
         node = hostname or socket.gethostname()
