@@ -126,6 +126,17 @@ class ResultDocument(BaseModel):
     version: str
     parameterization: dict[str, Any] = Field(default_factory=dict)
     scale: dict[str, Any] = Field(default_factory=dict, description="Physical scales used (mm).")
+    numbering_confidence: float | None = Field(
+        default=None, ge=0.0, le=1.0,
+        description="Probability (0-1) that the whole FDI numbering is right; each tooth of `teeth` carries "
+        "`fdi_confidence` (0-1) and `fdi_runner_up` (the next most probable FDI number, 0 = none).",
+    )
+    numbering: dict[str, Any] = Field(
+        default_factory=dict, description="How the numbers were assigned: method, missing_teeth, dentition."
+    )
+    warnings: list[str] = Field(
+        default_factory=list, description="Client hints the scan contradicts (they were honoured nevertheless)."
+    )
     vertex_order: str | None = None
     n_vertices: int
     n_faces: int
@@ -184,6 +195,13 @@ class ResultSummary(BaseModel):
     model: dict[str, str]
     version: str
     files: dict[str, ResultFile]
+    numbering_confidence: float | None = Field(
+        default=None, ge=0.0, le=1.0,
+        description="Probability that the whole FDI numbering is right (null: width-DP numbering).",
+    )
+    warnings: list[str] = Field(
+        default_factory=list, description="Client hints the scan contradicts (they were honoured nevertheless)."
+    )
 
 
 class MeshResultSummary(BaseModel):
@@ -221,6 +239,8 @@ class Job(BaseModel):
     cancel_requested: bool
     jaw: Literal["auto", "upper", "lower"]
     formats: list[Literal["json", "glb"]]
+    missing_teeth: list[int] = Field(default_factory=list, description="The missing_teeth hint given (FDI numbers).")
+    dentition: Literal["permanent", "mixed"] | None = Field(default=None, description="The dentition hint given.")
     created_at: str | None
     updated_at: str | None
     started_at: str | None

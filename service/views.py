@@ -30,6 +30,8 @@ def public_job(job: Job, base_url: str = "") -> dict[str, Any]:
         "cancel_requested": bool(job.get("cancel_requested", False)),
         "jaw": job.get("jaw", "auto"),
         "formats": list(job.get("formats", [])),
+        "missing_teeth": list(job.get("missing_teeth") or []),
+        "dentition": job.get("dentition"),
         "created_at": iso(job.get("created_at")),
         "updated_at": iso(job.get("updated_at")),
         "started_at": iso(job.get("started_at")),

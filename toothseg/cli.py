@@ -157,8 +157,10 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
     from toothseg.config import PipelineSettings
     from toothseg.export import patient_id, to_glb_bytes, to_json_bytes
+    from toothseg.fdi import validate_hints
     from toothseg.pipeline import segment
 
+    missing, dentition = validate_hints(args.missing_teeth, args.dentition)  # one line when malformed
     settings = PipelineSettings()
     overrides = {}
     if args.threads:
@@ -191,9 +193,12 @@ def cmd_segment(args: argparse.Namespace) -> int:
         seg = segment(
             source, jaw=args.jaw, model=args.model, settings=settings, progress=progress,
             file_type=args.format, oracle_face_labels=oracle,
+            missing_teeth=missing, dentition=dentition,
         )
     finally:
         progress.close()
+    for w in seg.warnings:
+        print(f"toothseg: warning: {w}", file=sys.stderr)
     pid = "" if from_stdin else patient_id(args.scan)
     if to_stdout:
         sys.stdout.buffer.write(to_json_bytes(seg, pid) + b"\n")
@@ -410,6 +415,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-refine", action="store_true", help="skip the max-flow refinement")
     s.add_argument(
         "--oracle", metavar="TRUTH.json", help="render the mask from known face labels instead of the model"
+    )
+    s.add_argument(
+        "--missing-teeth", metavar="FDI,FDI,...", default=None,
+        help="hint: FDI numbers known to be absent, e.g. 18,28 (never used for a tooth unless there are "
+        "more teeth than numbers left, with a warning)",
+    )
+    s.add_argument(
+        "--dentition", choices=["permanent", "mixed"], default=None, type=str.lower,
+        help="hint: 'mixed' for a child's mixed dentition (second / third molars improbable)",
     )
 
     pt = sub.add_parser(

@@ -217,6 +217,17 @@ def segmentation_from_document(doc: Mapping[str, Any], mesh: Any) -> Segmentatio
         version=str(doc.get("version", "")),
         parameterization=dict(doc.get("parameterization") or {}),
         scale=dict(doc.get("scale") or {}),
+        fdi_confidence={
+            int(t["fdi"]): float(t["fdi_confidence"])
+            for t in doc.get("teeth") or []
+            if t.get("fdi_confidence") is not None
+        },
+        fdi_runner_up={int(t["fdi"]): int(t.get("fdi_runner_up") or 0) for t in doc.get("teeth") or []},
+        numbering_confidence=(
+            float("nan") if doc.get("numbering_confidence") is None else float(doc["numbering_confidence"])
+        ),
+        numbering=dict(doc.get("numbering") or {}),
+        warnings=list(doc.get("warnings") or []),
     )
 
 

@@ -115,3 +115,9 @@ class NoTeethError(ToothSegError):
     """The volume holds no tooth-dense material (nothing near dentin or enamel in HU)."""
 
     code = "no-teeth"
+
+
+class HintError(ToothSegError):
+    """A numbering hint is malformed (unknown FDI code in ``missing_teeth``, unknown ``dentition``)."""
+
+    code = "invalid-hint"

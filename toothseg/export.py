@@ -47,9 +47,16 @@ def teeth_summary(seg: Segmentation) -> list[dict[str, Any]]:
                 "centroid": [round(float(x), 4) for x in c],
                 "bbox_min": [round(float(x), 4) for x in pts.min(0)],
                 "bbox_max": [round(float(x), 4) for x in pts.max(0)],
+                "fdi_confidence": _conf(seg, int(code)),
+                "fdi_runner_up": int(getattr(seg, "fdi_runner_up", {}).get(int(code), 0)),
             }
         )
     return out
+
+
+def _conf(seg: Segmentation, code: int) -> float | None:
+    c = getattr(seg, "fdi_confidence", {}).get(code)
+    return None if c is None or not np.isfinite(c) else round(float(c), 4)
 
 
 def patient_id(name: str | None) -> str:
@@ -81,7 +88,10 @@ def to_json_dict(seg: Segmentation, id_patient: str = "") -> dict[str, Any]:
     Keys: ``id_patient``, ``jaw``, ``labels`` and ``instances`` (per vertex),
     ``face_labels`` (per face), ``teeth``, ``repairs``, ``timings_ms``,
     ``model`` (name, sha256), ``version``, ``parameterization``, ``scale`` (the
-    physical scales used, mm: :class:`toothseg.proxy.ScaleInfo`), ``vertex_order``.
+    physical scales used, mm: :class:`toothseg.proxy.ScaleInfo`),
+    ``numbering_confidence`` (0-1, null for the width DP), ``numbering`` (method and
+    client hints), ``warnings`` (contradicted hints), ``vertex_order``.  Each tooth of
+    ``teeth`` carries ``fdi_confidence`` (0-1) and ``fdi_runner_up`` (FDI, 0 = none).
     """
     return {
         "id_patient": id_patient,
@@ -96,6 +106,11 @@ def to_json_dict(seg: Segmentation, id_patient: str = "") -> dict[str, Any]:
         "version": seg.version,
         "parameterization": dict(seg.parameterization),
         "scale": dict(seg.scale),
+        "numbering_confidence": (
+            None if not np.isfinite(seg.numbering_confidence) else round(float(seg.numbering_confidence), 4)
+        ),
+        "numbering": dict(seg.numbering),
+        "warnings": list(seg.warnings),
         "vertex_order": seg.mesh.vertex_order,
         "n_vertices": seg.mesh.n_vertices,
         "n_faces": seg.mesh.n_faces,

@@ -69,6 +69,7 @@ from scipy.spatial import cKDTree
 from toothseg.errors import InvalidMeshError
 
 __all__ = [
+    "DENTITIONS",
     "ArchFrame",
     "FdiDetails",
     "MD_WIDTH",
@@ -78,6 +79,7 @@ __all__ = [
     "occlusal_and_anterior",
     "palate_coverage",
     "valid_fdi_codes",
+    "validate_hints",
 ]
 
 #: Median mesio-distal crown widths (mm) of positions 1..8 per jaw, measured as in
@@ -160,13 +162,41 @@ class ArchFrame:
 
 @dataclass
 class FdiDetails:
-    """Everything :func:`assign_fdi_details` found (for debugging and tests)."""
+    """Everything :func:`assign_fdi_details` found.
+
+    Attributes
+    ----------
+    jaw : str
+    fdi : dict of int to int
+        FDI code per numbered instance.
+    frame : ArchFrame
+    costs : dict of str to float
+        Width-DP costs of each jaw and the palate coverage (the jaw vote).
+    arc : dict of int to (float, float)
+        Arc-length interval (mm) of each instance.
+    method : str
+        ``"learned"`` (:mod:`toothseg.fdi_model`) or ``"width"`` (the width DP).
+    confidence : dict of int to float
+        ``fdi_confidence`` (0-1) per numbered instance: marginal probability of its
+        code over all order-preserving numberings (learned method only).
+    runner_up : dict of int to int
+        The next most probable code per numbered instance (0 = none / unnumbered).
+    numbering_confidence : float
+        Probability of the whole numbering of the scan (NaN for the width method).
+    warnings : list of str
+        Client hints that the scan contradicts (they were honoured nevertheless).
+    """
 
     jaw: str
     fdi: dict[int, int]
     frame: ArchFrame
     costs: dict[str, float] = field(default_factory=dict)
     arc: dict[int, tuple[float, float]] = field(default_factory=dict)
+    method: str = "width"
+    confidence: dict[int, float] = field(default_factory=dict)
+    runner_up: dict[int, int] = field(default_factory=dict)
+    numbering_confidence: float = float("nan")
+    warnings: list[str] = field(default_factory=list)
 
 
 # ----------------------------------------------------------------------------- validation
@@ -525,17 +555,92 @@ def _number(
 # ----------------------------------------------------------------------------- public API
 
 
+#: the values of the ``dentition`` hint
+DENTITIONS = ("permanent", "mixed")
+#: a hint is "contradicted" when the unhinted numbering disagrees at this confidence
+HINT_WARN_CONFIDENCE = 0.9
+
+
+def validate_hints(missing_teeth=None, dentition: str | None = None) -> tuple[frozenset[int], str | None]:
+    """Check the client's numbering hints.
+
+    Parameters
+    ----------
+    missing_teeth : iterable of int, or a comma-separated str, optional
+        Permanent FDI codes (11-18, 21-28, 31-38, 41-48) the client knows to be absent.
+    dentition : {"permanent", "mixed"}, optional
+
+    Returns
+    -------
+    (frozenset of int, str or None)
+
+    Raises
+    ------
+    toothseg.errors.HintError
+        A code that is not a permanent FDI tooth, or an unknown dentition.
+    """
+    from toothseg.errors import HintError
+
+    if missing_teeth is None:
+        codes: list = []
+    elif isinstance(missing_teeth, str):
+        codes = [c.strip() for c in missing_teeth.replace(";", ",").split(",") if c.strip()]
+    else:
+        codes = list(missing_teeth)
+    valid = valid_fdi_codes("upper") | valid_fdi_codes("lower")
+    out = set()
+    for c in codes:
+        try:
+            k = int(str(c).strip())
+        except ValueError:
+            raise HintError(f"missing_teeth: {c!r} is not an FDI number (11-18, 21-28, 31-38, 41-48)") from None
+        if k not in valid:
+            raise HintError(f"missing_teeth: {k} is not a permanent FDI tooth (11-18, 21-28, 31-38, 41-48)")
+        out.add(k)
+    if dentition is not None:
+        dentition = str(dentition).strip().lower() or None
+        if dentition is not None and dentition not in DENTITIONS:
+            raise HintError(f"dentition must be 'permanent' or 'mixed', got {dentition!r}")
+    return frozenset(out), dentition
+
+
 def assign_fdi_details(
-    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray, jaw: str = "auto"
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    instances: np.ndarray,
+    jaw: str = "auto",
+    *,
+    missing_teeth=None,
+    dentition: str | None = None,
+    method: str = "auto",
+    classifier=None,
 ) -> FdiDetails:
-    """Like :func:`assign_fdi`, returning the frame and the costs as well."""
+    """Like :func:`assign_fdi`, returning the frame, costs and confidences as well.
+
+    Parameters
+    ----------
+    vertices, faces, instances, jaw
+        As :func:`assign_fdi`.
+    missing_teeth, dentition
+        Client hints (:func:`validate_hints`), learned method only.
+    method : {"auto", "learned", "width"}
+        ``"auto"`` uses the learned classifier (:mod:`toothseg.fdi_model`) when it is
+        installed, else the width DP.
+    classifier : toothseg.fdi_model.ToothClassifier, optional
+        Instead of the shipped one (cross-validation).
+    """
+    from toothseg import fdi_model as fm
+
     if jaw not in ("auto", "upper", "lower"):
         raise InvalidMeshError(f"jaw must be 'auto', 'upper' or 'lower', got {jaw!r}")
+    if method not in ("auto", "learned", "width"):
+        raise InvalidMeshError(f"method must be 'auto', 'learned' or 'width', got {method!r}")
+    missing, dentition = validate_hints(missing_teeth, dentition)
     v, f, inst = _validate(vertices, faces, instances)
     frame = occlusal_and_anterior(v, f, inst)
     ids = np.unique(inst[inst > 0])
     if ids.size == 0:
-        return FdiDetails(jaw="lower" if jaw == "auto" else jaw, fdi={}, frame=frame)
+        return FdiDetails(jaw="lower" if jaw == "auto" else jaw, fdi={}, frame=frame, numbering_confidence=1.0)
     arcs = _tooth_intervals(frame, v, inst, ids)
     jaws = ("upper", "lower") if jaw == "auto" else (jaw,)
     results = {j: _number(arcs, j) for j in jaws}
@@ -548,27 +653,103 @@ def assign_fdi_details(
         chosen = "lower" if vote > 0 else "upper"
     else:
         chosen = jaw
-    _, assign = results[chosen]
     # step 5: which side of +x is the patient's right
     superior = frame.occlusal if chosen == "lower" else -frame.occlusal
     right = np.cross(frame.anterior, superior)
     plus_x_is_right = float(right @ frame.ex) > 0
     q_right, q_left = (1, 2) if chosen == "upper" else (4, 3)
-    fdi: dict[int, int] = {}
-    for i, (side, p) in assign.items():
-        on_right = (side > 0) == plus_x_is_right
-        fdi[i] = 10 * (q_right if on_right else q_left) + p
+    costs = {**{j: r[0] for j, r in results.items()}, "palate": palate}
+    clf = None
+    if method != "width":
+        clf = classifier if classifier is not None else fm.default_classifier()
+        if clf is None and method == "learned":
+            from toothseg.errors import ModelError
+
+            raise ModelError("the learned FDI model (models/toothseg_fdi.npz) is not installed")
+    if clf is None:
+        _, assign = results[chosen]
+        fdi: dict[int, int] = {}
+        for i, (side, p) in assign.items():
+            on_right = (side > 0) == plus_x_is_right
+            fdi[i] = 10 * (q_right if on_right else q_left) + p
+        warn = ["missing_teeth / dentition hints need the learned FDI model; ignored"] if (missing or dentition) else []
+        return FdiDetails(jaw=chosen, fdi=fdi, frame=frame, costs=costs, arc=arcs, warnings=warn)
+
+    sigma_right = 1 if plus_x_is_right else -1
+
+    def code(label: int) -> int:
+        if label < 0:
+            return 0
+        sg, p = fm.label_side_pos(int(label))
+        return 10 * (q_right if sg == sigma_right else q_left) + p
+
+    desc = fm.tooth_descriptors(v, f, inst, frame, ids)
+    logp = fm.label_log_probs(desc, chosen == "upper", clf)
+    row_of = {int(i): k for k, i in enumerate(ids.tolist())}
+    for i, (side, p) in results[chosen][1].items():  # the width DP's vote (product of experts)
+        logp[row_of[i], fm.side_pos_label(side, p)] += clf.dp_bonus
+    order = np.argsort(desc[:, 0], kind="stable")
+    quads = {q_right, q_left}
+    other_jaw = sorted(c for c in missing if c // 10 not in quads)
+    mine = {c for c in missing if c // 10 in quads}
+    miss_pos = {(sigma_right if c // 10 == q_right else -sigma_right, c % 10) for c in mine}
+    drop = fm.drop_probs(desc)[order]
+    base = fm.ordered_assignment(logp[order], drop_prob=drop)
+    hinted = bool(mine) or dentition == "mixed"
+    res = fm.ordered_assignment(logp[order], fm.hint_prior(miss_pos, dentition), drop) if hinted else base
+    warnings: list[str] = []
+    if other_jaw:
+        warnings.append(
+            f"missing_teeth lists {', '.join(map(str, other_jaw))}, not teeth of this {chosen} jaw; "
+            "those codes were ignored"
+        )
+    base_codes = {code(int(lb)): float(c) for lb, c in zip(base.labels, base.confidence, strict=True) if lb >= 0}
+    for c in sorted(mine):
+        if base_codes.get(c, 0.0) >= HINT_WARN_CONFIDENCE:
+            warnings.append(
+                f"missing_teeth says {c} is absent, but a tooth looks like {c} "
+                f"(confidence {base_codes[c]:.2f} without the hint); numbered without {c}"
+            )
+    final_codes = [code(int(lb)) for lb in res.labels]
+    used_missing = sorted(set(final_codes) & mine)
+    if used_missing:
+        warnings.append(
+            f"more teeth than missing_teeth leaves room for: {', '.join(map(str, used_missing))} "
+            "numbered although listed as missing"
+        )
+    if dentition == "mixed":
+        strong = sorted(c for c, p in base_codes.items() if c % 10 >= 7 and p >= HINT_WARN_CONFIDENCE)
+        if strong:
+            warnings.append(
+                f"dentition=mixed, but {', '.join(map(str, strong))} look like permanent second/third "
+                "molars (confidence >= 0.9 without the hint); numbered as a mixed dentition"
+            )
+    fdi = {}
+    confidence: dict[int, float] = {}
+    runner: dict[int, int] = {}
+    for k, lb, c, ru in zip(order.tolist(), res.labels, res.confidence, res.runner_up, strict=True):
+        if lb < 0:
+            continue
+        i = int(ids[k])
+        fdi[i] = code(int(lb))
+        confidence[i] = round(float(c), 4)
+        runner[i] = code(int(ru))
     return FdiDetails(
         jaw=chosen,
         fdi=fdi,
         frame=frame,
-        costs={**{j: r[0] for j, r in results.items()}, "palate": palate},
+        costs=costs,
         arc=arcs,
+        method="learned",
+        confidence=confidence,
+        runner_up=runner,
+        numbering_confidence=round(float(res.joint), 4),
+        warnings=warnings,
     )
 
 
 def assign_fdi(
-    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray, jaw: str = "auto"
+    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray, jaw: str = "auto", **kwargs
 ) -> tuple[str, dict[int, int]]:
     """FDI code of every tooth instance of one scan (see the module docstring for the method).
 
@@ -581,6 +762,9 @@ def assign_fdi(
         0 = gum, 1..k = teeth (ids need not be contiguous).
     jaw : {"auto", "upper", "lower"}
         ``"auto"`` detects the jaw from the tooth widths and the palate.
+    **kwargs
+        ``missing_teeth``, ``dentition``, ``method``, ``classifier`` of
+        :func:`assign_fdi_details`.
 
     Returns
     -------
@@ -595,7 +779,7 @@ def assign_fdi(
     InvalidMeshError
         On malformed arrays or an unknown ``jaw``.
     """
-    d = assign_fdi_details(vertices, faces, instances, jaw)
+    d = assign_fdi_details(vertices, faces, instances, jaw, **kwargs)
     return d.jaw, d.fdi
 
 

@@ -219,6 +219,9 @@ def segment(
     file_type: str | None = None,
     oracle_face_labels: np.ndarray | None = None,
     oracle_shrink_px: int = 2,
+    missing_teeth: Any = None,
+    dentition: str | None = None,
+    fdi_model: Any = None,
 ) -> Segmentation:
     """Segment one intraoral scan into teeth with FDI numbers.
 
@@ -236,6 +239,14 @@ def segment(
         Known per-face labels of the input: the mask is rendered from them
         (shrunk by ``oracle_shrink_px``) instead of running the model, through
         the same back-projection and refinement path.  For evaluation.
+    missing_teeth : iterable of int or comma-separated str, optional
+        Client hint: FDI codes known to be absent (e.g. ``[18, 28]``); the numbering
+        never uses them unless there are more teeth than codes left (then with a
+        warning in :attr:`Segmentation.warnings`).
+    dentition : {"permanent", "mixed"}, optional
+        Client hint: ``"mixed"`` makes second / third molars (7, 8) improbable.
+    fdi_model : toothseg.fdi_model.ToothClassifier, optional
+        Instead of the shipped tooth classifier (cross-validation).
 
     Returns
     -------
@@ -243,7 +254,7 @@ def segment(
     """
     from toothseg import proxy as px
     from toothseg.backproject import image_to_faces
-    from toothseg.fdi import assign_fdi
+    from toothseg.fdi import assign_fdi_details, validate_hints
     from toothseg.inference import oracle_instances, pixel_areas
     from toothseg.refine import (
         crease_curvature,
@@ -256,6 +267,7 @@ def segment(
 
     if jaw not in ("auto", "upper", "lower"):
         raise ValueError(f"jaw must be 'auto', 'upper' or 'lower', got {jaw!r}")
+    missing, dentition = validate_hints(missing_teeth, dentition)  # bad hints fail before any work
     settings = settings or PipelineSettings()
     clock = _Clock(progress)
     if oracle_face_labels is None:
@@ -317,7 +329,11 @@ def segment(
         inst = vertex_labels_from_face_labels(work.faces, finst, len(work.vertices))
     with clock.stage("fdi"):
         inst_img = propagate_labels(image_mesh, work, inst)
-        jaw_found, fdi_of = assign_fdi(image_mesh.vertices, image_mesh.faces, inst_img, jaw=jaw)
+        fd = assign_fdi_details(
+            image_mesh.vertices, image_mesh.faces, inst_img, jaw=jaw,
+            missing_teeth=missing, dentition=dentition, classifier=fdi_model,
+        )
+        jaw_found, fdi_of = fd.jaw, fd.fdi
     # instances per face of the image mesh: faces outside the working mesh (islands,
     # trimmed, degenerate) follow their vertices, every other face the refined cut
     face_inst = face_labels_from_vertices(image_mesh.faces, inst_img)
@@ -388,4 +404,13 @@ def segment(
             "trimmed_vertices": len(work.trimmed_vertices),
         },
         scale=scale.to_dict(),
+        fdi_confidence={int(fdi_of[k]): float(c) for k, c in fd.confidence.items()},
+        fdi_runner_up={int(fdi_of[k]): int(c) for k, c in fd.runner_up.items()},
+        numbering_confidence=float(fd.numbering_confidence),
+        numbering={
+            "method": fd.method,
+            "missing_teeth": sorted(missing),
+            "dentition": dentition,
+        },
+        warnings=list(fd.warnings),
     )

@@ -37,6 +37,20 @@ class Segmentation:
         The physical scales used (:class:`toothseg.proxy.ScaleInfo`): the input's
         median edge, whether the image came from a proxy and at what edge length, and
         the radius of the curvature of the full-resolution cut, all in mm.
+    fdi_confidence : dict of int to float
+        Per FDI code in the result: probability (0-1) that the tooth has this number,
+        the marginal over all order-preserving numberings of the scan
+        (:mod:`toothseg.fdi_model`, calibrated on held-out patients).
+    fdi_runner_up : dict of int to int
+        Per FDI code: the next most probable number (0 = "not a tooth" / none).
+    numbering_confidence : float
+        Probability (0-1) that the whole numbering of the scan is right (NaN when the
+        width DP numbered it).
+    numbering : dict
+        ``{"method", "missing_teeth", "dentition"}``: how the numbers were assigned and
+        the client hints used.
+    warnings : list of str
+        Hints the scan contradicts (they were honoured nevertheless).
     """
 
     mesh: Mesh
@@ -50,6 +64,11 @@ class Segmentation:
     version: str = ""
     parameterization: dict[str, Any] = field(default_factory=dict)
     scale: dict[str, Any] = field(default_factory=dict)
+    fdi_confidence: dict[int, float] = field(default_factory=dict)
+    fdi_runner_up: dict[int, int] = field(default_factory=dict)
+    numbering_confidence: float = float("nan")
+    numbering: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
     def teeth(self) -> list[dict[str, Any]]:
         """Summary per tooth: FDI, vertex count, area, centroid, bounding box."""

@@ -199,6 +199,8 @@ def _run_segment(
         settings=settings,
         progress=progress,
         file_type=job.get("input", {}).get("format"),
+        missing_teeth=job.get("missing_teeth") or None,
+        dentition=job.get("dentition"),
     )
     t0 = time.perf_counter()
     files = {}
@@ -228,6 +230,10 @@ def _run_segment(
             "model": dict(seg.model),
             "version": seg.version,
             "files": files,
+            "numbering_confidence": (
+                round(float(seg.numbering_confidence), 4) if seg.numbering_confidence == seg.numbering_confidence else None
+            ),
+            "warnings": list(seg.warnings),
         },
         "repairs": list(seg.repairs),
         "timings_ms": timings,

@@ -33,7 +33,7 @@ from service.waiting import MAX_WAIT_S, JobWaiters, preferred_wait
 router = APIRouter(prefix="/v1", tags=["jobs"])
 
 JAWS = ("auto", "upper", "lower")
-ALLOWED_FIELDS = {"jaw", "formats", "callback_url"}
+ALLOWED_FIELDS = {"jaw", "formats", "callback_url", "missing_teeth", "dentition"}
 #: form fields (besides ``file``) each kind of job takes
 ALLOWED_FIELDS_OF_KIND = {"segment": ALLOWED_FIELDS, "mesh": {"jaw", "callback_url"}}
 #: the collection each kind of job is submitted to (and found at)
@@ -67,6 +67,19 @@ _SUBMIT_BODY = {
                         "description": "POSTed the job when it finishes (host must be in the allowlist); "
                         "signed with X-ToothSeg-Signature: sha256=HMAC(secret, timestamp + '.' + body), "
                         "X-ToothSeg-Timestamp: timestamp.",
+                    },
+                    "missing_teeth": {
+                        "type": "string",
+                        "description": "Hint: comma separated FDI numbers known to be absent (11-18, 21-28, "
+                        "31-38, 41-48). The numbering does not use them; a scan that contradicts the hint "
+                        "gets a warning in the result (`warnings`), not a silent override.",
+                        "example": "18,28",
+                    },
+                    "dentition": {
+                        "type": "string",
+                        "enum": ["permanent", "mixed"],
+                        "description": "Hint: `mixed` for a child's mixed dentition (second / third molars "
+                        "improbable; deciduous molars numbered 4 and 5 as the annotations do).",
                     },
                 },
             },
@@ -168,11 +181,28 @@ def _one(up: Upload, name: str, default: str) -> str:
     return vals[0].strip()
 
 
+def _hints(up: Upload) -> tuple[list[int], str | None]:
+    """The numbering hints of a segment upload (422 problem when malformed)."""
+    from toothseg.errors import HintError
+    from toothseg.fdi import validate_hints
+
+    raw = ",".join(v for v in up.fields.get("missing_teeth", []))
+    dent = _one(up, "dentition", "") or None
+    try:
+        missing, dentition = validate_hints(raw, dent)
+    except HintError as exc:
+        raise ProblemError(422, str(exc), code="validation-error") from None
+    return sorted(missing), dentition
+
+
 def _validate_fields(ctx: ServiceContext, up: Upload, kind: str = "segment") -> tuple[str, list[str], str | None]:
     allowed = ALLOWED_FIELDS_OF_KIND[kind]
     unknown = sorted(set(up.fields) - allowed)
     if unknown:
-        shown = ", ".join(f for f in ("file", "jaw", "formats", "callback_url") if f == "file" or f in allowed)
+        shown = ", ".join(
+            f for f in ("file", "jaw", "formats", "callback_url", "missing_teeth", "dentition")
+            if f == "file" or f in allowed
+        )
         raise ProblemError(
             422, f"unknown form field(s) {', '.join(map(repr, unknown))}; allowed: {shown}",
             code="validation-error",
@@ -263,7 +293,8 @@ def _inspect(path: str, ext: str, filename: str, max_faces: int) -> dict[str, An
 async def submit_job(
     request: Request, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
 ) -> JSONResponse:
-    """Upload a scan (multipart) with optional `jaw`, `formats` and `callback_url`."""
+    """Upload a scan (multipart) with optional `jaw`, `formats`, `callback_url` and the numbering
+    hints `missing_teeth` and `dentition`."""
     return await accept_upload(request, ctx, principal, "segment")
 
 
@@ -281,10 +312,13 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: Princi
     try:
         ctx.metrics.upload_bytes.inc(up.size)
         jaw, formats, callback = _validate_fields(ctx, up, kind)
+        missing, dentition = _hints(up) if kind == "segment" else ([], None)
         ext = _extension(up)
         assert up.path is not None
         summary = await run_in_threadpool(_inspect, str(up.path), ext, up.filename or f"upload.{ext}", settings.max_faces)
         payload: list[Any] = [up.sha256, jaw, formats, callback]
+        if missing or dentition:  # (no hints: the same payload hash as before hints existed)
+            payload += [missing, dentition]
         if kind != "segment":  # the same key on another collection is another payload
             payload.append(kind)
         payload_hash = hashlib.sha256(json.dumps(payload).encode()).hexdigest()
@@ -343,6 +377,8 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: Princi
             "ttl_s": settings.result_ttl_s,
             "jaw": jaw,
             "formats": formats,
+            "missing_teeth": missing,
+            "dentition": dentition,
             "attempts": 0,
             "owner": None,
             "principal": principal.id,
