@@ -165,11 +165,18 @@ def test_missing_teeth_hint_and_contradiction_warning() -> None:
 
 
 @needs_model
-def test_mixed_dentition_hint_warns_on_second_molars() -> None:
-    j = make_jaw("lower", n_faces=12000, seed=13, crowding=0.3, rotate=True, missing=(), third_molars=False)
+def test_mixed_dentition_hint() -> None:
+    # six teeth a side: a mixed dentition is numbered 1..6 (what the annotators do), no warning
+    j = make_jaw("lower", n_faces=12000, seed=13, crowding=0.3, rotate=True, missing=(37, 47), third_molars=False)
+    truth = {int(i): int(np.bincount(j.labels[j.instances == i]).argmax()) for i in np.unique(j.instances[j.instances > 0])}
     d = assign_fdi_details(j.mesh.vertices, j.mesh.faces, j.instances, dentition="mixed")
-    assert not {37, 47} & set(d.fdi.values())
-    assert any("dentition=mixed" in w for w in d.warnings)
+    assert d.fdi == truth and d.warnings == []
+    # seven a side cannot be a mixed dentition: numbered in order, with a warning
+    j = make_jaw("lower", n_faces=12000, seed=13, crowding=0.3, rotate=True, missing=(), third_molars=False)
+    truth = {int(i): int(np.bincount(j.labels[j.instances == i]).argmax()) for i in np.unique(j.instances[j.instances > 0])}
+    d = assign_fdi_details(j.mesh.vertices, j.mesh.faces, j.instances, dentition="mixed")
+    assert d.fdi == truth
+    assert any("dentition=mixed" in w and "37" in w and "47" in w for w in d.warnings)
 
 
 def _load(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -186,7 +193,7 @@ def _load(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 @pytest.mark.real_data
 @pytest.mark.parametrize("name", ["017_L", "078_U", "091_L", "009_U"])
 def test_real_scan_with_correct_missing_teeth_hint(iosseg_dir: Path, name: str) -> None:
-    """The scans the width DP got wrong: with the absent codes as a hint, every tooth is right, any pose."""
+    """Scans numbered wrong without hints: with the absent codes as a hint, every tooth is right, any pose."""
     from toothseg.fdi import valid_fdi_codes
 
     v, f, inst, lab = _load(iosseg_dir / f"{name}.ply")
@@ -196,4 +203,7 @@ def test_real_scan_with_correct_missing_teeth_hint(iosseg_dir: Path, name: str) 
     rot = Rotation.random(random_state=5).as_matrix()
     for vv in (v, v @ rot.T - 7.0):
         d = assign_fdi_details(vv, f, inst, missing_teeth=missing)
-        assert d.jaw == jaw and d.fdi == truth and d.warnings == []
+        assert d.jaw == jaw and d.fdi == truth
+        # where the unhinted numbering was confidently otherwise, the hint is still honoured
+        # and the disagreement is reported
+        assert all("looks like" in w for w in d.warnings)

@@ -719,7 +719,13 @@ def assign_fdi_details(
         )
     if dentition == "mixed":
         strong = sorted(c for c, p in base_codes.items() if c % 10 >= 7 and p >= HINT_WARN_CONFIDENCE)
-        if strong:
+        kept = sorted(c for c in final_codes if c % 10 >= 7)
+        if kept:
+            warnings.append(
+                f"dentition=mixed, but there are more teeth on a side than a mixed dentition has: "
+                f"{', '.join(map(str, kept))} numbered as permanent second / third molars"
+            )
+        elif strong:
             warnings.append(
                 f"dentition=mixed, but {', '.join(map(str, strong))} look like permanent second/third "
                 "molars (confidence >= 0.9 without the hint); numbered as a mixed dentition"

@@ -55,7 +55,7 @@ DROP_PROB = 1e-2
 DROP_PROB_TOOTH = 1e-9
 FRAGMENT_AREA = 0.25
 #: prior factor of a label excluded by a client hint (missing tooth, mixed dentition)
-HINT_PROB = 1e-6
+HINT_PROB = 1e-30
 #: prior factor of positions 7, 8 under ``dentition="mixed"``
 MIXED_MOLAR_PROB = 1e-3
 #: default log-score bonus of the label the width DP of :mod:`toothseg.fdi` gives a tooth
