@@ -3,6 +3,9 @@
 Each scan's ground-truth teeth are given to :func:`toothseg.fdi.assign_fdi` as
 instances (the segmentation is then perfect), and the codes it returns are compared
 with the annotators' codes. Accuracy is Eq. 14 (area-weighted faces) with our codes.
+Since issue 12 the numbering is the learned classifier, whose shipped model was trained on
+these same 120 scans: this benchmark is in-sample. The held-out (patient-fold) numbers
+are in ``benchmarks/bench_fdi.py`` / ``benchmarks/results/fdi.md``.
 
     .venv/bin/python benchmarks/bench_fdi_oracle.py [--limit 120] [--out FILE]
 
