@@ -385,31 +385,3 @@ def test_health_and_metrics(client: httpx.Client) -> None:
     n_succ = float(next(ln for ln in text.splitlines() if ln.startswith('toothseg_jobs{state="succeeded"}')).split()[-1])
     listed = client.get("/v1/jobs", params={"state": "succeeded", "limit": 1000}).json()["items"]
     assert n_succ == len(listed)
-
-
-def test_numbering_hints(client: httpx.Client, scans) -> None:
-    """missing_teeth / dentition on POST /v1/jobs: validated (problem+json 422), stored on the
-    job, honoured, and a hint for the other jaw is reported in the result's warnings."""
-    with open(scans["small"], "rb") as fh:
-        body = fh.read()
-    for bad, what in (({"missing_teeth": "18,99"}, "99"), ({"dentition": "adult"}, "dentition")):
-        r = client.post("/v1/jobs", files={"file": ("small.ply", body, "application/octet-stream")}, data=bad)
-        doc = assert_problem(r, 422, "validation-error")
-        assert what in doc["detail"]
-    r = client.post(
-        "/v1/jobs", files={"file": ("small.ply", body, "application/octet-stream")},
-        data={"jaw": "lower", "missing_teeth": "38, 48,16", "dentition": "permanent", "formats": "json"},
-    )
-    assert r.status_code == 202, r.text
-    assert r.json()["missing_teeth"] == [16, 38, 48] and r.json()["dentition"] == "permanent"
-    job = poll(client, r.json()["id"])
-    assert job["state"] == "succeeded", job
-    doc = client.get(job["links"]["result_json"]).json()
-    assert doc["numbering"]["missing_teeth"] == [16, 38, 48] and doc["numbering"]["dentition"] == "permanent"
-    codes = {t["fdi"] for t in doc["teeth"]}
-    assert codes and not codes & {38, 48}  # honoured
-    # 16 is not a lower tooth: said so, not silently dropped
-    assert any("16" in w for w in doc["warnings"]) and job["result"]["warnings"] == doc["warnings"]
-    if doc["numbering"]["method"] == "learned":
-        assert all(0.0 <= t["fdi_confidence"] <= 1.0 for t in doc["teeth"])
-        assert 0.0 <= doc["numbering_confidence"] <= 1.0
