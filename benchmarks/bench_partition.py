@@ -1,4 +1,4 @@
-"""Interactive partition (issue 5): accuracy with simulated clicks, and speed per click pair.
+"""Interactive partition (issues 5, 17): accuracy with simulated clicks, and speed per click pair.
 
 The simulated user clicks the two interproximal gaps of every tooth (from ground
 truth, :func:`toothseg.click_simulation.simulated_clicks`).  Per tooth:
@@ -8,12 +8,21 @@ truth, :func:`toothseg.click_simulation.simulated_clicks`).  Per tooth:
 * IoU of the tooth's faces; DCD (mm) of that tooth's cut (binary labelling);
 * elapsed time of the click pair (p50 / p95).
 
+With ``--third-click`` a simulated user looks at every tooth whose IoU is under 0.9
+and adds one click where the answer is most wrong: inside the tooth at the deepest
+point of the largest missed part, or outside it at the deepest point of what was
+wrongly taken (:func:`third_click`); the tooth is then partitioned again with it.
+``--resolution N`` takes N scans as released (16k faces) and Loop-subdivided to 256k
+faces with 10 µm of noise (:func:`toothseg.variants.make_variant`) and compares the
+mean IoU of the same teeth.
+
 Per scan the partitions are merged into one labelling (each tooth its true FDI
 number, in click order, later teeth not overwriting earlier ones) and scored with
 Eq. 14 and DCD, the automatic pipeline's figures.
 
     .venv/bin/python benchmarks/bench_partition.py [--limit 20] [--synthetic 2] [--faces 200000]
-        [--literal-weights] [--no-snap] [--refine-lingual] [--out benchmarks/results/partition.md]
+        [--literal-weights] [--no-snap] [--refine-lingual] [--no-checks] [--third-click]
+        [--resolution 0] [--json ROWS.json] [--out benchmarks/results/partition.md]
 """
 
 from __future__ import annotations
@@ -29,7 +38,25 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 
 
-def score_scan(name, mesh, labels, face_labels, params, refine, model=None):
+def third_click(v, labels_true, pred, tooth):
+    """The simulated user's third click: ``("inside" | "outside", (3,) point)``.
+
+    Where the answer is most wrong, by area proxy (vertex count): the missed part of the
+    tooth (click inside it) or the part wrongly taken (click outside); at its deepest
+    vertex, the one furthest from the rest of the mesh.
+    """
+    from scipy.spatial import cKDTree
+
+    tv = labels_true == tooth
+    miss, extra = tv & ~pred, pred & ~tv
+    kind, region = ("inside", miss) if miss.sum() >= extra.sum() else ("outside", extra)
+    ids = np.flatnonzero(region)
+    rest = np.flatnonzero(~region)
+    d, _ = cKDTree(v[rest]).query(v[ids])
+    return kind, v[ids[int(np.argmax(d))]]
+
+
+def score_scan(name, mesh, labels, face_labels, params, refine, model=None, third=False):
     from toothseg.click_simulation import simulated_clicks
     from toothseg.metrics import area_accuracy, dcd, face_areas
     from toothseg.partition import partition_tooth, prepare_partition
@@ -61,6 +88,18 @@ def score_scan(name, mesh, labels, face_labels, params, refine, model=None):
         pv = np.zeros(len(v), bool)
         pv[p.vertices] = True
         pf = pv[f].sum(axis=1) >= 2
+        first_iou = float(area[pf & tf].sum() / max(area[pf | tf].sum(), 1e-12))
+        extra_click = None
+        if third and first_iou < 0.9:
+            kind, q = third_click(v, labels, pv, tooth)
+            try:
+                p = partition_tooth(ctx, pts, refine_lingual=refine, params=params, **{kind: q})
+                extra_click = kind
+            except ValueError:
+                pass
+            pv = np.zeros(len(v), bool)
+            pv[p.vertices] = True
+            pf = pv[f].sum(axis=1) >= 2
         if not pf.any():
             rows.append({"scan": name, "tooth": tooth, "error": "empty tooth", "acc": 0.0, "iou": 0.0})
             continue
@@ -74,7 +113,8 @@ def score_scan(name, mesh, labels, face_labels, params, refine, model=None):
         free = pv & (merged == 0)
         merged[free] = tooth
         rows.append({"scan": name, "tooth": tooth, "acc": acc, "iou": iou, "dcd": float(d),
-                     "ms": p.elapsed_ms, "fdi_ok": p.fdi == tooth})
+                     "ms": p.elapsed_ms, "fdi_ok": p.fdi == tooth, "confidence": p.confidence,
+                     "failed_checks": p.checks_failed, "first_iou": first_iou, "third": extra_click})
     jaw_acc = area_accuracy(v, f, face_labels, merged, true_on="faces", pred_on="vertices")
     jaw_dcd = dcd(v, f, face_labels, merged, true_on="faces", pred_on="vertices")
     return rows, {"scan": name, "eq14": jaw_acc, "dcd": float(jaw_dcd), "prep_ms": prep_ms}
@@ -99,6 +139,11 @@ def summarise(rows, jaws):
         "jaw_dcd": float(np.mean([j["dcd"] for j in jaws])) if jaws else 0.0,
         "prep_ms": float(np.mean([j["prep_ms"] for j in jaws])) if jaws else 0.0,
         "fdi_correct": float(np.mean([r["fdi_ok"] for r in ok])) if ok else 0.0,
+        "gross_lt_0.8": int(sum(r["iou"] < 0.8 for r in rows)),
+        "gross_pct": float(100.0 * np.mean([r["iou"] < 0.8 for r in rows])) if rows else 0.0,
+        "flagged": int(sum(r.get("confidence", 1.0) <= 0.5 for r in ok)),
+        "gross_unflagged": int(sum(r["iou"] < 0.8 and r.get("confidence", 1.0) > 0.5 for r in ok)),
+        "third_clicks": int(sum(r.get("third") is not None for r in ok)),
     }
 
 
@@ -115,15 +160,20 @@ def main() -> None:
     ap.add_argument("--literal-weights", action="store_true", help="f_S=1 on concave edges, f_L=0.001 elsewhere")
     ap.add_argument("--no-snap", action="store_true")
     ap.add_argument("--refine-lingual", action="store_true")
+    ap.add_argument("--no-checks", action="store_true", help="return the best voted candidate unchecked (issue 5)")
+    ap.add_argument("--third-click", action="store_true", help="a third click on teeth under IoU 0.9")
+    ap.add_argument("--resolution", type=int, default=0, metavar="N",
+                    help="also N scans at 16k and at 256k faces + 10 um noise: mean IoU of the same teeth")
+    ap.add_argument("--json", type=Path, default=None, help="write the per-tooth rows as JSON")
     ap.add_argument("--auto", action="store_true",
                     help="run the shipped model first, for the suggested FDI numbers (in-sample on these scans)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="override a PartitionParams field (float), e.g. --set lam=0.01")
     a = ap.parse_args()
-    prm = PartitionParams(snap=not a.no_snap)
+    prm = PartitionParams(snap=not a.no_snap, checks=not a.no_checks)
     if a.literal_weights:
-        prm = PartitionParams(f_s=1.0, f_l=0.001, snap=not a.no_snap)
+        prm = PartitionParams(f_s=1.0, f_l=0.001, snap=not a.no_snap, checks=not a.no_checks)
     import dataclasses
 
     over = {kv.split("=")[0]: float(kv.split("=")[1]) for kv in a.set}
@@ -147,7 +197,7 @@ def main() -> None:
             truth = json.loads((DATA / f"{nm}.json").read_text())
             mesh = load_mesh(DATA / f"{nm}.ply")
             r, j = score_scan(nm, mesh, np.asarray(truth["labels"]), np.asarray(truth["face_labels"]), prm,
-                              a.refine_lingual, model)
+                              a.refine_lingual, model, third=a.third_click)
             rows += r
             jaws.append(j)
             print(nm, f"eq14 {j['eq14']:.4f} dcd {j['dcd']:.3f}", flush=True)
@@ -155,12 +205,17 @@ def main() -> None:
     srows, sjaws = [], []
     for k in range(a.synthetic):
         jaw = make_jaw("lower" if k % 2 == 0 else "upper", n_faces=a.faces, seed=11 + k)
-        r, j = score_scan(f"synthetic-{k}", jaw.mesh, jaw.labels, jaw.face_labels, prm, a.refine_lingual, model)
+        r, j = score_scan(f"synthetic-{k}", jaw.mesh, jaw.labels, jaw.face_labels, prm, a.refine_lingual, model,
+                          third=a.third_click)
         srows += r
         sjaws.append(j)
         print(j["scan"], f"eq14 {j['eq14']:.4f} dcd {j['dcd']:.3f}", flush=True)
     if a.synthetic:
         out["synthetic"] = (summarise(srows, sjaws), [j["scan"] for j in sjaws], srows)
+    if a.resolution and DATA.is_dir():
+        out.update(resolution_part(a.resolution, prm))
+    if a.json:
+        a.json.write_text(json.dumps({k: rows for k, (_s, _n, rows) in out.items()}))
     for key, (s, _names, _) in out.items():
         print(key, json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in s.items()}))
     if a.out:
@@ -168,6 +223,8 @@ def main() -> None:
                  f"Command: `.venv/bin/python benchmarks/bench_partition.py --limit {a.limit} --offset {a.offset} --synthetic "
                  f"{a.synthetic} --faces {a.faces}" + (" --literal-weights" if a.literal_weights else "")
                  + (" --no-snap" if a.no_snap else "") + (" --refine-lingual" if a.refine_lingual else "")
+                 + (" --no-checks" if a.no_checks else "") + (" --third-click" if a.third_click else "")
+                 + (f" --resolution {a.resolution}" if a.resolution else "")
                  + "".join(f" --set {kv}" for kv in a.set) + (" --auto" if a.auto else "") + "`",
                  f"Parameters: {prm}", ""]
         for key, (s, names, rows) in out.items():
@@ -176,6 +233,36 @@ def main() -> None:
             worst = sorted(rows, key=lambda r: r["acc"])[:8]
             lines += ["", "Worst teeth: " + ", ".join(f"{r['scan']}/{r['tooth']} {r['acc']:.3f}" for r in worst), ""]
         a.out.write_text("\n".join(lines) + "\n")
+
+
+def resolution_part(n, prm):
+    """The same teeth on N scans at 16k faces and Loop-subdivided to 256k faces with 10 µm of noise."""
+    from toothseg.mesh_io import load_mesh
+    from toothseg.refine import vertex_labels_from_face_labels
+    from toothseg.types import Mesh
+    from toothseg.variants import make_variant
+
+    names = sorted(p.stem for p in DATA.glob("*.ply"))
+    step = max(1, len(names) // n)
+    names = [names[min(k * step + (k % 2), len(names) - 1)] for k in range(n)]
+    res = {}
+    for tag in ("16k", "256k_10um"):
+        rows, jaws = [], []
+        for nm in names:
+            truth = json.loads((DATA / f"{nm}.json").read_text())
+            mesh = load_mesh(DATA / f"{nm}.ply")
+            fl = np.asarray(truth["face_labels"])
+            if tag == "16k":
+                r, j = score_scan(nm, mesh, np.asarray(truth["labels"]), fl, prm, False)
+            else:
+                var = make_variant(mesh.vertices, mesh.faces, fl, 256000, method="loop", sigma_um=10.0, seed=1)
+                lab = vertex_labels_from_face_labels(var.faces, var.face_labels, len(var.vertices))
+                r, j = score_scan(nm, Mesh(var.vertices, var.faces), lab, var.face_labels, prm, False)
+            rows += r
+            jaws.append(j)
+            print(tag, nm, f"mean IoU {np.mean([x['iou'] for x in r]):.4f}", flush=True)
+        res[f"resolution_{tag}"] = (summarise(rows, jaws), names, rows)
+    return res
 
 
 if __name__ == "__main__":

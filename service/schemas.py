@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, Strict, StrictBool, field_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, StrictBool, field_validator, model_validator
 
 JobState = Literal["queued", "running", "succeeded", "failed", "canceled"]
 JobKind = Literal["segment", "mesh"]
@@ -312,13 +312,28 @@ class PartitionRequest(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
         json_schema_extra={
-            "examples": [{"points": [[-10.63, 17.5, 4.91], [-15.3, 14.84, 4.81]], "refine_lingual": False}]
+            "examples": [{"points": [[-10.63, 17.5, 4.91], [-15.3, 14.84, 4.81]], "refine_lingual": False},
+                         {"points": [[-10.63, 17.5, 4.91], [-15.3, 14.84, 4.81]], "inside": [-12.9, 16.1, 5.6]}]
         },
     )
     points: list[Point] = Field(min_length=2, max_length=2, description="Exactly two [x, y, z] clicks.")
     refine_lingual: StrictBool = Field(
         default=False, description="Replace a flat, indistinct lingual part of the boundary by a planar spline."
     )
+    inside: Point | None = Field(
+        default=None,
+        description="Optional third click on the tooth (mm): held on the tooth, and the answer must contain it.",
+    )
+    outside: Point | None = Field(
+        default=None,
+        description="Optional third click off the tooth (mm): held off the tooth, and the answer must not contain it.",
+    )
+
+    @model_validator(mode="after")
+    def _one_third_click(self) -> PartitionRequest:
+        if self.inside is not None and self.outside is not None:
+            raise ValueError("give inside or outside, not both (one third click)")
+        return self
 
 
 class PartitionDoc(BaseModel):
@@ -334,6 +349,8 @@ class PartitionDoc(BaseModel):
                     "elapsed_ms": 35.2,
                     "level": 0.42,
                     "refined_lingual": False,
+                    "confidence": 0.83,
+                    "checks_failed": [],
                 }
             ]
         }
@@ -344,6 +361,15 @@ class PartitionDoc(BaseModel):
     elapsed_ms: float
     level: float = Field(description="Iso-level of the harmonic field the boundary follows.")
     refined_lingual: bool
+    confidence: float = Field(
+        default=1.0, ge=0.0, le=1.0,
+        description="Above 0.5 the tooth passed every check (extent along the clicks, clicks on its rim, area "
+        "and depth for the click distance, ridges crossed, agreement with the automatic tooth); at or below 0.5 "
+        "it is the best candidate found and a third click (inside or outside) should steer it.",
+    )
+    checks_failed: list[str] = Field(
+        default_factory=list, description="Names of the checks the returned tooth failed (empty when it passed)."
+    )
 
 
 VertexId = Annotated[int, Strict(), Field(ge=0, le=2**31 - 1)]

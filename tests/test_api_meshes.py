@@ -125,7 +125,9 @@ def test_two_clicks_cut_off_the_tooth(client: httpx.Client, mesh, jaw) -> None:
         assert r.status_code == 200, r.text
         caches.append(r.headers["x-context-cache"])
         doc = r.json()
-        assert set(doc) == {"boundary", "vertices", "fdi", "elapsed_ms", "level", "refined_lingual"}
+        assert set(doc) == {"boundary", "vertices", "fdi", "elapsed_ms", "level", "refined_lingual", "confidence",
+                            "checks_failed"}
+        assert 0.0 <= doc["confidence"] <= 1.0 and isinstance(doc["checks_failed"], list)
         ids = np.asarray(doc["vertices"])
         assert ids.size > 20 and ids.min() >= 0 and ids.max() < n
         assert len(np.unique(ids)) == ids.size
@@ -148,6 +150,14 @@ def test_two_clicks_cut_off_the_tooth(client: httpx.Client, mesh, jaw) -> None:
     doc = r.json()
     assert isinstance(doc["refined_lingual"], bool)
     assert (jaw.labels[np.asarray(doc["vertices"])] == 46).mean() > 0.6
+    # a third click inside the tooth is held on it (issue 17)
+    tv = np.flatnonzero(jaw.labels == 44)
+    top = int(tv[np.argmax(jaw.mesh.vertices[tv] @ np.asarray(jaw.occlusal))])
+    body = {"points": [gap_point(jaw, 45, 44), gap_point(jaw, 44, 43)], "inside": jaw.mesh.vertices[top].tolist()}
+    r = client.post(url, json=body)
+    assert r.status_code == 200, r.text
+    doc = r.json()
+    assert top in set(doc["vertices"]) and (jaw.labels[np.asarray(doc["vertices"])] == 44).mean() > 0.6
 
 
 def test_bad_clicks_and_bodies_are_422(client: httpx.Client, mesh, jaw) -> None:
@@ -164,6 +174,10 @@ def test_bad_clicks_and_bodies_are_422(client: httpx.Client, mesh, jaw) -> None:
     for name, pts in cases.items():
         doc = assert_problem(client.post(url, json={"points": pts}), 422, "invalid-clicks")
         assert "click" in doc["detail"], (name, doc)
+    # a third click off the mesh is an invalid click too
+    doc = assert_problem(client.post(url, json={"points": [a, b], "inside": list(np.asarray(a) + up)}), 422,
+                         "invalid-clicks")
+    assert "inside" in doc["detail"]
     # malformed bodies: pydantic's reasons, as problem documents
     malformed: list[Any] = [
         {"points": [a]},
@@ -176,6 +190,9 @@ def test_bad_clicks_and_bodies_are_422(client: httpx.Client, mesh, jaw) -> None:
         {"points": [[str(a[0]), a[1], a[2]], b]},
         {"points": [[True, a[1], a[2]], b]},
         {"points": [a, b], "colour": "red"},
+        {"points": [a, b], "inside": a, "outside": b},
+        {"points": [a, b], "inside": [1, 2]},
+        {"points": [a, b], "outside": ["x", 1, 2]},
         {},
         [a, b],
     ]

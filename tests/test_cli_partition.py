@@ -16,7 +16,7 @@ from toothseg.synthetic import SyntheticJaw, make_jaw
 
 ROOT = Path(__file__).resolve().parents[1]
 N_FACES, SEED = 8000, 4
-KEYS = {"boundary", "vertices", "fdi", "elapsed_ms", "level", "refined_lingual"}
+KEYS = {"boundary", "vertices", "fdi", "elapsed_ms", "level", "refined_lingual", "confidence", "checks_failed"}
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
@@ -104,5 +104,29 @@ def test_bad_input_is_one_line(scan: Path, jaw: SyntheticJaw, tmp_path: Path) ->
     junk = tmp_path / "junk.stl"
     junk.write_bytes(b"")
     assert_one_line(run_cli(str(junk), "--points", a, b))
+    assert_one_line(run_cli(str(scan), "--points", a, b, "--inside", "1,2"), "--inside", "'1,2'")
+    assert_one_line(run_cli(str(scan), "--points", a, b, "--no-auto", "--outside", "100,100,100"), "outside", "off the mesh")
+    assert_one_line(run_cli(str(scan), "--points", a, b, "--inside", a, "--outside", b), "not both")
     assert_one_line(run_cli(str(scan), "--points", a, b, "-o", str(tmp_path / "out.txt")), ".json")
     assert not (tmp_path / "out.txt").exists()
+
+
+def test_third_click_inside_or_outside(scan: Path, jaw: SyntheticJaw) -> None:
+    """--inside / --outside take one x,y,z (negative coordinates too) and the tooth honours it."""
+    a, b = xyz(gap_point(jaw, 35, 34)), xyz(gap_point(jaw, 34, 33))
+    tv = np.flatnonzero(jaw.labels == 34)
+    top = jaw.mesh.vertices[tv[np.argmax(jaw.mesh.vertices[tv] @ np.asarray(jaw.occlusal))]]
+    assert top[0] < 0  # a negative coordinate after --inside
+    proc = run_cli(str(scan), "--points", a, b, "--no-auto", "--inside", xyz(list(top)))
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    check_tooth(doc, jaw, 34)
+    assert int(tv[np.argmax(jaw.mesh.vertices[tv] @ np.asarray(jaw.occlusal))]) in set(doc["vertices"])
+    assert 0.0 <= doc["confidence"] <= 1.0 and isinstance(doc["checks_failed"], list)
+    nb = np.flatnonzero(jaw.labels == 33)
+    far = jaw.mesh.vertices[nb[np.argmax(jaw.mesh.vertices[nb] @ np.asarray(jaw.occlusal))]]
+    proc = run_cli(str(scan), "--points", a, b, "--no-auto", "--outside", xyz(list(far)))
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    check_tooth(doc, jaw, 34)
+    assert int(nb[np.argmax(jaw.mesh.vertices[nb] @ np.asarray(jaw.occlusal))]) not in set(doc["vertices"])

@@ -197,6 +197,59 @@ def test_bad_clicks(jaw, ctx) -> None:
         partition_tooth(ctx, [[np.nan, 0, 0], [0, 0, 0]])
 
 
+def test_third_click_steers_and_is_checked(jaw, ctx) -> None:
+    """An inside click is held on the tooth, an outside one off it (issue 17); both are checked like the two."""
+    v = jaw.mesh.vertices
+    pts = simulated_clicks(v, jaw.mesh.faces, jaw.labels, 44)
+    tv = np.flatnonzero(jaw.labels == 44)
+    top = int(tv[np.argmax(v[tv] @ np.asarray(jaw.occlusal))])
+    part = partition_tooth(ctx, pts, inside=v[top])
+    assert top in set(part.vertices.tolist()) and _iou(jaw, part, 44) > 0.75
+    assert "inside" not in part.checks_failed
+    nb = np.flatnonzero(jaw.labels == 43)
+    far = int(nb[np.argmax(v[nb] @ np.asarray(jaw.occlusal))])
+    part = partition_tooth(ctx, pts, outside=v[far])
+    assert far not in set(part.vertices.tolist()) and _iou(jaw, part, 44) > 0.75
+    doc = part.to_dict()
+    assert 0.0 <= doc["confidence"] <= 1.0 and doc["checks_failed"] == part.checks_failed
+    with pytest.raises(ClickError, match="inside.*off the mesh"):
+        partition_tooth(ctx, pts, inside=v[top] + 5.0 * np.asarray(jaw.occlusal))
+    with pytest.raises(ClickError, match="inside"):
+        partition_tooth(ctx, pts, inside=[1.0, 2.0])
+    other = np.flatnonzero(jaw.labels == 34)
+    with pytest.raises(ClickError, match="beyond the tooth"):
+        partition_tooth(ctx, pts, inside=v[other[0]])
+
+
+def test_checks_flag_a_wrong_region() -> None:
+    """The checks judge the measurements: a region twice the click distance long, a click
+    off its rim, too little area or depth, a ridge crossed, disagreement with the automatic tooth."""
+    from toothseg.partition_checks import LIMITS, CandidateFeatures, check_candidate, confidence_of
+
+    good = CandidateFeatures(extent=1.05, rim=0.2, area=20.0, area_mm2=100.0, depth=7.5, ridge=0.02, auto=0.9)
+    assert check_candidate(good) == [] and confidence_of(good, []) > 0.5
+    bad = {
+        "extent": {"extent": 2.0}, "rim": {"rim": 3.5}, "area": {"area": 4.0}, "depth": {"depth": 1.0},
+        "ridge": {"ridge": 1.5}, "auto": {"auto": 0.2}, "inside": {"inside_ok": False},
+        "outside": {"outside_ok": False},
+    }
+    import dataclasses
+
+    for name, change in bad.items():
+        feat = dataclasses.replace(good, **change)
+        assert check_candidate(feat) == [name], name
+        assert confidence_of(feat, [name]) <= 0.5
+    assert set(LIMITS) == {"extent", "rim", "area", "depth", "ridge", "auto"}
+
+
+def test_checks_pass_the_synthetic_teeth(jaw, ctx) -> None:
+    """Well-clicked synthetic teeth pass every check with the automatic labels agreeing."""
+    for tooth in (33, 36, 42):
+        part = partition_tooth(ctx, simulated_clicks(jaw.mesh.vertices, jaw.mesh.faces, jaw.labels, tooth))
+        assert part.checks_failed == [], (tooth, part.checks_failed)
+        assert part.confidence > 0.5
+
+
 def test_merge_labels() -> None:
     base = np.array([0, 11, 11, 12, 12, 0])
     out = merge_labels(6, [(12, [0, 1])], base=base)

@@ -248,7 +248,18 @@ def _points_as_options(argv: list[str]) -> list[str]:
     (``-10.5,2,3``) are not taken for options."""
     out: list[str] = []
     taking = False
-    for tok in argv:
+    argv = list(argv)
+    single: list[str] = []
+    k = 0
+    while k < len(argv):  # --inside X,Y,Z / --outside X,Y,Z: one point each
+        tok = argv[k]
+        if tok in ("--inside", "--outside") and k + 1 < len(argv) and "," in argv[k + 1]:
+            single.append(f"{tok}={argv[k + 1]}")
+            k += 2
+            continue
+        single.append(tok)
+        k += 1
+    for tok in single:
         if tok == "--points":
             taking = True
             continue
@@ -264,7 +275,7 @@ def _points_as_options(argv: list[str]) -> list[str]:
     return out
 
 
-def _parse_point(text: str) -> list[float]:
+def _parse_point(text: str, option: str = "--points") -> list[float]:
     import math
 
     parts = text.split(",")
@@ -273,7 +284,7 @@ def _parse_point(text: str) -> list[float]:
     except ValueError:
         xyz = []
     if len(xyz) != 3 or not all(math.isfinite(c) for c in xyz):
-        raise ToothSegError(f"--points: {text!r} is not x,y,z (three finite numbers separated by commas)")
+        raise ToothSegError(f"{option}: {text!r} is not x,y,z (three finite numbers separated by commas)")
     return xyz
 
 
@@ -289,6 +300,10 @@ def cmd_partition(args: argparse.Namespace) -> int:
             f"--points takes exactly two clicks (x,y,z x,y,z, at the gaps either side of one tooth), got {len(given)}"
         )
     points = [_parse_point(p) for p in given]
+    if args.inside is not None and args.outside is not None:
+        raise ToothSegError("give --inside or --outside, not both (one third click)")
+    inside = None if args.inside is None else _parse_point(args.inside, "--inside")
+    outside = None if args.outside is None else _parse_point(args.outside, "--outside")
     out = Path(args.output) if args.output and args.output != STDIO else None
     if out is not None and out.suffix.lower() != ".json":
         raise ToothSegError(f"output must end in .json, got {out.name}")
@@ -313,7 +328,7 @@ def cmd_partition(args: argparse.Namespace) -> int:
             except ToothSegError as exc:  # the partition may still work; the scan check below decides
                 print(f"toothseg: note: no FDI suggestion (automatic segmentation failed: {exc})", file=sys.stderr)
     ctx = prepare_partition(mesh, auto_labels=auto_labels, jaw=jaw)
-    part = partition_tooth(ctx, points, refine_lingual=args.refine_lingual)
+    part = partition_tooth(ctx, points, refine_lingual=args.refine_lingual, inside=inside, outside=outside)
     text = json.dumps(part.to_dict())
     if out is None:
         print(text)
@@ -416,13 +431,16 @@ def build_parser() -> argparse.ArgumentParser:
         "partition",
         help="cut one tooth off a scan with two clicks at its interproximal gaps",
         description="Cut one tooth off with two clicks (x,y,z in mm, on the scan) at the gaps either "
-        "side of it; writes {boundary, vertices, fdi, elapsed_ms, level, refined_lingual} as JSON.",
+        "side of it, and optionally a third click --inside or --outside it; writes {boundary, vertices, fdi, "
+        "elapsed_ms, level, refined_lingual, confidence, checks_failed} as JSON.",
     )
     pt.add_argument("scan", help="STL, PLY, OBJ, OFF, GLB or VTP file, in millimetres")
     pt.add_argument(
         "--points", action="append", metavar="X,Y,Z", required=True,
         help="the two clicks, e.g. --points -10.6,17.5,4.9 -15.3,14.8,4.8",
     )
+    pt.add_argument("--inside", metavar="X,Y,Z", help="optional third click on the tooth (steers a hard tooth)")
+    pt.add_argument("--outside", metavar="X,Y,Z", help="optional third click off the tooth (steers a hard tooth)")
     pt.add_argument("-o", "--output", help="OUT.json (default: stdout)")
     pt.add_argument("--refine-lingual", action="store_true", help="replace a flat lingual boundary by a spline")
     pt.add_argument("--no-auto", action="store_true", help="skip the automatic segmentation (no FDI suggestion)")

@@ -70,6 +70,15 @@ class PartitionParams:
         pipeline's max-flow min-cut (paper 000, Eq. 12–13) before the cut.
     snap_band_mm : float
         How far (mm) that cut may move the loop, outward and inward.
+    checks : bool
+        Check the candidates (:mod:`toothseg.partition_checks`) and fall back to the
+        next ones, or to a second solve with more background, when the best fails;
+        off, the best voted candidate is returned as is.
+    limits : dict, optional
+        ``{check: (low, high)}`` overriding :data:`toothseg.partition_checks.LIMITS`.
+    max_grow, grow_band_mm : int, float
+        When no candidate passes, the ``max_grow`` best voted ones are also snapped with
+        a band of ``grow_band_mm`` (mm) and the neighbours held off, as more candidates.
     region_scale, region_pad_mm : float
         The solve region is at most ``region_scale * r + region_pad_mm`` around the
         solve centre (``r``: half the click distance); the extraction sphere is
@@ -108,6 +117,10 @@ class PartitionParams:
     fs_depth: float = 0.5
     snap: bool = True
     snap_band_mm: float = 3.0
+    checks: bool = True
+    limits: dict[str, tuple[float, float]] | None = None
+    max_grow: int = 2
+    grow_band_mm: float = 6.0
 
 
 @dataclass
@@ -127,6 +140,14 @@ class Partition:
         Iso-level of the chosen loop.
     refined_lingual : bool
         Whether the lingual part was replaced by the planar spline.
+    confidence : float
+        In [0, 1]: above 0.5 the tooth passed every check
+        (:func:`toothseg.partition_checks.confidence_of`); at or below 0.5 it is the
+        best candidate there was and failed ``checks_failed`` (a third click,
+        ``inside`` or ``outside``, steers it).
+    checks_failed : list of str
+        Names of the checks it failed (``extent``, ``rim``, ``area``, ``depth``,
+        ``ridge``, ``auto``, ``inside``, ``outside``).
     work_member : (k_work,) bool
         The tooth on the working mesh (for evaluation).
     work_field : dict
@@ -140,6 +161,8 @@ class Partition:
     elapsed_ms: float
     level: float
     refined_lingual: bool = False
+    confidence: float = 1.0
+    checks_failed: list[str] = field(default_factory=list)
     work_member: np.ndarray | None = field(default=None, repr=False)
     work_field: dict[str, Any] = field(default_factory=dict, repr=False)
     timings_ms: dict[str, float] = field(default_factory=dict)
@@ -153,6 +176,8 @@ class Partition:
             "elapsed_ms": round(float(self.elapsed_ms), 3),
             "level": round(float(self.level), 3),
             "refined_lingual": bool(self.refined_lingual),
+            "confidence": round(float(self.confidence), 3),
+            "checks_failed": list(self.checks_failed),
         }
 
 
@@ -184,20 +209,45 @@ def _snap_faces(
     ))
 
 
+def _grown_faces(
+    crease: np.ndarray, lm: Any, vloc: np.ndarray, member: np.ndarray, stop: np.ndarray, band_mm: float, graph: Any
+) -> np.ndarray:
+    """(q,) int32 tooth faces (1) of a wider snap from ``member``, the neighbours held off.
+
+    The candidate and the faces around the ``stop`` vertices (the neighbours' crowns and
+    the background points, as other instances) go into the dual-graph min-cut together,
+    so the tooth may grow by up to ``band_mm`` onto the gum but not into a neighbour.
+    """
+    from toothseg.refine import refine_faces
+
+    flab = (member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
+    if flab.sum() == 0 or stop.size == 0:
+        return flab
+    near = np.zeros(len(vloc), bool)
+    near[stop] = True
+    other = near[lm.tri].any(axis=1) & (flab == 0)
+    lab = np.where(other, 2, flab).astype(np.int32)
+    out = np.asarray(refine_faces(vloc, lm.tri, lab, crease, band_mm=band_mm, inward_mm=0.5 * band_mm,
+                                  on="faces", graph=graph))
+    return (out == 1).astype(np.int32)
+
+
 def _vote(
-    lm: Any, vloc: np.ndarray, crease: np.ndarray, loops: list[Any], prm: PartitionParams, cap: int
-) -> tuple[Any, np.ndarray, Any]:
-    """The vote over candidate loops: ``(best loop, its snapped tooth faces, dual graph)``.
+    lm: Any, vloc: np.ndarray, crease: np.ndarray, loops: list[Any], prm: PartitionParams, cap: int,
+    graph: Any = None,
+) -> tuple[list[tuple[Any, np.ndarray, float]], Any]:
+    """Every distinct candidate loop, snapped, with its vote: ``([(loop, tooth faces, vote)], dual graph)``.
 
     Every segment of a loop votes with its length times the crease's concavity there.
     Each distinct candidate (at most ``cap``, the most concave) is also moved onto the
     crease by the snap, and the concavity along the snapped boundary is added: the
-    loop whose snapped version runs in creases all the way round wins
-    (benchmarks/results/partition.md compares the votes).
+    loop whose snapped version runs in creases all the way round collects the most
+    (benchmarks/results/partition.md compares the votes).  The list is in level order.
     """
     from toothseg.refine import dual_graph
 
-    graph = dual_graph(vloc, lm.tri)
+    if graph is None:
+        graph = dual_graph(vloc, lm.tri)
     conc = np.maximum(-crease, 0.0)
     arc_len = np.linalg.norm(vloc[graph.ea] - vloc[graph.eb], axis=1)
     arc_conc = 0.5 * (conc[graph.ea] + conc[graph.eb])
@@ -211,15 +261,17 @@ def _vote(
         distinct.append(lp)
     if len(distinct) > cap:  # the most concave ones, in level order
         distinct = sorted(sorted(distinct, key=lambda lp: -lp.concavity)[:cap], key=lambda lp: lp.level)
-    best, best_faces, best_score = distinct[0], None, -np.inf
+    out = []
     for lp in distinct:
-        snapped = _snap_faces(crease, lm, vloc, lp.member, prm.snap_band_mm, graph)
-        cut = snapped[graph.fa] != snapped[graph.fb]
-        post = float((arc_len[cut] * arc_conc[cut]).sum() / max(arc_len[cut].sum(), 1e-12))
-        if lp.concavity + post > best_score:
-            best_score, best, best_faces = lp.concavity + post, lp, snapped
-    assert best_faces is not None
-    return best, best_faces, graph
+        if prm.snap:
+            snapped = _snap_faces(crease, lm, vloc, lp.member, prm.snap_band_mm, graph)
+            cut = snapped[graph.fa] != snapped[graph.fb]
+            post = float((arc_len[cut] * arc_conc[cut]).sum() / max(arc_len[cut].sum(), 1e-12))
+        else:
+            snapped = (lp.member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
+            post = 0.0
+        out.append((lp, snapped, lp.concavity + post))
+    return out, graph
 
 
 def _coarse_local_mesh(lm: Any, cluster: np.ndarray, vc: np.ndarray, fc: np.ndarray, centre: np.ndarray,
@@ -283,13 +335,43 @@ def _edge_boundary(graph: Any, faces_in: np.ndarray, vloc: np.ndarray) -> np.nda
     return np.asarray(vloc[np.asarray(best, dtype=np.int64)])
 
 
+def _extra_click(ctx: PartitionContext, point: Any, name: str) -> int:
+    """Working vertex of the optional third click (``inside`` or ``outside``)."""
+    from toothseg.errors import ClickError
+
+    try:
+        p = np.asarray(point, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ClickError(f"{name} must be one [x, y, z] triple") from None
+    if p.shape != (3,) or not np.isfinite(p).all():
+        raise ClickError(f"{name} must be one finite [x, y, z] triple, got shape {p.shape}")
+    dist, idx = ctx.kdtree().query(p)
+    tol = max(0.5, 1.5 * ctx.median_edge)
+    if dist > tol:
+        raise ClickError(
+            f"the {name} click at {p.round(3).tolist()} is off the mesh: {dist:.2f} mm from the nearest "
+            f"vertex (tolerance {tol:.2f} mm)"
+        )
+    return int(idx)
+
+
 def partition_tooth(
     ctx: PartitionContext,
     points: Any,
     refine_lingual: bool = False,
     params: PartitionParams | None = None,
+    inside: Any = None,
+    outside: Any = None,
 ) -> Partition:
     """Cut one tooth off with two clicks at its interproximal gaps.
+
+    Every candidate loop is checked (:mod:`toothseg.partition_checks`: extent along
+    the clicks, the clicks on its rim, area and depth for the click distance, convex
+    ridges crossed, agreement with the automatic tooth when there is one); the best
+    voted candidate that passes is returned.  When none passes, the field is solved
+    again with more background points (the neighbours' crowns down to the gum and the
+    gum below the clicks) and those candidates are checked too; failing that, the
+    candidate that fails least is returned with a low :attr:`Partition.confidence`.
 
     Parameters
     ----------
@@ -301,6 +383,9 @@ def partition_tooth(
         Replace a flat, indistinct lingual part of the loop by a spline in the plane
         through its ends and a lingual background point (paper 001 §3.3).
     params : PartitionParams, optional
+    inside, outside : (3,) float, optional
+        A third click on the tooth (held at 1) or off it (held at 0); the answer
+        then also has to have it on that side.
 
     Returns
     -------
@@ -309,10 +394,14 @@ def partition_tooth(
     Raises
     ------
     ClickError
-        Clicks off the mesh, too far apart or too close, or on the same side.
+        Clicks off the mesh, too far apart or too close, or on the same side; a
+        third click off the mesh or out of reach of the tooth.
     PartitionError
         The field has no iso-loop that closes around the tooth.
     """
+    from toothseg.errors import ClickError
+    from toothseg.partition_checks import candidate_features, check_candidate, confidence_of
+
     prm = params or PartitionParams()
     t0 = time.perf_counter()
     tm: dict[str, float] = {}
@@ -325,10 +414,17 @@ def partition_tooth(
     L = ctx.laplacian(prm.f_s, prm.f_l, prm.lam)
     t = lap("setup", t0)
     frame = click_frame(ctx, points)
+    in_id = None if inside is None else _extra_click(ctx, inside, "inside")
+    out_id = None if outside is None else _extra_click(ctx, outside, "outside")
     fs = feature_points(ctx, frame, depth=prm.fs_depth)
     near_r = max(prm.region_scale * frame.r + prm.region_pad_mm, prm.region_min_mm)
     bs, lingual = background_points(ctx, frame, fs, radius=near_r - 2.0 * ctx.median_edge)
     nb = np.setdiff1d(neighbour_points(ctx, frame, fs), np.union1d(fs, bs))
+    if in_id is not None:
+        fs = np.union1d(fs, [in_id])
+        bs, nb = bs[bs != in_id], nb[nb != in_id]
+    if out_id is not None:
+        fs = fs[fs != out_id]
     t = lap("constraints", t)
 
     centre = ctx.vertices[fs].mean(axis=0)
@@ -340,79 +436,133 @@ def partition_tooth(
     solve_c = centre - prm.region_drop_mm * ctx.occlusal
     solve_r = max(near_r, float(np.linalg.norm(frame.points - solve_c, axis=1).max()) + 1.0)
     lim = solve_r - 2.0 * ctx.median_edge
+    for k, pid in (("inside", in_id), ("outside", out_id)):
+        if pid is not None and np.linalg.norm(ctx.vertices[pid] - solve_c) >= lim:
+            if k == "inside":
+                raise ClickError(
+                    f"the inside click is {np.linalg.norm(ctx.vertices[pid] - frame.mid):.1f} mm from the "
+                    "clicks' midpoint, beyond the tooth they enclose: click on that tooth"
+                )
+            out_id = None  # beyond the region: outside the tooth anyway
     keep = np.linalg.norm(ctx.vertices[bs] - solve_c, axis=1) < lim
     keep_nb = np.linalg.norm(ctx.vertices[nb] - solve_c, axis=1) < lim
     bs, lingual, nb = bs[keep], lingual[keep], nb[keep_nb]
+    if out_id is not None:
+        nb = np.union1d(nb, [out_id])
     cons = np.concatenate([frame.ids, fs, bs, nb])
     region = np.sort(np.asarray(ctx.kdtree().query_ball_point(solve_c, r=solve_r), dtype=np.int64))
     # loops are extracted inside the sphere; with the rim held at 0 a loop closes
     # before the rim, so the sphere reaches to just inside it (paper 001's radius,
     # measured from the cusp tips, is shorter than a lower incisor)
     radius = lim
-    inside = np.linalg.norm(ctx.vertices[region] - solve_c, axis=1) <= radius
-    lm = local_mesh(ctx.faces, ctx.topology().edges, region, inside, ctx.border(), len(ctx.vertices))
+    inside_mask = np.linalg.norm(ctx.vertices[region] - solve_c, axis=1) <= radius
+    lm = local_mesh(ctx.faces, ctx.topology().edges, region, inside_mask, ctx.border(), len(ctx.vertices))
     # the region's rim and the scan border in it are background too: the sphere holds
     # the tooth, so whatever lies beyond 1.25 radii is gum or another tooth
     bd = np.setdiff1d(region[lm.rim], cons)
     t = lap("region", t)
 
-    zero = np.concatenate([bs, nb, bd])
-    cons = np.concatenate([frame.ids, fs, zero])
-    vals = np.concatenate([np.full(2, 0.5), np.ones(len(fs)), np.zeros(len(zero))])
     pos = np.full(len(ctx.vertices), -1, dtype=np.int64)
     pos[region] = np.arange(len(region))
     vloc = ctx.vertices[region]
     crease = ctx.crease[region]
-    outside = pos[np.concatenate([bs, nb])]
+    top = float(ctx.heights()[fs].max())
+    auto_member = _auto_member(ctx, region, fs, frame)
+    in_loc = None if in_id is None else int(pos[in_id])
+    out_loc = None if out_id is None else int(pos[out_id])
     no_loop = PartitionError(
         "the partition did not close a loop around the tooth inside the local sphere "
         f"(radius {radius:.1f} mm): check that the clicks sit in the two gaps either side of one tooth"
     )
-    if prm.coarse_mm and ctx.median_edge < 0.6 * prm.coarse_mm:
-        # fine scan: field, loops and vote on ~coarse_mm voxel clusters; then one snap
-        # at full resolution places the boundary on the fine mesh's creases
+    coarse = bool(prm.coarse_mm and ctx.median_edge < 0.6 * prm.coarse_mm)
+    if coarse:
         cluster, vc, fc = cluster_mesh(vloc, lm.tri, prm.coarse_mm)
         Lc, _ = damped_laplacian(vc, fc, f_s=prm.f_s, f_l=prm.f_l, lam=prm.lam)
-        phi_c = solve_local_field(Lc, np.arange(len(vc)), cluster[pos[cons]], vals, weight=prm.weight)
-        phi = phi_c[cluster]
-        t = lap("solve", t)
         lmc = _coarse_local_mesh(lm, cluster, vc, fc, solve_c, radius)
         cnt = np.maximum(np.bincount(cluster, minlength=len(vc)), 1)
         crease_c = np.bincount(cluster, weights=crease, minlength=len(vc)) / cnt
-        loops = candidate_loops(lmc, vc, phi_c, cluster[pos[fs]], cluster[outside], crease=crease_c)
-        if not loops:
-            raise no_loop
-        # the candidates, carried to the fine vertices, are snapped and voted on there
-        fine = [dataclasses.replace(lp, member=lp.member[cluster]) for lp in loops]
-        if prm.snap:
-            best, best_faces, graph = _vote(lm, vloc, crease, fine, prm, int(prm.max_snaps_large))
-        else:
-            from toothseg.refine import dual_graph
+    graph = None
 
-            best = max(fine, key=lambda lp: (lp.concavity, lp.score))
-            graph = dual_graph(vloc, lm.tri)
-            best_faces = (best.member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
-        member_local = _members_of(lm, vloc, best_faces, best.member)
+    def solve(zero: np.ndarray) -> tuple[np.ndarray, list[Any]]:
+        """Field and loops (on the working mesh's local vertices) for these 0-constraints."""
+        c_ids = np.concatenate([frame.ids, fs, zero])
+        vals = np.concatenate([np.full(2, 0.5), np.ones(len(fs)), np.zeros(len(zero))])
+        outside_l = pos[np.setdiff1d(zero, region[lm.rim])]
+        if coarse:
+            phi_c = solve_local_field(Lc, np.arange(len(vc)), cluster[pos[c_ids]], vals, weight=prm.weight)
+            lps = candidate_loops(lmc, vc, phi_c, cluster[pos[fs]], cluster[outside_l], crease=crease_c)
+            # the candidates, carried to the fine vertices, are snapped and voted on there
+            return phi_c[cluster], [dataclasses.replace(lp, member=lp.member[cluster]) for lp in lps]
+        phi_f = solve_local_field(L, region, c_ids, vals, weight=prm.weight)
+        return phi_f, candidate_loops(lm, vloc, phi_f, pos[fs], outside_l, crease=crease)
+
+    cap = int(prm.max_snaps if (not coarse and len(region) <= prm.large_region) else prm.max_snaps_large)
+    judged: list[tuple[Any, np.ndarray, float, np.ndarray, Any, list[str], int]] = []
+
+    def judge(lps: list[Any], attempt: int) -> None:
+        nonlocal graph
+        cands, graph = _vote(lm, vloc, crease, lps, prm, cap, graph)
+        for lp, faces_in, vote in cands:
+            mem = _members_of(lm, vloc, faces_in, lp.member)
+            feat = candidate_features(vloc, lm.tri, mem, faces_in, graph, crease, frame, top,
+                                      auto_member=auto_member, inside_loc=in_loc, outside_loc=out_loc)
+            judged.append((lp, faces_in, vote, mem, feat, check_candidate(feat, prm.limits), attempt))
+
+    zero = np.concatenate([bs, nb, bd])
+    phi, loops = solve(zero)
+    t = lap("solve", t)
+    if loops:
+        judge(loops, 1)
+    attempts = 1
+    if prm.checks and not any(not j[5] for j in judged):
+        # nothing passes: more background (the neighbours' crowns down to the gum, the
+        # gum under the clicks) and solve again
+        more = np.setdiff1d(_more_background(ctx, frame, fs, region, lm, solve_c, lim), np.union1d(fs, zero))
+        # the first candidates grown by a wider snap, the neighbours held off (a tooth the
+        # field only reached the top of)
+        stop = pos[np.concatenate([bs, nb])]
+        firsts = sorted(judged, key=lambda j: -j[2])[:prm.max_grow]
+        for lp, _faces, _v, mem0, _f, _fl, _a in firsts:
+            grown = _grown_faces(crease, lm, vloc, mem0, stop, prm.grow_band_mm, graph)
+            if grown.sum() == 0:
+                continue
+            cut = grown[graph.fa] != grown[graph.fb]
+            arc_len = np.linalg.norm(vloc[graph.ea[cut]] - vloc[graph.eb[cut]], axis=1)
+            conc = np.maximum(-crease, 0.0)
+            post = float((arc_len * 0.5 * (conc[graph.ea[cut]] + conc[graph.eb[cut]])).sum() / max(arc_len.sum(), 1e-12))
+            mem = _members_of(lm, vloc, grown, lp.member)
+            feat = candidate_features(vloc, lm.tri, mem, grown, graph, crease, frame, top,
+                                      auto_member=auto_member, inside_loc=in_loc, outside_loc=out_loc)
+            judged.append((lp, grown, lp.concavity + post, mem, feat, check_candidate(feat, prm.limits), 3))
+        if more.size:
+            phi2, loops2 = solve(np.concatenate([zero, more]))
+            attempts = 2
+            if loops2:
+                judge(loops2, 2)
+                if not loops:
+                    phi, loops = phi2, loops2
+    if not judged:
+        raise no_loop
+    t = lap("checks", t)
+    if prm.checks:
+        passing = [j for j in judged if not j[5]]
+        if passing:
+            best_j = max(passing, key=lambda j: j[2])
+        else:  # the one that fails fewest checks, then the best vote
+            best_j = max(judged, key=lambda j: (-len(j[5]), j[2]))
+    else:
+        best_j = max(judged[:len(judged)], key=lambda j: j[2])
+    best, best_faces, _vote_val, member_local, feat, failed, _att = best_j
+    assert graph is not None
+    if prm.snap:
         boundary = _edge_boundary(graph, best_faces, vloc)
     else:
-        phi = solve_local_field(L, region, cons, vals, weight=prm.weight)
-        t = lap("solve", t)
-        loops = candidate_loops(lm, vloc, phi, pos[fs], outside, crease=crease)
-        if not loops:
-            raise no_loop
-        if prm.snap:
-            cap = int(prm.max_snaps if len(region) <= prm.large_region else prm.max_snaps_large)
-            best, best_faces, graph = _vote(lm, vloc, crease, loops, prm, cap)
-            member_local = _members_of(lm, vloc, best_faces, best.member)
-            boundary = _edge_boundary(graph, best_faces, vloc)
-        else:
-            best = max(loops, key=lambda lp: (lp.concavity, lp.score))
-            boundary, closed = order_loop(best)
-            if not closed:
-                raise PartitionError("the chosen tooth boundary does not close; try clicking deeper in the gaps")
-            member_local = best.member
+        boundary, closed = order_loop(best)
+        if not closed:
+            raise PartitionError("the chosen tooth boundary does not close; try clicking deeper in the gaps")
     if len(boundary) < 3:
         raise PartitionError("the tooth boundary does not close; try clicking deeper in the gaps")
+    confidence = confidence_of(feat, failed, prm.limits)
     refined = False
     if refine_lingual:
         from toothseg.lingual import refine_lingual_boundary
@@ -442,11 +592,58 @@ def partition_tooth(
         elapsed_ms=elapsed,
         level=best.level,
         refined_lingual=refined,
+        confidence=confidence,
+        checks_failed=list(failed),
         work_member=member,
-        work_field={"ids": region, "phi": phi, "fs": fs, "bs": bs, "nb": nb, "radius": radius, "paper_radius": paper_radius, "centre": centre,
-                    "loops": loops},
+        work_field={"ids": region, "phi": phi, "fs": fs, "bs": bs, "nb": nb, "radius": radius,
+                    "paper_radius": paper_radius, "centre": centre, "loops": loops, "attempts": attempts,
+                    "candidates": [(j[0].level, j[2], j[3], j[4], j[5], j[6]) for j in judged]},
         timings_ms=tm,
     )
+
+
+def _auto_member(ctx: PartitionContext, region: np.ndarray, fs: np.ndarray, frame: Any) -> np.ndarray | None:
+    """(r,) bool the automatic segmentation's tooth under the clicks, on the region (None: none).
+
+    That tooth is the automatic label most of the feature points carry (the clicks
+    themselves sit in the gaps, on the boundary between two labels).
+    """
+    auto = ctx.auto_labels
+    if auto is None:
+        return None
+    lab = auto[fs]
+    lab = lab[lab > 0]
+    if lab.size < max(3, fs.size // 3):
+        return None
+    vals, cnt = np.unique(lab, return_counts=True)
+    tooth = int(vals[np.argmax(cnt)])
+    mem = auto[region] == tooth
+    return mem if mem.any() else None
+
+
+def _more_background(
+    ctx: PartitionContext, frame: Any, fs: np.ndarray, region: np.ndarray, lm: Any, solve_c: np.ndarray, lim: float
+) -> np.ndarray:
+    """More 0-points for a second solve: the gum and the neighbours around the tooth.
+
+    Vertices of the region, in the extraction sphere, that lie either beyond the
+    clicks along the arch (more than ``0.25 r`` past each, the neighbours' sides down to
+    the gum), or further across the arch than the crown reaches and deeper than the
+    lowest feature point by more than the crown's half width (the gum's bottom).
+    At most 60, spread out.
+    """
+    loc = frame.local(ctx.vertices[region])
+    ok = lm.inside & ~lm.rim
+    ok &= np.linalg.norm(ctx.vertices[region] - solve_c, axis=1) < lim - 1.0
+    lf = frame.local(ctx.vertices[fs])
+    y_lo, y_hi = float(lf[:, 1].min()), float(lf[:, 1].max())
+    z_lo = float(lf[:, 2].min())
+    beyond = (np.abs(loc[:, 0]) > 1.25 * frame.r) & (loc[:, 1] > y_lo - 1.0) & (loc[:, 1] < y_hi + 1.0)
+    deep = loc[:, 2] < z_lo - max(frame.r, 3.0) - 4.0
+    sel = np.flatnonzero(ok & (beyond | deep))
+    if sel.size > 60:
+        sel = sel[np.linspace(0, sel.size - 1, 60).round().astype(int)]
+    return region[sel]
 
 
 def merge_labels(

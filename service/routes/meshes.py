@@ -346,7 +346,11 @@ def _partition(entry: CachedContext, body: PartitionRequest) -> dict[str, Any]:
     points = [list(p) for p in body.points]
     with entry.lock:
         try:
-            part = partition_tooth(entry.ctx, points, refine_lingual=body.refine_lingual)
+            part = partition_tooth(
+                entry.ctx, points, refine_lingual=body.refine_lingual,
+                inside=None if body.inside is None else list(body.inside),
+                outside=None if body.outside is None else list(body.outside),
+            )
         except ToothSegError as exc:
             raise _library_problem(exc) from None
     return part.to_dict()
