@@ -76,6 +76,8 @@ class PartitionParams:
         off, the best voted candidate is returned as is.
     limits : dict, optional
         ``{check: (low, high)}`` overriding :data:`toothseg.partition_checks.LIMITS`.
+    more_features : bool
+        The second solve also holds the crown's sides between the clicks at 1.
     max_grow, grow_band_mm : int, float
         When no candidate passes, the ``max_grow`` best voted ones are also snapped with
         a band of ``grow_band_mm`` (mm) and the neighbours held off, as more candidates.
@@ -120,6 +122,7 @@ class PartitionParams:
     checks: bool = True
     limits: dict[str, tuple[float, float]] | None = None
     max_grow: int = 2
+    more_features: bool = True
     grow_band_mm: float = 6.0
 
 
@@ -534,8 +537,15 @@ def partition_tooth(
             feat = candidate_features(vloc, lm.tri, mem, grown, graph, crease, frame, top,
                                       auto_member=auto_member, inside_loc=in_loc, outside_loc=out_loc)
             judged.append((lp, grown, lp.concavity + post, mem, feat, check_candidate(feat, prm.limits), 3))
-        if more.size:
+        # ... and more feature points: the crown's sides between the clicks, down to 3 mm
+        # below the top (a narrow incisor the field barely reached below its edge)
+        more_fs = _more_features(ctx, frame, fs, region, top) if prm.more_features else np.zeros(0, np.int64)
+        more_fs = np.setdiff1d(more_fs, np.concatenate([zero, more]))
+        if more.size or more_fs.size:
+            fs_saved = fs
+            fs = np.union1d(fs, more_fs)
             phi2, loops2 = solve(np.concatenate([zero, more]))
+            fs = fs_saved
             attempts = 2
             if loops2:
                 judge(loops2, 2)
@@ -619,6 +629,28 @@ def _auto_member(ctx: PartitionContext, region: np.ndarray, fs: np.ndarray, fram
     tooth = int(vals[np.argmax(cnt)])
     mem = auto[region] == tooth
     return mem if mem.any() else None
+
+
+def _more_features(
+    ctx: PartitionContext, frame: Any, fs: np.ndarray, region: np.ndarray, top: float
+) -> np.ndarray:
+    """More 1-points for a second solve: the crown's sides between the clicks.
+
+    Region vertices within ``0.4 r`` of the clicks' midpoint along the arch, no further
+    across it than the feature points reach plus 3 mm, from 0.5 mm to 3 mm below the
+    crown's top and no lower than 1 mm under the lower click.  At most 40, spread out.
+    """
+    loc = frame.local(ctx.vertices[region])
+    h = ctx.heights()[region]
+    lf = frame.local(ctx.vertices[fs])
+    y_lo, y_hi = float(lf[:, 1].min()) - 3.0, float(lf[:, 1].max()) + 3.0
+    floor = max(top - 3.0, float((frame.points @ frame.z).min()) - 1.0)
+    sel = (np.abs(loc[:, 0]) < 0.4 * frame.r) & (loc[:, 1] > y_lo) & (loc[:, 1] < y_hi)
+    sel &= (h <= top - 0.5) & (h >= floor)
+    idx = np.flatnonzero(sel)
+    if idx.size > 40:
+        idx = idx[np.linspace(0, idx.size - 1, 40).round().astype(int)]
+    return region[idx]
 
 
 def _more_background(

@@ -35,11 +35,11 @@ __all__ = ["CandidateFeatures", "candidate_features", "check_candidate", "confid
 
 #: (low, high) limits of each check; a candidate outside fails it
 LIMITS: dict[str, tuple[float, float]] = {
-    "extent": (0.9, 1.5),
+    "extent": (0.75, 1.5),
     "rim": (0.0, 0.8),
-    "area": (12.0, 32.0),
+    "area": (12.0, 28.0),
     "depth": (5.0, 12.0),
-    "ridge": (0.0, 0.05),
+    "ridge": (0.0, 0.3),
     "auto": (0.6, 1.0),
 }
 
