@@ -2,7 +2,9 @@
 
 >>> ctx = prepare_partition("scan.ply")                          # once per mesh
 >>> part = partition_tooth(ctx, [[x0, y0, z0], [x1, y1, z1]])    # per click pair
->>> part.to_dict()   # {"boundary": [[x, y, z], ...], "vertices": [...], "fdi": 36, "elapsed_ms": 41.2}
+>>> part.to_dict()   # {"boundary": [[x, y, z], ...], "vertices": [...], "fdi": 36, "elapsed_ms": 41.2,
+...                  #  "confidence": 0.8, "checks_failed": [], ...}
+>>> partition_tooth(ctx, clicks, inside=[x2, y2, z2])           # a third click steers it
 
 Per click pair: snap and check the clicks; find the feature (FS) points on the
 tooth and the background points around it (paper 001's BS lines, the crowns of the
@@ -10,7 +12,11 @@ two neighbours, the scan border and the rim of the local region); solve the
 damped harmonic field on that region (on ~0.8 mm voxel clusters for finer scans);
 extract the closed iso-loops of nine levels; snap each distinct candidate onto the
 curvature crease with the automatic pipeline's dual-graph min-cut; vote by the
-concavity along the loop before and after the snap.  Optionally the lingual part
+concavity along the loop before and after the snap; check the winner
+(:mod:`toothseg.partition_checks`) and fall back to the next candidates, a wider
+snap and a second solve with more constraints when it fails, flagging the answer's
+``confidence``.  An optional third click (``inside`` / ``outside``) adds a constraint
+and must end up on its side.  Optionally the lingual part
 is replaced by a planar NURBS and the tooth is cut off with the implicit
 signed-distance field (that boundary need not run along mesh edges).  Where this
 departs from the paper, and why, is measured in benchmarks/results/partition.md.
@@ -484,7 +490,7 @@ def partition_tooth(
         lmc = _coarse_local_mesh(lm, cluster, vc, fc, solve_c, radius)
         cnt = np.maximum(np.bincount(cluster, minlength=len(vc)), 1)
         crease_c = np.bincount(cluster, weights=crease, minlength=len(vc)) / cnt
-    graph = None
+    graph: Any = None
 
     def solve(zero: np.ndarray) -> tuple[np.ndarray, list[Any]]:
         """Field and loops (on the working mesh's local vertices) for these 0-constraints."""
