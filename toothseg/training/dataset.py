@@ -561,6 +561,7 @@ def build_variant_cache(
                 pv, pf, plab = px.make_proxy(
                     var.vertices, var.faces, settings.proxy_edge_mm, face_labels=var.face_labels
                 )
+                assert plab is not None  # labels were given
                 try:
                     arrays = build_example(Mesh(pv, pf), plab, settings)
                 except ToothSegError as exc:
