@@ -115,3 +115,9 @@ class NoTeethError(ToothSegError):
     """The volume holds no tooth-dense material (nothing near dentin or enamel in HU)."""
 
     code = "no-teeth"
+
+
+class RegistrationError(ToothSegError):
+    """The CT teeth and the optical scan do not match (other patient, other jaw, no overlap)."""
+
+    code = "registration-failed"

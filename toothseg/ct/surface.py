@@ -310,8 +310,10 @@ def _aabb_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return pairs[overlap]
 
 
-def self_intersections(vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-9) -> int:
-    """Number of pairs of faces that share no vertex and cross each other.
+def self_intersections(vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-9,
+                       return_pairs: bool = False) -> int | np.ndarray:
+    """Number of pairs of faces that share no vertex and cross each other
+    (with ``return_pairs``: the (p, 2) int64 face index pairs instead).
 
     Candidate pairs are faces whose bounding boxes overlap (a uniform grid); each is
     tested with Möller's interval test (vectorised):
@@ -320,17 +322,18 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-
     """
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
+    none = np.zeros((0, 2), np.int64) if return_pairs else 0
     if len(f) < 2:
-        return 0
+        return none
     tri = v[f]
     pairs = _aabb_pairs(tri.min(1), tri.max(1))
     if len(pairs) == 0:
-        return 0
+        return none
     a, b = pairs[:, 0], pairs[:, 1]
     share = (f[a][:, :, None] == f[b][:, None, :]).any(axis=(1, 2))
     a, b = a[~share], b[~share]
     if len(a) == 0:
-        return 0
+        return none
     t1, t2 = tri[a], tri[b]
     n1 = np.cross(t1[:, 1] - t1[:, 0], t1[:, 2] - t1[:, 0])
     n2 = np.cross(t2[:, 1] - t2[:, 0], t2[:, 2] - t2[:, 0])
@@ -344,7 +347,7 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-
     coplanar = (d1 == 0).all(1)
     keep = straddle & ~coplanar
     if not keep.any():
-        return 0
+        return none
     t1, t2, d1, d2, n1, n2 = t1[keep], t2[keep], d1[keep], d2[keep], n1[keep], n2[keep]
     direction = np.cross(n1, n2)
 
@@ -368,6 +371,9 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-
     eps = 1e-9 * np.linalg.norm(direction, axis=1) * (1.0 + np.abs(lo1) + np.abs(lo2))
     hit = (np.minimum(hi1, hi2) - np.maximum(lo1, lo2)) > eps
     if not hit.any():
-        return 0
+        return none
     ha, hb = a[keep][hit], b[keep][hit]
-    return int(np.unique(ha * len(f) + hb).size)
+    u = np.unique(ha * len(f) + hb)
+    if return_pairs:
+        return np.stack([u // len(f), u % len(f)], 1)
+    return int(u.size)

@@ -1,0 +1,300 @@
+"""Complete teeth: CT roots registered to and fused with intraoral-scan crowns (issue 14).
+
+``complete_teeth(volume, optical)`` is the library call behind ``toothseg reconstruct``:
+
+1. the CT pipeline (:func:`toothseg.ct.pipeline.reconstruct`): one closed mesh per tooth,
+   FDI numbers, axes and crown-root junctions;
+2. registration (:mod:`toothseg.ct.register`): the crowns of each CT jaw (or the ``jaw``
+   asked for) to the optical scan, 7 DOF from any pose; the jaw with the most inliers wins
+   and must pass the inlier test;
+3. co-segmentation (:func:`toothseg.ct.fusion.cosegment`): the optical vertices of each
+   tooth, from the registered CT teeth; the rest of the scan is the gum;
+4. fusion (:func:`toothseg.ct.fusion.fuse_tooth`): optical crown + CT root, one closed mesh
+   per tooth, the crown's vertices unchanged;
+5. outputs in the optical scan's frame: GLB nodes ``tooth_NN`` and ``gum``, per-tooth STL
+   zip, JSON (registration, teeth, timings_ms).
+
+The crown and gum come from the CT-guided co-segmentation; paper 002's bending-function
+region growing and our own optical segmentation pipeline are not used here (see
+``docs/RECONSTRUCT.md``).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from toothseg.ct import fusion
+from toothseg.ct.pipeline import CTResult, CTSettings, reconstruct
+from toothseg.ct.register import Registration, register
+from toothseg.ct.volume_io import Volume
+from toothseg.errors import InvalidMeshError, RegistrationError, ToothSegError
+
+#: crown points: CT vertices this far above the crown-root junction (the gum covers the rest)
+CROWN_OFFSET_MM = 1.5
+
+
+@dataclass
+class CompleteTooth:
+    """One fused tooth in the optical frame (mm).
+
+    ``vertices[:n_crown]`` are the optical scan's vertices ``crown_ids``, unchanged.
+    """
+
+    fdi: int
+    vertices: np.ndarray
+    faces: np.ndarray
+    n_crown: int
+    crown_ids: np.ndarray
+    root_length_mm: float
+    crown_height_mm: float
+    axis_origin: np.ndarray
+    axis_direction: np.ndarray
+    volume_mm3: float
+    watertight: bool
+    manifold: bool
+    self_intersections: int
+    fused: bool
+    note: str = ""
+
+
+@dataclass
+class CompleteResult:
+    """Output of :func:`complete_teeth`."""
+
+    teeth: list[CompleteTooth]
+    registration: Registration
+    jaw: str
+    gum_vertices: np.ndarray
+    gum_faces: np.ndarray
+    optical_labels: np.ndarray            # (n,) int16 FDI per optical vertex, 0 gum
+    ct: CTResult | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        def r(a: Any, n: int = 4) -> Any:
+            return np.round(np.asarray(a, np.float64), n).tolist()
+
+        return {
+            "frame": "optical",
+            "units": "mm",
+            "jaw": self.jaw,
+            "registration": self.registration.to_dict(),
+            "teeth": [{
+                "fdi": t.fdi, "root_length_mm": round(t.root_length_mm, 3),
+                "crown_height_mm": round(t.crown_height_mm, 3), "axis_origin": r(t.axis_origin),
+                "axis_direction": r(t.axis_direction, 6), "volume_mm3": round(t.volume_mm3, 3),
+                "watertight": t.watertight, "manifold": t.manifold,
+                "self_intersections": t.self_intersections, "fused": t.fused,
+                "crown_vertices": t.n_crown, "faces": int(len(t.faces)),
+                **({"note": t.note} if t.note else {}),
+            } for t in sorted(self.teeth, key=lambda t: t.fdi)],
+            "timings_ms": {k: round(v, 1) for k, v in self.timings_ms.items()},
+        }
+
+    def to_json_bytes(self) -> bytes:
+        return json.dumps(self.to_dict(), indent=1).encode()
+
+    def to_glb_bytes(self) -> bytes:
+        """GLB in the optical frame: nodes ``tooth_NN`` (FDI) and ``gum``."""
+        import trimesh
+
+        scene = trimesh.Scene()
+        for t in sorted(self.teeth, key=lambda t: t.fdi):
+            name = f"tooth_{t.fdi:02d}"
+            scene.add_geometry(trimesh.Trimesh(t.vertices, t.faces, process=False),
+                               node_name=name, geom_name=name)
+        if len(self.gum_faces):
+            scene.add_geometry(trimesh.Trimesh(self.gum_vertices, self.gum_faces, process=False),
+                               node_name="gum", geom_name="gum")
+        return bytes(scene.export(file_type="glb"))
+
+    def to_stl_zip_bytes(self) -> bytes:
+        """A zip of binary STL files ``tooth_NN.stl``, one per tooth."""
+        import trimesh
+
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+            for t in sorted(self.teeth, key=lambda t: t.fdi):
+                data = trimesh.Trimesh(t.vertices, t.faces, process=False).export(file_type="stl")
+                z.writestr(f"tooth_{t.fdi:02d}.stl", data)
+        return buf.getvalue()
+
+
+def _apply(m: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return np.asarray(p, np.float64) @ m[:3, :3].T + m[:3, 3]
+
+
+def crown_points(teeth: list, offset_mm: float = CROWN_OFFSET_MM) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) CT vertices above each tooth's crown-root junction + offset, and their normals."""
+    pts, nrm = [], []
+    for t in teeth:
+        n = fusion.vertex_normals(t.vertices, t.faces)
+        s = (t.vertices - t.cej) @ t.axis_direction > offset_mm
+        pts.append(t.vertices[s])
+        nrm.append(n[s])
+    if not pts:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    return np.concatenate(pts), np.concatenate(nrm)
+
+
+def load_landmarks(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Landmark pairs from JSON: ``{"pairs": [{"ct": [x, y, z], "optical": [x, y, z]}, ...]}``
+    or ``[[[ct xyz], [optical xyz]], ...]``. Returns (k, 3) CT and (k, 3) optical points."""
+    try:
+        doc = json.loads(Path(path).read_text())
+        pairs = doc["pairs"] if isinstance(doc, dict) else doc
+        ct = np.array([p["ct"] if isinstance(p, dict) else p[0] for p in pairs], np.float64)
+        op = np.array([p["optical"] if isinstance(p, dict) else p[1] for p in pairs], np.float64)
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
+        raise ToothSegError(f"landmarks {path}: not a JSON list of CT/optical point pairs ({exc})") from None
+    if ct.shape != op.shape or ct.ndim != 2 or ct.shape[1] != 3 or len(ct) < 3 or not np.isfinite(ct).all() \
+            or not np.isfinite(op).all():
+        raise ToothSegError(f"landmarks {path}: need at least 3 pairs of finite 3-D points")
+    return ct, op
+
+
+def _fuse(fdi: int, opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, root_v: np.ndarray,
+          root_f: np.ndarray, origin: np.ndarray, axis: np.ndarray) -> tuple[fusion.FusedTooth | None, str]:
+    """Fuse with a few settings; the first closed, manifold, uncrossed result wins, else the
+    one with the fewest crossings."""
+    best, best_key, note = None, None, ""
+    for even, band in ((True, 0.8), (True, 1.2), (False, 0.8), (True, 0.5)):
+        try:
+            cv, cf, ids = fusion.crown_patch(opt_v, opt_f, lab, fdi, origin if even else None,
+                                             axis if even else None)
+            ft = fusion.fuse_tooth(fdi, cv, cf, ids, root_v, root_f, origin, axis, band_mm=band)
+        except ToothSegError as exc:
+            note = str(exc)
+            continue
+        c = ft.checks
+        key = (not (c["watertight"] and c["manifold"] and c["outward"]), c["self_intersections"])
+        if best_key is None or key < best_key:
+            best, best_key = ft, key
+        if key == (False, 0):
+            break
+    return best, note
+
+
+def complete_teeth(volume: Volume | str | Path | CTResult, optical: Any, jaw: str | None = None,
+                   landmarks: tuple[np.ndarray, np.ndarray] | None = None,
+                   settings: CTSettings | None = None, seed: int = 0) -> CompleteResult:
+    """Register a CT's teeth to an optical scan and fuse crowns with roots.
+
+    Parameters
+    ----------
+    volume : Volume, path, or an already computed CTResult.
+    optical : path or bytes of a scan ``toothseg segment`` reads, a
+        :class:`~toothseg.types.Mesh`, or a ((n, 3) vertices, (m, 3) faces) tuple.
+    jaw : ``"upper"``, ``"lower"`` or None (try the CT's jaws, keep the better fit).
+    landmarks : optional ((k, 3) CT RAS mm, (k, 3) optical) point pairs for the start.
+    settings : CT pipeline settings.
+    seed : random subsampling seed of the registration.
+
+    Returns
+    -------
+    CompleteResult
+
+    Raises
+    ------
+    NoTeethError
+        The CT holds no teeth (or none of ``jaw``).
+    RegistrationError
+        The best fit fails the inlier test (other patient, other jaw).
+    """
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal t0
+        now = time.perf_counter()
+        timings[name] = (now - t0) * 1000.0
+        t0 = now
+
+    if jaw not in (None, "upper", "lower"):
+        raise ToothSegError(f"jaw must be 'upper' or 'lower', not {jaw!r}")
+    if isinstance(optical, tuple):
+        ov, of = (np.asarray(x) for x in optical)
+    else:
+        from toothseg.mesh_io import load_mesh
+        from toothseg.types import Mesh
+
+        mesh = optical if isinstance(optical, Mesh) else load_mesh(optical)
+        ov, of = mesh.vertices, mesh.faces
+    ov = np.asarray(ov, np.float64)
+    of = np.asarray(of, np.int64)
+    if ov.ndim != 2 or ov.shape[1] != 3 or of.ndim != 2 or of.shape[1] != 3 or len(of) < 100 \
+            or not np.isfinite(ov).all() or of.min() < 0 or of.max() >= len(ov):
+        raise InvalidMeshError("the optical scan is not a valid triangle mesh of at least 100 faces")
+    lap("load_optical")
+    ct = volume if isinstance(volume, CTResult) else reconstruct(volume, jaw="both", settings=settings)
+    lap("ct")
+    from toothseg.errors import NoTeethError
+
+    by_jaw = {j: [t for t in ct.teeth if (t.fdi // 10 in (1, 2)) == (j == "upper")] for j in ("upper", "lower")}
+    cands = [jaw] if jaw else [j for j in ("upper", "lower") if by_jaw[j]]
+    cands = [j for j in cands if by_jaw[j]]
+    if not cands:
+        raise NoTeethError(f"the CT holds no {jaw or ''} teeth to register".replace("  ", " "))
+    on = fusion.vertex_normals(ov, of)
+    fits = []
+    for j in cands:
+        src, src_n = crown_points(by_jaw[j])
+        if len(src) < 50:
+            continue
+        fits.append((register(src, src_n, ov, on, landmarks=landmarks, seed=seed, check=False), j, src, src_n))
+    if not fits:
+        raise NoTeethError("the CT's teeth have no crowns to register")
+    reg, jaw_used, src, src_n = max(fits, key=lambda x: (x[0].inlier_fraction, -x[0].rms_mm))
+    from toothseg.ct.register import MAX_RMS_MM, MIN_INLIERS
+
+    if reg.inlier_fraction < MIN_INLIERS or reg.rms_mm > MAX_RMS_MM:
+        raise RegistrationError(
+            f"the CT teeth do not match the optical scan: {100 * reg.inlier_fraction:.0f} % of the "
+            f"crown points lie within 0.3 mm of it (need {100 * MIN_INLIERS:.0f} %), RMS "
+            f"{reg.rms_mm:.3f} mm: another patient, the other jaw, or a scan without these teeth")
+    lap("registration")
+    m = reg.matrix
+    s = reg.scale
+    rot = m[:3, :3] / s
+    reg_teeth = []
+    for t in by_jaw[jaw_used]:
+        v = _apply(m, t.vertices)
+        reg_teeth.append((t, v))
+    lab = fusion.cosegment(ov, [(t.fdi, v, fusion.vertex_normals(v, t.faces)) for t, v in reg_teeth], on)
+    lap("cosegment")
+    out = []
+    for t, v in reg_teeth:
+        origin = _apply(m, t.cej[None])[0]
+        axis = rot @ t.axis_direction
+        ft, note = _fuse(t.fdi, ov, of, lab, v, t.faces, origin, axis)
+        if ft is None:  # no optical crown: the registered CT tooth alone
+            from toothseg.ct.surface import mesh_checks, self_intersections
+
+            c = dict(mesh_checks(v, t.faces))
+            c["self_intersections"] = self_intersections(v, t.faces)
+            ft = fusion.FusedTooth(t.fdi, v, t.faces, 0, np.zeros(0, np.int64), c)
+            fused = False
+        else:
+            fused, note = True, ""
+        crown_h = float(((ft.vertices[:ft.n_crown] - origin) @ axis).max()) if ft.n_crown else \
+            t.crown_height_mm * s
+        c = ft.checks
+        out.append(CompleteTooth(
+            t.fdi, ft.vertices, ft.faces, ft.n_crown, ft.crown_ids, t.root_length_mm * s, crown_h,
+            origin, axis, float(c["volume_mm3"]), bool(c["watertight"]), bool(c["manifold"]),
+            int(c["self_intersections"]), fused, note))
+    lap("fusion")
+    gum_sel = (lab[of] == 0).all(1)
+    used = np.unique(of[gum_sel])
+    remap = np.full(len(ov), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    timings["total"] = float(sum(timings.values()))
+    return CompleteResult(out, reg, jaw_used, ov[used], remap[of[gum_sel]], lab, ct, timings)

@@ -1,0 +1,475 @@
+"""Co-segmentation and fusion: optical crown + CT root -> one closed mesh per tooth (§3.5).
+
+**Co-segmentation** (:func:`cosegment`): once the CT teeth are registered, an optical vertex
+belongs to tooth k when it lies within ``tol_mm`` of k's CT surface along that surface's
+normal, or inside it (the nearest tooth wins). Where an optical crown runs on past its CT
+tooth (the gum beside it), the vertices are more than ``tol_mm`` outside every CT tooth and
+stay gum: the CT tooth draws the crown-gum boundary, as in Jung et al.
+
+**Fusion** (:func:`fuse_tooth`), "cut and zip", chosen over the paper's Delaunay region
+growing and over a blended signed distance field because it keeps the optical crown's
+vertices *and* faces exactly, never resamples the crown, and is closed and manifold by
+construction:
+
+1. the crown patch: the optical faces whose three vertices belong to the tooth, its largest
+   piece, non-manifold boundary vertices shaved off; holes inside it (scanner holes, the
+   contact with a neighbour) are closed by a fan to the hole's centroid (one new vertex
+   each, the optical vertices do not move);
+2. the root: the registered CT tooth mesh clipped (edges split, no resampling) by the surface
+   that lies ``band_mm`` below the crown patch's border, measured along the tooth's axis
+   as a function of the angle around it;
+3. the transition band: the crown border and the root's cut border are joined by a strip of
+   triangles, the two loops merged by angle around the axis (a zipper); the strip is
+   ``band_mm`` wide and, because the two surfaces were registered to within a tenth of a
+   millimetre, it continues both without a step.
+
+Every result is checked: closed, manifold, outward and free of self-intersections
+(:func:`toothseg.ct.surface.mesh_checks` and :func:`~toothseg.ct.surface.self_intersections`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from toothseg.errors import ToothSegError
+
+
+class FusionError(ToothSegError):
+    """The crown and the root of one tooth cannot be joined."""
+
+    code = "fusion-failed"
+
+
+def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(n, 3) area-weighted unit vertex normals of a triangle mesh."""
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(np.asarray(v, np.float64))
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def cosegment(opt_v: np.ndarray, teeth: list[tuple[int, np.ndarray, np.ndarray]],
+              opt_n: np.ndarray | None = None, tol_mm: float = 0.3, reach_mm: float = 1.5,
+              min_cos: float = 0.3) -> np.ndarray:
+    """FDI of each optical vertex from the registered CT teeth (0 = gum / not a tooth).
+
+    Parameters
+    ----------
+    opt_v : (n, 3) float64 optical vertices.
+    teeth : [(fdi, (k, 3) CT vertices in the optical frame, (k, 3) outward unit normals)].
+    opt_n : (n, 3) optical unit normals; a vertex outside a CT tooth whose normal differs
+        from the tooth's by more than ``arccos(min_cos)`` is gum (the gum's top beside a crown).
+    tol_mm : how far outside a CT tooth a vertex may lie and still be that tooth.
+    reach_mm : vertices farther than this from every CT vertex are gum.
+
+    Returns
+    -------
+    (n,) int16
+    """
+    best = np.full(len(opt_v), np.inf)
+    lab = np.zeros(len(opt_v), np.int16)
+    for fdi, tv, tn in teeth:
+        lo, hi = tv.min(0) - reach_mm, tv.max(0) + reach_mm
+        cand = np.flatnonzero(np.all((opt_v >= lo) & (opt_v <= hi), axis=1))
+        if cand.size == 0:
+            continue
+        d, j = cKDTree(tv).query(opt_v[cand], k=3, workers=1)
+        # plane distance to the nearest CT vertices (mean of 3: smoother on a coarse mesh)
+        pd = np.einsum("ikj,ikj->ik", opt_v[cand][:, None, :] - tv[j], tn[j]).mean(1)
+        ok = (d[:, 0] < reach_mm) & (pd < tol_mm)
+        if opt_n is not None:
+            cos = np.einsum("ij,ij->i", opt_n[cand], tn[j[:, 0]])
+            ok &= (cos > min_cos) | (pd < -0.05)
+        score = np.abs(np.minimum(pd, 0.0)) * 0.1 + np.maximum(pd, 0.0)
+        take = ok & (score < best[cand])
+        best[cand[take]] = score[take]
+        lab[cand[take]] = fdi
+    return lab
+
+
+def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    used = np.unique(f)
+    remap = np.full(len(v), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[f], used
+
+
+def _largest_piece(f: np.ndarray, n: int) -> np.ndarray:
+    """Boolean mask of the faces in the largest edge-connected piece."""
+    import trimesh
+
+    if len(f) == 0:
+        return np.zeros(0, bool)
+    adj = trimesh.graph.face_adjacency(f)
+    comp = trimesh.graph.connected_component_labels(adj, node_count=len(f))
+    return comp == np.bincount(comp).argmax()
+
+
+def _boundary_edges(f: np.ndarray, n: int) -> np.ndarray:
+    """(b, 2) directed half-edges with no twin (the boundary, in face order)."""
+    he = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    key = he[:, 0] * n + he[:, 1]
+    rkey = he[:, 1] * n + he[:, 0]
+    return he[~np.isin(key, rkey)]
+
+
+def _cycle_order(verts: np.ndarray, nxt: np.ndarray) -> np.ndarray:
+    """Vertices of one boundary cycle in successor order, by pointer jumping (list ranking)."""
+    m = len(verts)
+    pos = np.full(nxt.shape[0], -1, np.int64)
+    pos[verts] = np.arange(m)
+    succ = pos[nxt[verts]]
+    if (succ < 0).any():
+        raise FusionError("a boundary loop is not closed")
+    # break the cycle before vertex 0: its predecessor becomes the end
+    pred0 = int(np.flatnonzero(succ == 0)[0])
+    succ = succ.copy()
+    succ[pred0] = m  # terminal
+    dist = np.where(succ == m, 0, 1).astype(np.int64)
+    s = np.concatenate([succ, [m]])
+    d = np.concatenate([dist, [0]])
+    for _ in range(int(np.ceil(np.log2(max(m, 2)))) + 1):
+        d = d + d[s]
+        s = s[s]
+    d = d[:m]
+    return verts[np.argsort(-d, kind="stable")]
+
+
+def boundary_loops_loose(f: np.ndarray, n: int) -> list[np.ndarray]:
+    """Boundary loops as vertex sets (unordered), also where the border touches itself."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    b = _boundary_edges(f, n)
+    if len(b) == 0:
+        return []
+    g = coo_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(n, n))
+    _, comp = connected_components(g, directed=False)
+    cb = comp[b[:, 0]]
+    order = np.argsort(cb, kind="stable")
+    return np.split(b[order, 0], np.flatnonzero(np.diff(cb[order])) + 1)
+
+
+def boundary_loops(f: np.ndarray, n: int) -> list[np.ndarray]:
+    """Ordered boundary loops (vertex ids, in the faces' half-edge direction)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    b = _boundary_edges(f, n)
+    if len(b) == 0:
+        return []
+    if np.bincount(b[:, 0], minlength=n).max() > 1:
+        raise FusionError("the boundary touches itself (a non-manifold vertex)")
+    nxt = np.full(n, -1, np.int64)
+    nxt[b[:, 0]] = b[:, 1]
+    g = coo_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(n, n))
+    _, comp = connected_components(g, directed=False)
+    cb = comp[b[:, 0]]
+    return [_cycle_order(b[cb == c, 0], nxt) for c in np.unique(cb)]
+
+
+def crown_patch(opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, fdi: int,
+                axis_origin: np.ndarray | None = None, axis_dir: np.ndarray | None = None,
+                hole_margin_mm: float = 0.3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The optical faces of one tooth as a clean patch.
+
+    Returns vertices (p, 3), faces (q, 3) and the original vertex ids (p,) of the patch:
+    the largest piece of the faces whose three vertices carry ``fdi``, with the faces at
+    non-manifold boundary vertices removed (a few passes). With the tooth's axis, the
+    border is evened out first: faces below the highest border point of each 5° sector
+    (taken over the sector and its neighbours) go, and every hole is widened by
+    ``hole_margin_mm`` so that holes close together become one.
+    """
+    sel = (lab[opt_f] == fdi).all(1)
+    if sel.sum() < 20:
+        raise FusionError(f"tooth {fdi}: no optical crown under its CT tooth")
+    v, f, used = _compact(opt_v, opt_f[sel])
+    if axis_origin is not None and axis_dir is not None:
+        f = f[_largest_piece(f, len(v))]
+        a = axis_dir / np.linalg.norm(axis_dir)
+        e1, e2 = _frame(a)
+        rel = v - axis_origin
+        th = np.arctan2(rel @ e2, rel @ e1)
+        h = rel @ a
+        loops = boundary_loops_loose(f, len(v))
+        if loops:
+            # a loop goes around the axis when its vertices fill at least 33 of 36 sectors
+            winds = [np.unique(((th[lp] + np.pi) / (2 * np.pi) * 36).astype(int) % 36).size >= 33
+                     for lp in loops]
+            hl = [h[lp].mean() if w else np.inf for lp, w in zip(loops, winds, strict=True)]
+            k = int(np.argmin(hl))
+            if np.isfinite(hl[k]):
+                outer = loops[k]
+                nb = 72
+                bins = ((th[outer] + np.pi) / (2 * np.pi) * nb).astype(int) % nb
+                hb = np.full(nb, -np.inf)
+                np.maximum.at(hb, bins, h[outer])
+                have = np.isfinite(hb)
+                idx = np.arange(nb)
+                hb = np.interp(idx, idx[have], hb[have], period=nb)
+                hb = np.maximum(np.maximum(hb, np.roll(hb, 1)), np.roll(hb, -1))
+                pos = (th + np.pi) / (2 * np.pi) * nb
+                level = np.interp(pos, np.arange(nb + 1), np.concatenate([hb, hb[:1]]))
+                f = f[(h[f] > level[f]).all(1)]
+                holes = [lp for i, lp in enumerate(loops) if i != k]
+                if holes and hole_margin_mm > 0:
+                    hv = np.concatenate(holes)
+                    d, _ = cKDTree(v[hv]).query(v, distance_upper_bound=hole_margin_mm)
+                    f = f[~(d[f] < hole_margin_mm).any(1)]
+        v, f, used2 = _compact(v, f)
+        used = used[used2]
+    for _ in range(20):
+        f = f[_largest_piece(f, len(v))]
+        b = _boundary_edges(f, len(v))
+        # vertices where the border touches itself, and ears (faces with two border edges)
+        bad = np.flatnonzero(np.bincount(b[:, 0], minlength=len(v)) > 1)
+        he = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        bkey = b[:, 0] * len(v) + b[:, 1]
+        ears = np.isin(he[:, 0] * len(v) + he[:, 1], bkey).reshape(-1, 3).sum(1) >= 2
+        if bad.size == 0 and not ears.any():
+            break
+        f = f[~np.isin(f, bad).any(1) & ~ears]
+    v2, f2, used2 = _compact(v, f)
+    return v2, f2, used[used2]
+
+
+def clip_below(v: np.ndarray, f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The part of a mesh where the vertex scalar ``g`` < 0, edges split at g = 0 (linear).
+
+    Returns vertices (original ones first, then the new cut vertices) and faces,
+    orientation kept; unused vertices are removed.
+    """
+    g = np.where(np.abs(g) < 1e-5, 1e-5, g)
+    neg = g[f] < 0
+    cnt = neg.sum(1)
+    keep = f[cnt == 3]
+    mixed = (cnt == 1) | (cnt == 2)
+    fm, nm, cm = f[mixed], neg[mixed], cnt[mixed]
+    # the odd vertex: the negative one when one is negative, the positive one when two are
+    odd = np.where(cm == 1, np.argmax(nm, 1), np.argmin(nm, 1))
+    roll = (np.arange(3)[None, :] + odd[:, None]) % 3
+    fr = np.take_along_axis(fm, roll, 1)
+    o, p, q = fr[:, 0], fr[:, 1], fr[:, 2]
+    n = len(v)
+    ea = np.concatenate([np.stack([o, p], 1), np.stack([o, q], 1)])
+    key = np.minimum(ea[:, 0], ea[:, 1]) * n + np.maximum(ea[:, 0], ea[:, 1])
+    uk, inv = np.unique(key, return_inverse=True)
+    a, b = uk // n, uk % n
+    t = g[a] / (g[a] - g[b])
+    newv = v[a] + t[:, None] * (v[b] - v[a])
+    ids = n + inv
+    x_op, x_oq = ids[: len(o)], ids[len(o):]
+    one = cm == 1
+    tris = [keep,
+            np.stack([o[one], x_op[one], x_oq[one]], 1),
+            np.stack([x_op[~one], p[~one], q[~one]], 1),
+            np.stack([x_op[~one], q[~one], x_oq[~one]], 1)]
+    fo = np.concatenate(tris)
+    vo = np.concatenate([v, newv])
+    vo, fo, _ = _compact(vo, fo)
+    return vo, fo
+
+
+@dataclass
+class FusedTooth:
+    """One fused tooth in the optical frame."""
+
+    fdi: int
+    vertices: np.ndarray     # (n, 3) float64: the crown's optical vertices first, unchanged
+    faces: np.ndarray        # (m, 3) int64, outward
+    n_crown: int             # vertices[:n_crown] are optical vertices
+    crown_ids: np.ndarray    # (n_crown,) their ids in the optical scan
+    checks: dict
+    parts: dict = field(default_factory=dict)   # face counts: crown, holes, band, root (in order)
+
+
+def _frame(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a = axis / np.linalg.norm(axis)
+    e1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(a, e1)
+
+
+def _cap(v: np.ndarray, loop: np.ndarray) -> np.ndarray:
+    """Faces closing one hole loop (given in the patch's half-edge order), by ear cutting
+    in the loop's best-fit plane; the faces run against the loop, as a patch's faces must."""
+    import mapbox_earcut
+
+    p = v[loop]
+    c = p.mean(0)
+    _, _, vt = np.linalg.svd(p - c, full_matrices=False)
+    uv = (p - c) @ vt[:2].T
+    tri = np.asarray(mapbox_earcut.triangulate_float64(uv, np.array([len(loop)], np.uint32)),
+                     np.int64).reshape(-1, 3)
+    if len(tri) == 0:
+        raise FusionError("a hole in the optical crown cannot be closed")
+    return _orient_against(loop[tri], loop)
+
+
+def _orient_against(faces: np.ndarray, loop: np.ndarray) -> np.ndarray:
+    """Flip ``faces`` as a whole so that they hold the loop's edges reversed (b -> a for each
+    loop edge a -> b), which joins them consistently to the patch the loop bounds."""
+    n = int(max(faces.max(), loop.max())) + 1
+    he = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    key = he[:, 0] * n + he[:, 1]
+    fwd = np.stack([loop, np.roll(loop, -1)], 1)
+    same = np.isin(fwd[:, 0] * n + fwd[:, 1], key).sum()
+    rev = np.isin(fwd[:, 1] * n + fwd[:, 0], key).sum()
+    return faces[:, ::-1] if same > rev else faces
+
+
+def _band(crown_v: np.ndarray, lp: np.ndarray, rv: np.ndarray, rl: np.ndarray, origin: np.ndarray,
+          a: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+    """Triangles of the transition band between the crown border ``lp`` and the root's cut
+    border ``rl``, in local indices (crown border 0..len(lp)-1, then the root border).
+
+    Both loops are laid out in a plane in polar coordinates (angle around the axis, radius
+    growing with the height along the axis): the crown border is the outer ring, the root's
+    border the hole, and ear cutting triangulates the ring between them without folds.
+    """
+    import mapbox_earcut
+
+    pa, pb = crown_v[lp] - origin, rv[rl] - origin
+    ha, hb = pa @ a, pb @ a
+    r0 = float(np.linalg.norm(pa - ha[:, None] * a, axis=1).mean())
+    low = min(ha.min(), hb.min())
+
+    def polar(p: np.ndarray, h: np.ndarray) -> np.ndarray:
+        th = np.arctan2(p @ e2, p @ e1)
+        rho = r0 + (h - low)
+        return np.stack([rho * np.cos(th), rho * np.sin(th)], 1)
+
+    uv = np.concatenate([polar(pa, ha), polar(pb, hb)])
+    rings = np.array([len(lp), len(lp) + len(rl)], np.uint32)
+    tri = np.asarray(mapbox_earcut.triangulate_float64(uv, rings), np.int64).reshape(-1, 3)
+    if len(tri) != len(lp) + len(rl):  # a point fell on another: nudge the layout once
+        jit = np.random.default_rng(len(uv)).normal(0.0, 1e-4, uv.shape)
+        tri = np.asarray(mapbox_earcut.triangulate_float64(uv + jit, rings), np.int64).reshape(-1, 3)
+    if len(tri) != len(lp) + len(rl):
+        raise FusionError("the transition band between crown and root cannot be triangulated")
+    ids = np.concatenate([lp, len(crown_v) + rl])  # temporary global ids to orient against the crown
+    glob = ids[tri]
+    glob = _orient_against(glob, lp)
+    flip = not np.array_equal(glob[:, 0], ids[tri][:, 0]) or not np.array_equal(glob[:, 1], ids[tri][:, 1])
+    return tri[:, ::-1] if flip else tri
+
+
+def _turn(rel: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> float:
+    """Total angle (rad) a closed loop of points ``rel`` (relative to the axis) turns about it."""
+    th = np.arctan2(rel @ e2, rel @ e1)
+    d = np.diff(np.append(th, th[0]))
+    return float(((d + np.pi) % (2 * np.pi) - np.pi).sum())
+
+
+def fuse_tooth(fdi: int, crown_v: np.ndarray, crown_f: np.ndarray, crown_ids: np.ndarray,
+               root_v: np.ndarray, root_f: np.ndarray, axis_origin: np.ndarray,
+               axis_dir: np.ndarray, band_mm: float = 0.8, check: bool = True) -> FusedTooth:
+    """Join an optical crown patch and a registered CT tooth into one closed mesh.
+
+    Parameters
+    ----------
+    crown_v, crown_f : the crown patch (optical frame), from :func:`crown_patch`.
+    crown_ids : (p,) the patch vertices' ids in the optical scan.
+    root_v, root_f : the whole CT tooth, closed, outward, in the optical frame.
+    axis_origin, axis_dir : (3,) the tooth's crown-root junction and long axis (apex -> crown).
+    band_mm : width of the transition band below the crown's border.
+
+    Returns
+    -------
+    FusedTooth
+
+    Raises
+    ------
+    FusionError
+        The crown's border does not go once around the axis, or the cut root has no single
+        border.
+    """
+    from toothseg.ct.surface import mesh_checks, self_intersections
+
+    a = axis_dir / np.linalg.norm(axis_dir)
+    e1, e2 = _frame(a)
+    nc = len(crown_v)
+    loops = boundary_loops(crown_f, nc)
+    if not loops:
+        raise FusionError(f"tooth {fdi}: the optical crown has no border")
+    # the outer border is the loop that winds once around the axis (lowest if several);
+    # the others are holes: scanner holes and the contacts with the neighbours
+    winds = np.array([abs(_turn(crown_v[lp] - axis_origin, e1, e2)) > np.pi for lp in loops])
+    if not winds.any():
+        raise FusionError(f"tooth {fdi}: the crown's border does not go around the tooth's axis once")
+    h_loop = np.array([float(((crown_v[lp] - axis_origin) @ a).mean()) for lp in loops])
+    outer = int(np.argmin(np.where(winds, h_loop, np.inf)))
+    extra_v: list[np.ndarray] = []
+    extra_f: list[np.ndarray] = []
+    n_extra = 0
+    ct_tree = cKDTree(root_v)
+    for k, hole in enumerate(loops):
+        if k == outer:
+            continue
+        cap = _cap(crown_v, hole)
+        if len(hole) >= 20:
+            # a large hole may be curved: a fan to the CT surface below its centre instead,
+            # when that crosses the crown less often than the flat cap
+            c = crown_v[hole].mean(0)
+            apex = root_v[ct_tree.query(c)[1]]
+            fan = np.stack([np.roll(hole, -1), hole, np.full(len(hole), -1)], 1)
+            near = np.flatnonzero(np.linalg.norm(crown_v[crown_f].mean(1) - c, axis=1)
+                                  < np.linalg.norm(crown_v[hole] - c, axis=1).max() + 1.0)
+            vv = np.concatenate([crown_v, apex[None]])
+            fan_l = np.where(fan < 0, nc, fan)
+            n_cap = self_intersections(vv, np.concatenate([crown_f[near], cap]))
+            n_fan = self_intersections(vv, np.concatenate([crown_f[near], fan_l]))
+            if n_fan < n_cap:
+                extra_v.append(apex[None])
+                cap = np.where(fan < 0, nc + n_extra, fan)
+                n_extra += 1
+        extra_f.append(cap)
+    lp = loops[outer]
+    rel = crown_v[lp] - axis_origin
+    th = np.arctan2(rel @ e2, rel @ e1)
+    turn = _turn(rel, e1, e2)
+    if turn < 0:  # make the crown border run with increasing angle
+        e2 = -e2
+        th = -th
+    h = rel @ a
+    # the cut below the border: lowest border height per 5° bin, circularly smoothed
+    nb = 72
+    bins = ((th + np.pi) / (2 * np.pi) * nb).astype(int) % nb
+    hb = np.full(nb, np.inf)
+    np.minimum.at(hb, bins, h)
+    have = np.isfinite(hb)
+    idx = np.arange(nb)
+    hb = np.interp(idx, idx[have], hb[have], period=nb)
+    hb = np.minimum(hb, (np.roll(hb, 1) + hb + np.roll(hb, -1)) / 3.0)
+    hb = np.minimum(np.minimum(hb, np.roll(hb, 1)), np.roll(hb, -1))
+    rrel = root_v - axis_origin
+    rth = np.arctan2(rrel @ e2, rrel @ e1)
+    rpos = (rth + np.pi) / (2 * np.pi) * nb
+    cut = np.interp(rpos, np.arange(nb + 1), np.concatenate([hb, hb[:1]])) - band_mm
+    g = rrel @ a - cut
+    rv, rf = clip_below(root_v, root_f, g)
+    rf = rf[_largest_piece(rf, len(rv))]
+    rv, rf, _ = _compact(rv, rf)
+    rloops = boundary_loops(rf, len(rv))
+    if len(rloops) != 1:
+        raise FusionError(f"tooth {fdi}: the cut root has {len(rloops)} borders, not one")
+    rl = rloops[0][::-1]  # the root's border runs the other way; reverse it to increasing angle
+    if abs(abs(_turn(rv[rl] - axis_origin, e1, e2)) - 2 * np.pi) > 0.5:
+        raise FusionError(f"tooth {fdi}: the root's cut border does not go around the axis once")
+    band = _band(crown_v, lp, rv, rl, axis_origin, a, e1, e2)
+    base_r = nc + n_extra
+    band = np.where(band >= len(lp), base_r + rl[np.clip(band - len(lp), 0, len(rl) - 1)],
+                    lp[np.clip(band, 0, len(lp) - 1)])
+    verts = np.concatenate([crown_v] + extra_v + [rv])
+    faces = np.concatenate([crown_f] + extra_f + [band, rf + base_r]).astype(np.int64)
+    checks: dict = {}
+    if check:
+        checks = dict(mesh_checks(verts, faces))
+        checks["self_intersections"] = self_intersections(verts, faces)
+    parts = {"crown": len(crown_f), "holes": int(sum(len(x) for x in extra_f)), "band": len(band),
+             "root": len(rf)}
+    return FusedTooth(fdi, verts, faces, nc, crown_ids, checks, parts)

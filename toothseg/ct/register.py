@@ -1,0 +1,241 @@
+"""Similarity registration of CT teeth to an intraoral scan (paper 002 §3.3, Eq. 7).
+
+x_opt = s R x_ct + t, seven degrees of freedom, from any starting pose:
+
+1. **Global start.** Without landmarks, hypotheses come from the principal axes of the
+   CT crown points and of the optical scan: the smallest axis is the occlusal direction
+   (both are flat arches), both of its signs, and 12 turns of 30° about it, so a nearly
+   round arch (two close eigenvalues) is covered too. Each hypothesis is refined by a short
+   trimmed point-to-point ICP (Umeyama similarity, the closest 70 % of pairs) on 1200
+   random crown points; the one with the most points within 0.5 mm wins. Landmark pairs
+   (``--landmarks``), when given, replace the hypotheses by their Umeyama fit.
+2. **Refinement.** Trimmed point-to-plane ICP with scale on up to 6000 random crown points
+   (new ones every iteration), pairs kept when closer than 3 robust sigmas (at least
+   0.15 mm) and their normals agree within 45°; gum, the CT's other jaw and streaks find no
+   partner that close and drop out. Nearest neighbours from a scipy ``cKDTree``.
+3. **Inlier test.** Over all crown points: a point is an inlier when its plane distance is
+   under 0.3 mm. Fewer than ``min_inliers`` (default 60 %) or an RMS over ``max_rms_mm``
+   raises :class:`~toothseg.errors.RegistrationError` (other jaw, other patient).
+
+The crown points are the CT tooth vertices more than ``crown_offset_mm`` (1.5 mm) above
+each tooth's crown-root junction along its axis: the part of the tooth an optical scanner
+sees above the gum.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from toothseg.errors import RegistrationError
+
+INLIER_MM = 0.3
+MIN_INLIERS = 0.6
+MAX_RMS_MM = 0.2
+
+
+@dataclass
+class Registration:
+    """A similarity CT world RAS mm -> optical frame.
+
+    Attributes
+    ----------
+    matrix : (4, 4) float64, row-major, x_opt = matrix @ [x_ct, 1]
+    scale : float
+    rms_mm : float, RMS plane distance of the inlier crown points (optical mm)
+    inlier_fraction : float, crown points within 0.3 mm of the scan
+    method : str
+    hypotheses : int, global starts tried
+    """
+
+    matrix: np.ndarray
+    scale: float
+    rms_mm: float
+    inlier_fraction: float
+    method: str
+    hypotheses: int = 0
+    detail: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"matrix": np.round(self.matrix, 8).tolist(), "scale": round(self.scale, 6),
+                "rms_mm": round(self.rms_mm, 4), "inlier_fraction": round(self.inlier_fraction, 4),
+                "method": self.method}
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(4, 4) least-squares similarity mapping src (n, 3) onto dst (n, 3) (Umeyama 1991)."""
+    src = np.asarray(src, np.float64)
+    dst = np.asarray(dst, np.float64)
+    if len(src) < 3:
+        raise RegistrationError("a similarity needs at least 3 point pairs")
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    cov = b.T @ a / len(src)
+    u, d, vt = np.linalg.svd(cov)
+    e = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        e[2] = -1.0
+    r = u @ np.diag(e) @ vt
+    var = (a ** 2).sum() / len(src)
+    s = float((d * e).sum() / var) if var > 0 else 1.0
+    m = np.eye(4)
+    m[:3, :3] = s * r
+    m[:3, 3] = md - s * r @ ms
+    return m
+
+
+def _apply(m: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p @ m[:3, :3].T + m[:3, 3]
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
+
+
+def _pca(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    c = p.mean(0)
+    w, v = np.linalg.eigh(np.cov((p - c).T))
+    return c, v[:, ::-1]  # columns by decreasing variance
+
+
+def _icp_point(src: np.ndarray, tree: cKDTree, tgt: np.ndarray, m: np.ndarray, iters: int,
+               keep: float = 0.7) -> np.ndarray:
+    for _ in range(iters):
+        x = _apply(m, src)
+        d, j = tree.query(x, workers=1)
+        sel = d <= np.quantile(d, keep)
+        m = umeyama(src[sel], tgt[j[sel]])
+    return m
+
+
+def _icp_plane(src: np.ndarray, src_n: np.ndarray, tree: cKDTree, tgt: np.ndarray, tgt_n: np.ndarray,
+               m: np.ndarray, iters: int, rng: np.random.Generator, n_sample: int) -> np.ndarray:
+    sigma = 1.0
+    for it in range(iters):
+        idx = rng.choice(len(src), min(n_sample, len(src)), replace=False)
+        x = _apply(m, src[idx])
+        xn = src_n[idx] @ m[:3, :3].T
+        xn /= np.linalg.norm(xn, axis=1, keepdims=True)
+        dist, j = tree.query(x, workers=1)
+        q, qn = tgt[j], tgt_n[j]
+        r = np.einsum("ij,ij->i", x - q, qn)
+        ok = (np.abs(r) < max(3.0 * sigma, 0.15)) & (np.einsum("ij,ij->i", xn, qn) > 0.7) & (dist < 2.0)
+        if ok.sum() < 20:
+            break
+        sigma = 1.4826 * float(np.median(np.abs(r[ok])))
+        c = x[ok].mean(0)
+        a = x[ok] - c
+        jac = np.concatenate([np.cross(a, qn[ok]), np.einsum("ij,ij->i", a, qn[ok])[:, None], qn[ok]], 1)
+        sol, *_ = np.linalg.lstsq(jac, -r[ok], rcond=None)
+        w, ds, t = sol[:3], sol[3], sol[4:]
+        up = np.eye(4)
+        up[:3, :3] = (1.0 + ds) * _rodrigues(w)
+        up[:3, 3] = c + t - up[:3, :3] @ c
+        m = up @ m
+        if np.linalg.norm(w) < 1e-6 and abs(ds) < 1e-6 and np.linalg.norm(t) < 1e-5 and it > 5:
+            break
+    return m
+
+
+def score(m: np.ndarray, src: np.ndarray, src_n: np.ndarray, tree: cKDTree, tgt: np.ndarray,
+          tgt_n: np.ndarray) -> tuple[float, float]:
+    """(inlier fraction, RMS mm of inliers) of crown points src (n, 3) under m."""
+    x = _apply(m, src)
+    xn = src_n @ m[:3, :3].T
+    xn /= np.linalg.norm(xn, axis=1, keepdims=True)
+    dist, j = tree.query(x, workers=1)
+    r = np.einsum("ij,ij->i", x - tgt[j], tgt_n[j])
+    inl = (np.abs(r) < INLIER_MM) & (dist < 2 * INLIER_MM) & (np.einsum("ij,ij->i", xn, tgt_n[j]) > 0.5)
+    frac = float(inl.mean()) if len(inl) else 0.0
+    rms = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("inf")
+    return frac, rms
+
+
+def register(src: np.ndarray, src_n: np.ndarray, tgt: np.ndarray, tgt_n: np.ndarray,
+             landmarks: tuple[np.ndarray, np.ndarray] | None = None, seed: int = 0,
+             min_inliers: float = MIN_INLIERS, max_rms_mm: float = MAX_RMS_MM,
+             check: bool = True) -> Registration:
+    """Register CT crown points to an optical scan.
+
+    Parameters
+    ----------
+    src, src_n : (n, 3) float64 CT crown points (world RAS mm) and their outward unit normals.
+    tgt, tgt_n : (m, 3) float64 optical scan vertices and outward unit normals.
+    landmarks : optional ((k, 3) CT points, (k, 3) optical points), k >= 3.
+    seed : random subsampling seed.
+    min_inliers, max_rms_mm : the inlier test; ``check=False`` returns a failing fit too.
+
+    Returns
+    -------
+    Registration
+
+    Raises
+    ------
+    RegistrationError
+        Too few points, or the best fit fails the inlier test.
+    """
+    src = np.asarray(src, np.float64)
+    tgt = np.asarray(tgt, np.float64)
+    if len(src) < 50 or len(tgt) < 50:
+        raise RegistrationError(f"too few points to register ({len(src)} CT crown points, "
+                                f"{len(tgt)} optical vertices)")
+    rng = np.random.default_rng(seed)
+    tree = cKDTree(tgt)
+    ci = rng.choice(len(src), min(1200, len(src)), replace=False)
+    coarse, coarse_n = src[ci], src_n[ci]
+    starts: list[np.ndarray] = []
+    if landmarks is not None:
+        a, b = (np.asarray(x, np.float64).reshape(-1, 3) for x in landmarks)
+        if len(a) != len(b) or len(a) < 3:
+            raise RegistrationError("landmarks need at least 3 pairs of CT and optical points")
+        starts.append(umeyama(a, b))
+        method = "landmarks + trimmed point-to-plane ICP (7 DOF)"
+    else:
+        cs, es = _pca(src)
+        ct_, et = _pca(tgt)
+        for flip in (1.0, -1.0):
+            for k in range(12):
+                ang = np.deg2rad(30.0 * k)
+                # rotate the source frame about its third axis, flip the third axis with the first
+                d = np.diag([flip, 1.0, flip])
+                rz = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
+                r = et @ rz @ d @ es.T
+                m = np.eye(4)
+                m[:3, :3] = r
+                m[:3, 3] = ct_ - r @ cs
+                starts.append(m)
+        method = "PCA arch hypotheses + trimmed point-to-plane ICP (7 DOF)"
+    best, best_key = None, (-1.0, 0.0)
+    for m0 in starts:
+        m = _icp_point(coarse, tree, tgt, m0, 15)
+        s = float(np.cbrt(np.linalg.det(m[:3, :3])))
+        if not 0.7 < s < 1.4:
+            continue
+        m = _icp_plane(coarse, coarse_n, tree, tgt, tgt_n, m, 10, rng, 1200)
+        x = _apply(m, coarse)
+        d, _ = tree.query(x, workers=1)
+        key = (float((d < 0.5).mean()), -float(np.median(d)))
+        if key > best_key:
+            best, best_key = m, key
+        if best_key[0] > 0.85:  # a clear fit: the remaining hypotheses cannot do better
+            break
+    if best is None:
+        raise RegistrationError("registration found no plausible start (scale out of range)")
+    m = _icp_plane(src, src_n, tree, tgt, tgt_n, best, 40, rng, 6000)
+    frac, rms = score(m, src, src_n, tree, tgt, tgt_n)
+    scale = float(np.cbrt(np.linalg.det(m[:3, :3])))
+    reg = Registration(m, scale, rms, frac, method, len(starts))
+    if check and (frac < min_inliers or rms > max_rms_mm):
+        raise RegistrationError(
+            f"the CT teeth do not match the optical scan: {100 * frac:.0f} % of the crown points "
+            f"within {INLIER_MM} mm (need {100 * min_inliers:.0f} %), RMS {rms:.3f} mm; another "
+            "patient, the other jaw or a scan without these teeth")
+    return reg
+
