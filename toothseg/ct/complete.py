@@ -161,26 +161,67 @@ def load_landmarks(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return ct, op
 
 
+def _local_crossings(ft: fusion.FusedTooth, reach_mm: float = 2.0) -> np.ndarray:
+    """(p, 2) crossing face pairs near the seams (holes and band), where fusion adds faces."""
+    from scipy.spatial import cKDTree
+
+    from toothseg.ct.surface import self_intersections
+
+    n_crown = ft.parts["crown"]
+    added = np.arange(n_crown, n_crown + ft.parts["holes"] + ft.parts["band"])
+    seam_v = np.unique(ft.faces[added])
+    d, _ = cKDTree(ft.vertices[seam_v]).query(ft.vertices, distance_upper_bound=reach_mm)
+    near = np.flatnonzero((d[ft.faces] < reach_mm).any(1))
+    pairs = self_intersections(ft.vertices, ft.faces[near], return_pairs=True)
+    return near[pairs]
+
+
 def _fuse(fdi: int, opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, root_v: np.ndarray,
-          root_f: np.ndarray, origin: np.ndarray, axis: np.ndarray) -> tuple[fusion.FusedTooth | None, str]:
-    """Fuse with a few settings; the first closed, manifold, uncrossed result wins, else the
-    one with the fewest crossings."""
-    best, best_key, note = None, None, ""
-    for even, band in ((True, 0.8), (True, 1.2), (False, 0.8), (True, 0.5)):
-        try:
-            cv, cf, ids = fusion.crown_patch(opt_v, opt_f, lab, fdi, origin if even else None,
-                                             axis if even else None)
-            ft = fusion.fuse_tooth(fdi, cv, cf, ids, root_v, root_f, origin, axis, band_mm=band)
-        except ToothSegError as exc:
-            note = str(exc)
-            continue
-        c = ft.checks
-        key = (not (c["watertight"] and c["manifold"] and c["outward"]), c["self_intersections"])
-        if best_key is None or key < best_key:
-            best, best_key = ft, key
-        if key == (False, 0):
+          root_f: np.ndarray, origin: np.ndarray, axis: np.ndarray, passes: int = 6
+          ) -> tuple[fusion.FusedTooth | None, str]:
+    """Fuse crown and root; where the seams cross the crown, shave the crown's optical
+    vertices there off (they become gum) and fuse again, up to ``passes`` times.
+
+    Returns the fused tooth (None when the crown and root cannot be joined) and a note.
+    """
+    from toothseg.ct.surface import mesh_checks, self_intersections
+
+    lab = lab.copy()
+    note = ""
+    best, best_n = None, None
+    for band in (0.8, 1.2):
+        lab_b = lab.copy()
+        for _ in range(passes):
+            try:
+                cv, cf, ids = fusion.crown_patch(opt_v, opt_f, lab_b, fdi, origin, axis)
+                ft = fusion.fuse_tooth(fdi, cv, cf, ids, root_v, root_f, origin, axis, band_mm=band,
+                                       check=False)
+            except ToothSegError as exc:
+                note = str(exc)
+                break
+            pairs = _local_crossings(ft)
+            if best_n is None or len(pairs) < best_n:
+                best, best_n = ft, len(pairs)
+            if len(pairs) == 0:
+                break
+            from scipy.spatial import cKDTree
+
+            # shave the crown within 0.3 mm of the crossing faces
+            cen = ft.vertices[ft.faces[np.unique(pairs.ravel())]].mean(1)
+            d, _ = cKDTree(cen).query(ft.vertices[: ft.n_crown], distance_upper_bound=0.3)
+            bad_v = np.flatnonzero(d < 0.3)
+            if bad_v.size == 0:
+                break
+            lab_b[ft.crown_ids[bad_v]] = 0
+        if best_n == 0:
             break
-    return best, note
+    ft = best
+    if ft is None:
+        return None, note
+    c = dict(mesh_checks(ft.vertices, ft.faces))
+    c["self_intersections"] = self_intersections(ft.vertices, ft.faces)
+    ft.checks = c
+    return ft, ""
 
 
 def complete_teeth(volume: Volume | str | Path | CTResult, optical: Any, jaw: str | None = None,

@@ -350,12 +350,53 @@ def _band(crown_v: np.ndarray, lp: np.ndarray, rv: np.ndarray, rl: np.ndarray, o
         jit = np.random.default_rng(len(uv)).normal(0.0, 1e-4, uv.shape)
         tri = np.asarray(mapbox_earcut.triangulate_float64(uv + jit, rings), np.int64).reshape(-1, 3)
     if len(tri) != len(lp) + len(rl):
-        raise FusionError("the transition band between crown and root cannot be triangulated")
+        # the border is not a simple curve in the layout: merge the two loops by angle instead
+        tri = _zipper(uv[: len(lp)], uv[len(lp):], len(lp))
     ids = np.concatenate([lp, len(crown_v) + rl])  # temporary global ids to orient against the crown
     glob = ids[tri]
     glob = _orient_against(glob, lp)
     flip = not np.array_equal(glob[:, 0], ids[tri][:, 0]) or not np.array_equal(glob[:, 1], ids[tri][:, 1])
     return tri[:, ::-1] if flip else tri
+
+
+def _zipper(ua: np.ndarray, ub: np.ndarray, n_a: int) -> np.ndarray:
+    """Band between two loops laid out around the origin (``ua`` outer, ``ub`` inner), merged
+    by their (monotone) angles: each step advances the loop whose next vertex comes first.
+    Local indices as :func:`_band`; orientation fixed by the caller's check."""
+    ta = np.arctan2(ua[:, 1], ua[:, 0])
+    tb = np.arctan2(ub[:, 1], ub[:, 0])
+    sa = np.sign(_turn_angles(ta)) or 1.0
+    ta, tb = sa * ta, sa * tb
+    sb = np.sign(_turn_angles(tb)) or 1.0
+    order_b = np.arange(len(tb)) if sb > 0 else np.arange(len(tb))[::-1]
+    tb = tb[order_b]
+    phi0 = ta[0]
+    pa = np.maximum.accumulate(_unwrap(ta) - phi0)
+    start = int(np.argmin((tb - phi0) % (2 * np.pi)))
+    order_b = np.roll(order_b, -start)
+    tb = np.roll(tb, -start)
+    tb0 = (tb[0] - phi0) % (2 * np.pi)
+    pb = np.maximum.accumulate(tb0 + _unwrap(tb) - tb[0])
+    n_b = len(tb)
+    ev_t = np.concatenate([np.append(pa[1:], 2 * np.pi), np.append(pb[1:], 2 * np.pi + tb0)])
+    ev_a = np.concatenate([np.ones(n_a, bool), np.zeros(n_b, bool)])
+    o = np.lexsort((~ev_a, ev_t))
+    ev_a = ev_a[o]
+    i = np.concatenate([[0], np.cumsum(ev_a)[:-1]])
+    j = np.concatenate([[0], np.cumsum(~ev_a)[:-1]])
+    ai, ai1 = i % n_a, (i + 1) % n_a
+    bj, bj1 = n_a + order_b[j % n_b], n_a + order_b[(j + 1) % n_b]
+    return np.where(ev_a[:, None], np.stack([ai1, ai, bj], 1), np.stack([ai, bj, bj1], 1))
+
+
+def _unwrap(theta: np.ndarray) -> np.ndarray:
+    d = (np.diff(theta) + np.pi) % (2 * np.pi) - np.pi
+    return np.concatenate([[theta[0]], theta[0] + np.cumsum(d)])
+
+
+def _turn_angles(theta: np.ndarray) -> float:
+    d = np.diff(np.append(theta, theta[0]))
+    return float(((d + np.pi) % (2 * np.pi) - np.pi).sum())
 
 
 def _turn(rel: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> float:
