@@ -386,6 +386,46 @@ def add_ct_parser(sub: argparse._SubParsersAction) -> None:
 # --- end toothseg ct ---------------------------------------------------------------------------
 
 
+# --- toothseg reconstruct (issue 14): CT roots + optical crowns, one closed mesh per tooth -----
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from toothseg.ct.complete import complete_teeth, load_landmarks
+    from toothseg.ct.pipeline import CTSettings
+
+    landmarks = load_landmarks(args.landmarks) if args.landmarks else None
+    settings = CTSettings(max_voxels=args.max_voxels)
+    res = complete_teeth(args.volume, args.optical, jaw=args.jaw, landmarks=landmarks, settings=settings)
+    out = Path(args.output) if args.output else Path(str(args.optical) + ".complete.glb")
+    out.write_bytes(res.to_glb_bytes())
+    if args.json:
+        Path(args.json).write_bytes(res.to_json_bytes())
+    if args.stl_zip:
+        Path(args.stl_zip).write_bytes(res.to_stl_zip_bytes())
+    reg = res.registration
+    fdis = " ".join(str(t.fdi) for t in sorted(res.teeth, key=lambda t: t.fdi))
+    print(f"{len(res.teeth)} teeth ({fdis}), {res.jaw} jaw, registration RMS {reg.rms_mm:.3f} mm, "
+          f"{100 * reg.inlier_fraction:.0f} % inliers -> {out}", file=sys.stderr)
+    return 0
+
+
+def add_reconstruct_parser(sub: argparse._SubParsersAction) -> None:
+    from toothseg.ct.volume_io import MAX_VOXELS
+
+    r = sub.add_parser("reconstruct", help="CT volume + intraoral scan -> complete teeth (optical crown, CT root)",
+                       description="Register the CT's teeth to the intraoral scan (7 DOF, from any pose), "
+                       "fuse each optical crown with its CT root into one closed mesh; outputs in the "
+                       "optical scan's frame.")
+    r.add_argument("volume", help="what 'toothseg ct' reads: DICOM folder or zip, .nii, .nii.gz or .nrrd")
+    r.add_argument("optical", help="what 'toothseg segment' reads: STL, PLY, OBJ, OFF, GLB or VTP, in mm")
+    r.add_argument("-o", "--output", help="OUT.glb (default OPTICAL.complete.glb): nodes tooth_NN and gum")
+    r.add_argument("--json", metavar="OUT.json", help="registration, per-tooth measurements, timings_ms")
+    r.add_argument("--stl-zip", metavar="OUT.zip", help="a zip of per-tooth STL files")
+    r.add_argument("--jaw", choices=["upper", "lower"], help="the scanned jaw (default: the better fit)")
+    r.add_argument("--landmarks", metavar="PAIRS.json",
+                   help='optional start: {"pairs": [{"ct": [x,y,z], "optical": [x,y,z]}, ...]} (>= 3)')
+    r.add_argument("--max-voxels", type=int, default=MAX_VOXELS, help="refuse bigger volumes")
+# --- end toothseg reconstruct ------------------------------------------------------------------
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="toothseg", description="Tooth segmentation of intraoral scans.")
     p.add_argument("--version", action="version", version=f"toothseg {__version__}")
@@ -438,6 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("train", help="train a U-Net on labelled scans (see 'toothseg train -h')", add_help=False)
     sub.add_parser("serve", help="run the HTTP API (see 'toothseg serve -h')", add_help=False)
     add_ct_parser(sub)  # toothseg ct (issue 13)
+    add_reconstruct_parser(sub)  # toothseg reconstruct (issue 14)
     return p
 
 
@@ -472,6 +513,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_evaluate(args)
         if args.command == "ct":  # toothseg ct (issue 13)
             return cmd_ct(args)
+        if args.command == "reconstruct":  # toothseg reconstruct (issue 14)
+            return cmd_reconstruct(args)
     except ToothSegError as exc:
         return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
     except MemoryError:

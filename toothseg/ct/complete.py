@@ -177,7 +177,7 @@ def _local_crossings(ft: fusion.FusedTooth, reach_mm: float = 2.0) -> np.ndarray
 
 
 def _fuse(fdi: int, opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, root_v: np.ndarray,
-          root_f: np.ndarray, origin: np.ndarray, axis: np.ndarray, passes: int = 6
+          root_f: np.ndarray, origin: np.ndarray, axis: np.ndarray, passes: int = 4
           ) -> tuple[fusion.FusedTooth | None, str]:
     """Fuse crown and root; where the seams cross the crown, shave the crown's optical
     vertices there off (they become gum) and fuse again, up to ``passes`` times.
@@ -191,7 +191,7 @@ def _fuse(fdi: int, opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, root_
     best, best_n = None, None
     for band in (0.8, 1.2):
         lab_b = lab.copy()
-        for _ in range(passes):
+        for k in range(passes):
             try:
                 cv, cf, ids = fusion.crown_patch(opt_v, opt_f, lab_b, fdi, origin, axis)
                 ft = fusion.fuse_tooth(fdi, cv, cf, ids, root_v, root_f, origin, axis, band_mm=band,
@@ -206,10 +206,11 @@ def _fuse(fdi: int, opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, root_
                 break
             from scipy.spatial import cKDTree
 
-            # shave the crown within 0.3 mm of the crossing faces
+            # shave the crown near the crossing faces, wider with every pass
+            reach = 0.3 * (k + 1)
             cen = ft.vertices[ft.faces[np.unique(pairs.ravel())]].mean(1)
-            d, _ = cKDTree(cen).query(ft.vertices[: ft.n_crown], distance_upper_bound=0.3)
-            bad_v = np.flatnonzero(d < 0.3)
+            d, _ = cKDTree(cen).query(ft.vertices[: ft.n_crown], distance_upper_bound=reach)
+            bad_v = np.flatnonzero(d < reach)
             if bad_v.size == 0:
                 break
             lab_b[ft.crown_ids[bad_v]] = 0

@@ -1,0 +1,208 @@
+"""Complete teeth (issue 14): CT roots registered to and fused with optical crowns.
+
+Small phantoms (four upper teeth, 0.5 mm CT, 0.25 mm scan) keep this fast; the bars are
+measured on whole jaws by benchmarks/bench_reconstruct.py.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+
+import numpy as np
+import pytest
+import trimesh
+
+from toothseg.cli import main
+from toothseg.ct.complete import complete_teeth, crown_points, load_landmarks
+from toothseg.ct.fusion import clip_below, fuse_tooth, vertex_normals
+from toothseg.ct.optical_phantom import make_pair, random_similarity
+from toothseg.ct.pipeline import reconstruct
+from toothseg.ct.recon_eval import registration_errors, score_complete, voxelize
+from toothseg.ct.register import register, umeyama
+from toothseg.ct.surface import mesh_checks, self_intersections
+from toothseg.ct.volume_io import Volume, write_nifti
+from toothseg.errors import NoTeethError, RegistrationError, ToothSegError
+
+KEEP = (11, 12, 13, 14)
+MISSING = tuple(c for c in range(11, 19) if c not in KEEP)
+
+
+def _pair(seed: int, pose_seed: int):
+    return make_pair(jaw="upper", ct_jaws=("upper",), quadrants=(1,), missing=MISSING, spacing=(0.5,) * 3,
+                     supersample=1, seed=seed, pose_seed=pose_seed, optical_res_mm=0.25, holes=4)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return _pair(1, 3)
+
+
+@pytest.fixture(scope="module")
+def ct(pair):
+    return reconstruct(pair.ct.volume)
+
+
+@pytest.fixture(scope="module")
+def result(pair, ct):
+    return complete_teeth(ct, (pair.vertices, pair.faces))
+
+
+def test_pair_knows_its_truth(pair):
+    # a similarity within the drawn ranges
+    s = np.cbrt(np.linalg.det(pair.matrix[:3, :3]))
+    assert abs(s - pair.scale) < 1e-9 and 0.95 <= s <= 1.05
+    r = pair.matrix[:3, :3] / s
+    assert np.allclose(r @ r.T, np.eye(3), atol=1e-9)
+    # scanner noise of about 20 µm along the normal
+    dev = np.linalg.norm(pair.vertices - pair.clean_vertices, axis=1)
+    assert 0.01 < float(np.sqrt((dev ** 2).mean())) < 0.03
+    # crowns of the three teeth and gum; an open scan with holes, nothing crossing
+    assert set(np.unique(pair.vertex_fdi)) == {0, *KEEP}
+    m = trimesh.Trimesh(pair.vertices, pair.faces, process=False)
+    assert not m.is_watertight
+    assert self_intersections(pair.vertices, pair.faces) == 0
+    # finer than the CT: mean edge well under the 0.5 mm voxel
+    assert m.edges_unique_length.mean() < 0.3
+
+
+def test_umeyama_recovers_a_similarity():
+    rng = np.random.default_rng(0)
+    m = random_similarity(rng, np.zeros(3))
+    p = rng.normal(0, 10, (50, 3))
+    est = umeyama(p, p @ m[:3, :3].T + m[:3, 3])
+    assert np.allclose(est, m, atol=1e-9)
+
+
+@pytest.mark.parametrize("pose", [11, 12])
+def test_registration_from_a_random_pose(pair, ct, pose):
+    """No landmarks; the scan in yet another random pose (any rotation, +-50 mm, +-5 %)."""
+    rng = np.random.default_rng(pose)
+    m = random_similarity(rng, pair.vertices.mean(0))
+    v = pair.vertices @ m[:3, :3].T + m[:3, 3]
+    src, src_n = crown_points(ct.teeth)
+    reg = register(src, src_n, v, vertex_normals(v, pair.faces), seed=pose)
+    allv = np.concatenate([t.vertices for t in ct.teeth])
+    err = registration_errors(reg.matrix, m @ pair.matrix, allv)
+    assert err["rms_mm"] < 0.2
+    assert err["rotation_deg"] < 1.0  # four teeth: a short lever arm (whole jaws: benchmark)
+    assert err["scale_pct"] < 1.0
+    assert reg.inlier_fraction > 0.8
+
+
+def test_landmarks_start(pair, ct, tmp_path):
+    src, src_n = crown_points(ct.teeth)
+    pts = np.array([t.cej for t in ct.teeth] + [ct.teeth[0].apex])
+    opt = pts @ pair.matrix[:3, :3].T + pair.matrix[:3, 3] + 0.5  # rough clicks, 0.5 mm off
+    f = tmp_path / "pairs.json"
+    f.write_text(json.dumps({"pairs": [{"ct": a.tolist(), "optical": b.tolist()} for a, b in zip(pts, opt)]}))
+    lm = load_landmarks(f)
+    reg = register(src, src_n, pair.vertices, vertex_normals(pair.vertices, pair.faces), landmarks=lm)
+    assert reg.method.startswith("landmarks")
+    err = registration_errors(reg.matrix, pair.matrix, np.concatenate([t.vertices for t in ct.teeth]))
+    assert err["rms_mm"] < 0.2
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"pairs": [[1, 2]]}')
+    with pytest.raises(ToothSegError, match="landmarks"):
+        load_landmarks(bad)
+
+
+def test_complete_teeth_closed_crowns_exact(pair, result):
+    assert result.jaw == "upper"
+    assert sorted(t.fdi for t in result.teeth) == list(KEEP)
+    for t in result.teeth:
+        assert t.fused, t.note
+        assert t.watertight and t.manifold, t.fdi
+        assert t.self_intersections == 0, t.fdi
+        assert self_intersections(t.vertices, t.faces) == 0
+        # the optical crown's vertices, bit for bit
+        assert t.n_crown > 500
+        assert np.array_equal(t.vertices[: t.n_crown], pair.vertices[t.crown_ids])
+    sc = score_complete(result, pair, pair.matrix, pair.vertices)
+    assert sc["min_dice"] > 0.88
+    assert sc["root_length_max_mm"] < 1.0
+    assert sc["crown_vertex_max_dev_mm"] == 0.0
+
+
+def test_cosegmentation_matches_the_truth(pair, result):
+    lab = result.optical_labels
+    truth = pair.vertex_fdi
+    assert np.mean(lab == truth) > 0.97
+    # the gum stays gum
+    assert np.mean(lab[truth == 0] == 0) > 0.97
+
+
+def test_outputs_contract(result):
+    doc = json.loads(result.to_json_bytes())
+    reg = doc["registration"]
+    assert np.array(reg["matrix"]).shape == (4, 4)
+    assert {"scale", "rms_mm", "inlier_fraction", "method"} <= set(reg)
+    assert {"fdi", "root_length_mm", "crown_height_mm", "axis_origin", "axis_direction", "volume_mm3",
+            "watertight"} <= set(doc["teeth"][0])
+    assert "total" in doc["timings_ms"]
+    scene = trimesh.load(io.BytesIO(result.to_glb_bytes()), file_type="glb")
+    assert set(scene.graph.nodes_geometry) == {f"tooth_{c}" for c in KEEP} | {"gum"}
+    with zipfile.ZipFile(io.BytesIO(result.to_stl_zip_bytes())) as z:
+        assert sorted(z.namelist()) == [f"tooth_{c}.stl" for c in KEEP]
+        m = trimesh.load(io.BytesIO(z.read("tooth_14.stl")), file_type="stl")
+        assert m.is_watertight
+
+
+def test_other_patient_is_refused(ct):
+    other = _pair(2, 4)
+    with pytest.raises(RegistrationError, match="do not match"):
+        complete_teeth(ct, (other.vertices, other.faces))
+
+
+def test_ct_without_teeth_is_refused(pair):
+    rng = np.random.default_rng(0)
+    vol = Volume(rng.normal(40.0, 30.0, (60, 60, 40)).astype(np.float32), np.diag([0.5, 0.5, 0.5, 1.0]), "array")
+    with pytest.raises(NoTeethError):
+        complete_teeth(vol, (pair.vertices, pair.faces))
+
+
+def test_cli_reconstruct(pair, tmp_path, capsys):
+    vol = tmp_path / "ct.nii.gz"
+    write_nifti(pair.ct.volume, vol)
+    scan = tmp_path / "scan.ply"
+    trimesh.Trimesh(pair.vertices, pair.faces, process=False).export(scan)
+    out, js, zp = tmp_path / "out.glb", tmp_path / "out.json", tmp_path / "out.zip"
+    rc = main(["reconstruct", str(vol), str(scan), "-o", str(out), "--json", str(js), "--stl-zip", str(zp),
+               "--jaw", "upper"])
+    assert rc == 0
+    doc = json.loads(js.read_text())
+    assert sorted(t["fdi"] for t in doc["teeth"]) == list(KEEP)
+    assert out.stat().st_size > 1000 and zp.stat().st_size > 1000
+    # the other jaw: one line, no traceback
+    capsys.readouterr()
+    rc = main(["reconstruct", str(vol), str(scan), "--jaw", "lower"])
+    err = capsys.readouterr().err.strip()
+    assert rc != 0
+    assert len(err.splitlines()) == 1 and "lower" in err
+
+
+def test_clip_and_fuse_on_a_sphere():
+    """A cap of a fine sphere (the 'crown') joined to a coarse ellipsoid (the 'root')."""
+    fine = trimesh.creation.icosphere(5, radius=4.0)
+    coarse = trimesh.creation.icosphere(3, radius=1.0)
+    coarse.vertices = coarse.vertices * np.array([3.9, 3.9, 10.0]) - np.array([0, 0, 6.0])
+    fine.vertices[:, 2] -= 0.0
+    v, f = np.asarray(fine.vertices), np.asarray(fine.faces)
+    cap = (v[f][:, :, 2] > 1.5).all(1)
+    used = np.unique(f[cap])
+    remap = np.full(len(v), -1)
+    remap[used] = np.arange(len(used))
+    cv, cf = v[used], remap[f[cap]]
+    rv, rf = clip_below(np.asarray(coarse.vertices), np.asarray(coarse.faces), np.asarray(coarse.vertices)[:, 2])
+    assert (rv[:, 2] <= 1e-9).all()
+    ft = fuse_tooth(11, cv, cf, used, np.asarray(coarse.vertices), np.asarray(coarse.faces),
+                    np.array([0.0, 0, 0]), np.array([0.0, 0, 1]), band_mm=0.8)
+    assert ft.checks["watertight"] and ft.checks["manifold"] and ft.checks["outward"]
+    assert ft.checks["self_intersections"] == 0
+    assert np.array_equal(ft.vertices[: ft.n_crown], cv)
+    # the voxeliser: the fused solid's volume matches the mesh's
+    aff = np.diag([0.25, 0.25, 0.25, 1.0])
+    aff[:3, 3] = [-6, -6, -18]
+    ins = voxelize(ft.vertices, ft.faces, aff, (48, 48, 96))
+    assert abs(ins.sum() * 0.25 ** 3 - mesh_checks(ft.vertices, ft.faces)["volume_mm3"]) < 0.03 * ins.sum() * 0.25 ** 3
