@@ -23,6 +23,7 @@ import pickle
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -64,6 +65,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="one upper quadrant at 0.5 mm")
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/reconstruct_raw.json"))
     args = ap.parse_args()
+    spec: dict[str, Any]
     if args.quick:
         spec = dict(jaw="upper", ct_jaws=("upper",), quadrants=(1,), spacing=(0.5,) * 3, supersample=1,
                     seed=1, pose_seed=3, optical_res_mm=0.2)
@@ -74,7 +76,7 @@ def main() -> int:
                     optical_res_mm=0.15, fillings=(16,), missing=(18, 28, 38, 48))
         name = "full"
     pair = cached(name, lambda: make_pair(**spec))
-    report: dict = {"spec": {k: (list(v) if isinstance(v, tuple) else v) for k, v in spec.items()},
+    report: dict[str, Any] = {"spec": {k: (list(v) if isinstance(v, tuple) else v) for k, v in spec.items()},
                     "optical_vertices": int(len(pair.vertices)), "optical_faces": int(len(pair.faces)),
                     "ct_shape": list(pair.ct.volume.shape)}
     print(report, flush=True)
@@ -88,6 +90,7 @@ def main() -> int:
     wall = time.perf_counter() - t
     sc = score_complete(res, pair, m0, v0)
     ct = res.ct
+    assert ct is not None
     jaw_teeth = [x for x in ct.teeth if (x.fdi // 10 in (1, 2)) == (pair.jaw == "upper")]
     allv = np.concatenate([x.vertices for x in jaw_teeth])
     report["pipeline"] = {"wall_s": wall, "timings_ms": res.timings_ms, "jaw": res.jaw,
@@ -99,11 +102,12 @@ def main() -> int:
 
     # --- 1. registration from random poses (the CT result reused) ---
     src, src_n = crown_points(jaw_teeth)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for i, pm in enumerate(poses):
         v, m_true = transformed(pair, pm)
         n = vertex_normals(v, pair.faces)
         t = time.perf_counter()
+        row: dict[str, Any]
         try:
             reg = register(src, src_n, v, n, seed=i)
             err = registration_errors(reg.matrix, m_true, allv)
@@ -118,7 +122,7 @@ def main() -> int:
     report["poses"] = rows
 
     # --- 3. bad input ---
-    bad = {}
+    bad: dict[str, Any] = {}
     rng_b = np.random.default_rng(7)
     empty = Volume(rng_b.normal(40.0, 30.0, (80, 80, 60)).astype(np.float32), np.diag([0.4, 0.4, 0.4, 1.0]), "array")
     for label, run in (

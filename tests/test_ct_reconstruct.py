@@ -96,7 +96,7 @@ def test_landmarks_start(pair, ct, tmp_path):
     pts = np.array([t.cej for t in ct.teeth] + [ct.teeth[0].apex])
     opt = pts @ pair.matrix[:3, :3].T + pair.matrix[:3, 3] + 0.5  # rough clicks, 0.5 mm off
     f = tmp_path / "pairs.json"
-    f.write_text(json.dumps({"pairs": [{"ct": a.tolist(), "optical": b.tolist()} for a, b in zip(pts, opt)]}))
+    f.write_text(json.dumps({"pairs": [{"ct": a.tolist(), "optical": b.tolist()} for a, b in zip(pts, opt, strict=True)]}))
     lm = load_landmarks(f)
     reg = register(src, src_n, pair.vertices, vertex_normals(pair.vertices, pair.faces), landmarks=lm)
     assert reg.method.startswith("landmarks")

@@ -124,7 +124,7 @@ class CompleteResult:
         with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
             for t in sorted(self.teeth, key=lambda t: t.fdi):
                 data = trimesh.Trimesh(t.vertices, t.faces, process=False).export(file_type="stl")
-                z.writestr(f"tooth_{t.fdi:02d}.stl", data)
+                z.writestr(f"tooth_{t.fdi:02d}.stl", bytes(data))  # type: ignore[arg-type]
         return buf.getvalue()
 
 
@@ -172,7 +172,7 @@ def _local_crossings(ft: fusion.FusedTooth, reach_mm: float = 2.0) -> np.ndarray
     seam_v = np.unique(ft.faces[added])
     d, _ = cKDTree(ft.vertices[seam_v]).query(ft.vertices, distance_upper_bound=reach_mm)
     near = np.flatnonzero((d[ft.faces] < reach_mm).any(1))
-    pairs = self_intersections(ft.vertices, ft.faces[near], return_pairs=True)
+    pairs = np.asarray(self_intersections(ft.vertices, ft.faces[near], return_pairs=True))
     return near[pairs]
 
 
@@ -216,10 +216,10 @@ def _fuse(fdi: int, opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, root_
             lab_b[ft.crown_ids[bad_v]] = 0
         if best_n == 0:
             break
-    ft = best
-    if ft is None:
+    if best is None:
         return None, note
-    c = dict(mesh_checks(ft.vertices, ft.faces))
+    ft = best
+    c: dict[str, Any] = dict(mesh_checks(ft.vertices, ft.faces))
     c["self_intersections"] = self_intersections(ft.vertices, ft.faces)
     ft.checks = c
     return ft, ""
@@ -320,9 +320,9 @@ def complete_teeth(volume: Volume | str | Path | CTResult, optical: Any, jaw: st
         if ft is None:  # no optical crown: the registered CT tooth alone
             from toothseg.ct.surface import mesh_checks, self_intersections
 
-            c = dict(mesh_checks(v, t.faces))
-            c["self_intersections"] = self_intersections(v, t.faces)
-            ft = fusion.FusedTooth(t.fdi, v, t.faces, 0, np.zeros(0, np.int64), c)
+            cc: dict[str, Any] = dict(mesh_checks(v, t.faces))
+            cc["self_intersections"] = self_intersections(v, t.faces)
+            ft = fusion.FusedTooth(t.fdi, v, t.faces, 0, np.zeros(0, np.int64), cc)
             fused = False
         else:
             fused, note = True, ""

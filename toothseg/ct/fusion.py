@@ -30,6 +30,7 @@ Every result is checked: closed, manifold, outward and free of self-intersection
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -507,7 +508,7 @@ def fuse_tooth(fdi: int, crown_v: np.ndarray, crown_f: np.ndarray, crown_ids: np
                     lp[np.clip(band, 0, len(lp) - 1)])
     verts = np.concatenate([crown_v] + extra_v + [rv])
     faces = np.concatenate([crown_f] + extra_f + [band, rf + base_r]).astype(np.int64)
-    checks: dict = {}
+    checks: dict[str, Any] = {}
     if check:
         checks = dict(mesh_checks(verts, faces))
         checks["self_intersections"] = self_intersections(verts, faces)

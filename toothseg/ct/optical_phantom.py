@@ -253,7 +253,7 @@ def make_pair(
     from toothseg.ct.surface import self_intersections
 
     for _ in range(3):
-        bad = self_intersections(noisy, f, return_pairs=True)
+        bad = np.asarray(self_intersections(noisy, f, return_pairs=True))
         if len(bad) == 0:
             break
         keep = np.ones(len(f), bool)
