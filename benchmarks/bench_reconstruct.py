@@ -63,7 +63,8 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--poses", type=int, default=20)
     ap.add_argument("--quick", action="store_true", help="one upper quadrant at 0.5 mm")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks/results/reconstruct_raw.json"))
+    ap.add_argument("--parts", default="pipeline,poses,bad", help="comma list of pipeline, poses, bad")
+    ap.add_argument("--out", default=None, help="default benchmarks/results/reconstruct_raw[_PARTS].json")
     args = ap.parse_args()
     spec: dict[str, Any]
     if args.quick:
@@ -81,10 +82,28 @@ def main() -> int:
                     "ct_shape": list(pair.ct.volume.shape)}
     print(report, flush=True)
 
+    parts = set(args.parts.split(","))
+    out = args.out or str(ROOT / "benchmarks/results" / (
+        "reconstruct_raw.json" if parts == {"pipeline", "poses", "bad"} else
+        f"reconstruct_raw_{'_'.join(sorted(parts))}.json"))
     # --- 2. whole pipeline, first pose, CT included (timed) ---
     rng = np.random.default_rng(2026)
     poses = [random_similarity(rng, pair.vertices.mean(0)) for _ in range(args.poses)]
     v0, m0 = transformed(pair, poses[0])
+    if "pipeline" in parts:
+        _pipeline(report, pair, v0, m0)
+    ct = cached(f"{name}_ct", lambda: reconstruct(pair.ct.volume))
+    jaw_teeth = [x for x in ct.teeth if (x.fdi // 10 in (1, 2)) == (pair.jaw == "upper")]
+    allv = np.concatenate([x.vertices for x in jaw_teeth])
+    if "poses" in parts:
+        _poses(report, pair, poses, jaw_teeth, allv)
+    if "bad" in parts:
+        _bad(report, pair, v0)
+    Path(out).write_text(json.dumps(report, indent=1, default=float))
+    return 0
+
+
+def _pipeline(report: dict[str, Any], pair: Any, v0: np.ndarray, m0: np.ndarray) -> None:
     t = time.perf_counter()
     res = complete_teeth(pair.ct.volume, (v0, pair.faces), jaw=None)
     wall = time.perf_counter() - t
@@ -100,7 +119,9 @@ def main() -> int:
                           "per_tooth": {str(k): v for k, v in sc["per_tooth"].items()}}
     print(json.dumps({k: v for k, v in report["pipeline"].items() if k != "per_tooth"}, indent=1), flush=True)
 
-    # --- 1. registration from random poses (the CT result reused) ---
+
+def _poses(report: dict[str, Any], pair: Any, poses: list, jaw_teeth: list, allv: np.ndarray) -> None:
+    """Registration from random poses (the CT result reused)."""
     src, src_n = crown_points(jaw_teeth)
     rows: list[dict[str, Any]] = []
     for i, pm in enumerate(poses):
@@ -120,8 +141,15 @@ def main() -> int:
         rows.append(row)
         print(row, flush=True)
     report["poses"] = rows
+    ok = [r for r in rows if r["ok"]]
+    print(f"poses passed {sum(r['pass'] for r in rows)}/{len(rows)}; rms max "
+          f"{max((r['rms_mm'] for r in ok), default=float('nan')):.3f} mm, rotation max "
+          f"{max((r['rotation_deg'] for r in ok), default=float('nan')):.3f} deg, scale max "
+          f"{max((r['scale_pct'] for r in ok), default=float('nan')):.3f} %")
 
-    # --- 3. bad input ---
+
+def _bad(report: dict[str, Any], pair: Any, v0: np.ndarray) -> None:
+    """A CT without teeth, a scan of the other jaw, a scan of another patient."""
     bad: dict[str, Any] = {}
     rng_b = np.random.default_rng(7)
     empty = Volume(rng_b.normal(40.0, 30.0, (80, 80, 60)).astype(np.float32), np.diag([0.4, 0.4, 0.4, 1.0]), "array")
@@ -137,13 +165,6 @@ def main() -> int:
             bad[label] = {"refused": True, "message": str(exc), "type": type(exc).__name__}
         print(label, bad[label], flush=True)
     report["bad_input"] = bad
-    Path(args.out).write_text(json.dumps(report, indent=1, default=float))
-    ok = [r for r in rows if r["ok"]]
-    print(f"poses passed {sum(r['pass'] for r in rows)}/{len(rows)}; rms max "
-          f"{max((r['rms_mm'] for r in ok), default=float('nan')):.3f} mm, rotation max "
-          f"{max((r['rotation_deg'] for r in ok), default=float('nan')):.3f} deg, scale max "
-          f"{max((r['scale_pct'] for r in ok), default=float('nan')):.3f} %")
-    return 0
 
 
 def _small(seed: int, jaw: str, quadrant: int):

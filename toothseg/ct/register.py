@@ -14,7 +14,7 @@ x_opt = s R x_ct + t, seven degrees of freedom, from any starting pose:
    0.15 mm) and their normals agree within 45°; gum, the CT's other jaw and streaks find no
    partner that close and drop out. Nearest neighbours from a scipy ``cKDTree``.
 3. **Inlier test.** Over all crown points: a point is an inlier when its plane distance is
-   under 0.3 mm. Fewer than ``min_inliers`` (default 60 %) or an RMS over ``max_rms_mm``
+   under 0.3 mm. Fewer than ``min_inliers`` (default 60 %) or an RMS over ``max_rms_mm`` (0.11 mm)
    raises :class:`~toothseg.errors.RegistrationError` (other jaw, other patient).
 
 The crown points are the CT tooth vertices more than ``crown_offset_mm`` (1.5 mm) above
@@ -33,7 +33,7 @@ from toothseg.errors import RegistrationError
 
 INLIER_MM = 0.3
 MIN_INLIERS = 0.6
-MAX_RMS_MM = 0.2
+MAX_RMS_MM = 0.11  # same patient 0.07-0.08 mm on the phantoms, another patient 0.14
 
 
 @dataclass
