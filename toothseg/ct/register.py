@@ -235,7 +235,7 @@ def register(src: np.ndarray, src_n: np.ndarray, tgt: np.ndarray, tgt_n: np.ndar
     if check and (frac < min_inliers or rms > max_rms_mm):
         raise RegistrationError(
             f"the CT teeth do not match the optical scan: {100 * frac:.0f} % of the crown points "
-            f"within {INLIER_MM} mm (need {100 * min_inliers:.0f} %), RMS {rms:.3f} mm; another "
+            f"within {INLIER_MM} mm (need {100 * min_inliers:.0f} %), RMS {rms:.3f} mm (limit {max_rms_mm} mm); another "
             "patient, the other jaw or a scan without these teeth")
     return reg
 
