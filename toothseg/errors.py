@@ -121,3 +121,9 @@ class HintError(ToothSegError):
     """A numbering hint is malformed (unknown FDI code in ``missing_teeth``, unknown ``dentition``)."""
 
     code = "invalid-hint"
+
+
+class RegistrationError(ToothSegError):
+    """The CT teeth and the optical scan do not match (other patient, other jaw, no overlap)."""
+
+    code = "registration-failed"
