@@ -183,7 +183,7 @@ print(json.dumps({"seconds": el, "cpu_seconds": ru.ru_utime + ru.ru_stime, "peak
 
 def speed() -> dict:
     from toothseg.ct.phantom import make_phantom
-    from toothseg.ct.volume_io import write_nifti
+    from toothseg.io.volume import write_nifti
 
     t = time.perf_counter()
     ph = cached_phantom("speed", {"shape": (400, 400, 300)},

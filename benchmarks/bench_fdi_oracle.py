@@ -1,6 +1,6 @@
 """FDI numbering of the *true* teeth: how much of the Eq. 14 error is numbering alone.
 
-Each scan's ground-truth teeth are given to :func:`toothseg.fdi.assign_fdi` as
+Each scan's ground-truth teeth are given to :func:`toothseg.auto.fdi.assign_fdi` as
 instances (the segmentation is then perfect), and the codes it returns are compared
 with the annotators' codes. Accuracy is Eq. 14 (area-weighted faces) with our codes.
 
@@ -22,8 +22,8 @@ DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 
 def number_truth(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, face_labels: np.ndarray) -> dict:
     """Our codes for the true teeth of one scan, and the Eq. 14 accuracy they give."""
-    from toothseg.fdi import assign_fdi_details
-    from toothseg.metrics import area_accuracy
+    from toothseg.auto.fdi import assign_fdi_details
+    from toothseg.eval.metrics import area_accuracy
 
     ids = np.unique(labels[labels > 0])
     inst = np.where(labels > 0, np.searchsorted(ids, labels) + 1, 0)
@@ -63,7 +63,7 @@ def main() -> None:
         "# FDI numbering of the true teeth (segmentation perfect, numbering ours)",
         "",
         "Rerun: `.venv/bin/python benchmarks/bench_fdi_oracle.py`. The true teeth of each scan are",
-        "numbered by `toothseg.fdi.assign_fdi` (jaw detected, not given) and compared with the",
+        "numbered by `toothseg.auto.fdi.assign_fdi` (jaw detected, not given) and compared with the",
         "annotation. This isolates the numbering from the model and the refinement.",
         "",
         f"- scans: {len(rows)}; teeth numbered as annotated: {n_ok}/{n_teeth} ({n_ok / n_teeth * 100:.1f} %)",

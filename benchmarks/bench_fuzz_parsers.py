@@ -1,9 +1,9 @@
 """Long fuzz run of every mesh parser (the CI run is tests/test_fuzz_parsers.py).
 
-For each seed of :func:`service.testing.fuzz_seeds` (STL binary/ASCII, PLY binary/ASCII/
+For each seed of :func:`toothseg_service.testing.fuzz_seeds` (STL binary/ASCII, PLY binary/ASCII/
 polygons, OBJ, OFF, GLB; with ``--real``, also examples/lower_jaw.ply exported to every
-format) a mutation loop feeds ``toothseg.mesh_io.load_mesh`` and the upload check
-``service.sniff.inspect_upload``.  Counted:
+format) a mutation loop feeds ``toothseg.io.mesh_io.load_mesh`` and the upload check
+``toothseg_service.sniff.inspect_upload``.  Counted:
 
 - executions per parser;
 - crashes: any exception that is not a ``ToothSegError`` (parser) or a 4xx problem (upload
@@ -45,7 +45,7 @@ MAX_FACES = 2_000_000  # the service default: what a real deployment parses
 
 
 def seeds(real: bool) -> dict[str, bytes]:
-    from service.testing import fuzz_seeds
+    from toothseg_service.testing import fuzz_seeds
 
     out = fuzz_seeds()
     if real:
@@ -107,10 +107,11 @@ def fuzz_one(args: tuple[str, bytes, list[bytes], int, float, float, int, str]) 
     import warnings
 
     warnings.simplefilter("ignore")
-    from service.problems import ProblemError
-    from service.sniff import inspect_upload
+    from toothseg_jobs.problems import ProblemError
+
     from toothseg.errors import ToothSegError
-    from toothseg.mesh_io import load_mesh
+    from toothseg.io.mesh_io import load_mesh
+    from toothseg_service.sniff import inspect_upload
 
     fmt = name.split("-")[0]
     rng = random.Random(rng_seed)
@@ -194,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         f"Python {platform.python_version()}",
         f"- command: `{' '.join(['benchmarks/bench_fuzz_parsers.py', *(argv if argv is not None else sys.argv[1:])])}`",
         f"- wall time {wall:.0f} s; targets per execution: `load_mesh` (max_faces={MAX_FACES}) and "
-        "`service.sniff.inspect_upload`; a crash is a non-ToothSegError exception, a non-4xx upload "
+        "`toothseg_service.sniff.inspect_upload`; a crash is a non-ToothSegError exception, a non-4xx upload "
         "problem, or an upload count below the parser's triangles",
         "",
         f"| seed | executions | exec/s | unique crashes | hangs > {a.hang_s:g}s | slowest exec s | peak RSS MB |",

@@ -22,11 +22,11 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from toothseg.curvature import cotangent_laplacian, mean_curvature
-from toothseg.geometry_image import build_geometry_image, rasterize
-from toothseg.parameterize import harmonic_rectangle
-from toothseg.repair import repair_topology
-from toothseg.trim import trim_to_arch
+from toothseg.auto.geometry_image import build_geometry_image, rasterize
+from toothseg.auto.parameterize import harmonic_rectangle
+from toothseg.auto.trim import trim_to_arch
+from toothseg.geometry.curvature import cotangent_laplacian, mean_curvature
+from toothseg.geometry.repair import repair_topology
 from toothseg.types import Mesh, WorkMesh
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "iosseg-train"
@@ -43,11 +43,11 @@ def _t(fn: Callable[[], Any], reps: int = 3) -> tuple[float, float, Any]:
 
 
 def _cases(name: str) -> list[tuple[str, WorkMesh]]:
-    from toothseg.synthetic import make_jaw
+    from toothseg.eval.synthetic import make_jaw
 
     out = []
     if (DATA / f"{name}.ply").exists():
-        from toothseg.mesh_io import load_mesh
+        from toothseg.io.mesh_io import load_mesh
 
         mesh = load_mesh(DATA / f"{name}.ply")
         out.append((f"{name}", repair_topology(mesh)))

@@ -4,7 +4,7 @@ Times (a) the raw onnxruntime call on one 256×1024 geometry image and (b) the f
 ``OnnxSegmenter.predict`` (resize, run, decode with the core-seeded watershed,
 island removal), median of ``--repeat`` runs after one warm-up.  Uses a cached
 geometry image from ``~/.cache/toothseg/dataset`` when one exists, else a
-synthetic jaw through :func:`toothseg.pipeline.prepare_scan`.
+synthetic jaw through :func:`toothseg.auto.pipeline.prepare_scan`.
 
 Run::
 
@@ -31,8 +31,8 @@ def _image() -> tuple[np.ndarray, str]:
     if files:
         with np.load(files[0]) as z:
             return z["image"].astype(np.float32), f"cached real scan {files[0].name.split('-')[0]}"
-    from toothseg.pipeline import prepare_scan
-    from toothseg.synthetic import make_jaw
+    from toothseg.auto.pipeline import prepare_scan
+    from toothseg.eval.synthetic import make_jaw
 
     prep = prepare_scan(make_jaw("lower", n_faces=16000, seed=0).mesh)
     return np.asarray(prep.gimage.image, np.float32), "synthetic lower jaw (16k faces)"
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     import onnxruntime as ort
 
-    from toothseg.inference import OnnxSegmenter, default_model_path
+    from toothseg.auto.inference import OnnxSegmenter, default_model_path
 
     path = Path(a.model) if a.model else default_model_path()
     if path is None:

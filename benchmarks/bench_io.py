@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from toothseg.mesh_io import load_mesh
-from toothseg.repair import edge_topology, repair_topology, validate_scan
-from toothseg.synthetic import make_jaw
+from toothseg.eval.synthetic import make_jaw
+from toothseg.geometry.repair import edge_topology, repair_topology, validate_scan
+from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh
 
 DATA = Path(os.environ.get("TOOTHSEG_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data" / "iosseg-train"

@@ -20,7 +20,7 @@ DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 
 
 def score(mesh, truth: dict, seg) -> dict:
-    from toothseg.metrics import evaluate_labels
+    from toothseg.eval.metrics import evaluate_labels
 
     pred = {"labels": seg.labels.tolist(), "instances": seg.instances.tolist(),
             "face_labels": seg.face_labels.tolist()}
@@ -28,8 +28,8 @@ def score(mesh, truth: dict, seg) -> dict:
 
 
 def run(cases, capacity: str, shrink: int) -> list[dict]:
+    from toothseg.auto.pipeline import segment
     from toothseg.config import PipelineSettings
-    from toothseg.pipeline import segment
 
     settings = PipelineSettings(capacity=capacity)
     rows = []
@@ -63,8 +63,8 @@ def main() -> None:
     ap.add_argument("--shrink", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "oracle.md"))
     args = ap.parse_args()
-    from toothseg.mesh_io import load_mesh
-    from toothseg.synthetic import make_jaw, to_teeth3ds
+    from toothseg.eval.synthetic import make_jaw, to_teeth3ds
+    from toothseg.io.mesh_io import load_mesh
 
     real = []
     for ply in sorted(DATA.glob("*.ply"))[: args.limit]:

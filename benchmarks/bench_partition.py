@@ -1,7 +1,7 @@
 """Interactive partition (issue 5): accuracy with simulated clicks, and speed per click pair.
 
 The simulated user clicks the two interproximal gaps of every tooth (from ground
-truth, :func:`toothseg.click_simulation.simulated_clicks`).  Per tooth:
+truth, :func:`toothseg.eval.click_simulation.simulated_clicks`).  Per tooth:
 
 * accuracy: area-weighted fraction of correctly classified faces (tooth / not
   tooth) among the faces within 1.5 tooth radii of the true tooth's centroid;
@@ -30,14 +30,14 @@ DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 
 
 def score_scan(name, mesh, labels, face_labels, params, refine, model=None):
-    from toothseg.click_simulation import simulated_clicks
-    from toothseg.metrics import area_accuracy, dcd, face_areas
-    from toothseg.partition import partition_tooth, prepare_partition
+    from toothseg.eval.click_simulation import simulated_clicks
+    from toothseg.eval.metrics import area_accuracy, dcd, face_areas
+    from toothseg.interactive.partition import partition_tooth, prepare_partition
 
     v, f = mesh.vertices, mesh.faces
     auto = None
     if model is not None:
-        from toothseg.pipeline import segment
+        from toothseg.auto.pipeline import segment
 
         auto = segment(mesh, model=model).labels
     t0 = time.perf_counter()
@@ -103,9 +103,9 @@ def summarise(rows, jaws):
 
 
 def main() -> None:
-    from toothseg.mesh_io import load_mesh
-    from toothseg.partition import PartitionParams
-    from toothseg.synthetic import make_jaw
+    from toothseg.eval.synthetic import make_jaw
+    from toothseg.interactive.partition import PartitionParams
+    from toothseg.io.mesh_io import load_mesh
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--limit", type=int, default=20)
@@ -131,7 +131,7 @@ def main() -> None:
         prm = dataclasses.replace(prm, **over)
     model = None
     if a.auto:
-        from toothseg.pipeline import load_model
+        from toothseg.auto.pipeline import load_model
 
         model = load_model()
     out = {}

@@ -23,8 +23,8 @@ REAL = ROOT.parent / "shared" / "data" / "iosseg-train" / "007_U.ply"
 CHILD = r"""
 import json, resource, sys, time
 import numpy as np
-from toothseg.pipeline import segment
-from toothseg.inference import default_model_path
+from toothseg.auto.pipeline import segment
+from toothseg.auto.inference import default_model_path
 path, truth, repeat, use_model = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4] == "1"
 oracle = None
 if not use_model:
@@ -58,8 +58,8 @@ def main() -> None:
     args = ap.parse_args()
     import trimesh
 
-    from toothseg.inference import default_model_path
-    from toothseg.synthetic import make_jaw, to_teeth3ds
+    from toothseg.auto.inference import default_model_path
+    from toothseg.eval.synthetic import make_jaw, to_teeth3ds
 
     use_model = default_model_path() is not None
     cases = []

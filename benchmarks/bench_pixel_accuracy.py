@@ -9,7 +9,7 @@ pools the input and upsamples the logits inside), which is the resolution of pap
   (agrees with the training loop's number to ~0.02 pp);
 - ``256×1024``: the logits as returned, against targets shrunk at 256×1024
   (2 px from the gum, 3 px from another tooth: the same millimetres);
-- each also with ``flip_tta`` (`toothseg.inference.OnnxSegmenter`).
+- each also with ``flip_tta`` (`toothseg.auto.inference.OnnxSegmenter`).
 
 Tooth vs background; pixels of hole-filling faces are ignored.
 
@@ -29,7 +29,7 @@ DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 
 
 def main() -> None:
-    from toothseg.inference import OnnxSegmenter
+    from toothseg.auto.inference import OnnxSegmenter
     from toothseg.training.cv import add_fold_model_arguments, patient_folds, saved_fold_models
     from toothseg.training.dataset import build_cache, list_scans, load_arrays
     from toothseg.training.pixel_metrics import pixel_accuracy

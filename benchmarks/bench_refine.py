@@ -23,9 +23,9 @@ Scans: the first 10 patients of the data folder, both jaws; patients 1-5
 
 Levels (``--level``):
 
-* ``vertex``: :func:`toothseg.refine.refine` on vertex labels, faces by the Eq. 14
+* ``vertex``: :func:`toothseg.auto.refine.refine` on vertex labels, faces by the Eq. 14
   majority vote (paper 000);
-* ``face``: :func:`toothseg.refine.refine_faces`, the cut on the dual graph (faces);
+* ``face``: :func:`toothseg.auto.refine.refine_faces`, the cut on the dual graph (faces);
   in image mode the preliminary faces come straight from the pixels
   (``image_to_faces``), in mesh mode from the Eq. 14 vote on the shrunk vertices;
 * ``face-v``: ``face`` turned into vertex labels (Teeth3DS rule) and back into
@@ -56,15 +56,15 @@ from scipy.sparse.csgraph import dijkstra
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from toothseg.curvature import mean_curvature  # noqa: E402
-from toothseg.metrics import area_accuracy, dcd, face_labels_from_vertex_labels  # noqa: E402
-from toothseg.refine import (  # noqa: E402
+from toothseg.auto.refine import (  # noqa: E402
     dual_graph,
     mesh_edges,
     refine,
     refine_faces,
     vertex_labels_from_face_labels,
 )
+from toothseg.eval.metrics import area_accuracy, dcd, face_labels_from_vertex_labels  # noqa: E402
+from toothseg.geometry.curvature import mean_curvature  # noqa: E402
 
 DATA = Path(os.environ.get("TOOTHSEG_SHARED", ROOT.parent / "shared")) / "data" / "iosseg-train"
 
@@ -120,7 +120,7 @@ def case_mesh(name: str, shrink_mm: float) -> dict:
 
 
 def case_synthetic(n_faces: int, shrink_mm: float) -> dict:
-    from toothseg.synthetic import make_jaw
+    from toothseg.eval.synthetic import make_jaw
 
     jaw = make_jaw("lower", n_faces=n_faces, seed=1)
     v, f = jaw.mesh.vertices, jaw.mesh.faces
@@ -141,9 +141,9 @@ def case_synthetic(n_faces: int, shrink_mm: float) -> dict:
 
 
 def case_image(name: str, shrink_px: int, bary: bool) -> dict:
-    from toothseg.backproject import image_to_faces, image_to_vertices
-    from toothseg.inference import oracle_instances
-    from toothseg.pipeline import prepare_scan, work_face_labels
+    from toothseg.auto.backproject import image_to_faces, image_to_vertices
+    from toothseg.auto.inference import oracle_instances
+    from toothseg.auto.pipeline import prepare_scan, work_face_labels
 
     _, _, d = load(name)
     prep = prepare_scan(DATA / f"{name}.ply")

@@ -8,7 +8,7 @@ Three parts (each can be run alone):
     released (16k faces) and made finer to 256k faces by two methods (Loop
     subdivision; midpoint subdivision + Taubin smoothing; a non-nested quadric remesh),
     each with 0, 10 and 20 µm
-    of Gaussian noise (:mod:`toothseg.variants`).  Scored against the labels carried
+    of Gaussian noise (:mod:`toothseg.eval.variants`).  Scored against the labels carried
     through the subdivision: Eq. 14 with our FDI numbers, the same with the teeth
     matched to the truth, teeth found (IoU > 0.5), DCD.
 ``--part synthetic``
@@ -59,8 +59,8 @@ CONDITIONS: list[tuple[str, int, float]] = [
 
 
 def _score(v: np.ndarray, f: np.ndarray, face_truth: np.ndarray, seg: Any) -> dict[str, float]:
-    from toothseg.metrics import evaluate_labels
-    from toothseg.refine import vertex_labels_from_face_labels
+    from toothseg.auto.refine import vertex_labels_from_face_labels
+    from toothseg.eval.metrics import evaluate_labels
 
     truth = {"labels": vertex_labels_from_face_labels(f, face_truth, len(v)), "face_labels": face_truth}
     pred = {"labels": seg.labels, "instances": seg.instances, "face_labels": seg.face_labels}
@@ -75,11 +75,11 @@ def _cpu() -> str:
 
 
 def heldout(args: argparse.Namespace) -> str:
-    from toothseg.pipeline import load_model, segment
+    from toothseg.auto.pipeline import load_model, segment
+    from toothseg.eval.variants import make_variant
     from toothseg.training.cv import patient_folds, saved_fold_models
     from toothseg.training.dataset import list_scans, load_scan_mesh, read_labels
     from toothseg.types import Mesh
-    from toothseg.variants import make_variant
 
     recs = list_scans(Path(args.data))
     # the patient of a scan as run_cv takes it: the label file's id_patient
@@ -142,10 +142,10 @@ def heldout(args: argparse.Namespace) -> str:
 
 
 def synthetic(args: argparse.Namespace) -> str:
-    from toothseg.pipeline import load_model, segment
-    from toothseg.synthetic import make_jaw
+    from toothseg.auto.pipeline import load_model, segment
+    from toothseg.eval.synthetic import make_jaw
+    from toothseg.eval.variants import add_noise
     from toothseg.types import Mesh
-    from toothseg.variants import add_noise
 
     net = load_model()
     lines = [
@@ -178,8 +178,8 @@ SPEED_CHILD = r"""
 import json, resource, sys, time
 from pathlib import Path
 import numpy as np
-from toothseg.pipeline import load_model, segment
-from toothseg.mesh_io import load_mesh
+from toothseg.auto.pipeline import load_model, segment
+from toothseg.io.mesh_io import load_mesh
 path, repeat = sys.argv[1], int(sys.argv[2])
 net = load_model()
 mesh = load_mesh(path)
@@ -204,10 +204,10 @@ def _write_ply(path: Path, v: np.ndarray, f: np.ndarray) -> None:
 
 
 def speed(args: argparse.Namespace) -> str:
-    from toothseg.mesh_io import load_mesh
-    from toothseg.synthetic import make_jaw
+    from toothseg.eval.synthetic import make_jaw
+    from toothseg.eval.variants import add_noise, make_variant
+    from toothseg.io.mesh_io import load_mesh
     from toothseg.training.dataset import read_labels
-    from toothseg.variants import add_noise, make_variant
 
     sizes = (16_000, 100_000, 250_000, 500_000)
     cases = []

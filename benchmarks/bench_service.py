@@ -29,7 +29,14 @@ import httpx
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.testing import ServerProcess, base_env, model_for_tests, poll, upload, write_scan  # noqa: E402
+from toothseg_service.testing import (  # noqa: E402
+    ServerProcess,  # noqa: E402
+    base_env,  # noqa: E402
+    model_for_tests,  # noqa: E402
+    poll,  # noqa: E402
+    upload,  # noqa: E402
+    write_scan,  # noqa: E402
+)  # noqa: E402
 
 EXAMPLE = ROOT / "examples" / "lower_jaw.ply"
 
@@ -92,9 +99,9 @@ def cli_time(path: Path, model: Path, out: Path, env: dict[str, str]) -> float:
 
 
 def warm_pipeline_time(path: Path, model: Path, runs: int) -> list[float]:
+    from toothseg.auto.pipeline import load_model, segment
     from toothseg.config import PipelineSettings
-    from toothseg.export import to_glb_bytes, to_json_bytes
-    from toothseg.pipeline import load_model, segment
+    from toothseg.io.export import to_glb_bytes, to_json_bytes
 
     s = PipelineSettings(onnx_threads=1)
     m = load_model(model, s)

@@ -1,7 +1,7 @@
 """Status-poll latency under load, idle and while jobs run, in embedded and Celery mode.
 
 For each mode: start the service (embedded: ``toothseg serve`` with ``--workers`` worker
-processes; celery: the API alone plus one ``celery -A worker worker`` with that concurrency,
+processes; celery: the API alone plus one ``celery -A toothseg_worker worker`` with that concurrency,
 against the Redis on 127.0.0.1:6379), then
 
 1. **idle**: ``--rate`` status polls per second (open loop, 4 keep-alive clients) for
@@ -39,7 +39,13 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_service import pct, poll_load  # noqa: E402
 
-from service.testing import CeleryWorkerProcess, ServerProcess, model_for_tests, upload, write_scan  # noqa: E402
+from toothseg_service.testing import (  # noqa: E402
+    CeleryWorkerProcess,  # noqa: E402
+    ServerProcess,  # noqa: E402
+    model_for_tests,  # noqa: E402
+    upload,  # noqa: E402
+    write_scan,  # noqa: E402
+)  # noqa: E402
 
 
 def feeder(url: str, scan: Path, inflight: int, stop: threading.Event, done: list[int]) -> None:

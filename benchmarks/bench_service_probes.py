@@ -34,8 +34,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.settings import hash_api_key  # noqa: E402
-from service.testing import ServerProcess, model_for_tests, upload, write_scan  # noqa: E402
+from toothseg_jobs.settings import hash_api_key  # noqa: E402
+from toothseg_service.testing import ServerProcess, model_for_tests, upload, write_scan  # noqa: E402
 
 KEY = "probe-key-0123456789abcdef"
 

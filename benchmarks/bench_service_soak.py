@@ -26,7 +26,7 @@ import httpx
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.testing import ServerProcess, model_for_tests, upload, write_scan  # noqa: E402
+from toothseg_service.testing import ServerProcess, model_for_tests, upload, write_scan  # noqa: E402
 
 TERMINAL = ("succeeded", "failed", "canceled")
 

@@ -1,14 +1,15 @@
 # syntax=docker/dockerfile:1.7
 # ToothSeg service image: the same image runs the API (`toothseg serve`) and the Celery
-# workers (`celery -A worker worker`).  Build from the repository root:
+# workers (`celery -A toothseg_worker worker`).  Build from the repository root:
 #   docker build -f docker/Dockerfile -t toothseg:latest .
 FROM python:3.11-slim-bookworm AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY toothseg ./toothseg
-COPY service ./service
-COPY worker ./worker
+COPY toothseg_jobs ./toothseg_jobs
+COPY toothseg_service ./toothseg_service
+COPY toothseg_worker ./toothseg_worker
 COPY models ./models
 RUN python -m venv /opt/venv \
     && /opt/venv/bin/pip install ".[server]"
@@ -31,7 +32,7 @@ RUN groupadd --system --gid 10001 toothseg \
     && mkdir -p /data && chown toothseg:toothseg /data
 COPY --from=build /opt/venv /opt/venv
 # fail the build unless a model is baked in (models/*.onnx, shipped as toothseg_models)
-RUN python -c "from toothseg.inference import default_model_path as p; m = p(); assert m, 'no model in models/'; print('model:', m)"
+RUN python -c "from toothseg.auto.inference import default_model_path as p; m = p(); assert m, 'no model in models/'; print('model:', m)"
 USER 10001:10001
 WORKDIR /home/toothseg
 VOLUME ["/data"]

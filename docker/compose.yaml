@@ -7,7 +7,7 @@ x-toothseg-env: &toothseg-env
   TOOTHSEG_BROKER_URL: redis://redis:6379/0
   TOOTHSEG_DATA_DIR: /data
   TOOTHSEG_AUTH_ENABLED: "${TOOTHSEG_AUTH_ENABLED:-true}"
-  # sha256 hex digests of the API keys: python -m service.auth hash-key KEY
+  # sha256 hex digests of the API keys: python -m toothseg_service.auth hash-key KEY
   TOOTHSEG_API_KEYS: "${TOOTHSEG_API_KEYS:?set TOOTHSEG_API_KEYS to the sha256 digest(s) of your API key(s)}"
   TOOTHSEG_OPEN_HEALTH: "true"
   TOOTHSEG_RESULT_TTL_S: "86400"
@@ -61,7 +61,7 @@ services:
 
   worker:
     image: toothseg:latest
-    command: ["celery", "-A", "worker", "worker", "--loglevel=INFO", "--concurrency=2", "-Q", "toothseg"]
+    command: ["celery", "-A", "toothseg_worker", "worker", "--loglevel=INFO", "--concurrency=2", "-Q", "toothseg"]
     environment:
       <<: *toothseg-env
     volumes:
@@ -75,7 +75,7 @@ services:
       # CMD-SHELL: the shell expands $HOSTNAME (the container's, which is the worker's node
       # name celery@%h); the exec form would pass "celery@$HOSTNAME" literally and never pass.
       # $$ is compose's escape for a literal $.
-      test: ["CMD-SHELL", "celery -A worker inspect ping --timeout 5 -d \"celery@$$HOSTNAME\""]
+      test: ["CMD-SHELL", "celery -A toothseg_worker inspect ping --timeout 5 -d \"celery@$$HOSTNAME\""]
       interval: 30s
       timeout: 10s
       start_period: 30s

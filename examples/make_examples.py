@@ -14,7 +14,7 @@ from pathlib import Path
 
 import trimesh
 
-from toothseg.synthetic import make_jaw, to_teeth3ds
+from toothseg.eval.synthetic import make_jaw, to_teeth3ds
 
 HERE = Path(__file__).resolve().parent
 

@@ -16,7 +16,14 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.testing import CallbackSink, ServerProcess, model_for_tests, poll, upload, write_scan
+from toothseg_service.testing import (
+    CallbackSink,
+    ServerProcess,
+    model_for_tests,
+    poll,
+    upload,
+    write_scan,
+)
 
 SECRET = "test-callback-secret"
 

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import pytest
 
-from service.openapi_export import DEFAULT
-from service.testing import ServerProcess, model_for_tests, write_scan
+from toothseg_service.openapi_export import DEFAULT
+from toothseg_service.testing import ServerProcess, model_for_tests, write_scan
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -12,10 +12,17 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.settings import hash_api_key
-from service.store import open_store
-from service.testing import CallbackSink, ServerProcess, model_for_tests, poll, upload, write_scan
-from worker.callbacks import verify
+from toothseg_jobs.settings import hash_api_key
+from toothseg_jobs.store import open_store
+from toothseg_service.testing import (
+    CallbackSink,
+    ServerProcess,
+    model_for_tests,
+    poll,
+    upload,
+    write_scan,
+)
+from toothseg_worker.callbacks import verify
 
 KEY = "test-key-0123456789"
 SECRET = "lifecycle-callback-secret"

@@ -13,9 +13,9 @@ import httpx
 import numpy as np
 import pytest
 
-from service.testing import ServerProcess, model_for_tests, poll, upload, write_scan
-from toothseg.click_simulation import interproximal_point
-from toothseg.synthetic import SyntheticJaw, make_jaw
+from toothseg.eval.click_simulation import interproximal_point
+from toothseg.eval.synthetic import SyntheticJaw, make_jaw
+from toothseg_service.testing import ServerProcess, model_for_tests, poll, upload, write_scan
 
 N_FACES, SEED = 12000, 0
 

@@ -1,5 +1,5 @@
 """Interactive partition in scale-out mode: two API processes (no embedded pool), the real
-Redis on 127.0.0.1:6379 and a real ``celery -A worker worker``.  A mesh pre-computed by the
+Redis on 127.0.0.1:6379 and a real ``celery -A toothseg_worker worker``.  A mesh pre-computed by the
 Celery worker is partitioned by whichever API process gets the clicks: each reads the
 context from the shared storage."""
 
@@ -15,8 +15,8 @@ import pytest
 from services import redis_or_skip
 from test_api_meshes import assert_problem, gap_point, poll_mesh, upload_mesh
 
-from service.testing import CeleryWorkerProcess, ServerProcess, model_for_tests, write_scan
-from toothseg.synthetic import make_jaw
+from toothseg.eval.synthetic import make_jaw
+from toothseg_service.testing import CeleryWorkerProcess, ServerProcess, model_for_tests, write_scan
 
 pytestmark = pytest.mark.redis
 

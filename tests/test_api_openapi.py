@@ -5,15 +5,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from service.openapi_export import DEFAULT, render
+from toothseg_service.openapi_export import DEFAULT, render
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_openapi_file_is_current() -> None:
     assert DEFAULT == ROOT / "openapi" / "openapi.json"
-    assert DEFAULT.exists(), "run: python -m service.openapi_export"
-    assert DEFAULT.read_text() == render(), "openapi/openapi.json is stale; run: python -m service.openapi_export"
+    assert DEFAULT.exists(), "run: python -m toothseg_service.openapi_export"
+    assert DEFAULT.read_text() == render(), "openapi/openapi.json is stale; run: python -m toothseg_service.openapi_export"
 
 
 def _has_example(node: object) -> bool:
@@ -144,7 +144,7 @@ def test_live_errors_match_the_problem_schema(tmp_path: Path) -> None:
     import httpx
     import jsonschema
 
-    from service.testing import ServerProcess
+    from toothseg_service.testing import ServerProcess
 
     doc = json.loads(DEFAULT.read_text())
     schemas = doc["components"]["schemas"]

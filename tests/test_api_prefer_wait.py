@@ -13,8 +13,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.testing import ServerProcess, model_for_tests, upload, write_scan
-from service.waiting import MAX_WAIT_S, preferred_wait
+from toothseg_service.testing import ServerProcess, model_for_tests, upload, write_scan
+from toothseg_service.waiting import MAX_WAIT_S, preferred_wait
 
 #: the safety re-read of a waiting request, set far above every wait below: an answer that
 #: comes sooner than this was woken by the store's notification
@@ -205,7 +205,7 @@ def test_scale_out_wait_is_woken_by_a_celery_worker_through_redis(tmp_path: Path
 
     from services import redis_or_skip
 
-    from service.testing import CeleryWorkerProcess
+    from toothseg_service.testing import CeleryWorkerProcess
 
     db = 11
     r = redis_or_skip(db)

@@ -8,7 +8,7 @@ import schemathesis
 from hypothesis import HealthCheck, given, settings
 from schemathesis.checks import not_a_server_error
 
-from service.testing import ServerProcess, model_for_tests
+from toothseg_service.testing import ServerProcess, model_for_tests
 
 
 @pytest.fixture(scope="module")

@@ -37,7 +37,7 @@ def test_toothseg_has_no_web_or_queue_imports():
 
 def test_import_toothseg_pulls_no_torch_or_server():
     code = (
-        "import sys, toothseg, toothseg.pipeline, toothseg.cli, toothseg.inference;"
+        "import sys, toothseg, toothseg.auto.pipeline, toothseg.cli, toothseg.auto.inference;"
         "bad=[m for m in ('torch','fastapi','celery','service','worker') if m in sys.modules];"
         "print(','.join(bad))"
     )

@@ -1,4 +1,4 @@
-"""Tests of toothseg.backproject."""
+"""Tests of toothseg.auto.backproject."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from meshes import grid_faces
 
-from toothseg.backproject import image_to_faces, image_to_vertices, propagate_over_mesh
+from toothseg.auto.backproject import image_to_faces, image_to_vertices, propagate_over_mesh
 from toothseg.errors import ToothSegError
 
 

@@ -17,8 +17,8 @@ from toothseg.errors import (
     UnitMismatchError,
     UnsupportedFormatError,
 )
-from toothseg.mesh_io import load_mesh
-from toothseg.repair import repair_topology, validate_scan
+from toothseg.geometry.repair import repair_topology, validate_scan
+from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh
 
 

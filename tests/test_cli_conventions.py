@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from toothseg.pipeline import STAGES
+from toothseg.auto.pipeline import STAGES
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "lower_jaw.ply"

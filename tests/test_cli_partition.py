@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from test_api_meshes import gap_point
 
-from service.testing import write_scan
-from toothseg.synthetic import SyntheticJaw, make_jaw
+from toothseg.eval.synthetic import SyntheticJaw, make_jaw
+from toothseg_service.testing import write_scan
 
 ROOT = Path(__file__).resolve().parents[1]
 N_FACES, SEED = 8000, 4

@@ -16,7 +16,6 @@ import httpx
 import numpy as np
 import pytest
 
-from service.testing import ServerProcess, free_port, model_for_tests, upload, write_scan
 from toothseg.client import (
     AsyncClient,
     Client,
@@ -25,6 +24,7 @@ from toothseg.client import (
     ServiceError,
     ServiceUnavailableError,
 )
+from toothseg_service.testing import ServerProcess, free_port, model_for_tests, upload, write_scan
 
 
 @pytest.fixture(scope="module")
@@ -56,8 +56,8 @@ def _n_jobs(url: str) -> int:
 
 def test_segment_returns_the_in_process_segmentation(server: ServerProcess, scan: Path, model: Path) -> None:
     import toothseg
+    from toothseg.auto.pipeline import load_model
     from toothseg.config import PipelineSettings
-    from toothseg.pipeline import load_model
 
     with Client(server.url) as ts:
         seg = ts.segment(scan, jaw="lower")

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 
 from toothseg.ct.phantom import ALL_FDI, make_phantom
-from toothseg.ct.volume_io import Volume, write_dicom_series, write_nifti
+from toothseg.io.volume import Volume, write_dicom_series, write_nifti
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:

@@ -9,14 +9,6 @@ import numpy as np
 import pytest
 
 from toothseg.ct.pipeline import CTSettings, reconstruct
-from toothseg.ct.volume_io import (
-    Volume,
-    load_volume,
-    read_dicom_series,
-    write_dicom_series,
-    write_nifti,
-    write_nrrd,
-)
 from toothseg.errors import (
     ArchiveError,
     NoTeethError,
@@ -25,6 +17,14 @@ from toothseg.errors import (
     VolumeSeriesError,
     VolumeSlicesError,
     VolumeTooLargeError,
+)
+from toothseg.io.volume import (
+    Volume,
+    load_volume,
+    read_dicom_series,
+    write_dicom_series,
+    write_nifti,
+    write_nrrd,
 )
 
 

@@ -14,7 +14,7 @@ from toothseg.ct.evaluate import score_phantom
 from toothseg.ct.phantom import ALL_FDI, make_phantom, rotation
 from toothseg.ct.pipeline import CTSettings, reconstruct
 from toothseg.ct.surface import mesh_checks, self_intersections
-from toothseg.ct.volume_io import load_volume, write_dicom_series, write_nifti
+from toothseg.io.volume import load_volume, write_dicom_series, write_nifti
 
 # the anterior sextants of both jaws: 12 teeth, small enough for a fast test
 ANTERIOR_ONLY = tuple(c for c in ALL_FDI if c % 10 >= 4)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from toothseg.curvature import boundary_vertex_mask, cotangent_laplacian, mean_curvature
 from toothseg.errors import InvalidMeshError
+from toothseg.geometry.curvature import boundary_vertex_mask, cotangent_laplacian, mean_curvature
 
 
 def _cylinder(r: float, n_around: int = 96, n_along: int = 60, length: float = 20.0):
@@ -96,7 +96,7 @@ def test_bad_input() -> None:
 
 
 def test_edge_topology_matches_a_unique_reference() -> None:
-    from toothseg.curvature import edge_topology
+    from toothseg.geometry.curvature import edge_topology
 
     s = trimesh.creation.icosphere(subdivisions=3)
     rng = np.random.default_rng(0)

@@ -22,7 +22,7 @@ import pytest
 import yaml
 from services import redis_or_skip
 
-from service.testing import base_env, model_for_tests
+from toothseg_service.testing import base_env, model_for_tests
 
 pytestmark = pytest.mark.redis
 
@@ -101,7 +101,7 @@ def worker(tmp_path_factory: pytest.TempPathFactory):
     full = base_env(env)
     full["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{full.get('PATH', '')}"
     command = [str(c) for c in svc["command"]]
-    assert command[:4] == ["celery", "-A", "worker", "worker"]
+    assert command[:4] == ["celery", "-A", "toothseg_worker", "worker"]
     log = open(d / "worker.log", "ab")  # noqa: SIM115
     proc = subprocess.Popen(command, env=full, stdout=log, stderr=subprocess.STDOUT, cwd=d,
                             start_new_session=True)
@@ -165,6 +165,6 @@ def test_healthcheck_fails_for_another_host_and_in_exec_form(worker):
     rc, _, out = _run_test(hc["test"], worker["env"], f"not-{host}", timeout)
     assert rc != 0, out
     # and the old exec form never passes: "celery@$HOSTNAME" reaches celery unexpanded
-    old = ["CMD", "celery", "-A", "worker", "inspect", "ping", "--timeout", "5", "-d", "celery@$$HOSTNAME"]
+    old = ["CMD", "celery", "-A", "toothseg_worker", "inspect", "ping", "--timeout", "5", "-d", "celery@$$HOSTNAME"]
     rc, _, out = _run_test(old, worker["env"], host, timeout)
     assert rc != 0, out

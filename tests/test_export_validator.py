@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from toothseg.export import linear_to_srgb, srgb_to_linear, to_glb_bytes, vertex_normals
-from toothseg.fdi import fdi_color
-from toothseg.mesh_io import load_mesh
+from toothseg.auto.fdi import fdi_color
+from toothseg.io.export import linear_to_srgb, srgb_to_linear, to_glb_bytes, vertex_normals
+from toothseg.io.mesh_io import load_mesh
 from toothseg.segmentation import Segmentation
 from toothseg.types import Mesh
 

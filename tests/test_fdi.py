@@ -1,4 +1,4 @@
-"""Tests of FDI numbering and jaw detection (toothseg.fdi)."""
+"""Tests of FDI numbering and jaw detection (toothseg.auto.fdi)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from toothseg.errors import InvalidMeshError
-from toothseg.fdi import (
+from toothseg.auto.fdi import (
     PALATE_THRESHOLD,
     assign_fdi,
     assign_fdi_details,
@@ -20,7 +19,8 @@ from toothseg.fdi import (
     palate_coverage,
     valid_fdi_codes,
 )
-from toothseg.synthetic import SyntheticJaw, make_jaw
+from toothseg.errors import InvalidMeshError
+from toothseg.eval.synthetic import SyntheticJaw, make_jaw
 
 
 def _truth(jaw: SyntheticJaw) -> dict[int, int]:

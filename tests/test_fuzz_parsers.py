@@ -5,9 +5,9 @@ Each example takes a valid seed file (STL binary/ASCII, PLY binary/ASCII/polygon
 GLB) and applies a few mutations that hit structure: byte flips, truncation, insertions,
 deletions, duplicated spans and numbers in the text replaced by extreme ones.  Properties:
 
-- ``toothseg.mesh_io.load_mesh`` returns a mesh or raises a ``ToothSegError`` (never anything
+- ``toothseg.io.mesh_io.load_mesh`` returns a mesh or raises a ``ToothSegError`` (never anything
   else, never a hang);
-- the upload check ``service.sniff.inspect_upload`` returns a summary or raises a 4xx
+- the upload check ``toothseg_service.sniff.inspect_upload`` returns a summary or raises a 4xx
   problem, and never counts fewer triangles than the parser then produces (else the
   ``max_faces`` limit could be fooled).
 """
@@ -21,12 +21,12 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from toothseg_jobs.problems import ProblemError
 
-from service.problems import ProblemError
-from service.sniff import inspect_upload
-from service.testing import fuzz_seeds
 from toothseg.errors import ToothSegError
-from toothseg.mesh_io import load_mesh
+from toothseg.io.mesh_io import load_mesh
+from toothseg_service.sniff import inspect_upload
+from toothseg_service.testing import fuzz_seeds
 
 SEEDS = fuzz_seeds()
 MAX_FACES = 100_000

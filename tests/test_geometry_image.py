@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import Delaunay
 
-from toothseg.geometry_image import build_geometry_image, encode_curvature, rasterize
+from toothseg.auto.geometry_image import build_geometry_image, encode_curvature, rasterize
 
 
 def _centres(shape, aspect):

@@ -14,8 +14,8 @@ import sys
 import httpx
 import pytest
 
-from service.testing import ServerProcess, model_for_tests, poll, upload, write_scan
-from toothseg.export import patient_id
+from toothseg.io.export import patient_id
+from toothseg_service.testing import ServerProcess, model_for_tests, poll, upload, write_scan
 
 
 def test_patient_id_is_the_file_stem():
@@ -55,7 +55,7 @@ def test_api_and_cli_write_the_same_id_patient(setup):
         # the same scan as VTP goes through the API too, with the same labels and id_patient
         from test_mesh_io_vtp import _ascii_vtp
 
-        from toothseg.mesh_io import load_mesh
+        from toothseg.io.mesh_io import load_mesh
 
         mesh = load_mesh(scan)
         vtp = d / "p042_lower.vtp"

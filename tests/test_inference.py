@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from toothseg.errors import ModelError
-from toothseg.inference import (
+from toothseg.auto.inference import (
     OnnxSegmenter,
     mask_to_instances,
     oracle_instances,
     remove_small_islands,
     shrink_instances,
 )
+from toothseg.errors import ModelError
 
 onnx = pytest.importorskip("onnx")
 
@@ -138,7 +138,7 @@ def test_checksum_mismatch(tmp_path):
 
 
 def test_islands_measured_by_surface_area():
-    from toothseg.inference import pixel_areas
+    from toothseg.auto.inference import pixel_areas
 
     # two faces: face 0 is tiny on the surface but covers many pixels, face 1 the reverse
     v = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [10, 0, 0], [20, 0, 0], [10, 10, 0]], float)

@@ -1,4 +1,4 @@
-"""Round trips of every supported format through :func:`toothseg.mesh_io.load_mesh`."""
+"""Round trips of every supported format through :func:`toothseg.io.mesh_io.load_mesh`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from toothseg.mesh_io import SUPPORTED_FORMATS, load_mesh, sniff_format
+from toothseg.io.mesh_io import SUPPORTED_FORMATS, load_mesh, sniff_format
 
 # a small mesh with an unreferenced vertex (4), a degenerate face and a duplicate face
 V = np.array(

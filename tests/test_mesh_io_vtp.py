@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from toothseg.errors import MeshFormatError, ToothSegError, UnsupportedFormatError
-from toothseg.mesh_io import SUPPORTED_FORMATS, load_mesh, sniff_format
+from toothseg.io.mesh_io import SUPPORTED_FORMATS, load_mesh, sniff_format
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data" / "vtp"

@@ -1,4 +1,4 @@
-"""Tests of toothseg.metrics against analytic truth."""
+"""Tests of toothseg.eval.metrics against analytic truth."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from meshes import grid_faces
 
 from toothseg.errors import ToothSegError
-from toothseg.metrics import (
+from toothseg.eval.metrics import (
     area_accuracy,
     cut_edges,
     dcd,

@@ -12,7 +12,7 @@ def test_every_package_folder_is_listed():
     cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     listed = set(cfg["packages"])
     found = set()
-    for top in ("toothseg", "service", "worker"):
+    for top in ("toothseg", "toothseg_jobs", "toothseg_service", "toothseg_worker"):
         for init in (ROOT / top).rglob("__init__.py"):
             found.add(".".join(init.parent.relative_to(ROOT).parts))
     assert found <= listed, sorted(found - listed)
@@ -38,7 +38,7 @@ def test_wheel_ships_the_openapi_document(tmp_path):
     src.mkdir()
     for name in ("pyproject.toml", "README.md"):
         shutil.copy(ROOT / name, src / name)
-    for folder in ("toothseg", "service", "worker", "models", "openapi"):
+    for folder in ("toothseg", "toothseg_jobs", "toothseg_service", "toothseg_worker", "models", "openapi"):
         shutil.copytree(ROOT / folder, src / folder, ignore=shutil.ignore_patterns("__pycache__"))
     out = tmp_path / "dist"
     proc = subprocess.run(

@@ -9,8 +9,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import Delaunay
 
+from toothseg.auto.parameterize import (
+    boundary_loop,
+    count_flipped,
+    harmonic_rectangle,
+    signed_areas,
+)
 from toothseg.errors import NotAJawError
-from toothseg.parameterize import boundary_loop, count_flipped, harmonic_rectangle, signed_areas
 
 
 def _grid(nx: int, ny: int, w: float, h: float):

@@ -8,22 +8,22 @@ import numpy as np
 import pytest
 
 from tests.meshes import grid_faces
-from toothseg.click_simulation import arch_neighbours, simulated_clicks
 from toothseg.errors import ClickError, PartitionError, ToothSegError
-from toothseg.harmonic_field import (
+from toothseg.eval.click_simulation import arch_neighbours, simulated_clicks
+from toothseg.eval.synthetic import make_jaw
+from toothseg.interactive.field import (
     cluster_mesh,
     concave_vertices,
     damped_laplacian,
     solve_local_field,
 )
-from toothseg.lingual import planar_nurbs
-from toothseg.partition import (
+from toothseg.interactive.lingual import planar_nurbs
+from toothseg.interactive.partition import (
     PartitionContext,
     merge_labels,
     partition_tooth,
     prepare_partition,
 )
-from toothseg.synthetic import make_jaw
 
 
 def _groove(n: int = 20) -> tuple[np.ndarray, np.ndarray]:
@@ -212,7 +212,7 @@ def test_merge_labels() -> None:
 
 
 def test_partition_on_a_real_scan(iosseg_dir) -> None:
-    from toothseg.mesh_io import load_mesh
+    from toothseg.io.mesh_io import load_mesh
 
     mesh = load_mesh(iosseg_dir / "007_L.ply")
     lab = np.asarray(json.loads((iosseg_dir / "007_L.json").read_text())["labels"])

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from toothseg.metrics import area_accuracy
-from toothseg.pipeline import prepare_scan, segment
-from toothseg.synthetic import make_jaw
+from toothseg.auto.pipeline import prepare_scan, segment
+from toothseg.eval.metrics import area_accuracy
+from toothseg.eval.synthetic import make_jaw
 from toothseg.types import Mesh
 
 
@@ -88,7 +88,7 @@ def test_json_round_trip(seg):
 
 @pytest.mark.real_data
 def test_oracle_on_real_scans(iosseg_dir):
-    from toothseg.mesh_io import load_mesh
+    from toothseg.io.mesh_io import load_mesh
 
     accs = []
     for name in ("007_U", "010_L", "020_U"):

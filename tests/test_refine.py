@@ -1,4 +1,4 @@
-"""Tests of toothseg.refine on analytic surfaces."""
+"""Tests of toothseg.auto.refine on analytic surfaces."""
 
 from __future__ import annotations
 
@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 from meshes import grid_faces
 
-from toothseg.curvature import mean_curvature
-from toothseg.errors import ToothSegError
-from toothseg.refine import (
+from toothseg.auto.refine import (
     dual_graph,
     mesh_edges,
     refine,
     refine_faces,
     vertex_labels_from_face_labels,
 )
+from toothseg.errors import ToothSegError
+from toothseg.geometry.curvature import mean_curvature
 
 
 def bump_grid(
@@ -216,7 +216,7 @@ def test_face_cut_is_exact_where_the_vertex_cut_is_not() -> None:
     H = mean_curvature(v, f)
     pre_f = shrink_faces(v, f, BOX, 1.0)
     pre_v = vertex_labels_from_face_labels(f, pre_f, len(v))
-    from toothseg.metrics import face_labels_from_vertex_labels
+    from toothseg.eval.metrics import face_labels_from_vertex_labels
 
     by_vertices = face_labels_from_vertex_labels(f, refine(v, f, pre_v, H, band_mm=3.5))
     by_faces = refine_faces(v, f, pre_v, H, band_mm=3.5, on="vertices")
@@ -325,7 +325,7 @@ def test_refine_faces_bad_inputs_raise() -> None:
 
 
 def test_merge_fragments_joins_slivers_and_caps_tooth_count() -> None:
-    from toothseg.refine import merge_fragments
+    from toothseg.auto.refine import merge_fragments
 
     # a strip of 40 unit squares (80 faces) in a row: teeth of 4 squares each,
     # tooth 4 split into a big part and a one-square sliver with its own id
@@ -348,7 +348,7 @@ def test_merge_fragments_joins_slivers_and_caps_tooth_count() -> None:
 
 
 def test_crease_curvature_widens_concavity_only_on_fine_meshes() -> None:
-    from toothseg.refine import crease_curvature
+    from toothseg.auto.refine import crease_curvature
 
     def grid(step: float):
         n = 21
@@ -373,7 +373,7 @@ def test_crease_curvature_widens_concavity_only_on_fine_meshes() -> None:
 
 def test_both_max_flow_backends_cut_the_same(monkeypatch: pytest.MonkeyPatch) -> None:
     """PyMaxflow (Boykov-Kolmogorov) when installed, scipy's Dinic otherwise: same minimum cut."""
-    from toothseg.refine import _min_cut_source_side, _pymaxflow
+    from toothseg.auto.refine import _min_cut_source_side, _pymaxflow
 
     rng = np.random.default_rng(0)
     side = 60

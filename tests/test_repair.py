@@ -7,8 +7,7 @@ import pytest
 import trimesh
 
 from toothseg.errors import InvalidMeshError
-from toothseg.mesh_io import load_mesh
-from toothseg.repair import (
+from toothseg.geometry.repair import (
     edge_topology,
     face_labels_from_vertices,
     propagate_labels,
@@ -16,6 +15,7 @@ from toothseg.repair import (
     topology_summary,
     validate_scan,
 )
+from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh, WorkMesh
 
 DISK = {"components": 1, "non_manifold_edges": 0, "non_manifold_vertices": 0, "boundary_loops": 1, "euler": 1}

@@ -1,4 +1,4 @@
-"""Resolution and noise invariance (the proxy path of :mod:`toothseg.proxy`).
+"""Resolution and noise invariance (the proxy path of :mod:`toothseg.auto.proxy`).
 
 Analytic truth where there is one (a sphere's curvature), the synthetic jaws' exact
 labels elsewhere, and the shipped model end to end: the same jaw must give the same
@@ -12,15 +12,15 @@ import pytest
 import trimesh
 
 from tests.conftest import ROOT
-from toothseg import proxy as px
-from toothseg.curvature import mean_curvature
-from toothseg.inference import default_model_path
-from toothseg.mesh_io import load_mesh
-from toothseg.metrics import area_accuracy, face_areas
-from toothseg.pipeline import load_model, segment
-from toothseg.synthetic import make_jaw
+from toothseg.auto import proxy as px
+from toothseg.auto.inference import default_model_path
+from toothseg.auto.pipeline import load_model, segment
+from toothseg.eval.metrics import area_accuracy, face_areas
+from toothseg.eval.synthetic import make_jaw
+from toothseg.eval.variants import add_noise, make_variant, subdivide_labelled
+from toothseg.geometry.curvature import mean_curvature
+from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh
-from toothseg.variants import add_noise, make_variant, subdivide_labelled
 
 EXAMPLES = ROOT / "examples"
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from service.settings import ServiceSettings
+from toothseg_jobs.settings import ServiceSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKERFILE = ROOT / "docker" / "Dockerfile"
@@ -55,7 +55,7 @@ def test_compose_services_and_healthchecks() -> None:
         hc = services[name].get("healthcheck")
         assert hc and hc.get("test"), f"{name} has no healthcheck"
     assert "/readyz" in " ".join(services["api"]["healthcheck"]["test"])
-    assert services["worker"]["command"][:4] == ["celery", "-A", "worker", "worker"]
+    assert services["worker"]["command"][:4] == ["celery", "-A", "toothseg_worker", "worker"]
     assert services["api"]["depends_on"]["redis"]["condition"] == "service_healthy"
     # API and workers share the storage volume
     vol_api = {v.split(":")[0] for v in services["api"]["volumes"]}

@@ -15,9 +15,15 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.settings import hash_api_key
-from service.testing import CallbackSink, ServerProcess, model_for_tests, upload, write_scan
-from worker.callbacks import verify
+from toothseg_jobs.settings import hash_api_key
+from toothseg_service.testing import (
+    CallbackSink,
+    ServerProcess,
+    model_for_tests,
+    upload,
+    write_scan,
+)
+from toothseg_worker.callbacks import verify
 
 KEY_A, KEY_B, KEY_ADMIN = "tenant-a-key-0123456789", "tenant-b-key-0123456789", "ops-admin-key-0123456789"
 SECRET = "hardening-callback-secret"

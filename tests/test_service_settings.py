@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
-from service.auth import main as auth_main
-from service.settings import ServiceSettings, hash_api_key
 from toothseg.config import PipelineSettings
+from toothseg_jobs.settings import ServiceSettings, hash_api_key
+from toothseg_service.auth import main as auth_main
 
 
 def test_subclasses_pipeline_settings(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:

@@ -8,7 +8,7 @@ import uuid
 
 import pytest
 
-from service.store import STATES, JobStore, new_job_id, open_store
+from toothseg_jobs.store import STATES, JobStore, new_job_id, open_store
 
 
 @pytest.fixture(params=["sqlite", "redis"])
@@ -126,7 +126,7 @@ def test_idempotency_and_workers_and_stats(store: JobStore) -> None:
 
 def test_queue_admission_is_atomic(store: JobStore) -> None:
     """Item 6: 20 concurrent creates against a limit of 5 admit exactly 5 (one atomic step)."""
-    from service.store import QueueFull
+    from toothseg_jobs.store import QueueFull
 
     admitted, refused = [], []
     lock = threading.Lock()

@@ -1,4 +1,4 @@
-"""Tests of the synthetic jaw generator (toothseg.synthetic)."""
+"""Tests of the synthetic jaw generator (toothseg.eval.synthetic)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import trimesh
 from scipy.sparse.csgraph import connected_components
 
 from toothseg.errors import ToothSegError
-from toothseg.synthetic import SyntheticJaw, make_jaw, to_teeth3ds, vertex_labels_from_faces
+from toothseg.eval.synthetic import SyntheticJaw, make_jaw, to_teeth3ds, vertex_labels_from_faces
 
 
 def _cot_mean_curvature(v: np.ndarray, f: np.ndarray) -> np.ndarray:

@@ -27,7 +27,7 @@ from toothseg.training.pixel_metrics import instance_scores, pixel_accuracy
 
 @pytest.fixture(scope="module")
 def jaw():
-    from toothseg.synthetic import make_jaw
+    from toothseg.eval.synthetic import make_jaw
 
     return make_jaw(jaw="lower", n_faces=12000, missing=(36,), seed=3)
 
@@ -129,7 +129,7 @@ def test_pixel_fdi_through_face_map() -> None:
 
 # ------------------------------------------------------------------ through prepare_scan
 def test_build_cache_through_prepare_scan(tmp_path, jaw) -> None:
-    pytest.importorskip("toothseg.geometry_image")
+    pytest.importorskip("toothseg.auto.geometry_image")
     _write_scan(tmp_path / "data", "001_L", jaw)
     cdir = tmp_path / "cache"
     (path,) = build_cache(tmp_path / "data", cdir)

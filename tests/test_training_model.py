@@ -10,7 +10,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
-from toothseg.decode import check_metadata, decode_logits, decode_probs, remove_small  # noqa: E402
+from toothseg.auto.decode import check_metadata, decode_logits, decode_probs, remove_small  # noqa: E402
 from toothseg.errors import ModelError  # noqa: E402
 from toothseg.training.augment import AugmentConfig, augment_batch, sampling_grid  # noqa: E402
 from toothseg.training.export import export_onnx, read_metadata  # noqa: E402

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import toothseg_models
 
-from toothseg.decode import check_metadata
+from toothseg.auto.decode import check_metadata
 
 pytestmark = pytest.mark.skipif(
     not toothseg_models.MODEL_PATH.is_file(), reason="no shipped model in models/"
@@ -33,9 +33,9 @@ def test_model_file_size_and_metadata() -> None:
 def test_shipped_model_separates_teeth_of_a_synthetic_jaw() -> None:
     import onnxruntime as ort
 
-    from toothseg.decode import decode_logits
-    from toothseg.pipeline import prepare_scan
-    from toothseg.synthetic import make_jaw
+    from toothseg.auto.decode import decode_logits
+    from toothseg.auto.pipeline import prepare_scan
+    from toothseg.eval.synthetic import make_jaw
     from toothseg.training.dataset import TargetConfig, make_targets, pixel_fdi
     from toothseg.training.pixel_metrics import instance_scores
 

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from toothseg.curvature import mean_curvature
-from toothseg.geometry_image import build_geometry_image
-from toothseg.parameterize import harmonic_rectangle
-from toothseg.synthetic import make_jaw
-from toothseg.trim import is_disk, occlusal_axis, trim_to_arch
+from toothseg.auto.geometry_image import build_geometry_image
+from toothseg.auto.parameterize import harmonic_rectangle
+from toothseg.auto.trim import is_disk, occlusal_axis, trim_to_arch
+from toothseg.eval.synthetic import make_jaw
+from toothseg.geometry.curvature import mean_curvature
 from toothseg.types import Mesh, WorkMesh
 
 
@@ -89,8 +89,8 @@ def _fdi_key(fdi: int) -> int:
 @pytest.mark.real_data
 @pytest.mark.parametrize("name", SUBSET)
 def test_real_scan_row_of_teeth(iosseg_dir: Path, name: str) -> None:
-    repair = pytest.importorskip("toothseg.repair")
-    from toothseg.mesh_io import load_mesh
+    repair = pytest.importorskip("toothseg.geometry.repair")
+    from toothseg.io.mesh_io import load_mesh
 
     mesh: Mesh = load_mesh(iosseg_dir / f"{name}.ply")
     labels = np.asarray(json.loads((iosseg_dir / f"{name}.json").read_text())["labels"])

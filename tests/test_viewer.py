@@ -21,13 +21,13 @@ import httpx
 import numpy as np
 import pytest
 
-from service.testing import ServerProcess, model_for_tests, poll, upload, write_scan
-from toothseg.click_simulation import interproximal_point
-from toothseg.fdi import fdi_color
-from toothseg.synthetic import SyntheticJaw, make_jaw
+from toothseg.auto.fdi import fdi_color
+from toothseg.eval.click_simulation import interproximal_point
+from toothseg.eval.synthetic import SyntheticJaw, make_jaw
+from toothseg_service.testing import ServerProcess, model_for_tests, poll, upload, write_scan
 
 ROOT = Path(__file__).resolve().parents[1]
-VENDOR = ROOT / "service" / "viewer" / "vendor"
+VENDOR = ROOT / "toothseg_service" / "viewer" / "vendor"
 TOOL = ROOT / "tools" / "viewer"
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--use-angle=swiftshader", "--use-gl=angle", "--enable-unsafe-swiftshader",
@@ -179,7 +179,7 @@ def test_page_is_public_and_its_files_are_locked_down(server: ServerProcess) -> 
             nf = anon.get(f"/viewer/{bad}")
             assert nf.status_code == 404, bad
             assert nf.headers["content-type"].startswith("application/problem+json")
-        # the legend the page paints with is toothseg.fdi.fdi_color, for every code
+        # the legend the page paints with is toothseg.auto.fdi.fdi_color, for every code
         legend = anon.get("/viewer/legend.json").json()
         codes = [0] + [10 * q + p for q in (1, 2, 3, 4) for p in range(1, 9)]
         assert legend["colors"] == {str(c): list(fdi_color(c)) for c in codes}
@@ -362,7 +362,7 @@ def test_the_wheel_ships_the_page_and_its_vendored_files(tmp_path: Path) -> None
     import sys
     import zipfile
 
-    from service.routes.viewer import FILES
+    from toothseg_service.routes.viewer import FILES
 
     proc = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(tmp_path), str(ROOT)],
@@ -371,7 +371,7 @@ def test_the_wheel_ships_the_page_and_its_vendored_files(tmp_path: Path) -> None
     assert proc.returncode == 0, proc.stdout + proc.stderr
     (wheel,) = tmp_path.glob("toothseg-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
-    served = {f"service/viewer/{n}" for n in FILES}
-    assert {"service/viewer/index.html", "service/viewer/vendor/three.module.js"} <= served
+    served = {f"toothseg_service/viewer/{n}" for n in FILES}
+    assert {"toothseg_service/viewer/index.html", "toothseg_service/viewer/vendor/three.module.js"} <= served
     assert served <= names, sorted(served - names)
-    assert "service/viewer/vendor/LICENSE-three.txt" in names and "service/routes/viewer.py" in names
+    assert "toothseg_service/viewer/vendor/LICENSE-three.txt" in names and "toothseg_service/routes/viewer.py" in names

@@ -1,5 +1,5 @@
 """Scale-out mode end to end: the API (no embedded pool) + the real Redis on 127.0.0.1:6379
-+ real `celery -A worker worker` processes.  Includes SIGKILL of a worker mid-job."""
++ real `celery -A toothseg_worker worker` processes.  Includes SIGKILL of a worker mid-job."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import httpx
 import pytest
 from services import redis_or_skip
 
-from service.testing import (
+from toothseg_service.testing import (
     CeleryWorkerProcess,
     ServerProcess,
     model_for_tests,
@@ -146,8 +146,8 @@ def test_api_reaps_and_calls_back_when_no_worker_is_alive(tmp_path) -> None:
     left, and the API's own reaper fails the job (worker-lost, TOOTHSEG_MAX_ATTEMPTS=1) instead of
     leaving it running; its callback, and that of a job canceled while queued, are sent by the
     API's callback pump, exactly once each."""
-    from service.testing import CallbackSink
-    from worker.callbacks import verify
+    from toothseg_service.testing import CallbackSink
+    from toothseg_worker.callbacks import verify
 
     r = redis_or_skip(REDIS_DB)
     secret = "celery-callback-secret-0123"

@@ -16,15 +16,15 @@ if TYPE_CHECKING:
 
 
 def segment(*args: Any, **kwargs: Any) -> Segmentation:
-    """Segment one scan; see :func:`toothseg.pipeline.segment`."""
-    from toothseg.pipeline import segment as _segment
+    """Segment one scan; see :func:`toothseg.auto.pipeline.segment`."""
+    from toothseg.auto.pipeline import segment as _segment
 
     return _segment(*args, **kwargs)
 
 
 def load_mesh(*args: Any, **kwargs: Any) -> Any:
-    """Load a mesh file; see :func:`toothseg.mesh_io.load_mesh`."""
-    from toothseg.mesh_io import load_mesh as _load
+    """Load a mesh file; see :func:`toothseg.io.mesh_io.load_mesh`."""
+    from toothseg.io.mesh_io import load_mesh as _load
 
     return _load(*args, **kwargs)
 

@@ -115,7 +115,7 @@ def _check_output(out: Path | None) -> None:
 
 def _read_stdin_scan(file_type: str | None) -> bytes:
     """The scan piped into standard input (``segment -``)."""
-    from toothseg.mesh_io import SUPPORTED_FORMATS
+    from toothseg.io.mesh_io import SUPPORTED_FORMATS
 
     if not file_type:
         raise ToothSegError(
@@ -155,9 +155,9 @@ def _find_mesh_beside(label_path: Path) -> Path:
 def cmd_segment(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from toothseg.auto.pipeline import segment
     from toothseg.config import PipelineSettings
-    from toothseg.export import patient_id, to_glb_bytes, to_json_bytes
-    from toothseg.pipeline import segment
+    from toothseg.io.export import patient_id, to_glb_bytes, to_json_bytes
 
     settings = PipelineSettings()
     overrides = {}
@@ -212,8 +212,8 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from toothseg.mesh_io import load_mesh
-    from toothseg.metrics import evaluate_labels
+    from toothseg.eval.metrics import evaluate_labels
+    from toothseg.io.mesh_io import load_mesh
 
     truth_p, pred_p = Path(args.truth), Path(args.pred)
     truth, pred = _load_labels(truth_p), _load_labels(pred_p)
@@ -279,9 +279,9 @@ def _parse_point(text: str) -> list[float]:
 
 def cmd_partition(args: argparse.Namespace) -> int:
     from toothseg.errors import ModelError
-    from toothseg.mesh_io import load_mesh
-    from toothseg.partition import partition_tooth
-    from toothseg.partition_context import prepare_partition
+    from toothseg.interactive.context import prepare_partition
+    from toothseg.interactive.partition import partition_tooth
+    from toothseg.io.mesh_io import load_mesh
 
     given = args.points or []
     if len(given) != 2:
@@ -297,7 +297,7 @@ def cmd_partition(args: argparse.Namespace) -> int:
     mesh = load_mesh(Path(args.scan))
     auto_labels, jaw = None, None
     if not args.no_auto:
-        from toothseg.pipeline import load_model, segment
+        from toothseg.auto.pipeline import load_model, segment
 
         try:
             model = load_model(args.model)
@@ -349,7 +349,7 @@ def cmd_serve(rest: Sequence[str]) -> int:
 
 
 def _formats() -> tuple[str, ...]:
-    from toothseg.mesh_io import SUPPORTED_FORMATS
+    from toothseg.io.mesh_io import SUPPORTED_FORMATS
 
     return SUPPORTED_FORMATS
 
@@ -371,7 +371,7 @@ def cmd_ct(args: argparse.Namespace) -> int:
 
 
 def add_ct_parser(sub: argparse._SubParsersAction) -> None:
-    from toothseg.ct.volume_io import MAX_VOXELS
+    from toothseg.io.volume import MAX_VOXELS
 
     c = sub.add_parser("ct", help="CT/CBCT volume -> one closed mesh per tooth (GLB) and JSON",
                        description="Reconstruct every tooth (crown and root) of a CT volume as its "

@@ -269,7 +269,7 @@ def _wait_header(wait_s: float) -> dict[str, str]:
 
 
 def _load_mesh(data: bytes, filename: str) -> Any:
-    from toothseg.mesh_io import load_mesh
+    from toothseg.io.mesh_io import load_mesh
 
     ext = filename.rsplit(".", 1)[-1].lower() if "." in filename else None
     return load_mesh(data, file_type=ext)

@@ -12,7 +12,7 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from toothseg import proxy as _px
+from toothseg.auto import proxy as _px
 
 
 class PipelineSettings(BaseSettings):
@@ -47,7 +47,7 @@ class PipelineSettings(BaseSettings):
     proxy: bool = Field(
         default=True,
         description="Segment scans finer than the training scans on a decimated proxy at the "
-        "training scale, then cut the boundaries again at full resolution (toothseg.proxy).",
+        "training scale, then cut the boundaries again at full resolution (toothseg.auto.proxy).",
     )
     proxy_trigger_mm: float = Field(
         default=_px.PROXY_TRIGGER_MM, gt=0, description="Scans whose median edge is below this (mm) use the proxy."

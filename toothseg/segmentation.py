@@ -34,7 +34,7 @@ class Segmentation:
         How the harmonic map was made: sparse solver, weights, how the arch ends
         were found, flipped triangles, size of the working disk.
     scale : dict
-        The physical scales used (:class:`toothseg.proxy.ScaleInfo`): the input's
+        The physical scales used (:class:`toothseg.auto.proxy.ScaleInfo`): the input's
         median edge, whether the image came from a proxy and at what edge length, and
         the radius of the curvature of the full-resolution cut, all in mm.
     """
@@ -53,12 +53,12 @@ class Segmentation:
 
     def teeth(self) -> list[dict[str, Any]]:
         """Summary per tooth: FDI, vertex count, area, centroid, bounding box."""
-        from toothseg.export import teeth_summary
+        from toothseg.io.export import teeth_summary
 
         return teeth_summary(self)
 
     def to_dict(self) -> dict[str, Any]:
-        """The Teeth3DS-compatible JSON document (see :mod:`toothseg.export`)."""
-        from toothseg.export import to_json_dict
+        """The Teeth3DS-compatible JSON document (see :mod:`toothseg.io.export`)."""
+        from toothseg.io.export import to_json_dict
 
         return to_json_dict(self)

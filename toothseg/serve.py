@@ -38,7 +38,7 @@ def check_server_extra() -> None:
     import fastapi  # noqa: F401
     import uvicorn  # noqa: F401
 
-    import service.app  # noqa: F401
+    import toothseg_service.app  # noqa: F401
 
 
 def run_server(
@@ -53,9 +53,9 @@ def run_server(
     """Run uvicorn with the ToothSeg app until interrupted; arguments override ``TOOTHSEG_*``."""
     import logging
 
-    from service.app import create_app
-    from service.server import run
-    from service.settings import ServiceSettings
+    from toothseg_jobs.settings import ServiceSettings
+    from toothseg_service.app import create_app
+    from toothseg_service.server import run
 
     given = {"host": host, "port": port, "data_dir": data_dir, "workers": workers, "model_path": model}
     settings = ServiceSettings(**{k: v for k, v in {**given, **overrides}.items() if v is not None})
@@ -63,7 +63,7 @@ def run_server(
         level=getattr(logging, log_level.upper()), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
     app = create_app(settings)
-    run(app, settings, log_level)  # header/body timeouts, connection cap: service.server
+    run(app, settings, log_level)  # header/body timeouts, connection cap: toothseg_service.server
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -110,7 +110,7 @@ class ServiceSettings(PipelineSettings):
     auth_enabled: bool = Field(default=False, description="Require `Authorization: Bearer <key>`.")
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
-        description="sha256 hex digests of the accepted API keys (`python -m service.auth hash-key KEY`).",
+        description="sha256 hex digests of the accepted API keys (`python -m toothseg_service.auth hash-key KEY`).",
     )
     admin_api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
@@ -180,7 +180,7 @@ class ServiceSettings(PipelineSettings):
             if len(v) != 64 or any(c not in "0123456789abcdef" for c in v):
                 raise ValueError(
                     "api_keys must be sha256 hex digests of the keys, not the keys themselves "
-                    "(python -m service.auth hash-key KEY)"
+                    "(python -m toothseg_service.auth hash-key KEY)"
                 )
             out.append(v)
         return out

@@ -43,7 +43,7 @@ class Storage:
         return self.job_dir(job_id) / f"result.{fmt}"
 
     def partition_path(self, job_id: str) -> Path:
-        """The serialised :class:`~toothseg.partition_context.PartitionContext` of a mesh job."""
+        """The serialised :class:`~toothseg.interactive.context.PartitionContext` of a mesh job."""
         return self.job_dir(job_id) / "partition.npz"
 
     def labels_path(self, job_id: str) -> Path:

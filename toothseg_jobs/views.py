@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Any
 
-from service.store.base import Job
+from toothseg_jobs.store.base import Job
 
 _INTERNAL = {"owner", "idempotency_key", "scan_file", "payload_hash", "principal"}
 

@@ -1,4 +1,4 @@
-"""The FastAPI application: ``create_app(settings)``; uvicorn target ``service.app:create_app``
+"""The FastAPI application: ``create_app(settings)``; uvicorn target ``toothseg_service.app:create_app``
 (factory) for either mode."""
 
 from __future__ import annotations
@@ -14,17 +14,17 @@ from fastapi import FastAPI
 from starlette.middleware.gzip import GZipMiddleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.context import ServiceContext
-from service.dispatch import make_dispatcher
-from service.guard import RequestGuard
-from service.metrics import ServiceMetrics
-from service.problems import install_handlers
-from service.routes import health, jobs, meshes, metrics, viewer
-from service.settings import ServiceSettings
-from service.storage import Storage
-from service.store import open_store
-from service.sweeper import Sweeper
-from service.waiting import JobWaiters
+from toothseg_jobs.settings import ServiceSettings
+from toothseg_jobs.storage import Storage
+from toothseg_jobs.store import open_store
+from toothseg_service.context import ServiceContext
+from toothseg_service.dispatch import make_dispatcher
+from toothseg_service.guard import RequestGuard
+from toothseg_service.metrics import ServiceMetrics
+from toothseg_service.problems import install_handlers
+from toothseg_service.routes import health, jobs, meshes, metrics, viewer
+from toothseg_service.sweeper import Sweeper
+from toothseg_service.waiting import JobWaiters
 
 log = logging.getLogger("toothseg.service")
 
@@ -96,7 +96,7 @@ def create_app(settings: ServiceSettings | None = None, start_workers: bool = Tr
         waiters = app.state.job_waiters = JobWaiters(asyncio.get_running_loop(), settings.wait_recheck_s)
         unwatch = ctx.store.watch_terminal(waiters.notify)
         sweeper = Sweeper(ctx.store, ctx.storage, settings.sweep_interval_s)
-        from worker.maintenance import Maintenance
+        from toothseg_worker.maintenance import Maintenance
 
         # the API's own reaper (by heartbeat) and callback pump, in both modes: jobs of dead
         # workers never stay running, callbacks are sent even when no worker is alive
@@ -163,8 +163,9 @@ def finish_openapi(schema: dict[str, Any], bearer: bool) -> dict[str, Any]:
     - The named document schemas (``ResultDocument``, ``SavedLabels``) are in the components.
     - With ``bearer``, the ``/v1/`` operations require ``bearerAuth``.
     """
-    from service.problems import PROBLEM_MEDIA_TYPE, problem
-    from service.schemas import Problem, ResultDocument, SavedLabels, ValidationIssue
+    from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, problem
+
+    from toothseg_service.schemas import Problem, ResultDocument, SavedLabels, ValidationIssue
 
     components = schema.setdefault("components", {})
     schemas = components.setdefault("schemas", {})
@@ -222,5 +223,5 @@ def _finish_openapi(app: FastAPI, bearer: bool) -> None:
 
 
 def app_factory() -> FastAPI:
-    """``uvicorn --factory service.app:app_factory`` (settings from the environment)."""
+    """``uvicorn --factory toothseg_service.app:app_factory`` (settings from the environment)."""
     return create_app()

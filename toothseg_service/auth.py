@@ -2,10 +2,10 @@
 
 Hash a key for ``TOOTHSEG_API_KEYS`` (tenants) or ``TOOTHSEG_ADMIN_API_KEYS`` (ops)::
 
-    python -m service.auth hash-key 'my-secret-key'
+    python -m toothseg_service.auth hash-key 'my-secret-key'
     # or: python -c "import hashlib,sys; print(hashlib.sha256(sys.argv[1].encode()).hexdigest())" KEY
 
-Authentication runs in :class:`service.guard.RequestGuard`, before any byte of the body
+Authentication runs in :class:`toothseg_service.guard.RequestGuard`, before any byte of the body
 is read; the routes get the :class:`Principal` it found from ``request.scope["state"]``.
 """
 
@@ -19,9 +19,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from fastapi import Request
+from toothseg_jobs.problems import ProblemError
 
-from service.problems import ProblemError
-from service.settings import ServiceSettings, hash_api_key
+from toothseg_jobs.settings import ServiceSettings, hash_api_key
 
 #: the principal of every request while auth is off (one tenant, sees everything)
 ANONYMOUS = "anonymous"
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         key = secrets.token_urlsafe(32)
         print(f"key:    {key}\nsha256: {hash_api_key(key)}")
         return 0
-    print("usage: python -m service.auth hash-key KEY | new-key", file=sys.stderr)
+    print("usage: python -m toothseg_service.auth hash-key KEY | new-key", file=sys.stderr)
     return 2
 
 

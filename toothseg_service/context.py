@@ -7,11 +7,11 @@ from typing import Any
 
 from fastapi import Request
 
-from service.dispatch import Dispatcher
-from service.metrics import ServiceMetrics
-from service.settings import ServiceSettings
-from service.storage import Storage
-from service.store import JobStore
+from toothseg_jobs.settings import ServiceSettings
+from toothseg_jobs.storage import Storage
+from toothseg_jobs.store import JobStore
+from toothseg_service.dispatch import Dispatcher
+from toothseg_service.metrics import ServiceMetrics
 
 
 @dataclass

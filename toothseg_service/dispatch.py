@@ -5,8 +5,8 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from service.settings import ServiceSettings
-from service.store import JobStore
+from toothseg_jobs.settings import ServiceSettings
+from toothseg_jobs.store import JobStore
 
 log = logging.getLogger("toothseg.service.dispatch")
 
@@ -38,8 +38,8 @@ class EmbeddedDispatcher(Dispatcher):
     mode = "embedded"
 
     def __init__(self, settings: ServiceSettings, store: JobStore) -> None:
-        from service.store.sqlite import SQLiteJobStore
-        from worker.pool import EmbeddedPool
+        from toothseg_jobs.store.sqlite import SQLiteJobStore
+        from toothseg_worker.pool import EmbeddedPool
 
         if not isinstance(store, SQLiteJobStore):
             raise ValueError("the embedded mode needs the SQLite job store")
@@ -69,13 +69,13 @@ class CeleryDispatcher(Dispatcher):
     mode = "celery"
 
     def __init__(self, settings: ServiceSettings) -> None:
-        from worker.celery import make_celery
+        from toothseg_worker.celery import make_celery
 
         self.settings = settings
         self.app: Any = make_celery(settings)
 
     def submit(self, job_id: str) -> None:
-        from worker.celery import QUEUE, SEGMENT_TASK
+        from toothseg_worker.celery import QUEUE, SEGMENT_TASK
 
         self.app.send_task(SEGMENT_TASK, args=[job_id], queue=QUEUE, retry=True,
                            retry_policy={"max_retries": 2, "interval_start": 0.2})

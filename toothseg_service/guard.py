@@ -26,10 +26,10 @@ import time
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, ProblemError
 
-from service.auth import authenticate
-from service.problems import PROBLEM_MEDIA_TYPE, ProblemError
-from service.settings import ServiceSettings
+from toothseg_jobs.settings import ServiceSettings
+from toothseg_service.auth import authenticate
 
 _UPLOAD_ROUTES = {("POST", "/v1/jobs"), ("POST", "/v1/meshes")}
 _LABELS_RE = re.compile(r"^/v1/meshes/[^/]+/labels/?$")

@@ -14,7 +14,7 @@ from prometheus_client.core import (
 )
 from prometheus_client.registry import Collector
 
-from service.store import STATES, JobStore
+from toothseg_jobs.store import STATES, JobStore
 
 
 class StoreCollector(Collector):

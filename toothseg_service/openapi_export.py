@@ -1,4 +1,4 @@
-"""Write the app's OpenAPI document: ``python -m service.openapi_export [--check] [PATH]``."""
+"""Write the app's OpenAPI document: ``python -m toothseg_service.openapi_export [--check] [PATH]``."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ DEFAULT = Path(__file__).resolve().parents[1] / "openapi" / "openapi.json"
 
 
 def render() -> str:
-    from service.app import create_app
-    from service.settings import ServiceSettings
+    from toothseg_jobs.settings import ServiceSettings
+    from toothseg_service.app import create_app
 
     with tempfile.TemporaryDirectory() as tmp:
         # fixed settings: the document must not depend on the exporting machine's env
@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     text = render()
     if check:
         if not path.exists() or path.read_text() != text:
-            print(f"{path} is stale; run: python -m service.openapi_export", file=sys.stderr)
+            print(f"{path} is stale; run: python -m toothseg_service.openapi_export", file=sys.stderr)
             return 1
         print(f"{path} is up to date")
         return 0

@@ -12,7 +12,7 @@
   bad request line, over-long headers) gets an RFC 9457 400 instead of plain text.
 
 The body read timeout and the minimum upload rate are enforced per request by
-:class:`service.guard.RequestGuard`.
+:class:`toothseg_service.guard.RequestGuard`.
 """
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ import json
 from typing import Any
 
 import h11
+from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, problem
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
-from service.problems import PROBLEM_MEDIA_TYPE, problem
-from service.settings import ServiceSettings
+from toothseg_jobs.settings import ServiceSettings
 
 #: the largest request head (request line + headers) accepted, bytes
 MAX_HEADER_BYTES = 32 * 1024

@@ -5,7 +5,7 @@ the job with the same problem document the parser's error gives).  :func:`inspec
 reads the streamed file from disk and
 
 - sniffs the format from the content and refuses content that does not match the
-  extension (the same rule as :func:`toothseg.mesh_io.load_mesh`);
+  extension (the same rule as :func:`toothseg.io.mesh_io.load_mesh`);
 - counts the **triangles** the parser will produce, from the header where the format
   declares them exactly (binary STL, glTF accessors) and otherwise with a streaming scan
   that counts the corners of every polygon (OBJ ``f`` lines, OFF / PLY face lists), so a
@@ -27,8 +27,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-
-from service.problems import ProblemError
+from toothseg_jobs.problems import ProblemError
 
 #: read size of the streaming scans (bytes)
 CHUNK = 1 << 20
@@ -67,7 +66,7 @@ def too_many(name: str, n: int, max_faces: int, at_least: bool = False) -> Probl
 
 def _sniff(head: bytes, size: int) -> str | None:
     """The format of a file that starts with ``head`` and has ``size`` bytes (or None)."""
-    from toothseg.mesh_io import sniff_format
+    from toothseg.io.mesh_io import sniff_format
 
     if size >= 84 and size == 84 + 50 * struct.unpack_from("<I", head, 80)[0]:
         return "stl"
@@ -82,7 +81,7 @@ def inspect_upload(path: str | Path, ext: str, name: str, max_faces: int) -> dic
     path : str or Path
         The streamed upload.
     ext : str
-        Its format from the file name (one of ``toothseg.mesh_io.SUPPORTED_FORMATS``).
+        Its format from the file name (one of ``toothseg.io.mesh_io.SUPPORTED_FORMATS``).
     name : str
         The user's file name, used in every message.
     max_faces : int
@@ -150,7 +149,7 @@ def _stl(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tu
 
 
 def _encoding(fh: IO[bytes]) -> str:
-    """The codec :func:`toothseg.mesh_io.load_mesh` decodes a text file with: UTF-8 if the whole
+    """The codec :func:`toothseg.io.mesh_io.load_mesh` decodes a text file with: UTF-8 if the whole
     file is valid UTF-8, else Latin-1 (checked in one streaming pass)."""
     import codecs
 

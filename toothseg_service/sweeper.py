@@ -6,8 +6,8 @@ import logging
 import threading
 import time
 
-from service.storage import Storage
-from service.store import JobStore
+from toothseg_jobs.storage import Storage
+from toothseg_jobs.store import JobStore
 
 log = logging.getLogger("toothseg.service.sweeper")
 

@@ -2,7 +2,7 @@
 
 Nothing here is mocked: :class:`ServerProcess` runs ``python -m toothseg.serve`` (uvicorn +
 the embedded pool, or the API alone in scale-out mode), :class:`CeleryWorkerProcess` runs
-``celery -A worker worker``.  :func:`make_threshold_model` writes a small but genuine ONNX
+``celery -A toothseg_worker worker``.  :func:`make_threshold_model` writes a small but genuine ONNX
 model obeying the ToothSeg model contract (input ``image``, output ``logits``) for installs
 where no trained model is shipped yet.
 """
@@ -74,7 +74,7 @@ def write_scan(path: Path, n_faces: int = 12000, seed: int = 0, jaw: str = "lowe
     """A synthetic jaw scan as binary PLY (vertex order preserved)."""
     import trimesh
 
-    from toothseg.synthetic import make_jaw
+    from toothseg.eval.synthetic import make_jaw
 
     sj = make_jaw(jaw=jaw, n_faces=n_faces, seed=seed)
     mesh = trimesh.Trimesh(sj.mesh.vertices, sj.mesh.faces, process=False)
@@ -163,7 +163,7 @@ class ServerProcess(_Proc):
 
 
 class CeleryWorkerProcess(_Proc):
-    """``celery -A worker worker`` with the given env (solo pool unless told otherwise)."""
+    """``celery -A toothseg_worker worker`` with the given env (solo pool unless told otherwise)."""
 
     def __init__(self, env: dict[str, Any], log_path: Path, name: str, pool: str = "solo") -> None:
         self.env = base_env(env)
@@ -174,7 +174,7 @@ class CeleryWorkerProcess(_Proc):
     def start(self) -> CeleryWorkerProcess:
         fh = open(self.log_path, "ab")  # noqa: SIM115
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "celery", "-A", "worker", "worker", "--loglevel=INFO",
+            [sys.executable, "-m", "celery", "-A", "toothseg_worker", "worker", "--loglevel=INFO",
              f"--pool={self.pool}", "--concurrency=1", "-n", f"{self.name}@%h", "--without-gossip",
              "--without-mingle", "-Q", "toothseg"],
             env=self.env, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT, start_new_session=True,
@@ -212,7 +212,7 @@ def poll(client: httpx.Client, job_id: str, until: tuple[str, ...] = ("succeeded
 def model_for_tests(tmp_dir: Path) -> Path:
     """The shipped model when this install has one, else a tiny threshold model in ``tmp_dir``."""
     try:
-        from toothseg.inference import default_model_path
+        from toothseg.auto.inference import default_model_path
 
         shipped = default_model_path()
     except ImportError:

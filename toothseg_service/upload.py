@@ -15,9 +15,9 @@ from pathlib import Path
 
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import ClientDisconnect, Request
+from toothseg_jobs.problems import ProblemError
 
-from service.problems import ProblemError
-from service.storage import Storage
+from toothseg_jobs.storage import Storage
 
 MAX_FIELD_BYTES = 8192
 MAX_PARTS = 16

@@ -2,7 +2,7 @@
 
 A request that waits holds no thread and no worker: it awaits an :class:`asyncio.Event` in
 the API's event loop.  :class:`JobWaiters` sets those events when the job store reports a
-transition into a terminal state (:meth:`service.store.JobStore.watch_terminal`): the
+transition into a terminal state (:meth:`toothseg_jobs.store.JobStore.watch_terminal`): the
 SQLite store reports its own process's transitions and the embedded pool relays its
 children's, the Redis store publishes every process's on a pub/sub channel.  A waiter also
 re-reads the job every :data:`RECHECK_S` seconds (``TOOTHSEG_WAIT_RECHECK_S``), so a notification lost with a broken
@@ -17,7 +17,7 @@ import time
 from collections.abc import Awaitable, Callable
 from typing import Any
 
-from service.store.base import TERMINAL_STATES
+from toothseg_jobs.store.base import TERMINAL_STATES
 
 #: the longest wait honoured (seconds); larger values are capped to it
 MAX_WAIT_S = 60

@@ -1,5 +1,5 @@
 """ToothSeg workers: the job runner shared by both modes, the embedded process pool and the
-Celery app (``celery -A worker worker`` loads :mod:`worker.celery`).
+Celery app (``celery -A toothseg_worker worker`` loads :mod:`toothseg_worker.celery`).
 
 Importing this package does not import Celery.
 """

@@ -1,6 +1,6 @@
-"""The Celery app of the scale-out mode: ``celery -A worker worker --loglevel=INFO``.
+"""The Celery app of the scale-out mode: ``celery -A toothseg_worker worker --loglevel=INFO``.
 
-Configuration comes from :class:`service.settings.ServiceSettings` (``TOOTHSEG_*``):
+Configuration comes from :class:`toothseg_jobs.settings.ServiceSettings` (``TOOTHSEG_*``):
 late acks with reject-on-worker-lost, prefetch 1, soft and hard time limits, a Redis
 visibility timeout above the hard limit, ``max_memory_per_child`` and JSON only.  Task
 arguments are job ids; task results are file paths; job state lives in the job store.
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from celery import Celery
 
-from service.settings import ServiceSettings, get_settings
+from toothseg_jobs.settings import ServiceSettings, get_settings
 
 SEGMENT_TASK = "toothseg.segment"
 CALLBACK_TASK = "toothseg.callback"
@@ -20,7 +20,7 @@ QUEUE = "toothseg"
 def make_celery(settings: ServiceSettings) -> Celery:
     if not settings.broker_url:
         raise ValueError("TOOTHSEG_BROKER_URL is not set: the Celery app needs a broker")
-    app = Celery("toothseg", broker=settings.broker_url, include=["worker.tasks"])
+    app = Celery("toothseg", broker=settings.broker_url, include=["toothseg_worker.tasks"])
     app.conf.update(
         task_acks_late=True,
         task_reject_on_worker_lost=True,

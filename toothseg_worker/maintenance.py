@@ -21,9 +21,9 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
-from service.settings import ServiceSettings
-from service.store import JobStore
-from worker.runner import callback_lease_s, deliver_job_callback, recover_dead_job
+from toothseg_jobs.settings import ServiceSettings
+from toothseg_jobs.store import JobStore
+from toothseg_worker.runner import callback_lease_s, deliver_job_callback, recover_dead_job
 
 log = logging.getLogger("toothseg.worker.maintenance")
 

@@ -1,8 +1,8 @@
 """Run one job; the same code in both modes.
 
-A job of ``kind`` ``"segment"`` (the default) goes through :func:`toothseg.pipeline.segment`
+A job of ``kind`` ``"segment"`` (the default) goes through :func:`toothseg.auto.pipeline.segment`
 and writes the result files; a ``"mesh"`` job pre-computes the interactive partition
-(:func:`toothseg.partition_context.prepare_partition`) and writes its context file.
+(:func:`toothseg.interactive.context.prepare_partition`) and writes its context file.
 
 The runner owns every transition out of ``running``: it claims a job, reports stage and
 progress to the store, honours a cancel request at the next stage boundary, writes the
@@ -19,11 +19,12 @@ import traceback
 from collections.abc import Callable
 from typing import Any
 
-from service.problems import STATUS_OF_CODE, problem
-from service.settings import ServiceSettings
-from service.storage import Storage
-from service.store.base import Job, JobStore
-from service.views import public_job
+from toothseg_jobs.problems import STATUS_OF_CODE, problem
+
+from toothseg_jobs.settings import ServiceSettings
+from toothseg_jobs.storage import Storage
+from toothseg_jobs.store.base import Job, JobStore
+from toothseg_jobs.views import public_job
 
 log = logging.getLogger("toothseg.worker")
 
@@ -38,7 +39,7 @@ class JobLost(Exception):
 
 def _stage_order() -> list[str]:
     try:
-        from toothseg.pipeline import STAGES
+        from toothseg.auto.pipeline import STAGES
 
         return [s for s, _ in STAGES]
     except (ImportError, AttributeError):
@@ -48,7 +49,7 @@ def _stage_order() -> list[str]:
 def load_model_or_error(settings: ServiceSettings) -> tuple[Any, str | None]:
     """Load the model once per worker process; (model, None) or (None, reason)."""
     try:
-        from toothseg.pipeline import load_model, warm_up
+        from toothseg.auto.pipeline import load_model, warm_up
 
         model = load_model(settings.model_path, settings)
         warm_up()  # heavy imports now, not in the first job
@@ -188,8 +189,8 @@ def _run_segment(
         from toothseg.errors import ModelError
 
         raise ModelError(f"the worker has no usable model: {model_error}")
-    from toothseg.export import patient_id, to_glb_bytes, to_json_bytes
-    from toothseg.pipeline import segment
+    from toothseg.auto.pipeline import segment
+    from toothseg.io.export import patient_id, to_glb_bytes, to_json_bytes
 
     scan = storage.root / job["scan_file"]
     seg = segment(
@@ -252,15 +253,15 @@ def _run_mesh(
     Runs the automatic segmentation when the worker has a model (for the FDI
     suggestion and the labels kept by ``PUT /v1/meshes/{id}/labels``; a scan it
     cannot segment still gets a context, without automatic labels), then
-    :func:`~toothseg.partition_context.prepare_partition`, and writes the context
+    :func:`~toothseg.interactive.context.prepare_partition`, and writes the context
     to ``storage.partition_path(id)``, where every API process finds it.
     """
     import numpy as np
 
     from toothseg import __version__
     from toothseg.errors import ToothSegError
-    from toothseg.mesh_io import load_mesh
-    from toothseg.partition_context import prepare_partition
+    from toothseg.interactive.context import prepare_partition
+    from toothseg.io.mesh_io import load_mesh
 
     jid = job["id"]
     timings: dict[str, float] = {}
@@ -279,7 +280,7 @@ def _run_mesh(
     if model is None:
         auto_error = f"no automatic labels: the worker has no usable model ({model_error})"
     else:
-        from toothseg.pipeline import segment
+        from toothseg.auto.pipeline import segment
 
         def seg_progress(stage: str, fraction: float) -> None:
             progress(stage, _MESH_SEGMENT_SHARE * fraction)
@@ -350,7 +351,7 @@ def _problem_of(exc: Exception, job: Job | None = None) -> dict[str, Any]:
 
 
 def callback_payload(job: Job, settings: ServiceSettings) -> bytes:
-    from worker.callbacks import callback_body
+    from toothseg_worker.callbacks import callback_body
 
     return callback_body(public_job(job, (settings.public_url or "").rstrip("/")))
 
@@ -366,7 +367,7 @@ def callback_lease_s(settings: ServiceSettings) -> float:
 def deliver_job_callback(job_id: str, store: JobStore, settings: ServiceSettings) -> dict[str, Any] | None:
     """Deliver the callback of a finished job (blocking, with retries), record the outcome and
     take it off the due list.  A callback already delivered or given up is not sent again."""
-    from worker.callbacks import deliver
+    from toothseg_worker.callbacks import deliver
 
     job = store.get(job_id)
     if job is None or not job.get("callback_url") or job.get("state") not in ("succeeded", "failed", "canceled"):

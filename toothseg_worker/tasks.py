@@ -18,12 +18,12 @@ from typing import Any
 
 from celery import signals
 
-from service.settings import get_settings
-from service.storage import Storage
-from service.store import JobStore, open_store
-from worker.celery import CALLBACK_TASK, SEGMENT_TASK, app
-from worker.maintenance import pump_callbacks, reap_dead_jobs
-from worker.runner import (
+from toothseg_jobs.settings import get_settings
+from toothseg_jobs.storage import Storage
+from toothseg_jobs.store import JobStore, open_store
+from toothseg_worker.celery import CALLBACK_TASK, SEGMENT_TASK, app
+from toothseg_worker.maintenance import pump_callbacks, reap_dead_jobs
+from toothseg_worker.runner import (
     deliver_job_callback,
     load_model_or_error,
     recover_dead_job,

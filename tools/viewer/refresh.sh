@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Refresh the three.js files vendored into service/viewer/vendor/ from the npm package pinned
+# Refresh the three.js files vendored into toothseg_service/viewer/vendor/ from the npm package pinned
 # here (package.json + package-lock.json).  To move to another version:
 #   (cd tools/viewer && npm install --save-exact three@X.Y.Z) && bash tools/viewer/refresh.sh
 # then run tests/test_viewer.py (it checks the vendored copies against node_modules).
@@ -7,7 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 npm ci --no-audit --no-fund --loglevel=error
 SRC=node_modules/three
-DST=../../service/viewer/vendor
+DST=../../toothseg_service/viewer/vendor
 mkdir -p "$DST"
 cp "$SRC/build/three.module.js" "$SRC/build/three.core.js" "$DST/"
 cp "$SRC/LICENSE" "$DST/LICENSE-three.txt"
@@ -15,4 +15,4 @@ cp "$SRC/LICENSE" "$DST/LICENSE-three.txt"
 # import map (an inline script, which the viewer's CSP forbids): point it at the file instead.
 sed "s#from 'three';#from './three.module.js';#" "$SRC/examples/jsm/controls/OrbitControls.js" > "$DST/OrbitControls.js"
 node -e 'const p=require("./node_modules/three/package.json"); console.log(p.version)' > "$DST/VERSION"
-echo "vendored three $(cat "$DST/VERSION") into service/viewer/vendor"
+echo "vendored three $(cat "$DST/VERSION") into toothseg_service/viewer/vendor"

@@ -127,7 +127,7 @@ def image_to_faces(
     pix2face : (H, W) int64
         Face shown by each pixel, -1 where no face.
     faces : (m, 3) int64
-    graph : toothseg.refine.DualGraph, optional
+    graph : toothseg.auto.refine.DualGraph, optional
         The mesh's dual graph when the caller has it (saves recomputing the edges).
 
     Returns
@@ -150,7 +150,7 @@ def image_to_faces(
     if known.all():
         return lab.astype(np.int32)
     if graph is None:
-        from toothseg.refine import mesh_edges
+        from toothseg.auto.refine import mesh_edges
 
         _, ef = mesh_edges(f)
         ef = ef[(ef[:, 1] >= 0) & (ef[:, 0] != ef[:, 1])]

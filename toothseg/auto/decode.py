@@ -1,7 +1,7 @@
 """Decode the U-Net's logits into tooth instances (pure numpy / scipy / scikit-image).
 
 This module is the single definition of what the shipped model's output channels
-mean, shared by inference (``toothseg.inference``) and training (validation
+mean, shared by inference (``toothseg.auto.inference``) and training (validation
 metrics in ``toothseg.training``).  It never imports torch.
 
 Output channels (ONNX output ``logits``, ``(N, C, H, W) float32``)

@@ -7,7 +7,7 @@ Pixel ``(row, col)`` of an ``(H, W)`` image has its centre at
     u = (col + 0.5) * aspect / W,    v = (row + 0.5) / H
 
 so row 0 is at ``v`` near 0 (the longer, buccal boundary half in
-:func:`toothseg.parameterize.harmonic_rectangle`) and column 0 at ``u`` near 0
+:func:`toothseg.auto.parameterize.harmonic_rectangle`) and column 0 at ``u`` near 0
 (``ends[0]``).  A pixel belongs to the face that contains its centre (a centre
 on a shared edge goes to one of the faces); pixels whose centre lies in no
 face get ``-1``.

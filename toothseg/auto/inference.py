@@ -2,8 +2,8 @@
 
 The model contract is in ``docs/ARCHITECTURE.md``: input ``image`` ``(N, 1, h, w)``
 float32, output ``logits`` ``(N, C, h, w)``; the metadata is checked at load by
-:func:`toothseg.decode.check_metadata` and the logits are turned into instances by
-:func:`toothseg.decode.decode_logits`.
+:func:`toothseg.auto.decode.check_metadata` and the logits are turned into instances by
+:func:`toothseg.auto.decode.decode_logits`.
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ class OnnxSegmenter:
             )
         if not outs or outs[0].name != "logits":
             raise ModelError(f"{self.path.name} is not a ToothSeg model: no 'logits' output")
-        from toothseg.decode import check_metadata
+        from toothseg.auto.decode import check_metadata
 
         meta = check_metadata(
             dict(self._session.get_modelmeta().custom_metadata_map), self.path.name
@@ -157,7 +157,7 @@ class OnnxSegmenter:
         (H, W) int32
             0 background, 1..k teeth, islands removed (paper 000 §4.1).
         """
-        from toothseg.decode import decode_logits
+        from toothseg.auto.decode import decode_logits
 
         image = np.asarray(image, dtype=np.float32)
         logits = self.logits(image)

@@ -24,7 +24,7 @@ Conventions
 * Degeneracies: a triangle with all three vertices on the same rectangle side
   (an "ear", or a fan whose rim is all boundary) necessarily collapses to zero
   area.  Such triangles only exist across a *chord*, an interior edge joining
-  two boundary vertices.  :func:`toothseg.trim.trim_to_arch` cuts the small
+  two boundary vertices.  :func:`toothseg.auto.trim.trim_to_arch` cuts the small
   side of every chord away, so on its output this cannot happen;
   ``Parameterization.same_side_chords`` counts the chords whose two ends
   landed on the same side (each gives collapsed triangles, counted in
@@ -41,8 +41,14 @@ import scipy.sparse as sp
 from scipy.sparse import csgraph
 from scipy.sparse.linalg import splu
 
-from toothseg.curvature import EdgeTopology, _check, _cotangents, _edge_cotan_weights, edge_topology
 from toothseg.errors import InvalidMeshError, NotAJawError
+from toothseg.geometry.curvature import (
+    EdgeTopology,
+    _check,
+    _cotangents,
+    _edge_cotan_weights,
+    edge_topology,
+)
 
 __all__ = [
     "Parameterization",
@@ -155,7 +161,7 @@ def boundary_loop(faces: np.ndarray, n_vertices: int, topology: EdgeTopology | N
     faces : (m, 3) int64
     n_vertices : int
     topology : EdgeTopology, optional
-        :func:`toothseg.curvature.edge_topology` of ``faces``, if known.
+        :func:`toothseg.geometry.curvature.edge_topology` of ``faces``, if known.
 
     Returns
     -------
@@ -256,7 +262,7 @@ def arch_ends(
         Distance of each vertex from the area-weighted centroid in the
         occlusal plane (large on the buccal rim of an arch).
     """
-    from toothseg.trim import occlusal_axis  # local import: trim imports this module
+    from toothseg.auto.trim import occlusal_axis  # local import: trim imports this module
 
     v, f = vertices, faces
     g = _edge_graph(v, f) if graph is None else graph
@@ -490,7 +496,7 @@ def harmonic_rectangle(
         tighter tolerance from where it stopped, and re-done with SuperLU if
         that does not remove them.
     topology : EdgeTopology, optional
-        :func:`toothseg.curvature.edge_topology` of ``faces``, if known.
+        :func:`toothseg.geometry.curvature.edge_topology` of ``faces``, if known.
 
     Returns
     -------

@@ -49,10 +49,10 @@ class PreparedScan:
         Repaired, trimmed disk.
     curvature : (k,) float64
         Signed mean curvature of the working vertices (1/mm).
-    param : toothseg.parameterize.Parameterization
-    gimage : toothseg.geometry_image.GeometryImage
+    param : toothseg.auto.parameterize.Parameterization
+    gimage : toothseg.auto.geometry_image.GeometryImage
     timings_ms : dict
-    topology : toothseg.curvature.EdgeTopology
+    topology : toothseg.geometry.curvature.EdgeTopology
         Edges of the working mesh, computed once.
     """
 
@@ -82,7 +82,7 @@ class _Clock:
 def _as_mesh(source: Mesh | str | Path | bytes, settings: PipelineSettings, file_type: str | None) -> Mesh:
     if isinstance(source, Mesh):
         return source
-    from toothseg.mesh_io import load_mesh
+    from toothseg.io.mesh_io import load_mesh
 
     return load_mesh(source, file_type=file_type, max_faces=settings.max_faces)
 
@@ -108,13 +108,13 @@ def prepare_scan(
     -------
     PreparedScan
     """
-    from toothseg.curvature import edge_topology as work_edges
-    from toothseg.curvature import mean_curvature
-    from toothseg.geometry_image import build_geometry_image
-    from toothseg.parameterize import harmonic_rectangle
-    from toothseg.repair import edge_topology as input_edges
-    from toothseg.repair import repair_topology, validate_scan
-    from toothseg.trim import trim_to_arch
+    from toothseg.auto.geometry_image import build_geometry_image
+    from toothseg.auto.parameterize import harmonic_rectangle
+    from toothseg.auto.trim import trim_to_arch
+    from toothseg.geometry.curvature import edge_topology as work_edges
+    from toothseg.geometry.curvature import mean_curvature
+    from toothseg.geometry.repair import edge_topology as input_edges
+    from toothseg.geometry.repair import repair_topology, validate_scan
 
     settings = settings or PipelineSettings()
     clock = _clock or _Clock(progress)
@@ -155,7 +155,8 @@ def warm_up() -> None:
     import scipy.sparse.csgraph  # noqa: F401
     import scipy.spatial  # noqa: F401
 
-    from toothseg import backproject, fdi, geometry_image, mesh_io, parameterize, refine, trim  # noqa: F401
+    from toothseg.auto import backproject, fdi, geometry_image, parameterize, refine, trim  # noqa: F401
+    from toothseg.io import mesh_io  # noqa: F401
 
     mesh_io._import_trimesh()
 
@@ -175,7 +176,7 @@ def load_model(
     ModelError
         No model available, or it is corrupt / foreign / fails its checksum.
     """
-    from toothseg.inference import OnnxSegmenter, default_model_path
+    from toothseg.auto.inference import OnnxSegmenter, default_model_path
 
     settings = settings or PipelineSettings()
     if model is not None and not isinstance(model, (str, Path)):
@@ -241,18 +242,18 @@ def segment(
     -------
     Segmentation
     """
-    from toothseg import proxy as px
-    from toothseg.backproject import image_to_faces
-    from toothseg.fdi import assign_fdi
-    from toothseg.inference import oracle_instances, pixel_areas
-    from toothseg.refine import (
+    from toothseg.auto import proxy as px
+    from toothseg.auto.backproject import image_to_faces
+    from toothseg.auto.fdi import assign_fdi
+    from toothseg.auto.inference import oracle_instances, pixel_areas
+    from toothseg.auto.refine import (
         crease_curvature,
         dual_graph,
         merge_fragments,
         refine_faces,
         vertex_labels_from_face_labels,
     )
-    from toothseg.repair import face_labels_from_vertices, propagate_labels
+    from toothseg.geometry.repair import face_labels_from_vertices, propagate_labels
 
     if jaw not in ("auto", "upper", "lower"):
         raise ValueError(f"jaw must be 'auto', 'upper' or 'lower', got {jaw!r}")
@@ -271,7 +272,7 @@ def segment(
             f"oracle_face_labels has {len(oracle_face_labels)} entries, the mesh {mesh.n_faces} faces"
         )
     # a scan finer than the training scans is segmented on a proxy at their scale
-    # (toothseg.proxy), then its boundaries are cut again at full resolution
+    # (toothseg.auto.proxy), then its boundaries are cut again at full resolution
     med_edge = px.median_edge_mm(mesh.vertices, mesh.faces)
     use_proxy = settings.proxy and px.needs_proxy(med_edge, settings.proxy_trigger_mm)
     image_mesh, oracle_image = mesh, oracle_face_labels

@@ -15,7 +15,7 @@ two scales:
    decimation averages the noise away: a 20 µm noise on 0.1 mm edges is far below
    the 0.8 mm scale of the proxy's curvature.
 2. **Full resolution.**  Each input face takes the label of the proxy face nearest
-   to its centroid, and a second max-flow cut (:func:`toothseg.refine.refine_faces`)
+   to its centroid, and a second max-flow cut (:func:`toothseg.auto.refine.refine_faces`)
    on the input's own dual graph moves every boundary within
    :data:`FULL_BAND_MM` / :data:`FULL_INWARD_MM` of the transferred one onto the
    input's edges.  Its capacities use the mean curvature of the input smoothed over a
@@ -37,7 +37,7 @@ import scipy.sparse as sp
 from toothseg.errors import InvalidMeshError
 
 if TYPE_CHECKING:
-    from toothseg.refine import DualGraph
+    from toothseg.auto.refine import DualGraph
 
 __all__ = [
     "PROXY_EDGE_MM",
@@ -251,7 +251,7 @@ def curvature_at_scale(
 ) -> np.ndarray:
     """Signed mean curvature averaged over a fixed geodesic radius, in 1/mm.
 
-    The cotangent mean curvature of every vertex (:func:`toothseg.curvature.mean_curvature`)
+    The cotangent mean curvature of every vertex (:func:`toothseg.geometry.curvature.mean_curvature`)
     is diffused by lazy random-walk steps on the mesh graph; one step spreads a value
     over a variance of about ``ē² / 2`` (``ē`` the mean edge), so
     ``ceil(2 scale² / ē²)`` steps average it over a Gaussian of sigma ``scale_mm``
@@ -272,7 +272,7 @@ def curvature_at_scale(
     -------
     (n,) float64
     """
-    from toothseg.curvature import edge_topology, mean_curvature
+    from toothseg.geometry.curvature import edge_topology, mean_curvature
 
     if not scale_mm > 0:
         raise ValueError(f"scale_mm must be positive, got {scale_mm}")
@@ -313,7 +313,7 @@ def boundary_band(
     """
     from scipy.sparse.csgraph import dijkstra
 
-    from toothseg.refine import dual_graph
+    from toothseg.auto.refine import dual_graph
 
     lab = np.asarray(face_labels)
     g = dual_graph(vertices, faces)
@@ -362,7 +362,7 @@ def refine_full_resolution(
     """
     from scipy.sparse.csgraph import dijkstra
 
-    from toothseg.refine import dual_graph, refine_faces
+    from toothseg.auto.refine import dual_graph, refine_faces
 
     out = np.asarray(face_instances).astype(np.int32).copy()
     sel = np.flatnonzero(band)

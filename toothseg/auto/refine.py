@@ -519,7 +519,7 @@ def vertex_labels_from_face_labels(
 
     Every vertex takes the label held by most of its incident faces; on a tie a
     tooth (non-zero label) wins over gum, and between teeth the larger label wins
-    (as :func:`toothseg.synthetic.vertex_labels_from_faces`).  Vertices in no face
+    (as :func:`toothseg.eval.synthetic.vertex_labels_from_faces`).  Vertices in no face
     get 0.  Sparse: only the ``3 m`` (vertex, label) incidences are counted.
 
     Parameters
@@ -710,7 +710,7 @@ def refine_faces(
         pre = inst_in.astype(np.int64)
     else:
         v, f, inst_v, cur = _check_inputs(v, f, inst_in, curvature)
-        from toothseg.metrics import face_labels_from_vertex_labels
+        from toothseg.eval.metrics import face_labels_from_vertex_labels
 
         pre = face_labels_from_vertex_labels(f, inst_v).astype(np.int64)
     if capacity not in ("curvature", "fcc"):

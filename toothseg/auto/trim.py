@@ -36,14 +36,14 @@ from scipy import ndimage
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
-from toothseg.curvature import (
+from toothseg.errors import InvalidMeshError
+from toothseg.geometry.curvature import (
     EdgeTopology,
     _check,
     boundary_vertex_mask,
     edge_topology,
     sorted_unique,
 )
-from toothseg.errors import InvalidMeshError
 from toothseg.types import RepairStep, WorkMesh
 
 __all__ = ["occlusal_axis", "trim_to_arch", "arch_keep_mask", "is_disk"]
@@ -130,7 +130,7 @@ def arch_keep_mask(
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Vertices to keep (before topological clean-up) and diagnostics.
 
-    ``topology`` is :func:`toothseg.curvature.edge_topology` of ``faces`` when the
+    ``topology`` is :func:`toothseg.geometry.curvature.edge_topology` of ``faces`` when the
     caller has it already.
 
     Returns

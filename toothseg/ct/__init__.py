@@ -1,10 +1,10 @@
 """CT / CBCT volumes: one closed mesh per tooth, crown and root, numbered in FDI (paper 002).
 
 ``reconstruct(path_or_volume)`` is the library call behind ``toothseg ct``; readers are in
-:mod:`toothseg.ct.volume_io`, the phantom generator in :mod:`toothseg.ct.phantom`.
+:mod:`toothseg.io.volume`, the phantom generator in :mod:`toothseg.ct.phantom`.
 """
 
 from toothseg.ct.pipeline import CTResult, CTSettings, CTTooth, reconstruct
-from toothseg.ct.volume_io import Volume, load_volume
+from toothseg.io.volume import Volume, load_volume
 
 __all__ = ["CTResult", "CTSettings", "CTTooth", "Volume", "load_volume", "reconstruct"]

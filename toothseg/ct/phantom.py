@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage as ndi
 
-from toothseg.ct.volume_io import Volume
+from toothseg.io.volume import Volume
 
 # per position 1..8: mesiodistal width, buccolingual depth, crown height, root length (mm),
 # and roots as (mesiodistal offset, buccolingual offset, relative length) in crown radii

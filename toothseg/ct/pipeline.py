@@ -22,8 +22,8 @@ from scipy import ndimage as ndi
 
 from toothseg.ct import surface, teeth
 from toothseg.ct.numbering import assign_fdi
-from toothseg.ct.volume_io import MAX_VOXELS, Volume, load_volume
 from toothseg.errors import NoTeethError, ToothSegError, VolumeDimensionError, VolumeTooLargeError
+from toothseg.io.volume import MAX_VOXELS, Volume, load_volume
 
 
 @dataclass

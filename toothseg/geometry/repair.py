@@ -21,7 +21,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components
 from scipy.spatial import cKDTree
 
 from toothseg.errors import InvalidMeshError, NotAJawError, UnitMismatchError
-from toothseg.mesh_io import row_hash
+from toothseg.io.mesh_io import row_hash
 from toothseg.types import Mesh, RepairStep, WorkMesh
 
 __all__ = [

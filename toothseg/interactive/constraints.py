@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from toothseg.errors import ClickError, PartitionError
-from toothseg.partition_context import PartitionContext
+from toothseg.interactive.context import PartitionContext
 
 __all__ = [
     "ClickFrame",

@@ -61,7 +61,7 @@ class PartitionContext:
     median_edge : float
     crease : (k,) float64
         Mean curvature as the boundary cut sees it
-        (:func:`toothseg.refine.crease_curvature`), negative in creases.
+        (:func:`toothseg.auto.refine.crease_curvature`), negative in creases.
     jaw : str
         ``"upper"``, ``"lower"`` or ``"unknown"``.
     repairs : list of dict
@@ -122,7 +122,7 @@ class PartitionContext:
 
     def topology(self) -> Any:
         if "topo" not in self._cache:
-            from toothseg.curvature import edge_topology
+            from toothseg.geometry.curvature import edge_topology
 
             self._cache["topo"] = edge_topology(self.faces, len(self.vertices))
         return self._cache["topo"]
@@ -131,7 +131,7 @@ class PartitionContext:
         """The damped Laplacian of Eq. 5 for these parameters (cached)."""
         key = ("L", float(f_s), float(f_l), float(lam))
         if key not in self._cache:
-            from toothseg.harmonic_field import damped_laplacian
+            from toothseg.interactive.field import damped_laplacian
 
             self._cache[key] = damped_laplacian(
                 self.vertices, self.faces, f_s=f_s, f_l=f_l, lam=lam,
@@ -300,16 +300,16 @@ def prepare_partition(
     ToothSegError
         Unreadable or invalid scan (the same checks as the automatic pipeline).
     """
-    from toothseg.curvature import edge_topology, mean_curvature, vertex_normals
-    from toothseg.refine import crease_curvature
-    from toothseg.repair import edge_topology as input_edges
-    from toothseg.repair import repair_topology, validate_scan
-    from toothseg.trim import occlusal_axis
+    from toothseg.auto.refine import crease_curvature
+    from toothseg.auto.trim import occlusal_axis
+    from toothseg.geometry.curvature import edge_topology, mean_curvature, vertex_normals
+    from toothseg.geometry.repair import edge_topology as input_edges
+    from toothseg.geometry.repair import repair_topology, validate_scan
 
     if isinstance(source, Mesh):
         mesh = source
     else:
-        from toothseg.mesh_io import load_mesh
+        from toothseg.io.mesh_io import load_mesh
 
         kw: dict[str, Any] = {"file_type": file_type}
         if max_faces is not None:

@@ -7,7 +7,7 @@ multiplied by ``γ`` (Eq. 5), ``γ = f_S`` when either end vertex is concave
 weight ``w`` and ``b`` holds ``w`` times their values (Eq. 8–9).
 
 The Laplacian and its weights are built once per mesh with the same code as the
-automatic pipeline (:mod:`toothseg.curvature`); each click pair then solves a
+automatic pipeline (:mod:`toothseg.geometry.curvature`); each click pair then solves a
 small system on a local region (:func:`solve_local_field`).
 """
 
@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from toothseg.curvature import (
+from toothseg.geometry.curvature import (
     EdgeTopology,
     edge_cotan_weights,
     edge_topology,

@@ -77,7 +77,7 @@ def implicit_cut(
     vloc : (r, 3) float64
         Local vertex positions.
     normals : (r, 3) float64
-    lm : toothseg.isoloops.LocalMesh
+    lm : toothseg.interactive.isoloops.LocalMesh
     boundary : (k, 3) float64
         Closed curve (first point not repeated); it may leave the surface.
     seeds : (s,) int64

@@ -26,7 +26,14 @@ from typing import Any
 import numpy as np
 
 from toothseg.errors import PartitionError, ToothSegError
-from toothseg.harmonic_field import (
+from toothseg.interactive.constraints import (
+    background_points,
+    click_frame,
+    feature_points,
+    neighbour_points,
+)
+from toothseg.interactive.context import PartitionContext, prepare_partition
+from toothseg.interactive.field import (
     DEFAULT_F_L,
     DEFAULT_F_S,
     DEFAULT_LAMBDA,
@@ -35,14 +42,7 @@ from toothseg.harmonic_field import (
     damped_laplacian,
     solve_local_field,
 )
-from toothseg.isoloops import candidate_loops, local_mesh, order_loop
-from toothseg.partition_constraints import (
-    background_points,
-    click_frame,
-    feature_points,
-    neighbour_points,
-)
-from toothseg.partition_context import PartitionContext, prepare_partition
+from toothseg.interactive.isoloops import candidate_loops, local_mesh, order_loop
 
 __all__ = [
     "Partition",
@@ -88,7 +88,7 @@ class PartitionParams:
     coarse_mm : float
         On meshes with a median edge under ``0.6 * coarse_mm`` the field and its
         iso-loops are computed on voxel clusters of this size
-        (:func:`~toothseg.harmonic_field.cluster_mesh`); the candidates are then
+        (:func:`~toothseg.interactive.field.cluster_mesh`); the candidates are then
         snapped and voted on at full resolution.  0 turns it off.
     """
 
@@ -174,7 +174,7 @@ def _snap_faces(
 
     ``crease`` : (r,) float64 — mean curvature of the local vertices.
     """
-    from toothseg.refine import refine_faces
+    from toothseg.auto.refine import refine_faces
 
     flab = (member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
     if flab.sum() == 0:
@@ -195,7 +195,7 @@ def _vote(
     loop whose snapped version runs in creases all the way round wins
     (benchmarks/results/partition.md compares the votes).
     """
-    from toothseg.refine import dual_graph
+    from toothseg.auto.refine import dual_graph
 
     graph = dual_graph(vloc, lm.tri)
     conc = np.maximum(-crease, 0.0)
@@ -224,8 +224,8 @@ def _vote(
 
 def _coarse_local_mesh(lm: Any, cluster: np.ndarray, vc: np.ndarray, fc: np.ndarray, centre: np.ndarray,
                        radius: float) -> Any:
-    """The :class:`~toothseg.isoloops.LocalMesh` of the voxel-clustered region."""
-    from toothseg.isoloops import LocalMesh
+    """The :class:`~toothseg.interactive.isoloops.LocalMesh` of the voxel-clustered region."""
+    from toothseg.interactive.isoloops import LocalMesh
 
     nc = len(vc)
     e = np.concatenate([fc[:, [0, 1]], fc[:, [1, 2]], fc[:, [2, 0]]])
@@ -238,7 +238,7 @@ def _coarse_local_mesh(lm: Any, cluster: np.ndarray, vc: np.ndarray, fc: np.ndar
 
 def _members_of(lm: Any, vloc: np.ndarray, faces_in: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     """(r,) bool tooth vertices from tooth faces (Teeth3DS majority rule)."""
-    from toothseg.refine import vertex_labels_from_face_labels
+    from toothseg.auto.refine import vertex_labels_from_face_labels
 
     vl = vertex_labels_from_face_labels(lm.tri, faces_in, len(vloc)) > 0
     return np.asarray(vl) if vl.any() else fallback
@@ -249,7 +249,7 @@ def _edge_boundary(graph: Any, faces_in: np.ndarray, vloc: np.ndarray) -> np.nda
 
     Parameters
     ----------
-    graph : toothseg.refine.DualGraph
+    graph : toothseg.auto.refine.DualGraph
         Of the local mesh.
     faces_in : (q,) int or bool
         Tooth faces.
@@ -387,7 +387,7 @@ def partition_tooth(
         if prm.snap:
             best, best_faces, graph = _vote(lm, vloc, crease, fine, prm, int(prm.max_snaps_large))
         else:
-            from toothseg.refine import dual_graph
+            from toothseg.auto.refine import dual_graph
 
             best = max(fine, key=lambda lp: (lp.concavity, lp.score))
             graph = dual_graph(vloc, lm.tri)
@@ -415,7 +415,7 @@ def partition_tooth(
         raise PartitionError("the tooth boundary does not close; try clicking deeper in the gaps")
     refined = False
     if refine_lingual:
-        from toothseg.lingual import refine_lingual_boundary
+        from toothseg.interactive.lingual import refine_lingual_boundary
 
         lbs = bs[lingual]
         if lbs.size == 0:  # the paper's lingual points fell outside the region: its lingual rim
@@ -476,7 +476,7 @@ def merge_labels(
         A bad FDI number, a vertex id out of range, one FDI number given twice, or
         two interactive teeth sharing vertices.
     """
-    from toothseg.fdi import valid_fdi_codes
+    from toothseg.auto.fdi import valid_fdi_codes
 
     valid = valid_fdi_codes("upper") | valid_fdi_codes("lower")
     out = np.zeros(n_vertices, np.int32) if base is None else np.asarray(base, np.int32).copy()

@@ -81,7 +81,7 @@ def to_json_dict(seg: Segmentation, id_patient: str = "") -> dict[str, Any]:
     Keys: ``id_patient``, ``jaw``, ``labels`` and ``instances`` (per vertex),
     ``face_labels`` (per face), ``teeth``, ``repairs``, ``timings_ms``,
     ``model`` (name, sha256), ``version``, ``parameterization``, ``scale`` (the
-    physical scales used, mm: :class:`toothseg.proxy.ScaleInfo`), ``vertex_order``.
+    physical scales used, mm: :class:`toothseg.auto.proxy.ScaleInfo`), ``vertex_order``.
     """
     return {
         "id_patient": id_patient,
@@ -216,7 +216,7 @@ def to_glb_bytes(seg: Segmentation) -> bytes:
     bytes
         The GLB file.
     """
-    from toothseg.fdi import fdi_color
+    from toothseg.auto.fdi import fdi_color
 
     v = np.ascontiguousarray(seg.mesh.vertices, np.float32)
     f = np.ascontiguousarray(seg.mesh.faces, np.uint32).reshape(-1)

@@ -4,7 +4,7 @@ Modules
 -------
 dataset
     Folder validation and per-scan cache of geometry images, targets and weights,
-    built through :func:`toothseg.pipeline.prepare_scan` (the inference path).
+    built through :func:`toothseg.auto.pipeline.prepare_scan` (the inference path).
 augment
     Paper 000 §3.2 augmentation plus contrast / resolution / hole / island jitter.
 unet

@@ -7,8 +7,8 @@ synthetic jaws, which never enter validation), then reports
 * pixel metrics at the training resolution against the shrunk masks
   (:func:`toothseg.training.train.evaluate`), and
 * end-to-end metrics on the original meshes through back-projection, max-flow
-  refinement and FDI numbering (:func:`toothseg.pipeline.segment` with the fold's
-  exported ONNX model, scored by :func:`toothseg.metrics.evaluate_labels`), when
+  refinement and FDI numbering (:func:`toothseg.auto.pipeline.segment` with the fold's
+  exported ONNX model, scored by :func:`toothseg.eval.metrics.evaluate_labels`), when
   those modules are importable.
 
 Usage::
@@ -72,8 +72,8 @@ def subset(arr: Arrays, idx: np.ndarray) -> Arrays:
 
 def end_to_end(onnx_path: Path, data_dir: Path, names: list[str]) -> list[dict[str, Any]]:
     """Segment each named scan with the model and score it against its labels."""
-    from toothseg.metrics import evaluate_labels
-    from toothseg.pipeline import segment
+    from toothseg.auto.pipeline import segment
+    from toothseg.eval.metrics import evaluate_labels
     from toothseg.training.dataset import load_scan_mesh
 
     recs = {r.name: r for r in list_scans(data_dir)}

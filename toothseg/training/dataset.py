@@ -1,6 +1,6 @@
 """Dataset builder: labelled scans -> cached geometry images, targets and weights.
 
-Training inputs are built **only** through :func:`toothseg.pipeline.prepare_scan`,
+Training inputs are built **only** through :func:`toothseg.auto.pipeline.prepare_scan`,
 the exact inference path (validation, repair, arch trimming, curvature, harmonic
 map, geometry image), so training and inference cannot drift.
 
@@ -16,7 +16,7 @@ per tooth (at the target resolution, distances in that resolution's pixels):
   ``2 * gap_px`` pixels.  The pipeline's max-flow refinement on the mesh re-grows
   the teeth to their true boundary (paper 000 §3.3);
 * **core** – pixels of the shrunk tooth farther than ``core_frac`` × (its largest
-  inner distance) from its border (seeds for the watershed in :mod:`toothseg.decode`);
+  inner distance) from its border (seeds for the watershed in :mod:`toothseg.auto.decode`);
 * **boundary weight** – ρ (20, paper 000 Eq. 7) on pixels within ``band_px`` of the
   shrunk mask's border and on every removed gap pixel; 1 elsewhere; 0 on pixels of
   hole-filling faces (no ground truth there).
@@ -196,9 +196,9 @@ def face_labels_from_vertices(faces: np.ndarray, labels: np.ndarray) -> np.ndarr
 
 
 def load_scan_mesh(path: Path) -> Any:
-    """Load a scan as :class:`toothseg.types.Mesh` (through ``toothseg.mesh_io`` when present)."""
+    """Load a scan as :class:`toothseg.types.Mesh` (through ``toothseg.io.mesh_io`` when present)."""
     try:
-        from toothseg.mesh_io import load_mesh
+        from toothseg.io.mesh_io import load_mesh
     except ImportError:  # pragma: no cover - before mesh_io lands
         import trimesh
 
@@ -361,7 +361,7 @@ def build_example(mesh: Any, face_labels: np.ndarray, settings: Any = None) -> d
     :func:`pixel_fdi`), ``instances``/``tooth``/``core``/``weight`` at full resolution
     (:func:`make_targets` with ``TargetConfig.for_scale(1)``), ``fill`` () float32.
     """
-    from toothseg.pipeline import prepare_scan
+    from toothseg.auto.pipeline import prepare_scan
 
     prep = prepare_scan(mesh, settings=settings)
     gi = prep.gimage
@@ -460,11 +460,11 @@ def build_cache(
 def build_synthetic_cache(
     n: int, cache_dir: str | Path | None = None, seed: int = 0, n_faces: int = 16000, settings: Any = None
 ) -> list[Path]:
-    """Cache ``n`` synthetic jaws from :func:`toothseg.synthetic.make_jaw`.
+    """Cache ``n`` synthetic jaws from :func:`toothseg.eval.synthetic.make_jaw`.
 
     Jaws alternate upper / lower; 0–3 random missing teeth.
     """
-    from toothseg.synthetic import make_jaw
+    from toothseg.eval.synthetic import make_jaw
 
     cdir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     rng = np.random.default_rng(seed)
@@ -503,10 +503,10 @@ def build_variant_cache(
 ) -> list[Path]:
     """Cache resolution / noise variants of the real scans, through the proxy path.
 
-    Each variant (:func:`toothseg.variants.make_variant`) is one of the real scans
+    Each variant (:func:`toothseg.eval.variants.make_variant`) is one of the real scans
     made finer (Loop or midpoint+Taubin subdivision to 64k or 256k faces) with
     0-25 µm of Gaussian noise, then decimated to the training scale exactly as the
-    pipeline does for a fine scan (:func:`toothseg.proxy.decimate_to_edge`); its
+    pipeline does for a fine scan (:func:`toothseg.auto.proxy.decimate_to_edge`); its
     labels follow each step.  A variant keeps the patient of its source scan, so the
     patient folds never mix a variant of a validation patient into training.
 
@@ -526,10 +526,10 @@ def build_variant_cache(
     -------
     list of Path
     """
-    from toothseg import proxy as px
+    from toothseg.auto import proxy as px
     from toothseg.config import PipelineSettings
+    from toothseg.eval.variants import make_variant
     from toothseg.types import Mesh
-    from toothseg.variants import make_variant
 
     settings = settings or PipelineSettings()
     cdir = Path(cache_dir) if cache_dir is not None else default_cache_dir()

@@ -3,9 +3,9 @@
 The exported graph takes the full-resolution geometry image ``image``
 ``(N, 1, 256, 1024) float32`` and returns ``logits`` ``(N, C, 256, 1024) float32``;
 a net trained at half resolution is wrapped in :class:`~toothseg.training.unet.ExportWrapper`
-(average-pool in, bilinear upsample out).  Channel meaning: :mod:`toothseg.decode`.
+(average-pool in, bilinear upsample out).  Channel meaning: :mod:`toothseg.auto.decode`.
 
-Metadata (``metadata_props``), checked by :func:`toothseg.decode.check_metadata`:
+Metadata (``metadata_props``), checked by :func:`toothseg.auto.decode.check_metadata`:
 ``producer`` = ``toothseg``, ``model_format`` = ``toothseg-unet-v1``, ``input_height``,
 ``input_width``, ``outputs``, ``threshold``, ``train_resolution``, ``toothseg_version``,
 ``training``.
@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from toothseg.decode import MODEL_FORMAT, check_metadata
+from toothseg.auto.decode import MODEL_FORMAT, check_metadata
 from toothseg.errors import ModelError
 
 OPSET = 17
@@ -89,7 +89,7 @@ def export_onnx(
     path : path
         Output ``.onnx`` file.
     outputs : str
-        Channel description, one of :data:`toothseg.decode.KNOWN_OUTPUTS`.
+        Channel description, one of :data:`toothseg.auto.decode.KNOWN_OUTPUTS`.
     scale : int
         Training downsampling factor (1 or 2).
     height, width : int

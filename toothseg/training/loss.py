@@ -2,7 +2,7 @@
 
 Paper 000 Eq. 7: pixel-wise cross entropy where boundary pixels weigh ρ (= 20) and
 all others 1, normalised by the total weight.  The optional third channel (tooth
-*core*, see :mod:`toothseg.decode`) adds a binary cross entropy with the same weights.
+*core*, see :mod:`toothseg.auto.decode`) adds a binary cross entropy with the same weights.
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from toothseg.decode import decode_probs
+from toothseg.auto.decode import decode_probs
 from toothseg.errors import DatasetError
 from toothseg.training.augment import AugmentConfig, augment_batch
 from toothseg.training.dataset import (

@@ -26,7 +26,7 @@ class UNet(nn.Module):
     ----------
     in_channels : int
     out_channels : int
-        2 (background, tooth) or 3 (background, tooth, core); see :mod:`toothseg.decode`.
+        2 (background, tooth) or 3 (background, tooth, core); see :mod:`toothseg.auto.decode`.
     base : int
     depth : int
         Number of poolings; H and W must be divisible by ``2**depth``.

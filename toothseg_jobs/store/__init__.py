@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from service.store.base import (
+from toothseg_jobs.store.base import (
     ACTIVE_STATES,
     STATES,
     TERMINAL_STATES,
@@ -15,11 +15,11 @@ from service.store.base import (
 def open_store(url: str, prefix: str = "toothseg:") -> JobStore:
     """Open the store named by ``url`` (``sqlite:///path`` or ``redis://host:port/db``)."""
     if url.startswith("sqlite://"):
-        from service.store.sqlite import SQLiteJobStore
+        from toothseg_jobs.store.sqlite import SQLiteJobStore
 
         return SQLiteJobStore("/" + url[len("sqlite:///") :].lstrip("/"))
     if url.startswith(("redis://", "rediss://", "unix://")):
-        from service.store.redis import RedisJobStore
+        from toothseg_jobs.store.redis import RedisJobStore
 
         return RedisJobStore(url, prefix=prefix)
     raise ValueError(f"unsupported store url {url!r}: use sqlite:///path or redis://host:port/db")

@@ -60,7 +60,7 @@ class JobStore(ABC):
     # state goes through :meth:`update`, which calls the listeners added here (in the process
     # that made the transition) after it committed.  The Redis store also publishes the id, so
     # :meth:`watch_terminal` sees the transitions of every process; the embedded pool forwards
-    # its children's transitions to the API process itself (``worker.pool``).
+    # its children's transitions to the API process itself (``toothseg_worker.pool``).
 
     def add_terminal_listener(self, listener: TerminalListener) -> None:
         """Call ``listener(job_id)`` after each transition into a terminal state made through

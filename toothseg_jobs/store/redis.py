@@ -30,7 +30,7 @@ from typing import Any
 
 import redis
 
-from service.store.base import (
+from toothseg_jobs.store.base import (
     STATES,
     TERMINAL_STATES,
     Job,

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from service.store.base import (
+from toothseg_jobs.store.base import (
     STATES,
     TERMINAL_STATES,
     Job,

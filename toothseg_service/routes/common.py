@@ -5,11 +5,11 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import Depends, Request
+from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, problem
 
-from service.auth import ANONYMOUS, Principal, principal_of
-from service.context import ServiceContext, get_ctx
-from service.problems import PROBLEM_MEDIA_TYPE, problem
-from service.schemas import Problem
+from toothseg_service.auth import ANONYMOUS, Principal, principal_of
+from toothseg_service.context import ServiceContext, get_ctx
+from toothseg_service.schemas import Problem
 
 _EXAMPLE_DETAIL = {
     401: "missing bearer token: send 'Authorization: Bearer <api key>'",

@@ -7,9 +7,9 @@ from typing import Any
 from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse
 
-from service.context import ServiceContext, get_ctx
-from service.routes.common import require_key_unless_open
-from service.schemas import Health
+from toothseg_service.context import ServiceContext, get_ctx
+from toothseg_service.routes.common import require_key_unless_open
+from toothseg_service.schemas import Health
 
 router = APIRouter(tags=["health"], dependencies=[Depends(require_key_unless_open)])
 

@@ -13,22 +13,22 @@ from typing import Any, Literal
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse
+from toothseg_jobs.problems import ProblemError
 
-from service.auth import Principal
-from service.context import ServiceContext, get_ctx
-from service.problems import ProblemError
-from service.routes.common import (
+from toothseg_jobs.storage import MEDIA_TYPES, RESULT_FORMATS
+from toothseg_jobs.store import QueueFull, new_job_id
+from toothseg_jobs.views import public_job
+from toothseg_service.auth import Principal
+from toothseg_service.context import ServiceContext, get_ctx
+from toothseg_service.routes.common import (
     accepted_headers,
     idempotency_parameter,
     problem_responses,
     require_key,
 )
-from service.schemas import Job, JobList
-from service.storage import MEDIA_TYPES, RESULT_FORMATS
-from service.store import QueueFull, new_job_id
-from service.upload import Upload, parse_upload
-from service.views import public_job
-from service.waiting import MAX_WAIT_S, JobWaiters, preferred_wait
+from toothseg_service.schemas import Job, JobList
+from toothseg_service.upload import Upload, parse_upload
+from toothseg_service.waiting import MAX_WAIT_S, JobWaiters, preferred_wait
 
 router = APIRouter(prefix="/v1", tags=["jobs"])
 
@@ -103,7 +103,7 @@ def waited_headers() -> dict[str, Any]:
 async def wait_for_job(
     request: Request, ctx: ServiceContext, job: dict[str, Any]
 ) -> tuple[dict[str, Any] | None, dict[str, str]]:
-    """Honour ``Prefer: wait=N``: the job once terminal, or after N s (:mod:`service.waiting`).
+    """Honour ``Prefer: wait=N``: the job once terminal, or after N s (:mod:`toothseg_service.waiting`).
 
     Returns the job as last read (None if it was deleted meanwhile) and the headers to add
     (``Preference-Applied`` when a wait was asked for, nothing otherwise).
@@ -204,7 +204,7 @@ def _validate_fields(ctx: ServiceContext, up: Upload, kind: str = "segment") -> 
 def _callback(ctx: ServiceContext, up: Upload) -> str | None:
     callback = _one(up, "callback_url", "") or None
     if callback is not None:
-        from worker.callbacks import check_callback_url
+        from toothseg_worker.callbacks import check_callback_url
 
         why = check_callback_url(callback, ctx.settings.callback_allowlist)
         if why:
@@ -213,7 +213,7 @@ def _callback(ctx: ServiceContext, up: Upload) -> str | None:
 
 
 def _extension(up: Upload) -> str:
-    from toothseg.mesh_io import SUPPORTED_FORMATS
+    from toothseg.io.mesh_io import SUPPORTED_FORMATS
 
     name = (up.filename or "").lower()
     ext = name.rsplit(".", 1)[-1] if "." in name else ""
@@ -229,9 +229,9 @@ def _extension(up: Upload) -> str:
 
 
 def _inspect(path: str, ext: str, filename: str, max_faces: int) -> dict[str, Any]:
-    """Format and triangle count of the upload, in bounded memory (:mod:`service.sniff`);
+    """Format and triangle count of the upload, in bounded memory (:mod:`toothseg_service.sniff`);
     the worker parses it."""
-    from service.sniff import inspect_upload
+    from toothseg_service.sniff import inspect_upload
 
     return inspect_upload(path, ext, filename, max_faces)
 

@@ -2,12 +2,12 @@
 
 ``POST /v1/meshes`` queues a job of ``kind: mesh`` through the same upload path, store and
 workers as ``POST /v1/jobs``.  The worker runs the automatic segmentation (for the FDI
-suggestion), :func:`~toothseg.partition_context.prepare_partition`, and writes the context to
+suggestion), :func:`~toothseg.interactive.context.prepare_partition`, and writes the context to
 ``<data_dir>/jobs/<id>/partition.npz`` on the shared storage.  Clicks are then answered
 synchronously by whichever API process receives them: it reads that file (the job record
 in the shared store says whether it is ready), keeps the last :data:`CONTEXT_CACHE_SIZE`
 contexts in memory with their caches warm, and runs
-:func:`~toothseg.partition.partition_tooth` in the thread pool.
+:func:`~toothseg.interactive.partition.partition_tooth` in the thread pool.
 """
 
 from __future__ import annotations
@@ -23,17 +23,18 @@ from typing import TYPE_CHECKING, Any
 from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse
+from toothseg_jobs.problems import STATUS_OF_CODE, ProblemError
 
-from service.auth import Principal
-from service.context import ServiceContext, get_ctx
-from service.problems import STATUS_OF_CODE, ProblemError
-from service.routes.common import (
+from toothseg_jobs.views import public_job
+from toothseg_service.auth import Principal
+from toothseg_service.context import ServiceContext, get_ctx
+from toothseg_service.routes.common import (
     accepted_headers,
     idempotency_parameter,
     problem_responses,
     require_key,
 )
-from service.routes.jobs import (
+from toothseg_service.routes.jobs import (
     _ID_RE,
     _SUBMIT_BODY,
     _base,
@@ -43,7 +44,7 @@ from service.routes.jobs import (
     wait_for_job,
     waited_headers,
 )
-from service.schemas import (
+from toothseg_service.schemas import (
     _MESH_EXAMPLE,
     Job,
     LabelsRequest,
@@ -51,10 +52,9 @@ from service.schemas import (
     PartitionDoc,
     PartitionRequest,
 )
-from service.views import public_job
 
 if TYPE_CHECKING:
-    from toothseg.partition_context import PartitionContext
+    from toothseg.interactive.context import PartitionContext
 
 router = APIRouter(prefix="/v1", tags=["meshes"])
 
@@ -149,8 +149,8 @@ class ContextCache:
 
 
 def _load_context(path: Path) -> PartitionContext:
-    from toothseg.partition import PartitionParams
-    from toothseg.partition_context import PartitionContext
+    from toothseg.interactive.context import PartitionContext
+    from toothseg.interactive.partition import PartitionParams
 
     ctx = PartitionContext.from_bytes(path.read_bytes())
     p = PartitionParams()
@@ -341,7 +341,7 @@ async def create_partition(
 
 def _partition(entry: CachedContext, body: PartitionRequest) -> dict[str, Any]:
     from toothseg.errors import ToothSegError
-    from toothseg.partition import partition_tooth
+    from toothseg.interactive.partition import partition_tooth
 
     points = [list(p) for p in body.points]
     with entry.lock:
@@ -378,10 +378,10 @@ async def put_labels(
 def _save_labels(ctx: ServiceContext, mesh_id: str, entry: CachedContext, body: LabelsRequest) -> dict[str, Any]:
     import numpy as np
 
-    from service.schemas import LOWER_FDI, UPPER_FDI
     from toothseg import __version__
     from toothseg.errors import ToothSegError
-    from toothseg.partition import merge_labels
+    from toothseg.interactive.partition import merge_labels
+    from toothseg_service.schemas import LOWER_FDI, UPPER_FDI
 
     pctx = entry.ctx
     n = int(pctx.n_input_vertices)

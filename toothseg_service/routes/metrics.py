@@ -6,8 +6,8 @@ from fastapi import APIRouter, Depends
 from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from service.context import ServiceContext, get_ctx
-from service.routes.common import require_key_unless_open
+from toothseg_service.context import ServiceContext, get_ctx
+from toothseg_service.routes.common import require_key_unless_open
 
 router = APIRouter(tags=["health"], dependencies=[Depends(require_key_unless_open)])
 

@@ -1,8 +1,8 @@
-"""``/viewer``: the static viewer page (service/viewer/) and the FDI legend it colours with.
+"""``/viewer``: the static viewer page (toothseg_service/viewer/) and the FDI legend it colours with.
 
 The page and its files are public (the guard asks for a key only under ``/v1/``); every API
 call the page makes carries the key typed into it.  Only the files shipped in
-``service/viewer/`` are served, from a list fixed at import time, with a strict CSP: scripts,
+``toothseg_service/viewer/`` are served, from a list fixed at import time, with a strict CSP: scripts,
 styles and requests from this origin only, no inline script.
 """
 
@@ -13,8 +13,7 @@ from typing import Any
 
 from fastapi import APIRouter
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
-
-from service.problems import ProblemError
+from toothseg_jobs.problems import ProblemError
 
 VIEWER_DIR = Path(__file__).resolve().parents[1] / "viewer"
 _TYPES = {
@@ -44,9 +43,9 @@ router = APIRouter(include_in_schema=False)
 
 
 def legend() -> dict[str, Any]:
-    """The colours of every FDI code (0 = gum, 11-48) as 8-bit sRGB, from ``toothseg.fdi.fdi_color``
+    """The colours of every FDI code (0 = gum, 11-48) as 8-bit sRGB, from ``toothseg.auto.fdi.fdi_color``
     (the GLB's ``COLOR_0`` and ``extras.fdi_legend`` use the same function)."""
-    from toothseg.fdi import fdi_color
+    from toothseg.auto.fdi import fdi_color
 
     codes = [0] + [10 * q + p for q in (1, 2, 3, 4) for p in range(1, 9)]
     return {"colors": {str(c): list(fdi_color(c)) for c in codes}, "unknown": list(fdi_color(99))}

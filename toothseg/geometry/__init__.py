@@ -1,0 +1,1 @@
+"""Mesh geometry: topology, Laplacian and curvature, repair into a disk."""

@@ -1,0 +1,1 @@
+"""The interactive two-click partition of one tooth (paper 001)."""
