@@ -86,13 +86,16 @@ MODULES: dict[str, str] = {
     "service.upload": "toothseg_service.upload",
     "service.waiting": "toothseg_service.waiting",
     "service": "toothseg_service",
-    "worker.callbacks": "toothseg_worker.callbacks",
+    "worker.callbacks": "toothseg_jobs.callbacks",
     "worker.celery": "toothseg_worker.celery",
-    "worker.maintenance": "toothseg_worker.maintenance",
+    "worker.maintenance": "toothseg_jobs.maintenance",
     "worker.pool": "toothseg_worker.pool",
     "worker.runner": "toothseg_worker.runner",
     "worker.tasks": "toothseg_worker.tasks",
     "worker": "toothseg_worker",
+    # names this branch used for a while
+    "toothseg_worker.callbacks": "toothseg_jobs.callbacks",
+    "toothseg_worker.maintenance": "toothseg_jobs.maintenance",
 }
 
 #: old ``module.name`` -> new module, for names that left their module
@@ -103,10 +106,31 @@ SYMBOLS: dict[str, str] = {
     "service.problems.PROBLEM_BASE": "toothseg_jobs.problems",
     "service.problems.PROBLEM_MEDIA_TYPE": "toothseg_jobs.problems",
     "service.problems.STATUS_OF_CODE": "toothseg_jobs.problems",
+    # job transitions both the API (reaper, callback pump) and the workers need
+    "worker.runner.recover_dead_job": "toothseg_jobs.maintenance",
+    "worker.runner.callback_payload": "toothseg_jobs.maintenance",
+    "worker.runner.callback_lease_s": "toothseg_jobs.maintenance",
+    "worker.runner.deliver_job_callback": "toothseg_jobs.maintenance",
+    # the queue's names and Celery configuration: the API sends by name, the worker consumes
+    "worker.celery.make_celery": "toothseg_jobs.queue",
+    "worker.celery.SEGMENT_TASK": "toothseg_jobs.queue",
+    "worker.celery.CALLBACK_TASK": "toothseg_jobs.queue",
+    "worker.celery.QUEUE": "toothseg_jobs.queue",
+    # the embedded pool is handed to the app by the launcher (toothseg.serve)
+    "service.app.app_factory": "toothseg.serve",
 }
 
 #: bare top-level names that are only rewritten inside import statements (never in prose)
 _BARE = {"service", "worker"}
+
+
+def _symbols() -> dict[str, str]:
+    """SYMBOLS keyed by the old and by the new name of each symbol's old module."""
+    out = dict(SYMBOLS)
+    for key, target in SYMBOLS.items():
+        mod, name = key.rsplit(".", 1)
+        out[f"{_new_module(mod) or mod}.{name}"] = target
+    return out
 
 
 def _new_module(old: str) -> str | None:
@@ -125,8 +149,9 @@ def _rewrite_from_import(node: ast.ImportFrom, indent: str) -> str | None:
     changed = False
     for alias in node.names:
         full = f"{mod}.{alias.name}"
-        if full in SYMBOLS:
-            target, leaf = SYMBOLS[full], alias.name
+        symbols = _symbols()
+        if full in symbols:
+            target, leaf = symbols[full], alias.name
         elif (new_full := _new_module(full)) is not None:
             target, leaf = new_full.rsplit(".", 1)
         else:

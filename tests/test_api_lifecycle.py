@@ -12,6 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from toothseg_jobs.callbacks import verify
 from toothseg_jobs.settings import hash_api_key
 from toothseg_jobs.store import open_store
 from toothseg_service.testing import (
@@ -22,7 +23,6 @@ from toothseg_service.testing import (
     upload,
     write_scan,
 )
-from toothseg_worker.callbacks import verify
 
 KEY = "test-key-0123456789"
 SECRET = "lifecycle-callback-secret"

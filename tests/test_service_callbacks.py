@@ -9,8 +9,8 @@ import time
 
 import pytest
 
+from toothseg_jobs.callbacks import DEFAULT_TOLERANCE_S, check_callback_url, deliver, sign, verify
 from toothseg_service.testing import CallbackSink
-from toothseg_worker.callbacks import DEFAULT_TOLERANCE_S, check_callback_url, deliver, sign, verify
 
 SECRET = "callback-secret-0123456789"
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from toothseg_jobs.callbacks import verify
 from toothseg_jobs.settings import hash_api_key
 from toothseg_service.testing import (
     CallbackSink,
@@ -23,7 +24,6 @@ from toothseg_service.testing import (
     upload,
     write_scan,
 )
-from toothseg_worker.callbacks import verify
 
 KEY_A, KEY_B, KEY_ADMIN = "tenant-a-key-0123456789", "tenant-b-key-0123456789", "ops-admin-key-0123456789"
 SECRET = "hardening-callback-secret"

@@ -146,8 +146,8 @@ def test_api_reaps_and_calls_back_when_no_worker_is_alive(tmp_path) -> None:
     left, and the API's own reaper fails the job (worker-lost, TOOTHSEG_MAX_ATTEMPTS=1) instead of
     leaving it running; its callback, and that of a job canceled while queued, are sent by the
     API's callback pump, exactly once each."""
+    from toothseg_jobs.callbacks import verify
     from toothseg_service.testing import CallbackSink
-    from toothseg_worker.callbacks import verify
 
     r = redis_or_skip(REDIS_DB)
     secret = "celery-callback-secret-0123"

@@ -1,8 +1,10 @@
 """``toothseg serve``: the HTTP service with its embedded worker pool (or the API of a
 scale-out deployment when ``TOOTHSEG_BROKER_URL`` is set).
 
-This launcher is the one place where :mod:`toothseg` reaches into :mod:`service`, and it
-does so lazily inside the functions: importing ``toothseg`` never imports the server.
+This launcher is the one place where :mod:`toothseg` reaches into the server
+(:mod:`toothseg_service`, :mod:`toothseg_worker`, :mod:`toothseg_jobs`), and it does so
+lazily inside the functions: importing ``toothseg`` never imports the server.  It is also
+where the API and the embedded worker pool meet: they never import each other.
 """
 
 from __future__ import annotations
@@ -62,8 +64,24 @@ def run_server(
     logging.basicConfig(
         level=getattr(logging, log_level.upper()), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
-    app = create_app(settings)
+    app = create_app(settings, pool_factory=_pool_factory())
     run(app, settings, log_level)  # header/body timeouts, connection cap: toothseg_service.server
+
+
+def _pool_factory() -> Any:
+    """The embedded worker pool; the launcher composes API and worker, which never import
+    each other."""
+    from toothseg_worker.pool import EmbeddedPool
+
+    return EmbeddedPool
+
+
+def app_factory() -> Any:
+    """``uvicorn --factory toothseg.serve:app_factory`` (settings from the environment)."""
+    from toothseg_jobs.settings import ServiceSettings
+    from toothseg_service.app import create_app
+
+    return create_app(ServiceSettings(), pool_factory=_pool_factory())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -20,12 +20,85 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
+from toothseg_jobs.callbacks import callback_body, deliver
+from toothseg_jobs.problems import problem
 from toothseg_jobs.settings import ServiceSettings
 from toothseg_jobs.store import JobStore
-from toothseg_worker.runner import callback_lease_s, deliver_job_callback, recover_dead_job
+from toothseg_jobs.store.base import Job
+from toothseg_jobs.views import public_job
 
 log = logging.getLogger("toothseg.worker.maintenance")
+
+
+def recover_dead_job(store: JobStore, job: Job, reason: str, max_attempts: int) -> Job | None:
+    """A job's worker died: requeue it, or fail it once it has used up ``max_attempts``."""
+    now = time.time()
+    attempts = int(job.get("attempts", 0))
+    if job.get("cancel_requested"):
+        fields: dict[str, Any] = {"state": "canceled", "finished_at": now, "updated_at": now, "stage": None}
+    elif attempts >= max_attempts:
+        fields = {
+            "state": "failed",
+            "finished_at": now,
+            "updated_at": now,
+            "stage": None,
+            "error": problem(
+                500,
+                f"the worker running this job died {attempts} time(s); last: {reason}",
+                code="worker-lost",
+                title="Worker lost",
+            ),
+        }
+    else:
+        fields = {
+            "state": "queued",
+            "owner": None,
+            "stage": None,
+            "progress": 0.0,
+            "updated_at": now,
+            "requeued_reason": reason,
+        }
+    if fields["state"] != "queued":
+        fields["expires_at"] = now + float(job.get("ttl_s") or 86400.0)
+    return store.update(job["id"], fields, expect_states=("running",), expect_owner=job.get("owner"))
+
+
+def callback_payload(job: Job, settings: ServiceSettings) -> bytes:
+    return callback_body(public_job(job, (settings.public_url or "").rstrip("/")))
+
+
+def callback_lease_s(settings: ServiceSettings) -> float:
+    """How long a deliverer holds a claimed callback: every attempt timing out, every backoff,
+    plus a margin.  A deliverer that dies lets the callback become due again after this."""
+    n = int(settings.callback_attempts)
+    backoff = float(settings.callback_backoff_s) * (2 ** max(n - 1, 0) - 1)
+    return n * float(settings.callback_timeout_s) + backoff + 30.0
+
+
+def deliver_job_callback(job_id: str, store: JobStore, settings: ServiceSettings) -> dict[str, Any] | None:
+    """Deliver the callback of a finished job (blocking, with retries), record the outcome and
+    take it off the due list.  A callback already delivered or given up is not sent again."""
+    job = store.get(job_id)
+    if job is None or not job.get("callback_url") or job.get("state") not in ("succeeded", "failed", "canceled"):
+        store.callback_done(job_id)
+        return None
+    if (job.get("callback") or {}).get("state") in ("delivered", "failed"):
+        store.callback_done(job_id)  # done by a deliverer whose lease ran out: never twice
+        return None
+    outcome = deliver(
+        job["callback_url"],
+        callback_payload(job, settings),
+        settings.callback_secret,
+        settings.callback_allowlist,
+        settings.callback_attempts,
+        settings.callback_backoff_s,
+        settings.callback_timeout_s,
+    )
+    store.update(job_id, {"callback": outcome})
+    store.callback_done(job_id)
+    return outcome
 
 
 def reap_dead_jobs(

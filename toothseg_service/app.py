@@ -1,4 +1,4 @@
-"""The FastAPI application: ``create_app(settings)``; uvicorn target ``toothseg_service.app:create_app``
+"""The FastAPI application: ``create_app(settings)``; uvicorn target ``toothseg.serve:app_factory``
 (factory) for either mode."""
 
 from __future__ import annotations
@@ -14,11 +14,12 @@ from fastapi import FastAPI
 from starlette.middleware.gzip import GZipMiddleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from toothseg_jobs.maintenance import Maintenance
 from toothseg_jobs.settings import ServiceSettings
 from toothseg_jobs.storage import Storage
 from toothseg_jobs.store import open_store
 from toothseg_service.context import ServiceContext
-from toothseg_service.dispatch import make_dispatcher
+from toothseg_service.dispatch import PoolFactory, make_dispatcher
 from toothseg_service.guard import RequestGuard
 from toothseg_service.metrics import ServiceMetrics
 from toothseg_service.problems import install_handlers
@@ -70,7 +71,7 @@ class RequestMetrics:
                 ctx.metrics.latency.labels(name).observe(time.perf_counter() - t0)
 
 
-def build_context(settings: ServiceSettings) -> ServiceContext:
+def build_context(settings: ServiceSettings, pool_factory: PoolFactory | None = None) -> ServiceContext:
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     store = open_store(settings.resolved_store_url, settings.redis_prefix)
     storage = Storage(settings.data_dir)
@@ -78,26 +79,43 @@ def build_context(settings: ServiceSettings) -> ServiceContext:
         settings=settings,
         store=store,
         storage=storage,
-        dispatcher=make_dispatcher(settings, store),
+        dispatcher=make_dispatcher(settings, store, pool_factory),
         metrics=ServiceMetrics(store),
     )
 
 
-def create_app(settings: ServiceSettings | None = None, start_workers: bool = True) -> FastAPI:
+def create_app(
+    settings: ServiceSettings | None = None,
+    start_workers: bool = True,
+    pool_factory: PoolFactory | None = None,
+) -> FastAPI:
     """The app.  ``start_workers=False`` builds it without starting pools or sweepers
-    (OpenAPI export)."""
+    (OpenAPI export).
+
+    In the embedded mode (no ``TOOTHSEG_BROKER_URL``) the worker processes run inside the
+    API process; ``pool_factory(settings, store)`` makes their pool.  The launcher
+    (:mod:`toothseg.serve`) passes :class:`toothseg_worker.pool.EmbeddedPool`.
+
+    Raises
+    ------
+    ValueError
+        Embedded mode with ``start_workers`` and no ``pool_factory``.
+    """
     settings = settings or ServiceSettings()
+    if settings.embedded and start_workers and pool_factory is None:
+        raise ValueError(
+            "the embedded mode runs its workers in this process: pass "
+            "pool_factory=toothseg_worker.pool.EmbeddedPool (toothseg serve does)"
+        )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        ctx = build_context(settings)
+        ctx = build_context(settings, pool_factory if start_workers else None)
         app.state.ctx = ctx
         # Prefer: wait -- requests wait on events set by the store's terminal transitions
         waiters = app.state.job_waiters = JobWaiters(asyncio.get_running_loop(), settings.wait_recheck_s)
         unwatch = ctx.store.watch_terminal(waiters.notify)
         sweeper = Sweeper(ctx.store, ctx.storage, settings.sweep_interval_s)
-        from toothseg_worker.maintenance import Maintenance
-
         # the API's own reaper (by heartbeat) and callback pump, in both modes: jobs of dead
         # workers never stay running, callbacks are sent even when no worker is alive
         maintenance = Maintenance(ctx.store, settings, resubmit=ctx.dispatcher.submit)
@@ -164,7 +182,6 @@ def finish_openapi(schema: dict[str, Any], bearer: bool) -> dict[str, Any]:
     - With ``bearer``, the ``/v1/`` operations require ``bearerAuth``.
     """
     from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, problem
-
     from toothseg_service.schemas import Problem, ResultDocument, SavedLabels, ValidationIssue
 
     components = schema.setdefault("components", {})
@@ -220,8 +237,3 @@ def _finish_openapi(app: FastAPI, bearer: bool) -> None:
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
-
-
-def app_factory() -> FastAPI:
-    """``uvicorn --factory toothseg_service.app:app_factory`` (settings from the environment)."""
-    return create_app()

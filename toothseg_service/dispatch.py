@@ -3,12 +3,28 @@
 from __future__ import annotations
 
 import logging
-from typing import Any
+from collections.abc import Callable
+from typing import Any, Protocol
 
 from toothseg_jobs.settings import ServiceSettings
 from toothseg_jobs.store import JobStore
 
 log = logging.getLogger("toothseg.service.dispatch")
+
+
+class Pool(Protocol):
+    """What the embedded dispatcher needs of a worker pool (:class:`toothseg_worker.pool.EmbeddedPool`)."""
+
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def notify(self) -> None: ...
+
+    def alive(self) -> int: ...
+
+
+PoolFactory = Callable[[ServiceSettings, Any], Pool]
 
 
 class Dispatcher:
@@ -33,18 +49,22 @@ class Dispatcher:
 
 
 class EmbeddedDispatcher(Dispatcher):
-    """Jobs stay in SQLite; the in-process pool claims them."""
+    """Jobs stay in SQLite; the in-process pool claims them.
+
+    The pool is made by ``pool_factory(settings, store)``: the launcher
+    (:func:`toothseg.serve.run_server`) passes :class:`toothseg_worker.pool.EmbeddedPool`,
+    so the API never imports the worker package.
+    """
 
     mode = "embedded"
 
-    def __init__(self, settings: ServiceSettings, store: JobStore) -> None:
+    def __init__(self, settings: ServiceSettings, store: JobStore, pool_factory: PoolFactory) -> None:
         from toothseg_jobs.store.sqlite import SQLiteJobStore
-        from toothseg_worker.pool import EmbeddedPool
 
         if not isinstance(store, SQLiteJobStore):
             raise ValueError("the embedded mode needs the SQLite job store")
         self.store = store
-        self.pool = EmbeddedPool(settings, store)
+        self.pool = pool_factory(settings, store)
 
     def start(self) -> None:
         self.pool.start()
@@ -63,19 +83,39 @@ class EmbeddedDispatcher(Dispatcher):
         return self.pool.alive()
 
 
+class NoPoolDispatcher(Dispatcher):
+    """An embedded-mode app built without workers (``create_app(start_workers=False)``: the
+    OpenAPI export): jobs are stored and stay queued."""
+
+    mode = "embedded"
+
+    def __init__(self, store: JobStore) -> None:
+        self.store = store
+
+    def submit(self, job_id: str) -> None:
+        pass
+
+    def queue_check(self) -> str:
+        self.store.ping()
+        return "sqlite (no worker pool)"
+
+    def local_workers(self) -> int:
+        return 0
+
+
 class CeleryDispatcher(Dispatcher):
     """Jobs are sent to Celery by name; the API never imports the task code."""
 
     mode = "celery"
 
     def __init__(self, settings: ServiceSettings) -> None:
-        from toothseg_worker.celery import make_celery
+        from toothseg_jobs.queue import make_celery
 
         self.settings = settings
         self.app: Any = make_celery(settings)
 
     def submit(self, job_id: str) -> None:
-        from toothseg_worker.celery import QUEUE, SEGMENT_TASK
+        from toothseg_jobs.queue import QUEUE, SEGMENT_TASK
 
         self.app.send_task(SEGMENT_TASK, args=[job_id], queue=QUEUE, retry=True,
                            retry_policy={"max_retries": 2, "interval_start": 0.2})
@@ -102,5 +142,12 @@ class CeleryDispatcher(Dispatcher):
             pass
 
 
-def make_dispatcher(settings: ServiceSettings, store: JobStore) -> Dispatcher:
-    return EmbeddedDispatcher(settings, store) if settings.embedded else CeleryDispatcher(settings)
+def make_dispatcher(
+    settings: ServiceSettings, store: JobStore, pool_factory: PoolFactory | None = None
+) -> Dispatcher:
+    """The embedded dispatcher (needs ``pool_factory``) or the Celery one (``TOOTHSEG_BROKER_URL``)."""
+    if not settings.embedded:
+        return CeleryDispatcher(settings)
+    if pool_factory is None:
+        return NoPoolDispatcher(store)
+    return EmbeddedDispatcher(settings, store, pool_factory)

@@ -20,13 +20,13 @@ import time
 import uuid
 from typing import Any
 
+from toothseg_jobs.maintenance import recover_dead_job
 from toothseg_jobs.problems import problem
-
 from toothseg_jobs.settings import ServiceSettings
 from toothseg_jobs.storage import Storage
 from toothseg_jobs.store import open_store
 from toothseg_jobs.store.sqlite import SQLiteJobStore
-from toothseg_worker.runner import load_model_or_error, recover_dead_job, run_job
+from toothseg_worker.runner import load_model_or_error, run_job
 
 log = logging.getLogger("toothseg.worker.pool")
 _CTX = mp.get_context("spawn")
@@ -75,7 +75,7 @@ def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any, ev
             state["current_job"] = job["id"]
             store.heartbeat(worker_id, dict(state), settings.worker_dead_after_s)
             # the callback (if any) became due in the store with the terminal transition; the
-            # API process's callback pump delivers it (toothseg_worker.maintenance)
+            # API process's callback pump delivers it (toothseg_jobs.maintenance)
             run_job(job, worker_id, store, storage, settings, model, model_error)
             state["current_job"] = None
             state["jobs_done"] += 1

@@ -20,11 +20,9 @@ from collections.abc import Callable
 from typing import Any
 
 from toothseg_jobs.problems import STATUS_OF_CODE, problem
-
 from toothseg_jobs.settings import ServiceSettings
 from toothseg_jobs.storage import Storage
 from toothseg_jobs.store.base import Job, JobStore
-from toothseg_jobs.views import public_job
 
 log = logging.getLogger("toothseg.worker")
 
@@ -57,39 +55,6 @@ def load_model_or_error(settings: ServiceSettings) -> tuple[Any, str | None]:
     except Exception as exc:  # a broken model must not kill the worker: jobs fail with a reason
         log.error("model could not be loaded: %s", exc)
         return None, f"{type(exc).__name__}: {exc}"
-
-
-def recover_dead_job(store: JobStore, job: Job, reason: str, max_attempts: int) -> Job | None:
-    """A job's worker died: requeue it, or fail it once it has used up ``max_attempts``."""
-    now = time.time()
-    attempts = int(job.get("attempts", 0))
-    if job.get("cancel_requested"):
-        fields: dict[str, Any] = {"state": "canceled", "finished_at": now, "updated_at": now, "stage": None}
-    elif attempts >= max_attempts:
-        fields = {
-            "state": "failed",
-            "finished_at": now,
-            "updated_at": now,
-            "stage": None,
-            "error": problem(
-                500,
-                f"the worker running this job died {attempts} time(s); last: {reason}",
-                code="worker-lost",
-                title="Worker lost",
-            ),
-        }
-    else:
-        fields = {
-            "state": "queued",
-            "owner": None,
-            "stage": None,
-            "progress": 0.0,
-            "updated_at": now,
-            "requeued_reason": reason,
-        }
-    if fields["state"] != "queued":
-        fields["expires_at"] = now + float(job.get("ttl_s") or 86400.0)
-    return store.update(job["id"], fields, expect_states=("running",), expect_owner=job.get("owner"))
 
 
 def run_job(
@@ -348,43 +313,3 @@ def _problem_of(exc: Exception, job: Job | None = None) -> dict[str, Any]:
     if isinstance(exc, MemoryError):
         return problem(500, "the worker ran out of memory on this scan", code="out-of-memory", title="Out of memory")
     return problem(500, "internal error while segmenting; the incident was logged", code="internal-error")
-
-
-def callback_payload(job: Job, settings: ServiceSettings) -> bytes:
-    from toothseg_worker.callbacks import callback_body
-
-    return callback_body(public_job(job, (settings.public_url or "").rstrip("/")))
-
-
-def callback_lease_s(settings: ServiceSettings) -> float:
-    """How long a deliverer holds a claimed callback: every attempt timing out, every backoff,
-    plus a margin.  A deliverer that dies lets the callback become due again after this."""
-    n = int(settings.callback_attempts)
-    backoff = float(settings.callback_backoff_s) * (2 ** max(n - 1, 0) - 1)
-    return n * float(settings.callback_timeout_s) + backoff + 30.0
-
-
-def deliver_job_callback(job_id: str, store: JobStore, settings: ServiceSettings) -> dict[str, Any] | None:
-    """Deliver the callback of a finished job (blocking, with retries), record the outcome and
-    take it off the due list.  A callback already delivered or given up is not sent again."""
-    from toothseg_worker.callbacks import deliver
-
-    job = store.get(job_id)
-    if job is None or not job.get("callback_url") or job.get("state") not in ("succeeded", "failed", "canceled"):
-        store.callback_done(job_id)
-        return None
-    if (job.get("callback") or {}).get("state") in ("delivered", "failed"):
-        store.callback_done(job_id)  # done by a deliverer whose lease ran out: never twice
-        return None
-    outcome = deliver(
-        job["callback_url"],
-        callback_payload(job, settings),
-        settings.callback_secret,
-        settings.callback_allowlist,
-        settings.callback_attempts,
-        settings.callback_backoff_s,
-        settings.callback_timeout_s,
-    )
-    store.update(job_id, {"callback": outcome})
-    store.callback_done(job_id)
-    return outcome

@@ -18,17 +18,18 @@ from typing import Any
 
 from celery import signals
 
+from toothseg_jobs.maintenance import (
+    deliver_job_callback,
+    pump_callbacks,
+    reap_dead_jobs,
+    recover_dead_job,
+)
+from toothseg_jobs.queue import CALLBACK_TASK, SEGMENT_TASK
 from toothseg_jobs.settings import get_settings
 from toothseg_jobs.storage import Storage
 from toothseg_jobs.store import JobStore, open_store
-from toothseg_worker.celery import CALLBACK_TASK, SEGMENT_TASK, app
-from toothseg_worker.maintenance import pump_callbacks, reap_dead_jobs
-from toothseg_worker.runner import (
-    deliver_job_callback,
-    load_model_or_error,
-    recover_dead_job,
-    run_job,
-)
+from toothseg_worker.celery import app
+from toothseg_worker.runner import load_model_or_error, run_job
 
 log = logging.getLogger("toothseg.worker.tasks")
 

@@ -13,8 +13,8 @@ from typing import Any, Literal
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse
-from toothseg_jobs.problems import ProblemError
 
+from toothseg_jobs.problems import ProblemError
 from toothseg_jobs.storage import MEDIA_TYPES, RESULT_FORMATS
 from toothseg_jobs.store import QueueFull, new_job_id
 from toothseg_jobs.views import public_job
@@ -204,7 +204,7 @@ def _validate_fields(ctx: ServiceContext, up: Upload, kind: str = "segment") -> 
 def _callback(ctx: ServiceContext, up: Upload) -> str | None:
     callback = _one(up, "callback_url", "") or None
     if callback is not None:
-        from toothseg_worker.callbacks import check_callback_url
+        from toothseg_jobs.callbacks import check_callback_url
 
         why = check_callback_url(callback, ctx.settings.callback_allowlist)
         if why:
