@@ -31,7 +31,8 @@ DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 
 def score_scan(name, mesh, labels, face_labels, params, refine, model=None):
     from toothseg.eval.click_simulation import simulated_clicks
-    from toothseg.eval.metrics import area_accuracy, dcd, face_areas
+    from toothseg.eval.metrics import area_accuracy, dcd
+    from toothseg.geometry.topology import face_areas
     from toothseg.interactive.partition import partition_tooth, prepare_partition
 
     v, f = mesh.vertices, mesh.faces

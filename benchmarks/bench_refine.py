@@ -56,15 +56,14 @@ from scipy.sparse.csgraph import dijkstra
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from toothseg.auto.refine import (  # noqa: E402
-    dual_graph,
-    mesh_edges,
-    refine,
-    refine_faces,
+from toothseg.auto.refine import refine, refine_faces  # noqa: E402
+from toothseg.eval.metrics import area_accuracy, dcd  # noqa: E402
+from toothseg.geometry.curvature import mean_curvature  # noqa: E402
+from toothseg.geometry.labels import (  # noqa: E402
+    face_labels_from_vertex_labels,
     vertex_labels_from_face_labels,
 )
-from toothseg.eval.metrics import area_accuracy, dcd, face_labels_from_vertex_labels  # noqa: E402
-from toothseg.geometry.curvature import mean_curvature  # noqa: E402
+from toothseg.geometry.topology import dual_graph, mesh_edges  # noqa: E402
 
 DATA = Path(os.environ.get("TOOTHSEG_SHARED", ROOT.parent / "shared")) / "data" / "iosseg-train"
 

@@ -59,8 +59,8 @@ CONDITIONS: list[tuple[str, int, float]] = [
 
 
 def _score(v: np.ndarray, f: np.ndarray, face_truth: np.ndarray, seg: Any) -> dict[str, float]:
-    from toothseg.auto.refine import vertex_labels_from_face_labels
     from toothseg.eval.metrics import evaluate_labels
+    from toothseg.geometry.labels import vertex_labels_from_face_labels
 
     truth = {"labels": vertex_labels_from_face_labels(f, face_truth, len(v)), "face_labels": face_truth}
     pred = {"labels": seg.labels, "instances": seg.instances, "face_labels": seg.face_labels}

@@ -101,7 +101,7 @@ def cli_time(path: Path, model: Path, out: Path, env: dict[str, str]) -> float:
 def warm_pipeline_time(path: Path, model: Path, runs: int) -> list[float]:
     from toothseg.auto.pipeline import load_model, segment
     from toothseg.config import PipelineSettings
-    from toothseg.io.export import to_glb_bytes, to_json_bytes
+    from toothseg.export import to_glb_bytes, to_json_bytes
 
     s = PipelineSettings(onnx_threads=1)
     m = load_model(model, s)

@@ -25,9 +25,10 @@ from pathlib import Path
 
 #: old module -> new module (whole-module moves)
 MODULES: dict[str, str] = {
-    # io: every file format
+    # io: every file format read (mesh and volume); the writers of a result stay in
+    # toothseg.export, beside toothseg.segmentation (they need normals and FDI colours)
     "toothseg.mesh_io": "toothseg.io.mesh_io",
-    "toothseg.export": "toothseg.io.export",
+    "toothseg.io.export": "toothseg.export",
     "toothseg.ct.volume_io": "toothseg.io.volume",
     # geometry: mesh primitives, curvature, repair
     "toothseg.curvature": "toothseg.geometry.curvature",
@@ -106,6 +107,16 @@ SYMBOLS: dict[str, str] = {
     "service.problems.PROBLEM_BASE": "toothseg_jobs.problems",
     "service.problems.PROBLEM_MEDIA_TYPE": "toothseg_jobs.problems",
     "service.problems.STATUS_OF_CODE": "toothseg_jobs.problems",
+    # one mesh-topology module (geometry.topology) and one label-transfer module (geometry.labels)
+    "toothseg.curvature.EdgeTopology": "toothseg.geometry.topology",
+    "toothseg.curvature.edge_topology": "toothseg.geometry.topology",
+    "toothseg.refine.mesh_edges": "toothseg.geometry.topology",
+    "toothseg.refine.DualGraph": "toothseg.geometry.topology",
+    "toothseg.refine.dual_graph": "toothseg.geometry.topology",
+    "toothseg.metrics.face_areas": "toothseg.geometry.topology",
+    "toothseg.metrics.face_labels_from_vertex_labels": "toothseg.geometry.labels",
+    "toothseg.refine.vertex_labels_from_face_labels": "toothseg.geometry.labels",
+    "toothseg.refine.crease_curvature": "toothseg.geometry.curvature",
     # job transitions both the API (reaper, callback pump) and the workers need
     "worker.runner.recover_dead_job": "toothseg_jobs.maintenance",
     "worker.runner.callback_payload": "toothseg_jobs.maintenance",
@@ -235,7 +246,7 @@ def rewrite_text(text: str, python: bool = True) -> str:
                         rest = line[stmt_end:].rstrip("\n")
                         break
                 lines[start - 1 : end] = [
-                    "\n".join(part + rest if not part.endswith("(") else part for part in new.split("\n"))
+                    "\n".join(_with_comment(part, rest) for part in new.split("\n"))
                     + (tail or "\n")
                 ]
             text = "".join(lines)
@@ -247,6 +258,12 @@ def rewrite_text(text: str, python: bool = True) -> str:
     text = re.sub(r"(-A\s+)worker\b(?!\.)", r"\1toothseg_worker", text)
     text = re.sub(r"""(["']-A["'],\s*["'])worker(["'])""", r"\1toothseg_worker\2", text)
     return text
+
+
+def _with_comment(part: str, comment: str) -> str:
+    """A trailing comment goes on the ``from x import (`` line or on a one-line import."""
+    inner = part.strip()
+    return part if inner == ")" or inner.endswith(",") else part + comment
 
 
 def _statement_end(line: str) -> int | None:

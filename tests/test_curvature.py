@@ -96,7 +96,7 @@ def test_bad_input() -> None:
 
 
 def test_edge_topology_matches_a_unique_reference() -> None:
-    from toothseg.geometry.curvature import edge_topology
+    from toothseg.geometry.topology import edge_topology
 
     s = trimesh.creation.icosphere(subdivisions=3)
     rng = np.random.default_rng(0)

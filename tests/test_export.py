@@ -8,7 +8,7 @@ import struct
 import numpy as np
 import pytest
 
-from toothseg.io.export import GLB_MAGIC, teeth_summary, to_glb_bytes, to_json_dict
+from toothseg.export import GLB_MAGIC, teeth_summary, to_glb_bytes, to_json_dict
 from toothseg.segmentation import Segmentation
 from toothseg.types import Mesh
 

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from toothseg.auto.fdi import fdi_color
-from toothseg.io.export import linear_to_srgb, srgb_to_linear, to_glb_bytes, vertex_normals
+from toothseg.export import linear_to_srgb, srgb_to_linear, to_glb_bytes, vertex_normals
 from toothseg.io.mesh_io import load_mesh
 from toothseg.segmentation import Segmentation
 from toothseg.types import Mesh

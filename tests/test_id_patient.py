@@ -14,7 +14,7 @@ import sys
 import httpx
 import pytest
 
-from toothseg.io.export import patient_id
+from toothseg.export import patient_id
 from toothseg_service.testing import ServerProcess, model_for_tests, poll, upload, write_scan
 
 

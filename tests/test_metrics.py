@@ -12,11 +12,11 @@ from toothseg.eval.metrics import (
     cut_edges,
     dcd,
     evaluate_labels,
-    face_labels_from_vertex_labels,
     match_instances,
     teeth3ds_scores,
     tooth_iou,
 )
+from toothseg.geometry.labels import face_labels_from_vertex_labels
 
 
 def strip(nx: int = 40, ny: int = 10, h: float = 0.25) -> tuple[np.ndarray, np.ndarray]:

@@ -6,15 +6,11 @@ import numpy as np
 import pytest
 from meshes import grid_faces
 
-from toothseg.auto.refine import (
-    dual_graph,
-    mesh_edges,
-    refine,
-    refine_faces,
-    vertex_labels_from_face_labels,
-)
+from toothseg.auto.refine import refine, refine_faces
 from toothseg.errors import ToothSegError
 from toothseg.geometry.curvature import mean_curvature
+from toothseg.geometry.labels import vertex_labels_from_face_labels
+from toothseg.geometry.topology import dual_graph, mesh_edges
 
 
 def bump_grid(
@@ -216,7 +212,7 @@ def test_face_cut_is_exact_where_the_vertex_cut_is_not() -> None:
     H = mean_curvature(v, f)
     pre_f = shrink_faces(v, f, BOX, 1.0)
     pre_v = vertex_labels_from_face_labels(f, pre_f, len(v))
-    from toothseg.eval.metrics import face_labels_from_vertex_labels
+    from toothseg.geometry.labels import face_labels_from_vertex_labels
 
     by_vertices = face_labels_from_vertex_labels(f, refine(v, f, pre_v, H, band_mm=3.5))
     by_faces = refine_faces(v, f, pre_v, H, band_mm=3.5, on="vertices")
@@ -348,7 +344,7 @@ def test_merge_fragments_joins_slivers_and_caps_tooth_count() -> None:
 
 
 def test_crease_curvature_widens_concavity_only_on_fine_meshes() -> None:
-    from toothseg.auto.refine import crease_curvature
+    from toothseg.geometry.curvature import crease_curvature
 
     def grid(step: float):
         n = 21

@@ -15,10 +15,11 @@ from tests.conftest import ROOT
 from toothseg.auto import proxy as px
 from toothseg.auto.inference import default_model_path
 from toothseg.auto.pipeline import load_model, segment
-from toothseg.eval.metrics import area_accuracy, face_areas
+from toothseg.eval.metrics import area_accuracy
 from toothseg.eval.synthetic import make_jaw
 from toothseg.eval.variants import add_noise, make_variant, subdivide_labelled
 from toothseg.geometry.curvature import mean_curvature
+from toothseg.geometry.topology import face_areas
 from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh
 

@@ -157,7 +157,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
     from toothseg.auto.pipeline import segment
     from toothseg.config import PipelineSettings
-    from toothseg.io.export import patient_id, to_glb_bytes, to_json_bytes
+    from toothseg.export import patient_id, to_glb_bytes, to_json_bytes
 
     settings = PipelineSettings()
     overrides = {}

@@ -53,12 +53,12 @@ class Segmentation:
 
     def teeth(self) -> list[dict[str, Any]]:
         """Summary per tooth: FDI, vertex count, area, centroid, bounding box."""
-        from toothseg.io.export import teeth_summary
+        from toothseg.export import teeth_summary
 
         return teeth_summary(self)
 
     def to_dict(self) -> dict[str, Any]:
-        """The Teeth3DS-compatible JSON document (see :mod:`toothseg.io.export`)."""
-        from toothseg.io.export import to_json_dict
+        """The Teeth3DS-compatible JSON document (see :mod:`toothseg.export`)."""
+        from toothseg.export import to_json_dict
 
         return to_json_dict(self)

@@ -155,7 +155,7 @@ def _run_segment(
 
         raise ModelError(f"the worker has no usable model: {model_error}")
     from toothseg.auto.pipeline import segment
-    from toothseg.io.export import patient_id, to_glb_bytes, to_json_bytes
+    from toothseg.export import patient_id, to_glb_bytes, to_json_bytes
 
     scan = storage.root / job["scan_file"]
     seg = segment(

@@ -150,7 +150,7 @@ def image_to_faces(
     if known.all():
         return lab.astype(np.int32)
     if graph is None:
-        from toothseg.auto.refine import mesh_edges
+        from toothseg.geometry.topology import mesh_edges
 
         _, ef = mesh_edges(f)
         ef = ef[(ef[:, 1] >= 0) & (ef[:, 0] != ef[:, 1])]

@@ -16,6 +16,7 @@ import numpy as np
 from scipy import ndimage
 
 from toothseg.errors import ModelError
+from toothseg.geometry.topology import face_areas
 
 __all__ = [
     "OnnxSegmenter",
@@ -171,12 +172,6 @@ class OnnxSegmenter:
         )
 
 
-def _softmax(logits: np.ndarray) -> np.ndarray:
-    z = logits - logits.max(axis=0, keepdims=True)
-    e = np.exp(z)
-    return e / e.sum(axis=0, keepdims=True)
-
-
 def _resize(a: np.ndarray, shape: tuple[int, int], order: int) -> np.ndarray:
     """Resize a 2-D array to ``shape`` (nearest for ``order=0``, bilinear for 1)."""
     if tuple(a.shape) == tuple(shape):
@@ -226,8 +221,7 @@ def pixel_areas(pix2face: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -
     -------
     (H, W) float64
     """
-    tri = np.asarray(vertices, np.float64)[np.asarray(faces)]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = face_areas(vertices, faces)
     valid = pix2face >= 0
     pf = pix2face[valid]
     count = np.bincount(pf, minlength=len(area))

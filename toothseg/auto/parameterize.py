@@ -42,13 +42,8 @@ from scipy.sparse import csgraph
 from scipy.sparse.linalg import splu
 
 from toothseg.errors import InvalidMeshError, NotAJawError
-from toothseg.geometry.curvature import (
-    EdgeTopology,
-    _check,
-    _cotangents,
-    _edge_cotan_weights,
-    edge_topology,
-)
+from toothseg.geometry.curvature import _check, _cotangents, _edge_cotan_weights
+from toothseg.geometry.topology import EdgeTopology, edge_topology, face_areas
 
 __all__ = [
     "Parameterization",
@@ -130,12 +125,6 @@ def count_flipped(uv: np.ndarray, faces: np.ndarray) -> int:
     s = signed_areas(uv, faces)
     sign = 1.0 if (s > 0).sum() >= (s < 0).sum() else -1.0
     return int(((s * sign) <= 0).sum())
-
-
-def _edge_keys(f: np.ndarray, n: int) -> np.ndarray:
-    """(3m,) int64 undirected edge key per half-edge (face-major order)."""
-    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    return e[:, 0] * np.int64(n) + e[:, 1]
 
 
 def _graph_from_edges(v: np.ndarray, e: np.ndarray) -> sp.csr_matrix:
@@ -282,8 +271,7 @@ def arch_ends(
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(z, e1)
     p2 = np.stack([v @ e1, v @ e2], axis=1)
-    c = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    fa = np.sqrt(np.einsum("ij,ij->i", c, c))
+    fa = 2.0 * face_areas(v, f)
     w = np.bincount(f.ravel(), weights=np.repeat(fa, 3), minlength=len(v)) + 1e-12
     lat = _lateral_axis(p2, w)
     radial = np.linalg.norm(p2 - (p2 * w[:, None]).sum(0) / w.sum(), axis=1)

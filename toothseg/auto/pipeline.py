@@ -111,10 +111,10 @@ def prepare_scan(
     from toothseg.auto.geometry_image import build_geometry_image
     from toothseg.auto.parameterize import harmonic_rectangle
     from toothseg.auto.trim import trim_to_arch
-    from toothseg.geometry.curvature import edge_topology as work_edges
     from toothseg.geometry.curvature import mean_curvature
     from toothseg.geometry.repair import edge_topology as input_edges
     from toothseg.geometry.repair import repair_topology, validate_scan
+    from toothseg.geometry.topology import edge_topology as work_edges
 
     settings = settings or PipelineSettings()
     clock = _clock or _Clock(progress)
@@ -246,14 +246,11 @@ def segment(
     from toothseg.auto.backproject import image_to_faces
     from toothseg.auto.fdi import assign_fdi
     from toothseg.auto.inference import oracle_instances, pixel_areas
-    from toothseg.auto.refine import (
-        crease_curvature,
-        dual_graph,
-        merge_fragments,
-        refine_faces,
-        vertex_labels_from_face_labels,
-    )
+    from toothseg.auto.refine import merge_fragments, refine_faces
+    from toothseg.geometry.curvature import crease_curvature
+    from toothseg.geometry.labels import vertex_labels_from_face_labels
     from toothseg.geometry.repair import face_labels_from_vertices, propagate_labels
+    from toothseg.geometry.topology import dual_graph
 
     if jaw not in ("auto", "upper", "lower"):
         raise ValueError(f"jaw must be 'auto', 'upper' or 'lower', got {jaw!r}")

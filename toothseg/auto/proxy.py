@@ -37,7 +37,7 @@ import scipy.sparse as sp
 from toothseg.errors import InvalidMeshError
 
 if TYPE_CHECKING:
-    from toothseg.auto.refine import DualGraph
+    from toothseg.geometry.topology import DualGraph
 
 __all__ = [
     "PROXY_EDGE_MM",
@@ -272,7 +272,8 @@ def curvature_at_scale(
     -------
     (n,) float64
     """
-    from toothseg.geometry.curvature import edge_topology, mean_curvature
+    from toothseg.geometry.curvature import mean_curvature
+    from toothseg.geometry.topology import edge_topology
 
     if not scale_mm > 0:
         raise ValueError(f"scale_mm must be positive, got {scale_mm}")
@@ -313,7 +314,7 @@ def boundary_band(
     """
     from scipy.sparse.csgraph import dijkstra
 
-    from toothseg.auto.refine import dual_graph
+    from toothseg.geometry.topology import dual_graph
 
     lab = np.asarray(face_labels)
     g = dual_graph(vertices, faces)
@@ -362,7 +363,8 @@ def refine_full_resolution(
     """
     from scipy.sparse.csgraph import dijkstra
 
-    from toothseg.auto.refine import dual_graph, refine_faces
+    from toothseg.auto.refine import refine_faces
+    from toothseg.geometry.topology import dual_graph
 
     out = np.asarray(face_instances).astype(np.int32).copy()
     sel = np.flatnonzero(band)

@@ -52,22 +52,18 @@ clipped to at least 1; the infinite terminal edges get that sum + 1.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components, dijkstra, maximum_flow
 
 from toothseg.errors import InvalidMeshError, ToothSegError
+from toothseg.geometry.labels import face_labels_from_vertex_labels
+from toothseg.geometry.topology import DualGraph, dual_graph, face_areas, face_normals, mesh_edges
 from toothseg.types import check_mesh_arrays
 
 __all__ = [
     "refine",
     "refine_faces",
-    "vertex_labels_from_face_labels",
-    "DualGraph",
-    "dual_graph",
-    "mesh_edges",
     "edge_capacities",
     "DEFAULT_BAND_MM",
     "DEFAULT_FACE_BAND_MM",
@@ -99,57 +95,6 @@ def _check_inputs(
     return v, f, inst.astype(np.int64), cur
 
 
-def _edges_and_inverse(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`mesh_edges` plus, for half-edge ``k * m + f`` (edge ``k`` of face ``f``,
-    corners ``(0,1), (1,2), (2,0)``), the index of its undirected edge."""
-    f = np.asarray(faces, dtype=np.int64)
-    m = f.shape[0]
-    p = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
-    q = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
-    lo, hi = np.minimum(p, q), np.maximum(p, q)
-    key = lo * (int(f.max()) + 1) + hi
-    order = np.argsort(key, kind="stable")
-    key_s = key[order]
-    first = np.ones(len(key_s), bool)
-    first[1:] = key_s[1:] != key_s[:-1]
-    start = np.flatnonzero(first)
-    edges = np.stack([lo[order[start]], hi[order[start]]], axis=1)
-    count = np.diff(np.append(start, len(key_s)))
-    fid = order % m
-    ef = np.full((len(start), 2), -1, np.int64)
-    ef[:, 0] = fid[start]
-    two = count >= 2
-    ef[two, 1] = fid[start[two] + 1]
-    inv = np.empty(len(key_s), np.int64)
-    inv[order] = np.cumsum(first) - 1
-    return edges, ef, inv
-
-
-def mesh_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unique undirected edges and, for each, its (up to) two incident faces.
-
-    Parameters
-    ----------
-    faces : (m, 3) int64
-
-    Returns
-    -------
-    edges : (e, 2) int64
-        Sorted vertex pairs.
-    edge_faces : (e, 2) int64
-        Two incident faces per edge, ``-1`` for a border edge (for non-manifold
-        edges two arbitrary incident faces).
-    """
-    edges, ef, _ = _edges_and_inverse(faces)
-    return edges, ef
-
-
-def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    ln = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(ln > 0, ln, 1.0)
-
-
 def _fcc_angular_distance(
     v: np.ndarray, f: np.ndarray, edges: np.ndarray, ef: np.ndarray
 ) -> np.ndarray:
@@ -157,7 +102,7 @@ def _fcc_angular_distance(
     out = np.zeros(len(edges))
     inner = ef[:, 1] >= 0
     f0, f1 = ef[inner, 0], ef[inner, 1]
-    nrm = _face_normals(v, f)
+    nrm = face_normals(v, f)
     cosa = np.clip(np.einsum("ij,ij->i", nrm[f0], nrm[f1]), -1.0, 1.0)
     # concave if the far vertex of face 1 lies on the normal side of face 0
     far = f[f1].copy()
@@ -444,127 +389,6 @@ def _drop_fragments(
 DEFAULT_FACE_BAND_MM = 4.0
 
 
-@dataclass(frozen=True)
-class DualGraph:
-    """Face adjacency of a triangle mesh across shared edges (its dual graph).
-
-    Attributes
-    ----------
-    fa, fb : (k,) int64
-        The two faces of each interior mesh edge (one arc per edge).
-    ea, eb : (k,) int64
-        The endpoints (vertices) of that shared edge.
-    step : (k,) float64
-        Distance between the two face centroids in mm (the arc length used for
-        the geodesic band).
-    nbr : (m, 3) int64
-        Neighbouring face across each face's edges, ``-1`` padded (border edge).
-    arc_of : (m, 3) int64
-        Arc index of each entry of ``nbr``, ``-1`` padded.
-    centroids : (m, 3) float64
-    """
-
-    fa: np.ndarray
-    fb: np.ndarray
-    ea: np.ndarray
-    eb: np.ndarray
-    step: np.ndarray
-    nbr: np.ndarray
-    arc_of: np.ndarray
-    centroids: np.ndarray
-
-    @property
-    def n_faces(self) -> int:
-        return int(self.nbr.shape[0])
-
-
-def dual_graph(vertices: np.ndarray, faces: np.ndarray) -> DualGraph:
-    """Build the dual graph of a mesh (see :class:`DualGraph`).
-
-    Parameters
-    ----------
-    vertices : (n, 3) float64
-    faces : (m, 3) int64
-
-    Returns
-    -------
-    DualGraph
-        Non-manifold edges contribute one arc between two of their faces;
-        degenerate faces (a repeated corner) no self-arc.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    m = f.shape[0]
-    edges, ef, inv = _edges_and_inverse(f)
-    inner = (ef[:, 1] >= 0) & (ef[:, 0] != ef[:, 1])
-    fa, fb = ef[inner, 0], ef[inner, 1]
-    ea, eb = edges[inner, 0], edges[inner, 1]
-    cen = (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0
-    step = np.linalg.norm(cen[fa] - cen[fb], axis=1)
-    arc_id = np.where(inner, np.cumsum(inner) - 1, -1)
-    own = np.tile(np.arange(m), 3)
-    e_of = inv
-    a0, a1 = ef[e_of, 0], ef[e_of, 1]
-    other = np.where(a0 == own, a1, a0)
-    ok = inner[e_of] & (other != own)
-    nbr = np.where(ok, other, -1).reshape(3, m).T.copy()
-    arc_of = np.where(ok, arc_id[e_of], -1).reshape(3, m).T.copy()
-    return DualGraph(fa, fb, ea, eb, step, nbr, arc_of, cen)
-
-
-def vertex_labels_from_face_labels(
-    faces: np.ndarray, face_labels: np.ndarray, n_vertices: int
-) -> np.ndarray:
-    """Vertex labels from face labels (the Teeth3DS rule).
-
-    Every vertex takes the label held by most of its incident faces; on a tie a
-    tooth (non-zero label) wins over gum, and between teeth the larger label wins
-    (as :func:`toothseg.eval.synthetic.vertex_labels_from_faces`).  Vertices in no face
-    get 0.  Sparse: only the ``3 m`` (vertex, label) incidences are counted.
-
-    Parameters
-    ----------
-    faces : (m, 3) int64
-    face_labels : (m,) int
-        Non-negative labels, 0 = gum.
-    n_vertices : int
-
-    Returns
-    -------
-    (n_vertices,) int32
-    """
-    f = np.asarray(faces)
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise InvalidMeshError(f"faces must have shape (m, 3), got {f.shape}")
-    if not np.issubdtype(f.dtype, np.integer):
-        raise InvalidMeshError(f"faces must be integer indices, got dtype {f.dtype}")
-    n = int(n_vertices)
-    if f.size and (f.min() < 0 or f.max() >= n):
-        raise InvalidMeshError(f"face indices must lie in [0, {n - 1}]")
-    fl = np.asarray(face_labels)
-    if fl.shape != (f.shape[0],):
-        raise ToothSegError(f"face_labels must have shape ({f.shape[0]},), got {fl.shape}")
-    if fl.size and not np.issubdtype(fl.dtype, np.integer):
-        raise ToothSegError(f"face_labels must be integers, got dtype {fl.dtype}")
-    if fl.size and fl.min() < 0:
-        raise ToothSegError("face_labels must be >= 0 (0 = gum)")
-    out = np.zeros(n, np.int32)
-    if f.size == 0:
-        return out
-    uniq, code = np.unique(fl.astype(np.int64), return_inverse=True)
-    kk = len(uniq)
-    key = f.astype(np.int64).ravel() * kk + np.repeat(code.reshape(-1), 3)
-    ukey, cnt = np.unique(key, return_counts=True)
-    vv, cc = ukey // kk, ukey % kk
-    # per vertex the most frequent label; ties -> larger code (0 = gum is the smallest)
-    order = np.lexsort((cc, cnt, vv))
-    vs = vv[order]
-    last = np.ones(len(vs), bool)
-    last[:-1] = vs[1:] != vs[:-1]
-    out[vs[last]] = uniq[cc[order][last]]
-    return out
-
-
 def _arc_capacities(
     capacity: str,
     cs: np.ndarray | None,
@@ -710,8 +534,6 @@ def refine_faces(
         pre = inst_in.astype(np.int64)
     else:
         v, f, inst_v, cur = _check_inputs(v, f, inst_in, curvature)
-        from toothseg.eval.metrics import face_labels_from_vertex_labels
-
         pre = face_labels_from_vertex_labels(f, inst_v).astype(np.int64)
     if capacity not in ("curvature", "fcc"):
         raise ToothSegError(f"capacity must be 'curvature' or 'fcc', got {capacity!r}")
@@ -924,8 +746,7 @@ def merge_fragments(
     lab = np.asarray(face_instances).astype(np.int64).copy()
     if lab.shape != (len(f),):
         raise ToothSegError(f"face_instances must have shape ({len(f)},), got {lab.shape}")
-    tri = v[f]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = face_areas(v, f)
     g = dual_graph(v, f) if graph is None else graph
     for _ in range(4):  # a fragment may merge into another fragment first
         ids = np.unique(lab[lab > 0])
@@ -953,49 +774,3 @@ def merge_fragments(
         drop = ids[np.argsort(size[ids])[: ids.size - max_teeth]]
         lab[np.isin(lab, drop)] = 0
     return lab.astype(np.int32)
-
-
-def crease_curvature(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    curvature: np.ndarray,
-    scale_mm: float = 0.5,
-    edges: np.ndarray | None = None,
-) -> np.ndarray:
-    """Mean curvature as the cut should see it: concavity at a physical scale, not per vertex.
-
-    On fine meshes (median edge below ``scale_mm``) the per-vertex estimate is noisy
-    across the one-ring and the cut wobbles by a ring along a crease.  There each
-    vertex takes the more concave of its own value and its one-ring mean, which
-    widens the crease valley to about ``scale_mm``.  Coarser meshes are returned
-    unchanged (measured: at 16k faces / 0.9 mm edges this would cost 0.05 points of
-    oracle accuracy; at 200k faces / 0.25 mm it lowers DCD from 0.040 to 0.028 mm).
-
-    Parameters
-    ----------
-    vertices : (n, 3) float64
-    faces : (m, 3) int64
-    curvature : (n,) float64
-        Signed mean curvature, negative in concavities.
-    scale_mm : float
-    edges : (e, 2) int64, optional
-        The mesh's unique edges, when the caller has them.
-
-    Returns
-    -------
-    (n,) float64
-    """
-    v, f = check_mesh_arrays(vertices, faces)
-    h = np.asarray(curvature, np.float64)
-    if h.shape != (len(v),):
-        raise ToothSegError(f"curvature must have shape ({len(v)},), got {h.shape}")
-    if edges is None:
-        edges, _ = mesh_edges(f)
-    length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
-    if length.size == 0 or float(np.median(length)) >= scale_mm:
-        return h.copy()
-    a, b = edges[:, 0], edges[:, 1]
-    total = np.bincount(a, weights=h[b], minlength=len(v)) + np.bincount(b, weights=h[a], minlength=len(v))
-    count = np.bincount(a, minlength=len(v)) + np.bincount(b, minlength=len(v))
-    ring = np.divide(total, count, out=h.copy(), where=count > 0)
-    return np.minimum(h, ring)

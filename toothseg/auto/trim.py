@@ -37,21 +37,15 @@ from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
 from toothseg.errors import InvalidMeshError
-from toothseg.geometry.curvature import (
-    EdgeTopology,
-    _check,
-    boundary_vertex_mask,
-    edge_topology,
-    sorted_unique,
-)
+from toothseg.geometry.curvature import _check, boundary_vertex_mask, sorted_unique
+from toothseg.geometry.topology import EdgeTopology, edge_topology, face_areas, face_normals
 from toothseg.types import RepairStep, WorkMesh
 
 __all__ = ["occlusal_axis", "trim_to_arch", "arch_keep_mask", "is_disk"]
 
 
 def _vertex_areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    c = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    fa = 0.5 * np.sqrt(np.einsum("ij,ij->i", c, c))
+    fa = face_areas(v, f)
     return np.bincount(f.ravel(), weights=np.repeat(fa / 3.0, 3), minlength=len(v))
 
 
@@ -94,8 +88,7 @@ def occlusal_axis(
         if abs(score) < 0.05 * spread:
             score = 0.0
     if score == 0.0:
-        fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-        score = float(fn.sum(0) @ z)
+        score = float(face_normals(v, f, unit=False).sum(0) @ z)
     if score < 0:
         z = -z
     return z / np.linalg.norm(z)

@@ -21,11 +21,11 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from toothseg.errors import InvalidMeshError, ToothSegError
+from toothseg.geometry.labels import face_labels_from_vertex_labels
+from toothseg.geometry.topology import face_areas
 from toothseg.types import check_mesh_arrays
 
 __all__ = [
-    "face_labels_from_vertex_labels",
-    "face_areas",
     "area_accuracy",
     "cut_edges",
     "dcd",
@@ -79,45 +79,6 @@ def _as_face_labels(faces: np.ndarray, n_vertices: int, labels: Any, name: str, 
 
 
 # --------------------------------------------------------------------------- basics
-
-
-def face_labels_from_vertex_labels(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """Per-face label by majority vote of its three vertices (paper 000 §4.2, Eq. 14).
-
-    If two or three vertex labels agree, the face takes that label.  If all three
-    differ, the face takes the first (in the face's vertex order) non-gum label, i.e.
-    "tooth wins"; this case only occurs at junctions of three regions.
-
-    Parameters
-    ----------
-    faces : (m, 3) int64
-    labels : (n,) int
-        Label per vertex, 0 = gum.
-
-    Returns
-    -------
-    (m,) int32
-    """
-    f = np.asarray(faces)
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise InvalidMeshError(f"faces must have shape (m, 3), got {f.shape}")
-    lab = np.asarray(labels)
-    if lab.ndim != 1:
-        raise ToothSegError(f"labels must be one-dimensional, got shape {lab.shape}")
-    if f.size and (f.min() < 0 or f.max() >= lab.shape[0]):
-        raise InvalidMeshError(f"face indices must lie in [0, {lab.shape[0] - 1}]")
-    fl = lab[f]
-    a, b, c = fl[:, 0], fl[:, 1], fl[:, 2]
-    all_diff_pick = np.where(a != 0, a, b)  # b != 0 when a == 0 and all three differ
-    out = np.where((a == b) | (a == c), a, np.where(b == c, b, all_diff_pick))
-    return out.astype(np.int32)
-
-
-def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Triangle areas, ``(m,) float64`` in mm²."""
-    v, f = _check_mesh(vertices, faces)
-    t = v[f]
-    return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
 
 
 def area_accuracy(

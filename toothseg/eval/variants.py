@@ -120,7 +120,7 @@ def subdivide_labelled(
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     # faces at edges shared by more than two faces (a few in some real scans) would make
     # trimesh's Loop subdivision split and reorder the mesh: drop them, with their labels
-    from toothseg.geometry.curvature import edge_topology
+    from toothseg.geometry.topology import edge_topology
 
     topo = edge_topology(f, len(v))
     bad = (topo.count[topo.he_edge] > 2).reshape(-1, 3).any(axis=1)

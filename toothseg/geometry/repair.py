@@ -21,6 +21,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components
 from scipy.spatial import cKDTree
 
 from toothseg.errors import InvalidMeshError, NotAJawError, UnitMismatchError
+from toothseg.geometry.topology import face_areas
 from toothseg.io.mesh_io import row_hash
 from toothseg.types import Mesh, RepairStep, WorkMesh
 
@@ -50,12 +51,6 @@ _MAX_HANDLE_ROUNDS = 60
 
 
 # =========================================================================== helpers
-
-
-def _face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m,) float64 triangle areas."""
-    p = vertices[faces]
-    return 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
 
 
 class _Edges:
@@ -479,7 +474,7 @@ class _State:
     def area(self) -> np.ndarray:
         """(m,) float64 face areas, computed when first needed."""
         if self._area is None:
-            self._area = _face_areas(self.V, self.F)
+            self._area = face_areas(self.V, self.F)
         return self._area
 
     def keep(self, mask: np.ndarray) -> int:
@@ -625,7 +620,7 @@ def _fill_holes(st: _State, e: _Edges, acc: _Acc) -> int:
     st.F = np.vstack([st.F, new_f])
     st.fmap = np.concatenate([st.fmap, np.full(new_f.shape[0], -1, np.int64)])
     if st._area is not None:
-        st._area = np.concatenate([st._area, _face_areas(st.V, new_f)])
+        st._area = np.concatenate([st._area, face_areas(st.V, new_f)])
     acc.add("fill_holes", int(ids.size), "boundary loops other than the longest closed with a centroid fan (new faces and vertices map to -1)")
     return n_loops
 

@@ -122,7 +122,7 @@ class PartitionContext:
 
     def topology(self) -> Any:
         if "topo" not in self._cache:
-            from toothseg.geometry.curvature import edge_topology
+            from toothseg.geometry.topology import edge_topology
 
             self._cache["topo"] = edge_topology(self.faces, len(self.vertices))
         return self._cache["topo"]
@@ -300,11 +300,11 @@ def prepare_partition(
     ToothSegError
         Unreadable or invalid scan (the same checks as the automatic pipeline).
     """
-    from toothseg.auto.refine import crease_curvature
     from toothseg.auto.trim import occlusal_axis
-    from toothseg.geometry.curvature import edge_topology, mean_curvature, vertex_normals
+    from toothseg.geometry.curvature import crease_curvature, mean_curvature, vertex_normals
     from toothseg.geometry.repair import edge_topology as input_edges
     from toothseg.geometry.repair import repair_topology, validate_scan
+    from toothseg.geometry.topology import edge_topology
 
     if isinstance(source, Mesh):
         mesh = source

@@ -18,12 +18,11 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from toothseg.geometry.curvature import (
-    EdgeTopology,
     edge_cotan_weights,
-    edge_topology,
     laplacian_from_edge_weights,
     vertex_normals,
 )
+from toothseg.geometry.topology import EdgeTopology, edge_topology
 from toothseg.types import check_mesh_arrays
 
 __all__ = [

@@ -195,7 +195,7 @@ def _vote(
     loop whose snapped version runs in creases all the way round wins
     (benchmarks/results/partition.md compares the votes).
     """
-    from toothseg.auto.refine import dual_graph
+    from toothseg.geometry.topology import dual_graph
 
     graph = dual_graph(vloc, lm.tri)
     conc = np.maximum(-crease, 0.0)
@@ -238,7 +238,7 @@ def _coarse_local_mesh(lm: Any, cluster: np.ndarray, vc: np.ndarray, fc: np.ndar
 
 def _members_of(lm: Any, vloc: np.ndarray, faces_in: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     """(r,) bool tooth vertices from tooth faces (Teeth3DS majority rule)."""
-    from toothseg.auto.refine import vertex_labels_from_face_labels
+    from toothseg.geometry.labels import vertex_labels_from_face_labels
 
     vl = vertex_labels_from_face_labels(lm.tri, faces_in, len(vloc)) > 0
     return np.asarray(vl) if vl.any() else fallback
@@ -387,7 +387,7 @@ def partition_tooth(
         if prm.snap:
             best, best_faces, graph = _vote(lm, vloc, crease, fine, prm, int(prm.max_snaps_large))
         else:
-            from toothseg.auto.refine import dual_graph
+            from toothseg.geometry.topology import dual_graph
 
             best = max(fine, key=lambda lp: (lp.concavity, lp.score))
             graph = dual_graph(vloc, lm.tri)

@@ -10,6 +10,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from toothseg.geometry.topology import face_areas, face_normals
+
 if TYPE_CHECKING:
     from toothseg.segmentation import Segmentation
 
@@ -27,7 +29,7 @@ def teeth_summary(seg: Segmentation) -> list[dict[str, Any]]:
     v = np.asarray(seg.mesh.vertices, np.float64)
     f = np.asarray(seg.mesh.faces, np.int64)
     tri = v[f]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = face_areas(v, f)
     cent = tri.mean(axis=1)
     codes = np.unique(seg.labels[seg.labels > 0])
     out = []
@@ -166,8 +168,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    tri = v[f]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
+    fn = face_normals(v, f, unit=False)  # length = 2 * area
     corners = f.ravel()  # each face's normal goes to its three corners
     vn = np.stack(
         [np.bincount(corners, weights=np.repeat(fn[:, c], 3), minlength=len(v)) for c in range(3)],

@@ -1,0 +1,101 @@
+"""Label transfers between vertices and faces (the two directions, each written once).
+
+* :func:`face_labels_from_vertex_labels`: paper 000 §4.2, Eq. 14, majority of the three
+  corners, tooth wins a three-way tie;
+* :func:`vertex_labels_from_face_labels`: the Teeth3DS rule, majority of the incident
+  faces, tooth wins a tie.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from toothseg.errors import InvalidMeshError, ToothSegError
+
+__all__ = ["face_labels_from_vertex_labels", "vertex_labels_from_face_labels"]
+
+
+def face_labels_from_vertex_labels(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Per-face label by majority vote of its three vertices (paper 000 §4.2, Eq. 14).
+
+    If two or three vertex labels agree, the face takes that label.  If all three
+    differ, the face takes the first (in the face's vertex order) non-gum label, i.e.
+    "tooth wins"; this case only occurs at junctions of three regions.
+
+    Parameters
+    ----------
+    faces : (m, 3) int64
+    labels : (n,) int
+        Label per vertex, 0 = gum.
+
+    Returns
+    -------
+    (m,) int32
+    """
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise InvalidMeshError(f"faces must have shape (m, 3), got {f.shape}")
+    lab = np.asarray(labels)
+    if lab.ndim != 1:
+        raise ToothSegError(f"labels must be one-dimensional, got shape {lab.shape}")
+    if f.size and (f.min() < 0 or f.max() >= lab.shape[0]):
+        raise InvalidMeshError(f"face indices must lie in [0, {lab.shape[0] - 1}]")
+    fl = lab[f]
+    a, b, c = fl[:, 0], fl[:, 1], fl[:, 2]
+    all_diff_pick = np.where(a != 0, a, b)  # b != 0 when a == 0 and all three differ
+    out = np.where((a == b) | (a == c), a, np.where(b == c, b, all_diff_pick))
+    return out.astype(np.int32)
+
+
+
+def vertex_labels_from_face_labels(
+    faces: np.ndarray, face_labels: np.ndarray, n_vertices: int
+) -> np.ndarray:
+    """Vertex labels from face labels (the Teeth3DS rule).
+
+    Every vertex takes the label held by most of its incident faces; on a tie a
+    tooth (non-zero label) wins over gum, and between teeth the larger label wins
+    (as :func:`toothseg.eval.synthetic.vertex_labels_from_faces`).  Vertices in no face
+    get 0.  Sparse: only the ``3 m`` (vertex, label) incidences are counted.
+
+    Parameters
+    ----------
+    faces : (m, 3) int64
+    face_labels : (m,) int
+        Non-negative labels, 0 = gum.
+    n_vertices : int
+
+    Returns
+    -------
+    (n_vertices,) int32
+    """
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise InvalidMeshError(f"faces must have shape (m, 3), got {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise InvalidMeshError(f"faces must be integer indices, got dtype {f.dtype}")
+    n = int(n_vertices)
+    if f.size and (f.min() < 0 or f.max() >= n):
+        raise InvalidMeshError(f"face indices must lie in [0, {n - 1}]")
+    fl = np.asarray(face_labels)
+    if fl.shape != (f.shape[0],):
+        raise ToothSegError(f"face_labels must have shape ({f.shape[0]},), got {fl.shape}")
+    if fl.size and not np.issubdtype(fl.dtype, np.integer):
+        raise ToothSegError(f"face_labels must be integers, got dtype {fl.dtype}")
+    if fl.size and fl.min() < 0:
+        raise ToothSegError("face_labels must be >= 0 (0 = gum)")
+    out = np.zeros(n, np.int32)
+    if f.size == 0:
+        return out
+    uniq, code = np.unique(fl.astype(np.int64), return_inverse=True)
+    kk = len(uniq)
+    key = f.astype(np.int64).ravel() * kk + np.repeat(code.reshape(-1), 3)
+    ukey, cnt = np.unique(key, return_counts=True)
+    vv, cc = ukey // kk, ukey % kk
+    # per vertex the most frequent label; ties -> larger code (0 = gum is the smallest)
+    order = np.lexsort((cc, cnt, vv))
+    vs = vv[order]
+    last = np.ones(len(vs), bool)
+    last[:-1] = vs[1:] != vs[:-1]
+    out[vs[last]] = uniq[cc[order][last]]
+    return out
