@@ -177,13 +177,13 @@ def test_failed_job_reports_problem(env: dict, tmp_path: Path) -> None:
     try:
         with httpx.Client(base_url=srv.url, timeout=30) as c:
             r = upload(c, flat)
-            if r.status_code == 422:  # rejected up front: also a correct answer
-                assert r.headers["content-type"].startswith("application/problem+json")
-                return
+            # the upload only sniffs format and size; the worker's validation refuses the plate
+            assert r.status_code == 202, r.text
             job = poll(c, r.json()["id"], timeout_s=60)
             assert job["state"] == "failed", job
             err = job["error"]
-            assert err["status"] in (422, 500) and err["type"].startswith("https://toothseg.dev/problems/")
+            assert err["status"] == 422 and err["type"] == "https://toothseg.dev/problems/not-a-jaw", err
+            assert err["title"] == "NotAJawError"
             assert "Traceback" not in err["detail"]
             assert_problem(c.get(f"/v1/jobs/{job['id']}/result"), 409, "job-has-no-result")
     finally:
@@ -193,6 +193,8 @@ def test_failed_job_reports_problem(env: dict, tmp_path: Path) -> None:
 def test_embedded_time_limit_fails_job_and_respawns_worker(env: dict, tmp_path: Path) -> None:
     """A job past TOOTHSEG_TASK_TIME_LIMIT_S is failed with a time-limit problem, its worker
     process is killed and replaced, and the next job still runs."""
+    import trimesh
+
     # 200k faces take well over 0.5 s on any machine (load + repair + map alone)
     huge = write_scan(tmp_path / "huge.ply", n_faces=200000, seed=9)
     sink = CallbackSink()
@@ -211,10 +213,14 @@ def test_embedded_time_limit_fails_job_and_respawns_worker(env: dict, tmp_path: 
             doc = wait_callback(c, sink, job["id"], "failed")
             assert doc["job"]["error"]["type"].endswith("/time-limit")
             srv.wait("/readyz", timeout_s=60)  # a fresh worker process took over
-            nxt = poll(c, upload(c, env["scan"]).json()["id"], timeout_s=60)
-            assert nxt["state"] in ("succeeded", "failed"), nxt
-            if nxt["state"] == "failed":  # only acceptable if this small job also hit the limit
-                assert nxt["error"]["type"].endswith("/time-limit")
+            # the next job runs to the pipeline's own verdict: a small flat plate (a few ms to
+            # load and validate, far below the 0.5 s limit) is refused as not a jaw, which
+            # only a worker that claimed and ran it can decide
+            plate = tmp_path / "plate.ply"
+            plate.write_bytes(trimesh.creation.box(extents=(40.0, 30.0, 2.0)).subdivide().export(file_type="ply"))
+            nxt = poll(c, upload(c, plate).json()["id"], timeout_s=60)
+            assert nxt["state"] == "failed" and nxt["error"]["type"].endswith("/not-a-jaw"), nxt
+            assert nxt["attempts"] == 1, nxt
     finally:
         srv.stop()
         sink.close()

@@ -7,7 +7,6 @@ import pytest
 from meshes import grid_faces
 
 from toothseg.auto.backproject import image_to_faces, image_to_vertices, propagate_over_mesh
-from toothseg.errors import ToothSegError
 
 
 def grid(nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
@@ -79,13 +78,13 @@ def test_propagate_over_mesh_spreads_in_rounds() -> None:
 
 def test_bad_inputs_raise() -> None:
     v, f = grid(2, 2)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         image_to_vertices(np.zeros((2, 2), np.int32), np.zeros((3, 2), np.int64), f, len(v))
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         image_to_vertices(np.zeros((1, 2), np.int32), np.array([[0, 99]]), f, len(v))
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         image_to_vertices(np.zeros((1, 2), np.int32), np.zeros((1, 2), np.int64), f, 3)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         image_to_vertices(-np.ones((1, 2), np.int32), np.zeros((1, 2), np.int64), f, len(v))
 
 
@@ -115,7 +114,7 @@ def test_image_to_faces_one_pixel_per_face_is_exact() -> None:
 
 def test_image_to_faces_bad_inputs_raise() -> None:
     _, f = grid(2, 2)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         image_to_faces(np.zeros((1, 2), np.int32), np.array([[0, 99]]), f)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         image_to_faces(-np.ones((1, 2), np.int32), np.zeros((1, 2), np.int64), f)

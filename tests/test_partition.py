@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tests.meshes import grid_faces
-from toothseg.errors import ClickError, PartitionError, ToothSegError
+from toothseg.errors import ClickError, ToothSegError
 from toothseg.eval.click_simulation import arch_neighbours, simulated_clicks
 from toothseg.eval.synthetic import make_jaw
 from toothseg.interactive.field import (
@@ -226,19 +226,16 @@ def test_partition_on_a_real_scan(iosseg_dir) -> None:
     assert good >= 2
 
 
-def test_unclosable_field_says_so() -> None:
-    """A flat plate has no tooth: no loop closes around the 'feature points'."""
+def test_plate_is_refused_before_any_partition() -> None:
+    """A flat plate has no tooth: the context refuses it up front as not a jaw (it has no
+    cusps and grooves), so no click is ever asked to find a loop on it."""
     n = 30
     x, y = np.meshgrid(np.linspace(0, 30, n + 1), np.linspace(0, 30, n + 1), indexing="ij")
     z = 0.02 * np.sin(x) * np.cos(y)
     v = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
     f = grid_faces(n, n)
+    from toothseg.errors import NotAJawError
     from toothseg.types import Mesh
 
-    try:
-        ctx = prepare_partition(Mesh(v, f))
-    except ToothSegError:
-        return  # refusing a plate up front is fine too
-    with pytest.raises((PartitionError, ClickError)):
-        partition_tooth(ctx, [[12.0, 15.0, float(0.02 * np.sin(12) * np.cos(15))],
-                              [18.0, 15.0, float(0.02 * np.sin(18) * np.cos(15))]])
+    with pytest.raises(NotAJawError, match="cusps and concave grooves"):
+        prepare_partition(Mesh(v, f))

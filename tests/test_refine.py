@@ -7,7 +7,6 @@ import pytest
 from meshes import grid_faces
 
 from toothseg.auto.refine import refine, refine_faces
-from toothseg.errors import ToothSegError
 from toothseg.geometry.curvature import mean_curvature
 from toothseg.geometry.labels import vertex_labels_from_face_labels
 from toothseg.geometry.topology import dual_graph, mesh_edges
@@ -132,17 +131,17 @@ def test_extreme_curvature_does_not_overflow() -> None:
 def test_bad_inputs_raise() -> None:
     v, f, truth = bump_grid([(8.0, 8.0)], size=4.0)
     H = np.zeros(len(v))
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine(v, f, truth, H, capacity="bogus")
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine(v, f, truth[:-1], H)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine(v, f, truth, H[:-1])
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine(v, f, truth, H, band_mm=-1.0)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine(v, f, -truth - 1, H)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine(v, f, truth, np.full(len(v), np.nan))
 
 
@@ -302,21 +301,21 @@ def test_vertex_labels_from_face_labels_matches_brute_force() -> None:
 def test_refine_faces_bad_inputs_raise() -> None:
     v, f, truth = square_teeth(BOX, size=4.0)
     H = np.zeros(len(v))
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine_faces(v, f, truth, H, capacity="bogus")
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine_faces(v, f, truth[:-1], H)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine_faces(v, f, truth, H[:-1])
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine_faces(v, f, truth, H, band_mm=0.0)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine_faces(v, f, -truth - 1, H)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine_faces(v, f, truth, H, on="edges")
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         vertex_labels_from_face_labels(f, -np.ones(len(f), int), len(v))
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         vertex_labels_from_face_labels(f, np.zeros(3, int), len(v))
 
 

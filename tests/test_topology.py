@@ -10,7 +10,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from toothseg.geometry.topology import MeshTopology, dual_graph, face_areas, face_normals, mesh_edges
+from toothseg.geometry.topology import (
+    MeshTopology,
+    dual_graph,
+    face_areas,
+    face_normals,
+    mesh_edges,
+)
 
 
 @st.composite

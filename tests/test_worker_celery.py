@@ -110,13 +110,11 @@ def test_sigkill_worker_mid_job_is_redelivered(stack) -> None:
         fresh = CeleryWorkerProcess(stack["env"], d / "worker-b.log", name=f"b-{uuid.uuid4().hex[:6]}").start()
         stack["workers"].append(fresh)
         job = poll(c, jid, timeout_s=120, interval_s=0.25)
-        # redelivered and finished by the second worker (or failed with a reason): never stuck
-        assert job["state"] in ("succeeded", "failed"), job
-        if job["state"] == "succeeded":
-            assert job["attempts"] == 2, job
-            assert len(c.get(f"/v1/jobs/{jid}/result").json()["labels"]) == job["input"]["n_vertices"]
-        else:
-            assert job["error"]["type"].endswith("/worker-lost")
+        # redelivered (late ack, reject on worker lost) and finished by the second worker:
+        # one death is below max_attempts (3), so the job must succeed on its second attempt
+        assert job["state"] == "succeeded", job
+        assert job["attempts"] == 2, job
+        assert len(c.get(f"/v1/jobs/{jid}/result").json()["labels"]) == job["input"]["n_vertices"]
         log = (d / "worker-b.log").read_text()
         assert jid in log or job["attempts"] == 2
         # the job ran exactly once more: no duplicate run after Celery's own redelivery

@@ -1,8 +1,14 @@
 """Exception hierarchy of :mod:`toothseg`.
 
-Every error the library raises on bad input derives from :class:`ToothSegError`
-and from :class:`ValueError`, so callers may catch either.  The CLI prints
-``str(exc)`` as one line; the HTTP service maps each class to a problem type.
+A :class:`ToothSegError` means bad *user input* (a file, a scan, clicks, labels, a model
+the user pointed at): it derives from :class:`ValueError` too, so callers may catch
+either.  Each class carries its ``code`` (the RFC 9457 problem ``type`` suffix) and its
+``http_status``; that is the one mapping: the CLI prints ``str(exc)`` as one line, and the
+API and the worker answer / record :func:`toothseg_jobs.problems.problem_of_error`.
+
+A caller's mistake -- a wrong argument, an array of the wrong shape from our own code --
+raises a plain :class:`ValueError` or :class:`TypeError`, which the server reports as a
+500 internal error.
 """
 
 from __future__ import annotations
@@ -13,6 +19,8 @@ class ToothSegError(ValueError):
 
     #: short machine-readable code, used as the RFC 9457 problem ``type`` suffix
     code = "toothseg-error"
+    #: HTTP status of the problem document (422: the request was understood but unusable)
+    http_status = 422
 
 
 class MeshFormatError(ToothSegError):
@@ -25,6 +33,7 @@ class UnsupportedFormatError(MeshFormatError):
     """The file extension / content type is not one of STL, PLY, OBJ, OFF, GLB."""
 
     code = "unsupported-format"
+    http_status = 415
 
 
 class InvalidMeshError(ToothSegError):
@@ -55,6 +64,7 @@ class ModelError(ToothSegError):
     """The ONNX model is missing, corrupt, foreign or fails its checksum."""
 
     code = "model-error"
+    http_status = 500  # the server's model, not the request, is at fault
 
 
 class DatasetError(ToothSegError):
@@ -115,3 +125,11 @@ class NoTeethError(ToothSegError):
     """The volume holds no tooth-dense material (nothing near dentin or enamel in HU)."""
 
     code = "no-teeth"
+
+
+def error_classes() -> list[type[ToothSegError]]:
+    """Every :class:`ToothSegError` class, the base first."""
+    out: list[type[ToothSegError]] = [ToothSegError]
+    for cls in out:
+        out.extend(c for c in cls.__subclasses__() if c not in out)
+    return out

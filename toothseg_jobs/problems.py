@@ -6,22 +6,14 @@ from __future__ import annotations
 from http import HTTPStatus
 from typing import Any
 
+from toothseg.errors import ToothSegError, error_classes
+
 PROBLEM_BASE = "https://toothseg.dev/problems/"
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 
-#: HTTP status of each toothseg error code
-STATUS_OF_CODE = {
-    "unsupported-format": 415,
-    "mesh-format": 422,
-    "invalid-mesh": 422,
-    "mesh-too-large": 422,
-    "not-a-jaw": 422,
-    "unit-mismatch": 422,
-    "invalid-clicks": 422,
-    "partition-failed": 422,
-    "model-error": 500,
-    "toothseg-error": 422,
-}
+#: HTTP status of each toothseg error code, from the error classes themselves
+#: (:attr:`toothseg.errors.ToothSegError.http_status`)
+STATUS_OF_CODE: dict[str, int] = {cls.code: cls.http_status for cls in error_classes()}
 
 _GENERIC_CODES = {
     400: "bad-request",
@@ -71,3 +63,12 @@ class ProblemError(Exception):
         self.status = status
         self.doc = problem(status, detail, code, title, **extra)
         self.headers = headers or {}
+
+
+def problem_of_error(exc: ToothSegError, detail: str | None = None, **extra: Any) -> dict[str, Any]:
+    """The problem document of a library input error: its class's ``http_status`` and
+    ``code``, the class name as title, ``detail`` (default ``str(exc)``)."""
+    return problem(
+        exc.http_status, detail if detail is not None else (str(exc) or type(exc).__name__),
+        code=exc.code, title=type(exc).__name__, **extra,
+    )

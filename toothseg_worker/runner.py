@@ -19,7 +19,7 @@ import traceback
 from collections.abc import Callable
 from typing import Any
 
-from toothseg_jobs.problems import STATUS_OF_CODE, problem
+from toothseg_jobs.problems import problem, problem_of_error
 from toothseg_jobs.settings import ServiceSettings
 from toothseg_jobs.storage import Storage
 from toothseg_jobs.store.base import Job, JobStore
@@ -304,9 +304,7 @@ def _problem_of(exc: Exception, job: Job | None = None) -> dict[str, Any]:
     from toothseg.errors import ToothSegError
 
     if isinstance(exc, ToothSegError):
-        status = STATUS_OF_CODE.get(exc.code, 422)
-        detail = _user_facing(str(exc), job) if job is not None else str(exc)
-        return problem(status, detail, code=exc.code, title=type(exc).__name__)
+        return problem_of_error(exc, _user_facing(str(exc), job) if job is not None else str(exc))
     name = type(exc).__name__
     if name in ("SoftTimeLimitExceeded", "TimeLimitExceeded"):
         return problem(500, "the job ran past the worker's time limit", code="time-limit", title="Time limit exceeded")

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from toothseg.errors import InvalidMeshError, ToothSegError
+from toothseg.errors import InvalidMeshError
 
 __all__ = ["image_to_vertices", "image_to_faces", "propagate_over_mesh", "propagate_over_graph"]
 
@@ -92,20 +92,20 @@ def _check_image(instances_img: np.ndarray, pix2face: np.ndarray, faces: np.ndar
     p2f = np.asarray(pix2face)
     f = np.asarray(faces)
     if img.ndim != 2:
-        raise ToothSegError(f"instances_img must be 2-D (H, W), got shape {img.shape}")
+        raise ValueError(f"instances_img must be 2-D (H, W), got shape {img.shape}")
     if p2f.shape != img.shape:
-        raise ToothSegError(
+        raise ValueError(
             f"pix2face shape {p2f.shape} differs from instances_img shape {img.shape}"
         )
     if not np.issubdtype(img.dtype, np.integer) or not np.issubdtype(p2f.dtype, np.integer):
-        raise ToothSegError("instances_img and pix2face must be integer arrays")
+        raise ValueError("instances_img and pix2face must be integer arrays")
     if img.size and img.min() < 0:
-        raise ToothSegError("instances_img must be >= 0 (0 = background)")
+        raise ValueError("instances_img must be >= 0 (0 = background)")
     if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
         raise InvalidMeshError(f"faces must have shape (m, 3) with m > 0, got {f.shape}")
     m = f.shape[0]
     if p2f.size and (p2f.min() < -1 or p2f.max() >= m):
-        raise ToothSegError(f"pix2face values must lie in [-1, {m - 1}]")
+        raise ValueError(f"pix2face values must lie in [-1, {m - 1}]")
     return img, p2f, f
 
 
@@ -204,7 +204,7 @@ def image_to_vertices(
     else:
         bc = np.asarray(bary, dtype=np.float64)
         if bc.shape != img.shape + (3,):
-            raise ToothSegError(f"bary must have shape {img.shape + (3,)}, got {bc.shape}")
+            raise ValueError(f"bary must have shape {img.shape + (3,)}, got {bc.shape}")
         w = np.clip(bc.reshape(-1, 3)[valid], 0.0, None)
         w = w + 1e-9  # a pixel always votes a little for all three corners
     uniq, code = np.unique(pl, return_inverse=True)

@@ -56,7 +56,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components, dijkstra, maximum_flow
 
-from toothseg.errors import InvalidMeshError, ToothSegError
+from toothseg.errors import InvalidMeshError
 from toothseg.geometry.labels import face_labels_from_vertex_labels
 from toothseg.geometry.topology import DualGraph, dual_graph, face_areas, face_normals, mesh_edges
 from toothseg.types import check_mesh_arrays
@@ -82,16 +82,16 @@ def _check_inputs(
     n = v.shape[0]
     inst = np.asarray(instances)
     if inst.shape != (n,):
-        raise ToothSegError(f"instances must have shape ({n},), got {inst.shape}")
+        raise ValueError(f"instances must have shape ({n},), got {inst.shape}")
     if inst.size and not np.issubdtype(inst.dtype, np.integer):
-        raise ToothSegError(f"instances must be integers, got dtype {inst.dtype}")
+        raise ValueError(f"instances must be integers, got dtype {inst.dtype}")
     if inst.size and inst.min() < 0:
-        raise ToothSegError("instances must be >= 0 (0 = gum)")
+        raise ValueError("instances must be >= 0 (0 = gum)")
     cur = np.asarray(curvature, dtype=np.float64)
     if cur.shape != (n,):
-        raise ToothSegError(f"curvature must have shape ({n},), got {cur.shape}")
+        raise ValueError(f"curvature must have shape ({n},), got {cur.shape}")
     if not np.isfinite(cur).all():
-        raise ToothSegError("curvature contains NaN or infinite values")
+        raise ValueError("curvature contains NaN or infinite values")
     return v, f, inst.astype(np.int64), cur
 
 
@@ -156,7 +156,7 @@ def edge_capacities(
         if avg <= 0:
             return np.ones(len(ad))
         return 1.0 / (1.0 + ad / avg)
-    raise ToothSegError(f"capacity must be 'curvature' or 'fcc', got {capacity!r}")
+    raise ValueError(f"capacity must be 'curvature' or 'fcc', got {capacity!r}")
 
 
 def _pymaxflow() -> object | None:
@@ -268,15 +268,15 @@ def refine(
     """
     v, f, inst, cur = _check_inputs(vertices, faces, instances, curvature)
     if capacity not in ("curvature", "fcc"):
-        raise ToothSegError(f"capacity must be 'curvature' or 'fcc', got {capacity!r}")
+        raise ValueError(f"capacity must be 'curvature' or 'fcc', got {capacity!r}")
     if band_rings is not None:
         if int(band_rings) < 1:
-            raise ToothSegError(f"band_rings must be >= 1, got {band_rings}")
+            raise ValueError(f"band_rings must be >= 1, got {band_rings}")
     width = DEFAULT_BAND_MM if band_mm is None else float(band_mm)
     if not width > 0:
-        raise ToothSegError(f"band_mm must be positive, got {band_mm}")
+        raise ValueError(f"band_mm must be positive, got {band_mm}")
     if not inward_mm >= 0:
-        raise ToothSegError(f"inward_mm must be >= 0, got {inward_mm}")
+        raise ValueError(f"inward_mm must be >= 0, got {inward_mm}")
     n = v.shape[0]
     out = inst.astype(np.int32).copy()
     teeth = np.unique(inst[inst > 0])
@@ -517,40 +517,40 @@ def refine_faces(
     inst_in = np.asarray(instances)
     if on == "auto":
         if n == m and inst_in.shape == (n,):
-            raise ToothSegError(
+            raise ValueError(
                 "instances length matches both n and m; pass on='vertices' or on='faces'"
             )
         on = "faces" if inst_in.shape == (m,) else "vertices"
     if on not in ("vertices", "faces"):
-        raise ToothSegError(f"on must be 'auto', 'vertices' or 'faces', got {on!r}")
+        raise ValueError(f"on must be 'auto', 'vertices' or 'faces', got {on!r}")
     if on == "faces":
         if inst_in.shape != (m,):
-            raise ToothSegError(f"face instances must have shape ({m},), got {inst_in.shape}")
+            raise ValueError(f"face instances must have shape ({m},), got {inst_in.shape}")
         v, f, _, cur = _check_inputs(v, f, np.zeros(len(v), np.int64), curvature)
         if inst_in.size and not np.issubdtype(inst_in.dtype, np.integer):
-            raise ToothSegError(f"instances must be integers, got dtype {inst_in.dtype}")
+            raise ValueError(f"instances must be integers, got dtype {inst_in.dtype}")
         if inst_in.min() < 0:
-            raise ToothSegError("instances must be >= 0 (0 = gum)")
+            raise ValueError("instances must be >= 0 (0 = gum)")
         pre = inst_in.astype(np.int64)
     else:
         v, f, inst_v, cur = _check_inputs(v, f, inst_in, curvature)
         pre = face_labels_from_vertex_labels(f, inst_v).astype(np.int64)
     if capacity not in ("curvature", "fcc"):
-        raise ToothSegError(f"capacity must be 'curvature' or 'fcc', got {capacity!r}")
+        raise ValueError(f"capacity must be 'curvature' or 'fcc', got {capacity!r}")
     if band_rings is not None and int(band_rings) < 1:
-        raise ToothSegError(f"band_rings must be >= 1, got {band_rings}")
+        raise ValueError(f"band_rings must be >= 1, got {band_rings}")
     width = DEFAULT_FACE_BAND_MM if band_mm is None else float(band_mm)
     if not width > 0:
-        raise ToothSegError(f"band_mm must be positive, got {band_mm}")
+        raise ValueError(f"band_mm must be positive, got {band_mm}")
     if not inward_mm >= 0:
-        raise ToothSegError(f"inward_mm must be >= 0, got {inward_mm}")
+        raise ValueError(f"inward_mm must be >= 0, got {inward_mm}")
     out = pre.astype(np.int32)
     teeth = np.unique(pre[pre > 0])
     if len(teeth) == 0:
         return out
     g = dual_graph(v, f) if graph is None else graph
     if g.n_faces != m:
-        raise ToothSegError(f"graph has {g.n_faces} faces, the mesh {m}")
+        raise ValueError(f"graph has {g.n_faces} faces, the mesh {m}")
 
     # per-arc terms, computed once for all teeth
     cs = l2 = ad = None
@@ -745,7 +745,7 @@ def merge_fragments(
     v, f = check_mesh_arrays(vertices, faces)
     lab = np.asarray(face_instances).astype(np.int64).copy()
     if lab.shape != (len(f),):
-        raise ToothSegError(f"face_instances must have shape ({len(f)},), got {lab.shape}")
+        raise ValueError(f"face_instances must have shape ({len(f)},), got {lab.shape}")
     area = face_areas(v, f)
     g = dual_graph(v, f) if graph is None else graph
     for _ in range(4):  # a fragment may merge into another fragment first

@@ -31,7 +31,6 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from toothseg.errors import ToothSegError
 from toothseg.geometry.topology import EdgeTopology, edge_topology
 from toothseg.types import check_mesh_arrays
 
@@ -334,7 +333,7 @@ def crease_curvature(
     v, f = check_mesh_arrays(vertices, faces)
     h = np.asarray(curvature, np.float64)
     if h.shape != (len(v),):
-        raise ToothSegError(f"curvature must have shape ({len(v)},), got {h.shape}")
+        raise ValueError(f"curvature must have shape ({len(v)},), got {h.shape}")
     if edges is None:
         edges = edge_topology(f, len(v)).edges
     length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from toothseg.errors import InvalidMeshError, ToothSegError
+from toothseg.errors import InvalidMeshError
 
 __all__ = ["face_labels_from_vertex_labels", "vertex_labels_from_face_labels"]
 
@@ -37,7 +37,7 @@ def face_labels_from_vertex_labels(faces: np.ndarray, labels: np.ndarray) -> np.
         raise InvalidMeshError(f"faces must have shape (m, 3), got {f.shape}")
     lab = np.asarray(labels)
     if lab.ndim != 1:
-        raise ToothSegError(f"labels must be one-dimensional, got shape {lab.shape}")
+        raise ValueError(f"labels must be one-dimensional, got shape {lab.shape}")
     if f.size and (f.min() < 0 or f.max() >= lab.shape[0]):
         raise InvalidMeshError(f"face indices must lie in [0, {lab.shape[0] - 1}]")
     fl = lab[f]
@@ -79,11 +79,11 @@ def vertex_labels_from_face_labels(
         raise InvalidMeshError(f"face indices must lie in [0, {n - 1}]")
     fl = np.asarray(face_labels)
     if fl.shape != (f.shape[0],):
-        raise ToothSegError(f"face_labels must have shape ({f.shape[0]},), got {fl.shape}")
+        raise ValueError(f"face_labels must have shape ({f.shape[0]},), got {fl.shape}")
     if fl.size and not np.issubdtype(fl.dtype, np.integer):
-        raise ToothSegError(f"face_labels must be integers, got dtype {fl.dtype}")
+        raise ValueError(f"face_labels must be integers, got dtype {fl.dtype}")
     if fl.size and fl.min() < 0:
-        raise ToothSegError("face_labels must be >= 0 (0 = gum)")
+        raise ValueError("face_labels must be >= 0 (0 = gum)")
     out = np.zeros(n, np.int32)
     if f.size == 0:
         return out

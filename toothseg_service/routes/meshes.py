@@ -23,8 +23,8 @@ from typing import TYPE_CHECKING, Any
 from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse
-from toothseg_jobs.problems import STATUS_OF_CODE, ProblemError
 
+from toothseg_jobs.problems import ProblemError, problem_of_error
 from toothseg_jobs.views import public_job
 from toothseg_service.auth import Principal
 from toothseg_service.context import ServiceContext, get_ctx
@@ -54,6 +54,7 @@ from toothseg_service.schemas import (
 )
 
 if TYPE_CHECKING:
+    from toothseg.errors import ToothSegError
     from toothseg.interactive.context import PartitionContext
 
 router = APIRouter(prefix="/v1", tags=["meshes"])
@@ -238,10 +239,9 @@ def _context(request: Request, ctx: ServiceContext, mesh_id: str) -> tuple[Cache
         ) from None
 
 
-def _library_problem(exc: Exception) -> ProblemError:
-    code = getattr(exc, "code", "toothseg-error")
-    return ProblemError(STATUS_OF_CODE.get(code, 422), str(exc) or type(exc).__name__, code=code,
-                        title=type(exc).__name__)
+def _library_problem(exc: ToothSegError) -> ProblemError:
+    doc = problem_of_error(exc)
+    return ProblemError(doc["status"], doc["detail"], code=exc.code, title=doc["title"])
 
 
 # --------------------------------------------------------------------------- routes
