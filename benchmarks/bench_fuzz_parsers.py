@@ -107,10 +107,9 @@ def fuzz_one(args: tuple[str, bytes, list[bytes], int, float, float, int, str]) 
     import warnings
 
     warnings.simplefilter("ignore")
-    from toothseg_jobs.problems import ProblemError
-
     from toothseg.errors import ToothSegError
     from toothseg.io.mesh_io import load_mesh
+    from toothseg_jobs.problems import ProblemError
     from toothseg_service.sniff import inspect_upload
 
     fmt = name.split("-")[0]

@@ -21,10 +21,10 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from toothseg_jobs.problems import ProblemError
 
 from toothseg.errors import ToothSegError
 from toothseg.io.mesh_io import load_mesh
+from toothseg_jobs.problems import ProblemError
 from toothseg_service.sniff import inspect_upload
 from toothseg_service.testing import fuzz_seeds
 

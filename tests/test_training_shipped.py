@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import toothseg_models
 
+import toothseg_models
 from toothseg.auto.decode import check_metadata
 
 pytestmark = pytest.mark.skipif(

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from fastapi import Request
-from toothseg_jobs.problems import ProblemError
 
+from toothseg_jobs.problems import ProblemError
 from toothseg_jobs.settings import ServiceSettings, hash_api_key
 
 #: the principal of every request while auth is off (one tenant, sees everything)

@@ -26,8 +26,8 @@ import time
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
-from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, ProblemError
 
+from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, ProblemError
 from toothseg_jobs.settings import ServiceSettings
 from toothseg_service.auth import authenticate
 

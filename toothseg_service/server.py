@@ -22,9 +22,9 @@ import json
 from typing import Any
 
 import h11
-from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, problem
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, problem
 from toothseg_jobs.settings import ServiceSettings
 
 #: the largest request head (request line + headers) accepted, bytes

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+
 from toothseg_jobs.problems import ProblemError
 
 #: read size of the streaming scans (bytes)

@@ -15,8 +15,8 @@ from pathlib import Path
 
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import ClientDisconnect, Request
-from toothseg_jobs.problems import ProblemError
 
+from toothseg_jobs.problems import ProblemError
 from toothseg_jobs.storage import Storage
 
 MAX_FIELD_BYTES = 8192

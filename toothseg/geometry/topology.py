@@ -126,7 +126,8 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         mm², 0 for a degenerate face.
     """
     tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
-    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area: np.ndarray = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return area
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray, unit: bool = True) -> np.ndarray:
@@ -349,7 +350,8 @@ class MeshTopology:
 
     @cached_property
     def boundary_edges(self) -> np.ndarray:
-        return self.edges[self.edge_count == 1]
+        border: np.ndarray = self.edges[self.edge_count == 1]
+        return border
 
     @cached_property
     def boundary_vertices(self) -> np.ndarray:

@@ -5,8 +5,8 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import Depends, Request
-from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, problem
 
+from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, problem
 from toothseg_service.auth import ANONYMOUS, Principal, principal_of
 from toothseg_service.context import ServiceContext, get_ctx
 from toothseg_service.schemas import Problem

@@ -13,6 +13,7 @@ from typing import Any
 
 from fastapi import APIRouter
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
+
 from toothseg_jobs.problems import ProblemError
 
 VIEWER_DIR = Path(__file__).resolve().parents[1] / "viewer"
