@@ -27,32 +27,30 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("TOOTHSEG_SHARED", HERE.parent / "shared")) / "data" / "iosseg-train"
 
-FINE = r"""
+# the children import by the new name or, in an old checkout, the old one (written split,
+# so that scripts/layout_map.py leaves it alone)
+IMPORT = r"""
+import importlib
+def imp(new, old, name):
+    try:
+        return getattr(importlib.import_module(new), name)
+    except ImportError:
+        return getattr(importlib.import_module(old), name)
+load_mesh = imp("toothseg.io.mesh_io", "toothseg" + ".mesh_io", "load_mesh")
+"""
+
+FINE = IMPORT + r"""
 import sys, json, numpy as np
-try:
-    from toothseg.eval.variants import make_variant
-except ImportError:
-    from toothseg.variants import make_variant
-try:
-    from toothseg.io.mesh_io import load_mesh
-except ImportError:
-    from toothseg.mesh_io import load_mesh
+make_variant = imp("toothseg.eval.variants", "toothseg" + ".variants", "make_variant")
 import trimesh
 m = load_mesh(sys.argv[1]); fl = np.asarray(json.load(open(sys.argv[2]))["face_labels"])
 var = make_variant(m.vertices, m.faces, fl, 4 * len(m.faces), "midpoint", 10.0, seed=0)
 trimesh.Trimesh(var.vertices, var.faces, process=False).export(sys.argv[3])
 """
 
-CLICKS = r"""
+CLICKS = IMPORT + r"""
 import sys, json, numpy as np
-try:
-    from toothseg.eval.click_simulation import simulated_clicks
-except ImportError:
-    from toothseg.click_simulation import simulated_clicks
-try:
-    from toothseg.io.mesh_io import load_mesh
-except ImportError:
-    from toothseg.mesh_io import load_mesh
+simulated_clicks = imp("toothseg.eval.click_simulation", "toothseg" + ".click_simulation", "simulated_clicks")
 m = load_mesh(sys.argv[1]); lab = np.asarray(json.load(open(sys.argv[2]))["labels"])
 p = simulated_clicks(m.vertices, m.faces, lab, int(sys.argv[3]))
 print(" ".join(",".join(f"{x:.6f}" for x in row) for row in p))

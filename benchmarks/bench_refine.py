@@ -56,8 +56,9 @@ from scipy.sparse.csgraph import dijkstra
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from toothseg.auto.refine import refine, refine_faces  # noqa: E402
+from toothseg.auto.refine import refine_faces  # noqa: E402
 from toothseg.eval.metrics import area_accuracy, dcd  # noqa: E402
+from toothseg.eval.vertex_level import refine  # noqa: E402
 from toothseg.geometry.curvature import mean_curvature  # noqa: E402
 from toothseg.geometry.labels import (  # noqa: E402
     face_labels_from_vertex_labels,
@@ -140,9 +141,10 @@ def case_synthetic(n_faces: int, shrink_mm: float) -> dict:
 
 
 def case_image(name: str, shrink_px: int, bary: bool) -> dict:
-    from toothseg.auto.backproject import image_to_faces, image_to_vertices
+    from toothseg.auto.backproject import image_to_faces
     from toothseg.auto.inference import oracle_instances
     from toothseg.auto.pipeline import prepare_scan, work_face_labels
+    from toothseg.eval.vertex_level import image_to_vertices
 
     _, _, d = load(name)
     prep = prepare_scan(DATA / f"{name}.ply")

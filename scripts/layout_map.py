@@ -117,6 +117,10 @@ SYMBOLS: dict[str, str] = {
     "toothseg.metrics.face_labels_from_vertex_labels": "toothseg.geometry.labels",
     "toothseg.refine.vertex_labels_from_face_labels": "toothseg.geometry.labels",
     "toothseg.refine.crease_curvature": "toothseg.geometry.curvature",
+    # paper 000's vertex-level research paths leave production
+    "toothseg.refine.refine": "toothseg.eval.vertex_level",
+    "toothseg.refine.DEFAULT_BAND_MM": "toothseg.eval.vertex_level",
+    "toothseg.backproject.image_to_vertices": "toothseg.eval.vertex_level",
     # job transitions both the API (reaper, callback pump) and the workers need
     "worker.runner.recover_dead_job": "toothseg_jobs.maintenance",
     "worker.runner.callback_payload": "toothseg_jobs.maintenance",

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from meshes import grid_faces
 
-from toothseg.auto.backproject import image_to_faces, image_to_vertices, propagate_over_mesh
+from toothseg.auto.backproject import image_to_faces, propagate_over_mesh
+from toothseg.eval.vertex_level import image_to_vertices
 
 
 def grid(nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from meshes import grid_faces
 
-from toothseg.auto.refine import refine, refine_faces
+from toothseg.auto.refine import refine_faces
+from toothseg.eval.vertex_level import refine
 from toothseg.geometry.curvature import mean_curvature
 from toothseg.geometry.labels import vertex_labels_from_face_labels
 from toothseg.geometry.topology import dual_graph, mesh_edges

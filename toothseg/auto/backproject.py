@@ -16,7 +16,7 @@ import scipy.sparse as sp
 
 from toothseg.errors import InvalidMeshError
 
-__all__ = ["image_to_vertices", "image_to_faces", "propagate_over_mesh", "propagate_over_graph"]
+__all__ = ["image_to_faces", "propagate_over_mesh", "propagate_over_graph"]
 
 
 def propagate_over_graph(
@@ -162,62 +162,3 @@ def image_to_faces(
         shape=(m, m),
     )
     return propagate_over_graph(lab, known, adj)
-
-
-def image_to_vertices(
-    instances_img: np.ndarray,
-    pix2face: np.ndarray,
-    faces: np.ndarray,
-    n_vertices: int,
-    bary: np.ndarray | None = None,
-) -> np.ndarray:
-    """Per-vertex instance from an image-space instance mask.
-
-    Parameters
-    ----------
-    instances_img : (H, W) int
-        Instance per pixel, 0 = background (gum).
-    pix2face : (H, W) int64
-        Face shown by each pixel, -1 where no face.
-    faces : (m, 3) int64
-    n_vertices : int
-    bary : (H, W, 3) float, optional
-        Barycentric coordinates of the pixel centre in its face; when given each
-        pixel's vote for a vertex is weighted by the vertex's coordinate.
-
-    Returns
-    -------
-    (n_vertices,) int32
-        Instance per vertex, 0 = gum.  Vertices with no pixel vote take the
-        majority label of their neighbours (iterated); a mesh component without
-        any vote is gum.
-    """
-    img, p2f, f = _check_image(instances_img, pix2face, faces)
-    n = int(n_vertices)
-    if n <= 0 or f.min() < 0 or f.max() >= n:
-        raise InvalidMeshError(f"face indices must lie in [0, {n - 1}]")
-    valid = p2f.ravel() >= 0
-    pf = p2f.ravel()[valid]
-    pl = img.ravel()[valid].astype(np.int64)
-    if bary is None:
-        w = np.ones((len(pf), 3))
-    else:
-        bc = np.asarray(bary, dtype=np.float64)
-        if bc.shape != img.shape + (3,):
-            raise ValueError(f"bary must have shape {img.shape + (3,)}, got {bc.shape}")
-        w = np.clip(bc.reshape(-1, 3)[valid], 0.0, None)
-        w = w + 1e-9  # a pixel always votes a little for all three corners
-    uniq, code = np.unique(pl, return_inverse=True)
-    c = len(uniq)
-    lab = np.zeros(n, np.int64)
-    known = np.zeros(n, bool)
-    if len(pf):
-        vid = f[pf].astype(np.int64)  # (p, 3)
-        votes = np.bincount(
-            (vid * c + code[:, None]).ravel(), weights=w.ravel(), minlength=n * c
-        ).reshape(n, c)
-        known = votes.sum(axis=1) > 0
-        lab[known] = uniq[np.argmax(votes[known], axis=1)]
-    if known.all():
-        return lab.astype(np.int32)
-    return propagate_over_mesh(lab, known, f)

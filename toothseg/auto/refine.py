@@ -58,19 +58,14 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, dijk
 
 from toothseg.errors import InvalidMeshError
 from toothseg.geometry.labels import face_labels_from_vertex_labels
-from toothseg.geometry.topology import DualGraph, dual_graph, face_areas, face_normals, mesh_edges
+from toothseg.geometry.topology import DualGraph, dual_graph, face_areas, face_normals
 from toothseg.types import check_mesh_arrays
 
 __all__ = [
-    "refine",
     "refine_faces",
     "edge_capacities",
-    "DEFAULT_BAND_MM",
     "DEFAULT_FACE_BAND_MM",
 ]
-
-#: default width of the outward fuzzy band in mm (tuned by benchmarks/bench_refine.py)
-DEFAULT_BAND_MM = 4.0
 
 _INT_BUDGET = 2**30
 
@@ -219,167 +214,6 @@ def _min_cut_source_side(
     return side[:n_nodes]
 
 
-def _band_distance(
-    adj_len: sp.csr_matrix,
-    seeds: np.ndarray,
-    limit: float,
-) -> np.ndarray:
-    """Multi-source Dijkstra distance from ``seeds``, inf beyond ``limit``."""
-    d = dijkstra(adj_len, directed=True, indices=seeds, min_only=True, limit=limit)
-    return np.asarray(d)
-
-
-def refine(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    instances: np.ndarray,
-    curvature: np.ndarray,
-    capacity: str = "curvature",
-    band_mm: float | None = None,
-    band_rings: int | None = None,
-    inward_mm: float = 0.0,
-) -> np.ndarray:
-    """Refine the tooth boundaries by a max-flow min-cut per tooth.
-
-    Parameters
-    ----------
-    vertices : (n, 3) float64
-    faces : (m, 3) int64
-    instances : (n,) int
-        Preliminary instance per vertex: 0 = gum, 1..k = teeth (ids need not be
-        contiguous).  Each tooth's region is assumed to lie inside the true tooth.
-    curvature : (n,) float64
-        Signed mean curvature (1/mm), negative in concave creases.
-    capacity : {"curvature", "fcc"}
-        Edge capacity: paper 000 Eq. 12-13, or FCC Eq. 10-11 (see module docstring).
-    band_mm : float, optional
-        Geodesic width of the outward fuzzy band (default :data:`DEFAULT_BAND_MM`).
-    band_rings : int, optional
-        Width of the band in edge rings instead of mm (overrides ``band_mm``).
-    inward_mm : float
-        Also let the cut move up to this far *inside* the preliminary region (a
-        two-sided band, for masks that spill onto the gum).  0 follows the paper.
-
-    Returns
-    -------
-    (n,) int32
-        Refined instance per vertex, same ids as the input; every vertex has
-        exactly one label and teeth do not overlap.
-    """
-    v, f, inst, cur = _check_inputs(vertices, faces, instances, curvature)
-    if capacity not in ("curvature", "fcc"):
-        raise ValueError(f"capacity must be 'curvature' or 'fcc', got {capacity!r}")
-    if band_rings is not None:
-        if int(band_rings) < 1:
-            raise ValueError(f"band_rings must be >= 1, got {band_rings}")
-    width = DEFAULT_BAND_MM if band_mm is None else float(band_mm)
-    if not width > 0:
-        raise ValueError(f"band_mm must be positive, got {band_mm}")
-    if not inward_mm >= 0:
-        raise ValueError(f"inward_mm must be >= 0, got {inward_mm}")
-    n = v.shape[0]
-    out = inst.astype(np.int32).copy()
-    teeth = np.unique(inst[inst > 0])
-    if len(teeth) == 0:
-        return out
-
-    edges, ef = mesh_edges(f)
-    a, b = edges[:, 0], edges[:, 1]
-    length = np.linalg.norm(v[a] - v[b], axis=1)
-    step = np.ones_like(length) if band_rings is not None else np.maximum(length, 1e-12)
-    limit = float(band_rings) if band_rings is not None else width
-    gum = inst == 0
-    # directed growth graph: gum <-> gum and tooth -> gum only
-    ga = np.concatenate([a, b])
-    gb = np.concatenate([b, a])
-    gl = np.concatenate([step, step])
-    keep = gum[gb]
-    grow = sp.csr_matrix((gl[keep], (ga[keep], gb[keep])), shape=(n, n))
-    both = sp.csr_matrix((np.concatenate([step, step]), (ga, gb)), shape=(n, n))
-
-    best = np.full(n, np.inf)
-    claim = np.zeros(n, np.int32)
-    tooth_of = out.copy()  # preliminary labels, shrunk below if inward_mm > 0
-    for tooth in teeth.tolist():
-        mi = inst == tooth
-        core = mi
-        if inward_mm > 0:
-            inner = sp.csr_matrix(both.multiply(mi[:, None]).multiply(mi[None, :]))
-            rim = np.flatnonzero(
-                mi & (np.asarray(both.multiply(~mi[None, :]).sum(axis=1)).ravel() > 0)
-            )
-            if len(rim):
-                din = _band_distance(inner, rim, float(inward_mm) + 1e-9)
-                core = mi & ~np.isfinite(din)
-            if not core.any():
-                core = mi
-        # seeds: vertices of M_i adjacent to gum
-        nb_gum = np.asarray(grow[np.flatnonzero(mi)].sum(axis=1)).ravel() > 0
-        seeds = np.flatnonzero(mi)[nb_gum]
-        if len(seeds) == 0:
-            continue
-        dist = _band_distance(grow, seeds, limit)
-        band = gum & np.isfinite(dist) & (dist > 0)
-        band |= mi & ~core
-        if not band.any():
-            continue
-        # nodes of M_fi: band plus the vertices of the core next to the band
-        on_band_edge = band[a] | band[b]
-        touch = np.zeros(n, bool)
-        touch[a[on_band_edge]] = True
-        touch[b[on_band_edge]] = True
-        src_mask = touch & core
-        inside = band | core  # M_i'
-        outside_nb = np.zeros(n, bool)
-        crossing = inside[a] != inside[b]
-        outside_nb[a[crossing & inside[a]]] = True
-        outside_nb[b[crossing & inside[b]]] = True
-        snk_mask = band & outside_nb
-        nodes_mask = band | src_mask
-        nodes = np.flatnonzero(nodes_mask)
-        local = np.full(n, -1, np.int64)
-        local[nodes] = np.arange(len(nodes))
-        sel = np.flatnonzero(nodes_mask[a] & nodes_mask[b] & on_band_edge)
-        if len(sel) == 0:
-            continue
-        cap = edge_capacities(v, f, edges, ef, cur, capacity, sel)
-        src = local[np.flatnonzero(src_mask)]
-        snk = local[np.flatnonzero(snk_mask & ~src_mask)]
-        if len(snk) == 0:
-            side = np.ones(len(nodes), bool)
-        else:
-            side = _min_cut_source_side(len(nodes), local[a[sel]], local[b[sel]], cap, src, snk)
-        won = np.zeros(n, bool)
-        won[nodes[side]] = True
-        won &= band
-        lost = band & ~won & mi  # inward part cut away from the tooth
-        tooth_of[lost] = 0
-        dgum = np.where(mi, 0.0, dist)
-        take = won & ~mi & (dgum < best)
-        claim[take] = tooth
-        best[take] = dgum[take]
-    res = tooth_of.copy()
-    res[claim > 0] = claim[claim > 0]
-    return _drop_fragments(res, inst, a, b, n)
-
-
-def _drop_fragments(
-    labels: np.ndarray, prelim: np.ndarray, a: np.ndarray, b: np.ndarray, n: int
-) -> np.ndarray:
-    """Keep, per tooth, only the connected pieces that touch its preliminary region."""
-    same = (labels[a] == labels[b]) & (labels[a] > 0)
-    g = sp.csr_matrix((np.ones(int(same.sum()), np.int8), (a[same], b[same])), shape=(n, n))
-    _, comp = connected_components(g, directed=False)
-    good = np.zeros(comp.max() + 1, bool)
-    anchor = (labels > 0) & (labels == prelim)
-    good[comp[anchor]] = True
-    out = labels.copy()
-    out[(labels > 0) & ~good[comp]] = 0
-    return out.astype(np.int32)
-
-
-# =========================================================================== face level
-#
 # The same cut on the DUAL graph: nodes are faces, arcs join faces that share a
 # mesh edge, and the capacity of an arc is the paper's edge term evaluated on that
 # shared edge.  The cut then runs exactly along mesh edges, as the ground truth
