@@ -10,7 +10,7 @@ and binary PLY to a temporary folder, plus the 200k-face synthetic lower jaw
 (``make_jaw("lower", n_faces=200000, seed=1)``).  Prints the minimum and the
 median of ``--repeat`` runs, in process CPU time (``--wall`` for wall-clock):
 the machine is shared, so minima of CPU time are the stable numbers.
-``shared ms`` is validate + repair with one :func:`edge_topology` passed to both.
+``shared ms`` is validate + repair with one :func:`repair_edges` passed to both.
 
 Before / after numbers of the speed-up are in ``benchmarks/results/io.md``.
 """
@@ -27,7 +27,7 @@ import numpy as np
 import trimesh
 
 from toothseg.eval.synthetic import make_jaw
-from toothseg.geometry.repair import edge_topology, repair_topology, validate_scan
+from toothseg.geometry.repair import repair_edges, repair_topology, validate_scan
 from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh
 
@@ -48,7 +48,7 @@ def _ms(fn, repeat: int) -> str:
 
 
 def _shared(mesh: Mesh) -> None:
-    e = edge_topology(mesh)
+    e = repair_edges(mesh)
     validate_scan(mesh, edges=e)
     repair_topology(mesh, edges=e)
 

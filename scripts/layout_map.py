@@ -117,6 +117,7 @@ SYMBOLS: dict[str, str] = {
     "toothseg.metrics.face_labels_from_vertex_labels": "toothseg.geometry.labels",
     "toothseg.refine.vertex_labels_from_face_labels": "toothseg.geometry.labels",
     "toothseg.refine.crease_curvature": "toothseg.geometry.curvature",
+    "toothseg.curvature.vertex_normals": "toothseg.geometry.topology",
     # paper 000's vertex-level research paths leave production
     "toothseg.refine.refine": "toothseg.eval.vertex_level",
     "toothseg.refine.DEFAULT_BAND_MM": "toothseg.eval.vertex_level",
@@ -135,6 +136,14 @@ SYMBOLS: dict[str, str] = {
     "service.app.app_factory": "toothseg.serve",
 }
 
+#: old ``module.name`` -> new ``module.name``, for names that were renamed (the importing code
+#: keeps its local name through ``as``)
+RENAMES: dict[str, str] = {
+    # one name per thing: repair's half-edge table is not geometry.topology's EdgeTopology
+    "toothseg.repair.edge_topology": "toothseg.geometry.repair.repair_edges",
+    "toothseg.repair.EdgeTopology": "toothseg.geometry.repair.RepairEdges",
+}
+
 #: bare top-level names that are only rewritten inside import statements (never in prose)
 _BARE = {"service", "worker"}
 
@@ -143,6 +152,15 @@ def _symbols() -> dict[str, str]:
     """SYMBOLS keyed by the old and by the new name of each symbol's old module."""
     out = dict(SYMBOLS)
     for key, target in SYMBOLS.items():
+        mod, name = key.rsplit(".", 1)
+        out[f"{_new_module(mod) or mod}.{name}"] = target
+    return out
+
+
+def _renames() -> dict[str, str]:
+    """RENAMES keyed by the old and by the new name of each name's old module."""
+    out = dict(RENAMES)
+    for key, target in RENAMES.items():
         mod, name = key.rsplit(".", 1)
         out[f"{_new_module(mod) or mod}.{name}"] = target
     return out
@@ -165,7 +183,10 @@ def _rewrite_from_import(node: ast.ImportFrom, indent: str) -> str | None:
     for alias in node.names:
         full = f"{mod}.{alias.name}"
         symbols = _symbols()
-        if full in symbols:
+        renames = _renames()
+        if full in renames:
+            target, leaf = renames[full].rsplit(".", 1)
+        elif full in symbols:
             target, leaf = symbols[full], alias.name
         elif (new_full := _new_module(full)) is not None:
             target, leaf = new_full.rsplit(".", 1)

@@ -8,9 +8,9 @@ import trimesh
 
 from toothseg.errors import InvalidMeshError
 from toothseg.geometry.repair import (
-    edge_topology,
     face_labels_from_vertices,
     propagate_labels,
+    repair_edges,
     repair_topology,
     topology_summary,
     validate_scan,
@@ -182,7 +182,7 @@ def test_shared_edge_topology_gives_the_same_result():
     v, f = _with_handle()
     clean = Mesh(*bumpy_grid())
     for m in (Mesh(v, f), clean):
-        e = edge_topology(m)
+        e = repair_edges(m)
         validate_scan(m, edges=e)
         a, b = repair_topology(m), repair_topology(m, edges=e)
         for x, y in [(a.vertices, b.vertices), (a.faces, b.faces), (a.vertex_map, b.vertex_map), (a.face_map, b.face_map)]:
@@ -190,9 +190,9 @@ def test_shared_edge_topology_gives_the_same_result():
         assert a.repairs == b.repairs
     # edges of another mesh are refused
     with pytest.raises(InvalidMeshError):
-        repair_topology(clean, edges=edge_topology(Mesh(v, f)))
+        repair_topology(clean, edges=repair_edges(Mesh(v, f)))
     with pytest.raises(InvalidMeshError):
-        validate_scan(clean, edges=edge_topology(Mesh(clean.vertices, clean.faces[::-1].copy())))
+        validate_scan(clean, edges=repair_edges(Mesh(clean.vertices, clean.faces[::-1].copy())))
 
 
 def test_propagate_labels_islands_and_trimmed():

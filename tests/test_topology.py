@@ -125,3 +125,13 @@ def test_open_strip_border_and_cached_properties() -> None:
 def test_rejects_faces_of_the_wrong_shape() -> None:
     with pytest.raises(ValueError, match=r"\(m, 3\)"):
         MeshTopology(np.zeros((3, 3)), np.array([0, 1, 2]))
+
+
+@pytest.mark.parametrize("r", [0.5, 10.0])
+def test_sphere_vertex_normals_point_radially(r: float) -> None:
+    from toothseg.geometry.topology import vertex_normals
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=r)
+    n = vertex_normals(s.vertices, s.faces)
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    assert np.einsum("ij,ij->i", n, s.vertices / r).min() > 0.999  # outward, radial

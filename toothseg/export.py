@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from toothseg.geometry.topology import face_areas, face_normals
+from toothseg.geometry.topology import face_areas, face_normals, vertex_normal_sums
 
 if TYPE_CHECKING:
     from toothseg.segmentation import Segmentation
@@ -168,13 +168,8 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    fn = face_normals(v, f, unit=False)  # length = 2 * area
-    corners = f.ravel()  # each face's normal goes to its three corners
-    vn = np.stack(
-        [np.bincount(corners, weights=np.repeat(fn[:, c], 3), minlength=len(v)) for c in range(3)],
-        axis=1,
-    )
-    fallback = fn.sum(0)
+    vn = vertex_normal_sums(v, f)  # each face's normal (length 2 x area) at its corners
+    fallback = face_normals(v, f, unit=False).sum(0)
     fl = np.linalg.norm(fallback)
     fallback = fallback / fl if fl > 0 else np.array([0.0, 0.0, 1.0])
     length = np.linalg.norm(vn, axis=1)

@@ -112,7 +112,7 @@ def prepare_scan(
     from toothseg.auto.parameterize import harmonic_rectangle
     from toothseg.auto.trim import trim_to_arch
     from toothseg.geometry.curvature import mean_curvature
-    from toothseg.geometry.repair import edge_topology as input_edges
+    from toothseg.geometry.repair import repair_edges as input_edges
     from toothseg.geometry.repair import repair_topology, validate_scan
     from toothseg.geometry.topology import edge_topology as work_edges
 

@@ -31,13 +31,17 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from toothseg.geometry.topology import EdgeTopology, edge_topology
+from toothseg.geometry.topology import (
+    EdgeTopology,
+    _accumulate,
+    _cross_rows,
+    edge_topology,
+)
 from toothseg.types import check_mesh_arrays
 
 __all__ = [
     "cotangent_laplacian",
     "mean_curvature",
-    "vertex_normals",
     "boundary_vertex_mask",
     "sorted_unique",
     "edge_cotan_weights",
@@ -63,11 +67,6 @@ def sorted_unique(a: np.ndarray) -> np.ndarray:
 
 
 _check = check_mesh_arrays  # kept under this name for parameterize / trim
-
-
-def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of (3, m) component-major arrays (faster than np.cross on (m, 3))."""
-    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _cotangents_and_normals(
@@ -215,30 +214,6 @@ def cotangent_laplacian(
     cot, l2, area = _cotangents(v, f)
     L = _laplacian_from_edges(_edge_cotan_weights(cot, topo), topo.edges, n)
     return L, _mixed_areas(f, cot, l2, area, n)
-
-
-def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(3, m) float64 face normals as wound, length = 2 * area (component-major)."""
-    vt = np.ascontiguousarray(v.T)
-    p0 = vt[:, f[:, 0]]
-    return _cross_rows(vt[:, f[:, 1]] - p0, vt[:, f[:, 2]] - p0)
-
-
-def _accumulate(f: np.ndarray, per_face: np.ndarray, n: int) -> np.ndarray:
-    """(n, 3) sum of a per-face (3, m) vector over the faces around each vertex."""
-    idx = f.ravel()
-    out = np.empty((n, 3))
-    for c in range(3):  # three bincounts: much faster than np.add.at
-        out[:, c] = np.bincount(idx, weights=np.repeat(per_face[c], 3), minlength=n)
-    return out
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals, (n, 3) float64 (zero for isolated vertices)."""
-    v, f = _check(vertices, faces)
-    vn = _accumulate(f, _face_normals(v, f), len(v))
-    norm = np.sqrt(np.einsum("ij,ij->i", vn, vn))
-    return vn / np.where(norm > 0, norm, 1.0)[:, None]
 
 
 def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:

@@ -21,14 +21,14 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components
 from scipy.spatial import cKDTree
 
 from toothseg.errors import InvalidMeshError, NotAJawError, UnitMismatchError
-from toothseg.geometry.topology import face_areas
+from toothseg.geometry.topology import face_areas, face_normals
 from toothseg.io.mesh_io import row_hash
 from toothseg.types import Mesh, RepairStep, WorkMesh
 
 __all__ = [
     "MIN_FACES",
-    "EdgeTopology",
-    "edge_topology",
+    "RepairEdges",
+    "repair_edges",
     "face_labels_from_vertices",
     "propagate_labels",
     "repair_topology",
@@ -160,8 +160,10 @@ class _Edges:
         return self.order[self.start[self.count == 1]]
 
 
-#: opaque edge topology of a mesh, see :func:`edge_topology`
-EdgeTopology = _Edges
+#: the half-edge table of a mesh as repair uses it (corner-major half-edges ``k * m + f``, which
+#: :meth:`_Edges.subset` filters without sorting again), see :func:`repair_edges`; the shared
+#: topology of every other module is :class:`toothseg.geometry.topology.MeshTopology`
+RepairEdges = _Edges
 
 
 def _n_components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
@@ -320,8 +322,7 @@ def _curvature_balance(
     ok = e.u[a] == e.v[b]
     a, b = a[ok], b[ok]
     fa, fb = a % m, b % m
-    # face normal: (p1 - p0) x (p2 - p0), with p2 - p0 = -(p0 - p2)
-    n = np.cross(hev[:m], -hev[2 * m :])
+    n = face_normals(vertices, faces, unit=False)  # (p1 - p0) x (p2 - p0)
     area2 = np.sqrt(np.einsum("ij,ij->i", n, n))
     area = 0.5 * float(area2.sum())
     good = area2 > 0
@@ -341,7 +342,7 @@ def _curvature_balance(
     return pos, neg
 
 
-def edge_topology(mesh: Mesh) -> EdgeTopology:
+def repair_edges(mesh: Mesh) -> RepairEdges:
     """Edge topology of ``mesh`` (one sort of its half-edges), to share between
     :func:`validate_scan` and :func:`repair_topology`.
 
@@ -351,21 +352,21 @@ def edge_topology(mesh: Mesh) -> EdgeTopology:
 
     Returns
     -------
-    EdgeTopology
+    RepairEdges
         Opaque; pass it as ``edges=`` to both functions for the same, unchanged mesh.
     """
     return _Edges(np.asarray(mesh.faces, np.int64), mesh.n_vertices)
 
 
-def _given_edges(edges: EdgeTopology | None, faces: np.ndarray, n_vertices: int) -> _Edges | None:
+def _given_edges(edges: RepairEdges | None, faces: np.ndarray, n_vertices: int) -> _Edges | None:
     if edges is None:
         return None
     if not isinstance(edges, _Edges) or not edges.matches(faces, n_vertices):
-        raise InvalidMeshError("edges= was computed for a different mesh; use edge_topology(mesh)")
+        raise InvalidMeshError("edges= was computed for a different mesh; use repair_edges(mesh)")
     return edges
 
 
-def validate_scan(mesh: Mesh, edges: EdgeTopology | None = None) -> None:
+def validate_scan(mesh: Mesh, edges: RepairEdges | None = None) -> None:
     """Reject input that is evidently not an open scan of one jaw in millimetres.
 
     Checks, in order: units (bounding-box diagonal and median edge length),
@@ -376,8 +377,8 @@ def validate_scan(mesh: Mesh, edges: EdgeTopology | None = None) -> None:
     Parameters
     ----------
     mesh : Mesh
-    edges : EdgeTopology, optional
-        :func:`edge_topology` of ``mesh``, to reuse (also in :func:`repair_topology`).
+    edges : RepairEdges, optional
+        :func:`repair_edges` of ``mesh``, to reuse (also in :func:`repair_topology`).
 
     Raises
     ------
@@ -703,7 +704,7 @@ def _cut_handles(st: _State, e: _Edges, genus: int, acc: _Acc) -> _Edges:
     return _keep(st, e, ~drop)
 
 
-def repair_topology(mesh: Mesh, edges: EdgeTopology | None = None) -> WorkMesh:
+def repair_topology(mesh: Mesh, edges: RepairEdges | None = None) -> WorkMesh:
     """Repair a copy of ``mesh`` into a topological disk.
 
     Steps, each recorded in ``WorkMesh.repairs`` only when it changed something:
@@ -716,8 +717,8 @@ def repair_topology(mesh: Mesh, edges: EdgeTopology | None = None) -> WorkMesh:
     Parameters
     ----------
     mesh : Mesh
-    edges : EdgeTopology, optional
-        :func:`edge_topology` of ``mesh``, to reuse (e.g. from :func:`validate_scan`);
+    edges : RepairEdges, optional
+        :func:`repair_edges` of ``mesh``, to reuse (e.g. from :func:`validate_scan`);
         used as is when no vertex is merged and no face is dropped before cleaning.
 
     Returns

@@ -22,6 +22,8 @@ from functools import cached_property
 
 import numpy as np
 
+from toothseg.types import check_mesh_arrays
+
 __all__ = [
     "DualGraph",
     "EdgeTopology",
@@ -31,6 +33,8 @@ __all__ = [
     "face_areas",
     "face_normals",
     "mesh_edges",
+    "vertex_normal_sums",
+    "vertex_normals",
 ]
 
 
@@ -152,6 +156,64 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray, unit: bool = True) -> 
         return n
     ln = np.linalg.norm(n, axis=1, keepdims=True)
     return n / np.where(ln > 0, ln, 1.0)
+
+
+def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of (3, m) component-major arrays (faster than np.cross on (m, 3))."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(3, m) float64 face normals as wound, length = 2 * area (component-major)."""
+    vt = np.ascontiguousarray(v.T)
+    p0 = vt[:, f[:, 0]]
+    return _cross_rows(vt[:, f[:, 1]] - p0, vt[:, f[:, 2]] - p0)
+
+
+def _accumulate(f: np.ndarray, per_face: np.ndarray, n: int) -> np.ndarray:
+    """(n, 3) sum of a per-face (3, m) vector over the faces around each vertex."""
+    idx = f.ravel()
+    out = np.empty((n, 3))
+    for c in range(3):  # three bincounts: much faster than np.add.at
+        out[:, c] = np.bincount(idx, weights=np.repeat(per_face[c], 3), minlength=n)
+    return out
+
+
+def vertex_normal_sums(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Sum of the raw face normals (length 2 x area) around each vertex.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    (n, 3) float64
+        Zero for a vertex on no face.
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    return _accumulate(f, _face_normals(v, f), len(v))
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    (n, 3) float64
+        Unit length; zero for a vertex on no face of positive area.
+    """
+    vn = vertex_normal_sums(*check_mesh_arrays(vertices, faces))
+    norm = np.sqrt(np.einsum("ij,ij->i", vn, vn))
+    out: np.ndarray = vn / np.where(norm > 0, norm, 1.0)[:, None]
+    return out
 
 
 def _edge_faces(topo: EdgeTopology, m: int) -> np.ndarray:

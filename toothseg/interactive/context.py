@@ -301,10 +301,10 @@ def prepare_partition(
         Unreadable or invalid scan (the same checks as the automatic pipeline).
     """
     from toothseg.auto.trim import occlusal_axis
-    from toothseg.geometry.curvature import crease_curvature, mean_curvature, vertex_normals
-    from toothseg.geometry.repair import edge_topology as input_edges
+    from toothseg.geometry.curvature import crease_curvature, mean_curvature
+    from toothseg.geometry.repair import repair_edges as input_edges
     from toothseg.geometry.repair import repair_topology, validate_scan
-    from toothseg.geometry.topology import edge_topology
+    from toothseg.geometry.topology import edge_topology, vertex_normals
 
     if isinstance(source, Mesh):
         mesh = source

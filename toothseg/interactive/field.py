@@ -17,12 +17,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from toothseg.geometry.curvature import (
-    edge_cotan_weights,
-    laplacian_from_edge_weights,
-    vertex_normals,
-)
-from toothseg.geometry.topology import EdgeTopology, edge_topology
+from toothseg.geometry.curvature import edge_cotan_weights, laplacian_from_edge_weights
+from toothseg.geometry.topology import EdgeTopology, edge_topology, vertex_normals
 from toothseg.types import check_mesh_arrays
 
 __all__ = [
