@@ -43,7 +43,7 @@ from scipy.sparse.linalg import splu
 
 from toothseg.errors import InvalidMeshError, NotAJawError
 from toothseg.geometry.curvature import _check, _cotangents, _edge_cotan_weights
-from toothseg.geometry.topology import EdgeTopology, edge_topology, face_areas
+from toothseg.geometry.topology import EdgeTopology, edge_topology, face_areas, half_edge_ends
 
 __all__ = [
     "Parameterization",
@@ -169,8 +169,8 @@ def boundary_loop(faces: np.ndarray, n_vertices: int, topology: EdgeTopology | N
     hb = np.flatnonzero(topo.count[topo.he_edge] == 1)
     if len(hb) == 0:
         raise NotAJawError("the surface is closed (no boundary); an intraoral scan must be open")
-    src = f.ravel()[hb]
-    dst = f[:, [1, 2, 0]].ravel()[hb]
+    tails, heads = half_edge_ends(f)
+    src, dst = tails[hb], heads[hb]
     if np.bincount(src, minlength=n_vertices).max() > 1 or np.bincount(dst, minlength=n_vertices).max() > 1:
         raise NotAJawError("non-manifold boundary: a vertex has several boundary edges (repair first)")
     # list ranking by pointer jumping (vectorised walk along the loop)

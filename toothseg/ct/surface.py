@@ -18,6 +18,7 @@ import scipy.sparse as sp
 from scipy import ndimage as ndi
 
 from toothseg.errors import NoTeethError
+from toothseg.geometry.topology import edge_topology, face_normals, half_edge_ends
 
 #: the smallest HU that counts as tooth-dense (dentin is 1500-2000 HU, enamel above)
 TOOTH_MIN_HU = 1200.0
@@ -218,14 +219,13 @@ def vertex_fans(faces: np.ndarray) -> int:
     m = len(faces)
     corner = np.arange(3 * m).reshape(m, 3)
     # directed half-edges (a -> b) of face f with the corner ids of a and b
-    a = faces.reshape(-1)
-    b = faces[:, [1, 2, 0]].reshape(-1)
+    a, b = half_edge_ends(faces)
     ca = corner.reshape(-1)
     cb = corner[:, [1, 2, 0]].reshape(-1)
-    key = np.minimum(a, b).astype(np.int64) * (int(faces.max()) + 1) + np.maximum(a, b)
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    same = np.flatnonzero(ks[1:] == ks[:-1])
+    topo = edge_topology(np.asarray(faces, np.int64), int(faces.max()) + 1)
+    order = topo.he_order  # half-edges 3 t + c sorted by edge, stable
+    eid = topo.he_edge[order]
+    same = np.flatnonzero(eid[1:] == eid[:-1])
     h1, h2 = order[same], order[same + 1]
     # corners at the same vertex across the shared edge
     src, dst = [], []
@@ -332,8 +332,8 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-
     if len(a) == 0:
         return 0
     t1, t2 = tri[a], tri[b]
-    n1 = np.cross(t1[:, 1] - t1[:, 0], t1[:, 2] - t1[:, 0])
-    n2 = np.cross(t2[:, 1] - t2[:, 0], t2[:, 2] - t2[:, 0])
+    n1 = face_normals(v, f[a], unit=False)
+    n2 = face_normals(v, f[b], unit=False)
     d1 = np.einsum("pij,pj->pi", t1 - t2[:, :1], n2)  # T1's vertices against T2's plane
     d2 = np.einsum("pij,pj->pi", t2 - t1[:, :1], n1)
     scale = np.maximum(np.linalg.norm(n1, axis=1), np.linalg.norm(n2, axis=1))[:, None]

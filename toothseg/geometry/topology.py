@@ -32,6 +32,7 @@ __all__ = [
     "edge_topology",
     "face_areas",
     "face_normals",
+    "half_edge_ends",
     "mesh_edges",
     "vertex_normal_sums",
     "vertex_normals",
@@ -113,6 +114,21 @@ def edge_topology(faces: np.ndarray, n_vertices: int) -> EdgeTopology:
     uk = ks[new]
     count = np.diff(np.append(np.flatnonzero(new), len(ks)))
     return EdgeTopology(np.stack([uk // n, uk % n], axis=1), he_edge, count, order)
+
+
+def half_edge_ends(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end vertex of every half-edge ``3 t + c`` (``faces[t, c] -> faces[t, (c+1) % 3]``).
+
+    Parameters
+    ----------
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    tails, heads : (3m,) int64
+    """
+    f = np.asarray(faces, np.int64)
+    return f.ravel(), f[:, [1, 2, 0]].ravel()
 
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
