@@ -157,8 +157,9 @@ def warm_up() -> None:
 
     from toothseg.auto import backproject, fdi, geometry_image, parameterize, refine, trim  # noqa: F401
     from toothseg.io import mesh_io  # noqa: F401
+    from toothseg.io._common import _import_trimesh
 
-    mesh_io._import_trimesh()
+    _import_trimesh()
 
 
 def load_model(
