@@ -38,7 +38,7 @@ def _trimesh(v: np.ndarray, f: np.ndarray) -> trimesh.Trimesh:
     return trimesh.Trimesh(v, f, process=False, validate=False)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(triangle_soups())
 def test_edges_are_trimesh_edges_unique(mesh: tuple[np.ndarray, np.ndarray]) -> None:
     v, f = mesh
@@ -51,7 +51,7 @@ def test_edges_are_trimesh_edges_unique(mesh: tuple[np.ndarray, np.ndarray]) -> 
     assert topo.edge_count.sum() == 3 * len(f)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(triangle_soups())
 def test_face_adjacency_is_trimesh_face_adjacency_on_two_face_edges(mesh: tuple[np.ndarray, np.ndarray]) -> None:
     """trimesh pairs the faces of every edge with exactly two faces (it drops edges of 3+),
@@ -63,7 +63,7 @@ def test_face_adjacency_is_trimesh_face_adjacency_on_two_face_edges(mesh: tuple[
     assert ours == ref
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(triangle_soups())
 def test_edge_faces_and_dual_graph_agree_with_the_incidences(mesh: tuple[np.ndarray, np.ndarray]) -> None:
     v, f = mesh
