@@ -44,6 +44,7 @@ MODULES: dict[str, str] = {
     "toothseg.fdi": "toothseg.auto.fdi",
     "toothseg.proxy": "toothseg.auto.proxy",
     "toothseg.pipeline": "toothseg.auto.pipeline",
+    "toothseg.fdi_model": "toothseg.auto.fdi_model",  # issue 12
     # interactive: the two-click partition
     "toothseg.partition_context": "toothseg.interactive.context",
     "toothseg.partition_constraints": "toothseg.interactive.constraints",
@@ -51,6 +52,7 @@ MODULES: dict[str, str] = {
     "toothseg.isoloops": "toothseg.interactive.isoloops",
     "toothseg.lingual": "toothseg.interactive.lingual",
     "toothseg.partition": "toothseg.interactive.partition",
+    "toothseg.partition_checks": "toothseg.interactive.checks",  # issue 17
     # eval: scoring and test data; production never imports it
     "toothseg.metrics": "toothseg.eval.metrics",
     "toothseg.synthetic": "toothseg.eval.synthetic",
