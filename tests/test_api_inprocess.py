@@ -87,3 +87,21 @@ def test_embedded_app_needs_a_pool_to_start_workers(tmp_path: Path) -> None:
     settings = ServiceSettings(data_dir=tmp_path / "data", auth_enabled=False)
     with pytest.raises(ValueError, match="pool_factory"):
         create_app(settings)
+
+
+def test_a_queued_job_is_a_valid_record_and_follows_the_lifecycle(client: TestClient) -> None:
+    """The stored document of an upload validates as :class:`JobRecord`; the lifecycle
+    refuses transitions it does not have."""
+    from toothseg_jobs.job import JobRecord, check_transition
+
+    job_id = _upload(client).json()["id"]
+    stored = client.app.state.ctx.store.get(job_id)  # type: ignore[attr-defined]
+    record = JobRecord.model_validate(stored)
+    assert record.state == "queued" and record.input.filename == "lower_jaw.ply" and record.attempts == 0
+    assert record.input.n_faces > 0 and len(record.input.sha256) == 64
+    check_transition("queued", "running")
+    check_transition("running", "queued")  # the reaper requeues a dead worker's job
+    with pytest.raises(ValueError, match="cannot become"):
+        check_transition("succeeded", "running")
+    with pytest.raises(ValueError, match="unknown job state"):
+        check_transition("queued", "done")

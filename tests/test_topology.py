@@ -135,3 +135,10 @@ def test_sphere_vertex_normals_point_radially(r: float) -> None:
     n = vertex_normals(s.vertices, s.faces)
     assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
     assert np.einsum("ij,ij->i", n, s.vertices / r).min() > 0.999  # outward, radial
+
+
+def test_half_edges_run_around_each_face() -> None:
+    from toothseg.geometry.topology import half_edges
+
+    f = np.array([[0, 1, 2], [2, 1, 3]])
+    assert half_edges(f).tolist() == [[0, 1], [1, 2], [2, 0], [2, 1], [1, 3], [3, 2]]

@@ -33,6 +33,7 @@ __all__ = [
     "face_areas",
     "face_normals",
     "half_edge_ends",
+    "half_edges",
     "mesh_edges",
     "vertex_normal_sums",
     "vertex_normals",
@@ -129,6 +130,21 @@ def half_edge_ends(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     f = np.asarray(faces, np.int64)
     return f.ravel(), f[:, [1, 2, 0]].ravel()
+
+
+def half_edges(faces: np.ndarray) -> np.ndarray:
+    """Directed half-edges ``(tail, head)``, row ``3 t + c`` for corner ``c`` of face ``t``.
+
+    Parameters
+    ----------
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    (3m, 2) int64
+    """
+    tails, heads = half_edge_ends(faces)
+    return np.stack([tails, heads], axis=1)
 
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

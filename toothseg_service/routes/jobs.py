@@ -14,6 +14,7 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse
 
+from toothseg_jobs.job import new_job
 from toothseg_jobs.problems import ProblemError
 from toothseg_jobs.storage import MEDIA_TYPES, RESULT_FORMATS
 from toothseg_jobs.store import QueueFull, new_job_id
@@ -327,28 +328,12 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: Princi
                 raise
         scan = ctx.storage.adopt_upload(up.path, job_id, ext)
         up.path = None
-        now = time.time()
-        job = {
-            "id": job_id,
-            "kind": kind,
-            "state": "queued",
-            "stage": None,
-            "progress": 0.0,
-            "cancel_requested": False,
-            "created_at": now,
-            "updated_at": now,
-            "started_at": None,
-            "finished_at": None,
-            "expires_at": None,
-            "ttl_s": settings.result_ttl_s,
-            "jaw": jaw,
-            "formats": formats,
-            "attempts": 0,
-            "owner": None,
-            "principal": principal.id,
-            "idempotency_key": idem,
-            "scan_file": str(scan.relative_to(ctx.storage.root)),
-            "input": {
+        job = new_job(
+            job_id=job_id,
+            kind=kind,
+            principal=principal.id,
+            scan_file=str(scan.relative_to(ctx.storage.root)),
+            input={
                 "filename": up.filename,
                 "format": summary["format"],
                 "bytes": up.size,
@@ -356,13 +341,12 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: Princi
                 "n_vertices": summary["n_vertices"],
                 "n_faces": summary["n_faces"],
             },
-            "callback_url": callback,
-            "callback": None if callback is None else {"url": callback, "state": "pending", "attempts": 0},
-            "result": None,
-            "repairs": [],
-            "timings_ms": {},
-            "error": None,
-        }
+            ttl_s=settings.result_ttl_s,
+            jaw=jaw,
+            formats=formats,
+            callback_url=callback,
+            idempotency_key=idem,
+        )
         try:
             await run_in_threadpool(ctx.store.create, job, settings.max_queue_depth)
         except QueueFull as full:
