@@ -14,6 +14,19 @@ idempotent: no new path contains an old one.
 
 ``python scripts/layout_map.py --moves`` prints ``old_path new_path`` per moved file, for
 moving files that another branch added at an old place (``git mv``).
+
+Merging a branch written against the old layout (what issue 11's own merge of main did)::
+
+    git merge --no-commit --no-ff BRANCH          # note the conflicted files, then
+    git merge --abort && git merge --no-commit -X theirs BRANCH
+    python scripts/layout_map.py --moves | while read a b; do [ -f "$a" ] && git mv "$a" "$b"; done
+    python scripts/layout_map.py toothseg toothseg_jobs toothseg_service toothseg_worker \
+        tests benchmarks docs README.md docker
+    .venv/bin/ruff check --fix --select I,F401 .
+
+Most conflicts are import lines (ours rewritten, theirs edited), which ``-X theirs`` plus
+the rewrite resolves; ``-X theirs`` drops *our* side of every conflicting hunk, so review
+each file of the first step's list (``git diff ORIG_HEAD -- FILE``) for lost changes.
 """
 
 from __future__ import annotations
