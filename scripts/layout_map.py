@@ -280,7 +280,7 @@ def rewrite_text(text: str, python: bool = True) -> str:
                 # keep anything after the statement on its last line (a comment)
                 tail = last[len(last.rstrip("\n")) :]
                 rest = ""
-                for line in (last, first):  # ``from x import (  # noqa: E402`` keeps its comment
+                for line in (last, first):  # a comment on ``from x import (`` stays there
                     stmt_end = _statement_end(line)
                     if stmt_end is not None:
                         rest = line[stmt_end:].rstrip("\n")

@@ -59,7 +59,8 @@ class JobInput(BaseModel):
 
 class JobRecord(BaseModel):
     """The stored job document.  Workers add their own keys as the job runs (``result``,
-    ``repairs``, ``timings_ms``, ``error``, ``requeued_reason``, ...); unknown keys are kept."""
+    ``repairs``, ``timings_ms``, ``error``, ``requeued_reason``, ...); unknown keys are kept.
+    """
 
     model_config = ConfigDict(extra="allow")
 

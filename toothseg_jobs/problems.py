@@ -1,5 +1,6 @@
 """RFC 9457 problem documents, built without FastAPI: the API answers with them, the
-workers store them on failed jobs."""
+workers store them on failed jobs.
+"""
 
 from __future__ import annotations
 
@@ -67,7 +68,8 @@ class ProblemError(Exception):
 
 def problem_of_error(exc: ToothSegError, detail: str | None = None, **extra: Any) -> dict[str, Any]:
     """The problem document of a library input error: its class's ``http_status`` and
-    ``code``, the class name as title, ``detail`` (default ``str(exc)``)."""
+    ``code``, the class name as title, ``detail`` (default ``str(exc)``).
+    """
     return problem(
         exc.http_status, detail if detail is not None else (str(exc) or type(exc).__name__),
         code=exc.code, title=type(exc).__name__, **extra,

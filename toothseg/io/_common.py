@@ -1,5 +1,6 @@
 """Helpers shared by the mesh readers: trimesh import, messages, face budget, fan
-triangulation, the final checks of every loader, the text-format number readers."""
+triangulation, the final checks of every loader, the text-format number readers.
+"""
 
 from __future__ import annotations
 

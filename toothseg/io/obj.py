@@ -1,5 +1,6 @@
 """Wavefront OBJ, read here in file order (trimesh splits objects and drops unreferenced
-vertices)."""
+vertices).
+"""
 
 from __future__ import annotations
 

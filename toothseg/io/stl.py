@@ -1,5 +1,6 @@
 """STL (binary and ASCII) through trimesh's low-level reader; equal corners merged, numbered
-by first occurrence."""
+by first occurrence.
+"""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
 """VTK XML PolyData (VTP), with the standard library's XML parser: polygons, then triangle
-strips, become the faces."""
+strips, become the faces.
+"""
 
 from __future__ import annotations
 
