@@ -27,7 +27,8 @@ import numpy as np
 import trimesh
 
 from toothseg.eval.synthetic import make_jaw
-from toothseg.geometry.repair import repair_edges, repair_topology, validate_scan
+from toothseg.geometry.repair import repair_edges, repair_topology
+from toothseg.geometry.validate import validate_scan
 from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh
 

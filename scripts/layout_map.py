@@ -133,6 +133,14 @@ SYMBOLS: dict[str, str] = {
     "toothseg.refine.vertex_labels_from_face_labels": "toothseg.geometry.labels",
     "toothseg.refine.crease_curvature": "toothseg.geometry.curvature",
     "toothseg.curvature.vertex_normals": "toothseg.geometry.topology",
+    # repair.py held three things: plausibility checks, repair, label propagation
+    "toothseg.repair.validate_scan": "toothseg.geometry.validate",
+    "toothseg.repair.MIN_FACES": "toothseg.geometry.validate",
+    "toothseg.repair.MIN_DIAGONAL_MM": "toothseg.geometry.validate",
+    "toothseg.repair.MAX_DIAGONAL_MM": "toothseg.geometry.validate",
+    "toothseg.repair.MIN_CURVATURE_BALANCE": "toothseg.geometry.validate",
+    "toothseg.repair._curvature_balance": "toothseg.geometry.validate",
+    "toothseg.repair.propagate_labels": "toothseg.geometry.labels",
     # paper 000's vertex-level research paths leave production
     "toothseg.refine.refine": "toothseg.eval.vertex_level",
     "toothseg.refine.DEFAULT_BAND_MM": "toothseg.eval.vertex_level",
@@ -157,6 +165,8 @@ RENAMES: dict[str, str] = {
     # one name per thing: repair's half-edge table is not geometry.topology's EdgeTopology
     "toothseg.repair.edge_topology": "toothseg.geometry.repair.repair_edges",
     "toothseg.repair.EdgeTopology": "toothseg.geometry.repair.RepairEdges",
+    # face labels from vertex labels was written twice (repair, metrics): one function now
+    "toothseg.repair.face_labels_from_vertices": "toothseg.geometry.labels.face_labels_from_vertex_labels",
 }
 
 #: bare top-level names that are only rewritten inside import statements (never in prose)

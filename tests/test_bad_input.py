@@ -17,7 +17,8 @@ from toothseg.errors import (
     UnitMismatchError,
     UnsupportedFormatError,
 )
-from toothseg.geometry.repair import repair_topology, validate_scan
+from toothseg.geometry.repair import repair_topology
+from toothseg.geometry.validate import validate_scan
 from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh
 

@@ -7,14 +7,10 @@ import pytest
 import trimesh
 
 from toothseg.errors import InvalidMeshError
-from toothseg.geometry.repair import (
-    face_labels_from_vertices,
-    propagate_labels,
-    repair_edges,
-    repair_topology,
-    topology_summary,
-    validate_scan,
-)
+from toothseg.geometry.labels import face_labels_from_vertex_labels as face_labels_from_vertices
+from toothseg.geometry.labels import propagate_labels
+from toothseg.geometry.repair import repair_edges, repair_topology, topology_summary
+from toothseg.geometry.validate import validate_scan
 from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh, WorkMesh
 

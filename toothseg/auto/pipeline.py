@@ -113,8 +113,9 @@ def prepare_scan(
     from toothseg.auto.trim import trim_to_arch
     from toothseg.geometry.curvature import mean_curvature
     from toothseg.geometry.repair import repair_edges as input_edges
-    from toothseg.geometry.repair import repair_topology, validate_scan
+    from toothseg.geometry.repair import repair_topology
     from toothseg.geometry.topology import edge_topology as work_edges
+    from toothseg.geometry.validate import validate_scan
 
     settings = settings or PipelineSettings()
     clock = _clock or _Clock(progress)
@@ -249,8 +250,8 @@ def segment(
     from toothseg.auto.inference import oracle_instances, pixel_areas
     from toothseg.auto.refine import merge_fragments, refine_faces
     from toothseg.geometry.curvature import crease_curvature
-    from toothseg.geometry.labels import vertex_labels_from_face_labels
-    from toothseg.geometry.repair import face_labels_from_vertices, propagate_labels
+    from toothseg.geometry.labels import face_labels_from_vertex_labels as face_labels_from_vertices
+    from toothseg.geometry.labels import propagate_labels, vertex_labels_from_face_labels
     from toothseg.geometry.topology import dual_graph
 
     if jaw not in ("auto", "upper", "lower"):

@@ -3,16 +3,19 @@
 * :func:`face_labels_from_vertex_labels`: paper 000 §4.2, Eq. 14, majority of the three
   corners, tooth wins a three-way tie;
 * :func:`vertex_labels_from_face_labels`: the Teeth3DS rule, majority of the incident
-  faces, tooth wins a tie.
+  faces, tooth wins a tie;
+* :func:`propagate_labels`: labels of the repaired working copy back to every input vertex.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from toothseg.errors import InvalidMeshError
+from toothseg.types import Mesh, WorkMesh
 
-__all__ = ["face_labels_from_vertex_labels", "vertex_labels_from_face_labels"]
+__all__ = ["face_labels_from_vertex_labels", "propagate_labels", "vertex_labels_from_face_labels"]
 
 
 def face_labels_from_vertex_labels(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
@@ -99,3 +102,46 @@ def vertex_labels_from_face_labels(
     last[:-1] = vs[1:] != vs[:-1]
     out[vs[last]] = uniq[cc[order][last]]
     return out
+
+
+def propagate_labels(mesh: Mesh, work: WorkMesh, work_labels: np.ndarray) -> np.ndarray:
+    """Label every original vertex from labels of the working mesh.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The original mesh (``n`` vertices).
+    work : WorkMesh
+        Working copy with ``k`` vertices.
+    work_labels : (k,) int
+        Label per working vertex.
+
+    Returns
+    -------
+    (n,) int32
+        Working vertices give their label to their original vertex; original
+        vertices in ``work.trimmed_vertices`` get 0 (this wins over a working
+        label); every other original vertex (stray islands, removed
+        non-manifold parts, unreferenced or merged duplicates) takes the label
+        of the nearest labelled original vertex.
+    """
+    work_labels = np.asarray(work_labels)
+    k = work.vertex_map.shape[0]
+    if work_labels.shape != (k,):
+        raise InvalidMeshError(f"work_labels must have shape ({k},), got {work_labels.shape}")
+    n = mesh.n_vertices
+    labels = np.zeros(n, np.int32)
+    known = np.zeros(n, bool)
+    vm = np.asarray(work.vertex_map, np.int64)
+    ok = vm >= 0
+    labels[vm[ok]] = work_labels[ok]
+    known[vm[ok]] = True
+    tv = np.asarray(work.trimmed_vertices, np.int64)
+    labels[tv] = 0
+    known[tv] = True
+    rest = np.flatnonzero(~known)
+    if rest.size and known.any():
+        src = np.flatnonzero(known)
+        _, nn = cKDTree(mesh.vertices[src]).query(mesh.vertices[rest])
+        labels[rest] = labels[src[nn]]
+    return labels

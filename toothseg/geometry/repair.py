@@ -1,13 +1,12 @@
-"""Scan validation, topological repair into a disk, and label propagation.
+"""Topological repair into a disk.
 
-* :func:`validate_scan` rejects input that is evidently not an intraoral scan
-  of one jaw in millimetres.
 * :func:`repair_topology` turns the loaded mesh into a working copy that is a
   topological disk (one component, edge- and vertex-manifold, one boundary
   loop, Euler characteristic 1), recording every change as a
   :class:`~toothseg.types.RepairStep`.  The input :class:`Mesh` is untouched.
-* :func:`propagate_labels` maps labels of the working copy back to every
-  original vertex; :func:`face_labels_from_vertices` derives face labels.
+
+The plausibility checks are :mod:`toothseg.geometry.validate`; moving labels of the working
+copy back to the input is :func:`toothseg.geometry.labels.propagate_labels`.
 
 Everything is vectorised over faces / edges (numpy, scipy.sparse); the only
 Python loops run over handles and over the vertices of a cut cycle.
@@ -18,34 +17,18 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
-from scipy.spatial import cKDTree
 
-from toothseg.errors import InvalidMeshError, NotAJawError, UnitMismatchError
-from toothseg.geometry.topology import face_areas, face_normals
+from toothseg.errors import InvalidMeshError, NotAJawError
+from toothseg.geometry.topology import face_areas
 from toothseg.io.mesh_io import row_hash
 from toothseg.types import Mesh, RepairStep, WorkMesh
 
 __all__ = [
-    "MIN_FACES",
     "RepairEdges",
     "repair_edges",
-    "face_labels_from_vertices",
-    "propagate_labels",
     "repair_topology",
     "topology_summary",
-    "validate_scan",
 ]
-
-#: fewest faces an intraoral scan of one jaw can plausibly have
-MIN_FACES = 1000
-#: smallest bounding-box diagonal (mm) of a plausible jaw scan
-MIN_DIAGONAL_MM = 20.0
-#: largest bounding-box diagonal (mm) of a plausible jaw scan
-MAX_DIAGONAL_MM = 400.0
-#: minimum of the positive and negative integrated mean curvature, divided by
-#: sqrt(area); smooth shapes (sphere caps, open cylinders, planes) give 0.00,
-#: the 120 real training scans 10.6 .. 17 (median 13.0), a grid with gaussian bumps ~3.6
-MIN_CURVATURE_BALANCE = 1.0
 
 _MAX_HANDLE_ROUNDS = 60
 
@@ -282,66 +265,6 @@ class _Acc:
         return [RepairStep(a, c, self.details[a]) for a, c in self.counts.items()]
 
 
-# =========================================================================== validation
-
-
-def _half_edge_vectors(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(3m, 3) float64 vector of half-edge ``k * m + f``: ``v[faces[f, k+1]] - v[faces[f, k]]``."""
-    p = vertices[faces.T]  # (3, m, 3)
-    return (p[[1, 2, 0]] - p).reshape(-1, 3)
-
-
-def _curvature_balance(
-    vertices: np.ndarray, faces: np.ndarray, e: _Edges | None = None, hev: np.ndarray | None = None
-) -> tuple[float, float]:
-    """Positive and negative integrated mean curvature, each divided by sqrt(area).
-
-    Uses the edge formula ``integral H dA ~= sum_e theta_e * l_e / 2`` (signed
-    dihedral angle ``theta_e``), which is invariant under midpoint subdivision.
-
-    Parameters
-    ----------
-    vertices : (n, 3) float64
-    faces : (m, 3) int64
-    e : _Edges, optional
-        Edges of ``faces`` (computed when omitted).
-    hev : (3m, 3) float64, optional
-        :func:`_half_edge_vectors` of the mesh (computed when omitted).
-
-    Returns
-    -------
-    (pos, neg) : float, float
-        Both >= 0, dimensionless.
-    """
-    if e is None:
-        e = _Edges(faces, vertices.shape[0])
-    if hev is None:
-        hev = _half_edge_vectors(vertices, faces)
-    m = faces.shape[0]
-    a, b = e.pairs()
-    ok = e.u[a] == e.v[b]
-    a, b = a[ok], b[ok]
-    fa, fb = a % m, b % m
-    n = face_normals(vertices, faces, unit=False)  # (p1 - p0) x (p2 - p0)
-    area2 = np.sqrt(np.einsum("ij,ij->i", n, n))
-    area = 0.5 * float(area2.sum())
-    good = area2 > 0
-    n[good] /= area2[good, None]
-    na = n[fa]
-    cosang = np.clip(np.einsum("ij,ij->i", na, n[fb]), -1.0, 1.0)
-    theta = np.arccos(cosang)
-    # the half-edge after b in face b runs from u(a) to the vertex opposite the edge
-    nb = ((b // m + 1) % 3) * m + fb
-    side = np.einsum("ij,ij->i", na, hev[nb])
-    da = hev[a]
-    length = np.sqrt(np.einsum("ij,ij->i", da, da))
-    contrib = 0.5 * theta * length * (good[fa] & good[fb])
-    scale = np.sqrt(area) if area > 0 else 1.0
-    pos = float(contrib[side < 0].sum()) / scale
-    neg = float(contrib[side > 0].sum()) / scale
-    return pos, neg
-
-
 def repair_edges(mesh: Mesh) -> RepairEdges:
     """Edge topology of ``mesh`` (one sort of its half-edges), to share between
     :func:`validate_scan` and :func:`repair_topology`.
@@ -364,81 +287,6 @@ def _given_edges(edges: RepairEdges | None, faces: np.ndarray, n_vertices: int) 
     if not isinstance(edges, _Edges) or not edges.matches(faces, n_vertices):
         raise InvalidMeshError("edges= was computed for a different mesh; use repair_edges(mesh)")
     return edges
-
-
-def validate_scan(mesh: Mesh, edges: RepairEdges | None = None) -> None:
-    """Reject input that is evidently not an open scan of one jaw in millimetres.
-
-    Checks, in order: units (bounding-box diagonal and median edge length),
-    size (at least :data:`MIN_FACES` faces), openness (some boundary edge), and
-    shape (a jaw has both strongly convex cusps and strongly concave grooves;
-    smooth caps, cylinders and planes do not).
-
-    Parameters
-    ----------
-    mesh : Mesh
-    edges : RepairEdges, optional
-        :func:`repair_edges` of ``mesh``, to reuse (also in :func:`repair_topology`).
-
-    Raises
-    ------
-    UnitMismatchError
-        The scan looks like metres, centimetres / inches or micrometres.
-    NotAJawError
-        Too small, too few faces, closed, or lacking the curvature of a jaw.
-    InvalidMeshError
-        The mesh has no faces.
-    """
-    v = np.asarray(mesh.vertices, np.float64)
-    f = np.asarray(mesh.faces, np.int64)
-    if f.shape[0] == 0 or v.shape[0] == 0:
-        raise InvalidMeshError("mesh has no faces")
-    used = v[np.bincount(f.ravel(), minlength=v.shape[0]) > 0]
-    diag = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0)))
-    # median over half-edges (interior edges counted twice: same median for a scan)
-    hev = _half_edge_vectors(v, f)
-    elen = np.sqrt(np.einsum("ij,ij->i", hev, hev))
-    pos_len = elen[elen > 0]
-    med_edge = float(np.median(pos_len)) if pos_len.size else 0.0
-    if diag == 0.0 or med_edge == 0.0:
-        raise InvalidMeshError(
-            "mesh is degenerate: all its faces have zero size (every vertex at one point "
-            "or every edge of zero length)"
-        )
-    if diag < 1.0:
-        raise UnitMismatchError(
-            f"scan is {diag:.3g} units across, a jaw is ~40-90 mm: "
-            "looks like metres, multiply by 1000"
-        )
-    if diag < MIN_DIAGONAL_MM:
-        if med_edge < 0.2:
-            raise UnitMismatchError(
-                f"scan is {diag:.3g} units across with {med_edge:.3g}-unit edges, a jaw is "
-                "~40-90 mm with 0.1-1.5 mm edges: looks like inches (multiply by 25.4) "
-                "or centimetres (multiply by 10)"
-            )
-        raise NotAJawError(
-            f"surface is only {diag:.3g} mm across; an intraoral scan of one jaw is ~40-90 mm"
-        )
-    if diag > MAX_DIAGONAL_MM:
-        raise UnitMismatchError(
-            f"scan is {diag:.4g} units across, a jaw is ~40-90 mm: looks like micrometres "
-            "(divide by 1000) or another unit smaller than a millimetre"
-        )
-    if f.shape[0] < MIN_FACES:
-        raise NotAJawError(
-            f"surface has only {f.shape[0]} faces; an intraoral scan of one jaw has at least {MIN_FACES}"
-        )
-    e = _given_edges(edges, f, v.shape[0]) or _Edges(f, v.shape[0])
-    if not (e.count == 1).any():
-        raise NotAJawError("closed surface without boundary, expected an open scan of one jaw")
-    pos, neg = _curvature_balance(v, f, e, hev)
-    if min(pos, neg) < MIN_CURVATURE_BALANCE:
-        raise NotAJawError(
-            "surface lacks the convex cusps and concave grooves of teeth "
-            f"(curvature balance {min(pos, neg):.2f} < {MIN_CURVATURE_BALANCE}); "
-            "expected an intraoral scan of one jaw"
-        )
 
 
 # =========================================================================== repair
@@ -797,70 +645,3 @@ def repair_topology(mesh: Mesh, edges: RepairEdges | None = None) -> WorkMesh:
         repairs=acc.steps(),
     )
     return work
-
-
-# =========================================================================== labels
-
-
-def propagate_labels(mesh: Mesh, work: WorkMesh, work_labels: np.ndarray) -> np.ndarray:
-    """Label every original vertex from labels of the working mesh.
-
-    Parameters
-    ----------
-    mesh : Mesh
-        The original mesh (``n`` vertices).
-    work : WorkMesh
-        Working copy with ``k`` vertices.
-    work_labels : (k,) int
-        Label per working vertex.
-
-    Returns
-    -------
-    (n,) int32
-        Working vertices give their label to their original vertex; original
-        vertices in ``work.trimmed_vertices`` get 0 (this wins over a working
-        label); every other original vertex (stray islands, removed
-        non-manifold parts, unreferenced or merged duplicates) takes the label
-        of the nearest labelled original vertex.
-    """
-    work_labels = np.asarray(work_labels)
-    k = work.vertex_map.shape[0]
-    if work_labels.shape != (k,):
-        raise InvalidMeshError(f"work_labels must have shape ({k},), got {work_labels.shape}")
-    n = mesh.n_vertices
-    labels = np.zeros(n, np.int32)
-    known = np.zeros(n, bool)
-    vm = np.asarray(work.vertex_map, np.int64)
-    ok = vm >= 0
-    labels[vm[ok]] = work_labels[ok]
-    known[vm[ok]] = True
-    tv = np.asarray(work.trimmed_vertices, np.int64)
-    labels[tv] = 0
-    known[tv] = True
-    rest = np.flatnonzero(~known)
-    if rest.size and known.any():
-        src = np.flatnonzero(known)
-        _, nn = cKDTree(mesh.vertices[src]).query(mesh.vertices[rest])
-        labels[rest] = labels[src[nn]]
-    return labels
-
-
-def face_labels_from_vertices(faces: np.ndarray, vertex_labels: np.ndarray) -> np.ndarray:
-    """Face labels: majority of the three vertex labels; on a three-way tie the tooth wins.
-
-    Parameters
-    ----------
-    faces : (m, 3) int64
-    vertex_labels : (n,) int
-
-    Returns
-    -------
-    (m,) int32
-        The label held by at least two corners; when all three differ, the
-        first non-zero label in corner order.
-    """
-    lab = np.asarray(vertex_labels)[np.asarray(faces, np.int64)]
-    a, b, c = lab[:, 0], lab[:, 1], lab[:, 2]
-    tie = np.where(a != 0, a, np.where(b != 0, b, c))
-    out = np.where((a == b) | (a == c), a, np.where(b == c, b, tie))
-    return out.astype(np.int32)

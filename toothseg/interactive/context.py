@@ -303,8 +303,9 @@ def prepare_partition(
     from toothseg.auto.trim import occlusal_axis
     from toothseg.geometry.curvature import crease_curvature, mean_curvature
     from toothseg.geometry.repair import repair_edges as input_edges
-    from toothseg.geometry.repair import repair_topology, validate_scan
+    from toothseg.geometry.repair import repair_topology
     from toothseg.geometry.topology import edge_topology, vertex_normals
+    from toothseg.geometry.validate import validate_scan
 
     if isinstance(source, Mesh):
         mesh = source
