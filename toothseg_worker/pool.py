@@ -26,7 +26,7 @@ from toothseg_jobs.settings import ServiceSettings
 from toothseg_jobs.storage import Storage
 from toothseg_jobs.store import open_store
 from toothseg_jobs.store.sqlite import SQLiteJobStore
-from toothseg_worker.runner import load_model_or_error, run_job
+from toothseg_worker.runner import load_model_or_error, lower_priority, run_job
 
 log = logging.getLogger("toothseg.worker.pool")
 _CTX = mp.get_context("spawn")
@@ -40,6 +40,7 @@ def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any, ev
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     parent = os.getppid()
     settings = ServiceSettings.model_validate_json(settings_json)
+    lower_priority(settings)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     store = open_store(settings.resolved_store_url, settings.redis_prefix)
     assert isinstance(store, SQLiteJobStore)

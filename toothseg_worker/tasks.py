@@ -29,7 +29,7 @@ from toothseg_jobs.settings import get_settings
 from toothseg_jobs.storage import Storage
 from toothseg_jobs.store import JobStore, open_store
 from toothseg_worker.celery import app
-from toothseg_worker.runner import load_model_or_error, run_job
+from toothseg_worker.runner import load_model_or_error, lower_priority, run_job
 
 log = logging.getLogger("toothseg.worker.tasks")
 
@@ -44,6 +44,7 @@ def _process_state(hostname: str | None = None) -> dict[str, Any]:
             return _proc
         _proc.clear()
         settings = get_settings()
+        lower_priority(settings)
         store = open_store(settings.resolved_store_url, settings.redis_prefix)
         model, model_error = load_model_or_error(settings)
         node = hostname or socket.gethostname()

@@ -31,6 +31,7 @@ __all__ = [
     "dual_graph",
     "edge_topology",
     "face_areas",
+    "face_edge_keys",
     "face_normals",
     "half_edge_ends",
     "half_edges",
@@ -130,6 +131,27 @@ def half_edge_ends(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     f = np.asarray(faces, np.int64)
     return f.ravel(), f[:, [1, 2, 0]].ravel()
+
+
+def face_edge_keys(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Undirected key ``min * n + max`` of each face's three edges, for counting or matching
+    edges of a subset of faces without the whole mesh's topology.
+
+    Parameters
+    ----------
+    faces : (m, 3) int64
+    n_vertices : int
+        Larger than every index.
+
+    Returns
+    -------
+    (m, 3) int64
+        Key of edge ``(faces[t, c], faces[t, (c + 1) % 3])`` at ``[t, c]``.
+    """
+    f = np.asarray(faces, np.int64)
+    nxt = f[:, [1, 2, 0]]
+    keys: np.ndarray = np.minimum(f, nxt) * np.int64(n_vertices) + np.maximum(f, nxt)
+    return keys
 
 
 def half_edges(faces: np.ndarray) -> np.ndarray:
