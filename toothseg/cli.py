@@ -155,10 +155,12 @@ def _find_mesh_beside(label_path: Path) -> Path:
 def cmd_segment(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from toothseg.auto.fdi import validate_hints
     from toothseg.auto.pipeline import segment
     from toothseg.config import PipelineSettings
     from toothseg.export import patient_id, to_glb_bytes, to_json_bytes
 
+    missing, dentition = validate_hints(args.missing_teeth, args.dentition)  # one line when malformed
     settings = PipelineSettings()
     overrides = {}
     if args.threads:
@@ -191,9 +193,12 @@ def cmd_segment(args: argparse.Namespace) -> int:
         seg = segment(
             source, jaw=args.jaw, model=args.model, settings=settings, progress=progress,
             file_type=args.format, oracle_face_labels=oracle,
+            missing_teeth=missing, dentition=dentition,
         )
     finally:
         progress.close()
+    for w in seg.warnings:
+        print(f"toothseg: warning: {w}", file=sys.stderr)
     pid = "" if from_stdin else patient_id(args.scan)
     if to_stdout:
         sys.stdout.buffer.write(to_json_bytes(seg, pid) + b"\n")
@@ -248,7 +253,18 @@ def _points_as_options(argv: list[str]) -> list[str]:
     (``-10.5,2,3``) are not taken for options."""
     out: list[str] = []
     taking = False
-    for tok in argv:
+    argv = list(argv)
+    single: list[str] = []
+    k = 0
+    while k < len(argv):  # --inside X,Y,Z / --outside X,Y,Z: one point each
+        tok = argv[k]
+        if tok in ("--inside", "--outside") and k + 1 < len(argv) and "," in argv[k + 1]:
+            single.append(f"{tok}={argv[k + 1]}")
+            k += 2
+            continue
+        single.append(tok)
+        k += 1
+    for tok in single:
         if tok == "--points":
             taking = True
             continue
@@ -264,7 +280,7 @@ def _points_as_options(argv: list[str]) -> list[str]:
     return out
 
 
-def _parse_point(text: str) -> list[float]:
+def _parse_point(text: str, option: str = "--points") -> list[float]:
     import math
 
     parts = text.split(",")
@@ -273,7 +289,7 @@ def _parse_point(text: str) -> list[float]:
     except ValueError:
         xyz = []
     if len(xyz) != 3 or not all(math.isfinite(c) for c in xyz):
-        raise ToothSegError(f"--points: {text!r} is not x,y,z (three finite numbers separated by commas)")
+        raise ToothSegError(f"{option}: {text!r} is not x,y,z (three finite numbers separated by commas)")
     return xyz
 
 
@@ -289,6 +305,10 @@ def cmd_partition(args: argparse.Namespace) -> int:
             f"--points takes exactly two clicks (x,y,z x,y,z, at the gaps either side of one tooth), got {len(given)}"
         )
     points = [_parse_point(p) for p in given]
+    if args.inside is not None and args.outside is not None:
+        raise ToothSegError("give --inside or --outside, not both (one third click)")
+    inside = None if args.inside is None else _parse_point(args.inside, "--inside")
+    outside = None if args.outside is None else _parse_point(args.outside, "--outside")
     out = Path(args.output) if args.output and args.output != STDIO else None
     if out is not None and out.suffix.lower() != ".json":
         raise ToothSegError(f"output must end in .json, got {out.name}")
@@ -313,7 +333,7 @@ def cmd_partition(args: argparse.Namespace) -> int:
             except ToothSegError as exc:  # the partition may still work; the scan check below decides
                 print(f"toothseg: note: no FDI suggestion (automatic segmentation failed: {exc})", file=sys.stderr)
     ctx = prepare_partition(mesh, auto_labels=auto_labels, jaw=jaw)
-    part = partition_tooth(ctx, points, refine_lingual=args.refine_lingual)
+    part = partition_tooth(ctx, points, refine_lingual=args.refine_lingual, inside=inside, outside=outside)
     text = json.dumps(part.to_dict())
     if out is None:
         print(text)
@@ -411,18 +431,30 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--oracle", metavar="TRUTH.json", help="render the mask from known face labels instead of the model"
     )
+    s.add_argument(
+        "--missing-teeth", metavar="FDI,FDI,...", default=None,
+        help="hint: FDI numbers known to be absent, e.g. 18,28 (never used for a tooth unless there are "
+        "more teeth than numbers left, with a warning)",
+    )
+    s.add_argument(
+        "--dentition", choices=["permanent", "mixed"], default=None, type=str.lower,
+        help="hint: 'mixed' for a child's mixed dentition (second / third molars improbable)",
+    )
 
     pt = sub.add_parser(
         "partition",
         help="cut one tooth off a scan with two clicks at its interproximal gaps",
         description="Cut one tooth off with two clicks (x,y,z in mm, on the scan) at the gaps either "
-        "side of it; writes {boundary, vertices, fdi, elapsed_ms, level, refined_lingual} as JSON.",
+        "side of it, and optionally a third click --inside or --outside it; writes {boundary, vertices, fdi, "
+        "elapsed_ms, level, refined_lingual, confidence, checks_failed} as JSON.",
     )
     pt.add_argument("scan", help="STL, PLY, OBJ, OFF, GLB or VTP file, in millimetres")
     pt.add_argument(
         "--points", action="append", metavar="X,Y,Z", required=True,
         help="the two clicks, e.g. --points -10.6,17.5,4.9 -15.3,14.8,4.8",
     )
+    pt.add_argument("--inside", metavar="X,Y,Z", help="optional third click on the tooth (steers a hard tooth)")
+    pt.add_argument("--outside", metavar="X,Y,Z", help="optional third click off the tooth (steers a hard tooth)")
     pt.add_argument("-o", "--output", help="OUT.json (default: stdout)")
     pt.add_argument("--refine-lingual", action="store_true", help="replace a flat lingual boundary by a spline")
     pt.add_argument("--no-auto", action="store_true", help="skip the automatic segmentation (no FDI suggestion)")

@@ -127,6 +127,12 @@ class NoTeethError(ToothSegError):
     code = "no-teeth"
 
 
+class HintError(ToothSegError):
+    """A numbering hint is malformed (unknown FDI code in ``missing_teeth``, unknown ``dentition``)."""
+
+    code = "invalid-hint"
+
+
 def error_classes() -> list[type[ToothSegError]]:
     """Every :class:`ToothSegError` class, the base first."""
     out: list[type[ToothSegError]] = [ToothSegError]

@@ -78,6 +78,9 @@ class JobRecord(BaseModel):
     ttl_s: float = Field(gt=0)
     jaw: str = "auto"
     formats: list[str] = Field(default_factory=list)
+    #: numbering hints of a segment job (issue 12): FDI numbers known absent, "permanent" / "mixed"
+    missing_teeth: list[int] = Field(default_factory=list)
+    dentition: str | None = None
     attempts: int = Field(default=0, ge=0)
     owner: str | None = None
     principal: str

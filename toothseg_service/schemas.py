@@ -4,7 +4,15 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, Strict, StrictBool, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    StrictBool,
+    field_validator,
+    model_validator,
+)
 
 JobState = Literal["queued", "running", "succeeded", "failed", "canceled"]
 JobKind = Literal["segment", "mesh"]
@@ -126,6 +134,17 @@ class ResultDocument(BaseModel):
     version: str
     parameterization: dict[str, Any] = Field(default_factory=dict)
     scale: dict[str, Any] = Field(default_factory=dict, description="Physical scales used (mm).")
+    numbering_confidence: float | None = Field(
+        default=None, ge=0.0, le=1.0,
+        description="Probability (0-1) that the whole FDI numbering is right; each tooth of `teeth` carries "
+        "`fdi_confidence` (0-1) and `fdi_runner_up` (the next most probable FDI number, 0 = none).",
+    )
+    numbering: dict[str, Any] = Field(
+        default_factory=dict, description="How the numbers were assigned: method, missing_teeth, dentition."
+    )
+    warnings: list[str] = Field(
+        default_factory=list, description="Client hints the scan contradicts (they were honoured nevertheless)."
+    )
     vertex_order: str | None = None
     n_vertices: int
     n_faces: int
@@ -184,6 +203,13 @@ class ResultSummary(BaseModel):
     model: dict[str, str]
     version: str
     files: dict[str, ResultFile]
+    numbering_confidence: float | None = Field(
+        default=None, ge=0.0, le=1.0,
+        description="Probability that the whole FDI numbering is right (null: width-DP numbering).",
+    )
+    warnings: list[str] = Field(
+        default_factory=list, description="Client hints the scan contradicts (they were honoured nevertheless)."
+    )
 
 
 class MeshResultSummary(BaseModel):
@@ -221,6 +247,8 @@ class Job(BaseModel):
     cancel_requested: bool
     jaw: Literal["auto", "upper", "lower"]
     formats: list[Literal["json", "glb"]]
+    missing_teeth: list[int] = Field(default_factory=list, description="The missing_teeth hint given (FDI numbers).")
+    dentition: Literal["permanent", "mixed"] | None = Field(default=None, description="The dentition hint given.")
     created_at: str | None
     updated_at: str | None
     started_at: str | None
@@ -312,13 +340,28 @@ class PartitionRequest(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
         json_schema_extra={
-            "examples": [{"points": [[-10.63, 17.5, 4.91], [-15.3, 14.84, 4.81]], "refine_lingual": False}]
+            "examples": [{"points": [[-10.63, 17.5, 4.91], [-15.3, 14.84, 4.81]], "refine_lingual": False},
+                         {"points": [[-10.63, 17.5, 4.91], [-15.3, 14.84, 4.81]], "inside": [-12.9, 16.1, 5.6]}]
         },
     )
     points: list[Point] = Field(min_length=2, max_length=2, description="Exactly two [x, y, z] clicks.")
     refine_lingual: StrictBool = Field(
         default=False, description="Replace a flat, indistinct lingual part of the boundary by a planar spline."
     )
+    inside: Point | None = Field(
+        default=None,
+        description="Optional third click on the tooth (mm): held on the tooth, and the answer must contain it.",
+    )
+    outside: Point | None = Field(
+        default=None,
+        description="Optional third click off the tooth (mm): held off the tooth, and the answer must not contain it.",
+    )
+
+    @model_validator(mode="after")
+    def _one_third_click(self) -> PartitionRequest:
+        if self.inside is not None and self.outside is not None:
+            raise ValueError("give inside or outside, not both (one third click)")
+        return self
 
 
 class PartitionDoc(BaseModel):
@@ -334,6 +377,8 @@ class PartitionDoc(BaseModel):
                     "elapsed_ms": 35.2,
                     "level": 0.42,
                     "refined_lingual": False,
+                    "confidence": 0.83,
+                    "checks_failed": [],
                 }
             ]
         }
@@ -344,6 +389,15 @@ class PartitionDoc(BaseModel):
     elapsed_ms: float
     level: float = Field(description="Iso-level of the harmonic field the boundary follows.")
     refined_lingual: bool
+    confidence: float = Field(
+        default=1.0, ge=0.0, le=1.0,
+        description="Above 0.5 the tooth passed every check (extent along the clicks, clicks on its rim, area "
+        "and depth for the click distance, ridges crossed, agreement with the automatic tooth); at or below 0.5 "
+        "it is the best candidate found and a third click (inside or outside) should steer it.",
+    )
+    checks_failed: list[str] = Field(
+        default_factory=list, description="Names of the checks the returned tooth failed (empty when it passed)."
+    )
 
 
 VertexId = Annotated[int, Strict(), Field(ge=0, le=2**31 - 1)]
