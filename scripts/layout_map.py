@@ -133,6 +133,7 @@ SYMBOLS: dict[str, str] = {
     "toothseg.refine.vertex_labels_from_face_labels": "toothseg.geometry.labels",
     "toothseg.refine.crease_curvature": "toothseg.geometry.curvature",
     "toothseg.curvature.vertex_normals": "toothseg.geometry.topology",
+    "toothseg.ct.fusion.vertex_normals": "toothseg.geometry.topology",  # issue 14's copy
     # repair.py held three things: plausibility checks, repair, label propagation
     "toothseg.repair.validate_scan": "toothseg.geometry.validate",
     "toothseg.repair.MIN_FACES": "toothseg.geometry.validate",

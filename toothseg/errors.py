@@ -133,6 +133,12 @@ class HintError(ToothSegError):
     code = "invalid-hint"
 
 
+class RegistrationError(ToothSegError):
+    """The CT teeth and the optical scan do not match (other patient, other jaw, no overlap)."""
+
+    code = "registration-failed"
+
+
 def error_classes() -> list[type[ToothSegError]]:
     """Every :class:`ToothSegError` class, the base first."""
     out: list[type[ToothSegError]] = [ToothSegError]
