@@ -16,7 +16,8 @@ from typing import Any
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
-    p = parser or argparse.ArgumentParser(prog="toothseg serve", description=__doc__)
+    # the user-facing first paragraph of the docstring (the rest is for developers)
+    p = parser or argparse.ArgumentParser(prog="toothseg serve", description=(__doc__ or "").split("\n\n")[0])
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1, TOOTHSEG_HOST)")
     p.add_argument("--port", type=int, default=None, help="port (default 8000, TOOTHSEG_PORT)")
     p.add_argument("--data-dir", type=Path, default=None, help="jobs, results and the SQLite store (TOOTHSEG_DATA_DIR)")
