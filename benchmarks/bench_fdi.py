@@ -2,11 +2,11 @@
 
 For each of 5 patient folds (``toothseg.training.cv.patient_folds(seed=0)``, the U and
 L scan of a patient in the same fold) the tooth classifier of
-:mod:`toothseg.fdi_model` is trained on the other folds' scans
+:mod:`toothseg.auto.fdi_model` is trained on the other folds' scans
 (:mod:`toothseg.training.fdi_train`); its temperature is fitted on the out-of-fold
 predictions of the *other* folds' models (cross-fitted, so no scan calibrates its own
 confidence). Every held-out scan's true teeth are then numbered by
-:func:`toothseg.fdi.assign_fdi_details` (jaw detected, not given) with that fold's
+:func:`toothseg.auto.fdi.assign_fdi_details` (jaw detected, not given) with that fold's
 classifier, without hints, with ``missing_teeth`` = every code of the jaw absent from
 the annotation, and after removing 1-3 random teeth (missing-tooth robustness).
 The width DP (``method="width"``; its constants were fitted on all 120 scans, so it
@@ -49,8 +49,8 @@ def load_all(data: Path, limit: int | None = None) -> list[dict]:
 def number_scan(s: dict, clf, labels: np.ndarray | None = None, method: str = "learned", hint: bool = False,
                 bonus: float | None = None) -> dict:
     """Number the true teeth of scan ``s`` (optionally with some removed); score them."""
-    from toothseg.fdi import assign_fdi_details, valid_fdi_codes
-    from toothseg.metrics import area_accuracy
+    from toothseg.auto.fdi import assign_fdi_details, valid_fdi_codes
+    from toothseg.eval.metrics import area_accuracy
 
     if bonus is not None:  # e.g. 0: the classifier alone
         saved, clf.dp_bonus = clf.dp_bonus, bonus
@@ -141,7 +141,7 @@ def plot_reliability(tab: list[dict], scan_tab: list[dict], path: Path) -> None:
 
 
 def main() -> None:
-    from toothseg.fdi_model import (
+    from toothseg.auto.fdi_model import (
         drop_probs,
         label_log_probs,
         ordered_assignment,

@@ -9,7 +9,7 @@ the scan's patient; ``--shipped`` numbers with the shipped classifier instead.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_fdi_e2e.py [--limit N] [--out FILE]
 
-Scores per scan (:func:`toothseg.metrics.evaluate_labels`): Eq. 14 with our numbers,
+Scores per scan (:func:`toothseg.eval.metrics.evaluate_labels`): Eq. 14 with our numbers,
 Eq. 14 with teeth matched to the truth, official TSA / TLA / TIR and their mean (the
 challenge score). Writes benchmarks/results/fdi_e2e.md.
 """
@@ -29,9 +29,9 @@ CV_DIR = Path.home() / ".cache" / "toothseg" / "fdi_cv"
 
 
 def main() -> None:
-    from toothseg.fdi_model import ToothClassifier
-    from toothseg.metrics import evaluate_labels
-    from toothseg.pipeline import load_model, segment
+    from toothseg.auto.fdi_model import ToothClassifier
+    from toothseg.auto.pipeline import load_model, segment
+    from toothseg.eval.metrics import evaluate_labels
     from toothseg.training.cv import patient_folds
     from toothseg.training.dataset import list_scans, load_scan_mesh, read_labels
 

@@ -1,7 +1,7 @@
 """Interactive partition (issues 5, 17): accuracy with simulated clicks, and speed per click pair.
 
 The simulated user clicks the two interproximal gaps of every tooth (from ground
-truth, :func:`toothseg.click_simulation.simulated_clicks`).  Per tooth:
+truth, :func:`toothseg.eval.click_simulation.simulated_clicks`).  Per tooth:
 
 * accuracy: area-weighted fraction of correctly classified faces (tooth / not
   tooth) among the faces within 1.5 tooth radii of the true tooth's centroid;
@@ -13,7 +13,7 @@ and adds one click where the answer is most wrong: inside the tooth at the deepe
 point of the largest missed part, or outside it at the deepest point of what was
 wrongly taken (:func:`third_click`); the tooth is then partitioned again with it.
 ``--resolution N`` takes N scans as released (16k faces) and Loop-subdivided to 256k
-faces with 10 µm of noise (:func:`toothseg.variants.make_variant`) and compares the
+faces with 10 µm of noise (:func:`toothseg.eval.variants.make_variant`) and compares the
 mean IoU of the same teeth.
 
 Per scan the partitions are merged into one labelling (each tooth its true FDI
@@ -57,14 +57,15 @@ def third_click(v, labels_true, pred, tooth):
 
 
 def score_scan(name, mesh, labels, face_labels, params, refine, model=None, third=False):
-    from toothseg.click_simulation import simulated_clicks
-    from toothseg.metrics import area_accuracy, dcd, face_areas
-    from toothseg.partition import partition_tooth, prepare_partition
+    from toothseg.eval.click_simulation import simulated_clicks
+    from toothseg.eval.metrics import area_accuracy, dcd
+    from toothseg.geometry.topology import face_areas
+    from toothseg.interactive.partition import partition_tooth, prepare_partition
 
     v, f = mesh.vertices, mesh.faces
     auto = None
     if model is not None:
-        from toothseg.pipeline import segment
+        from toothseg.auto.pipeline import segment
 
         auto = segment(mesh, model=model).labels
     t0 = time.perf_counter()
@@ -148,9 +149,9 @@ def summarise(rows, jaws):
 
 
 def main() -> None:
-    from toothseg.mesh_io import load_mesh
-    from toothseg.partition import PartitionParams
-    from toothseg.synthetic import make_jaw
+    from toothseg.eval.synthetic import make_jaw
+    from toothseg.interactive.partition import PartitionParams
+    from toothseg.io.mesh_io import load_mesh
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--limit", type=int, default=20)
@@ -181,7 +182,7 @@ def main() -> None:
         prm = dataclasses.replace(prm, **over)
     model = None
     if a.auto:
-        from toothseg.pipeline import load_model
+        from toothseg.auto.pipeline import load_model
 
         model = load_model()
     out = {}
@@ -237,10 +238,10 @@ def main() -> None:
 
 def resolution_part(n, prm):
     """The same teeth on N scans at 16k faces and Loop-subdivided to 256k faces with 10 µm of noise."""
-    from toothseg.mesh_io import load_mesh
-    from toothseg.refine import vertex_labels_from_face_labels
+    from toothseg.eval.variants import make_variant
+    from toothseg.geometry.labels import vertex_labels_from_face_labels
+    from toothseg.io.mesh_io import load_mesh
     from toothseg.types import Mesh
-    from toothseg.variants import make_variant
 
     names = sorted(p.stem for p in DATA.glob("*.ply"))
     step = max(1, len(names) // n)

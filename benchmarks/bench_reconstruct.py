@@ -31,13 +31,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from toothseg.ct.complete import complete_teeth, crown_points  # noqa: E402
-from toothseg.ct.fusion import vertex_normals  # noqa: E402
 from toothseg.ct.optical_phantom import make_pair, random_similarity  # noqa: E402
 from toothseg.ct.pipeline import reconstruct  # noqa: E402
 from toothseg.ct.recon_eval import registration_errors, score_complete  # noqa: E402
 from toothseg.ct.register import register  # noqa: E402
-from toothseg.ct.volume_io import Volume  # noqa: E402
 from toothseg.errors import ToothSegError  # noqa: E402
+from toothseg.geometry.topology import vertex_normals  # noqa: E402
+from toothseg.io.volume import Volume  # noqa: E402
 
 CACHE = Path("/tmp/toothseg_bench_reconstruct")
 

@@ -1,4 +1,4 @@
-"""Fit the partition checks' limits (``toothseg.partition_checks.LIMITS``) by patient fold (issue 17).
+"""Fit the partition checks' limits (``toothseg.interactive.checks.LIMITS``) by patient fold (issue 17).
 
 ``collect`` partitions every tooth of the 120 scans with simulated clicks and limits
 no candidate can pass, so every candidate (first solve, wider snap, second solve) is
@@ -32,9 +32,9 @@ GRID = {"extent": ([0, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9], [1.2, 1.3, 1.4, 1.5, 1.7
 
 
 def collect(out: Path, part: int, of: int) -> None:
-    from toothseg.click_simulation import simulated_clicks
-    from toothseg.mesh_io import load_mesh
-    from toothseg.partition import PartitionParams, partition_tooth, prepare_partition
+    from toothseg.eval.click_simulation import simulated_clicks
+    from toothseg.interactive.partition import PartitionParams, partition_tooth, prepare_partition
+    from toothseg.io.mesh_io import load_mesh
 
     names = sorted(p.stem for p in DATA.glob("*.ply"))[part::of]
     prm = PartitionParams(limits=NEVER)

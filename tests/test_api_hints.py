@@ -8,7 +8,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.testing import ServerProcess, model_for_tests, poll, write_scan
+from toothseg_service.testing import ServerProcess, model_for_tests, poll, write_scan
 
 
 @pytest.fixture(scope="module")

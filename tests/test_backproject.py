@@ -1,4 +1,4 @@
-"""Tests of toothseg.backproject."""
+"""Tests of toothseg.auto.backproject."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from meshes import grid_faces
 
-from toothseg.backproject import image_to_faces, image_to_vertices, propagate_over_mesh
-from toothseg.errors import ToothSegError
+from toothseg.auto.backproject import image_to_faces, propagate_over_mesh
+from toothseg.eval.vertex_level import image_to_vertices
 
 
 def grid(nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
@@ -79,13 +79,13 @@ def test_propagate_over_mesh_spreads_in_rounds() -> None:
 
 def test_bad_inputs_raise() -> None:
     v, f = grid(2, 2)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         image_to_vertices(np.zeros((2, 2), np.int32), np.zeros((3, 2), np.int64), f, len(v))
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         image_to_vertices(np.zeros((1, 2), np.int32), np.array([[0, 99]]), f, len(v))
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         image_to_vertices(np.zeros((1, 2), np.int32), np.zeros((1, 2), np.int64), f, 3)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         image_to_vertices(-np.ones((1, 2), np.int32), np.zeros((1, 2), np.int64), f, len(v))
 
 
@@ -115,7 +115,7 @@ def test_image_to_faces_one_pixel_per_face_is_exact() -> None:
 
 def test_image_to_faces_bad_inputs_raise() -> None:
     _, f = grid(2, 2)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         image_to_faces(np.zeros((1, 2), np.int32), np.array([[0, 99]]), f)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         image_to_faces(-np.ones((1, 2), np.int32), np.zeros((1, 2), np.int64), f)

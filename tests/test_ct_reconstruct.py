@@ -16,14 +16,15 @@ import trimesh
 
 from toothseg.cli import main
 from toothseg.ct.complete import complete_teeth, crown_points, load_landmarks
-from toothseg.ct.fusion import clip_below, fuse_tooth, vertex_normals
+from toothseg.ct.fusion import clip_below, fuse_tooth
 from toothseg.ct.optical_phantom import make_pair, random_similarity
 from toothseg.ct.pipeline import reconstruct
 from toothseg.ct.recon_eval import registration_errors, score_complete, voxelize
 from toothseg.ct.register import register, umeyama
 from toothseg.ct.surface import mesh_checks, self_intersections
-from toothseg.ct.volume_io import Volume, write_nifti
 from toothseg.errors import NoTeethError, RegistrationError, ToothSegError
+from toothseg.geometry.topology import vertex_normals
+from toothseg.io.volume import Volume, write_nifti
 
 KEEP = (11, 12, 13, 14)
 MISSING = tuple(c for c in range(11, 19) if c not in KEEP)

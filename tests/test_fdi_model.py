@@ -1,4 +1,4 @@
-"""Tests of the learned FDI numbering (toothseg.fdi_model) and the client hints."""
+"""Tests of the learned FDI numbering (toothseg.auto.fdi_model) and the client hints."""
 
 from __future__ import annotations
 
@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from toothseg.errors import HintError
-from toothseg.fdi import assign_fdi_details, validate_hints
-from toothseg.fdi_model import (
+from toothseg.auto.fdi import assign_fdi_details, validate_hints
+from toothseg.auto.fdi_model import (
     FEATURE_NAMES,
     N_LABEL,
     context_features,
@@ -22,7 +21,8 @@ from toothseg.fdi_model import (
     side_pos_label,
     tooth_descriptors,
 )
-from toothseg.synthetic import make_jaw
+from toothseg.errors import HintError
+from toothseg.eval.synthetic import make_jaw
 
 
 def _brute(logp: np.ndarray, drop: float) -> tuple[np.ndarray, np.ndarray, float]:
@@ -94,7 +94,7 @@ def test_validate_hints() -> None:
 
 
 def test_descriptors_are_pose_and_resolution_invariant() -> None:
-    from toothseg.fdi import occlusal_and_anterior
+    from toothseg.auto.fdi import occlusal_and_anterior
 
     j = make_jaw("lower", n_faces=12000, seed=3, rotate=False)
     ids = np.unique(j.instances[j.instances > 0])
@@ -194,7 +194,7 @@ def _load(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("name", ["017_L", "078_U", "091_L", "009_U"])
 def test_real_scan_with_correct_missing_teeth_hint(iosseg_dir: Path, name: str) -> None:
     """Scans numbered wrong without hints: with the absent codes as a hint, every tooth is right, any pose."""
-    from toothseg.fdi import valid_fdi_codes
+    from toothseg.auto.fdi import valid_fdi_codes
 
     v, f, inst, lab = _load(iosseg_dir / f"{name}.ply")
     truth = {int(i): int(np.bincount(lab[inst == i]).argmax()) for i in np.unique(inst[inst > 0])}

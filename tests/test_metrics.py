@@ -1,4 +1,4 @@
-"""Tests of toothseg.metrics against analytic truth."""
+"""Tests of toothseg.eval.metrics against analytic truth."""
 
 from __future__ import annotations
 
@@ -7,16 +7,16 @@ import pytest
 from meshes import grid_faces
 
 from toothseg.errors import ToothSegError
-from toothseg.metrics import (
+from toothseg.eval.metrics import (
     area_accuracy,
     cut_edges,
     dcd,
     evaluate_labels,
-    face_labels_from_vertex_labels,
     match_instances,
     teeth3ds_scores,
     tooth_iou,
 )
+from toothseg.geometry.labels import face_labels_from_vertex_labels
 
 
 def strip(nx: int = 40, ny: int = 10, h: float = 0.25) -> tuple[np.ndarray, np.ndarray]:

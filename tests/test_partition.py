@@ -8,22 +8,22 @@ import numpy as np
 import pytest
 
 from tests.meshes import grid_faces
-from toothseg.click_simulation import arch_neighbours, simulated_clicks
-from toothseg.errors import ClickError, PartitionError, ToothSegError
-from toothseg.harmonic_field import (
+from toothseg.errors import ClickError, ToothSegError
+from toothseg.eval.click_simulation import arch_neighbours, simulated_clicks
+from toothseg.eval.synthetic import make_jaw
+from toothseg.interactive.field import (
     cluster_mesh,
     concave_vertices,
     damped_laplacian,
     solve_local_field,
 )
-from toothseg.lingual import planar_nurbs
-from toothseg.partition import (
+from toothseg.interactive.lingual import planar_nurbs
+from toothseg.interactive.partition import (
     PartitionContext,
     merge_labels,
     partition_tooth,
     prepare_partition,
 )
-from toothseg.synthetic import make_jaw
 
 
 def _groove(n: int = 20) -> tuple[np.ndarray, np.ndarray]:
@@ -224,7 +224,12 @@ def test_third_click_steers_and_is_checked(jaw, ctx) -> None:
 def test_checks_flag_a_wrong_region() -> None:
     """The checks judge the measurements: a region twice the click distance long, a click
     off its rim, too little area or depth, a ridge crossed, disagreement with the automatic tooth."""
-    from toothseg.partition_checks import LIMITS, CandidateFeatures, check_candidate, confidence_of
+    from toothseg.interactive.checks import (
+        LIMITS,
+        CandidateFeatures,
+        check_candidate,
+        confidence_of,
+    )
 
     good = CandidateFeatures(extent=1.05, rim=0.2, area=20.0, area_mm2=100.0, depth=7.5, ridge=0.02, auto=0.9)
     assert check_candidate(good) == [] and confidence_of(good, []) > 0.5
@@ -265,7 +270,7 @@ def test_merge_labels() -> None:
 
 
 def test_partition_on_a_real_scan(iosseg_dir) -> None:
-    from toothseg.mesh_io import load_mesh
+    from toothseg.io.mesh_io import load_mesh
 
     mesh = load_mesh(iosseg_dir / "007_L.ply")
     lab = np.asarray(json.loads((iosseg_dir / "007_L.json").read_text())["labels"])
@@ -279,19 +284,16 @@ def test_partition_on_a_real_scan(iosseg_dir) -> None:
     assert good >= 2
 
 
-def test_unclosable_field_says_so() -> None:
-    """A flat plate has no tooth: no loop closes around the 'feature points'."""
+def test_plate_is_refused_before_any_partition() -> None:
+    """A flat plate has no tooth: the context refuses it up front as not a jaw (it has no
+    cusps and grooves), so no click is ever asked to find a loop on it."""
     n = 30
     x, y = np.meshgrid(np.linspace(0, 30, n + 1), np.linspace(0, 30, n + 1), indexing="ij")
     z = 0.02 * np.sin(x) * np.cos(y)
     v = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
     f = grid_faces(n, n)
+    from toothseg.errors import NotAJawError
     from toothseg.types import Mesh
 
-    try:
-        ctx = prepare_partition(Mesh(v, f))
-    except ToothSegError:
-        return  # refusing a plate up front is fine too
-    with pytest.raises((PartitionError, ClickError)):
-        partition_tooth(ctx, [[12.0, 15.0, float(0.02 * np.sin(12) * np.cos(15))],
-                              [18.0, 15.0, float(0.02 * np.sin(18) * np.cos(15))]])
+    with pytest.raises(NotAJawError, match="cusps and concave grooves"):
+        prepare_partition(Mesh(v, f))

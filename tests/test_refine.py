@@ -1,4 +1,4 @@
-"""Tests of toothseg.refine on analytic surfaces."""
+"""Tests of toothseg.auto.refine on analytic surfaces."""
 
 from __future__ import annotations
 
@@ -6,15 +6,11 @@ import numpy as np
 import pytest
 from meshes import grid_faces
 
-from toothseg.curvature import mean_curvature
-from toothseg.errors import ToothSegError
-from toothseg.refine import (
-    dual_graph,
-    mesh_edges,
-    refine,
-    refine_faces,
-    vertex_labels_from_face_labels,
-)
+from toothseg.auto.refine import refine_faces
+from toothseg.eval.vertex_level import refine
+from toothseg.geometry.curvature import mean_curvature
+from toothseg.geometry.labels import vertex_labels_from_face_labels
+from toothseg.geometry.topology import dual_graph, mesh_edges
 
 
 def bump_grid(
@@ -136,17 +132,17 @@ def test_extreme_curvature_does_not_overflow() -> None:
 def test_bad_inputs_raise() -> None:
     v, f, truth = bump_grid([(8.0, 8.0)], size=4.0)
     H = np.zeros(len(v))
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine(v, f, truth, H, capacity="bogus")
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine(v, f, truth[:-1], H)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine(v, f, truth, H[:-1])
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine(v, f, truth, H, band_mm=-1.0)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine(v, f, -truth - 1, H)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine(v, f, truth, np.full(len(v), np.nan))
 
 
@@ -216,7 +212,7 @@ def test_face_cut_is_exact_where_the_vertex_cut_is_not() -> None:
     H = mean_curvature(v, f)
     pre_f = shrink_faces(v, f, BOX, 1.0)
     pre_v = vertex_labels_from_face_labels(f, pre_f, len(v))
-    from toothseg.metrics import face_labels_from_vertex_labels
+    from toothseg.geometry.labels import face_labels_from_vertex_labels
 
     by_vertices = face_labels_from_vertex_labels(f, refine(v, f, pre_v, H, band_mm=3.5))
     by_faces = refine_faces(v, f, pre_v, H, band_mm=3.5, on="vertices")
@@ -306,26 +302,26 @@ def test_vertex_labels_from_face_labels_matches_brute_force() -> None:
 def test_refine_faces_bad_inputs_raise() -> None:
     v, f, truth = square_teeth(BOX, size=4.0)
     H = np.zeros(len(v))
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine_faces(v, f, truth, H, capacity="bogus")
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine_faces(v, f, truth[:-1], H)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine_faces(v, f, truth, H[:-1])
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine_faces(v, f, truth, H, band_mm=0.0)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine_faces(v, f, -truth - 1, H)
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         refine_faces(v, f, truth, H, on="edges")
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         vertex_labels_from_face_labels(f, -np.ones(len(f), int), len(v))
-    with pytest.raises(ToothSegError):
+    with pytest.raises(ValueError):
         vertex_labels_from_face_labels(f, np.zeros(3, int), len(v))
 
 
 def test_merge_fragments_joins_slivers_and_caps_tooth_count() -> None:
-    from toothseg.refine import merge_fragments
+    from toothseg.auto.refine import merge_fragments
 
     # a strip of 40 unit squares (80 faces) in a row: teeth of 4 squares each,
     # tooth 4 split into a big part and a one-square sliver with its own id
@@ -348,7 +344,7 @@ def test_merge_fragments_joins_slivers_and_caps_tooth_count() -> None:
 
 
 def test_crease_curvature_widens_concavity_only_on_fine_meshes() -> None:
-    from toothseg.refine import crease_curvature
+    from toothseg.geometry.curvature import crease_curvature
 
     def grid(step: float):
         n = 21
@@ -373,7 +369,7 @@ def test_crease_curvature_widens_concavity_only_on_fine_meshes() -> None:
 
 def test_both_max_flow_backends_cut_the_same(monkeypatch: pytest.MonkeyPatch) -> None:
     """PyMaxflow (Boykov-Kolmogorov) when installed, scipy's Dinic otherwise: same minimum cut."""
-    from toothseg.refine import _min_cut_source_side, _pymaxflow
+    from toothseg.auto.refine import _min_cut_source_side, _pymaxflow
 
     rng = np.random.default_rng(0)
     side = 60

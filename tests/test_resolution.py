@@ -1,4 +1,4 @@
-"""Resolution and noise invariance (the proxy path of :mod:`toothseg.proxy`).
+"""Resolution and noise invariance (the proxy path of :mod:`toothseg.auto.proxy`).
 
 Analytic truth where there is one (a sphere's curvature), the synthetic jaws' exact
 labels elsewhere, and the shipped model end to end: the same jaw must give the same
@@ -12,15 +12,16 @@ import pytest
 import trimesh
 
 from tests.conftest import ROOT
-from toothseg import proxy as px
-from toothseg.curvature import mean_curvature
-from toothseg.inference import default_model_path
-from toothseg.mesh_io import load_mesh
-from toothseg.metrics import area_accuracy, face_areas
-from toothseg.pipeline import load_model, segment
-from toothseg.synthetic import make_jaw
+from toothseg.auto import proxy as px
+from toothseg.auto.inference import default_model_path
+from toothseg.auto.pipeline import load_model, segment
+from toothseg.eval.metrics import area_accuracy
+from toothseg.eval.synthetic import make_jaw
+from toothseg.eval.variants import add_noise, make_variant, subdivide_labelled
+from toothseg.geometry.curvature import mean_curvature
+from toothseg.geometry.topology import face_areas
+from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh
-from toothseg.variants import add_noise, make_variant, subdivide_labelled
 
 EXAMPLES = ROOT / "examples"
 
@@ -99,7 +100,7 @@ def test_proxy_face_count_does_not_depend_on_the_tessellation(small_jaw):
 
 def _spiked(small_jaw, n_spikes=40, mm=8.0):
     """A 128k-face copy of the jaw with ``n_spikes`` rim vertices thrown ``mm`` outwards."""
-    from toothseg.curvature import edge_topology
+    from toothseg.geometry.topology import edge_topology
 
     v, f, lab = small_jaw.mesh.vertices, small_jaw.mesh.faces, small_jaw.face_labels
     fv, ff, fl = subdivide_labelled(v, f, lab, 16 * len(f), "midpoint")

@@ -1,5 +1,5 @@
 """Scale-out mode end to end: the API (no embedded pool) + the real Redis on 127.0.0.1:6379
-+ real `celery -A worker worker` processes.  Includes SIGKILL of a worker mid-job."""
++ real `celery -A toothseg_worker worker` processes.  Includes SIGKILL of a worker mid-job."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import httpx
 import pytest
 from services import redis_or_skip
 
-from service.testing import (
+from toothseg_service.testing import (
     CeleryWorkerProcess,
     ServerProcess,
     model_for_tests,
@@ -120,13 +120,11 @@ def test_sigkill_worker_mid_job_is_redelivered(stack) -> None:
         fresh = CeleryWorkerProcess(stack["env"], d / "worker-b.log", name=f"b-{uuid.uuid4().hex[:6]}").start()
         stack["workers"].append(fresh)
         job = poll(c, jid, timeout_s=120, interval_s=0.25)
-        # redelivered and finished by the second worker (or failed with a reason): never stuck
-        assert job["state"] in ("succeeded", "failed"), job
-        if job["state"] == "succeeded":
-            assert job["attempts"] == 2, job
-            assert len(c.get(f"/v1/jobs/{jid}/result").json()["labels"]) == job["input"]["n_vertices"]
-        else:
-            assert job["error"]["type"].endswith("/worker-lost")
+        # redelivered (late ack, reject on worker lost) and finished by the second worker:
+        # one death is below max_attempts (3), so the job must succeed on its second attempt
+        assert job["state"] == "succeeded", job
+        assert job["attempts"] == 2, job
+        assert len(c.get(f"/v1/jobs/{jid}/result").json()["labels"]) == job["input"]["n_vertices"]
         log = (d / "worker-b.log").read_text()
         assert jid in log or job["attempts"] == 2
         # the job ran exactly once more: no duplicate run after Celery's own redelivery
@@ -156,8 +154,8 @@ def test_api_reaps_and_calls_back_when_no_worker_is_alive(tmp_path) -> None:
     left, and the API's own reaper fails the job (worker-lost, TOOTHSEG_MAX_ATTEMPTS=1) instead of
     leaving it running; its callback, and that of a job canceled while queued, are sent by the
     API's callback pump, exactly once each."""
-    from service.testing import CallbackSink
-    from worker.callbacks import verify
+    from toothseg_jobs.callbacks import verify
+    from toothseg_service.testing import CallbackSink
 
     r = redis_or_skip(REDIS_DB)
     secret = "celery-callback-secret-0123"

@@ -7,24 +7,28 @@
 
 from __future__ import annotations
 
+from importlib.metadata import PackageNotFoundError, version
 from typing import TYPE_CHECKING, Any
 
-__version__ = "0.1.0"
+try:
+    __version__ = version("toothseg")  # written once, in pyproject.toml
+except PackageNotFoundError:  # a source tree on sys.path that was never installed
+    __version__ = "0+unknown"
 
 if TYPE_CHECKING:
     from toothseg.segmentation import Segmentation
 
 
 def segment(*args: Any, **kwargs: Any) -> Segmentation:
-    """Segment one scan; see :func:`toothseg.pipeline.segment`."""
-    from toothseg.pipeline import segment as _segment
+    """Segment one scan; see :func:`toothseg.auto.pipeline.segment`."""
+    from toothseg.auto.pipeline import segment as _segment
 
     return _segment(*args, **kwargs)
 
 
 def load_mesh(*args: Any, **kwargs: Any) -> Any:
-    """Load a mesh file; see :func:`toothseg.mesh_io.load_mesh`."""
-    from toothseg.mesh_io import load_mesh as _load
+    """Load a mesh file; see :func:`toothseg.io.mesh_io.load_mesh`."""
+    from toothseg.io.mesh_io import load_mesh as _load
 
     return _load(*args, **kwargs)
 

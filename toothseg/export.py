@@ -10,6 +10,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from toothseg.geometry.topology import face_areas, face_normals, vertex_normal_sums
+
 if TYPE_CHECKING:
     from toothseg.segmentation import Segmentation
 
@@ -27,7 +29,7 @@ def teeth_summary(seg: Segmentation) -> list[dict[str, Any]]:
     v = np.asarray(seg.mesh.vertices, np.float64)
     f = np.asarray(seg.mesh.faces, np.int64)
     tri = v[f]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = face_areas(v, f)
     cent = tri.mean(axis=1)
     codes = np.unique(seg.labels[seg.labels > 0])
     out = []
@@ -88,7 +90,7 @@ def to_json_dict(seg: Segmentation, id_patient: str = "") -> dict[str, Any]:
     Keys: ``id_patient``, ``jaw``, ``labels`` and ``instances`` (per vertex),
     ``face_labels`` (per face), ``teeth``, ``repairs``, ``timings_ms``,
     ``model`` (name, sha256), ``version``, ``parameterization``, ``scale`` (the
-    physical scales used, mm: :class:`toothseg.proxy.ScaleInfo`),
+    physical scales used, mm: :class:`toothseg.auto.proxy.ScaleInfo`),
     ``numbering_confidence`` (0-1, null for the width DP), ``numbering`` (method and
     client hints), ``warnings`` (contradicted hints), ``vertex_order``.  Each tooth of
     ``teeth`` carries ``fdi_confidence`` (0-1) and ``fdi_runner_up`` (FDI, 0 = none).
@@ -181,14 +183,8 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    tri = v[f]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
-    corners = f.ravel()  # each face's normal goes to its three corners
-    vn = np.stack(
-        [np.bincount(corners, weights=np.repeat(fn[:, c], 3), minlength=len(v)) for c in range(3)],
-        axis=1,
-    )
-    fallback = fn.sum(0)
+    vn = vertex_normal_sums(v, f)  # each face's normal (length 2 x area) at its corners
+    fallback = face_normals(v, f, unit=False).sum(0)
     fl = np.linalg.norm(fallback)
     fallback = fallback / fl if fl > 0 else np.array([0.0, 0.0, 1.0])
     length = np.linalg.norm(vn, axis=1)
@@ -231,7 +227,7 @@ def to_glb_bytes(seg: Segmentation) -> bytes:
     bytes
         The GLB file.
     """
-    from toothseg.fdi import fdi_color
+    from toothseg.auto.fdi import fdi_color
 
     v = np.ascontiguousarray(seg.mesh.vertices, np.float32)
     f = np.ascontiguousarray(seg.mesh.faces, np.uint32).reshape(-1)

@@ -34,13 +34,13 @@ class Segmentation:
         How the harmonic map was made: sparse solver, weights, how the arch ends
         were found, flipped triangles, size of the working disk.
     scale : dict
-        The physical scales used (:class:`toothseg.proxy.ScaleInfo`): the input's
+        The physical scales used (:class:`toothseg.auto.proxy.ScaleInfo`): the input's
         median edge, whether the image came from a proxy and at what edge length, and
         the radius of the curvature of the full-resolution cut, all in mm.
     fdi_confidence : dict of int to float
         Per FDI code in the result: probability (0-1) that the tooth has this number,
         the marginal over all order-preserving numberings of the scan
-        (:mod:`toothseg.fdi_model`, calibrated on held-out patients).
+        (:mod:`toothseg.auto.fdi_model`, calibrated on held-out patients).
     fdi_runner_up : dict of int to int
         Per FDI code: the next most probable number (0 = "not a tooth" / none).
     numbering_confidence : float

@@ -34,8 +34,9 @@ import numpy as np
 from toothseg.ct import fusion
 from toothseg.ct.pipeline import CTResult, CTSettings, reconstruct
 from toothseg.ct.register import Registration, register
-from toothseg.ct.volume_io import Volume
 from toothseg.errors import InvalidMeshError, RegistrationError, ToothSegError
+from toothseg.geometry.topology import vertex_normals
+from toothseg.io.volume import Volume
 
 #: crown points: CT vertices this far above the crown-root junction (the gum covers the rest)
 CROWN_OFFSET_MM = 1.5
@@ -136,7 +137,7 @@ def crown_points(teeth: list, offset_mm: float = CROWN_OFFSET_MM) -> tuple[np.nd
     """(n, 3) CT vertices above each tooth's crown-root junction + offset, and their normals."""
     pts, nrm = [], []
     for t in teeth:
-        n = fusion.vertex_normals(t.vertices, t.faces)
+        n = vertex_normals(t.vertices, t.faces)
         s = (t.vertices - t.cej) @ t.axis_direction > offset_mm
         pts.append(t.vertices[s])
         nrm.append(n[s])
@@ -265,7 +266,7 @@ def complete_teeth(volume: Volume | str | Path | CTResult, optical: Any, jaw: st
     if isinstance(optical, tuple):
         ov, of = (np.asarray(x) for x in optical)
     else:
-        from toothseg.mesh_io import load_mesh
+        from toothseg.io.mesh_io import load_mesh
         from toothseg.types import Mesh
 
         mesh = optical if isinstance(optical, Mesh) else load_mesh(optical)
@@ -285,7 +286,7 @@ def complete_teeth(volume: Volume | str | Path | CTResult, optical: Any, jaw: st
     cands = [j for j in cands if by_jaw[j]]
     if not cands:
         raise NoTeethError(f"the CT holds no {jaw or ''} teeth to register".replace("  ", " "))
-    on = fusion.vertex_normals(ov, of)
+    on = vertex_normals(ov, of)
     fits = []
     for j in cands:
         src, src_n = crown_points(by_jaw[j])
@@ -310,7 +311,7 @@ def complete_teeth(volume: Volume | str | Path | CTResult, optical: Any, jaw: st
     for t in by_jaw[jaw_used]:
         v = _apply(m, t.vertices)
         reg_teeth.append((t, v))
-    lab = fusion.cosegment(ov, [(t.fdi, v, fusion.vertex_normals(v, t.faces)) for t, v in reg_teeth], on)
+    lab = fusion.cosegment(ov, [(t.fdi, v, vertex_normals(v, t.faces)) for t, v in reg_teeth], on)
     lap("cosegment")
     out = []
     for t, v in reg_teeth:

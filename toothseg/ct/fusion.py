@@ -36,21 +36,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from toothseg.errors import ToothSegError
+from toothseg.geometry.topology import half_edges
 
 
 class FusionError(ToothSegError):
     """The crown and the root of one tooth cannot be joined."""
 
     code = "fusion-failed"
-
-
-def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(n, 3) area-weighted unit vertex normals of a triangle mesh."""
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(np.asarray(v, np.float64))
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def cosegment(opt_v: np.ndarray, teeth: list[tuple[int, np.ndarray, np.ndarray]],
@@ -112,7 +104,7 @@ def _largest_piece(f: np.ndarray, n: int) -> np.ndarray:
 
 def _boundary_edges(f: np.ndarray, n: int) -> np.ndarray:
     """(b, 2) directed half-edges with no twin (the boundary, in face order)."""
-    he = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    he = half_edges(f)
     key = he[:, 0] * n + he[:, 1]
     rkey = he[:, 1] * n + he[:, 0]
     return he[~np.isin(key, rkey)]
@@ -228,7 +220,7 @@ def crown_patch(opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, fdi: int,
         b = _boundary_edges(f, len(v))
         # vertices where the border touches itself, and ears (faces with two border edges)
         bad = np.flatnonzero(np.bincount(b[:, 0], minlength=len(v)) > 1)
-        he = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        he = half_edges(f)
         bkey = b[:, 0] * len(v) + b[:, 1]
         ears = np.isin(he[:, 0] * len(v) + he[:, 1], bkey).reshape(-1, 3).sum(1) >= 2
         if bad.size == 0 and not ears.any():
@@ -315,7 +307,7 @@ def _orient_against(faces: np.ndarray, loop: np.ndarray) -> np.ndarray:
     """Flip ``faces`` as a whole so that they hold the loop's edges reversed (b -> a for each
     loop edge a -> b), which joins them consistently to the patch the loop bounds."""
     n = int(max(faces.max(), loop.max())) + 1
-    he = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    he = half_edges(faces)
     key = he[:, 0] * n + he[:, 1]
     fwd = np.stack([loop, np.roll(loop, -1)], 1)
     same = np.isin(fwd[:, 0] * n + fwd[:, 1], key).sum()

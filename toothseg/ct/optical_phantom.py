@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from toothseg.ct.phantom import Phantom, _build_teeth, _tooth_fields, make_phantom, rotation
+from toothseg.geometry.topology import vertex_normals
 
 
 @dataclass
@@ -136,14 +137,6 @@ def optical_surface(teeth: list, jaw: str, res_mm: float = 0.15, gum_margin_mm: 
     return v, fc, lab
 
 
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-
 def _compact(v: np.ndarray, f: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     f = f[keep]
     used = np.unique(f)
@@ -227,7 +220,7 @@ def make_pair(
     big = comp == np.bincount(comp).argmax()
     v, f, used = _compact(v, f, big)
     lab = lab[used]
-    n = _vertex_normals(v, f)
+    n = vertex_normals(v, f)
     # anatomy -> CT world (the phantom's head pose), then the random similarity
     pose_r = rotation(*ct_kwargs.get("pose", (0.0, 0.0, 0.0)))
     clean_world = v @ pose_r.T

@@ -1,7 +1,7 @@
-"""Train the tooth-identity classifier of :mod:`toothseg.fdi_model` (CPU, minutes).
+"""Train the tooth-identity classifier of :mod:`toothseg.auto.fdi_model` (CPU, minutes).
 
 Per labelled scan the true teeth give descriptors in the arch frame
-(:func:`toothseg.fdi_model.tooth_descriptors`); augmented copies remove 1-3 random
+(:func:`toothseg.auto.fdi_model.tooth_descriptors`); augmented copies remove 1-3 random
 teeth (the frame is recomputed without them), so the classifier sees gaps, missing
 incisors and absent molars it would otherwise only meet at test time.  Lengths are
 also jittered by a common scale factor in [0.9, 1.1] (small and large patients).
@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from toothseg.fdi_model import N_CLASS, ToothClassifier, context_features
+from toothseg.auto.fdi_model import N_CLASS, ToothClassifier, context_features
 
 
 def scan_record(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, drop: list[int] | None = None) -> dict[str, Any]:
@@ -46,8 +46,8 @@ def scan_record(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, dro
     dict with ``desc`` (t, N_DESC) float64, ``sigma`` (t,) int64, ``pos`` (t,) int64,
     ``codes`` (t,) int64, ``upper`` bool.
     """
-    from toothseg.fdi import occlusal_and_anterior
-    from toothseg.fdi_model import tooth_descriptors
+    from toothseg.auto.fdi import occlusal_and_anterior
+    from toothseg.auto.fdi_model import tooth_descriptors
 
     lab = np.asarray(labels, np.int64).copy()
     if drop:
