@@ -518,9 +518,10 @@ async function save() {
     const summary = await r.json();
     state.saved = summary;
     state.dirty = false;
-    $('editinfo').textContent = `Saved ${summary.n_teeth} teeth (sha256 ${summary.sha256.slice(0, 12)}…).`;
     const lr = await api(`/v1/meshes/${encodeURIComponent(meshId)}/labels`);
     link('dl-labels', await lr.blob(), `${state.result.id_patient || state.jobId}.corrected.labels.json`);
+    // "Saved" only once the corrected labels can be downloaded too
+    $('editinfo').textContent = `Saved ${summary.n_teeth} teeth (sha256 ${summary.sha256.slice(0, 12)}…).`;
   } catch (err) {
     $('editinfo').textContent = `Not saved: ${explain(err)}`;
   } finally {
