@@ -19,7 +19,9 @@ import pytest
 from toothseg_service.testing import (
     CallbackSink,
     ServerProcess,
+    children_of,
     model_for_tests,
+    nice_of,
     poll,
     upload,
     write_scan,
@@ -394,24 +396,6 @@ def test_health_and_metrics(client: httpx.Client) -> None:
     assert n_succ == len(listed)
 
 
-def _nice_of(pid: int) -> int:
-    # /proc/PID/stat: field 19 is the nice value (after the parenthesised command name)
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return int(fields[16])
-
-
-def _children(pid: int) -> list[int]:
-    kids = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            kids.append(int(stat.parent.name))
-    return kids
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
 def test_workers_run_below_the_api_priority(server: ServerProcess, client: httpx.Client, scans: dict[str, Path]) -> None:
     # a job has run, so the worker child has started and loaded the model
@@ -420,7 +404,7 @@ def test_workers_run_below_the_api_priority(server: ServerProcess, client: httpx
     assert poll(client, resp.json()["id"])["state"] == "succeeded"
     api = server.proc.pid
     # the worker children are the ones holding the model; the API keeps its own priority
-    niced = [k for k in _children(api) if _nice_of(k) > _nice_of(api)]
+    niced = [k for k in children_of(api) if nice_of(k) > nice_of(api)]
     assert niced, "no worker process with a higher nice value than the API"
     for k in niced:
-        assert _nice_of(k) == min(19, _nice_of(api) + 10)
+        assert nice_of(k) == min(19, nice_of(api) + 10)

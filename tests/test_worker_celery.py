@@ -9,7 +9,6 @@ import signal
 import struct
 import time
 import uuid
-from pathlib import Path
 
 import httpx
 import pytest
@@ -19,6 +18,7 @@ from toothseg_service.testing import (
     CeleryWorkerProcess,
     ServerProcess,
     model_for_tests,
+    nice_of,
     poll,
     upload,
     write_scan,
@@ -27,11 +27,6 @@ from toothseg_service.testing import (
 pytestmark = pytest.mark.redis
 
 REDIS_DB = 14
-
-
-def _nice_of(pid: int) -> int:
-    # /proc/PID/stat: the nice value is field 19 (the 17th after the command name)
-    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +81,7 @@ def test_scale_out_flow(stack) -> None:
         # the worker that ran it computes below the API's priority (TOOTHSEG_WORKER_NICE)
         worker_pid = stack["workers"][0].proc.pid
         api_pid = stack["api"].proc.pid
-        assert _nice_of(worker_pid) == min(19, _nice_of(api_pid) + 10)
+        assert nice_of(worker_pid) == min(19, nice_of(api_pid) + 10)
         # state lives in Redis, not in the API process: the store has the job document
         import redis
 

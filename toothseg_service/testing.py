@@ -293,3 +293,26 @@ def fuzz_seeds() -> dict[str, bytes]:
         bytes([4]) + np.asarray(q, "<i4").tobytes() for q in quads
     )
     return seeds
+
+
+def _proc_stat(pid: int) -> list[str]:
+    """Fields of ``/proc/PID/stat`` after the parenthesised command name (Linux)."""
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+
+
+def nice_of(pid: int) -> int:
+    """Nice value of a process (field 19 of ``/proc/PID/stat``)."""
+    return int(_proc_stat(pid)[16])
+
+
+def children_of(pid: int) -> list[int]:
+    """Pids of the live direct children of ``pid``."""
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(_proc_stat(int(stat.parent.name))[1])
+        except (OSError, ValueError, IndexError):
+            continue  # gone meanwhile
+        if ppid == pid:
+            kids.append(int(stat.parent.name))
+    return kids

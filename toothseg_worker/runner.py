@@ -14,6 +14,7 @@ another worker meanwhile is left alone.
 from __future__ import annotations
 
 import logging
+import os
 import time
 import traceback
 from collections.abc import Callable
@@ -50,9 +51,7 @@ def lower_priority(settings: ServiceSettings) -> int:
     Segmentation is CPU-bound; the API shares the cores in the embedded mode (and often in
     a small scale-out deployment), and a status poll must not wait behind a job.
     """
-    import os
-
-    return os.nice(settings.worker_nice) if settings.worker_nice > 0 else os.nice(0)
+    return os.nice(settings.worker_nice)  # os.nice(0) just reads it
 
 
 def load_model_or_error(settings: ServiceSettings) -> tuple[Any, str | None]:

@@ -35,7 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from toothseg.errors import InvalidMeshError
-from toothseg.geometry.topology import face_edge_keys, face_normals
+from toothseg.geometry.topology import face_areas, face_edge_keys
 
 if TYPE_CHECKING:
     from toothseg.geometry.topology import DualGraph
@@ -174,7 +174,7 @@ def decimate_to_edge(
     med = median_edge_mm(v, f) if median_edge is None else float(median_edge)
     if not (edge_mm > 0 and med > 0):
         raise ValueError(f"edge_mm and the median edge must be positive, got {edge_mm}, {med}")
-    area = 0.5 * float(np.linalg.norm(face_normals(v, f, unit=False), axis=1).sum())
+    area = float(face_areas(v, f).sum())
     target = max(4, int(round(area / (AREA_PER_EDGE2 * edge_mm**2))))
     if target >= len(f):
         return v.copy(), f.copy()
@@ -232,13 +232,10 @@ def peel_boundary_spikes(
         return keep
     # faces per edge, for the candidates' edges only: every face on such an edge has
     # a corner among the candidates' vertices
-    def edge_keys(tri: np.ndarray) -> np.ndarray:
-        return face_edge_keys(tri, len(v))
-
     mark = np.zeros(len(v), dtype=bool)
     mark[f[cand].ravel()] = True
-    all_keys = np.sort(edge_keys(f[mark[f].any(axis=1)]).ravel())
-    cand_keys, cand_edges = np.unique(edge_keys(f[cand]), return_inverse=True)
+    all_keys = np.sort(face_edge_keys(f[mark[f].any(axis=1)], len(v)).ravel())
+    cand_keys, cand_edges = np.unique(face_edge_keys(f[cand], len(v)), return_inverse=True)
     cand_edges = cand_edges.reshape(-1, 3)
     count = np.searchsorted(all_keys, cand_keys, "right") - np.searchsorted(all_keys, cand_keys, "left")
     alive = np.ones(cand.size, dtype=bool)
