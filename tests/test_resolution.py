@@ -244,3 +244,19 @@ def test_numbering_does_not_change_at_320k_faces_with_noise(example):
     assert set(np.unique(seg.face_labels)) == set(np.unique(coarse.face_labels))
     agree = area_accuracy(fine.vertices, fine.faces, coarse.face_labels[parent], seg.face_labels)
     assert agree >= 0.98
+
+
+def test_loop_rim_spikes_are_not_cut(iosseg_dir):
+    """trimesh's Loop subdivision throws rim vertices of 067_L off the scan (2.6k spike
+    faces at 256k faces, some on tooth 32).  The full-resolution cut used to run through
+    those spikes on a meaningless curvature; the oracle's DCD was 0.19 mm then, 0.10 mm
+    with the spikes left out of the cut (midpoint subdivision of the same scan: 0.07 mm)."""
+    from toothseg.eval.metrics import dcd
+    from toothseg.training.dataset import load_scan_mesh, read_labels
+
+    mesh = load_scan_mesh(iosseg_dir / "067_L.ply")
+    fl = np.asarray(read_labels(iosseg_dir / "067_L.json", mesh.n_vertices, mesh.n_faces)["face_labels"])
+    var = make_variant(mesh.vertices, mesh.faces, fl, 256_000, "loop", 0.0, seed=1)
+    assert not px.peel_boundary_spikes(var.vertices, var.faces).all()  # the spikes are there
+    seg = segment(Mesh(var.vertices, var.faces), oracle_face_labels=var.face_labels)
+    assert dcd(var.vertices, var.faces, var.face_labels, seg.face_labels, true_on="faces", pred_on="faces") <= 0.15

@@ -249,3 +249,19 @@ def test_training_learns_and_resumes(tmp_path) -> None:
     cfg3 = TrainConfig(**{**cfg.__dict__, "epochs": 1})
     _, s3 = train_arrays(tr, None, cfg3, resume=True)
     assert s3["steps"] == 2
+
+
+def test_cache_fingerprint_covers_every_pipeline_module() -> None:
+    # the layout move once renamed every module behind the cache key and the key stopped
+    # depending on the code; a module that is missing must fail loudly instead
+    import importlib.util
+
+    from toothseg.training.dataset import PIPELINE_MODULES, VARIANT_MODULES, pipeline_fingerprint
+
+    for mod in PIPELINE_MODULES + VARIANT_MODULES:
+        assert importlib.util.find_spec(f"toothseg.{mod}") is not None, mod
+    full = pipeline_fingerprint()
+    assert full != pipeline_fingerprint(PIPELINE_MODULES[:-1])
+    assert pipeline_fingerprint(VARIANT_MODULES) != pipeline_fingerprint(VARIANT_MODULES[:1])
+    with pytest.raises(ValueError, match="toothseg.pipeline"):
+        pipeline_fingerprint(("pipeline",))

@@ -291,7 +291,7 @@ def segment(
         with clock.stage("proxy"):
             # spikes at the rim (meshing artefacts) would pull the arch ends into the gum;
             # the faces peeled off take their labels from the nearest proxy face below
-            pv, pf, oracle_image = px.make_proxy(
+            pv, pf, oracle_image, kept = px.make_proxy(
                 mesh.vertices, mesh.faces, settings.proxy_edge_mm, med_edge, oracle_face_labels
             )
             image_mesh = Mesh(pv, pf, mesh.source_format, mesh.vertex_order)
@@ -349,7 +349,9 @@ def segment(
                 crease_scale = settings.crease_scale_mm
                 # the faces near a boundary, found on the proxy (cheap), cut again at full size
                 margin = settings.full_band_mm + settings.full_inward_mm + 1.0
-                band = px.boundary_band(pv, pf, face_inst, margin)[near]
+                # peeled spikes keep their nearest proxy face's label: a cut through them
+                # would follow a curvature that is meaningless there
+                band = px.boundary_band(pv, pf, face_inst, margin)[near] & kept
                 face_inst = px.refine_full_resolution(
                     mesh.vertices,
                     mesh.faces,

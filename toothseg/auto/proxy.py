@@ -29,7 +29,7 @@ unchanged.  The scales used are written into the result (``scale`` in the JSON).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -52,6 +52,7 @@ __all__ = [
     "decimate_to_edge",
     "peel_boundary_spikes",
     "make_proxy",
+    "Proxy",
     "nearest_face",
     "transfer_face_labels",
     "curvature_at_scale",
@@ -249,13 +250,32 @@ def peel_boundary_spikes(
     return keep
 
 
+class Proxy(NamedTuple):
+    """What :func:`make_proxy` returns.
+
+    Attributes
+    ----------
+    vertices : (n', 3) float64
+    faces : (m', 3) int64
+    face_labels : (m',) int32 or None
+        The input's labels carried to the proxy, when given.
+    kept : (m,) bool
+        Per input face: False where :func:`peel_boundary_spikes` peeled it.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    face_labels: np.ndarray | None
+    kept: np.ndarray
+
+
 def make_proxy(
     vertices: np.ndarray,
     faces: np.ndarray,
     edge_mm: float = PROXY_EDGE_MM,
     median_edge: float | None = None,
     face_labels: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+) -> Proxy:
     """The proxy a fine scan is segmented on: spikes peeled, then decimated.
 
     The one recipe for the pipeline and the training variants
@@ -272,9 +292,7 @@ def make_proxy(
 
     Returns
     -------
-    vertices : (n', 3) float64
-    faces : (m', 3) int64
-    face_labels : (m',) int or None
+    Proxy
     """
     med = median_edge_mm(vertices, faces) if median_edge is None else float(median_edge)
     rim = peel_boundary_spikes(vertices, faces, med)
@@ -283,7 +301,7 @@ def make_proxy(
     plab = None
     if face_labels is not None:
         plab = transfer_face_labels(vertices, src, np.asarray(face_labels)[rim], pv, pf)
-    return pv, pf, plab
+    return Proxy(pv, pf, plab, rim)
 
 
 def nearest_face(

@@ -320,20 +320,30 @@ def make_targets(fdi: np.ndarray, cfg: TargetConfig | None = None) -> dict[str, 
 # ---------------------------------------------------------------------------- cache
 #: modules whose source decides the geometry image; their code is part of the cache key
 PIPELINE_MODULES = (
-    "pipeline", "repair", "trim", "curvature", "parameterize", "geometry_image", "config", "mesh_io",
+    "auto.pipeline", "geometry.repair", "geometry.validate", "geometry.topology", "auto.trim",
+    "geometry.curvature", "auto.parameterize", "auto.geometry_image", "config", "io.mesh_io",
 )
+#: the modules that make a training variant and its proxy
+VARIANT_MODULES = ("auto.proxy", "eval.variants")
 
 
 def pipeline_fingerprint(modules: Iterable[str] = PIPELINE_MODULES) -> str:
     """sha256 (16 hex) of the source of ``toothseg.<module>`` for each of ``modules``
-    (default: the modules on the inference path up to the image)."""
+    (default: the modules on the inference path up to the image).
+
+    Raises
+    ------
+    ValueError
+        A module does not exist: a renamed module must not silently drop out of the key.
+    """
     import importlib.util
 
     h = hashlib.sha256()
     for mod in modules:
         spec = importlib.util.find_spec(f"toothseg.{mod}")
-        if spec is not None and spec.origin and Path(spec.origin).is_file():
-            h.update(Path(spec.origin).read_bytes())
+        if spec is None or not spec.origin or not Path(spec.origin).is_file():
+            raise ValueError(f"pipeline_fingerprint: no module toothseg.{mod}")
+        h.update(Path(spec.origin).read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -547,7 +557,7 @@ def build_variant_cache(
             sigma = round(float(rng.uniform(0.0, 25.0)), 1)
             vname = f"{rec.name}~{method}{faces // 1000}k-{sigma:g}um"
             tag = (
-                f"{_sha([rec.mesh_path, rec.label_path])}-{pipeline_fingerprint(('proxy', 'variants'))}"
+                f"{_sha([rec.mesh_path, rec.label_path])}-{pipeline_fingerprint(VARIANT_MODULES)}"
                 f"-{method}-{faces}-{sigma}-{settings.proxy_edge_mm}"
             )
             path = cdir / f"{vname}-{hashlib.sha256(tag.encode()).hexdigest()[:16]}.npz"
@@ -558,7 +568,7 @@ def build_variant_cache(
                 if fl is None:
                     fl = face_labels_from_vertices(mesh.faces, lab["labels"])
                 var = make_variant(mesh.vertices, mesh.faces, fl, faces, method, sigma, seed=int(rng.integers(1 << 30)))
-                pv, pf, plab = px.make_proxy(
+                pv, pf, plab, _ = px.make_proxy(
                     var.vertices, var.faces, settings.proxy_edge_mm, face_labels=var.face_labels
                 )
                 assert plab is not None  # labels were given
