@@ -156,3 +156,24 @@ def test_islands_measured_by_surface_area():
     assert (by_area[pix2face == 0] == 0).all() and (by_area[pix2face == 1] > 0).all()
     with pytest.raises(ValueError, match="weights"):
         remove_small_islands(inst, weights=area[:5])
+
+
+def test_unsure_instances_are_dropped_and_sure_ones_kept():
+    from toothseg.auto.decode import decode_probs, drop_unsure
+
+    prob = np.zeros((40, 120), np.float32)
+    prob[5:35, 5:35] = 0.97  # a tooth
+    prob[5:35, 45:75] = 0.9
+    prob[10:20, 100:118] = 0.65  # a blob that just crosses the 0.5 threshold
+    inst = decode_probs(prob, min_fraction=0)
+    assert inst.max() == 3
+    kept = decode_probs(prob, min_fraction=0, min_mean_prob=0.8)
+    assert kept.max() == 2
+    assert (kept[10:20, 100:118] == 0).all() and (kept[5:35, 5:35] > 0).all() and (kept[5:35, 45:75] > 0).all()
+    # a tooth with an unsure fringe is kept whole: the mean, not the minimum, decides
+    prob[5:35, 35:45] = 0.55
+    fringe = drop_unsure(decode_probs(prob, min_fraction=0), prob, 0.8)
+    assert fringe.max() == 1 and (fringe[5:35, 5:75] > 0).all()
+    assert np.array_equal(drop_unsure(inst, prob, 0.0) > 0, inst > 0)
+    with pytest.raises(ValueError, match="shape"):
+        drop_unsure(inst, prob[:, :10], 0.8)

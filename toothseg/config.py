@@ -14,6 +14,9 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from toothseg.auto import proxy as _px
 
+#: default of ``PipelineSettings.min_tooth_confidence`` (toothseg.auto.decode.drop_unsure)
+MIN_TOOTH_CONFIDENCE = 0.8
+
 
 class PipelineSettings(BaseSettings):
     """Knobs of :func:`toothseg.segment`.
@@ -34,6 +37,13 @@ class PipelineSettings(BaseSettings):
         default=False,
         description="Average the U-Net's logits with those of the image flipped along the arch "
         "(test-time augmentation: +0.06 pp pixel accuracy held out, ~80 ms more per scan).",
+    )
+    min_tooth_confidence: float = Field(
+        default=MIN_TOOTH_CONFIDENCE,
+        ge=0,
+        le=1,
+        description="A tooth found by the U-Net whose mean tooth probability is below this is "
+        "dropped as gum (the unsure blobs at the arch ends; real teeth are 0.93 or more). 0 keeps all.",
     )
     max_faces: int = Field(default=2_000_000, ge=1, description="Larger scans are rejected.")
     image_height: int = Field(default=256, ge=16, description="Geometry image height (pixels).")

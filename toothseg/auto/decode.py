@@ -136,6 +136,7 @@ def decode_probs(
     threshold: float = 0.5,
     core_threshold: float = 0.5,
     min_fraction: float = 0.1,
+    min_mean_prob: float = 0.0,
 ) -> np.ndarray:
     """Instances from tooth (and optionally core) probabilities.
 
@@ -147,6 +148,9 @@ def decode_probs(
     threshold, core_threshold : float
     min_fraction : float
         Island removal threshold (see :func:`remove_small`); 0 disables it.
+    min_mean_prob : float
+        Instances whose mean tooth probability is below this are dropped (see
+        :func:`drop_unsure`); 0 disables it.
 
     Returns
     -------
@@ -176,9 +180,45 @@ def decode_probs(
             out[unseeded] = comp[unseeded].astype(np.int64) + int(ws.max())
             comp = _relabel_sequential(out.astype(np.int32))
     comp = comp.astype(np.int32)
+    if min_mean_prob > 0:
+        comp = drop_unsure(comp, tooth_prob, min_mean_prob)
     if min_fraction > 0:
         comp = remove_small(comp, min_fraction)
     return comp
+
+
+def drop_unsure(instances: np.ndarray, tooth_prob: np.ndarray, min_mean_prob: float) -> np.ndarray:
+    """Drop instances whose mean tooth probability is below ``min_mean_prob``.
+
+    A real tooth is a plateau of near-certain pixels (mean tooth probability 0.93 or
+    more on held-out scans at any resolution); the blobs the model leaves in the
+    squeezed gum at the arch ends of the map (paper 000, Eq. 2) just cross the 0.5
+    threshold (mean 0.6-0.75) and come back as a spurious third molar or as a strip
+    grown onto the last molar.
+
+    Parameters
+    ----------
+    instances : (H, W) int, 0 = background
+    tooth_prob : (H, W) float in [0, 1]
+    min_mean_prob : float
+
+    Returns
+    -------
+    (H, W) int32
+        Relabelled 1..k in order of first appearance.
+    """
+    inst = np.asarray(instances)
+    if inst.shape != tooth_prob.shape:
+        raise ValueError(f"instances {inst.shape} and tooth_prob {tooth_prob.shape} differ in shape")
+    if inst.max() <= 0:
+        return inst.astype(np.int32)
+    n = int(inst.max()) + 1
+    count = np.bincount(inst.ravel(), minlength=n)
+    total = np.bincount(inst.ravel(), weights=tooth_prob.ravel().astype(np.float64), minlength=n)
+    mean = np.divide(total, count, out=np.zeros(n), where=count > 0)
+    keep = mean >= min_mean_prob
+    keep[0] = False
+    return _relabel_sequential(np.where(keep[inst], inst, 0).astype(np.int32))
 
 
 def decode_logits(
@@ -187,6 +227,7 @@ def decode_logits(
     out_shape: tuple[int, int] | None = None,
     threshold: float = 0.5,
     min_fraction: float = 0.1,
+    min_mean_prob: float = 0.0,
 ) -> np.ndarray:
     """Instances from one image's logits.
 
@@ -200,7 +241,8 @@ def decode_logits(
         If given and different from ``(H, W)``, probabilities are bilinearly resized
         to it before thresholding (e.g. to the 256×1024 geometry image).
     threshold : float
-    min_fraction : float
+    min_fraction, min_mean_prob : float
+        See :func:`decode_probs`.
 
     Returns
     -------
@@ -226,4 +268,4 @@ def decode_logits(
         tooth = np.clip(ndimage.zoom(tooth, zoom, order=1, grid_mode=True, mode="nearest"), 0, 1)
         if core is not None:
             core = np.clip(ndimage.zoom(core, zoom, order=1, grid_mode=True, mode="nearest"), 0, 1)
-    return decode_probs(tooth, core, threshold=threshold, min_fraction=min_fraction)
+    return decode_probs(tooth, core, threshold=threshold, min_fraction=min_fraction, min_mean_prob=min_mean_prob)

@@ -65,6 +65,9 @@ class OnnxSegmenter:
         Average the logits of the image and of the image flipped along the arch (its
         width axis), flipped back: test-time augmentation with the flip the model was
         trained with. One batch of two, so about twice the model's time.
+    min_mean_prob : float
+        Tooth instances whose mean tooth probability is below this are dropped
+        (:func:`toothseg.auto.decode.drop_unsure`); 0 keeps every one.
 
     Raises
     ------
@@ -76,6 +79,7 @@ class OnnxSegmenter:
     threads: int = 2
     expected_sha256: str | None = None
     flip_tta: bool = False
+    min_mean_prob: float = 0.0
     sha256: str = field(init=False, default="")
     name: str = field(init=False, default="")
     input_shape: tuple[int, int] = field(init=False, default=(256, 1024))
@@ -164,7 +168,9 @@ class OnnxSegmenter:
         logits = self.logits(image)
         # decode_logits upsamples the probabilities to the image and splits teeth
         # (core-seeded watershed); islands are removed here, by area
-        inst = decode_logits(logits, outputs=self.outputs, out_shape=image.shape, min_fraction=0)
+        inst = decode_logits(
+            logits, outputs=self.outputs, out_shape=image.shape, min_fraction=0, min_mean_prob=self.min_mean_prob
+        )
         if pixel_area is None:
             return remove_small_islands(np.asarray(inst, np.int32))
         return remove_small_islands(

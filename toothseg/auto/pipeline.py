@@ -190,7 +190,11 @@ def load_model(
             "or set TOOTHSEG_MODEL_PATH"
         )
     return OnnxSegmenter(
-        path, threads=settings.onnx_threads, expected_sha256=settings.model_sha256, flip_tta=settings.flip_tta
+        path,
+        threads=settings.onnx_threads,
+        expected_sha256=settings.model_sha256,
+        flip_tta=settings.flip_tta,
+        min_mean_prob=settings.min_tooth_confidence,
     )
 
 
