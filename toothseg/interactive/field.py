@@ -219,7 +219,11 @@ def cluster_mesh(vertices: np.ndarray, faces: np.ndarray, size: float) -> tuple[
         raise ValueError(f"size must be positive, got {size}")
     v, f = check_mesh_arrays(vertices, faces)
     key = np.floor((v - v.min(axis=0)) / size).astype(np.int64)
-    _, cluster = np.unique(key, axis=0, return_inverse=True)
+    # one integer per voxel, in the lexicographic order of (kx, ky, kz): the same
+    # numbering as np.unique(key, axis=0), several times faster
+    dims = key.max(axis=0) + 1
+    flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    _, cluster = np.unique(flat, return_inverse=True)
     cluster = cluster.ravel()
     c = int(cluster.max()) + 1
     cnt = np.bincount(cluster, minlength=c).astype(np.float64)
@@ -228,5 +232,9 @@ def cluster_mesh(vertices: np.ndarray, faces: np.ndarray, size: float) -> tuple[
     ok = (cf[:, 0] != cf[:, 1]) & (cf[:, 1] != cf[:, 2]) & (cf[:, 0] != cf[:, 2])
     cf = cf[ok]
     # dedupe faces regardless of rotation, keeping the first winding
-    _, first = np.unique(np.sort(cf, axis=1), axis=0, return_index=True)
+    sc = np.sort(cf, axis=1)
+    if c < 2**20:  # one int64 key per face (first occurrence kept, as by rows)
+        _, first = np.unique((sc[:, 0] * c + sc[:, 1]) * c + sc[:, 2], return_index=True)
+    else:
+        _, first = np.unique(sc, axis=0, return_index=True)
     return cluster, cv, cf[np.sort(first)]

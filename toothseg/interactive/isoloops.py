@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 
-__all__ = ["LocalMesh", "local_mesh", "Loop", "candidate_loops", "order_loop", "LEVELS"]
+__all__ = ["LocalMesh", "local_mesh", "Loop", "candidate_loops", "order_loop", "LEVELS", "maximin_paths"]
 
 #: iso-levels sampled between the background (0) and the tooth (1)
 LEVELS = tuple(np.round(np.arange(0.1, 0.91, 0.1), 3))
@@ -128,6 +128,52 @@ class Loop:
     concavity: float = 0.0
 
 
+def maximin_paths(edges: np.ndarray, vals: np.ndarray, sources: np.ndarray) -> np.ndarray:
+    """(r,) for each vertex the best, over paths from any source, of the lowest ``vals`` on the path.
+
+    ``maximin >= t`` is the set of vertices joined to a source inside ``{vals >= t}``, for
+    every ``t`` at once: read off the maximum spanning tree of the edges weighted by
+    the lower value of their ends (one tree instead of one connected-components pass
+    per level).  -inf where no path exists.
+
+    Parameters
+    ----------
+    edges : (e, 2) int64
+        Undirected edges between local vertices ``0..r-1``.
+    vals : (r,) float64
+        Finite values.
+    sources : (s,) int64
+        Local vertex ids (at least one).
+    """
+    r = len(vals)
+    src = np.unique(np.asarray(sources, dtype=np.int64))
+    # a virtual root joined to every source, standing above every value
+    ea = np.concatenate([edges[:, 0], np.full(len(src), r)])
+    eb = np.concatenate([edges[:, 1], src])
+    v_ext = np.append(np.asarray(vals, dtype=np.float64), np.inf)
+    w = np.minimum(v_ext[ea], v_ext[eb])
+    # maximum spanning tree = minimum spanning tree of a strictly positive reversal
+    top = float(w.max()) if w.size else 0.0
+    g = sp.csr_matrix((1.0 + top - w, (ea, eb)), shape=(r + 1, r + 1))
+    order, pred = breadth_first_order(minimum_spanning_tree(g), r, directed=False, return_predecessors=True)
+    child = order[1:]
+    val = np.full(r + 1, -np.inf)
+    val[r] = np.inf
+    val[child] = np.minimum(v_ext[child], v_ext[pred[child]])
+    anc = np.arange(r + 1)
+    anc[child] = pred[child]
+    # pointer jumping: each step halves the distance to the root, keeping the minimum
+    for _ in range(int(np.ceil(np.log2(r + 2))) + 1):
+        val = np.minimum(val, val[anc])
+        nxt = anc[anc]
+        if (nxt == anc).all():
+            break
+        anc = nxt
+    out = np.full(r, -np.inf)
+    out[child] = val[child]
+    return out
+
+
 def _face_gradient_norm(v: np.ndarray, tri: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """(q,) |∇φ| of the linear interpolant on each face."""
     p0, p1, p2 = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
@@ -208,12 +254,14 @@ def candidate_loops(
     grad = _face_gradient_norm(v, lm.tri, phi)
     top = seeds[np.argmax(phi[seeds])]
     out: list[Loop] = []
+    # the component of the top in {phi >= t}, for every level at once
+    reach = maximin_paths(lm.edges, phi, np.array([top]))
+    outer_src = np.union1d(np.flatnonzero(lm.rim | ~lm.inside), outside)
+    filled: np.ndarray | None = None
     for t in levels:
-        mask = phi >= t
-        if not mask[top]:
+        if not phi[top] >= t:
             continue
-        lab = lm.components(mask)
-        member = lab == lab[top]
+        member = reach >= t
         if not member[seeds].mean() >= 0.8 or member[outside].any():
             continue
         if (member & ~lm.inside).any() or (member & lm.rim).any():
@@ -223,11 +271,12 @@ def candidate_loops(
         e_in = member[lm.edges[:, 0]] & member[lm.edges[:, 1]]
         f_in = member[lm.tri].all(axis=1)
         if int(member.sum()) - int(e_in.sum()) + int(f_in.sum()) != 1:
-            comp = lm.components(~member)
-            outer = np.unique(comp[(lm.rim | ~lm.inside) & ~member])
-            outer = np.union1d(outer, comp[outside])
-            hole = (~member) & ~np.isin(comp, outer)
-            member = member | hole
+            # the holes are what no path below t joins to the rim or the background:
+            # with minimax = -maximin(-reach) from those, the filled set is minimax >= t
+            if filled is None:
+                filled = -maximin_paths(lm.edges, -np.maximum(reach, -1.0), outer_src) if outer_src.size \
+                    else np.full(len(phi), np.inf)
+            member = member | (filled >= t)
         pa, pb, fidx, edges = _segments(v, lm.tri, phi, member, t)
         if fidx.size < 3:
             continue

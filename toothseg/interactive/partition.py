@@ -75,7 +75,10 @@ class PartitionParams:
         Move the chosen loop onto the nearby curvature crease with the automatic
         pipeline's max-flow min-cut (paper 000, Eq. 12–13) before the cut.
     snap_band_mm : float
-        How far (mm) that cut may move the loop, outward and inward.
+        How far (mm) that cut may move the loop outward (onto the gum).
+    snap_inward_mm : float, optional
+        How far (mm) it may move the loop inward, into the candidate (``snap_band_mm``
+        when None).
     checks : bool
         Check the candidates (:mod:`toothseg.interactive.checks`) and fall back to the
         next ones, or to a second solve with more background, when the best fails;
@@ -125,6 +128,7 @@ class PartitionParams:
     fs_depth: float = 0.5
     snap: bool = True
     snap_band_mm: float = 3.0
+    snap_inward_mm: float | None = 1.0
     checks: bool = True
     limits: dict[str, tuple[float, float]] | None = None
     max_grow: int = 2
@@ -202,7 +206,8 @@ def _suggest_fdi(ctx: PartitionContext, member: np.ndarray) -> int:
 
 
 def _snap_faces(
-    crease: np.ndarray, lm: Any, vloc: np.ndarray, member: np.ndarray, band_mm: float, graph: Any
+    crease: np.ndarray, lm: Any, vloc: np.ndarray, member: np.ndarray, band_mm: float, graph: Any,
+    inward_mm: float | None = None,
 ) -> np.ndarray:
     """(q,) int32 face labels (1 = tooth) after the automatic pipeline's dual-graph min-cut.
 
@@ -214,7 +219,8 @@ def _snap_faces(
     if flab.sum() == 0:
         return flab
     return np.asarray(refine_faces(
-        vloc, lm.tri, flab, crease, band_mm=band_mm, inward_mm=band_mm, on="faces", graph=graph
+        vloc, lm.tri, flab, crease, band_mm=band_mm, inward_mm=band_mm if inward_mm is None else inward_mm,
+        on="faces", graph=graph
     ))
 
 
@@ -273,7 +279,7 @@ def _vote(
     out = []
     for lp in distinct:
         if prm.snap:
-            snapped = _snap_faces(crease, lm, vloc, lp.member, prm.snap_band_mm, graph)
+            snapped = _snap_faces(crease, lm, vloc, lp.member, prm.snap_band_mm, graph, prm.snap_inward_mm)
             cut = snapped[graph.fa] != snapped[graph.fb]
             post = float((arc_len[cut] * arc_conc[cut]).sum() / max(arc_len[cut].sum(), 1e-12))
         else:
@@ -289,8 +295,9 @@ def _coarse_local_mesh(lm: Any, cluster: np.ndarray, vc: np.ndarray, fc: np.ndar
     from toothseg.interactive.isoloops import LocalMesh
 
     nc = len(vc)
-    e = np.concatenate([fc[:, [0, 1]], fc[:, [1, 2]], fc[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
+    e = np.sort(np.concatenate([fc[:, [0, 1]], fc[:, [1, 2]], fc[:, [2, 0]]]), axis=1)
+    key = np.unique(e[:, 0] * nc + e[:, 1])  # the rows of np.unique(e, axis=0), faster
+    e = np.stack([key // nc, key % nc], axis=1)
     rim = np.zeros(nc, bool)
     rim[cluster[lm.rim]] = True
     inside = np.linalg.norm(vc - centre, axis=1) <= radius
