@@ -6,7 +6,9 @@ truth, :func:`toothseg.eval.click_simulation.simulated_clicks`).  Per tooth:
 * accuracy: area-weighted fraction of correctly classified faces (tooth / not
   tooth) among the faces within 1.5 tooth radii of the true tooth's centroid;
 * IoU of the tooth's faces; DCD (mm) of that tooth's cut (binary labelling);
-* elapsed time of the click pair (p50 / p95).
+* elapsed time of the click pair (p50 / p95), wall clock (``ms``) and the thread's CPU
+  time (``cpu_ms``: what the click costs on a quiet core; the partition is single
+  threaded, so on a busy machine the wall clock mostly measures the wait for a core).
 
 With ``--third-click`` a simulated user looks at every tooth whose IoU is under 0.9
 and adds one click where the answer is most wrong: inside the tooth at the deepest
@@ -81,6 +83,7 @@ def score_scan(name, mesh, labels, face_labels, params, refine, model=None, thir
         if pts is None:
             continue
         tf = face_labels == tooth
+        c0 = time.thread_time()
         try:
             p = partition_tooth(ctx, pts, refine_lingual=refine, params=params)
         except ValueError as exc:
@@ -89,12 +92,15 @@ def score_scan(name, mesh, labels, face_labels, params, refine, model=None, thir
         pv = np.zeros(len(v), bool)
         pv[p.vertices] = True
         pf = pv[f].sum(axis=1) >= 2
+        cpu_ms = (time.thread_time() - c0) * 1e3
         first_iou = float(area[pf & tf].sum() / max(area[pf | tf].sum(), 1e-12))
         extra_click = None
         if third and first_iou < 0.9:
             kind, q = third_click(v, labels, pv, tooth)
             try:
+                c0 = time.thread_time()
                 p = partition_tooth(ctx, pts, refine_lingual=refine, params=params, **{kind: q})
+                cpu_ms = (time.thread_time() - c0) * 1e3
                 extra_click = kind
             except ValueError:
                 pass
@@ -114,7 +120,7 @@ def score_scan(name, mesh, labels, face_labels, params, refine, model=None, thir
         free = pv & (merged == 0)
         merged[free] = tooth
         rows.append({"scan": name, "tooth": tooth, "acc": acc, "iou": iou, "dcd": float(d),
-                     "ms": p.elapsed_ms, "fdi_ok": p.fdi == tooth, "confidence": p.confidence,
+                     "ms": p.elapsed_ms, "cpu_ms": cpu_ms, "fdi_ok": p.fdi == tooth, "confidence": p.confidence,
                      "failed_checks": p.checks_failed, "first_iou": first_iou, "third": extra_click})
     jaw_acc = area_accuracy(v, f, face_labels, merged, true_on="faces", pred_on="vertices")
     jaw_dcd = dcd(v, f, face_labels, merged, true_on="faces", pred_on="vertices")
@@ -124,6 +130,7 @@ def score_scan(name, mesh, labels, face_labels, params, refine, model=None, thir
 def summarise(rows, jaws):
     ok = [r for r in rows if "error" not in r]
     ms = np.array([r["ms"] for r in ok]) if ok else np.zeros(1)
+    cpu = np.array([r.get("cpu_ms", np.nan) for r in ok]) if ok else np.zeros(1)
     acc = np.array([r["acc"] for r in rows])
     return {
         "teeth": len(rows),
@@ -136,6 +143,8 @@ def summarise(rows, jaws):
         "dcd_median": float(np.median([r["dcd"] for r in ok])) if ok else float("nan"),
         "ms_p50": float(np.percentile(ms, 50)),
         "ms_p95": float(np.percentile(ms, 95)),
+        "cpu_ms_p50": float(np.percentile(cpu, 50)),
+        "cpu_ms_p95": float(np.percentile(cpu, 95)),
         "jaw_eq14": float(np.mean([j["eq14"] for j in jaws])) if jaws else 0.0,
         "jaw_dcd": float(np.mean([j["dcd"] for j in jaws])) if jaws else 0.0,
         "prep_ms": float(np.mean([j["prep_ms"] for j in jaws])) if jaws else 0.0,

@@ -10,6 +10,7 @@ fifth, for each fold; then on all scans (the shipped limits).
 
     .venv/bin/python benchmarks/fit_partition_checks.py collect /tmp/cands.json [--part 0 --of 2]
     .venv/bin/python benchmarks/fit_partition_checks.py fit /tmp/cands.json [more.json] [--keys extent,rim,area,depth]
+        [--slack]
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ GRID = {"extent": ([0, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9], [1.2, 1.3, 1.4, 1.5, 1.7
         "rim": ([0.0], [0.5, 0.8, 1.0, 1.3, 1.6, 2.0, 3.0, 999]),
         "area": ([0, 10, 12, 14, 15, 16, 17, 18, 19, 20], [28, 32, 36, 40, 999]),
         "depth": ([0, 3, 4, 5, 6, 7, 8], [10, 12, 14, 999]),
-        "ridge": ([0.0], [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 999])}
+        "ridge": ([0.0], [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 999]),
+        "slack": ([0.0, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3], [0.0])}
 
 
 def collect(out: Path, part: int, of: int) -> None:
@@ -73,21 +75,28 @@ def collect(out: Path, part: int, of: int) -> None:
 
 
 def _select(t, lim, keys):
-    """IoU of the candidate the shipped rule returns, and whether it passed."""
+    """IoU of the candidate the shipped rule returns, and whether it passed.
+
+    Of the passing candidates (first solve first), the largest (``area_mm2``) whose vote
+    is within ``lim["slack"]`` of the best vote (0: the best vote, issue 5's rule).
+    """
     if t is None:
         return 0.0, False
     fail = np.zeros(len(t["vote"]), int)
     for k in keys:
         lo, hi = lim[k]
         fail += ~((t[k] >= lo) & (t[k] <= hi))
+    slack = lim.get("slack", (0.0, 0.0))[0]
     for pool in (t["att"] == 1, np.ones(len(fail), bool)):
         ok = pool & (fail == 0)
         if ok.any():
-            return t["iou"][np.flatnonzero(ok)[np.argmax(t["vote"][ok])]], True
+            near = ok & (t["vote"] >= t["vote"][ok].max() - slack)
+            idx = np.flatnonzero(near)
+            return t["iou"][idx[np.argmax(t["area_mm2"][idx])]], True
     return t["iou"][np.argmax(-fail * 1000 + t["vote"])], False
 
 
-def fit(paths: list[Path], keys: tuple[str, ...]) -> None:
+def fit(paths: list[Path], keys: tuple[str, ...], slack: bool = False) -> None:
     from toothseg.training.cv import patient_folds
 
     rows = [r for p in paths for r in json.loads(p.read_text())]
@@ -96,9 +105,11 @@ def fit(paths: list[Path], keys: tuple[str, ...]) -> None:
         cs = r.get("cands") or []
         T.append(None if not cs else {
             "att": np.array([c["att"] for c in cs]), "vote": np.array([c["vote"] for c in cs]),
-            "iou": np.array([c["iou"] for c in cs]), **{k: np.array([c[k] for c in cs]) for k in GRID}})
+            "iou": np.array([c["iou"] for c in cs]), "area_mm2": np.array([c["area_mm2"] for c in cs]),
+            **{k: np.array([c[k] for c in cs]) for k in GRID if k != "slack"}})
     fold = patient_folds([r["scan"].split("_")[0] for r in rows], 5, 0)
     base = {k: (0.0, 999.0) for k in GRID}
+    base["slack"] = (0.0, 0.0)
 
     def evaluate(lim, idx):
         res = [_select(T[i], lim, keys) for i in idx]
@@ -112,7 +123,7 @@ def fit(paths: list[Path], keys: tuple[str, ...]) -> None:
         lim, best = dict(base), objective(base, idx)
         for _ in range(3):
             changed = False
-            for k in keys:
+            for k in (*keys, "slack") if slack else keys:
                 for lo in GRID[k][0]:
                     for hi in GRID[k][1]:
                         trial = dict(lim)
@@ -147,8 +158,8 @@ def fit(paths: list[Path], keys: tuple[str, ...]) -> None:
     lim = descend(allidx)
     line("fit on all (shipped), in sample", *evaluate(lim, allidx))
     for k, f in enumerate(fitted):
-        print(f"fold {k} limits:", {kk: f[kk] for kk in keys})
-    print("all:", {kk: lim[kk] for kk in keys})
+        print(f"fold {k} limits:", {kk: f[kk] for kk in (*keys, "slack")})
+    print("all:", {kk: lim[kk] for kk in (*keys, "slack")})
 
 
 def main() -> None:
@@ -158,11 +169,13 @@ def main() -> None:
     ap.add_argument("--part", type=int, default=0)
     ap.add_argument("--of", type=int, default=1)
     ap.add_argument("--keys", default="extent,rim,area,depth")
+    ap.add_argument("--slack", action="store_true",
+                    help="also fit the vote slack (the largest passing candidate within it of the best vote)")
     a = ap.parse_args()
     if a.step == "collect":
         collect(a.paths[0], a.part, a.of)
     else:
-        fit(a.paths, tuple(a.keys.split(",")))
+        fit(a.paths, tuple(a.keys.split(",")), a.slack)
 
 
 if __name__ == "__main__":

@@ -78,13 +78,18 @@ class PartitionParams:
         How far (mm) that cut may move the loop outward (onto the gum).
     snap_inward_mm : float, optional
         How far (mm) it may move the loop inward, into the candidate (``snap_band_mm``
-        when None).
+        when None).  1 mm: with 3 mm the cut found the crease of a lower incisor's
+        lingual fossa and cut that face off (benchmarks/results/partition_misses.md).
     checks : bool
         Check the candidates (:mod:`toothseg.interactive.checks`) and fall back to the
         next ones, or to a second solve with more background, when the best fails;
         off, the best voted candidate is returned as is.
     limits : dict, optional
         ``{check: (low, high)}`` overriding :data:`toothseg.interactive.checks.LIMITS`.
+    vote_slack : float
+        Of the candidates that pass the checks, the largest (area) whose vote is within
+        this of the best vote is returned (0: the best voted one).  Fitted by patient
+        fold with ``benchmarks/fit_partition_checks.py --slack``.
     more_features : bool
         The second solve also holds the crown's sides between the clicks at 1.
     max_grow, grow_band_mm : int, float
@@ -131,6 +136,7 @@ class PartitionParams:
     snap_inward_mm: float | None = 1.0
     checks: bool = True
     limits: dict[str, tuple[float, float]] | None = None
+    vote_slack: float = 0.0
     max_grow: int = 2
     more_features: bool = True
     grow_band_mm: float = 6.0
@@ -570,7 +576,9 @@ def partition_tooth(
     if prm.checks:
         passing = [j for j in judged if not j[5]]
         if passing:
-            best_j = max(passing, key=lambda j: j[2])
+            # the largest passing candidate whose vote is within vote_slack of the best
+            top_vote = max(j[2] for j in passing)
+            best_j = max((j for j in passing if j[2] >= top_vote - prm.vote_slack), key=lambda j: j[4].area_mm2)
         else:  # the one that fails fewest checks, then the best vote
             best_j = max(judged, key=lambda j: (-len(j[5]), j[2]))
     else:
