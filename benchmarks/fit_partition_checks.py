@@ -11,6 +11,7 @@ fifth, for each fold; then on all scans (the shipped limits).
     .venv/bin/python benchmarks/fit_partition_checks.py collect /tmp/cands.json [--part 0 --of 2]
     .venv/bin/python benchmarks/fit_partition_checks.py fit /tmp/cands.json [more.json] [--keys extent,rim,area,depth]
         [--slack]
+    .venv/bin/python benchmarks/fit_partition_checks.py rank /tmp/cands.json [more.json] [--threshold 0.9]
 """
 
 from __future__ import annotations
@@ -162,18 +163,83 @@ def fit(paths: list[Path], keys: tuple[str, ...], slack: bool = False) -> None:
     print("all:", {kk: lim[kk] for kk in (*keys, "slack")})
 
 
+def rank(paths: list[Path], threshold: float) -> None:
+    """Fit :data:`toothseg.interactive.checks.RANK_WEIGHTS` by patient fold and on all scans.
+
+    The true IoU of every candidate is fitted by least squares on
+    :func:`~toothseg.interactive.checks.rank_features`; a tooth's answer is its first
+    solve's best predicted candidate when that predicts ``threshold`` or more, else the
+    best predicted of all its candidates (what ``partition_tooth`` does with
+    ``rank_second=threshold``).
+    """
+    from toothseg.interactive.checks import rank_features
+    from toothseg.training.cv import patient_folds
+
+    rows = [r for p in paths for r in json.loads(p.read_text())]
+    X, Y, A = [], [], []
+    for r in rows:
+        cs = r.get("cands") or []
+        if not cs:
+            X.append(None), Y.append(None), A.append(None)
+            continue
+        spans = [c["area_mm2"] / c["area"] for c in cs if c["area"] > 0]
+        span = float(np.median(spans)) if spans else 0.0
+        g = {k: np.array([c[k] for c in cs]) for k in ("vote", "level", "att", "extent", "rim", "area", "depth", "ridge")}
+        X.append(rank_features(g["vote"], g["level"], g["att"], g["extent"], g["rim"], g["area"], g["depth"],
+                               g["ridge"], np.full(len(cs), span)))
+        Y.append(np.array([c["iou"] for c in cs]))
+        A.append(g["att"])
+    fold = patient_folds([r["scan"].split("_")[0] for r in rows], 5, 0)
+
+    def fitw(idx):
+        xs = np.concatenate([X[i] for i in idx if X[i] is not None])
+        ys = np.concatenate([Y[i] for i in idx if X[i] is not None])
+        return np.linalg.solve(xs.T @ xs + 1e-3 * np.eye(xs.shape[1]), xs.T @ ys)
+
+    def answer(i, w):
+        if X[i] is None:
+            return 0.0, False
+        p = X[i] @ w
+        a1 = A[i] == 1
+        if a1.any() and p[a1].max() >= threshold:
+            return float(Y[i][np.flatnonzero(a1)[np.argmax(p[a1])]]), False
+        return float(Y[i][np.argmax(p)]), True
+
+    allidx = np.arange(len(rows))
+    held, second = np.zeros(len(rows)), np.zeros(len(rows), bool)
+    print("| set | teeth | gross (IoU < 0.8) | mean IoU | second solve |")
+    print("|---|---|---|---|---|")
+    for k in range(5):
+        w = fitw(allidx[fold != k])
+        for i in allidx[fold == k]:
+            held[i], second[i] = answer(i, w)
+        m = fold == k
+        print(f"| fold {k} held out | {m.sum()} | {(held[m] < 0.8).sum()} ({100 * (held[m] < 0.8).mean():.2f} %) "
+              f"| {held[m].mean():.4f} | {100 * second[m].mean():.1f} % |")
+    print(f"| all folds held out | {len(rows)} | {(held < 0.8).sum()} ({100 * (held < 0.8).mean():.2f} %) "
+          f"| {held.mean():.4f} | {100 * second.mean():.1f} % |")
+    w = fitw(allidx)
+    ins = np.array([answer(i, w)[0] for i in allidx])
+    print(f"| fit on all (shipped), in sample | {len(rows)} | {(ins < 0.8).sum()} ({100 * (ins < 0.8).mean():.2f} %) "
+          f"| {ins.mean():.4f} | |")
+    print("RANK_WEIGHTS =", np.round(w, 4).tolist())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("step", choices=["collect", "fit"])
+    ap.add_argument("step", choices=["collect", "fit", "rank"])
     ap.add_argument("paths", nargs="+", type=Path)
     ap.add_argument("--part", type=int, default=0)
     ap.add_argument("--of", type=int, default=1)
     ap.add_argument("--keys", default="extent,rim,area,depth")
+    ap.add_argument("--threshold", type=float, default=0.9, help="rank: the first solve's best must predict this")
     ap.add_argument("--slack", action="store_true",
                     help="also fit the vote slack (the largest passing candidate within it of the best vote)")
     a = ap.parse_args()
     if a.step == "collect":
         collect(a.paths[0], a.part, a.of)
+    elif a.step == "rank":
+        rank(a.paths, a.threshold)
     else:
         fit(a.paths, tuple(a.keys.split(",")), a.slack)
 

@@ -31,7 +31,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CandidateFeatures", "candidate_features", "check_candidate", "confidence_of", "LIMITS"]
+__all__ = [
+    "CandidateFeatures",
+    "candidate_features",
+    "check_candidate",
+    "confidence_of",
+    "rank_features",
+    "predicted_iou",
+    "LIMITS",
+    "RANK_WEIGHTS",
+]
 
 #: (low, high) limits of each check; a candidate outside fails it
 LIMITS: dict[str, tuple[float, float]] = {
@@ -42,6 +51,51 @@ LIMITS: dict[str, tuple[float, float]] = {
     "ridge": (0.0, 0.3),
     "auto": (0.6, 1.0),
 }
+
+
+#: weights of :func:`rank_features` for :func:`predicted_iou`: a least-squares fit of the
+#: candidates' true IoU on the 120 3D-IOSSeg scans (every candidate of every tooth,
+#: simulated clicks; ``benchmarks/fit_partition_checks.py rank``, which also reports
+#: the same fit held out by patient fold)
+RANK_WEIGHTS = np.array([0.4015, 0.08, -0.0338, -0.2751, -0.0389, 0.4432, 0.0766, -1.8503, -0.0007, -0.0028,
+                         0.4265, -0.3631, -0.0842])
+
+
+def rank_features(vote: np.ndarray, level: np.ndarray, attempt: np.ndarray, extent: np.ndarray, rim: np.ndarray,
+                  area: np.ndarray, depth: np.ndarray, ridge: np.ndarray, span: np.ndarray) -> np.ndarray:
+    """(c, 13) float64 the ranking features of ``c`` candidates (all arguments (c,) arrays).
+
+    Parameters
+    ----------
+    vote : (c,) float64
+        The concavity vote (before and after the snap).
+    level : (c,) float64
+        The iso-level.
+    attempt : (c,) int
+        1: first solve, 2: second solve, 3: the wider snap.
+    extent, rim, area, depth, ridge : (c,) float64
+        :class:`CandidateFeatures` (non-finite values are clipped like large ones).
+    span : (c,) float64
+        The click distance (mm).
+    """
+    a = np.minimum(np.asarray(area, np.float64), 40.0) / 20.0
+    d = np.minimum(np.asarray(depth, np.float64), 15.0) / 10.0
+    s = np.asarray(span, np.float64) / 10.0
+    att = np.asarray(attempt)
+    cols = [np.ones(len(att)), np.asarray(vote, np.float64), np.asarray(level, np.float64),
+            np.abs(np.asarray(extent, np.float64) - 1.0), np.minimum(np.asarray(rim, np.float64), 5.0), a, d,
+            np.minimum(np.asarray(ridge, np.float64), 1.0), (att == 2) * 1.0, (att == 3) * 1.0, s, a * s, d * s]
+    return np.stack(cols, axis=1)
+
+
+def predicted_iou(feat: CandidateFeatures, vote: float, level: float, attempt: int, span: float,
+                  weights: np.ndarray | None = None) -> float:
+    """The IoU with the true tooth that :data:`RANK_WEIGHTS` predict for one candidate."""
+    w = RANK_WEIGHTS if weights is None else np.asarray(weights, np.float64)
+    x = rank_features(np.array([vote]), np.array([level]), np.array([attempt]), np.array([feat.extent]),
+                      np.array([feat.rim]), np.array([feat.area]), np.array([feat.depth]), np.array([feat.ridge]),
+                      np.array([span]))
+    return float((x @ w)[0])
 
 
 @dataclass

@@ -86,6 +86,13 @@ class PartitionParams:
         off, the best voted candidate is returned as is.
     limits : dict, optional
         ``{check: (low, high)}`` overriding :data:`toothseg.interactive.checks.LIMITS`.
+    rank, rank_second : bool, float
+        Return the candidate of highest :func:`~toothseg.interactive.checks.predicted_iou`
+        (a linear fit of the true IoU on the candidates' measurements, held out by patient
+        fold in benchmarks/results/partition_misses.md) among those that keep the third
+        click on its side and agree with the automatic tooth; solve again with more
+        constraints when the first solve's best predicts under ``rank_second``.  Off, the
+        limits decide (the best voted candidate that passes them).
     vote_slack : float
         Of the candidates that pass the checks, the largest (area) whose vote is within
         this of the best vote is returned (0: the best voted one).  Fitted by patient
@@ -137,6 +144,8 @@ class PartitionParams:
     checks: bool = True
     limits: dict[str, tuple[float, float]] | None = None
     vote_slack: float = 0.0
+    rank: bool = True
+    rank_second: float = 0.9
     max_grow: int = 2
     more_features: bool = True
     grow_band_mm: float = 6.0
@@ -198,6 +207,10 @@ class Partition:
             "confidence": round(float(self.confidence), 3),
             "checks_failed": list(self.checks_failed),
         }
+
+
+#: checks a returned candidate must pass when any candidate does (the ranking decides the rest)
+_HARD_CHECKS = {"inside", "outside", "auto"}
 
 
 def _suggest_fdi(ctx: PartitionContext, member: np.ndarray) -> int:
@@ -422,7 +435,12 @@ def partition_tooth(
         The field has no iso-loop that closes around the tooth.
     """
     from toothseg.errors import ClickError
-    from toothseg.interactive.checks import candidate_features, check_candidate, confidence_of
+    from toothseg.interactive.checks import (
+        candidate_features,
+        check_candidate,
+        confidence_of,
+        predicted_iou,
+    )
 
     prm = params or PartitionParams()
     t0 = time.perf_counter()
@@ -536,7 +554,22 @@ def partition_tooth(
     if loops:
         judge(loops, 1)
     attempts = 1
-    if prm.checks and not any(not j[5] for j in judged):
+    span = 2.0 * frame.r
+
+    def score(j: tuple[Any, ...]) -> float:
+        return predicted_iou(j[4], j[2], j[0].level, j[6], span)
+
+    def rank_best(pool: list[Any]) -> Any:
+        # the third click and the automatic tooth are hard constraints; the rest is ranked
+        ok = [j for j in pool if not set(j[5]) & _HARD_CHECKS]
+        return max(ok or pool, key=score)
+
+    if prm.rank:
+        first = rank_best(judged) if judged else None
+        need_more = first is None or bool(set(first[5]) & _HARD_CHECKS) or score(first) < prm.rank_second
+    else:
+        need_more = not any(not j[5] for j in judged)
+    if prm.checks and need_more:
         # nothing passes: more background (the neighbours' crowns down to the gum, the
         # gum under the clicks) and solve again
         more = np.setdiff1d(_more_background(ctx, frame, fs, region, lm, solve_c, lim), np.union1d(fs, zero))
@@ -573,7 +606,9 @@ def partition_tooth(
     if not judged:
         raise no_loop
     t = lap("checks", t)
-    if prm.checks:
+    if prm.checks and prm.rank:
+        best_j = rank_best(judged)
+    elif prm.checks:
         passing = [j for j in judged if not j[5]]
         if passing:
             # the largest passing candidate whose vote is within vote_slack of the best
