@@ -11,6 +11,8 @@ from tests.meshes import grid_faces
 from toothseg.eval.click_simulation import simulated_clicks
 from toothseg.eval.synthetic import make_jaw
 from toothseg.geometry.topology import dual_graph, edge_topology
+from toothseg.interactive.checks import predicted_iou, rank_features
+from toothseg.interactive.constraints import click_frame
 from toothseg.interactive.field import cluster_mesh
 from toothseg.interactive.isoloops import local_mesh, maximin_paths
 from toothseg.interactive.partition import (
@@ -106,14 +108,43 @@ def test_vote_slack_returns_the_largest_passing_candidate_near_the_best_vote() -
     jaw = make_jaw("lower", n_faces=20000, seed=5)
     ctx = prepare_partition(jaw.mesh, jaw="lower")
     pts = simulated_clicks(jaw.mesh.vertices, jaw.mesh.faces, jaw.labels, 45)
-    wide = partition_tooth(ctx, pts, params=dataclasses.replace(PartitionParams(), vote_slack=100.0))
+    wide = partition_tooth(ctx, pts, params=dataclasses.replace(PartitionParams(), rank=False, vote_slack=100.0))
     cands = wide.work_field["candidates"]
     passing = [c for c in cands if not c[4]]
     assert passing
     got = wide.work_member[wide.work_field["ids"]]
     area = max(c[3].area_mm2 for c in passing)
     assert any(np.array_equal(got, c[2]) and c[3].area_mm2 == area for c in passing)
-    best = partition_tooth(ctx, pts, params=dataclasses.replace(PartitionParams(), vote_slack=0.0))
+    best = partition_tooth(ctx, pts, params=dataclasses.replace(PartitionParams(), rank=False, vote_slack=0.0))
     got = best.work_member[best.work_field["ids"]]
     top = max(c[1] for c in passing)
     assert any(np.array_equal(got, c[2]) and c[1] == top for c in passing)
+
+
+def test_rank_features_are_the_documented_columns() -> None:
+    x = rank_features(np.array([1.2, 0.5]), np.array([0.3, 0.9]), np.array([1, 3]), np.array([1.1, 0.4]),
+                      np.array([0.2, np.inf]), np.array([16.0, 80.0]), np.array([7.0, 30.0]), np.array([0.05, np.inf]),
+                      np.array([6.0, 6.0]))
+    np.testing.assert_allclose(x[0], [1, 1.2, 0.3, 0.1, 0.2, 0.8, 0.7, 0.05, 0, 0, 0.6, 0.48, 0.42])
+    # clipped: rim at 5 mm, area at 40 / 20, depth at 15 / 10, ridge at 1; the wider snap
+    np.testing.assert_allclose(x[1], [1, 0.5, 0.9, 0.6, 5.0, 2.0, 1.5, 1.0, 0, 1, 0.6, 1.2, 0.9])
+
+
+def test_rank_returns_the_best_predicted_candidate_and_predicts_a_whole_tooth_above_its_top() -> None:
+    jaw = make_jaw("lower", n_faces=20000, seed=5)
+    ctx = prepare_partition(jaw.mesh, jaw="lower")
+    pts = simulated_clicks(jaw.mesh.vertices, jaw.mesh.faces, jaw.labels, 36)
+    part = partition_tooth(ctx, pts)
+    span = 2.0 * click_frame(ctx, pts).r
+    cands = part.work_field["candidates"]
+    score = [predicted_iou(c[3], c[1], c[0], c[5], span) for c in cands]
+    got = part.work_member[part.work_field["ids"]]
+    assert any(np.array_equal(got, c[2]) and s == max(score) for c, s in zip(cands, score, strict=True))
+    tv = jaw.labels == 36
+    pv = np.zeros(len(tv), bool)
+    pv[part.vertices] = True
+    assert (pv & tv).sum() / (pv | tv).sum() > 0.8
+    # the whole crown scores above its cusp tips alone
+    whole = max(cands, key=lambda c: c[3].area_mm2)[3]
+    tips = dataclasses.replace(whole, extent=0.3, rim=3.0, area=1.0, depth=1.0)
+    assert predicted_iou(whole, 1.0, 0.3, 1, span) > predicted_iou(tips, 1.0, 0.3, 1, span) + 0.2
