@@ -58,6 +58,20 @@ def third_click(v, labels_true, pred, tooth):
     return kind, v[ids[int(np.argmax(d))]]
 
 
+def _tooth_scores(v, f, labels, tf, pf, area, cent, tooth):
+    """``{"acc", "iou", "dcd"}`` of one tooth's answer ``pf`` (faces) against the truth ``tf``."""
+    from toothseg.eval.metrics import dcd
+
+    tv = labels == tooth
+    c = v[tv].mean(axis=0)
+    rad = float(np.linalg.norm(v[tv] - c, axis=1).max())
+    loc = np.linalg.norm(cent - c, axis=1) < 1.5 * rad
+    acc = 1.0 - float(area[loc & (pf != tf)].sum() / area[loc].sum())
+    iou = float(area[pf & tf].sum() / max(area[pf | tf].sum(), 1e-12))
+    d = dcd(v, f, tf.astype(int), pf.astype(int), true_on="faces", pred_on="faces")
+    return {"acc": acc, "iou": iou, "dcd": float(d)}
+
+
 def score_scan(name, mesh, labels, face_labels, params, refine, model=None, third=False):
     from toothseg.eval.click_simulation import simulated_clicks
     from toothseg.eval.metrics import area_accuracy, dcd
@@ -95,6 +109,10 @@ def score_scan(name, mesh, labels, face_labels, params, refine, model=None, thir
         cpu_ms = (time.thread_time() - c0) * 1e3
         first_iou = float(area[pf & tf].sum() / max(area[pf | tf].sum(), 1e-12))
         extra_click = None
+        two = None
+        if third and pf.any():  # the two-click answer, scored as well (one run gives both tables)
+            two = {**_tooth_scores(v, f, labels, tf, pf, area, cent, tooth), "ms": p.elapsed_ms, "cpu_ms": cpu_ms,
+                   "confidence": p.confidence, "failed_checks": p.checks_failed}
         if third and first_iou < 0.9:
             kind, q = third_click(v, labels, pv, tooth)
             try:
@@ -110,18 +128,12 @@ def score_scan(name, mesh, labels, face_labels, params, refine, model=None, thir
         if not pf.any():
             rows.append({"scan": name, "tooth": tooth, "error": "empty tooth", "acc": 0.0, "iou": 0.0})
             continue
-        tv = labels == tooth
-        c = v[tv].mean(axis=0)
-        rad = float(np.linalg.norm(v[tv] - c, axis=1).max())
-        loc = np.linalg.norm(cent - c, axis=1) < 1.5 * rad
-        acc = 1.0 - float(area[loc & (pf != tf)].sum() / area[loc].sum())
-        iou = float(area[pf & tf].sum() / max(area[pf | tf].sum(), 1e-12))
-        d = dcd(v, f, tf.astype(int), pf.astype(int), true_on="faces", pred_on="faces")
         free = pv & (merged == 0)
         merged[free] = tooth
-        rows.append({"scan": name, "tooth": tooth, "acc": acc, "iou": iou, "dcd": float(d),
+        rows.append({"scan": name, "tooth": tooth, **_tooth_scores(v, f, labels, tf, pf, area, cent, tooth),
                      "ms": p.elapsed_ms, "cpu_ms": cpu_ms, "fdi_ok": p.fdi == tooth, "confidence": p.confidence,
-                     "failed_checks": p.checks_failed, "first_iou": first_iou, "third": extra_click})
+                     "failed_checks": p.checks_failed, "first_iou": first_iou, "third": extra_click,
+                     **({"two": two} if two is not None else {})})
     jaw_acc = area_accuracy(v, f, face_labels, merged, true_on="faces", pred_on="vertices")
     jaw_dcd = dcd(v, f, face_labels, merged, true_on="faces", pred_on="vertices")
     return rows, {"scan": name, "eq14": jaw_acc, "dcd": float(jaw_dcd), "prep_ms": prep_ms}
@@ -211,6 +223,11 @@ def main() -> None:
             rows += r
             jaws.append(j)
             print(nm, f"eq14 {j['eq14']:.4f} dcd {j['dcd']:.3f}", flush=True)
+            if a.json:  # as it goes, so that a stopped run leaves its rows
+                a.json.write_text(json.dumps({"real": rows, "jaws": jaws}))
+        if a.third_click:  # the same teeth with two clicks only (jaw figures: with the third click)
+            two = [{**r, **r["two"], "third": None} if "two" in r else r for r in rows]
+            out["real_two_clicks"] = (summarise(two, jaws), names, two)
         out["real"] = (summarise(rows, jaws), names, rows)
     srows, sjaws = [], []
     for k in range(a.synthetic):

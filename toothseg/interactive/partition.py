@@ -79,7 +79,7 @@ class PartitionParams:
     snap_inward_mm : float, optional
         How far (mm) it may move the loop inward, into the candidate (``snap_band_mm``
         when None).  1 mm: with 3 mm the cut found the crease of a lower incisor's
-        lingual fossa and cut that face off (benchmarks/results/partition_misses.md).
+        lingual fossa and cut that face off (benchmarks/results/partition.md, "Why the misses").
     checks : bool
         Check the candidates (:mod:`toothseg.interactive.checks`) and fall back to the
         next ones, or to a second solve with more background, when the best fails;
@@ -89,7 +89,7 @@ class PartitionParams:
     rank, rank_second : bool, float
         Return the candidate of highest :func:`~toothseg.interactive.checks.predicted_iou`
         (a linear fit of the true IoU on the candidates' measurements, held out by patient
-        fold in benchmarks/results/partition_misses.md) among those that keep the third
+        fold in benchmarks/results/partition.md) among those that keep the third
         click on its side and agree with the automatic tooth; solve again with more
         constraints when the first solve's best predicts under ``rank_second``.  Off, the
         limits decide (the best voted candidate that passes them).
