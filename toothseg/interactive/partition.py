@@ -12,10 +12,10 @@ two neighbours, the scan border and the rim of the local region); solve the
 damped harmonic field on that region (on ~0.8 mm voxel clusters for finer scans);
 extract the closed iso-loops of nine levels; snap each distinct candidate onto the
 curvature crease with the automatic pipeline's dual-graph min-cut; vote by the
-concavity along the loop before and after the snap; check the winner
-(:mod:`toothseg.interactive.checks`) and fall back to the next candidates, a wider
-snap and a second solve with more constraints when it fails, flagging the answer's
-``confidence``.  An optional third click (``inside`` / ``outside``) adds a constraint
+concavity along the loop before and after the snap; measure every candidate
+(:mod:`toothseg.interactive.checks`) and return the one of highest predicted IoU,
+after a wider snap and a second solve with more constraints when the first solve's
+best predicts under 0.9, flagging the answer's ``confidence`` by the checks' limits.  An optional third click (``inside`` / ``outside``) adds a constraint
 and must end up on its side.  Optionally the lingual part
 is replaced by a planar NURBS and the tooth is cut off with the implicit
 signed-distance field (that boundary need not run along mesh edges).  Where this
@@ -402,11 +402,15 @@ def partition_tooth(
 
     Every candidate loop is checked (:mod:`toothseg.interactive.checks`: extent along
     the clicks, the clicks on its rim, area and depth for the click distance, convex
-    ridges crossed, agreement with the automatic tooth when there is one); the best
-    voted candidate that passes is returned.  When none passes, the field is solved
-    again with more background points (the neighbours' crowns down to the gum and the
-    gum below the clicks) and those candidates are checked too; failing that, the
-    candidate that fails least is returned with a low :attr:`Partition.confidence`.
+    ridges crossed, agreement with the automatic tooth when there is one) and the one
+    of highest :func:`~toothseg.interactive.checks.predicted_iou` that keeps a third
+    click on its side (and agrees with the automatic tooth) is returned.  When the first
+    solve's best predicts under ``params.rank_second``, the best candidates are also
+    snapped wider and the field is solved again with more background points (the
+    neighbours' crowns down to the gum and the gum below the clicks), and all are
+    ranked together.  A tooth that fails the checks' limits is returned with a
+    :attr:`Partition.confidence` of at most 0.5 (``params.rank = False``: the best
+    voted candidate that passes the limits, as before).
 
     Parameters
     ----------
