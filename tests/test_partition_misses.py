@@ -148,3 +148,19 @@ def test_rank_returns_the_best_predicted_candidate_and_predicts_a_whole_tooth_ab
     whole = max(cands, key=lambda c: c[3].area_mm2)[3]
     tips = dataclasses.replace(whole, extent=0.3, rim=3.0, area=1.0, depth=1.0)
     assert predicted_iou(whole, 1.0, 0.3, 1, span) > predicted_iou(tips, 1.0, 0.3, 1, span) + 0.2
+
+
+def test_fine_scans_are_not_ranked() -> None:
+    """The ranking weights were fitted on 0.8 mm edges: where the field runs on voxel
+    clusters (a finer scan) the limits decide, exactly as with ``rank=False``."""
+    jaw = make_jaw("lower", n_faces=120000, seed=5)
+    ctx = prepare_partition(jaw.mesh, jaw="lower")
+    assert ctx.median_edge < 0.6 * PartitionParams().coarse_mm
+    pts = simulated_clicks(jaw.mesh.vertices, jaw.mesh.faces, jaw.labels, 44)
+    a = partition_tooth(ctx, pts)
+    b = partition_tooth(ctx, pts, params=dataclasses.replace(PartitionParams(), rank=False))
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    tv = jaw.labels == 44
+    pv = np.zeros(len(tv), bool)
+    pv[a.vertices] = True
+    assert (pv & tv).sum() / (pv | tv).sum() > 0.8

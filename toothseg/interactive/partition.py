@@ -92,7 +92,9 @@ class PartitionParams:
         fold in benchmarks/results/partition.md) among those that keep the third
         click on its side and agree with the automatic tooth; solve again with more
         constraints when the first solve's best predicts under ``rank_second``.  Off, the
-        limits decide (the best voted candidate that passes them).
+        limits decide (the best voted candidate that passes them), as they do on scans
+        fine enough for the field to be solved on voxel clusters (``coarse_mm``): the
+        weights were fitted on 0.8 mm edges.
     vote_slack : float
         Of the candidates that pass the checks, the largest (area) whose vote is within
         this of the best vote is returned (0: the best voted one).  Fitted by patient
@@ -568,7 +570,12 @@ def partition_tooth(
         ok = [j for j in pool if not set(j[5]) & _HARD_CHECKS]
         return max(ok or pool, key=score)
 
-    if prm.rank:
+    # the ranking weights were fitted on 16k-face scans (0.8 mm edges); on finer scans (the
+    # field on voxel clusters) the curvature terms (vote, ridge) lie outside what they
+    # were fitted on (a 256k scan with 10 um noise: mean IoU 0.88 against 0.95 at 16k), so
+    # there the limits decide as before
+    ranked = prm.rank and not coarse
+    if ranked:
         first = rank_best(judged) if judged else None
         need_more = first is None or bool(set(first[5]) & _HARD_CHECKS) or score(first) < prm.rank_second
     else:
@@ -610,7 +617,7 @@ def partition_tooth(
     if not judged:
         raise no_loop
     t = lap("checks", t)
-    if prm.checks and prm.rank:
+    if prm.checks and ranked:
         best_j = rank_best(judged)
     elif prm.checks:
         passing = [j for j in judged if not j[5]]
