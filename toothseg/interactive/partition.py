@@ -80,6 +80,7 @@ class PartitionParams:
         How far (mm) it may move the loop inward, into the candidate (``snap_band_mm``
         when None).  1 mm: with 3 mm the cut found the crease of a lower incisor's
         lingual fossa and cut that face off (benchmarks/results/partition.md, "Why the misses").
+        Where the field runs on voxel clusters (finer scans) the full band is used.
     checks : bool
         Check the candidates (:mod:`toothseg.interactive.checks`) and fall back to the
         next ones, or to a second solve with more background, when the best fails;
@@ -521,6 +522,11 @@ def partition_tooth(
         f"(radius {radius:.1f} mm): check that the clicks sit in the two gaps either side of one tooth"
     )
     coarse = bool(prm.coarse_mm and ctx.median_edge < 0.6 * prm.coarse_mm)
+    if coarse:
+        # the 1 mm inward reach was chosen on 0.8 mm edges; a loop carried from the voxel
+        # clusters to a finer mesh needs the full band to reach its crease (measured: 256k,
+        # 10 um noise, 035_U mean IoU 0.930 against 0.946 at 16k)
+        prm = dataclasses.replace(prm, snap_inward_mm=None)
     if coarse:
         cluster, vc, fc = cluster_mesh(vloc, lm.tri, prm.coarse_mm)
         Lc, _ = damped_laplacian(vc, fc, f_s=prm.f_s, f_l=prm.f_l, lam=prm.lam)
