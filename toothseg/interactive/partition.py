@@ -12,10 +12,10 @@ two neighbours, the scan border and the rim of the local region); solve the
 damped harmonic field on that region (on ~0.8 mm voxel clusters for finer scans);
 extract the closed iso-loops of nine levels; snap each distinct candidate onto the
 curvature crease with the automatic pipeline's dual-graph min-cut; vote by the
-concavity along the loop before and after the snap; check the winner
-(:mod:`toothseg.interactive.checks`) and fall back to the next candidates, a wider
-snap and a second solve with more constraints when it fails, flagging the answer's
-``confidence``.  An optional third click (``inside`` / ``outside``) adds a constraint
+concavity along the loop before and after the snap; measure every candidate
+(:mod:`toothseg.interactive.checks`) and return the one of highest predicted IoU,
+after a wider snap and a second solve with more constraints when the first solve's
+best predicts under 0.9, flagging the answer's ``confidence`` by the checks' limits.  An optional third click (``inside`` / ``outside``) adds a constraint
 and must end up on its side.  Optionally the lingual part
 is replaced by a planar NURBS and the tooth is cut off with the implicit
 signed-distance field (that boundary need not run along mesh edges).  Where this
@@ -75,13 +75,31 @@ class PartitionParams:
         Move the chosen loop onto the nearby curvature crease with the automatic
         pipeline's max-flow min-cut (paper 000, Eq. 12–13) before the cut.
     snap_band_mm : float
-        How far (mm) that cut may move the loop, outward and inward.
+        How far (mm) that cut may move the loop outward (onto the gum).
+    snap_inward_mm : float, optional
+        How far (mm) it may move the loop inward, into the candidate (``snap_band_mm``
+        when None).  1 mm: with 3 mm the cut found the crease of a lower incisor's
+        lingual fossa and cut that face off (benchmarks/results/partition.md, "Why the misses").
+        Where the field runs on voxel clusters (finer scans) the full band is used.
     checks : bool
         Check the candidates (:mod:`toothseg.interactive.checks`) and fall back to the
         next ones, or to a second solve with more background, when the best fails;
         off, the best voted candidate is returned as is.
     limits : dict, optional
         ``{check: (low, high)}`` overriding :data:`toothseg.interactive.checks.LIMITS`.
+    rank, rank_second : bool, float
+        Return the candidate of highest :func:`~toothseg.interactive.checks.predicted_iou`
+        (a linear fit of the true IoU on the candidates' measurements, held out by patient
+        fold in benchmarks/results/partition.md) among those that keep the third
+        click on its side and agree with the automatic tooth; solve again with more
+        constraints when the first solve's best predicts under ``rank_second``.  Off, the
+        limits decide (the best voted candidate that passes them), as they do on scans
+        fine enough for the field to be solved on voxel clusters (``coarse_mm``): the
+        weights were fitted on 0.8 mm edges.
+    vote_slack : float
+        Of the candidates that pass the checks, the largest (area) whose vote is within
+        this of the best vote is returned (0: the best voted one).  Fitted by patient
+        fold with ``benchmarks/fit_partition_checks.py --slack``.
     more_features : bool
         The second solve also holds the crown's sides between the clicks at 1.
     max_grow, grow_band_mm : int, float
@@ -125,8 +143,12 @@ class PartitionParams:
     fs_depth: float = 0.5
     snap: bool = True
     snap_band_mm: float = 3.0
+    snap_inward_mm: float | None = 1.0
     checks: bool = True
     limits: dict[str, tuple[float, float]] | None = None
+    vote_slack: float = 0.0
+    rank: bool = True
+    rank_second: float = 0.9
     max_grow: int = 2
     more_features: bool = True
     grow_band_mm: float = 6.0
@@ -190,6 +212,10 @@ class Partition:
         }
 
 
+#: checks a returned candidate must pass when any candidate does (the ranking decides the rest)
+_HARD_CHECKS = {"inside", "outside", "auto"}
+
+
 def _suggest_fdi(ctx: PartitionContext, member: np.ndarray) -> int:
     if ctx.auto_labels is None:
         return 0
@@ -202,7 +228,8 @@ def _suggest_fdi(ctx: PartitionContext, member: np.ndarray) -> int:
 
 
 def _snap_faces(
-    crease: np.ndarray, lm: Any, vloc: np.ndarray, member: np.ndarray, band_mm: float, graph: Any
+    crease: np.ndarray, lm: Any, vloc: np.ndarray, member: np.ndarray, band_mm: float, graph: Any,
+    inward_mm: float | None = None,
 ) -> np.ndarray:
     """(q,) int32 face labels (1 = tooth) after the automatic pipeline's dual-graph min-cut.
 
@@ -214,7 +241,8 @@ def _snap_faces(
     if flab.sum() == 0:
         return flab
     return np.asarray(refine_faces(
-        vloc, lm.tri, flab, crease, band_mm=band_mm, inward_mm=band_mm, on="faces", graph=graph
+        vloc, lm.tri, flab, crease, band_mm=band_mm, inward_mm=band_mm if inward_mm is None else inward_mm,
+        on="faces", graph=graph
     ))
 
 
@@ -273,7 +301,7 @@ def _vote(
     out = []
     for lp in distinct:
         if prm.snap:
-            snapped = _snap_faces(crease, lm, vloc, lp.member, prm.snap_band_mm, graph)
+            snapped = _snap_faces(crease, lm, vloc, lp.member, prm.snap_band_mm, graph, prm.snap_inward_mm)
             cut = snapped[graph.fa] != snapped[graph.fb]
             post = float((arc_len[cut] * arc_conc[cut]).sum() / max(arc_len[cut].sum(), 1e-12))
         else:
@@ -289,8 +317,9 @@ def _coarse_local_mesh(lm: Any, cluster: np.ndarray, vc: np.ndarray, fc: np.ndar
     from toothseg.interactive.isoloops import LocalMesh
 
     nc = len(vc)
-    e = np.concatenate([fc[:, [0, 1]], fc[:, [1, 2]], fc[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
+    e = np.sort(np.concatenate([fc[:, [0, 1]], fc[:, [1, 2]], fc[:, [2, 0]]]), axis=1)
+    key = np.unique(e[:, 0] * nc + e[:, 1])  # the rows of np.unique(e, axis=0), faster
+    e = np.stack([key // nc, key % nc], axis=1)
     rim = np.zeros(nc, bool)
     rim[cluster[lm.rim]] = True
     inside = np.linalg.norm(vc - centre, axis=1) <= radius
@@ -376,11 +405,15 @@ def partition_tooth(
 
     Every candidate loop is checked (:mod:`toothseg.interactive.checks`: extent along
     the clicks, the clicks on its rim, area and depth for the click distance, convex
-    ridges crossed, agreement with the automatic tooth when there is one); the best
-    voted candidate that passes is returned.  When none passes, the field is solved
-    again with more background points (the neighbours' crowns down to the gum and the
-    gum below the clicks) and those candidates are checked too; failing that, the
-    candidate that fails least is returned with a low :attr:`Partition.confidence`.
+    ridges crossed, agreement with the automatic tooth when there is one) and the one
+    of highest :func:`~toothseg.interactive.checks.predicted_iou` that keeps a third
+    click on its side (and agrees with the automatic tooth) is returned.  When the first
+    solve's best predicts under ``params.rank_second``, the best candidates are also
+    snapped wider and the field is solved again with more background points (the
+    neighbours' crowns down to the gum and the gum below the clicks), and all are
+    ranked together.  A tooth that fails the checks' limits is returned with a
+    :attr:`Partition.confidence` of at most 0.5 (``params.rank = False``: the best
+    voted candidate that passes the limits, as before).
 
     Parameters
     ----------
@@ -409,7 +442,12 @@ def partition_tooth(
         The field has no iso-loop that closes around the tooth.
     """
     from toothseg.errors import ClickError
-    from toothseg.interactive.checks import candidate_features, check_candidate, confidence_of
+    from toothseg.interactive.checks import (
+        candidate_features,
+        check_candidate,
+        confidence_of,
+        predicted_iou,
+    )
 
     prm = params or PartitionParams()
     t0 = time.perf_counter()
@@ -485,6 +523,11 @@ def partition_tooth(
     )
     coarse = bool(prm.coarse_mm and ctx.median_edge < 0.6 * prm.coarse_mm)
     if coarse:
+        # the 1 mm inward reach was chosen on 0.8 mm edges; a loop carried from the voxel
+        # clusters to a finer mesh needs the full band to reach its crease (measured: 256k,
+        # 10 um noise, 035_U mean IoU 0.930 against 0.946 at 16k)
+        prm = dataclasses.replace(prm, snap_inward_mm=None)
+    if coarse:
         cluster, vc, fc = cluster_mesh(vloc, lm.tri, prm.coarse_mm)
         Lc, _ = damped_laplacian(vc, fc, f_s=prm.f_s, f_l=prm.f_l, lam=prm.lam)
         lmc = _coarse_local_mesh(lm, cluster, vc, fc, solve_c, radius)
@@ -523,7 +566,27 @@ def partition_tooth(
     if loops:
         judge(loops, 1)
     attempts = 1
-    if prm.checks and not any(not j[5] for j in judged):
+    span = 2.0 * frame.r
+
+    def score(j: tuple[Any, ...]) -> float:
+        return predicted_iou(j[4], j[2], j[0].level, j[6], span)
+
+    def rank_best(pool: list[Any]) -> Any:
+        # the third click and the automatic tooth are hard constraints; the rest is ranked
+        ok = [j for j in pool if not set(j[5]) & _HARD_CHECKS]
+        return max(ok or pool, key=score)
+
+    # the ranking weights were fitted on 16k-face scans (0.8 mm edges); on finer scans (the
+    # field on voxel clusters) the curvature terms (vote, ridge) lie outside what they
+    # were fitted on (a 256k scan with 10 um noise: mean IoU 0.88 against 0.95 at 16k), so
+    # there the limits decide as before
+    ranked = prm.rank and not coarse
+    if ranked:
+        first = rank_best(judged) if judged else None
+        need_more = first is None or bool(set(first[5]) & _HARD_CHECKS) or score(first) < prm.rank_second
+    else:
+        need_more = not any(not j[5] for j in judged)
+    if prm.checks and need_more:
         # nothing passes: more background (the neighbours' crowns down to the gum, the
         # gum under the clicks) and solve again
         more = np.setdiff1d(_more_background(ctx, frame, fs, region, lm, solve_c, lim), np.union1d(fs, zero))
@@ -560,10 +623,14 @@ def partition_tooth(
     if not judged:
         raise no_loop
     t = lap("checks", t)
-    if prm.checks:
+    if prm.checks and ranked:
+        best_j = rank_best(judged)
+    elif prm.checks:
         passing = [j for j in judged if not j[5]]
         if passing:
-            best_j = max(passing, key=lambda j: j[2])
+            # the largest passing candidate whose vote is within vote_slack of the best
+            top_vote = max(j[2] for j in passing)
+            best_j = max((j for j in passing if j[2] >= top_vote - prm.vote_slack), key=lambda j: j[4].area_mm2)
         else:  # the one that fails fewest checks, then the best vote
             best_j = max(judged, key=lambda j: (-len(j[5]), j[2]))
     else:
