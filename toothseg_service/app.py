@@ -19,6 +19,7 @@ from toothseg_jobs.settings import ServiceSettings
 from toothseg_jobs.storage import Storage
 from toothseg_jobs.store import open_store
 from toothseg_service.context import ServiceContext
+from toothseg_service.context_cache import ContextCache
 from toothseg_service.dispatch import PoolFactory, make_dispatcher
 from toothseg_service.guard import RequestGuard
 from toothseg_service.metrics import ServiceMetrics
@@ -156,7 +157,7 @@ def create_app(
         ],
     )
     install_handlers(app)
-    app.state.partition_contexts = meshes.ContextCache()
+    app.state.partition_contexts = ContextCache()
     app.include_router(jobs.router)
     app.include_router(meshes.router)
     app.include_router(health.router)

@@ -1,15 +1,19 @@
-"""Helpers shared by the route modules: auth dependency and OpenAPI problem responses."""
+"""Helpers shared by the route modules: the auth dependency and the OpenAPI fragments
+(problem responses, upload body, ``Idempotency-Key`` and ``Prefer: wait=N``)."""
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 from fastapi import Depends, Request
 
 from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, problem
+from toothseg_service.admission import JAWS
 from toothseg_service.auth import ANONYMOUS, Principal, principal_of
 from toothseg_service.context import ServiceContext, get_ctx
 from toothseg_service.schemas import Problem
+from toothseg_service.waiting import MAX_WAIT_S
 
 _EXAMPLE_DETAIL = {
     401: "missing bearer token: send 'Authorization: Bearer <api key>'",
@@ -20,6 +24,92 @@ _EXAMPLE_DETAIL = {
     422: "jaw: must be one of auto, upper, lower",
     503: "the queue is full (100 jobs waiting); retry later",
 }
+
+
+#: the multipart body of ``POST /v1/jobs``
+SUBMIT_BODY = {
+    "required": True,
+    "content": {
+        "multipart/form-data": {
+            "schema": {
+                "type": "object",
+                "required": ["file"],
+                "properties": {
+                    "file": {
+                        "type": "string",
+                        "format": "binary",
+                        "description": "The scan: STL, PLY, OBJ, OFF or GLB, in millimetres.",
+                    },
+                    "jaw": {"type": "string", "enum": list(JAWS), "default": "auto"},
+                    "formats": {
+                        "type": "string",
+                        "default": "json,glb",
+                        "description": "Comma separated result formats to produce: json, glb.",
+                        "example": "json,glb",
+                    },
+                    "callback_url": {
+                        "type": "string",
+                        "format": "uri",
+                        "description": "POSTed the job when it finishes (host must be in the allowlist); "
+                        "signed with X-ToothSeg-Signature: sha256=HMAC(secret, timestamp + '.' + body), "
+                        "X-ToothSeg-Timestamp: timestamp.",
+                    },
+                    "missing_teeth": {
+                        "type": "string",
+                        "description": "Hint: comma separated FDI numbers known to be absent (11-18, 21-28, "
+                        "31-38, 41-48). The numbering does not use them; a scan that contradicts the hint "
+                        "gets a warning in the result (`warnings`), not a silent override.",
+                        "example": "18,28",
+                    },
+                    "dentition": {
+                        "type": "string",
+                        "enum": ["permanent", "mixed"],
+                        "description": "Hint: `mixed` for a child's mixed dentition (second / third molars "
+                        "improbable; deciduous molars numbered 4 and 5 as the annotations do).",
+                    },
+                },
+            },
+            "encoding": {"file": {"contentType": "application/octet-stream"}},
+        }
+    },
+}
+
+
+def _mesh_body() -> dict[str, Any]:
+    """The multipart body of POST /v1/jobs without ``formats`` (a mesh has no result files)."""
+    body: dict[str, Any] = copy.deepcopy(SUBMIT_BODY)
+    props = body["content"]["multipart/form-data"]["schema"]["properties"]
+    props.pop("formats")
+    props["jaw"]["description"] = "Jaw for the automatic segmentation that suggests FDI numbers."
+    return body
+
+
+#: the multipart body of ``POST /v1/meshes``
+MESH_BODY = _mesh_body()
+
+
+def prefer_parameter(thing: str) -> dict[str, Any]:
+    """OpenAPI of the ``Prefer: wait=N`` header (RFC 7240) of the routes that can wait."""
+    return {
+        "name": "Prefer",
+        "in": "header",
+        "required": False,
+        "schema": {"type": "string"},
+        "description": f"`wait=N` (seconds, at most {MAX_WAIT_S}; larger values are capped): answer as soon "
+        f"as the {thing} is terminal (succeeded, failed or canceled), or after N seconds with its current "
+        "state. The answer then carries `Preference-Applied: wait=N`. Other preferences are ignored.",
+        "example": "wait=30",
+    }
+
+
+def waited_headers() -> dict[str, Any]:
+    """OpenAPI headers of an answer that may have waited."""
+    return {
+        "Preference-Applied": {
+            "schema": {"type": "string"},
+            "description": "`wait=N` when the request's `Prefer: wait=N` was honoured (N capped at 60).",
+        },
+    }
 
 
 def problem_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
