@@ -12,7 +12,9 @@ from hypothesis.extra.numpy import arrays
 
 from toothseg.geometry.topology import (
     MeshTopology,
+    corner_major,
     dual_graph,
+    edge_topology,
     face_areas,
     face_normals,
     mesh_edges,
@@ -99,6 +101,52 @@ def test_areas_normals_and_boundary_match_trimesh(mesh: tuple[np.ndarray, np.nda
     border = np.zeros(len(v), bool)
     border[topo.boundary_edges.ravel()] = True
     assert np.array_equal(topo.boundary_vertices, border)
+
+
+@settings(max_examples=100, deadline=None)
+@given(triangle_soups(), st.data())
+def test_subset_equals_a_fresh_edge_topology(mesh: tuple[np.ndarray, np.ndarray], data: st.DataObject) -> None:
+    """``EdgeTopology.subset`` (the repair's drop-faces-without-a-new-sort) is the topology
+    computed from scratch of the faces kept."""
+    v, f = mesh
+    keep = np.asarray(data.draw(st.lists(st.booleans(), min_size=len(f), max_size=len(f))), bool)
+    sub = edge_topology(f, len(v)).subset(keep)
+    ref = edge_topology(f[keep], len(v))
+    for name in ("edges", "he_edge", "count", "he_order"):
+        assert np.array_equal(getattr(sub, name), getattr(ref, name)), name
+
+
+@settings(max_examples=100, deadline=None)
+@given(triangle_soups())
+def test_half_edge_pairs_twins_and_groups_follow_the_faces(mesh: tuple[np.ndarray, np.ndarray]) -> None:
+    v, f = mesh
+    m = len(f)
+    topo = edge_topology(f, len(v))
+    tails, heads = f.ravel(), f[:, [1, 2, 0]].ravel()
+    undirected = np.sort(np.stack([tails, heads], axis=1), axis=1)
+    # pairs: the two half-edges of each two-face edge, corner-major first
+    a, b, e2 = topo.half_edge_pairs(m)
+    assert np.array_equal(e2, np.flatnonzero(topo.count == 2))
+    assert np.array_equal(undirected[a], topo.edges[e2]) and np.array_equal(undirected[b], topo.edges[e2])
+    assert (a != b).all() and (corner_major(a, m) < corner_major(b, m)).all()
+    # twins: opposite half-edges of oppositely oriented two-face edges, symmetric
+    twin = topo.twins(f)
+    has = np.flatnonzero(twin >= 0)
+    assert np.array_equal(twin[twin[has]], has)
+    assert np.array_equal(tails[has], heads[twin[has]]) and np.array_equal(heads[has], tails[twin[has]])
+    assert (topo.count[topo.he_edge[has]] == 2).all()
+    oriented = int((tails[a] == heads[b]).sum())
+    assert has.size == 2 * oriented
+    # grouped: every half-edge of the chosen edges once, by edge, corner-major inside
+    mask = topo.count >= 2
+    he, group = topo.grouped_half_edges(mask, m)
+    assert np.array_equal(np.sort(he), np.flatnonzero(mask[topo.he_edge]))
+    assert np.array_equal(topo.he_edge[he], np.flatnonzero(mask)[group])
+    same = group[1:] == group[:-1]
+    assert (np.diff(group) >= 0).all() and (np.diff(corner_major(he, m))[same] > 0).all()
+    # border half-edges: one per one-face edge, in edge order
+    border = topo.boundary_half_edges()
+    assert np.array_equal(topo.he_edge[border], np.flatnonzero(topo.count == 1))
 
 
 def test_closed_sphere_has_no_border_and_every_face_three_neighbours() -> None:

@@ -14,12 +14,20 @@ Python loops run over handles and over the vertices of a cut cycle.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from toothseg.errors import InvalidMeshError, NotAJawError
-from toothseg.geometry.topology import face_areas
+from toothseg.geometry.topology import (
+    EdgeTopology,
+    corner_major,
+    edge_topology,
+    face_areas,
+    half_edge_ends,
+)
 from toothseg.io.mesh_io import row_hash
 from toothseg.types import Mesh, RepairStep, WorkMesh
 
@@ -36,117 +44,32 @@ _MAX_HANDLE_ROUNDS = 60
 # =========================================================================== helpers
 
 
-class _Edges:
-    """Half-edge bookkeeping of a triangle list.
+@dataclass(frozen=True)
+class RepairEdges:
+    """The edge topology of one input mesh, shared by :func:`validate_scan` and
+    :func:`repair_topology` (see :func:`repair_edges`).
 
     Attributes
     ----------
-    u, v : (3m,) int64
-        Half-edge ``k`` of face ``f`` is at index ``k * m + f`` and runs
-        ``faces[f, k] -> faces[f, (k + 1) % 3]``.
-    face : (3m,) int64
-    order : (3m,) int64
-        Half-edges sorted by undirected edge.
-    key_sorted : (3m,) int64
-    start, count : (E,) int64
-        Start (in ``order``) and multiplicity of each undirected edge.
+    topology : EdgeTopology
+        :func:`~toothseg.geometry.topology.edge_topology` of ``faces``.
+    faces : (m, 3) int64
+        The faces it was computed from.
+    n_vertices : int
     """
 
-    def __init__(self, faces: np.ndarray, n_vertices: int, _sorted: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        m = faces.shape[0]
-        self.m = m
-        self.n_vertices = int(n_vertices)
-        self.u = faces.T.ravel()
-        self.v = faces[:, [1, 2, 0]].T.ravel()
-        self._face: np.ndarray | None = None
-        if _sorted is not None:
-            self.order, ks = _sorted
-        else:
-            lo = np.minimum(self.u, self.v)
-            hi = np.maximum(self.u, self.v)
-            key = lo * np.int64(n_vertices) + hi
-            k = key.size
-            if k and float(n_vertices) ** 2 * k < 2.0**62:
-                # one plain sort of (edge key, half-edge index) packed into int64
-                packed = np.sort(key * np.int64(k) + np.arange(k, dtype=np.int64))
-                self.order = packed % np.int64(k)
-                ks = packed // np.int64(k)
-            else:
-                self.order = np.argsort(key, kind="stable")
-                ks = key[self.order]
-        self.key_sorted = ks
-        if ks.size:
-            new = np.empty(ks.size, bool)
-            new[0] = True
-            np.not_equal(ks[1:], ks[:-1], out=new[1:])
-            self.start = np.flatnonzero(new)
-        else:
-            self.start = np.zeros(0, np.int64)
-        self.count = np.diff(np.append(self.start, ks.size))
-        self._pairs: tuple[np.ndarray, np.ndarray] | None = None
-        self._twin: np.ndarray | None = None
-
-    @property
-    def face(self) -> np.ndarray:
-        """(3m,) int64 face of every half-edge."""
-        if self._face is None:
-            self._face = np.tile(np.arange(self.m, dtype=np.int64), 3)
-        return self._face
-
-    def subset(self, faces: np.ndarray, keep: np.ndarray) -> _Edges:
-        """Edges of ``faces = old_faces[keep]`` without sorting again.
-
-        Removing faces keeps the relative order of the remaining half-edges
-        (sorted by edge key, then by half-edge index, both unchanged up to a
-        monotone renumbering), so the sorted arrays are filtered and renumbered.
-        """
-        m = self.m
-        new_f = np.cumsum(keep) - 1
-        he_f = self.order % m
-        sel = keep[he_f]
-        o = self.order[sel]
-        o = (o // m) * int(faces.shape[0]) + new_f[he_f[sel]]
-        return _Edges(faces, self.n_vertices, _sorted=(o, self.key_sorted[sel]))
+    topology: EdgeTopology
+    faces: np.ndarray
+    n_vertices: int
 
     def matches(self, faces: np.ndarray, n_vertices: int) -> bool:
         """Whether these are the edges of ``faces`` over ``n_vertices`` vertices."""
-        return (
-            self.n_vertices == int(n_vertices)
-            and self.m == faces.shape[0]
-            and np.array_equal(self.u.reshape(3, -1), faces.T)
-        )
-
-    def twin(self) -> np.ndarray:
-        """(3m,) int64 opposite half-edge of consistently oriented interior edges, else -1."""
-        if self._twin is None:
-            a, b = self.pairs()
-            ok = self.u[a] == self.v[b]
-            t = np.full(self.u.size, -1, np.int64)
-            t[a[ok]] = b[ok]
-            t[b[ok]] = a[ok]
-            self._twin = t
-        return self._twin
-
-    @property
-    def n_edges(self) -> int:
-        return int(self.start.size)
-
-    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
-        """Half-edge indices ``(a, b)`` of every edge with exactly two faces."""
-        if self._pairs is None:
-            s = self.start[self.count == 2]
-            self._pairs = (self.order[s], self.order[s + 1])
-        return self._pairs
-
-    def boundary(self) -> np.ndarray:
-        """Half-edge indices of edges with exactly one face."""
-        return self.order[self.start[self.count == 1]]
+        return self.n_vertices == int(n_vertices) and np.array_equal(self.faces, faces)
 
 
-#: the half-edge table of a mesh as repair uses it (corner-major half-edges ``k * m + f``, which
-#: :meth:`_Edges.subset` filters without sorting again), see :func:`repair_edges`; the shared
-#: topology of every other module is :class:`toothseg.geometry.topology.MeshTopology`
-RepairEdges = _Edges
+def _half_edge_faces(n_faces: int) -> np.ndarray:
+    """(3m,) int64 face of every half-edge ``3 t + c``."""
+    return np.repeat(np.arange(n_faces, dtype=np.int64), 3)
 
 
 def _n_components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
@@ -154,7 +77,7 @@ def _n_components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray
     return connected_components(g, directed=False)
 
 
-def _boundary_loops(faces: np.ndarray, n_vertices: int, edges: _Edges) -> tuple[np.ndarray, np.ndarray, int]:
+def _boundary_loops(faces: np.ndarray, edges: EdgeTopology) -> tuple[np.ndarray, np.ndarray, int]:
     """Boundary half-edges and the loop id of each.
 
     Returns
@@ -165,10 +88,11 @@ def _boundary_loops(faces: np.ndarray, n_vertices: int, edges: _Edges) -> tuple[
         Loop id of each boundary half-edge, ``0 .. n_loops - 1``.
     n_loops : int
     """
-    he = edges.boundary()
+    he = edges.boundary_half_edges()
     if he.size == 0:
         return he, np.zeros(0, np.int64), 0
-    u, v = edges.u[he], edges.v[he]
+    tails, heads = half_edge_ends(faces)
+    u, v = tails[he], heads[he]
     verts, inv = np.unique(np.concatenate([u, v]), return_inverse=True)
     k = he.size
     n_loops, lab = _n_components(verts.size, inv[:k], inv[k:])
@@ -194,30 +118,30 @@ def topology_summary(vertices: np.ndarray, faces: np.ndarray) -> dict[str, int]:
     """
     n = int(vertices.shape[0])
     faces = np.asarray(faces, np.int64)
-    e = _Edges(faces, n)
+    e = edge_topology(faces, n)
     used = np.unique(faces)
-    a, b = e.pairs()
-    flipped = int((e.u[a] == e.u[b]).sum())
-    fa, fb = e.face[a], e.face[b]
-    n_comp, _ = _n_components(faces.shape[0], fa, fb)
+    a, b, _ = e.half_edge_pairs(faces.shape[0])
+    tails = faces.ravel()
+    flipped = int((tails[a] == tails[b]).sum())
+    n_comp, _ = _n_components(faces.shape[0], a // 3, b // 3)
     nm_vertices = int(_bowtie_vertices(faces, _fan_labels(faces, e), n).sum())
-    _, _, n_loops = _boundary_loops(faces, n, e)
+    _, _, n_loops = _boundary_loops(faces, e)
     return {
         "components": int(n_comp),
         "non_manifold_edges": int((e.count > 2).sum()) + flipped,
         "non_manifold_vertices": nm_vertices,
         "boundary_loops": n_loops,
-        "euler": int(used.size - e.n_edges + faces.shape[0]),
+        "euler": int(used.size - len(e.count) + faces.shape[0]),
         "unreferenced_vertices": int(n - used.size),
     }
 
 
-def _fan_labels(faces: np.ndarray, e: _Edges) -> np.ndarray:
-    """Fan id of every corner (corner index ``k * m + f``), for vertex manifoldness.
+def _fan_labels(faces: np.ndarray, e: EdgeTopology) -> np.ndarray:
+    """Fan id of every corner (corner index ``3 f + k``), for vertex manifoldness.
 
     Two corners at the same vertex are in one fan when their faces share an
     edge through that vertex (an edge with exactly two oppositely oriented
-    faces).  Corner ``k * m + f`` is also the half-edge leaving the vertex in
+    faces).  Corner ``3 f + k`` is also the half-edge leaving the vertex in
     face ``f``; rotating around the vertex maps it to the twin of the half-edge
     entering the vertex in ``f``.  Fans are the orbits of this rotation (cycles
     for interior fans, chains ending at a boundary for the others), found as
@@ -227,20 +151,22 @@ def _fan_labels(faces: np.ndarray, e: _Edges) -> np.ndarray:
     m = faces.shape[0]
     if m == 0:
         return np.zeros(0, np.int64)
-    # the half-edge entering the corner's vertex in the same face: (k + 2) % 3
-    prev = np.concatenate([np.arange(2 * m, 3 * m), np.arange(0, 2 * m)])
-    nxt = e.twin()[prev]
+    # the half-edge entering the corner's vertex in the same face: 3 f + (k + 2) % 3
+    corner = np.arange(3 * m, dtype=np.int64)
+    prev = corner - corner % 3 + (corner + 2) % 3
+    nxt = e.twins(faces)[prev]
     has = nxt >= 0
     indptr = np.zeros(3 * m + 1, np.int64)
     np.cumsum(has, out=indptr[1:])
     g = sp.csr_matrix((np.ones(int(indptr[-1]), np.int8), nxt[has], indptr), shape=(3 * m, 3 * m))
     _, lab = connected_components(g, directed=True, connection="weak")
-    return lab.astype(np.int64)
+    result: np.ndarray = lab.astype(np.int64)
+    return result
 
 
 def _bowtie_vertices(faces: np.ndarray, fans: np.ndarray, n_vertices: int) -> np.ndarray:
     """(n,) bool: vertices whose corners lie in more than one fan."""
-    corner_v = faces.T.ravel()
+    corner_v = faces.ravel()
     some = np.full(n_vertices, -1, np.int64)
     some[corner_v] = fans
     bad = np.zeros(n_vertices, bool)
@@ -278,15 +204,17 @@ def repair_edges(mesh: Mesh) -> RepairEdges:
     RepairEdges
         Opaque; pass it as ``edges=`` to both functions for the same, unchanged mesh.
     """
-    return _Edges(np.asarray(mesh.faces, np.int64), mesh.n_vertices)
+    faces = np.asarray(mesh.faces, np.int64)
+    return RepairEdges(edge_topology(faces, mesh.n_vertices), faces, int(mesh.n_vertices))
 
 
-def _given_edges(edges: RepairEdges | None, faces: np.ndarray, n_vertices: int) -> _Edges | None:
+def _given_edges(edges: RepairEdges | None, faces: np.ndarray, n_vertices: int) -> EdgeTopology | None:
+    """The topology in ``edges`` after checking it belongs to ``faces`` (None when not given)."""
     if edges is None:
         return None
-    if not isinstance(edges, _Edges) or not edges.matches(faces, n_vertices):
+    if not isinstance(edges, RepairEdges) or not edges.matches(faces, n_vertices):
         raise InvalidMeshError("edges= was computed for a different mesh; use repair_edges(mesh)")
-    return edges
+    return edges.topology
 
 
 # =========================================================================== repair
@@ -340,33 +268,31 @@ class _State:
         return int(self.V.shape[0])
 
 
-def _drop_nonmanifold_edges(st: _State, e: _Edges, acc: _Acc) -> _Edges | None:
+def _drop_nonmanifold_edges(st: _State, e: EdgeTopology, acc: _Acc) -> EdgeTopology | None:
     """Edges with > 2 faces keep their two largest faces; flipped pairs lose the smaller.
 
     Returns the edges of the remaining faces, or ``None`` when nothing changed.
     """
     m = st.F.shape[0]
     multi = e.count > 2
-    a, b = e.pairs()
-    flipped = e.u[a] == e.u[b]
+    a, b, _ = e.half_edge_pairs(m)
+    tails = st.F.ravel()
+    flipped = tails[a] == tails[b]
     if not multi.any() and not flipped.any():
         return None
     drop = np.zeros(m, bool)
     if multi.any():
-        # half-edges of the offending edges only, grouped by edge, in sorted order
-        ms, mc = e.start[multi], e.count[multi]
-        g = np.repeat(np.arange(ms.size), mc)
-        offs = np.arange(g.size) - np.repeat(np.cumsum(mc) - mc, mc)
-        he = e.order[ms[g] + offs]
+        # half-edges of the offending edges only, grouped by edge, corner-major in a group
+        he, g = e.grouped_half_edges(multi, m)
         # rank the faces of each offending edge by area, largest first
-        o = np.lexsort((-st.area[e.face[he]], g))
+        o = np.lexsort((-st.area[he // 3], g))
         he, g = he[o], g[o]
         starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
         rank = np.arange(he.size) - np.repeat(starts, np.diff(np.r_[starts, he.size]))
-        drop[e.face[he[rank >= 2]]] = True
+        drop[he[rank >= 2] // 3] = True
     n_multi = int(drop.sum())
     if flipped.any():
-        fa, fb = e.face[a[flipped]], e.face[b[flipped]]
+        fa, fb = a[flipped] // 3, b[flipped] // 3
         smaller = np.where(st.area[fa] <= st.area[fb], fa, fb)
         drop[smaller] = True
     n_flip = int(drop.sum()) - n_multi
@@ -375,20 +301,20 @@ def _drop_nonmanifold_edges(st: _State, e: _Edges, acc: _Acc) -> _Edges | None:
     return _keep(st, e, ~drop)
 
 
-def _drop_nonmanifold_vertices(st: _State, e: _Edges, acc: _Acc) -> _Edges | None:
+def _drop_nonmanifold_vertices(st: _State, e: EdgeTopology, acc: _Acc) -> EdgeTopology | None:
     """At vertices with several fans keep the fan of largest area, drop the others.
 
     Returns the edges of the remaining faces, or ``None`` when nothing changed.
     """
     m = st.F.shape[0]
     fans = _fan_labels(st.F, e)
-    corner_v = e.u
-    corner_f = e.face
+    corner_v = st.F.ravel()
     bad_v = _bowtie_vertices(st.F, fans, st.n)
     if not bad_v.any():
         return None
     sel = np.flatnonzero(bad_v[corner_v])
-    cv, cf, cl = corner_v[sel], corner_f[sel], fans[sel]
+    sel = sel[np.argsort(corner_major(sel, m))]  # corner-major: fan areas summed, ties broken as before
+    cv, cf, cl = corner_v[sel], sel // 3, fans[sel]
     fan_area = np.bincount(fans[sel], weights=st.area[cf], minlength=3 * m)
     o = np.lexsort((-fan_area[cl], cv))
     cv, cf, cl = cv[o], cf[o], cl[o]
@@ -400,11 +326,11 @@ def _drop_nonmanifold_vertices(st: _State, e: _Edges, acc: _Acc) -> _Edges | Non
     return _keep(st, e, ~drop)
 
 
-def _keep_largest_component(st: _State, e: _Edges, acc: _Acc) -> _Edges | None:
+def _keep_largest_component(st: _State, e: EdgeTopology, acc: _Acc) -> EdgeTopology | None:
     """Keep the largest edge-connected component (by area); ``None`` when already connected."""
-    a, b = e.pairs()
     m = st.F.shape[0]
-    n_comp, lab = _n_components(m, e.face[a], e.face[b])
+    a, b, _ = e.half_edge_pairs(m)
+    n_comp, lab = _n_components(m, a // 3, b // 3)
     if n_comp <= 1:
         return None
     comp_area = np.bincount(lab, weights=st.area, minlength=n_comp)
@@ -414,13 +340,13 @@ def _keep_largest_component(st: _State, e: _Edges, acc: _Acc) -> _Edges | None:
     return _keep(st, e, keep)
 
 
-def _keep(st: _State, e: _Edges, keep: np.ndarray) -> _Edges:
+def _keep(st: _State, e: EdgeTopology, keep: np.ndarray) -> EdgeTopology:
     """Keep the faces ``keep`` (bool mask) and return their edges (no new sort)."""
     st.keep(keep)
-    return e.subset(st.F, keep)
+    return e.subset(keep)
 
 
-def _clean(st: _State, acc: _Acc, e: _Edges | None = None) -> _Edges:
+def _clean(st: _State, acc: _Acc, e: EdgeTopology | None = None) -> EdgeTopology:
     """Make the face list edge- and vertex-manifold and connected; return its edges.
 
     ``e``, when given, must be the edges of the current ``st.F``.
@@ -429,7 +355,7 @@ def _clean(st: _State, acc: _Acc, e: _Edges | None = None) -> _Edges:
         if st.F.shape[0] == 0:
             raise NotAJawError("no usable surface left after removing non-manifold parts")
         if e is None:
-            e = _Edges(st.F, st.n)
+            e = edge_topology(st.F, st.n)
         e = _drop_nonmanifold_edges(st, e, acc) or e
         if st.F.shape[0] == 0:
             raise NotAJawError("no usable surface left after removing non-manifold parts")
@@ -446,15 +372,16 @@ def _clean(st: _State, acc: _Acc, e: _Edges | None = None) -> _Edges:
     raise NotAJawError("could not make the surface manifold")  # pragma: no cover
 
 
-def _fill_holes(st: _State, e: _Edges, acc: _Acc) -> int:
+def _fill_holes(st: _State, e: EdgeTopology, acc: _Acc) -> int:
     """Fill every boundary loop except the longest with a centroid fan.
 
     Returns the number of boundary loops before filling (0: closed surface).
     """
-    he, loop, n_loops = _boundary_loops(st.F, st.n, e)
+    he, loop, n_loops = _boundary_loops(st.F, e)
     if n_loops <= 1:
         return n_loops
-    u, v = e.u[he], e.v[he]
+    tails, heads = half_edge_ends(st.F)
+    u, v = tails[he], heads[he]
     length = np.bincount(loop, weights=np.linalg.norm(st.V[u] - st.V[v], axis=1), minlength=n_loops)
     outer = int(np.argmax(length))
     fill = loop != outer
@@ -474,10 +401,10 @@ def _fill_holes(st: _State, e: _Edges, acc: _Acc) -> int:
     return n_loops
 
 
-def _genus(st: _State, e: _Edges) -> int:
+def _genus(st: _State, e: EdgeTopology) -> int:
     """Genus of the cleaned, connected surface with one boundary loop."""
     used = int(np.count_nonzero(np.bincount(st.F.ravel(), minlength=st.n)))
-    chi = used - e.n_edges + st.F.shape[0]
+    chi = used - len(e.count) + st.F.shape[0]
     return (1 - chi) // 2
 
 
@@ -495,7 +422,7 @@ def _tree_path(pred: np.ndarray, a: int, b: int) -> list[int]:
     return up[: on_up[b] + 1] + right[-2::-1]
 
 
-def _cut_handles(st: _State, e: _Edges, genus: int, acc: _Acc) -> _Edges:
+def _cut_handles(st: _State, e: EdgeTopology, genus: int, acc: _Acc) -> EdgeTopology:
     """Remove a strip of faces along short non-separating cycles (tree-cotree).
 
     The primal tree is a BFS tree of the vertex graph; the cotree spans the
@@ -504,18 +431,24 @@ def _cut_handles(st: _State, e: _Edges, genus: int, acc: _Acc) -> _Edges:
     shortest, mutually far-apart ones are cut.
     """
     n, m = st.n, st.F.shape[0]
-    eu = e.u[e.order[e.start]]
-    ev = e.v[e.order[e.start]]
+    # each edge's first half-edge (corner-major, as before issue 11: the BFS root and the
+    # cycles' direction follow it) and, for two-face edges, the second
+    tails, heads = half_edge_ends(st.F)
+    first = e.he_order[e.start]
+    a, b, two_edges = e.half_edge_pairs(m)
+    first[two_edges] = a
+    eu = tails[first]
+    ev = heads[first]
     g = sp.coo_matrix((np.ones(eu.size, np.int8), (eu, ev)), shape=(n, n)).tocsr()
     root = int(eu[0])
     _, pred = breadth_first_order(g, root, directed=False, return_predecessors=True)
     # edges of the primal tree: one endpoint is the BFS parent of the other
     in_tree = (pred[eu] == ev) | (pred[ev] == eu)
     # dual graph: faces 0..m-1 plus virtual face m for the boundary
-    f1 = e.face[e.order[e.start]]
-    f2 = np.full(e.n_edges, m, np.int64)
+    f1 = first // 3
+    f2 = np.full(len(e.count), m, np.int64)
     two = e.count == 2
-    f2[two] = e.face[e.order[e.start[two] + 1]]
+    f2[two_edges] = b // 3
     cand = ~in_tree
     dg = sp.coo_matrix(
         (np.ones(int(cand.sum()), np.int8), (f1[cand], f2[cand])), shape=(m + 1, m + 1)
@@ -530,7 +463,7 @@ def _cut_handles(st: _State, e: _Edges, genus: int, acc: _Acc) -> _Edges:
     cycles = [_tree_path(pred, int(eu[i]), int(ev[i])) for i in gens]
     order = np.argsort([len(c) for c in cycles], kind="stable")
     # vertex -> faces incidence to collect strips
-    corner_v, corner_f = e.u, e.face
+    corner_v, corner_f = tails, _half_edge_faces(m)
     inc = sp.csr_matrix((np.ones(corner_v.size, np.int8), (corner_v, corner_f)), shape=(n, m))
     blocked = np.zeros(n, bool)
     drop = np.zeros(m, bool)
@@ -619,7 +552,7 @@ def repair_topology(mesh: Mesh, edges: RepairEdges | None = None) -> WorkMesh:
         if n_loops == 0:
             raise NotAJawError("closed surface without boundary, expected an open scan of one jaw")
         if n_loops > 1:
-            e = _Edges(st.F, st.n)
+            e = edge_topology(st.F, st.n)
         genus = _genus(st, e)
         if genus <= 0:
             if genus < 0:  # pragma: no cover - impossible for a connected manifold

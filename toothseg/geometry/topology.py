@@ -28,6 +28,7 @@ __all__ = [
     "DualGraph",
     "EdgeTopology",
     "MeshTopology",
+    "corner_major",
     "dual_graph",
     "edge_topology",
     "face_areas",
@@ -64,12 +65,122 @@ class EdgeTopology:
     count: np.ndarray
     he_order: np.ndarray
 
+    @property
+    def start(self) -> np.ndarray:
+        """(k,) int64: where each edge's half-edges begin in :attr:`he_order`."""
+        start: np.ndarray = np.cumsum(self.count) - self.count
+        return start
+
     def face_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Faces across each two-face edge: ``(fa, fb, edge)``, all (k2,) int64."""
-        start = np.cumsum(self.count) - self.count
+        start = self.start
         e2 = np.flatnonzero(self.count == 2)
         s0 = start[e2]
         return self.he_order[s0] // 3, self.he_order[s0 + 1] // 3, e2
+
+    def half_edge_pairs(self, n_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The two half-edges of each two-face edge, in corner-major order.
+
+        Parameters
+        ----------
+        n_faces : int
+            ``m``, the number of faces.
+
+        Returns
+        -------
+        a, b : (k2,) int64
+            Half-edges (``3 t + c``) of edge ``edge[i]``; ``a`` is the one that comes first in
+            corner-major order ``c * m + t`` (the order the repair tables used before issue
+            11, kept so that ties between the two faces break as they did).
+        edge : (k2,) int64
+            The two-face edges, ascending.
+        """
+        e2 = np.flatnonzero(self.count == 2)
+        s0 = self.start[e2]
+        a, b = self.he_order[s0], self.he_order[s0 + 1]
+        swap = corner_major(b, n_faces) < corner_major(a, n_faces)
+        return np.where(swap, b, a), np.where(swap, a, b), e2
+
+    def boundary_half_edges(self) -> np.ndarray:
+        """(b,) int64: the half-edge of each one-face (border) edge, in edge order."""
+        border: np.ndarray = self.he_order[self.start[self.count == 1]]
+        return border
+
+    def grouped_half_edges(self, edge_mask: np.ndarray, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
+        """The half-edges of the edges ``edge_mask``, grouped by edge, corner-major in a group.
+
+        Parameters
+        ----------
+        edge_mask : (k,) bool
+        n_faces : int
+            ``m``, the number of faces.
+
+        Returns
+        -------
+        he : (h,) int64
+            Half-edges ``3 t + c``; within an edge ordered by ``c * m + t``.
+        group : (h,) int64
+            ``0 .. s - 1``: which of the ``s`` selected edges (ascending) each belongs to.
+        """
+        sel = np.flatnonzero(edge_mask)
+        cnt = self.count[sel]
+        group = np.repeat(np.arange(sel.size, dtype=np.int64), cnt)
+        offs = np.arange(group.size, dtype=np.int64) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        he = self.he_order[self.start[sel][group] + offs]
+        o = np.lexsort((corner_major(he, n_faces), group))
+        return he[o], group[o]
+
+    def twins(self, faces: np.ndarray) -> np.ndarray:
+        """Opposite half-edge across each consistently oriented two-face edge.
+
+        Parameters
+        ----------
+        faces : (m, 3) int64
+            The faces these edges were computed from.
+
+        Returns
+        -------
+        (3m,) int64
+            The twin of half-edge ``3 t + c``, ``-1`` on border, non-manifold and flipped
+            edges (whose two half-edges run the same way).
+        """
+        tails, heads = half_edge_ends(faces)
+        e2 = np.flatnonzero(self.count == 2)
+        s0 = self.start[e2]
+        a, b = self.he_order[s0], self.he_order[s0 + 1]
+        ok = tails[a] == heads[b]
+        twin = np.full(tails.size, -1, np.int64)
+        twin[a[ok]] = b[ok]
+        twin[b[ok]] = a[ok]
+        return twin
+
+    def subset(self, keep: np.ndarray) -> EdgeTopology:
+        """The edge topology of ``faces[keep]`` without sorting again.
+
+        Dropping faces keeps the relative order of the remaining half-edges (by edge key, then
+        half-edge index, both renumbered monotonically), so the sorted arrays are filtered.
+
+        Parameters
+        ----------
+        keep : (m,) bool
+            Faces kept.
+
+        Returns
+        -------
+        EdgeTopology
+            Equal to ``edge_topology(faces[keep], n_vertices)``.
+        """
+        keep = np.asarray(keep, dtype=bool)
+        new_face = np.cumsum(keep) - 1
+        he = self.he_order[keep[self.he_order // 3]]
+        order = 3 * new_face[he // 3] + he % 3
+        old_edge = self.he_edge[he]  # ascending
+        count = np.bincount(old_edge, minlength=len(self.count))
+        alive = count > 0
+        renumber = np.cumsum(alive) - 1
+        he_edge = np.empty(len(order), dtype=np.int64)
+        he_edge[order] = renumber[old_edge]
+        return EdgeTopology(self.edges[alive], he_edge, count[alive].astype(np.int64), order)
 
     def boundary_vertices(self, n_vertices: int) -> np.ndarray:
         """(n,) bool: vertex on an edge used by exactly one face."""
@@ -131,6 +242,25 @@ def half_edge_ends(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     f = np.asarray(faces, np.int64)
     return f.ravel(), f[:, [1, 2, 0]].ravel()
+
+
+def corner_major(half_edge: np.ndarray, n_faces: int) -> np.ndarray:
+    """Corner-major index ``c * m + t`` of half-edges ``3 t + c``: the order in which ties
+    between the faces of an edge break (as in the per-module tables before issue 11).
+
+    Parameters
+    ----------
+    half_edge : (h,) int64
+    n_faces : int
+        ``m``.
+
+    Returns
+    -------
+    (h,) int64
+    """
+    he = np.asarray(half_edge, np.int64)
+    index: np.ndarray = (he % 3) * np.int64(n_faces) + he // 3
+    return index
 
 
 def face_edge_keys(faces: np.ndarray, n_vertices: int) -> np.ndarray:

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from toothseg.errors import InvalidMeshError, NotAJawError, UnitMismatchError
-from toothseg.geometry.repair import RepairEdges, _Edges, _given_edges
-from toothseg.geometry.topology import face_normals
+from toothseg.geometry.repair import RepairEdges, _given_edges
+from toothseg.geometry.topology import EdgeTopology, edge_topology, face_normals, half_edge_ends
 from toothseg.types import Mesh
 
 __all__ = ["MAX_DIAGONAL_MM", "MIN_CURVATURE_BALANCE", "MIN_DIAGONAL_MM", "MIN_FACES", "validate_scan"]
@@ -26,13 +26,14 @@ MIN_CURVATURE_BALANCE = 1.0
 
 
 def _half_edge_vectors(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(3m, 3) float64 vector of half-edge ``k * m + f``: ``v[faces[f, k+1]] - v[faces[f, k]]``."""
-    p = vertices[faces.T]  # (3, m, 3)
-    return (p[[1, 2, 0]] - p).reshape(-1, 3)
+    """(3m, 3) float64 vector of half-edge ``3 f + k``: ``v[faces[f, k+1]] - v[faces[f, k]]``."""
+    p = vertices[faces]  # (m, 3, 3)
+    vectors: np.ndarray = (p[:, [1, 2, 0]] - p).reshape(-1, 3)
+    return vectors
 
 
 def _curvature_balance(
-    vertices: np.ndarray, faces: np.ndarray, e: _Edges | None = None, hev: np.ndarray | None = None
+    vertices: np.ndarray, faces: np.ndarray, e: EdgeTopology | None = None, hev: np.ndarray | None = None
 ) -> tuple[float, float]:
     """Positive and negative integrated mean curvature, each divided by sqrt(area).
 
@@ -43,7 +44,7 @@ def _curvature_balance(
     ----------
     vertices : (n, 3) float64
     faces : (m, 3) int64
-    e : _Edges, optional
+    e : EdgeTopology, optional
         Edges of ``faces`` (computed when omitted).
     hev : (3m, 3) float64, optional
         :func:`_half_edge_vectors` of the mesh (computed when omitted).
@@ -54,14 +55,15 @@ def _curvature_balance(
         Both >= 0, dimensionless.
     """
     if e is None:
-        e = _Edges(faces, vertices.shape[0])
+        e = edge_topology(faces, vertices.shape[0])
     if hev is None:
         hev = _half_edge_vectors(vertices, faces)
     m = faces.shape[0]
-    a, b = e.pairs()
-    ok = e.u[a] == e.v[b]
+    a, b, _ = e.half_edge_pairs(m)
+    tails, heads = half_edge_ends(faces)
+    ok = tails[a] == heads[b]
     a, b = a[ok], b[ok]
-    fa, fb = a % m, b % m
+    fa, fb = a // 3, b // 3
     n = face_normals(vertices, faces, unit=False)  # (p1 - p0) x (p2 - p0)
     area2 = np.sqrt(np.einsum("ij,ij->i", n, n))
     area = 0.5 * float(area2.sum())
@@ -71,7 +73,7 @@ def _curvature_balance(
     cosang = np.clip(np.einsum("ij,ij->i", na, n[fb]), -1.0, 1.0)
     theta = np.arccos(cosang)
     # the half-edge after b in face b runs from u(a) to the vertex opposite the edge
-    nb = ((b // m + 1) % 3) * m + fb
+    nb = 3 * fb + (b % 3 + 1) % 3
     side = np.einsum("ij,ij->i", na, hev[nb])
     da = hev[a]
     length = np.sqrt(np.einsum("ij,ij->i", da, da))
@@ -145,7 +147,7 @@ def validate_scan(mesh: Mesh, edges: RepairEdges | None = None) -> None:
         raise NotAJawError(
             f"surface has only {f.shape[0]} faces; an intraoral scan of one jaw has at least {MIN_FACES}"
         )
-    e = _given_edges(edges, f, v.shape[0]) or _Edges(f, v.shape[0])
+    e = _given_edges(edges, f, v.shape[0]) or edge_topology(f, v.shape[0])
     if not (e.count == 1).any():
         raise NotAJawError("closed surface without boundary, expected an open scan of one jaw")
     pos, neg = _curvature_balance(v, f, e, hev)
