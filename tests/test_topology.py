@@ -125,7 +125,7 @@ def test_half_edge_pairs_twins_and_groups_follow_the_faces(mesh: tuple[np.ndarra
     tails, heads = f.ravel(), f[:, [1, 2, 0]].ravel()
     undirected = np.sort(np.stack([tails, heads], axis=1), axis=1)
     # pairs: the two half-edges of each two-face edge, corner-major first
-    a, b, e2 = topo.half_edge_pairs(m)
+    a, b, e2 = topo.half_edge_pairs
     assert np.array_equal(e2, np.flatnonzero(topo.count == 2))
     assert np.array_equal(undirected[a], topo.edges[e2]) and np.array_equal(undirected[b], topo.edges[e2])
     assert (a != b).all() and (corner_major(a, m) < corner_major(b, m)).all()
@@ -139,7 +139,7 @@ def test_half_edge_pairs_twins_and_groups_follow_the_faces(mesh: tuple[np.ndarra
     assert has.size == 2 * oriented
     # grouped: every half-edge of the chosen edges once, by edge, corner-major inside
     mask = topo.count >= 2
-    he, group = topo.grouped_half_edges(mask, m)
+    he, group = topo.grouped_half_edges(mask)
     assert np.array_equal(np.sort(he), np.flatnonzero(mask[topo.he_edge]))
     assert np.array_equal(topo.he_edge[he], np.flatnonzero(mask)[group])
     same = group[1:] == group[:-1]

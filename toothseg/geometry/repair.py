@@ -74,7 +74,8 @@ def _half_edge_faces(n_faces: int) -> np.ndarray:
 
 def _n_components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
     g = sp.coo_matrix((np.ones(a.size, np.int8), (a, b)), shape=(n, n)).tocsr()
-    return connected_components(g, directed=False)
+    n_comp, labels = connected_components(g, directed=False)
+    return int(n_comp), labels
 
 
 def _boundary_loops(faces: np.ndarray, edges: EdgeTopology) -> tuple[np.ndarray, np.ndarray, int]:
@@ -120,7 +121,7 @@ def topology_summary(vertices: np.ndarray, faces: np.ndarray) -> dict[str, int]:
     faces = np.asarray(faces, np.int64)
     e = edge_topology(faces, n)
     used = np.unique(faces)
-    a, b, _ = e.half_edge_pairs(faces.shape[0])
+    a, b, _ = e.half_edge_pairs
     tails = faces.ravel()
     flipped = int((tails[a] == tails[b]).sum())
     n_comp, _ = _n_components(faces.shape[0], a // 3, b // 3)
@@ -152,8 +153,7 @@ def _fan_labels(faces: np.ndarray, e: EdgeTopology) -> np.ndarray:
     if m == 0:
         return np.zeros(0, np.int64)
     # the half-edge entering the corner's vertex in the same face: 3 f + (k + 2) % 3
-    corner = np.arange(3 * m, dtype=np.int64)
-    prev = corner - corner % 3 + (corner + 2) % 3
+    prev = (3 * np.arange(m, dtype=np.int64)[:, None] + np.array([2, 0, 1])).ravel()
     nxt = e.twins(faces)[prev]
     has = nxt >= 0
     indptr = np.zeros(3 * m + 1, np.int64)
@@ -275,7 +275,7 @@ def _drop_nonmanifold_edges(st: _State, e: EdgeTopology, acc: _Acc) -> EdgeTopol
     """
     m = st.F.shape[0]
     multi = e.count > 2
-    a, b, _ = e.half_edge_pairs(m)
+    a, b, _ = e.half_edge_pairs
     tails = st.F.ravel()
     flipped = tails[a] == tails[b]
     if not multi.any() and not flipped.any():
@@ -283,7 +283,7 @@ def _drop_nonmanifold_edges(st: _State, e: EdgeTopology, acc: _Acc) -> EdgeTopol
     drop = np.zeros(m, bool)
     if multi.any():
         # half-edges of the offending edges only, grouped by edge, corner-major in a group
-        he, g = e.grouped_half_edges(multi, m)
+        he, g = e.grouped_half_edges(multi)
         # rank the faces of each offending edge by area, largest first
         o = np.lexsort((-st.area[he // 3], g))
         he, g = he[o], g[o]
@@ -329,7 +329,7 @@ def _drop_nonmanifold_vertices(st: _State, e: EdgeTopology, acc: _Acc) -> EdgeTo
 def _keep_largest_component(st: _State, e: EdgeTopology, acc: _Acc) -> EdgeTopology | None:
     """Keep the largest edge-connected component (by area); ``None`` when already connected."""
     m = st.F.shape[0]
-    a, b, _ = e.half_edge_pairs(m)
+    a, b, _ = e.half_edge_pairs
     n_comp, lab = _n_components(m, a // 3, b // 3)
     if n_comp <= 1:
         return None
@@ -404,7 +404,7 @@ def _fill_holes(st: _State, e: EdgeTopology, acc: _Acc) -> int:
 def _genus(st: _State, e: EdgeTopology) -> int:
     """Genus of the cleaned, connected surface with one boundary loop."""
     used = int(np.count_nonzero(np.bincount(st.F.ravel(), minlength=st.n)))
-    chi = used - len(e.count) + st.F.shape[0]
+    chi = used - len(e.count) + int(st.F.shape[0])
     return (1 - chi) // 2
 
 
@@ -435,7 +435,7 @@ def _cut_handles(st: _State, e: EdgeTopology, genus: int, acc: _Acc) -> EdgeTopo
     # cycles' direction follow it) and, for two-face edges, the second
     tails, heads = half_edge_ends(st.F)
     first = e.he_order[e.start]
-    a, b, two_edges = e.half_edge_pairs(m)
+    a, b, two_edges = e.half_edge_pairs
     first[two_edges] = a
     eu = tails[first]
     ev = heads[first]

@@ -65,7 +65,7 @@ class EdgeTopology:
     count: np.ndarray
     he_order: np.ndarray
 
-    @property
+    @cached_property
     def start(self) -> np.ndarray:
         """(k,) int64: where each edge's half-edges begin in :attr:`he_order`."""
         start: np.ndarray = np.cumsum(self.count) - self.count
@@ -78,13 +78,9 @@ class EdgeTopology:
         s0 = start[e2]
         return self.he_order[s0] // 3, self.he_order[s0 + 1] // 3, e2
 
-    def half_edge_pairs(self, n_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    @cached_property
+    def half_edge_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The two half-edges of each two-face edge, in corner-major order.
-
-        Parameters
-        ----------
-        n_faces : int
-            ``m``, the number of faces.
 
         Returns
         -------
@@ -98,7 +94,9 @@ class EdgeTopology:
         e2 = np.flatnonzero(self.count == 2)
         s0 = self.start[e2]
         a, b = self.he_order[s0], self.he_order[s0 + 1]
-        swap = corner_major(b, n_faces) < corner_major(a, n_faces)
+        # a < b (he_order is sorted by half-edge within an edge), so b comes first in
+        # corner-major order exactly when its corner is smaller
+        swap = b % 3 < a % 3
         return np.where(swap, b, a), np.where(swap, a, b), e2
 
     def boundary_half_edges(self) -> np.ndarray:
@@ -106,14 +104,12 @@ class EdgeTopology:
         border: np.ndarray = self.he_order[self.start[self.count == 1]]
         return border
 
-    def grouped_half_edges(self, edge_mask: np.ndarray, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    def grouped_half_edges(self, edge_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The half-edges of the edges ``edge_mask``, grouped by edge, corner-major in a group.
 
         Parameters
         ----------
         edge_mask : (k,) bool
-        n_faces : int
-            ``m``, the number of faces.
 
         Returns
         -------
@@ -127,7 +123,7 @@ class EdgeTopology:
         group = np.repeat(np.arange(sel.size, dtype=np.int64), cnt)
         offs = np.arange(group.size, dtype=np.int64) - np.repeat(np.cumsum(cnt) - cnt, cnt)
         he = self.he_order[self.start[sel][group] + offs]
-        o = np.lexsort((corner_major(he, n_faces), group))
+        o = np.lexsort((corner_major(he, len(self.he_edge) // 3), group))
         return he[o], group[o]
 
     def twins(self, faces: np.ndarray) -> np.ndarray:
@@ -144,12 +140,10 @@ class EdgeTopology:
             The twin of half-edge ``3 t + c``, ``-1`` on border, non-manifold and flipped
             edges (whose two half-edges run the same way).
         """
-        tails, heads = half_edge_ends(faces)
-        e2 = np.flatnonzero(self.count == 2)
-        s0 = self.start[e2]
-        a, b = self.he_order[s0], self.he_order[s0 + 1]
-        ok = tails[a] == heads[b]
-        twin = np.full(tails.size, -1, np.int64)
+        corners = np.asarray(faces, np.int64).ravel()  # the tail of half-edge 3 t + c
+        a, b, _ = self.half_edge_pairs
+        ok = corners[a] == corners[b - b % 3 + (b + 1) % 3]  # tail of a is the head of b
+        twin = np.full(corners.size, -1, np.int64)
         twin[a[ok]] = b[ok]
         twin[b[ok]] = a[ok]
         return twin
@@ -171,16 +165,17 @@ class EdgeTopology:
             Equal to ``edge_topology(faces[keep], n_vertices)``.
         """
         keep = np.asarray(keep, dtype=bool)
-        new_face = np.cumsum(keep) - 1
-        he = self.he_order[keep[self.he_order // 3]]
-        order = 3 * new_face[he // 3] + he % 3
+        kept = np.repeat(keep, 3)  # per half-edge
+        new_index = np.cumsum(kept) - 1  # of each kept half-edge, 3 t' + c
+        he = self.he_order[kept[self.he_order]]
+        order = new_index[he]
         old_edge = self.he_edge[he]  # ascending
         count = np.bincount(old_edge, minlength=len(self.count))
         alive = count > 0
         renumber = np.cumsum(alive) - 1
         he_edge = np.empty(len(order), dtype=np.int64)
         he_edge[order] = renumber[old_edge]
-        return EdgeTopology(self.edges[alive], he_edge, count[alive].astype(np.int64), order)
+        return EdgeTopology(self.edges[alive], he_edge, count[alive], order)
 
     def boundary_vertices(self, n_vertices: int) -> np.ndarray:
         """(n,) bool: vertex on an edge used by exactly one face."""

@@ -58,8 +58,7 @@ def _curvature_balance(
         e = edge_topology(faces, vertices.shape[0])
     if hev is None:
         hev = _half_edge_vectors(vertices, faces)
-    m = faces.shape[0]
-    a, b, _ = e.half_edge_pairs(m)
+    a, b, _ = e.half_edge_pairs
     tails, heads = half_edge_ends(faces)
     ok = tails[a] == heads[b]
     a, b = a[ok], b[ok]
