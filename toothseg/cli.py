@@ -15,7 +15,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NoReturn, TextIO
+from typing import Any, NoReturn, TextIO
 
 from toothseg import __version__
 from toothseg.errors import ToothSegError
@@ -46,7 +46,8 @@ def _subparser(parser: argparse.ArgumentParser, name: str) -> argparse.ArgumentP
     """The parser of subcommand ``name``."""
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
-            return action.choices[name]
+            sub: argparse.ArgumentParser = action.choices[name]
+            return sub
     raise KeyError(name)
 
 
@@ -129,7 +130,7 @@ def _read_stdin_scan(file_type: str | None) -> bytes:
     return data
 
 
-def _load_labels(path: Path) -> dict:
+def _load_labels(path: Path) -> dict[str, Any]:
     try:
         with open(path, encoding="utf-8") as fh:
             doc = json.load(fh)
@@ -390,7 +391,7 @@ def cmd_ct(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_ct_parser(sub: argparse._SubParsersAction) -> None:
+def add_ct_parser(sub: argparse._SubParsersAction[_Parser]) -> None:
     from toothseg.io.volume import MAX_VOXELS
 
     c = sub.add_parser("ct", help="CT/CBCT volume -> one closed mesh per tooth (GLB) and JSON",
@@ -427,7 +428,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_reconstruct_parser(sub: argparse._SubParsersAction) -> None:
+def add_reconstruct_parser(sub: argparse._SubParsersAction[_Parser]) -> None:
     from toothseg.io.volume import MAX_VOXELS
 
     r = sub.add_parser("reconstruct", help="CT volume + intraoral scan -> complete teeth (optical crown, CT root)",

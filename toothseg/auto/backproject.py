@@ -87,7 +87,7 @@ def propagate_over_mesh(labels: np.ndarray, known: np.ndarray, faces: np.ndarray
     return propagate_over_graph(labels, known, adj)
 
 
-def _check_image(instances_img: np.ndarray, pix2face: np.ndarray, faces: np.ndarray) -> tuple:
+def _check_image(instances_img: np.ndarray, pix2face: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     img = np.asarray(instances_img)
     p2f = np.asarray(pix2face)
     f = np.asarray(faces)

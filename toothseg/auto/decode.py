@@ -86,13 +86,15 @@ def softmax2(logits: np.ndarray) -> np.ndarray:
         ``softmax(logits[0:2])[1]`` = ``sigmoid(logits[1] - logits[0])``.
     """
     d = np.clip(logits[1].astype(np.float32) - logits[0].astype(np.float32), -60.0, 60.0)
-    return (1.0 / (1.0 + np.exp(-d))).astype(np.float32)
+    result: np.ndarray = (1.0 / (1.0 + np.exp(-d))).astype(np.float32)
+    return result
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
     """Numerically safe logistic function, float32."""
     x = np.clip(x.astype(np.float32), -60.0, 60.0)
-    return (1.0 / (1.0 + np.exp(-x))).astype(np.float32)
+    result: np.ndarray = (1.0 / (1.0 + np.exp(-x))).astype(np.float32)
+    return result
 
 
 def _relabel_sequential(lab: np.ndarray) -> np.ndarray:
@@ -100,7 +102,8 @@ def _relabel_sequential(lab: np.ndarray) -> np.ndarray:
     ids = ids[ids > 0]
     lut = np.zeros(int(lab.max()) + 1 if lab.size else 1, np.int32)
     lut[ids] = np.arange(1, ids.size + 1, dtype=np.int32)
-    return lut[lab]
+    result: np.ndarray = lut[lab]
+    return result
 
 
 def remove_small(instances: np.ndarray, fraction: float = 0.1, max_teeth: int = 16) -> np.ndarray:
@@ -156,6 +159,7 @@ def decode_probs(
     if tooth_prob.ndim != 2:
         raise ModelError(f"tooth probability must be 2-D (H, W), got shape {tooth_prob.shape}")
     mask = tooth_prob > threshold
+    comp: np.ndarray
     comp, n = ndimage.label(mask)
     if core_prob is not None and n > 0:
         from skimage.segmentation import watershed

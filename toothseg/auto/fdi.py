@@ -60,13 +60,18 @@ Steps
 from __future__ import annotations
 
 import itertools
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.optimize import minimize_scalar
 from scipy.spatial import cKDTree
 
 from toothseg.errors import InvalidMeshError
+
+if TYPE_CHECKING:
+    from toothseg.auto.fdi_model import ToothClassifier
 
 __all__ = [
     "DENTITIONS",
@@ -557,11 +562,14 @@ def _number(
 
 #: the values of the ``dentition`` hint
 DENTITIONS = ("permanent", "mixed")
+#: the ``missing_teeth`` hint as callers give it: FDI numbers, a comma-separated string, or None
+MissingTeeth = Iterable[int | str] | str | None
+
 #: a hint is "contradicted" when the unhinted numbering disagrees at this confidence
 HINT_WARN_CONFIDENCE = 0.9
 
 
-def validate_hints(missing_teeth=None, dentition: str | None = None) -> tuple[frozenset[int], str | None]:
+def validate_hints(missing_teeth: MissingTeeth = None, dentition: str | None = None) -> tuple[frozenset[int], str | None]:
     """Check the client's numbering hints.
 
     Parameters
@@ -582,7 +590,7 @@ def validate_hints(missing_teeth=None, dentition: str | None = None) -> tuple[fr
     from toothseg.errors import HintError
 
     if missing_teeth is None:
-        codes: list = []
+        codes: list[int | str] = []
     elif isinstance(missing_teeth, str):
         codes = [c.strip() for c in missing_teeth.replace(";", ",").split(",") if c.strip()]
     else:
@@ -610,10 +618,10 @@ def assign_fdi_details(
     instances: np.ndarray,
     jaw: str = "auto",
     *,
-    missing_teeth=None,
+    missing_teeth: MissingTeeth = None,
     dentition: str | None = None,
     method: str = "auto",
-    classifier=None,
+    classifier: ToothClassifier | None = None,
 ) -> FdiDetails:
     """Like :func:`assign_fdi`, returning the frame, costs and confidences as well.
 
@@ -755,7 +763,7 @@ def assign_fdi_details(
 
 
 def assign_fdi(
-    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray, jaw: str = "auto", **kwargs
+    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray, jaw: str = "auto", **kwargs: Any
 ) -> tuple[str, dict[int, int]]:
     """FDI code of every tooth instance of one scan (see the module docstring for the method).
 

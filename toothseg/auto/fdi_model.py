@@ -39,11 +39,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from toothseg.geometry.topology import face_areas
+
+if TYPE_CHECKING:
+    from toothseg.auto.fdi import ArchFrame
 
 #: number of raw descriptors per tooth (:func:`tooth_descriptors`)
 N_DESC = 7
@@ -82,7 +85,7 @@ def side_pos_label(sigma: int, pos: int) -> int:
 
 
 def tooth_descriptors(
-    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray, frame, ids: np.ndarray
+    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray, frame: ArchFrame, ids: np.ndarray
 ) -> np.ndarray:
     """Physical descriptors of every tooth instance in the arch frame.
 
@@ -320,7 +323,8 @@ class ToothClassifier:
                 x = np.maximum(x, 0.0)
         x = x / self.temperature
         x = x - x.max(axis=1, keepdims=True)
-        return x - np.log(np.exp(x).sum(axis=1, keepdims=True))
+        result: np.ndarray = x - np.log(np.exp(x).sum(axis=1, keepdims=True))
+        return result
 
     def save(self, path: str | Path) -> None:
         """Write the weights as ``.npz``."""
@@ -333,7 +337,7 @@ class ToothClassifier:
             arrs[f"b{k}"] = bv
         arrs["feature_names"] = np.array(FEATURE_NAMES)
         arrs["meta"] = np.array([f"{k}={v}" for k, v in self.meta.items()])
-        np.savez_compressed(path, **arrs)  # type: ignore[arg-type]
+        np.savez_compressed(path, **arrs)
 
     @classmethod
     def load(cls, path: str | Path) -> ToothClassifier:
@@ -443,7 +447,7 @@ def drop_probs(desc: np.ndarray) -> np.ndarray:
     return np.where(area < FRAGMENT_AREA * np.median(area), DROP_PROB, DROP_PROB_TOOTH)
 
 
-def ordered_assignment(logp: np.ndarray, prior: np.ndarray | None = None, drop_prob=DROP_PROB) -> Assignment:
+def ordered_assignment(logp: np.ndarray, prior: np.ndarray | None = None, drop_prob: float | np.ndarray = DROP_PROB) -> Assignment:
     """Best order-preserving labelling, marginals and joint probability.
 
     Parameters
@@ -476,7 +480,8 @@ def ordered_assignment(logp: np.ndarray, prior: np.ndarray | None = None, drop_p
         mx = np.max(a, axis=axis, keepdims=True)
         mx = np.where(np.isfinite(mx), mx, 0.0)
         with np.errstate(divide="ignore"):
-            return np.squeeze(mx, axis) + np.log(np.sum(np.exp(a - mx), axis=axis))
+            result: np.ndarray = np.squeeze(mx, axis) + np.log(np.sum(np.exp(a - mx), axis=axis))
+            return result
 
     alpha = np.full((t + 1, ns), neg)
     alpha[0, 0] = 0.0

@@ -177,7 +177,8 @@ def _resize(a: np.ndarray, shape: tuple[int, int], order: int) -> np.ndarray:
     if tuple(a.shape) == tuple(shape):
         return a
     zoom = (shape[0] / a.shape[0], shape[1] / a.shape[1])
-    return ndimage.zoom(a, zoom, order=order, mode="nearest", grid_mode=True)
+    result: np.ndarray = ndimage.zoom(a, zoom, order=order, mode="nearest", grid_mode=True)
+    return result
 
 
 def mask_to_instances(prob: np.ndarray, threshold: float = 0.5) -> np.ndarray:
@@ -194,7 +195,8 @@ def mask_to_instances(prob: np.ndarray, threshold: float = 0.5) -> np.ndarray:
         0 background, 1..k components.
     """
     lab, _ = ndimage.label(np.asarray(prob) > threshold)
-    return lab.astype(np.int32)
+    result: np.ndarray = lab.astype(np.int32)
+    return result
 
 
 #: island threshold when regions are measured in mm² (see :func:`remove_small_islands`):

@@ -104,7 +104,8 @@ def signed_areas(uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
     f = np.asarray(faces, dtype=np.int64)
     u, w = np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1])
     ua, wa = u[f[:, 0]], w[f[:, 0]]
-    return 0.5 * ((u[f[:, 1]] - ua) * (w[f[:, 2]] - wa) - (w[f[:, 1]] - wa) * (u[f[:, 2]] - ua))
+    result: np.ndarray = 0.5 * ((u[f[:, 1]] - ua) * (w[f[:, 2]] - wa) - (w[f[:, 1]] - wa) * (u[f[:, 2]] - ua))
+    return result
 
 
 def count_flipped(uv: np.ndarray, faces: np.ndarray) -> int:
@@ -317,7 +318,8 @@ def rectangle_boundary(
     seg_by_vertex[loop] = seg + 1e-12
 
     def seg_of(ids: np.ndarray) -> np.ndarray:
-        return seg_by_vertex[ids]
+        result: np.ndarray = seg_by_vertex[ids]
+        return result
 
     def halves(start: int, stop: int) -> tuple[np.ndarray, int, float, float]:
         i0 = int(np.flatnonzero(loop == start)[0])
@@ -378,7 +380,8 @@ def _mvc_edge_weights(cot: np.ndarray, l2: np.ndarray, area: np.ndarray, topo: E
     # half-edge (c, c+1) touches corners c and c+1
     per_he = (t + t[:, [1, 2, 0]]).ravel()
     k = len(topo.edges)
-    return np.bincount(topo.he_edge, weights=per_he, minlength=k) / (2.0 * np.maximum(topo.count, 1))
+    result: np.ndarray = np.bincount(topo.he_edge, weights=per_he, minlength=k) / (2.0 * np.maximum(topo.count, 1))
+    return result
 
 
 _AMG_TOL = 1e-6  # relative residual of the first pyamg-CG pass (flips are checked after it)

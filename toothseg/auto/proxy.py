@@ -337,7 +337,8 @@ def transfer_face_labels(
         raise ValueError(f"src_face_labels must have shape ({len(src_faces)},), got {lab.shape}")
     dv = np.asarray(dst_vertices, np.float64)
     near = nearest_face(src_vertices, src_faces, dv[np.asarray(dst_faces, np.int64)].mean(axis=1))
-    return lab[near].astype(np.int32)
+    result: np.ndarray = lab[near].astype(np.int32)
+    return result
 
 
 def _smoothing_operator(vertices: np.ndarray, edges: np.ndarray) -> tuple[sp.csr_matrix, float]:

@@ -144,7 +144,8 @@ def edge_capacities(
         total = c.sum()
         curij = len(c) * c / total if total > 0 else np.ones(len(c))
         l2 = np.sum((vertices[e[:, 0]] - vertices[e[:, 1]]) ** 2, axis=1)
-        return curij * l2
+        result: np.ndarray = curij * l2
+        return result
     if capacity == "fcc":
         ad = _fcc_angular_distance(vertices, faces, e, edge_faces[region_edges])
         avg = ad.mean() if len(ad) else 0.0
@@ -165,7 +166,8 @@ def _pymaxflow() -> object | None:
         import maxflow
     except ImportError:
         return None
-    return maxflow
+    module: object = maxflow
+    return module
 
 
 def _min_cut_source_side(

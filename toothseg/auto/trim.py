@@ -91,7 +91,8 @@ def occlusal_axis(
         score = float(face_normals(v, f, unit=False).sum(0) @ z)
     if score < 0:
         z = -z
-    return z / np.linalg.norm(z)
+    result: np.ndarray = z / np.linalg.norm(z)
+    return result
 
 
 def _plane_basis(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

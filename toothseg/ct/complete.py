@@ -25,6 +25,7 @@ import io
 import json
 import time
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from toothseg.ct import fusion
-from toothseg.ct.pipeline import CTResult, CTSettings, reconstruct
+from toothseg.ct.pipeline import CTResult, CTSettings, CTTooth, reconstruct
 from toothseg.ct.register import Registration, register
 from toothseg.errors import InvalidMeshError, RegistrationError, ToothSegError
 from toothseg.geometry.topology import vertex_normals
@@ -130,10 +131,11 @@ class CompleteResult:
 
 
 def _apply(m: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return np.asarray(p, np.float64) @ m[:3, :3].T + m[:3, 3]
+    result: np.ndarray = np.asarray(p, np.float64) @ m[:3, :3].T + m[:3, 3]
+    return result
 
 
-def crown_points(teeth: list, offset_mm: float = CROWN_OFFSET_MM) -> tuple[np.ndarray, np.ndarray]:
+def crown_points(teeth: Sequence[CTTooth], offset_mm: float = CROWN_OFFSET_MM) -> tuple[np.ndarray, np.ndarray]:
     """(n, 3) CT vertices above each tooth's crown-root junction + offset, and their normals."""
     pts, nrm = [], []
     for t in teeth:
@@ -174,7 +176,8 @@ def _local_crossings(ft: fusion.FusedTooth, reach_mm: float = 2.0) -> np.ndarray
     d, _ = cKDTree(ft.vertices[seam_v]).query(ft.vertices, distance_upper_bound=reach_mm)
     near = np.flatnonzero((d[ft.faces] < reach_mm).any(1))
     pairs = np.asarray(self_intersections(ft.vertices, ft.faces[near], return_pairs=True))
-    return near[pairs]
+    result: np.ndarray = near[pairs]
+    return result
 
 
 def _fuse(fdi: int, opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, root_v: np.ndarray,

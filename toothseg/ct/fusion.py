@@ -99,7 +99,8 @@ def _largest_piece(f: np.ndarray, n: int) -> np.ndarray:
         return np.zeros(0, bool)
     adj = trimesh.graph.face_adjacency(f)
     comp = trimesh.graph.connected_component_labels(adj, node_count=len(f))
-    return comp == np.bincount(comp).argmax()
+    result: np.ndarray = comp == np.bincount(comp).argmax()
+    return result
 
 
 def _boundary_edges(f: np.ndarray, n: int) -> np.ndarray:
@@ -276,8 +277,8 @@ class FusedTooth:
     faces: np.ndarray        # (m, 3) int64, outward
     n_crown: int             # vertices[:n_crown] are optical vertices
     crown_ids: np.ndarray    # (n_crown,) their ids in the optical scan
-    checks: dict
-    parts: dict = field(default_factory=dict)   # face counts: crown, holes, band, root (in order)
+    checks: dict[str, Any]
+    parts: dict[str, int] = field(default_factory=dict)   # face counts: crown, holes, band, root (in order)
 
 
 def _frame(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -67,7 +67,8 @@ def _arch_positions(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
             def arc(t: np.ndarray) -> np.ndarray:
                 z = k * t
-                return (z * np.sqrt(1 + z * z) + np.arcsinh(z)) / (2 * k)
+                result: np.ndarray = (z * np.sqrt(1 + z * z) + np.arcsinh(z)) / (2 * k)
+                return result
 
             return arc(u - mid)
     return u - float(np.median(u))

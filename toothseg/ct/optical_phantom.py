@@ -23,10 +23,11 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from toothseg.ct.phantom import Phantom, _build_teeth, _tooth_fields, make_phantom, rotation
+from toothseg.ct.phantom import Phantom, _build_teeth, _Tooth, _tooth_fields, make_phantom, rotation
 from toothseg.geometry.topology import vertex_normals
 
 
@@ -70,7 +71,7 @@ def random_similarity(rng: np.random.Generator, center: np.ndarray, max_shift_mm
     return m
 
 
-def _gum_sdf(q: np.ndarray, teeth: list, sign: float, margin: float) -> np.ndarray:
+def _gum_sdf(q: np.ndarray, teeth: Sequence[_Tooth], sign: float, margin: float) -> np.ndarray:
     """Approximate SDF (mm, < 0 inside) of the gum band at anatomy points q (n, 3)."""
     best = np.full(len(q), np.inf)
     top = np.zeros(len(q))
@@ -83,10 +84,11 @@ def _gum_sdf(q: np.ndarray, teeth: list, sign: float, margin: float) -> np.ndarr
         best[take] = d[take]
         top[take] = sign * t.origin[2] + margin
     h = sign * q[:, 2] - top
-    return np.maximum(best, h)
+    result: np.ndarray = np.maximum(best, h)
+    return result
 
 
-def optical_surface(teeth: list, jaw: str, res_mm: float = 0.15, gum_margin_mm: float = 1.0,
+def optical_surface(teeth: Sequence[_Tooth], jaw: str, res_mm: float = 0.15, gum_margin_mm: float = 1.0,
                     depth_mm: float = 9.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closed zero level of ``min(teeth, gum)`` around the crowns of ``teeth`` (anatomy mm).
 
@@ -158,7 +160,7 @@ def make_pair(
     holes: int = 8,
     border_mm: float = 5.0,
     gum_margin_mm: float = 1.0,
-    **ct_kwargs,
+    **ct_kwargs: Any,
 ) -> PhantomPair:
     """A CT phantom and an optical scan of its ``jaw`` in a random similarity pose.
 
@@ -258,4 +260,5 @@ def make_pair(
 
 def apply(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(n, 3) points through a (4, 4) affine matrix."""
-    return np.asarray(points, np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+    result: np.ndarray = np.asarray(points, np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+    return result

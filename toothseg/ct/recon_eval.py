@@ -53,7 +53,8 @@ def voxelize(vertices: np.ndarray, faces: np.ndarray, affine: np.ndarray, shape:
     kk = np.clip(np.ceil(z).astype(np.int64), 0, shape[2])
     tog = np.zeros((shape[0], shape[1], shape[2] + 1), np.int32)
     np.add.at(tog, (ci, cj, kk), 1)
-    return (np.cumsum(tog, axis=2)[:, :, : shape[2]] % 2) == 1
+    result: np.ndarray = (np.cumsum(tog, axis=2)[:, :, : shape[2]] % 2) == 1
+    return result
 
 
 def rotation_error_deg(m_est: np.ndarray, m_true: np.ndarray) -> float:

@@ -25,6 +25,7 @@ sees above the gum.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -56,9 +57,9 @@ class Registration:
     inlier_fraction: float
     method: str
     hypotheses: int = 0
-    detail: dict = field(default_factory=dict)
+    detail: dict[str, Any] = field(default_factory=dict)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"matrix": np.round(self.matrix, 8).tolist(), "scale": round(self.scale, 6),
                 "rms_mm": round(self.rms_mm, 4), "inlier_fraction": round(self.inlier_fraction, 4),
                 "method": self.method}
@@ -87,7 +88,8 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 def _apply(m: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return p @ m[:3, :3].T + m[:3, 3]
+    result: np.ndarray = p @ m[:3, :3].T + m[:3, 3]
+    return result
 
 
 def _rodrigues(w: np.ndarray) -> np.ndarray:
@@ -96,7 +98,8 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
         return np.eye(3)
     k = w / th
     kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
+    result: np.ndarray = np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
+    return result
 
 
 def _pca(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -150,7 +150,8 @@ def gradient_normals(field: np.ndarray, vertices: np.ndarray, affine: np.ndarray
     rot = affine[:3, :3] / spacing
     g = -(g.astype(np.float64) @ rot.T)
     norm = np.linalg.norm(g, axis=1, keepdims=True)
-    return g / np.maximum(norm, 1e-12)
+    result: np.ndarray = g / np.maximum(norm, 1e-12)
+    return result
 
 
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -301,13 +302,14 @@ def _aabb_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     off = np.arange(len(first)) - np.repeat(np.cumsum(later) - later, later) + 1
     second = first + off
     i, j = box[first], box[second]
-    pairs = np.stack([np.minimum(i, j), np.maximum(i, j)], 1)
+    pairs: np.ndarray = np.stack([np.minimum(i, j), np.maximum(i, j)], 1)
     pairs = pairs[pairs[:, 0] != pairs[:, 1]]
     if len(pairs) == 0:
         return pairs
     a, b = pairs[:, 0], pairs[:, 1]
     overlap = np.all((lo[a] <= hi[b]) & (lo[b] <= hi[a]), axis=1)
-    return pairs[overlap]
+    result: np.ndarray = pairs[overlap]
+    return result
 
 
 def self_intersections(vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-9,

@@ -79,7 +79,8 @@ def tooth_mask(smoothed: np.ndarray, threshold: float, spacing: np.ndarray,
                 p = [1 + dx, 1 + dy]
                 p.insert(fill_axis, 1)
                 st[tuple(p)] = True
-    return ndi.binary_fill_holes(mask, structure=st)
+    result: np.ndarray = ndi.binary_fill_holes(mask, structure=st)
+    return result
 
 
 def separate_teeth(mask: np.ndarray, spacing: np.ndarray, h_mm: float = 0.45,
@@ -114,7 +115,8 @@ def separate_teeth(mask: np.ndarray, spacing: np.ndarray, h_mm: float = 0.45,
     markers[::f[0], ::f[1], ::f[2]] = small
     markers[~mask] = 0
     labels = watershed(-dist, markers, mask=mask)
-    return labels.astype(np.int32)
+    result: np.ndarray = labels.astype(np.int32)
+    return result
 
 
 def clean_regions(labels: np.ndarray, spacing: np.ndarray, min_tooth_mm3: float = MIN_TOOTH_MM3) -> np.ndarray:
@@ -153,7 +155,8 @@ def clean_regions(labels: np.ndarray, spacing: np.ndarray, min_tooth_mm3: float 
     uniq = uniq[uniq > 0]
     lut = np.zeros(int(out.max()) + 1, np.int32)
     lut[uniq] = np.arange(1, len(uniq) + 1)
-    return lut[out]
+    result: np.ndarray = lut[out]
+    return result
 
 
 def level_set_roots(smoothed: np.ndarray, labels: np.ndarray, spacing: np.ndarray, threshold: float,

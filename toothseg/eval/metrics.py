@@ -146,7 +146,8 @@ def cut_edges(faces: np.ndarray, face_labels: np.ndarray) -> np.ndarray:
     hi = np.full(len(uniq), np.iinfo(np.int64).min)
     np.minimum.at(lo, inv, el)
     np.maximum.at(hi, inv, el)
-    return uniq[lo != hi]
+    result: np.ndarray = uniq[lo != hi]
+    return result
 
 
 def _sample_edges(v: np.ndarray, edges: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -157,7 +157,7 @@ def vertex_labels_from_faces(faces: np.ndarray, face_labels: np.ndarray, n_verti
     # tie-break: tooth beats gum, larger label beats smaller
     score = counts * (2 * uniq.size) + np.argsort(np.argsort(uniq)) + (uniq != 0) * uniq.size
     best = np.argmax(score, axis=1)
-    out = uniq[best].astype(np.int32)
+    out: np.ndarray = uniq[best].astype(np.int32)
     out[counts.sum(axis=1) == 0] = 0
     return out
 
@@ -268,7 +268,7 @@ def _crown(kind: int, u: np.ndarray, v: np.ndarray, height: float, cusp_seed: in
     base = np.clip(1.0 - r**4, 0.0, None)
     if kind in (1, 2):  # chisel: incisal edge along the arch, tapering bucco-lingually
         shape = 0.78 + 0.22 * (1.0 - np.minimum(v * v, 1.0))
-        h = height * base * shape
+        h: np.ndarray = height * base * shape
     elif kind == 3:  # canine: one pointed cusp
         shape = 0.75 + 0.25 * np.exp(-(u * u + v * v) / 0.18)
         h = height * base * shape
@@ -296,7 +296,8 @@ def _gum(w: np.ndarray, w_lingual: float, w_buccal: float) -> np.ndarray:
     neg = w < -crest
     out[pos] = -12.0 * ((w[pos] - crest) / (w_buccal - crest)) ** 1.6
     out[neg] = -12.0 * ((-w[neg] - crest) / (w_lingual - crest)) ** 1.6
-    return out - 0.04 * w * w
+    result: np.ndarray = out - 0.04 * w * w
+    return result
 
 
 def _pose_matrix(rotate: Any, rng: np.random.Generator) -> np.ndarray:

@@ -90,7 +90,8 @@ def _cotangents_and_normals(
     e1 = p0 - p2  # opposite corner 1
     e2 = p1 - p0  # opposite corner 2
     def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+        result: np.ndarray = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+        return result
 
     l2 = np.stack([dot(e0, e0), dot(e1, e1), dot(e2, e2)], axis=1)
     nrm = _cross_rows(e2, -e1)  # (p1-p0) x (p2-p0)
@@ -258,7 +259,7 @@ def mean_curvature(
     norm = np.sqrt(np.einsum("ij,ij->i", vn, vn))
     normals = vn / np.where(norm > 0, norm, 1.0)[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
-        H = 0.5 * np.einsum("ij,ij->i", lx, normals) / mass
+        H: np.ndarray = 0.5 * np.einsum("ij,ij->i", lx, normals) / mass
     H[~np.isfinite(H) | (mass <= 0)] = 0.0
     bnd = topo.boundary_vertices(n)
     if bnd.any():
@@ -318,4 +319,5 @@ def crease_curvature(
     total = np.bincount(a, weights=h[b], minlength=len(v)) + np.bincount(b, weights=h[a], minlength=len(v))
     count = np.bincount(a, minlength=len(v)) + np.bincount(b, minlength=len(v))
     ring = np.divide(total, count, out=h.copy(), where=count > 0)
-    return np.minimum(h, ring)
+    result: np.ndarray = np.minimum(h, ring)
+    return result

@@ -192,7 +192,8 @@ def feature_points(ctx: PartitionContext, frame: ClickFrame, depth: float = 0.25
     if fs.size > MAX_FS:
         order = np.argsort(-h[fs], kind="stable")
         fs = np.sort(fs[order[np.linspace(0, fs.size - 1, MAX_FS).round().astype(int)]])
-    return fs.astype(np.int64)
+    result: np.ndarray = fs.astype(np.int64)
+    return result
 
 
 def _line_hits(

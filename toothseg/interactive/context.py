@@ -137,7 +137,7 @@ class PartitionContext:
                 self.vertices, self.faces, f_s=f_s, f_l=f_l, lam=lam,
                 topology=self.topology(), normals=self.normals,
             )
-        return self._cache[key][0]  # type: ignore[no-any-return]
+        return self._cache[key][0]
 
     def kdtree(self) -> Any:
         if "kd" not in self._cache:
@@ -155,7 +155,7 @@ class PartitionContext:
             self._cache["vf"] = sp.csr_matrix(
                 (np.ones(len(rows), np.int8), (rows, cols)), shape=(len(self.vertices), len(f))
             )
-        return self._cache["vf"]  # type: ignore[no-any-return]
+        return self._cache["vf"]
 
     def warm(self, f_s: float, f_l: float, lam: float) -> None:
         """Build every cached structure now (so the first click is as fast as the rest)."""

@@ -210,7 +210,7 @@ def _snap_faces(
     """
     from toothseg.auto.refine import refine_faces
 
-    flab = (member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
+    flab: np.ndarray = (member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
     if flab.sum() == 0:
         return flab
     return np.asarray(refine_faces(
@@ -229,7 +229,7 @@ def _grown_faces(
     """
     from toothseg.auto.refine import refine_faces
 
-    flab = (member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
+    flab: np.ndarray = (member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
     if flab.sum() == 0 or stop.size == 0:
         return flab
     near = np.zeros(len(vloc), bool)
@@ -238,7 +238,8 @@ def _grown_faces(
     lab = np.where(other, 2, flab).astype(np.int32)
     out = np.asarray(refine_faces(vloc, lm.tri, lab, crease, band_mm=band_mm, inward_mm=0.5 * band_mm,
                                   on="faces", graph=graph))
-    return (out == 1).astype(np.int32)
+    result: np.ndarray = (out == 1).astype(np.int32)
+    return result
 
 
 def _vote(

@@ -25,7 +25,7 @@ from toothseg.types import Mesh
 def _binary_stl_size_ok(data: bytes) -> bool:
     if len(data) < 84:
         return False
-    (count,) = struct.unpack_from("<I", data, 80)
+    count: int = struct.unpack_from("<I", data, 80)[0]
     return len(data) == 84 + 50 * count
 
 

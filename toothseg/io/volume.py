@@ -16,7 +16,7 @@ import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -28,6 +28,9 @@ from toothseg.errors import (
     VolumeSlicesError,
     VolumeTooLargeError,
 )
+
+if TYPE_CHECKING:
+    from pydicom.dataset import FileDataset
 
 #: default limit on the voxel count (a 600x600x500 CBCT at full field of view)
 MAX_VOXELS = 180_000_000
@@ -60,7 +63,8 @@ class Volume:
     @property
     def spacing(self) -> np.ndarray:
         """(3,) float64 voxel size in mm along i, j, k."""
-        return np.linalg.norm(self.affine[:3, :3], axis=0)
+        result: np.ndarray = np.linalg.norm(self.affine[:3, :3], axis=0)
+        return result
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -70,7 +74,8 @@ class Volume:
     def world(self, ijk: np.ndarray) -> np.ndarray:
         """Map ``(n, 3)`` voxel coordinates (float, index units) to ``(n, 3)`` RAS mm."""
         ijk = np.asarray(ijk, np.float64)
-        return ijk @ self.affine[:3, :3].T + self.affine[:3, 3]
+        result: np.ndarray = ijk @ self.affine[:3, :3].T + self.affine[:3, 3]
+        return result
 
     def index(self, xyz: np.ndarray) -> np.ndarray:
         """Map ``(n, 3)`` RAS mm to ``(n, 3)`` float voxel coordinates."""
@@ -245,7 +250,7 @@ def _safe_zip_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
     return out
 
 
-def _dicom_datasets(sources: list[tuple[str, bytes | Path]]) -> list:
+def _dicom_datasets(sources: list[tuple[str, bytes | Path]]) -> list[FileDataset]:
     import pydicom
     from pydicom.errors import InvalidDicomError
 

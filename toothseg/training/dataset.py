@@ -192,7 +192,8 @@ def face_labels_from_vertices(faces: np.ndarray, labels: np.ndarray) -> np.ndarr
     fl = labels[faces]
     a, b, c = fl[:, 0], fl[:, 1], fl[:, 2]
     out = np.where((a == b) | (a == c), a, np.where(b == c, b, np.maximum(np.maximum(a, b), c)))
-    return out.astype(np.int32)
+    result: np.ndarray = out.astype(np.int32)
+    return result
 
 
 def load_scan_mesh(path: Path) -> Any:
@@ -251,7 +252,8 @@ def downsample_image(img: np.ndarray, scale: int) -> np.ndarray:
     if scale == 1:
         return img.astype(np.float32)
     h, w = img.shape
-    return img.reshape(h // scale, scale, w // scale, scale).mean(axis=(1, 3)).astype(np.float32)
+    result: np.ndarray = img.reshape(h // scale, scale, w // scale, scale).mean(axis=(1, 3)).astype(np.float32)
+    return result
 
 
 @dataclass

@@ -62,7 +62,8 @@ class UNet(nn.Module):
         for upc, blk in zip(self.upconv, self.up, strict=True):
             x = upc(x)
             x = blk(torch.cat([x, skips.pop()], dim=1))
-        return self.head(x)
+        logits: torch.Tensor = self.head(x)
+        return logits
 
 
 class ExportWrapper(nn.Module):
@@ -81,7 +82,7 @@ class ExportWrapper(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.scale > 1:
             x = F.avg_pool2d(x, self.scale)
-        y = self.net(x)
+        y: torch.Tensor = self.net(x)
         if self.scale > 1:
             y = F.interpolate(y, scale_factor=float(self.scale), mode="bilinear", align_corners=False)
         return y
