@@ -46,24 +46,42 @@ __all__ = [
 class EdgeTopology:
     """Undirected edges of a triangle mesh and the half-edge -> edge map.
 
+    Built by :func:`edge_topology`; ``edges`` and ``he_edge`` are computed on first use.
+
     Attributes
     ----------
-    edges : (k, 2) int64
-        Unique undirected edges, smaller vertex first, sorted by ``(i, j)``.
-    he_edge : (3m,) int64
-        Edge of each half-edge, face-major order ``(0,1), (1,2), (2,0)``
-        (half-edge ``3 t + c`` runs from ``faces[t, c]`` to ``faces[t, (c+1) % 3]``).
+    keys : (k,) int64
+        Key ``i * n + j`` of each unique edge ``(i, j)``, ``i < j``, ascending.
+    n_vertices : int
     count : (k,) int64
         Number of faces using each edge (1 = boundary, 2 = interior).
     he_order : (3m,) int64
         Half-edges sorted by edge: those of edge ``e`` are
         ``he_order[start[e] : start[e] + count[e]]`` with ``start = cumsum(count) - count``.
+    edges : (k, 2) int64
+        Unique undirected edges, smaller vertex first, sorted by ``(i, j)``.
+    he_edge : (3m,) int64
+        Edge of each half-edge, face-major order ``(0,1), (1,2), (2,0)``
+        (half-edge ``3 t + c`` runs from ``faces[t, c]`` to ``faces[t, (c+1) % 3]``).
     """
 
-    edges: np.ndarray
-    he_edge: np.ndarray
+    keys: np.ndarray
+    n_vertices: int
     count: np.ndarray
     he_order: np.ndarray
+
+    @cached_property
+    def edges(self) -> np.ndarray:
+        """(k, 2) int64: unique undirected edges, smaller vertex first, rows sorted."""
+        i, j = np.divmod(self.keys, np.int64(self.n_vertices))
+        return np.stack([i, j], axis=1)
+
+    @cached_property
+    def he_edge(self) -> np.ndarray:
+        """(3m,) int64: the edge of each half-edge ``3 t + c``."""
+        he_edge = np.empty(len(self.he_order), dtype=np.int64)
+        he_edge[self.he_order] = np.repeat(np.arange(len(self.count), dtype=np.int64), self.count)
+        return he_edge
 
     @cached_property
     def start(self) -> np.ndarray:
@@ -167,15 +185,14 @@ class EdgeTopology:
         keep = np.asarray(keep, dtype=bool)
         kept = np.repeat(keep, 3)  # per half-edge
         new_index = np.cumsum(kept) - 1  # of each kept half-edge, 3 t' + c
-        he = self.he_order[kept[self.he_order]]
-        order = new_index[he]
-        old_edge = self.he_edge[he]  # ascending
-        count = np.bincount(old_edge, minlength=len(self.count))
+        sel = kept[self.he_order]
+        order = new_index[self.he_order[sel]]
+        # half-edges kept per edge, summed over each edge's run of he_order (sequential)
+        count = (
+            np.add.reduceat(sel, self.start, dtype=np.int64) if len(self.count) else np.zeros(0, np.int64)
+        )
         alive = count > 0
-        renumber = np.cumsum(alive) - 1
-        he_edge = np.empty(len(order), dtype=np.int64)
-        he_edge[order] = renumber[old_edge]
-        return EdgeTopology(self.edges[alive], he_edge, count[alive], order)
+        return EdgeTopology(self.keys[alive], self.n_vertices, count[alive], order)
 
     def boundary_vertices(self, n_vertices: int) -> np.ndarray:
         """(n,) bool: vertex on an edge used by exactly one face."""
@@ -216,12 +233,8 @@ def edge_topology(faces: np.ndarray, n_vertices: int) -> EdgeTopology:
     if len(ks):
         new[0] = True
         np.not_equal(ks[1:], ks[:-1], out=new[1:])
-    eid = np.cumsum(new) - 1
-    he_edge = np.empty(len(ks), dtype=np.int64)
-    he_edge[order] = eid
-    uk = ks[new]
     count = np.diff(np.append(np.flatnonzero(new), len(ks)))
-    return EdgeTopology(np.stack([uk // n, uk % n], axis=1), he_edge, count, order)
+    return EdgeTopology(ks[new], int(n_vertices), count, order)
 
 
 def half_edge_ends(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
