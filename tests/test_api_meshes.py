@@ -12,19 +12,12 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from meshes import gap_point
 
-from toothseg.eval.click_simulation import interproximal_point
 from toothseg.eval.synthetic import SyntheticJaw, make_jaw
 from toothseg_service.testing import ServerProcess, model_for_tests, poll, upload, write_scan
 
 N_FACES, SEED = 12000, 0
-
-
-def gap_point(jaw: SyntheticJaw, a: int, b: int) -> list[float]:
-    """The interproximal click between teeth ``a`` and ``b`` (from the exact labels)."""
-    p = interproximal_point(jaw.mesh.vertices, jaw.mesh.faces, jaw.labels, a, b)
-    assert p is not None, f"teeth {a} and {b} do not touch"
-    return [float(x) for x in p]
 
 
 def assert_problem(r: httpx.Response, status: int, code: str | None = None) -> dict[str, Any]:

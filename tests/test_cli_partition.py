@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_api_meshes import gap_point
+from meshes import gap_point
 
 from toothseg.eval.synthetic import SyntheticJaw, make_jaw
 from toothseg_service.testing import write_scan
