@@ -1,4 +1,4 @@
-"""Long fuzz run of every mesh parser (the CI run is tests/test_fuzz_parsers.py).
+"""Long fuzz run of every mesh parser (the CI run is tests/io/test_fuzz_parsers.py).
 
 For each seed of :func:`toothseg_service.testing.fuzz_seeds` (STL binary/ASCII, PLY binary/ASCII/
 polygons, OBJ, OFF, GLB; with ``--real``, also examples/lower_jaw.ply exported to every

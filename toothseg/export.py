@@ -202,7 +202,7 @@ def to_glb_bytes(seg: Segmentation) -> bytes:
     """The input mesh as binary glTF 2.0 with the labels attached.
 
     The file passes the Khronos glTF-Validator with 0 errors and 0 warnings
-    (``tests/test_export_validator.py`` runs it).
+    (``tests/io/test_export_validator.py`` runs it).
 
     * ``POSITION``, ``NORMAL`` (unit, area-weighted) and the triangle indices, in the
       input's vertex and face order.

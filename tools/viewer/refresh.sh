@@ -2,7 +2,7 @@
 # Refresh the three.js files vendored into toothseg_service/viewer/vendor/ from the npm package pinned
 # here (package.json + package-lock.json).  To move to another version:
 #   (cd tools/viewer && npm install --save-exact three@X.Y.Z) && bash tools/viewer/refresh.sh
-# then run tests/test_viewer.py (it checks the vendored copies against node_modules).
+# then run tests/service/test_viewer.py (it checks the vendored copies against node_modules).
 set -euo pipefail
 cd "$(dirname "$0")"
 npm ci --no-audit --no-fund --loglevel=error

@@ -1,4 +1,4 @@
-"""Write the VTP fixtures of tests/test_mesh_io_vtp.py with VTK's own XML writer.
+"""Write the VTP fixtures of tests/io/test_mesh_io_vtp.py with VTK's own XML writer.
 
 Not run by the tests (they read the committed files, so CI needs no VTK); rerun by hand
 after changing the fixtures::

@@ -26,7 +26,7 @@ from toothseg.eval.click_simulation import interproximal_point
 from toothseg.eval.synthetic import SyntheticJaw, make_jaw
 from toothseg_service.testing import ServerProcess, model_for_tests, poll, upload, write_scan
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 VENDOR = ROOT / "toothseg_service" / "viewer" / "vendor"
 TOOL = ROOT / "tools" / "viewer"
 CHROMIUM = Path("/usr/bin/chromium")

@@ -24,7 +24,7 @@ from toothseg.io.mesh_io import load_mesh
 from toothseg.segmentation import Segmentation
 from toothseg.types import Mesh
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TOOL = ROOT / "tools" / "gltf-validator"
 EXAMPLE = ROOT / "examples" / "lower_jaw.ply"
 

@@ -12,7 +12,7 @@ import yaml
 
 from toothseg_jobs.settings import ServiceSettings
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOCKERFILE = ROOT / "docker" / "Dockerfile"
 COMPOSE = ROOT / "docker" / "compose.yaml"
 FIELDS = {f"TOOTHSEG_{name.upper()}" for name in ServiceSettings.model_fields}

@@ -12,7 +12,7 @@ from toothseg.ct.evaluate import dice
 from toothseg.ct.phantom import phantom_from_label_map
 from toothseg.ct.pipeline import reconstruct
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MASKS = Path(os.environ.get("TOOTHSEG_SHARED", ROOT.parent / "shared")) / "data" / "ct-masks"
 
 

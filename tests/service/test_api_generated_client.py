@@ -23,7 +23,7 @@ import pytest
 from toothseg_service.openapi_export import DEFAULT
 from toothseg_service.testing import ServerProcess, model_for_tests, write_scan
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _generator() -> str:

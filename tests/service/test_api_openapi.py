@@ -7,7 +7,7 @@ from pathlib import Path
 
 from toothseg_service.openapi_export import DEFAULT, render
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_openapi_file_is_current() -> None:

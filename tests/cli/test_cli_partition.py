@@ -14,7 +14,7 @@ from meshes import gap_point
 from toothseg.eval.synthetic import SyntheticJaw, make_jaw
 from toothseg_service.testing import write_scan
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 N_FACES, SEED = 8000, 4
 KEYS = {"boundary", "vertices", "fdi", "elapsed_ms", "level", "refined_lingual", "confidence", "checks_failed"}
 

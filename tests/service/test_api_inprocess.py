@@ -16,7 +16,7 @@ from toothseg_service.app import create_app
 from toothseg_service.auth import Principal
 from toothseg_service.routes.common import require_key
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCAN = ROOT / "examples" / "lower_jaw.ply"
 PROBLEM = "application/problem+json"
 

@@ -26,7 +26,7 @@ from toothseg_service.testing import base_env, model_for_tests
 
 pytestmark = pytest.mark.redis
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = ROOT / "docker" / "compose.yaml"
 REDIS_DB = 9
 

@@ -1,5 +1,5 @@
 """The FDI numbering hints (issue 12) over real HTTP: a real uvicorn subprocess with real
-worker processes and the real pipeline (embedded mode, as tests/test_api_embedded.py)."""
+worker processes and the real pipeline (embedded mode, as tests/service/test_api_embedded.py)."""
 
 from __future__ import annotations
 

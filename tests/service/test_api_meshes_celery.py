@@ -20,7 +20,7 @@ from toothseg_service.testing import CeleryWorkerProcess, ServerProcess, model_f
 
 pytestmark = pytest.mark.redis
 
-#: not the database of tests/test_worker_celery.py: its workers must not take our tasks
+#: not the database of tests/worker/test_worker_celery.py: its workers must not take our tasks
 REDIS_DB = 12
 
 

@@ -17,7 +17,7 @@ import pytest
 from toothseg.errors import MeshFormatError, ToothSegError, UnsupportedFormatError
 from toothseg.io.mesh_io import SUPPORTED_FORMATS, load_mesh, sniff_format
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DATA = ROOT / "tests" / "data" / "vtp"
 EXPECTED = json.loads((DATA / "expected.json").read_text())
 EXAMPLE = ROOT / "examples" / "lower_jaw.ply"

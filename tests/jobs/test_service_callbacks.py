@@ -124,7 +124,7 @@ def test_the_receiver_snippet_in_the_docs_verifies() -> None:
     import re
     from pathlib import Path
 
-    text = (Path(__file__).resolve().parents[1] / "docs" / "SERVICE.md").read_text()
+    text = (Path(__file__).resolve().parents[2] / "docs" / "SERVICE.md").read_text()
     code = re.search(r"```python\n(import hashlib, hmac, time\n.*?)```", text, re.S)
     assert code is not None
     ns: dict = {}

@@ -14,7 +14,7 @@ import pytest
 
 from toothseg.auto.pipeline import STAGES
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "lower_jaw.ply"
 TRUTH = EXAMPLE.with_suffix(".json")
 

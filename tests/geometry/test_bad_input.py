@@ -7,7 +7,7 @@ import struct
 import numpy as np
 import pytest
 import trimesh
-from test_repair import bumpy_grid  # tests/ is on sys.path (pytest rootdir-less import)
+from test_repair import bumpy_grid  # tests/geometry/ is on sys.path (pytest rootdir-less import)
 
 from toothseg.errors import (
     InvalidMeshError,
