@@ -28,6 +28,7 @@ __all__ = [
     "DualGraph",
     "EdgeTopology",
     "MeshTopology",
+    "corner_major",
     "dual_graph",
     "edge_topology",
     "face_areas",
@@ -45,31 +46,153 @@ __all__ = [
 class EdgeTopology:
     """Undirected edges of a triangle mesh and the half-edge -> edge map.
 
+    Built by :func:`edge_topology`; ``edges`` and ``he_edge`` are computed on first use.
+
     Attributes
     ----------
-    edges : (k, 2) int64
-        Unique undirected edges, smaller vertex first, sorted by ``(i, j)``.
-    he_edge : (3m,) int64
-        Edge of each half-edge, face-major order ``(0,1), (1,2), (2,0)``
-        (half-edge ``3 t + c`` runs from ``faces[t, c]`` to ``faces[t, (c+1) % 3]``).
+    keys : (k,) int64
+        Key ``i * n + j`` of each unique edge ``(i, j)``, ``i < j``, ascending.
+    n_vertices : int
     count : (k,) int64
         Number of faces using each edge (1 = boundary, 2 = interior).
     he_order : (3m,) int64
         Half-edges sorted by edge: those of edge ``e`` are
         ``he_order[start[e] : start[e] + count[e]]`` with ``start = cumsum(count) - count``.
+    edges : (k, 2) int64
+        Unique undirected edges, smaller vertex first, sorted by ``(i, j)``.
+    he_edge : (3m,) int64
+        Edge of each half-edge, face-major order ``(0,1), (1,2), (2,0)``
+        (half-edge ``3 t + c`` runs from ``faces[t, c]`` to ``faces[t, (c+1) % 3]``).
     """
 
-    edges: np.ndarray
-    he_edge: np.ndarray
+    keys: np.ndarray
+    n_vertices: int
     count: np.ndarray
     he_order: np.ndarray
 
+    @cached_property
+    def edges(self) -> np.ndarray:
+        """(k, 2) int64: unique undirected edges, smaller vertex first, rows sorted."""
+        i, j = np.divmod(self.keys, np.int64(self.n_vertices))
+        return np.stack([i, j], axis=1)
+
+    @cached_property
+    def he_edge(self) -> np.ndarray:
+        """(3m,) int64: the edge of each half-edge ``3 t + c``."""
+        he_edge = np.empty(len(self.he_order), dtype=np.int64)
+        he_edge[self.he_order] = np.repeat(np.arange(len(self.count), dtype=np.int64), self.count)
+        return he_edge
+
+    @cached_property
+    def start(self) -> np.ndarray:
+        """(k,) int64: where each edge's half-edges begin in :attr:`he_order`."""
+        start: np.ndarray = np.cumsum(self.count) - self.count
+        return start
+
     def face_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Faces across each two-face edge: ``(fa, fb, edge)``, all (k2,) int64."""
-        start = np.cumsum(self.count) - self.count
+        start = self.start
         e2 = np.flatnonzero(self.count == 2)
         s0 = start[e2]
         return self.he_order[s0] // 3, self.he_order[s0 + 1] // 3, e2
+
+    @cached_property
+    def half_edge_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The two half-edges of each two-face edge, in corner-major order.
+
+        Returns
+        -------
+        a, b : (k2,) int64
+            Half-edges (``3 t + c``) of edge ``edge[i]``; ``a`` is the one that comes first in
+            corner-major order ``c * m + t`` (the order the repair tables used before issue
+            11, kept so that ties between the two faces break as they did).
+        edge : (k2,) int64
+            The two-face edges, ascending.
+        """
+        e2 = np.flatnonzero(self.count == 2)
+        s0 = self.start[e2]
+        a, b = self.he_order[s0], self.he_order[s0 + 1]
+        # a < b (he_order is sorted by half-edge within an edge), so b comes first in
+        # corner-major order exactly when its corner is smaller
+        swap = b % 3 < a % 3
+        return np.where(swap, b, a), np.where(swap, a, b), e2
+
+    def boundary_half_edges(self) -> np.ndarray:
+        """(b,) int64: the half-edge of each one-face (border) edge, in edge order."""
+        border: np.ndarray = self.he_order[self.start[self.count == 1]]
+        return border
+
+    def grouped_half_edges(self, edge_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The half-edges of the edges ``edge_mask``, grouped by edge, corner-major in a group.
+
+        Parameters
+        ----------
+        edge_mask : (k,) bool
+
+        Returns
+        -------
+        he : (h,) int64
+            Half-edges ``3 t + c``; within an edge ordered by ``c * m + t``.
+        group : (h,) int64
+            ``0 .. s - 1``: which of the ``s`` selected edges (ascending) each belongs to.
+        """
+        sel = np.flatnonzero(edge_mask)
+        cnt = self.count[sel]
+        group = np.repeat(np.arange(sel.size, dtype=np.int64), cnt)
+        offs = np.arange(group.size, dtype=np.int64) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        he = self.he_order[self.start[sel][group] + offs]
+        o = np.lexsort((corner_major(he, len(self.he_edge) // 3), group))
+        return he[o], group[o]
+
+    def twins(self, faces: np.ndarray) -> np.ndarray:
+        """Opposite half-edge across each consistently oriented two-face edge.
+
+        Parameters
+        ----------
+        faces : (m, 3) int64
+            The faces these edges were computed from.
+
+        Returns
+        -------
+        (3m,) int64
+            The twin of half-edge ``3 t + c``, ``-1`` on border, non-manifold and flipped
+            edges (whose two half-edges run the same way).
+        """
+        corners = np.asarray(faces, np.int64).ravel()  # the tail of half-edge 3 t + c
+        a, b, _ = self.half_edge_pairs
+        ok = corners[a] == corners[b - b % 3 + (b + 1) % 3]  # tail of a is the head of b
+        twin = np.full(corners.size, -1, np.int64)
+        twin[a[ok]] = b[ok]
+        twin[b[ok]] = a[ok]
+        return twin
+
+    def subset(self, keep: np.ndarray) -> EdgeTopology:
+        """The edge topology of ``faces[keep]`` without sorting again.
+
+        Dropping faces keeps the relative order of the remaining half-edges (by edge key, then
+        half-edge index, both renumbered monotonically), so the sorted arrays are filtered.
+
+        Parameters
+        ----------
+        keep : (m,) bool
+            Faces kept.
+
+        Returns
+        -------
+        EdgeTopology
+            Equal to ``edge_topology(faces[keep], n_vertices)``.
+        """
+        keep = np.asarray(keep, dtype=bool)
+        kept = np.repeat(keep, 3)  # per half-edge
+        new_index = np.cumsum(kept) - 1  # of each kept half-edge, 3 t' + c
+        sel = kept[self.he_order]
+        order = new_index[self.he_order[sel]]
+        # half-edges kept per edge, summed over each edge's run of he_order (sequential)
+        count = (
+            np.add.reduceat(sel, self.start, dtype=np.int64) if len(self.count) else np.zeros(0, np.int64)
+        )
+        alive = count > 0
+        return EdgeTopology(self.keys[alive], self.n_vertices, count[alive], order)
 
     def boundary_vertices(self, n_vertices: int) -> np.ndarray:
         """(n,) bool: vertex on an edge used by exactly one face."""
@@ -110,12 +233,8 @@ def edge_topology(faces: np.ndarray, n_vertices: int) -> EdgeTopology:
     if len(ks):
         new[0] = True
         np.not_equal(ks[1:], ks[:-1], out=new[1:])
-    eid = np.cumsum(new) - 1
-    he_edge = np.empty(len(ks), dtype=np.int64)
-    he_edge[order] = eid
-    uk = ks[new]
     count = np.diff(np.append(np.flatnonzero(new), len(ks)))
-    return EdgeTopology(np.stack([uk // n, uk % n], axis=1), he_edge, count, order)
+    return EdgeTopology(ks[new], int(n_vertices), count, order)
 
 
 def half_edge_ends(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -131,6 +250,25 @@ def half_edge_ends(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     f = np.asarray(faces, np.int64)
     return f.ravel(), f[:, [1, 2, 0]].ravel()
+
+
+def corner_major(half_edge: np.ndarray, n_faces: int) -> np.ndarray:
+    """Corner-major index ``c * m + t`` of half-edges ``3 t + c``: the order in which ties
+    between the faces of an edge break (as in the per-module tables before issue 11).
+
+    Parameters
+    ----------
+    half_edge : (h,) int64
+    n_faces : int
+        ``m``.
+
+    Returns
+    -------
+    (h,) int64
+    """
+    he = np.asarray(half_edge, np.int64)
+    index: np.ndarray = (he % 3) * np.int64(n_faces) + he // 3
+    return index
 
 
 def face_edge_keys(faces: np.ndarray, n_vertices: int) -> np.ndarray:
