@@ -684,19 +684,31 @@ def assign_fdi_details(
         return 10 * (q_right if sg == sigma_right else q_left) + p
 
     desc = fm.tooth_descriptors(v, f, inst, frame, ids)
-    logp = fm.label_log_probs(desc, chosen == "upper", clf)
-    row_of = {int(i): k for k, i in enumerate(ids.tolist())}
-    for i, (side, p) in results[chosen][1].items():  # the width DP's vote (product of experts)
-        logp[row_of[i], fm.side_pos_label(side, p)] += clf.dp_bonus
     order = np.argsort(desc[:, 0], kind="stable")
+    if clf.chain is not None:  # structured model: learned transitions (fdi_model.chain_assignment)
+        unary, pair, start, end = fm.chain_potentials(desc[order], chosen == "upper", clf)
+        logp = np.empty_like(unary)
+        logp[order] = unary
+    else:
+        logp = fm.label_log_probs(desc, chosen == "upper", clf)
+    if clf.dp_bonus:
+        row_of = {int(i): k for k, i in enumerate(ids.tolist())}
+        for i, (side, p) in results[chosen][1].items():  # the width DP's vote (product of experts)
+            logp[row_of[i], fm.side_pos_label(side, p)] += clf.dp_bonus
     quads = {q_right, q_left}
     other_jaw = sorted(c for c in missing if c // 10 not in quads)
     mine = {c for c in missing if c // 10 in quads}
     miss_pos = {(sigma_right if c // 10 == q_right else -sigma_right, c % 10) for c in mine}
     drop = fm.drop_probs(desc)[order]
-    base = fm.ordered_assignment(logp[order], drop_prob=drop)
+
+    def assign(prior: np.ndarray | None) -> fm.Assignment:
+        if clf.chain is not None:
+            return fm.chain_assignment(logp[order], pair, start, end, prior, drop)
+        return fm.ordered_assignment(logp[order], prior, drop)
+
+    base = assign(None)
     hinted = bool(mine) or dentition == "mixed"
-    res = fm.ordered_assignment(logp[order], fm.hint_prior(miss_pos, dentition), drop) if hinted else base
+    res = assign(fm.hint_prior(miss_pos, dentition)) if hinted else base
     warnings: list[str] = []
     if other_jaw:
         warnings.append(

@@ -301,9 +301,10 @@ class ToothClassifier:
     temperature: float = 1.0
     meta: dict[str, str] = field(default_factory=dict)
     dp_bonus: float = 0.0
+    chain: ChainModel | None = None
 
-    def log_proba(self, feats: np.ndarray) -> np.ndarray:
-        """Log class probabilities.
+    def logits(self, feats: np.ndarray) -> np.ndarray:
+        """Raw class scores (before the temperature).
 
         Parameters
         ----------
@@ -318,7 +319,20 @@ class ToothClassifier:
             x = x @ wm + bv
             if k < len(self.weights) - 1:
                 x = np.maximum(x, 0.0)
-        x = x / self.temperature
+        return x
+
+    def log_proba(self, feats: np.ndarray) -> np.ndarray:
+        """Log class probabilities.
+
+        Parameters
+        ----------
+        feats : (t, F) float64
+
+        Returns
+        -------
+        (t, N_CLASS) float64
+        """
+        x = self.logits(feats) / self.temperature
         x = x - x.max(axis=1, keepdims=True)
         return x - np.log(np.exp(x).sum(axis=1, keepdims=True))
 
@@ -332,6 +346,15 @@ class ToothClassifier:
             arrs[f"w{k}"] = wm
             arrs[f"b{k}"] = bv
         arrs["feature_names"] = np.array(FEATURE_NAMES)
+        if self.chain is not None:
+            ch = self.chain
+            arrs.update(
+                pair_feature_names=np.array(PAIR_FEATURE_NAMES), pair_mean=ch.mean, pair_std=ch.std,
+                pair_table=ch.table, pair_start=ch.start, pair_end=ch.end,
+            )
+            for k, (wm, bv) in enumerate(zip(ch.weights, ch.biases, strict=True)):
+                arrs[f"pw{k}"] = wm
+                arrs[f"pb{k}"] = bv
         arrs["meta"] = np.array([f"{k}={v}" for k, v in self.meta.items()])
         np.savez_compressed(path, **arrs)  # type: ignore[arg-type]
 
@@ -355,9 +378,19 @@ class ToothClassifier:
             raise ModelError(f"FDI model {path} was trained on other features ({len(names)})")
         nl = sum(1 for k in z.files if k.startswith("w"))
         meta = dict(str(s).split("=", 1) for s in z["meta"]) if "meta" in z.files else {}
+        chain = None
+        if "pair_feature_names" in z.files:
+            pnames = tuple(str(s) for s in z["pair_feature_names"])
+            if pnames != PAIR_FEATURE_NAMES:
+                raise ModelError(f"FDI model {path} was trained on other pair features ({len(pnames)})")
+            npl = sum(1 for k in z.files if k.startswith("pw"))
+            chain = ChainModel(
+                z["pair_mean"], z["pair_std"], [z[f"pw{k}"] for k in range(npl)], [z[f"pb{k}"] for k in range(npl)],
+                z["pair_table"], z["pair_start"], z["pair_end"],
+            )
         return cls(
             z["mean"], z["std"], [z[f"w{k}"] for k in range(nl)], [z[f"b{k}"] for k in range(nl)],
-            float(z["temperature"]), meta, float(z["dp_bonus"]) if "dp_bonus" in z.files else 0.0,
+            float(z["temperature"]), meta, float(z["dp_bonus"]) if "dp_bonus" in z.files else 0.0, chain,
         )
 
 
@@ -545,3 +578,246 @@ def hint_prior(missing_positions: set[tuple[int, int]], dentition: str | None) -
             for p in (7, 8):
                 pr[side_pos_label(sg, p)] += np.log(MIXED_MOLAR_PROB)
     return pr
+
+
+# ----------------------------------------------------------------------------- structured (chain) model
+
+#: names of the pair features (:func:`pair_features`) of two teeth ``a`` before ``b`` in arch order
+PAIR_FEATURE_NAMES: tuple[str, ...] = (
+    "upper", "gap", "centre_dist", "width_sum", "width_absdiff", "bl_sum", "rel_gap", "rel_dist",
+    "mid_abs_s", "median_width",
+)
+#: skip categories of a transition: number of ordered labels skipped between two
+#: consecutive numbered teeth, 0 (contact), 1 (one missing tooth), 2, and >= 3
+N_SKIP = 4
+
+
+def pair_features(desc: np.ndarray, upper: bool) -> np.ndarray:
+    """Features of every ordered pair of teeth (``a`` before ``b`` along the arch).
+
+    Parameters
+    ----------
+    desc : (t, N_DESC) float64
+        From :func:`tooth_descriptors`, rows **in arch order** (increasing arc length).
+    upper : bool
+        The jaw.
+
+    Returns
+    -------
+    (t, t, len(PAIR_FEATURE_NAMES)) float64
+        Row ``[a, b]`` (meaningful for ``a < b``): the free arch length between the two
+        crowns (mm, negative = overlap), the centre distance, the sum and absolute
+        difference of the mesio-distal widths, the sum of the bucco-lingual widths, the
+        gap and the centre distance over the scan's median width, the distance of the
+        pair's midpoint from the apex, the median width.  Symmetric under the mirror
+        image (reversing the arch), so one transition model serves both sides.
+    """
+    t = len(desc)
+    nf = len(PAIR_FEATURE_NAMES)
+    if t == 0:
+        return np.zeros((0, 0, nf))
+    s, w, bl = desc[:, 0], desc[:, 1], desc[:, 2]
+    medw = float(np.median(w))
+    lo, hi = s - w / 2, s + w / 2
+    gap = lo[None, :] - hi[:, None]
+    dist = s[None, :] - s[:, None]
+    out = np.stack(
+        [
+            np.full((t, t), 1.0 if upper else 0.0), gap, dist, w[:, None] + w[None, :],
+            np.abs(w[:, None] - w[None, :]), bl[:, None] + bl[None, :], gap / medw, dist / medw,
+            np.abs(s[:, None] + s[None, :]) / 2, np.full((t, t), medw),
+        ],
+        axis=-1,
+    )
+    return out
+
+
+def skip_category(n_label: int = N_LABEL) -> np.ndarray:
+    """(n_label, n_label) int64: skip category of label ``L`` followed by ``L2`` (-1 if not ``L < L2``)."""
+    d = np.arange(n_label)[None, :] - np.arange(n_label)[:, None] - 1
+    return np.where(d >= 0, np.minimum(d, N_SKIP - 1), -1)
+
+
+@dataclass
+class ChainModel:
+    """Transition terms of the structured model (a linear-chain CRF over the ordered labels).
+
+    Attributes
+    ----------
+    mean, std : (P,) float64
+        Standardisation of :func:`pair_features`.
+    weights, biases : lists of float64 arrays
+        MLP from the pair features to ``N_SKIP`` skip-category scores.
+    table : (N_LABEL, N_LABEL) float64
+        Score of label ``L`` followed by ``L2`` (``L < L2``), whatever the geometry.
+    start, end : (N_LABEL,) float64
+        Score of the first / last numbered tooth's label (how many teeth a side has).
+    """
+
+    mean: np.ndarray
+    std: np.ndarray
+    weights: list[np.ndarray]
+    biases: list[np.ndarray]
+    table: np.ndarray
+    start: np.ndarray
+    end: np.ndarray
+
+    def skip_scores(self, pf: np.ndarray) -> np.ndarray:
+        """(..., P) pair features -> (..., N_SKIP) skip-category scores."""
+        x = (np.asarray(pf, np.float64) - self.mean) / self.std
+        for k, (wm, bv) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = x @ wm + bv
+            if k < len(self.weights) - 1:
+                x = np.maximum(x, 0.0)
+        return x
+
+    def pair_scores(self, desc: np.ndarray, upper: bool) -> np.ndarray:
+        """(t, t, N_LABEL, N_LABEL) transition scores of teeth in arch order (-inf where ``L >= L2``)."""
+        t = len(desc)
+        sk = self.skip_scores(pair_features(desc, upper))  # (t, t, N_SKIP)
+        cat = skip_category()
+        out = np.where(cat >= 0, np.take(sk, np.maximum(cat, 0), axis=-1) + self.table, -np.inf)
+        return out.reshape(t, t, N_LABEL, N_LABEL)
+
+
+def chain_potentials(desc: np.ndarray, upper: bool, clf: ToothClassifier) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Unary, pair, start and end scores of the structured model, teeth **in arch order**.
+
+    Parameters
+    ----------
+    desc : (t, N_DESC) float64
+        Rows in arch order.
+    upper : bool
+    clf : ToothClassifier
+        With ``clf.chain`` set.
+
+    Returns
+    -------
+    unary : (t, N_LABEL) float64
+        ``z_sigma[p] + z_{-sigma}[0]``: the tooth's logit of position ``p`` on side
+        ``sigma`` plus its logit of "not on this side" on the other side, divided by the
+        temperature and log-normalised over the 16 labels per tooth.
+    pair : (t, t, N_LABEL, N_LABEL) float64
+    start, end : (N_LABEL,) float64
+        All divided by ``clf.temperature``.
+    """
+    ch = clf.chain
+    if ch is None:
+        raise ValueError("chain_potentials needs a structured classifier (clf.chain)")
+    z = {sg: clf.logits(context_features(desc, sg, upper)) for sg in (1, -1)}
+    un = np.zeros((len(desc), N_LABEL))
+    for sg in (1, -1):
+        for p in range(1, 9):
+            un[:, side_pos_label(sg, p)] = z[sg][:, p] + z[-sg][:, 0]
+    temp = clf.temperature
+    un = un / temp
+    # per-tooth log-normalised (a constant per tooth: the chain's distribution over
+    # numberings that keep every tooth is unchanged), so that leaving a tooth unnumbered
+    # (weight DROP_PROB for a fragment) is weighed against label probabilities
+    un = un - _lse(un, 1)[:, None]
+    return un, ch.pair_scores(desc, upper) / temp, ch.start / temp, ch.end / temp
+
+
+def _lse(a: np.ndarray, axis) -> np.ndarray:
+    mx = np.max(a, axis=axis, keepdims=True)
+    mx = np.where(np.isfinite(mx), mx, 0.0)
+    with np.errstate(divide="ignore"):
+        return np.squeeze(mx, axis) + np.log(np.sum(np.exp(a - mx), axis=axis))
+
+
+def chain_assignment(
+    unary: np.ndarray,
+    pair: np.ndarray,
+    start: np.ndarray,
+    end: np.ndarray,
+    prior: np.ndarray | None = None,
+    drop_prob=DROP_PROB,
+) -> Assignment:
+    """Best order-preserving labelling under a chain model with transitions, marginals, joint.
+
+    The numbered teeth form a chain in arch order; tooth ``i`` numbered ``L`` scores
+    ``unary[i, L]``, consecutive numbered teeth ``j < i`` score ``pair[j, i, L', L]``
+    (teeth between them are dropped, each at ``log drop_prob``), the first and the last
+    numbered tooth score ``start[L]`` / ``end[L]``.
+
+    Parameters
+    ----------
+    unary : (t, N_LABEL) float64
+        Scores of the teeth in arch order.
+    pair : (t, t, N_LABEL, N_LABEL) float64
+        ``-inf`` where ``L' >= L`` (order).
+    start, end : (N_LABEL,) float64
+    prior : (N_LABEL,) float64, optional
+        Log prior added to every tooth's unary (client hints).
+    drop_prob : float or (t,) float64
+        Weight of leaving a tooth unnumbered.
+
+    Returns
+    -------
+    Assignment
+    """
+    t = len(unary)
+    nl = N_LABEL
+    if t == 0:
+        e = np.zeros(0)
+        return Assignment(e.astype(np.int64), e, e.astype(np.int64), np.zeros((0, nl + 1)), 1.0)
+    u = np.asarray(unary, np.float64) + (0.0 if prior is None else prior[None, :])
+    ldv = np.broadcast_to(np.log(np.asarray(drop_prob, np.float64)), (t,)).astype(np.float64)
+    cd = np.concatenate([[0.0], np.cumsum(ldv)])  # dropped-run sums: cd[b] - cd[a] = drops a..b-1
+    neg = -np.inf
+    alpha = np.full((t, nl), neg)
+    vit = np.full((t, nl), neg)
+    back_j = np.full((t, nl), -1, np.int64)
+    back_l = np.full((t, nl), -1, np.int64)
+    for i in range(t):
+        first = cd[i] + start  # all teeth before i dropped
+        if i:
+            js = np.arange(i)
+            tr = alpha[:i, :, None] + pair[:i, i] + (cd[i] - cd[js + 1])[:, None, None]  # (i, L', L)
+            a_prev = _lse(tr.reshape(i * nl, nl), 0)
+            vt = vit[:i, :, None] + pair[:i, i] + (cd[i] - cd[js + 1])[:, None, None]
+            flat = vt.reshape(i * nl, nl)
+            arg = np.argmax(flat, axis=0)
+            v_prev = flat[arg, np.arange(nl)]
+        else:
+            a_prev = np.full(nl, neg)
+            v_prev = np.full(nl, neg)
+            arg = np.zeros(nl, np.int64)
+        alpha[i] = u[i] + np.logaddexp(first, a_prev)
+        better = v_prev > first
+        vit[i] = u[i] + np.where(better, v_prev, first)
+        back_j[i] = np.where(better, arg // nl, -1)
+        back_l[i] = np.where(better, arg % nl, -1)
+    tail = end[None, :] + (cd[t] - cd[1:])[:, None]  # (t, L): teeth after i dropped
+    logz = float(np.logaddexp(cd[t], _lse((alpha + tail).ravel(), 0)))
+    beta = np.full((t, nl), neg)
+    for i in range(t - 1, -1, -1):
+        ks = np.arange(i + 1, t)
+        if ks.size:
+            nxt = pair[i, ks] + (u[ks] + beta[ks] + (cd[ks] - cd[i + 1])[:, None])[:, None, :]  # (k, L, L'')
+            b_next = _lse(np.moveaxis(nxt, 1, 0).reshape(nl, -1), 1)
+        else:
+            b_next = np.full(nl, neg)
+        beta[i] = np.logaddexp(tail[i], b_next)
+    keep = np.exp(alpha + beta - logz)
+    marg = np.zeros((t, nl + 1))
+    marg[:, :nl] = keep
+    marg[:, nl] = np.clip(1.0 - keep.sum(1), 0.0, 1.0)
+    # Viterbi backtrack
+    fin = vit + tail
+    i, lab = np.unravel_index(int(np.argmax(fin)), fin.shape)
+    best = float(fin[i, lab])
+    labels = np.full(t, -1, np.int64)
+    if cd[t] >= best:
+        best = float(cd[t])
+    else:
+        i, lab = int(i), int(lab)
+        while i >= 0:
+            labels[i] = lab
+            i, lab = int(back_j[i, lab]), int(back_l[i, lab])
+    conf = np.where(labels >= 0, marg[np.arange(t), np.where(labels >= 0, labels, nl)], marg[:, nl])
+    m2 = marg.copy()
+    m2[np.arange(t), np.where(labels >= 0, labels, nl)] = -1.0
+    ru = np.argmax(m2, axis=1)
+    runner = np.where(ru == nl, -1, ru)
+    return Assignment(labels, np.clip(conf, 0.0, 1.0), runner.astype(np.int64), marg, float(np.exp(best - logz)))

@@ -133,6 +133,169 @@ def train_mlp(x: np.ndarray, y: np.ndarray, hidden: int = 16, epochs: int = 60, 
     )
 
 
+def chain_sequences(recs: list[dict[str, Any]], scales: tuple[float, ...] = (1.0,)) -> dict[str, np.ndarray]:
+    """Padded training sequences of the structured model: every record at every length scale.
+
+    Parameters
+    ----------
+    recs : list of dict
+        From :func:`scan_record` (``desc``, ``sigma``, ``pos``, ``upper``).
+    scales : tuple of float
+        Common length factors (every descriptor is a length in mm).
+
+    Returns
+    -------
+    dict
+        ``xp``, ``xm`` (B, T, F) float32 context features on side +1 / -1 (teeth in arch
+        order); ``pf`` (B, T - 1, P) float32 features of consecutive pairs; ``y`` (B, T)
+        int64 ordered labels; ``n`` (B,) int64 lengths; ``cp``, ``cm`` (B, T) int64 the
+        9-class targets on each side (auxiliary per-tooth loss).  Records whose true
+        labels are not increasing along the arch are left out (in the 120 scans: 036_L, whose
+        annotated 38 is a fragment between 32 and 31).
+    """
+    from toothseg.auto.fdi_model import (
+        FEATURE_NAMES,
+        N_LABEL,
+        PAIR_FEATURE_NAMES,
+        pair_features,
+        side_pos_label,
+    )
+
+    rows = []
+    for r in recs:
+        o = np.argsort(r["desc"][:, 0], kind="stable")
+        y = np.array([side_pos_label(int(sg), int(p)) for sg, p in zip(r["sigma"][o], r["pos"][o], strict=True)])
+        if len(y) > N_LABEL or (len(y) > 1 and np.any(np.diff(y) <= 0)):
+            continue
+        for sc in scales:
+            d = r["desc"][o].copy()
+            d[:, :7] *= sc
+            pf = pair_features(d, r["upper"])
+            idx = np.arange(len(d) - 1)
+            rows.append((context_features(d, 1, r["upper"]), context_features(d, -1, r["upper"]),
+                         pf[idx, idx + 1], y, np.where(r["sigma"][o] == 1, r["pos"][o], 0),
+                         np.where(r["sigma"][o] == -1, r["pos"][o], 0)))
+    b, t = len(rows), N_LABEL
+    nf, npf = len(FEATURE_NAMES), len(PAIR_FEATURE_NAMES)
+    out = {"xp": np.zeros((b, t, nf), np.float32), "xm": np.zeros((b, t, nf), np.float32),
+           "pf": np.zeros((b, t - 1, npf), np.float32), "y": np.zeros((b, t), np.int64),
+           "n": np.zeros(b, np.int64), "cp": np.full((b, t), -100, np.int64), "cm": np.full((b, t), -100, np.int64)}
+    for k, (xp, xm, pf, y, cp, cm) in enumerate(rows):
+        n = len(y)
+        out["xp"][k, :n], out["xm"][k, :n], out["y"][k, :n], out["n"][k] = xp, xm, y, n
+        out["pf"][k, : n - 1], out["cp"][k, :n], out["cm"][k, :n] = pf, cp, cm
+    return out
+
+
+def train_chain(seqs: dict[str, np.ndarray], hidden: int = 32, pair_hidden: int = 8, epochs: int = 80, seed: int = 0,
+                lr: float = 3e-3, wd: float = 0.05, aux: float = 0.3, batch: int = 256) -> ToothClassifier:
+    """Train the structured model (per-tooth MLP + learned transitions) by the chain likelihood.
+
+    The loss is the negative log-likelihood of the true labelling of each sequence under
+    the linear-chain model of :func:`toothseg.auto.fdi_model.chain_potentials` (forward
+    algorithm over the 16 ordered labels), plus ``aux`` times the per-tooth cross entropy
+    of the 9-class heads.  The transition table and the start / end scores are tied to
+    their mirror images (reversing the arch swaps the sides).
+
+    Returns
+    -------
+    ToothClassifier
+        With ``chain`` set; temperature 1.
+    """
+    import torch
+
+    from toothseg.auto.fdi_model import N_LABEL, N_SKIP, ChainModel, skip_category
+
+    torch.manual_seed(seed)
+    n_of = seqs["n"]
+    valid = np.arange(seqs["y"].shape[1])[None, :] < n_of[:, None]
+    xs = np.concatenate([seqs["xp"][valid], seqs["xm"][valid]])
+    mean = xs.mean(0).astype(np.float64)
+    std = np.where(xs.std(0) > 1e-9, xs.std(0), 1.0).astype(np.float64)
+    pv = np.arange(seqs["pf"].shape[1])[None, :] < (n_of - 1)[:, None]
+    pfs = seqs["pf"][pv]
+    pmean = pfs.mean(0).astype(np.float64)
+    pstd = np.where(pfs.std(0) > 1e-9, pfs.std(0), 1.0).astype(np.float64)
+    tt = {k: torch.tensor(v) for k, v in seqs.items()}
+    tt["xp"] = (tt["xp"] - torch.tensor(mean, dtype=torch.float32)) / torch.tensor(std, dtype=torch.float32)
+    tt["xm"] = (tt["xm"] - torch.tensor(mean, dtype=torch.float32)) / torch.tensor(std, dtype=torch.float32)
+    tt["pf"] = (tt["pf"] - torch.tensor(pmean, dtype=torch.float32)) / torch.tensor(pstd, dtype=torch.float32)
+    nf = xs.shape[1]
+    net = torch.nn.Sequential(
+        torch.nn.Linear(nf, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+        torch.nn.Linear(hidden, N_CLASS),
+    )
+    pnet = torch.nn.Sequential(torch.nn.Linear(pfs.shape[1], pair_hidden), torch.nn.ReLU(), torch.nn.Linear(pair_hidden, N_SKIP))
+    table_raw = torch.nn.Parameter(torch.zeros(N_LABEL, N_LABEL))
+    start_raw = torch.nn.Parameter(torch.zeros(N_LABEL))
+    end_raw = torch.nn.Parameter(torch.zeros(N_LABEL))
+    cat = torch.tensor(skip_category())
+    ok = cat >= 0
+    cat0 = cat.clamp(min=0)
+    left = torch.arange(8, 0, -1)  # labels 0..7 = side -1, positions 8..1
+
+    def tied() -> tuple[Any, Any, Any]:
+        # mirror: label L -> 15 - L and the order reverses, so table[a, b] ~ table[15 - b, 15 - a]
+        tab = 0.5 * (table_raw + table_raw.flip(0).flip(1).T)
+        st = 0.5 * (start_raw + end_raw.flip(0))
+        en = 0.5 * (end_raw + start_raw.flip(0))
+        return tab, st, en
+
+    def potentials(b: Any) -> tuple[Any, ...]:
+        zp, zm = net(tt["xp"][b]), net(tt["xm"][b])
+        un = torch.cat([zm[..., left] + zp[..., :1], zp[..., 1:] + zm[..., :1]], dim=-1)  # (B, T, 16)
+        sk = pnet(tt["pf"][b])  # (B, T-1, N_SKIP)
+        tab, st, en = tied()
+        pr = torch.where(ok, sk[..., cat0] + tab, torch.tensor(-1e4))  # (B, T-1, 16, 16)
+        return un, pr, st, en, zp, zm
+
+    params = list(net.parameters()) + list(pnet.parameters()) + [table_raw, start_raw, end_raw]
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=wd)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
+    gen = torch.Generator().manual_seed(seed)
+    nb = len(n_of)
+    for _ in range(epochs):
+        perm = torch.randperm(nb, generator=gen)
+        for k in range(0, nb, batch):
+            b = perm[k : k + batch]
+            un, pr, st, en, zp, zm = potentials(b)
+            n = tt["n"][b]
+            y = tt["y"][b]
+            bi = torch.arange(len(b))
+            alpha = un[:, 0] + st
+            gold = un[bi, 0, y[:, 0]] + st[y[:, 0]]
+            for i in range(1, un.shape[1]):
+                live = (i < n)[:, None]
+                new = un[:, i] + torch.logsumexp(alpha[:, :, None] + pr[:, i - 1], dim=1)
+                alpha = torch.where(live, new, alpha)
+                g = un[bi, i, y[:, i]] + pr[bi, i - 1, y[:, i - 1], y[:, i]]
+                gold = gold + torch.where(live[:, 0], g, torch.zeros_like(g))
+            last = y[bi, n - 1]
+            nll = torch.logsumexp(alpha + en, dim=1) - (gold + en[last])
+            ce = torch.nn.functional.cross_entropy(zp.reshape(-1, N_CLASS), tt["cp"][b].reshape(-1), ignore_index=-100)
+            ce = ce + torch.nn.functional.cross_entropy(zm.reshape(-1, N_CLASS), tt["cm"][b].reshape(-1), ignore_index=-100)
+            loss = nll.mean() + aux * ce
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        sched.step()
+    lin = [m for m in net if isinstance(m, torch.nn.Linear)]
+    plin = [m for m in pnet if isinstance(m, torch.nn.Linear)]
+    tab, st, en = (a.detach().numpy().astype(np.float64) for a in tied())
+    chain = ChainModel(
+        pmean, pstd,
+        [m.weight.detach().numpy().T.astype(np.float64) for m in plin],
+        [m.bias.detach().numpy().astype(np.float64) for m in plin],
+        np.where(skip_category() >= 0, tab, 0.0), st, en,
+    )
+    return ToothClassifier(
+        mean, std,
+        [m.weight.detach().numpy().T.astype(np.float64) for m in lin],
+        [m.bias.detach().numpy().astype(np.float64) for m in lin],
+        chain=chain,
+    )
+
+
 def fit_temperature(logits_lp: list[np.ndarray], targets: list[np.ndarray]) -> float:
     """Temperature minimising the held-out NLL of the per-tooth class log-probs."""
     lp = np.concatenate(logits_lp)
