@@ -140,92 +140,121 @@ def plot_reliability(tab: list[dict], scan_tab: list[dict], path: Path) -> None:
     img.save(path)
 
 
-def main() -> None:
+#: the held-out rows of the previous model (MLP + width-DP vote whose constants were fitted on
+#: all 120 scans), measured by this script before the structured model, kept for comparison
+PREVIOUS_ROWS = [
+    "| previous: MLP + in-sample width-DP vote, no hints | 1622/1675 (96.84 %) | 105/120 (87.50 %) | 98.43 % | 72.13 % | 8 | 120/120 |",
+    "| previous: MLP + in-sample width-DP vote, `missing_teeth` = the absent codes | 1667/1675 (99.52 %) | 118/120 (98.33 %) | 99.82 % | 78.94 % | 1 | 120/120 |",
+    "| previous: MLP alone (fully held out) | 1599/1675 (95.46 %) | 98/120 (81.67 %) | 97.60 % | 63.88 % | 12 | 120/120 |",
+    "| previous: MLP + width-DP vote, 1-3 random true teeth removed | 2697/2875 (93.81 %) | 192/240 (80.00 %) | | | | 240/240 |",
+]
+PREVIOUS_CALIBRATION = "previous model: teeth with `fdi_confidence` >= 0.9: 1430/1455 (98.28 %) right, ECE 0.0258"
+
+
+def chain_nll(clf, recs: list[dict], temps: np.ndarray) -> np.ndarray:
+    """Summed NLL of the true labels' marginals (the ``fdi_confidence`` of the truth) per temperature."""
     from toothseg.auto.fdi_model import (
+        chain_assignment,
+        chain_potentials,
         drop_probs,
-        label_log_probs,
-        ordered_assignment,
         side_pos_label,
     )
+
+    out = np.zeros(len(temps))
+    saved = clf.temperature
+    try:
+        for r in recs:
+            o = np.argsort(r["desc"][:, 0], kind="stable")
+            true = np.array([side_pos_label(int(sg), int(p)) for sg, p in zip(r["sigma"][o], r["pos"][o], strict=True)])
+            if len(true) > 1 and np.any(np.diff(true) <= 0):
+                continue  # an annotation out of arch order (036_L's fragment "38")
+            d = r["desc"][o]
+            drop = drop_probs(d)
+            for g, temp in enumerate(temps):
+                clf.temperature = float(temp)
+                m = chain_assignment(*chain_potentials(d, r["upper"], clf), drop_prob=drop).marginals
+                out[g] -= np.log(np.maximum(m[np.arange(len(true)), true], 1e-12)).sum()
+    finally:
+        clf.temperature = saved
+    return out
+
+
+def main() -> None:
     from toothseg.training.cv import patient_folds
-    from toothseg.training.fdi_train import samples, scan_record, train_mlp
+    from toothseg.training.fdi_train import chain_sequences, scan_record, train_chain
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=str(DATA))
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--aug", type=int, default=6)
-    ap.add_argument("--epochs", type=int, default=60)
-    ap.add_argument("--hidden", type=int, default=16)
+    ap.add_argument("--epochs", type=int, default=80)
+    ap.add_argument("--hidden", type=int, default=32)
+    ap.add_argument("--pair-hidden", type=int, default=8)
     ap.add_argument("--wd", type=float, default=0.05)
+    ap.add_argument("--aux", type=float, default=0.3)
     ap.add_argument("--limit", type=int, default=None)
+    ap.add_argument("--records", default=None, help="cache of the descriptor records (written if absent)")
     ap.add_argument("--ship", action="store_true")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fdi.md"))
     args = ap.parse_args()
     t0 = time.time()
     scans = load_all(Path(args.data), args.limit)
     rng = np.random.default_rng(0)
-    recs = []
-    for si, s in enumerate(scans):
-        codes = np.unique(s["labels"][s["labels"] > 0])
-        recs.append({**scan_record(s["v"], s["f"], s["labels"]), "scan": si, "aug": 0})
-        for a in range(args.aug):
-            drop = rng.choice(codes, size=min(int(rng.integers(1, 4)), len(codes) - 4), replace=False).tolist()
-            recs.append({**scan_record(s["v"], s["f"], s["labels"], drop), "scan": si, "aug": a + 1})
+    cache = Path(args.records) if args.records else None
+    if cache is not None and cache.is_file():  # the records of an earlier run of this same loop
+        import pickle
+
+        recs = [{k: r[k] for k in ("desc", "sigma", "pos", "codes", "upper", "scan", "aug")}
+                for r in pickle.loads(cache.read_bytes())]
+        for s in scans:  # replay the random draws of the loop below
+            codes = np.unique(s["labels"][s["labels"] > 0])
+            for _ in range(args.aug):
+                rng.choice(codes, size=min(int(rng.integers(1, 4)), len(codes) - 4), replace=False)
+    else:
+        recs = []
+        for si, s in enumerate(scans):
+            codes = np.unique(s["labels"][s["labels"] > 0])
+            recs.append({**scan_record(s["v"], s["f"], s["labels"]), "scan": si, "aug": 0})
+            for a in range(args.aug):
+                drop = rng.choice(codes, size=min(int(rng.integers(1, 4)), len(codes) - 4), replace=False).tolist()
+                recs.append({**scan_record(s["v"], s["f"], s["labels"], drop), "scan": si, "aug": a + 1})
+        if cache is not None:
+            import pickle
+
+            cache.write_bytes(pickle.dumps(recs))
     print(f"descriptors: {len(recs)} records in {time.time() - t0:.0f} s", flush=True)
     fold = patient_folds([s["patient"] for s in scans], args.folds, 0)
     scales = (0.9, 1.0, 1.1)
+    hp = dict(hidden=args.hidden, pair_hidden=args.pair_hidden, epochs=args.epochs, wd=args.wd, aux=args.aux)
     clfs = {}
     for k in range(args.folds):
         tr = [r for r in recs if fold[r["scan"]] != k]
-        x, y = samples(tr, scales)
-        clfs[k] = train_mlp(x, y, epochs=args.epochs, seed=k, hidden=args.hidden, wd=args.wd)
-        print(f"fold {k}: {len(x)} samples ({time.time() - t0:.0f} s)", flush=True)
-    # the width DP's labels of the true teeth (its vote enters the assignment as a bonus)
-    rows_width = [number_scan(s, None, method="width") for s in scans]
-    # temperature of fold k: the one minimising the NLL of the true numbering's marginals
-    # (the fdi_confidence itself) on the OTHER folds' held-out scans, each scored by its own
-    # fold's model: cross-fitted, so no scan calibrates the confidence it is scored with
-    oof = [(r, rows_width[r["scan"]]) for r in recs if r["aug"] == 0]
-    grid = np.array([1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0])
-    bonuses = np.array([0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0])
-    nll = np.zeros((args.folds, len(grid), len(bonuses)))
-    for r, w in oof:
-        k = int(fold[r["scan"]])
-        o = np.argsort(r["desc"][:, 0], kind="stable")
-        true = np.array([side_pos_label(int(sg), int(p)) for sg, p in zip(r["sigma"], r["pos"], strict=True)])[o]
-        qs = {int(c) // 10: int(sg) for c, sg in zip(r["codes"], r["sigma"], strict=True)}
-        vote = np.zeros((len(o), 16))
-        for i, c in enumerate(r["codes"].tolist()):
-            pc = w["ours"].get(c)
-            if pc and pc // 10 in qs:
-                vote[i, side_pos_label(qs[pc // 10], pc % 10)] = 1.0
-        drop = drop_probs(r["desc"])[o]
-        for g, temp in enumerate(grid):
-            clfs[k].temperature = float(temp)
-            lp = label_log_probs(r["desc"], r["upper"], clfs[k])
-            for b, beta in enumerate(bonuses):
-                m = ordered_assignment((lp + beta * vote)[o], drop_prob=drop).marginals
-                nll[k, g, b] -= np.log(np.maximum(m[np.arange(len(true)), true], 1e-12)).sum()
-    temps, bons = {}, {}
+        clfs[k] = train_chain(chain_sequences(tr, scales), seed=k, **hp)
+        print(f"fold {k} trained ({time.time() - t0:.0f} s)", flush=True)
+    # temperature of fold k: the one minimising the NLL of the true numbering's marginals (the
+    # fdi_confidence itself) on the OTHER folds' held-out scans, each scored by its own fold's
+    # model: cross-fitted, so no scan calibrates the confidence it is scored with
+    grid = np.array([0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0])
+    nll = np.stack([chain_nll(clfs[k], [r for r in recs if r["aug"] == 0 and fold[r["scan"]] == k], grid)
+                    for k in range(args.folds)])
+    temps = {}
     for k in range(args.folds):
         others = [j for j in range(args.folds) if j != k]
-        g, b = np.unravel_index(int(np.argmin(nll[others].sum(0))), nll.shape[1:])
-        temps[k], bons[k] = float(grid[g]), float(bonuses[b])
-        clfs[k].temperature, clfs[k].dp_bonus = temps[k], bons[k]
-    g, b = np.unravel_index(int(np.argmin(nll.sum(0))), nll.shape[1:])
-    ship_temp, ship_bonus = float(grid[g]), float(bonuses[b])
+        temps[k] = float(grid[int(np.argmin(nll[others].sum(0)))])
+        clfs[k].temperature = temps[k]
+    ship_temp = float(grid[int(np.argmin(nll.sum(0)))])
     CV_DIR.mkdir(parents=True, exist_ok=True)
     for k, c in clfs.items():
         c.meta = {"fold": str(k), "folds": str(args.folds)}
         c.save(CV_DIR / f"fold{k}.npz")
-    rows, rows_hint, rows_drop, rows_plain = [], [], [], []
+    rows_width = [number_scan(s, None, method="width") for s in scans]
+    rows, rows_hint, rows_drop = [], [], []
     for si, s in enumerate(scans):
         clf = clfs[int(fold[si])]
         r = number_scan(s, clf)
         r["fold"] = int(fold[si])
         rows.append(r)
         rows_hint.append(number_scan(s, clf, hint=True))
-        rows_plain.append(number_scan(s, clf, bonus=0.0))
         codes = np.unique(s["labels"][s["labels"] > 0])
         for _ in range(2):
             drop = rng.choice(codes, size=int(rng.integers(1, 4)), replace=False)
@@ -234,7 +263,12 @@ def main() -> None:
         bad = [f"{t}->{r['ours'].get(t, 0)}({r['conf'].get(t, 0):.2f})" for t in r["truth"] if r["ours"].get(t) != t]
         print(f"{s['name']} fold {fold[si]} ok {r['n_ok']}/{len(r['truth'])} nc={r['numbering_confidence']:.3f} "
               f"{' '.join(bad)}", flush=True)
-    S, H, D, W, P = summary(rows), summary(rows_hint), summary(rows_drop), summary(rows_width), summary(rows_plain)
+    S, H, D, W = summary(rows), summary(rows_hint), summary(rows_drop), summary(rows_width)
+    per_fold = []
+    for k in range(args.folds):
+        F = summary([r for r in rows if r["fold"] == k])
+        per_fold.append(f"| {k} | {temps[k]:g} | {F['teeth_ok']}/{F['teeth']} ({100 * F['teeth_ok'] / F['teeth']:.2f} %) | "
+                        f"{F['scans_full']}/{F['scans']} | {F['eq14_mean'] * 100:.2f} % |")
     bins = np.array([0, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99, 1.0])
     tab = reliability(rows, bins)
     nc = np.array([r["numbering_confidence"] for r in rows])
@@ -255,31 +289,45 @@ def main() -> None:
     def pct(a: int, b: int) -> str:
         return f"{a}/{b} ({100 * a / max(b, 1):.2f} %)"
 
+    def row(name: str, X: dict) -> str:
+        if "eq14_mean" not in X:
+            return f"| {name} | {pct(X['teeth_ok'], X['teeth'])} | {pct(X['scans_full'], X['scans'])} | | | | {X['jaw_ok']}/{X['scans']} |"
+        return (f"| {name} | {pct(X['teeth_ok'], X['teeth'])} | {pct(X['scans_full'], X['scans'])} | "
+                f"{X['eq14_mean'] * 100:.2f} % | {X['eq14_min'] * 100:.2f} % | {X['under93']} | {X['jaw_ok']}/{X['scans']} |")
+
     lines = [
         "# Learned FDI numbering, held out by patient fold (true segmentation)",
         "",
         f"Rerun: `OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_fdi.py{' --ship' if args.ship else ''}` "
         f"({args.folds} patient folds, seed 0; {args.aug} augmented copies per scan with 1-3 teeth removed, "
-        f"lengths x 0.9/1.0/1.1; MLP {args.hidden}-{args.hidden}, weight decay {args.wd}, {args.epochs} epochs; "
-        f" {time.time() - t0:.0f} s on this machine).",
-        "Every number below is on scans whose patient the fold's classifier never saw; the jaw is detected,",
-        "not given. The width DP (whose vote enters the assignment) has constants fitted on all 120 scans, so the",
-        "rows with its vote are not fully held out; 'learned alone' is. Temperatures (cross-fitted: each fold's",
-        "temperature T and width-DP vote bonus b minimise the NLL of the true numbers' fdi_confidence on the",
-        "other folds' held-out scans): " + ", ".join(f"fold {k} T={t:g} b={bons[k]:g}" for k, t in temps.items()) + ".",
+        f"lengths x 0.9/1.0/1.1; structured model: tooth MLP {args.hidden}-{args.hidden}, pair MLP {args.pair_hidden}, "
+        f"weight decay {args.wd}, auxiliary per-tooth loss {args.aux}, {args.epochs} epochs; "
+        f"{time.time() - t0:.0f} s on this machine).",
+        "",
+        "The structured model (`toothseg.auto.fdi_model.chain_assignment`) scores a numbering as a chain:",
+        "per-tooth scores of a small MLP over context features in mm, plus learned transition scores",
+        "between consecutive numbered teeth (the free arch length between them in mm: a contact, an",
+        "extraction space or a missing incisor) and learned scores of the first / last label of the",
+        "arch (how many teeth a side has). It is trained by the chain likelihood, not per tooth.",
+        "**Every number below is fully held out**: each scan is numbered by the model of the fold that",
+        "never saw its patient, and the only other fitted constant, the temperature T, is cross-fitted",
+        "(fold k's T minimises the NLL of the true numbers' `fdi_confidence` on the other folds'",
+        "held-out scans). The width DP no longer votes (its constants were fitted on all 120 scans).",
+        "The jaw is detected, not given.",
         "",
         "| numbering | teeth right | scans fully right | Eq. 14 mean | worst | scans < 93 % | jaw |",
         "|---|---|---|---|---|---|---|",
-        f"| learned, no hints | {pct(S['teeth_ok'], S['teeth'])} | {pct(S['scans_full'], S['scans'])} | "
-        f"{S['eq14_mean'] * 100:.2f} % | {S['eq14_min'] * 100:.2f} % | {S['under93']} | {S['jaw_ok']}/{S['scans']} |",
-        f"| learned, `missing_teeth` = the absent codes | {pct(H['teeth_ok'], H['teeth'])} | {pct(H['scans_full'], H['scans'])} | "
-        f"{H['eq14_mean'] * 100:.2f} % | {H['eq14_min'] * 100:.2f} % | {H['under93']} | {H['jaw_ok']}/{H['scans']} |",
-        f"| learned alone (no width-DP vote; fully held out) | {pct(P['teeth_ok'], P['teeth'])} | {pct(P['scans_full'], P['scans'])} | "
-        f"{P['eq14_mean'] * 100:.2f} % | {P['eq14_min'] * 100:.2f} % | {P['under93']} | {P['jaw_ok']}/{P['scans']} |",
-        f"| width DP alone (in-sample constants) | {pct(W['teeth_ok'], W['teeth'])} | {pct(W['scans_full'], W['scans'])} | "
-        f"{W['eq14_mean'] * 100:.2f} % | {W['eq14_min'] * 100:.2f} % | {W['under93']} | {W['jaw_ok']}/{W['scans']} |",
-        f"| learned, 1-3 random true teeth removed (2 draws per scan) | {pct(D['teeth_ok'], D['teeth'])} | "
-        f"{pct(D['scans_full'], D['scans'])} | | | | {D['jaw_ok']}/{D['scans']} |",
+        row("structured, no hints", S),
+        row("structured, `missing_teeth` = the absent codes", H),
+        row("structured, 1-3 random true teeth removed (2 draws per scan)", D),
+        row("width DP alone (in-sample constants)", W),
+        *PREVIOUS_ROWS,
+        "",
+        "By fold (no hints):",
+        "",
+        "| fold | T | teeth right | scans fully right | Eq. 14 mean |",
+        "|---|---|---|---|---|",
+        *per_fold,
         "",
         "With a perfect segmentation the official TIR equals the fraction of teeth right (every true",
         "tooth is matched to its own instance at distance 0).",
@@ -289,6 +337,7 @@ def main() -> None:
         f"- teeth with `fdi_confidence` >= 0.9: {pct(int(y_all[hi90].sum()), int(hi90.sum()))} right "
         f"({hi90.mean() * 100:.1f} % of the teeth); below 0.9: {pct(int(y_all[~hi90].sum()), int((~hi90).sum()))} right",
         f"- expected calibration error (bins below): {ece:.4f}",
+        f"- {PREVIOUS_CALIBRATION}",
         f"- reliability diagram: `benchmarks/results/{png.name}`",
         "",
         "| fdi_confidence | teeth | mean confidence | accuracy |",
@@ -306,21 +355,20 @@ def main() -> None:
         if diff:
             lines.append(f"| {r['name']} | {r['fold']} | {r['accuracy'] * 100:.1f} % | {r['numbering_confidence']:.3f} | {', '.join(diff)} |")
     if args.ship:
-        x, y = samples(recs, scales)
-        clf = train_mlp(x, y, epochs=args.epochs, seed=0, hidden=args.hidden, wd=args.wd)
-        clf.temperature, clf.dp_bonus = ship_temp, ship_bonus
+        clf = train_chain(chain_sequences(recs, scales), seed=0, **hp)
+        clf.temperature = ship_temp
         clf.meta = {"scans": str(len(scans)), "aug": str(args.aug), "epochs": str(args.epochs),
-                    "hidden": f"{args.hidden},{args.hidden}", "weight_decay": str(args.wd),
-                    "scales": "0.9,1.0,1.1", "seed": "0",
-                    "recipe": "benchmarks/bench_fdi.py --ship (toothseg.training.fdi_train)"}
+                    "hidden": f"{args.hidden},{args.hidden}", "pair_hidden": str(args.pair_hidden),
+                    "weight_decay": str(args.wd), "aux": str(args.aux), "scales": "0.9,1.0,1.1", "seed": "0",
+                    "recipe": "benchmarks/bench_fdi.py --ship (toothseg.training.fdi_train.train_chain)"}
         clf.save(ROOT / "models" / "toothseg_fdi.npz")
         lines += ["", f"Shipped `models/toothseg_fdi.npz`: trained on all {len(scans)} scans, temperature "
-                  f"{clf.temperature:g}, width-DP bonus {clf.dp_bonus:g} (the NLL-best on all folds' held-out scans)."]
+                  f"{clf.temperature:g} (the NLL-best on all folds' held-out scans), no width-DP vote."]
     Path(args.out).write_text("\n".join(lines) + "\n")
     Path(args.out).with_name("fdi_cv.json").write_text(
-        json.dumps({"rows": rows, "hint": rows_hint, "width": rows_width, "plain": rows_plain}, default=str)
+        json.dumps({"rows": rows, "hint": rows_hint, "width": rows_width}, default=str)
     )
-    print("\n".join(lines[:16]))
+    print("\n".join(lines[:30]))
 
 
 if __name__ == "__main__":

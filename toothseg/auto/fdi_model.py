@@ -33,6 +33,19 @@ the order along the arch exactly:
    Client hints enter as priors: ``missing_teeth`` makes those labels (almost)
    impossible, ``dentition="mixed"`` makes positions 7 and 8 improbable (children's
    scans are numbered 1..6 in order, the deciduous molars as 4 and 5).
+5. **Structured model** (:func:`chain_potentials`, :func:`chain_assignment`; used when
+   the model file carries ``ToothClassifier.chain``, as the shipped one does).  The
+   numbered teeth form a chain in arch order, a linear-chain CRF over the 16 ordered
+   labels: each tooth scores ``z_sigma[p] + z_{-sigma}[0]`` from the same MLP (its logit
+   of position ``p`` on its side plus its logit of "not on this side" on the other),
+   each pair of consecutive numbered teeth scores a learned transition (a small MLP
+   of :func:`pair_features` -- the free arch length between the crowns in mm, their
+   widths -- over the number of labels skipped: a contact, one missing tooth, two,
+   more; plus a learned table over the label pair), and the first / last label of the
+   arch score learned start / end terms (how many teeth a side has).  Trained by the
+   likelihood of the whole true numbering (:func:`toothseg.training.fdi_train.train_chain`),
+   so a side that would fit one position shifted is scored as a whole.  Forward-backward
+   over the kept teeth (fragments may still be dropped) gives the same confidences.
 """
 
 from __future__ import annotations

@@ -8,8 +8,11 @@ also jittered by a common scale factor in [0.9, 1.1] (small and large patients).
 Every tooth gives two samples: its features on its own side (class = its position
 1..8) and on the other side (class 0).
 
-The classifier is a 2-hidden-layer MLP (16, 16, ReLU, weight decay 0.05) trained with AdamW and
-cross entropy in torch, exported as numpy weights (``.npz``).
+The shipped classifier is the structured model (:func:`train_chain`): a 2-hidden-layer MLP
+(32, 32, ReLU) per tooth plus learned transitions between consecutive teeth, trained with
+AdamW (weight decay 0.05) by the likelihood of the whole true numbering in torch, exported
+as numpy weights (``.npz``).  :func:`train_mlp` trains the per-tooth MLP alone (16, 16,
+cross entropy; the model before it).
 
 Usage::
 
@@ -316,17 +319,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("data")
     ap.add_argument("--out", default="models/toothseg_fdi.npz")
     ap.add_argument("--aug", type=int, default=6)
-    ap.add_argument("--epochs", type=int, default=60)
+    ap.add_argument("--epochs", type=int, default=80)
+    ap.add_argument("--temperature", type=float, default=1.0,
+                    help="logit temperature to store (benchmarks/bench_fdi.py fits it on held-out folds)")
+    ap.add_argument("--independent", action="store_true", help="the per-tooth MLP without learned transitions")
     ap.add_argument("--features", default=None, help="cache of the extracted records (.npy pickle-free npz)")
     args = ap.parse_args(argv)
     t0 = time.time()
     recs = extract(Path(args.data), args.aug, log=lambda s: print(s, file=sys.stderr, flush=True))
-    x, y = samples(recs, (0.9, 1.0, 1.1))
-    clf = train_mlp(x, y, epochs=args.epochs)
+    if args.independent:  # the per-tooth MLP alone (the model before the structured one)
+        x, y = samples(recs, (0.9, 1.0, 1.1))
+        clf = train_mlp(x, y, epochs=args.epochs)
+        n = len(x)
+    else:
+        seqs = chain_sequences(recs, (0.9, 1.0, 1.1))
+        clf = train_chain(seqs, epochs=args.epochs)
+        n = len(seqs["n"])
+    clf.temperature = args.temperature
     clf.meta = {"scans": str(sum(r["aug"] == 0 for r in recs)), "aug": str(args.aug), "epochs": str(args.epochs),
                 "seconds": f"{time.time() - t0:.0f}"}
     clf.save(args.out)
-    print(f"wrote {args.out} ({len(x)} samples, {time.time() - t0:.0f} s)", file=sys.stderr)
+    print(f"wrote {args.out} ({n} samples, {time.time() - t0:.0f} s)", file=sys.stderr)
     return 0
 
 
