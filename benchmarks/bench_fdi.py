@@ -155,8 +155,8 @@ def chain_nll(clf, recs: list[dict], temps: np.ndarray) -> np.ndarray:
     """Summed NLL of the true labels' marginals (the ``fdi_confidence`` of the truth) per temperature."""
     from toothseg.auto.fdi_model import (
         chain_assignment,
+        chain_drop_probs,
         chain_potentials,
-        drop_probs,
         side_pos_label,
     )
 
@@ -169,10 +169,9 @@ def chain_nll(clf, recs: list[dict], temps: np.ndarray) -> np.ndarray:
             if len(true) > 1 and np.any(np.diff(true) <= 0):
                 continue  # an annotation out of arch order (036_L's fragment "38")
             d = r["desc"][o]
-            drop = drop_probs(d)
             for g, temp in enumerate(temps):
                 clf.temperature = float(temp)
-                m = chain_assignment(*chain_potentials(d, r["upper"], clf), drop_prob=drop).marginals
+                m = chain_assignment(*chain_potentials(d, r["upper"], clf), drop_prob=chain_drop_probs(d, clf)).marginals
                 out[g] -= np.log(np.maximum(m[np.arange(len(true)), true], 1e-12)).sum()
     finally:
         clf.temperature = saved
@@ -234,7 +233,7 @@ def main() -> None:
     # temperature of fold k: the one minimising the NLL of the true numbering's marginals (the
     # fdi_confidence itself) on the OTHER folds' held-out scans, each scored by its own fold's
     # model: cross-fitted, so no scan calibrates the confidence it is scored with
-    grid = np.array([0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0])
+    grid = np.array([1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0, 8.0])
     nll = np.stack([chain_nll(clfs[k], [r for r in recs if r["aug"] == 0 and fold[r["scan"]] == k], grid)
                     for k in range(args.folds)])
     temps = {}

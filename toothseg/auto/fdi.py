@@ -699,7 +699,7 @@ def assign_fdi_details(
     other_jaw = sorted(c for c in missing if c // 10 not in quads)
     mine = {c for c in missing if c // 10 in quads}
     miss_pos = {(sigma_right if c // 10 == q_right else -sigma_right, c % 10) for c in mine}
-    drop = fm.drop_probs(desc)[order]
+    drop = (fm.chain_drop_probs(desc, clf) if clf.chain is not None else fm.drop_probs(desc))[order]
 
     def assign(prior: np.ndarray | None) -> fm.Assignment:
         if clf.chain is not None:

@@ -708,8 +708,8 @@ def chain_potentials(desc: np.ndarray, upper: bool, clf: ToothClassifier) -> tup
     -------
     unary : (t, N_LABEL) float64
         ``z_sigma[p] + z_{-sigma}[0]``: the tooth's logit of position ``p`` on side
-        ``sigma`` plus its logit of "not on this side" on the other side, divided by the
-        temperature and log-normalised over the 16 labels per tooth.
+        ``sigma`` plus its logit of "not on this side" on the other side, log-normalised
+        over the 16 labels per tooth, then divided by the temperature.
     pair : (t, t, N_LABEL, N_LABEL) float64
     start, end : (N_LABEL,) float64
         All divided by ``clf.temperature``.
@@ -723,12 +723,26 @@ def chain_potentials(desc: np.ndarray, upper: bool, clf: ToothClassifier) -> tup
         for p in range(1, 9):
             un[:, side_pos_label(sg, p)] = z[sg][:, p] + z[-sg][:, 0]
     temp = clf.temperature
-    un = un / temp
     # per-tooth log-normalised (a constant per tooth: the chain's distribution over
     # numberings that keep every tooth is unchanged), so that leaving a tooth unnumbered
-    # (weight DROP_PROB for a fragment) is weighed against label probabilities
+    # (weight DROP_PROB for a fragment) is weighed against label probabilities; then
+    # everything is divided by the temperature (see chain_drop_probs)
     un = un - _lse(un, 1)[:, None]
-    return un, ch.pair_scores(desc, upper) / temp, ch.start / temp, ch.end / temp
+    return un / temp, ch.pair_scores(desc, upper) / temp, ch.start / temp, ch.end / temp
+
+
+def chain_drop_probs(desc: np.ndarray, clf: ToothClassifier) -> np.ndarray:
+    """:func:`drop_probs` at the classifier's temperature, for :func:`chain_assignment`.
+
+    The potentials of :func:`chain_potentials` are divided by the temperature, so the
+    weight of leaving a tooth unnumbered is too (``drop ** (1 / T)``): the temperature
+    then only calibrates the confidences and never changes the numbering.
+
+    Returns
+    -------
+    (t,) float64
+    """
+    return drop_probs(desc) ** (1.0 / clf.temperature)
 
 
 def _lse(a: np.ndarray, axis) -> np.ndarray:
