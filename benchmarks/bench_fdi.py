@@ -179,6 +179,7 @@ def chain_nll(clf, recs: list[dict], temps: np.ndarray) -> np.ndarray:
 
 
 def main() -> None:
+    from toothseg.auto.fdi_model import ToothClassifier
     from toothseg.training.cv import patient_folds
     from toothseg.training.fdi_train import chain_sequences, scan_record, train_chain
 
@@ -194,6 +195,8 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--records", default=None, help="cache of the descriptor records (written if absent)")
     ap.add_argument("--ship", action="store_true")
+    ap.add_argument("--eval-only", action="store_true",
+                    help="score the fold models of an earlier run (~/.cache/toothseg/fdi_cv) instead of training them")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fdi.md"))
     args = ap.parse_args()
     t0 = time.time()
@@ -227,6 +230,9 @@ def main() -> None:
     hp = dict(hidden=args.hidden, pair_hidden=args.pair_hidden, epochs=args.epochs, wd=args.wd, aux=args.aux)
     clfs = {}
     for k in range(args.folds):
+        if args.eval_only:  # the fold models of an earlier run (training does not depend on the numbering)
+            clfs[k] = ToothClassifier.load(CV_DIR / f"fold{k}.npz")
+            continue
         tr = [r for r in recs if fold[r["scan"]] != k]
         clfs[k] = train_chain(chain_sequences(tr, scales), seed=k, **hp)
         print(f"fold {k} trained ({time.time() - t0:.0f} s)", flush=True)
@@ -242,6 +248,7 @@ def main() -> None:
         temps[k] = float(grid[int(np.argmin(nll[others].sum(0)))])
         clfs[k].temperature = temps[k]
     ship_temp = float(grid[int(np.argmin(nll.sum(0)))])
+    print(f"temperatures {temps}, shipped {ship_temp:g} ({time.time() - t0:.0f} s)", flush=True)
     CV_DIR.mkdir(parents=True, exist_ok=True)
     for k, c in clfs.items():
         c.meta = {"fold": str(k), "folds": str(args.folds)}
@@ -353,7 +360,11 @@ def main() -> None:
         diff = [f"{t}→{r['ours'].get(t, 0) or '–'} ({r['conf'].get(t, 0):.2f})" for t in r["truth"] if r["ours"].get(t) != t]
         if diff:
             lines.append(f"| {r['name']} | {r['fold']} | {r['accuracy'] * 100:.1f} % | {r['numbering_confidence']:.3f} | {', '.join(diff)} |")
-    if args.ship:
+    if args.eval_only:
+        clf = ToothClassifier.load(ROOT / "models" / "toothseg_fdi.npz")
+        lines += ["", f"Shipped `models/toothseg_fdi.npz`: trained on all {len(scans)} scans, temperature "
+                  f"{clf.temperature:g} (the NLL-best on all folds' held-out scans), no width-DP vote."]
+    elif args.ship:
         clf = train_chain(chain_sequences(recs, scales), seed=0, **hp)
         clf.temperature = ship_temp
         clf.meta = {"scans": str(len(scans)), "aug": str(args.aug), "epochs": str(args.epochs),

@@ -735,14 +735,18 @@ def chain_drop_probs(desc: np.ndarray, clf: ToothClassifier) -> np.ndarray:
     """:func:`drop_probs` at the classifier's temperature, for :func:`chain_assignment`.
 
     The potentials of :func:`chain_potentials` are divided by the temperature, so the
-    weight of leaving a tooth unnumbered is too (``drop ** (1 / T)``): the temperature
-    then only calibrates the confidences and never changes the numbering.
+    weight of leaving a fragment unnumbered is too (``DROP_PROB ** (1 / T)``), as at
+    ``T = 1``.  A whole tooth keeps ``DROP_PROB_TOOTH`` on the tempered scale: it should
+    practically never be dropped, and the temperature (fitted > 1, the per-tooth scores
+    are overconfident) would otherwise make dropping it ``T`` times cheaper (with a
+    ``missing_teeth`` hint that leaves no room for it, 091_L lost a tooth that way).
 
     Returns
     -------
     (t,) float64
     """
-    return drop_probs(desc) ** (1.0 / clf.temperature)
+    d = drop_probs(desc)
+    return np.where(d == DROP_PROB, DROP_PROB ** (1.0 / clf.temperature), d)
 
 
 def _lse(a: np.ndarray, axis) -> np.ndarray:
