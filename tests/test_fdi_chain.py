@@ -143,11 +143,13 @@ def test_train_chain_ties_the_mirror_and_round_trips(tmp_path: Path) -> None:
         ToothClassifier.load(tmp_path / "bad.npz")
 
 
-def test_shipped_model_is_structured_and_fully_held_out() -> None:
-    clf = default_classifier()
-    if clf is None:
-        pytest.skip("models/toothseg_fdi.npz not built")
-    # the shipped numbering uses learned transitions and no in-sample width-DP vote
+def test_structured_model_file_is_structured_and_fully_held_out() -> None:
+    # models/toothseg_fdi_chain.npz: the structured model of benchmarks/results/fdi.md (not
+    # yet the default: it misnumbers a synthetic upper jaw without 14 and 24, see MODEL_CARD.md)
+    path = Path(__file__).resolve().parents[1] / "models" / "toothseg_fdi_chain.npz"
+    clf = ToothClassifier.load(path)
     assert clf.chain is not None
-    assert clf.dp_bonus == 0.0
-    assert clf.temperature > 0
+    assert clf.dp_bonus == 0.0  # no in-sample width-DP vote
+    assert clf.temperature == 3.0
+    shipped = default_classifier()
+    assert shipped is not None and shipped.chain is None  # the default is still the per-tooth MLP
