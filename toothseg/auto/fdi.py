@@ -709,14 +709,14 @@ def assign_fdi_details(
     miss_pos = {(sigma_right if c // 10 == q_right else -sigma_right, c % 10) for c in mine}
     drop = (fm.chain_drop_probs(desc, clf) if clf.chain is not None else fm.drop_probs(desc))[order]
 
-    def assign(prior: np.ndarray | None) -> fm.Assignment:
+    def solve(prior: np.ndarray | None) -> fm.Assignment:
         if clf.chain is not None:
             return fm.chain_assignment(logp[order], pair, start, end, prior, drop)
         return fm.ordered_assignment(logp[order], prior, drop)
 
-    base = assign(None)
+    base = solve(None)
     hinted = bool(mine) or dentition == "mixed"
-    res = assign(fm.hint_prior(miss_pos, dentition)) if hinted else base
+    res = solve(fm.hint_prior(miss_pos, dentition)) if hinted else base
     warnings: list[str] = []
     if other_jaw:
         warnings.append(

@@ -330,7 +330,7 @@ class ToothClassifier:
         -------
         (t, N_CLASS) float64
         """
-        x = (np.asarray(feats, np.float64) - self.mean) / self.std
+        x: np.ndarray = (np.asarray(feats, np.float64) - self.mean) / self.std
         for k, (wm, bv) in enumerate(zip(self.weights, self.biases, strict=True)):
             x = x @ wm + bv
             if k < len(self.weights) - 1:
@@ -682,7 +682,7 @@ class ChainModel:
 
     def skip_scores(self, pf: np.ndarray) -> np.ndarray:
         """(..., P) pair features -> (..., N_SKIP) skip-category scores."""
-        x = (np.asarray(pf, np.float64) - self.mean) / self.std
+        x: np.ndarray = (np.asarray(pf, np.float64) - self.mean) / self.std
         for k, (wm, bv) in enumerate(zip(self.weights, self.biases, strict=True)):
             x = x @ wm + bv
             if k < len(self.weights) - 1:
@@ -754,11 +754,12 @@ def chain_drop_probs(desc: np.ndarray, clf: ToothClassifier) -> np.ndarray:
     return np.where(d == DROP_PROB, DROP_PROB ** (1.0 / clf.temperature), d)
 
 
-def _lse(a: np.ndarray, axis) -> np.ndarray:
+def _lse(a: np.ndarray, axis: int) -> np.ndarray:
     mx = np.max(a, axis=axis, keepdims=True)
     mx = np.where(np.isfinite(mx), mx, 0.0)
     with np.errstate(divide="ignore"):
-        return np.squeeze(mx, axis) + np.log(np.sum(np.exp(a - mx), axis=axis))
+        out: np.ndarray = np.squeeze(mx, axis) + np.log(np.sum(np.exp(a - mx), axis=axis))
+    return out
 
 
 def chain_assignment(
@@ -767,7 +768,7 @@ def chain_assignment(
     start: np.ndarray,
     end: np.ndarray,
     prior: np.ndarray | None = None,
-    drop_prob=DROP_PROB,
+    drop_prob: float | np.ndarray = DROP_PROB,
 ) -> Assignment:
     """Best order-preserving labelling under a chain model with transitions, marginals, joint.
 
@@ -841,13 +842,13 @@ def chain_assignment(
     marg[:, nl] = np.clip(1.0 - keep.sum(1), 0.0, 1.0)
     # Viterbi backtrack
     fin = vit + tail
-    i, lab = np.unravel_index(int(np.argmax(fin)), fin.shape)
+    i0, l0 = np.unravel_index(int(np.argmax(fin)), fin.shape)
+    i, lab = int(i0), int(l0)
     best = float(fin[i, lab])
     labels = np.full(t, -1, np.int64)
     if cd[t] >= best:
         best = float(cd[t])
     else:
-        i, lab = int(i), int(lab)
         while i >= 0:
             labels[i] = lab
             i, lab = int(back_j[i, lab]), int(back_l[i, lab])

@@ -180,7 +180,7 @@ def chain_sequences(recs: list[dict[str, Any]], scales: tuple[float, ...] = (1.0
                          np.where(r["sigma"][o] == -1, r["pos"][o], 0)))
     b, t = len(rows), N_LABEL
     nf, npf = len(FEATURE_NAMES), len(PAIR_FEATURE_NAMES)
-    out = {"xp": np.zeros((b, t, nf), np.float32), "xm": np.zeros((b, t, nf), np.float32),
+    out: dict[str, np.ndarray] = {"xp": np.zeros((b, t, nf), np.float32), "xm": np.zeros((b, t, nf), np.float32),
            "pf": np.zeros((b, t - 1, npf), np.float32), "y": np.zeros((b, t), np.int64),
            "n": np.zeros(b, np.int64), "cp": np.full((b, t), -100, np.int64), "cm": np.full((b, t), -100, np.int64)}
     for k, (xp, xm, pf, y, cp, cm) in enumerate(rows):

@@ -146,7 +146,7 @@ def test_train_chain_ties_the_mirror_and_round_trips(tmp_path: Path) -> None:
 def test_structured_model_file_is_structured_and_fully_held_out() -> None:
     # models/toothseg_fdi_chain.npz: the structured model of benchmarks/results/fdi.md (not
     # yet the default: it misnumbers a synthetic upper jaw without 14 and 24, see MODEL_CARD.md)
-    path = Path(__file__).resolve().parents[1] / "models" / "toothseg_fdi_chain.npz"
+    path = Path(__file__).resolve().parents[2] / "models" / "toothseg_fdi_chain.npz"
     clf = ToothClassifier.load(path)
     assert clf.chain is not None
     assert clf.dp_bonus == 0.0  # no in-sample width-DP vote
