@@ -45,7 +45,9 @@ def cached_phantom(name: str, kw: dict, make):
     import pickle
 
     CACHE.mkdir(exist_ok=True)
-    key = hashlib.sha1(repr((name, sorted((k, repr(v)) for k, v in kw.items()))).encode()).hexdigest()[:12]
+    key = hashlib.sha1(
+        repr((name, sorted((k, repr(v)) for k, v in kw.items()))).encode()
+    ).hexdigest()[:12]
     path = CACHE / f"{key}.pkl"
     if path.exists():
         with open(path, "rb") as fh:
@@ -63,18 +65,38 @@ def own_phantoms(quick: bool, stress: bool = False) -> tuple[list[dict], list[di
     from toothseg.ct.surface import self_intersections
 
     cases = [
-        ("A iso 0.3 mm, fillings 16 36 26", dict(spacing=(0.3, 0.3, 0.3), fillings=(16, 36, 26), seed=0)),
-        ("B 0.25x0.4x0.5 mm, pose (6,-4,3) deg, oblique grid, missing 15 26 32, filling 46",
-         dict(spacing=(0.25, 0.4, 0.5), pose=(6.0, -4.0, 3.0), grid_rotation=rotation(0, 12, 0),
-              missing=(15, 26, 32), fillings=(46,), seed=1, noise_hu=80.0)),
+        (
+            "A iso 0.3 mm, fillings 16 36 26",
+            dict(spacing=(0.3, 0.3, 0.3), fillings=(16, 36, 26), seed=0),
+        ),
+        (
+            "B 0.25x0.4x0.5 mm, pose (6,-4,3) deg, oblique grid, missing 15 26 32, filling 46",
+            dict(
+                spacing=(0.25, 0.4, 0.5),
+                pose=(6.0, -4.0, 3.0),
+                grid_rotation=rotation(0, 12, 0),
+                missing=(15, 26, 32),
+                fillings=(46,),
+                seed=1,
+                noise_hu=80.0,
+            ),
+        ),
     ]
     if not quick:
-        cases.append(("C iso 0.4 mm, missing 18 28 38 48 11", dict(spacing=(0.4, 0.4, 0.4),
-                      missing=(18, 28, 38, 48, 11), seed=2)))
+        cases.append(
+            (
+                "C iso 0.4 mm, missing 18 28 38 48 11",
+                dict(spacing=(0.4, 0.4, 0.4), missing=(18, 28, 38, 48, 11), seed=2),
+            )
+        )
     if stress:
         # broad contacts: crowns overlap 0.8 mm (about 4 % of a molar's half width), 0.4 mm voxels
-        cases.append(("D stress: broad contacts 0.8 mm, iso 0.4 mm", dict(spacing=(0.4, 0.4, 0.4),
-                      contact_mm=0.8, seed=3)))
+        cases.append(
+            (
+                "D stress: broad contacts 0.8 mm, iso 0.4 mm",
+                dict(spacing=(0.4, 0.4, 0.4), contact_mm=0.8, seed=3),
+            )
+        )
     rows = []
     smoothing_rows: list[dict] = []
     for name, kw in cases:
@@ -87,18 +109,30 @@ def own_phantoms(quick: bool, stress: bool = False) -> tuple[list[dict], list[di
             el = time.perf_counter() - t
             sc = score_phantom(res, ph)
             per = sc.pop("per_tooth")
-            errs = [r.get("root_length_error_mm") for r in per.values() if "root_length_error_mm" in r]
-            rows.append({
-                "case": name, "level_set": ls, "shape": list(ph.volume.shape), "gen_s": round(gen, 1),
-                "seconds": round(el, 1), **{k: v for k, v in sc.items() if k != "merged_pairs"},
-                "merged_pairs": sc["merged_pairs"],
-                "root_length_bias_mm": float(np.mean(errs)) if errs else float("nan"),
-                "root_within_0.5mm": float(np.mean(np.abs(errs) <= 0.5)) if errs else float("nan"),
-                "all_watertight": all(t.watertight and t.manifold for t in res.teeth),
-                "self_intersecting_pairs": sum(self_intersections(t.vertices, t.faces) for t in res.teeth),
-                "worst": sorted(((round(r["dice"], 3), c) for c, r in per.items()))[:3],
-                "threshold_hu": res.threshold_hu,
-            })
+            errs = [
+                r.get("root_length_error_mm") for r in per.values() if "root_length_error_mm" in r
+            ]
+            rows.append(
+                {
+                    "case": name,
+                    "level_set": ls,
+                    "shape": list(ph.volume.shape),
+                    "gen_s": round(gen, 1),
+                    "seconds": round(el, 1),
+                    **{k: v for k, v in sc.items() if k != "merged_pairs"},
+                    "merged_pairs": sc["merged_pairs"],
+                    "root_length_bias_mm": float(np.mean(errs)) if errs else float("nan"),
+                    "root_within_0.5mm": float(np.mean(np.abs(errs) <= 0.5))
+                    if errs
+                    else float("nan"),
+                    "all_watertight": all(t.watertight and t.manifold for t in res.teeth),
+                    "self_intersecting_pairs": sum(
+                        self_intersections(t.vertices, t.faces) for t in res.teeth
+                    ),
+                    "worst": sorted(((round(r["dice"], 3), c) for c, r in per.items()))[:3],
+                    "threshold_hu": res.threshold_hu,
+                }
+            )
             print(json.dumps(rows[-1]), flush=True)
             if ls == "slices" and "A iso" in name:
                 smoothing_rows = smoothing_volume_change(ph, res)
@@ -118,14 +152,32 @@ def smoothing_volume_change(ph, res) -> list[dict]:
     smc = sm[crop]
     out = []
     for t in sorted(res.teeth, key=lambda t: t.fdi)[::6]:
-        sl = tuple(slice(max(s.start - 2, 0), s.stop + 2) for s in ndi.find_objects((res.labels == t.label).astype(np.int32))[0])
-        v, f, _ = pipeline._tooth_mesh(smc, res.labels, t.label, sl, res.threshold_hu, res.affine,
-                                       res.offset, CTSettings(smoothing="none", target_faces=0))
+        sl = tuple(
+            slice(max(s.start - 2, 0), s.stop + 2)
+            for s in ndi.find_objects((res.labels == t.label).astype(np.int32))[0]
+        )
+        v, f, _ = pipeline._tooth_mesh(
+            smc,
+            res.labels,
+            t.label,
+            sl,
+            res.threshold_hu,
+            res.affine,
+            res.offset,
+            CTSettings(smoothing="none", target_faces=0),
+        )
         raw = surface.signed_volume(v, f)
         lap = surface.signed_volume(surface.laplacian_smooth(v, f, 10), f)
         tau = surface.signed_volume(surface.taubin_smooth(v, f, 10), f)
-        out.append({"fdi": t.fdi, "truth_mm3": float((ph.labels == t.fdi).sum() * vox), "raw_mm3": raw,
-                    "laplacian_change_pct": 100 * (lap - raw) / raw, "taubin_change_pct": 100 * (tau - raw) / raw})
+        out.append(
+            {
+                "fdi": t.fdi,
+                "truth_mm3": float((ph.labels == t.fdi).sum() * vox),
+                "raw_mm3": raw,
+                "laplacian_change_pct": 100 * (lap - raw) / raw,
+                "taubin_change_pct": 100 * (tau - raw) / raw,
+            }
+        )
         print(json.dumps(out[-1]), flush=True)
     return out
 
@@ -138,8 +190,13 @@ def label_map_phantoms() -> list[dict]:
     from toothseg.ct.pipeline import reconstruct
 
     rows = []
-    cases = [("PostDentalSurgery_Segmentation.nii.gz", {1: "bone", 2: "bone", 3: "tooth", 4: "tooth", 5: "canal"}),
-             ("DBT1_0002.nii.gz", {1: "tooth"})]
+    cases = [
+        (
+            "PostDentalSurgery_Segmentation.nii.gz",
+            {1: "bone", 2: "bone", 3: "tooth", 4: "tooth", 5: "canal"},
+        ),
+        ("DBT1_0002.nii.gz", {1: "tooth"}),
+    ]
     for fname, classes in cases:
         path = SHARED / fname
         if not path.exists():
@@ -154,17 +211,25 @@ def label_map_phantoms() -> list[dict]:
         pad = np.ceil(12.0 / sp).astype(int)
         lo = np.maximum(idx.min(0) - pad, 0)
         hi = np.minimum(idx.max(0) + pad + 1, lab.shape)
-        lab = lab[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        lab = lab[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
         aff[:3, 3] = aff[:3, :3] @ lo + aff[:3, 3]
         vol, truth = phantom_from_label_map(lab, aff, classes, seed=0)
         t = time.perf_counter()
         res = reconstruct(vol)
         el = time.perf_counter() - t
         pred = res.fdi_volume() > 0
-        rows.append({"case": fname, "shape": list(lab.shape), "spacing": sp.round(3).tolist(),
-                     "union_dice": dice(truth, pred), "teeth_found": len(res.teeth), "seconds": round(el, 1),
-                     "threshold_hu": res.threshold_hu,
-                     "all_watertight": all(t.watertight and t.manifold for t in res.teeth)})
+        rows.append(
+            {
+                "case": fname,
+                "shape": list(lab.shape),
+                "spacing": sp.round(3).tolist(),
+                "union_dice": dice(truth, pred),
+                "teeth_found": len(res.teeth),
+                "seconds": round(el, 1),
+                "threshold_hu": res.threshold_hu,
+                "all_watertight": all(t.watertight and t.manifold for t in res.teeth),
+            }
+        )
         print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -186,19 +251,32 @@ def speed() -> dict:
     from toothseg.io.volume import write_nifti
 
     t = time.perf_counter()
-    ph = cached_phantom("speed", {"shape": (400, 400, 300)},
-                        lambda **k: make_phantom(spacing=(0.3, 0.3, 0.3), fillings=(16, 26), seed=4, **k))
+    ph = cached_phantom(
+        "speed",
+        {"shape": (400, 400, 300)},
+        lambda **k: make_phantom(spacing=(0.3, 0.3, 0.3), fillings=(16, 26), seed=4, **k),
+    )
     gen = time.perf_counter() - t
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "big.nii.gz"
         write_nifti(ph.volume, p)
         del ph
         load_before = os.getloadavg()
-        out = subprocess.run([sys.executable, "-c", CHILD, str(p)], capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", CHILD, str(p)], capture_output=True, text=True, check=True
+        )
     row = json.loads(out.stdout.strip().splitlines()[-1])
-    row.update({"shape": [400, 400, 300], "spacing_mm": 0.3, "gen_s": round(gen, 1), "cpus": os.cpu_count(),
-                "sched_affinity": len(os.sched_getaffinity(0)), "load_avg_before": load_before,
-                "load_avg_after": os.getloadavg()})
+    row.update(
+        {
+            "shape": [400, 400, 300],
+            "spacing_mm": 0.3,
+            "gen_s": round(gen, 1),
+            "cpus": os.cpu_count(),
+            "sched_affinity": len(os.sched_getaffinity(0)),
+            "load_avg_before": load_before,
+            "load_avg_after": os.getloadavg(),
+        }
+    )
     print(json.dumps(row), flush=True)
     return row
 
@@ -208,7 +286,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="two own phantoms instead of three")
     ap.add_argument("--speed-only", action="store_true")
     ap.add_argument("--stress", action="store_true", help="add phantom D (broad contacts)")
-    ap.add_argument("--own-only", action="store_true", help="own phantoms only (no label maps, no speed)")
+    ap.add_argument(
+        "--own-only", action="store_true", help="own phantoms only (no label maps, no speed)"
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "ct_raw.json"))
     args = ap.parse_args(argv)
     result: dict = {}

@@ -41,13 +41,27 @@ def load_all(data: Path, limit: int | None = None) -> list[dict]:
         mesh = load_scan_mesh(rec.mesh_path)
         v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
         lab = read_labels(rec.label_path, len(v), len(f))
-        out.append({"name": rec.name, "patient": rec.patient, "v": v, "f": f,
-                    "labels": np.asarray(lab["labels"], np.int64), "face_labels": np.asarray(lab["face_labels"], np.int64)})
+        out.append(
+            {
+                "name": rec.name,
+                "patient": rec.patient,
+                "v": v,
+                "f": f,
+                "labels": np.asarray(lab["labels"], np.int64),
+                "face_labels": np.asarray(lab["face_labels"], np.int64),
+            }
+        )
     return out
 
 
-def number_scan(s: dict, clf, labels: np.ndarray | None = None, method: str = "learned", hint: bool = False,
-                bonus: float | None = None) -> dict:
+def number_scan(
+    s: dict,
+    clf,
+    labels: np.ndarray | None = None,
+    method: str = "learned",
+    hint: bool = False,
+    bonus: float | None = None,
+) -> dict:
     """Number the true teeth of scan ``s`` (optionally with some removed); score them."""
     from toothseg.auto.fdi import assign_fdi_details, valid_fdi_codes
     from toothseg.eval.metrics import area_accuracy
@@ -64,12 +78,18 @@ def number_scan(s: dict, clf, labels: np.ndarray | None = None, method: str = "l
     inst = np.where(lab > 0, np.searchsorted(ids, lab) + 1, 0)
     jaw = "upper" if ids[0] < 30 else "lower"
     missing = sorted(valid_fdi_codes(jaw) - set(ids.tolist())) if hint else None
-    d = assign_fdi_details(s["v"], s["f"], inst, method=method, classifier=clf, missing_teeth=missing)
+    d = assign_fdi_details(
+        s["v"], s["f"], inst, method=method, classifier=clf, missing_teeth=missing
+    )
     ours = {int(ids[i - 1]): int(c) for i, c in d.fdi.items()}
     conf = {int(ids[i - 1]): float(c) for i, c in d.confidence.items()}
     row = {
-        "name": s["name"], "jaw_ok": d.jaw == jaw, "truth": ids.tolist(),
-        "ours": ours, "conf": conf, "numbering_confidence": d.numbering_confidence,
+        "name": s["name"],
+        "jaw_ok": d.jaw == jaw,
+        "truth": ids.tolist(),
+        "ours": ours,
+        "conf": conf,
+        "numbering_confidence": d.numbering_confidence,
         "warnings": d.warnings,
     }
     if labels is None:
@@ -77,7 +97,9 @@ def number_scan(s: dict, clf, labels: np.ndarray | None = None, method: str = "l
         lut = np.zeros(max(int(fl.max()), int(ids.max())) + 1, np.int64)
         for t, c in ours.items():
             lut[t] = c
-        row["accuracy"] = float(area_accuracy(s["v"], s["f"], fl, lut[fl], true_on="faces", pred_on="faces"))
+        row["accuracy"] = float(
+            area_accuracy(s["v"], s["f"], fl, lut[fl], true_on="faces", pred_on="faces")
+        )
     row["n_ok"] = sum(ours.get(t) == t for t in row["truth"])
     return row
 
@@ -86,11 +108,18 @@ def summary(rows: list[dict]) -> dict:
     n = sum(len(r["truth"]) for r in rows)
     ok = sum(r["n_ok"] for r in rows)
     full = sum(r["n_ok"] == len(r["truth"]) for r in rows)
-    out = {"scans": len(rows), "teeth": n, "teeth_ok": ok, "scans_full": full,
-           "jaw_ok": sum(r["jaw_ok"] for r in rows)}
+    out = {
+        "scans": len(rows),
+        "teeth": n,
+        "teeth_ok": ok,
+        "scans_full": full,
+        "jaw_ok": sum(r["jaw_ok"] for r in rows),
+    }
     if rows and "accuracy" in rows[0]:
         acc = np.array([r["accuracy"] for r in rows])
-        out.update(eq14_mean=float(acc.mean()), eq14_min=float(acc.min()), under93=int((acc < 0.93).sum()))
+        out.update(
+            eq14_mean=float(acc.mean()), eq14_min=float(acc.min()), under93=int((acc < 0.93).sum())
+        )
     return out
 
 
@@ -100,9 +129,15 @@ def reliability(rows: list[dict], bins: np.ndarray) -> list[dict]:
     out = []
     for lo, hi in zip(bins[:-1], bins[1:], strict=True):
         m = (c >= lo) & ((c < hi) if hi < 1 else (c <= hi))
-        out.append({"lo": float(lo), "hi": float(hi), "n": int(m.sum()),
-                    "conf": float(c[m].mean()) if m.any() else float("nan"),
-                    "acc": float(y[m].mean()) if m.any() else float("nan")})
+        out.append(
+            {
+                "lo": float(lo),
+                "hi": float(hi),
+                "n": int(m.sum()),
+                "conf": float(c[m].mean()) if m.any() else float("nan"),
+                "acc": float(y[m].mean()) if m.any() else float("nan"),
+            }
+        )
     return out
 
 
@@ -113,7 +148,9 @@ def plot_reliability(tab: list[dict], scan_tab: list[dict], path: Path) -> None:
     w, h, m = 900, 440, 50
     img = Image.new("RGB", (w, h), "white")
     dr = ImageDraw.Draw(img)
-    for k, (tb, title) in enumerate(((tab, "per tooth: fdi_confidence"), (scan_tab, "per scan: numbering_confidence"))):
+    for k, (tb, title) in enumerate(
+        ((tab, "per tooth: fdi_confidence"), (scan_tab, "per scan: numbering_confidence"))
+    ):
         x0 = m + k * (w // 2)
         sz = w // 2 - 2 * m
 
@@ -125,7 +162,9 @@ def plot_reliability(tab: list[dict], scan_tab: list[dict], path: Path) -> None:
         for r in tb:
             if r["n"] == 0:
                 continue
-            dr.rectangle([px(r["lo"], r["acc"]), px(r["hi"], 0)], outline=(30, 80, 200), fill=(150, 180, 240))
+            dr.rectangle(
+                [px(r["lo"], r["acc"]), px(r["hi"], 0)], outline=(30, 80, 200), fill=(150, 180, 240)
+            )
             cx, cy = px(r["conf"], r["acc"])
             dr.ellipse([cx - 3, cy - 3, cx + 3, cy + 3], fill=(200, 30, 30))
             tx, ty = px(r["lo"], 0)
@@ -135,7 +174,9 @@ def plot_reliability(tab: list[dict], scan_tab: list[dict], path: Path) -> None:
             dr.text((a - 6, b + 4), f"{t:.1f}", fill="black")
             a, b = px(0, t)
             dr.text((a - 28, b - 6), f"{t:.1f}", fill="black")
-        dr.text((x0, 12), title + " (bars: accuracy, dots: mean confidence, n per bin)", fill="black")
+        dr.text(
+            (x0, 12), title + " (bars: accuracy, dots: mean confidence, n per bin)", fill="black"
+        )
         dr.text((x0 + sz // 2 - 30, h - 18), "confidence", fill="black")
     img.save(path)
 
@@ -148,7 +189,9 @@ PREVIOUS_ROWS = [
     "| previous: MLP alone (fully held out) | 1599/1675 (95.46 %) | 98/120 (81.67 %) | 97.60 % | 63.88 % | 12 | 120/120 |",
     "| previous: MLP + width-DP vote, 1-3 random true teeth removed | 2697/2875 (93.81 %) | 192/240 (80.00 %) | | | | 240/240 |",
 ]
-PREVIOUS_CALIBRATION = "previous model: teeth with `fdi_confidence` >= 0.9: 1430/1455 (98.28 %) right, ECE 0.0258"
+PREVIOUS_CALIBRATION = (
+    "previous model: teeth with `fdi_confidence` >= 0.9: 1430/1455 (98.28 %) right, ECE 0.0258"
+)
 
 
 def chain_nll(clf, recs: list[dict], temps: np.ndarray) -> np.ndarray:
@@ -165,13 +208,20 @@ def chain_nll(clf, recs: list[dict], temps: np.ndarray) -> np.ndarray:
     try:
         for r in recs:
             o = np.argsort(r["desc"][:, 0], kind="stable")
-            true = np.array([side_pos_label(int(sg), int(p)) for sg, p in zip(r["sigma"][o], r["pos"][o], strict=True)])
+            true = np.array(
+                [
+                    side_pos_label(int(sg), int(p))
+                    for sg, p in zip(r["sigma"][o], r["pos"][o], strict=True)
+                ]
+            )
             if len(true) > 1 and np.any(np.diff(true) <= 0):
                 continue  # an annotation out of arch order (036_L's fragment "38")
             d = r["desc"][o]
             for g, temp in enumerate(temps):
                 clf.temperature = float(temp)
-                m = chain_assignment(*chain_potentials(d, r["upper"], clf), drop_prob=chain_drop_probs(d, clf)).marginals
+                m = chain_assignment(
+                    *chain_potentials(d, r["upper"], clf), drop_prob=chain_drop_probs(d, clf)
+                ).marginals
                 out[g] -= np.log(np.maximum(m[np.arange(len(true)), true], 1e-12)).sum()
     finally:
         clf.temperature = saved
@@ -193,10 +243,15 @@ def main() -> None:
     ap.add_argument("--wd", type=float, default=0.05)
     ap.add_argument("--aux", type=float, default=0.3)
     ap.add_argument("--limit", type=int, default=None)
-    ap.add_argument("--records", default=None, help="cache of the descriptor records (written if absent)")
+    ap.add_argument(
+        "--records", default=None, help="cache of the descriptor records (written if absent)"
+    )
     ap.add_argument("--ship", action="store_true")
-    ap.add_argument("--eval-only", action="store_true",
-                    help="score the fold models of an earlier run (~/.cache/toothseg/fdi_cv) instead of training them")
+    ap.add_argument(
+        "--eval-only",
+        action="store_true",
+        help="score the fold models of an earlier run (~/.cache/toothseg/fdi_cv) instead of training them",
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fdi.md"))
     args = ap.parse_args()
     t0 = time.time()
@@ -206,8 +261,10 @@ def main() -> None:
     if cache is not None and cache.is_file():  # the records of an earlier run of this same loop
         import pickle
 
-        recs = [{k: r[k] for k in ("desc", "sigma", "pos", "codes", "upper", "scan", "aug")}
-                for r in pickle.loads(cache.read_bytes())]
+        recs = [
+            {k: r[k] for k in ("desc", "sigma", "pos", "codes", "upper", "scan", "aug")}
+            for r in pickle.loads(cache.read_bytes())
+        ]
         for s in scans:  # replay the random draws of the loop below
             codes = np.unique(s["labels"][s["labels"] > 0])
             for _ in range(args.aug):
@@ -218,8 +275,12 @@ def main() -> None:
             codes = np.unique(s["labels"][s["labels"] > 0])
             recs.append({**scan_record(s["v"], s["f"], s["labels"]), "scan": si, "aug": 0})
             for a in range(args.aug):
-                drop = rng.choice(codes, size=min(int(rng.integers(1, 4)), len(codes) - 4), replace=False).tolist()
-                recs.append({**scan_record(s["v"], s["f"], s["labels"], drop), "scan": si, "aug": a + 1})
+                drop = rng.choice(
+                    codes, size=min(int(rng.integers(1, 4)), len(codes) - 4), replace=False
+                ).tolist()
+                recs.append(
+                    {**scan_record(s["v"], s["f"], s["labels"], drop), "scan": si, "aug": a + 1}
+                )
         if cache is not None:
             import pickle
 
@@ -227,10 +288,18 @@ def main() -> None:
     print(f"descriptors: {len(recs)} records in {time.time() - t0:.0f} s", flush=True)
     fold = patient_folds([s["patient"] for s in scans], args.folds, 0)
     scales = (0.9, 1.0, 1.1)
-    hp = dict(hidden=args.hidden, pair_hidden=args.pair_hidden, epochs=args.epochs, wd=args.wd, aux=args.aux)
+    hp = dict(
+        hidden=args.hidden,
+        pair_hidden=args.pair_hidden,
+        epochs=args.epochs,
+        wd=args.wd,
+        aux=args.aux,
+    )
     clfs = {}
     for k in range(args.folds):
-        if args.eval_only:  # the fold models of an earlier run (training does not depend on the numbering)
+        if (
+            args.eval_only
+        ):  # the fold models of an earlier run (training does not depend on the numbering)
             clfs[k] = ToothClassifier.load(CV_DIR / f"fold{k}.npz")
             continue
         tr = [r for r in recs if fold[r["scan"]] != k]
@@ -240,8 +309,12 @@ def main() -> None:
     # fdi_confidence itself) on the OTHER folds' held-out scans, each scored by its own fold's
     # model: cross-fitted, so no scan calibrates the confidence it is scored with
     grid = np.array([1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0, 8.0])
-    nll = np.stack([chain_nll(clfs[k], [r for r in recs if r["aug"] == 0 and fold[r["scan"]] == k], grid)
-                    for k in range(args.folds)])
+    nll = np.stack(
+        [
+            chain_nll(clfs[k], [r for r in recs if r["aug"] == 0 and fold[r["scan"]] == k], grid)
+            for k in range(args.folds)
+        ]
+    )
     temps = {}
     for k in range(args.folds):
         others = [j for j in range(args.folds) if j != k]
@@ -266,15 +339,24 @@ def main() -> None:
             drop = rng.choice(codes, size=int(rng.integers(1, 4)), replace=False)
             lab = np.where(np.isin(s["labels"], drop), 0, s["labels"])
             rows_drop.append(number_scan(s, clf, labels=lab))
-        bad = [f"{t}->{r['ours'].get(t, 0)}({r['conf'].get(t, 0):.2f})" for t in r["truth"] if r["ours"].get(t) != t]
-        print(f"{s['name']} fold {fold[si]} ok {r['n_ok']}/{len(r['truth'])} nc={r['numbering_confidence']:.3f} "
-              f"{' '.join(bad)}", flush=True)
+        bad = [
+            f"{t}->{r['ours'].get(t, 0)}({r['conf'].get(t, 0):.2f})"
+            for t in r["truth"]
+            if r["ours"].get(t) != t
+        ]
+        print(
+            f"{s['name']} fold {fold[si]} ok {r['n_ok']}/{len(r['truth'])} nc={r['numbering_confidence']:.3f} "
+            f"{' '.join(bad)}",
+            flush=True,
+        )
     S, H, D, W = summary(rows), summary(rows_hint), summary(rows_drop), summary(rows_width)
     per_fold = []
     for k in range(args.folds):
         F = summary([r for r in rows if r["fold"] == k])
-        per_fold.append(f"| {k} | {temps[k]:g} | {F['teeth_ok']}/{F['teeth']} ({100 * F['teeth_ok'] / F['teeth']:.2f} %) | "
-                        f"{F['scans_full']}/{F['scans']} | {F['eq14_mean'] * 100:.2f} % |")
+        per_fold.append(
+            f"| {k} | {temps[k]:g} | {F['teeth_ok']}/{F['teeth']} ({100 * F['teeth_ok'] / F['teeth']:.2f} %) | "
+            f"{F['scans_full']}/{F['scans']} | {F['eq14_mean'] * 100:.2f} % |"
+        )
     bins = np.array([0, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99, 1.0])
     tab = reliability(rows, bins)
     nc = np.array([r["numbering_confidence"] for r in rows])
@@ -282,9 +364,15 @@ def main() -> None:
     scan_tab = []
     for lo, hi in zip(bins[:-1], bins[1:], strict=True):
         m = (nc >= lo) & ((nc < hi) if hi < 1 else (nc <= hi))
-        scan_tab.append({"lo": float(lo), "hi": float(hi), "n": int(m.sum()),
-                         "conf": float(nc[m].mean()) if m.any() else float("nan"),
-                         "acc": float(full[m].mean()) if m.any() else float("nan")})
+        scan_tab.append(
+            {
+                "lo": float(lo),
+                "hi": float(hi),
+                "n": int(m.sum()),
+                "conf": float(nc[m].mean()) if m.any() else float("nan"),
+                "acc": float(full[m].mean()) if m.any() else float("nan"),
+            }
+        )
     c_all = np.array([r["conf"].get(t, 0.0) for r in rows for t in r["truth"] if t in r["ours"]])
     y_all = np.array([r["ours"][t] == t for r in rows for t in r["truth"] if t in r["ours"]])
     hi90 = c_all >= 0.9
@@ -298,8 +386,10 @@ def main() -> None:
     def row(name: str, X: dict) -> str:
         if "eq14_mean" not in X:
             return f"| {name} | {pct(X['teeth_ok'], X['teeth'])} | {pct(X['scans_full'], X['scans'])} | | | | {X['jaw_ok']}/{X['scans']} |"
-        return (f"| {name} | {pct(X['teeth_ok'], X['teeth'])} | {pct(X['scans_full'], X['scans'])} | "
-                f"{X['eq14_mean'] * 100:.2f} % | {X['eq14_min'] * 100:.2f} % | {X['under93']} | {X['jaw_ok']}/{X['scans']} |")
+        return (
+            f"| {name} | {pct(X['teeth_ok'], X['teeth'])} | {pct(X['scans_full'], X['scans'])} | "
+            f"{X['eq14_mean'] * 100:.2f} % | {X['eq14_min'] * 100:.2f} % | {X['under93']} | {X['jaw_ok']}/{X['scans']} |"
+        )
 
     lines = [
         "# Learned FDI numbering, held out by patient fold (true segmentation)",
@@ -349,31 +439,66 @@ def main() -> None:
         "| fdi_confidence | teeth | mean confidence | accuracy |",
         "|---|---|---|---|",
     ]
-    lines += [f"| [{b['lo']:.2f}, {b['hi']:.2f}{']' if b['hi'] >= 1 else ')'} | {b['n']} | "
-              f"{b['conf']:.3f} | {b['acc']:.3f} |" for b in tab]
-    lines += ["", "| numbering_confidence | scans | mean confidence | fully right |", "|---|---|---|---|"]
-    lines += [f"| [{b['lo']:.2f}, {b['hi']:.2f}{']' if b['hi'] >= 1 else ')'} | {b['n']} | "
-              f"{b['conf']:.3f} | {b['acc']:.3f} |" for b in scan_tab]
-    lines += ["", "## Scans not fully right (no hints)", "",
-              "| scan | fold | Eq. 14 | numbering_confidence | annotated → ours (fdi_confidence) |", "|---|---|---|---|---|"]
+    lines += [
+        f"| [{b['lo']:.2f}, {b['hi']:.2f}{']' if b['hi'] >= 1 else ')'} | {b['n']} | "
+        f"{b['conf']:.3f} | {b['acc']:.3f} |"
+        for b in tab
+    ]
+    lines += [
+        "",
+        "| numbering_confidence | scans | mean confidence | fully right |",
+        "|---|---|---|---|",
+    ]
+    lines += [
+        f"| [{b['lo']:.2f}, {b['hi']:.2f}{']' if b['hi'] >= 1 else ')'} | {b['n']} | "
+        f"{b['conf']:.3f} | {b['acc']:.3f} |"
+        for b in scan_tab
+    ]
+    lines += [
+        "",
+        "## Scans not fully right (no hints)",
+        "",
+        "| scan | fold | Eq. 14 | numbering_confidence | annotated → ours (fdi_confidence) |",
+        "|---|---|---|---|---|",
+    ]
     for r in rows:
-        diff = [f"{t}→{r['ours'].get(t, 0) or '–'} ({r['conf'].get(t, 0):.2f})" for t in r["truth"] if r["ours"].get(t) != t]
+        diff = [
+            f"{t}→{r['ours'].get(t, 0) or '–'} ({r['conf'].get(t, 0):.2f})"
+            for t in r["truth"]
+            if r["ours"].get(t) != t
+        ]
         if diff:
-            lines.append(f"| {r['name']} | {r['fold']} | {r['accuracy'] * 100:.1f} % | {r['numbering_confidence']:.3f} | {', '.join(diff)} |")
+            lines.append(
+                f"| {r['name']} | {r['fold']} | {r['accuracy'] * 100:.1f} % | {r['numbering_confidence']:.3f} | {', '.join(diff)} |"
+            )
     if args.eval_only:
         clf = ToothClassifier.load(ROOT / "models" / "toothseg_fdi.npz")
-        lines += ["", f"Shipped `models/toothseg_fdi.npz`: trained on all {len(scans)} scans, temperature "
-                  f"{clf.temperature:g} (the NLL-best on all folds' held-out scans), no width-DP vote."]
+        lines += [
+            "",
+            f"Shipped `models/toothseg_fdi.npz`: trained on all {len(scans)} scans, temperature "
+            f"{clf.temperature:g} (the NLL-best on all folds' held-out scans), no width-DP vote.",
+        ]
     elif args.ship:
         clf = train_chain(chain_sequences(recs, scales), seed=0, **hp)
         clf.temperature = ship_temp
-        clf.meta = {"scans": str(len(scans)), "aug": str(args.aug), "epochs": str(args.epochs),
-                    "hidden": f"{args.hidden},{args.hidden}", "pair_hidden": str(args.pair_hidden),
-                    "weight_decay": str(args.wd), "aux": str(args.aux), "scales": "0.9,1.0,1.1", "seed": "0",
-                    "recipe": "benchmarks/bench_fdi.py --ship (toothseg.training.fdi_train.train_chain)"}
+        clf.meta = {
+            "scans": str(len(scans)),
+            "aug": str(args.aug),
+            "epochs": str(args.epochs),
+            "hidden": f"{args.hidden},{args.hidden}",
+            "pair_hidden": str(args.pair_hidden),
+            "weight_decay": str(args.wd),
+            "aux": str(args.aux),
+            "scales": "0.9,1.0,1.1",
+            "seed": "0",
+            "recipe": "benchmarks/bench_fdi.py --ship (toothseg.training.fdi_train.train_chain)",
+        }
         clf.save(ROOT / "models" / "toothseg_fdi.npz")
-        lines += ["", f"Shipped `models/toothseg_fdi.npz`: trained on all {len(scans)} scans, temperature "
-                  f"{clf.temperature:g} (the NLL-best on all folds' held-out scans), no width-DP vote."]
+        lines += [
+            "",
+            f"Shipped `models/toothseg_fdi.npz`: trained on all {len(scans)} scans, temperature "
+            f"{clf.temperature:g} (the NLL-best on all folds' held-out scans), no width-DP vote.",
+        ]
     Path(args.out).write_text("\n".join(lines) + "\n")
     Path(args.out).with_name("fdi_cv.json").write_text(
         json.dumps({"rows": rows, "hint": rows_hint, "width": rows_width}, default=str)

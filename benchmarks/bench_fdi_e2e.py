@@ -43,7 +43,11 @@ def main() -> None:
     args = ap.parse_args()
     recs = list_scans(Path(args.data))
     fold = patient_folds([r.patient for r in recs], 5, 0)
-    clfs = None if args.shipped else {k: ToothClassifier.load(CV_DIR / f"fold{k}.npz") for k in range(5)}
+    clfs = (
+        None
+        if args.shipped
+        else {k: ToothClassifier.load(CV_DIR / f"fold{k}.npz") for k in range(5)}
+    )
     net = load_model()
     rows = []
     t0 = time.time()
@@ -57,12 +61,22 @@ def main() -> None:
             truth["instances"] = np.asarray(doc["instances"], np.int64)
         pred = {"labels": seg.labels, "instances": seg.instances, "face_labels": seg.face_labels}
         m = evaluate_labels(mesh.vertices, mesh.faces, truth, pred)
-        r = {k: float(m[k]) for k in ("accuracy", "accuracy_instances", "TSA", "TLA", "TIR", "fdi_correct")}
-        r.update(name=rec.name, fold=int(fold[i]), numbering_confidence=seg.numbering_confidence,
-                 score=(r["TSA"] + r["TLA"] + r["TIR"]) / 3)
+        r = {
+            k: float(m[k])
+            for k in ("accuracy", "accuracy_instances", "TSA", "TLA", "TIR", "fdi_correct")
+        }
+        r.update(
+            name=rec.name,
+            fold=int(fold[i]),
+            numbering_confidence=seg.numbering_confidence,
+            score=(r["TSA"] + r["TLA"] + r["TIR"]) / 3,
+        )
         rows.append(r)
-        print(f"{rec.name} acc={r['accuracy']:.4f} inst={r['accuracy_instances']:.4f} TIR={r['TIR']:.3f} "
-              f"nc={seg.numbering_confidence:.3f} ({time.time() - t0:.0f} s)", flush=True)
+        print(
+            f"{rec.name} acc={r['accuracy']:.4f} inst={r['accuracy_instances']:.4f} TIR={r['TIR']:.3f} "
+            f"nc={seg.numbering_confidence:.3f} ({time.time() - t0:.0f} s)",
+            flush=True,
+        )
     acc = np.array([r["accuracy"] for r in rows])
     inst = np.array([r["accuracy_instances"] for r in rows])
     bad = [r for r in rows if r["accuracy_instances"] >= 0.95 and r["accuracy"] < 0.90]
@@ -75,8 +89,11 @@ def main() -> None:
         "",
         "**The segmentation is in-sample**: no held-out U-Net fold models exist, so the shipped U-Net",
         "(trained on all 120 scans) segments every scan. "
-        + ("The numbering is the shipped classifier (in-sample too)." if args.shipped else
-           "The FDI classifier is held out: each scan is numbered by the fold model that never saw its patient."),
+        + (
+            "The numbering is the shipped classifier (in-sample too)."
+            if args.shipped
+            else "The FDI classifier is held out: each scan is numbered by the fold model that never saw its patient."
+        ),
         "",
         "| measure | value | bar (issue 12) |",
         "|---|---|---|",
@@ -91,8 +108,10 @@ def main() -> None:
     ]
     for r in rows:
         if r["accuracy"] < 0.97 or r["TIR"] < 0.95:
-            lines.append(f"| {r['name']} | {r['fold']} | {r['accuracy'] * 100:.1f} % | {r['accuracy_instances'] * 100:.1f} % | "
-                         f"{r['TIR']:.3f} | {r['numbering_confidence']:.3f} |")
+            lines.append(
+                f"| {r['name']} | {r['fold']} | {r['accuracy'] * 100:.1f} % | {r['accuracy_instances'] * 100:.1f} % | "
+                f"{r['TIR']:.3f} | {r['numbering_confidence']:.3f} |"
+            )
     Path(args.out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines[:16]))
 

@@ -23,7 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 
 
-def number_truth(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, face_labels: np.ndarray) -> dict:
+def number_truth(
+    vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, face_labels: np.ndarray
+) -> dict:
     """Our codes for the true teeth of one scan, and the Eq. 14 accuracy they give."""
     from toothseg.auto.fdi import assign_fdi_details
     from toothseg.eval.metrics import area_accuracy
@@ -32,12 +34,22 @@ def number_truth(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, fa
     inst = np.where(labels > 0, np.searchsorted(ids, labels) + 1, 0)
     d = assign_fdi_details(vertices, faces, inst)
     ours = {int(ids[i - 1]): int(c) for i, c in d.fdi.items()}  # true code -> our code
-    lut = np.zeros(max(int(face_labels.max()), int(ids.max())) + 1, np.int64)  # true code -> our code, 0 = gum
+    lut = np.zeros(
+        max(int(face_labels.max()), int(ids.max())) + 1, np.int64
+    )  # true code -> our code, 0 = gum
     for t, c in ours.items():
         lut[t] = c
-    acc = area_accuracy(vertices, faces, face_labels, lut[face_labels], true_on="faces", pred_on="faces")
+    acc = area_accuracy(
+        vertices, faces, face_labels, lut[face_labels], true_on="faces", pred_on="faces"
+    )
     widths = {int(ids[i - 1]): float(hi - lo) for i, (lo, hi) in d.arc.items()}
-    return {"jaw": d.jaw, "ours": ours, "truth": [int(t) for t in ids], "accuracy": acc, "widths": widths}
+    return {
+        "jaw": d.jaw,
+        "ours": ours,
+        "truth": [int(t) for t in ids],
+        "accuracy": acc,
+        "widths": widths,
+    }
 
 
 def main() -> None:
@@ -81,7 +93,11 @@ def main() -> None:
         "|---|---|---|",
     ]
     for r in rows:
-        diff = [f"{t}→{r['ours'].get(t, 0) or '–'} ({r['widths'][t]:.1f})" for t in r["truth"] if r["ours"].get(t) != t]
+        diff = [
+            f"{t}→{r['ours'].get(t, 0) or '–'} ({r['widths'][t]:.1f})"
+            for t in r["truth"]
+            if r["ours"].get(t) != t
+        ]
         if diff:
             lines.append(f"| {r['name']} | {r['accuracy'] * 100:.1f} % | {', '.join(diff)} |")
     lines.append("")

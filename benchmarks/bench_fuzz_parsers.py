@@ -39,8 +39,21 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 _NUMBER = re.compile(rb"-?\d+(\.\d+)?")
-_EXTREME = [b"0", b"-1", b"3", b"255", b"65536", b"2147483647", b"4294967295", b"99999999999", b"1e308",
-            b"nan", b"inf", b"-0", b"1.5"]
+_EXTREME = [
+    b"0",
+    b"-1",
+    b"3",
+    b"255",
+    b"65536",
+    b"2147483647",
+    b"4294967295",
+    b"99999999999",
+    b"1e308",
+    b"nan",
+    b"inf",
+    b"-0",
+    b"1.5",
+]
 MAX_FACES = 2_000_000  # the service default: what a real deployment parses
 
 
@@ -89,8 +102,14 @@ def mutate(rng: random.Random, seed: bytes, corpus: list[bytes]) -> bytes:
                 data[a:b] = rng.choice(_EXTREME)
             elif n >= 4:  # binary: overwrite a 32-bit field with an extreme value
                 j = rng.randrange(max(1, n - 4))
-                data[j : j + 4] = rng.choice([b"\xff\xff\xff\xff", b"\x00\x00\x00\x80", b"\x00\x00\x00\x00",
-                                              b"\xff\xff\xff\x7f"])
+                data[j : j + 4] = rng.choice(
+                    [
+                        b"\xff\xff\xff\xff",
+                        b"\x00\x00\x00\x80",
+                        b"\x00\x00\x00\x00",
+                        b"\xff\xff\xff\x7f",
+                    ]
+                )
     return bytes(data)
 
 
@@ -117,7 +136,11 @@ def fuzz_one(args: tuple[str, bytes, list[bytes], int, float, float, int, str]) 
     crashes: dict[str, int] = {}
     hangs, n, slowest = 0, 0, 0.0
     t_end = time.monotonic() + seconds if seconds > 0 else float("inf")
-    tmp = Path(tempfile.mkdtemp(prefix=f"fuzz-{name}-", dir="/dev/shm" if Path("/dev/shm").is_dir() else None))
+    tmp = Path(
+        tempfile.mkdtemp(
+            prefix=f"fuzz-{name}-", dir="/dev/shm" if Path("/dev/shm").is_dir() else None
+        )
+    )
     path = tmp / f"upload.{fmt}"
     try:  # warm up (lazy imports inside the parsers) so the first execution is timed like the rest
         load_mesh(seed, file_type=fmt, max_faces=MAX_FACES)
@@ -160,17 +183,27 @@ def fuzz_one(args: tuple[str, bytes, list[bytes], int, float, float, int, str]) 
         n += 1
     path.unlink(missing_ok=True)
     tmp.rmdir()
-    return {"name": name, "executions": n, "crashes": crashes, "hangs": hangs, "slowest_s": slowest,
-            "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return {
+        "name": name,
+        "executions": n,
+        "crashes": crashes,
+        "hangs": hangs,
+        "slowest_s": slowest,
+        "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--executions", type=int, default=1_000_000, help="per seed")
     p.add_argument("--seconds", type=float, default=0.0, help="per seed; 0 = until --executions")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--hang-s", type=float, default=2.0)
-    p.add_argument("--real", action="store_true", help="also seed with examples/lower_jaw.ply in every format")
+    p.add_argument(
+        "--real", action="store_true", help="also seed with examples/lower_jaw.ply in every format"
+    )
     p.add_argument("--only", default="", help="comma separated seed names")
     p.add_argument("--crash-dir", default=str(ROOT / "benchmarks" / "results" / "fuzz-crashes"))
     p.add_argument("--no-write", action="store_true")
@@ -180,8 +213,10 @@ def main(argv: list[str] | None = None) -> int:
     by_fmt: dict[str, list[bytes]] = {}
     for n in corpus:
         by_fmt.setdefault(n.split("-")[0], []).append(corpus[n])
-    jobs = [(n, corpus[n], by_fmt[n.split("-")[0]], a.executions, a.seconds, a.hang_s, i, a.crash_dir)
-            for i, n in enumerate(names)]
+    jobs = [
+        (n, corpus[n], by_fmt[n.split("-")[0]], a.executions, a.seconds, a.hang_s, i, a.crash_dir)
+        for i, n in enumerate(names)
+    ]
     t0 = time.monotonic()
     ctx = mp.get_context("spawn")
     with ctx.Pool(a.jobs, maxtasksperchild=1) as pool:
@@ -202,10 +237,15 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for r in results:
         per = a.seconds if a.seconds > 0 else wall
-        lines.append(f"| {r['name']} | {r['executions']} | {r['executions'] / max(per, 1e-9):.0f} | "
-                     f"{len(r['crashes'])} | {r['hangs']} | {r['slowest_s']:.3f} | {r['max_rss_mb']:.0f} |")
+        lines.append(
+            f"| {r['name']} | {r['executions']} | {r['executions'] / max(per, 1e-9):.0f} | "
+            f"{len(r['crashes'])} | {r['hangs']} | {r['slowest_s']:.3f} | {r['max_rss_mb']:.0f} |"
+        )
     crashes = {k: v for r in results for k, v in r["crashes"].items()}
-    lines += ["", f"Total executions: {sum(r['executions'] for r in results)}; unique crashes: {len(crashes)}."]
+    lines += [
+        "",
+        f"Total executions: {sum(r['executions'] for r in results)}; unique crashes: {len(crashes)}.",
+    ]
     for sig, count in sorted(crashes.items()):
         lines.append(f"- `{sig}` ({count}x); reproducers in `{a.crash_dir}`")
     text = "\n".join(lines) + "\n"

@@ -58,14 +58,19 @@ def main() -> None:
         dcd = np.array([r["dcd_mm"] for r in rows if np.isfinite(r["dcd_mm"])])
         found = np.mean([r["teeth_found_iou50"] for r in rows])
         fdi = np.mean([r["fdi_correct"] for r in rows])
-        bad = ", ".join(f"{r['name']} {r['accuracy'] * 100:.1f}" for r in rows if r["accuracy"] < 0.93)
+        bad = ", ".join(
+            f"{r['name']} {r['accuracy'] * 100:.1f}" for r in rows if r["accuracy"] < 0.93
+        )
         lines.append(
             f"| {k} | {len(rows)} | {acc.mean() * 100:.2f} % | {np.median(acc) * 100:.2f} % | "
             f"{acc.min() * 100:.2f} % | {seg.mean() * 100:.2f} % | {seg.min() * 100:.2f} % | "
             f"{dcd.mean():.3f} | {found * 100:.1f} % | {fdi * 100:.1f} % | {bad or '-'} |"
         )
         for r in rows:
-            print(f"fold {k} {r['name']} acc={r['accuracy']:.4f} dcd={r['dcd_mm']:.3f} fdi={r['fdi_correct']:.2f}", flush=True)
+            print(
+                f"fold {k} {r['name']} acc={r['accuracy']:.4f} dcd={r['dcd_mm']:.3f} fdi={r['fdi_correct']:.2f}",
+                flush=True,
+            )
     if allrows:
         acc = np.array([r["accuracy"] for r in allrows])
         seg = np.array([r["accuracy_instances"] for r in allrows])

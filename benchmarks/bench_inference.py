@@ -86,7 +86,9 @@ def main(argv: list[str] | None = None) -> int:
         sess.run(["logits"], {"image": x})
         raw.append((time.perf_counter() - t0) * 1e3)
     full, inst = _time_predict(seg, img, a.repeat)
-    tta, inst_tta = _time_predict(OnnxSegmenter(path, threads=a.threads, flip_tta=True), img, a.repeat)
+    tta, inst_tta = _time_predict(
+        OnnxSegmenter(path, threads=a.threads, flip_tta=True), img, a.repeat
+    )
     size_mb = path.stat().st_size / 1e6
     rows = [
         f"| {path.name} | {size_mb:.2f} | {seg.metadata.get('outputs')} | {a.threads} | "

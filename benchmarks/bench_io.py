@@ -32,7 +32,11 @@ from toothseg.geometry.validate import validate_scan
 from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh
 
-DATA = Path(os.environ.get("TOOTHSEG_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data" / "iosseg-train"
+DATA = (
+    Path(os.environ.get("TOOTHSEG_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+    / "data"
+    / "iosseg-train"
+)
 
 
 CLOCK = time.process_time
@@ -81,7 +85,11 @@ def main() -> None:
             cases = [(f"{name} ply", src), (f"{name} x16 stl", stl), (f"{name} x16 ply", ply)]
             if name == scans[0]:
                 j = make_jaw("lower", n_faces=200000, seed=1).mesh
-                jaw.write_bytes(trimesh.exchange.stl.export_stl(trimesh.Trimesh(j.vertices, j.faces, process=False)))
+                jaw.write_bytes(
+                    trimesh.exchange.stl.export_stl(
+                        trimesh.Trimesh(j.vertices, j.faces, process=False)
+                    )
+                )
                 cases.append(("jaw200k stl", jaw))
             for label, path in cases:
                 mesh = load_mesh(path)
@@ -94,7 +102,9 @@ def main() -> None:
                 rows.append((label, mesh.n_faces, t_load, t_val, t_rep, t_sh, steps))
     clock = "wall" if args.wall else "CPU"
     print(f"min/median {clock} ms over {args.repeat} runs")
-    print(f"{'mesh':<16}{'faces':>8}{'load':>10}{'validate':>10}{'repair':>10}{'shared':>10}  repairs")
+    print(
+        f"{'mesh':<16}{'faces':>8}{'load':>10}{'validate':>10}{'repair':>10}{'shared':>10}  repairs"
+    )
     for label, nf, a, b, c, d, steps in rows:
         print(f"{label:<16}{nf:>8}{a:>10}{b:>10}{c:>10}{d:>10}  {steps}")
 

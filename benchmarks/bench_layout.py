@@ -39,7 +39,9 @@ def imp(new, old, name):
 load_mesh = imp("toothseg.io.mesh_io", "toothseg" + ".mesh_io", "load_mesh")
 """
 
-FINE = IMPORT + r"""
+FINE = (
+    IMPORT
+    + r"""
 import sys, json, numpy as np
 make_variant = imp("toothseg.eval.variants", "toothseg" + ".variants", "make_variant")
 import trimesh
@@ -47,20 +49,26 @@ m = load_mesh(sys.argv[1]); fl = np.asarray(json.load(open(sys.argv[2]))["face_l
 var = make_variant(m.vertices, m.faces, fl, 4 * len(m.faces), "midpoint", 10.0, seed=0)
 trimesh.Trimesh(var.vertices, var.faces, process=False).export(sys.argv[3])
 """
+)
 
-CLICKS = IMPORT + r"""
+CLICKS = (
+    IMPORT
+    + r"""
 import sys, json, numpy as np
 simulated_clicks = imp("toothseg.eval.click_simulation", "toothseg" + ".click_simulation", "simulated_clicks")
 m = load_mesh(sys.argv[1]); lab = np.asarray(json.load(open(sys.argv[2]))["labels"])
 p = simulated_clicks(m.vertices, m.faces, lab, int(sys.argv[3]))
 print(" ".join(",".join(f"{x:.6f}" for x in row) for row in p))
 """
+)
 
 
 def _run(root: Path, args: list[str]) -> tuple[subprocess.CompletedProcess[str], float]:
     env = {**os.environ, "PYTHONPATH": str(root)}
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, *args], cwd=root, env=env, capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, *args], cwd=root, env=env, capture_output=True, text=True
+    )
     return proc, time.perf_counter() - t0
 
 
@@ -82,7 +90,16 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         cases = [(n, DATA / f"{n}.ply", DATA / f"{n}.json") for n in args.scans]
         fine = Path(tmp) / f"{args.fine}_x4.ply"
-        proc, _ = _run(root, ["-c", FINE, str(DATA / f"{args.fine}.ply"), str(DATA / f"{args.fine}.json"), str(fine)])
+        proc, _ = _run(
+            root,
+            [
+                "-c",
+                FINE,
+                str(DATA / f"{args.fine}.ply"),
+                str(DATA / f"{args.fine}.json"),
+                str(fine),
+            ],
+        )
         if proc.returncode != 0:
             raise SystemExit(proc.stderr)
         cases.append((f"{args.fine}_x4", fine, None))
@@ -98,22 +115,46 @@ def main() -> int:
                 if proc.returncode != 0:
                     raise SystemExit(proc.stderr)
                 doc = json.loads(out.read_text())
-                rows.append({"case": f"segment {name} ({mode})", "sha": _digest(doc, ("labels", "instances", "jaw")),
-                             "wall_s": round(wall, 2)})
+                rows.append(
+                    {
+                        "case": f"segment {name} ({mode})",
+                        "sha": _digest(doc, ("labels", "instances", "jaw")),
+                        "wall_s": round(wall, 2),
+                    }
+                )
         for name in args.scans[:2]:
             truth = json.loads((DATA / f"{name}.json").read_text())
             fdi = sorted({int(x) for x in truth["labels"]} - {0})[2]
-            proc, _ = _run(root, ["-c", CLICKS, str(DATA / f"{name}.ply"), str(DATA / f"{name}.json"), str(fdi)])
+            proc, _ = _run(
+                root,
+                ["-c", CLICKS, str(DATA / f"{name}.ply"), str(DATA / f"{name}.json"), str(fdi)],
+            )
             if proc.returncode != 0:
                 raise SystemExit(proc.stderr)
             out = Path(tmp) / f"{name}_part.json"
-            proc, wall = _run(root, ["-m", "toothseg", "partition", str(DATA / f"{name}.ply"), "--points",
-                                     *proc.stdout.split(), "-o", str(out)])
+            proc, wall = _run(
+                root,
+                [
+                    "-m",
+                    "toothseg",
+                    "partition",
+                    str(DATA / f"{name}.ply"),
+                    "--points",
+                    *proc.stdout.split(),
+                    "-o",
+                    str(out),
+                ],
+            )
             if proc.returncode != 0:
                 raise SystemExit(proc.stderr)
             doc = json.loads(out.read_text())
-            rows.append({"case": f"partition {name} tooth {fdi}", "sha": _digest(doc, ("vertices", "fdi", "level")),
-                         "wall_s": round(wall, 2)})
+            rows.append(
+                {
+                    "case": f"partition {name} tooth {fdi}",
+                    "sha": _digest(doc, ("vertices", "fdi", "level")),
+                    "wall_s": round(wall, 2),
+                }
+            )
     json.dump(rows, sys.stdout, indent=1)
     print()
     return 0

@@ -22,8 +22,11 @@ DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 def score(mesh, truth: dict, seg) -> dict:
     from toothseg.eval.metrics import evaluate_labels
 
-    pred = {"labels": seg.labels.tolist(), "instances": seg.instances.tolist(),
-            "face_labels": seg.face_labels.tolist()}
+    pred = {
+        "labels": seg.labels.tolist(),
+        "instances": seg.instances.tolist(),
+        "face_labels": seg.face_labels.tolist(),
+    }
     return evaluate_labels(mesh.vertices, mesh.faces, truth, pred)
 
 
@@ -35,12 +38,20 @@ def run(cases, capacity: str, shrink: int) -> list[dict]:
     rows = []
     for name, mesh, truth in cases:
         t0 = time.perf_counter()
-        seg = segment(mesh, settings=settings, jaw=truth["jaw"],
-                      oracle_face_labels=np.asarray(truth["face_labels"]), oracle_shrink_px=shrink)
+        seg = segment(
+            mesh,
+            settings=settings,
+            jaw=truth["jaw"],
+            oracle_face_labels=np.asarray(truth["face_labels"]),
+            oracle_shrink_px=shrink,
+        )
         s = score(mesh, truth, seg)
         s["name"], s["seconds"] = name, time.perf_counter() - t0
         rows.append(s)
-        print(f"{capacity:9s} {name:12s} acc_inst={s['accuracy_instances']:.4f} acc={s['accuracy']:.4f} dcd={s['dcd_mm']:.3f} t={s['seconds']:.2f}s", flush=True)
+        print(
+            f"{capacity:9s} {name:12s} acc_inst={s['accuracy_instances']:.4f} acc={s['accuracy']:.4f} dcd={s['dcd_mm']:.3f} t={s['seconds']:.2f}s",
+            flush=True,
+        )
     return rows
 
 
@@ -73,13 +84,22 @@ def main() -> None:
     for i in range(args.synthetic):
         j = make_jaw("lower" if i % 2 == 0 else "upper", n_faces=args.faces, seed=100 + i)
         syn.append((f"syn{i}-{j.jaw}", j.mesh, to_teeth3ds(j)))
-    lines = ["# Oracle-mask accuracy (area-weighted accuracy, Eq. 14; DCD)", "",
-             f"Shrink {args.shrink} px, then back-projection + refinement. Rerun: "
-             f"`.venv/bin/python benchmarks/bench_oracle.py --limit {args.limit} --synthetic {args.synthetic}`", "",
-             "Each cell: area accuracy with each tooth matched to its true tooth (the segmentation "
-             "itself) / area accuracy with our FDI numbering (Eq. 14 as is) / DCD; mean (worst scan).", "",
-             "| set | curvature capacity (Eq. 12-13) | FCC capacity (Eq. 10-11) |", "|---|---|---|"]
-    for label, cases in ((f"real scans ({len(real)})", real), (f"synthetic {args.faces // 1000}k ({len(syn)})", syn)):
+    lines = [
+        "# Oracle-mask accuracy (area-weighted accuracy, Eq. 14; DCD)",
+        "",
+        f"Shrink {args.shrink} px, then back-projection + refinement. Rerun: "
+        f"`.venv/bin/python benchmarks/bench_oracle.py --limit {args.limit} --synthetic {args.synthetic}`",
+        "",
+        "Each cell: area accuracy with each tooth matched to its true tooth (the segmentation "
+        "itself) / area accuracy with our FDI numbering (Eq. 14 as is) / DCD; mean (worst scan).",
+        "",
+        "| set | curvature capacity (Eq. 12-13) | FCC capacity (Eq. 10-11) |",
+        "|---|---|---|",
+    ]
+    for label, cases in (
+        (f"real scans ({len(real)})", real),
+        (f"synthetic {args.faces // 1000}k ({len(syn)})", syn),
+    ):
         if not cases:
             continue
         a = run(cases, "curvature", args.shrink)

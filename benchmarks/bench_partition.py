@@ -101,7 +101,9 @@ def score_scan(name, mesh, labels, face_labels, params, refine, model=None, thir
         try:
             p = partition_tooth(ctx, pts, refine_lingual=refine, params=params)
         except ValueError as exc:
-            rows.append({"scan": name, "tooth": tooth, "error": str(exc)[:120], "acc": 0.0, "iou": 0.0})
+            rows.append(
+                {"scan": name, "tooth": tooth, "error": str(exc)[:120], "acc": 0.0, "iou": 0.0}
+            )
             continue
         pv = np.zeros(len(v), bool)
         pv[p.vertices] = True
@@ -111,8 +113,13 @@ def score_scan(name, mesh, labels, face_labels, params, refine, model=None, thir
         extra_click = None
         two = None
         if third and pf.any():  # the two-click answer, scored as well (one run gives both tables)
-            two = {**_tooth_scores(v, f, labels, tf, pf, area, cent, tooth), "ms": p.elapsed_ms, "cpu_ms": cpu_ms,
-                   "confidence": p.confidence, "failed_checks": p.checks_failed}
+            two = {
+                **_tooth_scores(v, f, labels, tf, pf, area, cent, tooth),
+                "ms": p.elapsed_ms,
+                "cpu_ms": cpu_ms,
+                "confidence": p.confidence,
+                "failed_checks": p.checks_failed,
+            }
         if third and first_iou < 0.9:
             kind, q = third_click(v, labels, pv, tooth)
             try:
@@ -126,14 +133,27 @@ def score_scan(name, mesh, labels, face_labels, params, refine, model=None, thir
             pv[p.vertices] = True
             pf = pv[f].sum(axis=1) >= 2
         if not pf.any():
-            rows.append({"scan": name, "tooth": tooth, "error": "empty tooth", "acc": 0.0, "iou": 0.0})
+            rows.append(
+                {"scan": name, "tooth": tooth, "error": "empty tooth", "acc": 0.0, "iou": 0.0}
+            )
             continue
         free = pv & (merged == 0)
         merged[free] = tooth
-        rows.append({"scan": name, "tooth": tooth, **_tooth_scores(v, f, labels, tf, pf, area, cent, tooth),
-                     "ms": p.elapsed_ms, "cpu_ms": cpu_ms, "fdi_ok": p.fdi == tooth, "confidence": p.confidence,
-                     "failed_checks": p.checks_failed, "first_iou": first_iou, "third": extra_click,
-                     **({"two": two} if two is not None else {})})
+        rows.append(
+            {
+                "scan": name,
+                "tooth": tooth,
+                **_tooth_scores(v, f, labels, tf, pf, area, cent, tooth),
+                "ms": p.elapsed_ms,
+                "cpu_ms": cpu_ms,
+                "fdi_ok": p.fdi == tooth,
+                "confidence": p.confidence,
+                "failed_checks": p.checks_failed,
+                "first_iou": first_iou,
+                "third": extra_click,
+                **({"two": two} if two is not None else {}),
+            }
+        )
     jaw_acc = area_accuracy(v, f, face_labels, merged, true_on="faces", pred_on="vertices")
     jaw_dcd = dcd(v, f, face_labels, merged, true_on="faces", pred_on="vertices")
     return rows, {"scan": name, "eq14": jaw_acc, "dcd": float(jaw_dcd), "prep_ms": prep_ms}
@@ -178,20 +198,43 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=20)
     ap.add_argument("--synthetic", type=int, default=2)
     ap.add_argument("--faces", type=int, default=200000)
-    ap.add_argument("--offset", type=int, default=0, help="shift the scan selection by this many patients")
-    ap.add_argument("--literal-weights", action="store_true", help="f_S=1 on concave edges, f_L=0.001 elsewhere")
+    ap.add_argument(
+        "--offset", type=int, default=0, help="shift the scan selection by this many patients"
+    )
+    ap.add_argument(
+        "--literal-weights", action="store_true", help="f_S=1 on concave edges, f_L=0.001 elsewhere"
+    )
     ap.add_argument("--no-snap", action="store_true")
     ap.add_argument("--refine-lingual", action="store_true")
-    ap.add_argument("--no-checks", action="store_true", help="return the best voted candidate unchecked (issue 5)")
-    ap.add_argument("--third-click", action="store_true", help="a third click on teeth under IoU 0.9")
-    ap.add_argument("--resolution", type=int, default=0, metavar="N",
-                    help="also N scans at 16k and at 256k faces + 10 um noise: mean IoU of the same teeth")
+    ap.add_argument(
+        "--no-checks",
+        action="store_true",
+        help="return the best voted candidate unchecked (issue 5)",
+    )
+    ap.add_argument(
+        "--third-click", action="store_true", help="a third click on teeth under IoU 0.9"
+    )
+    ap.add_argument(
+        "--resolution",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also N scans at 16k and at 256k faces + 10 um noise: mean IoU of the same teeth",
+    )
     ap.add_argument("--json", type=Path, default=None, help="write the per-tooth rows as JSON")
-    ap.add_argument("--auto", action="store_true",
-                    help="run the shipped model first, for the suggested FDI numbers (in-sample on these scans)")
+    ap.add_argument(
+        "--auto",
+        action="store_true",
+        help="run the shipped model first, for the suggested FDI numbers (in-sample on these scans)",
+    )
     ap.add_argument("--out", type=Path, default=None)
-    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                    help="override a PartitionParams field (float), e.g. --set lam=0.01")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a PartitionParams field (float), e.g. --set lam=0.01",
+    )
     a = ap.parse_args()
     prm = PartitionParams(snap=not a.no_snap, checks=not a.no_checks)
     if a.literal_weights:
@@ -212,14 +255,26 @@ def main() -> None:
         if a.limit < len(names):
             # every step-th patient, alternating lower and upper jaws (names sort L, U)
             step = max(1, len(names) // a.limit)
-            names = list(dict.fromkeys(
-                names[min(k * step + (k % 2) + 2 * a.offset, len(names) - 1)] for k in range(a.limit)))
+            names = list(
+                dict.fromkeys(
+                    names[min(k * step + (k % 2) + 2 * a.offset, len(names) - 1)]
+                    for k in range(a.limit)
+                )
+            )
         rows, jaws = [], []
         for nm in names:
             truth = json.loads((DATA / f"{nm}.json").read_text())
             mesh = load_mesh(DATA / f"{nm}.ply")
-            r, j = score_scan(nm, mesh, np.asarray(truth["labels"]), np.asarray(truth["face_labels"]), prm,
-                              a.refine_lingual, model, third=a.third_click)
+            r, j = score_scan(
+                nm,
+                mesh,
+                np.asarray(truth["labels"]),
+                np.asarray(truth["face_labels"]),
+                prm,
+                a.refine_lingual,
+                model,
+                third=a.third_click,
+            )
             rows += r
             jaws.append(j)
             print(nm, f"eq14 {j['eq14']:.4f} dcd {j['dcd']:.3f}", flush=True)
@@ -232,8 +287,16 @@ def main() -> None:
     srows, sjaws = [], []
     for k in range(a.synthetic):
         jaw = make_jaw("lower" if k % 2 == 0 else "upper", n_faces=a.faces, seed=11 + k)
-        r, j = score_scan(f"synthetic-{k}", jaw.mesh, jaw.labels, jaw.face_labels, prm, a.refine_lingual, model,
-                          third=a.third_click)
+        r, j = score_scan(
+            f"synthetic-{k}",
+            jaw.mesh,
+            jaw.labels,
+            jaw.face_labels,
+            prm,
+            a.refine_lingual,
+            model,
+            third=a.third_click,
+        )
         srows += r
         sjaws.append(j)
         print(j["scan"], f"eq14 {j['eq14']:.4f} dcd {j['dcd']:.3f}", flush=True)
@@ -244,21 +307,40 @@ def main() -> None:
     if a.json:
         a.json.write_text(json.dumps({k: rows for k, (_s, _n, rows) in out.items()}))
     for key, (s, _names, _) in out.items():
-        print(key, json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in s.items()}))
+        print(
+            key, json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in s.items()})
+        )
     if a.out:
-        lines = [f"# Interactive partition, simulated clicks ({time.strftime('%Y-%m-%d')})", "",
-                 f"Command: `.venv/bin/python benchmarks/bench_partition.py --limit {a.limit} --offset {a.offset} --synthetic "
-                 f"{a.synthetic} --faces {a.faces}" + (" --literal-weights" if a.literal_weights else "")
-                 + (" --no-snap" if a.no_snap else "") + (" --refine-lingual" if a.refine_lingual else "")
-                 + (" --no-checks" if a.no_checks else "") + (" --third-click" if a.third_click else "")
-                 + (f" --resolution {a.resolution}" if a.resolution else "")
-                 + "".join(f" --set {kv}" for kv in a.set) + (" --auto" if a.auto else "") + "`",
-                 f"Parameters: {prm}", ""]
+        lines = [
+            f"# Interactive partition, simulated clicks ({time.strftime('%Y-%m-%d')})",
+            "",
+            f"Command: `.venv/bin/python benchmarks/bench_partition.py --limit {a.limit} --offset {a.offset} --synthetic "
+            f"{a.synthetic} --faces {a.faces}"
+            + (" --literal-weights" if a.literal_weights else "")
+            + (" --no-snap" if a.no_snap else "")
+            + (" --refine-lingual" if a.refine_lingual else "")
+            + (" --no-checks" if a.no_checks else "")
+            + (" --third-click" if a.third_click else "")
+            + (f" --resolution {a.resolution}" if a.resolution else "")
+            + "".join(f" --set {kv}" for kv in a.set)
+            + (" --auto" if a.auto else "")
+            + "`",
+            f"Parameters: {prm}",
+            "",
+        ]
         for key, (s, names, rows) in out.items():
             lines += [f"## {key}: {len(names)} scans", "", "| metric | value |", "|---|---|"]
-            lines += [f"| {k} | {v:.4f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in s.items()]
+            lines += [
+                f"| {k} | {v:.4f} |" if isinstance(v, float) else f"| {k} | {v} |"
+                for k, v in s.items()
+            ]
             worst = sorted(rows, key=lambda r: r["acc"])[:8]
-            lines += ["", "Worst teeth: " + ", ".join(f"{r['scan']}/{r['tooth']} {r['acc']:.3f}" for r in worst), ""]
+            lines += [
+                "",
+                "Worst teeth: "
+                + ", ".join(f"{r['scan']}/{r['tooth']} {r['acc']:.3f}" for r in worst),
+                "",
+            ]
         a.out.write_text("\n".join(lines) + "\n")
 
 
@@ -282,9 +364,13 @@ def resolution_part(n, prm):
             if tag == "16k":
                 r, j = score_scan(nm, mesh, np.asarray(truth["labels"]), fl, prm, False)
             else:
-                var = make_variant(mesh.vertices, mesh.faces, fl, 256000, method="loop", sigma_um=10.0, seed=1)
+                var = make_variant(
+                    mesh.vertices, mesh.faces, fl, 256000, method="loop", sigma_um=10.0, seed=1
+                )
                 lab = vertex_labels_from_face_labels(var.faces, var.face_labels, len(var.vertices))
-                r, j = score_scan(nm, Mesh(var.vertices, var.faces), lab, var.face_labels, prm, False)
+                r, j = score_scan(
+                    nm, Mesh(var.vertices, var.faces), lab, var.face_labels, prm, False
+                )
             rows += r
             jaws.append(j)
             print(tag, nm, f"mean IoU {np.mean([x['iou'] for x in r]):.4f}", flush=True)

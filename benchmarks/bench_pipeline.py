@@ -44,8 +44,19 @@ print(json.dumps({"wall_s": best[0], "stages": best[1], "peak_rss_mb": rss,
 def run_case(path: Path, truth: Path, repeat: int, use_model: bool) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS="2")
     out = subprocess.run(
-        [sys.executable, "-c", CHILD, str(path), str(truth), str(repeat), "1" if use_model else "0"],
-        capture_output=True, text=True, env=env, check=True,
+        [
+            sys.executable,
+            "-c",
+            CHILD,
+            str(path),
+            str(truth),
+            str(repeat),
+            "1" if use_model else "0",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=True,
     )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -70,7 +81,9 @@ def main() -> None:
         syn = Path(tmp) / "syn.ply"
         trimesh.Trimesh(jaw.mesh.vertices, jaw.mesh.faces, process=False).export(syn)
         (Path(tmp) / "syn.json").write_text(json.dumps(to_teeth3ds(jaw)))
-        cases.append((f"synthetic lower ({jaw.mesh.n_faces // 1000}k faces)", syn, Path(tmp) / "syn.json"))
+        cases.append(
+            (f"synthetic lower ({jaw.mesh.n_faces // 1000}k faces)", syn, Path(tmp) / "syn.json")
+        )
         rows = [(name, run_case(p, t, args.repeat, use_model)) for name, p, t in cases]
     stages = list(rows[0][1]["stages"])
     lines = [
@@ -83,9 +96,13 @@ def main() -> None:
         "|---|" + "---|" * len(rows),
     ]
     for st in stages:
-        lines.append(f"| {st} | " + " | ".join(f"{r['stages'].get(st, 0):.0f}" for _, r in rows) + " |")
+        lines.append(
+            f"| {st} | " + " | ".join(f"{r['stages'].get(st, 0):.0f}" for _, r in rows) + " |"
+        )
     lines.append("| **wall (s)** | " + " | ".join(f"{r['wall_s']:.2f}" for _, r in rows) + " |")
-    lines.append("| **peak RSS (MB)** | " + " | ".join(f"{r['peak_rss_mb']:.0f}" for _, r in rows) + " |")
+    lines.append(
+        "| **peak RSS (MB)** | " + " | ".join(f"{r['peak_rss_mb']:.0f}" for _, r in rows) + " |"
+    )
     text = "\n".join(lines) + "\n"
     Path(args.out).write_text(text)
     print(text)

@@ -53,9 +53,13 @@ def main() -> None:
             for i in range(len(val)):
                 lg = seg.logits(full.image[i, 0])
                 d = lg[1] - lg[0]
-                acc["256" + tag].append(pixel_accuracy(d > 0, full.targets[i, 0], full.targets[i, 2]))
+                acc["256" + tag].append(
+                    pixel_accuracy(d > 0, full.targets[i, 0], full.targets[i, 2])
+                )
                 d2 = d.reshape(d.shape[0] // 2, 2, d.shape[1] // 2, 2).mean(axis=(1, 3))
-                acc["128" + tag].append(pixel_accuracy(d2 > 0, half.targets[i, 0], half.targets[i, 2]))
+                acc["128" + tag].append(
+                    pixel_accuracy(d2 > 0, half.targets[i, 0], half.targets[i, 2])
+                )
         row = {"fold": k, "scans": len(val), **{key: float(np.mean(v)) for key, v in acc.items()}}
         rows.append(row)
         print(json.dumps(row), flush=True)

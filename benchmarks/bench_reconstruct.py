@@ -63,29 +63,58 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--poses", type=int, default=20)
     ap.add_argument("--quick", action="store_true", help="one upper quadrant at 0.5 mm")
-    ap.add_argument("--parts", default="pipeline,poses,bad", help="comma list of pipeline, poses, bad")
-    ap.add_argument("--out", default=None, help="default benchmarks/results/reconstruct_raw[_PARTS].json")
+    ap.add_argument(
+        "--parts", default="pipeline,poses,bad", help="comma list of pipeline, poses, bad"
+    )
+    ap.add_argument(
+        "--out", default=None, help="default benchmarks/results/reconstruct_raw[_PARTS].json"
+    )
     args = ap.parse_args()
     spec: dict[str, Any]
     if args.quick:
-        spec = dict(jaw="upper", ct_jaws=("upper",), quadrants=(1,), spacing=(0.5,) * 3, supersample=1,
-                    seed=1, pose_seed=3, optical_res_mm=0.2)
+        spec = dict(
+            jaw="upper",
+            ct_jaws=("upper",),
+            quadrants=(1,),
+            spacing=(0.5,) * 3,
+            supersample=1,
+            seed=1,
+            pose_seed=3,
+            optical_res_mm=0.2,
+        )
         name = "quick"
     else:
         # both jaws in the CT, mouth closed, 0.4 mm; the scan of the upper jaw at 0.15 mm
-        spec = dict(jaw="upper", ct_jaws=("upper", "lower"), spacing=(0.4, 0.4, 0.4), seed=5, pose_seed=1,
-                    optical_res_mm=0.15, fillings=(16,), missing=(18, 28, 38, 48))
+        spec = dict(
+            jaw="upper",
+            ct_jaws=("upper", "lower"),
+            spacing=(0.4, 0.4, 0.4),
+            seed=5,
+            pose_seed=1,
+            optical_res_mm=0.15,
+            fillings=(16,),
+            missing=(18, 28, 38, 48),
+        )
         name = "full"
     pair = cached(name, lambda: make_pair(**spec))
-    report: dict[str, Any] = {"spec": {k: (list(v) if isinstance(v, tuple) else v) for k, v in spec.items()},
-                    "optical_vertices": int(len(pair.vertices)), "optical_faces": int(len(pair.faces)),
-                    "ct_shape": list(pair.ct.volume.shape)}
+    report: dict[str, Any] = {
+        "spec": {k: (list(v) if isinstance(v, tuple) else v) for k, v in spec.items()},
+        "optical_vertices": int(len(pair.vertices)),
+        "optical_faces": int(len(pair.faces)),
+        "ct_shape": list(pair.ct.volume.shape),
+    }
     print(report, flush=True)
 
     parts = set(args.parts.split(","))
-    out = args.out or str(ROOT / "benchmarks/results" / (
-        "reconstruct_raw.json" if parts == {"pipeline", "poses", "bad"} else
-        f"reconstruct_raw_{'_'.join(sorted(parts))}.json"))
+    out = args.out or str(
+        ROOT
+        / "benchmarks/results"
+        / (
+            "reconstruct_raw.json"
+            if parts == {"pipeline", "poses", "bad"}
+            else f"reconstruct_raw_{'_'.join(sorted(parts))}.json"
+        )
+    )
     # --- 2. whole pipeline, first pose, CT included (timed) ---
     rng = np.random.default_rng(2026)
     poses = [random_similarity(rng, pair.vertices.mean(0)) for _ in range(args.poses)]
@@ -112,15 +141,24 @@ def _pipeline(report: dict[str, Any], pair: Any, v0: np.ndarray, m0: np.ndarray)
     assert ct is not None
     jaw_teeth = [x for x in ct.teeth if (x.fdi // 10 in (1, 2)) == (pair.jaw == "upper")]
     allv = np.concatenate([x.vertices for x in jaw_teeth])
-    report["pipeline"] = {"wall_s": wall, "timings_ms": res.timings_ms, "jaw": res.jaw,
-                          "registration": res.registration.to_dict(),
-                          "registration_errors": registration_errors(res.registration.matrix, m0, allv),
-                          **{k: v for k, v in sc.items() if k != "per_tooth"},
-                          "per_tooth": {str(k): v for k, v in sc["per_tooth"].items()}}
-    print(json.dumps({k: v for k, v in report["pipeline"].items() if k != "per_tooth"}, indent=1), flush=True)
+    report["pipeline"] = {
+        "wall_s": wall,
+        "timings_ms": res.timings_ms,
+        "jaw": res.jaw,
+        "registration": res.registration.to_dict(),
+        "registration_errors": registration_errors(res.registration.matrix, m0, allv),
+        **{k: v for k, v in sc.items() if k != "per_tooth"},
+        "per_tooth": {str(k): v for k, v in sc["per_tooth"].items()},
+    }
+    print(
+        json.dumps({k: v for k, v in report["pipeline"].items() if k != "per_tooth"}, indent=1),
+        flush=True,
+    )
 
 
-def _poses(report: dict[str, Any], pair: Any, poses: list, jaw_teeth: list, allv: np.ndarray) -> None:
+def _poses(
+    report: dict[str, Any], pair: Any, poses: list, jaw_teeth: list, allv: np.ndarray
+) -> None:
     """Registration from random poses (the CT result reused)."""
     src, src_n = crown_points(jaw_teeth)
     rows: list[dict[str, Any]] = []
@@ -132,27 +170,43 @@ def _poses(report: dict[str, Any], pair: Any, poses: list, jaw_teeth: list, allv
         try:
             reg = register(src, src_n, v, n, seed=i)
             err = registration_errors(reg.matrix, m_true, allv)
-            row = {"pose": i, "ok": True, "s": time.perf_counter() - t, "fit_rms_mm": reg.rms_mm,
-                   "inliers": reg.inlier_fraction, **err}
+            row = {
+                "pose": i,
+                "ok": True,
+                "s": time.perf_counter() - t,
+                "fit_rms_mm": reg.rms_mm,
+                "inliers": reg.inlier_fraction,
+                **err,
+            }
         except ToothSegError as exc:
             row = {"pose": i, "ok": False, "error": str(exc), "s": time.perf_counter() - t}
-        row["pass"] = bool(row["ok"] and row["rms_mm"] <= 0.10 and row["rotation_deg"] <= 0.3
-                           and row["scale_pct"] <= 0.3)
+        row["pass"] = bool(
+            row["ok"]
+            and row["rms_mm"] <= 0.10
+            and row["rotation_deg"] <= 0.3
+            and row["scale_pct"] <= 0.3
+        )
         rows.append(row)
         print(row, flush=True)
     report["poses"] = rows
     ok = [r for r in rows if r["ok"]]
-    print(f"poses passed {sum(r['pass'] for r in rows)}/{len(rows)}; rms max "
-          f"{max((r['rms_mm'] for r in ok), default=float('nan')):.3f} mm, rotation max "
-          f"{max((r['rotation_deg'] for r in ok), default=float('nan')):.3f} deg, scale max "
-          f"{max((r['scale_pct'] for r in ok), default=float('nan')):.3f} %")
+    print(
+        f"poses passed {sum(r['pass'] for r in rows)}/{len(rows)}; rms max "
+        f"{max((r['rms_mm'] for r in ok), default=float('nan')):.3f} mm, rotation max "
+        f"{max((r['rotation_deg'] for r in ok), default=float('nan')):.3f} deg, scale max "
+        f"{max((r['scale_pct'] for r in ok), default=float('nan')):.3f} %"
+    )
 
 
 def _bad(report: dict[str, Any], pair: Any, v0: np.ndarray) -> None:
     """A CT without teeth, a scan of the other jaw, a scan of another patient."""
     bad: dict[str, Any] = {}
     rng_b = np.random.default_rng(7)
-    empty = Volume(rng_b.normal(40.0, 30.0, (80, 80, 60)).astype(np.float32), np.diag([0.4, 0.4, 0.4, 1.0]), "array")
+    empty = Volume(
+        rng_b.normal(40.0, 30.0, (80, 80, 60)).astype(np.float32),
+        np.diag([0.4, 0.4, 0.4, 1.0]),
+        "array",
+    )
     for label, run in (
         ("ct_without_teeth", lambda: complete_teeth(empty, (v0, pair.faces))),
         ("other_jaw", lambda: _other_jaw()),
@@ -168,9 +222,19 @@ def _bad(report: dict[str, Any], pair: Any, v0: np.ndarray) -> None:
 
 
 def _small(seed: int, jaw: str, quadrant: int):
-    return cached(f"small_{seed}_{jaw}_{quadrant}", lambda: make_pair(
-        jaw=jaw, ct_jaws=(jaw,), quadrants=(quadrant,), spacing=(0.5,) * 3, supersample=1, seed=seed,
-        pose_seed=seed, optical_res_mm=0.2))
+    return cached(
+        f"small_{seed}_{jaw}_{quadrant}",
+        lambda: make_pair(
+            jaw=jaw,
+            ct_jaws=(jaw,),
+            quadrants=(quadrant,),
+            spacing=(0.5,) * 3,
+            supersample=1,
+            seed=seed,
+            pose_seed=seed,
+            optical_res_mm=0.2,
+        ),
+    )
 
 
 def _other_jaw():

@@ -62,10 +62,16 @@ def _score(v: np.ndarray, f: np.ndarray, face_truth: np.ndarray, seg: Any) -> di
     from toothseg.eval.metrics import evaluate_labels
     from toothseg.geometry.labels import vertex_labels_from_face_labels
 
-    truth = {"labels": vertex_labels_from_face_labels(f, face_truth, len(v)), "face_labels": face_truth}
+    truth = {
+        "labels": vertex_labels_from_face_labels(f, face_truth, len(v)),
+        "face_labels": face_truth,
+    }
     pred = {"labels": seg.labels, "instances": seg.instances, "face_labels": seg.face_labels}
     m = evaluate_labels(v, f, truth, pred)
-    return {k: float(m[k]) for k in ("accuracy", "accuracy_instances", "dcd_mm", "teeth_found_iou50", "fdi_correct")}
+    return {
+        k: float(m[k])
+        for k in ("accuracy", "accuracy_instances", "dcd_mm", "teeth_found_iou50", "fdi_correct")
+    }
 
 
 def _cpu() -> str:
@@ -85,7 +91,9 @@ def heldout(args: argparse.Namespace) -> str:
     # the patient of a scan as run_cv takes it: the label file's id_patient
     pats = [json.loads(r.label_path.read_text()).get("id_patient") or r.patient for r in recs]
     fold = patient_folds(pats, args.folds, args.seed)
-    chosen = [CONDITIONS[int(i)] for i in args.conditions.split(",")] if args.conditions else CONDITIONS
+    chosen = (
+        [CONDITIONS[int(i)] for i in args.conditions.split(",")] if args.conditions else CONDITIONS
+    )
     rows: dict[str, list[dict[str, float]]] = {
         ("as released" if c[1] == 0 else f"{c[0]} {c[1] // 1000}k {c[2]:g} µm"): [] for c in chosen
     }
@@ -105,7 +113,15 @@ def heldout(args: argparse.Namespace) -> str:
                 if faces == 0:
                     v, f, t = mesh.vertices, mesh.faces, fl
                 else:
-                    var = make_variant(mesh.vertices, mesh.faces, fl, faces, method, sigma, seed=CONDITIONS.index((method, faces, sigma)))
+                    var = make_variant(
+                        mesh.vertices,
+                        mesh.faces,
+                        fl,
+                        faces,
+                        method,
+                        sigma,
+                        seed=CONDITIONS.index((method, faces, sigma)),
+                    )
                     v, f, t = var.vertices, var.faces, var.face_labels
                 t0 = time.perf_counter()
                 seg = segment(Mesh(v, f), model=net)
@@ -113,7 +129,10 @@ def heldout(args: argparse.Namespace) -> str:
                 s["seconds"] = time.perf_counter() - t0
                 rows[key].append(s)
                 per_scan.append({"fold": k, "scan": rec.name, "condition": key, **s})
-                print(f"fold {k} {rec.name} {key}: {json.dumps({a: round(b, 4) for a, b in s.items()})}", flush=True)
+                print(
+                    f"fold {k} {rec.name} {key}: {json.dumps({a: round(b, 4) for a, b in s.items()})}",
+                    flush=True,
+                )
     lines = [
         "# Held out by patient fold: scans at scanner resolution and noise",
         "",
@@ -200,7 +219,9 @@ print(json.dumps({"wall_s": best[0], "stages": best[1], "peak_rss_mb": rss, "fac
 def _write_ply(path: Path, v: np.ndarray, f: np.ndarray) -> None:
     import trimesh
 
-    path.write_bytes(trimesh.Trimesh(v, f, process=False).export(file_type="ply", encoding="binary"))
+    path.write_bytes(
+        trimesh.Trimesh(v, f, process=False).export(file_type="ply", encoding="binary")
+    )
 
 
 def speed(args: argparse.Namespace) -> str:
@@ -215,7 +236,9 @@ def speed(args: argparse.Namespace) -> str:
         real = DATA / "007_U.ply"
         if real.exists():
             mesh = load_mesh(real)
-            fl = np.asarray(read_labels(real.with_suffix(".json"), mesh.n_vertices, mesh.n_faces)["face_labels"])
+            fl = np.asarray(
+                read_labels(real.with_suffix(".json"), mesh.n_vertices, mesh.n_faces)["face_labels"]
+            )
             for n in sizes:
                 if n <= mesh.n_faces:
                     cases.append((f"real 007_U, {mesh.n_faces // 1000}k as released", real))
@@ -227,20 +250,38 @@ def speed(args: argparse.Namespace) -> str:
         for n in sizes:
             sj = make_jaw("lower", n_faces=n, seed=1)
             p = Path(tmp) / f"syn{n}.ply"
-            _write_ply(p, add_noise(sj.mesh.vertices, 10.0, 1) if n > 20_000 else sj.mesh.vertices, sj.mesh.faces)
+            _write_ply(
+                p,
+                add_noise(sj.mesh.vertices, 10.0, 1) if n > 20_000 else sj.mesh.vertices,
+                sj.mesh.faces,
+            )
             cases.append((f"synthetic lower {n // 1000}k" + (", 10 µm" if n > 20_000 else ""), p))
         env = dict(os.environ, OMP_NUM_THREADS="2")
         rows = []
         for name, p in cases:
             out = subprocess.run(
                 [sys.executable, "-c", SPEED_CHILD, str(p), str(args.repeat)],
-                capture_output=True, text=True, env=env, check=True,
+                capture_output=True,
+                text=True,
+                env=env,
+                check=True,
             )
             r = json.loads(out.stdout.strip().splitlines()[-1])
             rows.append((name, r))
             print(name, json.dumps(r), flush=True)
-    stages = ["proxy", "repair", "curvature", "parameterize", "geometry_image", "inference",
-              "backproject", "refine", "fdi", "full_resolution", "labels"]
+    stages = [
+        "proxy",
+        "repair",
+        "curvature",
+        "parameterize",
+        "geometry_image",
+        "inference",
+        "backproject",
+        "refine",
+        "fdi",
+        "full_resolution",
+        "labels",
+    ]
     lines = [
         "# Speed per stage at scanner resolution",
         "",
@@ -270,7 +311,9 @@ def main() -> None:
     ap.add_argument("--part", choices=["heldout", "synthetic", "speed"], required=True)
     add_fold_model_arguments(ap, str(DATA))
     ap.add_argument("--limit", type=int, default=0, help="held-out scans at most (0 = all)")
-    ap.add_argument("--conditions", default="", help="indices into CONDITIONS, e.g. 0,1,4 (default all)")
+    ap.add_argument(
+        "--conditions", default="", help="indices into CONDITIONS, e.g. 0,1,4 (default all)"
+    )
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json", default=None)
     ap.add_argument("--out", default=None)

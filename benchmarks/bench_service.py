@@ -67,7 +67,10 @@ def wait_to_result(c: httpx.Client, path: Path) -> tuple[float, dict]:
     """One round trip: POST with ``Prefer: wait=60`` (201 once succeeded), then the JSON."""
     t0 = time.perf_counter()
     r = upload(c, path, headers={"Prefer": "wait=60"})
-    assert r.status_code == 201 and r.headers["preference-applied"] == "wait=60", (r.status_code, r.text)
+    assert r.status_code == 201 and r.headers["preference-applied"] == "wait=60", (
+        r.status_code,
+        r.text,
+    )
     job = r.json()
     assert job["state"] == "succeeded", job
     res = c.get(f"/v1/jobs/{job['id']}/result", params={"format": "json"})
@@ -91,9 +94,23 @@ def client_time(url: str, path: Path) -> float:
 def cli_time(path: Path, model: Path, out: Path, env: dict[str, str]) -> float:
     t0 = time.perf_counter()
     subprocess.run(
-        [sys.executable, "-m", "toothseg.cli", "segment", str(path), "--model", str(model), "-o", str(out),
-         "--threads", "1"],
-        check=True, env=env, cwd=ROOT, capture_output=True,
+        [
+            sys.executable,
+            "-m",
+            "toothseg.cli",
+            "segment",
+            str(path),
+            "--model",
+            str(model),
+            "-o",
+            str(out),
+            "--threads",
+            "1",
+        ],
+        check=True,
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
     )
     return time.perf_counter() - t0
 
@@ -118,7 +135,9 @@ def warm_pipeline_time(path: Path, model: Path, runs: int) -> list[float]:
     return out
 
 
-def poll_load(url: str, jid: str, rate: float, seconds: float, threads: int = 4) -> tuple[list[float], list[float], int]:
+def poll_load(
+    url: str, jid: str, rate: float, seconds: float, threads: int = 4
+) -> tuple[list[float], list[float], int]:
     """Open loop: ``threads`` keep-alive clients each send at ``rate / threads`` per second on a
     fixed schedule.  Returns (service latencies, latencies from the scheduled send time —
     which include any queueing behind late requests, i.e. no coordinated omission — errors)."""
@@ -197,8 +216,13 @@ def main() -> int:
     env = base_env({})
     data = tmp / "data"
     srv = ServerProcess(
-        {"TOOTHSEG_DATA_DIR": data, "TOOTHSEG_MODEL_PATH": model, "TOOTHSEG_WORKERS": 1,
-         "TOOTHSEG_MAX_QUEUE_DEPTH": 1000, "TOOTHSEG_MAX_JOBS_PER_CHILD": 10_000},
+        {
+            "TOOTHSEG_DATA_DIR": data,
+            "TOOTHSEG_MODEL_PATH": model,
+            "TOOTHSEG_WORKERS": 1,
+            "TOOTHSEG_MAX_QUEUE_DEPTH": 1000,
+            "TOOTHSEG_MAX_JOBS_PER_CHILD": 10_000,
+        },
         tmp / "server.log",
     )
     srv.start()

@@ -67,17 +67,30 @@ def feeder(url: str, scan: Path, inflight: int, stop: threading.Event, done: lis
 
 def measure(url: str, probe_id: str, rate: float, seconds: float) -> dict:
     lat, sched, errors = poll_load(url, probe_id, rate, seconds)
-    return {"n": len(lat), "errors": errors, "p50": pct(lat, 50) * 1e3, "p99": pct(lat, 99) * 1e3,
-            "s99": pct(sched, 99) * 1e3}
+    return {
+        "n": len(lat),
+        "errors": errors,
+        "p50": pct(lat, 50) * 1e3,
+        "p99": pct(lat, 99) * 1e3,
+        "s99": pct(sched, 99) * 1e3,
+    }
 
 
-def run_mode(mode: str, a: argparse.Namespace, tmp: Path, scan: Path, model: Path) -> list[tuple[str, dict, int]]:
+def run_mode(
+    mode: str, a: argparse.Namespace, tmp: Path, scan: Path, model: Path
+) -> list[tuple[str, dict, int]]:
     d = tmp / mode
-    env = {"TOOTHSEG_DATA_DIR": d / "data", "TOOTHSEG_MODEL_PATH": model, "TOOTHSEG_MAX_QUEUE_DEPTH": 1000,
-           "TOOTHSEG_WORKERS": a.workers}
+    env = {
+        "TOOTHSEG_DATA_DIR": d / "data",
+        "TOOTHSEG_MODEL_PATH": model,
+        "TOOTHSEG_MAX_QUEUE_DEPTH": 1000,
+        "TOOTHSEG_WORKERS": a.workers,
+    }
     prefix = f"bench-{uuid.uuid4().hex[:8]}:"
     if mode == "celery":
-        env.update({"TOOTHSEG_BROKER_URL": "redis://127.0.0.1:6379/12", "TOOTHSEG_REDIS_PREFIX": prefix})
+        env.update(
+            {"TOOTHSEG_BROKER_URL": "redis://127.0.0.1:6379/12", "TOOTHSEG_REDIS_PREFIX": prefix}
+        )
     srv = ServerProcess(env, tmp / f"{mode}.log")
     srv.start(wait_ready=mode == "embedded", timeout_s=120)
     out = []
@@ -85,17 +98,26 @@ def run_mode(mode: str, a: argparse.Namespace, tmp: Path, scan: Path, model: Pat
     try:
         if mode == "celery":
             # one solo-pool Celery worker process per --workers
-            extra = [CeleryWorkerProcess(env, tmp / f"celery-worker{i}.log", name=f"bench{i}-{uuid.uuid4().hex[:6]}")
-                     .start() for i in range(a.workers)]
+            extra = [
+                CeleryWorkerProcess(
+                    env, tmp / f"celery-worker{i}.log", name=f"bench{i}-{uuid.uuid4().hex[:6]}"
+                ).start()
+                for i in range(a.workers)
+            ]
             srv.wait("/readyz", timeout_s=120)
         with httpx.Client(base_url=srv.url, timeout=60) as c:
             probe = upload(c, scan).json()["id"]
             deadline = time.monotonic() + 120
-            while time.monotonic() < deadline and c.get(f"/v1/jobs/{probe}").json()["state"] != "succeeded":
+            while (
+                time.monotonic() < deadline
+                and c.get(f"/v1/jobs/{probe}").json()["state"] != "succeeded"
+            ):
                 time.sleep(0.2)
         out.append(("idle", measure(srv.url, probe, a.rate, a.seconds), 0))
         stop, done = threading.Event(), [0]
-        t = threading.Thread(target=feeder, args=(srv.url, scan, a.inflight, stop, done), daemon=True)
+        t = threading.Thread(
+            target=feeder, args=(srv.url, scan, a.inflight, stop, done), daemon=True
+        )
         t.start()
         time.sleep(3.0)  # let the jobs start
         busy = measure(srv.url, probe, a.rate, a.seconds)
@@ -117,7 +139,9 @@ def run_mode(mode: str, a: argparse.Namespace, tmp: Path, scan: Path, model: Pat
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--rate", type=float, default=200.0)
     p.add_argument("--inflight", type=int, default=4)
@@ -132,23 +156,27 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for mode in a.modes.split(","):
         for phase, m, done in run_mode(mode, a, tmp, scan, model):
-            rows.append(f"| {mode} | {phase} | {m['n']} | {m['errors']} | {m['p50']:.1f} | {m['p99']:.1f} | "
-                        f"{m['s99']:.1f} | {done} |")
+            rows.append(
+                f"| {mode} | {phase} | {m['n']} | {m['errors']} | {m['p50']:.1f} | {m['p99']:.1f} | "
+                f"{m['s99']:.1f} | {done} |"
+            )
             print(rows[-1], flush=True)
-    text = "\n".join([
-        "# Service load (benchmarks/bench_service_load.py)",
-        "",
-        f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs shared with other work; "
-        f"Python {platform.python_version()}",
-        f"- {a.rate:g} status polls/s for {a.seconds:g} s per phase (4 keep-alive clients, open loop); "
-        f"{a.workers} worker processes; jobs segment a {a.faces}-face synthetic scan",
-        "- goal (issue 15): p99 <= 50 ms, 0 errors",
-        "",
-        "| mode | phase | polls | errors | p50 ms | p99 ms | p99 from schedule ms | jobs done |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
-        *rows,
-        "",
-    ])
+    text = "\n".join(
+        [
+            "# Service load (benchmarks/bench_service_load.py)",
+            "",
+            f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs shared with other work; "
+            f"Python {platform.python_version()}",
+            f"- {a.rate:g} status polls/s for {a.seconds:g} s per phase (4 keep-alive clients, open loop); "
+            f"{a.workers} worker processes; jobs segment a {a.faces}-face synthetic scan",
+            "- goal (issue 15): p99 <= 50 ms, 0 errors",
+            "",
+            "| mode | phase | polls | errors | p50 ms | p99 ms | p99 from schedule ms | jobs done |",
+            "|---|---|---:|---:|---:|---:|---:|---:|",
+            *rows,
+            "",
+        ]
+    )
     a.out.write_text(text)
     print(text)
     return 0

@@ -79,7 +79,12 @@ def grid_obj(path: Path, n_faces: int) -> Path:
         v = np.column_stack([xs.ravel() * 0.1, ys.ravel() * 0.1, np.zeros(side * side)])
         np.savetxt(fh, v, fmt="v %.3f %.3f %.3f")
         i = (ys[:-1, :-1] * side + xs[:-1, :-1]).ravel() + 1
-        f = np.concatenate([np.column_stack([i, i + 1, i + side]), np.column_stack([i + 1, i + side + 1, i + side])])
+        f = np.concatenate(
+            [
+                np.column_stack([i, i + 1, i + side]),
+                np.column_stack([i + 1, i + side + 1, i + side]),
+            ]
+        )
         np.savetxt(fh, f[:n_faces], fmt="f %d %d %d")
     return path
 
@@ -99,13 +104,22 @@ def answer(sock: socket.socket, timeout: float) -> bytes:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--slow-connections", type=int, default=3000)
-    p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "service_probes.md")
+    p.add_argument(
+        "--out", type=Path, default=ROOT / "benchmarks" / "results" / "service_probes.md"
+    )
     a = p.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="bench-probes-"))
-    env = {"TOOTHSEG_DATA_DIR": tmp / "data", "TOOTHSEG_MODEL_PATH": model_for_tests(tmp), "TOOTHSEG_WORKERS": 0,
-           "TOOTHSEG_AUTH_ENABLED": "true", "TOOTHSEG_API_KEYS": hash_api_key(KEY)}
+    env = {
+        "TOOTHSEG_DATA_DIR": tmp / "data",
+        "TOOTHSEG_MODEL_PATH": model_for_tests(tmp),
+        "TOOTHSEG_WORKERS": 0,
+        "TOOTHSEG_AUTH_ENABLED": "true",
+        "TOOTHSEG_API_KEYS": hash_api_key(KEY),
+    }
     srv = ServerProcess(env, tmp / "server.log")
     srv.start(wait_ready=False)
     pid = srv.proc.pid  # type: ignore[union-attr]
@@ -116,8 +130,10 @@ def main(argv: list[str] | None = None) -> int:
         base = rss_mb(pid)
         s = socket.create_connection(("127.0.0.1", srv.port))
         t0 = time.perf_counter()
-        s.sendall(b"POST /v1/meshes/0123456789abcdef01234567/partitions HTTP/1.1\r\nHost: x\r\n"
-                  b"Content-Type: application/json\r\nContent-Length: 63000000\r\n\r\n")
+        s.sendall(
+            b"POST /v1/meshes/0123456789abcdef01234567/partitions HTTP/1.1\r\nHost: x\r\n"
+            b"Content-Type: application/json\r\nContent-Length: 63000000\r\n\r\n"
+        )
         try:
             s.sendall(b"[" * (63_000_000 - 1) + b"]")
         except OSError:
@@ -125,15 +141,26 @@ def main(argv: list[str] | None = None) -> int:
         got = answer(s, 30)
         dt = time.perf_counter() - t0
         s.close()
-        rows.append(("63 MB JSON body, no key", f"{got.split(b' ')[1].decode()} after {dt * 1e3:.0f} ms "
-                     f"(incl. the client's send), API RSS {base:.0f} -> {rss_mb(pid):.0f} MB"))
+        rows.append(
+            (
+                "63 MB JSON body, no key",
+                f"{got.split(b' ')[1].decode()} after {dt * 1e3:.0f} ms "
+                f"(incl. the client's send), API RSS {base:.0f} -> {rss_mb(pid):.0f} MB",
+            )
+        )
         s = socket.create_connection(("127.0.0.1", srv.port))
         t0 = time.perf_counter()
-        s.sendall(f"POST /v1/meshes/0123456789abcdef01234567/partitions HTTP/1.1\r\nHost: x\r\n"
-                  f"Authorization: Bearer {KEY}\r\nContent-Length: 2147483648\r\n\r\n".encode())
+        s.sendall(
+            f"POST /v1/meshes/0123456789abcdef01234567/partitions HTTP/1.1\r\nHost: x\r\n"
+            f"Authorization: Bearer {KEY}\r\nContent-Length: 2147483648\r\n\r\n".encode()
+        )
         got = answer(s, 30)
-        rows.append(("Content-Length: 2147483648, valid key",
-                     f"{got.split(b' ')[1].decode()} after {(time.perf_counter() - t0) * 1e3:.1f} ms"))
+        rows.append(
+            (
+                "Content-Length: 2147483648, valid key",
+                f"{got.split(b' ')[1].decode()} after {(time.perf_counter() - t0) * 1e3:.1f} ms",
+            )
+        )
         s.close()
 
         # 2. slowloris
@@ -157,13 +184,19 @@ def main(argv: list[str] | None = None) -> int:
             c.close()
         elapsed = time.monotonic() - t0
         time.sleep(0.5)
-        rows.append((f"{len(socks)} connections with half-sent headers",
-                     f"answers {codes}; API fds {before} before, {peak} at the peak, {fds(pid)} after; "
-                     f"all answered within {elapsed + 0.5:.1f} s"))
+        rows.append(
+            (
+                f"{len(socks)} connections with half-sent headers",
+                f"answers {codes}; API fds {before} before, {peak} at the peak, {fds(pid)} after; "
+                f"all answered within {elapsed + 0.5:.1f} s",
+            )
+        )
         s = socket.create_connection(("127.0.0.1", srv.port))
-        s.sendall(f"POST /v1/jobs HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY}\r\n"
-                  "Content-Type: multipart/form-data; boundary=b\r\nContent-Length: 100000\r\n\r\n"
-                  '--b\r\nContent-Disposition: form-data; name="file"; filename="s.ply"\r\n\r\n'.encode())
+        s.sendall(
+            f"POST /v1/jobs HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY}\r\n"
+            "Content-Type: multipart/form-data; boundary=b\r\nContent-Length: 100000\r\n\r\n"
+            '--b\r\nContent-Disposition: form-data; name="file"; filename="s.ply"\r\n\r\n'.encode()
+        )
         s.settimeout(0.5)
         t0, got = time.monotonic(), b""
         while not got and time.monotonic() - t0 < 120:
@@ -174,8 +207,13 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             except OSError:
                 break
-        rows.append(("upload at 2 bytes/s", f"{got.split(b' ')[1].decode() if got else 'no answer'} "
-                     f"after {time.monotonic() - t0:.1f} s"))
+        rows.append(
+            (
+                "upload at 2 bytes/s",
+                f"{got.split(b' ')[1].decode() if got else 'no answer'} "
+                f"after {time.monotonic() - t0:.1f} s",
+            )
+        )
         s.close()
 
         # 3. big uploads: memory of the API process
@@ -185,8 +223,13 @@ def main(argv: list[str] | None = None) -> int:
             base = rss_mb(pid)
             with Peak(pid) as pk:
                 r = upload(c, obj)
-            rows.append((f"{obj.stat().st_size / 1e6:.0f} MB OBJ, {r.json().get('input', {}).get('n_faces')} faces",
-                         f"{r.status_code}; API RSS {base:.0f} MB, peak {pk.peak:.0f} MB"))
+            rows.append(
+                (
+                    f"{obj.stat().st_size / 1e6:.0f} MB OBJ, {r.json().get('input', {}).get('n_faces')} faces",
+                    f"{r.status_code}; API RSS {base:.0f} MB, peak {pk.peak:.0f} MB",
+                )
+            )
+
             def up(path: Path) -> int:
                 with httpx.Client(base_url=srv.url, timeout=300, headers=auth) as cc:
                     return upload(cc, path).status_code
@@ -197,15 +240,26 @@ def main(argv: list[str] | None = None) -> int:
             with Peak(pid) as pk:
                 r = upload(c, huge)
             after = rss_mb(pid)
-            rows.append((f"{huge.stat().st_size / 1e6:.0f} MB OBJ over max_faces",
-                         f"{r.status_code} {r.json().get('type', '').rsplit('/', 1)[-1]}; API RSS peak "
-                         f"{pk.peak:.0f} MB, {after:.0f} MB after"))
+            rows.append(
+                (
+                    f"{huge.stat().st_size / 1e6:.0f} MB OBJ over max_faces",
+                    f"{r.status_code} {r.json().get('type', '').rsplit('/', 1)[-1]}; API RSS peak "
+                    f"{pk.peak:.0f} MB, {after:.0f} MB after",
+                )
+            )
     finally:
         srv.stop()
 
     # 4. atomic admission
-    srv = ServerProcess({"TOOTHSEG_DATA_DIR": tmp / "q", "TOOTHSEG_MODEL_PATH": env["TOOTHSEG_MODEL_PATH"],
-                         "TOOTHSEG_WORKERS": 0, "TOOTHSEG_MAX_QUEUE_DEPTH": 5}, tmp / "q.log")
+    srv = ServerProcess(
+        {
+            "TOOTHSEG_DATA_DIR": tmp / "q",
+            "TOOTHSEG_MODEL_PATH": env["TOOTHSEG_MODEL_PATH"],
+            "TOOTHSEG_WORKERS": 0,
+            "TOOTHSEG_MAX_QUEUE_DEPTH": 5,
+        },
+        tmp / "q.log",
+    )
     srv.start(wait_ready=False)
     try:
         scan = write_scan(tmp / "s.ply", n_faces=3000)
@@ -216,22 +270,28 @@ def main(argv: list[str] | None = None) -> int:
 
         with cf.ThreadPoolExecutor(20) as ex:
             codes3 = list(ex.map(go, range(20)))
-        rows.append(("20 concurrent uploads, MAX_QUEUE_DEPTH=5",
-                     f"{codes3.count(202)} admitted, {codes3.count(503)} got 503"))
+        rows.append(
+            (
+                "20 concurrent uploads, MAX_QUEUE_DEPTH=5",
+                f"{codes3.count(202)} admitted, {codes3.count(503)} got 503",
+            )
+        )
     finally:
         srv.stop()
-    text = "\n".join([
-        "# Service probes of issue 15 (benchmarks/bench_service_probes.py)",
-        "",
-        f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs shared with other work; "
-        f"Python {platform.python_version()}; default limits (header timeout 10 s, body timeout 10 s, "
-        "8192 B/s minimum, 1000 connections, 1 MiB JSON bodies, 2M faces)",
-        "",
-        "| probe | result |",
-        "|---|---|",
-        *[f"| {k} | {v} |" for k, v in rows],
-        "",
-    ])
+    text = "\n".join(
+        [
+            "# Service probes of issue 15 (benchmarks/bench_service_probes.py)",
+            "",
+            f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs shared with other work; "
+            f"Python {platform.python_version()}; default limits (header timeout 10 s, body timeout 10 s, "
+            "8192 B/s minimum, 1000 connections, 1 MiB JSON bodies, 2M faces)",
+            "",
+            "| probe | result |",
+            "|---|---|",
+            *[f"| {k} | {v} |" for k, v in rows],
+            "",
+        ]
+    )
     a.out.write_text(text)
     print(text)
     return 0

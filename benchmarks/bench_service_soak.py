@@ -47,7 +47,9 @@ def worker_pids(data: Path) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--jobs", type=int, default=1000)
     p.add_argument("--every", type=int, default=100)
     p.add_argument("--inflight", type=int, default=4)
@@ -59,8 +61,13 @@ def main(argv: list[str] | None = None) -> int:
     data = tmp / "data"
     scans = [write_scan(tmp / f"s{i}.ply", n_faces=a.faces, seed=30 + i) for i in range(4)]
     srv = ServerProcess(
-        {"TOOTHSEG_DATA_DIR": data, "TOOTHSEG_MODEL_PATH": model_for_tests(tmp), "TOOTHSEG_WORKERS": a.workers,
-         "TOOTHSEG_MAX_QUEUE_DEPTH": 1000, "TOOTHSEG_MAX_JOBS_PER_CHILD": 100_000},
+        {
+            "TOOTHSEG_DATA_DIR": data,
+            "TOOTHSEG_MODEL_PATH": model_for_tests(tmp),
+            "TOOTHSEG_WORKERS": a.workers,
+            "TOOTHSEG_MAX_QUEUE_DEPTH": 1000,
+            "TOOTHSEG_MAX_JOBS_PER_CHILD": 100_000,
+        },
         tmp / "server.log",
     )
     srv.start(timeout_s=120)
@@ -86,11 +93,23 @@ def main(argv: list[str] | None = None) -> int:
                         active.discard(jid)
                         states[jid] = st
                 finished = len(states)
-                if finished and finished % a.every == 0 and (not samples or samples[-1]["jobs"] != finished):
+                if (
+                    finished
+                    and finished % a.every == 0
+                    and (not samples or samples[-1]["jobs"] != finished)
+                ):
                     api = proc_stats(api_pid)
                     workers = [proc_stats(pid) for pid in worker_pids(data)]
-                    samples.append({"jobs": finished, "t": time.monotonic() - t0, "api_rss": api[0], "api_fd": api[1],
-                                    "worker_rss": sum(w[0] for w in workers), "worker_fd": sum(w[1] for w in workers)})
+                    samples.append(
+                        {
+                            "jobs": finished,
+                            "t": time.monotonic() - t0,
+                            "api_rss": api[0],
+                            "api_fd": api[1],
+                            "worker_rss": sum(w[0] for w in workers),
+                            "worker_fd": sum(w[1] for w in workers),
+                        }
+                    )
                     print(samples[-1], flush=True)
                 time.sleep(0.05)
             final = {jid: c.get(f"/v1/jobs/{jid}").json()["state"] for jid in ids}
@@ -112,8 +131,10 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "| jobs done | s | API RSS MB | API fds | worker RSS MB | worker fds |",
         "|---:|---:|---:|---:|---:|---:|",
-        *[f"| {s['jobs']} | {s['t']:.0f} | {s['api_rss']:.1f} | {s['api_fd']} | {s['worker_rss']:.1f} | {s['worker_fd']} |"
-          for s in samples],
+        *[
+            f"| {s['jobs']} | {s['t']:.0f} | {s['api_rss']:.1f} | {s['api_fd']} | {s['worker_rss']:.1f} | {s['worker_fd']} |"
+            for s in samples
+        ],
         "",
     ]
     text = "\n".join(lines)

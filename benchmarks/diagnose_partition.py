@@ -52,7 +52,9 @@ def classify(row: dict) -> str:
     return "other"
 
 
-def collect(out: Path, part: int, of: int, limit: int, sets: list[str], teeth: Path | None = None) -> None:
+def collect(
+    out: Path, part: int, of: int, limit: int, sets: list[str], teeth: Path | None = None
+) -> None:
     from toothseg.eval.click_simulation import simulated_clicks
     from toothseg.interactive.partition import PartitionParams, partition_tooth, prepare_partition
     from toothseg.io.mesh_io import load_mesh
@@ -102,14 +104,25 @@ def collect(out: Path, part: int, of: int, limit: int, sets: list[str], teeth: P
             for level, vote, mem, feat, failed, att in p.work_field["candidates"]:
                 mw = np.zeros(len(ctx.vertices), bool)
                 mw[region[mem]] = True
-                d = {k: (float(x) if np.isfinite(x) else 99.0) for k, x in dataclasses.asdict(feat).items()
-                     if isinstance(x, float)}
+                d = {
+                    k: (float(x) if np.isfinite(x) else 99.0)
+                    for k, x in dataclasses.asdict(feat).items()
+                    if isinstance(x, float)
+                }
                 inter = float((mw & tv).sum())
-                row["cands"].append(dict(
-                    level=level, vote=vote, att=att, failed=failed,
-                    iou=inter / max((mw | tv).sum(), 1), recall=inter / max(tv.sum(), 1),
-                    extra=float((mw & ~tv).sum()) / max(tv.sum(), 1),
-                    chosen=bool((mw == pm).all()), **d))
+                row["cands"].append(
+                    dict(
+                        level=level,
+                        vote=vote,
+                        att=att,
+                        failed=failed,
+                        iou=inter / max((mw | tv).sum(), 1),
+                        recall=inter / max(tv.sum(), 1),
+                        extra=float((mw & ~tv).sum()) / max(tv.sum(), 1),
+                        chosen=bool((mw == pm).all()),
+                        **d,
+                    )
+                )
             rows.append(row)
         print(nm, flush=True)
         out.write_text(json.dumps(rows))
@@ -135,11 +148,13 @@ def report(paths: list[Path]) -> None:
         best = max(r["cands"], key=lambda x: x["iou"]) if r.get("cands") else {}
         ch = [x for x in r.get("cands", []) if x["chosen"]]
         chs = ch[0] if ch else {}
-        print(f"{r['scan']}/{r['tooth']} {c} iou {r['iou']:.3f} conf {r.get('confidence')} failed {r.get('failed')} "
-              f"| chosen att {chs.get('att')} lvl {chs.get('level')} rec {chs.get('recall', 0):.2f} "
-              f"ext {chs.get('extra', 0):.2f} | best iou {best.get('iou', 0):.3f} att {best.get('att')} "
-              f"lvl {best.get('level')} failed {best.get('failed')} rec {best.get('recall', 0):.2f} "
-              f"| n {len(r.get('cands', []))} region {r.get('truth_in_region', 0):.2f}")
+        print(
+            f"{r['scan']}/{r['tooth']} {c} iou {r['iou']:.3f} conf {r.get('confidence')} failed {r.get('failed')} "
+            f"| chosen att {chs.get('att')} lvl {chs.get('level')} rec {chs.get('recall', 0):.2f} "
+            f"ext {chs.get('extra', 0):.2f} | best iou {best.get('iou', 0):.3f} att {best.get('att')} "
+            f"lvl {best.get('level')} failed {best.get('failed')} rec {best.get('recall', 0):.2f} "
+            f"| n {len(r.get('cands', []))} region {r.get('truth_in_region', 0):.2f}"
+        )
 
 
 def main() -> None:
@@ -149,7 +164,9 @@ def main() -> None:
     ap.add_argument("--part", type=int, default=0)
     ap.add_argument("--of", type=int, default=1)
     ap.add_argument("--limit", type=int, default=0)
-    ap.add_argument("--teeth", type=Path, default=None, help="only these teeth (lines 'scan/tooth')")
+    ap.add_argument(
+        "--teeth", type=Path, default=None, help="only these teeth (lines 'scan/tooth')"
+    )
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     a = ap.parse_args()
     if a.report:

@@ -26,12 +26,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 NEVER = {k: (1e9, -1e9) for k in ("extent", "rim", "area", "depth", "ridge", "auto")}
-GRID = {"extent": ([0, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9], [1.2, 1.3, 1.4, 1.5, 1.7, 999]),
-        "rim": ([0.0], [0.5, 0.8, 1.0, 1.3, 1.6, 2.0, 3.0, 999]),
-        "area": ([0, 10, 12, 14, 15, 16, 17, 18, 19, 20], [28, 32, 36, 40, 999]),
-        "depth": ([0, 3, 4, 5, 6, 7, 8], [10, 12, 14, 999]),
-        "ridge": ([0.0], [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 999]),
-        "slack": ([0.0, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3], [0.0])}
+GRID = {
+    "extent": ([0, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9], [1.2, 1.3, 1.4, 1.5, 1.7, 999]),
+    "rim": ([0.0], [0.5, 0.8, 1.0, 1.3, 1.6, 2.0, 3.0, 999]),
+    "area": ([0, 10, 12, 14, 15, 16, 17, 18, 19, 20], [28, 32, 36, 40, 999]),
+    "depth": ([0, 3, 4, 5, 6, 7, 8], [10, 12, 14, 999]),
+    "ridge": ([0.0], [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 999]),
+    "slack": ([0.0, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3], [0.0]),
+}
 
 
 def collect(out: Path, part: int, of: int) -> None:
@@ -66,10 +68,20 @@ def collect(out: Path, part: int, of: int) -> None:
             for level, vote, mem, feat, _failed, att in p.work_field["candidates"]:
                 mw = np.zeros(len(ctx.vertices), bool)
                 mw[region[mem]] = True
-                d = {k: (float(x) if np.isfinite(x) else 99.0) for k, x in dataclasses.asdict(feat).items()
-                     if isinstance(x, float)}
-                row["cands"].append(dict(level=level, vote=vote, att=att,
-                                         iou=float((mw & tv).sum() / max((mw | tv).sum(), 1)), **d))
+                d = {
+                    k: (float(x) if np.isfinite(x) else 99.0)
+                    for k, x in dataclasses.asdict(feat).items()
+                    if isinstance(x, float)
+                }
+                row["cands"].append(
+                    dict(
+                        level=level,
+                        vote=vote,
+                        att=att,
+                        iou=float((mw & tv).sum() / max((mw | tv).sum(), 1)),
+                        **d,
+                    )
+                )
             rows.append(row)
         print(nm, flush=True)
     out.write_text(json.dumps(rows))
@@ -104,10 +116,17 @@ def fit(paths: list[Path], keys: tuple[str, ...], slack: bool = False) -> None:
     T = []
     for r in rows:
         cs = r.get("cands") or []
-        T.append(None if not cs else {
-            "att": np.array([c["att"] for c in cs]), "vote": np.array([c["vote"] for c in cs]),
-            "iou": np.array([c["iou"] for c in cs]), "area_mm2": np.array([c["area_mm2"] for c in cs]),
-            **{k: np.array([c[k] for c in cs]) for k in GRID if k != "slack"}})
+        T.append(
+            None
+            if not cs
+            else {
+                "att": np.array([c["att"] for c in cs]),
+                "vote": np.array([c["vote"] for c in cs]),
+                "iou": np.array([c["iou"] for c in cs]),
+                "area_mm2": np.array([c["area_mm2"] for c in cs]),
+                **{k: np.array([c[k] for c in cs]) for k in GRID if k != "slack"},
+            }
+        )
     fold = patient_folds([r["scan"].split("_")[0] for r in rows], 5, 0)
     base = {k: (0.0, 999.0) for k in GRID}
     base["slack"] = (0.0, 0.0)
@@ -137,16 +156,26 @@ def fit(paths: list[Path], keys: tuple[str, ...], slack: bool = False) -> None:
         return lim
 
     def line(name, iou, passed):
-        print(f"| {name} | {len(iou)} | {(iou < 0.8).sum()} ({100 * (iou < 0.8).mean():.2f} %) | {iou.mean():.4f} "
-              f"| {(~passed).sum()} | {((iou < 0.8) & passed).sum()} |")
+        print(
+            f"| {name} | {len(iou)} | {(iou < 0.8).sum()} ({100 * (iou < 0.8).mean():.2f} %) | {iou.mean():.4f} "
+            f"| {(~passed).sum()} | {((iou < 0.8) & passed).sum()} |"
+        )
 
     print("| set | teeth | gross (IoU < 0.8) | mean IoU | flagged | gross not flagged |")
     print("|---|---|---|---|---|---|")
     allidx = np.arange(len(T))
-    first = np.array([0.0 if t is None else t["iou"][t["att"] == 1][np.argmax(t["vote"][t["att"] == 1])] for t in T])
+    first = np.array(
+        [
+            0.0 if t is None else t["iou"][t["att"] == 1][np.argmax(t["vote"][t["att"] == 1])]
+            for t in T
+        ]
+    )
     line("no checks (best vote, first solve)", first, np.ones(len(T), bool))
-    line("oracle: best candidate there is", np.array([0.0 if t is None else t["iou"].max() for t in T]),
-         np.ones(len(T), bool))
+    line(
+        "oracle: best candidate there is",
+        np.array([0.0 if t is None else t["iou"].max() for t in T]),
+        np.ones(len(T), bool),
+    )
     held, hp = np.zeros(len(T)), np.zeros(len(T), bool)
     fitted = []
     for k in range(5):
@@ -184,9 +213,23 @@ def rank(paths: list[Path], threshold: float) -> None:
             continue
         spans = [c["area_mm2"] / c["area"] for c in cs if c["area"] > 0]
         span = float(np.median(spans)) if spans else 0.0
-        g = {k: np.array([c[k] for c in cs]) for k in ("vote", "level", "att", "extent", "rim", "area", "depth", "ridge")}
-        X.append(rank_features(g["vote"], g["level"], g["att"], g["extent"], g["rim"], g["area"], g["depth"],
-                               g["ridge"], np.full(len(cs), span)))
+        g = {
+            k: np.array([c[k] for c in cs])
+            for k in ("vote", "level", "att", "extent", "rim", "area", "depth", "ridge")
+        }
+        X.append(
+            rank_features(
+                g["vote"],
+                g["level"],
+                g["att"],
+                g["extent"],
+                g["rim"],
+                g["area"],
+                g["depth"],
+                g["ridge"],
+                np.full(len(cs), span),
+            )
+        )
         Y.append(np.array([c["iou"] for c in cs]))
         A.append(g["att"])
     fold = patient_folds([r["scan"].split("_")[0] for r in rows], 5, 0)
@@ -214,14 +257,20 @@ def rank(paths: list[Path], threshold: float) -> None:
         for i in allidx[fold == k]:
             held[i], second[i] = answer(i, w)
         m = fold == k
-        print(f"| fold {k} held out | {m.sum()} | {(held[m] < 0.8).sum()} ({100 * (held[m] < 0.8).mean():.2f} %) "
-              f"| {held[m].mean():.4f} | {100 * second[m].mean():.1f} % |")
-    print(f"| all folds held out | {len(rows)} | {(held < 0.8).sum()} ({100 * (held < 0.8).mean():.2f} %) "
-          f"| {held.mean():.4f} | {100 * second.mean():.1f} % |")
+        print(
+            f"| fold {k} held out | {m.sum()} | {(held[m] < 0.8).sum()} ({100 * (held[m] < 0.8).mean():.2f} %) "
+            f"| {held[m].mean():.4f} | {100 * second[m].mean():.1f} % |"
+        )
+    print(
+        f"| all folds held out | {len(rows)} | {(held < 0.8).sum()} ({100 * (held < 0.8).mean():.2f} %) "
+        f"| {held.mean():.4f} | {100 * second.mean():.1f} % |"
+    )
     w = fitw(allidx)
     ins = np.array([answer(i, w)[0] for i in allidx])
-    print(f"| fit on all (shipped), in sample | {len(rows)} | {(ins < 0.8).sum()} ({100 * (ins < 0.8).mean():.2f} %) "
-          f"| {ins.mean():.4f} | |")
+    print(
+        f"| fit on all (shipped), in sample | {len(rows)} | {(ins < 0.8).sum()} ({100 * (ins < 0.8).mean():.2f} %) "
+        f"| {ins.mean():.4f} | |"
+    )
     print("RANK_WEIGHTS =", np.round(w, 4).tolist())
 
 
@@ -232,9 +281,17 @@ def main() -> None:
     ap.add_argument("--part", type=int, default=0)
     ap.add_argument("--of", type=int, default=1)
     ap.add_argument("--keys", default="extent,rim,area,depth")
-    ap.add_argument("--threshold", type=float, default=0.9, help="rank: the first solve's best must predict this")
-    ap.add_argument("--slack", action="store_true",
-                    help="also fit the vote slack (the largest passing candidate within it of the best vote)")
+    ap.add_argument(
+        "--threshold",
+        type=float,
+        default=0.9,
+        help="rank: the first solve's best must predict this",
+    )
+    ap.add_argument(
+        "--slack",
+        action="store_true",
+        help="also fit the vote slack (the largest passing candidate within it of the best vote)",
+    )
     a = ap.parse_args()
     if a.step == "collect":
         collect(a.paths[0], a.part, a.of)

@@ -35,15 +35,19 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for k in [*range(5), None]:
         m = np.ones(len(rows), bool) if k is None else fold == k
-        print(f"| {'all' if k is None else k} | {m.sum()} | {(iou[m] < 0.8).sum()} ({100 * (iou[m] < 0.8).mean():.2f} %) "
-              f"| {100 * acc[m].mean():.2f} % | {np.nanmean(dcd[m]):.3f} mm |")
+        print(
+            f"| {'all' if k is None else k} | {m.sum()} | {(iou[m] < 0.8).sum()} ({100 * (iou[m] < 0.8).mean():.2f} %) "
+            f"| {100 * acc[m].mean():.2f} % | {np.nanmean(dcd[m]):.3f} mm |"
+        )
     pos = np.array([r["tooth"] % 10 for r in rows])
     print("gross by position 1..8:", [int(((iou < 0.8) & (pos == p)).sum()) for p in range(1, 9)])
     cpu = np.array([r["cpu_ms"] for r in rows if "cpu_ms" in r])
     if cpu.size:
-        print(f"CPU ms per click: p50 {np.percentile(cpu, 50):.1f} p95 {np.percentile(cpu, 95):.1f}; "
-              f"flagged (confidence <= 0.5) {sum(r.get('confidence', 1.0) <= 0.5 for r in rows)}; "
-              f"scans {len({r['scan'] for r in rows})}")
+        print(
+            f"CPU ms per click: p50 {np.percentile(cpu, 50):.1f} p95 {np.percentile(cpu, 95):.1f}; "
+            f"flagged (confidence <= 0.5) {sum(r.get('confidence', 1.0) <= 0.5 for r in rows)}; "
+            f"scans {len({r['scan'] for r in rows})}"
+        )
 
 
 if __name__ == "__main__":

@@ -25,8 +25,10 @@ def main(out_dir: Path = HERE) -> None:
     (out_dir / "lower_jaw.ply").write_bytes(mesh.export(file_type="ply", encoding="binary"))
     doc = to_teeth3ds(jaw)
     (out_dir / "lower_jaw.json").write_text(json.dumps(doc, separators=(",", ":")))
-    print(f"wrote {out_dir}/lower_jaw.ply ({mesh.vertices.shape[0]} vertices, {mesh.faces.shape[0]} faces)"
-          f" and lower_jaw.json (teeth {list(jaw.teeth)})")
+    print(
+        f"wrote {out_dir}/lower_jaw.ply ({mesh.vertices.shape[0]} vertices, {mesh.faces.shape[0]} faces)"
+        f" and lower_jaw.json (teeth {list(jaw.teeth)})"
+    )
 
 
 if __name__ == "__main__":

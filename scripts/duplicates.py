@@ -22,7 +22,9 @@ PATTERNS = {
     "face cross product (area / normal)": re.compile(
         r"np\.cross\(\s*\w+\[\s*(?:\w+\s*\[)?\s*:\s*,\s*1\s*\]\]?\s*-\s*\w+\[\s*(?:\w+\s*\[)?\s*:\s*,\s*0\s*\]"
     ),
-    "undirected edge key": re.compile(r"np\.minimum\(\s*\w+\s*,\s*\w+\s*\)(?:\.astype\([^)]*\))?\s*\*"),
+    "undirected edge key": re.compile(
+        r"np\.minimum\(\s*\w+\s*,\s*\w+\s*\)(?:\.astype\([^)]*\))?\s*\*"
+    ),
     "half-edge table": re.compile(
         r"\b(?:f|faces)\[\s*:\s*,\s*\[\s*1\s*,\s*2\s*,\s*0\s*\]\s*\]\s*(?:\.T)?\s*\.(?:ravel|reshape)"
         r"|\[\s*:\s*,\s*\[\s*0\s*,\s*1\s*,\s*1\s*,\s*2"

@@ -284,7 +284,9 @@ def rewrite_text(text: str, python: bool = True) -> str:
                 else:
                     continue
                 if new is not None:
-                    edits.append((node.lineno, node.end_lineno or node.lineno, node.col_offset, new))
+                    edits.append(
+                        (node.lineno, node.end_lineno or node.lineno, node.col_offset, new)
+                    )
             for start, end, _col, new in sorted(edits, reverse=True):
                 first = lines[start - 1]
                 last = lines[end - 1]
@@ -323,7 +325,20 @@ def _statement_end(line: str) -> int | None:
     return m.start() if m else None
 
 
-_TEXT_SUFFIXES = {".py", ".md", ".toml", ".yaml", ".yml", ".cfg", ".ini", ".txt", ".sh", ".json", ".html", ""}
+_TEXT_SUFFIXES = {
+    ".py",
+    ".md",
+    ".toml",
+    ".yaml",
+    ".yml",
+    ".cfg",
+    ".ini",
+    ".txt",
+    ".sh",
+    ".json",
+    ".html",
+    "",
+}
 
 
 def _files(args: list[str]) -> list[Path]:
@@ -334,8 +349,12 @@ def _files(args: list[str]) -> list[Path]:
             out += [
                 q
                 for q in sorted(p.rglob("*"))
-                if q.is_file() and q.suffix in _TEXT_SUFFIXES and ".venv" not in q.parts and ".git" not in q.parts
-                and "node_modules" not in q.parts and "vendor" not in q.parts
+                if q.is_file()
+                and q.suffix in _TEXT_SUFFIXES
+                and ".venv" not in q.parts
+                and ".git" not in q.parts
+                and "node_modules" not in q.parts
+                and "vendor" not in q.parts
             ]
         elif p.is_file():
             out.append(p)

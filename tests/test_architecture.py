@@ -17,7 +17,15 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVER = ("toothseg_jobs", "toothseg_service", "toothseg_worker")
-WEB = ("fastapi", "starlette", "uvicorn", "celery", "redis", "python_multipart", "prometheus_client")
+WEB = (
+    "fastapi",
+    "starlette",
+    "uvicorn",
+    "celery",
+    "redis",
+    "python_multipart",
+    "prometheus_client",
+)
 
 
 def _layer(module: str) -> str:
@@ -36,7 +44,18 @@ def _layer(module: str) -> str:
     return "app"  # cli, __main__, client, serve
 
 
-LIBRARY = {"base", "io", "geometry", "auto", "interactive", "ct", "result", "eval", "training", "app"}
+LIBRARY = {
+    "base",
+    "io",
+    "geometry",
+    "auto",
+    "interactive",
+    "ct",
+    "result",
+    "eval",
+    "training",
+    "app",
+}
 ALLOWED: dict[str, set[str]] = {
     "base": {"base"},
     "io": {"base", "io"},
@@ -128,7 +147,9 @@ def test_production_never_imports_eval():
     for mod, deps in _graph().items():
         if mod == "toothseg_service.testing":  # test and benchmark support (synthetic scans)
             continue
-        is_prod = (mod.split(".")[0] == "toothseg" and _layer(mod) in production) or mod.split(".")[0] in SERVER
+        is_prod = (mod.split(".")[0] == "toothseg" and _layer(mod) in production) or mod.split(".")[
+            0
+        ] in SERVER
         if is_prod:
             offenders += [f"{mod} imports {d}" for d in deps if _layer(d) == "eval"]
     assert not offenders, offenders
@@ -169,7 +190,9 @@ def test_the_checker_sees_a_violation(tmp_path):
     assert _layer("toothseg.geometry.topology") == "geometry"
     assert "auto" not in ALLOWED["geometry"]
     bad = tmp_path / "bad.py"
-    bad.write_text("def f():\n    from toothseg.auto.refine import refine_faces\n", encoding="utf-8")
+    bad.write_text(
+        "def f():\n    from toothseg.auto.refine import refine_faces\n", encoding="utf-8"
+    )
     assert _known(next(iter(_imports(bad)))) in ("toothseg.auto.refine",)
 
 

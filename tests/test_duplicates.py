@@ -28,4 +28,7 @@ def test_the_finder_sees_a_planted_copy(tmp_path: Path):
         encoding="utf-8",
     )
     found = duplicates.findings(tmp_path)
-    assert [line.split(": ")[1] for line in found] == ["face cross product (area / normal)", "undirected edge key"]
+    assert [line.split(": ")[1] for line in found] == [
+        "face cross product (area / normal)",
+        "undirected edge key",
+    ]

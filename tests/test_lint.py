@@ -23,8 +23,19 @@ def _tool(name: str) -> str:
 
 
 def test_ruff_clean():
-    proc = subprocess.run([_tool("ruff"), "check", "--output-format", "concise", "."], cwd=ROOT,
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [_tool("ruff"), "check", "--output-format", "concise", "."],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_ruff_formatted():
+    proc = subprocess.run(
+        [_tool("ruff"), "format", "--check", "."], cwd=ROOT, capture_output=True, text=True
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
@@ -43,7 +54,9 @@ def test_mypy_is_strict_on_the_library():
     assert "ignore_missing_imports" not in cfg
     assert "toothseg" in cfg["packages"]
     for override in cfg.get("overrides", []):
-        modules = override["module"] if isinstance(override["module"], list) else [override["module"]]
+        modules = (
+            override["module"] if isinstance(override["module"], list) else [override["module"]]
+        )
         relaxed = {k for k, v in override.items() if k != "module" and v is False}
         library = [m for m in modules if m == "toothseg" or m.startswith("toothseg.")]
         assert not (library and relaxed), f"{library} relax {sorted(relaxed)}"

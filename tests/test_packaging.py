@@ -38,12 +38,32 @@ def test_wheel_ships_the_openapi_document(tmp_path):
     src.mkdir()
     for name in ("pyproject.toml", "README.md"):
         shutil.copy(ROOT / name, src / name)
-    for folder in ("toothseg", "toothseg_jobs", "toothseg_service", "toothseg_worker", "models", "openapi"):
+    for folder in (
+        "toothseg",
+        "toothseg_jobs",
+        "toothseg_service",
+        "toothseg_worker",
+        "models",
+        "openapi",
+    ):
         shutil.copytree(ROOT / folder, src / folder, ignore=shutil.ignore_patterns("__pycache__"))
     out = tmp_path / "dist"
     proc = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out), str(src)],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(out),
+            str(src),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     (wheel,) = out.glob("toothseg-*.whl")
@@ -51,7 +71,10 @@ def test_wheel_ships_the_openapi_document(tmp_path):
         names = set(zf.namelist())
         assert "toothseg_openapi/openapi.json" in names
         assert "toothseg_openapi/__init__.py" in names
-        assert zf.read("toothseg_openapi/openapi.json") == (ROOT / "openapi" / "openapi.json").read_bytes()
+        assert (
+            zf.read("toothseg_openapi/openapi.json")
+            == (ROOT / "openapi" / "openapi.json").read_bytes()
+        )
         assert "toothseg/client.py" in names
         site = tmp_path / "site"
         zf.extractall(site)
@@ -59,7 +82,12 @@ def test_wheel_ships_the_openapi_document(tmp_path):
         "import json, toothseg_openapi as t; doc = t.load(); "
         "print(t.OPENAPI_PATH); print(doc['paths']['/v1/jobs']['post']['operationId'])"
     )
-    run = subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); {code}"],
-                         capture_output=True, text=True, cwd=tmp_path, check=True)
+    run = subprocess.run(
+        [sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); {code}"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        check=True,
+    )
     path, op = run.stdout.split()
     assert path.startswith(str(site)) and op == "submitJob"

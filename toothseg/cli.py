@@ -67,7 +67,9 @@ class Progress:
 
     width = 30
 
-    def __init__(self, stream: TextIO | None = None, enabled: bool = True, bar: bool | None = None) -> None:
+    def __init__(
+        self, stream: TextIO | None = None, enabled: bool = True, bar: bool | None = None
+    ) -> None:
         self.stream = stream if stream is not None else sys.stderr
         self.enabled = enabled
         isatty = getattr(self.stream, "isatty", None)
@@ -123,7 +125,9 @@ def _read_stdin_scan(file_type: str | None) -> bytes:
             f"reading a scan from standard input needs --format ({', '.join(SUPPORTED_FORMATS)})"
         )
     if sys.stdin is None or sys.stdin.isatty():
-        raise ToothSegError("standard input is a terminal; pipe a scan in (segment - --format ply < scan.ply)")
+        raise ToothSegError(
+            "standard input is a terminal; pipe a scan in (segment - --format ply < scan.ply)"
+        )
     data = sys.stdin.buffer.read()
     if not data:
         raise ToothSegError("no scan on standard input (it was empty)")
@@ -161,7 +165,9 @@ def cmd_segment(args: argparse.Namespace) -> int:
     from toothseg.config import PipelineSettings
     from toothseg.export import patient_id, to_glb_bytes, to_json_bytes
 
-    missing, dentition = validate_hints(args.missing_teeth, args.dentition)  # one line when malformed
+    missing, dentition = validate_hints(
+        args.missing_teeth, args.dentition
+    )  # one line when malformed
     settings = PipelineSettings()
     overrides = {}
     if args.threads:
@@ -185,16 +191,24 @@ def cmd_segment(args: argparse.Namespace) -> int:
         out = Path(STDIO) if from_stdin else Path(args.scan).with_suffix(".labels.json")
     to_stdout = str(out) == STDIO
     if not to_stdout and out.suffix.lower() not in (".json", ".glb"):
-        raise ToothSegError(f"output must end in .json or .glb (or be - for JSON on stdout), got {out.name}")
+        raise ToothSegError(
+            f"output must end in .json or .glb (or be - for JSON on stdout), got {out.name}"
+        )
     _check_output(out)
     source: Path | bytes = _read_stdin_scan(args.format) if from_stdin else Path(args.scan)
     t0 = time.perf_counter()
     progress = Progress(enabled=not args.quiet)
     try:
         seg = segment(
-            source, jaw=args.jaw, model=args.model, settings=settings, progress=progress,
-            file_type=args.format, oracle_face_labels=oracle,
-            missing_teeth=missing, dentition=dentition,
+            source,
+            jaw=args.jaw,
+            model=args.model,
+            settings=settings,
+            progress=progress,
+            file_type=args.format,
+            oracle_face_labels=oracle,
+            missing_teeth=missing,
+            dentition=dentition,
         )
     finally:
         progress.close()
@@ -290,7 +304,9 @@ def _parse_point(text: str, option: str = "--points") -> list[float]:
     except ValueError:
         xyz = []
     if len(xyz) != 3 or not all(math.isfinite(c) for c in xyz):
-        raise ToothSegError(f"{option}: {text!r} is not x,y,z (three finite numbers separated by commas)")
+        raise ToothSegError(
+            f"{option}: {text!r} is not x,y,z (three finite numbers separated by commas)"
+        )
     return xyz
 
 
@@ -331,10 +347,17 @@ def cmd_partition(args: argparse.Namespace) -> int:
             try:
                 seg = segment(mesh, model=model)
                 auto_labels, jaw = seg.labels, seg.jaw
-            except ToothSegError as exc:  # the partition may still work; the scan check below decides
-                print(f"toothseg: note: no FDI suggestion (automatic segmentation failed: {exc})", file=sys.stderr)
+            except (
+                ToothSegError
+            ) as exc:  # the partition may still work; the scan check below decides
+                print(
+                    f"toothseg: note: no FDI suggestion (automatic segmentation failed: {exc})",
+                    file=sys.stderr,
+                )
     ctx = prepare_partition(mesh, auto_labels=auto_labels, jaw=jaw)
-    part = partition_tooth(ctx, points, refine_lingual=args.refine_lingual, inside=inside, outside=outside)
+    part = partition_tooth(
+        ctx, points, refine_lingual=args.refine_lingual, inside=inside, outside=outside
+    )
     text = json.dumps(part.to_dict())
     if out is None:
         print(text)
@@ -351,9 +374,7 @@ def cmd_train(args: argparse.Namespace, rest: Sequence[str]) -> int:
     try:
         from toothseg.training.train import main as train_main
     except ImportError as exc:
-        return _fail(
-            f"training needs the 'train' extra (pip install 'toothseg[train]'): {exc}"
-        )
+        return _fail(f"training needs the 'train' extra (pip install 'toothseg[train]'): {exc}")
     return int(train_main(list(rest)) or 0)
 
 
@@ -365,7 +386,9 @@ def cmd_serve(rest: Sequence[str]) -> int:
         check_server_extra()
     except ImportError as exc:
         missing = f"no module {exc.name!r}" if exc.name else str(exc).splitlines()[0]
-        return _fail(f"'toothseg serve' needs the 'server' extra ({missing}): pip install 'toothseg[server]'")
+        return _fail(
+            f"'toothseg serve' needs the 'server' extra ({missing}): pip install 'toothseg[server]'"
+        )
     return int(serve_main(list(rest)) or 0)
 
 
@@ -379,8 +402,9 @@ def _formats() -> tuple[str, ...]:
 def cmd_ct(args: argparse.Namespace) -> int:
     from toothseg.ct.pipeline import CTSettings, reconstruct
 
-    settings = CTSettings(threshold_hu=args.threshold, max_voxels=args.max_voxels,
-                          target_faces=args.faces)
+    settings = CTSettings(
+        threshold_hu=args.threshold, max_voxels=args.max_voxels, target_faces=args.faces
+    )
     res = reconstruct(args.volume, jaw=args.jaw, settings=settings)
     out = Path(args.output) if args.output else Path(str(args.volume).rstrip("/\\") + ".teeth.glb")
     out.write_bytes(res.to_glb_bytes())
@@ -394,16 +418,29 @@ def cmd_ct(args: argparse.Namespace) -> int:
 def add_ct_parser(sub: argparse._SubParsersAction[_Parser]) -> None:
     from toothseg.io.volume import MAX_VOXELS
 
-    c = sub.add_parser("ct", help="CT/CBCT volume -> one closed mesh per tooth (GLB) and JSON",
-                       description="Reconstruct every tooth (crown and root) of a CT volume as its "
-                       "own closed mesh in RAS+ mm, numbered in FDI.")
+    c = sub.add_parser(
+        "ct",
+        help="CT/CBCT volume -> one closed mesh per tooth (GLB) and JSON",
+        description="Reconstruct every tooth (crown and root) of a CT volume as its "
+        "own closed mesh in RAS+ mm, numbered in FDI.",
+    )
     c.add_argument("volume", help="DICOM folder or zip, .nii, .nii.gz or .nrrd")
-    c.add_argument("-o", "--output", help="OUT.glb (default VOLUME.teeth.glb), one node tooth_NN per tooth")
-    c.add_argument("--json", metavar="OUT.json", help="per-tooth measurements, threshold, spacing, timings")
+    c.add_argument(
+        "-o", "--output", help="OUT.glb (default VOLUME.teeth.glb), one node tooth_NN per tooth"
+    )
+    c.add_argument(
+        "--json", metavar="OUT.json", help="per-tooth measurements, threshold, spacing, timings"
+    )
     c.add_argument("--jaw", choices=["upper", "lower", "both"], default="both")
-    c.add_argument("--threshold", type=float, help="tooth threshold in HU (default: from the histogram)")
-    c.add_argument("--faces", type=int, default=12000, help="target faces per tooth (0: no decimation)")
+    c.add_argument(
+        "--threshold", type=float, help="tooth threshold in HU (default: from the histogram)"
+    )
+    c.add_argument(
+        "--faces", type=int, default=12000, help="target faces per tooth (0: no decimation)"
+    )
     c.add_argument("--max-voxels", type=int, default=MAX_VOXELS, help="refuse bigger volumes")
+
+
 # --- end toothseg ct ---------------------------------------------------------------------------
 
 
@@ -414,7 +451,9 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 
     landmarks = load_landmarks(args.landmarks) if args.landmarks else None
     settings = CTSettings(max_voxels=args.max_voxels)
-    res = complete_teeth(args.volume, args.optical, jaw=args.jaw, landmarks=landmarks, settings=settings)
+    res = complete_teeth(
+        args.volume, args.optical, jaw=args.jaw, landmarks=landmarks, settings=settings
+    )
     out = Path(args.output) if args.output else Path(str(args.optical) + ".complete.glb")
     out.write_bytes(res.to_glb_bytes())
     if args.json:
@@ -423,27 +462,48 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         Path(args.stl_zip).write_bytes(res.to_stl_zip_bytes())
     reg = res.registration
     fdis = " ".join(str(t.fdi) for t in sorted(res.teeth, key=lambda t: t.fdi))
-    print(f"{len(res.teeth)} teeth ({fdis}), {res.jaw} jaw, registration RMS {reg.rms_mm:.3f} mm, "
-          f"{100 * reg.inlier_fraction:.0f} % inliers -> {out}", file=sys.stderr)
+    print(
+        f"{len(res.teeth)} teeth ({fdis}), {res.jaw} jaw, registration RMS {reg.rms_mm:.3f} mm, "
+        f"{100 * reg.inlier_fraction:.0f} % inliers -> {out}",
+        file=sys.stderr,
+    )
     return 0
 
 
 def add_reconstruct_parser(sub: argparse._SubParsersAction[_Parser]) -> None:
     from toothseg.io.volume import MAX_VOXELS
 
-    r = sub.add_parser("reconstruct", help="CT volume + intraoral scan -> complete teeth (optical crown, CT root)",
-                       description="Register the CT's teeth to the intraoral scan (7 DOF, from any pose), "
-                       "fuse each optical crown with its CT root into one closed mesh; outputs in the "
-                       "optical scan's frame.")
-    r.add_argument("volume", help="what 'toothseg ct' reads: DICOM folder or zip, .nii, .nii.gz or .nrrd")
-    r.add_argument("optical", help="what 'toothseg segment' reads: STL, PLY, OBJ, OFF, GLB or VTP, in mm")
-    r.add_argument("-o", "--output", help="OUT.glb (default OPTICAL.complete.glb): nodes tooth_NN and gum")
-    r.add_argument("--json", metavar="OUT.json", help="registration, per-tooth measurements, timings_ms")
+    r = sub.add_parser(
+        "reconstruct",
+        help="CT volume + intraoral scan -> complete teeth (optical crown, CT root)",
+        description="Register the CT's teeth to the intraoral scan (7 DOF, from any pose), "
+        "fuse each optical crown with its CT root into one closed mesh; outputs in the "
+        "optical scan's frame.",
+    )
+    r.add_argument(
+        "volume", help="what 'toothseg ct' reads: DICOM folder or zip, .nii, .nii.gz or .nrrd"
+    )
+    r.add_argument(
+        "optical", help="what 'toothseg segment' reads: STL, PLY, OBJ, OFF, GLB or VTP, in mm"
+    )
+    r.add_argument(
+        "-o", "--output", help="OUT.glb (default OPTICAL.complete.glb): nodes tooth_NN and gum"
+    )
+    r.add_argument(
+        "--json", metavar="OUT.json", help="registration, per-tooth measurements, timings_ms"
+    )
     r.add_argument("--stl-zip", metavar="OUT.zip", help="a zip of per-tooth STL files")
-    r.add_argument("--jaw", choices=["upper", "lower"], help="the scanned jaw (default: the better fit)")
-    r.add_argument("--landmarks", metavar="PAIRS.json",
-                   help='optional start: {"pairs": [{"ct": [x,y,z], "optical": [x,y,z]}, ...]} (>= 3)')
+    r.add_argument(
+        "--jaw", choices=["upper", "lower"], help="the scanned jaw (default: the better fit)"
+    )
+    r.add_argument(
+        "--landmarks",
+        metavar="PAIRS.json",
+        help='optional start: {"pairs": [{"ct": [x,y,z], "optical": [x,y,z]}, ...]} (>= 3)',
+    )
     r.add_argument("--max-voxels", type=int, default=MAX_VOXELS, help="refuse bigger volumes")
+
+
 # --- end toothseg reconstruct ------------------------------------------------------------------
 
 
@@ -453,32 +513,46 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("segment", help="segment one scan into FDI-labelled teeth")
-    s.add_argument("scan", help="STL, PLY, OBJ, OFF, GLB or VTP file, in millimetres; - reads standard input")
+    s.add_argument(
+        "scan", help="STL, PLY, OBJ, OFF, GLB or VTP file, in millimetres; - reads standard input"
+    )
     s.add_argument("--jaw", choices=["auto", "upper", "lower"], default="auto")
     s.add_argument(
-        "-o", "--output",
+        "-o",
+        "--output",
         help="OUT.json (Teeth3DS) or OUT.glb, or - for the JSON on standard output; "
         "default SCAN.labels.json (standard output when SCAN is -)",
     )
     s.add_argument(
-        "--format", choices=_formats(), type=str.lower,
+        "--format",
+        choices=_formats(),
+        type=str.lower,
         help="the scan's format (needed with -; overrides the file's extension)",
     )
-    s.add_argument("-q", "--quiet", action="store_true", help="no progress or summary on the terminal")
+    s.add_argument(
+        "-q", "--quiet", action="store_true", help="no progress or summary on the terminal"
+    )
     s.add_argument("--model", help="ONNX model (default: the shipped one, or TOOTHSEG_MODEL_PATH)")
     s.add_argument("--threads", type=int, default=0, help="onnxruntime threads")
     s.add_argument("--capacity", choices=["curvature", "fcc"], help="max-flow capacity formula")
     s.add_argument("--no-refine", action="store_true", help="skip the max-flow refinement")
     s.add_argument(
-        "--oracle", metavar="TRUTH.json", help="render the mask from known face labels instead of the model"
+        "--oracle",
+        metavar="TRUTH.json",
+        help="render the mask from known face labels instead of the model",
     )
     s.add_argument(
-        "--missing-teeth", metavar="FDI,FDI,...", default=None,
+        "--missing-teeth",
+        metavar="FDI,FDI,...",
+        default=None,
         help="hint: FDI numbers known to be absent, e.g. 18,28 (never used for a tooth unless there are "
         "more teeth than numbers left, with a warning)",
     )
     s.add_argument(
-        "--dentition", choices=["permanent", "mixed"], default=None, type=str.lower,
+        "--dentition",
+        choices=["permanent", "mixed"],
+        default=None,
+        type=str.lower,
         help="hint: 'mixed' for a child's mixed dentition (second / third molars improbable)",
     )
 
@@ -491,14 +565,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pt.add_argument("scan", help="STL, PLY, OBJ, OFF, GLB or VTP file, in millimetres")
     pt.add_argument(
-        "--points", action="append", metavar="X,Y,Z", required=True,
+        "--points",
+        action="append",
+        metavar="X,Y,Z",
+        required=True,
         help="the two clicks, e.g. --points -10.6,17.5,4.9 -15.3,14.8,4.8",
     )
-    pt.add_argument("--inside", metavar="X,Y,Z", help="optional third click on the tooth (steers a hard tooth)")
-    pt.add_argument("--outside", metavar="X,Y,Z", help="optional third click off the tooth (steers a hard tooth)")
+    pt.add_argument(
+        "--inside", metavar="X,Y,Z", help="optional third click on the tooth (steers a hard tooth)"
+    )
+    pt.add_argument(
+        "--outside",
+        metavar="X,Y,Z",
+        help="optional third click off the tooth (steers a hard tooth)",
+    )
     pt.add_argument("-o", "--output", help="OUT.json (default: stdout)")
-    pt.add_argument("--refine-lingual", action="store_true", help="replace a flat lingual boundary by a spline")
-    pt.add_argument("--no-auto", action="store_true", help="skip the automatic segmentation (no FDI suggestion)")
+    pt.add_argument(
+        "--refine-lingual", action="store_true", help="replace a flat lingual boundary by a spline"
+    )
+    pt.add_argument(
+        "--no-auto", action="store_true", help="skip the automatic segmentation (no FDI suggestion)"
+    )
     pt.add_argument("--model", help="ONNX model for the FDI suggestion (default: the shipped one)")
     pt.error = _raise_usage  # type: ignore[method-assign,assignment]
 
@@ -508,7 +595,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--mesh", help="the scan (default: the file beside TRUTH with a mesh suffix)")
     e.add_argument("--json", action="store_true", help="print all scores as JSON")
 
-    sub.add_parser("train", help="train a U-Net on labelled scans (see 'toothseg train -h')", add_help=False)
+    sub.add_parser(
+        "train", help="train a U-Net on labelled scans (see 'toothseg train -h')", add_help=False
+    )
     sub.add_parser("serve", help="run the HTTP API (see 'toothseg serve -h')", add_help=False)
     add_ct_parser(sub)  # toothseg ct (issue 13)
     add_reconstruct_parser(sub)  # toothseg reconstruct (issue 14)
@@ -520,7 +609,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     if argv and argv[0] in ("train", "serve"):
         try:
-            return cmd_train(argparse.Namespace(), argv[1:]) if argv[0] == "train" else cmd_serve(argv[1:])
+            return (
+                cmd_train(argparse.Namespace(), argv[1:])
+                if argv[0] == "train"
+                else cmd_serve(argv[1:])
+            )
         except ToothSegError as exc:
             return _fail(str(exc))
         except KeyboardInterrupt:

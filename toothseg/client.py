@@ -61,7 +61,9 @@ class ServiceError(Exception):
         for a failed job, the job's ``error``.
     """
 
-    def __init__(self, message: str, status: int = 0, problem: Mapping[str, Any] | None = None) -> None:
+    def __init__(
+        self, message: str, status: int = 0, problem: Mapping[str, Any] | None = None
+    ) -> None:
         super().__init__(message)
         self.status = int(status)
         self.problem: dict[str, Any] = dict(problem or {})
@@ -82,8 +84,12 @@ class ServiceError(Exception):
         except ValueError:
             doc = None
         if not isinstance(doc, dict) or "status" not in doc:
-            doc = {"type": "about:blank", "title": response.reason_phrase, "status": response.status_code,
-                   "detail": response.text[:500]}
+            doc = {
+                "type": "about:blank",
+                "title": response.reason_phrase,
+                "status": response.status_code,
+                "detail": response.text[:500],
+            }
         kind = ServiceUnavailableError if response.status_code == 503 else cls
         return kind(_describe(doc), response.status_code, doc)
 
@@ -102,10 +108,14 @@ class JobFailedError(ServiceError):
 
     def __init__(self, job: Job) -> None:
         doc = job.error or {
-            "type": "https://toothseg.dev/problems/job-canceled", "title": "Job canceled",
-            "status": 409, "detail": f"job {job.id} was canceled",
+            "type": "https://toothseg.dev/problems/job-canceled",
+            "title": "Job canceled",
+            "status": 409,
+            "detail": f"job {job.id} was canceled",
         }
-        super().__init__(f"job {job.id} {job.state}: {_describe(doc)}", int(doc.get("status") or 0), doc)
+        super().__init__(
+            f"job {job.id} {job.state}: {_describe(doc)}", int(doc.get("status") or 0), doc
+        )
         self.job = job
 
 
@@ -222,9 +232,13 @@ def segmentation_from_document(doc: Mapping[str, Any], mesh: Any) -> Segmentatio
             for t in doc.get("teeth") or []
             if t.get("fdi_confidence") is not None
         },
-        fdi_runner_up={int(t["fdi"]): int(t.get("fdi_runner_up") or 0) for t in doc.get("teeth") or []},
+        fdi_runner_up={
+            int(t["fdi"]): int(t.get("fdi_runner_up") or 0) for t in doc.get("teeth") or []
+        },
         numbering_confidence=(
-            float("nan") if doc.get("numbering_confidence") is None else float(doc["numbering_confidence"])
+            float("nan")
+            if doc.get("numbering_confidence") is None
+            else float(doc["numbering_confidence"])
         ),
         numbering=dict(doc.get("numbering") or {}),
         warnings=list(doc.get("warnings") or []),
@@ -247,7 +261,9 @@ def _retryable_exceptions() -> tuple[type[BaseException], ...]:
     return (httpx.TransportError,)
 
 
-def _retry_delay(response: httpx.Response | None, attempt: int, backoff_s: float, max_delay_s: float) -> float:
+def _retry_delay(
+    response: httpx.Response | None, attempt: int, backoff_s: float, max_delay_s: float
+) -> float:
     """Seconds before retry number ``attempt`` (0-based): the answer's ``Retry-After`` when it
     has one (delta-seconds), else ``backoff_s * 2**attempt``; at most ``max_delay_s``."""
     if response is not None:
@@ -260,7 +276,9 @@ def _retry_delay(response: httpx.Response | None, attempt: int, backoff_s: float
 def _scan_bytes(scan: PathLike | bytes, filename: str | None) -> tuple[bytes, str]:
     if isinstance(scan, bytes | bytearray | memoryview):
         if not filename:
-            raise ValueError("filename is required when the scan is given as bytes (its extension names the format)")
+            raise ValueError(
+                "filename is required when the scan is given as bytes (its extension names the format)"
+            )
         return bytes(scan), filename
     path = Path(scan)
     return path.read_bytes(), filename or path.name
@@ -342,11 +360,14 @@ class Client(_Base):
         Passed to :class:`httpx.Client` (a proxy, a Unix socket, ...).
     """
 
-    def __init__(self, url: str, api_key: str | None = None, *, transport: Any = None, **kwargs: Any) -> None:
+    def __init__(
+        self, url: str, api_key: str | None = None, *, transport: Any = None, **kwargs: Any
+    ) -> None:
         super().__init__(url, api_key, **kwargs)
         httpx = _httpx()
-        self._http = httpx.Client(base_url=self.url, headers=self.headers, transport=transport,
-                                  timeout=self.timeout_s)
+        self._http = httpx.Client(
+            base_url=self.url, headers=self.headers, transport=transport, timeout=self.timeout_s
+        )
 
     def close(self) -> None:
         self._http.close()
@@ -358,8 +379,15 @@ class Client(_Base):
         self.close()
 
     # --- transport --------------------------------------------------------------------------
-    def _request(self, method: str, path: str, *, wait_s: float = 0.0, ok: tuple[int, ...] = (200,),
-                 **kwargs: Any) -> httpx.Response:
+    def _request(
+        self,
+        method: str,
+        path: str,
+        *,
+        wait_s: float = 0.0,
+        ok: tuple[int, ...] = (200,),
+        **kwargs: Any,
+    ) -> httpx.Response:
         retryable = _retryable_exceptions()
         attempt = 0
         while True:
@@ -396,8 +424,13 @@ class Client(_Base):
         data, name = _scan_bytes(scan, filename)
         headers = {"Idempotency-Key": idempotency_key or str(uuid.uuid4()), **_wait_header(wait_s)}
         r = self._request(
-            "POST", "/v1/jobs", wait_s=wait_s, ok=(201, 202), headers=headers,
-            files={"file": (name, data, "application/octet-stream")}, data=_form(jaw, formats, callback_url),
+            "POST",
+            "/v1/jobs",
+            wait_s=wait_s,
+            ok=(201, 202),
+            headers=headers,
+            files={"file": (name, data, "application/octet-stream")},
+            data=_form(jaw, formats, callback_url),
         )
         return Job.from_dict(r.json())
 
@@ -440,7 +473,9 @@ class Client(_Base):
         r = self._request("DELETE", f"/v1/jobs/{job_id}", ok=(200, 202, 204))
         return None if r.status_code == 204 else Job.from_dict(r.json())
 
-    def jobs(self, *, limit: int = 20, state: str | None = None, cursor: str | None = None) -> tuple[list[Job], str | None]:
+    def jobs(
+        self, *, limit: int = 20, state: str | None = None, cursor: str | None = None
+    ) -> tuple[list[Job], str | None]:
         """``GET /v1/jobs``: one page, newest first, and the next page's cursor."""
         params: dict[str, Any] = {"limit": limit}
         if state:
@@ -451,12 +486,28 @@ class Client(_Base):
         return [Job.from_dict(j) for j in doc["items"]], doc.get("next_cursor")
 
     @overload
-    def segment(self, scan: PathLike | bytes, *, jaw: str = ..., wait: Literal[True] = ...,
-                filename: str | None = ..., timeout_s: float = ..., idempotency_key: str | None = ...) -> Segmentation: ...
+    def segment(
+        self,
+        scan: PathLike | bytes,
+        *,
+        jaw: str = ...,
+        wait: Literal[True] = ...,
+        filename: str | None = ...,
+        timeout_s: float = ...,
+        idempotency_key: str | None = ...,
+    ) -> Segmentation: ...
 
     @overload
-    def segment(self, scan: PathLike | bytes, *, jaw: str = ..., wait: Literal[False],
-                filename: str | None = ..., timeout_s: float = ..., idempotency_key: str | None = ...) -> Job: ...
+    def segment(
+        self,
+        scan: PathLike | bytes,
+        *,
+        jaw: str = ...,
+        wait: Literal[False],
+        filename: str | None = ...,
+        timeout_s: float = ...,
+        idempotency_key: str | None = ...,
+    ) -> Job: ...
 
     def segment(
         self,
@@ -492,8 +543,14 @@ class Client(_Base):
         """
         data, name = _scan_bytes(scan, filename)
         deadline = time.monotonic() + timeout_s
-        job = self.submit(data, jaw=jaw, formats=("json",), filename=name, idempotency_key=idempotency_key,
-                          wait_s=min(MAX_WAIT_S, timeout_s) if wait else 0.0)
+        job = self.submit(
+            data,
+            jaw=jaw,
+            formats=("json",),
+            filename=name,
+            idempotency_key=idempotency_key,
+            wait_s=min(MAX_WAIT_S, timeout_s) if wait else 0.0,
+        )
         if not wait:
             return job
         job = self.wait(job.id, timeout_s=max(0.0, deadline - time.monotonic()), job=job)
@@ -511,11 +568,14 @@ class AsyncClient(_Base):
     Parameters are those of :class:`Client` (``transport``: an :class:`httpx.AsyncBaseTransport`).
     """
 
-    def __init__(self, url: str, api_key: str | None = None, *, transport: Any = None, **kwargs: Any) -> None:
+    def __init__(
+        self, url: str, api_key: str | None = None, *, transport: Any = None, **kwargs: Any
+    ) -> None:
         super().__init__(url, api_key, **kwargs)
         httpx = _httpx()
-        self._http = httpx.AsyncClient(base_url=self.url, headers=self.headers, transport=transport,
-                                       timeout=self.timeout_s)
+        self._http = httpx.AsyncClient(
+            base_url=self.url, headers=self.headers, transport=transport, timeout=self.timeout_s
+        )
 
     async def aclose(self) -> None:
         await self._http.aclose()
@@ -526,23 +586,36 @@ class AsyncClient(_Base):
     async def __aexit__(self, *exc: Any) -> None:
         await self.aclose()
 
-    async def _request(self, method: str, path: str, *, wait_s: float = 0.0, ok: tuple[int, ...] = (200,),
-                       **kwargs: Any) -> httpx.Response:
+    async def _request(
+        self,
+        method: str,
+        path: str,
+        *,
+        wait_s: float = 0.0,
+        ok: tuple[int, ...] = (200,),
+        **kwargs: Any,
+    ) -> httpx.Response:
         retryable = _retryable_exceptions()
         attempt = 0
         while True:
             try:
-                response = await self._http.request(method, path, timeout=self._timeout(wait_s), **kwargs)
+                response = await self._http.request(
+                    method, path, timeout=self._timeout(wait_s), **kwargs
+                )
             except retryable as exc:
                 if attempt >= self.retries:
                     raise ServiceUnavailableError(
                         f"{method} {self.url}{path}: {type(exc).__name__}: {exc} (after {attempt + 1} attempts)"
                     ) from exc
-                await asyncio.sleep(_retry_delay(None, attempt, self.backoff_s, self.max_retry_delay_s))
+                await asyncio.sleep(
+                    _retry_delay(None, attempt, self.backoff_s, self.max_retry_delay_s)
+                )
                 attempt += 1
                 continue
             if response.status_code in RETRY_STATUSES and attempt < self.retries:
-                await asyncio.sleep(_retry_delay(response, attempt, self.backoff_s, self.max_retry_delay_s))
+                await asyncio.sleep(
+                    _retry_delay(response, attempt, self.backoff_s, self.max_retry_delay_s)
+                )
                 attempt += 1
                 continue
             return self._check(response, ok)
@@ -562,14 +635,21 @@ class AsyncClient(_Base):
         data, name = _scan_bytes(scan, filename)
         headers = {"Idempotency-Key": idempotency_key or str(uuid.uuid4()), **_wait_header(wait_s)}
         r = await self._request(
-            "POST", "/v1/jobs", wait_s=wait_s, ok=(201, 202), headers=headers,
-            files={"file": (name, data, "application/octet-stream")}, data=_form(jaw, formats, callback_url),
+            "POST",
+            "/v1/jobs",
+            wait_s=wait_s,
+            ok=(201, 202),
+            headers=headers,
+            files={"file": (name, data, "application/octet-stream")},
+            data=_form(jaw, formats, callback_url),
         )
         return Job.from_dict(r.json())
 
     async def job(self, job_id: str, *, wait_s: float = 0.0) -> Job:
         """See :meth:`Client.job`."""
-        r = await self._request("GET", f"/v1/jobs/{job_id}", wait_s=wait_s, headers=_wait_header(wait_s))
+        r = await self._request(
+            "GET", f"/v1/jobs/{job_id}", wait_s=wait_s, headers=_wait_header(wait_s)
+        )
         return Job.from_dict(r.json())
 
     async def wait(self, job_id: str, *, timeout_s: float = 600.0, job: Job | None = None) -> Job:
@@ -599,8 +679,9 @@ class AsyncClient(_Base):
         r = await self._request("DELETE", f"/v1/jobs/{job_id}", ok=(200, 202, 204))
         return None if r.status_code == 204 else Job.from_dict(r.json())
 
-    async def jobs(self, *, limit: int = 20, state: str | None = None,
-                   cursor: str | None = None) -> tuple[list[Job], str | None]:
+    async def jobs(
+        self, *, limit: int = 20, state: str | None = None, cursor: str | None = None
+    ) -> tuple[list[Job], str | None]:
         """See :meth:`Client.jobs`."""
         params: dict[str, Any] = {"limit": limit}
         if state:
@@ -611,14 +692,28 @@ class AsyncClient(_Base):
         return [Job.from_dict(j) for j in doc["items"]], doc.get("next_cursor")
 
     @overload
-    async def segment(self, scan: PathLike | bytes, *, jaw: str = ..., wait: Literal[True] = ...,
-                      filename: str | None = ..., timeout_s: float = ...,
-                      idempotency_key: str | None = ...) -> Segmentation: ...
+    async def segment(
+        self,
+        scan: PathLike | bytes,
+        *,
+        jaw: str = ...,
+        wait: Literal[True] = ...,
+        filename: str | None = ...,
+        timeout_s: float = ...,
+        idempotency_key: str | None = ...,
+    ) -> Segmentation: ...
 
     @overload
-    async def segment(self, scan: PathLike | bytes, *, jaw: str = ..., wait: Literal[False],
-                      filename: str | None = ..., timeout_s: float = ...,
-                      idempotency_key: str | None = ...) -> Job: ...
+    async def segment(
+        self,
+        scan: PathLike | bytes,
+        *,
+        jaw: str = ...,
+        wait: Literal[False],
+        filename: str | None = ...,
+        timeout_s: float = ...,
+        idempotency_key: str | None = ...,
+    ) -> Job: ...
 
     async def segment(
         self,
@@ -633,8 +728,14 @@ class AsyncClient(_Base):
         """See :meth:`Client.segment` (the local mesh is parsed in a thread)."""
         data, name = _scan_bytes(scan, filename)
         deadline = time.monotonic() + timeout_s
-        job = await self.submit(data, jaw=jaw, formats=("json",), filename=name, idempotency_key=idempotency_key,
-                                wait_s=min(MAX_WAIT_S, timeout_s) if wait else 0.0)
+        job = await self.submit(
+            data,
+            jaw=jaw,
+            formats=("json",),
+            filename=name,
+            idempotency_key=idempotency_key,
+            wait_s=min(MAX_WAIT_S, timeout_s) if wait else 0.0,
+        )
         if not wait:
             return job
         job = await self.wait(job.id, timeout_s=max(0.0, deadline - time.monotonic()), job=job)

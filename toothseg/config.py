@@ -60,10 +60,14 @@ class PipelineSettings(BaseSettings):
         "training scale, then cut the boundaries again at full resolution (toothseg.auto.proxy).",
     )
     proxy_trigger_mm: float = Field(
-        default=_px.PROXY_TRIGGER_MM, gt=0, description="Scans whose median edge is below this (mm) use the proxy."
+        default=_px.PROXY_TRIGGER_MM,
+        gt=0,
+        description="Scans whose median edge is below this (mm) use the proxy.",
     )
     proxy_edge_mm: float = Field(
-        default=_px.PROXY_EDGE_MM, gt=0, description="Median edge of the proxy (mm); the training scans' scale."
+        default=_px.PROXY_EDGE_MM,
+        gt=0,
+        description="Median edge of the proxy (mm); the training scans' scale.",
     )
     crease_scale_mm: float = Field(
         default=_px.CREASE_SCALE_MM,
@@ -74,5 +78,7 @@ class PipelineSettings(BaseSettings):
         default=_px.FULL_BAND_MM, gt=0, description="Outward band of the full-resolution cut (mm)."
     )
     full_inward_mm: float = Field(
-        default=_px.FULL_INWARD_MM, ge=0, description="How far the full-resolution cut may move into a tooth (mm)."
+        default=_px.FULL_INWARD_MM,
+        ge=0,
+        description="How far the full-resolution cut may move into a tooth (mm).",
     )

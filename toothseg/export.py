@@ -109,7 +109,9 @@ def to_json_dict(seg: Segmentation, id_patient: str = "") -> dict[str, Any]:
         "parameterization": dict(seg.parameterization),
         "scale": dict(seg.scale),
         "numbering_confidence": (
-            None if not np.isfinite(seg.numbering_confidence) else round(float(seg.numbering_confidence), 4)
+            None
+            if not np.isfinite(seg.numbering_confidence)
+            else round(float(seg.numbering_confidence), 4)
         ),
         "numbering": dict(seg.numbering),
         "warnings": list(seg.warnings),
@@ -258,7 +260,12 @@ def to_glb_bytes(seg: Segmentation) -> bytes:
     ]
     views, offset, body = [], 0, b""
     for blob, target, stride in blobs:
-        view: dict[str, Any] = {"buffer": 0, "byteOffset": offset, "byteLength": len(blob), "target": target}
+        view: dict[str, Any] = {
+            "buffer": 0,
+            "byteOffset": offset,
+            "byteLength": len(blob),
+            "target": target,
+        }
         if stride is not None:
             view["byteStride"] = stride
         views.append(view)
@@ -301,7 +308,12 @@ def to_glb_bytes(seg: Segmentation) -> bytes:
                 "name": "scan",
                 "primitives": [
                     {
-                        "attributes": {"POSITION": 0, "NORMAL": 1, "_FEATURE_ID_0": 3, "COLOR_0": 4},
+                        "attributes": {
+                            "POSITION": 0,
+                            "NORMAL": 1,
+                            "_FEATURE_ID_0": 3,
+                            "COLOR_0": 4,
+                        },
                         "indices": 2,
                         "material": 0,
                         "mode": 4,

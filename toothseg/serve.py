@@ -17,13 +17,24 @@ from typing import Any
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     # the user-facing first paragraph of the docstring (the rest is for developers)
-    p = parser or argparse.ArgumentParser(prog="toothseg serve", description=(__doc__ or "").split("\n\n")[0])
+    p = parser or argparse.ArgumentParser(
+        prog="toothseg serve", description=(__doc__ or "").split("\n\n")[0]
+    )
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1, TOOTHSEG_HOST)")
     p.add_argument("--port", type=int, default=None, help="port (default 8000, TOOTHSEG_PORT)")
-    p.add_argument("--data-dir", type=Path, default=None, help="jobs, results and the SQLite store (TOOTHSEG_DATA_DIR)")
-    p.add_argument("--workers", type=int, default=None, help="embedded worker processes (TOOTHSEG_WORKERS)")
+    p.add_argument(
+        "--data-dir",
+        type=Path,
+        default=None,
+        help="jobs, results and the SQLite store (TOOTHSEG_DATA_DIR)",
+    )
+    p.add_argument(
+        "--workers", type=int, default=None, help="embedded worker processes (TOOTHSEG_WORKERS)"
+    )
     p.add_argument("--model", type=Path, default=None, help="ONNX model (TOOTHSEG_MODEL_PATH)")
-    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument(
+        "--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"]
+    )
     return p
 
 
@@ -60,10 +71,17 @@ def run_server(
     from toothseg_service.app import create_app
     from toothseg_service.server import run
 
-    given = {"host": host, "port": port, "data_dir": data_dir, "workers": workers, "model_path": model}
+    given = {
+        "host": host,
+        "port": port,
+        "data_dir": data_dir,
+        "workers": workers,
+        "model_path": model,
+    }
     settings = ServiceSettings(**{k: v for k, v in {**given, **overrides}.items() if v is not None})
     logging.basicConfig(
-        level=getattr(logging, log_level.upper()), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+        level=getattr(logging, log_level.upper()),
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
     app = create_app(settings, pool_factory=_pool_factory())
     run(app, settings, log_level)  # header/body timeouts, connection cap: toothseg_service.server

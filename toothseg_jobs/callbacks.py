@@ -177,7 +177,13 @@ def deliver(
     if not why and not secret:
         why = "no callback secret is configured; refusing to send an unsigned callback"
     if why:
-        return {"url": url, "state": "failed", "attempts": 0, "last_status": None, "last_error": why}
+        return {
+            "url": url,
+            "state": "failed",
+            "attempts": 0,
+            "last_status": None,
+            "last_error": why,
+        }
     status: int | None = None
     err: str | None = None
     for i in range(attempts):
@@ -185,11 +191,23 @@ def deliver(
             status = post_once(url, body, secret, timeout_s)
             err = None
             if 200 <= status < 300:
-                return {"url": url, "state": "delivered", "attempts": i + 1, "last_status": status, "last_error": None}
+                return {
+                    "url": url,
+                    "state": "delivered",
+                    "attempts": i + 1,
+                    "last_status": status,
+                    "last_error": None,
+                }
             if status < 500 and status not in RETRY_STATUSES:
                 break  # 3xx and 4xx are final
         except OSError as exc:
             status, err = None, f"{type(exc).__name__}: {exc}"
         if i + 1 < attempts:
             time.sleep(backoff_s * (2**i))
-    return {"url": url, "state": "failed", "attempts": i + 1, "last_status": status, "last_error": err}
+    return {
+        "url": url,
+        "state": "failed",
+        "attempts": i + 1,
+        "last_status": status,
+        "last_error": err,
+    }

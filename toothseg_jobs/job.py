@@ -142,7 +142,9 @@ def new_job(
         scan_file=scan_file,
         input=JobInput(**input),
         callback_url=callback_url,
-        callback=None if callback_url is None else {"url": callback_url, "state": "pending", "attempts": 0},
+        callback=None
+        if callback_url is None
+        else {"url": callback_url, "state": "pending", "attempts": 0},
         **extra,
     )
     return record.model_dump(mode="json")

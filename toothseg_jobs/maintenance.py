@@ -37,7 +37,12 @@ def recover_dead_job(store: JobStore, job: Job, reason: str, max_attempts: int) 
     now = time.time()
     attempts = int(job.get("attempts", 0))
     if job.get("cancel_requested"):
-        fields: dict[str, Any] = {"state": "canceled", "finished_at": now, "updated_at": now, "stage": None}
+        fields: dict[str, Any] = {
+            "state": "canceled",
+            "finished_at": now,
+            "updated_at": now,
+            "stage": None,
+        }
     elif attempts >= max_attempts:
         fields = {
             "state": "failed",
@@ -62,7 +67,9 @@ def recover_dead_job(store: JobStore, job: Job, reason: str, max_attempts: int) 
         }
     if fields["state"] != "queued":
         fields["expires_at"] = now + float(job.get("ttl_s") or 86400.0)
-    return store.update(job["id"], fields, expect_states=("running",), expect_owner=job.get("owner"))
+    return store.update(
+        job["id"], fields, expect_states=("running",), expect_owner=job.get("owner")
+    )
 
 
 def callback_payload(job: Job, settings: ServiceSettings) -> bytes:
@@ -77,11 +84,17 @@ def callback_lease_s(settings: ServiceSettings) -> float:
     return n * float(settings.callback_timeout_s) + backoff + 30.0
 
 
-def deliver_job_callback(job_id: str, store: JobStore, settings: ServiceSettings) -> dict[str, Any] | None:
+def deliver_job_callback(
+    job_id: str, store: JobStore, settings: ServiceSettings
+) -> dict[str, Any] | None:
     """Deliver the callback of a finished job (blocking, with retries), record the outcome and
     take it off the due list.  A callback already delivered or given up is not sent again."""
     job = store.get(job_id)
-    if job is None or not job.get("callback_url") or job.get("state") not in ("succeeded", "failed", "canceled"):
+    if (
+        job is None
+        or not job.get("callback_url")
+        or job.get("state") not in ("succeeded", "failed", "canceled")
+    ):
         store.callback_done(job_id)
         return None
     if (job.get("callback") or {}).get("state") in ("delivered", "failed"):

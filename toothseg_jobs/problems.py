@@ -71,6 +71,9 @@ def problem_of_error(exc: ToothSegError, detail: str | None = None, **extra: Any
     ``code``, the class name as title, ``detail`` (default ``str(exc)``).
     """
     return problem(
-        exc.http_status, detail if detail is not None else (str(exc) or type(exc).__name__),
-        code=exc.code, title=type(exc).__name__, **extra,
+        exc.http_status,
+        detail if detail is not None else (str(exc) or type(exc).__name__),
+        code=exc.code,
+        title=type(exc).__name__,
+        **extra,
     )

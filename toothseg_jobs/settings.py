@@ -69,10 +69,13 @@ class ServiceSettings(PipelineSettings):
         default=None, description="External base URL used in Location headers (default: request's)."
     )
     max_upload_bytes: int = Field(
-        default=200 * 1024 * 1024, ge=1024, description="Larger request bodies get 413 while streaming."
+        default=200 * 1024 * 1024,
+        ge=1024,
+        description="Larger request bodies get 413 while streaming.",
     )
     max_json_bytes: int = Field(
-        default=1024 * 1024, ge=1024,
+        default=1024 * 1024,
+        ge=1024,
         description="Body limit of the JSON routes (partitions, everything but uploads and labels); "
         "checked against Content-Length and while the body streams.",
     )
@@ -80,20 +83,26 @@ class ServiceSettings(PipelineSettings):
         default=16 * 1024 * 1024, ge=1024, description="Body limit of PUT /v1/meshes/{id}/labels."
     )
     header_timeout_s: float = Field(
-        default=10.0, gt=0, description="A connection must send a request's complete headers within this."
+        default=10.0,
+        gt=0,
+        description="A connection must send a request's complete headers within this.",
     )
     body_timeout_s: float = Field(
-        default=10.0, gt=0,
+        default=10.0,
+        gt=0,
         description="A request body that sends no byte for this long gets 408; also the grace period "
         "before min_upload_bytes_per_s applies.",
     )
     min_upload_bytes_per_s: int = Field(
-        default=8192, ge=0,
+        default=8192,
+        ge=0,
         description="Average rate a request body must keep after body_timeout_s (0 = no minimum); "
         "slower bodies get 408.",
     )
     max_connections: int = Field(
-        default=1000, ge=1, description="Open connections beyond this are answered 503 and closed at once."
+        default=1000,
+        ge=1,
+        description="Open connections beyond this are answered 503 and closed at once.",
     )
     max_queue_depth: int = Field(
         default=100, ge=1, description="Queued jobs beyond this get 503 with Retry-After."
@@ -101,7 +110,9 @@ class ServiceSettings(PipelineSettings):
     retry_after_s: int = Field(default=2, ge=1, description="Retry-After sent with 202 and 503.")
     list_page_max: int = Field(default=100, ge=1, description="Largest page of GET /v1/jobs.")
     wait_recheck_s: float = Field(
-        default=1.0, gt=0, le=60,
+        default=1.0,
+        gt=0,
+        le=60,
         description="A request waiting with `Prefer: wait` re-reads its job this often, as a safety net "
         "for a lost notification (the answer normally comes on the store's notification).",
     )
@@ -164,8 +175,12 @@ class ServiceSettings(PipelineSettings):
     max_jobs_per_child: int = Field(
         default=200, ge=1, description="Recycle a worker process after this many jobs."
     )
-    task_soft_time_limit_s: float = Field(default=300, gt=0, description="Celery soft time limit (s).")
-    task_time_limit_s: float = Field(default=360, gt=0, description="Hard time limit per job (s), Celery and embedded.")
+    task_soft_time_limit_s: float = Field(
+        default=300, gt=0, description="Celery soft time limit (s)."
+    )
+    task_time_limit_s: float = Field(
+        default=360, gt=0, description="Hard time limit per job (s), Celery and embedded."
+    )
     visibility_timeout_s: int = Field(
         default=420, ge=1, description="Redis visibility timeout; must exceed the hard time limit."
     )

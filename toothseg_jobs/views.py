@@ -13,7 +13,11 @@ _INTERNAL = {"owner", "idempotency_key", "scan_file", "payload_hash", "principal
 def iso(ts: float | None) -> str | None:
     if ts is None:
         return None
-    return datetime.fromtimestamp(float(ts), tz=UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return (
+        datetime.fromtimestamp(float(ts), tz=UTC)
+        .isoformat(timespec="milliseconds")
+        .replace("+00:00", "Z")
+    )
 
 
 def public_job(job: Job, base_url: str = "") -> dict[str, Any]:

@@ -78,25 +78,35 @@ def _hints(up: Upload) -> tuple[list[int], str | None]:
     return sorted(missing), dentition
 
 
-def _validate_fields(ctx: ServiceContext, up: Upload, kind: str = "segment") -> tuple[str, list[str], str | None]:
+def _validate_fields(
+    ctx: ServiceContext, up: Upload, kind: str = "segment"
+) -> tuple[str, list[str], str | None]:
     allowed = ALLOWED_FIELDS_OF_KIND[kind]
     unknown = sorted(set(up.fields) - allowed)
     if unknown:
         shown = ", ".join(
-            f for f in ("file", "jaw", "formats", "callback_url", "missing_teeth", "dentition")
+            f
+            for f in ("file", "jaw", "formats", "callback_url", "missing_teeth", "dentition")
             if f == "file" or f in allowed
         )
         raise ProblemError(
-            422, f"unknown form field(s) {', '.join(map(repr, unknown))}; allowed: {shown}",
+            422,
+            f"unknown form field(s) {', '.join(map(repr, unknown))}; allowed: {shown}",
             code="validation-error",
         )
     if up.path is None:
-        raise ProblemError(422, "the scan is missing: send it as the multipart part 'file'", code="validation-error")
+        raise ProblemError(
+            422,
+            "the scan is missing: send it as the multipart part 'file'",
+            code="validation-error",
+        )
     if up.size == 0:
         raise ProblemError(422, "the uploaded file is empty", code="mesh-format")
     jaw = _one(up, "jaw", "auto").lower() or "auto"
     if jaw not in JAWS:
-        raise ProblemError(422, f"jaw must be one of {', '.join(JAWS)}, got {jaw!r}", code="validation-error")
+        raise ProblemError(
+            422, f"jaw must be one of {', '.join(JAWS)}, got {jaw!r}", code="validation-error"
+        )
     formats: list[str] = []
     if kind == "mesh":  # a mesh job writes its partition context, no result files
         return jaw, formats, _callback(ctx, up)
@@ -106,7 +116,11 @@ def _validate_fields(ctx: ServiceContext, up: Upload, kind: str = "segment") -> 
             if not f:
                 continue
             if f not in RESULT_FORMATS:
-                raise ProblemError(422, f"unknown result format {f!r}; use json and/or glb", code="validation-error")
+                raise ProblemError(
+                    422,
+                    f"unknown result format {f!r}; use json and/or glb",
+                    code="validation-error",
+                )
             if f not in formats:
                 formats.append(f)
     if not formats:
@@ -149,14 +163,18 @@ def _inspect(path: str, ext: str, filename: str, max_faces: int) -> dict[str, An
     return inspect_upload(path, ext, filename, max_faces)
 
 
-async def accept_upload(request: Request, ctx: ServiceContext, principal: Principal, kind: str) -> JSONResponse:
+async def accept_upload(
+    request: Request, ctx: ServiceContext, principal: Principal, kind: str
+) -> JSONResponse:
     """Stream, check and queue an uploaded scan as a job of ``kind`` (``segment`` or ``mesh``):
     the whole of ``POST /v1/jobs`` and ``POST /v1/meshes`` (limits, Idempotency-Key, 202)."""
     settings = ctx.settings
     collection = COLLECTION_OF_KIND[kind]
     idem = request.headers.get("idempotency-key")
     if idem is not None and not _IDEM_RE.match(idem):
-        raise ProblemError(422, "Idempotency-Key must be 1-255 visible ASCII characters", code="validation-error")
+        raise ProblemError(
+            422, "Idempotency-Key must be 1-255 visible ASCII characters", code="validation-error"
+        )
     if idem is None:
         await run_in_threadpool(_queue_full, ctx)
     up = await parse_upload(request, ctx.storage, settings.max_upload_bytes)
@@ -166,7 +184,9 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: Princi
         missing, dentition = _hints(up) if kind == "segment" else ([], None)
         ext = _extension(up)
         assert up.path is not None
-        summary = await run_in_threadpool(_inspect, str(up.path), ext, up.filename or f"upload.{ext}", settings.max_faces)
+        summary = await run_in_threadpool(
+            _inspect, str(up.path), ext, up.filename or f"upload.{ext}", settings.max_faces
+        )
         payload: list[Any] = [up.sha256, jaw, formats, callback]
         if missing or dentition:  # (no hints: the same payload hash as before hints existed)
             payload += [missing, dentition]
@@ -198,7 +218,8 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: Princi
                     up.discard()
                     ctx.metrics.uploads.labels("replayed").inc()
                     headers.update(
-                        Location=f"{base_url(ctx)}/v1/{collection}/{stored_id}", **{"Idempotent-Replayed": "true"}
+                        Location=f"{base_url(ctx)}/v1/{collection}/{stored_id}",
+                        **{"Idempotent-Replayed": "true"},
                     )
                     return await _answer_upload(request, ctx, existing, headers)
                 await run_in_threadpool(ctx.store.idempotency_drop, key)
@@ -248,7 +269,9 @@ async def accept_upload(request: Request, ctx: ServiceContext, principal: Princi
             if idem is not None:
                 await run_in_threadpool(ctx.store.idempotency_drop, f"{principal.id}:{idem}")
             raise ProblemError(
-                503, f"the job queue is unreachable: {type(exc).__name__}", code="queue-unavailable",
+                503,
+                f"the job queue is unreachable: {type(exc).__name__}",
+                code="queue-unavailable",
                 headers={"Retry-After": str(settings.retry_after_s)},
             ) from None
         ctx.metrics.uploads.labels("accepted").inc()

@@ -72,7 +72,9 @@ class RequestMetrics:
                 ctx.metrics.latency.labels(name).observe(time.perf_counter() - t0)
 
 
-def build_context(settings: ServiceSettings, pool_factory: PoolFactory | None = None) -> ServiceContext:
+def build_context(
+    settings: ServiceSettings, pool_factory: PoolFactory | None = None
+) -> ServiceContext:
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     store = open_store(settings.resolved_store_url, settings.redis_prefix)
     storage = Storage(settings.data_dir)
@@ -114,7 +116,9 @@ def create_app(
         ctx = build_context(settings, pool_factory if start_workers else None)
         app.state.ctx = ctx
         # Prefer: wait -- requests wait on events set by the store's terminal transitions
-        waiters = app.state.job_waiters = JobWaiters(asyncio.get_running_loop(), settings.wait_recheck_s)
+        waiters = app.state.job_waiters = JobWaiters(
+            asyncio.get_running_loop(), settings.wait_recheck_s
+        )
         unwatch = ctx.store.watch_terminal(waiters.notify)
         sweeper = Sweeper(ctx.store, ctx.storage, settings.sweep_interval_s)
         # the API's own reaper (by heartbeat) and callback pump, in both modes: jobs of dead
@@ -126,7 +130,10 @@ def create_app(
             maintenance.start()
         log.info(
             "toothseg service ready: mode=%s store=%s data_dir=%s workers=%s",
-            ctx.dispatcher.mode, ctx.store.kind, settings.data_dir, settings.workers if settings.embedded else "celery",
+            ctx.dispatcher.mode,
+            ctx.store.kind,
+            settings.data_dir,
+            settings.workers if settings.embedded else "celery",
         )
         try:
             yield
@@ -162,7 +169,9 @@ def create_app(
     app.include_router(meshes.router)
     app.include_router(health.router)
     app.include_router(metrics.router)
-    app.include_router(viewer.router)  # the static page at /viewer (public; its API calls carry the key)
+    app.include_router(
+        viewer.router
+    )  # the static page at /viewer (public; its API calls carry the key)
     app.add_middleware(GZipMiddleware, minimum_size=1024)
     app.add_middleware(RequestGuard, settings=settings)  # auth + body limits before any route runs
     app.add_middleware(RequestMetrics)
@@ -188,7 +197,9 @@ def finish_openapi(schema: dict[str, Any], bearer: bool) -> dict[str, Any]:
     components = schema.setdefault("components", {})
     schemas = components.setdefault("schemas", {})
     for model in (Problem, ValidationIssue, ResultDocument, SavedLabels):
-        js = model.model_json_schema(ref_template="#/components/schemas/{model}", mode="serialization")
+        js = model.model_json_schema(
+            ref_template="#/components/schemas/{model}", mode="serialization"
+        )
         for name, sub in js.pop("$defs", {}).items():
             schemas.setdefault(name, sub)
         schemas[model.__name__] = js
@@ -206,7 +217,9 @@ def finish_openapi(schema: dict[str, Any], bearer: bool) -> dict[str, Any]:
                 if not (code[:1] in ("4", "5") and code[1:].isdigit()):
                     continue
                 content = resp.get("content") or {}
-                refs = {str((m.get("schema") or {}).get("$ref", "")) for m in content.values()} - {""}
+                refs = {str((m.get("schema") or {}).get("$ref", "")) for m in content.values()} - {
+                    ""
+                }
                 refs -= {"#/components/schemas/Problem", "#/components/schemas/HTTPValidationError"}
                 if refs:
                     continue  # a documented non-problem answer (the 503 of /readyz is its Health)
@@ -214,8 +227,11 @@ def finish_openapi(schema: dict[str, Any], bearer: bool) -> dict[str, Any]:
                 for media in content.values():
                     example = example or media.get("example")
                 if example is None:
-                    example = problem(int(code), "jaw: must be one of auto, upper, lower" if code == "422"
-                                      else "see detail", instance=path)
+                    example = problem(
+                        int(code),
+                        "jaw: must be one of auto, upper, lower" if code == "422" else "see detail",
+                        instance=path,
+                    )
                 resp["content"] = {PROBLEM_MEDIA_TYPE: {"schema": dict(ref), "example": example}}
             if bearer and path.startswith("/v1/"):
                 op["security"] = [{"bearerAuth": []}]

@@ -58,7 +58,9 @@ class EmbeddedDispatcher(Dispatcher):
 
     mode = "embedded"
 
-    def __init__(self, settings: ServiceSettings, store: JobStore, pool_factory: PoolFactory) -> None:
+    def __init__(
+        self, settings: ServiceSettings, store: JobStore, pool_factory: PoolFactory
+    ) -> None:
         from toothseg_jobs.store.sqlite import SQLiteJobStore
 
         if not isinstance(store, SQLiteJobStore):
@@ -117,8 +119,13 @@ class CeleryDispatcher(Dispatcher):
     def submit(self, job_id: str) -> None:
         from toothseg_jobs.queue import QUEUE, SEGMENT_TASK
 
-        self.app.send_task(SEGMENT_TASK, args=[job_id], queue=QUEUE, retry=True,
-                           retry_policy={"max_retries": 2, "interval_start": 0.2})
+        self.app.send_task(
+            SEGMENT_TASK,
+            args=[job_id],
+            queue=QUEUE,
+            retry=True,
+            retry_policy={"max_retries": 2, "interval_start": 0.2},
+        )
 
     def queue_check(self) -> str:
         url = self.settings.broker_url or ""

@@ -69,7 +69,10 @@ async def send_problem(send: Send, exc: ProblemError, instance: str, close: bool
     doc = dict(exc.doc)
     doc.setdefault("instance", instance)
     body = json.dumps(doc).encode()
-    headers = [(b"content-type", PROBLEM_MEDIA_TYPE.encode()), (b"content-length", str(len(body)).encode())]
+    headers = [
+        (b"content-type", PROBLEM_MEDIA_TYPE.encode()),
+        (b"content-length", str(len(body)).encode()),
+    ]
     headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in exc.headers.items()]
     if close:
         headers.append((b"connection", b"close"))
@@ -105,7 +108,11 @@ class RequestGuard:
         if cl_raw is not None:
             if not _DIGITS.match(cl_raw.strip()):
                 await send_problem(
-                    send, ProblemError(400, "Content-Length must be a non-negative integer", code="bad-request"), path
+                    send,
+                    ProblemError(
+                        400, "Content-Length must be a non-negative integer", code="bad-request"
+                    ),
+                    path,
                 )
                 return
             if int(cl_raw) > limit:
@@ -139,7 +146,8 @@ class RequestGuard:
             except TimeoutError:
                 return await refuse(
                     ProblemError(
-                        408, f"the request body sent nothing for {settings.body_timeout_s:g} s",
+                        408,
+                        f"the request body sent nothing for {settings.body_timeout_s:g} s",
                         code="request-timeout",
                     )
                 )

@@ -29,9 +29,13 @@ def base_url(ctx: ServiceContext) -> str:
     return (ctx.settings.public_url or "").rstrip("/")
 
 
-def job_response(doc: dict[str, Any], status: int = 200, headers: dict[str, str] | None = None) -> JSONResponse:
+def job_response(
+    doc: dict[str, Any], status: int = 200, headers: dict[str, str] | None = None
+) -> JSONResponse:
     """A public job document as validated by :class:`~toothseg_service.schemas.Job`."""
-    return JSONResponse(Job.model_validate(doc).model_dump(mode="json"), status_code=status, headers=headers)
+    return JSONResponse(
+        Job.model_validate(doc).model_dump(mode="json"), status_code=status, headers=headers
+    )
 
 
 def owned_job(ctx: ServiceContext, job_id: str, principal: Principal) -> dict[str, Any]:
@@ -66,7 +70,9 @@ async def wait_for_job(
     return waited, {"Preference-Applied": f"wait={wait}"}
 
 
-def polled_job_response(ctx: ServiceContext, waited: dict[str, Any], extra: dict[str, str]) -> JSONResponse:
+def polled_job_response(
+    ctx: ServiceContext, waited: dict[str, Any], extra: dict[str, str]
+) -> JSONResponse:
     """200 with a polled job (or mesh): ``Vary: Prefer``, ``Retry-After`` while it is not terminal."""
     headers = {"Vary": "Prefer", **extra}
     if waited["state"] in ("queued", "running"):
@@ -79,11 +85,19 @@ def job_page(
 ) -> dict[str, Any]:
     """One page of the jobs ``principal`` may see (every tenant's for an admin), newest first."""
     limit = min(limit, ctx.settings.list_page_max)
-    jobs, nxt = ctx.store.page(limit, cursor, state, principal=None if principal.admin else principal.id)
+    jobs, nxt = ctx.store.page(
+        limit, cursor, state, principal=None if principal.admin else principal.id
+    )
     base = base_url(ctx)
-    links = {"self": f"{base}/v1/jobs?limit={limit}" + (f"&cursor={cursor}" if cursor else "") + (f"&state={state}" if state else "")}
+    links = {
+        "self": f"{base}/v1/jobs?limit={limit}"
+        + (f"&cursor={cursor}" if cursor else "")
+        + (f"&state={state}" if state else "")
+    }
     if nxt:
-        links["next"] = f"{base}/v1/jobs?limit={limit}&cursor={nxt}" + (f"&state={state}" if state else "")
+        links["next"] = f"{base}/v1/jobs?limit={limit}&cursor={nxt}" + (
+            f"&state={state}" if state else ""
+        )
     return {"items": [public_job(j, base) for j in jobs], "next_cursor": nxt, "links": links}
 
 
@@ -132,18 +146,30 @@ def result_response(
         raise ProblemError(
             409,
             f"the job is {job['state']}; "
-            + ("its result is not ready" if job["state"] in ("queued", "running") else "it has no result"),
-            code="job-not-finished" if job["state"] in ("queued", "running") else "job-has-no-result",
-            headers={"Retry-After": str(ctx.settings.retry_after_s)} if job["state"] in ("queued", "running") else None,
+            + (
+                "its result is not ready"
+                if job["state"] in ("queued", "running")
+                else "it has no result"
+            ),
+            code="job-not-finished"
+            if job["state"] in ("queued", "running")
+            else "job-has-no-result",
+            headers={"Retry-After": str(ctx.settings.retry_after_s)}
+            if job["state"] in ("queued", "running")
+            else None,
             **extra,
         )
     files = (job.get("result") or {}).get("files", {})
     if format not in files:
-        raise ProblemError(404, f"the job was submitted without the {format!r} format", code="format-not-requested")
+        raise ProblemError(
+            404, f"the job was submitted without the {format!r} format", code="format-not-requested"
+        )
     sha = files[format]["sha256"]
     path = ctx.storage.result_path(job_id, format)
     if not path.exists():
-        raise ProblemError(404, f"the {format} result of job {job_id} is gone (expired?)", code="result-gone")
+        raise ProblemError(
+            404, f"the {format} result of job {job_id} is gone (expired?)", code="result-gone"
+        )
     cache = {"Cache-Control": "private, no-cache", "Vary": "Accept-Encoding"}
     use_gzip = accepts_gzip(request.headers.get("accept-encoding"))
     etag = f'W/"{sha}-gzip"' if use_gzip else f'"{sha}"'
@@ -155,10 +181,14 @@ def result_response(
         if not gz.exists():
             ctx.storage.write_atomic(gz, gzip.compress(path.read_bytes(), compresslevel=6, mtime=0))
         return FileResponse(
-            gz, media_type=MEDIA_TYPES[format], filename=filename,
+            gz,
+            media_type=MEDIA_TYPES[format],
+            filename=filename,
             headers={"ETag": etag, "Content-Encoding": "gzip", **cache},
         )
-    return FileResponse(path, media_type=MEDIA_TYPES[format], filename=filename, headers={"ETag": etag, **cache})
+    return FileResponse(
+        path, media_type=MEDIA_TYPES[format], filename=filename, headers={"ETag": etag, **cache}
+    )
 
 
 def cancel_or_delete(ctx: ServiceContext, job_id: str, principal: Principal) -> Response:
@@ -170,8 +200,12 @@ def cancel_or_delete(ctx: ServiceContext, job_id: str, principal: Principal) -> 
     if job["state"] == "queued":
         done = store.update(
             job_id,
-            {"state": "canceled", "finished_at": now, "updated_at": now,
-             "expires_at": now + float(job.get("ttl_s") or ctx.settings.result_ttl_s)},
+            {
+                "state": "canceled",
+                "finished_at": now,
+                "updated_at": now,
+                "expires_at": now + float(job.get("ttl_s") or ctx.settings.result_ttl_s),
+            },
             expect_states=("queued",),
         )
         if done is not None:
@@ -179,7 +213,9 @@ def cancel_or_delete(ctx: ServiceContext, job_id: str, principal: Principal) -> 
             return job_response(public_job(done, base_url(ctx)), 200)
         job = owned_job(ctx, job_id, principal)
     if job["state"] == "running":
-        done = store.update(job_id, {"cancel_requested": True, "updated_at": now}, expect_states=("running",))
+        done = store.update(
+            job_id, {"cancel_requested": True, "updated_at": now}, expect_states=("running",)
+        )
         if done is not None:
             return job_response(public_job(done, base_url(ctx)), 202)
         job = owned_job(ctx, job_id, principal)

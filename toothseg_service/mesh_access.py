@@ -21,7 +21,9 @@ if TYPE_CHECKING:
     from toothseg.errors import ToothSegError
 
 
-def mesh_job(ctx: ServiceContext, mesh_id: str, status: int, principal: Principal) -> dict[str, Any]:
+def mesh_job(
+    ctx: ServiceContext, mesh_id: str, status: int, principal: Principal
+) -> dict[str, Any]:
     """The mesh job ``mesh_id``; ``status`` (404 or 422) if there is none or it is another tenant's."""
     job = ctx.store.get(mesh_id) if ID_RE.match(mesh_id) else None
     if job is None or not principal.owns(job):
@@ -64,7 +66,9 @@ def ready_mesh(ctx: ServiceContext, mesh_id: str, principal: Principal) -> dict[
             job_error=err or None,
         )
     if state != "succeeded":
-        raise ProblemError(409, f"the mesh is {state}; upload it again", code="mesh-failed", state=state)
+        raise ProblemError(
+            409, f"the mesh is {state}; upload it again", code="mesh-failed", state=state
+        )
     return job
 
 
@@ -106,7 +110,9 @@ def run_partition(entry: CachedContext, body: PartitionRequest) -> dict[str, Any
     with entry.lock:
         try:
             part = partition_tooth(
-                entry.ctx, points, refine_lingual=body.refine_lingual,
+                entry.ctx,
+                points,
+                refine_lingual=body.refine_lingual,
                 inside=None if body.inside is None else list(body.inside),
                 outside=None if body.outside is None else list(body.outside),
             )
@@ -115,7 +121,9 @@ def run_partition(entry: CachedContext, body: PartitionRequest) -> dict[str, Any
     return part.to_dict()
 
 
-def save_labels(ctx: ServiceContext, mesh_id: str, entry: CachedContext, body: LabelsRequest) -> dict[str, Any]:
+def save_labels(
+    ctx: ServiceContext, mesh_id: str, entry: CachedContext, body: LabelsRequest
+) -> dict[str, Any]:
     """Merge the request's teeth over the automatic labels, write the labelling to the mesh's
     ``labels.json`` and return its summary (422 problem for a tooth of the other jaw)."""
     import numpy as np
@@ -128,8 +136,10 @@ def save_labels(ctx: ServiceContext, mesh_id: str, entry: CachedContext, body: L
     pctx = entry.ctx
     n = int(pctx.n_input_vertices)
     wrong = sorted(
-        t.fdi for t in body.teeth
-        if (pctx.jaw == "lower" and t.fdi in UPPER_FDI) or (pctx.jaw == "upper" and t.fdi in LOWER_FDI)
+        t.fdi
+        for t in body.teeth
+        if (pctx.jaw == "lower" and t.fdi in UPPER_FDI)
+        or (pctx.jaw == "upper" and t.fdi in LOWER_FDI)
     )
     if wrong:
         raise ProblemError(
@@ -159,8 +169,11 @@ def save_labels(ctx: ServiceContext, mesh_id: str, entry: CachedContext, body: L
         "labels": labels.astype(int).tolist(),
         "instances": instances.astype(int).tolist(),
         "teeth": [
-            {"fdi": int(c), "vertex_count": int(counts[c]),
-             "source": "interactive" if int(c) in given else "automatic"}
+            {
+                "fdi": int(c),
+                "vertex_count": int(counts[c]),
+                "source": "interactive" if int(c) in given else "automatic",
+            }
             for c in codes
         ],
         "n_vertices": n,
@@ -186,8 +199,13 @@ def saved_labels_response(ctx: ServiceContext, mesh_id: str, principal: Principa
     path = ctx.storage.labels_path(mesh_id)
     if not path.exists():
         raise ProblemError(
-            404, f"no labels saved for mesh {mesh_id} yet: PUT /v1/meshes/{mesh_id}/labels first",
+            404,
+            f"no labels saved for mesh {mesh_id} yet: PUT /v1/meshes/{mesh_id}/labels first",
             code="labels-not-found",
         )
-    return FileResponse(path, media_type="application/json", filename=f"{mesh_id}.labels.json",
-                        headers={"Cache-Control": "private, no-cache"})
+    return FileResponse(
+        path,
+        media_type="application/json",
+        filename=f"{mesh_id}.labels.json",
+        headers={"Cache-Control": "private, no-cache"},
+    )

@@ -27,11 +27,17 @@ class StoreCollector(Collector):
         for s in STATES:
             g.add_metric([s], counts.get(s, 0))
         yield g
-        yield GaugeMetricFamily("toothseg_queue_depth", "Jobs waiting for a worker.", value=counts.get("queued", 0))
+        yield GaugeMetricFamily(
+            "toothseg_queue_depth", "Jobs waiting for a worker.", value=counts.get("queued", 0)
+        )
         workers = self.store.workers()
-        yield GaugeMetricFamily("toothseg_workers_alive", "Workers with a live heartbeat.", value=len(workers))
+        yield GaugeMetricFamily(
+            "toothseg_workers_alive", "Workers with a live heartbeat.", value=len(workers)
+        )
         h = HistogramMetricFamily(
-            "toothseg_stage_duration_seconds", "Pipeline stage durations of succeeded jobs.", labels=["stage"]
+            "toothseg_stage_duration_seconds",
+            "Pipeline stage durations of succeeded jobs.",
+            labels=["stage"],
         )
         for stage, st in sorted(self.store.stage_stats().items()):
             buckets = [(le, float(n)) for le, n in st["buckets"].items()]
@@ -50,11 +56,15 @@ class ServiceMetrics:
             "toothseg_uploads", "Upload outcomes.", ["outcome"], registry=self.registry
         )
         self.requests = Counter(
-            "toothseg_http_requests", "HTTP requests by route and status.", ["method", "route", "status"],
+            "toothseg_http_requests",
+            "HTTP requests by route and status.",
+            ["method", "route", "status"],
             registry=self.registry,
         )
         self.latency = Histogram(
-            "toothseg_http_request_duration_seconds", "HTTP request latency by route.", ["route"],
+            "toothseg_http_request_duration_seconds",
+            "HTTP request latency by route.",
+            ["route"],
             buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0),
             registry=self.registry,
         )

@@ -33,7 +33,9 @@ def main(argv: list[str] | None = None) -> int:
     text = render()
     if check:
         if not path.exists() or path.read_text() != text:
-            print(f"{path} is stale; run: python -m toothseg_service.openapi_export", file=sys.stderr)
+            print(
+                f"{path} is stale; run: python -m toothseg_service.openapi_export", file=sys.stderr
+            )
             return 1
         print(f"{path} is up to date")
         return 0

@@ -22,7 +22,9 @@ def problem_response(
 ) -> JSONResponse:
     if instance and "instance" not in doc:
         doc = {**doc, "instance": instance}
-    return JSONResponse(doc, status_code=int(doc["status"]), headers=headers, media_type=PROBLEM_MEDIA_TYPE)
+    return JSONResponse(
+        doc, status_code=int(doc["status"]), headers=headers, media_type=PROBLEM_MEDIA_TYPE
+    )
 
 
 def _flat_routes(routes: Any) -> Any:

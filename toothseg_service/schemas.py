@@ -47,10 +47,19 @@ _JOB_EXAMPLE: dict[str, Any] = {
         "teeth": [],
         "model": {"name": "unet-v1", "sha256": "ab12..."},
         "version": "0.1.0",
-        "files": {"json": {"bytes": 61234, "sha256": "5e88..."}, "glb": {"bytes": 402112, "sha256": "c3ab..."}},
+        "files": {
+            "json": {"bytes": 61234, "sha256": "5e88..."},
+            "glb": {"bytes": 402112, "sha256": "c3ab..."},
+        },
     },
     "repairs": [{"action": "fill_holes", "count": 2, "detail": ""}],
-    "timings_ms": {"load": 20.1, "repair": 55.3, "parameterize": 210.4, "inference": 180.2, "total": 900.0},
+    "timings_ms": {
+        "load": 20.1,
+        "repair": 55.3,
+        "parameterize": 210.4,
+        "inference": 180.2,
+        "total": 900.0,
+    },
     "error": None,
     "callback": None,
     "links": {
@@ -124,10 +133,16 @@ class ResultDocument(BaseModel):
     )
     id_patient: str = Field(description="The uploaded file's name without its extension.")
     jaw: Literal["upper", "lower"]
-    labels: list[int] = Field(description="FDI number per vertex of the upload (0 = gum), in the upload's order.")
-    instances: list[int] = Field(description="Per vertex: 0 for gum, 1..k for the teeth ordered by FDI number.")
+    labels: list[int] = Field(
+        description="FDI number per vertex of the upload (0 = gum), in the upload's order."
+    )
+    instances: list[int] = Field(
+        description="Per vertex: 0 for gum, 1..k for the teeth ordered by FDI number."
+    )
     face_labels: list[int] = Field(description="FDI number per face of the upload.")
-    teeth: list[dict[str, Any]] = Field(description="Per-tooth summary (FDI, vertices, area, centroid, bbox).")
+    teeth: list[dict[str, Any]] = Field(
+        description="Per-tooth summary (FDI, vertices, area, centroid, bbox)."
+    )
     repairs: list[dict[str, Any]]
     timings_ms: dict[str, float]
     model: dict[str, str]
@@ -135,15 +150,19 @@ class ResultDocument(BaseModel):
     parameterization: dict[str, Any] = Field(default_factory=dict)
     scale: dict[str, Any] = Field(default_factory=dict, description="Physical scales used (mm).")
     numbering_confidence: float | None = Field(
-        default=None, ge=0.0, le=1.0,
+        default=None,
+        ge=0.0,
+        le=1.0,
         description="Probability (0-1) that the whole FDI numbering is right; each tooth of `teeth` carries "
         "`fdi_confidence` (0-1) and `fdi_runner_up` (the next most probable FDI number, 0 = none).",
     )
     numbering: dict[str, Any] = Field(
-        default_factory=dict, description="How the numbers were assigned: method, missing_teeth, dentition."
+        default_factory=dict,
+        description="How the numbers were assigned: method, missing_teeth, dentition.",
     )
     warnings: list[str] = Field(
-        default_factory=list, description="Client hints the scan contradicts (they were honoured nevertheless)."
+        default_factory=list,
+        description="Client hints the scan contradicts (they were honoured nevertheless).",
     )
     vertex_order: str | None = None
     n_vertices: int
@@ -157,9 +176,17 @@ class SavedLabels(BaseModel):
         extra="allow",
         json_schema_extra={
             "examples": [
-                {"id_patient": "", "jaw": "lower", "labels": [0, 0, 44, 44], "instances": [0, 0, 1, 1],
-                 "teeth": [{"fdi": 44, "vertex_count": 2, "source": "interactive"}], "n_vertices": 4,
-                 "keep_automatic": True, "version": "0.1.0", "mesh_id": "18f0b6ad6958a3fb0331592b"}
+                {
+                    "id_patient": "",
+                    "jaw": "lower",
+                    "labels": [0, 0, 44, 44],
+                    "instances": [0, 0, 1, 1],
+                    "teeth": [{"fdi": 44, "vertex_count": 2, "source": "interactive"}],
+                    "n_vertices": 4,
+                    "keep_automatic": True,
+                    "version": "0.1.0",
+                    "mesh_id": "18f0b6ad6958a3fb0331592b",
+                }
             ]
         },
     )
@@ -199,16 +226,21 @@ class ResultSummary(BaseModel):
     jaw: str
     n_teeth: int
     fdi: list[int] = Field(description="FDI numbers found.")
-    teeth: list[dict[str, Any]] = Field(description="Per-tooth summary (FDI, vertices, area, centroid, bbox).")
+    teeth: list[dict[str, Any]] = Field(
+        description="Per-tooth summary (FDI, vertices, area, centroid, bbox)."
+    )
     model: dict[str, str]
     version: str
     files: dict[str, ResultFile]
     numbering_confidence: float | None = Field(
-        default=None, ge=0.0, le=1.0,
+        default=None,
+        ge=0.0,
+        le=1.0,
         description="Probability that the whole FDI numbering is right (null: width-DP numbering).",
     )
     warnings: list[str] = Field(
-        default_factory=list, description="Client hints the scan contradicts (they were honoured nevertheless)."
+        default_factory=list,
+        description="Client hints the scan contradicts (they were honoured nevertheless).",
     )
 
 
@@ -216,14 +248,22 @@ class MeshResultSummary(BaseModel):
     """What a mesh job (``kind: mesh``) pre-computed for the interactive partition."""
 
     model_config = ConfigDict(protected_namespaces=())
-    n_vertices: int = Field(description="Vertices of the uploaded scan (the ids partitions and labels use).")
+    n_vertices: int = Field(
+        description="Vertices of the uploaded scan (the ids partitions and labels use)."
+    )
     n_faces: int
     jaw: str = Field(description="upper, lower, or unknown when no automatic segmentation ran.")
-    auto_teeth: list[int] = Field(description="FDI numbers the automatic segmentation found (the FDI suggestions).")
-    auto_error: str | None = Field(description="Why there are no automatic labels, if there are none.")
+    auto_teeth: list[int] = Field(
+        description="FDI numbers the automatic segmentation found (the FDI suggestions)."
+    )
+    auto_error: str | None = Field(
+        description="Why there are no automatic labels, if there are none."
+    )
     model: dict[str, str] | None
     version: str
-    context: ResultFile = Field(description="The partition context file shared by every API process.")
+    context: ResultFile = Field(
+        description="The partition context file shared by every API process."
+    )
 
 
 class CallbackStatus(BaseModel):
@@ -240,15 +280,21 @@ class Job(BaseModel):
 
     model_config = ConfigDict(json_schema_extra={"examples": [_JOB_EXAMPLE]})
     id: str
-    kind: JobKind = Field(default="segment", description="segment (POST /v1/jobs) or mesh (POST /v1/meshes).")
+    kind: JobKind = Field(
+        default="segment", description="segment (POST /v1/jobs) or mesh (POST /v1/meshes)."
+    )
     state: JobState
     stage: str | None = Field(description="Current pipeline stage while running.")
     progress: float = Field(ge=0.0, le=1.0)
     cancel_requested: bool
     jaw: Literal["auto", "upper", "lower"]
     formats: list[Literal["json", "glb"]]
-    missing_teeth: list[int] = Field(default_factory=list, description="The missing_teeth hint given (FDI numbers).")
-    dentition: Literal["permanent", "mixed"] | None = Field(default=None, description="The dentition hint given.")
+    missing_teeth: list[int] = Field(
+        default_factory=list, description="The missing_teeth hint given (FDI numbers)."
+    )
+    dentition: Literal["permanent", "mixed"] | None = Field(
+        default=None, description="The dentition hint given."
+    )
     created_at: str | None
     updated_at: str | None
     started_at: str | None
@@ -317,7 +363,12 @@ _MESH_EXAMPLE: dict[str, Any] = {
         "version": "0.1.0",
         "context": {"bytes": 265000, "sha256": "77af..."},
     },
-    "timings_ms": {"load": 20.1, "segment_inference": 180.2, "prepare_partition": 40.3, "write": 2.1},
+    "timings_ms": {
+        "load": 20.1,
+        "segment_inference": 180.2,
+        "prepare_partition": 40.3,
+        "write": 2.1,
+    },
     "links": {
         "self": "/v1/meshes/18f0b6ad6958a3fb0331592b",
         "job": "/v1/jobs/18f0b6ad6958a3fb0331592b",
@@ -340,13 +391,21 @@ class PartitionRequest(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
         json_schema_extra={
-            "examples": [{"points": [[-10.63, 17.5, 4.91], [-15.3, 14.84, 4.81]], "refine_lingual": False},
-                         {"points": [[-10.63, 17.5, 4.91], [-15.3, 14.84, 4.81]], "inside": [-12.9, 16.1, 5.6]}]
+            "examples": [
+                {"points": [[-10.63, 17.5, 4.91], [-15.3, 14.84, 4.81]], "refine_lingual": False},
+                {
+                    "points": [[-10.63, 17.5, 4.91], [-15.3, 14.84, 4.81]],
+                    "inside": [-12.9, 16.1, 5.6],
+                },
+            ]
         },
     )
-    points: list[Point] = Field(min_length=2, max_length=2, description="Exactly two [x, y, z] clicks.")
+    points: list[Point] = Field(
+        min_length=2, max_length=2, description="Exactly two [x, y, z] clicks."
+    )
     refine_lingual: StrictBool = Field(
-        default=False, description="Replace a flat, indistinct lingual part of the boundary by a planar spline."
+        default=False,
+        description="Replace a flat, indistinct lingual part of the boundary by a planar spline.",
     )
     inside: Point | None = Field(
         default=None,
@@ -383,20 +442,25 @@ class PartitionDoc(BaseModel):
             ]
         }
     )
-    boundary: list[list[float]] = Field(description="Closed boundary polyline (first point not repeated), mm.")
+    boundary: list[list[float]] = Field(
+        description="Closed boundary polyline (first point not repeated), mm."
+    )
     vertices: list[int] = Field(description="Vertex ids of the tooth in the uploaded scan.")
     fdi: int = Field(description="Suggested FDI number from the automatic labels (0 when unknown).")
     elapsed_ms: float
     level: float = Field(description="Iso-level of the harmonic field the boundary follows.")
     refined_lingual: bool
     confidence: float = Field(
-        default=1.0, ge=0.0, le=1.0,
+        default=1.0,
+        ge=0.0,
+        le=1.0,
         description="Above 0.5 the tooth passed every check (extent along the clicks, clicks on its rim, area "
         "and depth for the click distance, ridges crossed, agreement with the automatic tooth); at or below 0.5 "
         "it is the best candidate found and a third click (inside or outside) should steer it.",
     )
     checks_failed: list[str] = Field(
-        default_factory=list, description="Names of the checks the returned tooth failed (empty when it passed)."
+        default_factory=list,
+        description="Names of the checks the returned tooth failed (empty when it passed).",
     )
 
 
@@ -406,7 +470,9 @@ VertexId = Annotated[int, Strict(), Field(ge=0, le=2**31 - 1)]
 class ToothLabel(BaseModel):
     model_config = ConfigDict(extra="forbid")
     fdi: Annotated[int, Strict()] = Field(
-        ge=11, le=48, description="FDI tooth number: 11-18, 21-28 (upper jaw), 31-38, 41-48 (lower jaw)."
+        ge=11,
+        le=48,
+        description="FDI tooth number: 11-18, 21-28 (upper jaw), 31-38, 41-48 (lower jaw).",
     )
     vertices: list[VertexId] = Field(description="Vertex ids of the tooth in the uploaded scan.")
 
@@ -424,7 +490,9 @@ class LabelsRequest(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
         json_schema_extra={
-            "examples": [{"teeth": [{"fdi": 44, "vertices": [1021, 1022, 1088]}], "keep_automatic": True}]
+            "examples": [
+                {"teeth": [{"fdi": 44, "vertices": [1021, 1022, 1088]}], "keep_automatic": True}
+            ]
         },
     )
     teeth: list[ToothLabel] = Field(max_length=64)

@@ -31,12 +31,22 @@ from toothseg_jobs.settings import ServiceSettings
 MAX_HEADER_BYTES = 32 * 1024
 
 
-def _raw_problem(status: int, detail: str, code: str, extra_headers: list[tuple[str, str]] | None = None) -> bytes:
+def _raw_problem(
+    status: int, detail: str, code: str, extra_headers: list[tuple[str, str]] | None = None
+) -> bytes:
     body = json.dumps(problem(status, detail, code=code)).encode()
-    phrase = {400: "Bad Request", 408: "Request Timeout", 431: "Request Header Fields Too Large",
-              503: "Service Unavailable"}[status]
-    lines = [f"HTTP/1.1 {status} {phrase}", f"content-type: {PROBLEM_MEDIA_TYPE}",
-             f"content-length: {len(body)}", "connection: close"]
+    phrase = {
+        400: "Bad Request",
+        408: "Request Timeout",
+        431: "Request Header Fields Too Large",
+        503: "Service Unavailable",
+    }[status]
+    lines = [
+        f"HTTP/1.1 {status} {phrase}",
+        f"content-type: {PROBLEM_MEDIA_TYPE}",
+        f"content-length: {len(body)}",
+        "connection: close",
+    ]
     lines += [f"{k}: {v}" for k, v in extra_headers or []]
     return ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + body
 
@@ -56,18 +66,26 @@ class GuardedH11Protocol(H11Protocol):
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
         if len(self.connections) > self.max_connections:
-            self.logger.warning("connection cap (%d) reached; refusing a connection", self.max_connections)
-            transport.write(_raw_problem(
-                503, f"the server has {self.max_connections} open connections; retry later",
-                "too-many-connections", [("retry-after", str(self.settings.retry_after_s))],
-            ))
+            self.logger.warning(
+                "connection cap (%d) reached; refusing a connection", self.max_connections
+            )
+            transport.write(
+                _raw_problem(
+                    503,
+                    f"the server has {self.max_connections} open connections; retry later",
+                    "too-many-connections",
+                    [("retry-after", str(self.settings.retry_after_s))],
+                )
+            )
             transport.close()
             return
         self._arm_header_timer()
 
     def _arm_header_timer(self) -> None:
         if self._header_timer is None:
-            self._header_timer = self.loop.call_later(self.settings.header_timeout_s, self._header_timeout)
+            self._header_timer = self.loop.call_later(
+                self.settings.header_timeout_s, self._header_timeout
+            )
 
     def _disarm_header_timer(self) -> None:
         if self._header_timer is not None:
@@ -78,11 +96,16 @@ class GuardedH11Protocol(H11Protocol):
         self._header_timer = None
         if self.transport.is_closing():
             return
-        self.logger.info("request headers not complete within %gs; closing", self.settings.header_timeout_s)
-        self.transport.write(_raw_problem(
-            408, f"the request headers were not complete within {self.settings.header_timeout_s:g} s",
-            "request-timeout",
-        ))
+        self.logger.info(
+            "request headers not complete within %gs; closing", self.settings.header_timeout_s
+        )
+        self.transport.write(
+            _raw_problem(
+                408,
+                f"the request headers were not complete within {self.settings.header_timeout_s:g} s",
+                "request-timeout",
+            )
+        )
         self.transport.close()
 
     def data_received(self, data: bytes) -> None:
@@ -122,7 +145,11 @@ def connection_cap(settings: ServiceSettings, raise_fd_limit: bool = False) -> i
         import resource
 
         soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-        if raise_fd_limit and soft != resource.RLIM_INFINITY and (hard == resource.RLIM_INFINITY or soft < hard):
+        if (
+            raise_fd_limit
+            and soft != resource.RLIM_INFINITY
+            and (hard == resource.RLIM_INFINITY or soft < hard)
+        ):
             target = 65536 if hard == resource.RLIM_INFINITY else min(hard, 65536)
             if target > soft:
                 resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
@@ -134,10 +161,14 @@ def connection_cap(settings: ServiceSettings, raise_fd_limit: bool = False) -> i
     return max(1, min(int(settings.max_connections), int(soft) - FD_RESERVE))
 
 
-def protocol_class(settings: ServiceSettings, max_connections: int | None = None) -> type[GuardedH11Protocol]:
+def protocol_class(
+    settings: ServiceSettings, max_connections: int | None = None
+) -> type[GuardedH11Protocol]:
     """:class:`GuardedH11Protocol` bound to ``settings`` (and a connection cap)."""
     cap = int(max_connections if max_connections is not None else settings.max_connections)
-    return type("ToothSegH11Protocol", (GuardedH11Protocol,), {"settings": settings, "max_connections": cap})
+    return type(
+        "ToothSegH11Protocol", (GuardedH11Protocol,), {"settings": settings, "max_connections": cap}
+    )
 
 
 def uvicorn_config(app: Any, settings: ServiceSettings, log_level: str = "info") -> Any:
@@ -149,7 +180,9 @@ def uvicorn_config(app: Any, settings: ServiceSettings, log_level: str = "info")
     cap = connection_cap(settings, raise_fd_limit=True)
     if cap < settings.max_connections:
         logging.getLogger("toothseg.service").warning(
-            "connection cap lowered from %d to %d by the file-descriptor limit", settings.max_connections, cap
+            "connection cap lowered from %d to %d by the file-descriptor limit",
+            settings.max_connections,
+            cap,
         )
     return uvicorn.Config(
         app,

@@ -38,9 +38,13 @@ MAX_LINE = 16 << 20
 MAX_HEADER = 1 << 16
 MAX_GLB_JSON = 64 << 20
 
+
 def _bad(name: str, detail: str, code: str = "mesh-format") -> ProblemError:
-    title = {"mesh-format": "MeshFormatError", "invalid-mesh": "InvalidMeshError",
-             "mesh-too-large": "MeshTooLargeError"}.get(code)
+    title = {
+        "mesh-format": "MeshFormatError",
+        "invalid-mesh": "InvalidMeshError",
+        "mesh-too-large": "MeshTooLargeError",
+    }.get(code)
     return ProblemError(422, f"{name}: {detail}", code=code, title=title)
 
 
@@ -108,19 +112,30 @@ def inspect_upload(path: str | Path, ext: str, name: str, max_faces: int) -> dic
             raise _bad(name, "the file is empty")
         sniffed = _sniff(head, size)
         if sniffed is not None and sniffed != ext:
-            raise _bad(name, f"content looks like {sniffed.upper()}, not {ext.upper()} as its extension says")
+            raise _bad(
+                name,
+                f"content looks like {sniffed.upper()}, not {ext.upper()} as its extension says",
+            )
         fh.seek(0)
-        counter = {"stl": _stl, "ply": _ply, "obj": _obj, "off": _off, "glb": _glb, "vtp": _vtp}[ext]
+        counter = {"stl": _stl, "ply": _ply, "obj": _obj, "off": _off, "glb": _glb, "vtp": _vtp}[
+            ext
+        ]
         n_faces, n_vertices = counter(fh, head, size, name, max_faces)
     if n_faces == 0:
         raise _bad(name, "the mesh has no faces (a point cloud?)", code="invalid-mesh")
-    return {"format": ext, "n_faces": int(n_faces), "n_vertices": None if n_vertices is None else int(n_vertices)}
+    return {
+        "format": ext,
+        "n_faces": int(n_faces),
+        "n_vertices": None if n_vertices is None else int(n_vertices),
+    }
 
 
 # --------------------------------------------------------------------------- STL
 
 
-def _stl(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tuple[int, int | None]:
+def _stl(
+    fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int
+) -> tuple[int, int | None]:
     if size >= 84:
         (count,) = struct.unpack_from("<I", head, 80)
         if size == 84 + 50 * count:
@@ -128,8 +143,11 @@ def _stl(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tu
                 raise too_many(name, count, max_faces)
             return count, None
     if not head.lstrip().lower().startswith(b"solid"):
-        raise _bad(name, f"binary STL is truncated or padded: {size} bytes is not 84 + 50 x the declared "
-                         "triangle count, and the file is not ASCII STL")
+        raise _bad(
+            name,
+            f"binary STL is truncated or padded: {size} bytes is not 84 + 50 x the declared "
+            "triangle count, and the file is not ASCII STL",
+        )
     if b"\x00" in head:
         raise _bad(name, "ASCII STL contains binary bytes")
     budget = _Budget(name, max_faces)
@@ -142,7 +160,7 @@ def _stl(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tu
         data = (tail + chunk).lower()
         budget.add(data.count(token))
         # keep the last len(token)-1 bytes so a token split by the chunk border is counted once
-        tail = data[-(len(token) - 1):]
+        tail = data[-(len(token) - 1) :]
     return budget.n, None
 
 
@@ -183,14 +201,18 @@ def _text_lines(fh: IO[bytes], name: str, start: int = 0, encoding: str = "utf-8
         parts = text.splitlines(keepends=True)
         last = parts[-1] if parts else ""
         # an unfinished last line, or one ending in CR (maybe half a CRLF), waits for the next chunk
-        carry = parts.pop() if last and (last.endswith("\r") or last.splitlines()[0] == last) else ""
+        carry = (
+            parts.pop() if last and (last.endswith("\r") or last.splitlines()[0] == last) else ""
+        )
         if len(carry) > MAX_LINE:
             raise _bad(name, f"a line is longer than {MAX_LINE} characters; this is not a scan")
         for part in parts:
             yield part.splitlines()[0]
 
 
-def _decoded_lines(fh: IO[bytes], name: str, fmt: str, head: bytes, start: int = 0, strict_utf8: bool = False) -> Any:
+def _decoded_lines(
+    fh: IO[bytes], name: str, fmt: str, head: bytes, start: int = 0, strict_utf8: bool = False
+) -> Any:
     if b"\x00" in head:
         raise _bad(name, f"{fmt.upper()} files are text, but this content is binary")
     encoding = _encoding(fh)
@@ -209,9 +231,27 @@ def _decoded_lines(fh: IO[bytes], name: str, fmt: str, head: bytes, start: int =
 #     the file must have exactly the size that implies.
 # The counts below follow the same rules, so they are what the parser will produce.
 
-_PLY_SIZES = {"char": 1, "uchar": 1, "short": 2, "ushort": 2, "int": 4, "int8": 1, "int16": 2, "int32": 4,
-              "int64": 8, "uint": 4, "uint8": 1, "uint16": 2, "uint32": 4, "uint64": 8, "float": 4,
-              "float16": 2, "float32": 4, "float64": 8, "double": 8}
+_PLY_SIZES = {
+    "char": 1,
+    "uchar": 1,
+    "short": 2,
+    "ushort": 2,
+    "int": 4,
+    "int8": 1,
+    "int16": 2,
+    "int32": 4,
+    "int64": 8,
+    "uint": 4,
+    "uint8": 1,
+    "uint16": 2,
+    "uint32": 4,
+    "uint64": 8,
+    "float": 4,
+    "float16": 2,
+    "float32": 4,
+    "float64": 8,
+    "double": 8,
+}
 _NP_UINT = {1: "u1", 2: "u2", 4: "u4", 8: "u8"}
 
 
@@ -262,7 +302,9 @@ def _ply_header(fh: IO[bytes], name: str) -> tuple[str, dict[str, dict[str, Any]
     return encoding, elements, fh.tell()
 
 
-def _ply(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tuple[int, int | None]:
+def _ply(
+    fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int
+) -> tuple[int, int | None]:
     encoding, elements, start = _ply_header(fh, name)
     n_vertices = elements.get("vertex", {}).get("count")
     face = elements.get("face")
@@ -275,11 +317,18 @@ def _ply(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tu
         raise _bad(name, "PLY face element has no 'vertex_indices' list property")
     if "ascii" in encoding:
         return _ply_ascii_faces(fh, head, start, elements, name, max_faces), n_vertices
-    return _ply_binary_faces(fh, start, size, elements, key, "big" in encoding, name, max_faces), n_vertices
+    return _ply_binary_faces(
+        fh, start, size, elements, key, "big" in encoding, name, max_faces
+    ), n_vertices
 
 
 def _ply_ascii_faces(
-    fh: IO[bytes], head: bytes, start: int, elements: dict[str, dict[str, Any]], name: str, max_faces: int
+    fh: IO[bytes],
+    head: bytes,
+    start: int,
+    elements: dict[str, dict[str, Any]],
+    name: str,
+    max_faces: int,
 ) -> int:
     lines = _decoded_lines(fh, name, "ply", b"", start, strict_utf8=True)
     for ename, e in elements.items():
@@ -293,13 +342,21 @@ def _ply_ascii_faces(
         line = next(lines, None)
         if line is None:
             raise _bad(name, "PLY file is truncated in its face element")
-        budget.add(max(0, len(line.split()) - 3))  # k corners need k + 1 numbers: k - 2 <= numbers - 3
+        budget.add(
+            max(0, len(line.split()) - 3)
+        )  # k corners need k + 1 numbers: k - 2 <= numbers - 3
     return budget.n
 
 
 def _ply_binary_faces(
-    fh: IO[bytes], start: int, size: int, elements: dict[str, dict[str, Any]], key: str, big: bool,
-    name: str, max_faces: int,
+    fh: IO[bytes],
+    start: int,
+    size: int,
+    elements: dict[str, dict[str, Any]],
+    key: str,
+    big: bool,
+    name: str,
+    max_faces: int,
 ) -> int:
     endian = ">" if big else "<"
     offset = start
@@ -321,7 +378,10 @@ def _ply_binary_faces(
             record += csize + k * isize
         offset += e["count"] * record
         if offset > size:
-            raise _bad(name, f"PLY file is truncated: its {ename!r} element needs more bytes than the file has")
+            raise _bad(
+                name,
+                f"PLY file is truncated: its {ename!r} element needs more bytes than the file has",
+            )
     if offset != size:
         raise _bad(name, f"PLY file has {size} bytes, its header and first records imply {offset}")
     total = elements["face"]["count"] * max(0, corners - 2)
@@ -333,7 +393,9 @@ def _ply_binary_faces(
 # --------------------------------------------------------------------------- OBJ, OFF
 
 
-def _obj(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tuple[int, int | None]:
+def _obj(
+    fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int
+) -> tuple[int, int | None]:
     budget = _Budget(name, max_faces)
     n_vertices = 0
     for line in _decoded_lines(fh, name, "obj", head):
@@ -349,7 +411,9 @@ def _obj(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tu
 _SLASHES = re.compile(r"/\S*")
 
 
-def _off(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tuple[int, int | None]:
+def _off(
+    fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int
+) -> tuple[int, int | None]:
     def tokens() -> Any:
         for line in _decoded_lines(fh, name, "off", head):
             body = line.split("#", 1)[0].strip()
@@ -388,12 +452,16 @@ def _off(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tu
 # --------------------------------------------------------------------------- GLB
 
 
-def _glb(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tuple[int, int | None]:
+def _glb(
+    fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int
+) -> tuple[int, int | None]:
     if len(head) < 20 or head[:4] != b"glTF":
         raise _bad(name, "not a GLB file: GLB files start with the magic bytes 'glTF'")
     _magic, _version, length = struct.unpack_from("<4sII", head, 0)
     if length > size:
-        raise _bad(name, f"GLB file is truncated: its header declares {length} bytes, the file has {size}")
+        raise _bad(
+            name, f"GLB file is truncated: its header declares {length} bytes, the file has {size}"
+        )
     chunk_len, chunk_type = struct.unpack_from("<II", head, 12)
     if chunk_type != 0x4E4F534A or 20 + chunk_len > size or chunk_len > MAX_GLB_JSON:
         raise _bad(name, "GLB file has no valid JSON chunk")
@@ -407,7 +475,11 @@ def _glb(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tu
             for prim in mesh.get("primitives", []):
                 if prim.get("mode", 4) != 4:
                     continue
-                pos = accessors[prim["attributes"]["POSITION"]] if "POSITION" in prim.get("attributes", {}) else None
+                pos = (
+                    accessors[prim["attributes"]["POSITION"]]
+                    if "POSITION" in prim.get("attributes", {})
+                    else None
+                )
                 if pos is not None:
                     n_vert += int(pos["count"])
                 acc = accessors[prim["indices"]] if "indices" in prim else pos
@@ -435,14 +507,16 @@ _PIECE = re.compile(rb"<Piece\b([^>]*)>")
 _ATTR = re.compile(rb"\b(NumberOfPoints|NumberOfPolys|NumberOfStrips)\s*=\s*[\"'](\d+)[\"']")
 
 
-def _vtp(fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int) -> tuple[int, int | None]:
+def _vtp(
+    fh: IO[bytes], head: bytes, size: int, name: str, max_faces: int
+) -> tuple[int, int | None]:
     """Counts from the ``<Piece NumberOfPoints=... NumberOfPolys=...>`` tags of the XML header.
 
     Polygons of more than three corners make more triangles than ``NumberOfPolys``;
     the worker's full parse applies ``max_faces`` to what it really reads.
     """
     if not re.search(rb"<VTKFile\b[^>]*\btype\s*=\s*[\"']PolyData[\"']", head):
-        raise _bad(name, "not a VTK XML PolyData file: no <VTKFile type=\"PolyData\"> in its header")
+        raise _bad(name, 'not a VTK XML PolyData file: no <VTKFile type="PolyData"> in its header')
     pieces = _PIECE.findall(head)
     if not pieces:
         raise _bad(name, "VTP header has no <Piece> element in its first 64 KiB")

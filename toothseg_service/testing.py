@@ -86,8 +86,15 @@ def write_scan(path: Path, n_faces: int = 12000, seed: int = 0, jaw: str = "lowe
 
 def base_env(extra: dict[str, Any]) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("TOOTHSEG_")}
-    env.update({"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                "PYTHONUNBUFFERED": "1", "TOOTHSEG_ONNX_THREADS": "1"})
+    env.update(
+        {
+            "OMP_NUM_THREADS": "1",
+            "OPENBLAS_NUM_THREADS": "1",
+            "MKL_NUM_THREADS": "1",
+            "PYTHONUNBUFFERED": "1",
+            "TOOTHSEG_ONNX_THREADS": "1",
+        }
+    )
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     env.update({k: str(v) for k, v in extra.items()})
     return env
@@ -132,8 +139,12 @@ class ServerProcess(_Proc):
     def start(self, wait_ready: bool = True, timeout_s: float = 90.0) -> ServerProcess:
         fh = open(self.log_path, "ab")  # noqa: SIM115 - handed to the child
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "toothseg.serve"], env=self.env, stdout=fh, stderr=subprocess.STDOUT,
-            cwd=ROOT, start_new_session=True,
+            [sys.executable, "-m", "toothseg.serve"],
+            env=self.env,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
+            start_new_session=True,
         )
         fh.close()
         self.wait(path="/readyz" if wait_ready else "/livez", timeout_s=timeout_s)
@@ -174,29 +185,64 @@ class CeleryWorkerProcess(_Proc):
     def start(self) -> CeleryWorkerProcess:
         fh = open(self.log_path, "ab")  # noqa: SIM115
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "celery", "-A", "toothseg_worker", "worker", "--loglevel=INFO",
-             f"--pool={self.pool}", "--concurrency=1", "-n", f"{self.name}@%h", "--without-gossip",
-             "--without-mingle", "-Q", "toothseg"],
-            env=self.env, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT, start_new_session=True,
+            [
+                sys.executable,
+                "-m",
+                "celery",
+                "-A",
+                "toothseg_worker",
+                "worker",
+                "--loglevel=INFO",
+                f"--pool={self.pool}",
+                "--concurrency=1",
+                "-n",
+                f"{self.name}@%h",
+                "--without-gossip",
+                "--without-mingle",
+                "-Q",
+                "toothseg",
+            ],
+            env=self.env,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
+            start_new_session=True,
         )
         fh.close()
         return self
 
 
 def upload(
-    client: httpx.Client, path: Path, *, jaw: str | None = None, formats: str | None = None,
-    callback_url: str | None = None, headers: dict[str, str] | None = None, filename: str | None = None,
+    client: httpx.Client,
+    path: Path,
+    *,
+    jaw: str | None = None,
+    formats: str | None = None,
+    callback_url: str | None = None,
+    headers: dict[str, str] | None = None,
+    filename: str | None = None,
 ) -> httpx.Response:
-    data = {k: v for k, v in {"jaw": jaw, "formats": formats, "callback_url": callback_url}.items() if v is not None}
+    data = {
+        k: v
+        for k, v in {"jaw": jaw, "formats": formats, "callback_url": callback_url}.items()
+        if v is not None
+    }
     with open(path, "rb") as fh:
         return client.post(
-            "/v1/jobs", files={"file": (filename or path.name, fh, "application/octet-stream")},
-            data=data, headers=headers or {},
+            "/v1/jobs",
+            files={"file": (filename or path.name, fh, "application/octet-stream")},
+            data=data,
+            headers=headers or {},
         )
 
 
-def poll(client: httpx.Client, job_id: str, until: tuple[str, ...] = ("succeeded", "failed", "canceled"),
-         timeout_s: float = 60.0, interval_s: float = 0.1) -> dict[str, Any]:
+def poll(
+    client: httpx.Client,
+    job_id: str,
+    until: tuple[str, ...] = ("succeeded", "failed", "canceled"),
+    timeout_s: float = 60.0,
+    interval_s: float = 0.1,
+) -> dict[str, Any]:
     deadline = time.monotonic() + timeout_s
     job: dict[str, Any] = {}
     while time.monotonic() < deadline:
@@ -237,7 +283,13 @@ class CallbackSink:
             def do_POST(self) -> None:  # noqa: N802 - http.server API
                 n = int(self.headers.get("content-length", "0"))
                 body = self.rfile.read(n)
-                sink.requests.append({"path": self.path, "headers": {k.lower(): v for k, v in self.headers.items()}, "body": body})
+                sink.requests.append(
+                    {
+                        "path": self.path,
+                        "headers": {k.lower(): v for k, v in self.headers.items()},
+                        "body": body,
+                    }
+                )
                 status = sink.script.pop(0) if sink.script else 200
                 self.send_response(status)
                 self.send_header("content-length", "0")
@@ -282,15 +334,28 @@ def fuzz_seeds() -> dict[str, bytes]:
         "glb-tri": text(mesh.export(file_type="glb")),
     }
     grid = np.array([[x, y, 0.0] for y in range(4) for x in range(4)])
-    quads = [[y * 4 + x, y * 4 + x + 1, (y + 1) * 4 + x + 1, (y + 1) * 4 + x] for y in range(3) for x in range(3)]
-    seeds["obj-quad"] = ("".join(f"v {a:g} {b:g} {c:g}\n" for a, b, c in grid)
-                         + "".join("f " + " ".join(str(i + 1) for i in q) + "\n" for q in quads)).encode()
-    seeds["off-quad"] = (f"OFF\n{len(grid)} {len(quads)} 0\n" + "".join(f"{a:g} {b:g} {c:g}\n" for a, b, c in grid)
-                         + "".join("4 " + " ".join(map(str, q)) + "\n" for q in quads)).encode()
-    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(grid)}\nproperty float x\nproperty float y\n"
-            f"property float z\nelement face {len(quads)}\nproperty list uchar int vertex_indices\nend_header\n")
-    seeds["ply-quad"] = head.encode() + grid.astype("<f4").tobytes() + b"".join(
-        bytes([4]) + np.asarray(q, "<i4").tobytes() for q in quads
+    quads = [
+        [y * 4 + x, y * 4 + x + 1, (y + 1) * 4 + x + 1, (y + 1) * 4 + x]
+        for y in range(3)
+        for x in range(3)
+    ]
+    seeds["obj-quad"] = (
+        "".join(f"v {a:g} {b:g} {c:g}\n" for a, b, c in grid)
+        + "".join("f " + " ".join(str(i + 1) for i in q) + "\n" for q in quads)
+    ).encode()
+    seeds["off-quad"] = (
+        f"OFF\n{len(grid)} {len(quads)} 0\n"
+        + "".join(f"{a:g} {b:g} {c:g}\n" for a, b, c in grid)
+        + "".join("4 " + " ".join(map(str, q)) + "\n" for q in quads)
+    ).encode()
+    head = (
+        f"ply\nformat binary_little_endian 1.0\nelement vertex {len(grid)}\nproperty float x\nproperty float y\n"
+        f"property float z\nelement face {len(quads)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    seeds["ply-quad"] = (
+        head.encode()
+        + grid.astype("<f4").tobytes()
+        + b"".join(bytes([4]) + np.asarray(q, "<i4").tobytes() for q in quads)
     )
     return seeds
 

@@ -50,7 +50,9 @@ def _too_large(limit: int) -> ProblemError:
     )
 
 
-async def parse_upload(request: Request, storage: Storage, limit: int, file_field: str = "file") -> Upload:
+async def parse_upload(
+    request: Request, storage: Storage, limit: int, file_field: str = "file"
+) -> Upload:
     """Parse a ``multipart/form-data`` body with at most ``limit`` bytes.
 
     Raises
@@ -67,7 +69,9 @@ async def parse_upload(request: Request, storage: Storage, limit: int, file_fiel
         )
     boundary = params.get(b"boundary")
     if not boundary:
-        raise ProblemError(400, "multipart/form-data without a boundary parameter", code="bad-multipart")
+        raise ProblemError(
+            400, "multipart/form-data without a boundary parameter", code="bad-multipart"
+        )
     cl = request.headers.get("content-length")
     if cl is not None:
         try:
@@ -93,7 +97,9 @@ async def parse_upload(request: Request, storage: Storage, limit: int, file_fiel
         value.clear()
         parts[0] += 1
         if parts[0] > MAX_PARTS:
-            errors.append(ProblemError(400, f"more than {MAX_PARTS} multipart parts", code="bad-multipart"))
+            errors.append(
+                ProblemError(400, f"more than {MAX_PARTS} multipart parts", code="bad-multipart")
+            )
 
     def on_header_field(data: bytes, start: int, end: int) -> None:
         header_field.extend(data[start:end])
@@ -115,13 +121,19 @@ async def parse_upload(request: Request, storage: Storage, limit: int, file_fiel
         if fname is not None:
             if name != file_field:
                 errors.append(
-                    ProblemError(422, f"unexpected file part {name!r}; send the scan as 'file'", code="validation-error")
+                    ProblemError(
+                        422,
+                        f"unexpected file part {name!r}; send the scan as 'file'",
+                        code="validation-error",
+                    )
                 )
                 cur["is_file"] = False
                 cur["skip"] = True
                 return
             if up.path is not None:
-                errors.append(ProblemError(422, "more than one 'file' part", code="validation-error"))
+                errors.append(
+                    ProblemError(422, "more than one 'file' part", code="validation-error")
+                )
                 cur["skip"] = True
                 return
             up.filename = os.path.basename(fname.decode("utf-8", "replace").replace("\\", "/"))
@@ -142,7 +154,11 @@ async def parse_upload(request: Request, storage: Storage, limit: int, file_fiel
         else:
             value.extend(chunk)
             if len(value) > MAX_FIELD_BYTES:
-                errors.append(ProblemError(422, f"form field {cur.get('name')!r} is too long", code="validation-error"))
+                errors.append(
+                    ProblemError(
+                        422, f"form field {cur.get('name')!r} is too long", code="validation-error"
+                    )
+                )
                 cur["skip"] = True
 
     def on_part_end() -> None:
@@ -150,7 +166,9 @@ async def parse_upload(request: Request, storage: Storage, limit: int, file_fiel
             os.close(fd[0])
             fd[0] = None
         elif not cur.get("skip"):
-            up.fields.setdefault(str(cur.get("name", "")), []).append(value.decode("utf-8", "replace"))
+            up.fields.setdefault(str(cur.get("name", "")), []).append(
+                value.decode("utf-8", "replace")
+            )
 
     parser = MultipartParser(
         boundary,
@@ -183,7 +201,9 @@ async def parse_upload(request: Request, storage: Storage, limit: int, file_fiel
     except ClientDisconnect:
         _close(fd)
         up.discard()
-        raise ProblemError(400, "the client disconnected during the upload", code="client-disconnect") from None
+        raise ProblemError(
+            400, "the client disconnected during the upload", code="client-disconnect"
+        ) from None
     except Exception as exc:  # python-multipart raises its own errors on malformed bodies
         _close(fd)
         up.discard()

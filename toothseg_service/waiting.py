@@ -127,7 +127,12 @@ class JobWaiters:
                 ev.clear()  # registered before the read: a transition after it sets ev
                 job = await read()
                 remaining = deadline - time.monotonic()
-                if job is None or job["state"] in TERMINAL_STATES or remaining <= 0 or self.released:
+                if (
+                    job is None
+                    or job["state"] in TERMINAL_STATES
+                    or remaining <= 0
+                    or self.released
+                ):
                     return job
                 try:
                     await asyncio.wait_for(ev.wait(), timeout=min(remaining, self.recheck_s))

@@ -32,7 +32,9 @@ log = logging.getLogger("toothseg.worker.pool")
 _CTX = mp.get_context("spawn")
 
 
-def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any, events: Any = None) -> None:
+def _child_main(
+    settings_json: str, worker_id: str, doorbell: Any, stop: Any, events: Any = None
+) -> None:
     """Entry point of one embedded worker process."""
     # the parent decides when we stop (stop event, then SIGKILL for stragglers), so a
     # SIGTERM/Ctrl-C sent to the whole process group lets the current job finish
@@ -47,7 +49,12 @@ def _child_main(settings_json: str, worker_id: str, doorbell: Any, stop: Any, ev
     if events is not None:  # tell the API process at once when a job ends (Prefer: wait)
         store.add_terminal_listener(events.put)
     storage = Storage(settings.data_dir)
-    state: dict[str, Any] = {"jobs_done": 0, "current_job": None, "pid": os.getpid(), "kind": "embedded"}
+    state: dict[str, Any] = {
+        "jobs_done": 0,
+        "current_job": None,
+        "pid": os.getpid(),
+        "kind": "embedded",
+    }
     model, model_error = load_model_or_error(settings)
     state["model_loaded"] = model is not None
     state["model_error"] = model_error
@@ -111,16 +118,25 @@ class EmbeddedPool:
         self.store.forget_all_workers()
         for job in self.store.dead_owner_jobs():
             done = recover_dead_job(
-                self.store, job, "the server restarted while the job was running", self.settings.max_attempts
+                self.store,
+                job,
+                "the server restarted while the job was running",
+                self.settings.max_attempts,
             )
             if done is not None:
                 self.recovered.append({"id": job["id"], "state": done["state"]})
-                log.warning("recovered job %s left running by a previous process -> %s", job["id"], done["state"])
+                log.warning(
+                    "recovered job %s left running by a previous process -> %s",
+                    job["id"],
+                    done["state"],
+                )
         self._relay = threading.Thread(target=self._relay_events, name="pool-events", daemon=True)
         self._relay.start()
         for _ in range(self.settings.workers):
             self._spawn()
-        self._supervisor = threading.Thread(target=self._supervise, name="pool-supervisor", daemon=True)
+        self._supervisor = threading.Thread(
+            target=self._supervise, name="pool-supervisor", daemon=True
+        )
         self._supervisor.start()
 
     def stop(self, grace_s: float = 5.0) -> None:
@@ -132,7 +148,11 @@ class EmbeddedPool:
             proc.join(max(0.0, deadline - time.monotonic()))
         for wid, proc in self.children.items():
             if proc.is_alive():
-                log.warning("worker %s did not stop in %.0fs; terminating (its job is resumed at next start)", wid, grace_s)
+                log.warning(
+                    "worker %s did not stop in %.0fs; terminating (its job is resumed at next start)",
+                    wid,
+                    grace_s,
+                )
                 proc.kill()
                 proc.join(2.0)
         if self._supervisor is not None:
@@ -153,7 +173,13 @@ class EmbeddedPool:
         wid = f"embedded-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         proc = _CTX.Process(
             target=_child_main,
-            args=(self.settings.model_dump_json(), wid, self.doorbell, self.stop_event, self.events),
+            args=(
+                self.settings.model_dump_json(),
+                wid,
+                self.doorbell,
+                self.stop_event,
+                self.events,
+            ),
             name=wid,
             daemon=True,
         )
@@ -189,8 +215,10 @@ class EmbeddedPool:
                     "stage": None,
                     "expires_at": now + float(job.get("ttl_s") or self.settings.result_ttl_s),
                     "error": problem(
-                        500, f"the job ran past the worker's time limit of {limit:g} s",
-                        code="time-limit", title="Time limit exceeded",
+                        500,
+                        f"the job ran past the worker's time limit of {limit:g} s",
+                        code="time-limit",
+                        title="Time limit exceeded",
                     ),
                 },
                 expect_states=("running",),

@@ -196,8 +196,11 @@ def _run_segment(
     return {
         "state": "succeeded",
         # the exact counts of the parsed scan (the upload only counted them from the header)
-        "input": {**(job.get("input") or {}), "n_vertices": int(len(seg.labels)),
-                  "n_faces": int(len(seg.face_labels))},
+        "input": {
+            **(job.get("input") or {}),
+            "n_vertices": int(len(seg.labels)),
+            "n_faces": int(len(seg.face_labels)),
+        },
         "result": {
             "jaw": seg.jaw,
             "n_teeth": len(labels),
@@ -207,7 +210,9 @@ def _run_segment(
             "version": seg.version,
             "files": files,
             "numbering_confidence": (
-                round(float(seg.numbering_confidence), 4) if seg.numbering_confidence == seg.numbering_confidence else None
+                round(float(seg.numbering_confidence), 4)
+                if seg.numbering_confidence == seg.numbering_confidence
+                else None
             ),
             "warnings": list(seg.warnings),
         },
@@ -267,7 +272,9 @@ def _run_mesh(
             progress(stage, _MESH_SEGMENT_SHARE * fraction)
 
         try:
-            seg = segment(mesh, jaw=requested_jaw, model=model, settings=settings, progress=seg_progress)
+            seg = segment(
+                mesh, jaw=requested_jaw, model=model, settings=settings, progress=seg_progress
+            )
         except ToothSegError as exc:
             auto_error = f"no automatic labels: {type(exc).__name__}: {exc}"
             log.warning("mesh job %s: automatic segmentation failed: %s", jid, exc)
@@ -289,7 +296,11 @@ def _run_mesh(
         teeth = [int(c) for c in np.unique(auto_labels) if c > 0]
     return {
         "state": "succeeded",
-        "input": {**(job.get("input") or {}), "n_vertices": int(mesh.n_vertices), "n_faces": int(mesh.n_faces)},
+        "input": {
+            **(job.get("input") or {}),
+            "n_vertices": int(mesh.n_vertices),
+            "n_faces": int(mesh.n_faces),
+        },
         "result": {
             "n_vertices": int(ctx.n_input_vertices),
             "n_faces": int(mesh.n_faces),
@@ -323,7 +334,19 @@ def _problem_of(exc: Exception, job: Job | None = None) -> dict[str, Any]:
         return problem_of_error(exc, _user_facing(str(exc), job) if job is not None else str(exc))
     name = type(exc).__name__
     if name in ("SoftTimeLimitExceeded", "TimeLimitExceeded"):
-        return problem(500, "the job ran past the worker's time limit", code="time-limit", title="Time limit exceeded")
+        return problem(
+            500,
+            "the job ran past the worker's time limit",
+            code="time-limit",
+            title="Time limit exceeded",
+        )
     if isinstance(exc, MemoryError):
-        return problem(500, "the worker ran out of memory on this scan", code="out-of-memory", title="Out of memory")
-    return problem(500, "internal error while segmenting; the incident was logged", code="internal-error")
+        return problem(
+            500,
+            "the worker ran out of memory on this scan",
+            code="out-of-memory",
+            title="Out of memory",
+        )
+    return problem(
+        500, "internal error while segmenting; the incident was logged", code="internal-error"
+    )

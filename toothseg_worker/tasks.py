@@ -83,7 +83,9 @@ def _start_heartbeat(proc: dict[str, Any]) -> None:
                 store.heartbeat(proc["owner"], dict(proc["info"]), settings.worker_dead_after_s)
                 if n % 2 == 0:
                     reap(store)
-                pump_callbacks(store, settings, lambda jid: deliver_callback.apply_async(args=[jid]))
+                pump_callbacks(
+                    store, settings, lambda jid: deliver_callback.apply_async(args=[jid])
+                )
             except Exception:
                 log.exception("heartbeat/reaper failed")
             n += 1
@@ -94,7 +96,9 @@ def _start_heartbeat(proc: dict[str, Any]) -> None:
 
 def reap(store: JobStore) -> list[str]:
     """Requeue (and re-send) or fail the jobs of dead workers; returns the job ids touched."""
-    return reap_dead_jobs(store, get_settings().max_attempts, lambda jid: segment_job.apply_async(args=[jid]))
+    return reap_dead_jobs(
+        store, get_settings().max_attempts, lambda jid: segment_job.apply_async(args=[jid])
+    )
 
 
 @signals.worker_ready.connect
@@ -115,7 +119,9 @@ def _on_shutdown(**_: Any) -> None:
         _proc["store"].forget_worker(_proc["owner"])
 
 
-def _claim(store: JobStore, job_id: str, owner: str, max_attempts: int) -> tuple[str, dict[str, Any] | None]:
+def _claim(
+    store: JobStore, job_id: str, owner: str, max_attempts: int
+) -> tuple[str, dict[str, Any] | None]:
     """('run', job) | ('skip', None) | ('later', None)."""
     job = store.get(job_id)
     if job is None or job["state"] in ("succeeded", "failed", "canceled"):
@@ -127,7 +133,9 @@ def _claim(store: JobStore, job_id: str, owner: str, max_attempts: int) -> tuple
     alive = {w["id"] for w in store.workers()}
     if job.get("owner") in alive:
         return "later", None
-    done = recover_dead_job(store, job, f"worker {job.get('owner')} died (message redelivered)", max_attempts)
+    done = recover_dead_job(
+        store, job, f"worker {job.get('owner')} died (message redelivered)", max_attempts
+    )
     if done is not None and done["state"] == "queued":
         claimed = store.claim(job_id, owner)
         return ("run", claimed) if claimed else ("later", None)

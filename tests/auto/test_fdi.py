@@ -54,8 +54,12 @@ def test_synthetic_full_arch_any_pose(which: str, seed: int) -> None:
         ("lower", (47, 37), False),
     ],
 )
-def test_synthetic_missing_and_third_molars(which: str, missing: tuple[int, ...], third: bool) -> None:
-    j = make_jaw(which, n_faces=12000, seed=5, crowding=0.3, rotate=True, missing=missing, third_molars=third)
+def test_synthetic_missing_and_third_molars(
+    which: str, missing: tuple[int, ...], third: bool
+) -> None:
+    j = make_jaw(
+        which, n_faces=12000, seed=5, crowding=0.3, rotate=True, missing=missing, third_molars=third
+    )
     got_jaw, fdi = _run(j)
     assert got_jaw == which
     assert fdi == _truth(j)
@@ -81,8 +85,13 @@ def test_instance_ids_need_not_be_contiguous() -> None:
 
 def test_no_teeth() -> None:
     j = make_jaw("lower", n_faces=5000, seed=0)
-    assert assign_fdi(j.mesh.vertices, j.mesh.faces, np.zeros(j.mesh.n_vertices, np.int64)) == ("lower", {})
-    assert assign_fdi(j.mesh.vertices, j.mesh.faces, np.zeros(j.mesh.n_vertices, np.int64), "upper") == ("upper", {})
+    assert assign_fdi(j.mesh.vertices, j.mesh.faces, np.zeros(j.mesh.n_vertices, np.int64)) == (
+        "lower",
+        {},
+    )
+    assert assign_fdi(
+        j.mesh.vertices, j.mesh.faces, np.zeros(j.mesh.n_vertices, np.int64), "upper"
+    ) == ("upper", {})
 
 
 def test_frame_of_synthetic_jaw() -> None:
@@ -181,7 +190,9 @@ def test_palate_cue_synthetic_lower_has_open_tongue_space() -> None:
         cov = palate_coverage(j.mesh.vertices, j.mesh.faces, j.instances)
         assert 0.0 <= cov < PALATE_THRESHOLD
     j = make_jaw("lower", n_faces=5000, seed=0)
-    assert np.isnan(palate_coverage(j.mesh.vertices, j.mesh.faces, np.zeros(j.mesh.n_vertices, np.int64)))
+    assert np.isnan(
+        palate_coverage(j.mesh.vertices, j.mesh.faces, np.zeros(j.mesh.n_vertices, np.int64))
+    )
 
 
 def test_fragment_instance_is_dropped_not_shifting() -> None:

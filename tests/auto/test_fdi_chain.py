@@ -124,7 +124,9 @@ def test_train_chain_ties_the_mirror_and_round_trips(tmp_path: Path) -> None:
     ch = clf.chain
     assert ch is not None
     a, b = np.triu_indices(N_LABEL, 1)
-    np.testing.assert_allclose(ch.table[a, b], ch.table[N_LABEL - 1 - b, N_LABEL - 1 - a], atol=1e-6)
+    np.testing.assert_allclose(
+        ch.table[a, b], ch.table[N_LABEL - 1 - b, N_LABEL - 1 - a], atol=1e-6
+    )
     np.testing.assert_allclose(ch.start, ch.end[::-1], atol=1e-6)
     path = tmp_path / "m.npz"
     clf.save(path)
@@ -134,7 +136,9 @@ def test_train_chain_ties_the_mirror_and_round_trips(tmp_path: Path) -> None:
     for x, y in zip(chain_potentials(d, upper, clf), chain_potentials(d, upper, back), strict=True):
         np.testing.assert_allclose(x, y)
     un = chain_potentials(d, upper, clf)[0]
-    np.testing.assert_allclose(np.logaddexp.reduce(un, axis=1), 0.0, atol=1e-9)  # per-tooth normalised
+    np.testing.assert_allclose(
+        np.logaddexp.reduce(un, axis=1), 0.0, atol=1e-9
+    )  # per-tooth normalised
     # a file whose pair features do not match this code is refused
     z = dict(np.load(path))
     z["pair_feature_names"] = np.array(["gap"])

@@ -130,14 +130,21 @@ def test_descriptors_are_pose_and_resolution_invariant() -> None:
     assert f.shape == (len(ids), len(FEATURE_NAMES)) and np.isfinite(f).all()
 
 
-needs_model = pytest.mark.skipif(default_classifier() is None, reason="models/toothseg_fdi.npz not built")
+needs_model = pytest.mark.skipif(
+    default_classifier() is None, reason="models/toothseg_fdi.npz not built"
+)
 
 
 @needs_model
 @pytest.mark.parametrize("which", ["lower", "upper"])
 def test_learned_numbering_of_synthetic_jaws_with_confidence(which: str) -> None:
-    j = make_jaw(which, n_faces=12000, seed=11, crowding=0.3, rotate=True, missing=(), third_molars=False)
-    truth = {int(i): int(np.bincount(j.labels[j.instances == i]).argmax()) for i in np.unique(j.instances[j.instances > 0])}
+    j = make_jaw(
+        which, n_faces=12000, seed=11, crowding=0.3, rotate=True, missing=(), third_molars=False
+    )
+    truth = {
+        int(i): int(np.bincount(j.labels[j.instances == i]).argmax())
+        for i in np.unique(j.instances[j.instances > 0])
+    }
     d = assign_fdi_details(j.mesh.vertices, j.mesh.faces, j.instances)
     assert d.method == "learned" and d.jaw == which
     assert d.fdi == truth
@@ -149,14 +156,21 @@ def test_learned_numbering_of_synthetic_jaws_with_confidence(which: str) -> None
 
 @needs_model
 def test_missing_teeth_hint_and_contradiction_warning() -> None:
-    j = make_jaw("upper", n_faces=12000, seed=12, crowding=0.3, rotate=True, missing=(), third_molars=False)
-    truth = {int(i): int(np.bincount(j.labels[j.instances == i]).argmax()) for i in np.unique(j.instances[j.instances > 0])}
+    j = make_jaw(
+        "upper", n_faces=12000, seed=12, crowding=0.3, rotate=True, missing=(), third_molars=False
+    )
+    truth = {
+        int(i): int(np.bincount(j.labels[j.instances == i]).argmax())
+        for i in np.unique(j.instances[j.instances > 0])
+    }
     free = assign_fdi_details(j.mesh.vertices, j.mesh.faces, j.instances)
     # a correct hint: 18 and 28 absent (and a lower code, which is not this jaw's: warned about)
     d = assign_fdi_details(j.mesh.vertices, j.mesh.faces, j.instances, missing_teeth=[18, 28])
     assert d.fdi == truth and d.warnings == []
     d = assign_fdi_details(j.mesh.vertices, j.mesh.faces, j.instances, missing_teeth=[18, 48])
-    assert d.fdi == truth and any("48" in w and "not teeth of this upper jaw" in w for w in d.warnings)
+    assert d.fdi == truth and any(
+        "48" in w and "not teeth of this upper jaw" in w for w in d.warnings
+    )
     # a contradicting hint: 16 is there (confidently), the client says it is missing
     assert free.confidence[[k for k, c in truth.items() if c == 16][0]] >= 0.9
     d = assign_fdi_details(j.mesh.vertices, j.mesh.faces, j.instances, missing_teeth=[16])
@@ -167,13 +181,29 @@ def test_missing_teeth_hint_and_contradiction_warning() -> None:
 @needs_model
 def test_mixed_dentition_hint() -> None:
     # six teeth a side: a mixed dentition is numbered 1..6 (what the annotators do), no warning
-    j = make_jaw("lower", n_faces=12000, seed=13, crowding=0.3, rotate=True, missing=(37, 47), third_molars=False)
-    truth = {int(i): int(np.bincount(j.labels[j.instances == i]).argmax()) for i in np.unique(j.instances[j.instances > 0])}
+    j = make_jaw(
+        "lower",
+        n_faces=12000,
+        seed=13,
+        crowding=0.3,
+        rotate=True,
+        missing=(37, 47),
+        third_molars=False,
+    )
+    truth = {
+        int(i): int(np.bincount(j.labels[j.instances == i]).argmax())
+        for i in np.unique(j.instances[j.instances > 0])
+    }
     d = assign_fdi_details(j.mesh.vertices, j.mesh.faces, j.instances, dentition="mixed")
     assert d.fdi == truth and d.warnings == []
     # seven a side cannot be a mixed dentition: numbered in order, with a warning
-    j = make_jaw("lower", n_faces=12000, seed=13, crowding=0.3, rotate=True, missing=(), third_molars=False)
-    truth = {int(i): int(np.bincount(j.labels[j.instances == i]).argmax()) for i in np.unique(j.instances[j.instances > 0])}
+    j = make_jaw(
+        "lower", n_faces=12000, seed=13, crowding=0.3, rotate=True, missing=(), third_molars=False
+    )
+    truth = {
+        int(i): int(np.bincount(j.labels[j.instances == i]).argmax())
+        for i in np.unique(j.instances[j.instances > 0])
+    }
     d = assign_fdi_details(j.mesh.vertices, j.mesh.faces, j.instances, dentition="mixed")
     assert d.fdi == truth
     assert any("dentition=mixed" in w and "37" in w and "47" in w for w in d.warnings)

@@ -75,13 +75,17 @@ def test_build_geometry_image_interpolates_and_normalises() -> None:
     expect = 255 * ((-0.5 + U / 4.0) + 1) / 2
     assert np.allclose(g.raw, expect, atol=1e-3)
     assert abs(g.image[g.valid].mean()) < 1e-5 and abs(g.image[g.valid].std() - 1) < 1e-4
-    assert g.raw.dtype == np.float32 and g.image.dtype == np.float32 and g.pix2face.dtype == np.int64
+    assert (
+        g.raw.dtype == np.float32 and g.image.dtype == np.float32 and g.pix2face.dtype == np.int64
+    )
 
 
 def test_rasterize_matches_brute_force_point_in_triangle() -> None:
     # mixed sizes: a coarse Delaunay (large faces, row spans) and a fine patch (small boxes)
     rng = np.random.default_rng(5)
-    pts = np.vstack([rng.uniform([0, 0], [4, 1], (60, 2)), rng.uniform([1, 0.2], [1.5, 0.5], (800, 2))])
+    pts = np.vstack(
+        [rng.uniform([0, 0], [4, 1], (60, 2)), rng.uniform([1, 0.2], [1.5, 0.5], (800, 2))]
+    )
     pts = np.vstack([pts, [[0, 0], [4, 0], [4, 1], [0, 1]]])
     f = Delaunay(pts).simplices.astype(np.int64)
     H, W = 48, 192

@@ -169,7 +169,11 @@ def test_unsure_instances_are_dropped_and_sure_ones_kept():
     assert inst.max() == 3
     kept = decode_probs(prob, min_fraction=0, min_mean_prob=0.8)
     assert kept.max() == 2
-    assert (kept[10:20, 100:118] == 0).all() and (kept[5:35, 5:35] > 0).all() and (kept[5:35, 45:75] > 0).all()
+    assert (
+        (kept[10:20, 100:118] == 0).all()
+        and (kept[5:35, 5:35] > 0).all()
+        and (kept[5:35, 45:75] > 0).all()
+    )
     # a tooth with an unsure fringe is kept whole: the mean, not the minimum, decides
     prob[5:35, 35:45] = 0.55
     fringe = drop_unsure(decode_probs(prob, min_fraction=0), prob, 0.8)

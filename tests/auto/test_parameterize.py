@@ -25,7 +25,9 @@ def _grid(nx: int, ny: int, w: float, h: float):
     v = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
     idx = np.arange(nx * ny).reshape(ny, nx)
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    f = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    f = np.concatenate(
+        [np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)]
+    )
     return v, f
 
 
@@ -55,7 +57,12 @@ def test_flat_disk_inside_and_positive() -> None:
     v = np.c_[xy, np.zeros(len(xy))]
     p = harmonic_rectangle(v, f)
     assert p.flipped == 0
-    assert p.uv[:, 0].min() >= 0 and p.uv[:, 0].max() <= 4 and p.uv[:, 1].min() >= 0 and p.uv[:, 1].max() <= 1
+    assert (
+        p.uv[:, 0].min() >= 0
+        and p.uv[:, 0].max() <= 4
+        and p.uv[:, 1].min() >= 0
+        and p.uv[:, 1].max() <= 1
+    )
     # the two ends are the tips of the ellipse's long axis
     assert sorted(np.round(np.abs(v[p.ends, 0]), 0).tolist()) == [30.0, 30.0]
     assert np.abs(v[p.ends, 1]).max() < 1.0
@@ -63,7 +70,10 @@ def test_flat_disk_inside_and_positive() -> None:
     # boundary on the rectangle, interior strictly inside
     b = p.boundary
     on = (
-        np.isclose(p.uv[b, 0], 0) | np.isclose(p.uv[b, 0], 4) | np.isclose(p.uv[b, 1], 0) | np.isclose(p.uv[b, 1], 1)
+        np.isclose(p.uv[b, 0], 0)
+        | np.isclose(p.uv[b, 0], 4)
+        | np.isclose(p.uv[b, 1], 0)
+        | np.isclose(p.uv[b, 1], 1)
     )
     assert on.all()
     inside = np.setdiff1d(np.arange(len(v)), b)
@@ -112,7 +122,9 @@ def test_random_bumpy_surfaces_never_flip(seed: int, amp: float, freq: float, n:
     xy = rng.uniform([0, 0], [40, 10], (n, 2))
     xy = np.vstack([xy, [[0, 0], [40, 0], [40, 10], [0, 10]]])
     f = Delaunay(xy).simplices
-    z = amp * np.sin(freq * xy[:, 0] * 3) * np.cos(freq * xy[:, 1] * 5) + amp * rng.normal(0, 0.05, len(xy))
+    z = amp * np.sin(freq * xy[:, 0] * 3) * np.cos(freq * xy[:, 1] * 5) + amp * rng.normal(
+        0, 0.05, len(xy)
+    )
     v = np.c_[xy, z]
     p = harmonic_rectangle(v, f)
     # ears (a face with all three vertices on one rectangle side) are the only

@@ -95,6 +95,10 @@ def test_oracle_on_real_scans(iosseg_dir):
         mesh = load_mesh(iosseg_dir / f"{name}.ply")
         truth = json.loads((iosseg_dir / f"{name}.json").read_text())
         seg = segment(mesh, oracle_face_labels=np.asarray(truth["face_labels"]))
-        accs.append(area_accuracy(mesh.vertices, mesh.faces, np.asarray(truth["face_labels"]), seg.face_labels))
+        accs.append(
+            area_accuracy(
+                mesh.vertices, mesh.faces, np.asarray(truth["face_labels"]), seg.face_labels
+            )
+        )
         assert seg.jaw == truth["jaw"]
     assert min(accs) > 0.95, accs

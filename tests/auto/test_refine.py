@@ -330,7 +330,10 @@ def test_merge_fragments_joins_slivers_and_caps_tooth_count() -> None:
     v = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)])
     idx = np.arange((nx + 1) * 2).reshape(nx + 1, 2)
     f = np.concatenate(
-        [np.column_stack([idx[:-1, 0], idx[1:, 0], idx[1:, 1]]), np.column_stack([idx[:-1, 0], idx[1:, 1], idx[:-1, 1]])]
+        [
+            np.column_stack([idx[:-1, 0], idx[1:, 0], idx[1:, 1]]),
+            np.column_stack([idx[:-1, 0], idx[1:, 1], idx[:-1, 1]]),
+        ]
     )
     square = np.concatenate([np.arange(nx), np.arange(nx)])
     lab = (square // 8 + 1).astype(np.int32)  # 5 teeth of 8 squares

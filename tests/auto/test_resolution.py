@@ -25,7 +25,9 @@ from toothseg.types import Mesh
 
 EXAMPLES = ROOT / "examples"
 
-needs_model = pytest.mark.skipif(default_model_path() is None, reason="no shipped model in this install")
+needs_model = pytest.mark.skipif(
+    default_model_path() is None, reason="no shipped model in this install"
+)
 
 
 @pytest.fixture(scope="module")
@@ -255,8 +257,20 @@ def test_loop_rim_spikes_are_not_cut(iosseg_dir):
     from toothseg.training.dataset import load_scan_mesh, read_labels
 
     mesh = load_scan_mesh(iosseg_dir / "067_L.ply")
-    fl = np.asarray(read_labels(iosseg_dir / "067_L.json", mesh.n_vertices, mesh.n_faces)["face_labels"])
+    fl = np.asarray(
+        read_labels(iosseg_dir / "067_L.json", mesh.n_vertices, mesh.n_faces)["face_labels"]
+    )
     var = make_variant(mesh.vertices, mesh.faces, fl, 256_000, "loop", 0.0, seed=1)
     assert not px.peel_boundary_spikes(var.vertices, var.faces).all()  # the spikes are there
     seg = segment(Mesh(var.vertices, var.faces), oracle_face_labels=var.face_labels)
-    assert dcd(var.vertices, var.faces, var.face_labels, seg.face_labels, true_on="faces", pred_on="faces") <= 0.15
+    assert (
+        dcd(
+            var.vertices,
+            var.faces,
+            var.face_labels,
+            seg.face_labels,
+            true_on="faces",
+            pred_on="faces",
+        )
+        <= 0.15
+    )

@@ -29,7 +29,9 @@ def test_occlusal_axis_points_to_the_cusps_in_any_pose(seed: int) -> None:
     teeth = jaw.labels > 0
     # crowns stick out of the gum along the occlusal axis
     assert (v[teeth] @ z0).mean() > (v[~teeth] @ z0).mean()
-    R = trimesh.transformations.random_rotation_matrix(np.random.default_rng(seed).random(3))[:3, :3]
+    R = trimesh.transformations.random_rotation_matrix(np.random.default_rng(seed).random(3))[
+        :3, :3
+    ]
     z1 = occlusal_axis(v @ R.T, f)
     assert np.dot(z1, R @ z0) > 0.999
     assert np.isclose(np.linalg.norm(z1), 1.0)
@@ -55,7 +57,9 @@ def test_trim_clips_ears() -> None:
     v = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
     idx = np.arange(v.shape[0]).reshape(11, 41)
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    f = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    f = np.concatenate(
+        [np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)]
+    )
     v = np.vstack([v, [[20.5, -0.8, 0.0]]])
     f = np.vstack([f, [[20, len(v) - 1, 21]]])
     assert is_disk(f, len(v))

@@ -16,7 +16,11 @@ EXAMPLE = ROOT / "examples" / "lower_jaw.ply"
 
 def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "toothseg.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300
+        [sys.executable, "-m", "toothseg.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
     )
 
 
@@ -55,7 +59,9 @@ def test_segment_example_with_oracle_then_evaluate(tmp_path):
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(out.read_text())
     t = json.loads(truth.read_text())
-    assert len(doc["labels"]) == len(t["labels"]) and len(doc["face_labels"]) == len(t["face_labels"])
+    assert len(doc["labels"]) == len(t["labels"]) and len(doc["face_labels"]) == len(
+        t["face_labels"]
+    )
     assert doc["jaw"] == t["jaw"]
     proc = run_cli("evaluate", str(truth), str(out), "--json")
     assert proc.returncode == 0, proc.stderr
@@ -70,7 +76,11 @@ def test_segment_example_with_oracle_then_evaluate(tmp_path):
 
 @pytest.mark.parametrize(
     "hint,word",
-    [(["--missing-teeth", "18,19"], "19"), (["--missing-teeth", "x"], "'x'"), (["--dentition", "adult"], "dentition")],
+    [
+        (["--missing-teeth", "18,19"], "19"),
+        (["--missing-teeth", "x"], "'x'"),
+        (["--dentition", "adult"], "dentition"),
+    ],
 )
 def test_bad_numbering_hint_gives_one_line(tmp_path, hint, word):
     if not EXAMPLE.exists():
@@ -88,14 +98,30 @@ def test_numbering_hints_are_used_and_reported(tmp_path):
     truth = EXAMPLE.with_suffix(".json")
     t = json.loads(truth.read_text())
     present = {int(c) for c in np.unique(t["labels"]) if c}
-    absent = sorted(c for c in (31, 32, 33, 34, 35, 36, 37, 38, 41, 42, 43, 44, 45, 46, 47, 48) if c not in present)
+    absent = sorted(
+        c
+        for c in (31, 32, 33, 34, 35, 36, 37, 38, 41, 42, 43, 44, 45, 46, 47, 48)
+        if c not in present
+    )
     out = tmp_path / "pred.json"
     hint = ",".join(map(str, [*absent, 11]))  # 11: an upper tooth, warned about
-    proc = run_cli("segment", str(EXAMPLE), "--oracle", str(truth), "--missing-teeth", hint,
-                   "--dentition", "permanent", "-o", str(out))
+    proc = run_cli(
+        "segment",
+        str(EXAMPLE),
+        "--oracle",
+        str(truth),
+        "--missing-teeth",
+        hint,
+        "--dentition",
+        "permanent",
+        "-o",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(out.read_text())
     assert doc["numbering"]["missing_teeth"] == sorted([*absent, 11])
     assert not {int(c) for c in doc["labels"]} & set(absent)
-    assert any(ln.startswith("toothseg: warning:") and "11" in ln for ln in proc.stderr.splitlines())
+    assert any(
+        ln.startswith("toothseg: warning:") and "11" in ln for ln in proc.stderr.splitlines()
+    )
     assert doc["warnings"] and "11" in doc["warnings"][0]

@@ -22,8 +22,12 @@ TRUTH = EXAMPLE.with_suffix(".json")
 def toothseg(*args: str, stdin: bytes | None = None, **kw) -> subprocess.CompletedProcess:
     """``python -m toothseg ARGS`` (the package's ``__main__``), bytes in and out."""
     return subprocess.run(
-        [sys.executable, "-m", "toothseg", *args], input=stdin, capture_output=True, timeout=300,
-        stdin=subprocess.DEVNULL if stdin is None else None, **kw,
+        [sys.executable, "-m", "toothseg", *args],
+        input=stdin,
+        capture_output=True,
+        timeout=300,
+        stdin=subprocess.DEVNULL if stdin is None else None,
+        **kw,
     )
 
 
@@ -56,7 +60,9 @@ def test_scan_from_stdin_gives_the_same_labels(tmp_path):
     proc = toothseg("segment", str(EXAMPLE), "--oracle", str(TRUTH), "-o", str(out), "--quiet")
     assert proc.returncode == 0, proc.stderr.decode()
     assert proc.stderr == b"" and proc.stdout == b""  # --quiet: nothing on the terminal
-    piped = toothseg("segment", "-", "--format", "ply", "--oracle", str(TRUTH), "-q", stdin=EXAMPLE.read_bytes())
+    piped = toothseg(
+        "segment", "-", "--format", "ply", "--oracle", str(TRUTH), "-q", stdin=EXAMPLE.read_bytes()
+    )
     assert piped.returncode == 0, piped.stderr.decode()
     assert piped.stderr == b""
     a, b = json.loads(out.read_text()), json.loads(piped.stdout)
@@ -71,7 +77,11 @@ def test_stdin_needs_format_and_content():
         "toothseg: error: reading a scan from standard input needs --format (stl, ply, obj, off, glb, vtp)"
     ]
     proc = toothseg("segment", "-", "--format", "ply", stdin=b"")
-    assert proc.returncode == 2 and proc.stderr.decode().strip() == "toothseg: error: no scan on standard input (it was empty)"
+    assert (
+        proc.returncode == 2
+        and proc.stderr.decode().strip()
+        == "toothseg: error: no scan on standard input (it was empty)"
+    )
     proc = toothseg("segment", "-", "--format", "stl", stdin=EXAMPLE.read_bytes())
     lines = proc.stderr.decode().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and "looks like PLY" in lines[0]
@@ -81,8 +91,21 @@ def test_progress_bar_on_a_terminal():
     master, slave = pty.openpty()
     try:
         proc = subprocess.run(
-            [sys.executable, "-m", "toothseg", "segment", str(EXAMPLE), "--oracle", str(TRUTH), "-o", "-"],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=slave, timeout=300,
+            [
+                sys.executable,
+                "-m",
+                "toothseg",
+                "segment",
+                str(EXAMPLE),
+                "--oracle",
+                str(TRUTH),
+                "-o",
+                "-",
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=slave,
+            timeout=300,
         )
         os.close(slave)
         slave = -1
@@ -111,16 +134,22 @@ def test_missing_output_folder_is_reported_before_any_work(tmp_path):
     proc = toothseg("segment", str(EXAMPLE), "--oracle", str(TRUTH), "-o", str(out))
     assert proc.returncode == 2
     # one line, and no progress line: the scan was not even loaded
-    assert proc.stderr.decode().splitlines() == [f"toothseg: error: output folder {out.parent} does not exist"]
+    assert proc.stderr.decode().splitlines() == [
+        f"toothseg: error: output folder {out.parent} does not exist"
+    ]
     folder = tmp_path / "out.json"
     folder.mkdir()
     proc = toothseg("segment", str(EXAMPLE), "--oracle", str(TRUTH), "-o", str(folder))
     assert proc.returncode == 2
-    assert proc.stderr.decode().splitlines() == [f"toothseg: error: output {folder} is a folder; give a file name"]
+    assert proc.stderr.decode().splitlines() == [
+        f"toothseg: error: output {folder} is a folder; give a file name"
+    ]
     # partition checks its output the same way, before the automatic segmentation
     proc = toothseg("partition", str(EXAMPLE), "--points", "0,0,0", "1,1,1", "-o", str(out))
     assert proc.returncode == 2
-    assert proc.stderr.decode().splitlines() == [f"toothseg: error: output folder {out.parent} does not exist"]
+    assert proc.stderr.decode().splitlines() == [
+        f"toothseg: error: output folder {out.parent} does not exist"
+    ]
 
 
 def test_segment_bogus_prints_the_segment_usage():
@@ -131,7 +160,10 @@ def test_segment_bogus_prints_the_segment_usage():
         assert err[0].startswith("usage: toothseg segment ")
         assert "--oracle" in proc.stderr.decode()  # the segment options, not the command list
         assert err[-1].startswith("toothseg: error: segment: ")
-        assert sum(ln.startswith("toothseg: error:") for ln in err) == 1 and b"Traceback" not in proc.stderr
+        assert (
+            sum(ln.startswith("toothseg: error:") for ln in err) == 1
+            and b"Traceback" not in proc.stderr
+        )
     assert err[-1] == "toothseg: error: segment: unrecognized arguments: --bogus"
 
 
@@ -146,14 +178,21 @@ BLOCK_SERVER = (
 
 @pytest.mark.parametrize("args", [["serve"], ["serve", "--port", "8123"]])
 def test_serve_without_the_server_extra_is_one_line(args):
-    proc = subprocess.run([sys.executable, "-c", BLOCK_SERVER, *args], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-c", BLOCK_SERVER, *args], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 2
     assert proc.stderr.splitlines() == [
         "toothseg: error: 'toothseg serve' needs the 'server' extra (no module 'fastapi'): "
         "pip install 'toothseg[server]'"
     ]
     # the rest of the command line still works without the extra
-    proc = subprocess.run([sys.executable, "-c", BLOCK_SERVER, "--version"], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-c", BLOCK_SERVER, "--version"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0 and proc.stdout.startswith("toothseg ")
 
 
@@ -163,8 +202,22 @@ def test_reader_leaving_the_pipe_is_not_an_error():
     os.close(r)  # nobody reads: the first write gets EPIPE
     try:
         proc = subprocess.run(
-            [sys.executable, "-m", "toothseg", "segment", str(EXAMPLE), "--oracle", str(TRUTH), "-o", "-", "-q"],
-            stdin=subprocess.DEVNULL, stdout=w, stderr=subprocess.PIPE, timeout=300,
+            [
+                sys.executable,
+                "-m",
+                "toothseg",
+                "segment",
+                str(EXAMPLE),
+                "--oracle",
+                str(TRUTH),
+                "-o",
+                "-",
+                "-q",
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=w,
+            stderr=subprocess.PIPE,
+            timeout=300,
         )
     finally:
         os.close(w)

@@ -16,13 +16,26 @@ from toothseg_service.testing import write_scan
 
 ROOT = Path(__file__).resolve().parents[2]
 N_FACES, SEED = 8000, 4
-KEYS = {"boundary", "vertices", "fdi", "elapsed_ms", "level", "refined_lingual", "confidence", "checks_failed"}
+KEYS = {
+    "boundary",
+    "vertices",
+    "fdi",
+    "elapsed_ms",
+    "level",
+    "refined_lingual",
+    "confidence",
+    "checks_failed",
+}
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "toothseg.cli", "partition", *args], capture_output=True, text=True, cwd=ROOT,
-        timeout=120, env={"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT)},
+        [sys.executable, "-m", "toothseg.cli", "partition", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+        env={"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT)},
     )
 
 
@@ -71,7 +84,9 @@ def test_stdout_is_the_partition_document(scan: Path, jaw: SyntheticJaw) -> None
     assert doc["refined_lingual"] is False
 
 
-def test_output_file_no_auto_and_negative_coordinates(scan: Path, jaw: SyntheticJaw, tmp_path: Path) -> None:
+def test_output_file_no_auto_and_negative_coordinates(
+    scan: Path, jaw: SyntheticJaw, tmp_path: Path
+) -> None:
     a, b = gap_point(jaw, 32, 33), gap_point(jaw, 33, 34)
     assert a[0] < 0 and b[0] < 0
     out = tmp_path / "tooth.json"
@@ -105,7 +120,11 @@ def test_bad_input_is_one_line(scan: Path, jaw: SyntheticJaw, tmp_path: Path) ->
     junk.write_bytes(b"")
     assert_one_line(run_cli(str(junk), "--points", a, b))
     assert_one_line(run_cli(str(scan), "--points", a, b, "--inside", "1,2"), "--inside", "'1,2'")
-    assert_one_line(run_cli(str(scan), "--points", a, b, "--no-auto", "--outside", "100,100,100"), "outside", "off the mesh")
+    assert_one_line(
+        run_cli(str(scan), "--points", a, b, "--no-auto", "--outside", "100,100,100"),
+        "outside",
+        "off the mesh",
+    )
     assert_one_line(run_cli(str(scan), "--points", a, b, "--inside", a, "--outside", b), "not both")
     assert_one_line(run_cli(str(scan), "--points", a, b, "-o", str(tmp_path / "out.txt")), ".json")
     assert not (tmp_path / "out.txt").exists()
@@ -121,7 +140,9 @@ def test_third_click_inside_or_outside(scan: Path, jaw: SyntheticJaw) -> None:
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     check_tooth(doc, jaw, 34)
-    assert int(tv[np.argmax(jaw.mesh.vertices[tv] @ np.asarray(jaw.occlusal))]) in set(doc["vertices"])
+    assert int(tv[np.argmax(jaw.mesh.vertices[tv] @ np.asarray(jaw.occlusal))]) in set(
+        doc["vertices"]
+    )
     assert 0.0 <= doc["confidence"] <= 1.0 and isinstance(doc["checks_failed"], list)
     nb = np.flatnonzero(jaw.labels == 33)
     far = jaw.mesh.vertices[nb[np.argmax(jaw.mesh.vertices[nb] @ np.asarray(jaw.occlusal))]]
@@ -129,4 +150,6 @@ def test_third_click_inside_or_outside(scan: Path, jaw: SyntheticJaw) -> None:
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     check_tooth(doc, jaw, 34)
-    assert int(nb[np.argmax(jaw.mesh.vertices[nb] @ np.asarray(jaw.occlusal))]) not in set(doc["vertices"])
+    assert int(nb[np.argmax(jaw.mesh.vertices[nb] @ np.asarray(jaw.occlusal))]) not in set(
+        doc["vertices"]
+    )

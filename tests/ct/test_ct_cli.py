@@ -17,16 +17,22 @@ from toothseg.io.volume import Volume, write_dicom_series, write_nifti
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "toothseg.cli", *args], capture_output=True, text=True,
-                          timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "toothseg.cli", *args], capture_output=True, text=True, timeout=300
+    )
 
 
 @pytest.fixture(scope="module")
 def small_phantom(tmp_path_factory) -> Path:
     # four lower incisors and canines of one side pair: 31 32 41 42
     keep = {31, 32, 41, 42}
-    ph = make_phantom(spacing=(0.5, 0.5, 0.5), missing=tuple(c for c in ALL_FDI if c not in keep),
-                      jaws=("lower",), seed=7, supersample=1)
+    ph = make_phantom(
+        spacing=(0.5, 0.5, 0.5),
+        missing=tuple(c for c in ALL_FDI if c not in keep),
+        jaws=("lower",),
+        seed=7,
+        supersample=1,
+    )
     path = tmp_path_factory.mktemp("ct") / "p.nii.gz"
     write_nifti(ph.volume, path)
     return path
@@ -63,4 +69,6 @@ def test_ct_bad_inputs_one_line(tmp_path: Path):
         zf.writestr("../../etc/x.dcm", b"x")
     _one_line_error(run_cli("ct", str(zp)), "escapes")
     write_nifti(vol, tmp_path / "big.nii.gz")
-    _one_line_error(run_cli("ct", str(tmp_path / "big.nii.gz"), "--max-voxels", "100"), "exceed the limit")
+    _one_line_error(
+        run_cli("ct", str(tmp_path / "big.nii.gz"), "--max-voxels", "100"), "exceed the limit"
+    )

@@ -11,8 +11,15 @@ from toothseg.ct.phantom import ALL_FDI, LOWER_TYPES, UPPER_TYPES, make_phantom
 @pytest.fixture(scope="module")
 def two_molars():
     keep = {16, 46}
-    return make_phantom(spacing=(0.35, 0.4, 0.45), missing=tuple(c for c in ALL_FDI if c not in keep),
-                        noise_hu=0.0, psf_mm=0.0, streak_hu=0.0, supersample=1, seed=2)
+    return make_phantom(
+        spacing=(0.35, 0.4, 0.45),
+        missing=tuple(c for c in ALL_FDI if c not in keep),
+        noise_hu=0.0,
+        psf_mm=0.0,
+        streak_hu=0.0,
+        supersample=1,
+        seed=2,
+    )
 
 
 def test_shape_spacing_and_truth_labels(two_molars):
@@ -31,8 +38,8 @@ def test_materials_enamel_over_dentin_pulp_bone_gap(two_molars):
         t = ph.teeth[code]
         inside = v[ph.labels == code]
         assert (inside == 2900).sum() > 0.05 * inside.size  # enamel
-        assert (inside == 1800).sum() > 0.4 * inside.size   # dentin, the bulk
-        assert (inside == 60).sum() > 0                     # pulp
+        assert (inside == 1800).sum() > 0.4 * inside.size  # dentin, the bulk
+        assert (inside == 60).sum() > 0  # pulp
         # along the axis: the crown tip side is enamel, the root side is in bone
         tip = t.cej + t.axis * (t.crown_height_mm - 0.4)
         ijk = np.round(ph.volume.index(tip[None])[0]).astype(int)

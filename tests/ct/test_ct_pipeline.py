@@ -22,8 +22,9 @@ ANTERIOR_ONLY = tuple(c for c in ALL_FDI if c % 10 >= 4)
 
 @pytest.fixture(scope="module")
 def phantom():
-    return make_phantom(spacing=(0.45, 0.4, 0.5), missing=ANTERIOR_ONLY, fillings=(13,), seed=3,
-                        supersample=1)
+    return make_phantom(
+        spacing=(0.45, 0.4, 0.5), missing=ANTERIOR_ONLY, fillings=(13,), seed=3, supersample=1
+    )
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +46,14 @@ def test_every_tooth_found_separate_and_numbered(phantom, result):
 def test_touching_teeth_really_touch_in_the_truth(phantom):
     lab = phantom.labels
     a, b = lab[:-1], lab[1:]
-    touching = {tuple(sorted(p)) for p in zip(a[(a > 0) & (b > 0) & (a != b)].tolist(),
-                                              b[(a > 0) & (b > 0) & (a != b)].tolist(), strict=True)}
+    touching = {
+        tuple(sorted(p))
+        for p in zip(
+            a[(a > 0) & (b > 0) & (a != b)].tolist(),
+            b[(a > 0) & (b > 0) & (a != b)].tolist(),
+            strict=True,
+        )
+    }
     assert {(11, 21), (11, 12)} & touching  # the phantom's crowns have no gap
 
 
@@ -59,7 +66,9 @@ def test_measurements_against_truth(phantom, result):
         # 0.4-0.5 mm voxels lose the thinnest root tips (the benchmark measures 0.3 mm)
         errs.append(abs(t.root_length_mm - tr.root_length_mm))
         assert errs[-1] < 4.0, t.fdi
-        assert np.degrees(np.arccos(np.clip(np.dot(t.axis_direction, tr.axis), -1, 1))) < 10.0, t.fdi
+        assert np.degrees(np.arccos(np.clip(np.dot(t.axis_direction, tr.axis), -1, 1))) < 10.0, (
+            t.fdi
+        )
         assert np.linalg.norm(t.apex - tr.apex) < 4.5, t.fdi
         assert abs(np.linalg.norm(t.axis_direction) - 1.0) < 1e-9
     assert np.median(errs) < 1.5
@@ -73,8 +82,12 @@ def test_every_mesh_closed_manifold_outward(result):
         m = trimesh.Trimesh(t.vertices, t.faces, process=True)
         assert m.is_watertight and m.is_winding_consistent and m.volume > 0, t.fdi
         assert mesh_checks(t.vertices, t.faces)["manifold"], t.fdi
-        mf = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(m.vertices, np.float32),
-                                                 tri_verts=np.asarray(m.faces, np.uint32)))
+        mf = manifold3d.Manifold(
+            manifold3d.Mesh(
+                vert_properties=np.asarray(m.vertices, np.float32),
+                tri_verts=np.asarray(m.faces, np.uint32),
+            )
+        )
         assert mf.status() == manifold3d.Error.NoError, t.fdi
         assert mf.volume() == pytest.approx(m.volume, rel=1e-3)
         assert t.watertight and t.manifold
@@ -112,8 +125,16 @@ def test_json_document(result):
     assert doc["threshold_hu"] == pytest.approx(result.threshold_hu, abs=0.01)
     assert len(doc["spacing"]) == 3 and doc["spacing"][2] == pytest.approx(0.5)
     assert "total" in doc["timings_ms"]
-    keys = {"fdi", "volume_mm3", "root_length_mm", "crown_height_mm", "apex", "axis_origin",
-            "axis_direction", "watertight"}
+    keys = {
+        "fdi",
+        "volume_mm3",
+        "root_length_mm",
+        "crown_height_mm",
+        "apex",
+        "axis_origin",
+        "axis_direction",
+        "watertight",
+    }
     assert doc["teeth"] and all(keys <= set(t) for t in doc["teeth"])
     assert all(t["watertight"] is True and t["volume_mm3"] > 100 for t in doc["teeth"])
 
@@ -126,8 +147,13 @@ def test_threshold_override_and_jaw_filter(phantom):
 
 def test_nifti_and_dicom_of_one_phantom_give_the_same_teeth(tmp_path: Path):
     keep = {11, 21, 31, 41}
-    ph = make_phantom(spacing=(0.4, 0.45, 0.5), missing=tuple(c for c in ALL_FDI if c not in keep),
-                      seed=11, supersample=1, grid_rotation=rotation(0.0, 0.0, 15.0))
+    ph = make_phantom(
+        spacing=(0.4, 0.45, 0.5),
+        missing=tuple(c for c in ALL_FDI if c not in keep),
+        seed=11,
+        supersample=1,
+        grid_rotation=rotation(0.0, 0.0, 15.0),
+    )
     write_nifti(ph.volume, tmp_path / "p.nii.gz")
     write_dicom_series(ph.volume, tmp_path / "dcm")
     a = reconstruct(tmp_path / "p.nii.gz")
@@ -144,8 +170,15 @@ def test_nifti_and_dicom_of_one_phantom_give_the_same_teeth(tmp_path: Path):
 
 def test_pose_oblique_grid_and_missing_tooth():
     """Head turned and tilted, an oblique anisotropic voxel grid, tooth 12 and 32 missing."""
-    ph = make_phantom(spacing=(0.4, 0.5, 0.45), missing=ANTERIOR_ONLY + (12, 32, 23, 43), pose=(8.0, -6.0, 4.0),
-                      grid_rotation=rotation(20.0, 10.0, 0.0), seed=5, noise_hu=80.0, supersample=1)
+    ph = make_phantom(
+        spacing=(0.4, 0.5, 0.45),
+        missing=ANTERIOR_ONLY + (12, 32, 23, 43),
+        pose=(8.0, -6.0, 4.0),
+        grid_rotation=rotation(20.0, 10.0, 0.0),
+        seed=5,
+        noise_hu=80.0,
+        supersample=1,
+    )
     res = reconstruct(ph.volume)
     sc = score_phantom(res, ph)
     assert sc["n_true"] == 8

@@ -19,7 +19,9 @@ MASKS = Path(os.environ.get("TOOTHSEG_SHARED", ROOT.parent / "shared")) / "data"
 def _load(name: str):
     path = MASKS / name
     if not path.exists():
-        pytest.skip(f"real CBCT label maps not available: {path} is absent (needs ../shared beside the checkout)")
+        pytest.skip(
+            f"real CBCT label maps not available: {path} is absent (needs ../shared beside the checkout)"
+        )
     import nibabel as nib
 
     img = nib.load(str(path))

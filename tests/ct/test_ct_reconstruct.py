@@ -31,8 +31,18 @@ MISSING = tuple(c for c in range(11, 19) if c not in KEEP)
 
 
 def _pair(seed: int, pose_seed: int):
-    return make_pair(jaw="upper", ct_jaws=("upper",), quadrants=(1,), missing=MISSING, spacing=(0.5,) * 3,
-                     supersample=1, seed=seed, pose_seed=pose_seed, optical_res_mm=0.25, holes=4)
+    return make_pair(
+        jaw="upper",
+        ct_jaws=("upper",),
+        quadrants=(1,),
+        missing=MISSING,
+        spacing=(0.5,) * 3,
+        supersample=1,
+        seed=seed,
+        pose_seed=pose_seed,
+        optical_res_mm=0.25,
+        holes=4,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +68,7 @@ def test_pair_knows_its_truth(pair):
     assert np.allclose(r @ r.T, np.eye(3), atol=1e-9)
     # scanner noise of about 20 µm along the normal
     dev = np.linalg.norm(pair.vertices - pair.clean_vertices, axis=1)
-    assert 0.01 < float(np.sqrt((dev ** 2).mean())) < 0.03
+    assert 0.01 < float(np.sqrt((dev**2).mean())) < 0.03
     # crowns of the three teeth and gum; an open scan with holes, nothing crossing
     assert set(np.unique(pair.vertex_fdi)) == {0, *KEEP}
     m = trimesh.Trimesh(pair.vertices, pair.faces, process=False)
@@ -97,11 +107,23 @@ def test_landmarks_start(pair, ct, tmp_path):
     pts = np.array([t.cej for t in ct.teeth] + [ct.teeth[0].apex])
     opt = pts @ pair.matrix[:3, :3].T + pair.matrix[:3, 3] + 0.5  # rough clicks, 0.5 mm off
     f = tmp_path / "pairs.json"
-    f.write_text(json.dumps({"pairs": [{"ct": a.tolist(), "optical": b.tolist()} for a, b in zip(pts, opt, strict=True)]}))
+    f.write_text(
+        json.dumps(
+            {
+                "pairs": [
+                    {"ct": a.tolist(), "optical": b.tolist()} for a, b in zip(pts, opt, strict=True)
+                ]
+            }
+        )
+    )
     lm = load_landmarks(f)
-    reg = register(src, src_n, pair.vertices, vertex_normals(pair.vertices, pair.faces), landmarks=lm)
+    reg = register(
+        src, src_n, pair.vertices, vertex_normals(pair.vertices, pair.faces), landmarks=lm
+    )
     assert reg.method.startswith("landmarks")
-    err = registration_errors(reg.matrix, pair.matrix, np.concatenate([t.vertices for t in ct.teeth]))
+    err = registration_errors(
+        reg.matrix, pair.matrix, np.concatenate([t.vertices for t in ct.teeth])
+    )
     assert err["rms_mm"] < 0.2
     bad = tmp_path / "bad.json"
     bad.write_text('{"pairs": [[1, 2]]}')
@@ -139,8 +161,15 @@ def test_outputs_contract(result):
     reg = doc["registration"]
     assert np.array(reg["matrix"]).shape == (4, 4)
     assert {"scale", "rms_mm", "inlier_fraction", "method"} <= set(reg)
-    assert {"fdi", "root_length_mm", "crown_height_mm", "axis_origin", "axis_direction", "volume_mm3",
-            "watertight"} <= set(doc["teeth"][0])
+    assert {
+        "fdi",
+        "root_length_mm",
+        "crown_height_mm",
+        "axis_origin",
+        "axis_direction",
+        "volume_mm3",
+        "watertight",
+    } <= set(doc["teeth"][0])
     assert "total" in doc["timings_ms"]
     scene = trimesh.load(io.BytesIO(result.to_glb_bytes()), file_type="glb")
     assert set(scene.graph.nodes_geometry) == {f"tooth_{c}" for c in KEEP} | {"gum"}
@@ -158,7 +187,11 @@ def test_other_patient_is_refused(ct):
 
 def test_ct_without_teeth_is_refused(pair):
     rng = np.random.default_rng(0)
-    vol = Volume(rng.normal(40.0, 30.0, (60, 60, 40)).astype(np.float32), np.diag([0.5, 0.5, 0.5, 1.0]), "array")
+    vol = Volume(
+        rng.normal(40.0, 30.0, (60, 60, 40)).astype(np.float32),
+        np.diag([0.5, 0.5, 0.5, 1.0]),
+        "array",
+    )
     with pytest.raises(NoTeethError):
         complete_teeth(vol, (pair.vertices, pair.faces))
 
@@ -169,8 +202,21 @@ def test_cli_reconstruct(pair, tmp_path, capsys):
     scan = tmp_path / "scan.ply"
     trimesh.Trimesh(pair.vertices, pair.faces, process=False).export(scan)
     out, js, zp = tmp_path / "out.glb", tmp_path / "out.json", tmp_path / "out.zip"
-    rc = main(["reconstruct", str(vol), str(scan), "-o", str(out), "--json", str(js), "--stl-zip", str(zp),
-               "--jaw", "upper"])
+    rc = main(
+        [
+            "reconstruct",
+            str(vol),
+            str(scan),
+            "-o",
+            str(out),
+            "--json",
+            str(js),
+            "--stl-zip",
+            str(zp),
+            "--jaw",
+            "upper",
+        ]
+    )
     assert rc == 0
     doc = json.loads(js.read_text())
     assert sorted(t["fdi"] for t in doc["teeth"]) == list(KEEP)
@@ -195,10 +241,21 @@ def test_clip_and_fuse_on_a_sphere():
     remap = np.full(len(v), -1)
     remap[used] = np.arange(len(used))
     cv, cf = v[used], remap[f[cap]]
-    rv, rf = clip_below(np.asarray(coarse.vertices), np.asarray(coarse.faces), np.asarray(coarse.vertices)[:, 2])
+    rv, rf = clip_below(
+        np.asarray(coarse.vertices), np.asarray(coarse.faces), np.asarray(coarse.vertices)[:, 2]
+    )
     assert (rv[:, 2] <= 1e-9).all()
-    ft = fuse_tooth(11, cv, cf, used, np.asarray(coarse.vertices), np.asarray(coarse.faces),
-                    np.array([0.0, 0, 0]), np.array([0.0, 0, 1]), band_mm=0.8)
+    ft = fuse_tooth(
+        11,
+        cv,
+        cf,
+        used,
+        np.asarray(coarse.vertices),
+        np.asarray(coarse.faces),
+        np.array([0.0, 0, 0]),
+        np.array([0.0, 0, 1]),
+        band_mm=0.8,
+    )
     assert ft.checks["watertight"] and ft.checks["manifold"] and ft.checks["outward"]
     assert ft.checks["self_intersections"] == 0
     assert np.array_equal(ft.vertices[: ft.n_crown], cv)
@@ -206,4 +263,7 @@ def test_clip_and_fuse_on_a_sphere():
     aff = np.diag([0.25, 0.25, 0.25, 1.0])
     aff[:3, 3] = [-6, -6, -18]
     ins = voxelize(ft.vertices, ft.faces, aff, (48, 48, 96))
-    assert abs(ins.sum() * 0.25 ** 3 - mesh_checks(ft.vertices, ft.faces)["volume_mm3"]) < 0.03 * ins.sum() * 0.25 ** 3
+    assert (
+        abs(ins.sum() * 0.25**3 - mesh_checks(ft.vertices, ft.faces)["volume_mm3"])
+        < 0.03 * ins.sum() * 0.25**3
+    )

@@ -81,15 +81,23 @@ def test_mesh_checks_catch_open_pinched_and_inverted_meshes():
     top = int(np.argmax(a.vertices[:, 2]))
     b = a.vertices.copy()
     b[:, 2] = 2 * a.vertices[top, 2] - b[:, 2]
-    two = surface.mesh_checks(np.vstack([a.vertices, b]), np.vstack([a.faces, a.faces[:, ::-1] + len(b)]))
+    two = surface.mesh_checks(
+        np.vstack([a.vertices, b]), np.vstack([a.faces, a.faces[:, ::-1] + len(b)])
+    )
     assert two["watertight"] and not two["manifold"]
 
 
 def test_threshold_from_histogram_lies_between_bone_and_dentin():
     rng = np.random.default_rng(0)
-    vals = np.concatenate([rng.normal(40, 40, 400_000), rng.normal(700, 60, 200_000),
-                           rng.normal(1150, 50, 60_000), rng.normal(1800, 70, 40_000),
-                           rng.normal(2900, 80, 15_000)]).astype(np.float32)
+    vals = np.concatenate(
+        [
+            rng.normal(40, 40, 400_000),
+            rng.normal(700, 60, 200_000),
+            rng.normal(1150, 50, 60_000),
+            rng.normal(1800, 70, 40_000),
+            rng.normal(2900, 80, 15_000),
+        ]
+    ).astype(np.float32)
     thr = surface.tooth_threshold(vals.reshape(100, -1, 1))
     assert 1250 < thr.value < 1700
     assert 1900 < thr.enamel < 2800
@@ -105,8 +113,16 @@ def test_self_intersections_counts_crossing_faces():
     assert surface.self_intersections(v, s.faces) > 0
     a, b = trimesh.creation.box(), trimesh.creation.box()
     b.apply_translation([0.5, 0.3, 0.2])
-    assert surface.self_intersections(np.vstack([a.vertices, b.vertices]),
-                                      np.vstack([a.faces, b.faces + 8])) > 0
+    assert (
+        surface.self_intersections(
+            np.vstack([a.vertices, b.vertices]), np.vstack([a.faces, b.faces + 8])
+        )
+        > 0
+    )
     b.apply_translation([3.0, 0.0, 0.0])  # apart: none
-    assert surface.self_intersections(np.vstack([a.vertices, b.vertices]),
-                                      np.vstack([a.faces, b.faces + 8])) == 0
+    assert (
+        surface.self_intersections(
+            np.vstack([a.vertices, b.vertices]), np.vstack([a.faces, b.faces + 8])
+        )
+        == 0
+    )

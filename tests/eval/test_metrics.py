@@ -87,7 +87,10 @@ def test_vertex_labels_are_converted_and_ambiguity_is_refused() -> None:
     f2 = np.array([[0, 1, 2], [1, 3, 2], [0, 2, 3], [0, 1, 3]])
     with pytest.raises(ToothSegError):
         area_accuracy(v2, f2, np.zeros(4, int), np.zeros(4, int))
-    assert area_accuracy(v2, f2, np.zeros(4, int), np.zeros(4, int), true_on="faces", pred_on="faces") == 1.0
+    assert (
+        area_accuracy(v2, f2, np.zeros(4, int), np.zeros(4, int), true_on="faces", pred_on="faces")
+        == 1.0
+    )
 
 
 def test_cut_edges_of_strip() -> None:
@@ -115,7 +118,11 @@ def jaw_like(nx: int = 60, ny: int = 10) -> tuple[np.ndarray, np.ndarray, dict]:
     for k, (x0, fdi) in enumerate([(1.0, 31), (6.0, 32), (11.0, 33)], start=1):
         sel = (x > x0) & (x < x0 + 3.0) & (y > 0.6) & (y < 2.0)
         lab[sel], inst[sel] = fdi, k
-    truth = {"labels": lab, "instances": inst, "face_labels": face_labels_from_vertex_labels(f, lab)}
+    truth = {
+        "labels": lab,
+        "instances": inst,
+        "face_labels": face_labels_from_vertex_labels(f, lab),
+    }
     return v, f, truth
 
 

@@ -23,11 +23,15 @@ def _cot_mean_curvature(v: np.ndarray, f: np.ndarray) -> np.ndarray:
         i, j, o = f[:, k], f[:, (k + 1) % 3], f[:, (k + 2) % 3]
         e1 = v[i] - v[o]
         e2 = v[j] - v[o]
-        cot = np.einsum("ij,ij->i", e1, e2) / np.maximum(np.linalg.norm(np.cross(e1, e2), axis=1), 1e-12)
+        cot = np.einsum("ij,ij->i", e1, e2) / np.maximum(
+            np.linalg.norm(np.cross(e1, e2), axis=1), 1e-12
+        )
         rows += [i, j]
         cols += [j, i]
         vals += [0.5 * cot, 0.5 * cot]
-    W = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+    W = sp.coo_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
+    ).tocsr()
     L = W - sp.diags(np.asarray(W.sum(axis=1)).ravel())
     area = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1) / 2
     mass = np.bincount(f.ravel(), np.repeat(area / 3, 3), minlength=n)

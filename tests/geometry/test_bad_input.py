@@ -110,12 +110,16 @@ def test_non_finite_coordinates(bad):
 
 def test_non_finite_stl():
     v = np.array([[0, 0, 0], [1, 0, np.nan], [0, 1, 0]], np.float32)
-    data = bytes(80) + struct.pack("<I", 1) + np.zeros(3, np.float32).tobytes() + v.tobytes() + b"\0\0"
+    data = (
+        bytes(80) + struct.pack("<I", 1) + np.zeros(3, np.float32).tobytes() + v.tobytes() + b"\0\0"
+    )
     _raises(InvalidMeshError, load_mesh, data, file_type="stl")
 
 
 def test_out_of_range_and_negative_indices():
-    assert "out of range" in _raises(InvalidMeshError, load_mesh, _ply_ascii(TRI, "3 0 1 7\n", 3, 1))
+    assert "out of range" in _raises(
+        InvalidMeshError, load_mesh, _ply_ascii(TRI, "3 0 1 7\n", 3, 1)
+    )
     assert "negative" in _raises(InvalidMeshError, load_mesh, _ply_ascii(TRI, "3 0 -1 2\n", 3, 1))
     off_bad = b"OFF\n3 1 0\n" + TRI.encode() + b"3 0 1 3\n"
     _raises(InvalidMeshError, load_mesh, off_bad, file_type="off")
@@ -131,7 +135,9 @@ def test_point_cloud():
         b"property float z\nend_header\n" + TRI.encode()
     )
     assert "point cloud" in _raises(InvalidMeshError, load_mesh, data)
-    assert "point cloud" in _raises(InvalidMeshError, load_mesh, b"v 0 0 0\nv 1 1 1\n", file_type="obj")
+    assert "point cloud" in _raises(
+        InvalidMeshError, load_mesh, b"v 0 0 0\nv 1 1 1\n", file_type="obj"
+    )
 
 
 def test_too_many_faces(tmp_path):
@@ -188,5 +194,7 @@ def test_metres_and_inches_synthetic():
 def test_metres_real_scan(iosseg_dir):
     m = load_mesh(iosseg_dir / "007_L.ply")
     validate_scan(m)
-    assert "multiply by 1000" in _raises(UnitMismatchError, validate_scan, Mesh(m.vertices / 1000.0, m.faces))
+    assert "multiply by 1000" in _raises(
+        UnitMismatchError, validate_scan, Mesh(m.vertices / 1000.0, m.faces)
+    )
     _raises(UnitMismatchError, validate_scan, Mesh(m.vertices / 25.4, m.faces))

@@ -18,7 +18,9 @@ def _cylinder(r: float, n_around: int = 96, n_along: int = 60, length: float = 2
     idx = np.arange(n_along * n_around).reshape(n_along, n_around)
     a, b = idx[:-1], np.roll(idx, -1, axis=1)[:-1]
     c, d = idx[1:], np.roll(idx, -1, axis=1)[1:]
-    f = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    f = np.concatenate(
+        [np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)]
+    )
     return v, f
 
 
@@ -79,7 +81,9 @@ def test_concave_dent_is_negative() -> None:
     v = np.stack([X.ravel(), Y.ravel(), Z.ravel()], 1)
     idx = np.arange(81 * 81).reshape(81, 81)
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    f = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    f = np.concatenate(
+        [np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)]
+    )
     H = mean_curvature(v, f)  # normals point to +z (counter-clockwise in xy)
     centre = idx[40, 40]
     assert H[centre] < -0.5  # analytic: -(d2z/dx2 + d2z/dy2)/2 * -1 = -2 at the bottom

@@ -14,7 +14,13 @@ from toothseg.geometry.validate import validate_scan
 from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh, WorkMesh
 
-DISK = {"components": 1, "non_manifold_edges": 0, "non_manifold_vertices": 0, "boundary_loops": 1, "euler": 1}
+DISK = {
+    "components": 1,
+    "non_manifold_edges": 0,
+    "non_manifold_vertices": 0,
+    "boundary_loops": 1,
+    "euler": 1,
+}
 
 
 def bumpy_grid(nx=100, ny=60, size=(80.0, 50.0), n_bumps=14, seed=0, origin=(0.0, 0.0, 0.0)):
@@ -181,7 +187,12 @@ def test_shared_edge_topology_gives_the_same_result():
         e = repair_edges(m)
         validate_scan(m, edges=e)
         a, b = repair_topology(m), repair_topology(m, edges=e)
-        for x, y in [(a.vertices, b.vertices), (a.faces, b.faces), (a.vertex_map, b.vertex_map), (a.face_map, b.face_map)]:
+        for x, y in [
+            (a.vertices, b.vertices),
+            (a.faces, b.faces),
+            (a.vertex_map, b.vertex_map),
+            (a.face_map, b.face_map),
+        ]:
             np.testing.assert_array_equal(x, y)
         assert a.repairs == b.repairs
     # edges of another mesh are refused

@@ -29,7 +29,9 @@ def triangle_soups(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray]:
     m = draw(st.integers(1, 30))
     rows = draw(
         st.lists(
-            st.lists(st.integers(0, n - 1), min_size=3, max_size=3, unique=True), min_size=m, max_size=m
+            st.lists(st.integers(0, n - 1), min_size=3, max_size=3, unique=True),
+            min_size=m,
+            max_size=m,
         )
     )
     v = draw(arrays(np.float64, (n, 3), elements=st.floats(-50, 50, allow_nan=False, width=32)))
@@ -55,7 +57,9 @@ def test_edges_are_trimesh_edges_unique(mesh: tuple[np.ndarray, np.ndarray]) -> 
 
 @settings(max_examples=100, deadline=None)
 @given(triangle_soups())
-def test_face_adjacency_is_trimesh_face_adjacency_on_two_face_edges(mesh: tuple[np.ndarray, np.ndarray]) -> None:
+def test_face_adjacency_is_trimesh_face_adjacency_on_two_face_edges(
+    mesh: tuple[np.ndarray, np.ndarray],
+) -> None:
     """trimesh pairs the faces of every edge with exactly two faces (it drops edges of 3+),
     as :attr:`MeshTopology.face_adjacency` does."""
     v, f = mesh
@@ -67,14 +71,18 @@ def test_face_adjacency_is_trimesh_face_adjacency_on_two_face_edges(mesh: tuple[
 
 @settings(max_examples=100, deadline=None)
 @given(triangle_soups())
-def test_edge_faces_and_dual_graph_agree_with_the_incidences(mesh: tuple[np.ndarray, np.ndarray]) -> None:
+def test_edge_faces_and_dual_graph_agree_with_the_incidences(
+    mesh: tuple[np.ndarray, np.ndarray],
+) -> None:
     v, f = mesh
     topo = MeshTopology(v, f)
     edges, ef = mesh_edges(f)
     assert np.array_equal(edges, topo.edges)
     assert np.array_equal(ef, topo.edge_faces)
     face_sets = [set(map(int, row)) for row in f]
-    for (a, b), (fa, fb), c in zip(edges.tolist(), ef.tolist(), topo.edge_count.tolist(), strict=True):
+    for (a, b), (fa, fb), c in zip(
+        edges.tolist(), ef.tolist(), topo.edge_count.tolist(), strict=True
+    ):
         assert {a, b} <= face_sets[fa]
         assert (fb == -1) == (c == 1)
         if fb >= 0:
@@ -105,7 +113,9 @@ def test_areas_normals_and_boundary_match_trimesh(mesh: tuple[np.ndarray, np.nda
 
 @settings(max_examples=100, deadline=None)
 @given(triangle_soups(), st.data())
-def test_subset_equals_a_fresh_edge_topology(mesh: tuple[np.ndarray, np.ndarray], data: st.DataObject) -> None:
+def test_subset_equals_a_fresh_edge_topology(
+    mesh: tuple[np.ndarray, np.ndarray], data: st.DataObject
+) -> None:
     """``EdgeTopology.subset`` (the repair's drop-faces-without-a-new-sort) is the topology
     computed from scratch of the faces kept."""
     v, f = mesh
@@ -118,7 +128,9 @@ def test_subset_equals_a_fresh_edge_topology(mesh: tuple[np.ndarray, np.ndarray]
 
 @settings(max_examples=100, deadline=None)
 @given(triangle_soups())
-def test_half_edge_pairs_twins_and_groups_follow_the_faces(mesh: tuple[np.ndarray, np.ndarray]) -> None:
+def test_half_edge_pairs_twins_and_groups_follow_the_faces(
+    mesh: tuple[np.ndarray, np.ndarray],
+) -> None:
     v, f = mesh
     m = len(f)
     topo = edge_topology(f, len(v))
@@ -127,13 +139,17 @@ def test_half_edge_pairs_twins_and_groups_follow_the_faces(mesh: tuple[np.ndarra
     # pairs: the two half-edges of each two-face edge, corner-major first
     a, b, e2 = topo.half_edge_pairs
     assert np.array_equal(e2, np.flatnonzero(topo.count == 2))
-    assert np.array_equal(undirected[a], topo.edges[e2]) and np.array_equal(undirected[b], topo.edges[e2])
+    assert np.array_equal(undirected[a], topo.edges[e2]) and np.array_equal(
+        undirected[b], topo.edges[e2]
+    )
     assert (a != b).all() and (corner_major(a, m) < corner_major(b, m)).all()
     # twins: opposite half-edges of oppositely oriented two-face edges, symmetric
     twin = topo.twins(f)
     has = np.flatnonzero(twin >= 0)
     assert np.array_equal(twin[twin[has]], has)
-    assert np.array_equal(tails[has], heads[twin[has]]) and np.array_equal(heads[has], tails[twin[has]])
+    assert np.array_equal(tails[has], heads[twin[has]]) and np.array_equal(
+        heads[has], tails[twin[has]]
+    )
     assert (topo.count[topo.he_edge[has]] == 2).all()
     oriented = int((tails[a] == heads[b]).sum())
     assert has.size == 2 * oriented

@@ -52,7 +52,11 @@ def test_damped_laplacian_multiplies_concave_edges() -> None:
     i = int(np.flatnonzero(conc)[len(np.flatnonzero(conc)) // 2])
     # every edge at a concave vertex is damped by f_s
     assert np.allclose(L2[i].toarray(), 0.001 * L1[i].toarray())
-    j = int(np.flatnonzero(~conc & (v[:, 0] < 0.2) & (v[:, 0] > 0.05) & (v[:, 1] > 0.1) & (v[:, 1] < 0.9))[0])
+    j = int(
+        np.flatnonzero(
+            ~conc & (v[:, 0] < 0.2) & (v[:, 0] > 0.05) & (v[:, 1] > 0.1) & (v[:, 1] < 0.9)
+        )[0]
+    )
     assert np.allclose(L2[j].toarray(), L1[j].toarray())
     with pytest.raises(ValueError):
         damped_laplacian(v, f, f_s=0.0)
@@ -65,16 +69,24 @@ def test_local_field_steps_across_the_damped_groove() -> None:
     region = np.arange(len(v))
     left = np.flatnonzero(np.isclose(v[:, 0], 0.0))
     right = np.flatnonzero(np.isclose(v[:, 0], 1.0))
-    phi = solve_local_field(L, region, np.concatenate([left, right]),
-                            np.concatenate([np.ones(len(left)), np.zeros(len(right))]))
+    phi = solve_local_field(
+        L,
+        region,
+        np.concatenate([left, right]),
+        np.concatenate([np.ones(len(left)), np.zeros(len(right))]),
+    )
     assert np.allclose(phi[left], 1.0, atol=1e-3) and np.allclose(phi[right], 0.0, atol=1e-3)
     xs = v[:, 0]
     # almost the whole drop happens within one cell of the groove
     assert phi[np.isclose(xs, 0.5 - 2 / 24)].mean() > 0.9
     assert phi[np.isclose(xs, 0.5 + 2 / 24)].mean() < 0.1
     Lu, _ = damped_laplacian(v, f, f_s=1.0, f_l=1.0, lam=1e-6)
-    phu = solve_local_field(Lu, region, np.concatenate([left, right]),
-                            np.concatenate([np.ones(len(left)), np.zeros(len(right))]))
+    phu = solve_local_field(
+        Lu,
+        region,
+        np.concatenate([left, right]),
+        np.concatenate([np.ones(len(left)), np.zeros(len(right))]),
+    )
     assert phu[np.isclose(xs, 0.5 - 2 / 24)].mean() < 0.8  # undamped: a gentle ramp
     with pytest.raises(ValueError):
         solve_local_field(L, region[:10], left, np.ones(len(left)))
@@ -231,11 +243,18 @@ def test_checks_flag_a_wrong_region() -> None:
         confidence_of,
     )
 
-    good = CandidateFeatures(extent=1.05, rim=0.2, area=20.0, area_mm2=100.0, depth=7.5, ridge=0.02, auto=0.9)
+    good = CandidateFeatures(
+        extent=1.05, rim=0.2, area=20.0, area_mm2=100.0, depth=7.5, ridge=0.02, auto=0.9
+    )
     assert check_candidate(good) == [] and confidence_of(good, []) > 0.5
     bad = {
-        "extent": {"extent": 2.0}, "rim": {"rim": 3.5}, "area": {"area": 4.0}, "depth": {"depth": 1.0},
-        "ridge": {"ridge": 1.5}, "auto": {"auto": 0.2}, "inside": {"inside_ok": False},
+        "extent": {"extent": 2.0},
+        "rim": {"rim": 3.5},
+        "area": {"area": 4.0},
+        "depth": {"depth": 1.0},
+        "ridge": {"ridge": 1.5},
+        "auto": {"auto": 0.2},
+        "inside": {"inside_ok": False},
         "outside": {"outside_ok": False},
     }
     import dataclasses
@@ -250,7 +269,9 @@ def test_checks_flag_a_wrong_region() -> None:
 def test_checks_pass_the_synthetic_teeth(jaw, ctx) -> None:
     """Well-clicked synthetic teeth pass every check with the automatic labels agreeing."""
     for tooth in (33, 36, 42):
-        part = partition_tooth(ctx, simulated_clicks(jaw.mesh.vertices, jaw.mesh.faces, jaw.labels, tooth))
+        part = partition_tooth(
+            ctx, simulated_clicks(jaw.mesh.vertices, jaw.mesh.faces, jaw.labels, tooth)
+        )
         assert part.checks_failed == [], (tooth, part.checks_failed)
         assert part.confidence > 0.5
 

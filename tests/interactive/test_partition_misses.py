@@ -46,8 +46,11 @@ def test_maximin_paths_is_every_superlevel_component_at_once() -> None:
     e = edge_topology(f, len(v)).edges
     rng = np.random.default_rng(3)
     # two bumps and noise: superlevel sets split and merge as the level falls
-    phi = (np.exp(-np.linalg.norm(v[:, :2] - [-4.0, 0.0], axis=1) ** 2 / 8)
-           + 0.8 * np.exp(-np.linalg.norm(v[:, :2] - [4.0, 1.0], axis=1) ** 2 / 8) + 0.1 * rng.random(len(v)))
+    phi = (
+        np.exp(-(np.linalg.norm(v[:, :2] - [-4.0, 0.0], axis=1) ** 2) / 8)
+        + 0.8 * np.exp(-(np.linalg.norm(v[:, :2] - [4.0, 1.0], axis=1) ** 2) / 8)
+        + 0.1 * rng.random(len(v))
+    )
     top = int(np.argmax(phi))
     reach = maximin_paths(e, phi, np.array([top]))
     assert reach[top] == phi[top]
@@ -90,11 +93,18 @@ def test_snap_moves_the_loop_inward_no_further_than_asked(inward: float) -> None
     member = rad <= 8.0
     crease = np.where(np.abs(rad - 5.8) < 0.4, -5.0, 0.0)  # concave ring
     region = np.arange(len(v))
-    lm = local_mesh(f, edge_topology(f, len(v)).edges, region, np.ones(len(v), bool), np.zeros(len(v), bool), len(v))
+    lm = local_mesh(
+        f,
+        edge_topology(f, len(v)).edges,
+        region,
+        np.ones(len(v), bool),
+        np.zeros(len(v), bool),
+        len(v),
+    )
     graph = dual_graph(v, lm.tri)
     out = _snap_faces(crease, lm, v, member, 3.0, graph, inward_mm=inward) > 0
     fr = np.linalg.norm(v[lm.tri].mean(axis=1)[:, :2], axis=1)
-    before = (member[lm.tri].sum(axis=1) >= 2)
+    before = member[lm.tri].sum(axis=1) >= 2
     if inward == 0.0:
         assert (out | ~before).all()  # nothing of the candidate is dropped
     else:
@@ -108,29 +118,43 @@ def test_vote_slack_returns_the_largest_passing_candidate_near_the_best_vote() -
     jaw = make_jaw("lower", n_faces=20000, seed=5)
     ctx = prepare_partition(jaw.mesh, jaw="lower")
     pts = simulated_clicks(jaw.mesh.vertices, jaw.mesh.faces, jaw.labels, 45)
-    wide = partition_tooth(ctx, pts, params=dataclasses.replace(PartitionParams(), rank=False, vote_slack=100.0))
+    wide = partition_tooth(
+        ctx, pts, params=dataclasses.replace(PartitionParams(), rank=False, vote_slack=100.0)
+    )
     cands = wide.work_field["candidates"]
     passing = [c for c in cands if not c[4]]
     assert passing
     got = wide.work_member[wide.work_field["ids"]]
     area = max(c[3].area_mm2 for c in passing)
     assert any(np.array_equal(got, c[2]) and c[3].area_mm2 == area for c in passing)
-    best = partition_tooth(ctx, pts, params=dataclasses.replace(PartitionParams(), rank=False, vote_slack=0.0))
+    best = partition_tooth(
+        ctx, pts, params=dataclasses.replace(PartitionParams(), rank=False, vote_slack=0.0)
+    )
     got = best.work_member[best.work_field["ids"]]
     top = max(c[1] for c in passing)
     assert any(np.array_equal(got, c[2]) and c[1] == top for c in passing)
 
 
 def test_rank_features_are_the_documented_columns() -> None:
-    x = rank_features(np.array([1.2, 0.5]), np.array([0.3, 0.9]), np.array([1, 3]), np.array([1.1, 0.4]),
-                      np.array([0.2, np.inf]), np.array([16.0, 80.0]), np.array([7.0, 30.0]), np.array([0.05, np.inf]),
-                      np.array([6.0, 6.0]))
+    x = rank_features(
+        np.array([1.2, 0.5]),
+        np.array([0.3, 0.9]),
+        np.array([1, 3]),
+        np.array([1.1, 0.4]),
+        np.array([0.2, np.inf]),
+        np.array([16.0, 80.0]),
+        np.array([7.0, 30.0]),
+        np.array([0.05, np.inf]),
+        np.array([6.0, 6.0]),
+    )
     np.testing.assert_allclose(x[0], [1, 1.2, 0.3, 0.1, 0.2, 0.8, 0.7, 0.05, 0, 0, 0.6, 0.48, 0.42])
     # clipped: rim at 5 mm, area at 40 / 20, depth at 15 / 10, ridge at 1; the wider snap
     np.testing.assert_allclose(x[1], [1, 0.5, 0.9, 0.6, 5.0, 2.0, 1.5, 1.0, 0, 1, 0.6, 1.2, 0.9])
 
 
-def test_rank_returns_the_best_predicted_candidate_and_predicts_a_whole_tooth_above_its_top() -> None:
+def test_rank_returns_the_best_predicted_candidate_and_predicts_a_whole_tooth_above_its_top() -> (
+    None
+):
     jaw = make_jaw("lower", n_faces=20000, seed=5)
     ctx = prepare_partition(jaw.mesh, jaw="lower")
     pts = simulated_clicks(jaw.mesh.vertices, jaw.mesh.faces, jaw.labels, 36)
@@ -139,7 +163,9 @@ def test_rank_returns_the_best_predicted_candidate_and_predicts_a_whole_tooth_ab
     cands = part.work_field["candidates"]
     score = [predicted_iou(c[3], c[1], c[0], c[5], span) for c in cands]
     got = part.work_member[part.work_field["ids"]]
-    assert any(np.array_equal(got, c[2]) and s == max(score) for c, s in zip(cands, score, strict=True))
+    assert any(
+        np.array_equal(got, c[2]) and s == max(score) for c, s in zip(cands, score, strict=True)
+    )
     tv = jaw.labels == 36
     pv = np.zeros(len(tv), bool)
     pv[part.vertices] = True

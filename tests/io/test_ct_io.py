@@ -179,7 +179,9 @@ def test_refuses_zip_over_the_size_limit(tmp_path: Path):
         read_dicom_series(zp, max_unpacked_bytes=1000)
 
 
-@pytest.mark.parametrize("member", ["../evil.dcm", "/etc/evil.dcm", "a/../../evil.dcm", "C:/evil.dcm"])
+@pytest.mark.parametrize(
+    "member", ["../evil.dcm", "/etc/evil.dcm", "a/../../evil.dcm", "C:/evil.dcm"]
+)
 def test_refuses_zip_member_escaping_the_folder(tmp_path: Path, member: str):
     files = write_dicom_series(_volume(), tmp_path / "s")
     zp = tmp_path / "s.zip"
@@ -223,7 +225,9 @@ def test_refuses_volume_without_tooth_dense_material():
     with pytest.raises(NoTeethError, match="no tooth-dense material"):
         reconstruct(Volume(data, np.diag([0.4, 0.4, 0.4, 1.0])))
     with pytest.raises(NoTeethError):
-        reconstruct(Volume(np.full((20, 20, 20), -1000.0, np.float32), np.diag([0.4, 0.4, 0.4, 1.0])))
+        reconstruct(
+            Volume(np.full((20, 20, 20), -1000.0, np.float32), np.diag([0.4, 0.4, 0.4, 1.0]))
+        )
 
 
 def test_unknown_format_and_garbage(tmp_path: Path):

@@ -34,7 +34,17 @@ def seg() -> Segmentation:
 
 def test_json_document_is_teeth3ds_compatible(seg):
     doc = json.loads(json.dumps(to_json_dict(seg, "x")))
-    for key in ("jaw", "labels", "instances", "face_labels", "teeth", "repairs", "timings_ms", "model", "version"):
+    for key in (
+        "jaw",
+        "labels",
+        "instances",
+        "face_labels",
+        "teeth",
+        "repairs",
+        "timings_ms",
+        "model",
+        "version",
+    ):
         assert key in doc
     assert doc["labels"] == [31, 31, 31, 31, 0, 0]
     assert doc["face_labels"] == [31, 31, 0, 0]

@@ -55,22 +55,33 @@ def validate(tmp_path: Path, data: bytes) -> dict:
 
 
 def _problems(report: dict) -> list[str]:
-    return [f"{m['code']} at {m.get('pointer')}: {m['message']}" for m in report["issues"]["messages"]
-            if m["severity"] <= 1]
+    return [
+        f"{m['code']} at {m.get('pointer')}: {m['message']}"
+        for m in report["issues"]["messages"]
+        if m["severity"] <= 1
+    ]
 
 
 def _seg(mesh: Mesh, labels: np.ndarray, face_labels: np.ndarray) -> Segmentation:
     return Segmentation(
-        mesh=mesh, jaw="lower", labels=labels.astype(np.int32),
-        instances=(labels > 0).astype(np.int32), face_labels=face_labels.astype(np.int32),
-        repairs=[], timings_ms={}, model={"name": "oracle", "sha256": ""}, version="0.1.0",
+        mesh=mesh,
+        jaw="lower",
+        labels=labels.astype(np.int32),
+        instances=(labels > 0).astype(np.int32),
+        face_labels=face_labels.astype(np.int32),
+        repairs=[],
+        timings_ms={},
+        model={"name": "oracle", "sha256": ""},
+        version="0.1.0",
     )
 
 
 @pytest.fixture
 def small() -> Segmentation:
     # an unreferenced vertex (6), a degenerate face (0, 0, 1), an odd vertex count
-    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0], [5, 5, 5]], float)
+    v = np.array(
+        [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0], [5, 5, 5]], float
+    )
     f = np.array([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2], [0, 0, 1]])
     labels = np.array([31, 31, 31, 31, 0, 0, 0])
     return _seg(Mesh(v, f, "ply"), labels, np.array([31, 31, 0, 0, 31]))
@@ -108,13 +119,20 @@ def _glb_json(data: bytes) -> tuple[dict, bytes]:
 def _rebuild(doc: dict, rest: bytes) -> bytes:
     js = json.dumps(doc).encode()
     js += b" " * ((4 - len(js) % 4) % 4)
-    return struct.pack("<III", 0x46546C67, 2, 20 + len(js) + len(rest)) + struct.pack("<II", len(js), 0x4E4F534A) + js + rest
+    return (
+        struct.pack("<III", 0x46546C67, 2, 20 + len(js) + len(rest))
+        + struct.pack("<II", len(js), 0x4E4F534A)
+        + js
+        + rest
+    )
 
 
 def test_validator_catches_the_old_tightly_packed_feature_ids(tmp_path, small):
     """Control: the old layout (2-byte _FEATURE_ID_0, no byteStride) is an error."""
     doc, rest = _glb_json(to_glb_bytes(small))
-    fid_view = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["_FEATURE_ID_0"]]["bufferView"]
+    fid_view = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["_FEATURE_ID_0"]][
+        "bufferView"
+    ]
     del doc["bufferViews"][fid_view]["byteStride"]
     report = validate(tmp_path, _rebuild(doc, rest))
     codes = {m["code"] for m in report["issues"]["messages"] if m["severity"] == 0}

@@ -105,8 +105,13 @@ def test_seeds_parse_and_are_counted_exactly(tmp_path: Path) -> None:
 def test_fuzz_parser(name: str, tmp_path_factory: pytest.TempPathFactory) -> None:
     tmp = tmp_path_factory.mktemp(f"fuzz-{name}")
 
-    @settings(max_examples=200, deadline=None, database=None, derandomize=True,
-              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    @settings(
+        max_examples=200,
+        deadline=None,
+        database=None,
+        derandomize=True,
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+    )
     @given(data=mutated(name))
     def run(data: bytes) -> None:
         check(name, data, tmp)

@@ -66,9 +66,22 @@ def test_api_and_cli_write_the_same_id_patient(setup):
         assert job3["state"] == "succeeded" and job3["input"]["format"] == "vtp", job3
         api3 = client.get(f"/v1/jobs/{job3['id']}/result", params={"format": "json"}).json()
     proc = subprocess.run(
-        [sys.executable, "-m", "toothseg", "segment", str(scan), "--jaw", "lower", "--model", str(model),
-         "-o", "-", "-q"],
-        capture_output=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "toothseg",
+            "segment",
+            str(scan),
+            "--jaw",
+            "lower",
+            "--model",
+            str(model),
+            "-o",
+            "-",
+            "-q",
+        ],
+        capture_output=True,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stderr.decode()
     cli = json.loads(proc.stdout)

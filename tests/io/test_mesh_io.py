@@ -132,7 +132,9 @@ def test_bytes_input_sniffed_and_explicit(fmt):
     elif fmt == "off":
         data = _off(V, F)
     elif fmt == "vtp":  # the same mesh, written by VTK (tests/data/vtp/make_vtp.py)
-        data = (Path(__file__).resolve().parents[1] / "data" / "vtp" / "default_writer.vtp").read_bytes()
+        data = (
+            Path(__file__).resolve().parents[1] / "data" / "vtp" / "default_writer.vtp"
+        ).read_bytes()
     else:
         d = _tm().export(file_type=fmt)
         data = d.encode() if isinstance(d, str) else d

@@ -53,7 +53,11 @@ def test_mixed_cells_document_the_order():
 
 def _ascii_vtp(v: np.ndarray, f: np.ndarray, pieces: int = 1) -> bytes:
     """A hand-written ASCII VTP (offsets without the leading 0, as VTK writes them)."""
-    out = ['<?xml version="1.0"?>', '<VTKFile type="PolyData" version="0.1" byte_order="LittleEndian">', "<PolyData>"]
+    out = [
+        '<?xml version="1.0"?>',
+        '<VTKFile type="PolyData" version="0.1" byte_order="LittleEndian">',
+        "<PolyData>",
+    ]
     for _ in range(pieces):
         out.append(f'<Piece NumberOfPoints="{len(v)}" NumberOfPolys="{len(f)}">')
         out.append('<Points><DataArray type="Float64" NumberOfComponents="3" format="ascii">')
@@ -94,14 +98,42 @@ def _damage(name: str, fn) -> bytes:
 @pytest.mark.parametrize(
     "content,exc,words",
     [
-        (b'<?xml version="1.0"?><VTKFile type="PolyData"><PolyData><Piece', MeshFormatError, "not well-formed"),
-        (b'<VTKFile type="UnstructuredGrid"><UnstructuredGrid/></VTKFile>', MeshFormatError, "only PolyData"),
-        (_damage("appended_raw_none32", lambda d: d[: d.rfind(b"</AppendedData>") - 40]), MeshFormatError, "truncated"),
-        (_damage("appended_raw_zlib64", lambda d: d.replace(b"vtkZLibDataCompressor", b"vtkLZ4DataCompressor")),
-         UnsupportedFormatError, "compressor"),
-        (_damage("ascii", lambda d: d.replace(b'NumberOfPoints="7"', b'NumberOfPoints="8"')), MeshFormatError, "8 points"),
+        (
+            b'<?xml version="1.0"?><VTKFile type="PolyData"><PolyData><Piece',
+            MeshFormatError,
+            "not well-formed",
+        ),
+        (
+            b'<VTKFile type="UnstructuredGrid"><UnstructuredGrid/></VTKFile>',
+            MeshFormatError,
+            "only PolyData",
+        ),
+        (
+            _damage("appended_raw_none32", lambda d: d[: d.rfind(b"</AppendedData>") - 40]),
+            MeshFormatError,
+            "truncated",
+        ),
+        (
+            _damage(
+                "appended_raw_zlib64",
+                lambda d: d.replace(b"vtkZLibDataCompressor", b"vtkLZ4DataCompressor"),
+            ),
+            UnsupportedFormatError,
+            "compressor",
+        ),
+        (
+            _damage("ascii", lambda d: d.replace(b'NumberOfPoints="7"', b'NumberOfPoints="8"')),
+            MeshFormatError,
+            "8 points",
+        ),
         (_damage("ascii", lambda d: d.replace(b"6 0 5", b"6 0 7")), ToothSegError, "out of range"),
-        (_damage("binary_zlib64", lambda d: d.replace(b'NumberOfPolys="6"', b'NumberOfPolys="5"')), MeshFormatError, "offsets"),
+        (
+            _damage(
+                "binary_zlib64", lambda d: d.replace(b'NumberOfPolys="6"', b'NumberOfPolys="5"')
+            ),
+            MeshFormatError,
+            "offsets",
+        ),
     ],
     ids=["bad-xml", "vtu", "truncated", "lz4", "points-count", "index-range", "cell-count"],
 )
@@ -120,7 +152,10 @@ def test_bad_vtp_gives_one_line_error(tmp_path, content, exc, words):
 def _ply_with_face_texcoord(binary: bool) -> bytes:
     """4 vertices, 2 triangles sharing an edge whose corners have different UVs (a seam)."""
     v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
-    tris = [([0, 1, 2], [0.0, 0.0, 0.5, 0.0, 0.5, 0.5]), ([0, 2, 3], [0.6, 0.6, 0.9, 0.9, 0.6, 0.9])]
+    tris = [
+        ([0, 1, 2], [0.0, 0.0, 0.5, 0.0, 0.5, 0.5]),
+        ([0, 2, 3], [0.6, 0.6, 0.9, 0.9, 0.6, 0.9]),
+    ]
     head = (
         "ply\nformat {fmt} 1.0\ncomment TextureFile scan.png\nelement vertex 4\n"
         "property float x\nproperty float y\nproperty float z\nelement face 2\n"
@@ -130,7 +165,9 @@ def _ply_with_face_texcoord(binary: bool) -> bytes:
     if binary:
         body = v.astype("<f4").tobytes()
         for tri, uv in tris:
-            body += struct.pack("<B3i", 3, *tri) + struct.pack("<B6f", 6, *uv) + struct.pack("<i", 0)
+            body += (
+                struct.pack("<B3i", 3, *tri) + struct.pack("<B6f", 6, *uv) + struct.pack("<i", 0)
+            )
         return head.encode() + body
     lines = [" ".join(repr(float(x)) for x in row) for row in v]
     lines += [f"3 {' '.join(map(str, tri))} 6 {' '.join(map(repr, uv))} 0" for tri, uv in tris]

@@ -43,7 +43,10 @@ def test_allowlist(url: str, allow: list[str], ok: bool) -> None:
 
 def test_signature_covers_timestamp_and_body() -> None:
     body = b'{"a": 1}'
-    assert sign(1700000000, body, "k") == "sha256=" + hmac.new(b"k", b"1700000000." + body, hashlib.sha256).hexdigest()
+    assert (
+        sign(1700000000, body, "k")
+        == "sha256=" + hmac.new(b"k", b"1700000000." + body, hashlib.sha256).hexdigest()
+    )
     assert sign(1700000000, body, "k") != sign(1700000001, body, "k")  # the timestamp is signed
     assert sign(1700000000, body, "k") != sign(1700000000, body + b" ", "k")
     with pytest.raises(ValueError, match="empty"):
@@ -57,10 +60,14 @@ def test_verify_rejects_replays_tampering_and_stale_timestamps() -> None:
     assert verify(body, ts, sig, SECRET, now=now)
     assert verify(body, ts, sig, SECRET, now=now + DEFAULT_TOLERANCE_S)
     assert not verify(body, ts, sig, SECRET, now=now + DEFAULT_TOLERANCE_S + 1)  # a replay, later
-    assert not verify(body, str(now + 60), sig, SECRET, now=now)  # timestamp swapped, signature kept
+    assert not verify(
+        body, str(now + 60), sig, SECRET, now=now
+    )  # timestamp swapped, signature kept
     assert not verify(body + b" ", ts, sig, SECRET, now=now)
     assert not verify(body, ts, sig, SECRET + "x", now=now)
-    assert not verify(body, None, sig, SECRET, now=now) and not verify(body, ts, None, SECRET, now=now)
+    assert not verify(body, None, sig, SECRET, now=now) and not verify(
+        body, ts, None, SECRET, now=now
+    )
     assert not verify(body, "-5", sig, SECRET, now=now)
 
 
@@ -68,7 +75,9 @@ def test_deliver_retries_then_succeeds() -> None:
     sink = CallbackSink(script=[503, 500])
     try:
         t0 = int(time.time())
-        out = deliver(sink.url, b'{"x": 1}', SECRET, ["127.0.0.1"], attempts=4, backoff_s=0.05, timeout_s=5)
+        out = deliver(
+            sink.url, b'{"x": 1}', SECRET, ["127.0.0.1"], attempts=4, backoff_s=0.05, timeout_s=5
+        )
         assert out["state"] == "delivered" and out["attempts"] == 3 and out["last_status"] == 200
         assert len(sink.requests) == 3
         for r in sink.requests:
@@ -85,7 +94,9 @@ def test_redirects_are_final_not_retried(status: int) -> None:
     """Item 8: a redirect is neither followed nor retried (only transport errors, 5xx, 408, 429 are)."""
     sink = CallbackSink(script=[status, status, status])
     try:
-        out = deliver(sink.url, b"{}", SECRET, ["127.0.0.1"], attempts=3, backoff_s=0.05, timeout_s=5)
+        out = deliver(
+            sink.url, b"{}", SECRET, ["127.0.0.1"], attempts=3, backoff_s=0.05, timeout_s=5
+        )
         assert out["state"] == "failed" and out["attempts"] == 1 and out["last_status"] == status
         assert len(sink.requests) == 1
     finally:
@@ -96,7 +107,9 @@ def test_redirects_are_final_not_retried(status: int) -> None:
 def test_retryable_statuses(status: int) -> None:
     sink = CallbackSink(script=[status])
     try:
-        out = deliver(sink.url, b"{}", SECRET, ["127.0.0.1"], attempts=3, backoff_s=0.05, timeout_s=5)
+        out = deliver(
+            sink.url, b"{}", SECRET, ["127.0.0.1"], attempts=3, backoff_s=0.05, timeout_s=5
+        )
         assert out["state"] == "delivered" and out["attempts"] == 2
     finally:
         sink.close()
@@ -105,17 +118,31 @@ def test_retryable_statuses(status: int) -> None:
 def test_deliver_gives_up_on_client_error_disallowed_host_and_empty_secret() -> None:
     sink = CallbackSink(script=[404, 404, 404])
     try:
-        out = deliver(sink.url, b"{}", SECRET, ["127.0.0.1"], attempts=3, backoff_s=0.05, timeout_s=5)
+        out = deliver(
+            sink.url, b"{}", SECRET, ["127.0.0.1"], attempts=3, backoff_s=0.05, timeout_s=5
+        )
         assert out["state"] == "failed" and out["attempts"] == 1 and out["last_status"] == 404
-        out = deliver(sink.url, b"{}", SECRET, ["10.0.0.1"], attempts=3, backoff_s=0.05, timeout_s=5)
-        assert out["state"] == "failed" and out["attempts"] == 0 and "allowlist" in out["last_error"]
+        out = deliver(
+            sink.url, b"{}", SECRET, ["10.0.0.1"], attempts=3, backoff_s=0.05, timeout_s=5
+        )
+        assert (
+            out["state"] == "failed" and out["attempts"] == 0 and "allowlist" in out["last_error"]
+        )
         out = deliver(sink.url, b"{}", "", ["127.0.0.1"], attempts=3, backoff_s=0.05, timeout_s=5)
         assert out["state"] == "failed" and out["attempts"] == 0 and "secret" in out["last_error"]
         assert len(sink.requests) == 1
     finally:
         sink.close()
     # nobody listening: transport errors are retried, then reported
-    out = deliver("http://127.0.0.1:9/x", b"{}", SECRET, ["127.0.0.1"], attempts=2, backoff_s=0.05, timeout_s=2)
+    out = deliver(
+        "http://127.0.0.1:9/x",
+        b"{}",
+        SECRET,
+        ["127.0.0.1"],
+        attempts=2,
+        backoff_s=0.05,
+        timeout_s=2,
+    )
     assert out["state"] == "failed" and out["attempts"] == 2 and out["last_error"]
 
 

@@ -46,8 +46,13 @@ def test_callbacks_need_a_real_secret() -> None:
     for secret in ("", "short", "x" * 15):
         with pytest.raises(ValidationError, match="callback_secret must be at least 16"):
             ServiceSettings(callback_allowlist=["127.0.0.1"], callback_secret=secret)
-    assert ServiceSettings(callback_allowlist=["127.0.0.1"], callback_secret="x" * 16).callback_secret == "x" * 16
-    assert ServiceSettings(callback_secret="").callback_allowlist == []  # callbacks off: no secret needed
+    assert (
+        ServiceSettings(callback_allowlist=["127.0.0.1"], callback_secret="x" * 16).callback_secret
+        == "x" * 16
+    )
+    assert (
+        ServiceSettings(callback_secret="").callback_allowlist == []
+    )  # callbacks off: no secret needed
 
 
 def test_admin_keys_are_digests_and_enable_auth() -> None:

@@ -32,7 +32,14 @@ def store(request: pytest.FixtureRequest, tmp_path) -> JobStore:
 
 def _job(**kw) -> dict:
     now = time.time()
-    return {"id": new_job_id(), "state": "queued", "created_at": now, "owner": None, "attempts": 0, **kw}
+    return {
+        "id": new_job_id(),
+        "state": "queued",
+        "created_at": now,
+        "owner": None,
+        "attempts": 0,
+        **kw,
+    }
 
 
 def test_ids_sort_by_creation() -> None:
@@ -50,7 +57,9 @@ def test_transitions_are_compare_and_set(store: JobStore) -> None:
     assert store.claim(j["id"], "w2") is None  # already running
     # the wrong owner cannot finish it; the right one can
     assert store.update(j["id"], {"state": "succeeded"}, ("running",), expect_owner="w2") is None
-    done = store.update(j["id"], {"state": "succeeded", "expires_at": time.time() - 1}, ("running",), "w1")
+    done = store.update(
+        j["id"], {"state": "succeeded", "expires_at": time.time() - 1}, ("running",), "w1"
+    )
     assert done["state"] == "succeeded"
     assert store.update(j["id"], {"state": "canceled"}, ("queued",)) is None
     assert store.get(j["id"])["state"] == "succeeded"
@@ -58,7 +67,11 @@ def test_transitions_are_compare_and_set(store: JobStore) -> None:
     counts = store.counts()
     assert set(counts) == set(STATES) and counts["succeeded"] == 1 and counts["queued"] == 0
     assert store.expired(time.time()) == [j["id"]]
-    assert store.delete(j["id"]) is True and store.get(j["id"]) is None and store.delete(j["id"]) is False
+    assert (
+        store.delete(j["id"]) is True
+        and store.get(j["id"]) is None
+        and store.delete(j["id"]) is False
+    )
     assert store.counts()["succeeded"] == 0
 
 
@@ -187,7 +200,10 @@ def test_pages_per_principal(store: JobStore) -> None:
 def test_every_terminal_transition_makes_one_callback_due(store: JobStore) -> None:
     """Item 7: whatever moves a job with a callback_url into a terminal state (runner, cancel,
     reaper, time limit) puts it on the due list once, atomically with the transition."""
-    cb = {"callback_url": "http://127.0.0.1:9/x", "callback": {"url": "http://127.0.0.1:9/x", "state": "pending"}}
+    cb = {
+        "callback_url": "http://127.0.0.1:9/x",
+        "callback": {"url": "http://127.0.0.1:9/x", "state": "pending"},
+    }
     canceled, failed, succeeded, plain = _job(**cb), _job(**cb), _job(**cb), _job()
     for j in (canceled, failed, succeeded, plain):
         store.create(j)
@@ -198,12 +214,16 @@ def test_every_terminal_transition_makes_one_callback_due(store: JobStore) -> No
     store.update(failed["id"], {"state": "failed"}, ("running",), "w")  # reaper / time limit
     store.claim(succeeded["id"], "w")
     store.claim(plain["id"], "w")
-    store.update(plain["id"], {"state": "succeeded"}, ("running",), "w")  # no callback_url: nothing due
+    store.update(
+        plain["id"], {"state": "succeeded"}, ("running",), "w"
+    )  # no callback_url: nothing due
     due = store.claim_due_callbacks(now, 60)
     assert sorted(due) == sorted([canceled["id"], failed["id"]])
     assert store.claim_due_callbacks(now, 60) == []  # claimed: nobody else gets them
     store.update(succeeded["id"], {"state": "succeeded"}, ("running",), "w")
-    store.update(succeeded["id"], {"progress": 1.0})  # a later update of a finished job: not due again
+    store.update(
+        succeeded["id"], {"progress": 1.0}
+    )  # a later update of a finished job: not due again
     assert store.claim_due_callbacks(now, 60) == [succeeded["id"]]
     store.callback_done(canceled["id"])
     store.callback_done(succeeded["id"])

@@ -80,7 +80,9 @@ def assert_problem(r: httpx.Response, status: int, code: str | None = None) -> d
     return doc
 
 
-def test_upload_poll_results_etag_gzip_delete(server: ServerProcess, client: httpx.Client, scans) -> None:
+def test_upload_poll_results_etag_gzip_delete(
+    server: ServerProcess, client: httpx.Client, scans
+) -> None:
     r = upload(client, scans["small"], jaw="lower")
     assert r.status_code == 202, r.text
     job = r.json()
@@ -118,15 +120,29 @@ def test_upload_poll_results_etag_gzip_delete(server: ServerProcess, client: htt
     assert "content-encoding" not in rj.headers
     # conditional GET
     identity = {"accept-encoding": "identity"}
-    r304 = client.get(cur["links"]["result_json"], headers={"if-none-match": rj.headers["etag"], **identity})
+    r304 = client.get(
+        cur["links"]["result_json"], headers={"if-none-match": rj.headers["etag"], **identity}
+    )
     assert r304.status_code == 304 and r304.content == b""
     # the identity ETag does not match the gzip representation, and the other way round
-    rgz = client.get(cur["links"]["result_json"], headers={"if-none-match": rj.headers["etag"], "accept-encoding": "gzip"})
+    rgz = client.get(
+        cur["links"]["result_json"],
+        headers={"if-none-match": rj.headers["etag"], "accept-encoding": "gzip"},
+    )
     assert rgz.status_code == 200 and rgz.headers["etag"] == f'W/"{sha}-gzip"'
-    assert client.get(cur["links"]["result_json"],
-                      headers={"if-none-match": rgz.headers["etag"], "accept-encoding": "gzip"}).status_code == 304
-    assert client.get(cur["links"]["result_json"],
-                      headers={"if-none-match": rgz.headers["etag"], **identity}).status_code == 200
+    assert (
+        client.get(
+            cur["links"]["result_json"],
+            headers={"if-none-match": rgz.headers["etag"], "accept-encoding": "gzip"},
+        ).status_code
+        == 304
+    )
+    assert (
+        client.get(
+            cur["links"]["result_json"], headers={"if-none-match": rgz.headers["etag"], **identity}
+        ).status_code
+        == 200
+    )
     r200 = client.get(cur["links"]["result_json"], headers={"if-none-match": '"something-else"'})
     assert r200.status_code == 200
     # gzip: compressed on the wire, same document
@@ -134,7 +150,9 @@ def test_upload_poll_results_etag_gzip_delete(server: ServerProcess, client: htt
         server.url + cur["links"]["result_json"], headers={"accept-encoding": "gzip"}, timeout=30
     )
     assert raw.headers["content-encoding"] == "gzip"
-    with httpx.stream("GET", server.url + cur["links"]["result_json"], headers={"accept-encoding": "gzip"}) as s:
+    with httpx.stream(
+        "GET", server.url + cur["links"]["result_json"], headers={"accept-encoding": "gzip"}
+    ) as s:
         wire = b"".join(s.iter_raw())
     assert len(wire) < len(rj.content)
     assert gzip.decompress(wire) == rj.content
@@ -161,7 +179,9 @@ def test_upload_poll_results_etag_gzip_delete(server: ServerProcess, client: htt
     assert_problem(client.get(f"/v1/jobs/{job['id']}/result"), 404)
 
 
-def test_problem_documents(server: ServerProcess, client: httpx.Client, scans, tmp_path: Path) -> None:
+def test_problem_documents(
+    server: ServerProcess, client: httpx.Client, scans, tmp_path: Path
+) -> None:
     # 404: unknown job, unknown route; 405
     assert_problem(client.get("/v1/jobs/0123456789abcdef01234567"), 404, "job-not-found")
     assert_problem(client.get("/v1/nope"), 404, "not-found")
@@ -177,7 +197,9 @@ def test_problem_documents(server: ServerProcess, client: httpx.Client, scans, t
     doc = assert_problem(upload(client, bad), 415, "unsupported-format")
     assert ".docx" in doc["detail"]
     # 415: not multipart at all
-    assert_problem(client.post("/v1/jobs", content=b"{}", headers={"content-type": "application/json"}), 415)
+    assert_problem(
+        client.post("/v1/jobs", content=b"{}", headers={"content-type": "application/json"}), 415
+    )
     # 422: a .ply that does not parse, with the parser's reason
     junk = tmp_path / "junk.ply"
     junk.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
@@ -195,7 +217,10 @@ def test_problem_documents(server: ServerProcess, client: httpx.Client, scans, t
     assert r.json()["input"]["n_faces"] == 1 and r.json()["input"]["n_vertices"] == 3
     failed = poll(client, r.json()["id"])
     assert failed["state"] == "failed" and failed["error"]["type"].endswith("/mesh-format"), failed
-    assert "Patient 12 lower.ply" in failed["error"]["detail"] and "scan.ply" not in failed["error"]["detail"]
+    assert (
+        "Patient 12 lower.ply" in failed["error"]["detail"]
+        and "scan.ply" not in failed["error"]["detail"]
+    )
     # auth is off on this server: the OpenAPI document declares no bearer scheme
     assert "bearerAuth" not in client.get("/openapi.json").text
     # 422: form validation
@@ -206,7 +231,8 @@ def test_problem_documents(server: ServerProcess, client: httpx.Client, scans, t
     assert_problem(client.get("/v1/jobs", params={"cursor": "'; drop table"}), 422)
     # 422: callback to a host outside the allowlist (SSRF guard)
     doc = assert_problem(
-        upload(client, scans["tiny"], callback_url="http://169.254.169.254/latest/meta-data"), 422,
+        upload(client, scans["tiny"], callback_url="http://169.254.169.254/latest/meta-data"),
+        422,
         "callback-not-allowed",
     )
     assert "169.254.169.254" in doc["detail"]
@@ -221,7 +247,7 @@ def test_413_while_streaming(server: ServerProcess) -> None:
     server answers 413 while the client is still sending, having read ~the limit only."""
     boundary = "xyzboundary"
     head = (
-        f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"s.ply\"\r\n"
+        f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="s.ply"\r\n'
         "Content-Type: application/octet-stream\r\n\r\n"
     ).encode()
     sock = socket.create_connection(("127.0.0.1", server.port), timeout=20)
@@ -276,7 +302,9 @@ def test_idempotency_key(client: httpx.Client, scans) -> None:
     assert a.json()["id"] == b.json()["id"]
     assert b.headers.get("idempotent-replayed") == "true"
     # same key, different payload (other jaw) -> 422
-    doc = assert_problem(upload(client, scans["tiny"], jaw="upper", headers=key), 422, "idempotency-key-reused")
+    doc = assert_problem(
+        upload(client, scans["tiny"], jaw="upper", headers=key), 422, "idempotency-key-reused"
+    )
     assert doc["job_id"] == a.json()["id"]
     # same key, other file -> 422
     assert_problem(upload(client, scans["small"], headers=key), 422, "idempotency-key-reused")
@@ -343,7 +371,9 @@ def test_cancel_running_job(client: httpx.Client, scans) -> None:
 
 def test_twenty_concurrent_uploads(server: ServerProcess, scans, tmp_path: Path) -> None:
     # 20 distinct scans (different seeds -> different vertex counts) at once
-    paths = [write_scan(tmp_path / f"c{i}.ply", n_faces=2000 + 40 * i, seed=100 + i) for i in range(20)]
+    paths = [
+        write_scan(tmp_path / f"c{i}.ply", n_faces=2000 + 40 * i, seed=100 + i) for i in range(20)
+    ]
 
     def go(p: Path) -> tuple[Path, str]:
         with httpx.Client(base_url=server.url, timeout=60) as c:
@@ -361,14 +391,21 @@ def test_twenty_concurrent_uploads(server: ServerProcess, scans, tmp_path: Path)
             assert job["input"]["sha256"] == hashlib.sha256(p.read_bytes()).hexdigest()
             labels = c.get(f"/v1/jobs/{jid}/result").json()["labels"]
             assert len(labels) == job["input"]["n_vertices"]
-        sizes = {job_n for job_n in (c.get(f"/v1/jobs/{jid}").json()["input"]["n_vertices"] for _, jid in submitted)}
+        sizes = {
+            job_n
+            for job_n in (
+                c.get(f"/v1/jobs/{jid}").json()["input"]["n_vertices"] for _, jid in submitted
+            )
+        }
         assert len(sizes) > 10  # each job answered with its own scan's labels
 
 
 def test_list_pagination(client: httpx.Client) -> None:
     ids, cursor = [], None
     while True:
-        page = client.get("/v1/jobs", params={"limit": 3, **({"cursor": cursor} if cursor else {})}).json()
+        page = client.get(
+            "/v1/jobs", params={"limit": 3, **({"cursor": cursor} if cursor else {})}
+        ).json()
         ids += [j["id"] for j in page["items"]]
         assert len(page["items"]) <= 3
         cursor = page["next_cursor"]
@@ -391,13 +428,19 @@ def test_health_and_metrics(client: httpx.Client) -> None:
     assert 'toothseg_stage_duration_seconds_count{stage="parameterize"}' in text
     up = [ln for ln in text.splitlines() if ln.startswith("toothseg_upload_bytes_total")]
     assert up and float(up[0].split()[-1]) > 0
-    n_succ = float(next(ln for ln in text.splitlines() if ln.startswith('toothseg_jobs{state="succeeded"}')).split()[-1])
+    n_succ = float(
+        next(
+            ln for ln in text.splitlines() if ln.startswith('toothseg_jobs{state="succeeded"}')
+        ).split()[-1]
+    )
     listed = client.get("/v1/jobs", params={"state": "succeeded", "limit": 1000}).json()["items"]
     assert n_succ == len(listed)
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
-def test_workers_run_below_the_api_priority(server: ServerProcess, client: httpx.Client, scans: dict[str, Path]) -> None:
+def test_workers_run_below_the_api_priority(
+    server: ServerProcess, client: httpx.Client, scans: dict[str, Path]
+) -> None:
     # a job has run, so the worker child has started and loaded the model
     resp = upload(client, scans["tiny"])
     assert resp.status_code == 202, resp.text

@@ -27,14 +27,18 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _generator() -> str:
-    candidates = [os.environ.get("TOOTHSEG_OPENAPI_PYTHON_CLIENT", ""),
-                  str(ROOT / ".venv-openapi-client" / "bin" / "openapi-python-client"),
-                  shutil.which("openapi-python-client") or ""]
+    candidates = [
+        os.environ.get("TOOTHSEG_OPENAPI_PYTHON_CLIENT", ""),
+        str(ROOT / ".venv-openapi-client" / "bin" / "openapi-python-client"),
+        shutil.which("openapi-python-client") or "",
+    ]
     for c in candidates:
         if c and Path(c).exists():
             return c
-    msg = ("openapi-python-client is not installed: python3 -m venv .venv-openapi-client && "
-           ".venv-openapi-client/bin/pip install openapi-python-client==0.29.1")
+    msg = (
+        "openapi-python-client is not installed: python3 -m venv .venv-openapi-client && "
+        ".venv-openapi-client/bin/pip install openapi-python-client==0.29.1"
+    )
     if os.environ.get("CI") == "true":
         pytest.fail(msg)
     pytest.skip(msg)
@@ -43,10 +47,17 @@ def _generator() -> str:
 def test_generated_client_runs_a_job(tmp_path: Path) -> None:
     exe = _generator()
     out = tmp_path / "gen"
-    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+    env = {
+        **os.environ,
+        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
+    }
     proc = subprocess.run(
         [exe, "generate", "--path", str(DEFAULT), "--meta", "none", "--output-path", str(out)],
-        capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300,
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "Warning" not in proc.stdout + proc.stderr, proc.stdout + proc.stderr
@@ -65,15 +76,21 @@ def test_generated_client_runs_a_job(tmp_path: Path) -> None:
 
         scan = write_scan(tmp_path / "gen_scan.ply", n_faces=5000, seed=8)
         srv = ServerProcess(
-            {"TOOTHSEG_DATA_DIR": tmp_path / "data", "TOOTHSEG_MODEL_PATH": model_for_tests(tmp_path),
-             "TOOTHSEG_WORKERS": 1},
+            {
+                "TOOTHSEG_DATA_DIR": tmp_path / "data",
+                "TOOTHSEG_MODEL_PATH": model_for_tests(tmp_path),
+                "TOOTHSEG_WORKERS": 1,
+            },
             tmp_path / "server.log",
         ).start()
         try:
             client = gen.Client(base_url=srv.url, timeout=None)
             body = models.SubmitJobBody(
-                file=types.File(payload=io.BytesIO(scan.read_bytes()), file_name=scan.name,
-                                mime_type="application/octet-stream"),
+                file=types.File(
+                    payload=io.BytesIO(scan.read_bytes()),
+                    file_name=scan.name,
+                    mime_type="application/octet-stream",
+                ),
                 jaw=models.SubmitJobBodyJaw.LOWER,
             )
             job = submit.sync(client=client, body=body, prefer="wait=60")

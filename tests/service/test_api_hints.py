@@ -21,7 +21,11 @@ def scans(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 def client(tmp_path_factory: pytest.TempPathFactory):
     d = tmp_path_factory.mktemp("embedded")
     srv = ServerProcess(
-        {"TOOTHSEG_DATA_DIR": d / "data", "TOOTHSEG_MODEL_PATH": model_for_tests(d), "TOOTHSEG_WORKERS": 1},
+        {
+            "TOOTHSEG_DATA_DIR": d / "data",
+            "TOOTHSEG_MODEL_PATH": model_for_tests(d),
+            "TOOTHSEG_WORKERS": 1,
+        },
         d / "server.log",
     )
     srv.start()
@@ -48,19 +52,30 @@ def test_numbering_hints(client: httpx.Client, scans) -> None:
     with open(scans["small"], "rb") as fh:
         body = fh.read()
     for bad, what in (({"missing_teeth": "18,99"}, "99"), ({"dentition": "adult"}, "dentition")):
-        r = client.post("/v1/jobs", files={"file": ("small.ply", body, "application/octet-stream")}, data=bad)
+        r = client.post(
+            "/v1/jobs", files={"file": ("small.ply", body, "application/octet-stream")}, data=bad
+        )
         doc = assert_problem(r, 422, "validation-error")
         assert what in doc["detail"]
     r = client.post(
-        "/v1/jobs", files={"file": ("small.ply", body, "application/octet-stream")},
-        data={"jaw": "lower", "missing_teeth": "38, 48,16", "dentition": "permanent", "formats": "json"},
+        "/v1/jobs",
+        files={"file": ("small.ply", body, "application/octet-stream")},
+        data={
+            "jaw": "lower",
+            "missing_teeth": "38, 48,16",
+            "dentition": "permanent",
+            "formats": "json",
+        },
     )
     assert r.status_code == 202, r.text
     assert r.json()["missing_teeth"] == [16, 38, 48] and r.json()["dentition"] == "permanent"
     job = poll(client, r.json()["id"])
     assert job["state"] == "succeeded", job
     doc = client.get(job["links"]["result_json"]).json()
-    assert doc["numbering"]["missing_teeth"] == [16, 38, 48] and doc["numbering"]["dentition"] == "permanent"
+    assert (
+        doc["numbering"]["missing_teeth"] == [16, 38, 48]
+        and doc["numbering"]["dentition"] == "permanent"
+    )
     codes = {t["fdi"] for t in doc["teeth"]}
     assert codes and not codes & {38, 48}  # honoured
     # 16 is not a lower tooth: said so, not silently dropped

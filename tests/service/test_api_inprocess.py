@@ -32,7 +32,9 @@ def client(tmp_path: Path) -> Iterator[TestClient]:
 
 def _upload(c: TestClient, path: Path = SCAN, **data: str):  # noqa: ANN202 - httpx.Response
     with open(path, "rb") as fh:
-        return c.post("/v1/jobs", files={"file": (path.name, fh, "application/octet-stream")}, data=data)
+        return c.post(
+            "/v1/jobs", files={"file": (path.name, fh, "application/octet-stream")}, data=data
+        )
 
 
 def test_upload_is_stored_queued_and_canceled(client: TestClient) -> None:
@@ -97,7 +99,11 @@ def test_a_queued_job_is_a_valid_record_and_follows_the_lifecycle(client: TestCl
     job_id = _upload(client).json()["id"]
     stored = client.app.state.ctx.store.get(job_id)  # type: ignore[attr-defined]
     record = JobRecord.model_validate(stored)
-    assert record.state == "queued" and record.input.filename == "lower_jaw.ply" and record.attempts == 0
+    assert (
+        record.state == "queued"
+        and record.input.filename == "lower_jaw.ply"
+        and record.attempts == 0
+    )
     assert record.input.n_faces > 0 and len(record.input.sha256) == 64
     check_transition("queued", "running")
     check_transition("running", "queued")  # the reaper requeues a dead worker's job

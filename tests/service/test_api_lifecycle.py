@@ -26,21 +26,32 @@ from toothseg_service.testing import (
 
 KEY = "test-key-0123456789"
 SECRET = "lifecycle-callback-secret"
-CALLBACKS = {"TOOTHSEG_CALLBACK_ALLOWLIST": "127.0.0.1", "TOOTHSEG_CALLBACK_SECRET": SECRET,
-             "TOOTHSEG_CALLBACK_BACKOFF_S": 0.2}
+CALLBACKS = {
+    "TOOTHSEG_CALLBACK_ALLOWLIST": "127.0.0.1",
+    "TOOTHSEG_CALLBACK_SECRET": SECRET,
+    "TOOTHSEG_CALLBACK_BACKOFF_S": 0.2,
+}
 
 
 def wait_callback(c: httpx.Client, sink: CallbackSink, jid: str, state: str) -> dict:
     """The one callback of job ``jid``, once delivered; checks there is exactly one, signed."""
     deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and c.get(f"/v1/jobs/{jid}").json()["callback"]["state"] == "pending":
+    while (
+        time.monotonic() < deadline
+        and c.get(f"/v1/jobs/{jid}").json()["callback"]["state"] == "pending"
+    ):
         time.sleep(0.1)
     assert c.get(f"/v1/jobs/{jid}").json()["callback"]["state"] == "delivered"
     time.sleep(1.0)  # a few pump ticks more: still one
     mine = [q for q in sink.requests if json.loads(q["body"])["job"]["id"] == jid]
     assert len(mine) == 1, mine
     q = mine[0]
-    assert verify(q["body"], q["headers"]["x-toothseg-timestamp"], q["headers"]["x-toothseg-signature"], SECRET)
+    assert verify(
+        q["body"],
+        q["headers"]["x-toothseg-timestamp"],
+        q["headers"]["x-toothseg-signature"],
+        SECRET,
+    )
     doc = json.loads(q["body"])
     assert doc["event"] == "job.finished" and doc["job"]["state"] == state
     return doc
@@ -140,7 +151,10 @@ def test_restart_resumes_queued_and_running_jobs(env: dict) -> None:
             for jid in queued:  # jobs queued before the crash complete after the restart
                 job = poll(c, jid, timeout_s=60)
                 assert job["state"] == "succeeded", job
-                assert len(c.get(f"/v1/jobs/{jid}/result").json()["labels"]) == job["input"]["n_vertices"]
+                assert (
+                    len(c.get(f"/v1/jobs/{jid}/result").json()["labels"])
+                    == job["input"]["n_vertices"]
+                )
             # now crash the server while a job is running
             jid = upload(c, env["large"]).json()["id"]
             job = poll(c, jid, until=("running", "succeeded", "failed"), interval_s=0.02)
@@ -172,7 +186,10 @@ def test_failed_job_reports_problem(env: dict, tmp_path: Path) -> None:
     flat = tmp_path / "plate.ply"
     plate = trimesh.creation.box(extents=(40.0, 30.0, 2.0)).subdivide().subdivide()
     flat.write_bytes(plate.export(file_type="ply"))
-    srv = ServerProcess({**env["env"], "TOOTHSEG_WORKERS": 1, "TOOTHSEG_AUTH_ENABLED": "false"}, env["dir"] / "f.log")
+    srv = ServerProcess(
+        {**env["env"], "TOOTHSEG_WORKERS": 1, "TOOTHSEG_AUTH_ENABLED": "false"},
+        env["dir"] / "f.log",
+    )
     srv.start()
     try:
         with httpx.Client(base_url=srv.url, timeout=30) as c:
@@ -182,7 +199,9 @@ def test_failed_job_reports_problem(env: dict, tmp_path: Path) -> None:
             job = poll(c, r.json()["id"], timeout_s=60)
             assert job["state"] == "failed", job
             err = job["error"]
-            assert err["status"] == 422 and err["type"] == "https://toothseg.dev/problems/not-a-jaw", err
+            assert (
+                err["status"] == 422 and err["type"] == "https://toothseg.dev/problems/not-a-jaw"
+            ), err
             assert err["title"] == "NotAJawError"
             assert "Traceback" not in err["detail"]
             assert_problem(c.get(f"/v1/jobs/{job['id']}/result"), 409, "job-has-no-result")
@@ -199,8 +218,14 @@ def test_embedded_time_limit_fails_job_and_respawns_worker(env: dict, tmp_path: 
     huge = write_scan(tmp_path / "huge.ply", n_faces=200000, seed=9)
     sink = CallbackSink()
     srv = ServerProcess(
-        {**env["env"], "TOOTHSEG_WORKERS": 1, "TOOTHSEG_AUTH_ENABLED": "false",
-         "TOOTHSEG_TASK_SOFT_TIME_LIMIT_S": 0.25, "TOOTHSEG_TASK_TIME_LIMIT_S": 0.5, **CALLBACKS},
+        {
+            **env["env"],
+            "TOOTHSEG_WORKERS": 1,
+            "TOOTHSEG_AUTH_ENABLED": "false",
+            "TOOTHSEG_TASK_SOFT_TIME_LIMIT_S": 0.25,
+            "TOOTHSEG_TASK_TIME_LIMIT_S": 0.5,
+            **CALLBACKS,
+        },
         env["dir"] / "tl.log",
     )
     srv.start()
@@ -208,7 +233,9 @@ def test_embedded_time_limit_fails_job_and_respawns_worker(env: dict, tmp_path: 
         with httpx.Client(base_url=srv.url, timeout=30) as c:
             job = poll(c, upload(c, huge, callback_url=sink.url).json()["id"], timeout_s=60)
             assert job["state"] == "failed", job
-            assert job["error"]["type"].endswith("/time-limit") and "0.5 s" in job["error"]["detail"]
+            assert (
+                job["error"]["type"].endswith("/time-limit") and "0.5 s" in job["error"]["detail"]
+            )
             # the time limit is a terminal state like any other: exactly one callback (item 7)
             doc = wait_callback(c, sink, job["id"], "failed")
             assert doc["job"]["error"]["type"].endswith("/time-limit")
@@ -217,7 +244,9 @@ def test_embedded_time_limit_fails_job_and_respawns_worker(env: dict, tmp_path: 
             # load and validate, far below the 0.5 s limit) is refused as not a jaw, which
             # only a worker that claimed and ran it can decide
             plate = tmp_path / "plate.ply"
-            plate.write_bytes(trimesh.creation.box(extents=(40.0, 30.0, 2.0)).subdivide().export(file_type="ply"))
+            plate.write_bytes(
+                trimesh.creation.box(extents=(40.0, 30.0, 2.0)).subdivide().export(file_type="ply")
+            )
             nxt = poll(c, upload(c, plate).json()["id"], timeout_s=60)
             assert nxt["state"] == "failed" and nxt["error"]["type"].endswith("/not-a-jaw"), nxt
             assert nxt["attempts"] == 1, nxt
@@ -233,9 +262,16 @@ def test_api_reaper_fails_the_job_of_a_hung_worker(env: dict, tmp_path: Path) ->
     sink = CallbackSink()
     data = tmp_path / "data"
     srv = ServerProcess(
-        {**env["env"], "TOOTHSEG_DATA_DIR": data, "TOOTHSEG_WORKERS": 1, "TOOTHSEG_AUTH_ENABLED": "false",
-         "TOOTHSEG_MAX_ATTEMPTS": 1, "TOOTHSEG_WORKER_HEARTBEAT_S": 0.3, "TOOTHSEG_WORKER_DEAD_AFTER_S": 1.5,
-         **CALLBACKS},
+        {
+            **env["env"],
+            "TOOTHSEG_DATA_DIR": data,
+            "TOOTHSEG_WORKERS": 1,
+            "TOOTHSEG_AUTH_ENABLED": "false",
+            "TOOTHSEG_MAX_ATTEMPTS": 1,
+            "TOOTHSEG_WORKER_HEARTBEAT_S": 0.3,
+            "TOOTHSEG_WORKER_DEAD_AFTER_S": 1.5,
+            **CALLBACKS,
+        },
         tmp_path / "reap.log",
     )
     srv.start()
@@ -250,7 +286,10 @@ def test_api_reaper_fails_the_job_of_a_hung_worker(env: dict, tmp_path: Path) ->
             os.kill(pid, signal.SIGSTOP)
             job = poll(c, jid, timeout_s=30)
             assert job["state"] == "failed", job
-            assert job["error"]["type"].endswith("/worker-lost") and "heartbeats" in job["error"]["detail"]
+            assert (
+                job["error"]["type"].endswith("/worker-lost")
+                and "heartbeats" in job["error"]["detail"]
+            )
             wait_callback(c, sink, jid, "failed")
             os.kill(pid, signal.SIGCONT)  # the worker wakes up: its late writes are refused (CAS)
             pid = None

@@ -33,7 +33,9 @@ def assert_problem(r: httpx.Response, status: int, code: str | None = None) -> d
 
 def upload_mesh(client: httpx.Client, path: Path, **fields: str) -> httpx.Response:
     with open(path, "rb") as fh:
-        return client.post("/v1/meshes", files={"file": (path.name, fh, "application/octet-stream")}, data=fields)
+        return client.post(
+            "/v1/meshes", files={"file": (path.name, fh, "application/octet-stream")}, data=fields
+        )
 
 
 def poll_mesh(client: httpx.Client, mesh_id: str, timeout_s: float = 90.0) -> dict[str, Any]:
@@ -58,7 +60,11 @@ def jaw() -> SyntheticJaw:
 def server(tmp_path_factory: pytest.TempPathFactory):
     d = tmp_path_factory.mktemp("meshes")
     srv = ServerProcess(
-        {"TOOTHSEG_DATA_DIR": d / "data", "TOOTHSEG_MODEL_PATH": model_for_tests(d), "TOOTHSEG_WORKERS": 1},
+        {
+            "TOOTHSEG_DATA_DIR": d / "data",
+            "TOOTHSEG_MODEL_PATH": model_for_tests(d),
+            "TOOTHSEG_WORKERS": 1,
+        },
         d / "server.log",
     )
     srv.data_dir = d / "data"  # type: ignore[attr-defined]
@@ -87,7 +93,9 @@ def mesh(server: ServerProcess, client: httpx.Client) -> dict[str, Any]:
     return done
 
 
-def test_mesh_job_precomputes_the_context(server: ServerProcess, client: httpx.Client, mesh, jaw) -> None:
+def test_mesh_job_precomputes_the_context(
+    server: ServerProcess, client: httpx.Client, mesh, jaw
+) -> None:
     res = mesh["result"]
     assert res["n_vertices"] == len(jaw.mesh.vertices) == mesh["input"]["n_vertices"]
     assert res["n_faces"] == len(jaw.mesh.faces)
@@ -118,8 +126,16 @@ def test_two_clicks_cut_off_the_tooth(client: httpx.Client, mesh, jaw) -> None:
         assert r.status_code == 200, r.text
         caches.append(r.headers["x-context-cache"])
         doc = r.json()
-        assert set(doc) == {"boundary", "vertices", "fdi", "elapsed_ms", "level", "refined_lingual", "confidence",
-                            "checks_failed"}
+        assert set(doc) == {
+            "boundary",
+            "vertices",
+            "fdi",
+            "elapsed_ms",
+            "level",
+            "refined_lingual",
+            "confidence",
+            "checks_failed",
+        }
         assert 0.0 <= doc["confidence"] <= 1.0 and isinstance(doc["checks_failed"], list)
         ids = np.asarray(doc["vertices"])
         assert ids.size > 20 and ids.min() >= 0 and ids.max() < n
@@ -146,11 +162,16 @@ def test_two_clicks_cut_off_the_tooth(client: httpx.Client, mesh, jaw) -> None:
     # a third click inside the tooth is held on it (issue 17)
     tv = np.flatnonzero(jaw.labels == 44)
     top = int(tv[np.argmax(jaw.mesh.vertices[tv] @ np.asarray(jaw.occlusal))])
-    body = {"points": [gap_point(jaw, 45, 44), gap_point(jaw, 44, 43)], "inside": jaw.mesh.vertices[top].tolist()}
+    body = {
+        "points": [gap_point(jaw, 45, 44), gap_point(jaw, 44, 43)],
+        "inside": jaw.mesh.vertices[top].tolist(),
+    }
     r = client.post(url, json=body)
     assert r.status_code == 200, r.text
     doc = r.json()
-    assert top in set(doc["vertices"]) and (jaw.labels[np.asarray(doc["vertices"])] == 44).mean() > 0.6
+    assert (
+        top in set(doc["vertices"]) and (jaw.labels[np.asarray(doc["vertices"])] == 44).mean() > 0.6
+    )
 
 
 def test_bad_clicks_and_bodies_are_422(client: httpx.Client, mesh, jaw) -> None:
@@ -168,8 +189,11 @@ def test_bad_clicks_and_bodies_are_422(client: httpx.Client, mesh, jaw) -> None:
         doc = assert_problem(client.post(url, json={"points": pts}), 422, "invalid-clicks")
         assert "click" in doc["detail"], (name, doc)
     # a third click off the mesh is an invalid click too
-    doc = assert_problem(client.post(url, json={"points": [a, b], "inside": list(np.asarray(a) + up)}), 422,
-                         "invalid-clicks")
+    doc = assert_problem(
+        client.post(url, json={"points": [a, b], "inside": list(np.asarray(a) + up)}),
+        422,
+        "invalid-clicks",
+    )
     assert "inside" in doc["detail"]
     # malformed bodies: pydantic's reasons, as problem documents
     malformed: list[Any] = [
@@ -192,29 +216,47 @@ def test_bad_clicks_and_bodies_are_422(client: httpx.Client, mesh, jaw) -> None:
     for body in malformed:
         doc = assert_problem(client.post(url, json=body), 422, "validation-error")
         assert doc["errors"], body
-    for raw in (b'{"points": [[NaN, 0, 0], [1, 2, 3]]}', b'{"points": [[1e999, 0, 0], [1, 2, 3]]}', b"not json"):
-        assert_problem(client.post(url, content=raw, headers={"content-type": "application/json"}), 422)
+    for raw in (
+        b'{"points": [[NaN, 0, 0], [1, 2, 3]]}',
+        b'{"points": [[1e999, 0, 0], [1, 2, 3]]}',
+        b"not json",
+    ):
+        assert_problem(
+            client.post(url, content=raw, headers={"content-type": "application/json"}), 422
+        )
     # unknown mesh ids: 422 with a reason (the issue's choice), never 404 or 500
     for mid in ("0123456789abcdef01234567", "nope", "ZZZ"):
-        doc = assert_problem(client.post(f"/v1/meshes/{mid}/partitions", json={"points": [a, b]}), 422,
-                             "mesh-not-found")
+        doc = assert_problem(
+            client.post(f"/v1/meshes/{mid}/partitions", json={"points": [a, b]}),
+            422,
+            "mesh-not-found",
+        )
         assert mid in doc["detail"]
     assert_problem(client.get("/v1/meshes/0123456789abcdef01234567"), 404, "mesh-not-found")
 
 
-def test_a_segmentation_job_is_not_a_mesh(server: ServerProcess, client: httpx.Client, jaw, tmp_path: Path) -> None:
+def test_a_segmentation_job_is_not_a_mesh(
+    server: ServerProcess, client: httpx.Client, jaw, tmp_path: Path
+) -> None:
     scan = write_scan(tmp_path / "tiny.ply", n_faces=3000, seed=5)
     jid = upload(client, scan).json()["id"]
     assert poll(client, jid)["state"] == "succeeded"
     assert client.get(f"/v1/jobs/{jid}").json()["kind"] == "segment"
-    doc = assert_problem(client.post(f"/v1/meshes/{jid}/partitions", json={"points": [[0, 0, 0], [1, 1, 1]]}),
-                         422, "mesh-not-found")
+    doc = assert_problem(
+        client.post(f"/v1/meshes/{jid}/partitions", json={"points": [[0, 0, 0], [1, 1, 1]]}),
+        422,
+        "mesh-not-found",
+    )
     assert "segmentation job" in doc["detail"]
     assert_problem(client.get(f"/v1/meshes/{jid}"), 404, "mesh-not-found")
-    assert_problem(client.put(f"/v1/meshes/{jid}/labels", json={"teeth": []}), 422, "mesh-not-found")
+    assert_problem(
+        client.put(f"/v1/meshes/{jid}/labels", json={"teeth": []}), 422, "mesh-not-found"
+    )
 
 
-def test_upload_errors_match_jobs(client: httpx.Client, server: ServerProcess, tmp_path: Path) -> None:
+def test_upload_errors_match_jobs(
+    client: httpx.Client, server: ServerProcess, tmp_path: Path
+) -> None:
     bad = tmp_path / "notes.docx"
     bad.write_bytes(b"PK\x03\x04 not a mesh")
     assert_problem(upload_mesh(client, bad), 415, "unsupported-format")
@@ -236,21 +278,28 @@ def test_failed_mesh_is_409_with_its_error(client: httpx.Client, tmp_path: Path)
     done = poll_mesh(client, r.json()["id"])
     assert done["state"] == "failed" and done["error"]["type"].endswith("/not-a-jaw"), done
     doc = assert_problem(
-        client.post(f"/v1/meshes/{done['id']}/partitions", json={"points": [[0, 0, 12], [0, 5, 11]]}), 409,
+        client.post(
+            f"/v1/meshes/{done['id']}/partitions", json={"points": [[0, 0, 12], [0, 5, 11]]}
+        ),
+        409,
         "mesh-failed",
     )
     assert doc["job_error"]["type"].endswith("/not-a-jaw")
     assert "failed" in doc["detail"]
 
 
-def test_labels_merge_overlap_and_get(server: ServerProcess, client: httpx.Client, mesh, jaw) -> None:
+def test_labels_merge_overlap_and_get(
+    server: ServerProcess, client: httpx.Client, mesh, jaw
+) -> None:
     mid = mesh["id"]
     n = len(jaw.mesh.vertices)
     assert_problem(client.get(f"/v1/meshes/{mid}/labels"), 404, "labels-not-found")
     parts = {}
     for left, tooth, right in ((45, 44, 43), (43, 42, 41)):
-        r = client.post(f"/v1/meshes/{mid}/partitions",
-                        json={"points": [gap_point(jaw, left, tooth), gap_point(jaw, tooth, right)]})
+        r = client.post(
+            f"/v1/meshes/{mid}/partitions",
+            json={"points": [gap_point(jaw, left, tooth), gap_point(jaw, tooth, right)]},
+        )
         assert r.status_code == 200, r.text
         parts[tooth] = r.json()["vertices"]
     teeth = [{"fdi": t, "vertices": v} for t, v in parts.items()]
@@ -259,7 +308,11 @@ def test_labels_merge_overlap_and_get(server: ServerProcess, client: httpx.Clien
     r = client.put(f"/v1/meshes/{mid}/labels", json={"teeth": teeth, "keep_automatic": False})
     assert r.status_code == 200, r.text
     summary = r.json()
-    assert summary["fdi"] == [42, 44] and summary["n_teeth"] == 2 and summary["interactive"] == [42, 44]
+    assert (
+        summary["fdi"] == [42, 44]
+        and summary["n_teeth"] == 2
+        and summary["interactive"] == [42, 44]
+    )
     saved = client.get(f"/v1/meshes/{mid}/labels")
     assert saved.status_code == 200 and saved.headers["content-type"].startswith("application/json")
     assert hashlib.sha256(saved.content).hexdigest() == summary["sha256"]
@@ -271,7 +324,9 @@ def test_labels_merge_overlap_and_get(server: ServerProcess, client: httpx.Clien
     assert set(np.unique(labels).tolist()) == {0, 42, 44}
     assert int((labels > 0).sum()) == len(parts[42]) + len(parts[44])
     inst = np.asarray(doc["instances"])
-    assert set(np.unique(inst[labels == 42]).tolist()) == {1} and set(np.unique(inst[labels == 44]).tolist()) == {2}
+    assert set(np.unique(inst[labels == 42]).tolist()) == {1} and set(
+        np.unique(inst[labels == 44]).tolist()
+    ) == {2}
     assert (inst[labels == 0] == 0).all()
     on_disk = server.data_dir / "jobs" / mid / "labels.json"  # type: ignore[attr-defined]
     assert json.loads(on_disk.read_text()) == doc
@@ -302,11 +357,21 @@ def test_labels_merge_overlap_and_get(server: ServerProcess, client: httpx.Clien
         [{"fdi": 44, "vertices": ["1"]}],
     ):
         assert_problem(client.put(f"/v1/meshes/{mid}/labels", json={"teeth": bad}), 422)
-    doc = assert_problem(client.put(f"/v1/meshes/{mid}/labels", json={"teeth": [{"fdi": 11, "vertices": [1]}]}),
-                         422, "validation-error")
+    doc = assert_problem(
+        client.put(f"/v1/meshes/{mid}/labels", json={"teeth": [{"fdi": 11, "vertices": [1]}]}),
+        422,
+        "validation-error",
+    )
     assert "lower jaw" in doc["detail"]
-    assert_problem(client.put(f"/v1/meshes/{mid}/labels", json={"teeth": teeth, "keep_automatic": "no"}), 422)
-    for body in ({"teeth": [{"fdi": 44, "vertices": [-1]}]}, {"teeth": [{"fdi": 44}]}, {"teeth": "all"}, {}):
+    assert_problem(
+        client.put(f"/v1/meshes/{mid}/labels", json={"teeth": teeth, "keep_automatic": "no"}), 422
+    )
+    for body in (
+        {"teeth": [{"fdi": 44, "vertices": [-1]}]},
+        {"teeth": [{"fdi": 44}]},
+        {"teeth": "all"},
+        {},
+    ):
         assert_problem(client.put(f"/v1/meshes/{mid}/labels", json=body), 422, "validation-error")
     assert client.get(f"/v1/meshes/{mid}/labels").content == before
     assert_problem(client.get("/v1/meshes/0123456789abcdef01234567/labels"), 422, "mesh-not-found")

@@ -44,14 +44,21 @@ def test_mesh_from_celery_is_partitioned_by_any_api_process(tmp_path) -> None:
     try:
         api_a.start(wait_ready=False)
         api_b.start(wait_ready=False)
-        with httpx.Client(base_url=api_a.url, timeout=60) as a, httpx.Client(base_url=api_b.url, timeout=60) as b:
+        with (
+            httpx.Client(base_url=api_a.url, timeout=60) as a,
+            httpx.Client(base_url=api_b.url, timeout=60) as b,
+        ):
             up = upload_mesh(a, scan, jaw="lower")
             assert up.status_code == 202, up.text
             mid = up.json()["id"]
             # no worker runs yet, so the mesh is certainly still queued: 409 + Retry-After
-            doc = assert_problem(b.post(f"/v1/meshes/{mid}/partitions", json=clicks), 409, "mesh-not-ready")
+            doc = assert_problem(
+                b.post(f"/v1/meshes/{mid}/partitions", json=clicks), 409, "mesh-not-ready"
+            )
             assert doc["state"] == "queued"
-            assert int(b.post(f"/v1/meshes/{mid}/partitions", json=clicks).headers["retry-after"]) >= 1
+            assert (
+                int(b.post(f"/v1/meshes/{mid}/partitions", json=clicks).headers["retry-after"]) >= 1
+            )
             assert b.get(f"/v1/meshes/{mid}").json()["state"] == "queued"
 
             worker.start()
@@ -74,8 +81,10 @@ def test_mesh_from_celery_is_partitioned_by_any_api_process(tmp_path) -> None:
             assert (jaw.labels[ids] == 44).mean() > 0.6
 
             # labels saved through one process are read back through the other
-            put = a.put(f"/v1/meshes/{mid}/labels", json={"teeth": [{"fdi": 44, "vertices": ids.tolist()}],
-                                                          "keep_automatic": False})
+            put = a.put(
+                f"/v1/meshes/{mid}/labels",
+                json={"teeth": [{"fdi": 44, "vertices": ids.tolist()}], "keep_automatic": False},
+            )
             assert put.status_code == 200, put.text
             got = b.get(f"/v1/meshes/{mid}/labels").json()
             labels = np.asarray(got["labels"])

@@ -13,7 +13,9 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_openapi_file_is_current() -> None:
     assert DEFAULT == ROOT / "openapi" / "openapi.json"
     assert DEFAULT.exists(), "run: python -m toothseg_service.openapi_export"
-    assert DEFAULT.read_text() == render(), "openapi/openapi.json is stale; run: python -m toothseg_service.openapi_export"
+    assert DEFAULT.read_text() == render(), (
+        "openapi/openapi.json is stale; run: python -m toothseg_service.openapi_export"
+    )
 
 
 def _has_example(node: object) -> bool:
@@ -30,9 +32,14 @@ def test_every_endpoint_documented_with_examples() -> None:
     doc = json.loads(DEFAULT.read_text())
     schemas = doc["components"]["schemas"]
     expected = {
-        ("/v1/jobs", "post"), ("/v1/jobs", "get"), ("/v1/jobs/{job_id}", "get"),
-        ("/v1/jobs/{job_id}", "delete"), ("/v1/jobs/{job_id}/result", "get"),
-        ("/livez", "get"), ("/readyz", "get"), ("/metrics", "get"),
+        ("/v1/jobs", "post"),
+        ("/v1/jobs", "get"),
+        ("/v1/jobs/{job_id}", "get"),
+        ("/v1/jobs/{job_id}", "delete"),
+        ("/v1/jobs/{job_id}/result", "get"),
+        ("/livez", "get"),
+        ("/readyz", "get"),
+        ("/metrics", "get"),
     }
     found = {(p, m) for p, ops in doc["paths"].items() for m in ops}
     assert expected <= found
@@ -127,15 +134,21 @@ def test_result_route_has_a_schema_per_media_type() -> None:
 
 def test_prefer_wait_is_documented() -> None:
     doc = json.loads(DEFAULT.read_text())
-    for path, method in (("/v1/jobs", "post"), ("/v1/jobs/{job_id}", "get"), ("/v1/meshes", "post"),
-                         ("/v1/meshes/{mesh_id}", "get")):
+    for path, method in (
+        ("/v1/jobs", "post"),
+        ("/v1/jobs/{job_id}", "get"),
+        ("/v1/meshes", "post"),
+        ("/v1/meshes/{mesh_id}", "get"),
+    ):
         op = doc["paths"][path][method]
         names = {p["name"] for p in op["parameters"]}
         assert "Prefer" in names, (path, method)
         ok = "201" if method == "post" else "200"
         assert "Preference-Applied" in op["responses"][ok]["headers"], (path, method)
     post = doc["paths"]["/v1/jobs"]["post"]["responses"]
-    assert post["201"]["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/Job"}
+    assert post["201"]["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/Job"
+    }
 
 
 def test_live_errors_match_the_problem_schema(tmp_path: Path) -> None:
@@ -150,13 +163,18 @@ def test_live_errors_match_the_problem_schema(tmp_path: Path) -> None:
     schemas = doc["components"]["schemas"]
     resolver_doc = {"components": {"schemas": schemas}}
     problem_schema = {**schemas["Problem"], "components": resolver_doc["components"]}
-    srv = ServerProcess({"TOOTHSEG_DATA_DIR": tmp_path / "data", "TOOTHSEG_WORKERS": 0}, tmp_path / "server.log")
+    srv = ServerProcess(
+        {"TOOTHSEG_DATA_DIR": tmp_path / "data", "TOOTHSEG_WORKERS": 0}, tmp_path / "server.log"
+    )
     srv.start(wait_ready=False)
     try:
         with httpx.Client(base_url=srv.url, timeout=30) as c:
             answers = [
                 (c.get("/v1/jobs", params={"limit": "many"}), 422),
-                (c.post("/v1/meshes/0123456789abcdef01234567/partitions", json={"points": "x"}), 422),
+                (
+                    c.post("/v1/meshes/0123456789abcdef01234567/partitions", json={"points": "x"}),
+                    422,
+                ),
                 (c.get("/v1/jobs/0123456789abcdef01234567"), 404),
                 (c.post("/v1/jobs", files={"file": ("a.docx", b"x" * 10)}), 415),
             ]

@@ -35,8 +35,12 @@ def server(tmp_path_factory: pytest.TempPathFactory):
     """One worker: jobs run."""
     d = tmp_path_factory.mktemp("wait")
     srv = ServerProcess(
-        {"TOOTHSEG_DATA_DIR": d / "data", "TOOTHSEG_MODEL_PATH": model_for_tests(d), "TOOTHSEG_WORKERS": 1,
-         "TOOTHSEG_WAIT_RECHECK_S": RECHECK_S},
+        {
+            "TOOTHSEG_DATA_DIR": d / "data",
+            "TOOTHSEG_MODEL_PATH": model_for_tests(d),
+            "TOOTHSEG_WORKERS": 1,
+            "TOOTHSEG_WAIT_RECHECK_S": RECHECK_S,
+        },
         d / "server.log",
     )
     srv.start()
@@ -49,8 +53,13 @@ def idle_server(tmp_path_factory: pytest.TempPathFactory):
     """No worker: jobs stay queued until canceled."""
     d = tmp_path_factory.mktemp("wait-idle")
     srv = ServerProcess(
-        {"TOOTHSEG_DATA_DIR": d / "data", "TOOTHSEG_MODEL_PATH": model_for_tests(d), "TOOTHSEG_WORKERS": 0,
-         "TOOTHSEG_WAIT_RECHECK_S": RECHECK_S, "TOOTHSEG_MAX_QUEUE_DEPTH": 500},
+        {
+            "TOOTHSEG_DATA_DIR": d / "data",
+            "TOOTHSEG_MODEL_PATH": model_for_tests(d),
+            "TOOTHSEG_WORKERS": 0,
+            "TOOTHSEG_WAIT_RECHECK_S": RECHECK_S,
+            "TOOTHSEG_MAX_QUEUE_DEPTH": 500,
+        },
         d / "server.log",
     )
     srv.start(wait_ready=False)
@@ -196,7 +205,9 @@ def test_wait_on_an_unknown_job_is_404(idle_server: ServerProcess) -> None:
 
 
 @pytest.mark.redis
-def test_scale_out_wait_is_woken_by_a_celery_worker_through_redis(tmp_path: Path, scan: Path) -> None:
+def test_scale_out_wait_is_woken_by_a_celery_worker_through_redis(
+    tmp_path: Path, scan: Path
+) -> None:
     """Two API replicas on one Redis and one Celery worker: a job submitted to replica A and
     waited on at replica B is answered as soon as the worker finishes it (the Redis store's
     pub/sub notification reaches every API process; the safety re-read is 40 s away)."""
@@ -219,10 +230,15 @@ def test_scale_out_wait_is_woken_by_a_celery_worker_through_redis(tmp_path: Path
     }
     api_a = ServerProcess(env, tmp_path / "api-a.log").start(wait_ready=False)
     api_b = ServerProcess(env, tmp_path / "api-b.log").start(wait_ready=False)
-    worker = CeleryWorkerProcess(env, tmp_path / "worker.log", name=f"w-{uuid.uuid4().hex[:6]}").start()
+    worker = CeleryWorkerProcess(
+        env, tmp_path / "worker.log", name=f"w-{uuid.uuid4().hex[:6]}"
+    ).start()
     try:
         api_a.wait("/readyz", timeout_s=90)
-        with httpx.Client(base_url=api_a.url, timeout=90) as a, httpx.Client(base_url=api_b.url, timeout=90) as b:
+        with (
+            httpx.Client(base_url=api_a.url, timeout=90) as a,
+            httpx.Client(base_url=api_b.url, timeout=90) as b,
+        ):
             resp = upload(a, scan, headers={"Prefer": "wait=45"})
             assert resp.status_code == 201, resp.text
             assert resp.json()["state"] == "succeeded"
@@ -246,8 +262,11 @@ def test_scale_out_wait_is_woken_by_a_celery_worker_through_redis(tmp_path: Path
 
 def test_mesh_routes_wait_too(server: ServerProcess, scan: Path) -> None:
     with httpx.Client(base_url=server.url, timeout=90) as c, open(scan, "rb") as fh:
-        r = c.post("/v1/meshes", files={"file": (scan.name, fh, "application/octet-stream")},
-                   headers={"Prefer": "wait=45"})
+        r = c.post(
+            "/v1/meshes",
+            files={"file": (scan.name, fh, "application/octet-stream")},
+            headers={"Prefer": "wait=45"},
+        )
         assert r.status_code == 201, r.text
         assert r.headers["preference-applied"] == "wait=45"
         mesh = r.json()
@@ -261,17 +280,26 @@ def test_mesh_routes_wait_too(server: ServerProcess, scan: Path) -> None:
 def test_shutdown_answers_waiting_requests_at_once(tmp_path: Path, scan: Path) -> None:
     """SIGTERM while a request waits 30 s on a queued job: it is answered with the job's
     current state before the server exits, not cut off."""
-    srv = ServerProcess({"TOOTHSEG_DATA_DIR": tmp_path / "data", "TOOTHSEG_WORKERS": 0,
-                         "TOOTHSEG_WAIT_RECHECK_S": RECHECK_S}, tmp_path / "server.log")
+    srv = ServerProcess(
+        {
+            "TOOTHSEG_DATA_DIR": tmp_path / "data",
+            "TOOTHSEG_WORKERS": 0,
+            "TOOTHSEG_WAIT_RECHECK_S": RECHECK_S,
+        },
+        tmp_path / "server.log",
+    )
     srv.start(wait_ready=False)
     try:
         with httpx.Client(base_url=srv.url, timeout=60) as c:
             jid = upload(c, scan).json()["id"]
         with cf.ThreadPoolExecutor(1) as pool:
+
             def wait() -> tuple[httpx.Response, float]:
                 with httpx.Client(base_url=srv.url, timeout=60) as w:
                     t0 = time.perf_counter()
-                    return w.get(f"/v1/jobs/{jid}", headers={"Prefer": "wait=30"}), time.perf_counter() - t0
+                    return w.get(
+                        f"/v1/jobs/{jid}", headers={"Prefer": "wait=30"}
+                    ), time.perf_counter() - t0
 
             fut = pool.submit(wait)
             time.sleep(1.5)
@@ -282,6 +310,9 @@ def test_shutdown_answers_waiting_requests_at_once(tmp_path: Path, scan: Path) -
             r, elapsed = fut.result(30)
         assert r.status_code == 200 and r.json()["state"] == "queued"
         assert r.headers["preference-applied"] == "wait=30"
-        assert elapsed < 10 and stopped < 10, (elapsed, stopped)  # not the 30 s wait, nor the 10 s grace
+        assert elapsed < 10 and stopped < 10, (
+            elapsed,
+            stopped,
+        )  # not the 30 s wait, nor the 10 s grace
     finally:
         srv.stop()

@@ -15,8 +15,13 @@ from toothseg_service.testing import ServerProcess, model_for_tests
 def live(tmp_path_factory: pytest.TempPathFactory):
     d = tmp_path_factory.mktemp("schemathesis")
     srv = ServerProcess(
-        {"TOOTHSEG_DATA_DIR": d / "data", "TOOTHSEG_WORKERS": 1, "TOOTHSEG_MODEL_PATH": model_for_tests(d), "TOOTHSEG_MAX_UPLOAD_BYTES": 200_000,
-         "TOOTHSEG_MAX_QUEUE_DEPTH": 1000},
+        {
+            "TOOTHSEG_DATA_DIR": d / "data",
+            "TOOTHSEG_WORKERS": 1,
+            "TOOTHSEG_MODEL_PATH": model_for_tests(d),
+            "TOOTHSEG_MAX_UPLOAD_BYTES": 200_000,
+            "TOOTHSEG_MAX_QUEUE_DEPTH": 1000,
+        },
         d / "server.log",
     )
     srv.start()
@@ -32,7 +37,9 @@ def test_no_server_errors(live: ServerProcess) -> None:
     for op in operations:
 
         @given(case=op.as_strategy())
-        @settings(max_examples=12, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+        @settings(
+            max_examples=12, deadline=None, suppress_health_check=list(HealthCheck), database=None
+        )
         def run(case) -> None:
             response = case.call(timeout=30)
             case.validate_response(response, checks=[not_a_server_error])
@@ -41,7 +48,9 @@ def test_no_server_errors(live: ServerProcess) -> None:
                 ctype = response.headers.get("content-type", "")
                 ctype = ctype[0] if isinstance(ctype, list) else ctype
                 assert ctype.startswith("application/problem+json"), (
-                    case.operation.label, response.status_code, response.text[:300],
+                    case.operation.label,
+                    response.status_code,
+                    response.text[:300],
                 )
 
         run()

@@ -54,7 +54,9 @@ def _n_jobs(url: str) -> int:
         return len(c.get("/v1/jobs", params={"limit": 100}).json()["items"])
 
 
-def test_segment_returns_the_in_process_segmentation(server: ServerProcess, scan: Path, model: Path) -> None:
+def test_segment_returns_the_in_process_segmentation(
+    server: ServerProcess, scan: Path, model: Path
+) -> None:
     import toothseg
     from toothseg.auto.pipeline import load_model
     from toothseg.config import PipelineSettings
@@ -62,7 +64,9 @@ def test_segment_returns_the_in_process_segmentation(server: ServerProcess, scan
     with Client(server.url) as ts:
         seg = ts.segment(scan, jaw="lower")
     settings = PipelineSettings(onnx_threads=1)
-    local = toothseg.segment(str(scan), jaw="lower", model=load_model(model, settings), settings=settings)
+    local = toothseg.segment(
+        str(scan), jaw="lower", model=load_model(model, settings), settings=settings
+    )
     assert type(seg) is type(local)
     assert seg.jaw == local.jaw == "lower"
     assert seg.mesh.n_vertices == local.mesh.n_vertices
@@ -120,23 +124,30 @@ def test_failed_job_raises_job_failed_with_its_error(server: ServerProcess, tmp_
     verts = "".join(f"v {x:.1f} {y:.1f} 0\n" for y in range(n) for x in range(n))
     faces = "".join(
         f"f {y * n + x + 1} {y * n + x + 2} {(y + 1) * n + x + 2}\nf {y * n + x + 1} {(y + 1) * n + x + 2} {(y + 1) * n + x + 1}\n"
-        for y in range(n - 1) for x in range(n - 1)
+        for y in range(n - 1)
+        for x in range(n - 1)
     )
     flat.write_text(verts + faces)
     with Client(server.url) as ts, pytest.raises(JobFailedError) as info:
         ts.segment(flat)
     err = info.value
     assert err.job.state == "failed"
-    assert err.problem == err.job.error and err.problem["type"].startswith("https://toothseg.dev/problems/")
+    assert err.problem == err.job.error and err.problem["type"].startswith(
+        "https://toothseg.dev/problems/"
+    )
     assert err.code and err.detail
 
 
-def test_async_client_segments_concurrently(server: ServerProcess, scan: Path, tmp_path: Path) -> None:
+def test_async_client_segments_concurrently(
+    server: ServerProcess, scan: Path, tmp_path: Path
+) -> None:
     other = write_scan(tmp_path / "upper_scan.ply", n_faces=5000, seed=6, jaw="upper")
 
     async def main() -> list:
         async with AsyncClient(server.url) as ts:
-            return list(await asyncio.gather(ts.segment(scan, jaw="lower"), ts.segment(other, jaw="upper")))
+            return list(
+                await asyncio.gather(ts.segment(scan, jaw="lower"), ts.segment(other, jaw="upper"))
+            )
 
     lower, upper = asyncio.run(main())
     assert lower.jaw == "lower" and upper.jaw == "upper"
@@ -149,8 +160,13 @@ def test_retries_503_after_retry_after(tmp_path: Path, scan: Path, model: Path) 
     """Queue of one, no worker: the second upload gets 503 + Retry-After until the first job
     is canceled; the client retries and gets its job."""
     srv = ServerProcess(
-        {"TOOTHSEG_DATA_DIR": tmp_path / "data", "TOOTHSEG_MODEL_PATH": model, "TOOTHSEG_WORKERS": 0,
-         "TOOTHSEG_MAX_QUEUE_DEPTH": 1, "TOOTHSEG_RETRY_AFTER_S": 1},
+        {
+            "TOOTHSEG_DATA_DIR": tmp_path / "data",
+            "TOOTHSEG_MODEL_PATH": model,
+            "TOOTHSEG_WORKERS": 0,
+            "TOOTHSEG_MAX_QUEUE_DEPTH": 1,
+            "TOOTHSEG_RETRY_AFTER_S": 1,
+        },
         tmp_path / "server.log",
     ).start(wait_ready=False)
     try:
@@ -159,7 +175,10 @@ def test_retries_503_after_retry_after(tmp_path: Path, scan: Path, model: Path) 
             assert upload(c, scan).status_code == 503  # the queue is full
             timer = threading.Timer(2.5, lambda: httpx.delete(f"{srv.url}/v1/jobs/{first}"))
             timer.start()
-            with Client(srv.url, retries=0) as impatient, pytest.raises(ServiceUnavailableError) as info:
+            with (
+                Client(srv.url, retries=0) as impatient,
+                pytest.raises(ServiceUnavailableError) as info,
+            ):
                 impatient.submit(scan)
             assert info.value.status == 503 and info.value.code == "queue-full"
             t0 = time.perf_counter()
@@ -170,7 +189,11 @@ def test_retries_503_after_retry_after(tmp_path: Path, scan: Path, model: Path) 
             assert job.state == "queued" and job.id != first
             assert 1.5 < elapsed < 15, elapsed  # it waited for the queue to drain
             metrics = c.get("/metrics").text
-            refused = [ln for ln in metrics.splitlines() if ln.startswith('toothseg_uploads_total{outcome="queue_full"}')]
+            refused = [
+                ln
+                for ln in metrics.splitlines()
+                if ln.startswith('toothseg_uploads_total{outcome="queue_full"}')
+            ]
             assert refused and float(refused[0].split()[-1]) >= 4  # 1 + 1 + the client's retries
     finally:
         srv.stop()
@@ -179,8 +202,13 @@ def test_retries_503_after_retry_after(tmp_path: Path, scan: Path, model: Path) 
 def test_retries_until_the_server_is_up(tmp_path: Path, scan: Path, model: Path) -> None:
     port = free_port()
     srv = ServerProcess(
-        {"TOOTHSEG_DATA_DIR": tmp_path / "data", "TOOTHSEG_MODEL_PATH": model, "TOOTHSEG_WORKERS": 0},
-        tmp_path / "server.log", port=port,
+        {
+            "TOOTHSEG_DATA_DIR": tmp_path / "data",
+            "TOOTHSEG_MODEL_PATH": model,
+            "TOOTHSEG_WORKERS": 0,
+        },
+        tmp_path / "server.log",
+        port=port,
     )
     starter = threading.Timer(1.0, lambda: srv.start(wait_ready=False))
     starter.start()
@@ -188,8 +216,10 @@ def test_retries_until_the_server_is_up(tmp_path: Path, scan: Path, model: Path)
         with Client(srv.url, retries=12, backoff_s=0.25, max_retry_delay_s=2.0) as ts:
             job = ts.submit(scan)
         assert job.state == "queued"
-        with Client(f"http://127.0.0.1:{free_port()}", retries=1, backoff_s=0.05) as nobody, \
-                pytest.raises(ServiceUnavailableError) as info:
+        with (
+            Client(f"http://127.0.0.1:{free_port()}", retries=1, backoff_s=0.05) as nobody,
+            pytest.raises(ServiceUnavailableError) as info,
+        ):
             nobody.job("0123456789abcdef01234567")
         assert info.value.status == 0 and "2 attempts" in str(info.value)
     finally:
@@ -254,9 +284,15 @@ class DroppingProxy:
         self.sock.close()
 
 
-def test_lost_answer_is_retried_with_the_same_idempotency_key(tmp_path: Path, scan: Path, model: Path) -> None:
+def test_lost_answer_is_retried_with_the_same_idempotency_key(
+    tmp_path: Path, scan: Path, model: Path
+) -> None:
     srv = ServerProcess(
-        {"TOOTHSEG_DATA_DIR": tmp_path / "data", "TOOTHSEG_MODEL_PATH": model, "TOOTHSEG_WORKERS": 0},
+        {
+            "TOOTHSEG_DATA_DIR": tmp_path / "data",
+            "TOOTHSEG_MODEL_PATH": model,
+            "TOOTHSEG_WORKERS": 0,
+        },
         tmp_path / "server.log",
     ).start(wait_ready=False)
     proxy = DroppingProxy(srv.port, drop=1)

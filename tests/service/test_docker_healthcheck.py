@@ -58,7 +58,10 @@ def _interp(text: str, env: dict[str, str]) -> str:
 
 
 def test_interpolation_rules():
-    assert _interp('ping -d "celery@$$HOSTNAME"', {"HOSTNAME": "host-machine"}) == 'ping -d "celery@$HOSTNAME"'
+    assert (
+        _interp('ping -d "celery@$$HOSTNAME"', {"HOSTNAME": "host-machine"})
+        == 'ping -d "celery@$HOSTNAME"'
+    )
     assert _interp("celery@$HOSTNAME", {"HOSTNAME": "host-machine"}) == "celery@host-machine"
     assert _interp("${A:-x} ${B} $C", {"B": "b"}) == "x b "
     with pytest.raises(ValueError):
@@ -90,21 +93,26 @@ def worker(tmp_path_factory: pytest.TempPathFactory):
     svc = doc["services"]["worker"]
     prefix = f"tshc-{uuid.uuid4().hex[:8]}:"
     # the compose environment, with placeholders filled as a deployment would
-    env = {k: _interp(str(v), {"TOOTHSEG_API_KEYS": "a" * 64}) for k, v in svc["environment"].items()}
-    env.update({
-        "TOOTHSEG_BROKER_URL": f"redis://127.0.0.1:6379/{REDIS_DB}",  # compose: redis://redis:6379/0
-        "TOOTHSEG_REDIS_PREFIX": prefix,
-        "TOOTHSEG_DATA_DIR": str(d / "data"),
-        "TOOTHSEG_MODEL_PATH": str(model_for_tests(d)),
-        "TOOTHSEG_ONNX_THREADS": "1",
-    })
+    env = {
+        k: _interp(str(v), {"TOOTHSEG_API_KEYS": "a" * 64}) for k, v in svc["environment"].items()
+    }
+    env.update(
+        {
+            "TOOTHSEG_BROKER_URL": f"redis://127.0.0.1:6379/{REDIS_DB}",  # compose: redis://redis:6379/0
+            "TOOTHSEG_REDIS_PREFIX": prefix,
+            "TOOTHSEG_DATA_DIR": str(d / "data"),
+            "TOOTHSEG_MODEL_PATH": str(model_for_tests(d)),
+            "TOOTHSEG_ONNX_THREADS": "1",
+        }
+    )
     full = base_env(env)
     full["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{full.get('PATH', '')}"
     command = [str(c) for c in svc["command"]]
     assert command[:4] == ["celery", "-A", "toothseg_worker", "worker"]
     log = open(d / "worker.log", "ab")  # noqa: SIM115
-    proc = subprocess.Popen(command, env=full, stdout=log, stderr=subprocess.STDOUT, cwd=d,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        command, env=full, stdout=log, stderr=subprocess.STDOUT, cwd=d, start_new_session=True
+    )
     log.close()
     try:
         yield {"env": full, "hc": svc["healthcheck"], "proc": proc, "log": d / "worker.log"}
@@ -120,7 +128,9 @@ def worker(tmp_path_factory: pytest.TempPathFactory):
         r.close()
 
 
-def _run_test(test: list[str], env: dict[str, str], hostname: str, timeout: float) -> tuple[int, float, str]:
+def _run_test(
+    test: list[str], env: dict[str, str], hostname: str, timeout: float
+) -> tuple[int, float, str]:
     """Run a compose healthcheck ``test`` the way Docker does; (exit code, seconds, output)."""
     env = {**env, "HOSTNAME": hostname}  # Docker sets HOSTNAME to the container's host name
     kind, *rest = test
@@ -150,7 +160,9 @@ def test_healthcheck_passes_against_the_running_worker(worker):
         if rc == 0:
             break
         time.sleep(1)
-    assert rc == 0, f"healthcheck never passed within {budget:.0f} s: {out}\n{worker['log'].read_text()[-2000:]}"
+    assert rc == 0, (
+        f"healthcheck never passed within {budget:.0f} s: {out}\n{worker['log'].read_text()[-2000:]}"
+    )
     assert took < timeout, f"healthcheck took {took:.1f} s, compose allows {timeout:.0f} s"
     assert f"celery@{host}: OK" in out and "pong" in out
 
@@ -165,6 +177,17 @@ def test_healthcheck_fails_for_another_host_and_in_exec_form(worker):
     rc, _, out = _run_test(hc["test"], worker["env"], f"not-{host}", timeout)
     assert rc != 0, out
     # and the old exec form never passes: "celery@$HOSTNAME" reaches celery unexpanded
-    old = ["CMD", "celery", "-A", "toothseg_worker", "inspect", "ping", "--timeout", "5", "-d", "celery@$$HOSTNAME"]
+    old = [
+        "CMD",
+        "celery",
+        "-A",
+        "toothseg_worker",
+        "inspect",
+        "ping",
+        "--timeout",
+        "5",
+        "-d",
+        "celery@$$HOSTNAME",
+    ]
     rc, _, out = _run_test(old, worker["env"], host, timeout)
     assert rc != 0, out

@@ -25,7 +25,11 @@ from toothseg_service.testing import (
     write_scan,
 )
 
-KEY_A, KEY_B, KEY_ADMIN = "tenant-a-key-0123456789", "tenant-b-key-0123456789", "ops-admin-key-0123456789"
+KEY_A, KEY_B, KEY_ADMIN = (
+    "tenant-a-key-0123456789",
+    "tenant-b-key-0123456789",
+    "ops-admin-key-0123456789",
+)
 SECRET = "hardening-callback-secret"
 
 
@@ -51,7 +55,9 @@ def raw_answer(sock: socket.socket, timeout_s: float = 10.0) -> bytes:
             out += data
             if b"\r\n\r\n" in out:
                 head, _, body = out.partition(b"\r\n\r\n")
-                length = [ln for ln in head.lower().split(b"\r\n") if ln.startswith(b"content-length:")]
+                length = [
+                    ln for ln in head.lower().split(b"\r\n") if ln.startswith(b"content-length:")
+                ]
                 if length and len(body) >= int(length[0].split(b":")[1]):
                     break
     except (TimeoutError, ConnectionResetError):
@@ -138,23 +144,34 @@ def test_auth_runs_before_the_body_is_read(server: ServerProcess) -> None:
     for auth in ("", "Authorization: Bearer wrong-key\r\n"):
         sock = connect(server)
         sock.sendall(
-            (f"POST /v1/meshes/0123456789abcdef01234567/partitions HTTP/1.1\r\nHost: x\r\n{auth}"
-             "Content-Type: application/json\r\nContent-Length: 63000000\r\n\r\n").encode()
-            + b'{"points": [' + b"[1.0, 2.0, 3.0], " * 10000
+            (
+                f"POST /v1/meshes/0123456789abcdef01234567/partitions HTTP/1.1\r\nHost: x\r\n{auth}"
+                "Content-Type: application/json\r\nContent-Length: 63000000\r\n\r\n"
+            ).encode()
+            + b'{"points": ['
+            + b"[1.0, 2.0, 3.0], " * 10000
         )
-        status, doc = problem_of(raw_answer(sock, timeout_s=10))  # 62 MB never sent: no wait for them
+        status, doc = problem_of(
+            raw_answer(sock, timeout_s=10)
+        )  # 62 MB never sent: no wait for them
         sock.close()
         assert status == 401 and doc["type"].endswith("/unauthorized")
     assert rss_mb(pid) - before < 50
 
 
 def test_content_length_over_the_route_limit_is_refused_unread(server: ServerProcess) -> None:
-    for path, cl in (("/v1/meshes/0123456789abcdef01234567/partitions", 2147483648),
-                     ("/v1/meshes/0123456789abcdef01234567/partitions", 1024 * 1024 + 1),
-                     ("/v1/jobs", 4_000_001)):
+    for path, cl in (
+        ("/v1/meshes/0123456789abcdef01234567/partitions", 2147483648),
+        ("/v1/meshes/0123456789abcdef01234567/partitions", 1024 * 1024 + 1),
+        ("/v1/jobs", 4_000_001),
+    ):
         sock = connect(server)
-        sock.sendall((f"POST {path} HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
-                      f"Content-Type: application/json\r\nContent-Length: {cl}\r\n\r\n").encode())
+        sock.sendall(
+            (
+                f"POST {path} HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
+                f"Content-Type: application/json\r\nContent-Length: {cl}\r\n\r\n"
+            ).encode()
+        )
         status, doc = problem_of(raw_answer(sock))
         sock.close()
         assert status == 413 and doc["type"].endswith("/payload-too-large"), doc
@@ -164,17 +181,24 @@ def test_content_length_over_the_route_limit_is_refused_unread(server: ServerPro
         r = c.put("/v1/meshes/0123456789abcdef01234567/labels", json=body)
         assert len(r.request.content) > 1024 * 1024
         assert_problem(r, 422, "mesh-not-found")
-        big = c.post("/v1/meshes/0123456789abcdef01234567/partitions", content=json.dumps(body).encode(),
-                     headers={"content-type": "application/json"})
+        big = c.post(
+            "/v1/meshes/0123456789abcdef01234567/partitions",
+            content=json.dumps(body).encode(),
+            headers={"content-type": "application/json"},
+        )
         assert_problem(big, 413, "payload-too-large")
 
 
 def test_json_body_is_cut_off_while_streaming(server: ServerProcess) -> None:
     """A chunked JSON body (no Content-Length) gets 413 once it crosses 1 MiB."""
     sock = connect(server)
-    sock.sendall((f"POST /v1/meshes/0123456789abcdef01234567/partitions HTTP/1.1\r\nHost: x\r\n"
-                  f"Authorization: Bearer {KEY_A}\r\nContent-Type: application/json\r\n"
-                  "Transfer-Encoding: chunked\r\n\r\n").encode())
+    sock.sendall(
+        (
+            f"POST /v1/meshes/0123456789abcdef01234567/partitions HTTP/1.1\r\nHost: x\r\n"
+            f"Authorization: Bearer {KEY_A}\r\nContent-Type: application/json\r\n"
+            "Transfer-Encoding: chunked\r\n\r\n"
+        ).encode()
+    )
     block = b" " * 65536
     sent, answer = 0, b""
     sock.settimeout(0.05)
@@ -225,8 +249,10 @@ def test_half_sent_headers_are_timed_out_and_closed(server: ServerProcess) -> No
 
 
 def test_slow_and_stalled_bodies_get_408(server: ServerProcess) -> None:
-    head = (f"POST /v1/jobs HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
-            "Content-Type: multipart/form-data; boundary=bnd\r\nContent-Length: 100000\r\n\r\n").encode()
+    head = (
+        f"POST /v1/jobs HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
+        "Content-Type: multipart/form-data; boundary=bnd\r\nContent-Length: 100000\r\n\r\n"
+    ).encode()
     part = b'--bnd\r\nContent-Disposition: form-data; name="file"; filename="s.ply"\r\n\r\nply\n'
     # stalled: nothing after the first bytes
     sock = connect(server)
@@ -274,17 +300,27 @@ def test_connection_cap(server: ServerProcess) -> None:
 # --------------------------------------------------------------------------- item 5
 
 
-def test_tenancy_each_key_sees_its_own_jobs_admin_sees_all(server: ServerProcess, scan: Path) -> None:
+def test_tenancy_each_key_sees_its_own_jobs_admin_sees_all(
+    server: ServerProcess, scan: Path
+) -> None:
     with client(server, KEY_A) as a, client(server, KEY_B) as b, client(server, KEY_ADMIN) as adm:
         ja = upload(a, scan, filename="patient-a.ply").json()["id"]
         jb = upload(b, scan, filename="patient-b.ply").json()["id"]
         with open(scan, "rb") as fh:
             ma = a.post("/v1/meshes", files={"file": ("mesh-a.ply", fh)}).json()["id"]
-        for path in (f"/v1/jobs/{ja}", f"/v1/jobs/{ja}/result", f"/v1/meshes/{ma}", f"/v1/jobs/{ma}"):
+        for path in (
+            f"/v1/jobs/{ja}",
+            f"/v1/jobs/{ja}/result",
+            f"/v1/meshes/{ma}",
+            f"/v1/jobs/{ma}",
+        ):
             assert_problem(b.get(path), 404)
         assert_problem(b.delete(f"/v1/jobs/{ja}"), 404)
-        assert_problem(b.post(f"/v1/meshes/{ma}/partitions", json={"points": [[0, 0, 0], [1, 1, 1]]}), 422,
-                       "mesh-not-found")
+        assert_problem(
+            b.post(f"/v1/meshes/{ma}/partitions", json={"points": [[0, 0, 0], [1, 1, 1]]}),
+            422,
+            "mesh-not-found",
+        )
         assert_problem(b.get(f"/v1/meshes/{ma}/labels"), 422, "mesh-not-found")
         listed_b = b.get("/v1/jobs", params={"limit": 100}).json()["items"]
         assert jb in [j["id"] for j in listed_b] and ja not in [j["id"] for j in listed_b]
@@ -300,17 +336,27 @@ def test_tenancy_each_key_sees_its_own_jobs_admin_sees_all(server: ServerProcess
         assert r.status_code == 200 and r.json()["state"] == "canceled"
         # the same Idempotency-Key from two tenants makes two jobs
         key = {"Idempotency-Key": f"same-{time.time_ns()}"}
-        assert upload(a, scan, headers=key).json()["id"] != upload(b, scan, headers=key).json()["id"]
+        assert (
+            upload(a, scan, headers=key).json()["id"] != upload(b, scan, headers=key).json()["id"]
+        )
         # metrics stay aggregate
         text = adm.get("/metrics").text
-        queued = float(next(ln for ln in text.splitlines() if ln.startswith('toothseg_jobs{state="queued"}')).split()[-1])
-        assert queued == len(adm.get("/v1/jobs", params={"state": "queued", "limit": 100}).json()["items"])
+        queued = float(
+            next(
+                ln for ln in text.splitlines() if ln.startswith('toothseg_jobs{state="queued"}')
+            ).split()[-1]
+        )
+        assert queued == len(
+            adm.get("/v1/jobs", params={"state": "queued", "limit": 100}).json()["items"]
+        )
 
 
 # --------------------------------------------------------------------------- items 7, 10
 
 
-def test_job_canceled_while_queued_sends_one_signed_callback(server: ServerProcess, scan: Path, sink) -> None:
+def test_job_canceled_while_queued_sends_one_signed_callback(
+    server: ServerProcess, scan: Path, sink
+) -> None:
     with client(server, KEY_A) as a:
         r = upload(a, scan, callback_url=sink.url)
         assert r.status_code == 202, r.text
@@ -320,7 +366,10 @@ def test_job_canceled_while_queued_sends_one_signed_callback(server: ServerProce
         again = a.delete(f"/v1/jobs/{jid}")  # a retried DELETE: same answer, nothing deleted
         assert again.status_code == 200 and again.json()["state"] == "canceled"
         deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and a.get(f"/v1/jobs/{jid}").json()["callback"]["state"] == "pending":
+        while (
+            time.monotonic() < deadline
+            and a.get(f"/v1/jobs/{jid}").json()["callback"]["state"] == "pending"
+        ):
             time.sleep(0.1)
         job = a.get(f"/v1/jobs/{jid}").json()
         assert job["callback"]["state"] == "delivered", job["callback"]
@@ -329,7 +378,12 @@ def test_job_canceled_while_queued_sends_one_signed_callback(server: ServerProce
         assert len(mine) == 1
         q = mine[0]
         assert json.loads(q["body"])["job"]["state"] == "canceled"
-        assert verify(q["body"], q["headers"]["x-toothseg-timestamp"], q["headers"]["x-toothseg-signature"], SECRET)
+        assert verify(
+            q["body"],
+            q["headers"]["x-toothseg-timestamp"],
+            q["headers"]["x-toothseg-signature"],
+            SECRET,
+        )
 
 
 def test_small_ones(server: ServerProcess, scan: Path) -> None:
@@ -365,16 +419,20 @@ def test_upload_face_count_is_triangles_not_lines(server: ServerProcess, tmp_pat
         assert "199998" in d["detail"] and "fan.obj" in d["detail"]
         # a binary PLY that declares more faces than the limit, and one whose polygons triangulate past it
         ply = tmp_path / "many.ply"
-        ply.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
-                        b"property float y\nproperty float z\nelement face 200000\n"
-                        b"property list uchar int vertex_indices\nend_header\n" + bytes(36))
+        ply.write_bytes(
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
+            b"property float y\nproperty float z\nelement face 200000\n"
+            b"property list uchar int vertex_indices\nend_header\n" + bytes(36)
+        )
         assert_problem(upload(a, ply), 422, "mesh-too-large")
         quads = tmp_path / "quads.ply"
         n = 60_000  # 60k hexagons = 240k triangles
         quads.write_bytes(
             b"ply\nformat binary_little_endian 1.0\nelement vertex 6\nproperty float x\nproperty float y\n"
-            + b"property float z\nelement face %d\nproperty list uchar int vertex_indices\nend_header\n" % n
-            + bytes(72) + (bytes([6]) + bytes(24)) * n
+            + b"property float z\nelement face %d\nproperty list uchar int vertex_indices\nend_header\n"
+            % n
+            + bytes(72)
+            + (bytes([6]) + bytes(24)) * n
         )
         d = assert_problem(upload(a, quads), 422, "mesh-too-large")
         assert "240000" in d["detail"]
@@ -385,12 +443,17 @@ def test_upload_face_count_is_triangles_not_lines(server: ServerProcess, tmp_pat
 
 def test_queue_admission_is_atomic_over_http(tmp_path: Path, scan: Path) -> None:
     srv = ServerProcess(
-        {"TOOTHSEG_DATA_DIR": tmp_path / "data", "TOOTHSEG_WORKERS": 0, "TOOTHSEG_MAX_QUEUE_DEPTH": 5,
-         "TOOTHSEG_MODEL_PATH": model_for_tests(tmp_path)},
+        {
+            "TOOTHSEG_DATA_DIR": tmp_path / "data",
+            "TOOTHSEG_WORKERS": 0,
+            "TOOTHSEG_MAX_QUEUE_DEPTH": 5,
+            "TOOTHSEG_MODEL_PATH": model_for_tests(tmp_path),
+        },
         tmp_path / "queue.log",
     )
     srv.start(wait_ready=False)
     try:
+
         def go(i: int) -> int:
             with httpx.Client(base_url=srv.url, timeout=60) as c:
                 return upload(c, scan, filename=f"s{i}.ply").status_code

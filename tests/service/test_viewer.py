@@ -30,8 +30,13 @@ ROOT = Path(__file__).resolve().parents[2]
 VENDOR = ROOT / "toothseg_service" / "viewer" / "vendor"
 TOOL = ROOT / "tools" / "viewer"
 CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--use-angle=swiftshader", "--use-gl=angle", "--enable-unsafe-swiftshader",
-                 "--ignore-gpu-blocklist", "--disable-dev-shm-usage"]
+CHROMIUM_ARGS = [
+    "--use-angle=swiftshader",
+    "--use-gl=angle",
+    "--enable-unsafe-swiftshader",
+    "--ignore-gpu-blocklist",
+    "--disable-dev-shm-usage",
+]
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 KEY = "viewer-test-key-5f1c0a9e"
 AUTH = {"Authorization": f"Bearer {KEY}"}
@@ -111,8 +116,14 @@ def page(browser, server: ServerProcess):
     errors: list[str] = []
     pg.on("pageerror", lambda exc: errors.append(str(exc)))
     # script errors fail the test; the browser's own note on each 401/422 the test provokes does not
-    pg.on("console", lambda m: errors.append(m.text)
-          if m.type == "error" and not m.text.startswith("Failed to load resource") else None)
+    pg.on(
+        "console",
+        lambda m: (
+            errors.append(m.text)
+            if m.type == "error" and not m.text.startswith("Failed to load resource")
+            else None
+        ),
+    )
     pg.errors = errors  # type: ignore[attr-defined]
     yield pg
     context.close()
@@ -151,7 +162,9 @@ def colour_counts(pixels: np.ndarray, codes: list[int], tol: int = 12) -> dict[i
     """Pixels within ``tol`` (per channel) of each code's legend colour.  The lower jaw's legend
     colours are at least 39 apart, and a surface facing the camera shows its colour exactly."""
     flat = pixels.reshape(-1, 3)
-    return {c: int((np.abs(flat - np.asarray(fdi_color(c))).max(axis=1) <= tol).sum()) for c in codes}
+    return {
+        c: int((np.abs(flat - np.asarray(fdi_color(c))).max(axis=1) <= tol).sum()) for c in codes
+    }
 
 
 # ------------------------------------------------------------------ the route itself
@@ -162,12 +175,22 @@ def test_page_is_public_and_its_files_are_locked_down(server: ServerProcess) -> 
         r = anon.get("/viewer")
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
         csp = r.headers["content-security-policy"]
-        assert "script-src 'self'" in csp and "connect-src 'self'" in csp and "default-src 'none'" in csp
+        assert (
+            "script-src 'self'" in csp
+            and "connect-src 'self'" in csp
+            and "default-src 'none'" in csp
+        )
         assert "unsafe-inline" not in csp
         assert r.headers["x-content-type-options"] == "nosniff"
         assert '<script type="module" src="/viewer/viewer.js">' in r.text
-        for name in ("viewer.js", "glb.js", "viewer.css", "vendor/three.module.js", "vendor/three.core.js",
-                     "vendor/OrbitControls.js"):
+        for name in (
+            "viewer.js",
+            "glb.js",
+            "viewer.css",
+            "vendor/three.module.js",
+            "vendor/three.core.js",
+            "vendor/OrbitControls.js",
+        ):
             f = anon.get(f"/viewer/{name}")
             assert f.status_code == 200, name
             want = "text/css" if name.endswith(".css") else "text/javascript"
@@ -175,7 +198,13 @@ def test_page_is_public_and_its_files_are_locked_down(server: ServerProcess) -> 
             assert f.headers["content-security-policy"] == csp
         assert anon.get("/viewer/vendor/LICENSE-three.txt").text.startswith("The MIT License")
         # only the shipped files: no traversal, no other paths
-        for bad in ("nope.js", "../app.py", "..%2Fapp.py", "vendor/../../app.py", "vendor/VERSION.py"):
+        for bad in (
+            "nope.js",
+            "../app.py",
+            "..%2Fapp.py",
+            "vendor/../../app.py",
+            "vendor/VERSION.py",
+        ):
             nf = anon.get(f"/viewer/{bad}")
             assert nf.status_code == 404, bad
             assert nf.headers["content-type"].startswith("application/problem+json")
@@ -186,7 +215,11 @@ def test_page_is_public_and_its_files_are_locked_down(server: ServerProcess) -> 
         assert legend["unknown"] == list(fdi_color(99))
         # the hardening is unchanged around it: the API still wants the key before the body,
         # and a GET on the page has the small body limit
-        r = anon.post("/v1/jobs", content=b"x" * 10, headers={"content-type": "multipart/form-data; boundary=x"})
+        r = anon.post(
+            "/v1/jobs",
+            content=b"x" * 10,
+            headers={"content-type": "multipart/form-data; boundary=x"},
+        )
         assert r.status_code == 401
         big = anon.request("GET", "/viewer", content=b"x" * (2 * 1024 * 1024))
         assert big.status_code == 413
@@ -202,32 +235,42 @@ def test_vendored_three_is_the_pinned_npm_package() -> None:
     assert "MIT License" in (VENDOR / "LICENSE-three.txt").read_text()
     src = TOOL / "node_modules" / "three"
     if not (src / "package.json").exists():
-        _missing(f"three is not installed in {TOOL.relative_to(ROOT)} (npm ci --prefix tools/viewer)")
+        _missing(
+            f"three is not installed in {TOOL.relative_to(ROOT)} (npm ci --prefix tools/viewer)"
+        )
     assert json.loads((src / "package.json").read_text())["version"] == pin
     for name in ("three.module.js", "three.core.js"):
         assert (VENDOR / name).read_bytes() == (src / "build" / name).read_bytes(), name
     orbit = (src / "examples/jsm/controls/OrbitControls.js").read_text()
-    assert (VENDOR / "OrbitControls.js").read_text() == orbit.replace("from 'three';", "from './three.module.js';")
+    assert (VENDOR / "OrbitControls.js").read_text() == orbit.replace(
+        "from 'three';", "from './three.module.js';"
+    )
     assert (VENDOR / "LICENSE-three.txt").read_bytes() == (src / "LICENSE").read_bytes()
 
 
 # ------------------------------------------------------------------ in the browser
 
 
-def test_a_finished_job_is_drawn_in_its_legend_colours(page, server: ServerProcess, job, jaw) -> None:
+def test_a_finished_job_is_drawn_in_its_legend_colours(
+    page, server: ServerProcess, job, jaw
+) -> None:
     open_job(page, server, job["id"])
     doc = job["doc"]
     teeth = {t["fdi"]: t for t in doc["teeth"]}
     assert len(teeth) >= 8, teeth
     # the table: one row per tooth, with the JSON's area (the page sums its own faces)
     rows = page.eval_on_selector_all(
-        "#teeth tbody tr", "rows => rows.map(r => [Number(r.dataset.fdi), Number(r.cells[2].textContent),"
-        " Number(r.cells[3].textContent), r.cells[5].textContent])")
+        "#teeth tbody tr",
+        "rows => rows.map(r => [Number(r.dataset.fdi), Number(r.cells[2].textContent),"
+        " Number(r.cells[3].textContent), r.cells[5].textContent])",
+    )
     assert [r[0] for r in rows] == sorted(teeth)
     for fdi, area, nverts, source in rows:
         assert area == pytest.approx(teeth[fdi]["area_mm2"], abs=0.15), fdi
         assert nverts == teeth[fdi]["vertex_count"] and source == "automatic"
-    assert page.eval_on_selector("#teeth", "t => t.classList.contains('noconf')")  # no confidence in the JSON
+    assert page.eval_on_selector(
+        "#teeth", "t => t.classList.contains('noconf')"
+    )  # no confidence in the JSON
     legend = page.eval_on_selector_all("#legend li", "ls => ls.map(l => Number(l.dataset.fdi))")
     assert legend == [0, *sorted(teeth)]
     # the 3D canvas (not the legend swatches) shows every tooth's legend colour, and the gum's
@@ -238,7 +281,11 @@ def test_a_finished_job_is_drawn_in_its_legend_colours(page, server: ServerProce
         assert counts[fdi] > 40, (fdi, sorted(counts.items()))
     # an absent tooth's colour (distinct from all present) is nowhere on it
     present = np.asarray([fdi_color(c) for c in [0, *teeth]])
-    absent = [c for c in (11, 14, 21, 26) if np.abs(present - np.asarray(fdi_color(c))).max(axis=1).min() > 24]
+    absent = [
+        c
+        for c in (11, 14, 21, 26)
+        if np.abs(present - np.asarray(fdi_color(c))).max(axis=1).min() > 24
+    ]
     assert absent and all(n < 20 for n in colour_counts(pixels, absent).values())
     # hovering over the top of a tooth names it
     v = jaw.mesh.vertices
@@ -249,7 +296,9 @@ def test_a_finished_job_is_drawn_in_its_legend_colours(page, server: ServerProce
         top = v[ids[np.argmax(v[ids, 2])]]
         x, y = screen_of(page, top)
         page.mouse.move(x, y)
-        page.wait_for_function(f"() => document.getElementById('hover').dataset.fdi === '{fdi}'", timeout=10_000)
+        page.wait_for_function(
+            f"() => document.getElementById('hover').dataset.fdi === '{fdi}'", timeout=10_000
+        )
         assert page.inner_text("#hover") == f"tooth {fdi}"
         assert page.get_attribute(f"#teeth tr[data-fdi='{fdi}']", "class") == "active"
     # downloads are the API's own files
@@ -276,7 +325,9 @@ def test_two_clicks_cut_a_tooth_and_a_corrected_number_is_saved(
     with page.expect_response(lambda r: r.url.endswith("/partitions"), timeout=120_000) as bad:
         page.mouse.click(*screen_of(page, gap_point(jaw, 35, 34)))
     assert bad.value.status == 422 and bad.value.json()["type"].endswith("/invalid-clicks")
-    page.wait_for_function("() => document.getElementById('editinfo').textContent.startsWith('No tooth')")
+    page.wait_for_function(
+        "() => document.getElementById('editinfo').textContent.startsWith('No tooth')"
+    )
     assert page.evaluate("window.toothsegViewer.state.clicks.length") == 0
     a, b = screen_of(page, gap_point(jaw, 45, 44)), screen_of(page, gap_point(jaw, 44, 43))
     page.mouse.click(*a)
@@ -291,7 +342,9 @@ def test_two_clicks_cut_a_tooth_and_a_corrected_number_is_saved(
     assert ids.size > 20
     assert float((jaw.labels[ids] == 44).mean()) > 0.6
     page.wait_for_function("() => window.toothsegViewer.state.lastPartition !== null")
-    fdi = page.evaluate("window.toothsegViewer.state.teeth.find(t => t.source === 'interactive').fdi")
+    fdi = page.evaluate(
+        "window.toothsegViewer.state.teeth.find(t => t.source === 'interactive').fdi"
+    )
     assert fdi == (cut["fdi"] if cut["fdi"] else 44)
     assert "Cut tooth" in page.inner_text("#editinfo")
     # the mesh job came from the viewer, as the same tenant
@@ -309,12 +362,18 @@ def test_two_clicks_cut_a_tooth_and_a_corrected_number_is_saved(
     # a number of the other jaw is refused
     page.fill("#teeth tr[data-fdi='46'] input.fdi", "16")
     page.press("#teeth tr[data-fdi='46'] input.fdi", "Enter")
-    page.wait_for_function("() => document.getElementById('editinfo').textContent.includes('not a tooth')")
+    page.wait_for_function(
+        "() => document.getElementById('editinfo').textContent.includes('not a tooth')"
+    )
     assert page.locator("#teeth tr[data-fdi='46']").count() == 1
-    with page.expect_response(lambda r: r.url.endswith("/labels") and r.request.method == "PUT") as put:
+    with page.expect_response(
+        lambda r: r.url.endswith("/labels") and r.request.method == "PUT"
+    ) as put:
         page.click("#save")
     assert put.value.status == 200, put.value.text()
-    page.wait_for_function("() => document.getElementById('editinfo').textContent.startsWith('Saved')")
+    page.wait_for_function(
+        "() => document.getElementById('editinfo').textContent.startsWith('Saved')"
+    )
     saved = client.get(f"/v1/meshes/{mesh_id}/labels")
     assert saved.status_code == 200
     got = np.asarray(saved.json()["labels"])
@@ -328,7 +387,9 @@ def test_two_clicks_cut_a_tooth_and_a_corrected_number_is_saved(
     assert page.errors == []  # type: ignore[attr-defined]
 
 
-def test_a_scan_opened_by_picker_or_dropped_is_segmented_and_shown(page, server: ServerProcess, client) -> None:
+def test_a_scan_opened_by_picker_or_dropped_is_segmented_and_shown(
+    page, server: ServerProcess, client
+) -> None:
     page.goto(f"{server.url}/viewer")
     page.fill("#apikey", KEY)
     page.evaluate("""() => { window.phases = [];
@@ -345,11 +406,15 @@ def test_a_scan_opened_by_picker_or_dropped_is_segmented_and_shown(page, server:
     assert page.locator("#teeth tbody tr").count() >= 4
     # drag and drop the same scan onto the view: a new job
     data = base64.b64encode(Path(server.small).read_bytes()).decode()  # type: ignore[attr-defined]
-    page.evaluate("""b64 => { const bytes = Uint8Array.from(atob(b64), c => c.charCodeAt(0));
+    page.evaluate(
+        """b64 => { const bytes = Uint8Array.from(atob(b64), c => c.charCodeAt(0));
         const dt = new DataTransfer(); dt.items.add(new File([bytes], 'dropped.ply'));
         document.getElementById('view').dispatchEvent(new DragEvent('drop', {dataTransfer: dt, bubbles: true})); }""",
-                  data)
-    page.wait_for_function(f"() => new URLSearchParams(location.search).get('job') !== '{job_id}'", timeout=30_000)
+        data,
+    )
+    page.wait_for_function(
+        f"() => new URLSearchParams(location.search).get('job') !== '{job_id}'", timeout=30_000
+    )
     page.wait_for_function("() => document.body.dataset.phase === 'ready'", timeout=120_000)
     dropped = page.evaluate("new URLSearchParams(location.search).get('job')")
     assert client.get(f"/v1/jobs/{dropped}").json()["input"]["format"] == "ply"
@@ -365,13 +430,32 @@ def test_the_wheel_ships_the_page_and_its_vendored_files(tmp_path: Path) -> None
     from toothseg_service.routes.viewer import FILES
 
     proc = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(tmp_path), str(ROOT)],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(tmp_path),
+            str(ROOT),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     (wheel,) = tmp_path.glob("toothseg-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     served = {f"toothseg_service/viewer/{n}" for n in FILES}
-    assert {"toothseg_service/viewer/index.html", "toothseg_service/viewer/vendor/three.module.js"} <= served
+    assert {
+        "toothseg_service/viewer/index.html",
+        "toothseg_service/viewer/vendor/three.module.js",
+    } <= served
     assert served <= names, sorted(served - names)
-    assert "toothseg_service/viewer/vendor/LICENSE-three.txt" in names and "toothseg_service/routes/viewer.py" in names
+    assert (
+        "toothseg_service/viewer/vendor/LICENSE-three.txt" in names
+        and "toothseg_service/routes/viewer.py" in names
+    )

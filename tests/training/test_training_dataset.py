@@ -63,7 +63,9 @@ def test_label_file_without_scan(tmp_path, jaw) -> None:
 
 def test_wrong_label_length_names_the_file(tmp_path, jaw) -> None:
     _write_scan(tmp_path, "001_L", jaw, face_labels=np.asarray(jaw.face_labels)[:-5].tolist())
-    with pytest.raises(DatasetError, match=r"001_L\.json.*'face_labels' has \d+ entries but the scan has \d+ faces"):
+    with pytest.raises(
+        DatasetError, match=r"001_L\.json.*'face_labels' has \d+ entries but the scan has \d+ faces"
+    ):
         validate_folder(tmp_path)
 
 
@@ -71,7 +73,9 @@ def test_unknown_fdi_code_names_the_file(tmp_path, jaw) -> None:
     fl = np.asarray(jaw.face_labels).copy()
     fl[:3] = 19
     _write_scan(tmp_path, "001_L", jaw, face_labels=fl.tolist())
-    with pytest.raises(DatasetError, match=r"001_L\.json: unknown FDI codes in 'face_labels': \[19\]"):
+    with pytest.raises(
+        DatasetError, match=r"001_L\.json: unknown FDI codes in 'face_labels': \[19\]"
+    ):
         validate_folder(tmp_path)
 
 
@@ -220,13 +224,21 @@ def _fake_arrays(n: int, seed: int) -> Arrays:
             wd = int(rng.integers(18, 24))
             fdi[8:24, x : x + wd] = 41 + t
             x += wd
-        img = np.where(fdi > 0, 1.0, -1.0).astype(np.float32) + rng.normal(0, 0.1, (h, w)).astype(np.float32)
+        img = np.where(fdi > 0, 1.0, -1.0).astype(np.float32) + rng.normal(0, 0.1, (h, w)).astype(
+            np.float32
+        )
         tt = make_targets(fdi, TargetConfig())
         imgs.append(img[None])
         tg.append(np.stack([tt["tooth"], tt["core"], tt["weight"]]).astype(np.float32))
         ins.append(tt["instances"])
-    return Arrays(np.stack(imgs), np.stack(tg), np.stack(ins), np.full(n, -1.0, np.float32),
-                  [str(i) for i in range(n)], [str(i) for i in range(n)])
+    return Arrays(
+        np.stack(imgs),
+        np.stack(tg),
+        np.stack(ins),
+        np.full(n, -1.0, np.float32),
+        [str(i) for i in range(n)],
+        [str(i) for i in range(n)],
+    )
 
 
 def test_training_learns_and_resumes(tmp_path) -> None:
@@ -235,8 +247,18 @@ def test_training_learns_and_resumes(tmp_path) -> None:
 
     tr, va = _fake_arrays(8, 0), _fake_arrays(2, 1)
     ck = tmp_path / "ck.pt"
-    cfg = TrainConfig(minutes=None, epochs=30, batch=4, base=4, depth=2, threads=1, lr=1e-2,
-                      checkpoint=str(ck), progress=False, bf16=False)
+    cfg = TrainConfig(
+        minutes=None,
+        epochs=30,
+        batch=4,
+        base=4,
+        depth=2,
+        threads=1,
+        lr=1e-2,
+        checkpoint=str(ck),
+        progress=False,
+        bf16=False,
+    )
     net, s = train_arrays(tr, va, cfg)
     assert s["steps"] == 60 and ck.exists()
     assert s["val"]["pixel_acc"] > 0.9

@@ -18,8 +18,18 @@ from toothseg.training.loss import boundary_weighted_loss  # noqa: E402
 from toothseg.training.unet import ExportWrapper, UNet, count_parameters  # noqa: E402
 
 NO_AUG = AugmentConfig(
-    p_small_rotation=0, p_rot180=0, p_hflip=0, p_vflip=0, shift_long=0, shift_short=0, p_warp=0,
-    p_contrast=0, p_blur=0, p_noise=0, p_holes=0, p_islands=0,
+    p_small_rotation=0,
+    p_rot180=0,
+    p_hflip=0,
+    p_vflip=0,
+    shift_long=0,
+    shift_short=0,
+    p_warp=0,
+    p_contrast=0,
+    p_blur=0,
+    p_noise=0,
+    p_holes=0,
+    p_islands=0,
 )
 
 
@@ -40,7 +50,9 @@ def test_export_wrapper_pools_and_upsamples() -> None:
         small = net(torch.nn.functional.avg_pool2d(x, 2))
     assert y.shape == (1, 2, 32, 128)
     # bilinear x2 upsampling keeps the block means close to the low-res logits
-    assert torch.allclose(torch.nn.functional.avg_pool2d(y, 2), small, atol=0.5 * float(small.abs().max()))
+    assert torch.allclose(
+        torch.nn.functional.avg_pool2d(y, 2), small, atol=0.5 * float(small.abs().max())
+    )
 
 
 def test_loss_matches_eq7_by_hand() -> None:
@@ -70,7 +82,9 @@ def test_loss_core_channel_and_errors() -> None:
 def test_identity_augmentation_is_exact() -> None:
     g = torch.Generator().manual_seed(0)
     img = torch.randn(2, 1, 16, 64)
-    tg = torch.stack([(torch.rand(2, 16, 64) > 0.5).float()] * 2 + [torch.full((2, 16, 64), 20.0)], 1)
+    tg = torch.stack(
+        [(torch.rand(2, 16, 64) > 0.5).float()] * 2 + [torch.full((2, 16, 64), 20.0)], 1
+    )
     out, tout = augment_batch(img, tg, torch.zeros(2), NO_AUG, g)
     assert torch.allclose(out, img, atol=1e-5)
     assert torch.equal(tout, tg)
@@ -94,8 +108,8 @@ def test_translation_range_scales_with_resolution() -> None:
     g = torch.Generator().manual_seed(2)
     h, w = 128, 512
     grid = sampling_grid(200, h, w, cfg, g)
-    dx = (grid[..., 0].mean(dim=(1, 2)) * w / 2)  # shift in training-resolution pixels
-    dy = (grid[..., 1].mean(dim=(1, 2)) * h / 2)
+    dx = grid[..., 0].mean(dim=(1, 2)) * w / 2  # shift in training-resolution pixels
+    dy = grid[..., 1].mean(dim=(1, 2)) * h / 2
     assert float(dx.abs().max()) <= 50.0 + 1e-3 and float(dx.abs().max()) > 40.0
     assert float(dy.abs().max()) <= 10.0 + 1e-3 and float(dy.abs().max()) > 8.0
 
@@ -117,7 +131,9 @@ def test_augmented_targets_stay_binary_and_weights_valid() -> None:
     img = torch.randn(4, 1, 32, 128)
     tooth = (torch.rand(4, 32, 128) > 0.6).float()
     w = torch.where(torch.rand(4, 32, 128) > 0.9, 20.0, 1.0)
-    out, tg = augment_batch(img, torch.stack([tooth, tooth, w], 1), torch.zeros(4), AugmentConfig(), g)
+    out, tg = augment_batch(
+        img, torch.stack([tooth, tooth, w], 1), torch.zeros(4), AugmentConfig(), g
+    )
     assert out.shape == img.shape and torch.isfinite(out).all()
     assert set(torch.unique(tg[:, 0]).tolist()) <= {0.0, 1.0}
     assert set(torch.unique(tg[:, 2]).tolist()) <= {1.0, 20.0}
@@ -165,7 +181,13 @@ def test_remove_small_relabels_sequentially() -> None:
 
 def test_decode_logits_contract() -> None:
     prob, core = _two_touching_teeth()
-    lg = np.stack([np.zeros_like(prob), np.log(prob / (1 - prob)), np.log(core + 1e-4) - np.log(1 - core + 1e-4)])
+    lg = np.stack(
+        [
+            np.zeros_like(prob),
+            np.log(prob / (1 - prob)),
+            np.log(core + 1e-4) - np.log(1 - core + 1e-4),
+        ]
+    )
     inst = decode_logits(lg[None], "background,tooth,core")
     assert inst.dtype == np.int32 and inst.max() == 2
     up = decode_logits(lg, "background,tooth,core", out_shape=(80, 200))
@@ -178,8 +200,13 @@ def test_decode_logits_contract() -> None:
 
 
 def test_check_metadata_rejects_foreign() -> None:
-    good = {"producer": "toothseg", "model_format": "toothseg-unet-v1", "input_height": "256",
-            "input_width": "1024", "outputs": "background,tooth,core"}
+    good = {
+        "producer": "toothseg",
+        "model_format": "toothseg-unet-v1",
+        "input_height": "256",
+        "input_width": "1024",
+        "outputs": "background,tooth,core",
+    }
     assert check_metadata(good) is good
     with pytest.raises(ModelError, match="lacks"):
         check_metadata({"producer": "toothseg"})
@@ -199,8 +226,15 @@ def test_onnx_export_matches_torch(tmp_path) -> None:
     with torch.no_grad():
         for _ in range(3):
             net(torch.randn(2, 1, 32, 128) * 2 + 0.5)
-    meta = export_onnx(net, tmp_path / "m.onnx", "background,tooth,core", scale=2, height=64,
-                       width=256, training="test")
+    meta = export_onnx(
+        net,
+        tmp_path / "m.onnx",
+        "background,tooth,core",
+        scale=2,
+        height=64,
+        width=256,
+        training="test",
+    )
     assert meta["max_abs_diff"] < 1e-3
     got = read_metadata(tmp_path / "m.onnx")
     assert got["input_height"] == "64" and got["input_width"] == "256"

@@ -45,7 +45,9 @@ def test_shipped_model_separates_teeth_of_a_synthetic_jaw() -> None:
     sess = ort.InferenceSession(str(toothseg_models.MODEL_PATH), providers=["CPUExecutionProvider"])
     logits = sess.run(["logits"], {"image": np.asarray(gi.image, np.float32)[None, None]})[0]
     inst = decode_logits(logits, "background,tooth,core")
-    fdi = pixel_fdi(np.asarray(gi.pix2face), np.asarray(prep.work.face_map), np.asarray(sj.face_labels))
+    fdi = pixel_fdi(
+        np.asarray(gi.pix2face), np.asarray(prep.work.face_map), np.asarray(sj.face_labels)
+    )
     truth = make_targets(fdi, TargetConfig.for_scale(1))["instances"]
     s = instance_scores(inst, truth)
     assert s["teeth"] == 13

@@ -89,7 +89,9 @@ def test_scale_out_flow(stack) -> None:
         assert rr.exists(f"{stack['prefix']}job:{jid}") == 1
         # an unknown id is 404, never Celery's PENDING
         r404 = c.get("/v1/jobs/0123456789abcdef01234567")
-        assert r404.status_code == 404 and r404.headers["content-type"].startswith("application/problem+json")
+        assert r404.status_code == 404 and r404.headers["content-type"].startswith(
+            "application/problem+json"
+        )
         # metrics read from the shared store
         text = c.get("/metrics").text
         assert 'toothseg_jobs{state="succeeded"} 1.0' in text
@@ -112,7 +114,9 @@ def test_sigkill_worker_mid_job_is_redelivered(stack) -> None:
         victim.kill(signal.SIGKILL)
         assert victim.proc is not None and victim.proc.returncode == -signal.SIGKILL
         assert c.get(f"/v1/jobs/{jid}").json()["state"] == "running"  # nobody has noticed yet
-        fresh = CeleryWorkerProcess(stack["env"], d / "worker-b.log", name=f"b-{uuid.uuid4().hex[:6]}").start()
+        fresh = CeleryWorkerProcess(
+            stack["env"], d / "worker-b.log", name=f"b-{uuid.uuid4().hex[:6]}"
+        ).start()
         stack["workers"].append(fresh)
         job = poll(c, jid, timeout_s=120, interval_s=0.25)
         # redelivered (late ack, reject on worker lost) and finished by the second worker:
@@ -170,14 +174,18 @@ def test_api_reaps_and_calls_back_when_no_worker_is_alive(tmp_path) -> None:
     sink = CallbackSink()
     api = ServerProcess(env, tmp_path / "api.log")
     api.start(wait_ready=False)
-    worker = CeleryWorkerProcess(env, tmp_path / "worker.log", name=f"r-{uuid.uuid4().hex[:6]}").start()
+    worker = CeleryWorkerProcess(
+        env, tmp_path / "worker.log", name=f"r-{uuid.uuid4().hex[:6]}"
+    ).start()
     big = write_scan(tmp_path / "big.ply", n_faces=40000, seed=21)
     small = write_scan(tmp_path / "small.ply", n_faces=3000, seed=22)
     try:
         api.wait("/readyz", timeout_s=90)
         with httpx.Client(base_url=api.url, timeout=30) as c:
             jid = upload(c, big, callback_url=sink.url).json()["id"]
-            job = poll(c, jid, until=("running", "succeeded", "failed"), interval_s=0.02, timeout_s=90)
+            job = poll(
+                c, jid, until=("running", "succeeded", "failed"), interval_s=0.02, timeout_s=90
+            )
             assert job["state"] == "running", job
             worker.kill(signal.SIGKILL)
             job = poll(c, jid, timeout_s=30, interval_s=0.2)
@@ -186,15 +194,20 @@ def test_api_reaps_and_calls_back_when_no_worker_is_alive(tmp_path) -> None:
             assert c.delete(f"/v1/jobs/{queued}").json()["state"] == "canceled"
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline and any(
-                c.get(f"/v1/jobs/{j}").json()["callback"]["state"] == "pending" for j in (jid, queued)
+                c.get(f"/v1/jobs/{j}").json()["callback"]["state"] == "pending"
+                for j in (jid, queued)
             ):
                 time.sleep(0.2)
             time.sleep(1.5)
             states = {}
             for q in sink.requests:
                 doc = json.loads(q["body"])
-                assert verify(q["body"], q["headers"]["x-toothseg-timestamp"], q["headers"]["x-toothseg-signature"],
-                              secret)
+                assert verify(
+                    q["body"],
+                    q["headers"]["x-toothseg-timestamp"],
+                    q["headers"]["x-toothseg-signature"],
+                    secret,
+                )
                 states.setdefault(doc["job"]["id"], []).append(doc["job"]["state"])
             assert states == {jid: ["failed"], queued: ["canceled"]}, states
             assert c.get(f"/v1/jobs/{jid}").json()["callback"]["state"] == "delivered"

@@ -87,16 +87,16 @@ def propagate_over_mesh(labels: np.ndarray, known: np.ndarray, faces: np.ndarray
     return propagate_over_graph(labels, known, adj)
 
 
-def _check_image(instances_img: np.ndarray, pix2face: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _check_image(
+    instances_img: np.ndarray, pix2face: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     img = np.asarray(instances_img)
     p2f = np.asarray(pix2face)
     f = np.asarray(faces)
     if img.ndim != 2:
         raise ValueError(f"instances_img must be 2-D (H, W), got shape {img.shape}")
     if p2f.shape != img.shape:
-        raise ValueError(
-            f"pix2face shape {p2f.shape} differs from instances_img shape {img.shape}"
-        )
+        raise ValueError(f"pix2face shape {p2f.shape} differs from instances_img shape {img.shape}")
     if not np.issubdtype(img.dtype, np.integer) or not np.issubdtype(p2f.dtype, np.integer):
         raise ValueError("instances_img and pix2face must be integer arrays")
     if img.size and img.min() < 0:

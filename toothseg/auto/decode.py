@@ -69,7 +69,9 @@ def check_metadata(meta: dict[str, str], source: str = "model") -> dict[str, str
     if h <= 0 or w <= 0:
         raise ModelError(f"{source}: bad input resolution {h}x{w}")
     if meta["outputs"] not in KNOWN_OUTPUTS:
-        raise ModelError(f"{source}: unknown outputs {meta['outputs']!r}; expected one of {KNOWN_OUTPUTS}")
+        raise ModelError(
+            f"{source}: unknown outputs {meta['outputs']!r}; expected one of {KNOWN_OUTPUTS}"
+        )
     return meta
 
 
@@ -213,7 +215,9 @@ def drop_unsure(instances: np.ndarray, tooth_prob: np.ndarray, min_mean_prob: fl
     """
     inst = np.asarray(instances)
     if inst.shape != tooth_prob.shape:
-        raise ValueError(f"instances {inst.shape} and tooth_prob {tooth_prob.shape} differ in shape")
+        raise ValueError(
+            f"instances {inst.shape} and tooth_prob {tooth_prob.shape} differ in shape"
+        )
     if inst.max() <= 0:
         return inst.astype(np.int32)
     n = int(inst.max()) + 1
@@ -272,4 +276,6 @@ def decode_logits(
         tooth = np.clip(ndimage.zoom(tooth, zoom, order=1, grid_mode=True, mode="nearest"), 0, 1)
         if core is not None:
             core = np.clip(ndimage.zoom(core, zoom, order=1, grid_mode=True, mode="nearest"), 0, 1)
-    return decode_probs(tooth, core, threshold=threshold, min_fraction=min_fraction, min_mean_prob=min_mean_prob)
+    return decode_probs(
+        tooth, core, threshold=threshold, min_fraction=min_fraction, min_mean_prob=min_mean_prob
+    )

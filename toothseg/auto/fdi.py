@@ -207,7 +207,9 @@ class FdiDetails:
 # ----------------------------------------------------------------------------- validation
 
 
-def _validate(vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _validate(
+    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)
     inst = np.asarray(instances)
@@ -271,8 +273,10 @@ def _fit_arch(p2: np.ndarray, weights: np.ndarray) -> tuple[float, np.ndarray, f
     if not np.isfinite(scores[k]):
         return 0.0, np.array([-0.02, 0.0, 0.0]), np.inf
     opt = minimize_scalar(
-        lambda th: min(fit(th)[1], 1e300), bounds=(grid[k] - step, grid[k] + step),
-        method="bounded", options={"xatol": 1e-10},
+        lambda th: min(fit(th)[1], 1e300),
+        bounds=(grid[k] - step, grid[k] + step),
+        method="bounded",
+        options={"xatol": 1e-10},
     )
     th = float(opt.x) if opt.fun <= scores[k] else float(grid[k])
     coef, res = fit(th)
@@ -339,7 +343,9 @@ def occlusal_and_anterior(
     x0 = float(-coef[1] / (2 * coef[0]))
     y0 = float(coef[0] * x0 * x0 + coef[1] * x0 + coef[2])
     origin = centre + x0 * ex + y0 * ey
-    return ArchFrame(occlusal=normal, anterior=ey, origin=origin, coeffs=coef, x0=x0, centre=centre, ex=ex)
+    return ArchFrame(
+        occlusal=normal, anterior=ey, origin=origin, coeffs=coef, x0=x0, centre=centre, ex=ex
+    )
 
 
 def _arc_coordinates(frame: ArchFrame, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -569,7 +575,9 @@ MissingTeeth = Iterable[int | str] | str | None
 HINT_WARN_CONFIDENCE = 0.9
 
 
-def validate_hints(missing_teeth: MissingTeeth = None, dentition: str | None = None) -> tuple[frozenset[int], str | None]:
+def validate_hints(
+    missing_teeth: MissingTeeth = None, dentition: str | None = None
+) -> tuple[frozenset[int], str | None]:
     """Check the client's numbering hints.
 
     Parameters
@@ -601,9 +609,13 @@ def validate_hints(missing_teeth: MissingTeeth = None, dentition: str | None = N
         try:
             k = int(str(c).strip())
         except ValueError:
-            raise HintError(f"missing_teeth: {c!r} is not an FDI number (11-18, 21-28, 31-38, 41-48)") from None
+            raise HintError(
+                f"missing_teeth: {c!r} is not an FDI number (11-18, 21-28, 31-38, 41-48)"
+            ) from None
         if k not in valid:
-            raise HintError(f"missing_teeth: {k} is not a permanent FDI tooth (11-18, 21-28, 31-38, 41-48)")
+            raise HintError(
+                f"missing_teeth: {k} is not a permanent FDI tooth (11-18, 21-28, 31-38, 41-48)"
+            )
         out.add(k)
     if dentition is not None:
         dentition = str(dentition).strip().lower() or None
@@ -648,7 +660,9 @@ def assign_fdi_details(
     frame = occlusal_and_anterior(v, f, inst)
     ids = np.unique(inst[inst > 0])
     if ids.size == 0:
-        return FdiDetails(jaw="lower" if jaw == "auto" else jaw, fdi={}, frame=frame, numbering_confidence=1.0)
+        return FdiDetails(
+            jaw="lower" if jaw == "auto" else jaw, fdi={}, frame=frame, numbering_confidence=1.0
+        )
     arcs = _tooth_intervals(frame, v, inst, ids)
     jaws = ("upper", "lower") if jaw == "auto" else (jaw,)
     results = {j: _number(arcs, j) for j in jaws}
@@ -680,7 +694,11 @@ def assign_fdi_details(
         for i, (side, p) in assign.items():
             on_right = (side > 0) == plus_x_is_right
             fdi[i] = 10 * (q_right if on_right else q_left) + p
-        warn = ["missing_teeth / dentition hints need the learned FDI model; ignored"] if (missing or dentition) else []
+        warn = (
+            ["missing_teeth / dentition hints need the learned FDI model; ignored"]
+            if (missing or dentition)
+            else []
+        )
         return FdiDetails(jaw=chosen, fdi=fdi, frame=frame, costs=costs, arc=arcs, warnings=warn)
 
     sigma_right = 1 if plus_x_is_right else -1
@@ -723,7 +741,11 @@ def assign_fdi_details(
             f"missing_teeth lists {', '.join(map(str, other_jaw))}, not teeth of this {chosen} jaw; "
             "those codes were ignored"
         )
-    base_codes = {code(int(lb)): float(c) for lb, c in zip(base.labels, base.confidence, strict=True) if lb >= 0}
+    base_codes = {
+        code(int(lb)): float(c)
+        for lb, c in zip(base.labels, base.confidence, strict=True)
+        if lb >= 0
+    }
     for c in sorted(mine):
         if base_codes.get(c, 0.0) >= HINT_WARN_CONFIDENCE:
             warnings.append(
@@ -738,7 +760,9 @@ def assign_fdi_details(
             "numbered although listed as missing"
         )
     if dentition == "mixed":
-        strong = sorted(c for c, p in base_codes.items() if c % 10 >= 7 and p >= HINT_WARN_CONFIDENCE)
+        strong = sorted(
+            c for c, p in base_codes.items() if c % 10 >= 7 and p >= HINT_WARN_CONFIDENCE
+        )
         kept = sorted(c for c in final_codes if c % 10 >= 7)
         if kept:
             warnings.append(

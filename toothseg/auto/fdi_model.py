@@ -98,7 +98,11 @@ def side_pos_label(sigma: int, pos: int) -> int:
 
 
 def tooth_descriptors(
-    vertices: np.ndarray, faces: np.ndarray, instances: np.ndarray, frame: ArchFrame, ids: np.ndarray
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    instances: np.ndarray,
+    frame: ArchFrame,
+    ids: np.ndarray,
 ) -> np.ndarray:
     """Physical descriptors of every tooth instance in the arch frame.
 
@@ -193,13 +197,43 @@ def tooth_descriptors(
 
 #: names of the context features (:func:`context_features`), for the model card
 FEATURE_NAMES: tuple[str, ...] = (
-    "upper", "d_apex", "width", "bl", "height", "sqrt_area", "relief", "lingual",
-    "rank", "n_distal", "n_side", "n_other", "cum_width", "rel_width", "rel_bl", "rel_area",
-    "m1_width", "m1_gap", "m1_bl", "m2_width", "m2_gap",
-    "d1_width", "d1_gap", "d1_bl", "d2_width", "d2_gap",
-    "m1_exists", "d1_exists", "median_width",
-    "m1_height", "d1_height", "m1_relief", "d1_relief", "n_molar_side", "molar_rank",
-    *(f"side_w{k}" for k in range(1, 9)), *(f"side_h{k}" for k in range(1, 9)),
+    "upper",
+    "d_apex",
+    "width",
+    "bl",
+    "height",
+    "sqrt_area",
+    "relief",
+    "lingual",
+    "rank",
+    "n_distal",
+    "n_side",
+    "n_other",
+    "cum_width",
+    "rel_width",
+    "rel_bl",
+    "rel_area",
+    "m1_width",
+    "m1_gap",
+    "m1_bl",
+    "m2_width",
+    "m2_gap",
+    "d1_width",
+    "d1_gap",
+    "d1_bl",
+    "d2_width",
+    "d2_gap",
+    "m1_exists",
+    "d1_exists",
+    "median_width",
+    "m1_height",
+    "d1_height",
+    "m1_relief",
+    "d1_relief",
+    "n_molar_side",
+    "molar_rank",
+    *(f"side_w{k}" for k in range(1, 9)),
+    *(f"side_h{k}" for k in range(1, 9)),
     *(f"other_w{k}" for k in range(1, 9)),
 )
 #: mesio-distal width (mm) above which a tooth counts as molar-shaped (a context feature)
@@ -276,13 +310,41 @@ def context_features(desc: np.ndarray, sigma: int, upper: bool) -> np.ndarray:
     d2w, d2g, _, _ = nb(2)
     f = np.stack(
         [
-            np.full(t, 1.0 if upper else 0.0), ds, ws, bls, h[order], sa[order], rl[order], ling[order],
-            rank.astype(float), n_distal.astype(float), np.full(t, float(n_side)), np.full(t, float(t - n_side)),
-            cw, ws / medw, bls / medbl, sa[order] / meda,
-            m1w, m1g, m1b, m2w, m2g, d1w, d1g, d1b, d2w, d2g,
-            m1o.astype(float), d1o.astype(float), np.full(t, medw),
-            nb_val(hs, -1), nb_val(hs, 1), nb_val(rls, -1), nb_val(rls, 1),
-            np.full(t, float(n_molar)), molar_rank.astype(float),
+            np.full(t, 1.0 if upper else 0.0),
+            ds,
+            ws,
+            bls,
+            h[order],
+            sa[order],
+            rl[order],
+            ling[order],
+            rank.astype(float),
+            n_distal.astype(float),
+            np.full(t, float(n_side)),
+            np.full(t, float(t - n_side)),
+            cw,
+            ws / medw,
+            bls / medbl,
+            sa[order] / meda,
+            m1w,
+            m1g,
+            m1b,
+            m2w,
+            m2g,
+            d1w,
+            d1g,
+            d1b,
+            d2w,
+            d2g,
+            m1o.astype(float),
+            d1o.astype(float),
+            np.full(t, medw),
+            nb_val(hs, -1),
+            nb_val(hs, 1),
+            nb_val(rls, -1),
+            nb_val(rls, 1),
+            np.full(t, float(n_molar)),
+            molar_rank.astype(float),
         ],
         axis=1,
     )
@@ -356,7 +418,9 @@ class ToothClassifier:
     def save(self, path: str | Path) -> None:
         """Write the weights as ``.npz``."""
         arrs: dict[str, Any] = {
-            "mean": self.mean, "std": self.std, "temperature": np.array(self.temperature),
+            "mean": self.mean,
+            "std": self.std,
+            "temperature": np.array(self.temperature),
             "dp_bonus": np.array(self.dp_bonus),
         }
         for k, (wm, bv) in enumerate(zip(self.weights, self.biases, strict=True)):
@@ -366,8 +430,12 @@ class ToothClassifier:
         if self.chain is not None:
             ch = self.chain
             arrs.update(
-                pair_feature_names=np.array(PAIR_FEATURE_NAMES), pair_mean=ch.mean, pair_std=ch.std,
-                pair_table=ch.table, pair_start=ch.start, pair_end=ch.end,
+                pair_feature_names=np.array(PAIR_FEATURE_NAMES),
+                pair_mean=ch.mean,
+                pair_std=ch.std,
+                pair_table=ch.table,
+                pair_start=ch.start,
+                pair_end=ch.end,
             )
             for k, (wm, bv) in enumerate(zip(ch.weights, ch.biases, strict=True)):
                 arrs[f"pw{k}"] = wm
@@ -399,15 +467,28 @@ class ToothClassifier:
         if "pair_feature_names" in z.files:
             pnames = tuple(str(s) for s in z["pair_feature_names"])
             if pnames != PAIR_FEATURE_NAMES:
-                raise ModelError(f"FDI model {path} was trained on other pair features ({len(pnames)})")
+                raise ModelError(
+                    f"FDI model {path} was trained on other pair features ({len(pnames)})"
+                )
             npl = sum(1 for k in z.files if k.startswith("pw"))
             chain = ChainModel(
-                z["pair_mean"], z["pair_std"], [z[f"pw{k}"] for k in range(npl)], [z[f"pb{k}"] for k in range(npl)],
-                z["pair_table"], z["pair_start"], z["pair_end"],
+                z["pair_mean"],
+                z["pair_std"],
+                [z[f"pw{k}"] for k in range(npl)],
+                [z[f"pb{k}"] for k in range(npl)],
+                z["pair_table"],
+                z["pair_start"],
+                z["pair_end"],
             )
         return cls(
-            z["mean"], z["std"], [z[f"w{k}"] for k in range(nl)], [z[f"b{k}"] for k in range(nl)],
-            float(z["temperature"]), meta, float(z["dp_bonus"]) if "dp_bonus" in z.files else 0.0, chain,
+            z["mean"],
+            z["std"],
+            [z[f"w{k}"] for k in range(nl)],
+            [z[f"b{k}"] for k in range(nl)],
+            float(z["temperature"]),
+            meta,
+            float(z["dp_bonus"]) if "dp_bonus" in z.files else 0.0,
+            chain,
         )
 
 
@@ -493,7 +574,9 @@ def drop_probs(desc: np.ndarray) -> np.ndarray:
     return np.where(area < FRAGMENT_AREA * np.median(area), DROP_PROB, DROP_PROB_TOOTH)
 
 
-def ordered_assignment(logp: np.ndarray, prior: np.ndarray | None = None, drop_prob: float | np.ndarray = DROP_PROB) -> Assignment:
+def ordered_assignment(
+    logp: np.ndarray, prior: np.ndarray | None = None, drop_prob: float | np.ndarray = DROP_PROB
+) -> Assignment:
     """Best order-preserving labelling, marginals and joint probability.
 
     Parameters
@@ -572,7 +655,9 @@ def ordered_assignment(logp: np.ndarray, prior: np.ndarray | None = None, drop_p
     m2[np.arange(t), np.where(labels >= 0, labels, nl)] = -1.0
     ru = np.argmax(m2, axis=1)
     runner = np.where(ru == nl, -1, ru)
-    return Assignment(labels, np.clip(conf, 0.0, 1.0), runner.astype(np.int64), marg, float(np.exp(best - logz)))
+    return Assignment(
+        labels, np.clip(conf, 0.0, 1.0), runner.astype(np.int64), marg, float(np.exp(best - logz))
+    )
 
 
 def hint_prior(missing_positions: set[tuple[int, int]], dentition: str | None) -> np.ndarray:
@@ -602,8 +687,16 @@ def hint_prior(missing_positions: set[tuple[int, int]], dentition: str | None) -
 
 #: names of the pair features (:func:`pair_features`) of two teeth ``a`` before ``b`` in arch order
 PAIR_FEATURE_NAMES: tuple[str, ...] = (
-    "upper", "gap", "centre_dist", "width_sum", "width_absdiff", "bl_sum", "rel_gap", "rel_dist",
-    "mid_abs_s", "median_width",
+    "upper",
+    "gap",
+    "centre_dist",
+    "width_sum",
+    "width_absdiff",
+    "bl_sum",
+    "rel_gap",
+    "rel_dist",
+    "mid_abs_s",
+    "median_width",
 )
 #: skip categories of a transition: number of ordered labels skipped between two
 #: consecutive numbered teeth, 0 (contact), 1 (one missing tooth), 2, and >= 3
@@ -641,9 +734,16 @@ def pair_features(desc: np.ndarray, upper: bool) -> np.ndarray:
     dist = s[None, :] - s[:, None]
     out = np.stack(
         [
-            np.full((t, t), 1.0 if upper else 0.0), gap, dist, w[:, None] + w[None, :],
-            np.abs(w[:, None] - w[None, :]), bl[:, None] + bl[None, :], gap / medw, dist / medw,
-            np.abs(s[:, None] + s[None, :]) / 2, np.full((t, t), medw),
+            np.full((t, t), 1.0 if upper else 0.0),
+            gap,
+            dist,
+            w[:, None] + w[None, :],
+            np.abs(w[:, None] - w[None, :]),
+            bl[:, None] + bl[None, :],
+            gap / medw,
+            dist / medw,
+            np.abs(s[:, None] + s[None, :]) / 2,
+            np.full((t, t), medw),
         ],
         axis=-1,
     )
@@ -698,7 +798,9 @@ class ChainModel:
         return out.reshape(t, t, N_LABEL, N_LABEL)
 
 
-def chain_potentials(desc: np.ndarray, upper: bool, clf: ToothClassifier) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def chain_potentials(
+    desc: np.ndarray, upper: bool, clf: ToothClassifier
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Unary, pair, start and end scores of the structured model, teeth **in arch order**.
 
     Parameters
@@ -810,7 +912,9 @@ def chain_assignment(
         first = cd[i] + start  # all teeth before i dropped
         if i:
             js = np.arange(i)
-            tr = alpha[:i, :, None] + pair[:i, i] + (cd[i] - cd[js + 1])[:, None, None]  # (i, L', L)
+            tr = (
+                alpha[:i, :, None] + pair[:i, i] + (cd[i] - cd[js + 1])[:, None, None]
+            )  # (i, L', L)
             a_prev = _lse(tr.reshape(i * nl, nl), 0)
             vt = vit[:i, :, None] + pair[:i, i] + (cd[i] - cd[js + 1])[:, None, None]
             flat = vt.reshape(i * nl, nl)
@@ -831,7 +935,9 @@ def chain_assignment(
     for i in range(t - 1, -1, -1):
         ks = np.arange(i + 1, t)
         if ks.size:
-            nxt = pair[i, ks] + (u[ks] + beta[ks] + (cd[ks] - cd[i + 1])[:, None])[:, None, :]  # (k, L, L'')
+            nxt = (
+                pair[i, ks] + (u[ks] + beta[ks] + (cd[ks] - cd[i + 1])[:, None])[:, None, :]
+            )  # (k, L, L'')
             b_next = _lse(np.moveaxis(nxt, 1, 0).reshape(nl, -1), 1)
         else:
             b_next = np.full(nl, neg)
@@ -857,4 +963,6 @@ def chain_assignment(
     m2[np.arange(t), np.where(labels >= 0, labels, nl)] = -1.0
     ru = np.argmax(m2, axis=1)
     runner = np.where(ru == nl, -1, ru)
-    return Assignment(labels, np.clip(conf, 0.0, 1.0), runner.astype(np.int64), marg, float(np.exp(best - logz)))
+    return Assignment(
+        labels, np.clip(conf, 0.0, 1.0), runner.astype(np.int64), marg, float(np.exp(best - logz))
+    )

@@ -169,7 +169,11 @@ class OnnxSegmenter:
         # decode_logits upsamples the probabilities to the image and splits teeth
         # (core-seeded watershed); islands are removed here, by area
         inst = decode_logits(
-            logits, outputs=self.outputs, out_shape=image.shape, min_fraction=0, min_mean_prob=self.min_mean_prob
+            logits,
+            outputs=self.outputs,
+            out_shape=image.shape,
+            min_fraction=0,
+            min_mean_prob=self.min_mean_prob,
         )
         if pixel_area is None:
             return remove_small_islands(np.asarray(inst, np.int32))

@@ -104,7 +104,9 @@ def signed_areas(uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
     f = np.asarray(faces, dtype=np.int64)
     u, w = np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1])
     ua, wa = u[f[:, 0]], w[f[:, 0]]
-    result: np.ndarray = 0.5 * ((u[f[:, 1]] - ua) * (w[f[:, 2]] - wa) - (w[f[:, 1]] - wa) * (u[f[:, 2]] - ua))
+    result: np.ndarray = 0.5 * (
+        (u[f[:, 1]] - ua) * (w[f[:, 2]] - wa) - (w[f[:, 1]] - wa) * (u[f[:, 2]] - ua)
+    )
     return result
 
 
@@ -143,7 +145,9 @@ def _edge_graph(v: np.ndarray, f: np.ndarray) -> sp.csr_matrix:
     return _graph_from_edges(v, edge_topology(f, v.shape[0]).edges)
 
 
-def boundary_loop(faces: np.ndarray, n_vertices: int, topology: EdgeTopology | None = None) -> np.ndarray:
+def boundary_loop(
+    faces: np.ndarray, n_vertices: int, topology: EdgeTopology | None = None
+) -> np.ndarray:
     """The single boundary loop of a disk, ordered along the face winding.
 
     Parameters
@@ -172,8 +176,13 @@ def boundary_loop(faces: np.ndarray, n_vertices: int, topology: EdgeTopology | N
         raise NotAJawError("the surface is closed (no boundary); an intraoral scan must be open")
     tails, heads = half_edge_ends(f)
     src, dst = tails[hb], heads[hb]
-    if np.bincount(src, minlength=n_vertices).max() > 1 or np.bincount(dst, minlength=n_vertices).max() > 1:
-        raise NotAJawError("non-manifold boundary: a vertex has several boundary edges (repair first)")
+    if (
+        np.bincount(src, minlength=n_vertices).max() > 1
+        or np.bincount(dst, minlength=n_vertices).max() > 1
+    ):
+        raise NotAJawError(
+            "non-manifold boundary: a vertex has several boundary edges (repair first)"
+        )
     # list ranking by pointer jumping (vectorised walk along the loop)
     b = len(src)
     pos = -np.ones(n_vertices, dtype=np.int64)
@@ -281,7 +290,8 @@ def arch_ends(
     ext = hi - lo
     xa, xb = p2[a] @ lat, p2[b] @ lat
     ok = ext > 0 and (
-        (xa - lo < 0.25 * ext and hi - xb < 0.25 * ext) or (xb - lo < 0.25 * ext and hi - xa < 0.25 * ext)
+        (xa - lo < 0.25 * ext and hi - xb < 0.25 * ext)
+        or (xb - lo < 0.25 * ext and hi - xa < 0.25 * ext)
     )
     if ok:
         return ends, "eq2", radial
@@ -352,7 +362,9 @@ def rectangle_boundary(
     # second half: (A, .5) -> (A, 1) -> (0, 1) -> (0, .5)
     t = s[k:]
     uv[k:, 0] = aspect - np.clip(t - 0.5, 0.0, aspect)
-    uv[k:, 1] = np.where(t < 0.5, 0.5 + t, np.where(t > 0.5 + aspect, 1.0 - (t - 0.5 - aspect), 1.0))
+    uv[k:, 1] = np.where(
+        t < 0.5, 0.5 + t, np.where(t > 0.5 + aspect, 1.0 - (t - 0.5 - aspect), 1.0)
+    )
     return lp, np.array([a, b], dtype=np.int64), uv
 
 
@@ -360,11 +372,14 @@ def _side_id(uvb: np.ndarray, aspect: float) -> np.ndarray:
     """(b, 4) bool: boundary point lies on side [u=0, v=0, u=A, v=1]."""
     eps = 1e-12
     return np.stack(
-        [uvb[:, 0] <= eps, uvb[:, 1] <= eps, uvb[:, 0] >= aspect - eps, uvb[:, 1] >= 1 - eps], axis=1
+        [uvb[:, 0] <= eps, uvb[:, 1] <= eps, uvb[:, 0] >= aspect - eps, uvb[:, 1] >= 1 - eps],
+        axis=1,
     )
 
 
-def _mvc_edge_weights(cot: np.ndarray, l2: np.ndarray, area: np.ndarray, topo: EdgeTopology) -> np.ndarray:
+def _mvc_edge_weights(
+    cot: np.ndarray, l2: np.ndarray, area: np.ndarray, topo: EdgeTopology
+) -> np.ndarray:
     """(k,) symmetrised, dimensionless mean-value weight per edge: mean of
     tan(theta/2) over the (up to four) corner angles adjacent to the edge at
     its two end points.
@@ -380,7 +395,9 @@ def _mvc_edge_weights(cot: np.ndarray, l2: np.ndarray, area: np.ndarray, topo: E
     # half-edge (c, c+1) touches corners c and c+1
     per_he = (t + t[:, [1, 2, 0]]).ravel()
     k = len(topo.edges)
-    result: np.ndarray = np.bincount(topo.he_edge, weights=per_he, minlength=k) / (2.0 * np.maximum(topo.count, 1))
+    result: np.ndarray = np.bincount(topo.he_edge, weights=per_he, minlength=k) / (
+        2.0 * np.maximum(topo.count, 1)
+    )
     return result
 
 
@@ -389,7 +406,11 @@ _AMG_TOL_TIGHT = 1e-11  # warm-started second pass when the first leaves flips
 
 
 def _solve(
-    A: sp.csr_matrix, rhs: np.ndarray, method: str, x0: np.ndarray | None = None, tol: float = _AMG_TOL
+    A: sp.csr_matrix,
+    rhs: np.ndarray,
+    method: str,
+    x0: np.ndarray | None = None,
+    tol: float = _AMG_TOL,
 ) -> tuple[np.ndarray, str, Any]:
     """Solve ``A x = rhs`` (two columns).  Returns ``(x, solver name, pyamg hierarchy or None)``."""
     if method == "pyamg":
@@ -431,7 +452,9 @@ def _vcycle(ml: Any, lvl: int, b: np.ndarray) -> np.ndarray:
     return x
 
 
-def _amg_solve(ml: Any, rhs: np.ndarray, x0: np.ndarray | None, tol: float, maxiter: int = 300) -> np.ndarray:
+def _amg_solve(
+    ml: Any, rhs: np.ndarray, x0: np.ndarray | None, tol: float, maxiter: int = 300
+) -> np.ndarray:
     """Preconditioned CG (one V-cycle as preconditioner) per column of ``rhs``, to a
     relative residual ``||b - A x|| <= tol ||b||``."""
     A = ml.levels[0].A
@@ -587,7 +610,10 @@ def _dirichlet_system(
     ai, aj, aw = ii[i[both]], ii[j[both]], w[both]
     ar = np.arange(ni)
     A = sp.csr_matrix(
-        (np.concatenate([-aw, -aw, diag[inner]]), (np.concatenate([ai, aj, ar]), np.concatenate([aj, ai, ar]))),
+        (
+            np.concatenate([-aw, -aw, diag[inner]]),
+            (np.concatenate([ai, aj, ar]), np.concatenate([aj, ai, ar])),
+        ),
         shape=(ni, ni),
     )
     A.sort_indices()

@@ -74,12 +74,16 @@ class _Clock:
     def stage(self, name: str) -> Iterator[None]:
         t0 = time.perf_counter()
         yield
-        self.timings[name] = round(self.timings.get(name, 0.0) + (time.perf_counter() - t0) * 1e3, 3)
+        self.timings[name] = round(
+            self.timings.get(name, 0.0) + (time.perf_counter() - t0) * 1e3, 3
+        )
         if self.progress is not None:
             self.progress(name, _PROGRESS.get(name, 0.0))
 
 
-def _as_mesh(source: Mesh | str | Path | bytes, settings: PipelineSettings, file_type: str | None) -> Mesh:
+def _as_mesh(
+    source: Mesh | str | Path | bytes, settings: PipelineSettings, file_type: str | None
+) -> Mesh:
     if isinstance(source, Mesh):
         return source
     from toothseg.io.mesh_io import load_mesh
@@ -336,8 +340,13 @@ def segment(
     with clock.stage("fdi"):
         inst_img = propagate_labels(image_mesh, work, inst)
         fd = assign_fdi_details(
-            image_mesh.vertices, image_mesh.faces, inst_img, jaw=jaw,
-            missing_teeth=missing, dentition=dentition, classifier=fdi_model,
+            image_mesh.vertices,
+            image_mesh.faces,
+            inst_img,
+            jaw=jaw,
+            missing_teeth=missing,
+            dentition=dentition,
+            classifier=fdi_model,
         )
         jaw_found, fdi_of = fd.jaw, fd.fdi
     # instances per face of the image mesh: faces outside the working mesh (islands,
@@ -386,7 +395,9 @@ def segment(
     scale = px.ScaleInfo(
         input_median_edge_mm=med_edge,
         proxy=use_proxy,
-        image_median_edge_mm=px.median_edge_mm(image_mesh.vertices, image_mesh.faces) if use_proxy else med_edge,
+        image_median_edge_mm=px.median_edge_mm(image_mesh.vertices, image_mesh.faces)
+        if use_proxy
+        else med_edge,
         proxy_faces=image_mesh.n_faces,
         crease_scale_mm=crease_scale,
     )

@@ -227,7 +227,9 @@ def peel_boundary_spikes(
         return keep
     med = median_edge_mm(v, f) if median_edge is None else float(median_edge)
     p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    longest2 = np.maximum.reduce([np.einsum("ij,ij->i", a - b, a - b) for a, b in ((p1, p0), (p2, p1), (p0, p2))])
+    longest2 = np.maximum.reduce(
+        [np.einsum("ij,ij->i", a - b, a - b) for a, b in ((p1, p0), (p2, p1), (p0, p2))]
+    )
     cand = np.flatnonzero(longest2 > (factor * med) ** 2)
     if cand.size == 0:
         return keep
@@ -238,7 +240,9 @@ def peel_boundary_spikes(
     all_keys = np.sort(face_edge_keys(f[mark[f].any(axis=1)], len(v)).ravel())
     cand_keys, cand_edges = np.unique(face_edge_keys(f[cand], len(v)), return_inverse=True)
     cand_edges = cand_edges.reshape(-1, 3)
-    count = np.searchsorted(all_keys, cand_keys, "right") - np.searchsorted(all_keys, cand_keys, "left")
+    count = np.searchsorted(all_keys, cand_keys, "right") - np.searchsorted(
+        all_keys, cand_keys, "left"
+    )
     alive = np.ones(cand.size, dtype=bool)
     for _ in range(max_rounds):
         drop = alive & (count[cand_edges] == 1).any(axis=1)
@@ -304,9 +308,7 @@ def make_proxy(
     return Proxy(pv, pf, plab, rim)
 
 
-def nearest_face(
-    src_vertices: np.ndarray, src_faces: np.ndarray, points: np.ndarray
-) -> np.ndarray:
+def nearest_face(src_vertices: np.ndarray, src_faces: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Index of the source face whose centroid is nearest to each point.
 
     Parameters
@@ -364,7 +366,9 @@ def _smoothing_operator(vertices: np.ndarray, edges: np.ndarray) -> tuple[sp.csr
     v = np.asarray(vertices, np.float64)
     e = edges
     n = len(v)
-    a = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
+    a = sp.coo_matrix(
+        (np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)
+    ).tocsr()
     deg = np.asarray(a.sum(axis=1)).ravel()
     inv = np.divide(0.5, deg, out=np.zeros(n), where=deg > 0)
     p = sp.diags(inv) @ a + sp.diags(np.where(deg > 0, 0.5, 1.0))
@@ -422,7 +426,9 @@ def curvature_at_scale(
 def _dual_adjacency(g: DualGraph) -> sp.csr_matrix:
     """Symmetric face-to-face graph of a dual graph, weighted by centroid distance (mm)."""
     w = np.maximum(g.step, 1e-9)
-    return sp.csr_matrix((np.r_[w, w], (np.r_[g.fa, g.fb], np.r_[g.fb, g.fa])), shape=(g.n_faces, g.n_faces))
+    return sp.csr_matrix(
+        (np.r_[w, w], (np.r_[g.fa, g.fb], np.r_[g.fb, g.fa])), shape=(g.n_faces, g.n_faces)
+    )
 
 
 def boundary_band(
@@ -453,7 +459,9 @@ def boundary_band(
     out = np.zeros(m, bool)
     if seeds.size == 0:
         return out
-    d = dijkstra(_dual_adjacency(g), directed=True, indices=seeds, min_only=True, limit=float(width_mm))
+    d = dijkstra(
+        _dual_adjacency(g), directed=True, indices=seeds, min_only=True, limit=float(width_mm)
+    )
     out[np.isfinite(d)] = True
     return out
 
@@ -514,7 +522,13 @@ def refine_full_resolution(
         rim = np.unique(np.r_[g.fa[cross], g.fb[cross]])
         rim = rim[pre[rim] > 0]
         if rim.size:
-            d = dijkstra(_dual_adjacency(g), directed=True, indices=rim, min_only=True, limit=float(inward_mm))
+            d = dijkstra(
+                _dual_adjacency(g),
+                directed=True,
+                indices=rim,
+                min_only=True,
+                limit=float(inward_mm),
+            )
             eroded = np.where(np.isfinite(d) & (pre > 0), 0, pre)
             # a tooth that would vanish keeps its transferred faces
             gone = np.setdiff1d(np.unique(pre[pre > 0]), np.unique(eroded[eroded > 0]))

@@ -80,7 +80,11 @@ def occlusal_axis(
     cov = (p * w[:, None]).T @ p / w.sum()
     _, vec = np.linalg.eigh(cov)
     z = vec[:, 0].copy()
-    bnd = boundary_vertex_mask(f, len(v)) if boundary_mask is None else np.asarray(boundary_mask, dtype=bool)
+    bnd = (
+        boundary_vertex_mask(f, len(v))
+        if boundary_mask is None
+        else np.asarray(boundary_mask, dtype=bool)
+    )
     score = 0.0
     if bnd.any():
         score = float(np.dot(c - v[bnd].mean(0), z))
@@ -163,7 +167,11 @@ def arch_keep_mask(
     sec = np.minimum(((ang + np.pi) / (2 * np.pi) * n_sectors).astype(np.int64), n_sectors - 1)
     smax = np.full(n_sectors, -np.inf)
     np.maximum.at(smax, sec[used], h[used])
-    env_s = smax if not neighbour_max else np.maximum(np.maximum(smax, np.roll(smax, 1)), np.roll(smax, -1))
+    env_s = (
+        smax
+        if not neighbour_max
+        else np.maximum(np.maximum(smax, np.roll(smax, 1)), np.roll(smax, -1))
+    )
     env_s = np.minimum(env_s, top + 1.0)  # stray spikes above the robust top do not count
     env_s = np.maximum(env_s, top - envelope_drop_mm)
     env = env_s[sec]
@@ -179,7 +187,9 @@ def arch_keep_mask(
     np.maximum.at(grid, (ij[used, 0], ij[used, 1]), h[used])
     rad = int(np.ceil(local_mm / cell))
     yy, xx = np.mgrid[-rad : rad + 1, -rad : rad + 1]
-    grid_max = ndimage.maximum_filter(grid, footprint=(xx**2 + yy**2) <= rad * rad, mode="constant", cval=-np.inf)
+    grid_max = ndimage.maximum_filter(
+        grid, footprint=(xx**2 + yy**2) <= rad * rad, mode="constant", cval=-np.inf
+    )
     local_env = grid_max[np.minimum(ij[:, 0], shp[0] - 1), np.minimum(ij[:, 1], shp[1] - 1)]
     strong = used & (depth <= seed_mm)
     # ring radius of the crowns per sector (distance from the arch centre); the
@@ -210,7 +220,9 @@ def arch_keep_mask(
     dv = v[e[:, 0]] - v[e[:, 1]]
     w = np.maximum(np.sqrt(np.einsum("ij,ij->i", dv, dv)), 1e-12)
     w2 = np.concatenate([w, w])
-    g = sp.csr_matrix((w2, (np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n))
+    g = sp.csr_matrix(
+        (w2, (np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n)
+    )
     src = np.flatnonzero(seeds)
     geo = csgraph.dijkstra(g, indices=src, min_only=True)
     keep = used & (geo <= geodesic_mm) & (depth <= band_mm)
@@ -238,7 +250,9 @@ def _components(mask: np.ndarray, fa: np.ndarray, fb: np.ndarray) -> tuple[int, 
     return k, lab
 
 
-def _boundary_stats(f: np.ndarray, n: int, topology: EdgeTopology | None = None) -> tuple[int, int, int]:
+def _boundary_stats(
+    f: np.ndarray, n: int, topology: EdgeTopology | None = None
+) -> tuple[int, int, int]:
     """(euler characteristic, boundary loops, non-manifold boundary vertices) of faces f."""
     if len(f) == 0:
         return 0, 0, 0
@@ -334,7 +348,9 @@ def _clean_faces(
             lab2 = np.where(keep, lab2, -1)
             sizes = np.bincount(lab2[keep], minlength=kk)
             big = int(np.argmax(sizes))
-            small = keep & (lab2 != big) & (sizes[np.maximum(lab2, 0)] < max_chord_part * keep.sum())
+            small = (
+                keep & (lab2 != big) & (sizes[np.maximum(lab2, 0)] < max_chord_part * keep.sum())
+            )
             if small.any():
                 keep &= ~small
                 changed = True
@@ -397,13 +413,17 @@ def trim_to_arch(work: WorkMesh, **params: float) -> WorkMesh:
     if lg:
         steps.append(RepairStep("trim_gum", lg, "gum far below or away from the crowns"))
     if clipped.any():
-        steps.append(RepairStep("trim_clip", int(clipped.sum()), "ears / flaps cut off at boundary chords"))
+        steps.append(
+            RepairStep("trim_clip", int(clipped.sum()), "ears / flaps cut off at boundary chords")
+        )
     return WorkMesh(
         vertices=v[used],
         faces=remap[nf],
         vertex_map=orig[used],
         face_map=np.asarray(work.face_map, dtype=np.int64)[keep_f],
-        trimmed_vertices=sorted_unique(np.concatenate([np.asarray(work.trimmed_vertices, np.int64), trimmed])),
+        trimmed_vertices=sorted_unique(
+            np.concatenate([np.asarray(work.trimmed_vertices, np.int64), trimmed])
+        ),
         repairs=steps,
     )
 

@@ -76,7 +76,7 @@ class CompleteResult:
     jaw: str
     gum_vertices: np.ndarray
     gum_faces: np.ndarray
-    optical_labels: np.ndarray            # (n,) int16 FDI per optical vertex, 0 gum
+    optical_labels: np.ndarray  # (n,) int16 FDI per optical vertex, 0 gum
     ct: CTResult | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
 
@@ -89,15 +89,24 @@ class CompleteResult:
             "units": "mm",
             "jaw": self.jaw,
             "registration": self.registration.to_dict(),
-            "teeth": [{
-                "fdi": t.fdi, "root_length_mm": round(t.root_length_mm, 3),
-                "crown_height_mm": round(t.crown_height_mm, 3), "axis_origin": r(t.axis_origin),
-                "axis_direction": r(t.axis_direction, 6), "volume_mm3": round(t.volume_mm3, 3),
-                "watertight": t.watertight, "manifold": t.manifold,
-                "self_intersections": t.self_intersections, "fused": t.fused,
-                "crown_vertices": t.n_crown, "faces": int(len(t.faces)),
-                **({"note": t.note} if t.note else {}),
-            } for t in sorted(self.teeth, key=lambda t: t.fdi)],
+            "teeth": [
+                {
+                    "fdi": t.fdi,
+                    "root_length_mm": round(t.root_length_mm, 3),
+                    "crown_height_mm": round(t.crown_height_mm, 3),
+                    "axis_origin": r(t.axis_origin),
+                    "axis_direction": r(t.axis_direction, 6),
+                    "volume_mm3": round(t.volume_mm3, 3),
+                    "watertight": t.watertight,
+                    "manifold": t.manifold,
+                    "self_intersections": t.self_intersections,
+                    "fused": t.fused,
+                    "crown_vertices": t.n_crown,
+                    "faces": int(len(t.faces)),
+                    **({"note": t.note} if t.note else {}),
+                }
+                for t in sorted(self.teeth, key=lambda t: t.fdi)
+            ],
             "timings_ms": {k: round(v, 1) for k, v in self.timings_ms.items()},
         }
 
@@ -111,11 +120,15 @@ class CompleteResult:
         scene = trimesh.Scene()
         for t in sorted(self.teeth, key=lambda t: t.fdi):
             name = f"tooth_{t.fdi:02d}"
-            scene.add_geometry(trimesh.Trimesh(t.vertices, t.faces, process=False),
-                               node_name=name, geom_name=name)
+            scene.add_geometry(
+                trimesh.Trimesh(t.vertices, t.faces, process=False), node_name=name, geom_name=name
+            )
         if len(self.gum_faces):
-            scene.add_geometry(trimesh.Trimesh(self.gum_vertices, self.gum_faces, process=False),
-                               node_name="gum", geom_name="gum")
+            scene.add_geometry(
+                trimesh.Trimesh(self.gum_vertices, self.gum_faces, process=False),
+                node_name="gum",
+                geom_name="gum",
+            )
         return bytes(scene.export(file_type="glb"))
 
     def to_stl_zip_bytes(self) -> bytes:
@@ -135,7 +148,9 @@ def _apply(m: np.ndarray, p: np.ndarray) -> np.ndarray:
     return result
 
 
-def crown_points(teeth: Sequence[CTTooth], offset_mm: float = CROWN_OFFSET_MM) -> tuple[np.ndarray, np.ndarray]:
+def crown_points(
+    teeth: Sequence[CTTooth], offset_mm: float = CROWN_OFFSET_MM
+) -> tuple[np.ndarray, np.ndarray]:
     """(n, 3) CT vertices above each tooth's crown-root junction + offset, and their normals."""
     pts, nrm = [], []
     for t in teeth:
@@ -157,9 +172,17 @@ def load_landmarks(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         ct = np.array([p["ct"] if isinstance(p, dict) else p[0] for p in pairs], np.float64)
         op = np.array([p["optical"] if isinstance(p, dict) else p[1] for p in pairs], np.float64)
     except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
-        raise ToothSegError(f"landmarks {path}: not a JSON list of CT/optical point pairs ({exc})") from None
-    if ct.shape != op.shape or ct.ndim != 2 or ct.shape[1] != 3 or len(ct) < 3 or not np.isfinite(ct).all() \
-            or not np.isfinite(op).all():
+        raise ToothSegError(
+            f"landmarks {path}: not a JSON list of CT/optical point pairs ({exc})"
+        ) from None
+    if (
+        ct.shape != op.shape
+        or ct.ndim != 2
+        or ct.shape[1] != 3
+        or len(ct) < 3
+        or not np.isfinite(ct).all()
+        or not np.isfinite(op).all()
+    ):
         raise ToothSegError(f"landmarks {path}: need at least 3 pairs of finite 3-D points")
     return ct, op
 
@@ -180,9 +203,17 @@ def _local_crossings(ft: fusion.FusedTooth, reach_mm: float = 2.0) -> np.ndarray
     return result
 
 
-def _fuse(fdi: int, opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, root_v: np.ndarray,
-          root_f: np.ndarray, origin: np.ndarray, axis: np.ndarray, passes: int = 4
-          ) -> tuple[fusion.FusedTooth | None, str]:
+def _fuse(
+    fdi: int,
+    opt_v: np.ndarray,
+    opt_f: np.ndarray,
+    lab: np.ndarray,
+    root_v: np.ndarray,
+    root_f: np.ndarray,
+    origin: np.ndarray,
+    axis: np.ndarray,
+    passes: int = 4,
+) -> tuple[fusion.FusedTooth | None, str]:
     """Fuse crown and root; where the seams cross the crown, shave the crown's optical
     vertices there off (they become gum) and fuse again, up to ``passes`` times.
 
@@ -198,8 +229,9 @@ def _fuse(fdi: int, opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, root_
         for k in range(passes):
             try:
                 cv, cf, ids = fusion.crown_patch(opt_v, opt_f, lab_b, fdi, origin, axis)
-                ft = fusion.fuse_tooth(fdi, cv, cf, ids, root_v, root_f, origin, axis, band_mm=band,
-                                       check=False)
+                ft = fusion.fuse_tooth(
+                    fdi, cv, cf, ids, root_v, root_f, origin, axis, band_mm=band, check=False
+                )
             except ToothSegError as exc:
                 note = str(exc)
                 break
@@ -229,9 +261,14 @@ def _fuse(fdi: int, opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, root_
     return ft, ""
 
 
-def complete_teeth(volume: Volume | str | Path | CTResult, optical: Any, jaw: str | None = None,
-                   landmarks: tuple[np.ndarray, np.ndarray] | None = None,
-                   settings: CTSettings | None = None, seed: int = 0) -> CompleteResult:
+def complete_teeth(
+    volume: Volume | str | Path | CTResult,
+    optical: Any,
+    jaw: str | None = None,
+    landmarks: tuple[np.ndarray, np.ndarray] | None = None,
+    settings: CTSettings | None = None,
+    seed: int = 0,
+) -> CompleteResult:
     """Register a CT's teeth to an optical scan and fuse crowns with roots.
 
     Parameters
@@ -276,15 +313,32 @@ def complete_teeth(volume: Volume | str | Path | CTResult, optical: Any, jaw: st
         ov, of = mesh.vertices, mesh.faces
     ov = np.asarray(ov, np.float64)
     of = np.asarray(of, np.int64)
-    if ov.ndim != 2 or ov.shape[1] != 3 or of.ndim != 2 or of.shape[1] != 3 or len(of) < 100 \
-            or not np.isfinite(ov).all() or of.min() < 0 or of.max() >= len(ov):
-        raise InvalidMeshError("the optical scan is not a valid triangle mesh of at least 100 faces")
+    if (
+        ov.ndim != 2
+        or ov.shape[1] != 3
+        or of.ndim != 2
+        or of.shape[1] != 3
+        or len(of) < 100
+        or not np.isfinite(ov).all()
+        or of.min() < 0
+        or of.max() >= len(ov)
+    ):
+        raise InvalidMeshError(
+            "the optical scan is not a valid triangle mesh of at least 100 faces"
+        )
     lap("load_optical")
-    ct = volume if isinstance(volume, CTResult) else reconstruct(volume, jaw="both", settings=settings)
+    ct = (
+        volume
+        if isinstance(volume, CTResult)
+        else reconstruct(volume, jaw="both", settings=settings)
+    )
     lap("ct")
     from toothseg.errors import NoTeethError
 
-    by_jaw = {j: [t for t in ct.teeth if (t.fdi // 10 in (1, 2)) == (j == "upper")] for j in ("upper", "lower")}
+    by_jaw = {
+        j: [t for t in ct.teeth if (t.fdi // 10 in (1, 2)) == (j == "upper")]
+        for j in ("upper", "lower")
+    }
     cands = [jaw] if jaw else [j for j in ("upper", "lower") if by_jaw[j]]
     cands = [j for j in cands if by_jaw[j]]
     if not cands:
@@ -295,7 +349,14 @@ def complete_teeth(volume: Volume | str | Path | CTResult, optical: Any, jaw: st
         src, src_n = crown_points(by_jaw[j])
         if len(src) < 50:
             continue
-        fits.append((register(src, src_n, ov, on, landmarks=landmarks, seed=seed, check=False), j, src, src_n))
+        fits.append(
+            (
+                register(src, src_n, ov, on, landmarks=landmarks, seed=seed, check=False),
+                j,
+                src,
+                src_n,
+            )
+        )
     if not fits:
         raise NoTeethError("the CT's teeth have no crowns to register")
     reg, jaw_used, src, src_n = max(fits, key=lambda x: (x[0].inlier_fraction, -x[0].rms_mm))
@@ -305,7 +366,8 @@ def complete_teeth(volume: Volume | str | Path | CTResult, optical: Any, jaw: st
         raise RegistrationError(
             f"the CT teeth do not match the optical scan: {100 * reg.inlier_fraction:.0f} % of the "
             f"crown points lie within 0.3 mm of it (need {100 * MIN_INLIERS:.0f} %), RMS "
-            f"{reg.rms_mm:.3f} mm (limit {MAX_RMS_MM} mm): another patient, the other jaw, or a scan without these teeth")
+            f"{reg.rms_mm:.3f} mm (limit {MAX_RMS_MM} mm): another patient, the other jaw, or a scan without these teeth"
+        )
     lap("registration")
     m = reg.matrix
     s = reg.scale
@@ -330,13 +392,31 @@ def complete_teeth(volume: Volume | str | Path | CTResult, optical: Any, jaw: st
             fused = False
         else:
             fused, note = True, ""
-        crown_h = float(((ft.vertices[:ft.n_crown] - origin) @ axis).max()) if ft.n_crown else \
-            t.crown_height_mm * s
+        crown_h = (
+            float(((ft.vertices[: ft.n_crown] - origin) @ axis).max())
+            if ft.n_crown
+            else t.crown_height_mm * s
+        )
         c = ft.checks
-        out.append(CompleteTooth(
-            t.fdi, ft.vertices, ft.faces, ft.n_crown, ft.crown_ids, t.root_length_mm * s, crown_h,
-            origin, axis, float(c["volume_mm3"]), bool(c["watertight"]), bool(c["manifold"]),
-            int(c["self_intersections"]), fused, note))
+        out.append(
+            CompleteTooth(
+                t.fdi,
+                ft.vertices,
+                ft.faces,
+                ft.n_crown,
+                ft.crown_ids,
+                t.root_length_mm * s,
+                crown_h,
+                origin,
+                axis,
+                float(c["volume_mm3"]),
+                bool(c["watertight"]),
+                bool(c["manifold"]),
+                int(c["self_intersections"]),
+                fused,
+                note,
+            )
+        )
     lap("fusion")
     gum_sel = (lab[of] == 0).all(1)
     used = np.unique(of[gum_sel])

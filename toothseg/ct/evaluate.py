@@ -21,8 +21,12 @@ def dice(a: np.ndarray, b: np.ndarray) -> float:
     return 1.0 if s == 0 else 2.0 * int((a & b).sum()) / s
 
 
-def score_teeth(pred_fdi: np.ndarray, truth_fdi: np.ndarray, pred_info: dict[int, dict[str, Any]],
-                truth_info: dict[int, dict[str, Any]]) -> dict[str, Any]:
+def score_teeth(
+    pred_fdi: np.ndarray,
+    truth_fdi: np.ndarray,
+    pred_info: dict[int, dict[str, Any]],
+    truth_info: dict[int, dict[str, Any]],
+) -> dict[str, Any]:
     """Per-tooth scores.
 
     Parameters
@@ -59,7 +63,7 @@ def score_teeth(pred_fdi: np.ndarray, truth_fdi: np.ndarray, pred_info: dict[int
     merged = []
     codes = sorted(match)
     for i, a in enumerate(codes):
-        for b in codes[i + 1:]:
+        for b in codes[i + 1 :]:
             if match[a] == match[b] and match[a] > 0:
                 pc = match[a]
                 if per[a]["overlap"] >= 0.2 * p_size[pc] and per[b]["overlap"] >= 0.2 * p_size[pc]:
@@ -91,8 +95,12 @@ def score_teeth(pred_fdi: np.ndarray, truth_fdi: np.ndarray, pred_info: dict[int
 def score_phantom(result: Any, phantom: Phantom) -> dict[str, Any]:
     """:func:`score_teeth` of a :class:`~toothseg.ct.pipeline.CTResult` on a phantom."""
     pred = result.fdi_volume()
-    pinfo = {t.fdi: {"root_length_mm": t.root_length_mm, "crown_height_mm": t.crown_height_mm}
-             for t in result.teeth}
-    tinfo = {c: {"root_length_mm": t.root_length_mm, "crown_height_mm": t.crown_height_mm}
-             for c, t in phantom.teeth.items()}
+    pinfo = {
+        t.fdi: {"root_length_mm": t.root_length_mm, "crown_height_mm": t.crown_height_mm}
+        for t in result.teeth
+    }
+    tinfo = {
+        c: {"root_length_mm": t.root_length_mm, "crown_height_mm": t.crown_height_mm}
+        for c, t in phantom.teeth.items()
+    }
     return score_teeth(pred, phantom.labels, pinfo, tinfo)

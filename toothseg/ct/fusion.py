@@ -45,9 +45,14 @@ class FusionError(ToothSegError):
     code = "fusion-failed"
 
 
-def cosegment(opt_v: np.ndarray, teeth: list[tuple[int, np.ndarray, np.ndarray]],
-              opt_n: np.ndarray | None = None, tol_mm: float = 0.3, reach_mm: float = 1.5,
-              min_cos: float = 0.3) -> np.ndarray:
+def cosegment(
+    opt_v: np.ndarray,
+    teeth: list[tuple[int, np.ndarray, np.ndarray]],
+    opt_n: np.ndarray | None = None,
+    tol_mm: float = 0.3,
+    reach_mm: float = 1.5,
+    min_cos: float = 0.3,
+) -> np.ndarray:
     """FDI of each optical vertex from the registered CT teeth (0 = gum / not a tooth).
 
     Parameters
@@ -166,9 +171,15 @@ def boundary_loops(f: np.ndarray, n: int) -> list[np.ndarray]:
     return [_cycle_order(b[cb == c, 0], nxt) for c in np.unique(cb)]
 
 
-def crown_patch(opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, fdi: int,
-                axis_origin: np.ndarray | None = None, axis_dir: np.ndarray | None = None,
-                hole_margin_mm: float = 0.3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def crown_patch(
+    opt_v: np.ndarray,
+    opt_f: np.ndarray,
+    lab: np.ndarray,
+    fdi: int,
+    axis_origin: np.ndarray | None = None,
+    axis_dir: np.ndarray | None = None,
+    hole_margin_mm: float = 0.3,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The optical faces of one tooth as a clean patch.
 
     Returns vertices (p, 3), faces (q, 3) and the original vertex ids (p,) of the patch:
@@ -192,8 +203,10 @@ def crown_patch(opt_v: np.ndarray, opt_f: np.ndarray, lab: np.ndarray, fdi: int,
         loops = boundary_loops_loose(f, len(v))
         if loops:
             # a loop goes around the axis when its vertices fill at least 33 of 36 sectors
-            winds = [np.unique(((th[lp] + np.pi) / (2 * np.pi) * 36).astype(int) % 36).size >= 33
-                     for lp in loops]
+            winds = [
+                np.unique(((th[lp] + np.pi) / (2 * np.pi) * 36).astype(int) % 36).size >= 33
+                for lp in loops
+            ]
             hl = [h[lp].mean() if w else np.inf for lp, w in zip(loops, winds, strict=True)]
             k = int(np.argmin(hl))
             if np.isfinite(hl[k]):
@@ -256,12 +269,14 @@ def clip_below(v: np.ndarray, f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray,
     t = g[a] / (g[a] - g[b])
     newv = v[a] + t[:, None] * (v[b] - v[a])
     ids = n + inv
-    x_op, x_oq = ids[: len(o)], ids[len(o):]
+    x_op, x_oq = ids[: len(o)], ids[len(o) :]
     one = cm == 1
-    tris = [keep,
-            np.stack([o[one], x_op[one], x_oq[one]], 1),
-            np.stack([x_op[~one], p[~one], q[~one]], 1),
-            np.stack([x_op[~one], q[~one], x_oq[~one]], 1)]
+    tris = [
+        keep,
+        np.stack([o[one], x_op[one], x_oq[one]], 1),
+        np.stack([x_op[~one], p[~one], q[~one]], 1),
+        np.stack([x_op[~one], q[~one], x_oq[~one]], 1),
+    ]
     fo = np.concatenate(tris)
     vo = np.concatenate([v, newv])
     vo, fo, _ = _compact(vo, fo)
@@ -273,12 +288,14 @@ class FusedTooth:
     """One fused tooth in the optical frame."""
 
     fdi: int
-    vertices: np.ndarray     # (n, 3) float64: the crown's optical vertices first, unchanged
-    faces: np.ndarray        # (m, 3) int64, outward
-    n_crown: int             # vertices[:n_crown] are optical vertices
-    crown_ids: np.ndarray    # (n_crown,) their ids in the optical scan
+    vertices: np.ndarray  # (n, 3) float64: the crown's optical vertices first, unchanged
+    faces: np.ndarray  # (m, 3) int64, outward
+    n_crown: int  # vertices[:n_crown] are optical vertices
+    crown_ids: np.ndarray  # (n_crown,) their ids in the optical scan
     checks: dict[str, Any]
-    parts: dict[str, int] = field(default_factory=dict)   # face counts: crown, holes, band, root (in order)
+    parts: dict[str, int] = field(
+        default_factory=dict
+    )  # face counts: crown, holes, band, root (in order)
 
 
 def _frame(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -297,8 +314,9 @@ def _cap(v: np.ndarray, loop: np.ndarray) -> np.ndarray:
     c = p.mean(0)
     _, _, vt = np.linalg.svd(p - c, full_matrices=False)
     uv = (p - c) @ vt[:2].T
-    tri = np.asarray(mapbox_earcut.triangulate_float64(uv, np.array([len(loop)], np.uint32)),
-                     np.int64).reshape(-1, 3)
+    tri = np.asarray(
+        mapbox_earcut.triangulate_float64(uv, np.array([len(loop)], np.uint32)), np.int64
+    ).reshape(-1, 3)
     if len(tri) == 0:
         raise FusionError("a hole in the optical crown cannot be closed")
     return _orient_against(loop[tri], loop)
@@ -316,8 +334,16 @@ def _orient_against(faces: np.ndarray, loop: np.ndarray) -> np.ndarray:
     return faces[:, ::-1] if same > rev else faces
 
 
-def _band(crown_v: np.ndarray, lp: np.ndarray, rv: np.ndarray, rl: np.ndarray, origin: np.ndarray,
-          a: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+def _band(
+    crown_v: np.ndarray,
+    lp: np.ndarray,
+    rv: np.ndarray,
+    rl: np.ndarray,
+    origin: np.ndarray,
+    a: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+) -> np.ndarray:
     """Triangles of the transition band between the crown border ``lp`` and the root's cut
     border ``rl``, in local indices (crown border 0..len(lp)-1, then the root border).
 
@@ -342,14 +368,20 @@ def _band(crown_v: np.ndarray, lp: np.ndarray, rv: np.ndarray, rl: np.ndarray, o
     tri = np.asarray(mapbox_earcut.triangulate_float64(uv, rings), np.int64).reshape(-1, 3)
     if len(tri) != len(lp) + len(rl):  # a point fell on another: nudge the layout once
         jit = np.random.default_rng(len(uv)).normal(0.0, 1e-4, uv.shape)
-        tri = np.asarray(mapbox_earcut.triangulate_float64(uv + jit, rings), np.int64).reshape(-1, 3)
+        tri = np.asarray(mapbox_earcut.triangulate_float64(uv + jit, rings), np.int64).reshape(
+            -1, 3
+        )
     if len(tri) != len(lp) + len(rl):
         # the border is not a simple curve in the layout: merge the two loops by angle instead
-        tri = _zipper(uv[: len(lp)], uv[len(lp):], len(lp))
-    ids = np.concatenate([lp, len(crown_v) + rl])  # temporary global ids to orient against the crown
+        tri = _zipper(uv[: len(lp)], uv[len(lp) :], len(lp))
+    ids = np.concatenate(
+        [lp, len(crown_v) + rl]
+    )  # temporary global ids to orient against the crown
     glob = ids[tri]
     glob = _orient_against(glob, lp)
-    flip = not np.array_equal(glob[:, 0], ids[tri][:, 0]) or not np.array_equal(glob[:, 1], ids[tri][:, 1])
+    flip = not np.array_equal(glob[:, 0], ids[tri][:, 0]) or not np.array_equal(
+        glob[:, 1], ids[tri][:, 1]
+    )
     return tri[:, ::-1] if flip else tri
 
 
@@ -400,9 +432,18 @@ def _turn(rel: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> float:
     return float(((d + np.pi) % (2 * np.pi) - np.pi).sum())
 
 
-def fuse_tooth(fdi: int, crown_v: np.ndarray, crown_f: np.ndarray, crown_ids: np.ndarray,
-               root_v: np.ndarray, root_f: np.ndarray, axis_origin: np.ndarray,
-               axis_dir: np.ndarray, band_mm: float = 0.8, check: bool = True) -> FusedTooth:
+def fuse_tooth(
+    fdi: int,
+    crown_v: np.ndarray,
+    crown_f: np.ndarray,
+    crown_ids: np.ndarray,
+    root_v: np.ndarray,
+    root_f: np.ndarray,
+    axis_origin: np.ndarray,
+    axis_dir: np.ndarray,
+    band_mm: float = 0.8,
+    check: bool = True,
+) -> FusedTooth:
     """Join an optical crown patch and a registered CT tooth into one closed mesh.
 
     Parameters
@@ -435,7 +476,9 @@ def fuse_tooth(fdi: int, crown_v: np.ndarray, crown_f: np.ndarray, crown_ids: np
     # the others are holes: scanner holes and the contacts with the neighbours
     winds = np.array([abs(_turn(crown_v[lp] - axis_origin, e1, e2)) > np.pi for lp in loops])
     if not winds.any():
-        raise FusionError(f"tooth {fdi}: the crown's border does not go around the tooth's axis once")
+        raise FusionError(
+            f"tooth {fdi}: the crown's border does not go around the tooth's axis once"
+        )
     h_loop = np.array([float(((crown_v[lp] - axis_origin) @ a).mean()) for lp in loops])
     outer = int(np.argmin(np.where(winds, h_loop, np.inf)))
     extra_v: list[np.ndarray] = []
@@ -452,8 +495,10 @@ def fuse_tooth(fdi: int, crown_v: np.ndarray, crown_f: np.ndarray, crown_ids: np
             c = crown_v[hole].mean(0)
             apex = root_v[ct_tree.query(c)[1]]
             fan = np.stack([np.roll(hole, -1), hole, np.full(len(hole), -1)], 1)
-            near = np.flatnonzero(np.linalg.norm(crown_v[crown_f].mean(1) - c, axis=1)
-                                  < np.linalg.norm(crown_v[hole] - c, axis=1).max() + 1.0)
+            near = np.flatnonzero(
+                np.linalg.norm(crown_v[crown_f].mean(1) - c, axis=1)
+                < np.linalg.norm(crown_v[hole] - c, axis=1).max() + 1.0
+            )
             vv = np.concatenate([crown_v, apex[None]])
             fan_l = np.where(fan < 0, nc, fan)
             n_cap = self_intersections(vv, np.concatenate([crown_f[near], cap]))
@@ -497,14 +542,21 @@ def fuse_tooth(fdi: int, crown_v: np.ndarray, crown_f: np.ndarray, crown_ids: np
         raise FusionError(f"tooth {fdi}: the root's cut border does not go around the axis once")
     band = _band(crown_v, lp, rv, rl, axis_origin, a, e1, e2)
     base_r = nc + n_extra
-    band = np.where(band >= len(lp), base_r + rl[np.clip(band - len(lp), 0, len(rl) - 1)],
-                    lp[np.clip(band, 0, len(lp) - 1)])
+    band = np.where(
+        band >= len(lp),
+        base_r + rl[np.clip(band - len(lp), 0, len(rl) - 1)],
+        lp[np.clip(band, 0, len(lp) - 1)],
+    )
     verts = np.concatenate([crown_v] + extra_v + [rv])
     faces = np.concatenate([crown_f] + extra_f + [band, rf + base_r]).astype(np.int64)
     checks: dict[str, Any] = {}
     if check:
         checks = dict(mesh_checks(verts, faces))
         checks["self_intersections"] = self_intersections(verts, faces)
-    parts = {"crown": len(crown_f), "holes": int(sum(len(x) for x in extra_f)), "band": len(band),
-             "root": len(rf)}
+    parts = {
+        "crown": len(crown_f),
+        "holes": int(sum(len(x) for x in extra_f)),
+        "band": len(band),
+        "root": len(rf),
+    }
     return FusedTooth(fdi, verts, faces, nc, crown_ids, checks, parts)

@@ -25,14 +25,22 @@ UPPER_VOLUMES = np.array([500.0, 350.0, 600.0, 480.0, 430.0, 950.0, 820.0, 650.0
 LOWER_VOLUMES = np.array([280.0, 330.0, 520.0, 430.0, 460.0, 900.0, 800.0, 700.0])
 
 
-def _align(pos: np.ndarray, logv: np.ndarray, expected: np.ndarray, exp_logv: np.ndarray,
-           sigma_pos: float = 2.5, sigma_v: float = 0.35) -> tuple[float, list[int]]:
+def _align(
+    pos: np.ndarray,
+    logv: np.ndarray,
+    expected: np.ndarray,
+    exp_logv: np.ndarray,
+    sigma_pos: float = 2.5,
+    sigma_v: float = 0.35,
+) -> tuple[float, list[int]]:
     """Monotone assignment of observed teeth (sorted) to slots 0..7 minimising the cost."""
     n, m = len(pos), len(expected)
     if n > m:
         n = m
         pos, logv = pos[:m], logv[:m]
-    cost = ((pos[:, None] - expected[None]) / sigma_pos) ** 2 + ((logv[:, None] - exp_logv[None]) / sigma_v) ** 2
+    cost = ((pos[:, None] - expected[None]) / sigma_pos) ** 2 + (
+        (logv[:, None] - exp_logv[None]) / sigma_v
+    ) ** 2
     inf = np.inf
     dp = np.full((n + 1, m + 1), inf)
     dp[0, :] = 0.0
@@ -92,8 +100,9 @@ def _arch_frame(centroids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return x, y, n
 
 
-def assign_fdi(centroids: np.ndarray, axes: np.ndarray, volumes: np.ndarray,
-               jaw: str = "both") -> np.ndarray:
+def assign_fdi(
+    centroids: np.ndarray, axes: np.ndarray, volumes: np.ndarray, jaw: str = "both"
+) -> np.ndarray:
     """FDI number of every tooth.
 
     Parameters
@@ -141,16 +150,21 @@ def assign_fdi(centroids: np.ndarray, axes: np.ndarray, volumes: np.ndarray,
         # slots along the arch from the patient's right molars to the left ones
         slot_pos = np.concatenate([centers[::-1], -centers])
         slot_logv = np.concatenate([exp_v[::-1], exp_v])
-        slot_fdi = np.concatenate([(10 if is_upper else 40) + np.arange(8, 0, -1),
-                                   (20 if is_upper else 30) + np.arange(1, 9)])
+        slot_fdi = np.concatenate(
+            [
+                (10 if is_upper else 40) + np.arange(8, 0, -1),
+                (20 if is_upper else 30) + np.arange(1, 9),
+            ]
+        )
         order = np.argsort(-pos)
         logv = np.log(np.maximum(volumes[sel[order]], 1.0))
         best = (np.inf, [0] * len(order))
         for scale in np.linspace(0.85, 1.2, 8):
             for shift in np.arange(-30.0, 30.01, 1.0):
                 # the parabola's vertex is the likely midline: a shift costs (shift / 6 mm)²
-                cst, slots = _align(pos[order], logv, slot_pos * scale + shift,
-                                    slot_logv + 3 * np.log(scale))
+                cst, slots = _align(
+                    pos[order], logv, slot_pos * scale + shift, slot_logv + 3 * np.log(scale)
+                )
                 cst += (shift / 6.0) ** 2
                 if cst < best[0]:
                     best = (cst, slots)

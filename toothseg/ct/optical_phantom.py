@@ -57,8 +57,12 @@ class PhantomPair:
     jaw: str
 
 
-def random_similarity(rng: np.random.Generator, center: np.ndarray, max_shift_mm: float = 50.0,
-                      scale_range: float = 0.05) -> np.ndarray:
+def random_similarity(
+    rng: np.random.Generator,
+    center: np.ndarray,
+    max_shift_mm: float = 50.0,
+    scale_range: float = 0.05,
+) -> np.ndarray:
     """(4, 4) x -> s R (x - center) + center + t, R uniform, t uniform in +-max_shift_mm."""
     from scipy.spatial.transform import Rotation
 
@@ -88,8 +92,13 @@ def _gum_sdf(q: np.ndarray, teeth: Sequence[_Tooth], sign: float, margin: float)
     return result
 
 
-def optical_surface(teeth: Sequence[_Tooth], jaw: str, res_mm: float = 0.15, gum_margin_mm: float = 1.0,
-                    depth_mm: float = 9.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def optical_surface(
+    teeth: Sequence[_Tooth],
+    jaw: str,
+    res_mm: float = 0.15,
+    gum_margin_mm: float = 1.0,
+    depth_mm: float = 9.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closed zero level of ``min(teeth, gum)`` around the crowns of ``teeth`` (anatomy mm).
 
     Returns vertices (n, 3) float64, faces (m, 3) int64 (outward) and the per-vertex
@@ -98,21 +107,45 @@ def optical_surface(teeth: Sequence[_Tooth], jaw: str, res_mm: float = 0.15, gum
     from skimage.measure import marching_cubes
 
     sign = -1.0 if jaw == "upper" else 1.0  # occlusal height = sign * z
-    corners = np.concatenate([t.origin[None] + np.array(
-        [[sx * (t.a + 3.0), sy * (t.b + 3.0), sz] for sx in (-1, 1) for sy in (-1, 1)
-         for sz in (-depth_mm, t.hc + 1.0)]) @ t.frame.T for t in teeth])
+    corners = np.concatenate(
+        [
+            t.origin[None]
+            + np.array(
+                [
+                    [sx * (t.a + 3.0), sy * (t.b + 3.0), sz]
+                    for sx in (-1, 1)
+                    for sy in (-1, 1)
+                    for sz in (-depth_mm, t.hc + 1.0)
+                ]
+            )
+            @ t.frame.T
+            for t in teeth
+        ]
+    )
     lo, hi = corners.min(0) - 1.0, corners.max(0) + 1.0
     # a grid not aligned with the CT's: shifted by a third of a cell
     axes = [np.arange(a + res_mm / 3.0, b, res_mm) for a, b in zip(lo, hi, strict=True)]
     shape = tuple(len(a) for a in axes)
     f = np.full(shape, np.inf, np.float32)
     for t in teeth:
-        box = t.origin[None] + np.array([[sx * (t.a + 1.0), sy * (t.b + 1.0), sz] for sx in (-1, 1)
-                                         for sy in (-1, 1) for sz in (-20.0, t.hc + 1.0)]) @ t.frame.T
+        box = (
+            t.origin[None]
+            + np.array(
+                [
+                    [sx * (t.a + 1.0), sy * (t.b + 1.0), sz]
+                    for sx in (-1, 1)
+                    for sy in (-1, 1)
+                    for sz in (-20.0, t.hc + 1.0)
+                ]
+            )
+            @ t.frame.T
+        )
         i0 = [max(int(np.searchsorted(a, m)) - 1, 0) for a, m in zip(axes, box.min(0), strict=True)]
         i1 = [int(np.searchsorted(a, m)) + 1 for a, m in zip(axes, box.max(0), strict=True)]
         sl = tuple(slice(a, b) for a, b in zip(i0, i1, strict=True))
-        g = np.stack(np.meshgrid(*[ax[s] for ax, s in zip(axes, sl, strict=True)], indexing="ij"), -1)
+        g = np.stack(
+            np.meshgrid(*[ax[s] for ax, s in zip(axes, sl, strict=True)], indexing="ij"), -1
+        )
         d, _ = _tooth_fields(g.reshape(-1, 3), t)
         f[sl] = np.minimum(f[sl], d.reshape(g.shape[:3]))
     g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
@@ -139,7 +172,9 @@ def optical_surface(teeth: Sequence[_Tooth], jaw: str, res_mm: float = 0.15, gum
     return v, fc, lab
 
 
-def _compact(v: np.ndarray, f: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _compact(
+    v: np.ndarray, f: np.ndarray, keep: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     f = f[keep]
     used = np.unique(f)
     remap = np.full(len(v), -1, np.int64)
@@ -184,15 +219,25 @@ def make_pair(
     ct_jaws = tuple(ct_jaws or ("upper", "lower"))
     quadrants = tuple(quadrants)
     missing = tuple(missing)
-    ct = make_phantom(spacing=spacing, jaws=ct_jaws, quadrants=quadrants, missing=missing, seed=seed,
-                      **ct_kwargs)
+    ct = make_phantom(
+        spacing=spacing, jaws=ct_jaws, quadrants=quadrants, missing=missing, seed=seed, **ct_kwargs
+    )
     # the same analytic teeth as make_phantom: its generator draws them first from its seed
     qs = set(quadrants)
     jaws_eff = [j for j in ct_jaws if any(q in qs for q in ((1, 2) if j == "upper" else (3, 4)))]
-    teeth = [t for t in _build_teeth(jaws_eff, missing, np.random.default_rng(seed),
-                                     ct_kwargs.get("occlusion_gap", -0.4), ct_kwargs.get("fillings", ()),
-                                     0.05, ct_kwargs.get("contact_mm", 0.24))
-             if t.fdi // 10 in qs and (t.fdi // 10 in (1, 2)) == (jaw == "upper")]
+    teeth = [
+        t
+        for t in _build_teeth(
+            jaws_eff,
+            missing,
+            np.random.default_rng(seed),
+            ct_kwargs.get("occlusion_gap", -0.4),
+            ct_kwargs.get("fillings", ()),
+            0.05,
+            ct_kwargs.get("contact_mm", 0.24),
+        )
+        if t.fdi // 10 in qs and (t.fdi // 10 in (1, 2)) == (jaw == "upper")
+    ]
     if not teeth:
         raise ValueError(f"no {jaw} teeth in quadrants {quadrants}")
     rng = np.random.default_rng(None if pose_seed is None else 10_000 + pose_seed)
@@ -201,7 +246,9 @@ def make_pair(
     # ragged border: drop faces below the gum top - border_mm +- 1 mm waves and jitter
     tops = np.array([sign * t.origin[2] + gum_margin_mm for t in teeth])
     ang = np.arctan2(v[:, 1] - v[:, 1].mean(), v[:, 0] - v[:, 0].mean())
-    waves = sum(rng.uniform(0.2, 0.5) * np.sin(k * ang + rng.uniform(0, 2 * np.pi)) for k in (7, 13, 23))
+    waves = sum(
+        rng.uniform(0.2, 0.5) * np.sin(k * ang + rng.uniform(0, 2 * np.pi)) for k in (7, 13, 23)
+    )
     cut = tops.min() - border_mm + waves + rng.normal(0.0, 0.15, len(v))
     vkeep = sign * v[:, 2] > cut
     fkeep = vkeep[f].all(1)
@@ -217,8 +264,9 @@ def make_pair(
     # the scan is one piece: keep the largest connected component
     import trimesh
 
-    comp = trimesh.graph.connected_component_labels(trimesh.Trimesh(v, f, process=False).face_adjacency,
-                                                    node_count=len(f))
+    comp = trimesh.graph.connected_component_labels(
+        trimesh.Trimesh(v, f, process=False).face_adjacency, node_count=len(f)
+    )
     big = comp == np.bincount(comp).argmax()
     v, f, used = _compact(v, f, big)
     lab = lab[used]

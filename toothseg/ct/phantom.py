@@ -33,16 +33,24 @@ _ROOTS_2BL = ((0.0, 0.45, 0.92), (0.0, -0.45, 1.0))
 _ROOTS_2MD = ((0.45, 0.0, 1.0), (-0.45, 0.0, 0.9))
 _ROOTS_3 = ((0.4, 0.4, 0.9), (-0.4, 0.4, 0.88), (0.0, -0.45, 1.0))
 UPPER_TYPES = {
-    1: (8.5, 7.0, 10.0, 13.0, _ROOTS_1), 2: (6.5, 6.0, 9.0, 13.0, _ROOTS_1),
-    3: (7.5, 8.0, 10.0, 16.5, _ROOTS_1), 4: (7.0, 9.0, 8.5, 14.0, _ROOTS_2BL),
-    5: (6.5, 9.0, 8.0, 14.0, _ROOTS_1), 6: (10.0, 11.0, 7.5, 13.0, _ROOTS_3),
-    7: (9.0, 11.0, 7.0, 12.5, _ROOTS_3), 8: (8.5, 10.0, 6.5, 11.0, _ROOTS_3),
+    1: (8.5, 7.0, 10.0, 13.0, _ROOTS_1),
+    2: (6.5, 6.0, 9.0, 13.0, _ROOTS_1),
+    3: (7.5, 8.0, 10.0, 16.5, _ROOTS_1),
+    4: (7.0, 9.0, 8.5, 14.0, _ROOTS_2BL),
+    5: (6.5, 9.0, 8.0, 14.0, _ROOTS_1),
+    6: (10.0, 11.0, 7.5, 13.0, _ROOTS_3),
+    7: (9.0, 11.0, 7.0, 12.5, _ROOTS_3),
+    8: (8.5, 10.0, 6.5, 11.0, _ROOTS_3),
 }
 LOWER_TYPES = {
-    1: (5.2, 6.0, 9.0, 12.5, _ROOTS_1), 2: (5.8, 6.3, 9.5, 14.0, _ROOTS_1),
-    3: (7.0, 7.5, 11.0, 16.0, _ROOTS_1), 4: (7.0, 7.5, 8.5, 14.0, _ROOTS_1),
-    5: (7.0, 8.0, 8.0, 14.5, _ROOTS_1), 6: (11.0, 10.5, 7.5, 14.0, _ROOTS_2MD),
-    7: (10.5, 10.0, 7.0, 13.0, _ROOTS_2MD), 8: (10.0, 9.5, 7.0, 11.5, _ROOTS_2MD),
+    1: (5.2, 6.0, 9.0, 12.5, _ROOTS_1),
+    2: (5.8, 6.3, 9.5, 14.0, _ROOTS_1),
+    3: (7.0, 7.5, 11.0, 16.0, _ROOTS_1),
+    4: (7.0, 7.5, 8.5, 14.0, _ROOTS_1),
+    5: (7.0, 8.0, 8.0, 14.5, _ROOTS_1),
+    6: (11.0, 10.5, 7.5, 14.0, _ROOTS_2MD),
+    7: (10.5, 10.0, 7.0, 13.0, _ROOTS_2MD),
+    8: (10.0, 9.5, 7.0, 11.5, _ROOTS_2MD),
 }
 ALL_FDI = tuple(q * 10 + t for q in (1, 2, 3, 4) for t in range(1, 9))
 APEX_RADIUS = 0.6
@@ -53,11 +61,11 @@ class ToothTruth:
     """Analytic truth of one phantom tooth (world RAS mm)."""
 
     fdi: int
-    apex: np.ndarray            # (3,) deepest root tip
-    cej: np.ndarray             # (3,) axis point at the cemento-enamel junction
-    axis: np.ndarray            # (3,) unit, from apex towards the crown
-    root_length_mm: float       # CEJ to apex along the axis
-    crown_height_mm: float      # CEJ to the crown tip along the axis
+    apex: np.ndarray  # (3,) deepest root tip
+    cej: np.ndarray  # (3,) axis point at the cemento-enamel junction
+    axis: np.ndarray  # (3,) unit, from apex towards the crown
+    root_length_mm: float  # CEJ to apex along the axis
+    crown_height_mm: float  # CEJ to the crown tip along the axis
     n_roots: int
 
 
@@ -84,8 +92,8 @@ class Phantom:
 @dataclass
 class _Tooth:
     fdi: int
-    origin: np.ndarray    # CEJ centre, anatomy frame
-    frame: np.ndarray     # (3,3) columns: mesiodistal u, buccolingual v, occlusal w
+    origin: np.ndarray  # CEJ centre, anatomy frame
+    frame: np.ndarray  # (3,3) columns: mesiodistal u, buccolingual v, occlusal w
     a: float
     b: float
     hc: float
@@ -119,9 +127,15 @@ def _arch_point(poly: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
     return np.array([x, y]), t / np.linalg.norm(t)
 
 
-def _build_teeth(jaws: Sequence[str], missing: Iterable[int], rng: np.random.Generator,
-                 occlusion_gap: float, fillings: Iterable[int], size_jitter: float,
-                 contact_mm: float = 0.24) -> list[_Tooth]:
+def _build_teeth(
+    jaws: Sequence[str],
+    missing: Iterable[int],
+    rng: np.random.Generator,
+    occlusion_gap: float,
+    fillings: Iterable[int],
+    size_jitter: float,
+    contact_mm: float = 0.24,
+) -> list[_Tooth]:
     missing = set(missing)
     fill = set(fillings)
     teeth = []
@@ -190,8 +204,18 @@ def _tooth_fields(q: np.ndarray, th: _Tooth) -> tuple[np.ndarray, np.ndarray]:
     rmin = min(th.a, th.b, cr)
     d_crown = (np.sqrt(f) - 1.0) * rmin
     d = d_crown
-    d_pulp = (np.sqrt((u / (0.35 * th.a)) ** 2 + (v / (0.35 * th.b)) ** 2
-                      + ((w - 0.3 * th.hc) / (0.3 * th.hc)) ** 2) - 1.0) * 0.35 * rmin
+    d_pulp = (
+        (
+            np.sqrt(
+                (u / (0.35 * th.a)) ** 2
+                + (v / (0.35 * th.b)) ** 2
+                + ((w - 0.3 * th.hc) / (0.3 * th.hc)) ** 2
+            )
+            - 1.0
+        )
+        * 0.35
+        * rmin
+    )
     for top, apex, length in th.roots:
         r_top = 0.55 * min(th.a, th.b) if len(th.roots) > 1 else 0.8 * min(th.a, th.b)
         w_top = 0.3 * th.hc
@@ -215,14 +239,18 @@ def _tooth_fields(q: np.ndarray, th: _Tooth) -> tuple[np.ndarray, np.ndarray]:
     mat[enamel] = 1
     mat[d_pulp < 0] = 3
     if th.filling:
-        fm = ((u / (0.45 * th.a)) ** 2 + (v / (0.4 * th.b)) ** 2
-              + ((w - 0.85 * th.hc) / (0.2 * th.hc)) ** 2) < 1.0
+        fm = (
+            (u / (0.45 * th.a)) ** 2
+            + (v / (0.4 * th.b)) ** 2
+            + ((w - 0.85 * th.hc) / (0.2 * th.hc)) ** 2
+        ) < 1.0
         mat[fm] = 4
     return d.astype(np.float32), mat
 
 
-def _grid_affine(shape: Sequence[int], spacing: np.ndarray, center: np.ndarray,
-                 grid_rotation: np.ndarray) -> np.ndarray:
+def _grid_affine(
+    shape: Sequence[int], spacing: np.ndarray, center: np.ndarray, grid_rotation: np.ndarray
+) -> np.ndarray:
     aff = np.eye(4)
     aff[:3, :3] = grid_rotation @ np.diag(spacing)
     aff[:3, 3] = center - aff[:3, :3] @ ((np.asarray(shape) - 1) / 2.0)
@@ -274,18 +302,44 @@ def make_phantom(
     Phantom
     """
     rng = np.random.default_rng(seed)
-    mats = {"enamel": 2900.0, "dentin": 1800.0, "pulp": 60.0, "metal": 5000.0, "pdl": 30.0,
-            "lamina": 1150.0, "cortical": 1150.0, "cancellous": 650.0, "soft": 40.0, "air": -1000.0}
+    mats = {
+        "enamel": 2900.0,
+        "dentin": 1800.0,
+        "pulp": 60.0,
+        "metal": 5000.0,
+        "pdl": 30.0,
+        "lamina": 1150.0,
+        "cortical": 1150.0,
+        "cancellous": 650.0,
+        "soft": 40.0,
+        "air": -1000.0,
+    }
     mats.update(hu or {})
     quadrants = set(quadrants)
     jaws = [j for j in jaws if any(q in quadrants for q in ((1, 2) if j == "upper" else (3, 4)))]
-    teeth = [t for t in _build_teeth(jaws, missing, rng, occlusion_gap, fillings, 0.05, contact_mm)
-             if t.fdi // 10 in quadrants]
+    teeth = [
+        t
+        for t in _build_teeth(jaws, missing, rng, occlusion_gap, fillings, 0.05, contact_mm)
+        if t.fdi // 10 in quadrants
+    ]
     pose_r = rotation(*pose)
     pose_t = np.array([0.0, 0.0, 0.0])
     # anatomy box
-    pts = np.concatenate([t.origin[None] + np.array([[sx * t.a, sy * t.b, sz] for sx in (-1, 1)
-                          for sy in (-1, 1) for sz in (-18.0, t.hc)]) @ t.frame.T for t in teeth])
+    pts = np.concatenate(
+        [
+            t.origin[None]
+            + np.array(
+                [
+                    [sx * t.a, sy * t.b, sz]
+                    for sx in (-1, 1)
+                    for sy in (-1, 1)
+                    for sz in (-18.0, t.hc)
+                ]
+            )
+            @ t.frame.T
+            for t in teeth
+        ]
+    )
     lo, hi = pts.min(0) - 4.0, pts.max(0) + 4.0
     center_anat = (lo + hi) / 2.0
     gr = np.eye(3) if grid_rotation is None else np.asarray(grid_rotation, np.float64)
@@ -316,8 +370,11 @@ def make_phantom(
         dist, (ni, nj) = ndi.distance_transform_edt(img == 0, sampling=res2, return_indices=True)
         nearest = img[ni, nj] - 1
         cej = np.array([t.origin[2] for t in jt])
-        arch[jaw] = (dist.astype(np.float32), cej[nearest].astype(np.float32),
-                     np.array([t.b for t in jt])[nearest].astype(np.float32))
+        arch[jaw] = (
+            dist.astype(np.float32),
+            cej[nearest].astype(np.float32),
+            np.array([t.b for t in jt])[nearest].astype(np.float32),
+        )
     pdl = {t.fdi: rng.uniform(*pdl_gap) for t in teeth}
 
     labels = np.zeros(shape, np.int16)
@@ -326,8 +383,14 @@ def make_phantom(
     tooth_boxes = []
     inv = np.linalg.inv(m_lin)
     for t in teeth:
-        corners = np.array([t.origin + t.frame @ np.array([sx * (t.a + 1.5), sy * (t.b + 1.5), sz])
-                            for sx in (-1, 1) for sy in (-1, 1) for sz in (-19.0, t.hc + 1.5)])
+        corners = np.array(
+            [
+                t.origin + t.frame @ np.array([sx * (t.a + 1.5), sy * (t.b + 1.5), sz])
+                for sx in (-1, 1)
+                for sy in (-1, 1)
+                for sz in (-19.0, t.hc + 1.5)
+            ]
+        )
         ijk = (corners - m_off) @ inv.T
         i0 = np.clip(np.floor(ijk.min(0)).astype(int), 0, np.array(shape) - 1)
         i1 = np.clip(np.ceil(ijk.max(0)).astype(int) + 1, 0, np.array(shape))
@@ -338,13 +401,21 @@ def make_phantom(
     bone_any = np.zeros(shape, bool)
     for k0 in range(0, shape[2], 32):
         k1 = min(k0 + 32, shape[2])
-        g = np.stack(np.meshgrid(np.arange(shape[0], dtype=np.float32),
-                                 np.arange(shape[1], dtype=np.float32),
-                                 np.arange(k0, k1, dtype=np.float32), indexing="ij"), -1)
+        g = np.stack(
+            np.meshgrid(
+                np.arange(shape[0], dtype=np.float32),
+                np.arange(shape[1], dtype=np.float32),
+                np.arange(k0, k1, dtype=np.float32),
+                indexing="ij",
+            ),
+            -1,
+        )
         q = g.reshape(-1, 3) @ m_lin.T + m_off
         bg = np.full(q.shape[0], mats["soft"], np.float32)
-        head = (((q[:, 0] - center_anat[0]) / (hi[0] - lo[0] + 20) * 2) ** 2
-                + ((q[:, 1] - center_anat[1]) / (hi[1] - lo[1] + 24) * 2) ** 2) < 1.0
+        head = (
+            ((q[:, 0] - center_anat[0]) / (hi[0] - lo[0] + 20) * 2) ** 2
+            + ((q[:, 1] - center_anat[1]) / (hi[1] - lo[1] + 24) * 2) ** 2
+        ) < 1.0
         bg[~head] = mats["air"]
         coords = np.stack([(q[:, 0] - gx[0]) / res2, (q[:, 1] - gy[0]) / res2])
         bone_k = np.zeros(q.shape[0], bool)
@@ -366,14 +437,26 @@ def make_phantom(
             for oz in offsets:
                 off = np.array([ox, oy, oz])
                 center = bool(supersample % 2 == 1 and np.all(off == 0)) or (
-                    supersample % 2 == 0 and ox == offsets[0] and oy == offsets[0] and oz == offsets[0])
+                    supersample % 2 == 0
+                    and ox == offsets[0]
+                    and oy == offsets[0]
+                    and oz == offsets[0]
+                )
                 tooth_d = np.full(shape, np.inf, np.float32)
                 tooth_hu = np.zeros(shape, np.float32)
                 tooth_gap = np.zeros(shape, np.float32)
                 for t, (i0, i1) in zip(teeth, tooth_boxes, strict=True):
                     sl = tuple(slice(a, b) for a, b in zip(i0, i1, strict=True))
-                    grid = np.stack(np.meshgrid(*[np.arange(a, b, dtype=np.float32) for a, b in
-                                                  zip(i0, i1, strict=True)], indexing="ij"), -1)
+                    grid = np.stack(
+                        np.meshgrid(
+                            *[
+                                np.arange(a, b, dtype=np.float32)
+                                for a, b in zip(i0, i1, strict=True)
+                            ],
+                            indexing="ij",
+                        ),
+                        -1,
+                    )
                     grid = grid.reshape(-1, 3) + off
                     if center:
                         grid_c = grid - off
@@ -387,8 +470,9 @@ def make_phantom(
                         labels[sl] = lab.reshape(labels[sl].shape)
                         best_center[sl] = bc.reshape(best_center[sl].shape)
                     d, mat = _tooth_fields(grid @ m_lin.T + m_off, t)
-                    val = np.choose(mat - 1, [mats["enamel"], mats["dentin"], mats["pulp"],
-                                              mats["metal"]]).astype(np.float32)
+                    val = np.choose(
+                        mat - 1, [mats["enamel"], mats["dentin"], mats["pulp"], mats["metal"]]
+                    ).astype(np.float32)
                     td = tooth_d[sl].reshape(-1)
                     th_ = tooth_hu[sl].reshape(-1)
                     tg = tooth_gap[sl].reshape(-1)
@@ -430,7 +514,7 @@ def make_phantom(
             phase = rng.uniform(0, np.pi)
             c = np.cos(7.0 * theta + phase)
             streak = streak_hu * np.sign(c) * np.abs(c) ** 12 * np.exp(-r / 25.0) * (r > 1.5)
-            wk = np.exp(-(((kk[near] - cijk[2]) * sp_mm[2]) / 1.2) ** 2)
+            wk = np.exp(-((((kk[near] - cijk[2]) * sp_mm[2]) / 1.2) ** 2))
             acc[:, :, near] += (streak[:, :, None] * wk[None, None, :]).astype(np.float32)
     if noise_hu > 0:
         acc += rng.normal(0.0, noise_hu, acc.shape).astype(np.float32)
@@ -443,8 +527,15 @@ def make_phantom(
         deep = int(np.argmax([ln for _, _, ln in t.roots]))
         apex = pose_r @ apexes[deep] + pose_t
         cej = pose_r @ t.origin + pose_t
-        truths[t.fdi] = ToothTruth(t.fdi, apex, cej, w_axis, float(max(ln for _, _, ln in t.roots)),
-                                   float(t.hc), len(t.roots))
+        truths[t.fdi] = ToothTruth(
+            t.fdi,
+            apex,
+            cej,
+            w_axis,
+            float(max(ln for _, _, ln in t.roots)),
+            float(t.hc),
+            len(t.roots),
+        )
     return Phantom(Volume(acc, aff, "array"), labels, truths, fills)
 
 
@@ -474,8 +565,15 @@ def phantom_from_label_map(
     volume : Volume
     teeth : (I, J, K) bool, the tooth truth
     """
-    mats = {"dentin": 1800.0, "enamel": 2900.0, "cortical": 1150.0, "cancellous": 650.0,
-            "canal": 60.0, "soft": 40.0, "pdl": 30.0}
+    mats = {
+        "dentin": 1800.0,
+        "enamel": 2900.0,
+        "cortical": 1150.0,
+        "cancellous": 650.0,
+        "canal": 60.0,
+        "soft": 40.0,
+        "pdl": 30.0,
+    }
     mats.update(hu or {})
     rng = np.random.default_rng(seed)
     spacing = np.linalg.norm(np.asarray(affine)[:3, :3], axis=0)

@@ -30,14 +30,14 @@ from toothseg.io.volume import MAX_VOXELS, Volume, load_volume
 class CTSettings:
     """Knobs of :func:`reconstruct` (defaults are the benchmarked ones)."""
 
-    threshold_hu: float | None = None   # None: from the histogram
-    smooth_mm: float = 0.25             # Gaussian sigma before thresholding
-    h_mm: float = 0.45                  # seed depth of the watershed
-    level_set: str = "slices"           # roots: "slices" (Chan-Vese slice by slice), "gac" (3-D), "none"
+    threshold_hu: float | None = None  # None: from the histogram
+    smooth_mm: float = 0.25  # Gaussian sigma before thresholding
+    h_mm: float = 0.45  # seed depth of the watershed
+    level_set: str = "slices"  # roots: "slices" (Chan-Vese slice by slice), "gac" (3-D), "none"
     level_set_iterations: int = 6
-    smoothing: str = "taubin"           # "taubin", "laplacian" or "none"
+    smoothing: str = "taubin"  # "taubin", "laplacian" or "none"
     smoothing_iterations: int = 10
-    target_faces: int = 12000           # per tooth; 0 keeps every face
+    target_faces: int = 12000  # per tooth; 0 keeps every face
     max_voxels: int = MAX_VOXELS
 
 
@@ -46,18 +46,18 @@ class CTTooth:
     """One reconstructed tooth (world RAS mm)."""
 
     fdi: int
-    vertices: np.ndarray            # (n, 3) float64
-    faces: np.ndarray               # (m, 3) int64, outward
-    normals: np.ndarray             # (n, 3) float64, from the intensity gradient
+    vertices: np.ndarray  # (n, 3) float64
+    faces: np.ndarray  # (m, 3) int64, outward
+    normals: np.ndarray  # (n, 3) float64, from the intensity gradient
     volume_mm3: float
     root_length_mm: float
     crown_height_mm: float
-    apex: np.ndarray                # (3,)
-    cej: np.ndarray                 # (3,) crown-root junction on the axis
-    axis_direction: np.ndarray      # (3,) unit, apex -> crown
+    apex: np.ndarray  # (3,)
+    cej: np.ndarray  # (3,) crown-root junction on the axis
+    axis_direction: np.ndarray  # (3,) unit, apex -> crown
     watertight: bool
     manifold: bool
-    label: int                      # index in CTResult.labels
+    label: int  # index in CTResult.labels
 
 
 @dataclass
@@ -69,8 +69,8 @@ class CTResult:
     spacing: np.ndarray
     shape: tuple[int, int, int]
     affine: np.ndarray
-    labels: np.ndarray              # (I', J', K') int32 crop of the volume
-    offset: np.ndarray              # (3,) int voxel index of labels[0, 0, 0]
+    labels: np.ndarray  # (I', J', K') int32 crop of the volume
+    offset: np.ndarray  # (3,) int voxel index of labels[0, 0, 0]
     jaw: str
     timings_ms: dict[str, float] = field(default_factory=dict)
     threshold_detail: dict[str, float] = field(default_factory=dict)
@@ -126,11 +126,19 @@ class CTResult:
         import trimesh
 
         if not self.teeth:  # trimesh cannot export an empty scene: a valid glTF with no nodes
-            doc = json.dumps({"asset": {"version": "2.0", "generator": "toothseg"},
-                              "scene": 0, "scenes": [{"nodes": []}]}).encode()
+            doc = json.dumps(
+                {
+                    "asset": {"version": "2.0", "generator": "toothseg"},
+                    "scene": 0,
+                    "scenes": [{"nodes": []}],
+                }
+            ).encode()
             doc += b" " * (-len(doc) % 4)
-            return (struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(doc))
-                    + struct.pack("<I4s", len(doc), b"JSON") + doc)
+            return (
+                struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(doc))
+                + struct.pack("<I4s", len(doc), b"JSON")
+                + doc
+            )
         scene = trimesh.Scene()
         for t in sorted(self.teeth, key=lambda t: t.fdi):
             m = trimesh.Trimesh(t.vertices, t.faces, vertex_normals=t.normals, process=False)
@@ -144,9 +152,16 @@ def _axis_towards_s(affine: np.ndarray) -> int:
     return int(np.argmax(np.abs(rot[2])))
 
 
-def _tooth_mesh(smoothed: np.ndarray, labels: np.ndarray, lab: int, sl: tuple[slice, ...],
-                threshold: float, affine: np.ndarray, offset: np.ndarray,
-                settings: CTSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _tooth_mesh(
+    smoothed: np.ndarray,
+    labels: np.ndarray,
+    lab: int,
+    sl: tuple[slice, ...],
+    threshold: float,
+    affine: np.ndarray,
+    offset: np.ndarray,
+    settings: CTSettings,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closed mesh of one label: marching cubes of its own field (bright inside the label,
     mirrored below the threshold elsewhere, so neighbours are cut at the contact)."""
     f = smoothed[sl].astype(np.float32)
@@ -186,8 +201,9 @@ def _tooth_mesh(smoothed: np.ndarray, labels: np.ndarray, lab: int, sl: tuple[sl
     return v, fc, n
 
 
-def reconstruct(source: Volume | str | Path, jaw: str = "both",
-                settings: CTSettings | None = None) -> CTResult:
+def reconstruct(
+    source: Volume | str | Path, jaw: str = "both", settings: CTSettings | None = None
+) -> CTResult:
     """Segment every tooth of a CT volume into its own closed mesh, numbered in FDI.
 
     Parameters
@@ -219,32 +235,48 @@ def reconstruct(source: Volume | str | Path, jaw: str = "both",
 
     vol = source if isinstance(source, Volume) else load_volume(source, max_voxels=cfg.max_voxels)
     if vol.data.ndim != 3 or min(vol.data.shape) < 2:
-        raise VolumeDimensionError(f"a {vol.data.ndim}-D image of shape {vol.data.shape}, not a 3-D volume")
+        raise VolumeDimensionError(
+            f"a {vol.data.ndim}-D image of shape {vol.data.shape}, not a 3-D volume"
+        )
     if vol.data.size > cfg.max_voxels:
         raise VolumeTooLargeError(f"{vol.data.size} voxels exceed the limit of {cfg.max_voxels}")
     lap("load")
     spacing = vol.spacing
-    sm = ndi.gaussian_filter(vol.data.astype(np.float32, copy=False), cfg.smooth_mm / spacing, truncate=3.0)
+    sm = ndi.gaussian_filter(
+        vol.data.astype(np.float32, copy=False), cfg.smooth_mm / spacing, truncate=3.0
+    )
     lap("smooth")
     if cfg.threshold_hu is None:
         thr = surface.tooth_threshold(sm)
-        threshold, detail = thr.value, {
-            "hard_tissue": thr.hard_tissue, "otsu_tooth": thr.otsu_tooth, "bone_mean": thr.bone_mean,
-            "tooth_mean": thr.tooth_mean, "enamel": thr.enamel}
+        threshold, detail = (
+            thr.value,
+            {
+                "hard_tissue": thr.hard_tissue,
+                "otsu_tooth": thr.otsu_tooth,
+                "bone_mean": thr.bone_mean,
+                "tooth_mean": thr.tooth_mean,
+                "enamel": thr.enamel,
+            },
+        )
         enamel = thr.enamel
     else:
         threshold, detail = float(cfg.threshold_hu), {}
         top = sm[sm > threshold]
-        enamel = surface._otsu(np.clip(top[:: max(1, top.size // 2_000_000)], None, 3500.0)) \
-            if top.size > 100 else threshold + 800.0
+        enamel = (
+            surface._otsu(np.clip(top[:: max(1, top.size // 2_000_000)], None, 3500.0))
+            if top.size > 100
+            else threshold + 800.0
+        )
     lap("threshold")
     dense = sm > threshold
     vox = float(np.prod(spacing))
     lab0, n0 = ndi.label(dense)
     sizes = np.bincount(lab0.ravel())[1:] * vox if n0 else np.zeros(0)
     if sizes.size == 0 or sizes.max() < surface.TOOTH_MIN_VOLUME_MM3:
-        raise NoTeethError(f"no tooth-dense material in the volume (nothing of "
-                           f"{surface.TOOTH_MIN_VOLUME_MM3:.0f} mm³ above {threshold:.0f} HU)")
+        raise NoTeethError(
+            f"no tooth-dense material in the volume (nothing of "
+            f"{surface.TOOTH_MIN_VOLUME_MM3:.0f} mm³ above {threshold:.0f} HU)"
+        )
     keep = np.flatnonzero(sizes >= teeth.MIN_FRAGMENT_MM3) + 1
     idx = np.argwhere(np.isin(lab0, keep))
     del lab0, dense
@@ -265,8 +297,9 @@ def reconstruct(source: Volume | str | Path, jaw: str = "both",
     if cfg.level_set not in ("slices", "gac", "none"):
         raise ToothSegError(f"level_set must be 'slices', 'gac' or 'none', not {cfg.level_set!r}")
     if cfg.level_set == "gac":
-        labels = teeth.level_set_roots(smc, labels, spacing, threshold,
-                                       iterations=cfg.level_set_iterations)
+        labels = teeth.level_set_roots(
+            smc, labels, spacing, threshold, iterations=cfg.level_set_iterations
+        )
         labels = teeth.clean_regions(labels, spacing)
     elif cfg.level_set == "slices":
         labels = teeth.slice_level_set_roots(smc, labels, vol.affine, lo, threshold, enamel)
@@ -279,15 +312,22 @@ def reconstruct(source: Volume | str | Path, jaw: str = "both",
     for lab_i, sl in enumerate(ndi.find_objects(labels)):
         if sl is None:
             continue
-        sl = tuple(slice(max(s.start - pad1, 0), min(s.stop + pad1, n))
-                   for s, n in zip(sl, labels.shape, strict=True))
+        sl = tuple(
+            slice(max(s.start - pad1, 0), min(s.stop + pad1, n))
+            for s, n in zip(sl, labels.shape, strict=True)
+        )
         meshes[lab_i + 1] = _tooth_mesh(smc, labels, lab_i + 1, sl, threshold, vol.affine, lo, cfg)
     lap("meshes")
-    regions = teeth.measure_teeth(labels, smc, vol.affine, enamel, lo,
-                                  vertices={k: v[0] for k, v in meshes.items()})
+    regions = teeth.measure_teeth(
+        labels, smc, vol.affine, enamel, lo, vertices={k: v[0] for k, v in meshes.items()}
+    )
     lap("measure")
-    fdi = assign_fdi(np.array([r.centroid for r in regions]), np.array([r.axis for r in regions]),
-                     np.array([r.volume_mm3 for r in regions]), jaw="both")
+    fdi = assign_fdi(
+        np.array([r.centroid for r in regions]),
+        np.array([r.axis for r in regions]),
+        np.array([r.volume_mm3 for r in regions]),
+        jaw="both",
+    )
     lap("numbering")
     out = []
     for r, code in zip(regions, fdi, strict=True):
@@ -298,11 +338,25 @@ def reconstruct(source: Volume | str | Path, jaw: str = "both",
             continue
         v, f, nrm = meshes[r.label]
         chk = surface.mesh_checks(v, f)
-        out.append(CTTooth(
-            fdi=int(code), vertices=v, faces=f, normals=nrm, volume_mm3=float(chk["volume_mm3"]),
-            root_length_mm=r.root_length_mm, crown_height_mm=r.crown_height_mm, apex=r.apex,
-            cej=r.cej, axis_direction=r.axis, watertight=bool(chk["watertight"]),
-            manifold=bool(chk["manifold"]), label=r.label))
+        out.append(
+            CTTooth(
+                fdi=int(code),
+                vertices=v,
+                faces=f,
+                normals=nrm,
+                volume_mm3=float(chk["volume_mm3"]),
+                root_length_mm=r.root_length_mm,
+                crown_height_mm=r.crown_height_mm,
+                apex=r.apex,
+                cej=r.cej,
+                axis_direction=r.axis,
+                watertight=bool(chk["watertight"]),
+                manifold=bool(chk["manifold"]),
+                label=r.label,
+            )
+        )
     lap("checks")
     timings["total"] = float(sum(timings.values()))
-    return CTResult(out, threshold, spacing, vol.shape, vol.affine, labels, lo, jaw, timings, detail)
+    return CTResult(
+        out, threshold, spacing, vol.shape, vol.affine, labels, lo, jaw, timings, detail
+    )

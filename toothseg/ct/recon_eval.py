@@ -16,7 +16,9 @@ from typing import Any
 import numpy as np
 
 
-def voxelize(vertices: np.ndarray, faces: np.ndarray, affine: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+def voxelize(
+    vertices: np.ndarray, faces: np.ndarray, affine: np.ndarray, shape: tuple[int, ...]
+) -> np.ndarray:
     """(I, J, K) bool: voxel centres inside a closed mesh (world mm), by ray parity along k.
 
     Every triangle is rasterised onto the (i, j) columns its projection covers; the k at
@@ -24,7 +26,7 @@ def voxelize(vertices: np.ndarray, faces: np.ndarray, affine: np.ndarray, shape:
     """
     inv = np.linalg.inv(affine)
     p = vertices @ inv[:3, :3].T + inv[:3, 3]
-    tri = p[faces]                                        # (m, 3, 3) in index space
+    tri = p[faces]  # (m, 3, 3) in index space
     lo = np.ceil(tri[:, :, :2].min(1)).astype(np.int64)
     hi = np.floor(tri[:, :, :2].max(1)).astype(np.int64)
     span = np.maximum(hi - lo + 1, 0)
@@ -64,18 +66,24 @@ def rotation_error_deg(m_est: np.ndarray, m_true: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def registration_errors(m_est: np.ndarray, m_true: np.ndarray, points: np.ndarray) -> dict[str, float]:
+def registration_errors(
+    m_est: np.ndarray, m_true: np.ndarray, points: np.ndarray
+) -> dict[str, float]:
     """RMS (mm) over ``points`` (CT world) of est vs true image, rotation (deg), scale (%)."""
     a = points @ m_est[:3, :3].T + m_est[:3, 3]
     b = points @ m_true[:3, :3].T + m_true[:3, 3]
     s_est = np.cbrt(np.linalg.det(m_est[:3, :3]))
     s_true = np.cbrt(np.linalg.det(m_true[:3, :3]))
-    return {"rms_mm": float(np.sqrt(((a - b) ** 2).sum(1).mean())),
-            "rotation_deg": rotation_error_deg(m_est, m_true),
-            "scale_pct": float(100.0 * abs(s_est / s_true - 1.0))}
+    return {
+        "rms_mm": float(np.sqrt(((a - b) ** 2).sum(1).mean())),
+        "rotation_deg": rotation_error_deg(m_est, m_true),
+        "scale_pct": float(100.0 * abs(s_est / s_true - 1.0)),
+    }
 
 
-def score_complete(result: Any, pair: Any, m_true: np.ndarray, optical_vertices: np.ndarray) -> dict[str, Any]:
+def score_complete(
+    result: Any, pair: Any, m_true: np.ndarray, optical_vertices: np.ndarray
+) -> dict[str, Any]:
     """Per-tooth and summary scores of a CompleteResult on a PhantomPair.
 
     ``m_true`` is the true CT -> optical matrix of this run and ``optical_vertices`` the
@@ -92,13 +100,24 @@ def score_complete(result: Any, pair: Any, m_true: np.ndarray, optical_vertices:
         pred = voxelize(world, t.faces, vol.affine, vol.shape)
         d = 2.0 * float((pred & truth).sum()) / max(float(pred.sum() + truth.sum()), 1.0)
         if t.n_crown:
-            crown_dev = max(crown_dev, float(np.abs(t.vertices[: t.n_crown]
-                                                    - optical_vertices[t.crown_ids]).max()))
+            crown_dev = max(
+                crown_dev,
+                float(np.abs(t.vertices[: t.n_crown] - optical_vertices[t.crown_ids]).max()),
+            )
         tr = pair.ct.teeth.get(t.fdi)
-        per[t.fdi] = {"dice": d, "fused": t.fused, "watertight": t.watertight, "manifold": t.manifold,
-                      "self_intersections": t.self_intersections,
-                      "root_length_error_mm": (t.root_length_mm - tr.root_length_mm * s_true) if tr else None}
-    errs = [abs(r["root_length_error_mm"]) for r in per.values() if r["root_length_error_mm"] is not None]
+        per[t.fdi] = {
+            "dice": d,
+            "fused": t.fused,
+            "watertight": t.watertight,
+            "manifold": t.manifold,
+            "self_intersections": t.self_intersections,
+            "root_length_error_mm": (t.root_length_mm - tr.root_length_mm * s_true) if tr else None,
+        }
+    errs = [
+        abs(r["root_length_error_mm"])
+        for r in per.values()
+        if r["root_length_error_mm"] is not None
+    ]
     return {
         "per_tooth": per,
         "min_dice": min((r["dice"] for r in per.values()), default=0.0),

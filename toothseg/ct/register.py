@@ -60,9 +60,13 @@ class Registration:
     detail: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"matrix": np.round(self.matrix, 8).tolist(), "scale": round(self.scale, 6),
-                "rms_mm": round(self.rms_mm, 4), "inlier_fraction": round(self.inlier_fraction, 4),
-                "method": self.method}
+        return {
+            "matrix": np.round(self.matrix, 8).tolist(),
+            "scale": round(self.scale, 6),
+            "rms_mm": round(self.rms_mm, 4),
+            "inlier_fraction": round(self.inlier_fraction, 4),
+            "method": self.method,
+        }
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -79,7 +83,7 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     if np.linalg.det(u) * np.linalg.det(vt) < 0:
         e[2] = -1.0
     r = u @ np.diag(e) @ vt
-    var = (a ** 2).sum() / len(src)
+    var = (a**2).sum() / len(src)
     s = float((d * e).sum() / var) if var > 0 else 1.0
     m = np.eye(4)
     m[:3, :3] = s * r
@@ -108,8 +112,9 @@ def _pca(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return c, v[:, ::-1]  # columns by decreasing variance
 
 
-def _icp_point(src: np.ndarray, tree: cKDTree, tgt: np.ndarray, m: np.ndarray, iters: int,
-               keep: float = 0.7) -> np.ndarray:
+def _icp_point(
+    src: np.ndarray, tree: cKDTree, tgt: np.ndarray, m: np.ndarray, iters: int, keep: float = 0.7
+) -> np.ndarray:
     for _ in range(iters):
         x = _apply(m, src)
         d, j = tree.query(x, workers=1)
@@ -118,8 +123,17 @@ def _icp_point(src: np.ndarray, tree: cKDTree, tgt: np.ndarray, m: np.ndarray, i
     return m
 
 
-def _icp_plane(src: np.ndarray, src_n: np.ndarray, tree: cKDTree, tgt: np.ndarray, tgt_n: np.ndarray,
-               m: np.ndarray, iters: int, rng: np.random.Generator, n_sample: int) -> np.ndarray:
+def _icp_plane(
+    src: np.ndarray,
+    src_n: np.ndarray,
+    tree: cKDTree,
+    tgt: np.ndarray,
+    tgt_n: np.ndarray,
+    m: np.ndarray,
+    iters: int,
+    rng: np.random.Generator,
+    n_sample: int,
+) -> np.ndarray:
     sigma = 1.0
     for it in range(iters):
         idx = rng.choice(len(src), min(n_sample, len(src)), replace=False)
@@ -129,13 +143,19 @@ def _icp_plane(src: np.ndarray, src_n: np.ndarray, tree: cKDTree, tgt: np.ndarra
         dist, j = tree.query(x, workers=1)
         q, qn = tgt[j], tgt_n[j]
         r = np.einsum("ij,ij->i", x - q, qn)
-        ok = (np.abs(r) < max(3.0 * sigma, 0.15)) & (np.einsum("ij,ij->i", xn, qn) > 0.7) & (dist < 2.0)
+        ok = (
+            (np.abs(r) < max(3.0 * sigma, 0.15))
+            & (np.einsum("ij,ij->i", xn, qn) > 0.7)
+            & (dist < 2.0)
+        )
         if ok.sum() < 20:
             break
         sigma = 1.4826 * float(np.median(np.abs(r[ok])))
         c = x[ok].mean(0)
         a = x[ok] - c
-        jac = np.concatenate([np.cross(a, qn[ok]), np.einsum("ij,ij->i", a, qn[ok])[:, None], qn[ok]], 1)
+        jac = np.concatenate(
+            [np.cross(a, qn[ok]), np.einsum("ij,ij->i", a, qn[ok])[:, None], qn[ok]], 1
+        )
         sol, *_ = np.linalg.lstsq(jac, -r[ok], rcond=None)
         w, ds, t = sol[:3], sol[3], sol[4:]
         up = np.eye(4)
@@ -147,24 +167,41 @@ def _icp_plane(src: np.ndarray, src_n: np.ndarray, tree: cKDTree, tgt: np.ndarra
     return m
 
 
-def score(m: np.ndarray, src: np.ndarray, src_n: np.ndarray, tree: cKDTree, tgt: np.ndarray,
-          tgt_n: np.ndarray) -> tuple[float, float]:
+def score(
+    m: np.ndarray,
+    src: np.ndarray,
+    src_n: np.ndarray,
+    tree: cKDTree,
+    tgt: np.ndarray,
+    tgt_n: np.ndarray,
+) -> tuple[float, float]:
     """(inlier fraction, RMS mm of inliers) of crown points src (n, 3) under m."""
     x = _apply(m, src)
     xn = src_n @ m[:3, :3].T
     xn /= np.linalg.norm(xn, axis=1, keepdims=True)
     dist, j = tree.query(x, workers=1)
     r = np.einsum("ij,ij->i", x - tgt[j], tgt_n[j])
-    inl = (np.abs(r) < INLIER_MM) & (dist < 2 * INLIER_MM) & (np.einsum("ij,ij->i", xn, tgt_n[j]) > 0.5)
+    inl = (
+        (np.abs(r) < INLIER_MM)
+        & (dist < 2 * INLIER_MM)
+        & (np.einsum("ij,ij->i", xn, tgt_n[j]) > 0.5)
+    )
     frac = float(inl.mean()) if len(inl) else 0.0
     rms = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("inf")
     return frac, rms
 
 
-def register(src: np.ndarray, src_n: np.ndarray, tgt: np.ndarray, tgt_n: np.ndarray,
-             landmarks: tuple[np.ndarray, np.ndarray] | None = None, seed: int = 0,
-             min_inliers: float = MIN_INLIERS, max_rms_mm: float = MAX_RMS_MM,
-             check: bool = True) -> Registration:
+def register(
+    src: np.ndarray,
+    src_n: np.ndarray,
+    tgt: np.ndarray,
+    tgt_n: np.ndarray,
+    landmarks: tuple[np.ndarray, np.ndarray] | None = None,
+    seed: int = 0,
+    min_inliers: float = MIN_INLIERS,
+    max_rms_mm: float = MAX_RMS_MM,
+    check: bool = True,
+) -> Registration:
     """Register CT crown points to an optical scan.
 
     Parameters
@@ -187,8 +224,9 @@ def register(src: np.ndarray, src_n: np.ndarray, tgt: np.ndarray, tgt_n: np.ndar
     src = np.asarray(src, np.float64)
     tgt = np.asarray(tgt, np.float64)
     if len(src) < 50 or len(tgt) < 50:
-        raise RegistrationError(f"too few points to register ({len(src)} CT crown points, "
-                                f"{len(tgt)} optical vertices)")
+        raise RegistrationError(
+            f"too few points to register ({len(src)} CT crown points, {len(tgt)} optical vertices)"
+        )
     rng = np.random.default_rng(seed)
     tree = cKDTree(tgt)
     ci = rng.choice(len(src), min(1200, len(src)), replace=False)
@@ -208,7 +246,9 @@ def register(src: np.ndarray, src_n: np.ndarray, tgt: np.ndarray, tgt_n: np.ndar
                 ang = np.deg2rad(30.0 * k)
                 # rotate the source frame about its third axis, flip the third axis with the first
                 d = np.diag([flip, 1.0, flip])
-                rz = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
+                rz = np.array(
+                    [[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]]
+                )
                 r = et @ rz @ d @ es.T
                 m = np.eye(4)
                 m[:3, :3] = r
@@ -239,6 +279,6 @@ def register(src: np.ndarray, src_n: np.ndarray, tgt: np.ndarray, tgt_n: np.ndar
         raise RegistrationError(
             f"the CT teeth do not match the optical scan: {100 * frac:.0f} % of the crown points "
             f"within {INLIER_MM} mm (need {100 * min_inliers:.0f} %), RMS {rms:.3f} mm (limit {max_rms_mm} mm); another "
-            "patient, the other jaw or a scan without these teeth")
+            "patient, the other jaw or a scan without these teeth"
+        )
     return reg
-

@@ -40,11 +40,11 @@ class Threshold:
     """How the tooth threshold was chosen (all HU)."""
 
     value: float
-    hard_tissue: float   # Otsu between soft tissue and mineral
-    otsu_tooth: float    # Otsu between bone and tooth among mineral voxels
+    hard_tissue: float  # Otsu between soft tissue and mineral
+    otsu_tooth: float  # Otsu between bone and tooth among mineral voxels
     bone_mean: float
     tooth_mean: float
-    enamel: float        # Otsu between dentin and enamel among tooth voxels
+    enamel: float  # Otsu between dentin and enamel among tooth voxels
 
 
 def tooth_threshold(smoothed: np.ndarray, max_samples: int = 4_000_000) -> Threshold:
@@ -73,8 +73,9 @@ def tooth_threshold(smoothed: np.ndarray, max_samples: int = 4_000_000) -> Thres
     v = np.clip(flat[::step], *_CLIP)
     v = v[v > -500.0]
     if v.size < 100 or float(v.max()) < TOOTH_MIN_HU:
-        raise NoTeethError("no tooth-dense material in the volume (nothing above "
-                           f"{TOOTH_MIN_HU:.0f} HU)")
+        raise NoTeethError(
+            f"no tooth-dense material in the volume (nothing above {TOOTH_MIN_HU:.0f} HU)"
+        )
     hard = min(_otsu(v), HARD_TISSUE_HU)
     h = v[v > hard]
     if h.size < 50 or np.ptp(h) < 1.0:
@@ -96,8 +97,9 @@ def tooth_threshold(smoothed: np.ndarray, max_samples: int = 4_000_000) -> Thres
     return Threshold(value, hard, t0, lo_mean, hi_mean, enamel)
 
 
-def marching_cubes_mm(field: np.ndarray, level: float, affine: np.ndarray,
-                      offset: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def marching_cubes_mm(
+    field: np.ndarray, level: float, affine: np.ndarray, offset: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes (Lewiner) with the voxel spacing, vertices in world mm.
 
     Parameters
@@ -115,8 +117,9 @@ def marching_cubes_mm(field: np.ndarray, level: float, affine: np.ndarray,
     from skimage.measure import marching_cubes
 
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
-    verts, faces, _, _ = marching_cubes(field, level=level, spacing=tuple(spacing),
-                                        method="lewiner", allow_degenerate=False)
+    verts, faces, _, _ = marching_cubes(
+        field, level=level, spacing=tuple(spacing), method="lewiner", allow_degenerate=False
+    )
     rot = affine[:3, :3] / spacing
     off = np.zeros(3) if offset is None else np.asarray(offset, np.float64)
     world = (verts.astype(np.float64) + off * spacing) @ rot.T + affine[:3, 3]
@@ -128,8 +131,9 @@ def marching_cubes_mm(field: np.ndarray, level: float, affine: np.ndarray,
     return world, faces
 
 
-def gradient_normals(field: np.ndarray, vertices: np.ndarray, affine: np.ndarray,
-                     offset: np.ndarray | None = None) -> np.ndarray:
+def gradient_normals(
+    field: np.ndarray, vertices: np.ndarray, affine: np.ndarray, offset: np.ndarray | None = None
+) -> np.ndarray:
     """Per-vertex unit normals from the intensity gradient (paper 002 Eq. 1-3).
 
     The gradient at every voxel is the central difference (Eq. 2) in HU/mm; it is
@@ -170,8 +174,9 @@ def umbrella_matrix(n: int, faces: np.ndarray) -> sp.csr_matrix:
     return sp.diags(1.0 / np.maximum(deg, 1.0)) @ a
 
 
-def laplacian_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int = 5,
-                     lam: float = 0.5) -> np.ndarray:
+def laplacian_smooth(
+    vertices: np.ndarray, faces: np.ndarray, iterations: int = 5, lam: float = 0.5
+) -> np.ndarray:
     """Umbrella-operator smoothing V_i <- V_i + lam (U(V_i) - V_i), ``iterations`` times.
 
     Returns (n, 3) float64 new vertices (the surface shrinks a little each step).
@@ -183,8 +188,13 @@ def laplacian_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int = 
     return v
 
 
-def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int = 5,
-                  lam: float = 0.5, mu: float = -0.53) -> np.ndarray:
+def taubin_smooth(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    iterations: int = 5,
+    lam: float = 0.5,
+    mu: float = -0.53,
+) -> np.ndarray:
     """Taubin lambda|mu smoothing: a shrinking step (lam) then an inflating one (mu < -lam).
 
     Returns (n, 3) float64 new vertices; the volume stays nearly constant.
@@ -197,7 +207,9 @@ def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int = 5,
     return v
 
 
-def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
+def decimate(
+    vertices: np.ndarray, faces: np.ndarray, target_faces: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Quadric decimation to about ``target_faces`` faces with fast-simplification.
 
     Returns the input unchanged when it is already small enough.
@@ -207,8 +219,11 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tupl
     import fast_simplification
 
     reduction = 1.0 - target_faces / len(faces)
-    v, f = fast_simplification.simplify(np.asarray(vertices, np.float32), np.asarray(faces, np.int32),
-                                        target_reduction=float(reduction))
+    v, f = fast_simplification.simplify(
+        np.asarray(vertices, np.float32),
+        np.asarray(faces, np.int32),
+        target_reduction=float(reduction),
+    )
     return np.asarray(v, np.float64), np.asarray(f, np.int64)
 
 
@@ -285,7 +300,9 @@ def _aabb_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     start = np.repeat(np.cumsum(count) - count, count)
     k = np.arange(len(box)) - start
     sp = span[box]
-    cell = c0[box] + np.stack([k % sp[:, 0], (k // sp[:, 0]) % sp[:, 1], k // (sp[:, 0] * sp[:, 1])], 1)
+    cell = c0[box] + np.stack(
+        [k % sp[:, 0], (k // sp[:, 0]) % sp[:, 1], k // (sp[:, 0] * sp[:, 1])], 1
+    )
     cell -= cell.min(0)
     dims = cell.max(0) + 1
     key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
@@ -312,8 +329,9 @@ def _aabb_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return result
 
 
-def self_intersections(vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-9,
-                       return_pairs: bool = False) -> int | np.ndarray:
+def self_intersections(
+    vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-9, return_pairs: bool = False
+) -> int | np.ndarray:
     """Number of pairs of faces that share no vertex and cross each other
     (with ``return_pairs``: the (p, 2) int64 face index pairs instead).
 
@@ -359,7 +377,7 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-
         vals = []
         for i, j in ((0, 1), (1, 2), (2, 0)):
             di, dj = d[:, i], d[:, j]
-            cross = (di * dj < 0)
+            cross = di * dj < 0
             with np.errstate(divide="ignore", invalid="ignore"):
                 tt = p[:, i] + (p[:, j] - p[:, i]) * di / (di - dj)
             vals.append(np.where(cross, tt, np.nan))

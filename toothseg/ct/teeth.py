@@ -61,8 +61,13 @@ class ToothRegion:
     has_enamel: bool
 
 
-def tooth_mask(smoothed: np.ndarray, threshold: float, spacing: np.ndarray,
-               min_fragment_mm3: float = MIN_FRAGMENT_MM3, fill_axis: int = 2) -> np.ndarray:
+def tooth_mask(
+    smoothed: np.ndarray,
+    threshold: float,
+    spacing: np.ndarray,
+    min_fragment_mm3: float = MIN_FRAGMENT_MM3,
+    fill_axis: int = 2,
+) -> np.ndarray:
     """Binary tooth mask (I, J, K) bool: above ``threshold``, small fragments dropped,
     enclosed pulp filled in 3-D and in the slices across ``fill_axis``."""
     mask = smoothed > threshold
@@ -83,8 +88,9 @@ def tooth_mask(smoothed: np.ndarray, threshold: float, spacing: np.ndarray,
     return result
 
 
-def separate_teeth(mask: np.ndarray, spacing: np.ndarray, h_mm: float = 0.45,
-                   smooth_mm: float = 0.4) -> np.ndarray:
+def separate_teeth(
+    mask: np.ndarray, spacing: np.ndarray, h_mm: float = 0.45, smooth_mm: float = 0.4
+) -> np.ndarray:
     """Seeded watershed of the tooth mask into teeth.
 
     Parameters
@@ -107,19 +113,21 @@ def separate_teeth(mask: np.ndarray, spacing: np.ndarray, h_mm: float = 0.45,
         dist[~mask] = 0.0
     # seeds on a grid of about 0.5 mm (h-maxima is the slow step), watershed at full size
     f = np.maximum(1, np.round(0.5 / spacing).astype(int))
-    coarse = dist[::f[0], ::f[1], ::f[2]]
+    coarse = dist[:: f[0], :: f[1], :: f[2]]
     q = np.round(coarse / 0.05).astype(np.int32)
     peaks = h_maxima(q, max(1, int(round(h_mm / 0.05)))).astype(bool) & (coarse > 0)
     small, _ = ndi.label(peaks, structure=np.ones((3, 3, 3), bool))
     markers = np.zeros(mask.shape, np.int32)
-    markers[::f[0], ::f[1], ::f[2]] = small
+    markers[:: f[0], :: f[1], :: f[2]] = small
     markers[~mask] = 0
     labels = watershed(-dist, markers, mask=mask)
     result: np.ndarray = labels.astype(np.int32)
     return result
 
 
-def clean_regions(labels: np.ndarray, spacing: np.ndarray, min_tooth_mm3: float = MIN_TOOTH_MM3) -> np.ndarray:
+def clean_regions(
+    labels: np.ndarray, spacing: np.ndarray, min_tooth_mm3: float = MIN_TOOTH_MM3
+) -> np.ndarray:
     """Keep each label's largest connected piece; fold smaller pieces and too-small teeth
     into the label they touch most (or drop them when they touch none)."""
     out = labels.copy()
@@ -159,9 +167,17 @@ def clean_regions(labels: np.ndarray, spacing: np.ndarray, min_tooth_mm3: float 
     return result
 
 
-def level_set_roots(smoothed: np.ndarray, labels: np.ndarray, spacing: np.ndarray, threshold: float,
-                    root_reach_mm: float = 0.3, iterations: int = 6, balloon: float = 1.0,
-                    margin_mm: float = 1.5, grow_only: bool = True) -> np.ndarray:
+def level_set_roots(
+    smoothed: np.ndarray,
+    labels: np.ndarray,
+    spacing: np.ndarray,
+    threshold: float,
+    root_reach_mm: float = 0.3,
+    iterations: int = 6,
+    balloon: float = 1.0,
+    margin_mm: float = 1.5,
+    grow_only: bool = True,
+) -> np.ndarray:
     """Refine every tooth with a 3-D morphological geodesic active contour.
 
     Parameters
@@ -190,8 +206,10 @@ def level_set_roots(smoothed: np.ndarray, labels: np.ndarray, spacing: np.ndarra
         if sl is None:
             continue
         lab = lab0 + 1
-        sl = tuple(slice(max(s.start - m, 0), min(s.stop + m, n))
-                   for s, m, n in zip(sl, margin, labels.shape, strict=True))
+        sl = tuple(
+            slice(max(s.start - m, 0), min(s.stop + m, n))
+            for s, m, n in zip(sl, margin, labels.shape, strict=True)
+        )
         sub_l = labels[sl]
         own = sub_l == lab
         others = (sub_l > 0) & ~own
@@ -206,8 +224,14 @@ def level_set_roots(smoothed: np.ndarray, labels: np.ndarray, spacing: np.ndarra
         # only grow where the intensity is above the tooth threshold at its edge: the edge map
         # is 0 (stops) outside the allowed region
         g = np.where(allowed, g, 0.0)
-        ls = morphological_geodesic_active_contour(g, iterations, init_level_set=own.astype(np.int8),
-                                                   smoothing=1, threshold=0.3, balloon=balloon)
+        ls = morphological_geodesic_active_contour(
+            g,
+            iterations,
+            init_level_set=own.astype(np.int8),
+            smoothing=1,
+            threshold=0.3,
+            balloon=balloon,
+        )
         res = ls.astype(bool) & (allowed | own)
         cc, n = ndi.label(res)
         if n > 1:
@@ -220,8 +244,14 @@ def level_set_roots(smoothed: np.ndarray, labels: np.ndarray, spacing: np.ndarra
     return out
 
 
-def measure_teeth(labels: np.ndarray, smoothed: np.ndarray, affine: np.ndarray, enamel_hu: float,
-                  offset: np.ndarray, vertices: dict[int, np.ndarray] | None = None) -> list[ToothRegion]:
+def measure_teeth(
+    labels: np.ndarray,
+    smoothed: np.ndarray,
+    affine: np.ndarray,
+    enamel_hu: float,
+    offset: np.ndarray,
+    vertices: dict[int, np.ndarray] | None = None,
+) -> list[ToothRegion]:
     """Axis, apex, crown-root junction, root length and crown height of every label.
 
     Parameters
@@ -236,7 +266,9 @@ def measure_teeth(labels: np.ndarray, smoothed: np.ndarray, affine: np.ndarray, 
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
     vox = float(np.prod(spacing))
     all_idx = np.argwhere(labels > 0)
-    global_c = (all_idx + offset) @ affine[:3, :3].T + affine[:3, 3] if len(all_idx) else np.zeros((1, 3))
+    global_c = (
+        (all_idx + offset) @ affine[:3, :3].T + affine[:3, 3] if len(all_idx) else np.zeros((1, 3))
+    )
     center_all = global_c.mean(0)
     out = []
     for lab0, sl in enumerate(ndi.find_objects(labels)):
@@ -256,7 +288,9 @@ def measure_teeth(labels: np.ndarray, smoothed: np.ndarray, affine: np.ndarray, 
         en = own & (depth <= 1.5) & (sub_img > enamel_hu)
         has_enamel = bool(en.sum() > 0.03 * own.sum())
         if has_enamel:
-            en_pts = (np.argwhere(en) + np.array([s.start for s in sl]) + offset) @ affine[:3, :3].T + affine[:3, 3]
+            en_pts = (np.argwhere(en) + np.array([s.start for s in sl]) + offset) @ affine[
+                :3, :3
+            ].T + affine[:3, 3]
             if ((en_pts - c) @ axis).mean() < 0:
                 axis = -axis
         elif np.dot(center_all - c, axis) < 0:
@@ -272,18 +306,20 @@ def measure_teeth(labels: np.ndarray, smoothed: np.ndarray, affine: np.ndarray, 
         else:
             cej_level = lo + 0.6 * (hi - lo)
         cej_level = float(np.clip(cej_level, lo, hi))
-        out.append(ToothRegion(
-            label=lab,
-            bbox=np.array([[s.start for s in sl], [s.stop for s in sl]]),
-            volume_mm3=float(own.sum() * vox),
-            centroid=c,
-            axis=axis,
-            apex=surf_pts[lo_i].copy(),
-            cej=c + axis * cej_level,
-            root_length_mm=cej_level - lo,
-            crown_height_mm=hi - cej_level,
-            has_enamel=has_enamel,
-        ))
+        out.append(
+            ToothRegion(
+                label=lab,
+                bbox=np.array([[s.start for s in sl], [s.stop for s in sl]]),
+                volume_mm3=float(own.sum() * vox),
+                centroid=c,
+                axis=axis,
+                apex=surf_pts[lo_i].copy(),
+                cej=c + axis * cej_level,
+                root_length_mm=cej_level - lo,
+                crown_height_mm=hi - cej_level,
+                has_enamel=has_enamel,
+            )
+        )
     return out
 
 
@@ -293,10 +329,17 @@ def _principal_axis(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return c, vec[:, 2]
 
 
-def slice_level_set_roots(smoothed: np.ndarray, labels: np.ndarray, affine: np.ndarray,
-                          offset: np.ndarray, threshold: float, enamel_hu: float,
-                          start_mm: float = 3.0, max_extend_mm: float = 6.0,
-                          iterations: int = 4) -> np.ndarray:
+def slice_level_set_roots(
+    smoothed: np.ndarray,
+    labels: np.ndarray,
+    affine: np.ndarray,
+    offset: np.ndarray,
+    threshold: float,
+    enamel_hu: float,
+    start_mm: float = 3.0,
+    max_extend_mm: float = 6.0,
+    iterations: int = 4,
+) -> np.ndarray:
     """Roots slice by slice (paper 002 §3.4): morphological Chan-Vese in planes across
     each tooth's long axis, from inside the root towards the apex, each slice started from
     the previous slice's result.
@@ -329,7 +372,11 @@ def slice_level_set_roots(smoothed: np.ndarray, labels: np.ndarray, affine: np.n
     px = float(spacing.min())
     out = labels.copy()
     bg_all = smoothed[labels == 0]
-    bone = float(np.median(bg_all[bg_all > 300.0])) if (bg_all > 300.0).sum() > 100 else threshold - 700.0
+    bone = (
+        float(np.median(bg_all[bg_all > 300.0]))
+        if (bg_all > 300.0).sum() > 100
+        else threshold - 700.0
+    )
     floor = 0.5 * (threshold + bone)
     for lab0, sl in enumerate(ndi.find_objects(labels)):
         if sl is None:
@@ -372,7 +419,9 @@ def slice_level_set_roots(smoothed: np.ndarray, labels: np.ndarray, affine: np.n
             ijk = (world.reshape(-1, 3) - origin) @ inv.T
             img = ndi.map_coordinates(smoothed, ijk.T, order=1, mode="nearest").reshape(n, n)
             norm = np.clip((img - bone) / max(threshold - bone, 1.0), -1.0, 3.0)
-            ls = morphological_chan_vese(norm, iterations, init_level_set=prev.astype(np.int8), smoothing=1)
+            ls = morphological_chan_vese(
+                norm, iterations, init_level_set=prev.astype(np.int8), smoothing=1
+            )
             res = ls.astype(bool) & ndi.binary_dilation(prev)
             if res.sum() > 1.1 * prev.sum() + 1:
                 res = prev & ls.astype(bool)
@@ -384,12 +433,20 @@ def slice_level_set_roots(smoothed: np.ndarray, labels: np.ndarray, affine: np.n
             continue
         # voxels of the box around the tracked part, mapped into the slice stack
         w_end = w_start + len(masks) * px
-        box_pts = np.array([c + axis * w + e1 * a + e2 * b for w in (w_start, w_end)
-                            for a in (gu.min(), gu.max()) for b in (gv.min(), gv.max())])
+        box_pts = np.array(
+            [
+                c + axis * w + e1 * a + e2 * b
+                for w in (w_start, w_end)
+                for a in (gu.min(), gu.max())
+                for b in (gv.min(), gv.max())
+            ]
+        )
         bi = (box_pts - origin) @ inv.T
         lo = np.clip(np.floor(bi.min(0)).astype(int), 0, np.array(labels.shape) - 1)
         hi = np.clip(np.ceil(bi.max(0)).astype(int) + 1, 0, np.array(labels.shape))
-        vox = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(lo, hi, strict=True)], indexing="ij"), -1)
+        vox = np.stack(
+            np.meshgrid(*[np.arange(a, b) for a, b in zip(lo, hi, strict=True)], indexing="ij"), -1
+        )
         vox = vox.reshape(-1, 3)
         wp = vox @ lin.T + origin - c
         kk = np.round((wp @ axis - w_start) / px).astype(int)

@@ -52,7 +52,9 @@ def _check_labels(labels: Any, length: int, name: str) -> np.ndarray:
     return arr.astype(np.int64, copy=False)
 
 
-def _as_face_labels(faces: np.ndarray, n_vertices: int, labels: Any, name: str, on: str) -> np.ndarray:
+def _as_face_labels(
+    faces: np.ndarray, n_vertices: int, labels: Any, name: str, on: str
+) -> np.ndarray:
     """Return per-face labels from per-face or per-vertex ``labels``."""
     arr = np.asarray(labels)
     m = faces.shape[0]
@@ -150,7 +152,9 @@ def cut_edges(faces: np.ndarray, face_labels: np.ndarray) -> np.ndarray:
     return result
 
 
-def _sample_edges(v: np.ndarray, edges: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _sample_edges(
+    v: np.ndarray, edges: np.ndarray, step: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points spaced at most ``step`` apart along the edges, with their length weights."""
     a, b = v[edges[:, 0]], v[edges[:, 1]]
     length = np.linalg.norm(b - a, axis=1)
@@ -164,7 +168,9 @@ def _sample_edges(v: np.ndarray, edges: np.ndarray, step: float) -> tuple[np.nda
     return pts, w, owner
 
 
-def _directional_cut_discrepancy(v: np.ndarray, e_from: np.ndarray, e_to: np.ndarray, step: float) -> float:
+def _directional_cut_discrepancy(
+    v: np.ndarray, e_from: np.ndarray, e_to: np.ndarray, step: float
+) -> float:
     pts, w, _ = _sample_edges(v, e_from, step)
     tpts, _, towner = _sample_edges(v, e_to, step)
     tree = cKDTree(tpts)
@@ -278,7 +284,9 @@ def match_instances(
     t = np.asarray(true_inst, dtype=np.int64)
     p = np.asarray(pred_inst, dtype=np.int64)
     if t.shape != p.shape or t.ndim != 1:
-        raise ToothSegError(f"instance arrays must be 1-D of equal length, got {t.shape} and {p.shape}")
+        raise ToothSegError(
+            f"instance arrays must be 1-D of equal length, got {t.shape} and {p.shape}"
+        )
     w = np.ones(t.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
     if w.shape != t.shape:
         raise ToothSegError(f"weights must have shape {t.shape}, got {w.shape}")
@@ -305,7 +313,9 @@ def match_instances(
     return true_ids, pred_ids, matched, iou
 
 
-def _majority_label_of(inst: np.ndarray, labels: np.ndarray, ids: np.ndarray, w: np.ndarray) -> np.ndarray:
+def _majority_label_of(
+    inst: np.ndarray, labels: np.ndarray, ids: np.ndarray, w: np.ndarray
+) -> np.ndarray:
     """Most common (weighted) label inside each instance id."""
     out = np.zeros(len(ids), np.int64)
     if len(ids) == 0:
@@ -433,7 +443,9 @@ def teeth3ds_scores(
         gt_size.append(np.sqrt(np.sum((c - v[sel]) ** 2, axis=0)))
         labs = np.unique(tl[sel])
         if len(labs) != 1:
-            raise ToothSegError(f"ground-truth instance {gid} carries several labels {labs.tolist()}")
+            raise ToothSegError(
+                f"ground-truth instance {gid} carries several labels {labs.tolist()}"
+            )
         gt_lab.append(int(labs[0]))
 
     tsa = float(np.mean((ti != 0) == (pi != 0)))
@@ -459,7 +471,9 @@ def teeth3ds_scores(
 # --------------------------------------------------------------------------- all together
 
 
-def _face_instances(faces: np.ndarray, inst_v: np.ndarray, face_lab: np.ndarray, lab_v: np.ndarray) -> np.ndarray:
+def _face_instances(
+    faces: np.ndarray, inst_v: np.ndarray, face_lab: np.ndarray, lab_v: np.ndarray
+) -> np.ndarray:
     """Face instance ids consistent with the given face labels.
 
     A face takes the majority instance of its vertices when that instance carries the
@@ -482,9 +496,9 @@ def _face_instances(faces: np.ndarray, inst_v: np.ndarray, face_lab: np.ndarray,
     bad = fi_lab != face_lab
     if np.any(bad):
         fb = face_lab[bad]
-        fi[bad] = np.array([lab_to_inst.get(int(x), 0) if x != 0 else 0 for x in np.unique(fb)], np.int64)[
-            np.searchsorted(np.unique(fb), fb)
-        ]
+        fi[bad] = np.array(
+            [lab_to_inst.get(int(x), 0) if x != 0 else 0 for x in np.unique(fb)], np.int64
+        )[np.searchsorted(np.unique(fb), fb)]
     return fi
 
 

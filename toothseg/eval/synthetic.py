@@ -130,7 +130,9 @@ class SyntheticJaw:
 # ----------------------------------------------------------------------------- helpers
 
 
-def vertex_labels_from_faces(faces: np.ndarray, face_labels: np.ndarray, n_vertices: int) -> np.ndarray:
+def vertex_labels_from_faces(
+    faces: np.ndarray, face_labels: np.ndarray, n_vertices: int
+) -> np.ndarray:
     """Per-vertex labels as the majority of the incident faces' labels.
 
     Parameters
@@ -396,7 +398,9 @@ def make_jaw(
     missing_set = {int(x) for x in missing}
     bad = sorted(missing_set - valid)
     if bad:
-        raise ToothSegError(f"missing teeth {bad} are not teeth of this {jaw} jaw ({sorted(valid)})")
+        raise ToothSegError(
+            f"missing teeth {bad} are not teeth of this {jaw} jaw ({sorted(valid)})"
+        )
     sizes = TOOTH_SIZES[jaw]
 
     # --- tooth layout along the arch (s > 0 = patient right)

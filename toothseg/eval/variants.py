@@ -67,7 +67,9 @@ def _levels_for(n_faces: int, target_faces: int) -> int:
     return max(0, int(round(np.log(target_faces / n_faces) / np.log(4.0))))
 
 
-def _midpoint(v: np.ndarray, f: np.ndarray, levels: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _midpoint(
+    v: np.ndarray, f: np.ndarray, levels: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Midpoint subdivision; returns vertices, faces and each new face's source face."""
     import trimesh
 
@@ -138,7 +140,11 @@ def subdivide_labelled(
             if len(out_f) != 4 * len(parent):
                 raise ValueError("Loop subdivision did not split every face in four")
             parent = np.repeat(parent, 4)
-        return np.asarray(out_v, np.float64), np.asarray(out_f, np.int64), lab[parent].astype(np.int32)
+        return (
+            np.asarray(out_v, np.float64),
+            np.asarray(out_f, np.int64),
+            lab[parent].astype(np.int32),
+        )
     if method == "midpoint":
         out_v, out_f, parent = _midpoint(v, f, levels)
         mesh = trimesh.Trimesh(out_v, out_f, process=False)

@@ -89,6 +89,7 @@ def _cotangents_and_normals(
     e0 = p2 - p1  # opposite corner 0
     e1 = p0 - p2  # opposite corner 1
     e2 = p1 - p0  # opposite corner 2
+
     def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         result: np.ndarray = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
         return result
@@ -113,7 +114,9 @@ def _cotangents(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
 def _edge_cotan_weights(cot: np.ndarray, topo: EdgeTopology) -> np.ndarray:
     """(k,) float64 ``(cot a + cot b) / 2`` per edge (one term on boundary edges)."""
     # half-edge (c, c+1) is opposite corner c+2
-    return 0.5 * np.bincount(topo.he_edge, weights=cot[:, [2, 0, 1]].ravel(), minlength=len(topo.edges))
+    return 0.5 * np.bincount(
+        topo.he_edge, weights=cot[:, [2, 0, 1]].ravel(), minlength=len(topo.edges)
+    )
 
 
 def _laplacian_from_edges(w: np.ndarray, edges: np.ndarray, n: int) -> sp.csr_matrix:
@@ -152,7 +155,9 @@ def edge_cotan_weights(
     return _edge_cotan_weights(cot, topo)
 
 
-def laplacian_from_edge_weights(weights: np.ndarray, edges: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+def laplacian_from_edge_weights(
+    weights: np.ndarray, edges: np.ndarray, n_vertices: int
+) -> sp.csr_matrix:
     """Graph Laplacian ``L_ij = -w_ij``, rows summing to zero, as sorted CSR.
 
     Parameters
@@ -172,7 +177,9 @@ def laplacian_from_edge_weights(weights: np.ndarray, edges: np.ndarray, n_vertic
     return _laplacian_from_edges(w, e, int(n_vertices))
 
 
-def _mixed_areas(f: np.ndarray, cot: np.ndarray, l2: np.ndarray, area: np.ndarray, n: int) -> np.ndarray:
+def _mixed_areas(
+    f: np.ndarray, cot: np.ndarray, l2: np.ndarray, area: np.ndarray, n: int
+) -> np.ndarray:
     # Voronoi part at corner k: (l2_{k+1} cot_{k+1} + l2_{k+2} cot_{k+2}) / 8
     lc = l2 * cot
     vor = (lc[:, [1, 2, 0]] + lc[:, [2, 0, 1]]) / 8.0
@@ -266,7 +273,9 @@ def mean_curvature(
         # mean of the interior neighbours, over the edges with one boundary end
         bi, bj = bnd[i], bnd[j]
         inner = ~bnd
-        cnt = np.bincount(i, weights=inner[j], minlength=n) + np.bincount(j, weights=inner[i], minlength=n)
+        cnt = np.bincount(i, weights=inner[j], minlength=n) + np.bincount(
+            j, weights=inner[i], minlength=n
+        )
         sm = np.bincount(i, weights=np.where(bj, 0.0, H[j]), minlength=n) + np.bincount(
             j, weights=np.where(bi, 0.0, H[i]), minlength=n
         )
@@ -316,7 +325,9 @@ def crease_curvature(
     if length.size == 0 or float(np.median(length)) >= scale_mm:
         return h.copy()
     a, b = edges[:, 0], edges[:, 1]
-    total = np.bincount(a, weights=h[b], minlength=len(v)) + np.bincount(b, weights=h[a], minlength=len(v))
+    total = np.bincount(a, weights=h[b], minlength=len(v)) + np.bincount(
+        b, weights=h[a], minlength=len(v)
+    )
     count = np.bincount(a, minlength=len(v)) + np.bincount(b, minlength=len(v))
     ring = np.divide(total, count, out=h.copy(), where=count > 0)
     result: np.ndarray = np.minimum(h, ring)

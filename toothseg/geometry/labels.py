@@ -46,9 +46,10 @@ def face_labels_from_vertex_labels(faces: np.ndarray, labels: np.ndarray) -> np.
     fl = lab[f]
     a, b, c = fl[:, 0], fl[:, 1], fl[:, 2]
     all_diff_pick = np.where(a != 0, a, b)  # b != 0 when a == 0 and all three differ
-    out: np.ndarray = np.where((a == b) | (a == c), a, np.where(b == c, b, all_diff_pick)).astype(np.int32)
+    out: np.ndarray = np.where((a == b) | (a == c), a, np.where(b == c, b, all_diff_pick)).astype(
+        np.int32
+    )
     return out
-
 
 
 def vertex_labels_from_face_labels(

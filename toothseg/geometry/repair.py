@@ -208,7 +208,9 @@ def repair_edges(mesh: Mesh) -> RepairEdges:
     return RepairEdges(edge_topology(faces, mesh.n_vertices), faces, int(mesh.n_vertices))
 
 
-def _given_edges(edges: RepairEdges | None, faces: np.ndarray, n_vertices: int) -> EdgeTopology | None:
+def _given_edges(
+    edges: RepairEdges | None, faces: np.ndarray, n_vertices: int
+) -> EdgeTopology | None:
     """The topology in ``edges`` after checking it belongs to ``faces`` (None when not given)."""
     if edges is None:
         return None
@@ -296,8 +298,16 @@ def _drop_nonmanifold_edges(st: _State, e: EdgeTopology, acc: _Acc) -> EdgeTopol
         smaller = np.where(st.area[fa] <= st.area[fb], fa, fb)
         drop[smaller] = True
     n_flip = int(drop.sum()) - n_multi
-    acc.add("remove_non_manifold_edge_faces", n_multi, "faces beyond the two largest at edges shared by more than two faces")
-    acc.add("remove_flipped_faces", n_flip, "smaller face of edges whose two faces have opposite orientation")
+    acc.add(
+        "remove_non_manifold_edge_faces",
+        n_multi,
+        "faces beyond the two largest at edges shared by more than two faces",
+    )
+    acc.add(
+        "remove_flipped_faces",
+        n_flip,
+        "smaller face of edges whose two faces have opposite orientation",
+    )
     return _keep(st, e, ~drop)
 
 
@@ -313,7 +323,9 @@ def _drop_nonmanifold_vertices(st: _State, e: EdgeTopology, acc: _Acc) -> EdgeTo
     if not bad_v.any():
         return None
     sel = np.flatnonzero(bad_v[corner_v])
-    sel = sel[np.argsort(corner_major(sel, m))]  # corner-major: fan areas summed, ties broken as before
+    sel = sel[
+        np.argsort(corner_major(sel, m))
+    ]  # corner-major: fan areas summed, ties broken as before
     cv, cf, cl = corner_v[sel], sel // 3, fans[sel]
     fan_area = np.bincount(fans[sel], weights=st.area[cf], minlength=3 * m)
     o = np.lexsort((-fan_area[cl], cv))
@@ -322,7 +334,11 @@ def _drop_nonmanifold_vertices(st: _State, e: EdgeTopology, acc: _Acc) -> EdgeTo
     best = np.repeat(cl[first], np.diff(np.r_[np.flatnonzero(first), cv.size]))
     drop = np.zeros(m, bool)
     drop[cf[cl != best]] = True
-    acc.add("remove_non_manifold_vertex_faces", int(drop.sum()), f"smaller fans at {int(bad_v.sum())} bow-tie vertices")
+    acc.add(
+        "remove_non_manifold_vertex_faces",
+        int(drop.sum()),
+        f"smaller fans at {int(bad_v.sum())} bow-tie vertices",
+    )
     return _keep(st, e, ~drop)
 
 
@@ -336,7 +352,11 @@ def _keep_largest_component(st: _State, e: EdgeTopology, acc: _Acc) -> EdgeTopol
     comp_area = np.bincount(lab, weights=st.area, minlength=n_comp)
     best = int(np.argmax(comp_area))
     keep = lab == best
-    acc.add("remove_small_components", n_comp - 1, f"kept the largest of {n_comp} components by area, dropped {int(m - keep.sum())} faces")
+    acc.add(
+        "remove_small_components",
+        n_comp - 1,
+        f"kept the largest of {n_comp} components by area, dropped {int(m - keep.sum())} faces",
+    )
     return _keep(st, e, keep)
 
 
@@ -388,7 +408,9 @@ def _fill_holes(st: _State, e: EdgeTopology, acc: _Acc) -> int:
     u, v, lp = u[fill], v[fill], loop[fill]
     ids, lp = np.unique(lp, return_inverse=True)
     cnt = np.bincount(lp)
-    centroid = np.stack([np.bincount(lp, weights=st.V[u, k]) for k in range(3)], axis=1) / cnt[:, None]
+    centroid = (
+        np.stack([np.bincount(lp, weights=st.V[u, k]) for k in range(3)], axis=1) / cnt[:, None]
+    )
     base = st.n
     st.V = np.vstack([st.V, centroid])
     st.src = np.concatenate([st.src, np.full(ids.size, -1, np.int64)])
@@ -397,7 +419,11 @@ def _fill_holes(st: _State, e: EdgeTopology, acc: _Acc) -> int:
     st.fmap = np.concatenate([st.fmap, np.full(new_f.shape[0], -1, np.int64)])
     if st._area is not None:
         st._area = np.concatenate([st._area, face_areas(st.V, new_f)])
-    acc.add("fill_holes", int(ids.size), "boundary loops other than the longest closed with a centroid fan (new faces and vertices map to -1)")
+    acc.add(
+        "fill_holes",
+        int(ids.size),
+        "boundary loops other than the longest closed with a centroid fan (new faces and vertices map to -1)",
+    )
     return n_loops
 
 
@@ -481,7 +507,11 @@ def _cut_handles(st: _State, e: EdgeTopology, genus: int, acc: _Acc) -> EdgeTopo
         cut += 1
         if cut >= genus:
             break
-    acc.add("cut_handles", cut, "strips of faces along short non-separating cycles removed (then capped)")
+    acc.add(
+        "cut_handles",
+        cut,
+        "strips of faces along short non-separating cycles removed (then capped)",
+    )
     return _keep(st, e, ~drop)
 
 
@@ -543,7 +573,11 @@ def repair_topology(mesh: Mesh, edges: RepairEdges | None = None) -> WorkMesh:
         _, firstf = np.unique(fkey, return_index=True)
         keep = np.zeros(st.F.shape[0], bool)
         keep[firstf] = True
-        acc.add("remove_duplicate_faces", st.keep(keep), "faces with the same three vertices as an earlier face")
+        acc.add(
+            "remove_duplicate_faces",
+            st.keep(keep),
+            "faces with the same three vertices as an earlier face",
+        )
 
     given = _given_edges(edges, f0, n0)
     e = _clean(st, acc, given if given is not None and st.F is f0 else None)
@@ -569,7 +603,11 @@ def repair_topology(mesh: Mesh, edges: RepairEdges | None = None) -> WorkMesh:
     faces = remap[st.F]
     vertex_map = st.src[used]
     unref = n0 - int((vertex_map >= 0).sum()) - n_merged
-    acc.add("drop_unreferenced_vertices", unref, "original vertices not in the working surface (labelled by nearest neighbour)")
+    acc.add(
+        "drop_unreferenced_vertices",
+        unref,
+        "original vertices not in the working surface (labelled by nearest neighbour)",
+    )
     work = WorkMesh(
         vertices=st.V[used],
         faces=faces,

@@ -189,7 +189,9 @@ class EdgeTopology:
         order = new_index[self.he_order[sel]]
         # half-edges kept per edge, summed over each edge's run of he_order (sequential)
         count = (
-            np.add.reduceat(sel, self.start, dtype=np.int64) if len(self.count) else np.zeros(0, np.int64)
+            np.add.reduceat(sel, self.start, dtype=np.int64)
+            if len(self.count)
+            else np.zeros(0, np.int64)
         )
         alive = count > 0
         return EdgeTopology(self.keys[alive], self.n_vertices, count[alive], order)
@@ -322,7 +324,9 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         mm², 0 for a degenerate face.
     """
     tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
-    area: np.ndarray = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area: np.ndarray = 0.5 * np.linalg.norm(
+        np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1
+    )
     return area
 
 
@@ -352,7 +356,9 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray, unit: bool = True) -> 
 
 def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product of (3, m) component-major arrays (faster than np.cross on (m, 3))."""
-    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    return np.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
 
 
 def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:

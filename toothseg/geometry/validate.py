@@ -11,7 +11,13 @@ from toothseg.geometry.repair import RepairEdges, _given_edges
 from toothseg.geometry.topology import EdgeTopology, edge_topology, face_normals, half_edge_ends
 from toothseg.types import Mesh
 
-__all__ = ["MAX_DIAGONAL_MM", "MIN_CURVATURE_BALANCE", "MIN_DIAGONAL_MM", "MIN_FACES", "validate_scan"]
+__all__ = [
+    "MAX_DIAGONAL_MM",
+    "MIN_CURVATURE_BALANCE",
+    "MIN_DIAGONAL_MM",
+    "MIN_FACES",
+    "validate_scan",
+]
 
 #: fewest faces an intraoral scan of one jaw can plausibly have
 MIN_FACES = 1000
@@ -33,7 +39,10 @@ def _half_edge_vectors(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def _curvature_balance(
-    vertices: np.ndarray, faces: np.ndarray, e: EdgeTopology | None = None, hev: np.ndarray | None = None
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    e: EdgeTopology | None = None,
+    hev: np.ndarray | None = None,
 ) -> tuple[float, float]:
     """Positive and negative integrated mean curvature, each divided by sqrt(area).
 

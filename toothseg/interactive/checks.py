@@ -57,12 +57,36 @@ LIMITS: dict[str, tuple[float, float]] = {
 #: candidates' true IoU on the 120 3D-IOSSeg scans (every candidate of every tooth,
 #: simulated clicks; ``benchmarks/fit_partition_checks.py rank``, which also reports
 #: the same fit held out by patient fold)
-RANK_WEIGHTS = np.array([0.4015, 0.08, -0.0338, -0.2751, -0.0389, 0.4432, 0.0766, -1.8503, -0.0007, -0.0028,
-                         0.4265, -0.3631, -0.0842])
+RANK_WEIGHTS = np.array(
+    [
+        0.4015,
+        0.08,
+        -0.0338,
+        -0.2751,
+        -0.0389,
+        0.4432,
+        0.0766,
+        -1.8503,
+        -0.0007,
+        -0.0028,
+        0.4265,
+        -0.3631,
+        -0.0842,
+    ]
+)
 
 
-def rank_features(vote: np.ndarray, level: np.ndarray, attempt: np.ndarray, extent: np.ndarray, rim: np.ndarray,
-                  area: np.ndarray, depth: np.ndarray, ridge: np.ndarray, span: np.ndarray) -> np.ndarray:
+def rank_features(
+    vote: np.ndarray,
+    level: np.ndarray,
+    attempt: np.ndarray,
+    extent: np.ndarray,
+    rim: np.ndarray,
+    area: np.ndarray,
+    depth: np.ndarray,
+    ridge: np.ndarray,
+    span: np.ndarray,
+) -> np.ndarray:
     """(c, 13) float64 the ranking features of ``c`` candidates (all arguments (c,) arrays).
 
     Parameters
@@ -82,19 +106,45 @@ def rank_features(vote: np.ndarray, level: np.ndarray, attempt: np.ndarray, exte
     d = np.minimum(np.asarray(depth, np.float64), 15.0) / 10.0
     s = np.asarray(span, np.float64) / 10.0
     att = np.asarray(attempt)
-    cols = [np.ones(len(att)), np.asarray(vote, np.float64), np.asarray(level, np.float64),
-            np.abs(np.asarray(extent, np.float64) - 1.0), np.minimum(np.asarray(rim, np.float64), 5.0), a, d,
-            np.minimum(np.asarray(ridge, np.float64), 1.0), (att == 2) * 1.0, (att == 3) * 1.0, s, a * s, d * s]
+    cols = [
+        np.ones(len(att)),
+        np.asarray(vote, np.float64),
+        np.asarray(level, np.float64),
+        np.abs(np.asarray(extent, np.float64) - 1.0),
+        np.minimum(np.asarray(rim, np.float64), 5.0),
+        a,
+        d,
+        np.minimum(np.asarray(ridge, np.float64), 1.0),
+        (att == 2) * 1.0,
+        (att == 3) * 1.0,
+        s,
+        a * s,
+        d * s,
+    ]
     return np.stack(cols, axis=1)
 
 
-def predicted_iou(feat: CandidateFeatures, vote: float, level: float, attempt: int, span: float,
-                  weights: np.ndarray | None = None) -> float:
+def predicted_iou(
+    feat: CandidateFeatures,
+    vote: float,
+    level: float,
+    attempt: int,
+    span: float,
+    weights: np.ndarray | None = None,
+) -> float:
     """The IoU with the true tooth that :data:`RANK_WEIGHTS` predict for one candidate."""
     w = RANK_WEIGHTS if weights is None else np.asarray(weights, np.float64)
-    x = rank_features(np.array([vote]), np.array([level]), np.array([attempt]), np.array([feat.extent]),
-                      np.array([feat.rim]), np.array([feat.area]), np.array([feat.depth]), np.array([feat.ridge]),
-                      np.array([span]))
+    x = rank_features(
+        np.array([vote]),
+        np.array([level]),
+        np.array([attempt]),
+        np.array([feat.extent]),
+        np.array([feat.rim]),
+        np.array([feat.area]),
+        np.array([feat.depth]),
+        np.array([feat.ridge]),
+        np.array([span]),
+    )
     return float((x @ w)[0])
 
 
@@ -195,14 +245,21 @@ def candidate_features(
     if auto_member is not None and auto_member.any():
         auto = float((member & auto_member).sum() / max((member | auto_member).sum(), 1))
     return CandidateFeatures(
-        extent=extent, rim=rim, area=area_mm2 / span, area_mm2=area_mm2, depth=depth, ridge=ridge,
+        extent=extent,
+        rim=rim,
+        area=area_mm2 / span,
+        area_mm2=area_mm2,
+        depth=depth,
+        ridge=ridge,
         auto=auto,
         inside_ok=None if inside_loc is None else bool(member[inside_loc]),
         outside_ok=None if outside_loc is None else not bool(member[outside_loc]),
     )
 
 
-def check_candidate(feat: CandidateFeatures, limits: dict[str, tuple[float, float]] | None = None) -> list[str]:
+def check_candidate(
+    feat: CandidateFeatures, limits: dict[str, tuple[float, float]] | None = None
+) -> list[str]:
     """The names of the checks a candidate fails (empty: it passes).
 
     Parameters
@@ -239,8 +296,9 @@ def _margin(val: float, lo: float, hi: float) -> float:
     return float(np.clip(0.5 + 2.0 * inner, 0.0, 1.0))
 
 
-def confidence_of(feat: CandidateFeatures, failed: list[str],
-                  limits: dict[str, tuple[float, float]] | None = None) -> float:
+def confidence_of(
+    feat: CandidateFeatures, failed: list[str], limits: dict[str, tuple[float, float]] | None = None
+) -> float:
     """Confidence in [0, 1] of a candidate: the weakest check's margin.
 
     Above 0.5 every check passed; at or below 0.5 at least one failed (the answer

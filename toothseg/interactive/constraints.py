@@ -72,7 +72,9 @@ class ClickFrame:
         return np.stack([d @ self.x, d @ self.y, d @ self.z], axis=-1)
 
 
-def _arch_tangent(ctx: PartitionContext, mid: np.ndarray, z: np.ndarray, radius: float) -> np.ndarray | None:
+def _arch_tangent(
+    ctx: PartitionContext, mid: np.ndarray, z: np.ndarray, radius: float
+) -> np.ndarray | None:
     """Principal direction (in the occlusal plane) of the feature points around ``mid``."""
     if ctx.features.size < 3:
         return None
@@ -151,8 +153,15 @@ def click_frame(ctx: PartitionContext, points: np.ndarray) -> ClickFrame:
     y = np.cross(z, x)
     if float(y @ radial) < 0:
         y = -y
-    return ClickFrame(points=p, ids=np.asarray(ids, np.int64), x=x, y=y, z=z, mid=mid,
-                      r=0.5 * float(np.linalg.norm(dxy)))
+    return ClickFrame(
+        points=p,
+        ids=np.asarray(ids, np.int64),
+        x=x,
+        y=y,
+        z=z,
+        mid=mid,
+        r=0.5 * float(np.linalg.norm(dxy)),
+    )
 
 
 def feature_points(ctx: PartitionContext, frame: ClickFrame, depth: float = 0.25) -> np.ndarray:
@@ -171,7 +180,9 @@ def feature_points(ctx: PartitionContext, frame: ClickFrame, depth: float = 0.25
     kd = ctx.kdtree()
     h = ctx.heights()
     # every vertex whose projection may fall in the disc: a ball big enough for the height
-    cand = np.asarray(kd.query_ball_point(frame.mid, r=float(np.hypot(r, ctx.height)) + 1.0), np.int64)
+    cand = np.asarray(
+        kd.query_ball_point(frame.mid, r=float(np.hypot(r, ctx.height)) + 1.0), np.int64
+    )
     if cand.size == 0:
         raise PartitionError("no mesh between the clicks")
     loc = frame.local(ctx.vertices[cand])
@@ -277,7 +288,9 @@ def background_points(
                 k = int(np.flatnonzero(ok)[np.argmin(off[ok])])
                 fv = ctx.faces[int(hits[k, 1])]
                 p = frame.mid + float(xk) * frame.x + hits[k, 0] * frame.y + zk * frame.z
-                found[lingual].append(int(fv[np.argmin(np.linalg.norm(ctx.vertices[fv] - p, axis=1))]))
+                found[lingual].append(
+                    int(fv[np.argmin(np.linalg.norm(ctx.vertices[fv] - p, axis=1))])
+                )
                 todo.discard(lingual)
     for lingual in (True, False):  # last resort: the lowest vertex clear of the crown on that side
         if not found[lingual]:

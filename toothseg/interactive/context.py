@@ -100,7 +100,9 @@ class PartitionContext:
             return None
         if "auto_w" not in self._cache:
             vm = self.vertex_map
-            self._cache["auto_w"] = np.where(vm >= 0, self.auto_labels_input[np.clip(vm, 0, None)], 0).astype(np.int32)
+            self._cache["auto_w"] = np.where(
+                vm >= 0, self.auto_labels_input[np.clip(vm, 0, None)], 0
+            ).astype(np.int32)
         return self._cache["auto_w"]  # type: ignore[no-any-return]
 
     def border(self) -> np.ndarray:
@@ -134,8 +136,13 @@ class PartitionContext:
             from toothseg.interactive.field import damped_laplacian
 
             self._cache[key] = damped_laplacian(
-                self.vertices, self.faces, f_s=f_s, f_l=f_l, lam=lam,
-                topology=self.topology(), normals=self.normals,
+                self.vertices,
+                self.faces,
+                f_s=f_s,
+                f_l=f_l,
+                lam=lam,
+                topology=self.topology(),
+                normals=self.normals,
             )
         return self._cache[key][0]
 
@@ -227,8 +234,11 @@ class PartitionContext:
             crease=np.asarray(z["crease"], np.float64),
             jaw=str(meta.get("jaw", "unknown")),
             repairs=list(meta.get("repairs", [])),
-            auto_labels_input=(np.asarray(z["auto_labels_input"], np.int32)
-                               if "auto_labels_input" in z.files else None),
+            auto_labels_input=(
+                np.asarray(z["auto_labels_input"], np.int32)
+                if "auto_labels_input" in z.files
+                else None
+            ),
         )
 
 
@@ -248,7 +258,12 @@ def _ring_max(adj: sp.csr_matrix, h: np.ndarray, rings: int) -> np.ndarray:
 
 
 def cusp_features(
-    vertices: np.ndarray, adj: sp.csr_matrix, heights: np.ndarray, median_edge: float, z_top: float, height: float
+    vertices: np.ndarray,
+    adj: sp.csr_matrix,
+    heights: np.ndarray,
+    median_edge: float,
+    z_top: float,
+    height: float,
 ) -> np.ndarray:
     """Working vertex ids of local height maxima near the occlusal plane (cusp tips, incisal edges).
 
@@ -330,14 +345,18 @@ def prepare_partition(
     z_base = float(h.min())
     height = max(z_top - z_base, 1e-6)
     n = len(v)
-    a = sp.csr_matrix((np.ones(len(topo.edges), bool), (topo.edges[:, 0], topo.edges[:, 1])), shape=(n, n))
+    a = sp.csr_matrix(
+        (np.ones(len(topo.edges), bool), (topo.edges[:, 0], topo.edges[:, 1])), shape=(n, n)
+    )
     adj = (a + a.T).tocsr()
     feats = cusp_features(v, adj, h, median_edge, z_top, height)
     crease = crease_curvature(v, f, mean_curvature(v, f, topology=topo), edges=topo.edges)
     crown = h >= z_top - 0.4 * height
     centre = v[crown].mean(axis=0) if crown.any() else v.mean(axis=0)
     if auto_labels is not None and np.shape(auto_labels) != (mesh.n_vertices,):
-        raise ValueError(f"auto_labels must have shape ({mesh.n_vertices},), got {np.shape(auto_labels)}")
+        raise ValueError(
+            f"auto_labels must have shape ({mesh.n_vertices},), got {np.shape(auto_labels)}"
+        )
     ctx = PartitionContext(
         vertices=v,
         faces=f,

@@ -83,7 +83,9 @@ def concave_vertices(
     deg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
     acc = np.empty((n, 3))
     for c in range(3):
-        acc[:, c] = np.bincount(i, weights=v[j, c], minlength=n) + np.bincount(j, weights=v[i, c], minlength=n)
+        acc[:, c] = np.bincount(i, weights=v[j, c], minlength=n) + np.bincount(
+            j, weights=v[i, c], minlength=n
+        )
     has = deg > 0
     avg = np.where(has[:, None], acc / np.maximum(deg, 1)[:, None], v)
     return np.asarray(has & (np.einsum("ij,ij->i", avg - v, nrm) > lam))
@@ -190,12 +192,16 @@ def solve_local_field(
     M = (M + cc + sp.identity(len(region), format="csr") * eps).tocsc()
     # SPD: SuperLU in symmetric mode (no pivoting, minimum degree on A + A^T) is
     # ~25x faster here than its default unsymmetric mode
-    lu = spla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    lu = spla.splu(
+        M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
+    )
     phi = lu.solve(rhs)
     return np.asarray(phi, dtype=np.float64)
 
 
-def cluster_mesh(vertices: np.ndarray, faces: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cluster_mesh(
+    vertices: np.ndarray, faces: np.ndarray, size: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vertex clustering on a voxel grid: a coarser mesh of the same surface.
 
     Parameters
@@ -227,7 +233,10 @@ def cluster_mesh(vertices: np.ndarray, faces: np.ndarray, size: float) -> tuple[
     cluster = cluster.ravel()
     c = int(cluster.max()) + 1
     cnt = np.bincount(cluster, minlength=c).astype(np.float64)
-    cv = np.stack([np.bincount(cluster, weights=v[:, k], minlength=c) for k in range(3)], axis=1) / cnt[:, None]
+    cv = (
+        np.stack([np.bincount(cluster, weights=v[:, k], minlength=c) for k in range(3)], axis=1)
+        / cnt[:, None]
+    )
     cf = cluster[f]
     ok = (cf[:, 0] != cf[:, 1]) & (cf[:, 1] != cf[:, 2]) & (cf[:, 0] != cf[:, 2])
     cf = cf[ok]

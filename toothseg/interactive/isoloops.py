@@ -18,7 +18,15 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 
-__all__ = ["LocalMesh", "local_mesh", "Loop", "candidate_loops", "order_loop", "LEVELS", "maximin_paths"]
+__all__ = [
+    "LocalMesh",
+    "local_mesh",
+    "Loop",
+    "candidate_loops",
+    "order_loop",
+    "LEVELS",
+    "maximin_paths",
+]
 
 #: iso-levels sampled between the background (0) and the tooth (1)
 LEVELS = tuple(np.round(np.arange(0.1, 0.91, 0.1), 3))
@@ -95,7 +103,14 @@ def local_mesh(
     rim = border[region].copy()
     rim[pe[ina & ~inb, 0]] = True
     rim[pe[inb & ~ina, 1]] = True
-    return LocalMesh(ids=region, faces=fids, tri=tri, edges=pe[ina & inb], rim=rim, inside=np.asarray(inside, bool))
+    return LocalMesh(
+        ids=region,
+        faces=fids,
+        tri=tri,
+        edges=pe[ina & inb],
+        rim=rim,
+        inside=np.asarray(inside, bool),
+    )
 
 
 @dataclass
@@ -155,7 +170,9 @@ def maximin_paths(edges: np.ndarray, vals: np.ndarray, sources: np.ndarray) -> n
     # maximum spanning tree = minimum spanning tree of a strictly positive reversal
     top = float(w.max()) if w.size else 0.0
     g = sp.csr_matrix((1.0 + top - w, (ea, eb)), shape=(r + 1, r + 1))
-    order, pred = breadth_first_order(minimum_spanning_tree(g), r, directed=False, return_predecessors=True)
+    order, pred = breadth_first_order(
+        minimum_spanning_tree(g), r, directed=False, return_predecessors=True
+    )
     child = order[1:]
     val = np.full(r + 1, -np.inf)
     val[r] = np.inf
@@ -183,7 +200,9 @@ def _face_gradient_norm(v: np.ndarray, tri: np.ndarray, phi: np.ndarray) -> np.n
     n = np.cross(e1, e2)
     a2 = np.einsum("ij,ij->i", n, n)
     # grad = (d1 * (e2 x n) ... ) / |n|^2 with the standard formula
-    g = (d1[:, None] * np.cross(n, e2) - d2[:, None] * np.cross(n, e1)) / np.where(a2 > 0, a2, np.inf)[:, None]
+    g = (d1[:, None] * np.cross(n, e2) - d2[:, None] * np.cross(n, e1)) / np.where(
+        a2 > 0, a2, np.inf
+    )[:, None]
     return np.asarray(np.sqrt(np.einsum("ij,ij->i", g, g)))
 
 
@@ -274,8 +293,11 @@ def candidate_loops(
             # the holes are what no path below t joins to the rim or the background:
             # with minimax = -maximin(-reach) from those, the filled set is minimax >= t
             if filled is None:
-                filled = -maximin_paths(lm.edges, -np.maximum(reach, -1.0), outer_src) if outer_src.size \
+                filled = (
+                    -maximin_paths(lm.edges, -np.maximum(reach, -1.0), outer_src)
+                    if outer_src.size
                     else np.full(len(phi), np.inf)
+                )
             member = member | (filled >= t)
         pa, pb, fidx, edges = _segments(v, lm.tri, phi, member, t)
         if fidx.size < 3:
@@ -288,7 +310,9 @@ def candidate_loops(
         conc = 0.0
         if crease is not None:
             c = np.maximum(-crease, 0.0)
-            cs = 0.25 * (c[edges[:, 0, 0]] + c[edges[:, 0, 1]] + c[edges[:, 1, 0]] + c[edges[:, 1, 1]])
+            cs = 0.25 * (
+                c[edges[:, 0, 0]] + c[edges[:, 0, 1]] + c[edges[:, 1, 0]] + c[edges[:, 1, 1]]
+            )
             conc = float((seg * cs).sum() / length)
         out.append(Loop(float(t), member, pa, pb, edges, length, score, conc))
     return out

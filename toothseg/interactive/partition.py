@@ -228,7 +228,12 @@ def _suggest_fdi(ctx: PartitionContext, member: np.ndarray) -> int:
 
 
 def _snap_faces(
-    crease: np.ndarray, lm: Any, vloc: np.ndarray, member: np.ndarray, band_mm: float, graph: Any,
+    crease: np.ndarray,
+    lm: Any,
+    vloc: np.ndarray,
+    member: np.ndarray,
+    band_mm: float,
+    graph: Any,
     inward_mm: float | None = None,
 ) -> np.ndarray:
     """(q,) int32 face labels (1 = tooth) after the automatic pipeline's dual-graph min-cut.
@@ -240,14 +245,28 @@ def _snap_faces(
     flab: np.ndarray = (member[lm.tri].sum(axis=1) >= 2).astype(np.int32)
     if flab.sum() == 0:
         return flab
-    return np.asarray(refine_faces(
-        vloc, lm.tri, flab, crease, band_mm=band_mm, inward_mm=band_mm if inward_mm is None else inward_mm,
-        on="faces", graph=graph
-    ))
+    return np.asarray(
+        refine_faces(
+            vloc,
+            lm.tri,
+            flab,
+            crease,
+            band_mm=band_mm,
+            inward_mm=band_mm if inward_mm is None else inward_mm,
+            on="faces",
+            graph=graph,
+        )
+    )
 
 
 def _grown_faces(
-    crease: np.ndarray, lm: Any, vloc: np.ndarray, member: np.ndarray, stop: np.ndarray, band_mm: float, graph: Any
+    crease: np.ndarray,
+    lm: Any,
+    vloc: np.ndarray,
+    member: np.ndarray,
+    stop: np.ndarray,
+    band_mm: float,
+    graph: Any,
 ) -> np.ndarray:
     """(q,) int32 tooth faces (1) of a wider snap from ``member``, the neighbours held off.
 
@@ -264,14 +283,29 @@ def _grown_faces(
     near[stop] = True
     other = near[lm.tri].any(axis=1) & (flab == 0)
     lab = np.where(other, 2, flab).astype(np.int32)
-    out = np.asarray(refine_faces(vloc, lm.tri, lab, crease, band_mm=band_mm, inward_mm=0.5 * band_mm,
-                                  on="faces", graph=graph))
+    out = np.asarray(
+        refine_faces(
+            vloc,
+            lm.tri,
+            lab,
+            crease,
+            band_mm=band_mm,
+            inward_mm=0.5 * band_mm,
+            on="faces",
+            graph=graph,
+        )
+    )
     result: np.ndarray = (out == 1).astype(np.int32)
     return result
 
 
 def _vote(
-    lm: Any, vloc: np.ndarray, crease: np.ndarray, loops: list[Any], prm: PartitionParams, cap: int,
+    lm: Any,
+    vloc: np.ndarray,
+    crease: np.ndarray,
+    loops: list[Any],
+    prm: PartitionParams,
+    cap: int,
     graph: Any = None,
 ) -> tuple[list[tuple[Any, np.ndarray, float]], Any]:
     """Every distinct candidate loop, snapped, with its vote: ``([(loop, tooth faces, vote)], dual graph)``.
@@ -298,11 +332,15 @@ def _vote(
         last = lp.member
         distinct.append(lp)
     if len(distinct) > cap:  # the most concave ones, in level order
-        distinct = sorted(sorted(distinct, key=lambda lp: -lp.concavity)[:cap], key=lambda lp: lp.level)
+        distinct = sorted(
+            sorted(distinct, key=lambda lp: -lp.concavity)[:cap], key=lambda lp: lp.level
+        )
     out = []
     for lp in distinct:
         if prm.snap:
-            snapped = _snap_faces(crease, lm, vloc, lp.member, prm.snap_band_mm, graph, prm.snap_inward_mm)
+            snapped = _snap_faces(
+                crease, lm, vloc, lp.member, prm.snap_band_mm, graph, prm.snap_inward_mm
+            )
             cut = snapped[graph.fa] != snapped[graph.fb]
             post = float((arc_len[cut] * arc_conc[cut]).sum() / max(arc_len[cut].sum(), 1e-12))
         else:
@@ -312,8 +350,9 @@ def _vote(
     return out, graph
 
 
-def _coarse_local_mesh(lm: Any, cluster: np.ndarray, vc: np.ndarray, fc: np.ndarray, centre: np.ndarray,
-                       radius: float) -> Any:
+def _coarse_local_mesh(
+    lm: Any, cluster: np.ndarray, vc: np.ndarray, fc: np.ndarray, centre: np.ndarray, radius: float
+) -> Any:
     """The :class:`~toothseg.interactive.isoloops.LocalMesh` of the voxel-clustered region."""
     from toothseg.interactive.isoloops import LocalMesh
 
@@ -324,10 +363,14 @@ def _coarse_local_mesh(lm: Any, cluster: np.ndarray, vc: np.ndarray, fc: np.ndar
     rim = np.zeros(nc, bool)
     rim[cluster[lm.rim]] = True
     inside = np.linalg.norm(vc - centre, axis=1) <= radius
-    return LocalMesh(ids=np.arange(nc), faces=np.arange(len(fc)), tri=fc, edges=e, rim=rim, inside=inside)
+    return LocalMesh(
+        ids=np.arange(nc), faces=np.arange(len(fc)), tri=fc, edges=e, rim=rim, inside=inside
+    )
 
 
-def _members_of(lm: Any, vloc: np.ndarray, faces_in: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+def _members_of(
+    lm: Any, vloc: np.ndarray, faces_in: np.ndarray, fallback: np.ndarray
+) -> np.ndarray:
     """(r,) bool tooth vertices from tooth faces (Teeth3DS majority rule)."""
     from toothseg.geometry.labels import vertex_labels_from_face_labels
 
@@ -352,7 +395,9 @@ def _edge_boundary(graph: Any, faces_in: np.ndarray, vloc: np.ndarray) -> np.nda
     if a.size == 0:
         return np.zeros((0, 3))
     nbr: dict[int, list[int]] = {}
-    for x, y in zip(a.tolist(), b.tolist(), strict=True):  # the loop's edges (hundreds), not the mesh
+    for x, y in zip(
+        a.tolist(), b.tolist(), strict=True
+    ):  # the loop's edges (hundreds), not the mesh
         nbr.setdefault(x, []).append(y)
         nbr.setdefault(y, []).append(x)
     seen: set[int] = set()
@@ -477,7 +522,9 @@ def partition_tooth(
 
     centre = ctx.vertices[fs].mean(axis=0)
     # paper 001's sphere: centre at the FS mean, radius the mean distance to the BS
-    paper_radius = float(np.linalg.norm(ctx.vertices[bs] - centre, axis=1).mean()) if bs.size else float("nan")
+    paper_radius = (
+        float(np.linalg.norm(ctx.vertices[bs] - centre, axis=1).mean()) if bs.size else float("nan")
+    )
     # the solve region: a ball about a tooth's size around the clicks, centred a little
     # below the cusp tips (a tooth hangs down from them); constraints beyond it are
     # replaced by its rim, held at 0
@@ -504,7 +551,9 @@ def partition_tooth(
     # measured from the cusp tips, is shorter than a lower incisor)
     radius = lim
     inside_mask = np.linalg.norm(ctx.vertices[region] - solve_c, axis=1) <= radius
-    lm = local_mesh(ctx.faces, ctx.topology().edges, region, inside_mask, ctx.border(), len(ctx.vertices))
+    lm = local_mesh(
+        ctx.faces, ctx.topology().edges, region, inside_mask, ctx.border(), len(ctx.vertices)
+    )
     # the region's rim and the scan border in it are background too: the sphere holds
     # the tooth, so whatever lies beyond 1.25 radii is gum or another tooth
     bd = np.setdiff1d(region[lm.rim], cons)
@@ -542,14 +591,22 @@ def partition_tooth(
         vals = np.concatenate([np.full(2, 0.5), np.ones(len(fs)), np.zeros(len(zero))])
         outside_l = pos[np.setdiff1d(zero, region[lm.rim])]
         if coarse:
-            phi_c = solve_local_field(Lc, np.arange(len(vc)), cluster[pos[c_ids]], vals, weight=prm.weight)
-            lps = candidate_loops(lmc, vc, phi_c, cluster[pos[fs]], cluster[outside_l], crease=crease_c)
+            phi_c = solve_local_field(
+                Lc, np.arange(len(vc)), cluster[pos[c_ids]], vals, weight=prm.weight
+            )
+            lps = candidate_loops(
+                lmc, vc, phi_c, cluster[pos[fs]], cluster[outside_l], crease=crease_c
+            )
             # the candidates, carried to the fine vertices, are snapped and voted on there
-            return phi_c[cluster], [dataclasses.replace(lp, member=lp.member[cluster]) for lp in lps]
+            return phi_c[cluster], [
+                dataclasses.replace(lp, member=lp.member[cluster]) for lp in lps
+            ]
         phi_f = solve_local_field(L, region, c_ids, vals, weight=prm.weight)
         return phi_f, candidate_loops(lm, vloc, phi_f, pos[fs], outside_l, crease=crease)
 
-    cap = int(prm.max_snaps if (not coarse and len(region) <= prm.large_region) else prm.max_snaps_large)
+    cap = int(
+        prm.max_snaps if (not coarse and len(region) <= prm.large_region) else prm.max_snaps_large
+    )
     judged: list[tuple[Any, np.ndarray, float, np.ndarray, Any, list[str], int]] = []
 
     def judge(lps: list[Any], attempt: int) -> None:
@@ -557,9 +614,22 @@ def partition_tooth(
         cands, graph = _vote(lm, vloc, crease, lps, prm, cap, graph)
         for lp, faces_in, vote in cands:
             mem = _members_of(lm, vloc, faces_in, lp.member)
-            feat = candidate_features(vloc, lm.tri, mem, faces_in, graph, crease, frame, top,
-                                      auto_member=auto_member, inside_loc=in_loc, outside_loc=out_loc)
-            judged.append((lp, faces_in, vote, mem, feat, check_candidate(feat, prm.limits), attempt))
+            feat = candidate_features(
+                vloc,
+                lm.tri,
+                mem,
+                faces_in,
+                graph,
+                crease,
+                frame,
+                top,
+                auto_member=auto_member,
+                inside_loc=in_loc,
+                outside_loc=out_loc,
+            )
+            judged.append(
+                (lp, faces_in, vote, mem, feat, check_candidate(feat, prm.limits), attempt)
+            )
 
     zero = np.concatenate([bs, nb, bd])
     phi, loops = solve(zero)
@@ -584,17 +654,21 @@ def partition_tooth(
     ranked = prm.rank and not coarse
     if ranked:
         first = rank_best(judged) if judged else None
-        need_more = first is None or bool(set(first[5]) & _HARD_CHECKS) or score(first) < prm.rank_second
+        need_more = (
+            first is None or bool(set(first[5]) & _HARD_CHECKS) or score(first) < prm.rank_second
+        )
     else:
         need_more = not any(not j[5] for j in judged)
     if prm.checks and need_more:
         # nothing passes: more background (the neighbours' crowns down to the gum, the
         # gum under the clicks) and solve again
-        more = np.setdiff1d(_more_background(ctx, frame, fs, region, lm, solve_c, lim), np.union1d(fs, zero))
+        more = np.setdiff1d(
+            _more_background(ctx, frame, fs, region, lm, solve_c, lim), np.union1d(fs, zero)
+        )
         # the first candidates grown by a wider snap, the neighbours held off (a tooth the
         # field only reached the top of)
         stop = pos[np.concatenate([bs, nb])]
-        firsts = sorted(judged, key=lambda j: -j[2])[:prm.max_grow]
+        firsts = sorted(judged, key=lambda j: -j[2])[: prm.max_grow]
         for lp, _faces, _v, mem0, _f, _fl, _a in firsts:
             grown = _grown_faces(crease, lm, vloc, mem0, stop, prm.grow_band_mm, graph)
             if grown.sum() == 0:
@@ -602,14 +676,34 @@ def partition_tooth(
             cut = grown[graph.fa] != grown[graph.fb]
             arc_len = np.linalg.norm(vloc[graph.ea[cut]] - vloc[graph.eb[cut]], axis=1)
             conc = np.maximum(-crease, 0.0)
-            post = float((arc_len * 0.5 * (conc[graph.ea[cut]] + conc[graph.eb[cut]])).sum() / max(arc_len.sum(), 1e-12))
+            post = float(
+                (arc_len * 0.5 * (conc[graph.ea[cut]] + conc[graph.eb[cut]])).sum()
+                / max(arc_len.sum(), 1e-12)
+            )
             mem = _members_of(lm, vloc, grown, lp.member)
-            feat = candidate_features(vloc, lm.tri, mem, grown, graph, crease, frame, top,
-                                      auto_member=auto_member, inside_loc=in_loc, outside_loc=out_loc)
-            judged.append((lp, grown, lp.concavity + post, mem, feat, check_candidate(feat, prm.limits), 3))
+            feat = candidate_features(
+                vloc,
+                lm.tri,
+                mem,
+                grown,
+                graph,
+                crease,
+                frame,
+                top,
+                auto_member=auto_member,
+                inside_loc=in_loc,
+                outside_loc=out_loc,
+            )
+            judged.append(
+                (lp, grown, lp.concavity + post, mem, feat, check_candidate(feat, prm.limits), 3)
+            )
         # ... and more feature points: the crown's sides between the clicks, down to 3 mm
         # below the top (a narrow incisor the field barely reached below its edge)
-        more_fs = _more_features(ctx, frame, fs, region, top) if prm.more_features else np.zeros(0, np.int64)
+        more_fs = (
+            _more_features(ctx, frame, fs, region, top)
+            if prm.more_features
+            else np.zeros(0, np.int64)
+        )
         more_fs = np.setdiff1d(more_fs, np.concatenate([zero, more]))
         if more.size or more_fs.size:
             fs_saved = fs
@@ -631,11 +725,14 @@ def partition_tooth(
         if passing:
             # the largest passing candidate whose vote is within vote_slack of the best
             top_vote = max(j[2] for j in passing)
-            best_j = max((j for j in passing if j[2] >= top_vote - prm.vote_slack), key=lambda j: j[4].area_mm2)
+            best_j = max(
+                (j for j in passing if j[2] >= top_vote - prm.vote_slack),
+                key=lambda j: j[4].area_mm2,
+            )
         else:  # the one that fails fewest checks, then the best vote
             best_j = max(judged, key=lambda j: (-len(j[5]), j[2]))
     else:
-        best_j = max(judged[:len(judged)], key=lambda j: j[2])
+        best_j = max(judged[: len(judged)], key=lambda j: j[2])
     best, best_faces, _vote_val, member_local, feat, failed, _att = best_j
     assert graph is not None
     if prm.snap:
@@ -643,7 +740,9 @@ def partition_tooth(
     else:
         boundary, closed = order_loop(best)
         if not closed:
-            raise PartitionError("the chosen tooth boundary does not close; try clicking deeper in the gaps")
+            raise PartitionError(
+                "the chosen tooth boundary does not close; try clicking deeper in the gaps"
+            )
     if len(boundary) < 3:
         raise PartitionError("the tooth boundary does not close; try clicking deeper in the gaps")
     confidence = confidence_of(feat, failed, prm.limits)
@@ -679,14 +778,26 @@ def partition_tooth(
         confidence=confidence,
         checks_failed=list(failed),
         work_member=member,
-        work_field={"ids": region, "phi": phi, "fs": fs, "bs": bs, "nb": nb, "radius": radius,
-                    "paper_radius": paper_radius, "centre": centre, "loops": loops, "attempts": attempts,
-                    "candidates": [(j[0].level, j[2], j[3], j[4], j[5], j[6]) for j in judged]},
+        work_field={
+            "ids": region,
+            "phi": phi,
+            "fs": fs,
+            "bs": bs,
+            "nb": nb,
+            "radius": radius,
+            "paper_radius": paper_radius,
+            "centre": centre,
+            "loops": loops,
+            "attempts": attempts,
+            "candidates": [(j[0].level, j[2], j[3], j[4], j[5], j[6]) for j in judged],
+        },
         timings_ms=tm,
     )
 
 
-def _auto_member(ctx: PartitionContext, region: np.ndarray, fs: np.ndarray, frame: Any) -> np.ndarray | None:
+def _auto_member(
+    ctx: PartitionContext, region: np.ndarray, fs: np.ndarray, frame: Any
+) -> np.ndarray | None:
     """(r,) bool the automatic segmentation's tooth under the clicks, on the region (None: none).
 
     That tooth is the automatic label most of the feature points carry (the clicks
@@ -728,7 +839,13 @@ def _more_features(
 
 
 def _more_background(
-    ctx: PartitionContext, frame: Any, fs: np.ndarray, region: np.ndarray, lm: Any, solve_c: np.ndarray, lim: float
+    ctx: PartitionContext,
+    frame: Any,
+    fs: np.ndarray,
+    region: np.ndarray,
+    lm: Any,
+    solve_c: np.ndarray,
+    lim: float,
 ) -> np.ndarray:
     """More 0-points for a second solve: the gum and the neighbours around the tooth.
 
@@ -744,7 +861,9 @@ def _more_background(
     lf = frame.local(ctx.vertices[fs])
     y_lo, y_hi = float(lf[:, 1].min()), float(lf[:, 1].max())
     z_lo = float(lf[:, 2].min())
-    beyond = (np.abs(loc[:, 0]) > 1.25 * frame.r) & (loc[:, 1] > y_lo - 1.0) & (loc[:, 1] < y_hi + 1.0)
+    beyond = (
+        (np.abs(loc[:, 0]) > 1.25 * frame.r) & (loc[:, 1] > y_lo - 1.0) & (loc[:, 1] < y_hi + 1.0)
+    )
     deep = loc[:, 2] < z_lo - max(frame.r, 3.0) - 4.0
     sel = np.flatnonzero(ok & (beyond | deep))
     if sel.size > 60:

@@ -33,6 +33,7 @@ def _import_trimesh() -> None:
         import trimesh.exchange.ply  # noqa: F401
         import trimesh.exchange.stl  # noqa: F401
 
+
 SUPPORTED_FORMATS: tuple[str, ...] = ("stl", "ply", "obj", "off", "glb", "vtp")
 
 _AS_IN_FILE = "as in the file"
@@ -87,9 +88,7 @@ def _fan_triangulate(lengths: np.ndarray, flat: np.ndarray) -> np.ndarray:
     lengths = np.asarray(lengths, np.int64)
     if lengths.size and lengths.min() < 3:
         bad = int(np.flatnonzero(lengths < 3)[0])
-        raise InvalidMeshError(
-            f"face {bad} has {int(lengths[bad])} corners; faces need at least 3"
-        )
+        raise InvalidMeshError(f"face {bad} has {int(lengths[bad])} corners; faces need at least 3")
     if lengths.size and int(lengths.max()) == 3 and int(lengths.min()) == 3:
         return flat.reshape(-1, 3).astype(np.int64)
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
@@ -101,7 +100,9 @@ def _fan_triangulate(lengths: np.ndarray, flat: np.ndarray) -> np.ndarray:
     return np.stack([flat[s], flat[s + local + 1], flat[s + local + 2]], axis=1).astype(np.int64)
 
 
-def _finalize(vertices: np.ndarray, faces: np.ndarray, fmt: str, order: str, max_faces: int) -> Mesh:
+def _finalize(
+    vertices: np.ndarray, faces: np.ndarray, fmt: str, order: str, max_faces: int
+) -> Mesh:
     """Validate the parsed arrays and build the :class:`Mesh`."""
     vertices = np.asarray(vertices)
     faces = np.asarray(faces)
@@ -129,7 +130,9 @@ def _finalize(vertices: np.ndarray, faces: np.ndarray, fmt: str, order: str, max
     lo, hi = int(faces.min()), int(faces.max())
     n = int(vertices.shape[0])
     if lo < 0:
-        raise InvalidMeshError(f"negative face index {lo} (face {int(np.argmin(faces.min(axis=1)))})")
+        raise InvalidMeshError(
+            f"negative face index {lo} (face {int(np.argmin(faces.min(axis=1)))})"
+        )
     if hi >= n:
         raise InvalidMeshError(
             f"face index {hi} is out of range for {n} vertices "

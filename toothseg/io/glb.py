@@ -29,7 +29,9 @@ def _glb_face_count(data: bytes) -> int:
     if magic != b"glTF":
         raise MeshFormatError("not a GLB file: GLB files start with the magic bytes 'glTF'")
     if len(data) < length:
-        raise MeshFormatError(f"GLB file is truncated: header declares {length} bytes, got {len(data)}")
+        raise MeshFormatError(
+            f"GLB file is truncated: header declares {length} bytes, got {len(data)}"
+        )
     chunk_len, chunk_type = struct.unpack_from("<II", data, 12)
     if chunk_type != 0x4E4F534A or 20 + chunk_len > len(data):
         raise MeshFormatError("GLB file has no valid JSON chunk")
@@ -75,6 +77,12 @@ def _load_glb(data: bytes, max_faces: int) -> Mesh:
         raise InvalidMeshError("GLB file contains no triangle mesh (empty scene or point cloud)")
     offsets = np.cumsum([0] + [len(m.vertices) for m in meshes[:-1]])
     vertices = np.concatenate([np.asarray(m.vertices) for m in meshes])
-    faces = np.concatenate([np.asarray(m.faces, np.int64) + o for m, o in zip(meshes, offsets, strict=True)])
-    order = _AS_IN_FILE if len(meshes) == 1 else _AS_IN_FILE + "; meshes concatenated in scene-node order"
+    faces = np.concatenate(
+        [np.asarray(m.faces, np.int64) + o for m, o in zip(meshes, offsets, strict=True)]
+    )
+    order = (
+        _AS_IN_FILE
+        if len(meshes) == 1
+        else _AS_IN_FILE + "; meshes concatenated in scene-node order"
+    )
     return _finalize(vertices, faces, "glb", order, max_faces)

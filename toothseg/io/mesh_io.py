@@ -103,8 +103,14 @@ def sniff_format(data: bytes) -> str | None:
     return None
 
 
-_LOADERS = {"stl": _load_stl, "ply": _load_ply, "obj": _load_obj, "off": _load_off, "glb": _load_glb,
-            "vtp": _load_vtp}
+_LOADERS = {
+    "stl": _load_stl,
+    "ply": _load_ply,
+    "obj": _load_obj,
+    "off": _load_off,
+    "glb": _load_glb,
+    "vtp": _load_vtp,
+}
 
 
 # --------------------------------------------------------------------------- public
@@ -170,7 +176,9 @@ def load_mesh(
         try:
             data = path.read_bytes()
         except OSError as exc:
-            raise MeshFormatError(f"cannot read {name!r}: {exc.strerror or _one_line(exc)}") from None
+            raise MeshFormatError(
+                f"cannot read {name!r}: {exc.strerror or _one_line(exc)}"
+            ) from None
     else:
         raise TypeError(f"source must be a path or bytes, not {type(source).__name__}")
 

@@ -57,5 +57,7 @@ def _load_obj(data: bytes, max_faces: int) -> Mesh:
     rel = np.repeat(n_before, lengths)
     idx = np.where(idx > 0, idx - 1, rel + idx)
     faces = _fan_triangulate(lengths, idx)
-    order = _AS_IN_FILE if lengths.max() == 3 else _AS_IN_FILE + "; polygons fan-triangulated in place"
+    order = (
+        _AS_IN_FILE if lengths.max() == 3 else _AS_IN_FILE + "; polygons fan-triangulated in place"
+    )
     return _finalize(vertices, faces, "obj", order, max_faces)

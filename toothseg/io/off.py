@@ -63,13 +63,19 @@ def _load_off(data: bytes, max_faces: int) -> Mesh:
         else:
             rows = [ln.split() for ln in f_lines]
             lengths = np.array([int(r[0]) for r in rows], np.int64)
-            if (lengths < 0).any() or any(len(r) < 1 + k for r, k in zip(rows, lengths, strict=True)):
+            if (lengths < 0).any() or any(
+                len(r) < 1 + k for r, k in zip(rows, lengths, strict=True)
+            ):
                 raise MeshFormatError("OFF face line has fewer indices than its corner count")
-            flat = np.array([t for r, k in zip(rows, lengths, strict=True) for t in r[1 : 1 + k]], np.int64)
+            flat = np.array(
+                [t for r, k in zip(rows, lengths, strict=True) for t in r[1 : 1 + k]], np.int64
+            )
     except ValueError as exc:
         if isinstance(exc, ToothSegError):
             raise
         raise MeshFormatError("OFF face line has a non-integer vertex index") from None
     faces = _fan_triangulate(lengths, flat)
-    order = _AS_IN_FILE if lengths.max() == 3 else _AS_IN_FILE + "; polygons fan-triangulated in place"
+    order = (
+        _AS_IN_FILE if lengths.max() == 3 else _AS_IN_FILE + "; polygons fan-triangulated in place"
+    )
     return _finalize(vertices, faces, "off", order, max_faces)

@@ -32,7 +32,10 @@ def _ply_header(data: bytes) -> tuple[dict[str, int], bytes]:
     if end < 0:
         raise MeshFormatError("PLY header is truncated: no 'end_header' line")
     header = data[:end].replace(b"\r\n", b"\n")
-    counts = {m.group(1).decode("ascii", "replace"): int(m.group(2)) for m in _PLY_ELEMENT.finditer(header)}
+    counts = {
+        m.group(1).decode("ascii", "replace"): int(m.group(2))
+        for m in _PLY_ELEMENT.finditer(header)
+    }
     fmt = re.search(rb"^format\s+(\S+)", header, re.MULTILINE)
     return counts, fmt.group(1) if fmt else b""
 
@@ -110,5 +113,7 @@ def _load_ply(data: bytes, max_faces: int) -> Mesh:
             f"PLY file is truncated: header declares {n_faces_declared} faces, {read} were read"
         )
     faces = _fan_triangulate(lengths, flat)
-    order = _AS_IN_FILE if lengths.max() == 3 else _AS_IN_FILE + "; polygons fan-triangulated in place"
+    order = (
+        _AS_IN_FILE if lengths.max() == 3 else _AS_IN_FILE + "; polygons fan-triangulated in place"
+    )
     return _finalize(vertices, faces, "ply", order, max_faces)

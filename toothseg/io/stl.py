@@ -31,7 +31,11 @@ def _binary_stl_size_ok(data: bytes) -> bool:
 
 def _looks_ascii_stl(data: bytes) -> bool:
     head = data[:1024]
-    return head.lstrip().lower().startswith(b"solid") and b"facet" in head.lower() and b"\x00" not in head
+    return (
+        head.lstrip().lower().startswith(b"solid")
+        and b"facet" in head.lower()
+        and b"\x00" not in head
+    )
 
 
 def row_hash(rows: np.ndarray) -> np.ndarray:

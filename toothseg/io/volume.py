@@ -88,12 +88,18 @@ def _check_shape(shape: Sequence[int], max_voxels: int, what: str) -> tuple[int,
     while len(dims) > 3 and dims[-1] == 1:
         dims.pop()
     if len(dims) < 3 or min(dims) <= 1:
-        raise VolumeDimensionError(f"{what}: a {len(dims)}-D image of shape {tuple(dims)}, not a 3-D volume")
+        raise VolumeDimensionError(
+            f"{what}: a {len(dims)}-D image of shape {tuple(dims)}, not a 3-D volume"
+        )
     if len(dims) > 3:
-        raise VolumeDimensionError(f"{what}: a {len(dims)}-D image of shape {tuple(dims)}, not a 3-D volume")
+        raise VolumeDimensionError(
+            f"{what}: a {len(dims)}-D image of shape {tuple(dims)}, not a 3-D volume"
+        )
     n = dims[0] * dims[1] * dims[2]
     if n > max_voxels:
-        raise VolumeTooLargeError(f"{what}: {n} voxels {tuple(dims)} exceed the limit of {max_voxels}")
+        raise VolumeTooLargeError(
+            f"{what}: {n} voxels {tuple(dims)} exceed the limit of {max_voxels}"
+        )
     return dims[0], dims[1], dims[2]
 
 
@@ -105,7 +111,9 @@ def _check_affine(affine: np.ndarray, what: str) -> np.ndarray:
     if np.any(sp <= 1e-6) or abs(np.linalg.det(affine[:3, :3])) < 1e-12:
         raise VolumeFormatError(f"{what}: voxel spacing {sp.round(4).tolist()} is degenerate")
     if np.any(sp > 10.0) or np.any(sp < 0.01):
-        raise VolumeFormatError(f"{what}: voxel spacing {sp.round(4).tolist()} mm is not that of a CT")
+        raise VolumeFormatError(
+            f"{what}: voxel spacing {sp.round(4).tolist()} mm is not that of a CT"
+        )
     return affine
 
 
@@ -271,8 +279,9 @@ def _dicom_datasets(sources: list[tuple[str, bytes | Path]]) -> list[FileDataset
     return slices
 
 
-def read_dicom_series(path: str | Path, max_voxels: int = MAX_VOXELS,
-                      max_unpacked_bytes: int = MAX_UNPACKED_BYTES) -> Volume:
+def read_dicom_series(
+    path: str | Path, max_voxels: int = MAX_VOXELS, max_unpacked_bytes: int = MAX_UNPACKED_BYTES
+) -> Volume:
     """Read one DICOM series from a folder or a zip with pydicom.
 
     Checks: one SeriesInstanceUID, the same rows, columns, pixel spacing and orientation on
@@ -300,12 +309,16 @@ def read_dicom_series(path: str | Path, max_voxels: int = MAX_VOXELS,
         raise VolumeFormatError(f"{what}: no DICOM image slices found")
     series = {str(getattr(ds, "SeriesInstanceUID", "")) for ds in slices}
     if len(series) > 1:
-        raise VolumeSeriesError(f"{what}: slices of {len(series)} different series; give one series")
+        raise VolumeSeriesError(
+            f"{what}: slices of {len(series)} different series; give one series"
+        )
     if len(slices) == 1:
         frames = int(getattr(slices[0], "NumberOfFrames", 1) or 1)
         if frames <= 1:
             raise VolumeDimensionError(f"{what}: a single 2-D slice, not a 3-D volume")
-        raise VolumeFormatError(f"{what}: multi-frame DICOM is not supported; give a series of slices")
+        raise VolumeFormatError(
+            f"{what}: multi-frame DICOM is not supported; give a series of slices"
+        )
     sizes = {(int(ds.Rows), int(ds.Columns)) for ds in slices}
     if len(sizes) > 1:
         raise VolumeSeriesError(f"{what}: slices of different sizes {sorted(sizes)}")
@@ -314,8 +327,9 @@ def read_dicom_series(path: str | Path, max_voxels: int = MAX_VOXELS,
         positions = np.array([[float(x) for x in ds.ImagePositionPatient] for ds in slices])
         pix = np.array([[float(x) for x in ds.PixelSpacing] for ds in slices])
     except (AttributeError, TypeError, ValueError):
-        raise VolumeFormatError(f"{what}: slices lack ImageOrientationPatient, ImagePositionPatient "
-                                "or PixelSpacing") from None
+        raise VolumeFormatError(
+            f"{what}: slices lack ImageOrientationPatient, ImagePositionPatient or PixelSpacing"
+        ) from None
     if np.abs(orients - orients[0]).max() > 1e-4 or np.abs(pix - pix[0]).max() > 1e-4:
         raise VolumeSeriesError(f"{what}: slices differ in orientation or pixel spacing")
     rows, cols = sizes.pop()
@@ -328,7 +342,9 @@ def read_dicom_series(path: str | Path, max_voxels: int = MAX_VOXELS,
     depth = depth[order]
     steps = np.diff(depth)
     if np.any(steps < 1e-3):
-        raise VolumeSlicesError(f"{what}: two slices at the same position (duplicates or mixed series)")
+        raise VolumeSlicesError(
+            f"{what}: two slices at the same position (duplicates or mixed series)"
+        )
     step = float(np.median(steps))
     if np.any(np.abs(steps - step) > max(0.05 * step, 0.01)):
         worst = int(np.argmax(np.abs(steps - step)))
@@ -346,8 +362,9 @@ def read_dicom_series(path: str | Path, max_voxels: int = MAX_VOXELS,
         try:
             arr = ds.pixel_array
         except Exception as exc:
-            raise VolumeFormatError(f"{what}: cannot decode the pixels of "
-                                    f"{ds._toothseg_name} ({exc})") from None
+            raise VolumeFormatError(
+                f"{what}: cannot decode the pixels of {ds._toothseg_name} ({exc})"
+            ) from None
         if arr.ndim != 2:
             raise VolumeFormatError(f"{what}: slice {ds._toothseg_name} is not one 2-D frame")
         slope = float(getattr(ds, "RescaleSlope", 1.0) or 1.0)
@@ -361,9 +378,14 @@ def read_dicom_series(path: str | Path, max_voxels: int = MAX_VOXELS,
     return _finish(data, LPS_TO_RAS @ lps, "dicom", what)
 
 
-def write_dicom_series(volume: Volume, folder: str | Path, series_uid: str | None = None,
-                       slope: float = 1.0, intercept: float = -1024.0,
-                       order: Sequence[int] | None = None) -> list[Path]:
+def write_dicom_series(
+    volume: Volume,
+    folder: str | Path,
+    series_uid: str | None = None,
+    slope: float = 1.0,
+    intercept: float = -1024.0,
+    order: Sequence[int] | None = None,
+) -> list[Path]:
     """Write ``volume`` as a CT Image Storage series, one file per k-slice (int16 stored values).
 
     The affine's third column must be orthogonal to the first two (DICOM slices are planar
@@ -385,7 +407,9 @@ def write_dicom_series(volume: Volume, folder: str | Path, series_uid: str | Non
     sp = np.linalg.norm(lps[:3, :3], axis=0)
     row_dir, col_dir, normal = (lps[:3, a] / sp[a] for a in range(3))
     if abs(np.dot(np.cross(row_dir, col_dir), normal) - 1.0) > 1e-6:
-        raise VolumeFormatError("the volume's slice axis is not the right-handed normal of its rows")
+        raise VolumeFormatError(
+            "the volume's slice axis is not the right-handed normal of its rows"
+        )
     stored = np.round((volume.data - intercept) / slope)
     stored = np.clip(stored, -32768, 32767).astype(np.int16)
     series_uid = series_uid or generate_uid()

@@ -24,8 +24,16 @@ from toothseg.io._common import (
 from toothseg.types import Mesh
 
 _VTK_DTYPES = {
-    "Int8": "i1", "UInt8": "u1", "Int16": "i2", "UInt16": "u2", "Int32": "i4", "UInt32": "u4",
-    "Int64": "i8", "UInt64": "u8", "Float32": "f4", "Float64": "f8",
+    "Int8": "i1",
+    "UInt8": "u1",
+    "Int16": "i2",
+    "UInt16": "u2",
+    "Int32": "i4",
+    "UInt32": "u4",
+    "Int64": "i8",
+    "UInt64": "u8",
+    "Float32": "f4",
+    "Float64": "f8",
 }
 
 
@@ -119,7 +127,9 @@ class _VtpArrays:
                 nbytes = int(np.frombuffer(text_or_raw[:hs], self.header)[0])
                 payload = text_or_raw[hs : hs + nbytes]
             if len(payload) < nbytes:
-                raise MeshFormatError(f"VTP array is truncated: {nbytes} bytes declared, {len(payload)} read")
+                raise MeshFormatError(
+                    f"VTP array is truncated: {nbytes} bytes declared, {len(payload)} read"
+                )
             return payload[:nbytes]
         # compressed
         if encoded:
@@ -201,7 +211,9 @@ def _vtp_split(data: bytes) -> tuple[bytes, bytes, str]:
     return data[:start] + b"</VTKFile>\n", body, encoding
 
 
-def _vtp_cells(arrays: _VtpArrays, el: object, n_cells: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+def _vtp_cells(
+    arrays: _VtpArrays, el: object, n_cells: int, what: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Corner counts and flat corner indices of a ``Polys`` / ``Strips`` element."""
     conn = off = None
     for da in el.findall("DataArray"):  # type: ignore[attr-defined]
@@ -217,9 +229,7 @@ def _vtp_cells(arrays: _VtpArrays, el: object, n_cells: int, what: str) -> tuple
     if off.size == n_cells + 1 and off.size and off[0] == 0:
         off = off[1:]  # offsets written with their leading 0
     if off.size != n_cells:
-        raise MeshFormatError(
-            f"VTP {what}: {n_cells} cells declared, {off.size} offsets read"
-        )
+        raise MeshFormatError(f"VTP {what}: {n_cells} cells declared, {off.size} offsets read")
     if n_cells == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     lengths = np.diff(np.concatenate([[0], off]))
@@ -269,7 +279,9 @@ def _load_vtp(data: bytes, max_faces: int) -> Mesh:
         except ValueError:
             raise MeshFormatError(f"VTP Piece attribute {key} is not an integer") from None
 
-    _check_face_budget(sum(count(p, "NumberOfPolys") + count(p, "NumberOfStrips") for p in pieces), max_faces)
+    _check_face_budget(
+        sum(count(p, "NumberOfPolys") + count(p, "NumberOfStrips") for p in pieces), max_faces
+    )
     arrays = _VtpArrays(root, appended, encoding)
     all_v, all_f, base, kinds = [], [], 0, set()
     for piece in pieces:

@@ -78,7 +78,9 @@ def sampling_grid(n: int, h: int, w: int, cfg: AugmentConfig, g: torch.Generator
     yy = yy.expand(n, h, w)
     # rotation (about the centre); work in 256×1024-pixel units so angles are true
     small = _bernoulli(n, cfg.p_small_rotation, g)
-    ang = torch.where(small, _uniform(n, -cfg.max_rotation_deg, cfg.max_rotation_deg, g), torch.zeros(n))
+    ang = torch.where(
+        small, _uniform(n, -cfg.max_rotation_deg, cfg.max_rotation_deg, g), torch.zeros(n)
+    )
     ang = ang + 180.0 * _bernoulli(n, cfg.p_rot180, g).float()
     a = ang * math.pi / 180.0
     c, s = torch.cos(a)[:, None, None], torch.sin(a)[:, None, None]
@@ -114,7 +116,9 @@ def _gauss_kernel(sigma: float) -> torch.Tensor:
     return k / k.sum()
 
 
-def _blobs(n_blobs: int, h: int, w: int, rmin: float, rmax: float, g: torch.Generator) -> torch.Tensor:
+def _blobs(
+    n_blobs: int, h: int, w: int, rmin: float, rmax: float, g: torch.Generator
+) -> torch.Tensor:
     """Union of random ellipses, (h, w) bool."""
     yy = torch.arange(h, dtype=torch.float32)[:, None]
     xx = torch.arange(w, dtype=torch.float32)[None, :]
@@ -160,7 +164,10 @@ def augment_batch(
     n, _, h, w = image.shape
     grid = sampling_grid(n, h, w, cfg, g)
     f = fill.view(n, 1, 1, 1).float()
-    img = F.grid_sample(image - f, grid, mode="bilinear", padding_mode="zeros", align_corners=False) + f
+    img = (
+        F.grid_sample(image - f, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        + f
+    )
     tg = targets.clone()
     tg[:, 2] -= 1.0  # so that padding gives weight 1
     tg = F.grid_sample(tg, grid, mode="nearest", padding_mode="zeros", align_corners=False)

@@ -65,8 +65,12 @@ def patient_folds(patients: list[str], k: int = 5, seed: int = 0) -> np.ndarray:
 def subset(arr: Arrays, idx: np.ndarray) -> Arrays:
     """Rows ``idx`` of ``arr``."""
     return Arrays(
-        arr.image[idx], arr.targets[idx], arr.instances[idx], arr.fill[idx],
-        [arr.names[i] for i in idx], [arr.patients[i] for i in idx],
+        arr.image[idx],
+        arr.targets[idx],
+        arr.instances[idx],
+        arr.fill[idx],
+        [arr.names[i] for i in idx],
+        [arr.patients[i] for i in idx],
     )
 
 
@@ -134,27 +138,41 @@ def run_cv(
     mdir = Path(models_dir) if models_dir is not None else cdir.parent / "cv"
     arr = load_arrays(paths)
     syn = load_arrays(build_synthetic_cache(synthetic, cdir, seed=seed)) if synthetic else None
-    var = load_arrays(build_variant_cache(data_dir, cdir, variants, seed=seed)) if variants else None
+    var = (
+        load_arrays(build_variant_cache(data_dir, cdir, variants, seed=seed)) if variants else None
+    )
     folds = patient_folds(arr.patients, k, seed)
-    res: dict[str, Any] = {"k": k, "minutes_per_fold": minutes, "synthetic": synthetic, "variants": variants, "folds": [],
-                           "epochs_per_fold": (cfg_overrides or {}).get("epochs")}
+    res: dict[str, Any] = {
+        "k": k,
+        "minutes_per_fold": minutes,
+        "synthetic": synthetic,
+        "variants": variants,
+        "folds": [],
+        "epochs_per_fold": (cfg_overrides or {}).get("epochs"),
+    }
     for f in run_folds if run_folds is not None else list(range(k)):
         tr_idx, va_idx = np.nonzero(folds != f)[0], np.nonzero(folds == f)[0]
         tr = subset(arr, tr_idx)
         if syn is not None:
             tr = Arrays(
-                np.concatenate([tr.image, syn.image]), np.concatenate([tr.targets, syn.targets]),
-                np.concatenate([tr.instances, syn.instances]), np.concatenate([tr.fill, syn.fill]),
-                tr.names + syn.names, tr.patients + syn.patients,
+                np.concatenate([tr.image, syn.image]),
+                np.concatenate([tr.targets, syn.targets]),
+                np.concatenate([tr.instances, syn.instances]),
+                np.concatenate([tr.fill, syn.fill]),
+                tr.names + syn.names,
+                tr.patients + syn.patients,
             )
         va = subset(arr, va_idx)
         if var is not None:  # resolution / noise variants of the training patients only
             keep = np.array([p not in set(va.patients) for p in var.patients])
             tv = subset(var, np.flatnonzero(keep))
             tr = Arrays(
-                np.concatenate([tr.image, tv.image]), np.concatenate([tr.targets, tv.targets]),
-                np.concatenate([tr.instances, tv.instances]), np.concatenate([tr.fill, tv.fill]),
-                tr.names + tv.names, tr.patients + tv.patients,
+                np.concatenate([tr.image, tv.image]),
+                np.concatenate([tr.targets, tv.targets]),
+                np.concatenate([tr.instances, tv.instances]),
+                np.concatenate([tr.fill, tv.fill]),
+                tr.names + tv.names,
+                tr.patients + tv.patients,
             )
         assert not set(tr.patients) & set(va.patients), "patient leak between train and validation"
         cfg = TrainConfig(minutes=minutes, seed=seed + f, progress=False, **(cfg_overrides or {}))
@@ -164,8 +182,14 @@ def run_cv(
         from toothseg.training.export import export_onnx
 
         onnx_path = mdir / f"fold{f}.onnx"
-        export_onnx(net, onnx_path, cfg.outputs, scale=cfg.scale, verify=False,
-                    extra={"cv_fold": f"{f}/{k}", "cv_val": ",".join(va.names)})
+        export_onnx(
+            net,
+            onnx_path,
+            cfg.outputs,
+            scale=cfg.scale,
+            verify=False,
+            extra={"cv_fold": f"{f}/{k}", "cv_val": ",".join(va.names)},
+        )
         row["model"] = str(onnx_path)
         if e2e:
             try:
@@ -173,7 +197,11 @@ def run_cv(
             except Exception as exc:  # the pipeline may be mid-change; keep the pixel metrics
                 log(f"end-to-end metrics unavailable: {type(exc).__name__}: {exc}")
         res["folds"].append(row)
-        log(json.dumps({k_: v for k_, v in row.items() if k_ not in ("val_names", "e2e")}, default=str))
+        log(
+            json.dumps(
+                {k_: v for k_, v in row.items() if k_ not in ("val_names", "e2e")}, default=str
+            )
+        )
     return res
 
 
@@ -196,27 +224,41 @@ def summarize(res: dict[str, Any]) -> dict[str, Any]:
             out[f"e2e_{key}_mean"] = float(np.mean(allv))
             out[f"e2e_{key}_worst_fold"] = worst
             out[f"e2e_{key}_worst_scan"] = min(allv) if key != "dcd_mm" else max(allv)
-        out["e2e_scans_below_93"] = sum(s["accuracy"] < 0.93 for r in res["folds"] for s in r["e2e"])
+        out["e2e_scans_below_93"] = sum(
+            s["accuracy"] < 0.93 for r in res["folds"] for s in r["e2e"]
+        )
     return out
 
 
 def to_markdown(res: dict[str, Any], summary: dict[str, Any], command: str) -> str:
     """A results page."""
     lines = ["# Tooth U-Net cross-validation (split by patient)", "", f"Command: `{command}`", ""]
-    budget = (f"{res['epochs_per_fold']} epochs" if res.get("epochs_per_fold")
-              else f"{res['minutes_per_fold']} min CPU")
-    lines += [f"- folds: {res['k']} (ran {len(res['folds'])}), {budget} per fold, "
-              f"{res['synthetic']} synthetic jaws added to training", ""]
-    lines += ["| fold | steps | pixel acc | teeth | found cc | merged cc | found ws | merged ws | e2e acc | e2e DCD mm | e2e IoU>0.5 | FDI ok |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    budget = (
+        f"{res['epochs_per_fold']} epochs"
+        if res.get("epochs_per_fold")
+        else f"{res['minutes_per_fold']} min CPU"
+    )
+    lines += [
+        f"- folds: {res['k']} (ran {len(res['folds'])}), {budget} per fold, "
+        f"{res['synthetic']} synthetic jaws added to training",
+        "",
+    ]
+    lines += [
+        "| fold | steps | pixel acc | teeth | found cc | merged cc | found ws | merged ws | e2e acc | e2e DCD mm | e2e IoU>0.5 | FDI ok |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in res["folds"]:
         v = r["val"]
         ws = v.get("ws", {"found": "-", "merged": "-"})
         e = r.get("e2e")
         ecols = ["-"] * 4
         if e:
-            ecols = [f"{np.mean([s['accuracy'] for s in e]):.4f}", f"{np.mean([s['dcd_mm'] for s in e]):.3f}",
-                     f"{np.mean([s['teeth_found_iou50'] for s in e]):.4f}", f"{np.mean([s['fdi_correct'] for s in e]):.4f}"]
+            ecols = [
+                f"{np.mean([s['accuracy'] for s in e]):.4f}",
+                f"{np.mean([s['dcd_mm'] for s in e]):.3f}",
+                f"{np.mean([s['teeth_found_iou50'] for s in e]):.4f}",
+                f"{np.mean([s['fdi_correct'] for s in e]):.4f}",
+            ]
         lines.append(
             f"| {r['fold']} | {r['steps']} | {v['pixel_acc']:.4f} | {v['cc']['teeth']} | {v['cc']['found']} | "
             f"{v['cc']['merged']} | {ws['found']} | {ws['merged']} | " + " | ".join(ecols) + " |"
@@ -231,7 +273,9 @@ def add_fold_model_arguments(p: argparse.ArgumentParser, data_default: str) -> N
     p.add_argument("--models", default=str(default_cache_dir().parent / "cv"))
     p.add_argument("--folds", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--run", type=int, nargs="*", default=None, help="fold indices (default: all with a model)")
+    p.add_argument(
+        "--run", type=int, nargs="*", default=None, help="fold indices (default: all with a model)"
+    )
 
 
 def saved_fold_models(args: argparse.Namespace) -> list[tuple[int, Path]]:
@@ -246,21 +290,36 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="toothseg-cv")
     p.add_argument("data_dir")
     p.add_argument("--folds", type=int, default=5)
-    p.add_argument("--run", type=int, nargs="*", default=None, help="fold indices to run (default all)")
+    p.add_argument(
+        "--run", type=int, nargs="*", default=None, help="fold indices to run (default all)"
+    )
     sched = p.add_mutually_exclusive_group()
-    sched.add_argument("--minutes", type=float, default=None, help="training minutes per fold (default 6)")
-    sched.add_argument("--epochs", type=float, default=None,
-                       help="epochs per fold instead of minutes: the same steps on any CPU")
+    sched.add_argument(
+        "--minutes", type=float, default=None, help="training minutes per fold (default 6)"
+    )
+    sched.add_argument(
+        "--epochs",
+        type=float,
+        default=None,
+        help="epochs per fold instead of minutes: the same steps on any CPU",
+    )
     p.add_argument("--cache", default=None)
     p.add_argument("--synthetic", type=int, default=0)
-    p.add_argument("--variants", type=int, default=0,
-                   help="resolution / noise variants per real scan (training patients only)")
+    p.add_argument(
+        "--variants",
+        type=int,
+        default=0,
+        help="resolution / noise variants per real scan (training patients only)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-e2e", action="store_true")
     p.add_argument("--models-dir", default=None, help="where fold models are saved")
-    p.add_argument("--reuse-stale-cache", action="store_true",
-                   help="reuse cached images built by older pipeline code (development only)")
+    p.add_argument(
+        "--reuse-stale-cache",
+        action="store_true",
+        help="reuse cached images built by older pipeline code (development only)",
+    )
     p.add_argument("--out", default=None, help="markdown results file")
     p.add_argument("--json", default=None, help="raw results JSON")
     return p
@@ -274,8 +333,17 @@ def main(argv: list[str] | None = None) -> int:
         overrides["epochs"] = a.epochs
     minutes = None if a.epochs is not None else (a.minutes if a.minutes is not None else 6.0)
     res = run_cv(
-        a.data_dir, a.folds, a.run, minutes, a.cache, a.synthetic, a.seed, not a.no_e2e,
-        cfg_overrides=overrides, models_dir=a.models_dir, reuse_stale=a.reuse_stale_cache,
+        a.data_dir,
+        a.folds,
+        a.run,
+        minutes,
+        a.cache,
+        a.synthetic,
+        a.seed,
+        not a.no_e2e,
+        cfg_overrides=overrides,
+        models_dir=a.models_dir,
+        reuse_stale=a.reuse_stale_cache,
         variants=a.variants,
     )
     summ = summarize(res)
@@ -284,7 +352,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.out:
         Path(a.out).write_text(to_markdown(res, summ, cmd))
     if a.json:
-        Path(a.json).write_text(json.dumps({"results": res, "summary": summ}, indent=1, default=str))
+        Path(a.json).write_text(
+            json.dumps({"results": res, "summary": summ}, indent=1, default=str)
+        )
     return 0
 
 

@@ -206,7 +206,9 @@ def load_scan_mesh(path: Path) -> Any:
         from toothseg.types import Mesh
 
         tm: Any = trimesh.load(str(path), process=False, force="mesh")
-        return Mesh(np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64), path.suffix[1:])
+        return Mesh(
+            np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64), path.suffix[1:]
+        )
     try:
         return load_mesh(path)
     except ToothSegError as exc:
@@ -252,7 +254,9 @@ def downsample_image(img: np.ndarray, scale: int) -> np.ndarray:
     if scale == 1:
         return img.astype(np.float32)
     h, w = img.shape
-    result: np.ndarray = img.reshape(h // scale, scale, w // scale, scale).mean(axis=(1, 3)).astype(np.float32)
+    result: np.ndarray = (
+        img.reshape(h // scale, scale, w // scale, scale).mean(axis=(1, 3)).astype(np.float32)
+    )
     return result
 
 
@@ -293,7 +297,9 @@ def make_targets(fdi: np.ndarray, cfg: TargetConfig | None = None) -> dict[str, 
     core = np.zeros(fdi.shape, np.uint8)
     anytooth = fdi > 0
     not_tooth = (fdi == 0) | (fdi == -1)
-    d_gum = ndimage.distance_transform_edt(~not_tooth) if not_tooth.any() else np.full(fdi.shape, 1e9)
+    d_gum = (
+        ndimage.distance_transform_edt(~not_tooth) if not_tooth.any() else np.full(fdi.shape, 1e9)
+    )
     for t in teeth:
         m = fdi == t
         other = anytooth & ~m
@@ -322,8 +328,16 @@ def make_targets(fdi: np.ndarray, cfg: TargetConfig | None = None) -> dict[str, 
 # ---------------------------------------------------------------------------- cache
 #: modules whose source decides the geometry image; their code is part of the cache key
 PIPELINE_MODULES = (
-    "auto.pipeline", "geometry.repair", "geometry.validate", "geometry.topology", "auto.trim",
-    "geometry.curvature", "auto.parameterize", "auto.geometry_image", "config", "io.mesh_io",
+    "auto.pipeline",
+    "geometry.repair",
+    "geometry.validate",
+    "geometry.topology",
+    "auto.trim",
+    "geometry.curvature",
+    "auto.parameterize",
+    "auto.geometry_image",
+    "config",
+    "io.mesh_io",
 )
 #: the modules that make a training variant and its proxy
 VARIANT_MODULES = ("auto.proxy", "eval.variants")
@@ -385,7 +399,9 @@ def build_example(mesh: Any, face_labels: np.ndarray, settings: Any = None) -> d
     return {"image": image, "fdi": fdi, "fill": np.asarray(fill, np.float32), **tg}
 
 
-def cache_scan(rec: ScanRecord, cache_dir: Path, settings: Any = None, reuse_stale: bool = False) -> Path:
+def cache_scan(
+    rec: ScanRecord, cache_dir: Path, settings: Any = None, reuse_stale: bool = False
+) -> Path:
     """Build (or reuse) the cache file of one scan; returns its path.
 
     ``reuse_stale`` takes the newest cache file of the same scan name even when the
@@ -470,7 +486,11 @@ def build_cache(
 
 
 def build_synthetic_cache(
-    n: int, cache_dir: str | Path | None = None, seed: int = 0, n_faces: int = 16000, settings: Any = None
+    n: int,
+    cache_dir: str | Path | None = None,
+    seed: int = 0,
+    n_faces: int = 16000,
+    settings: Any = None,
 ) -> list[Path]:
     """Cache ``n`` synthetic jaws from :func:`toothseg.eval.synthetic.make_jaw`.
 
@@ -493,7 +513,9 @@ def build_synthetic_cache(
         tag = f"{CACHE_VERSION}-{pipeline_fingerprint()}-{n_faces}-{'.'.join(map(str, missing))}-{crowd:.3f}"
         path = cdir / f"{name}-{hashlib.sha256(tag.encode()).hexdigest()[:16]}.npz"
         if not path.exists():
-            sj = make_jaw(jaw=jaw, n_faces=n_faces, missing=missing, seed=s, crowding=crowd, rotate=True)
+            sj = make_jaw(
+                jaw=jaw, n_faces=n_faces, missing=missing, seed=s, crowding=crowd, rotate=True
+            )
             arrays = build_example(sj.mesh, np.asarray(sj.face_labels, np.int32), settings)
             cdir.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
@@ -569,7 +591,15 @@ def build_variant_cache(
                 fl = lab["face_labels"]
                 if fl is None:
                     fl = face_labels_from_vertices(mesh.faces, lab["labels"])
-                var = make_variant(mesh.vertices, mesh.faces, fl, faces, method, sigma, seed=int(rng.integers(1 << 30)))
+                var = make_variant(
+                    mesh.vertices,
+                    mesh.faces,
+                    fl,
+                    faces,
+                    method,
+                    sigma,
+                    seed=int(rng.integers(1 << 30)),
+                )
                 pv, pf, plab, _ = px.make_proxy(
                     var.vertices, var.faces, settings.proxy_edge_mm, face_labels=var.face_labels
                 )
@@ -582,8 +612,13 @@ def build_variant_cache(
                     continue
                 cdir.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-                meta = {"name": vname, "patient": str(lab["patient"] or rec.patient), "jaw": str(lab["jaw"])}
-                np.savez_compressed(tmp, **{k: np.asarray(v) for k, v in {**meta, **arrays}.items()})  # type: ignore[arg-type]
+                meta = {
+                    "name": vname,
+                    "patient": str(lab["patient"] or rec.patient),
+                    "jaw": str(lab["jaw"]),
+                }
+                payload = {k: np.asarray(v) for k, v in {**meta, **arrays}.items()}
+                np.savez_compressed(tmp, **payload)  # type: ignore[arg-type]
                 os.replace(tmp, path)
             out.append(path)
             if progress is not None:

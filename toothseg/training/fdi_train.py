@@ -32,7 +32,9 @@ import numpy as np
 from toothseg.auto.fdi_model import N_CLASS, ToothClassifier, context_features
 
 
-def scan_record(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, drop: list[int] | None = None) -> dict[str, Any]:
+def scan_record(
+    vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, drop: list[int] | None = None
+) -> dict[str, Any]:
     """Descriptors and true (side, position) of the teeth of one labelled scan.
 
     Parameters
@@ -66,7 +68,9 @@ def scan_record(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, dro
     return {"desc": desc, "sigma": sigma, "pos": codes % 10, "codes": codes, "upper": upper}
 
 
-def extract(data_dir: Path, n_aug: int = 6, seed: int = 0, log: Any = print) -> list[dict[str, Any]]:
+def extract(
+    data_dir: Path, n_aug: int = 6, seed: int = 0, log: Any = print
+) -> list[dict[str, Any]]:
     """Records of every scan (``aug == 0``) and ``n_aug`` augmented copies each."""
     from toothseg.training.dataset import list_scans, load_scan_mesh, read_labels
 
@@ -82,12 +86,21 @@ def extract(data_dir: Path, n_aug: int = 6, seed: int = 0, log: Any = print) -> 
         for a in range(n_aug):
             k = int(rng.integers(1, 4))
             drop = rng.choice(codes, size=min(k, len(codes) - 4), replace=False).tolist()
-            out.append({**scan_record(v, f, lab, drop), "name": rec.name, "patient": rec.patient, "aug": a + 1})
+            out.append(
+                {
+                    **scan_record(v, f, lab, drop),
+                    "name": rec.name,
+                    "patient": rec.patient,
+                    "aug": a + 1,
+                }
+            )
         log(f"{rec.name}: {len(codes)} teeth")
     return out
 
 
-def samples(recs: list[dict[str, Any]], scales: tuple[float, ...] = (1.0,)) -> tuple[np.ndarray, np.ndarray]:
+def samples(
+    recs: list[dict[str, Any]], scales: tuple[float, ...] = (1.0,)
+) -> tuple[np.ndarray, np.ndarray]:
     """(features, classes) of every tooth on both sides, at every length scale."""
     xs, ys = [], []
     for r in recs:
@@ -100,8 +113,15 @@ def samples(recs: list[dict[str, Any]], scales: tuple[float, ...] = (1.0,)) -> t
     return np.concatenate(xs), np.concatenate(ys).astype(np.int64)
 
 
-def train_mlp(x: np.ndarray, y: np.ndarray, hidden: int = 16, epochs: int = 60, seed: int = 0,
-              lr: float = 3e-3, wd: float = 0.05) -> ToothClassifier:
+def train_mlp(
+    x: np.ndarray,
+    y: np.ndarray,
+    hidden: int = 16,
+    epochs: int = 60,
+    seed: int = 0,
+    lr: float = 3e-3,
+    wd: float = 0.05,
+) -> ToothClassifier:
     """Full-batch-ish AdamW training of the MLP; returns numpy weights."""
     import torch
 
@@ -111,8 +131,10 @@ def train_mlp(x: np.ndarray, y: np.ndarray, hidden: int = 16, epochs: int = 60, 
     xt = torch.tensor((x - mean) / std, dtype=torch.float32)
     yt = torch.tensor(y)
     net = torch.nn.Sequential(
-        torch.nn.Linear(x.shape[1], hidden), torch.nn.ReLU(),
-        torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+        torch.nn.Linear(x.shape[1], hidden),
+        torch.nn.ReLU(),
+        torch.nn.Linear(hidden, hidden),
+        torch.nn.ReLU(),
         torch.nn.Linear(hidden, N_CLASS),
     )
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=wd)
@@ -130,13 +152,16 @@ def train_mlp(x: np.ndarray, y: np.ndarray, hidden: int = 16, epochs: int = 60, 
         sched.step()
     lin = [m for m in net if isinstance(m, torch.nn.Linear)]
     return ToothClassifier(
-        mean, std,
+        mean,
+        std,
         [m.weight.detach().numpy().T.astype(np.float64) for m in lin],
         [m.bias.detach().numpy().astype(np.float64) for m in lin],
     )
 
 
-def chain_sequences(recs: list[dict[str, Any]], scales: tuple[float, ...] = (1.0,)) -> dict[str, np.ndarray]:
+def chain_sequences(
+    recs: list[dict[str, Any]], scales: tuple[float, ...] = (1.0,)
+) -> dict[str, np.ndarray]:
     """Padded training sequences of the structured model: every record at every length scale.
 
     Parameters
@@ -167,7 +192,12 @@ def chain_sequences(recs: list[dict[str, Any]], scales: tuple[float, ...] = (1.0
     rows = []
     for r in recs:
         o = np.argsort(r["desc"][:, 0], kind="stable")
-        y = np.array([side_pos_label(int(sg), int(p)) for sg, p in zip(r["sigma"][o], r["pos"][o], strict=True)])
+        y = np.array(
+            [
+                side_pos_label(int(sg), int(p))
+                for sg, p in zip(r["sigma"][o], r["pos"][o], strict=True)
+            ]
+        )
         if len(y) > N_LABEL or (len(y) > 1 and np.any(np.diff(y) <= 0)):
             continue
         for sc in scales:
@@ -175,14 +205,27 @@ def chain_sequences(recs: list[dict[str, Any]], scales: tuple[float, ...] = (1.0
             d[:, :7] *= sc
             pf = pair_features(d, r["upper"])
             idx = np.arange(len(d) - 1)
-            rows.append((context_features(d, 1, r["upper"]), context_features(d, -1, r["upper"]),
-                         pf[idx, idx + 1], y, np.where(r["sigma"][o] == 1, r["pos"][o], 0),
-                         np.where(r["sigma"][o] == -1, r["pos"][o], 0)))
+            rows.append(
+                (
+                    context_features(d, 1, r["upper"]),
+                    context_features(d, -1, r["upper"]),
+                    pf[idx, idx + 1],
+                    y,
+                    np.where(r["sigma"][o] == 1, r["pos"][o], 0),
+                    np.where(r["sigma"][o] == -1, r["pos"][o], 0),
+                )
+            )
     b, t = len(rows), N_LABEL
     nf, npf = len(FEATURE_NAMES), len(PAIR_FEATURE_NAMES)
-    out: dict[str, np.ndarray] = {"xp": np.zeros((b, t, nf), np.float32), "xm": np.zeros((b, t, nf), np.float32),
-           "pf": np.zeros((b, t - 1, npf), np.float32), "y": np.zeros((b, t), np.int64),
-           "n": np.zeros(b, np.int64), "cp": np.full((b, t), -100, np.int64), "cm": np.full((b, t), -100, np.int64)}
+    out: dict[str, np.ndarray] = {
+        "xp": np.zeros((b, t, nf), np.float32),
+        "xm": np.zeros((b, t, nf), np.float32),
+        "pf": np.zeros((b, t - 1, npf), np.float32),
+        "y": np.zeros((b, t), np.int64),
+        "n": np.zeros(b, np.int64),
+        "cp": np.full((b, t), -100, np.int64),
+        "cm": np.full((b, t), -100, np.int64),
+    }
     for k, (xp, xm, pf, y, cp, cm) in enumerate(rows):
         n = len(y)
         out["xp"][k, :n], out["xm"][k, :n], out["y"][k, :n], out["n"][k] = xp, xm, y, n
@@ -190,8 +233,17 @@ def chain_sequences(recs: list[dict[str, Any]], scales: tuple[float, ...] = (1.0
     return out
 
 
-def train_chain(seqs: dict[str, np.ndarray], hidden: int = 32, pair_hidden: int = 8, epochs: int = 80, seed: int = 0,
-                lr: float = 3e-3, wd: float = 0.05, aux: float = 0.3, batch: int = 256) -> ToothClassifier:
+def train_chain(
+    seqs: dict[str, np.ndarray],
+    hidden: int = 32,
+    pair_hidden: int = 8,
+    epochs: int = 80,
+    seed: int = 0,
+    lr: float = 3e-3,
+    wd: float = 0.05,
+    aux: float = 0.3,
+    batch: int = 256,
+) -> ToothClassifier:
     """Train the structured model (per-tooth MLP + learned transitions) by the chain likelihood.
 
     The loss is the negative log-likelihood of the true labelling of each sequence under
@@ -220,15 +272,28 @@ def train_chain(seqs: dict[str, np.ndarray], hidden: int = 32, pair_hidden: int 
     pmean = pfs.mean(0).astype(np.float64)
     pstd = np.where(pfs.std(0) > 1e-9, pfs.std(0), 1.0).astype(np.float64)
     tt = {k: torch.tensor(v) for k, v in seqs.items()}
-    tt["xp"] = (tt["xp"] - torch.tensor(mean, dtype=torch.float32)) / torch.tensor(std, dtype=torch.float32)
-    tt["xm"] = (tt["xm"] - torch.tensor(mean, dtype=torch.float32)) / torch.tensor(std, dtype=torch.float32)
-    tt["pf"] = (tt["pf"] - torch.tensor(pmean, dtype=torch.float32)) / torch.tensor(pstd, dtype=torch.float32)
+    tt["xp"] = (tt["xp"] - torch.tensor(mean, dtype=torch.float32)) / torch.tensor(
+        std, dtype=torch.float32
+    )
+    tt["xm"] = (tt["xm"] - torch.tensor(mean, dtype=torch.float32)) / torch.tensor(
+        std, dtype=torch.float32
+    )
+    tt["pf"] = (tt["pf"] - torch.tensor(pmean, dtype=torch.float32)) / torch.tensor(
+        pstd, dtype=torch.float32
+    )
     nf = xs.shape[1]
     net = torch.nn.Sequential(
-        torch.nn.Linear(nf, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+        torch.nn.Linear(nf, hidden),
+        torch.nn.ReLU(),
+        torch.nn.Linear(hidden, hidden),
+        torch.nn.ReLU(),
         torch.nn.Linear(hidden, N_CLASS),
     )
-    pnet = torch.nn.Sequential(torch.nn.Linear(pfs.shape[1], pair_hidden), torch.nn.ReLU(), torch.nn.Linear(pair_hidden, N_SKIP))
+    pnet = torch.nn.Sequential(
+        torch.nn.Linear(pfs.shape[1], pair_hidden),
+        torch.nn.ReLU(),
+        torch.nn.Linear(pair_hidden, N_SKIP),
+    )
     table_raw = torch.nn.Parameter(torch.zeros(N_LABEL, N_LABEL))
     start_raw = torch.nn.Parameter(torch.zeros(N_LABEL))
     end_raw = torch.nn.Parameter(torch.zeros(N_LABEL))
@@ -246,7 +311,9 @@ def train_chain(seqs: dict[str, np.ndarray], hidden: int = 32, pair_hidden: int 
 
     def potentials(b: Any) -> tuple[Any, ...]:
         zp, zm = net(tt["xp"][b]), net(tt["xm"][b])
-        un = torch.cat([zm[..., left] + zp[..., :1], zp[..., 1:] + zm[..., :1]], dim=-1)  # (B, T, 16)
+        un = torch.cat(
+            [zm[..., left] + zp[..., :1], zp[..., 1:] + zm[..., :1]], dim=-1
+        )  # (B, T, 16)
         sk = pnet(tt["pf"][b])  # (B, T-1, N_SKIP)
         tab, st, en = tied()
         pr = torch.where(ok, sk[..., cat0] + tab, torch.tensor(-1e4))  # (B, T-1, 16, 16)
@@ -275,8 +342,12 @@ def train_chain(seqs: dict[str, np.ndarray], hidden: int = 32, pair_hidden: int 
                 gold = gold + torch.where(live[:, 0], g, torch.zeros_like(g))
             last = y[bi, n - 1]
             nll = torch.logsumexp(alpha + en, dim=1) - (gold + en[last])
-            ce = torch.nn.functional.cross_entropy(zp.reshape(-1, N_CLASS), tt["cp"][b].reshape(-1), ignore_index=-100)
-            ce = ce + torch.nn.functional.cross_entropy(zm.reshape(-1, N_CLASS), tt["cm"][b].reshape(-1), ignore_index=-100)
+            ce = torch.nn.functional.cross_entropy(
+                zp.reshape(-1, N_CLASS), tt["cp"][b].reshape(-1), ignore_index=-100
+            )
+            ce = ce + torch.nn.functional.cross_entropy(
+                zm.reshape(-1, N_CLASS), tt["cm"][b].reshape(-1), ignore_index=-100
+            )
             loss = nll.mean() + aux * ce
             opt.zero_grad()
             loss.backward()
@@ -286,13 +357,17 @@ def train_chain(seqs: dict[str, np.ndarray], hidden: int = 32, pair_hidden: int 
     plin = [m for m in pnet if isinstance(m, torch.nn.Linear)]
     tab, st, en = (a.detach().numpy().astype(np.float64) for a in tied())
     chain = ChainModel(
-        pmean, pstd,
+        pmean,
+        pstd,
         [m.weight.detach().numpy().T.astype(np.float64) for m in plin],
         [m.bias.detach().numpy().astype(np.float64) for m in plin],
-        np.where(skip_category() >= 0, tab, 0.0), st, en,
+        np.where(skip_category() >= 0, tab, 0.0),
+        st,
+        en,
     )
     return ToothClassifier(
-        mean, std,
+        mean,
+        std,
         [m.weight.detach().numpy().T.astype(np.float64) for m in lin],
         [m.bias.detach().numpy().astype(np.float64) for m in lin],
         chain=chain,
@@ -320,10 +395,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="models/toothseg_fdi.npz")
     ap.add_argument("--aug", type=int, default=6)
     ap.add_argument("--epochs", type=int, default=80)
-    ap.add_argument("--temperature", type=float, default=1.0,
-                    help="logit temperature to store (benchmarks/bench_fdi.py fits it on held-out folds)")
-    ap.add_argument("--independent", action="store_true", help="the per-tooth MLP without learned transitions")
-    ap.add_argument("--features", default=None, help="cache of the extracted records (.npy pickle-free npz)")
+    ap.add_argument(
+        "--temperature",
+        type=float,
+        default=1.0,
+        help="logit temperature to store (benchmarks/bench_fdi.py fits it on held-out folds)",
+    )
+    ap.add_argument(
+        "--independent", action="store_true", help="the per-tooth MLP without learned transitions"
+    )
+    ap.add_argument(
+        "--features", default=None, help="cache of the extracted records (.npy pickle-free npz)"
+    )
     args = ap.parse_args(argv)
     t0 = time.time()
     recs = extract(Path(args.data), args.aug, log=lambda s: print(s, file=sys.stderr, flush=True))
@@ -336,8 +419,12 @@ def main(argv: list[str] | None = None) -> int:
         clf = train_chain(seqs, epochs=args.epochs)
         n = len(seqs["n"])
     clf.temperature = args.temperature
-    clf.meta = {"scans": str(sum(r["aug"] == 0 for r in recs)), "aug": str(args.aug), "epochs": str(args.epochs),
-                "seconds": f"{time.time() - t0:.0f}"}
+    clf.meta = {
+        "scans": str(sum(r["aug"] == 0 for r in recs)),
+        "aug": str(args.aug),
+        "epochs": str(args.epochs),
+        "seconds": f"{time.time() - t0:.0f}",
+    }
     clf.save(args.out)
     print(f"wrote {args.out} ({n} samples, {time.time() - t0:.0f} s)", file=sys.stderr)
     return 0

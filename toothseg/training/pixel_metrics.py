@@ -54,7 +54,9 @@ def instance_scores(pred: np.ndarray, truth: np.ndarray) -> dict[str, int]:
     return out
 
 
-def pixel_accuracy(tooth_pred: np.ndarray, tooth_true: np.ndarray, weight: np.ndarray | None = None) -> float:
+def pixel_accuracy(
+    tooth_pred: np.ndarray, tooth_true: np.ndarray, weight: np.ndarray | None = None
+) -> float:
     """Fraction of pixels whose tooth/background call matches (pixels with weight 0 ignored)."""
     ok = (tooth_pred > 0) == (tooth_true > 0)
     if weight is not None:

@@ -129,7 +129,8 @@ def evaluate(net: UNet, arr: Arrays, cfg: TrainConfig) -> dict[str, Any]:
     d = np.clip(logits[:, 1] - logits[:, 0], -60, 60)
     prob = 1 / (1 + np.exp(-d))
     accs = [
-        pixel_accuracy(prob[i] > 0.5, arr.targets[i, 0], arr.targets[i, 2]) for i in range(len(prob))
+        pixel_accuracy(prob[i] > 0.5, arr.targets[i, 0], arr.targets[i, 2])
+        for i in range(len(prob))
     ]
     res: dict[str, Any] = {"pixel_acc": float(np.mean(accs)), "pixel_acc_min": float(np.min(accs))}
     decoders = ["cc"] + (["ws"] if logits.shape[1] == 3 else [])
@@ -191,7 +192,11 @@ def train_arrays(
     rng = np.random.default_rng(cfg.seed)
     step, elapsed, history = 0, 0.0, []
     ckpt = Path(cfg.checkpoint) if cfg.checkpoint else None
-    cfg_key = json.dumps({k: v for k, v in asdict(cfg).items() if k not in ("checkpoint", "progress")}, sort_keys=True, default=str)
+    cfg_key = json.dumps(
+        {k: v for k, v in asdict(cfg).items() if k not in ("checkpoint", "progress")},
+        sort_keys=True,
+        default=str,
+    )
     if resume and ckpt is not None and ckpt.exists():
         st = torch.load(ckpt, weights_only=False)
         if st.get("cfg_key") != cfg_key:
@@ -372,7 +377,9 @@ def run_training(
     paths: list[Path] = []
     if data_dir is not None:
         paths = build_cache(
-            data_dir, cdir, progress=lambda i, n, s: print(f"cache {i}/{n} {s}", file=sys.stderr, flush=True)
+            data_dir,
+            cdir,
+            progress=lambda i, n, s: print(f"cache {i}/{n} {s}", file=sys.stderr, flush=True),
         )
     syn = build_synthetic_cache(synthetic, cdir, seed=seed) if synthetic > 0 else []
     if variants > 0 and data_dir is not None:
@@ -382,10 +389,22 @@ def run_training(
     scale = parse_resolution(resolution)
     arr = load_arrays(paths + syn, scale=scale)
     ck = Path(checkpoint) if checkpoint else cdir.parent / "checkpoints" / f"{Path(out).stem}.pt"
-    cfg = resolve_bf16(TrainConfig(
-        minutes=minutes, epochs=epochs, batch=batch, base=base, outputs=outputs, threads=threads,
-        bf16=bf16, seed=seed, scale=scale, checkpoint=str(ck), progress=progress, lr=lr,
-    ))
+    cfg = resolve_bf16(
+        TrainConfig(
+            minutes=minutes,
+            epochs=epochs,
+            batch=batch,
+            base=base,
+            outputs=outputs,
+            threads=threads,
+            bf16=bf16,
+            seed=seed,
+            scale=scale,
+            checkpoint=str(ck),
+            progress=progress,
+            lr=lr,
+        )
+    )
     net, summary = train_arrays(arr, None, cfg, resume=resume)
     from toothseg.training.export import export_onnx
 
@@ -399,8 +418,12 @@ def run_training(
 
 def build_parser() -> argparse.ArgumentParser:
     """Arguments of ``toothseg train``."""
-    p = argparse.ArgumentParser(prog="toothseg train", description="Train the tooth U-Net and export ONNX.")
-    p.add_argument("data_dir", nargs="?", default=None, help="folder of NAME.ply + NAME.json (Teeth3DS)")
+    p = argparse.ArgumentParser(
+        prog="toothseg train", description="Train the tooth U-Net and export ONNX."
+    )
+    p.add_argument(
+        "data_dir", nargs="?", default=None, help="folder of NAME.ply + NAME.json (Teeth3DS)"
+    )
     p.add_argument("--out", required=True, help="ONNX file to write")
     p.add_argument("--cache", default=None, help="cache folder (default ~/.cache/toothseg/dataset)")
     g = p.add_mutually_exclusive_group()
@@ -411,16 +434,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="checkpoint file")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--synthetic", type=int, default=0, help="number of synthetic jaws to add")
-    p.add_argument("--variants", type=int, default=0,
-                   help="resolution / noise variants per real scan to add (scanner-resolution augmentation)")
+    p.add_argument(
+        "--variants",
+        type=int,
+        default=0,
+        help="resolution / noise variants per real scan to add (scanner-resolution augmentation)",
+    )
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--base", type=int, default=16, help="U-Net base width")
     p.add_argument("--lr", type=float, default=3e-3)
-    p.add_argument("--outputs", default="background,tooth,core", choices=["background,tooth", "background,tooth,core"])
+    p.add_argument(
+        "--outputs",
+        default="background,tooth,core",
+        choices=["background,tooth", "background,tooth,core"],
+    )
     p.add_argument("--threads", type=int, default=2)
     prec = p.add_mutually_exclusive_group()
-    prec.add_argument("--fp32", dest="bf16", action="store_false", default=None,
-                      help="no bf16 autocast (default: bf16 only where the CPU has AVX-512)")
+    prec.add_argument(
+        "--fp32",
+        dest="bf16",
+        action="store_false",
+        default=None,
+        help="no bf16 autocast (default: bf16 only where the CPU has AVX-512)",
+    )
     prec.add_argument("--bf16", dest="bf16", action="store_true", help="force bf16 autocast")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -431,10 +467,24 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     minutes = a.minutes if a.minutes is not None else (None if a.epochs else 30.0)
     summary = run_training(
-        a.data_dir, a.out, cache=a.cache, minutes=minutes, epochs=a.epochs, resolution=a.resolution,
-        resume=a.resume, seed=a.seed, synthetic=a.synthetic, variants=a.variants, batch=a.batch, base=a.base,
-        outputs=a.outputs, threads=a.threads, bf16=a.bf16, checkpoint=a.checkpoint,
-        progress=not a.no_progress, lr=a.lr,
+        a.data_dir,
+        a.out,
+        cache=a.cache,
+        minutes=minutes,
+        epochs=a.epochs,
+        resolution=a.resolution,
+        resume=a.resume,
+        seed=a.seed,
+        synthetic=a.synthetic,
+        variants=a.variants,
+        batch=a.batch,
+        base=a.base,
+        outputs=a.outputs,
+        threads=a.threads,
+        bf16=a.bf16,
+        checkpoint=a.checkpoint,
+        progress=not a.no_progress,
+        lr=a.lr,
     )
     print(json.dumps(summary, indent=1, default=str))
     return 0

@@ -36,7 +36,9 @@ class UNet(nn.Module):
     forward : (N, in_channels, H, W) float32 -> (N, out_channels, H, W) float32 logits
     """
 
-    def __init__(self, in_channels: int = 1, out_channels: int = 3, base: int = 16, depth: int = 4) -> None:
+    def __init__(
+        self, in_channels: int = 1, out_channels: int = 3, base: int = 16, depth: int = 4
+    ) -> None:
         super().__init__()
         chans = [base * 2**i for i in range(depth + 1)]
         self.depth = depth
@@ -84,7 +86,9 @@ class ExportWrapper(nn.Module):
             x = F.avg_pool2d(x, self.scale)
         y: torch.Tensor = self.net(x)
         if self.scale > 1:
-            y = F.interpolate(y, scale_factor=float(self.scale), mode="bilinear", align_corners=False)
+            y = F.interpolate(
+                y, scale_factor=float(self.scale), mode="bilinear", align_corners=False
+            )
         return y
 
 

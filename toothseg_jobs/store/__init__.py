@@ -25,4 +25,12 @@ def open_store(url: str, prefix: str = "toothseg:") -> JobStore:
     raise ValueError(f"unsupported store url {url!r}: use sqlite:///path or redis://host:port/db")
 
 
-__all__ = ["ACTIVE_STATES", "STATES", "TERMINAL_STATES", "JobStore", "QueueFull", "new_job_id", "open_store"]
+__all__ = [
+    "ACTIVE_STATES",
+    "STATES",
+    "TERMINAL_STATES",
+    "JobStore",
+    "QueueFull",
+    "new_job_id",
+    "open_store",
+]

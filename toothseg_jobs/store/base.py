@@ -124,7 +124,11 @@ class JobStore(ABC):
 
     @abstractmethod
     def page(
-        self, limit: int, cursor: str | None = None, state: str | None = None, principal: str | None = None
+        self,
+        limit: int,
+        cursor: str | None = None,
+        state: str | None = None,
+        principal: str | None = None,
     ) -> tuple[list[Job], str | None]:
         """Newest first; returns (jobs, next cursor or None).  ``principal`` keeps only the jobs
         that key created (tenancy)."""
@@ -178,7 +182,9 @@ class JobStore(ABC):
 
     # --- idempotency ---------------------------------------------------------------------------
     @abstractmethod
-    def idempotency_put(self, key: str, payload_hash: str, job_id: str, ttl_s: float) -> tuple[str, str]:
+    def idempotency_put(
+        self, key: str, payload_hash: str, job_id: str, ttl_s: float
+    ) -> tuple[str, str]:
         """Record ``key -> (payload_hash, job_id)`` unless the key exists; returns the stored pair
         (the existing one if the key was already used)."""
 
@@ -246,7 +252,10 @@ def stats_from_fields(rows: list[tuple[str, str, float]]) -> dict[str, dict[str,
     """Fold (stage, field, value) rows into :meth:`JobStore.stage_stats` form."""
     out: dict[str, dict[str, Any]] = {}
     for stage, fld, val in rows:
-        st = out.setdefault(stage, {"count": 0, "sum": 0.0, "buckets": {bucket_label(le): 0 for le in STAGE_BUCKETS}})
+        st = out.setdefault(
+            stage,
+            {"count": 0, "sum": 0.0, "buckets": {bucket_label(le): 0 for le in STAGE_BUCKETS}},
+        )
         if fld == "count":
             st["count"] = int(val)
         elif fld == "sum":

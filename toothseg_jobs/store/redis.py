@@ -76,7 +76,10 @@ class RedisJobStore(JobStore):
         self.url = url
         self.prefix = prefix
         self.r = redis.Redis.from_url(
-            url, decode_responses=True, socket_timeout=5.0, socket_connect_timeout=3.0,
+            url,
+            decode_responses=True,
+            socket_timeout=5.0,
+            socket_connect_timeout=3.0,
             health_check_interval=30,
         )
 
@@ -91,7 +94,10 @@ class RedisJobStore(JobStore):
         jid, state, principal = job["id"], job["state"], job.get("principal")
         limit = max_queued if max_queued is not None and state == "queued" else -1
         keys = [
-            self._k("job", jid), self._k("jobs"), self._k("state", state), self._k("state", "queued"),
+            self._k("job", jid),
+            self._k("jobs"),
+            self._k("state", state),
+            self._k("state", "queued"),
             self._k("pjobs", principal) if principal else "",
             self._k("pstate", principal, state) if principal else "",
         ]
@@ -139,8 +145,11 @@ class RedisJobStore(JobStore):
                         if principal:
                             pipe.zrem(self._k("pstate", principal, old_state), job_id)
                             pipe.zadd(self._k("pstate", principal, job["state"]), {job_id: 0})
-                        if old_state not in TERMINAL_STATES and job["state"] in TERMINAL_STATES \
-                                and job.get("callback_url"):
+                        if (
+                            old_state not in TERMINAL_STATES
+                            and job["state"] in TERMINAL_STATES
+                            and job.get("callback_url")
+                        ):
                             pipe.zadd(self._k("callbacks", "due"), {job_id: 0}, nx=True)
                     terminal = old_state not in TERMINAL_STATES and job["state"] in TERMINAL_STATES
                     if terminal:  # for every API process waiting on it (Prefer: wait)
@@ -216,7 +225,11 @@ class RedisJobStore(JobStore):
         self.r.zrem(self._k("callbacks", "due"), job_id)
 
     def page(
-        self, limit: int, cursor: str | None = None, state: str | None = None, principal: str | None = None
+        self,
+        limit: int,
+        cursor: str | None = None,
+        state: str | None = None,
+        principal: str | None = None,
     ) -> tuple[list[Job], str | None]:
         if principal is not None:
             zkey = self._k("pstate", principal, state) if state else self._k("pjobs", principal)
@@ -243,7 +256,9 @@ class RedisJobStore(JobStore):
         return [str(i) for i in self.r.zrangebyscore(self._k("expiry"), "-inf", f"({now}")]
 
     # --- idempotency ---------------------------------------------------------------------------
-    def idempotency_put(self, key: str, payload_hash: str, job_id: str, ttl_s: float) -> tuple[str, str]:
+    def idempotency_put(
+        self, key: str, payload_hash: str, job_id: str, ttl_s: float
+    ) -> tuple[str, str]:
         k = self._k("idem", key)
         if self.r.set(k, json.dumps([payload_hash, job_id]), nx=True, px=int(ttl_s * 1000)):
             return payload_hash, job_id

@@ -70,7 +70,9 @@ class SQLiteJobStore(JobStore):
                 tx.execute("ALTER TABLE jobs ADD COLUMN principal TEXT")
                 tx.execute("UPDATE jobs SET principal = json_extract(doc, '$.principal')")
             tx.execute("CREATE INDEX IF NOT EXISTS jobs_principal ON jobs(principal, id)")
-            tx.execute("CREATE INDEX IF NOT EXISTS jobs_principal_state ON jobs(principal, state, id)")
+            tx.execute(
+                "CREATE INDEX IF NOT EXISTS jobs_principal_state ON jobs(principal, state, id)"
+            )
 
     # --- connection handling -------------------------------------------------------------------
     def _con(self) -> sqlite3.Connection:
@@ -107,13 +109,21 @@ class SQLiteJobStore(JobStore):
     def create(self, job: Job, max_queued: int | None = None) -> None:
         with self._tx() as con:  # BEGIN IMMEDIATE: the count and the insert are one step
             if max_queued is not None and job["state"] == "queued":
-                (queued,) = con.execute("SELECT COUNT(*) FROM jobs WHERE state = 'queued'").fetchone()
+                (queued,) = con.execute(
+                    "SELECT COUNT(*) FROM jobs WHERE state = 'queued'"
+                ).fetchone()
                 if int(queued) >= max_queued:
                     raise QueueFull(int(queued))
             con.execute(
                 "INSERT INTO jobs (id, state, owner, expires_at, principal, doc) VALUES (?, ?, ?, ?, ?, ?)",
-                (job["id"], job["state"], job.get("owner"), job.get("expires_at"), job.get("principal"),
-                 json.dumps(job)),
+                (
+                    job["id"],
+                    job["state"],
+                    job.get("owner"),
+                    job.get("expires_at"),
+                    job.get("principal"),
+                    json.dumps(job),
+                ),
             )
 
     def get(self, job_id: str) -> Job | None:
@@ -138,9 +148,14 @@ class SQLiteJobStore(JobStore):
                 return None
             old_state = job["state"]
             job.update(fields)
-            if old_state not in TERMINAL_STATES and job["state"] in TERMINAL_STATES and job.get("callback_url"):
+            if (
+                old_state not in TERMINAL_STATES
+                and job["state"] in TERMINAL_STATES
+                and job.get("callback_url")
+            ):
                 con.execute(
-                    "INSERT OR IGNORE INTO callbacks_due (job_id, not_before) VALUES (?, 0)", (job_id,)
+                    "INSERT OR IGNORE INTO callbacks_due (job_id, not_before) VALUES (?, 0)",
+                    (job_id,),
                 )
             con.execute(
                 "UPDATE jobs SET state = ?, owner = ?, expires_at = ?, doc = ? WHERE id = ?",
@@ -183,11 +198,13 @@ class SQLiteJobStore(JobStore):
     def claim_due_callbacks(self, now: float, lease_s: float, limit: int = 16) -> list[str]:
         with self._tx() as con:
             rows = con.execute(
-                "SELECT job_id FROM callbacks_due WHERE not_before <= ? ORDER BY job_id LIMIT ?", (now, limit)
+                "SELECT job_id FROM callbacks_due WHERE not_before <= ? ORDER BY job_id LIMIT ?",
+                (now, limit),
             ).fetchall()
             ids = [str(r[0]) for r in rows]
             con.executemany(
-                "UPDATE callbacks_due SET not_before = ? WHERE job_id = ?", [(now + lease_s, i) for i in ids]
+                "UPDATE callbacks_due SET not_before = ? WHERE job_id = ?",
+                [(now + lease_s, i) for i in ids],
             )
             return ids
 
@@ -196,7 +213,11 @@ class SQLiteJobStore(JobStore):
             con.execute("DELETE FROM callbacks_due WHERE job_id = ?", (job_id,))
 
     def page(
-        self, limit: int, cursor: str | None = None, state: str | None = None, principal: str | None = None
+        self,
+        limit: int,
+        cursor: str | None = None,
+        state: str | None = None,
+        principal: str | None = None,
     ) -> tuple[list[Job], str | None]:
         q = "SELECT doc FROM jobs WHERE 1=1"
         args: list[Any] = []
@@ -235,7 +256,9 @@ class SQLiteJobStore(JobStore):
         return [r[0] for r in rows]
 
     # --- idempotency ---------------------------------------------------------------------------
-    def idempotency_put(self, key: str, payload_hash: str, job_id: str, ttl_s: float) -> tuple[str, str]:
+    def idempotency_put(
+        self, key: str, payload_hash: str, job_id: str, ttl_s: float
+    ) -> tuple[str, str]:
         now = time.time()
         with self._tx() as con:
             con.execute("DELETE FROM idempotency WHERE key = ? AND expires_at < ?", (key, now))
@@ -264,9 +287,11 @@ class SQLiteJobStore(JobStore):
             )
 
     def workers(self) -> list[dict[str, Any]]:
-        rows = self._con().execute(
-            "SELECT id, info FROM workers WHERE expires_at > ?", (time.time(),)
-        ).fetchall()
+        rows = (
+            self._con()
+            .execute("SELECT id, info FROM workers WHERE expires_at > ?", (time.time(),))
+            .fetchall()
+        )
         return [{"id": r[0], **json.loads(r[1])} for r in rows]
 
     def forget_worker(self, worker_id: str) -> None:

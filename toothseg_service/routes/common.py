@@ -144,7 +144,10 @@ def accepted_headers(thing: str) -> dict[str, Any]:
     """OpenAPI headers of an upload route's 202 answer."""
     return {
         "Location": {"schema": {"type": "string"}, "description": f"The {thing}'s URL."},
-        "Retry-After": {"schema": {"type": "integer"}, "description": "Seconds until a poll is useful."},
+        "Retry-After": {
+            "schema": {"type": "integer"},
+            "description": "Seconds until a poll is useful.",
+        },
     }
 
 

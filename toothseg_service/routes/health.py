@@ -14,7 +14,12 @@ from toothseg_service.schemas import Health
 router = APIRouter(tags=["health"], dependencies=[Depends(require_key_unless_open)])
 
 
-@router.get("/livez", response_model=Health, operation_id="getLiveness", summary="Liveness: the process answers")
+@router.get(
+    "/livez",
+    response_model=Health,
+    operation_id="getLiveness",
+    summary="Liveness: the process answers",
+)
 def livez() -> dict[str, Any]:
     """Checks nothing but the process itself."""
     return {"status": "ok", "checks": {}}
@@ -37,13 +42,19 @@ def readyz(ctx: ServiceContext = Depends(get_ctx)) -> JSONResponse:
         ctx.storage.check_writable()
         checks["storage"] = {"ok": True, "detail": "writable"}
     except OSError as exc:  # no paths in the answer: /readyz may be open to anyone
-        checks["storage"] = {"ok": False, "detail": f"storage not writable: {exc.strerror or type(exc).__name__}"}
+        checks["storage"] = {
+            "ok": False,
+            "detail": f"storage not writable: {exc.strerror or type(exc).__name__}",
+        }
     try:
         workers = ctx.store.workers()
         store_ok = True
     except Exception as exc:
         workers, store_ok = [], False
-        checks["store"] = {"ok": False, "detail": f"job store unreachable: {type(exc).__name__}: {exc}"}
+        checks["store"] = {
+            "ok": False,
+            "detail": f"job store unreachable: {type(exc).__name__}: {exc}",
+        }
     local = ctx.dispatcher.local_workers()
     if local is not None:
         # embedded: the heartbeats must be backed by live child processes of this server
@@ -55,7 +66,12 @@ def readyz(ctx: ServiceContext = Depends(get_ctx)) -> JSONResponse:
     else:
         checks["workers"] = {
             "ok": False,
-            "detail": "no worker alive" + (" (TOOTHSEG_WORKERS=0)" if ctx.settings.embedded and ctx.settings.workers == 0 else ""),
+            "detail": "no worker alive"
+            + (
+                " (TOOTHSEG_WORKERS=0)"
+                if ctx.settings.embedded and ctx.settings.workers == 0
+                else ""
+            ),
         }
     loaded = [w for w in alive if w.get("model_loaded")]
     if loaded:
@@ -64,7 +80,9 @@ def readyz(ctx: ServiceContext = Depends(get_ctx)) -> JSONResponse:
         errs = sorted({str(w.get("model_error")) for w in alive if w.get("model_error")})
         checks["model"] = {
             "ok": False,
-            "detail": ("model not loaded: " + "; ".join(errs)) if errs else "no worker has loaded the model",
+            "detail": ("model not loaded: " + "; ".join(errs))
+            if errs
+            else "no worker has loaded the model",
         }
     ok = store_ok and all(c["ok"] for c in checks.values())
     return JSONResponse(

@@ -46,7 +46,10 @@ router = APIRouter(prefix="/v1", tags=["jobs"])
     summary="Submit a scan for segmentation",
     openapi_extra={
         "requestBody": SUBMIT_BODY,
-        "parameters": [idempotency_parameter("job", "scan-2026-05-09-0001"), prefer_parameter("job")],
+        "parameters": [
+            idempotency_parameter("job", "scan-2026-05-09-0001"),
+            prefer_parameter("job"),
+        ],
     },
     responses={
         201: {
@@ -63,7 +66,9 @@ router = APIRouter(prefix="/v1", tags=["jobs"])
     },
 )
 async def submit_job(
-    request: Request, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
+    request: Request,
+    ctx: ServiceContext = Depends(get_ctx),
+    principal: Principal = Depends(require_key),
 ) -> JSONResponse:
     """Upload a scan (multipart) with optional `jaw`, `formats`, `callback_url` and the numbering
     hints `missing_teeth` and `dentition`."""
@@ -78,8 +83,12 @@ async def submit_job(
     responses=problem_responses(401, 422),
 )
 def list_jobs(
-    limit: int = Query(20, ge=1, le=1000, description="Page size (capped by the server's list_page_max)."),
-    cursor: str | None = Query(None, pattern=r"^[0-9a-f]{24}$", description="next_cursor of the previous page."),
+    limit: int = Query(
+        20, ge=1, le=1000, description="Page size (capped by the server's list_page_max)."
+    ),
+    cursor: str | None = Query(
+        None, pattern=r"^[0-9a-f]{24}$", description="next_cursor of the previous page."
+    ),
     state: Literal["queued", "running", "succeeded", "failed", "canceled"] | None = Query(None),
     ctx: ServiceContext = Depends(get_ctx),
     principal: Principal = Depends(require_key),
@@ -99,14 +108,20 @@ def list_jobs(
             "description": "The job (with `Prefer: wait=N`: once terminal, or its state after N seconds).",
             "headers": {
                 **waited_headers(),
-                "Retry-After": {"schema": {"type": "integer"}, "description": "While queued or running."},
+                "Retry-After": {
+                    "schema": {"type": "integer"},
+                    "description": "While queued or running.",
+                },
             },
         },
         **problem_responses(401, 404, 422),
     },
 )
 async def get_job(
-    job_id: str, request: Request, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
+    job_id: str,
+    request: Request,
+    ctx: ServiceContext = Depends(get_ctx),
+    principal: Principal = Depends(require_key),
 ) -> JSONResponse:
     """`Prefer: wait=N` answers as soon as the job is terminal, or after N seconds; the wait
     holds no thread and no worker."""
@@ -128,8 +143,12 @@ async def get_job(
             "content": {
                 "application/json": {
                     "schema": {"$ref": "#/components/schemas/ResultDocument"},
-                    "example": {"id_patient": "lower_jaw", "jaw": "lower", "labels": [0, 0, 31, 31],
-                                "instances": [0, 0, 1, 1]},
+                    "example": {
+                        "id_patient": "lower_jaw",
+                        "jaw": "lower",
+                        "labels": [0, 0, 31, 31],
+                        "instances": [0, 0, 1, 1],
+                    },
                 },
                 "model/gltf-binary": {
                     "schema": {"type": "string", "format": "binary"},
@@ -145,7 +164,9 @@ async def get_job(
 def get_result(
     job_id: str,
     request: Request,
-    format: Literal["json", "glb"] = Query("json", description="json (Teeth3DS labels) or glb (coloured mesh)."),
+    format: Literal["json", "glb"] = Query(
+        "json", description="json (Teeth3DS labels) or glb (coloured mesh)."
+    ),
     ctx: ServiceContext = Depends(get_ctx),
     principal: Principal = Depends(require_key),
 ) -> Response:

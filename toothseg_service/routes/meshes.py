@@ -61,7 +61,10 @@ _MESH_CONTENT = {"application/json": {"example": _MESH_EXAMPLE}}
     summary="Upload a scan for interactive partition",
     openapi_extra={
         "requestBody": MESH_BODY,
-        "parameters": [idempotency_parameter("mesh", "mesh-2026-05-09-0001"), prefer_parameter("mesh")],
+        "parameters": [
+            idempotency_parameter("mesh", "mesh-2026-05-09-0001"),
+            prefer_parameter("mesh"),
+        ],
     },
     responses={
         201: {
@@ -80,7 +83,9 @@ _MESH_CONTENT = {"application/json": {"example": _MESH_EXAMPLE}}
     },
 )
 async def submit_mesh(
-    request: Request, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
+    request: Request,
+    ctx: ServiceContext = Depends(get_ctx),
+    principal: Principal = Depends(require_key),
 ) -> JSONResponse:
     """Upload a scan (multipart, optional `jaw` and `callback_url`); a worker pre-computes its
     partition context (and its automatic labels, for the FDI suggestions)."""
@@ -103,7 +108,10 @@ async def submit_mesh(
     },
 )
 async def get_mesh(
-    mesh_id: str, request: Request, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
+    mesh_id: str,
+    request: Request,
+    ctx: ServiceContext = Depends(get_ctx),
+    principal: Principal = Depends(require_key),
 ) -> JSONResponse:
     job = await run_in_threadpool(mesh_job, ctx, mesh_id, 404, principal)
     waited, extra = await wait_for_job(request, ctx, job)
@@ -176,7 +184,12 @@ async def put_labels(
             "content": {
                 "application/json": {
                     "schema": {"$ref": "#/components/schemas/SavedLabels"},
-                    "example": {"id_patient": "", "jaw": "lower", "labels": [0, 0, 44, 44], "instances": [0, 0, 1, 1]},
+                    "example": {
+                        "id_patient": "",
+                        "jaw": "lower",
+                        "labels": [0, 0, 44, 44],
+                        "instances": [0, 0, 1, 1],
+                    },
                 }
             },
         },
@@ -184,6 +197,8 @@ async def put_labels(
     },
 )
 def get_labels(
-    mesh_id: str, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)
+    mesh_id: str,
+    ctx: ServiceContext = Depends(get_ctx),
+    principal: Principal = Depends(require_key),
 ) -> FileResponse:
     return saved_labels_response(ctx, mesh_id, principal)

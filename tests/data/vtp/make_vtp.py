@@ -58,13 +58,23 @@ def polydata(points: np.ndarray, polys, strips=(), verts=(), float64=False) -> v
     return pd
 
 
-def write(pd: vtk.vtkPolyData, name: str, mode: str, compressor: str | None, header64: bool,
-          encode: bool = False, big_endian: bool = False) -> dict:
+def write(
+    pd: vtk.vtkPolyData,
+    name: str,
+    mode: str,
+    compressor: str | None,
+    header64: bool,
+    encode: bool = False,
+    big_endian: bool = False,
+) -> dict:
     w = vtk.vtkXMLPolyDataWriter()
     w.SetFileName(str(HERE / f"{name}.vtp"))
     w.SetInputData(pd)
-    {"ascii": w.SetDataModeToAscii, "binary": w.SetDataModeToBinary,
-     "appended": w.SetDataModeToAppended}[mode]()
+    {
+        "ascii": w.SetDataModeToAscii,
+        "binary": w.SetDataModeToBinary,
+        "appended": w.SetDataModeToAppended,
+    }[mode]()
     w.SetEncodeAppendedData(1 if encode else 0)
     w.SetHeaderTypeToUInt64() if header64 else w.SetHeaderTypeToUInt32()
     w.SetByteOrderToBigEndian() if big_endian else w.SetByteOrderToLittleEndian()
@@ -75,8 +85,13 @@ def write(pd: vtk.vtkPolyData, name: str, mode: str, compressor: str | None, hea
     elif compressor == "lzma":
         w.SetCompressorTypeToLZMA()
     assert w.Write() == 1
-    return {"mode": mode, "compressor": compressor, "header": "UInt64" if header64 else "UInt32",
-            "base64_appended": encode, "big_endian": big_endian}
+    return {
+        "mode": mode,
+        "compressor": compressor,
+        "header": "UInt64" if header64 else "UInt32",
+        "base64_appended": encode,
+        "big_endian": big_endian,
+    }
 
 
 def fan(cells: list[list[int]]) -> list[list[int]]:
@@ -109,8 +124,12 @@ def main() -> None:
         "appended_raw_zlib64": dict(mode="appended", compressor="zlib", header64=True),
         "appended_raw_none32": dict(mode="appended", compressor=None, header64=False),
         "appended_b64_none32": dict(mode="appended", compressor=None, header64=False, encode=True),
-        "appended_b64_zlib32": dict(mode="appended", compressor="zlib", header64=False, encode=True),
-        "appended_raw_lzma64_big": dict(mode="appended", compressor="lzma", header64=True, big_endian=True),
+        "appended_b64_zlib32": dict(
+            mode="appended", compressor="zlib", header64=False, encode=True
+        ),
+        "appended_raw_lzma64_big": dict(
+            mode="appended", compressor="lzma", header64=True, big_endian=True
+        ),
     }.items():
         expected[name] = {**write(plain, name, **kw), **tri}
     # VTK's default writer settings (what vedo / Mesh_Labeler produce), double points
