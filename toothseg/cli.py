@@ -158,6 +158,7 @@ def _find_mesh_beside(label_path: Path) -> Path:
 
 
 def cmd_segment(args: argparse.Namespace) -> int:
+    """`toothseg segment`: segment one scan and write JSON / GLB; returns the exit status."""
     import numpy as np
 
     from toothseg.auto.fdi import validate_hints
@@ -232,6 +233,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    """`toothseg evaluate`: score a segmentation against Teeth3DS labels; returns the exit status."""
     from toothseg.eval.metrics import evaluate_labels
     from toothseg.io.mesh_io import load_mesh
 
@@ -265,7 +267,8 @@ def _raise_usage(message: str) -> None:
 
 def _points_as_options(argv: list[str]) -> list[str]:
     """``--points A B`` -> ``--points=A --points=B``, so that negative coordinates
-    (``-10.5,2,3``) are not taken for options."""
+    (``-10.5,2,3``) are not taken for options.
+    """
     out: list[str] = []
     taking = False
     argv = list(argv)
@@ -311,6 +314,7 @@ def _parse_point(text: str, option: str = "--points") -> list[float]:
 
 
 def cmd_partition(args: argparse.Namespace) -> int:
+    """`toothseg partition`: the two-click partition of one tooth; returns the exit status."""
     from toothseg.errors import ModelError
     from toothseg.interactive.context import prepare_partition
     from toothseg.interactive.partition import partition_tooth
@@ -371,6 +375,7 @@ def cmd_partition(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace, rest: Sequence[str]) -> int:
+    """`toothseg train`: hand the remaining arguments to :mod:`toothseg.training.train`."""
     try:
         from toothseg.training.train import main as train_main
     except ImportError as exc:
@@ -379,6 +384,7 @@ def cmd_train(args: argparse.Namespace, rest: Sequence[str]) -> int:
 
 
 def cmd_serve(rest: Sequence[str]) -> int:
+    """`toothseg serve`: start the HTTP service (the server extra) with the remaining arguments."""
     try:
         from toothseg.serve import check_server_extra
         from toothseg.serve import main as serve_main
@@ -400,6 +406,7 @@ def _formats() -> tuple[str, ...]:
 
 # --- toothseg ct (issue 13): CT / CBCT volume in, one closed mesh per tooth out -------------
 def cmd_ct(args: argparse.Namespace) -> int:
+    """`toothseg ct`: teeth from a CT / CBCT volume; returns the exit status."""
     from toothseg.ct.pipeline import CTSettings, reconstruct
 
     settings = CTSettings(
@@ -416,6 +423,7 @@ def cmd_ct(args: argparse.Namespace) -> int:
 
 
 def add_ct_parser(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """Add the `ct` sub-command to ``sub``."""
     from toothseg.io.volume import MAX_VOXELS
 
     c = sub.add_parser(
@@ -446,6 +454,7 @@ def add_ct_parser(sub: argparse._SubParsersAction[_Parser]) -> None:
 
 # --- toothseg reconstruct (issue 14): CT roots + optical crowns, one closed mesh per tooth -----
 def cmd_reconstruct(args: argparse.Namespace) -> int:
+    """`toothseg reconstruct`: complete teeth from a CT volume and an optical scan; returns the exit status."""
     from toothseg.ct.complete import complete_teeth, load_landmarks
     from toothseg.ct.pipeline import CTSettings
 
@@ -471,6 +480,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 
 
 def add_reconstruct_parser(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """Add the `reconstruct` sub-command to ``sub``."""
     from toothseg.io.volume import MAX_VOXELS
 
     r = sub.add_parser(
@@ -508,6 +518,7 @@ def add_reconstruct_parser(sub: argparse._SubParsersAction[_Parser]) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The `toothseg` argument parser with every sub-command."""
     p = _Parser(prog="toothseg", description="Tooth segmentation of intraoral scans.")
     p.add_argument("--version", action="version", version=f"toothseg {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
@@ -605,6 +616,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `toothseg` command; returns the exit status (bad input: one line, status 2)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if argv and argv[0] in ("train", "serve"):

@@ -265,7 +265,8 @@ def _retry_delay(
     response: httpx.Response | None, attempt: int, backoff_s: float, max_delay_s: float
 ) -> float:
     """Seconds before retry number ``attempt`` (0-based): the answer's ``Retry-After`` when it
-    has one (delta-seconds), else ``backoff_s * 2**attempt``; at most ``max_delay_s``."""
+    has one (delta-seconds), else ``backoff_s * 2**attempt``; at most ``max_delay_s``.
+    """
     if response is not None:
         value = response.headers.get("retry-after", "").strip()
         if value.isdigit():
@@ -420,7 +421,8 @@ class Client(_Base):
         wait_s: float = 0.0,
     ) -> Job:
         """``POST /v1/jobs``: upload a scan; with ``wait_s`` > 0 (``Prefer: wait``) the answer
-        comes once the job is terminal or after ``wait_s`` (at most 60) seconds."""
+        comes once the job is terminal or after ``wait_s`` (at most 60) seconds.
+        """
         data, name = _scan_bytes(scan, filename)
         headers = {"Idempotency-Key": idempotency_key or str(uuid.uuid4()), **_wait_header(wait_s)}
         r = self._request(
@@ -436,7 +438,8 @@ class Client(_Base):
 
     def job(self, job_id: str, *, wait_s: float = 0.0) -> Job:
         """``GET /v1/jobs/{id}``; with ``wait_s`` > 0 it answers once the job is terminal or
-        after ``wait_s`` (at most 60) seconds."""
+        after ``wait_s`` (at most 60) seconds.
+        """
         r = self._request("GET", f"/v1/jobs/{job_id}", wait_s=wait_s, headers=_wait_header(wait_s))
         return Job.from_dict(r.json())
 
@@ -469,7 +472,8 @@ class Client(_Base):
 
     def cancel(self, job_id: str) -> Job | None:
         """``DELETE /v1/jobs/{id}``: cancel a queued or running job (its new state), or delete a
-        finished one (None)."""
+        finished one (None).
+        """
         r = self._request("DELETE", f"/v1/jobs/{job_id}", ok=(200, 202, 204))
         return None if r.status_code == 204 else Job.from_dict(r.json())
 

@@ -62,7 +62,7 @@ def _conf(seg: Segmentation, code: int) -> float | None:
 
 
 def patient_id(name: str | None) -> str:
-    """The ``id_patient`` written for a scan named ``name``: its base name without the extension.
+    r"""The ``id_patient`` written for a scan named ``name``: its base name without the extension.
 
     The command line (``toothseg segment SCAN``) and the service (the upload's file
     name) both use this, so the same file gives the same document either way.
@@ -70,7 +70,7 @@ def patient_id(name: str | None) -> str:
     Parameters
     ----------
     name : str or None
-        A path or file name (``/scans/p042_lower.ply``, ``C:\\scans\\p042_lower.ply``).
+        A path or file name (``/scans/p042_lower.ply``, ``C:\scans\p042_lower.ply``).
 
     Returns
     -------

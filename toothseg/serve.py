@@ -16,6 +16,7 @@ from typing import Any
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    """The `toothseg serve` argument parser (onto ``parser`` when given)."""
     # the user-facing first paragraph of the docstring (the rest is for developers)
     p = parser or argparse.ArgumentParser(
         prog="toothseg serve", description=(__doc__ or "").split("\n\n")[0]
@@ -89,7 +90,8 @@ def run_server(
 
 def _pool_factory() -> Any:
     """The embedded worker pool; the launcher composes API and worker, which never import
-    each other."""
+    each other.
+    """
     from toothseg_worker.pool import EmbeddedPool
 
     return EmbeddedPool
@@ -104,6 +106,7 @@ def app_factory() -> Any:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point of `toothseg serve`; returns the exit status."""
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     try:
         run_server(args.host, args.port, args.data_dir, args.workers, args.model, args.log_level)

@@ -350,7 +350,8 @@ def occlusal_and_anterior(
 
 def _arc_coordinates(frame: ArchFrame, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Signed arc length (mm from the apex, positive toward ``+x``) of the nearest parabola
-    point of each point, and the unit tangent (3D) of the parabola there."""
+    point of each point, and the unit tangent (3D) of the parabola there.
+    """
     a, b, c = frame.coeffs
     rel = pts - frame.centre
     x = rel @ frame.ex

@@ -165,7 +165,8 @@ def _span_candidates(
     nr: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per (face, pixel row), the pixel centres within the triangle's span on that row
-    (0.01 px margin; the barycentric test decides): (face, row, col), face-major."""
+    (0.01 px margin; the barycentric test decides): (face, row, col), face-major.
+    """
     nrg = nr[ids]
     lr = np.repeat(np.arange(len(ids)), nrg)
     fr = ids[lr]
@@ -199,7 +200,8 @@ def _inside(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Keep the candidates whose barycentric coordinates are all >= -1e-9.
 
-    Returns (face, flat pixel index, bary (k, 3) float32)."""
+    Returns (face, flat pixel index, bary (k, 3) float32).
+    """
     x0, y0, d1x, d1y, d2x, d2y, inv = (t[fid] for t in tri)
     qx = cc - x0
     qy = rr - y0

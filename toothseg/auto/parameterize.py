@@ -438,7 +438,8 @@ def _dot(a: np.ndarray, b: np.ndarray) -> float:
 
 def _vcycle(ml: Any, lvl: int, b: np.ndarray) -> np.ndarray:
     """One V-cycle of the pyamg hierarchy from a zero guess (pyamg's own cycle, without
-    its residual-norm bookkeeping)."""
+    its residual-norm bookkeeping).
+    """
     levels = ml.levels
     A = levels[lvl].A
     if lvl == len(levels) - 1:
@@ -456,7 +457,8 @@ def _amg_solve(
     ml: Any, rhs: np.ndarray, x0: np.ndarray | None, tol: float, maxiter: int = 300
 ) -> np.ndarray:
     """Preconditioned CG (one V-cycle as preconditioner) per column of ``rhs``, to a
-    relative residual ``||b - A x|| <= tol ||b||``."""
+    relative residual ``||b - A x|| <= tol ||b||``.
+    """
     A = ml.levels[0].A
     out = np.zeros_like(rhs) if x0 is None else np.array(x0, dtype=np.float64)
     for k in range(rhs.shape[1]):
@@ -632,7 +634,8 @@ def _dirichlet_system(
 
 def _solver_flips(uv: np.ndarray, f: np.ndarray, isb: np.ndarray) -> int:
     """Flipped / collapsed uv triangles with at least one interior vertex (those the
-    solver decides; all-boundary triangles are fixed by the boundary map)."""
+    solver decides; all-boundary triangles are fixed by the boundary map).
+    """
     s = signed_areas(uv, f)
     sign = 1.0 if (s > 0).sum() >= (s < 0).sum() else -1.0
     free = ~(isb[f[:, 0]] & isb[f[:, 1]] & isb[f[:, 2]])

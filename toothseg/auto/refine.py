@@ -157,7 +157,8 @@ def edge_capacities(
 
 def _pymaxflow() -> object | None:
     """PyMaxflow (Boykov–Kolmogorov), when installed and not disabled by
-    ``TOOTHSEG_MAXFLOW=scipy``: an optional speed-up of the cuts (the ``fast`` extra)."""
+    ``TOOTHSEG_MAXFLOW=scipy``: an optional speed-up of the cuts (the ``fast`` extra).
+    """
     import os
 
     if os.environ.get("TOOTHSEG_MAXFLOW", "").lower() == "scipy":

@@ -274,7 +274,8 @@ def _boundary_stats(
 def is_disk(faces: np.ndarray, n_vertices: int, topology: EdgeTopology | None = None) -> bool:
     """True when the faces form one manifold disk: chi = 1, one boundary loop, no pinches,
     every edge used by at most two faces.  ``topology``: :func:`edge_topology` of ``faces``,
-    if known."""
+    if known.
+    """
     f = np.asarray(faces, dtype=np.int64)
     if len(f) == 0:
         return False
@@ -296,7 +297,8 @@ def _clean_faces(
     """Grow / shrink a face selection of a disk until it is a disk itself.
 
     Edge use counts of the selection are bincounts over the disk's half-edge -> edge
-    map (no sorting per iteration)."""
+    map (no sorting per iteration).
+    """
     fa, fb, pair_edge = topo.face_pairs()
     he_edge = topo.he_edge.reshape(-1, 3)
     E = topo.edges

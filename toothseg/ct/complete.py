@@ -165,7 +165,8 @@ def crown_points(
 
 def load_landmarks(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Landmark pairs from JSON: ``{"pairs": [{"ct": [x, y, z], "optical": [x, y, z]}, ...]}``
-    or ``[[[ct xyz], [optical xyz]], ...]``. Returns (k, 3) CT and (k, 3) optical points."""
+    or ``[[[ct xyz], [optical xyz]], ...]``. Returns (k, 3) CT and (k, 3) optical points.
+    """
     try:
         doc = json.loads(Path(path).read_text())
         pairs = doc["pairs"] if isinstance(doc, dict) else doc

@@ -307,7 +307,8 @@ def _frame(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _cap(v: np.ndarray, loop: np.ndarray) -> np.ndarray:
     """Faces closing one hole loop (given in the patch's half-edge order), by ear cutting
-    in the loop's best-fit plane; the faces run against the loop, as a patch's faces must."""
+    in the loop's best-fit plane; the faces run against the loop, as a patch's faces must.
+    """
     import mapbox_earcut
 
     p = v[loop]
@@ -324,7 +325,8 @@ def _cap(v: np.ndarray, loop: np.ndarray) -> np.ndarray:
 
 def _orient_against(faces: np.ndarray, loop: np.ndarray) -> np.ndarray:
     """Flip ``faces`` as a whole so that they hold the loop's edges reversed (b -> a for each
-    loop edge a -> b), which joins them consistently to the patch the loop bounds."""
+    loop edge a -> b), which joins them consistently to the patch the loop bounds.
+    """
     n = int(max(faces.max(), loop.max())) + 1
     he = half_edges(faces)
     key = he[:, 0] * n + he[:, 1]
@@ -388,7 +390,8 @@ def _band(
 def _zipper(ua: np.ndarray, ub: np.ndarray, n_a: int) -> np.ndarray:
     """Band between two loops laid out around the origin (``ua`` outer, ``ub`` inner), merged
     by their (monotone) angles: each step advances the loop whose next vertex comes first.
-    Local indices as :func:`_band`; orientation fixed by the caller's check."""
+    Local indices as :func:`_band`; orientation fixed by the caller's check.
+    """
     ta = np.arctan2(ua[:, 1], ua[:, 0])
     tb = np.arctan2(ub[:, 1], ub[:, 0])
     sa = np.sign(_turn_angles(ta)) or 1.0

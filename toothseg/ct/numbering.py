@@ -65,7 +65,8 @@ def _align(
 
 def _arch_positions(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Signed arc length (mm) of each tooth along a parabola v = a + b u + c u² fitted to the
-    centroids, from the parabola's vertex, positive towards +u (patient right)."""
+    centroids, from the parabola's vertex, positive towards +u (patient right).
+    """
     if len(u) >= 4:
         coef = np.polyfit(u, v, 2)
         if coef[0] < -1e-3:

@@ -163,7 +163,8 @@ def _tooth_mesh(
     settings: CTSettings,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closed mesh of one label: marching cubes of its own field (bright inside the label,
-    mirrored below the threshold elsewhere, so neighbours are cut at the contact)."""
+    mirrored below the threshold elsewhere, so neighbours are cut at the contact).
+    """
     f = smoothed[sl].astype(np.float32)
     own = labels[sl] == lab
     f = np.where(own, np.maximum(f, threshold + 1.0), np.minimum(f, 2.0 * threshold - f))

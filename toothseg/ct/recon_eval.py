@@ -60,6 +60,7 @@ def voxelize(
 
 
 def rotation_error_deg(m_est: np.ndarray, m_true: np.ndarray) -> float:
+    """Angle in degrees between the rotations of two 4×4 similarity transforms (scale removed)."""
     ra = m_est[:3, :3] / np.cbrt(np.linalg.det(m_est[:3, :3]))
     rb = m_true[:3, :3] / np.cbrt(np.linalg.det(m_true[:3, :3]))
     c = (np.trace(ra.T @ rb) - 1.0) / 2.0

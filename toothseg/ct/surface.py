@@ -229,7 +229,8 @@ def decimate(
 
 def vertex_fans(faces: np.ndarray) -> int:
     """Number of face fans around vertices: corners of faces that share an edge at a vertex
-    are joined; a vertex-manifold surface has exactly one fan per used vertex."""
+    are joined; a vertex-manifold surface has exactly one fan per used vertex.
+    """
     from scipy.sparse.csgraph import connected_components
 
     m = len(faces)
@@ -288,7 +289,8 @@ def mesh_checks(vertices: np.ndarray, faces: np.ndarray) -> dict[str, bool | flo
 
 def _aabb_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """(p, 2) int64 index pairs i < j of boxes ``lo[i]..hi[i]`` that overlap (a pair may repeat):
-    a uniform grid of cells (the median box size), every box entered into each cell it covers."""
+    a uniform grid of cells (the median box size), every box entered into each cell it covers.
+    """
     size = float(np.median((hi - lo).max(1)))
     size = size if size > 0 else 1.0
     c0 = np.floor(lo / size).astype(np.int64)

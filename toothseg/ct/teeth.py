@@ -69,7 +69,8 @@ def tooth_mask(
     fill_axis: int = 2,
 ) -> np.ndarray:
     """Binary tooth mask (I, J, K) bool: above ``threshold``, small fragments dropped,
-    enclosed pulp filled in 3-D and in the slices across ``fill_axis``."""
+    enclosed pulp filled in 3-D and in the slices across ``fill_axis``.
+    """
     mask = smoothed > threshold
     lab, n = ndi.label(mask)
     if n:
@@ -129,7 +130,8 @@ def clean_regions(
     labels: np.ndarray, spacing: np.ndarray, min_tooth_mm3: float = MIN_TOOTH_MM3
 ) -> np.ndarray:
     """Keep each label's largest connected piece; fold smaller pieces and too-small teeth
-    into the label they touch most (or drop them when they touch none)."""
+    into the label they touch most (or drop them when they touch none).
+    """
     out = labels.copy()
     vox = float(np.prod(spacing))
     for _ in range(2):

@@ -167,7 +167,8 @@ def vertex_labels_from_faces(
 def _clean_islands(faces: np.ndarray, face_labels: np.ndarray) -> np.ndarray:
     """Give every face-connected fragment of a label, except its largest patch, the label of
     its neighbours (majority over shared edges).  Removes single faces whose centroid falls
-    into a sliver between two crown footprints."""
+    into a sliver between two crown footprints.
+    """
     import trimesh
 
     adj = trimesh.graph.face_adjacency(faces)

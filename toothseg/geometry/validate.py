@@ -1,6 +1,7 @@
 """Plausibility checks of an input scan: :func:`validate_scan` rejects input that is
 evidently not an open intraoral scan of one jaw in millimetres (units, size, openness,
-shape)."""
+shape).
+"""
 
 from __future__ import annotations
 

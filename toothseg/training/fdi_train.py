@@ -390,6 +390,7 @@ def fit_temperature(logits_lp: list[np.ndarray], targets: list[np.ndarray]) -> f
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point of the FDI classifier training command; returns the exit status."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("data")
     ap.add_argument("--out", default="models/toothseg_fdi.npz")
