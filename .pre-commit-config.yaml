@@ -1,7 +1,7 @@
 # pre-commit install  (the hooks run the same checks as tests/test_lint.py and CI)
 repos:
   - repo: https://github.com/astral-sh/ruff-pre-commit
-    rev: v0.17.7
+    rev: v0.17.8
     hooks:
       - id: ruff-check
         args: [--fix]

@@ -311,7 +311,7 @@ class CallbackSink:
 
 def fuzz_seeds() -> dict[str, bytes]:
     """Seed corpus of the mesh-parser fuzzers: one small open mesh in every format and encoding
-    (STL binary and ASCII, PLY binary and ASCII, OBJ, OFF, GLB), plus polygon (quad) variants of
+    (STL binary and ASCII, PLY binary and ASCII, OBJ, OFF, GLB, VTP ASCII and binary), plus polygon (quad) variants of
     the formats that have polygons.  Keys are ``<format>-<variant>``; the format is the part
     before the dash."""
     import numpy as np
@@ -357,7 +357,101 @@ def fuzz_seeds() -> dict[str, bytes]:
         + grid.astype("<f4").tobytes()
         + b"".join(bytes([4]) + np.asarray(q, "<i4").tobytes() for q in quads)
     )
+    seeds["vtp-ascii"] = vtp_bytes(mesh.vertices, mesh.faces, binary=False)
+    seeds["vtp-binary"] = vtp_bytes(mesh.vertices, mesh.faces, binary=True)
     return seeds
+
+
+def volume_fuzz_seeds() -> dict[str, bytes]:
+    """Small CT volumes (8x8x3 voxels, anisotropic, oblique) in every reader's format; the
+    ``dicomdir-slice`` seed is one slice of a 3-slice series (the others are written beside
+    it unmutated)."""
+    import io
+    import json
+    import tempfile
+    import zipfile
+
+    import nrrd
+    import numpy as np
+
+    from toothseg.io.volume import Volume, write_dicom_series, write_nifti, write_nrrd
+
+    rng = np.random.default_rng(0)
+    data = rng.normal(0, 80, (8, 8, 3)).round().astype(np.float32)
+    data[2:6, 2:6, 1:3] += 2400.0  # a tooth-dense block
+    c, s = np.cos(0.2), np.sin(0.2)
+    aff = np.array([[0.3 * c, -0.3 * s, 0, 10.0], [0.3 * s, 0.3 * c, 0, -4.0], [0, 0, 0.5, 2.0]])
+    vol = Volume(data, np.vstack([aff, [0, 0, 0, 1]]), "array")
+    out: dict[str, bytes] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        t = Path(tmp)
+        write_nifti(vol, t / "v.nii")
+        out["nifti-int16"] = (t / "v.nii").read_bytes()
+        write_nifti(Volume(data + 0.5, vol.affine), t / "f.nii")
+        out["nifti-float"] = (t / "f.nii").read_bytes()
+        write_nifti(vol, t / "v.nii.gz")
+        out["niftigz-int16"] = (t / "v.nii.gz").read_bytes()
+        write_nrrd(vol, t / "v.nrrd")  # pynrrd's default: gzip encoding
+        out["nrrd-gzip"] = (t / "v.nrrd").read_bytes()
+        header: dict[str, Any] = {"space": "right-anterior-superior", "encoding": "raw"}
+        header["space directions"] = vol.affine[:3, :3].T
+        header["space origin"] = vol.affine[:3, 3]
+        nrrd.write(str(t / "r.nrrd"), data.astype(np.int16), header)
+        out["nrrd-raw"] = (t / "r.nrrd").read_bytes()
+        files = write_dicom_series(vol, t / "dcm")
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zf:
+            for f in files:
+                zf.write(f, f"series/{f.name}")
+        out["dicomzip-stored"] = buf.getvalue()
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+            for f in files:
+                zf.write(f, f.name)
+        out["dicomzip-deflated"] = buf.getvalue()
+        out["dicomdir-slice"] = files[1].read_bytes()
+        out["_dicomdir-others"] = json.dumps(
+            {f.name: f.read_bytes().hex() for i, f in enumerate(files) if i != 1}
+        ).encode()
+    return out
+
+
+def vtp_bytes(vertices: Any, faces: Any, binary: bool = False) -> bytes:
+    """A VTK XML PolyData file of a triangle mesh: ``ascii`` arrays, or inline ``binary``
+    (base64 with a UInt32 byte-count header, VTK's default inline encoding)."""
+    import base64
+
+    import numpy as np
+
+    v = np.asarray(vertices, np.float32)
+    f = np.asarray(faces, np.int32)
+    offsets = np.arange(1, len(f) + 1, dtype=np.int32) * 3
+
+    def array(kind: str, name: str, comps: str, values: Any) -> str:
+        if binary:
+            raw = np.ascontiguousarray(values).tobytes()
+            body = base64.b64encode(np.uint32(len(raw)).tobytes() + raw).decode()
+            fmt = "binary"
+        else:
+            body = " ".join(f"{x:g}" if kind == "Float32" else str(int(x)) for x in values.ravel())
+            fmt = "ascii"
+        return f'<DataArray type="{kind}" {name}{comps}format="{fmt}">{body}</DataArray>'
+
+    return "\n".join(
+        [
+            '<?xml version="1.0"?>',
+            '<VTKFile type="PolyData" version="0.1" byte_order="LittleEndian" '
+            'header_type="UInt32">',
+            "<PolyData>",
+            f'<Piece NumberOfPoints="{len(v)}" NumberOfPolys="{len(f)}">',
+            "<Points>" + array("Float32", "", 'NumberOfComponents="3" ', v) + "</Points>",
+            "<Polys>"
+            + array("Int32", 'Name="connectivity" ', "", f)
+            + array("Int32", 'Name="offsets" ', "", offsets)
+            + "</Polys>",
+            "</Piece></PolyData></VTKFile>",
+        ]
+    ).encode()
 
 
 def _proc_stat(pid: int) -> list[str]:

@@ -2,14 +2,15 @@
 benchmarks/bench_fuzz_parsers.py).
 
 Each example takes a valid seed file (STL binary/ASCII, PLY binary/ASCII/polygons, OBJ, OFF,
-GLB) and applies a few mutations that hit structure: byte flips, truncation, insertions,
+GLB, VTP ASCII/binary) and applies a few mutations that hit structure: byte flips, truncation, insertions,
 deletions, duplicated spans and numbers in the text replaced by extreme ones.  Properties:
 
 - ``toothseg.io.mesh_io.load_mesh`` returns a mesh or raises a ``ToothSegError`` (never anything
   else, never a hang);
 - the upload check ``toothseg_service.sniff.inspect_upload`` returns a summary or raises a 4xx
   problem, and never counts fewer triangles than the parser then produces (else the
-  ``max_faces`` limit could be fooled).
+  ``max_faces`` limit could be fooled); VTP's header counts cells, not triangles, so there the
+  worker's parse, limited to the check's count, must refuse the excess.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from toothseg.errors import ToothSegError
+from toothseg.errors import MeshTooLargeError, ToothSegError
 from toothseg.io.mesh_io import load_mesh
 from toothseg_jobs.problems import ProblemError
 from toothseg_service.sniff import inspect_upload
@@ -87,7 +88,13 @@ def check(name: str, data: bytes, tmp: Path) -> None:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, old)
     if mesh is not None and summary is not None:
-        assert summary["n_faces"] >= mesh.n_faces, (summary, mesh.n_faces)
+        if fmt == "vtp" and summary["n_faces"] < mesh.n_faces:
+            # the VTP header counts cells (a k-gon makes k - 2 triangles): the worker's parse,
+            # limited to what the upload check counted, must refuse the excess
+            with pytest.raises(MeshTooLargeError):
+                load_mesh(data, file_type=fmt, max_faces=summary["n_faces"])
+        else:
+            assert summary["n_faces"] >= mesh.n_faces, (summary, mesh.n_faces)
 
 
 def test_seeds_parse_and_are_counted_exactly(tmp_path: Path) -> None:

@@ -14,7 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from toothseg.errors import MeshFormatError, ToothSegError, UnsupportedFormatError
+from toothseg.errors import (
+    MeshFormatError,
+    MeshTooLargeError,
+    ToothSegError,
+    UnsupportedFormatError,
+)
 from toothseg.io.mesh_io import SUPPORTED_FORMATS, load_mesh, sniff_format
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -182,3 +187,52 @@ def test_ply_with_per_face_texcoord_loads_unchanged(tmp_path, binary):
     assert m.vertices.shape == (4, 3)
     assert m.faces.tolist() == [[0, 1, 2], [0, 2, 3]]
     np.testing.assert_array_equal(m.vertices[2], [1, 1, 0])
+
+
+def _zlib_vtp(points_raw: bytes, declared: int) -> bytes:
+    """An appended raw zlib VTP with one triangle whose Points block inflates from
+    ``points_raw`` while its header declares ``declared`` uncompressed bytes."""
+    import zlib
+
+    def block(raw: bytes, size: int) -> bytes:
+        comp = zlib.compress(raw, 9)
+        return np.array([1, size, size, len(comp)], "<u8").tobytes() + comp
+
+    arrays = [
+        block(points_raw, declared),
+        block(np.array([0, 1, 2], "<i8").tobytes(), 24),
+        block(np.array([3], "<i8").tobytes(), 8),
+    ]
+    offsets = np.cumsum([0] + [len(a) for a in arrays[:-1]])
+    head = (
+        '<?xml version="1.0"?>\n<VTKFile type="PolyData" version="1.0" byte_order="LittleEndian" '
+        'header_type="UInt64" compressor="vtkZLibDataCompressor"><PolyData>'
+        '<Piece NumberOfPoints="3" NumberOfPolys="1"><Points>'
+        f'<DataArray type="Float64" NumberOfComponents="3" format="appended" offset="{offsets[0]}"/>'
+        "</Points><Polys>"
+        f'<DataArray type="Int64" Name="connectivity" format="appended" offset="{offsets[1]}"/>'
+        f'<DataArray type="Int64" Name="offsets" format="appended" offset="{offsets[2]}"/>'
+        '</Polys></Piece></PolyData><AppendedData encoding="raw">_'
+    ).encode()
+    return head + b"".join(arrays) + b"</AppendedData></VTKFile>\n"
+
+
+def test_zlib_vtp_roundtrip_helper_is_valid():
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], "<f8").tobytes()
+    m = load_mesh(_zlib_vtp(pts, len(pts)), file_type="vtp")
+    assert m.faces.shape == (1, 3)
+
+
+def test_vtp_decompression_bomb_is_refused_without_inflating_it():
+    """A 64 MB block of zeros compresses to ~64 kB. Declared honestly it is over the size a
+    1000-face mesh can need; declared small, it must stop inflating at the declared size."""
+    import resource
+
+    bomb = bytes(64 << 20)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(MeshTooLargeError, match="declares"):
+        load_mesh(_zlib_vtp(bomb, len(bomb)), file_type="vtp", max_faces=1000)
+    with pytest.raises(MeshFormatError, match="inflates past"):
+        load_mesh(_zlib_vtp(bomb, 72), file_type="vtp", max_faces=1000)
+    grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    assert grown_mb < 48, grown_mb  # the 64 MB block itself was never materialised

@@ -324,7 +324,7 @@ def _aabb_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     pairs: np.ndarray = np.stack([np.minimum(i, j), np.maximum(i, j)], 1)
     pairs = pairs[pairs[:, 0] != pairs[:, 1]]
     if len(pairs) == 0:
-        return pairs
+        return np.asarray(pairs, np.int64)
     a, b = pairs[:, 0], pairs[:, 1]
     overlap = np.all((lo[a] <= hi[b]) & (lo[b] <= hi[a]), axis=1)
     result: np.ndarray = pairs[overlap]

@@ -22,12 +22,14 @@ import numpy as np
 
 from toothseg.errors import (
     ArchiveError,
+    ToothSegError,
     VolumeDimensionError,
     VolumeFormatError,
     VolumeSeriesError,
     VolumeSlicesError,
     VolumeTooLargeError,
 )
+from toothseg.io._common import _one_line
 
 if TYPE_CHECKING:
     from pydicom.dataset import FileDataset
@@ -139,12 +141,12 @@ def read_nifti(path: str | Path, max_voxels: int = MAX_VOXELS) -> Volume:
     try:
         img = nib.load(str(path))
     except Exception as exc:  # nibabel raises many types on corrupt files
-        raise VolumeFormatError(f"{what}: not a readable NIfTI file ({exc})") from None
+        raise VolumeFormatError(f"{what}: not a readable NIfTI file ({_one_line(exc)})") from None
     _check_shape(img.shape, max_voxels, what)
     try:
         data = np.asarray(img.dataobj, dtype=np.float32)  # applies scl_slope / scl_inter
     except Exception as exc:
-        raise VolumeFormatError(f"{what}: cannot read the image data ({exc})") from None
+        raise VolumeFormatError(f"{what}: cannot read the image data ({_one_line(exc)})") from None
     data = data.reshape(data.shape[:3])
     return _finish(data, img.affine, "nifti", what)
 
@@ -172,34 +174,101 @@ _NRRD_SPACES = {
 }
 
 
+def _nrrd_detached_ok(path: Path, header: dict[str, Any], what: str) -> None:
+    """A detached header may only point at a data file in its own folder (never ``/etc/...``)."""
+    name = header.get("data file", header.get("datafile"))
+    if name is None:
+        return
+    first = str(name).split()[0] if str(name).strip() else ""
+    if first.upper() == "LIST" or "%" in first:
+        raise VolumeFormatError(f"{what}: NRRD data file lists are not supported")
+    folder = path.resolve().parent
+    target = (folder / first).resolve()
+    if not first or Path(first).is_absolute() or not target.is_relative_to(folder):
+        raise VolumeFormatError(f"{what}: NRRD data file {first!r} is outside the header's folder")
+
+
+def _nrrd_inflated_ok(path: Path, header: dict[str, Any], what: str) -> None:
+    """Refuse gzip / bzip2 data that inflates past the size the header declares (a bomb), by
+    inflating it once in bounded pieces before pynrrd inflates it whole.
+    """
+    import bz2
+    import zlib
+
+    import nrrd
+
+    enc = str(header.get("encoding", "raw")).lower()
+    if enc not in ("gzip", "gz", "bzip2", "bz2") or "data file" in header or "datafile" in header:
+        return
+    try:
+        itemsize = nrrd.reader._determine_datatype(header).itemsize
+    except Exception:  # an unknown type: pynrrd refuses it when reading
+        itemsize = 8
+    limit = int(np.prod([int(x) for x in header.get("sizes", [])], dtype=np.int64)) * itemsize
+    limit += max(int(header.get("byte skip", header.get("byteskip", 0)) or 0), 0)
+    d: Any = (
+        zlib.decompressobj(zlib.MAX_WBITS | 16) if enc.startswith("g") else bz2.BZ2Decompressor()
+    )
+    total = 0
+    with open(path, "rb") as fh:
+        nrrd.read_header(fh)
+        buf = fh.read(1 << 20)
+        while buf:
+            total += len(d.decompress(buf, limit + 1 - total))
+            if total > limit:
+                raise VolumeFormatError(
+                    f"{what}: NRRD {enc} data inflates past the {limit} bytes its header "
+                    "declares (a decompression bomb?)"
+                )
+            if d.eof:
+                break
+            if enc.startswith("g"):
+                buf = d.unconsumed_tail or fh.read(1 << 20)
+            else:
+                buf = fh.read(1 << 20) if d.needs_input else b""
+
+
 def read_nrrd(path: str | Path, max_voxels: int = MAX_VOXELS) -> Volume:
-    """Read an NRRD file with pynrrd; ``space`` LPS or RAS (LPS is converted)."""
+    """Read an NRRD file with pynrrd; ``space`` LPS or RAS (LPS is converted).
+
+    A detached header's data file must lie in the header's folder, and compressed data may
+    not inflate past the size the header declares.
+    """
     import nrrd
 
     what = str(path)
     try:
         header = nrrd.read_header(str(path))
     except Exception as exc:
-        raise VolumeFormatError(f"{what}: not a readable NRRD file ({exc})") from None
-    _check_shape(header.get("sizes", []), max_voxels, what)
-    space = str(header.get("space", "left-posterior-superior")).lower()
-    if space not in _NRRD_SPACES:
-        raise VolumeFormatError(f"{what}: NRRD space {space!r} is not LPS or RAS")
-    dirs = header.get("space directions")
-    if dirs is None:
-        sp = np.asarray(header.get("spacings", [1.0, 1.0, 1.0]), np.float64)[:3]
-        dirs = np.diag(sp)
-    dirs = np.asarray(dirs, np.float64)
-    if dirs.shape != (3, 3):
-        raise VolumeDimensionError(f"{what}: NRRD space directions of shape {dirs.shape}, not 3x3")
-    origin = np.asarray(header.get("space origin", np.zeros(3)), np.float64)
-    aff = np.eye(4)
-    aff[:3, :3] = dirs.T  # pynrrd lists one direction vector per row (per axis)
-    aff[:3, 3] = origin
+        raise VolumeFormatError(f"{what}: not a readable NRRD file ({_one_line(exc)})") from None
+    try:
+        _check_shape(header.get("sizes", []), max_voxels, what)
+        space = str(header.get("space", "left-posterior-superior")).lower()
+        if space not in _NRRD_SPACES:
+            raise VolumeFormatError(f"{what}: NRRD space {space!r} is not LPS or RAS")
+        dirs = header.get("space directions")
+        if dirs is None:
+            sp = np.asarray(header.get("spacings", [1.0, 1.0, 1.0]), np.float64)[:3]
+            dirs = np.diag(sp)
+        dirs = np.asarray(dirs, np.float64)
+        if dirs.shape != (3, 3):
+            raise VolumeDimensionError(
+                f"{what}: NRRD space directions of shape {dirs.shape}, not 3x3"
+            )
+        origin = np.asarray(header.get("space origin", np.zeros(3)), np.float64)
+        aff = np.eye(4)
+        aff[:3, :3] = dirs.T  # pynrrd lists one direction vector per row (per axis)
+        aff[:3, 3] = origin
+        _nrrd_detached_ok(Path(path), header, what)
+        _nrrd_inflated_ok(Path(path), header, what)
+    except ToothSegError:
+        raise
+    except Exception as exc:  # malformed header fields: pynrrd hands them through as parsed
+        raise VolumeFormatError(f"{what}: malformed NRRD header ({_one_line(exc)})") from None
     try:
         data, _ = nrrd.read(str(path))
     except Exception as exc:
-        raise VolumeFormatError(f"{what}: cannot read the NRRD data ({exc})") from None
+        raise VolumeFormatError(f"{what}: cannot read the NRRD data ({_one_line(exc)})") from None
     data = np.asarray(data)
     if data.ndim != 3:
         raise VolumeDimensionError(f"{what}: a {data.ndim}-D image, not a 3-D volume")
@@ -223,9 +292,17 @@ def write_nrrd(volume: Volume, path: str | Path) -> None:
 def _safe_zip_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
     """The members of a zip, refused when any would escape the folder or it unpacks too big."""
     try:
-        zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError) as exc:
-        raise ArchiveError(f"{path}: not a readable zip archive ({exc})") from None
+        return _zip_members(path, max_bytes)
+    except ArchiveError:
+        raise
+    except Exception as exc:  # zipfile raises BadZipFile, zlib.error, EOFError, OSError, ...
+        raise ArchiveError(
+            f"{path}: not a readable zip archive ({type(exc).__name__}: {_one_line(exc)})"
+        ) from None
+
+
+def _zip_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
+    zf = zipfile.ZipFile(path)
     out: list[tuple[str, bytes]] = []
     with zf:
         infos = [i for i in zf.infolist() if not i.is_dir()]
@@ -262,7 +339,8 @@ def _dicom_datasets(sources: list[tuple[str, bytes | Path]]) -> list[FileDataset
     import pydicom
     from pydicom.errors import InvalidDicomError
 
-    slices = []
+    slices: list[FileDataset] = []
+    others: list[FileDataset] = []
     for name, src in sources:
         base = posixpath.basename(name.replace("\\", "/"))
         if base.startswith(".") or base.upper() == "DICOMDIR":
@@ -270,12 +348,23 @@ def _dicom_datasets(sources: list[tuple[str, bytes | Path]]) -> list[FileDataset
         try:
             fh = io.BytesIO(src) if isinstance(src, bytes) else str(src)
             ds = pydicom.dcmread(fh, force=False)
-        except (InvalidDicomError, OSError, EOFError, ValueError, TypeError, AttributeError):
+        except InvalidDicomError:  # no DICM preamble: not a DICOM file, e.g. a README
             continue
-        if "PixelData" not in ds:
-            continue
+        except Exception as exc:  # a DICOM file that pydicom cannot parse: never drop a slice
+            raise VolumeFormatError(
+                f"{name}: malformed DICOM file ({type(exc).__name__}: {_one_line(exc)})"
+            ) from None
         ds._toothseg_name = name
-        slices.append(ds)
+        (slices if "PixelData" in ds else others).append(ds)
+    # a DICOM object without pixels (a report, a DICOMDIR) may sit beside the series, but
+    # not one of the series' own image slices: a damaged slice is refused, never dropped
+    series = {str(ds.get("SeriesInstanceUID", "")) for ds in slices}
+    for ds in others:
+        if str(ds.get("SeriesInstanceUID", "")) in series or "ImagePositionPatient" in ds:
+            raise VolumeFormatError(
+                f"{ds._toothseg_name}: an image slice of the series without readable pixel "
+                "data (a damaged file?)"
+            )
     return slices
 
 
@@ -304,7 +393,18 @@ def read_dicom_series(
         sources = list(_safe_zip_members(p, max_unpacked_bytes))
     else:
         sources = [(p.name, p)]
-    slices = _dicom_datasets(sources)
+    try:
+        return _dicom_volume(_dicom_datasets(sources), what, max_voxels)
+    except ToothSegError:
+        raise
+    except Exception as exc:  # pydicom parses elements lazily: a corrupt one raises on access
+        raise VolumeFormatError(
+            f"{what}: malformed DICOM element ({type(exc).__name__}: {_one_line(exc)})"
+        ) from None
+
+
+def _dicom_volume(slices: list[FileDataset], what: str, max_voxels: int) -> Volume:
+    """Stack the slices of one series (checked: one series, one size, even spacing)."""
     if not slices:
         raise VolumeFormatError(f"{what}: no DICOM image slices found")
     series = {str(getattr(ds, "SeriesInstanceUID", "")) for ds in slices}
@@ -363,7 +463,7 @@ def read_dicom_series(
             arr = ds.pixel_array
         except Exception as exc:
             raise VolumeFormatError(
-                f"{what}: cannot decode the pixels of {ds._toothseg_name} ({exc})"
+                f"{what}: cannot decode the pixels of {ds._toothseg_name} ({_one_line(exc)})"
             ) from None
         if arr.ndim != 2:
             raise VolumeFormatError(f"{what}: slice {ds._toothseg_name} is not one 2-D frame")

@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
 from toothseg.errors import (
     InvalidMeshError,
     MeshFormatError,
+    MeshTooLargeError,
     UnsupportedFormatError,
 )
 from toothseg.io._common import (
@@ -57,9 +59,16 @@ class _VtpArrays:
         text, as its ``encoding`` says); empty when there is none.
     appended_encoding : str
         ``"raw"`` or ``"base64"``.
+    max_bytes : int
+        Largest decoded size of one array: a header that declares more, or a compressed
+        block that inflates past its declared size (a decompression bomb), is refused
+        before the memory is spent.
     """
 
-    def __init__(self, root: object, appended: bytes, appended_encoding: str) -> None:
+    def __init__(
+        self, root: object, appended: bytes, appended_encoding: str, max_bytes: int
+    ) -> None:
+        self.max_bytes = max_bytes
         attrib = root.attrib  # type: ignore[attr-defined]
         self.order = ">" if attrib.get("byte_order", "LittleEndian") == "BigEndian" else "<"
         header = attrib.get("header_type", "UInt32")
@@ -67,15 +76,11 @@ class _VtpArrays:
             raise MeshFormatError(f"VTP header_type {header!r} is not UInt32 or UInt64")
         self.header = np.dtype(self.order + _VTK_DTYPES[header])
         comp = attrib.get("compressor", "")
-        self.decompress: Callable[..., bytes] | None
+        self.decompress: Callable[[bytes, int], bytes] | None
         if comp in ("", "vtkZLibDataCompressor"):
-            import zlib
-
-            self.decompress = zlib.decompress if comp else None
+            self.decompress = _inflate_zlib if comp else None
         elif comp == "vtkLZMADataCompressor":
-            import lzma
-
-            self.decompress = lzma.decompress
+            self.decompress = _inflate_lzma
         else:
             raise UnsupportedFormatError(
                 f"VTP compressor {comp!r} is not supported (use zlib, LZMA or no compression)"
@@ -117,6 +122,7 @@ class _VtpArrays:
             if encoded:
                 (nbytes,), used = self._header_from_b64(text_or_raw, 1)
                 nbytes = int(nbytes)
+                self._check_size(nbytes)
                 if used:
                     payload = self._b64(text_or_raw[used : used + 4 * -(-nbytes // 3)])
                 else:
@@ -125,6 +131,7 @@ class _VtpArrays:
                 if len(text_or_raw) < hs:
                     raise MeshFormatError("VTP array is truncated (header)")
                 nbytes = int(np.frombuffer(text_or_raw[:hs], self.header)[0])
+                self._check_size(nbytes)
                 payload = text_or_raw[hs : hs + nbytes]
             if len(payload) < nbytes:
                 raise MeshFormatError(
@@ -134,6 +141,7 @@ class _VtpArrays:
         # compressed
         if encoded:
             (nblocks,), _ = self._header_from_b64(text_or_raw, 1)
+            self._check_blocks(int(nblocks))
             words, used = self._header_from_b64(text_or_raw, 3 + int(nblocks))
             csizes = words[3:].astype(np.int64)
             total = int(csizes.sum())
@@ -146,18 +154,37 @@ class _VtpArrays:
             if len(text_or_raw) < 3 * hs:
                 raise MeshFormatError("VTP array is truncated (header)")
             nblocks = int(np.frombuffer(text_or_raw[:hs], self.header)[0])
+            self._check_blocks(nblocks)
             hbytes = (3 + nblocks) * hs
             words = np.frombuffer(text_or_raw[:hbytes], self.header)
+            if words.size < 3 + nblocks:
+                raise MeshFormatError("VTP array is truncated (header)")
             csizes = words[3:].astype(np.int64)
             total = int(csizes.sum())
             blob = text_or_raw[hbytes : hbytes + total]
         if len(blob) < total:
             raise MeshFormatError("VTP array is truncated (compressed data)")
+        block, last = int(words[1]), int(words[2])
+        sizes = [block] * len(csizes)
+        if sizes and last:
+            sizes[-1] = last
+        self._check_size(sum(sizes))
         out, pos = [], 0
-        for size in csizes.tolist():
-            out.append(self.decompress(blob[pos : pos + size]))
+        for size, expect in zip(csizes.tolist(), sizes, strict=True):
+            out.append(self.decompress(blob[pos : pos + size], expect))
             pos += size
         return b"".join(out)
+
+    def _check_size(self, nbytes: int) -> None:
+        if nbytes < 0 or nbytes > self.max_bytes:
+            raise MeshTooLargeError(
+                f"VTP array declares {nbytes} bytes, more than the {self.max_bytes} a mesh "
+                "within the face limit needs"
+            )
+
+    def _check_blocks(self, nblocks: int) -> None:
+        if nblocks < 0 or nblocks > self.max_bytes // 16 + 1:
+            raise MeshFormatError(f"VTP compressed array declares {nblocks} blocks")
 
     def read(self, el: object, what: str) -> np.ndarray:
         """Decode one ``DataArray`` element into a 1-D array (components flattened)."""
@@ -188,6 +215,34 @@ class _VtpArrays:
         if len(raw) % dtype.itemsize:
             raise MeshFormatError(f"VTP {what} array length is not a multiple of its type size")
         return np.frombuffer(raw, dtype)
+
+
+def _inflate(decompressor: Any, data: bytes, expect: int) -> bytes:
+    """Decompress one block, reading at most one byte past its declared size."""
+    out: bytes = decompressor.decompress(data, expect + 1)
+    if len(out) > expect:
+        raise MeshFormatError(
+            f"VTP compressed block inflates past its declared {expect} bytes (a decompression bomb?)"
+        )
+    return out
+
+
+def _inflate_zlib(data: bytes, expect: int) -> bytes:
+    import zlib
+
+    try:
+        return _inflate(zlib.decompressobj(), data, expect)
+    except zlib.error as exc:
+        raise MeshFormatError(f"VTP zlib block is corrupt: {_one_line(exc)}") from None
+
+
+def _inflate_lzma(data: bytes, expect: int) -> bytes:
+    import lzma
+
+    try:
+        return _inflate(lzma.LZMADecompressor(), data, expect)
+    except lzma.LZMAError as exc:
+        raise MeshFormatError(f"VTP LZMA block is corrupt: {_one_line(exc)}") from None
 
 
 def _vtp_split(data: bytes) -> tuple[bytes, bytes, str]:
@@ -282,7 +337,9 @@ def _load_vtp(data: bytes, max_faces: int) -> Mesh:
     _check_face_budget(
         sum(count(p, "NumberOfPolys") + count(p, "NumberOfStrips") for p in pieces), max_faces
     )
-    arrays = _VtpArrays(root, appended, encoding)
+    # the largest array a mesh within the limit needs: points and corner indices are each
+    # at most 3 per triangle, 3 float64 components per point
+    arrays = _VtpArrays(root, appended, encoding, max_bytes=72 * max_faces + (1 << 20))
     all_v, all_f, base, kinds = [], [], 0, set()
     for piece in pieces:
         n_points = count(piece, "NumberOfPoints")
