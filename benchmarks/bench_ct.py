@@ -241,7 +241,8 @@ from toothseg.ct.pipeline import reconstruct
 res = reconstruct(sys.argv[1])
 el = time.perf_counter() - t
 ru = resource.getrusage(resource.RUSAGE_SELF)
-print(json.dumps({"seconds": el, "cpu_seconds": ru.ru_utime + ru.ru_stime, "peak_rss_mb": ru.ru_maxrss / 1024,
+print(json.dumps({"seconds": el, "cpu_seconds": ru.ru_utime + ru.ru_stime,
+                  "peak_rss_mb": ru.ru_maxrss / 1024,
                   "teeth": len(res.teeth), "timings_ms": res.timings_ms}))
 """
 

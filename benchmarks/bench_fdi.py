@@ -184,10 +184,14 @@ def plot_reliability(tab: list[dict], scan_tab: list[dict], path: Path) -> None:
 #: the held-out rows of the previous model (MLP + width-DP vote whose constants were fitted on
 #: all 120 scans), measured by this script before the structured model, kept for comparison
 PREVIOUS_ROWS = [
-    "| previous: MLP + in-sample width-DP vote, no hints | 1622/1675 (96.84 %) | 105/120 (87.50 %) | 98.43 % | 72.13 % | 8 | 120/120 |",
-    "| previous: MLP + in-sample width-DP vote, `missing_teeth` = the absent codes | 1667/1675 (99.52 %) | 118/120 (98.33 %) | 99.82 % | 78.94 % | 1 | 120/120 |",
-    "| previous: MLP alone (fully held out) | 1599/1675 (95.46 %) | 98/120 (81.67 %) | 97.60 % | 63.88 % | 12 | 120/120 |",
-    "| previous: MLP + width-DP vote, 1-3 random true teeth removed | 2697/2875 (93.81 %) | 192/240 (80.00 %) | | | | 240/240 |",
+    "| previous: MLP + in-sample width-DP vote, no hints | 1622/1675 (96.84 %) | "
+    "105/120 (87.50 %) | 98.43 % | 72.13 % | 8 | 120/120 |",
+    "| previous: MLP + in-sample width-DP vote, `missing_teeth` = the absent codes | "
+    "1667/1675 (99.52 %) | 118/120 (98.33 %) | 99.82 % | 78.94 % | 1 | 120/120 |",
+    "| previous: MLP alone (fully held out) | 1599/1675 (95.46 %) | 98/120 (81.67 %) | "
+    "97.60 % | 63.88 % | 12 | 120/120 |",
+    "| previous: MLP + width-DP vote, 1-3 random true teeth removed | 2697/2875 (93.81 "
+    "%) | 192/240 (80.00 %) | | | | 240/240 |",
 ]
 PREVIOUS_CALIBRATION = (
     "previous model: teeth with `fdi_confidence` >= 0.9: 1430/1455 (98.28 %) right, ECE 0.0258"
@@ -195,7 +199,9 @@ PREVIOUS_CALIBRATION = (
 
 
 def chain_nll(clf, recs: list[dict], temps: np.ndarray) -> np.ndarray:
-    """Summed NLL of the true labels' marginals (the ``fdi_confidence`` of the truth) per temperature."""
+    """Summed NLL of the true labels' marginals (the ``fdi_confidence`` of the truth) per
+    temperature.
+    """
     from toothseg.auto.fdi_model import (
         chain_assignment,
         chain_drop_probs,
@@ -250,7 +256,8 @@ def main() -> None:
     ap.add_argument(
         "--eval-only",
         action="store_true",
-        help="score the fold models of an earlier run (~/.cache/toothseg/fdi_cv) instead of training them",
+        help="score the fold models of an earlier run (~/.cache/toothseg/fdi_cv) instead of "
+        "training them",
     )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fdi.md"))
     args = ap.parse_args()
@@ -345,7 +352,8 @@ def main() -> None:
             if r["ours"].get(t) != t
         ]
         print(
-            f"{s['name']} fold {fold[si]} ok {r['n_ok']}/{len(r['truth'])} nc={r['numbering_confidence']:.3f} "
+            f"{s['name']} fold {fold[si]} ok {r['n_ok']}/{len(r['truth'])} "
+            f"nc={r['numbering_confidence']:.3f} "
             f"{' '.join(bad)}",
             flush=True,
         )
@@ -354,7 +362,8 @@ def main() -> None:
     for k in range(args.folds):
         F = summary([r for r in rows if r["fold"] == k])
         per_fold.append(
-            f"| {k} | {temps[k]:g} | {F['teeth_ok']}/{F['teeth']} ({100 * F['teeth_ok'] / F['teeth']:.2f} %) | "
+            f"| {k} | {temps[k]:g} | {F['teeth_ok']}/{F['teeth']} "
+            f"({100 * F['teeth_ok'] / F['teeth']:.2f} %) | "
             f"{F['scans_full']}/{F['scans']} | {F['eq14_mean'] * 100:.2f} % |"
         )
     bins = np.array([0, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99, 1.0])
@@ -385,33 +394,48 @@ def main() -> None:
 
     def row(name: str, X: dict) -> str:
         if "eq14_mean" not in X:
-            return f"| {name} | {pct(X['teeth_ok'], X['teeth'])} | {pct(X['scans_full'], X['scans'])} | | | | {X['jaw_ok']}/{X['scans']} |"
+            return (
+                f"| {name} | {pct(X['teeth_ok'], X['teeth'])} | "
+                f"{pct(X['scans_full'], X['scans'])} | | | | {X['jaw_ok']}/{X['scans']} |"
+            )
         return (
             f"| {name} | {pct(X['teeth_ok'], X['teeth'])} | {pct(X['scans_full'], X['scans'])} | "
-            f"{X['eq14_mean'] * 100:.2f} % | {X['eq14_min'] * 100:.2f} % | {X['under93']} | {X['jaw_ok']}/{X['scans']} |"
+            f"{X['eq14_mean'] * 100:.2f} % | {X['eq14_min'] * 100:.2f} % | "
+            f"{X['under93']} | {X['jaw_ok']}/{X['scans']} |"
         )
 
     lines = [
         "# Learned FDI numbering, held out by patient fold (true segmentation)",
         "",
-        f"Rerun: `OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_fdi.py{' --ship' if args.ship else ''}` "
-        f"({args.folds} patient folds, seed 0; {args.aug} augmented copies per scan with 1-3 teeth removed, "
-        f"lengths x 0.9/1.0/1.1; structured model: tooth MLP {args.hidden}-{args.hidden}, pair MLP {args.pair_hidden}, "
+        "Rerun: `OMP_NUM_THREADS=1 .venv/bin/python "
+        f"benchmarks/bench_fdi.py{' --ship' if args.ship else ''}` "
+        f"({args.folds} patient folds, seed 0; {args.aug} augmented copies per scan "
+        "with 1-3 teeth removed, "
+        "lengths x 0.9/1.0/1.1; structured model: tooth MLP "
+        f"{args.hidden}-{args.hidden}, pair MLP {args.pair_hidden}, "
         f"weight decay {args.wd}, auxiliary per-tooth loss {args.aux}, {args.epochs} epochs; "
         f"{time.time() - t0:.0f} s on this machine).",
         "",
-        "The structured model (`toothseg.auto.fdi_model.chain_assignment`) scores a numbering as a chain:",
-        "per-tooth scores of a small MLP over context features in mm, plus learned transition scores",
-        "between consecutive numbered teeth (the free arch length between them in mm: a contact, an",
-        "extraction space or a missing incisor) and learned scores of the first / last label of the",
+        "The structured model (`toothseg.auto.fdi_model.chain_assignment`) scores a "
+        "numbering as a chain:",
+        "per-tooth scores of a small MLP over context features in mm, plus learned "
+        "transition scores",
+        "between consecutive numbered teeth (the free arch length between them in mm: a "
+        "contact, an",
+        "extraction space or a missing incisor) and learned scores of the first / last "
+        "label of the",
         "arch (how many teeth a side has). It is trained by the chain likelihood, not per tooth.",
-        "**Every number below is fully held out**: each scan is numbered by the model of the fold that",
-        "never saw its patient, and the only other fitted constant, the temperature T, is cross-fitted",
+        "**Every number below is fully held out**: each scan is numbered by the model "
+        "of the fold that",
+        "never saw its patient, and the only other fitted constant, the temperature T, "
+        "is cross-fitted",
         "(fold k's T minimises the NLL of the true numbers' `fdi_confidence` on the other folds'",
-        "held-out scans). The width DP no longer votes (its constants were fitted on all 120 scans).",
+        "held-out scans). The width DP no longer votes (its constants were fitted on "
+        "all 120 scans).",
         "The jaw is detected, not given.",
         "",
-        "| numbering | teeth right | scans fully right | Eq. 14 mean | worst | scans < 93 % | jaw |",
+        "| numbering | teeth right | scans fully right | Eq. 14 mean | worst | scans < "
+        "93 % | jaw |",
         "|---|---|---|---|---|---|---|",
         row("structured, no hints", S),
         row("structured, `missing_teeth` = the absent codes", H),
@@ -425,13 +449,16 @@ def main() -> None:
         "|---|---|---|---|---|",
         *per_fold,
         "",
-        "With a perfect segmentation the official TIR equals the fraction of teeth right (every true",
+        "With a perfect segmentation the official TIR equals the fraction of teeth "
+        "right (every true",
         "tooth is matched to its own instance at distance 0).",
         "",
         "## Calibration of `fdi_confidence` (held out)",
         "",
-        f"- teeth with `fdi_confidence` >= 0.9: {pct(int(y_all[hi90].sum()), int(hi90.sum()))} right "
-        f"({hi90.mean() * 100:.1f} % of the teeth); below 0.9: {pct(int(y_all[~hi90].sum()), int((~hi90).sum()))} right",
+        "- teeth with `fdi_confidence` >= 0.9: "
+        f"{pct(int(y_all[hi90].sum()), int(hi90.sum()))} right "
+        f"({hi90.mean() * 100:.1f} % of the teeth); below 0.9: "
+        f"{pct(int(y_all[~hi90].sum()), int((~hi90).sum()))} right",
         f"- expected calibration error (bins below): {ece:.4f}",
         f"- {PREVIOUS_CALIBRATION}",
         f"- reliability diagram: `benchmarks/results/{png.name}`",
@@ -469,7 +496,8 @@ def main() -> None:
         ]
         if diff:
             lines.append(
-                f"| {r['name']} | {r['fold']} | {r['accuracy'] * 100:.1f} % | {r['numbering_confidence']:.3f} | {', '.join(diff)} |"
+                f"| {r['name']} | {r['fold']} | {r['accuracy'] * 100:.1f} % | "
+                f"{r['numbering_confidence']:.3f} | {', '.join(diff)} |"
             )
     if args.eval_only:
         clf = ToothClassifier.load(ROOT / "models" / "toothseg_fdi.npz")

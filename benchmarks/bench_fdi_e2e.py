@@ -73,7 +73,8 @@ def main() -> None:
         )
         rows.append(r)
         print(
-            f"{rec.name} acc={r['accuracy']:.4f} inst={r['accuracy_instances']:.4f} TIR={r['TIR']:.3f} "
+            f"{rec.name} acc={r['accuracy']:.4f} inst={r['accuracy_instances']:.4f} "
+            f"TIR={r['TIR']:.3f} "
             f"nc={seg.numbering_confidence:.3f} ({time.time() - t0:.0f} s)",
             flush=True,
         )
@@ -84,23 +85,29 @@ def main() -> None:
     lines = [
         "# End to end: U-Net segmentation + learned FDI numbering",
         "",
-        f"Rerun: `OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_fdi_e2e.py{' --shipped' if args.shipped else ''}` "
+        "Rerun: `OMP_NUM_THREADS=1 .venv/bin/python "
+        f"benchmarks/bench_fdi_e2e.py{' --shipped' if args.shipped else ''}` "
         f"({len(rows)} scans, {time.time() - t0:.0f} s).",
         "",
-        "**The segmentation is in-sample**: no held-out U-Net fold models exist, so the shipped U-Net",
+        "**The segmentation is in-sample**: no held-out U-Net fold models exist, so the "
+        "shipped U-Net",
         "(trained on all 120 scans) segments every scan. "
         + (
             "The numbering is the shipped classifier (in-sample too)."
             if args.shipped
-            else "The FDI classifier is held out: each scan is numbered by the fold model that never saw its patient."
+            else "The FDI classifier is held out: each scan is numbered by the fold model "
+            "that never saw its patient."
         ),
         "",
         "| measure | value | bar (issue 12) |",
         "|---|---|---|",
-        f"| Eq. 14 with our FDI numbers, mean | {acc.mean() * 100:.2f} % (worst {acc.min() * 100:.2f} %) | >= 98.0 % |",
+        f"| Eq. 14 with our FDI numbers, mean | {acc.mean() * 100:.2f} % (worst "
+        f"{acc.min() * 100:.2f} %) | >= 98.0 % |",
         f"| Eq. 14 teeth matched to the truth, mean | {inst.mean() * 100:.2f} % | |",
-        f"| scans with matched >= 95 % but FDI < 90 % | {len(bad)} ({', '.join(r['name'] for r in bad) or '-'}) | 0 |",
-        f"| official TSA / TLA (exp(-d)) / TIR | {mean['TSA']:.4f} / {mean['TLA']:.4f} / {mean['TIR']:.4f} | TIR >= 0.975 |",
+        f"| scans with matched >= 95 % but FDI < 90 % | {len(bad)} "
+        f"({', '.join(r['name'] for r in bad) or '-'}) | 0 |",
+        f"| official TSA / TLA (exp(-d)) / TIR | {mean['TSA']:.4f} / {mean['TLA']:.4f} "
+        f"/ {mean['TIR']:.4f} | TIR >= 0.975 |",
         f"| official score (mean of the three) | {mean['score']:.4f} | >= 0.975 |",
         "",
         "| scan | fold | Eq. 14 | matched | TIR | numbering_confidence |",
@@ -109,7 +116,8 @@ def main() -> None:
     for r in rows:
         if r["accuracy"] < 0.97 or r["TIR"] < 0.95:
             lines.append(
-                f"| {r['name']} | {r['fold']} | {r['accuracy'] * 100:.1f} % | {r['accuracy_instances'] * 100:.1f} % | "
+                f"| {r['name']} | {r['fold']} | {r['accuracy'] * 100:.1f} % | "
+                f"{r['accuracy_instances'] * 100:.1f} % | "
                 f"{r['TIR']:.3f} | {r['numbering_confidence']:.3f} |"
             )
     Path(args.out).write_text("\n".join(lines) + "\n")

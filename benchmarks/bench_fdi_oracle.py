@@ -74,17 +74,21 @@ def main() -> None:
     n_teeth = sum(len(r["truth"]) for r in rows)
     n_ok = sum(r["ours"].get(t) == t for r in rows for t in r["truth"])
     acc = np.array([r["accuracy"] for r in rows])
+    n_jaw_ok = sum(r["jaw"] == ("upper" if r["name"].endswith("_U") else "lower") for r in rows)
     lines = [
         "# FDI numbering of the true teeth (segmentation perfect, numbering ours)",
         "",
         "Rerun: `.venv/bin/python benchmarks/bench_fdi_oracle.py`. The true teeth of each scan are",
-        "numbered by `toothseg.auto.fdi.assign_fdi` (jaw detected, not given) and compared with the",
+        "numbered by `toothseg.auto.fdi.assign_fdi` (jaw detected, not given) and "
+        "compared with the",
         "annotation. This isolates the numbering from the model and the refinement.",
         "",
-        f"- scans: {len(rows)}; teeth numbered as annotated: {n_ok}/{n_teeth} ({n_ok / n_teeth * 100:.1f} %)",
-        f"- Eq. 14 accuracy with our codes: mean {acc.mean() * 100:.2f} %, worst {acc.min() * 100:.2f} %;"
+        f"- scans: {len(rows)}; teeth numbered as annotated: {n_ok}/{n_teeth} "
+        f"({n_ok / n_teeth * 100:.1f} %)",
+        f"- Eq. 14 accuracy with our codes: mean {acc.mean() * 100:.2f} %, worst "
+        f"{acc.min() * 100:.2f} %;"
         f" scans < 93 %: {int((acc < 0.93).sum())}",
-        f"- jaw detected correctly: {sum(r['jaw'] == ('upper' if r['name'].endswith('_U') else 'lower') for r in rows)}/{len(rows)}",
+        f"- jaw detected correctly: {n_jaw_ok}/{len(rows)}",
         "",
         "Every scan where a code differs. Teeth are listed in the annotators' order with their",
         "mesio-distal width along our arch (mm); `annotated → ours`.",

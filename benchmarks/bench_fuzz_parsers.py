@@ -13,7 +13,8 @@ format) a mutation loop feeds ``toothseg.io.mesh_io.load_mesh`` and the upload c
 - hangs: one execution over ``--hang-s`` (2 s);
 - memory: the process's peak RSS (ru_maxrss), a blow-up if over 1 GiB.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_fuzz_parsers.py --executions 1000000 --jobs 2
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_fuzz_parsers.py --executions 1000000 \\
+        --jobs 2
     .venv/bin/python benchmarks/bench_fuzz_parsers.py --seconds 60          # a bounded run
 
 Writes benchmarks/results/fuzz.md (unless --no-write).
@@ -222,17 +223,20 @@ def main(argv: list[str] | None = None) -> int:
     with ctx.Pool(a.jobs, maxtasksperchild=1) as pool:
         results = pool.map(fuzz_one, jobs, chunksize=1)
     wall = time.monotonic() - t0
+    command_args = argv if argv is not None else sys.argv[1:]
     lines = [
         "# Mesh parser fuzzing (benchmarks/bench_fuzz_parsers.py)",
         "",
         f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs (shared), "
         f"Python {platform.python_version()}",
-        f"- command: `{' '.join(['benchmarks/bench_fuzz_parsers.py', *(argv if argv is not None else sys.argv[1:])])}`",
+        f"- command: `{' '.join(['benchmarks/bench_fuzz_parsers.py', *command_args])}`",
         f"- wall time {wall:.0f} s; targets per execution: `load_mesh` (max_faces={MAX_FACES}) and "
-        "`toothseg_service.sniff.inspect_upload`; a crash is a non-ToothSegError exception, a non-4xx upload "
+        "`toothseg_service.sniff.inspect_upload`; a crash is a non-ToothSegError "
+        "exception, a non-4xx upload "
         "problem, or an upload count below the parser's triangles",
         "",
-        f"| seed | executions | exec/s | unique crashes | hangs > {a.hang_s:g}s | slowest exec s | peak RSS MB |",
+        f"| seed | executions | exec/s | unique crashes | hangs > {a.hang_s:g}s | "
+        "slowest exec s | peak RSS MB |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:
@@ -244,7 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     crashes = {k: v for r in results for k, v in r["crashes"].items()}
     lines += [
         "",
-        f"Total executions: {sum(r['executions'] for r in results)}; unique crashes: {len(crashes)}.",
+        f"Total executions: {sum(r['executions'] for r in results)}; unique crashes: "
+        f"{len(crashes)}.",
     ]
     for sig, count in sorted(crashes.items()):
         lines.append(f"- `{sig}` ({count}x); reproducers in `{a.crash_dir}`")

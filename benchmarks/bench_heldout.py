@@ -43,9 +43,11 @@ def main() -> None:
         f"Rerun: `.venv/bin/python benchmarks/bench_heldout.py` (models from `{args.models}`).",
         "",
         "Accuracy is Eq. 14 with our FDI numbers; 'segmentation' is the same after matching each",
-        "predicted tooth to its true tooth (what the model + refinement got right, whatever the numbering).",
+        "predicted tooth to its true tooth (what the model + refinement got right, "
+        "whatever the numbering).",
         "",
-        "| fold | scans | accuracy mean | median | worst | segmentation mean | worst | DCD mm mean | teeth found | FDI correct | scans < 93 % |",
+        "| fold | scans | accuracy mean | median | worst | segmentation mean | worst | "
+        "DCD mm mean | teeth found | FDI correct | scans < 93 % |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     allrows = []
@@ -68,7 +70,8 @@ def main() -> None:
         )
         for r in rows:
             print(
-                f"fold {k} {r['name']} acc={r['accuracy']:.4f} dcd={r['dcd_mm']:.3f} fdi={r['fdi_correct']:.2f}",
+                f"fold {k} {r['name']} acc={r['accuracy']:.4f} dcd={r['dcd_mm']:.3f} "
+                f"fdi={r['fdi_correct']:.2f}",
                 flush=True,
             )
     if allrows:

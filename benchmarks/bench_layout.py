@@ -6,7 +6,8 @@ subdivided one (the proxy path), and prints a sha256 of every output's labels, w
 wall time.  Run it once in each checkout and compare the hashes:
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_layout.py --root . > after.json
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_layout.py --root ../old-checkout > before.json
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_layout.py --root ../old-checkout \\
+        > before.json
 
 ``--root`` is put first on ``PYTHONPATH`` of the child processes, so the checkout's own
 package is run whatever is installed.
@@ -55,7 +56,9 @@ CLICKS = (
     IMPORT
     + r"""
 import sys, json, numpy as np
-simulated_clicks = imp("toothseg.eval.click_simulation", "toothseg" + ".click_simulation", "simulated_clicks")
+simulated_clicks = imp(
+    "toothseg.eval.click_simulation", "toothseg" + ".click_simulation", "simulated_clicks"
+)
 m = load_mesh(sys.argv[1]); lab = np.asarray(json.load(open(sys.argv[2]))["labels"])
 p = simulated_clicks(m.vertices, m.faces, lab, int(sys.argv[3]))
 print(" ".join(",".join(f"{x:.6f}" for x in row) for row in p))

@@ -49,7 +49,8 @@ def run(cases, capacity: str, shrink: int) -> list[dict]:
         s["name"], s["seconds"] = name, time.perf_counter() - t0
         rows.append(s)
         print(
-            f"{capacity:9s} {name:12s} acc_inst={s['accuracy_instances']:.4f} acc={s['accuracy']:.4f} dcd={s['dcd_mm']:.3f} t={s['seconds']:.2f}s",
+            f"{capacity:9s} {name:12s} acc_inst={s['accuracy_instances']:.4f} "
+            f"acc={s['accuracy']:.4f} dcd={s['dcd_mm']:.3f} t={s['seconds']:.2f}s",
             flush=True,
         )
     return rows
@@ -88,7 +89,8 @@ def main() -> None:
         "# Oracle-mask accuracy (area-weighted accuracy, Eq. 14; DCD)",
         "",
         f"Shrink {args.shrink} px, then back-projection + refinement. Rerun: "
-        f"`.venv/bin/python benchmarks/bench_oracle.py --limit {args.limit} --synthetic {args.synthetic}`",
+        f"`.venv/bin/python benchmarks/bench_oracle.py --limit {args.limit} --synthetic "
+        f"{args.synthetic}`",
         "",
         "Each cell: area accuracy with each tooth matched to its true tooth (the segmentation "
         "itself) / area accuracy with our FDI numbering (Eq. 14 as is) / DCD; mean (worst scan).",

@@ -225,7 +225,8 @@ def main() -> None:
     ap.add_argument(
         "--auto",
         action="store_true",
-        help="run the shipped model first, for the suggested FDI numbers (in-sample on these scans)",
+        help="run the shipped model first, for the suggested FDI numbers (in-sample on these "
+        "scans)",
     )
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument(
@@ -314,7 +315,8 @@ def main() -> None:
         lines = [
             f"# Interactive partition, simulated clicks ({time.strftime('%Y-%m-%d')})",
             "",
-            f"Command: `.venv/bin/python benchmarks/bench_partition.py --limit {a.limit} --offset {a.offset} --synthetic "
+            "Command: `.venv/bin/python benchmarks/bench_partition.py --limit "
+            f"{a.limit} --offset {a.offset} --synthetic "
             f"{a.synthetic} --faces {a.faces}"
             + (" --literal-weights" if a.literal_weights else "")
             + (" --no-snap" if a.no_snap else "")
@@ -345,7 +347,9 @@ def main() -> None:
 
 
 def resolution_part(n, prm):
-    """The same teeth on N scans at 16k faces and Loop-subdivided to 256k faces with 10 µm of noise."""
+    """The same teeth on N scans at 16k faces and Loop-subdivided to 256k faces with 10 µm of
+    noise.
+    """
     from toothseg.eval.variants import make_variant
     from toothseg.geometry.labels import vertex_labels_from_face_labels
     from toothseg.io.mesh_io import load_mesh

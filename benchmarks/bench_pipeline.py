@@ -4,7 +4,8 @@ Cases: a 16k-face real scan (``../shared/data/iosseg-train``) and a 200k-face
 synthetic scan.  Each case runs in a fresh process so that its peak RSS is its
 own; the oracle mask stands in for the model when no model is shipped.
 
-    .venv/bin/python benchmarks/bench_pipeline.py [--repeat 3] [--out benchmarks/results/pipeline.md]
+    .venv/bin/python benchmarks/bench_pipeline.py [--repeat 3]
+        [--out benchmarks/results/pipeline.md]
 """
 
 from __future__ import annotations
@@ -89,7 +90,8 @@ def main() -> None:
     lines = [
         "# Pipeline speed and memory",
         "",
-        f"2 cores, best of {args.repeat}; mask from: {'shipped model' if use_model else 'oracle (no model shipped)'}.",
+        f"2 cores, best of {args.repeat}; mask from: "
+        f"{'shipped model' if use_model else 'oracle (no model shipped)'}.",
         "Rerun: `.venv/bin/python benchmarks/bench_pipeline.py`",
         "",
         "| stage (ms) | " + " | ".join(n for n, _ in rows) + " |",

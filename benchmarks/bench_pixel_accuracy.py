@@ -1,4 +1,5 @@
-"""Held-out pixel accuracy of the CV fold models at 128×512 and at 256×1024, with and without flip TTA.
+"""Held-out pixel accuracy of the CV fold models at 128×512 and at 256×1024, with and without flip
+TTA.
 
 The training loop scores pixels at the training resolution (128×512) against masks
 shrunk at that resolution. The shipped ONNX graph takes and returns 256×1024 (it
@@ -13,7 +14,8 @@ pools the input and upsamples the logits inside), which is the resolution of pap
 
 Tooth vs background; pixels of hole-filling faces are ignored.
 
-    .venv/bin/python benchmarks/bench_pixel_accuracy.py [--models ~/.cache/toothseg/cv] [--run 0] [--out FILE]
+    .venv/bin/python benchmarks/bench_pixel_accuracy.py [--models ~/.cache/toothseg/cv] [--run 0]
+        [--out FILE]
 """
 
 from __future__ import annotations
@@ -67,7 +69,8 @@ def main() -> None:
         raise SystemExit(f"no fold models in {args.models}")
     lines = [
         "",
-        f"Models: `{args.models}`. Rerun: `.venv/bin/python benchmarks/bench_pixel_accuracy.py --models {args.models}`",
+        f"Models: `{args.models}`. Rerun: `.venv/bin/python "
+        f"benchmarks/bench_pixel_accuracy.py --models {args.models}`",
         "",
         "| fold | scans | 128×512 | 128×512, flip TTA | 256×1024 | 256×1024, flip TTA |",
         "|---|---|---|---|---|---|",

@@ -280,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {k:22s} accuracy {acc:6.2f}%  DCD {dc:.3f} mm  refine {s:.3f} s/scan")
     print(f"  preliminary (vertices) accuracy {np.mean([r['pre_acc'] for r in rows]) * 100:6.2f}%")
     print(
-        f"  preliminary (faces)    accuracy {np.mean([r['pre_face_acc'] for r in rows]) * 100:6.2f}%"
+        "  preliminary (faces)    accuracy "
+        f"{np.mean([r['pre_face_acc'] for r in rows]) * 100:6.2f}%"
     )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

@@ -130,7 +130,8 @@ def heldout(args: argparse.Namespace) -> str:
                 rows[key].append(s)
                 per_scan.append({"fold": k, "scan": rec.name, "condition": key, **s})
                 print(
-                    f"fold {k} {rec.name} {key}: {json.dumps({a: round(b, 4) for a, b in s.items()})}",
+                    f"fold {k} {rec.name} {key}: "
+                    f"{json.dumps({a: round(b, 4) for a, b in s.items()})}",
                     flush=True,
                 )
     lines = [
@@ -140,9 +141,11 @@ def heldout(args: argparse.Namespace) -> str:
         f"{len({r['scan'] for r in per_scan})} held-out scans; CPU: {_cpu()}.",
         "Rerun: `.venv/bin/python benchmarks/bench_resolution.py --part heldout --models DIR`",
         "",
-        "Bars (issue: 256k faces, two remeshing methods, 0/10/20 µm): teeth matched ≥ 98.0 %, teeth found ≥ 98 %, DCD ≤ 0.15 mm.",
+        "Bars (issue: 256k faces, two remeshing methods, 0/10/20 µm): teeth matched ≥ "
+        "98.0 %, teeth found ≥ 98 %, DCD ≤ 0.15 mm.",
         "",
-        "| input | scans | Eq. 14 (our FDI) | teeth matched | worst matched | teeth found | DCD mm | FDI correct | s/scan |",
+        "| input | scans | Eq. 14 (our FDI) | teeth matched | worst matched | teeth "
+        "found | DCD mm | FDI correct | s/scan |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for key, rs in rows.items():
@@ -151,9 +154,12 @@ def heldout(args: argparse.Namespace) -> str:
         a = {m: np.array([r[m] for r in rs]) for m in rs[0]}
         dcd = a["dcd_mm"][np.isfinite(a["dcd_mm"])]
         lines.append(
-            f"| {key} | {len(rs)} | {a['accuracy'].mean() * 100:.2f} % | {a['accuracy_instances'].mean() * 100:.2f} % | "
-            f"{a['accuracy_instances'].min() * 100:.2f} % | {a['teeth_found_iou50'].mean() * 100:.1f} % | "
-            f"{dcd.mean():.3f} | {a['fdi_correct'].mean() * 100:.1f} % | {a['seconds'].mean():.1f} |"
+            f"| {key} | {len(rs)} | {a['accuracy'].mean() * 100:.2f} % | "
+            f"{a['accuracy_instances'].mean() * 100:.2f} % | "
+            f"{a['accuracy_instances'].min() * 100:.2f} % | "
+            f"{a['teeth_found_iou50'].mean() * 100:.1f} % | "
+            f"{dcd.mean():.3f} | {a['fdi_correct'].mean() * 100:.1f} % | "
+            f"{a['seconds'].mean():.1f} |"
         )
     if args.json:
         Path(args.json).write_text(json.dumps(per_scan, indent=1))
@@ -186,8 +192,10 @@ def synthetic(args: argparse.Namespace) -> str:
             dt = time.perf_counter() - t0
             s = _score(v, sj.mesh.faces, sj.face_labels, seg)
             lines.append(
-                f"| {sj.mesh.n_faces} | {jaw} (seed {seed}) | {s['accuracy'] * 100:.2f} % | {s['accuracy_instances'] * 100:.2f} % | "
-                f"{s['teeth_found_iou50'] * 100:.0f} % | {s['dcd_mm']:.3f} | {s['fdi_correct'] * 100:.0f} % | {dt:.1f} |"
+                f"| {sj.mesh.n_faces} | {jaw} (seed {seed}) | {s['accuracy'] * 100:.2f} "
+                f"% | {s['accuracy_instances'] * 100:.2f} % | "
+                f"{s['teeth_found_iou50'] * 100:.0f} % | {s['dcd_mm']:.3f} | "
+                f"{s['fdi_correct'] * 100:.0f} % | {dt:.1f} |"
             )
             print(lines[-1], flush=True)
     return "\n".join(lines) + "\n"
@@ -211,7 +219,11 @@ for _ in range(repeat):
 best = min(runs, key=lambda r: r[0])
 # VmHWM, not ru_maxrss: ru_maxrss keeps the forked parent's size across exec
 hwm = [ln for ln in open("/proc/self/status") if ln.startswith("VmHWM")]
-rss = int(hwm[0].split()[1]) / 1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+rss = (
+    int(hwm[0].split()[1]) / 1024
+    if hwm
+    else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+)
 print(json.dumps({"wall_s": best[0], "stages": best[1], "peak_rss_mb": rss, "faces": mesh.n_faces}))
 """
 
@@ -285,7 +297,8 @@ def speed(args: argparse.Namespace) -> str:
     lines = [
         "# Speed per stage at scanner resolution",
         "",
-        f"2 threads, best of {args.repeat} after a warm-up, each case in a fresh process (model loaded once); CPU: {_cpu()}.",
+        f"2 threads, best of {args.repeat} after a warm-up, each case in a fresh "
+        f"process (model loaded once); CPU: {_cpu()}.",
         "In-library time of `segment()` on a loaded mesh (file parsing excluded). Rerun:",
         "`.venv/bin/python benchmarks/bench_resolution.py --part speed`",
         "",

@@ -272,32 +272,43 @@ def main() -> int:
         "# Service benchmarks",
         "",
         f"Command: `OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_service.py` "
-        f"({time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} CPUs ({cpu}) shared with other jobs, "
+        f"({time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} CPUs ({cpu}) shared with "
+        "other jobs, "
         f"embedded mode, 1 worker, onnx threads 1, model `{model.name}`).",
         "",
         "## Upload to result: `examples/lower_jaw.ply` "
-        f"({job['input']['n_vertices']} vertices, {job['input']['n_faces']} faces), median of {args.runs}",
+        f"({job['input']['n_vertices']} vertices, {job['input']['n_faces']} faces), "
+        f"median of {args.runs}",
         "",
         "| path | seconds | over the warm pipeline |",
         "|---|---|---|",
-        f"| HTTP service: POST → poll every 50 ms → GET result.json | {svc_m:.3f} | {100 * (svc_m / warm_m - 1):+.1f} % |",
-        f"| HTTP service: POST with `Prefer: wait=60` (201) → GET result.json | {wait_m:.3f} | {100 * (wait_m / warm_m - 1):+.1f} % |",
-        f"| `toothseg.client.Client.segment()` (JSON only, local mesh parsed, Segmentation built) | {client_m:.3f} | {100 * (client_m / warm_m - 1):+.1f} % |",
+        f"| HTTP service: POST → poll every 50 ms → GET result.json | {svc_m:.3f} | "
+        f"{100 * (svc_m / warm_m - 1):+.1f} % |",
+        "| HTTP service: POST with `Prefer: wait=60` (201) → GET result.json | "
+        f"{wait_m:.3f} | {100 * (wait_m / warm_m - 1):+.1f} % |",
+        "| `toothseg.client.Client.segment()` (JSON only, local mesh parsed, "
+        f"Segmentation built) | {client_m:.3f} | {100 * (client_m / warm_m - 1):+.1f} % "
+        "|",
         f"| CLI `toothseg segment` (fresh process) | {cli_m:.3f} | |",
         f"| warm in-process `segment()` + JSON + GLB export | {warm_m:.3f} | |",
         "",
         "Paired (each run against the warm pipeline run next to it, median of the ratios): polling "
-        f"{_paired(svc, warm):+.1f} %, `Prefer: wait` {_paired(waited, warm):+.1f} %, client {_paired(via_client, warm):+.1f} %.  "
-        f"`Prefer: wait` vs polling: {1e3 * (wait_m - svc_m):+.0f} ms ({100 * (wait_m / svc_m - 1):+.1f} %), "
-        f"two requests in all instead of one per 50 ms.  Service vs CLI: {100 * (svc_m / cli_m - 1):+.1f} %.",
+        f"{_paired(svc, warm):+.1f} %, `Prefer: wait` {_paired(waited, warm):+.1f} %, "
+        f"client {_paired(via_client, warm):+.1f} %.  "
+        f"`Prefer: wait` vs polling: {1e3 * (wait_m - svc_m):+.0f} ms "
+        f"({100 * (wait_m / svc_m - 1):+.1f} %), "
+        "two requests in all instead of one per 50 ms.  Service vs CLI: "
+        f"{100 * (svc_m / cli_m - 1):+.1f} %.",
         f"Of the service time, the worker itself (claim → result files written) took a median "
         f"{statistics.median(inworker):.3f} s.  "
         f"Raw: polling {[round(x, 3) for x in svc]}, wait {[round(x, 3) for x in waited]}, "
-        f"client {[round(x, 3) for x in via_client]}, CLI {[round(x, 3) for x in cli]}, warm {[round(x, 3) for x in warm]}.",
+        f"client {[round(x, 3) for x in via_client]}, CLI {[round(x, 3) for x in cli]}, "
+        f"warm {[round(x, 3) for x in warm]}.",
         "",
         f"## Status polls: {args.rate:.0f} req/s open loop for {args.poll_seconds:.0f} s",
         "",
-        f"{len(lat)} requests answered, {errors} errors; latency p50 **{p50:.2f} ms**, p99 **{p99:.2f} ms**, "
+        f"{len(lat)} requests answered, {errors} errors; latency p50 **{p50:.2f} ms**, "
+        f"p99 **{p99:.2f} ms**, "
         f"max {max(lat) * 1e3:.1f} ms.  Measured from each request's scheduled send time (includes "
         f"queueing when the load generator falls behind): p50 {s50:.2f} ms, p99 {s99:.2f} ms.  "
         "The load generator (4 keep-alive clients) shares the 2 cores with the server.",
@@ -308,7 +319,8 @@ def main() -> int:
         "|---|---|",
         *(f"| {k} | {v / 1024:.1f} |" for k, v in rss.items()),
         "",
-        f"Growth from job 10 to job {args.jobs}: {(rss[args.jobs] - rss[10]) / 1024:+.1f} MiB (pid {pid}, same process).",
+        f"Growth from job 10 to job {args.jobs}: "
+        f"{(rss[args.jobs] - rss[10]) / 1024:+.1f} MiB (pid {pid}, same process).",
         "",
     ]
     args.out.parent.mkdir(parents=True, exist_ok=True)

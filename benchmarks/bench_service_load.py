@@ -1,7 +1,8 @@
 """Status-poll latency under load, idle and while jobs run, in embedded and Celery mode.
 
 For each mode: start the service (embedded: ``toothseg serve`` with ``--workers`` worker
-processes; celery: the API alone plus one ``celery -A toothseg_worker worker`` with that concurrency,
+processes; celery: the API alone plus one ``celery -A toothseg_worker worker`` with that
+concurrency,
 against the Redis on 127.0.0.1:6379), then
 
 1. **idle**: ``--rate`` status polls per second (open loop, 4 keep-alive clients) for
@@ -157,7 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     for mode in a.modes.split(","):
         for phase, m, done in run_mode(mode, a, tmp, scan, model):
             rows.append(
-                f"| {mode} | {phase} | {m['n']} | {m['errors']} | {m['p50']:.1f} | {m['p99']:.1f} | "
+                f"| {mode} | {phase} | {m['n']} | {m['errors']} | {m['p50']:.1f} | "
+                f"{m['p99']:.1f} | "
                 f"{m['s99']:.1f} | {done} |"
             )
             print(rows[-1], flush=True)
@@ -165,13 +167,16 @@ def main(argv: list[str] | None = None) -> int:
         [
             "# Service load (benchmarks/bench_service_load.py)",
             "",
-            f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs shared with other work; "
+            f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} "
+            "CPUs shared with other work; "
             f"Python {platform.python_version()}",
-            f"- {a.rate:g} status polls/s for {a.seconds:g} s per phase (4 keep-alive clients, open loop); "
+            f"- {a.rate:g} status polls/s for {a.seconds:g} s per phase (4 keep-alive "
+            "clients, open loop); "
             f"{a.workers} worker processes; jobs segment a {a.faces}-face synthetic scan",
             "- goal (issue 15): p99 <= 50 ms, 0 errors",
             "",
-            "| mode | phase | polls | errors | p50 ms | p99 ms | p99 from schedule ms | jobs done |",
+            "| mode | phase | polls | errors | p50 ms | p99 ms | p99 from schedule ms | "
+            "jobs done |",
             "|---|---|---:|---:|---:|---:|---:|---:|",
             *rows,
             "",

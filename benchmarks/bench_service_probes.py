@@ -225,7 +225,8 @@ def main(argv: list[str] | None = None) -> int:
                 r = upload(c, obj)
             rows.append(
                 (
-                    f"{obj.stat().st_size / 1e6:.0f} MB OBJ, {r.json().get('input', {}).get('n_faces')} faces",
+                    f"{obj.stat().st_size / 1e6:.0f} MB OBJ, "
+                    f"{r.json().get('input', {}).get('n_faces')} faces",
                     f"{r.status_code}; API RSS {base:.0f} MB, peak {pk.peak:.0f} MB",
                 )
             )
@@ -282,8 +283,10 @@ def main(argv: list[str] | None = None) -> int:
         [
             "# Service probes of issue 15 (benchmarks/bench_service_probes.py)",
             "",
-            f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs shared with other work; "
-            f"Python {platform.python_version()}; default limits (header timeout 10 s, body timeout 10 s, "
+            f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} "
+            "CPUs shared with other work; "
+            f"Python {platform.python_version()}; default limits (header timeout 10 s, "
+            "body timeout 10 s, "
             "8192 B/s minimum, 1000 connections, 1 MiB JSON bodies, 2M faces)",
             "",
             "| probe | result |",

@@ -120,19 +120,25 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         "# Service soak (benchmarks/bench_service_soak.py)",
         "",
-        f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs shared with other work; "
+        f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} "
+        "CPUs shared with other work; "
         f"Python {platform.python_version()}",
-        f"- {a.jobs} jobs ({a.faces}-face synthetic scans) through `toothseg serve` (embedded, {a.workers} worker), "
+        f"- {a.jobs} jobs ({a.faces}-face synthetic scans) through `toothseg serve` "
+        f"(embedded, {a.workers} worker), "
         f"{a.inflight} in flight; {last['t']:.0f} s",
-        f"- final states: {counts}; every job terminal: {counts['queued'] + counts['running'] == 0}",
-        f"- growth from {first['jobs']} to {last['jobs']} jobs: API RSS {last['api_rss'] - first['api_rss']:+.1f} MB, "
-        f"API fds {last['api_fd'] - first['api_fd']:+d}, worker RSS {last['worker_rss'] - first['worker_rss']:+.1f} MB, "
+        f"- final states: {counts}; every job terminal: "
+        f"{counts['queued'] + counts['running'] == 0}",
+        f"- growth from {first['jobs']} to {last['jobs']} jobs: API RSS "
+        f"{last['api_rss'] - first['api_rss']:+.1f} MB, "
+        f"API fds {last['api_fd'] - first['api_fd']:+d}, worker RSS "
+        f"{last['worker_rss'] - first['worker_rss']:+.1f} MB, "
         f"worker fds {last['worker_fd'] - first['worker_fd']:+d}",
         "",
         "| jobs done | s | API RSS MB | API fds | worker RSS MB | worker fds |",
         "|---:|---:|---:|---:|---:|---:|",
         *[
-            f"| {s['jobs']} | {s['t']:.0f} | {s['api_rss']:.1f} | {s['api_fd']} | {s['worker_rss']:.1f} | {s['worker_fd']} |"
+            f"| {s['jobs']} | {s['t']:.0f} | {s['api_rss']:.1f} | {s['api_fd']} | "
+            f"{s['worker_rss']:.1f} | {s['worker_fd']} |"
             for s in samples
         ],
         "",

@@ -1,4 +1,5 @@
-"""Why does the interactive partition miss a tooth?  Per tooth, every candidate and the pick (issue 17).
+"""Why does the interactive partition miss a tooth?  Per tooth, every candidate and the pick (issue
+17).
 
 For every tooth of the scans (simulated clicks at its gaps), the partition is run with
 the shipped parameters and each judged candidate is recorded with its true vertex IoU,
@@ -149,9 +150,11 @@ def report(paths: list[Path]) -> None:
         ch = [x for x in r.get("cands", []) if x["chosen"]]
         chs = ch[0] if ch else {}
         print(
-            f"{r['scan']}/{r['tooth']} {c} iou {r['iou']:.3f} conf {r.get('confidence')} failed {r.get('failed')} "
+            f"{r['scan']}/{r['tooth']} {c} iou {r['iou']:.3f} conf "
+            f"{r.get('confidence')} failed {r.get('failed')} "
             f"| chosen att {chs.get('att')} lvl {chs.get('level')} rec {chs.get('recall', 0):.2f} "
-            f"ext {chs.get('extra', 0):.2f} | best iou {best.get('iou', 0):.3f} att {best.get('att')} "
+            f"ext {chs.get('extra', 0):.2f} | best iou {best.get('iou', 0):.3f} att "
+            f"{best.get('att')} "
             f"lvl {best.get('level')} failed {best.get('failed')} rec {best.get('recall', 0):.2f} "
             f"| n {len(r.get('cands', []))} region {r.get('truth_in_region', 0):.2f}"
         )

@@ -1,4 +1,5 @@
-"""Fit the partition checks' limits (``toothseg.interactive.checks.LIMITS``) by patient fold (issue 17).
+"""Fit the partition checks' limits (``toothseg.interactive.checks.LIMITS``) by patient fold (issue
+17).
 
 ``collect`` partitions every tooth of the 120 scans with simulated clicks and limits
 no candidate can pass, so every candidate (first solve, wider snap, second solve) is
@@ -9,9 +10,11 @@ measured (extent, rim, area per width, depth, ridge) with its true vertex IoU.
 fifth, for each fold; then on all scans (the shipped limits).
 
     .venv/bin/python benchmarks/fit_partition_checks.py collect /tmp/cands.json [--part 0 --of 2]
-    .venv/bin/python benchmarks/fit_partition_checks.py fit /tmp/cands.json [more.json] [--keys extent,rim,area,depth]
+    .venv/bin/python benchmarks/fit_partition_checks.py fit /tmp/cands.json [more.json]
+        [--keys extent,rim,area,depth]
         [--slack]
-    .venv/bin/python benchmarks/fit_partition_checks.py rank /tmp/cands.json [more.json] [--threshold 0.9]
+    .venv/bin/python benchmarks/fit_partition_checks.py rank /tmp/cands.json [more.json]
+        [--threshold 0.9]
 """
 
 from __future__ import annotations
@@ -157,7 +160,8 @@ def fit(paths: list[Path], keys: tuple[str, ...], slack: bool = False) -> None:
 
     def line(name, iou, passed):
         print(
-            f"| {name} | {len(iou)} | {(iou < 0.8).sum()} ({100 * (iou < 0.8).mean():.2f} %) | {iou.mean():.4f} "
+            f"| {name} | {len(iou)} | {(iou < 0.8).sum()} "
+            f"({100 * (iou < 0.8).mean():.2f} %) | {iou.mean():.4f} "
             f"| {(~passed).sum()} | {((iou < 0.8) & passed).sum()} |"
         )
 
@@ -258,17 +262,20 @@ def rank(paths: list[Path], threshold: float) -> None:
             held[i], second[i] = answer(i, w)
         m = fold == k
         print(
-            f"| fold {k} held out | {m.sum()} | {(held[m] < 0.8).sum()} ({100 * (held[m] < 0.8).mean():.2f} %) "
+            f"| fold {k} held out | {m.sum()} | {(held[m] < 0.8).sum()} "
+            f"({100 * (held[m] < 0.8).mean():.2f} %) "
             f"| {held[m].mean():.4f} | {100 * second[m].mean():.1f} % |"
         )
     print(
-        f"| all folds held out | {len(rows)} | {(held < 0.8).sum()} ({100 * (held < 0.8).mean():.2f} %) "
+        f"| all folds held out | {len(rows)} | {(held < 0.8).sum()} "
+        f"({100 * (held < 0.8).mean():.2f} %) "
         f"| {held.mean():.4f} | {100 * second.mean():.1f} % |"
     )
     w = fitw(allidx)
     ins = np.array([answer(i, w)[0] for i in allidx])
     print(
-        f"| fit on all (shipped), in sample | {len(rows)} | {(ins < 0.8).sum()} ({100 * (ins < 0.8).mean():.2f} %) "
+        f"| fit on all (shipped), in sample | {len(rows)} | {(ins < 0.8).sum()} "
+        f"({100 * (ins < 0.8).mean():.2f} %) "
         f"| {ins.mean():.4f} | |"
     )
     print("RANK_WEIGHTS =", np.round(w, 4).tolist())

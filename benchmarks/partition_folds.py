@@ -36,7 +36,8 @@ def main() -> None:
     for k in [*range(5), None]:
         m = np.ones(len(rows), bool) if k is None else fold == k
         print(
-            f"| {'all' if k is None else k} | {m.sum()} | {(iou[m] < 0.8).sum()} ({100 * (iou[m] < 0.8).mean():.2f} %) "
+            f"| {'all' if k is None else k} | {m.sum()} | {(iou[m] < 0.8).sum()} "
+            f"({100 * (iou[m] < 0.8).mean():.2f} %) "
             f"| {100 * acc[m].mean():.2f} % | {np.nanmean(dcd[m]):.3f} mm |"
         )
     pos = np.array([r["tooth"] % 10 for r in rows])

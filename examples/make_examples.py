@@ -26,7 +26,8 @@ def main(out_dir: Path = HERE) -> None:
     doc = to_teeth3ds(jaw)
     (out_dir / "lower_jaw.json").write_text(json.dumps(doc, separators=(",", ":")))
     print(
-        f"wrote {out_dir}/lower_jaw.ply ({mesh.vertices.shape[0]} vertices, {mesh.faces.shape[0]} faces)"
+        f"wrote {out_dir}/lower_jaw.ply ({mesh.vertices.shape[0]} vertices, "
+        f"{mesh.faces.shape[0]} faces)"
         f" and lower_jaw.json (teeth {list(jaw.teeth)})"
     )
 

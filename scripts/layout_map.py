@@ -167,7 +167,9 @@ RENAMES: dict[str, str] = {
     "toothseg.repair.edge_topology": "toothseg.geometry.repair.repair_edges",
     "toothseg.repair.EdgeTopology": "toothseg.geometry.repair.RepairEdges",
     # face labels from vertex labels was written twice (repair, metrics): one function now
-    "toothseg.repair.face_labels_from_vertices": "toothseg.geometry.labels.face_labels_from_vertex_labels",
+    "toothseg.repair.face_labels_from_vertices": (
+        "toothseg.geometry.labels.face_labels_from_vertex_labels"
+    ),
 }
 
 #: bare top-level names that are only rewritten inside import statements (never in prose)

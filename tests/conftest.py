@@ -18,7 +18,8 @@ def iosseg_dir() -> Path:
     """Folder of the 120 real labelled scans; skips when ../shared is absent."""
     if not (SHARED_DATA / "007_U.ply").exists():
         pytest.skip(
-            f"real scans not available: {SHARED_DATA} is absent (needs ../shared beside the checkout)"
+            f"real scans not available: {SHARED_DATA} is absent (needs ../shared beside "
+            "the checkout)"
         )
     return SHARED_DATA
 

@@ -9,7 +9,8 @@ from toothseg.eval.synthetic import SyntheticJaw
 
 
 def grid_faces(nx: int, ny: int) -> np.ndarray:
-    """Triangles of a regular grid of ``(nx + 1) x (ny + 1)`` vertices, indexed ``i * (ny + 1) + j``.
+    """Triangles of a regular grid of ``(nx + 1) x (ny + 1)`` vertices, indexed
+    ``i * (ny + 1) + j``.
 
     Each cell ``(a, b, c, d)`` = ``(i,j), (i+1,j), (i+1,j+1), (i,j+1)`` gives the faces
     ``(a, b, c)`` (all cells first) then ``(a, c, d)``, counter-clockwise in the xy-plane.

@@ -199,7 +199,8 @@ def test_the_checker_sees_a_violation(tmp_path):
 def test_import_toothseg_pulls_no_torch_or_server():
     code = (
         "import sys, toothseg, toothseg.auto.pipeline, toothseg.cli, toothseg.auto.inference;"
-        "bad=[m for m in ('torch','fastapi','celery','toothseg_service','toothseg_worker','toothseg_jobs')"
+        "bad=[m for m in "
+        "('torch','fastapi','celery','toothseg_service','toothseg_worker','toothseg_jobs')"
         " if m in sys.modules];"
         "print(','.join(bad))"
     )

@@ -23,7 +23,8 @@ def test_the_finder_sees_a_planted_copy(tmp_path: Path):
     (pkg / "copy.py").write_text(
         "def f(v, f):\n"
         "    tri = v[f]\n"
-        "    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)\n"
+        "    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - "
+        "tri[:, 0]), axis=1)\n"
         "    key = np.minimum(a, b) * n + np.maximum(a, b)\n",
         encoding="utf-8",
     )

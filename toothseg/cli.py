@@ -86,7 +86,8 @@ class Progress:
         if self.bar:
             filled = int(round(self.width * pct / 100))
             self.stream.write(
-                f"\r[{'#' * filled}{'.' * (self.width - filled)}] {pct:3d}% {stage:<15} {elapsed:6.1f} s"
+                f"\r[{'#' * filled}{'.' * (self.width - filled)}] {pct:3d}% {stage:<15} "
+                f"{elapsed:6.1f} s"
             )
             self.open_bar = pct < 100
             if not self.open_bar:
@@ -233,7 +234,9 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    """`toothseg evaluate`: score a segmentation against Teeth3DS labels; returns the exit status."""
+    """`toothseg evaluate`: score a segmentation against Teeth3DS labels; returns the exit
+    status.
+    """
     from toothseg.eval.metrics import evaluate_labels
     from toothseg.io.mesh_io import load_mesh
 
@@ -244,7 +247,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     for name, doc in (("truth", truth), ("prediction", pred)):
         if len(doc["labels"]) != mesh.n_vertices:
             raise ToothSegError(
-                f"{name} has {len(doc['labels'])} vertex labels, {mesh_path.name} has {mesh.n_vertices} vertices"
+                f"{name} has {len(doc['labels'])} vertex labels, {mesh_path.name} has "
+                f"{mesh.n_vertices} vertices"
             )
     scores = evaluate_labels(mesh.vertices, mesh.faces, truth, pred)
     if args.json:
@@ -323,7 +327,8 @@ def cmd_partition(args: argparse.Namespace) -> int:
     given = args.points or []
     if len(given) != 2:
         raise ToothSegError(
-            f"--points takes exactly two clicks (x,y,z x,y,z, at the gaps either side of one tooth), got {len(given)}"
+            "--points takes exactly two clicks (x,y,z x,y,z, at the gaps either side "
+            f"of one tooth), got {len(given)}"
         )
     points = [_parse_point(p) for p in given]
     if args.inside is not None and args.outside is not None:
@@ -454,7 +459,9 @@ def add_ct_parser(sub: argparse._SubParsersAction[_Parser]) -> None:
 
 # --- toothseg reconstruct (issue 14): CT roots + optical crowns, one closed mesh per tooth -----
 def cmd_reconstruct(args: argparse.Namespace) -> int:
-    """`toothseg reconstruct`: complete teeth from a CT volume and an optical scan; returns the exit status."""
+    """`toothseg reconstruct`: complete teeth from a CT volume and an optical scan; returns the
+    exit status.
+    """
     from toothseg.ct.complete import complete_teeth, load_landmarks
     from toothseg.ct.pipeline import CTSettings
 
@@ -556,7 +563,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--missing-teeth",
         metavar="FDI,FDI,...",
         default=None,
-        help="hint: FDI numbers known to be absent, e.g. 18,28 (never used for a tooth unless there are "
+        help="hint: FDI numbers known to be absent, e.g. 18,28 (never used for a tooth "
+        "unless there are "
         "more teeth than numbers left, with a warning)",
     )
     s.add_argument(
@@ -570,8 +578,10 @@ def build_parser() -> argparse.ArgumentParser:
     pt = sub.add_parser(
         "partition",
         help="cut one tooth off a scan with two clicks at its interproximal gaps",
-        description="Cut one tooth off with two clicks (x,y,z in mm, on the scan) at the gaps either "
-        "side of it, and optionally a third click --inside or --outside it; writes {boundary, vertices, fdi, "
+        description="Cut one tooth off with two clicks (x,y,z in mm, on the scan) at the gaps "
+        "either "
+        "side of it, and optionally a third click --inside or --outside it; writes "
+        "{boundary, vertices, fdi, "
         "elapsed_ms, level, refined_lingual, confidence, checks_failed} as JSON.",
     )
     pt.add_argument("scan", help="STL, PLY, OBJ, OFF, GLB or VTP file, in millimetres")
@@ -616,7 +626,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the `toothseg` command; returns the exit status (bad input: one line, status 2)."""
+    """Entry point of the `toothseg` command; returns the exit status (bad input: one line,
+    status 2).
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if argv and argv[0] in ("train", "serve"):

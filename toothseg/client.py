@@ -70,7 +70,9 @@ class ServiceError(Exception):
 
     @property
     def code(self) -> str:
-        """The problem's code: the last part of its ``type`` (``mesh-format``, ``queue-full``, ...)."""
+        """The problem's code: the last part of its ``type`` (``mesh-format``, ``queue-full``,
+        ...).
+        """
         return str(self.problem.get("type", "")).rsplit("/", 1)[-1]
 
     @property
@@ -212,7 +214,8 @@ def segmentation_from_document(doc: Mapping[str, Any], mesh: Any) -> Segmentatio
     face_labels = np.asarray(doc.get("face_labels", []), dtype=np.int32)
     if labels.shape[0] != mesh.n_vertices or face_labels.shape[0] != mesh.n_faces:
         raise ServiceError(
-            f"the result labels {labels.shape[0]} vertices and {face_labels.shape[0]} faces; the local "
+            f"the result labels {labels.shape[0]} vertices and {face_labels.shape[0]} "
+            "faces; the local "
             f"scan has {mesh.n_vertices} and {mesh.n_faces}"
         )
     return Segmentation(
@@ -278,7 +281,8 @@ def _scan_bytes(scan: PathLike | bytes, filename: str | None) -> tuple[bytes, st
     if isinstance(scan, bytes | bytearray | memoryview):
         if not filename:
             raise ValueError(
-                "filename is required when the scan is given as bytes (its extension names the format)"
+                "filename is required when the scan is given as bytes (its extension "
+                "names the format)"
             )
         return bytes(scan), filename
     path = Path(scan)
@@ -397,7 +401,8 @@ class Client(_Base):
             except retryable as exc:
                 if attempt >= self.retries:
                     raise ServiceUnavailableError(
-                        f"{method} {self.url}{path}: {type(exc).__name__}: {exc} (after {attempt + 1} attempts)"
+                        f"{method} {self.url}{path}: {type(exc).__name__}: {exc} (after "
+                        f"{attempt + 1} attempts)"
                     ) from exc
                 time.sleep(_retry_delay(None, attempt, self.backoff_s, self.max_retry_delay_s))
                 attempt += 1
@@ -567,7 +572,8 @@ class Client(_Base):
 
 
 class AsyncClient(_Base):
-    """The :class:`Client` API as coroutines (``async with AsyncClient(url) as ts: await ts.segment(...)``).
+    """The :class:`Client` API as coroutines
+    (``async with AsyncClient(url) as ts: await ts.segment(...)``).
 
     Parameters are those of :class:`Client` (``transport``: an :class:`httpx.AsyncBaseTransport`).
     """
@@ -609,7 +615,8 @@ class AsyncClient(_Base):
             except retryable as exc:
                 if attempt >= self.retries:
                     raise ServiceUnavailableError(
-                        f"{method} {self.url}{path}: {type(exc).__name__}: {exc} (after {attempt + 1} attempts)"
+                        f"{method} {self.url}{path}: {type(exc).__name__}: {exc} (after "
+                        f"{attempt + 1} attempts)"
                     ) from exc
                 await asyncio.sleep(
                     _retry_delay(None, attempt, self.backoff_s, self.max_retry_delay_s)

@@ -43,7 +43,8 @@ class PipelineSettings(BaseSettings):
         ge=0,
         le=1,
         description="A tooth found by the U-Net whose mean tooth probability is below this is "
-        "dropped as gum (the unsure blobs at the arch ends; real teeth are 0.93 or more). 0 keeps all.",
+        "dropped as gum (the unsure blobs at the arch ends; real teeth are 0.93 or "
+        "more). 0 keeps all.",
     )
     max_faces: int = Field(default=2_000_000, ge=1, description="Larger scans are rejected.")
     image_height: int = Field(default=256, ge=16, description="Geometry image height (pixels).")

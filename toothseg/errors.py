@@ -128,7 +128,9 @@ class NoTeethError(ToothSegError):
 
 
 class HintError(ToothSegError):
-    """A numbering hint is malformed (unknown FDI code in ``missing_teeth``, unknown ``dentition``)."""
+    """A numbering hint is malformed (unknown FDI code in ``missing_teeth``, unknown
+    ``dentition``).
+    """
 
     code = "invalid-hint"
 

@@ -53,11 +53,13 @@ class ServiceSettings(PipelineSettings):
     )
     broker_url: str | None = Field(
         default=None,
-        description="Celery broker (redis://...). Unset = embedded mode (in-process pool + SQLite).",
+        description="Celery broker (redis://...). Unset = embedded mode (in-process pool + "
+        "SQLite).",
     )
     store_url: str | None = Field(
         default=None,
-        description="Job store: sqlite:///path or redis://host:port/db. Default: SQLite in data_dir "
+        description="Job store: sqlite:///path or redis://host:port/db. Default: SQLite in "
+        "data_dir "
         "(embedded) or the broker's Redis (scale-out).",
     )
     redis_prefix: str = Field(default="toothseg:", description="Key prefix of the Redis job store.")
@@ -76,7 +78,8 @@ class ServiceSettings(PipelineSettings):
     max_json_bytes: int = Field(
         default=1024 * 1024,
         ge=1024,
-        description="Body limit of the JSON routes (partitions, everything but uploads and labels); "
+        description="Body limit of the JSON routes (partitions, everything but uploads and "
+        "labels); "
         "checked against Content-Length and while the body streams.",
     )
     max_labels_bytes: int = Field(
@@ -90,7 +93,8 @@ class ServiceSettings(PipelineSettings):
     body_timeout_s: float = Field(
         default=10.0,
         gt=0,
-        description="A request body that sends no byte for this long gets 408; also the grace period "
+        description="A request body that sends no byte for this long gets 408; also the grace "
+        "period "
         "before min_upload_bytes_per_s applies.",
     )
     min_upload_bytes_per_s: int = Field(
@@ -113,7 +117,8 @@ class ServiceSettings(PipelineSettings):
         default=1.0,
         gt=0,
         le=60,
-        description="A request waiting with `Prefer: wait` re-reads its job this often, as a safety net "
+        description="A request waiting with `Prefer: wait` re-reads its job this often, as a "
+        "safety net "
         "for a lost notification (the answer normally comes on the store's notification).",
     )
 
@@ -121,11 +126,13 @@ class ServiceSettings(PipelineSettings):
     auth_enabled: bool = Field(default=False, description="Require `Authorization: Bearer <key>`.")
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
-        description="sha256 hex digests of the accepted API keys (`python -m toothseg_service.auth hash-key KEY`).",
+        description="sha256 hex digests of the accepted API keys (`python -m "
+        "toothseg_service.auth hash-key KEY`).",
     )
     admin_api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
-        description="sha256 hex digests of admin keys: they see and manage every tenant's jobs (ops).",
+        description="sha256 hex digests of admin keys: they see and manage every tenant's jobs "
+        "(ops).",
     )
     open_health: bool = Field(
         default=True, description="/livez, /readyz and /metrics need no key even with auth on."

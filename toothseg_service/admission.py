@@ -40,7 +40,8 @@ def _queue_full_problem(ctx: ServiceContext, queued: int) -> ProblemError:
     ctx.metrics.uploads.labels("queue_full").inc()
     return ProblemError(
         503,
-        f"the queue is full ({queued} jobs waiting, limit {ctx.settings.max_queue_depth}); retry later",
+        f"the queue is full ({queued} jobs waiting, limit "
+        f"{ctx.settings.max_queue_depth}); retry later",
         code="queue-full",
         headers={"Retry-After": str(ctx.settings.retry_after_s)},
         queue_depth=queued,

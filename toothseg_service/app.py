@@ -158,7 +158,8 @@ def create_app(
             {"name": "jobs", "description": "Submit scans and fetch their labels."},
             {
                 "name": "meshes",
-                "description": "Interactive partition: upload a scan once, then cut teeth off with two clicks each.",
+                "description": "Interactive partition: upload a scan once, then cut teeth off "
+                "with two clicks each.",
             },
             {"name": "health", "description": "Liveness, readiness and Prometheus metrics."},
         ],
@@ -186,7 +187,8 @@ def finish_openapi(schema: dict[str, Any], bearer: bool) -> dict[str, Any]:
     """Make FastAPI's document what generated clients need (in place; returns it).
 
     - Every error response (4xx, 5xx) is ``application/problem+json`` with the ``Problem``
-      schema (except the 503 of ``/readyz``, which is its ``Health`` document), and every operation that takes parameters or a body documents its 422 as a
+      schema (except the 503 of ``/readyz``, which is its ``Health`` document), and every operation
+      that takes parameters or a body documents its 422 as a
       ``Problem`` (``validation-error``): FastAPI's ``HTTPValidationError`` is gone.
     - The named document schemas (``ResultDocument``, ``SavedLabels``) are in the components.
     - With ``bearer``, the ``/v1/`` operations require ``bearerAuth``.

@@ -13,7 +13,9 @@ log = logging.getLogger("toothseg.service.dispatch")
 
 
 class Pool(Protocol):
-    """What the embedded dispatcher needs of a worker pool (:class:`toothseg_worker.pool.EmbeddedPool`)."""
+    """What the embedded dispatcher needs of a worker pool
+    (:class:`toothseg_worker.pool.EmbeddedPool`).
+    """
 
     def start(self) -> None: ...
 
@@ -152,7 +154,9 @@ class CeleryDispatcher(Dispatcher):
 def make_dispatcher(
     settings: ServiceSettings, store: JobStore, pool_factory: PoolFactory | None = None
 ) -> Dispatcher:
-    """The embedded dispatcher (needs ``pool_factory``) or the Celery one (``TOOTHSEG_BROKER_URL``)."""
+    """The embedded dispatcher (needs ``pool_factory``) or the Celery one
+    (``TOOTHSEG_BROKER_URL``).
+    """
     if not settings.embedded:
         return CeleryDispatcher(settings)
     if pool_factory is None:

@@ -165,7 +165,8 @@ class RequestGuard:
                 return await refuse(
                     ProblemError(
                         408,
-                        f"the request body arrives at {state['received'] / elapsed:.0f} bytes/s, below the "
+                        f"the request body arrives at {state['received'] / elapsed:.0f} "
+                        "bytes/s, below the "
                         f"server's minimum of {rate} bytes/s",
                         code="request-timeout",
                     )

@@ -50,7 +50,8 @@ def owned_job(ctx: ServiceContext, job_id: str, principal: Principal) -> dict[st
 async def wait_for_job(
     request: Request, ctx: ServiceContext, job: dict[str, Any]
 ) -> tuple[dict[str, Any] | None, dict[str, str]]:
-    """Honour ``Prefer: wait=N``: the job once terminal, or after N s (:mod:`toothseg_service.waiting`).
+    """Honour ``Prefer: wait=N``: the job once terminal, or after N s
+    (:mod:`toothseg_service.waiting`).
 
     Returns the job as last read (None if it was deleted meanwhile) and the headers to add
     (``Preference-Applied`` when a wait was asked for, nothing otherwise).
@@ -73,7 +74,9 @@ async def wait_for_job(
 def polled_job_response(
     ctx: ServiceContext, waited: dict[str, Any], extra: dict[str, str]
 ) -> JSONResponse:
-    """200 with a polled job (or mesh): ``Vary: Prefer``, ``Retry-After`` while it is not terminal."""
+    """200 with a polled job (or mesh): ``Vary: Prefer``, ``Retry-After`` while it is not
+    terminal.
+    """
     headers = {"Vary": "Prefer", **extra}
     if waited["state"] in ("queued", "running"):
         headers["Retry-After"] = str(ctx.settings.retry_after_s)

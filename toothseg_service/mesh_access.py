@@ -24,12 +24,15 @@ if TYPE_CHECKING:
 def mesh_job(
     ctx: ServiceContext, mesh_id: str, status: int, principal: Principal
 ) -> dict[str, Any]:
-    """The mesh job ``mesh_id``; ``status`` (404 or 422) if there is none or it is another tenant's."""
+    """The mesh job ``mesh_id``; ``status`` (404 or 422) if there is none or it is another
+    tenant's.
+    """
     job = ctx.store.get(mesh_id) if ID_RE.match(mesh_id) else None
     if job is None or not principal.owns(job):
         raise ProblemError(
             status,
-            f"no mesh {mesh_id}: upload the scan with POST /v1/meshes first (meshes expire with their job)",
+            f"no mesh {mesh_id}: upload the scan with POST /v1/meshes first (meshes "
+            "expire with their job)",
             code="mesh-not-found",
             mesh_id=mesh_id,
         )
@@ -50,7 +53,8 @@ def ready_mesh(ctx: ServiceContext, mesh_id: str, principal: Principal) -> dict[
     if state in ("queued", "running"):
         raise ProblemError(
             409,
-            f"the mesh is {state}: its pre-computation is not ready; retry after the Retry-After delay",
+            f"the mesh is {state}: its pre-computation is not ready; retry after the "
+            "Retry-After delay",
             code="mesh-not-ready",
             headers={"Retry-After": str(ctx.settings.retry_after_s)},
             state=state,
@@ -83,14 +87,16 @@ def mesh_context(request: Request, ctx: ServiceContext, mesh_id: str) -> tuple[C
     except FileNotFoundError:
         raise ProblemError(
             422,
-            f"the pre-computation of mesh {mesh_id} is gone (deleted or expired); upload the scan again",
+            f"the pre-computation of mesh {mesh_id} is gone (deleted or expired); "
+            "upload the scan again",
             code="mesh-not-found",
             mesh_id=mesh_id,
         ) from None
     except ToothSegError as exc:
         raise ProblemError(
             422,
-            f"the pre-computation of mesh {mesh_id} cannot be read by this server ({exc}); upload the scan again",
+            f"the pre-computation of mesh {mesh_id} cannot be read by this server "
+            f"({exc}); upload the scan again",
             code="context-unreadable",
         ) from None
 
@@ -144,7 +150,8 @@ def save_labels(
     if wrong:
         raise ProblemError(
             422,
-            f"tooth {', '.join(map(str, wrong))} is not in the {pctx.jaw} jaw, and mesh {mesh_id} is a "
+            f"tooth {', '.join(map(str, wrong))} is not in the {pctx.jaw} jaw, and mesh "
+            f"{mesh_id} is a "
             f"{pctx.jaw} jaw ({'31-38, 41-48' if pctx.jaw == 'lower' else '11-18, 21-28'})",
             code="validation-error",
             jaw=pctx.jaw,

@@ -1,4 +1,6 @@
-"""Write the app's OpenAPI document: ``python -m toothseg_service.openapi_export [--check] [PATH]``."""
+"""Write the app's OpenAPI document:
+``python -m toothseg_service.openapi_export [--check] [PATH]``.
+"""
 
 from __future__ import annotations
 

@@ -65,7 +65,10 @@ def install_handlers(app: FastAPI) -> None:
         headers = dict(exc.headers or {})
         if exc.status_code == 405:
             allowed = allowed_methods(request)
-            detail = f"{request.method} is not allowed on {request.url.path}; allowed: {', '.join(allowed)}"
+            detail = (
+                f"{request.method} is not allowed on {request.url.path}; allowed: "
+                f"{', '.join(allowed)}"
+            )
             headers["Allow"] = ", ".join(allowed)
         return problem_response(problem(exc.status_code, detail), headers, request.url.path)
 

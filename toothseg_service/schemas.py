@@ -153,7 +153,8 @@ class ResultDocument(BaseModel):
         default=None,
         ge=0.0,
         le=1.0,
-        description="Probability (0-1) that the whole FDI numbering is right; each tooth of `teeth` carries "
+        description="Probability (0-1) that the whole FDI numbering is right; each tooth of "
+        "`teeth` carries "
         "`fdi_confidence` (0-1) and `fdi_runner_up` (the next most probable FDI number, 0 = none).",
     )
     numbering: dict[str, Any] = Field(
@@ -207,11 +208,13 @@ class InputSummary(BaseModel):
     bytes: int
     sha256: str
     n_vertices: int | None = Field(
-        description="Vertices of the scan: from the header at upload where the format declares them "
+        description="Vertices of the scan: from the header at upload where the format declares "
+        "them "
         "(not STL), exact once a worker has parsed it."
     )
     n_faces: int = Field(
-        description="Triangles: counted at upload (polygons count as their triangles), exact once a "
+        description="Triangles: counted at upload (polygons count as their triangles), exact "
+        "once a "
         "worker has parsed the scan."
     )
 
@@ -409,11 +412,13 @@ class PartitionRequest(BaseModel):
     )
     inside: Point | None = Field(
         default=None,
-        description="Optional third click on the tooth (mm): held on the tooth, and the answer must contain it.",
+        description="Optional third click on the tooth (mm): held on the tooth, and the answer "
+        "must contain it.",
     )
     outside: Point | None = Field(
         default=None,
-        description="Optional third click off the tooth (mm): held off the tooth, and the answer must not contain it.",
+        description="Optional third click off the tooth (mm): held off the tooth, and the "
+        "answer must not contain it.",
     )
 
     @model_validator(mode="after")
@@ -454,8 +459,10 @@ class PartitionDoc(BaseModel):
         default=1.0,
         ge=0.0,
         le=1.0,
-        description="Above 0.5 the tooth passed every check (extent along the clicks, clicks on its rim, area "
-        "and depth for the click distance, ridges crossed, agreement with the automatic tooth); at or below 0.5 "
+        description="Above 0.5 the tooth passed every check (extent along the clicks, clicks on "
+        "its rim, area "
+        "and depth for the click distance, ridges crossed, agreement with the automatic "
+        "tooth); at or below 0.5 "
         "it is the best candidate found and a third click (inside or outside) should steer it.",
     )
     checks_failed: list[str] = Field(
@@ -498,7 +505,8 @@ class LabelsRequest(BaseModel):
     teeth: list[ToothLabel] = Field(max_length=64)
     keep_automatic: StrictBool = Field(
         default=True,
-        description="Start from the automatic labels (each given tooth replaces the automatic tooth of its "
+        description="Start from the automatic labels (each given tooth replaces the automatic "
+        "tooth of its "
         "number); false starts from all gum.",
     )
 

@@ -102,7 +102,8 @@ class GuardedH11Protocol(H11Protocol):
         self.transport.write(
             _raw_problem(
                 408,
-                f"the request headers were not complete within {self.settings.header_timeout_s:g} s",
+                "the request headers were not complete within "
+                f"{self.settings.header_timeout_s:g} s",
                 "request-timeout",
             )
         )

@@ -269,7 +269,9 @@ def model_for_tests(tmp_dir: Path) -> Path:
 
 
 class CallbackSink:
-    """A loopback HTTP server recording POSTs; answers the statuses in ``script`` in turn, then 200."""
+    """A loopback HTTP server recording POSTs; answers the statuses in ``script`` in turn, then
+    200.
+    """
 
     def __init__(self, script: list[int] | None = None) -> None:
         import http.server
@@ -349,8 +351,10 @@ def fuzz_seeds() -> dict[str, bytes]:
         + "".join("4 " + " ".join(map(str, q)) + "\n" for q in quads)
     ).encode()
     head = (
-        f"ply\nformat binary_little_endian 1.0\nelement vertex {len(grid)}\nproperty float x\nproperty float y\n"
-        f"property float z\nelement face {len(quads)}\nproperty list uchar int vertex_indices\nend_header\n"
+        f"ply\nformat binary_little_endian 1.0\nelement vertex {len(grid)}\nproperty "
+        "float x\nproperty float y\n"
+        f"property float z\nelement face {len(quads)}\nproperty list uchar int "
+        "vertex_indices\nend_header\n"
     )
     seeds["ply-quad"] = (
         head.encode()

@@ -5,7 +5,8 @@ the API's event loop.  :class:`JobWaiters` sets those events when the job store 
 transition into a terminal state (:meth:`toothseg_jobs.store.JobStore.watch_terminal`): the
 SQLite store reports its own process's transitions and the embedded pool relays its
 children's, the Redis store publishes every process's on a pub/sub channel.  A waiter also
-re-reads the job every :data:`RECHECK_S` seconds (``TOOTHSEG_WAIT_RECHECK_S``), so a notification lost with a broken
+re-reads the job every :data:`RECHECK_S` seconds (``TOOTHSEG_WAIT_RECHECK_S``), so a notification
+lost with a broken
 connection delays an answer by at most that long; it never loses one.
 """
 

@@ -149,7 +149,8 @@ class EmbeddedPool:
         for wid, proc in self.children.items():
             if proc.is_alive():
                 log.warning(
-                    "worker %s did not stop in %.0fs; terminating (its job is resumed at next start)",
+                    "worker %s did not stop in %.0fs; terminating (its job is resumed "
+                    "at next start)",
                     wid,
                     grace_s,
                 )

@@ -154,7 +154,9 @@ def _load(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, s
 @pytest.mark.real_data
 @pytest.mark.slow
 def test_real_scans_accuracy(iosseg_dir: Path) -> None:
-    """Ground-truth instances of all 120 scans -> FDI; measured 97.3 % teeth, 108/120 scans, 120/120 jaws."""
+    """Ground-truth instances of all 120 scans -> FDI; measured 97.3 % teeth, 108/120 scans,
+    120/120 jaws.
+    """
     n_ok = n_teeth = n_jaw = n_scans = 0
     for ply in sorted(iosseg_dir.glob("*.ply")):
         v, f, inst, lab, jaw = _load(ply)

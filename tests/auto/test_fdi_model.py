@@ -223,7 +223,9 @@ def _load(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 @pytest.mark.real_data
 @pytest.mark.parametrize("name", ["017_L", "078_U", "091_L", "009_U"])
 def test_real_scan_with_correct_missing_teeth_hint(iosseg_dir: Path, name: str) -> None:
-    """Scans numbered wrong without hints: with the absent codes as a hint, every tooth is right, any pose."""
+    """Scans numbered wrong without hints: with the absent codes as a hint, every tooth is right,
+    any pose.
+    """
     from toothseg.auto.fdi import valid_fdi_codes
 
     v, f, inst, lab = _load(iosseg_dir / f"{name}.ply")

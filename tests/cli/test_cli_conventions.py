@@ -74,7 +74,8 @@ def test_stdin_needs_format_and_content():
     proc = toothseg("segment", "-", stdin=EXAMPLE.read_bytes())
     assert proc.returncode == 2
     assert proc.stderr.decode().splitlines() == [
-        "toothseg: error: reading a scan from standard input needs --format (stl, ply, obj, off, glb, vtp)"
+        "toothseg: error: reading a scan from standard input needs --format (stl, ply, "
+        "obj, off, glb, vtp)"
     ]
     proc = toothseg("segment", "-", "--format", "ply", stdin=b"")
     assert (

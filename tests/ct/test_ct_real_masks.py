@@ -20,7 +20,8 @@ def _load(name: str):
     path = MASKS / name
     if not path.exists():
         pytest.skip(
-            f"real CBCT label maps not available: {path} is absent (needs ../shared beside the checkout)"
+            f"real CBCT label maps not available: {path} is absent (needs ../shared "
+            "beside the checkout)"
         )
     import nibabel as nib
 
@@ -29,7 +30,9 @@ def _load(name: str):
 
 
 def test_dbt1_label_map_phantom_union_dice():
-    """DBT1_0002 (0.25 mm, LAS): resampled to 0.5 mm here to stay fast; the benchmark runs 0.25 mm."""
+    """DBT1_0002 (0.25 mm, LAS): resampled to 0.5 mm here to stay fast; the benchmark runs 0.25
+    mm.
+    """
     lab, aff = _load("DBT1_0002.nii.gz")
     # 0.5 mm, and the patient's left half only (x index beyond the middle is patient left in LAS)
     lab = (lab[::2, ::2, ::2] > 0).astype(np.int16)

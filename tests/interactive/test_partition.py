@@ -210,7 +210,9 @@ def test_bad_clicks(jaw, ctx) -> None:
 
 
 def test_third_click_steers_and_is_checked(jaw, ctx) -> None:
-    """An inside click is held on the tooth, an outside one off it (issue 17); both are checked like the two."""
+    """An inside click is held on the tooth, an outside one off it (issue 17); both are checked
+    like the two.
+    """
     v = jaw.mesh.vertices
     pts = simulated_clicks(v, jaw.mesh.faces, jaw.labels, 44)
     tv = np.flatnonzero(jaw.labels == 44)
@@ -235,7 +237,8 @@ def test_third_click_steers_and_is_checked(jaw, ctx) -> None:
 
 def test_checks_flag_a_wrong_region() -> None:
     """The checks judge the measurements: a region twice the click distance long, a click
-    off its rim, too little area or depth, a ridge crossed, disagreement with the automatic tooth."""
+    off its rim, too little area or depth, a ridge crossed, disagreement with the automatic
+    tooth."""
     from toothseg.interactive.checks import (
         LIMITS,
         CandidateFeatures,

@@ -209,8 +209,10 @@ def test_problem_documents(
     # problem document and the user's file name (never the stored file's)
     garbled = tmp_path / "garbled.ply"
     garbled.write_bytes(
-        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
-        b"element face 1\nproperty list uchar int vertex_indices\nend_header\na b c\n1 0 0\n0 1 0\n3 0 1 2\n"
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float "
+        b"y\nproperty float z\n"
+        b"element face 1\nproperty list uchar int vertex_indices\nend_header\na b c\n1 "
+        b"0 0\n0 1 0\n3 0 1 2\n"
     )
     r = upload(client, garbled, filename="Patient 12 lower.ply")
     assert r.status_code == 202, r.text

@@ -168,7 +168,8 @@ def test_restart_resumes_queued_and_running_jobs(env: dict) -> None:
             job = poll(c, jid, timeout_s=90)
             assert job["state"] == "succeeded", job
             assert job["attempts"] == 2  # resumed: started once before the crash, once after
-            # retention: succeeded jobs expire after the TTL (6 s here, fixed at submit) and the sweeper deletes them
+            # retention: succeeded jobs expire after the TTL (6 s here, fixed at submit) and the
+            # sweeper deletes them
             assert job["expires_at"] is not None
             deadline = time.monotonic() + 20
             while time.monotonic() < deadline and c.get(f"/v1/jobs/{jid}").status_code != 404:

@@ -123,7 +123,8 @@ def test_failed_job_raises_job_failed_with_its_error(server: ServerProcess, tmp_
     n = 30
     verts = "".join(f"v {x:.1f} {y:.1f} 0\n" for y in range(n) for x in range(n))
     faces = "".join(
-        f"f {y * n + x + 1} {y * n + x + 2} {(y + 1) * n + x + 2}\nf {y * n + x + 1} {(y + 1) * n + x + 2} {(y + 1) * n + x + 1}\n"
+        f"f {y * n + x + 1} {y * n + x + 2} {(y + 1) * n + x + 2}\nf {y * n + x + 1} "
+        f"{(y + 1) * n + x + 2} {(y + 1) * n + x + 1}\n"
         for y in range(n - 1)
         for x in range(n - 1)
     )
@@ -313,7 +314,8 @@ def test_import_toothseg_client_needs_no_httpx() -> None:
     code = (
         "import sys; sys.modules['httpx'] = None\n"  # any import of httpx now raises ImportError
         "import toothseg, toothseg.client\n"
-        "try:\n    toothseg.client.Client('http://127.0.0.1:1')\nexcept ImportError as e:\n    print(e)\n"
+        "try:\n    toothseg.client.Client('http://127.0.0.1:1')\nexcept ImportError as "
+        "e:\n    print(e)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert "pip install 'toothseg[client]'" in out.stdout

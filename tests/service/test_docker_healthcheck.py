@@ -161,7 +161,8 @@ def test_healthcheck_passes_against_the_running_worker(worker):
             break
         time.sleep(1)
     assert rc == 0, (
-        f"healthcheck never passed within {budget:.0f} s: {out}\n{worker['log'].read_text()[-2000:]}"
+        f"healthcheck never passed within {budget:.0f} s: "
+        f"{out}\n{worker['log'].read_text()[-2000:]}"
     )
     assert took < timeout, f"healthcheck took {took:.1f} s, compose allows {timeout:.0f} s"
     assert f"celery@{host}: OK" in out and "pong" in out

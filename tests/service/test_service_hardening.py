@@ -417,7 +417,8 @@ def test_upload_face_count_is_triangles_not_lines(server: ServerProcess, tmp_pat
     with client(server, KEY_A) as a:
         d = assert_problem(upload(a, obj), 422, "mesh-too-large")
         assert "199998" in d["detail"] and "fan.obj" in d["detail"]
-        # a binary PLY that declares more faces than the limit, and one whose polygons triangulate past it
+        # a binary PLY that declares more faces than the limit, and one whose polygons triangulate
+        # past it
         ply = tmp_path / "many.ply"
         ply.write_bytes(
             b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
@@ -428,11 +429,10 @@ def test_upload_face_count_is_triangles_not_lines(server: ServerProcess, tmp_pat
         quads = tmp_path / "quads.ply"
         n = 60_000  # 60k hexagons = 240k triangles
         quads.write_bytes(
-            b"ply\nformat binary_little_endian 1.0\nelement vertex 6\nproperty float x\nproperty float y\n"
-            + b"property float z\nelement face %d\nproperty list uchar int vertex_indices\nend_header\n"
-            % n
-            + bytes(72)
-            + (bytes([6]) + bytes(24)) * n
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 6\nproperty float "
+            b"x\nproperty float y\n"
+            + b"property float z\nelement face %d\nproperty list uchar int "
+            b"vertex_indices\nend_header\n" % n + bytes(72) + (bytes([6]) + bytes(24)) * n
         )
         d = assert_problem(upload(a, quads), 422, "mesh-too-large")
         assert "240000" in d["detail"]

@@ -409,7 +409,8 @@ def test_a_scan_opened_by_picker_or_dropped_is_segmented_and_shown(
     page.evaluate(
         """b64 => { const bytes = Uint8Array.from(atob(b64), c => c.charCodeAt(0));
         const dt = new DataTransfer(); dt.items.add(new File([bytes], 'dropped.ply'));
-        document.getElementById('view').dispatchEvent(new DragEvent('drop', {dataTransfer: dt, bubbles: true})); }""",
+        document.getElementById('view').dispatchEvent(
+            new DragEvent('drop', {dataTransfer: dt, bubbles: true})); }""",
         data,
     )
     page.wait_for_function(

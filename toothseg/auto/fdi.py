@@ -454,7 +454,8 @@ def _in_order_centres(jaw: str) -> np.ndarray:
 def _side_dp(
     centres: np.ndarray, widths: np.ndarray, jaw: str, scale: float, in_order: bool = False
 ) -> tuple[float, list[int]]:
-    """Positions (1..8, increasing; 0 = dropped) of one side's teeth ordered from the midline, and the cost.
+    """Positions (1..8, increasing; 0 = dropped) of one side's teeth ordered from the midline, and
+    the cost.
 
     Parameters
     ----------
@@ -739,7 +740,8 @@ def assign_fdi_details(
     warnings: list[str] = []
     if other_jaw:
         warnings.append(
-            f"missing_teeth lists {', '.join(map(str, other_jaw))}, not teeth of this {chosen} jaw; "
+            f"missing_teeth lists {', '.join(map(str, other_jaw))}, not teeth of this "
+            f"{chosen} jaw; "
             "those codes were ignored"
         )
     base_codes = {
@@ -772,7 +774,8 @@ def assign_fdi_details(
             )
         elif strong:
             warnings.append(
-                f"dentition=mixed, but {', '.join(map(str, strong))} look like permanent second/third "
+                f"dentition=mixed, but {', '.join(map(str, strong))} look like "
+                "permanent second/third "
                 "molars (confidence >= 0.9 without the hint); numbered as a mixed dentition"
             )
     fdi = {}

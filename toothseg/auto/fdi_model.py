@@ -683,7 +683,8 @@ def hint_prior(missing_positions: set[tuple[int, int]], dentition: str | None) -
     return pr
 
 
-# ----------------------------------------------------------------------------- structured (chain) model
+# ----------------------------------------------------------------------------- structured (chain)
+# model
 
 #: names of the pair features (:func:`pair_features`) of two teeth ``a`` before ``b`` in arch order
 PAIR_FEATURE_NAMES: tuple[str, ...] = (
@@ -751,7 +752,9 @@ def pair_features(desc: np.ndarray, upper: bool) -> np.ndarray:
 
 
 def skip_category(n_label: int = N_LABEL) -> np.ndarray:
-    """(n_label, n_label) int64: skip category of label ``L`` followed by ``L2`` (-1 if not ``L < L2``)."""
+    """(n_label, n_label) int64: skip category of label ``L`` followed by ``L2`` (-1 if not
+    ``L < L2``).
+    """
     d = np.arange(n_label)[None, :] - np.arange(n_label)[:, None] - 1
     return np.where(d >= 0, np.minimum(d, N_SKIP - 1), -1)
 
@@ -790,7 +793,9 @@ class ChainModel:
         return x
 
     def pair_scores(self, desc: np.ndarray, upper: bool) -> np.ndarray:
-        """(t, t, N_LABEL, N_LABEL) transition scores of teeth in arch order (-inf where ``L >= L2``)."""
+        """(t, t, N_LABEL, N_LABEL) transition scores of teeth in arch order (-inf where
+        ``L >= L2``).
+        """
         t = len(desc)
         sk = self.skip_scores(pair_features(desc, upper))  # (t, t, N_SKIP)
         cat = skip_category()

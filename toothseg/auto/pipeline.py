@@ -288,7 +288,8 @@ def segment(
         mesh = _as_mesh(source, settings, file_type)
     if oracle_face_labels is not None and len(oracle_face_labels) != mesh.n_faces:
         raise ValueError(
-            f"oracle_face_labels has {len(oracle_face_labels)} entries, the mesh {mesh.n_faces} faces"
+            f"oracle_face_labels has {len(oracle_face_labels)} entries, the mesh "
+            f"{mesh.n_faces} faces"
         )
     # a scan finer than the training scans is segmented on a proxy at their scale
     # (toothseg.auto.proxy), then its boundaries are cut again at full resolution

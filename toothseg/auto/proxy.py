@@ -384,7 +384,8 @@ def curvature_at_scale(
 ) -> np.ndarray:
     """Signed mean curvature averaged over a fixed geodesic radius, in 1/mm.
 
-    The cotangent mean curvature of every vertex (:func:`toothseg.geometry.curvature.mean_curvature`)
+    The cotangent mean curvature of every vertex
+    (:func:`toothseg.geometry.curvature.mean_curvature`)
     is diffused by lazy random-walk steps on the mesh graph; one step spreads a value
     over a variance of about ``ē² / 2`` (``ē`` the mean edge), so
     ``ceil(2 scale² / ē²)`` steps average it over a Gaussian of sigma ``scale_mm``

@@ -151,7 +151,8 @@ def edge_capacities(
         avg = ad.mean() if len(ad) else 0.0
         if avg <= 0:
             return np.ones(len(ad))
-        return 1.0 / (1.0 + ad / avg)
+        fcc: np.ndarray = 1.0 / (1.0 + ad / avg)
+        return fcc
     raise ValueError(f"capacity must be 'curvature' or 'fcc', got {capacity!r}")
 
 

@@ -367,7 +367,8 @@ def complete_teeth(
         raise RegistrationError(
             f"the CT teeth do not match the optical scan: {100 * reg.inlier_fraction:.0f} % of the "
             f"crown points lie within 0.3 mm of it (need {100 * MIN_INLIERS:.0f} %), RMS "
-            f"{reg.rms_mm:.3f} mm (limit {MAX_RMS_MM} mm): another patient, the other jaw, or a scan without these teeth"
+            f"{reg.rms_mm:.3f} mm (limit {MAX_RMS_MM} mm): another patient, the other "
+            "jaw, or a scan without these teeth"
         )
     lap("registration")
     m = reg.matrix

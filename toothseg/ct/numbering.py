@@ -80,7 +80,8 @@ def _arch_positions(u: np.ndarray, v: np.ndarray) -> np.ndarray:
                 return result
 
             return arc(u - mid)
-    return u - float(np.median(u))
+    centred: np.ndarray = u - float(np.median(u))
+    return centred
 
 
 def _arch_frame(centroids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

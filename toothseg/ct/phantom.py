@@ -164,7 +164,8 @@ def _build_teeth(
                 p2, tan2 = _arch_point(poly, s_c)
                 p2 = p2 * np.array([side, 1.0])
                 tan2 = tan2 * np.array([side, 1.0])
-                # 3-D frame: u mesiodistal (along the arch, away from the midline), v buccal, w occlusal
+                # 3-D frame: u mesiodistal (along the arch, away from the midline), v buccal, w
+                # occlusal
                 wdir = np.array([0.0, 0.0, -1.0 if jaw == "upper" else 1.0])
                 tilt = rotation(*(rng.normal(0.0, 1.5, 3)))
                 u = np.array([tan2[0], tan2[1], 0.0])

@@ -278,7 +278,8 @@ def register(
     if check and (frac < min_inliers or rms > max_rms_mm):
         raise RegistrationError(
             f"the CT teeth do not match the optical scan: {100 * frac:.0f} % of the crown points "
-            f"within {INLIER_MM} mm (need {100 * min_inliers:.0f} %), RMS {rms:.3f} mm (limit {max_rms_mm} mm); another "
+            f"within {INLIER_MM} mm (need {100 * min_inliers:.0f} %), RMS {rms:.3f} mm "
+            f"(limit {max_rms_mm} mm); another "
             "patient, the other jaw or a scan without these teeth"
         )
     return reg

@@ -321,8 +321,8 @@ def _aabb_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     off = np.arange(len(first)) - np.repeat(np.cumsum(later) - later, later) + 1
     second = first + off
     i, j = box[first], box[second]
-    pairs: np.ndarray = np.stack([np.minimum(i, j), np.maximum(i, j)], 1)
-    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    both = np.stack([np.minimum(i, j), np.maximum(i, j)], 1)
+    pairs: np.ndarray = both[both[:, 0] != both[:, 1]]
     if len(pairs) == 0:
         return pairs
     a, b = pairs[:, 0], pairs[:, 1]

@@ -1,4 +1,5 @@
 """Evaluation and test data: metrics, synthetic jaws, simulated clicks, resolution variants.
 
-Nothing in production (``io``, ``geometry``, ``auto``, ``interactive``, ``ct``) imports this package.
+Nothing in production (``io``, ``geometry``, ``auto``, ``interactive``, ``ct``) imports this
+package.
 """

@@ -325,7 +325,8 @@ def _pose_matrix(rotate: Any, rng: np.random.Generator) -> np.ndarray:
             pose = arr.copy()
         else:
             raise ToothSegError(
-                f"rotate must be a bool, a (3, 3) rotation, a (4, 4) pose or (R, t); got shape {arr.shape}"
+                "rotate must be a bool, a (3, 3) rotation, a (4, 4) pose or (R, t); "
+                f"got shape {arr.shape}"
             )
     rot = pose[:3, :3]
     if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) or np.linalg.det(rot) < 0:

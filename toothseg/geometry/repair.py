@@ -422,7 +422,8 @@ def _fill_holes(st: _State, e: EdgeTopology, acc: _Acc) -> int:
     acc.add(
         "fill_holes",
         int(ids.size),
-        "boundary loops other than the longest closed with a centroid fan (new faces and vertices map to -1)",
+        "boundary loops other than the longest closed with a centroid fan (new faces "
+        "and vertices map to -1)",
     )
     return n_loops
 

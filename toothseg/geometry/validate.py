@@ -154,7 +154,8 @@ def validate_scan(mesh: Mesh, edges: RepairEdges | None = None) -> None:
         )
     if f.shape[0] < MIN_FACES:
         raise NotAJawError(
-            f"surface has only {f.shape[0]} faces; an intraoral scan of one jaw has at least {MIN_FACES}"
+            f"surface has only {f.shape[0]} faces; an intraoral scan of one jaw has at "
+            f"least {MIN_FACES}"
         )
     e = _given_edges(edges, f, v.shape[0]) or edge_topology(f, v.shape[0])
     if not (e.count == 1).any():

@@ -117,7 +117,8 @@ def click_frame(ctx: PartitionContext, points: np.ndarray) -> ClickFrame:
     for k in range(2):
         if dist[k] > tol:
             raise ClickError(
-                f"click {k + 1} at {p[k].round(3).tolist()} is off the mesh: {dist[k]:.2f} mm from the "
+                f"click {k + 1} at {p[k].round(3).tolist()} is off the mesh: "
+                f"{dist[k]:.2f} mm from the "
                 f"nearest vertex (tolerance {tol:.2f} mm)"
             )
     z = ctx.occlusal
@@ -131,8 +132,10 @@ def click_frame(ctx: PartitionContext, points: np.ndarray) -> ClickFrame:
         )
     if float(np.linalg.norm(dxy)) < MIN_TOOTH_WIDTH_MM:
         raise ClickError(
-            f"the clicks are {float(np.linalg.norm(dxy)):.1f} mm apart across the occlusal plane, closer "
-            f"than any tooth is wide ({MIN_TOOTH_WIDTH_MM:.0f} mm): click the two gaps either side of one tooth"
+            f"the clicks are {float(np.linalg.norm(dxy)):.1f} mm apart across the "
+            "occlusal plane, closer "
+            f"than any tooth is wide ({MIN_TOOTH_WIDTH_MM:.0f} mm): click the two gaps "
+            "either side of one tooth"
         )
     x = dxy / np.linalg.norm(dxy)
     mid = 0.5 * (p[0] + p[1])
@@ -210,7 +213,9 @@ def feature_points(ctx: PartitionContext, frame: ClickFrame, depth: float = 0.25
 def _line_hits(
     ctx: PartitionContext, frame: ClickFrame, xk: float, zk: float, slab: np.ndarray
 ) -> np.ndarray:
-    """(q, 2): ``(y, face)`` where the line ``x = xk, z = zk`` (along ``y``) meets faces of ``slab``."""
+    """(q, 2): ``(y, face)`` where the line ``x = xk, z = zk`` (along ``y``) meets faces of
+    ``slab``.
+    """
     f = ctx.faces[slab]
     loc = frame.local(ctx.vertices[f.ravel()]).reshape(-1, 3, 3)
     ax, az = loc[:, :, 0], loc[:, :, 2]

@@ -217,7 +217,8 @@ class PartitionContext:
             raise ToothSegError(f"not a partition context ({type(exc).__name__}: {exc})") from None
         if meta.get("format") != FORMAT_VERSION:
             raise ToothSegError(
-                f"partition context format {meta.get('format')!r}, this version reads {FORMAT_VERSION}"
+                f"partition context format {meta.get('format')!r}, this version reads "
+                f"{FORMAT_VERSION}"
             )
         return cls(
             vertices=np.asarray(z["vertices"], np.float64),

@@ -2,7 +2,8 @@
 
 >>> ctx = prepare_partition("scan.ply")                          # once per mesh
 >>> part = partition_tooth(ctx, [[x0, y0, z0], [x1, y1, z1]])    # per click pair
->>> part.to_dict()   # {"boundary": [[x, y, z], ...], "vertices": [...], "fdi": 36, "elapsed_ms": 41.2,
+>>> part.to_dict()   # {"boundary": [[x, y, z], ...], "vertices": [...], "fdi": 36, "elapsed_ms":
+41.2,
 ...                  #  "confidence": 0.8, "checks_failed": [], ...}
 >>> partition_tooth(ctx, clicks, inside=[x2, y2, z2])           # a third click steers it
 
@@ -15,7 +16,8 @@ curvature crease with the automatic pipeline's dual-graph min-cut; vote by the
 concavity along the loop before and after the snap; measure every candidate
 (:mod:`toothseg.interactive.checks`) and return the one of highest predicted IoU,
 after a wider snap and a second solve with more constraints when the first solve's
-best predicts under 0.9, flagging the answer's ``confidence`` by the checks' limits.  An optional third click (``inside`` / ``outside``) adds a constraint
+best predicts under 0.9, flagging the answer's ``confidence`` by the checks' limits.  An optional
+third click (``inside`` / ``outside``) adds a constraint
 and must end up on its side.  Optionally the lingual part
 is replaced by a planar NURBS and the tooth is cut off with the implicit
 signed-distance field (that boundary need not run along mesh edges).  Where this
@@ -308,7 +310,8 @@ def _vote(
     cap: int,
     graph: Any = None,
 ) -> tuple[list[tuple[Any, np.ndarray, float]], Any]:
-    """Every distinct candidate loop, snapped, with its vote: ``([(loop, tooth faces, vote)], dual graph)``.
+    """Every distinct candidate loop, snapped, with its vote:
+    ``([(loop, tooth faces, vote)], dual graph)``.
 
     Every segment of a loop votes with its length times the crease's concavity there.
     Each distinct candidate (at most ``cap``, the most concave) is also moved onto the
@@ -433,7 +436,8 @@ def _extra_click(ctx: PartitionContext, point: Any, name: str) -> int:
     tol = max(0.5, 1.5 * ctx.median_edge)
     if dist > tol:
         raise ClickError(
-            f"the {name} click at {p.round(3).tolist()} is off the mesh: {dist:.2f} mm from the nearest "
+            f"the {name} click at {p.round(3).tolist()} is off the mesh: {dist:.2f} mm "
+            "from the nearest "
             f"vertex (tolerance {tol:.2f} mm)"
         )
     return int(idx)
@@ -535,7 +539,8 @@ def partition_tooth(
         if pid is not None and np.linalg.norm(ctx.vertices[pid] - solve_c) >= lim:
             if k == "inside":
                 raise ClickError(
-                    f"the inside click is {np.linalg.norm(ctx.vertices[pid] - frame.mid):.1f} mm from the "
+                    "the inside click is "
+                    f"{np.linalg.norm(ctx.vertices[pid] - frame.mid):.1f} mm from the "
                     "clicks' midpoint, beyond the tooth they enclose: click on that tooth"
                 )
             out_id = None  # beyond the region: outside the tooth anyway
@@ -569,7 +574,8 @@ def partition_tooth(
     out_loc = None if out_id is None else int(pos[out_id])
     no_loop = PartitionError(
         "the partition did not close a loop around the tooth inside the local sphere "
-        f"(radius {radius:.1f} mm): check that the clicks sit in the two gaps either side of one tooth"
+        f"(radius {radius:.1f} mm): check that the clicks sit in the two gaps either "
+        "side of one tooth"
     )
     coarse = bool(prm.coarse_mm and ctx.median_edge < 0.6 * prm.coarse_mm)
     if coarse:

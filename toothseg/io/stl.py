@@ -126,7 +126,8 @@ def _load_stl(data: bytes, max_faces: int) -> Mesh:
             corners = np.asarray(loaded["vertices"])
         if corners.shape[0] != 3 * n_est:
             raise MeshFormatError(
-                f"ASCII STL is truncated or malformed: {n_est} facets but {corners.shape[0]} corners"
+                f"ASCII STL is truncated or malformed: {n_est} facets but "
+                f"{corners.shape[0]} corners"
             )
     else:
         if len(data) < 84:

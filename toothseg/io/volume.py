@@ -241,7 +241,8 @@ def _safe_zip_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
             ratio = info.file_size / max(info.compress_size, 1)
             if total > max_bytes or ratio > MAX_COMPRESSION_RATIO:
                 raise ArchiveError(
-                    f"{path}: unpacks to more than {max_bytes} bytes or member {info.filename!r} is "
+                    f"{path}: unpacks to more than {max_bytes} bytes or member "
+                    f"{info.filename!r} is "
                     f"compressed {ratio:.0f}:1 (a zip bomb?)"
                 )
         read = 0
@@ -350,7 +351,8 @@ def read_dicom_series(
         worst = int(np.argmax(np.abs(steps - step)))
         kind = "missing" if steps[worst] > 1.5 * step else "unevenly spaced"
         raise VolumeSlicesError(
-            f"{what}: {kind} slices: gap of {steps[worst]:.3f} mm after slice {worst + 1} where the "
+            f"{what}: {kind} slices: gap of {steps[worst]:.3f} mm after slice "
+            f"{worst + 1} where the "
             f"series steps {step:.3f} mm"
         )
     off_axis = positions[order] - positions[order[0]] - np.outer(depth - depth[0], normal)

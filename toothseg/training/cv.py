@@ -13,7 +13,8 @@ synthetic jaws, which never enter validation), then reports
 
 Usage::
 
-    python -m toothseg.training.cv DATA_DIR --folds 5 --minutes 6 --out benchmarks/results/training_cv.md
+    python -m toothseg.training.cv DATA_DIR --folds 5 --minutes 6
+        --out benchmarks/results/training_cv.md
 """
 
 from __future__ import annotations
@@ -244,7 +245,8 @@ def to_markdown(res: dict[str, Any], summary: dict[str, Any], command: str) -> s
         "",
     ]
     lines += [
-        "| fold | steps | pixel acc | teeth | found cc | merged cc | found ws | merged ws | e2e acc | e2e DCD mm | e2e IoU>0.5 | FDI ok |",
+        "| fold | steps | pixel acc | teeth | found cc | merged cc | found ws | merged "
+        "ws | e2e acc | e2e DCD mm | e2e IoU>0.5 | FDI ok |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["folds"]:
@@ -260,7 +262,8 @@ def to_markdown(res: dict[str, Any], summary: dict[str, Any], command: str) -> s
                 f"{np.mean([s['fdi_correct'] for s in e]):.4f}",
             ]
         lines.append(
-            f"| {r['fold']} | {r['steps']} | {v['pixel_acc']:.4f} | {v['cc']['teeth']} | {v['cc']['found']} | "
+            f"| {r['fold']} | {r['steps']} | {v['pixel_acc']:.4f} | {v['cc']['teeth']} "
+            f"| {v['cc']['found']} | "
             f"{v['cc']['merged']} | {ws['found']} | {ws['merged']} | " + " | ".join(ecols) + " |"
         )
     lines += ["", "Summary:", "", "```", json.dumps(summary, indent=1), "```", ""]
@@ -268,7 +271,9 @@ def to_markdown(res: dict[str, Any], summary: dict[str, Any], command: str) -> s
 
 
 def add_fold_model_arguments(p: argparse.ArgumentParser, data_default: str) -> None:
-    """The arguments of the benchmarks that re-score saved fold models (``--data --models --folds --seed --run``)."""
+    """The arguments of the benchmarks that re-score saved fold models
+    (``--data --models --folds --seed --run``).
+    """
     p.add_argument("--data", default=data_default)
     p.add_argument("--models", default=str(default_cache_dir().parent / "cv"))
     p.add_argument("--folds", type=int, default=5)

@@ -197,7 +197,9 @@ def face_labels_from_vertices(faces: np.ndarray, labels: np.ndarray) -> np.ndarr
 
 
 def load_scan_mesh(path: Path) -> Any:
-    """Load a scan as :class:`toothseg.types.Mesh` (through ``toothseg.io.mesh_io`` when present)."""
+    """Load a scan as :class:`toothseg.types.Mesh` (through ``toothseg.io.mesh_io`` when
+    present).
+    """
     try:
         from toothseg.io.mesh_io import load_mesh
     except ImportError:  # pragma: no cover - before mesh_io lands
@@ -510,7 +512,8 @@ def build_synthetic_cache(
         s = int(seed * 100003 + i)
         name = f"syn{s:07d}_{jaw[0].upper()}"
         crowd = float(rng.uniform(0.0, 1.0))
-        tag = f"{CACHE_VERSION}-{pipeline_fingerprint()}-{n_faces}-{'.'.join(map(str, missing))}-{crowd:.3f}"
+        miss = ".".join(map(str, missing))
+        tag = f"{CACHE_VERSION}-{pipeline_fingerprint()}-{n_faces}-{miss}-{crowd:.3f}"
         path = cdir / f"{name}-{hashlib.sha256(tag.encode()).hexdigest()[:16]}.npz"
         if not path.exists():
             sj = make_jaw(

@@ -115,7 +115,8 @@ class SQLiteJobStore(JobStore):
                 if int(queued) >= max_queued:
                     raise QueueFull(int(queued))
             con.execute(
-                "INSERT INTO jobs (id, state, owner, expires_at, principal, doc) VALUES (?, ?, ?, ?, ?, ?)",
+                "INSERT INTO jobs (id, state, owner, expires_at, principal, doc) VALUES "
+                "(?, ?, ?, ?, ?, ?)",
                 (
                     job["id"],
                     job["state"],
@@ -268,7 +269,8 @@ class SQLiteJobStore(JobStore):
             if row is not None:
                 return str(row[0]), str(row[1])
             con.execute(
-                "INSERT INTO idempotency (key, payload_hash, job_id, expires_at) VALUES (?, ?, ?, ?)",
+                "INSERT INTO idempotency (key, payload_hash, job_id, expires_at) VALUES "
+                "(?, ?, ?, ?)",
                 (key, payload_hash, job_id, now + ttl_s),
             )
             return payload_hash, job_id
@@ -282,7 +284,8 @@ class SQLiteJobStore(JobStore):
         with self._tx() as con:
             con.execute(
                 "INSERT INTO workers (id, expires_at, info) VALUES (?, ?, ?) "
-                "ON CONFLICT(id) DO UPDATE SET expires_at = excluded.expires_at, info = excluded.info",
+                "ON CONFLICT(id) DO UPDATE SET expires_at = excluded.expires_at, info = "
+                "excluded.info",
                 (worker_id, time.time() + ttl_s, json.dumps(info)),
             )
 

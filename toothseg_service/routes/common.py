@@ -50,21 +50,26 @@ SUBMIT_BODY = {
                     "callback_url": {
                         "type": "string",
                         "format": "uri",
-                        "description": "POSTed the job when it finishes (host must be in the allowlist); "
-                        "signed with X-ToothSeg-Signature: sha256=HMAC(secret, timestamp + '.' + body), "
+                        "description": "POSTed the job when it finishes (host must be in the "
+                        "allowlist); "
+                        "signed with X-ToothSeg-Signature: sha256=HMAC(secret, "
+                        "timestamp + '.' + body), "
                         "X-ToothSeg-Timestamp: timestamp.",
                     },
                     "missing_teeth": {
                         "type": "string",
-                        "description": "Hint: comma separated FDI numbers known to be absent (11-18, 21-28, "
-                        "31-38, 41-48). The numbering does not use them; a scan that contradicts the hint "
+                        "description": "Hint: comma separated FDI numbers known to be absent "
+                        "(11-18, 21-28, "
+                        "31-38, 41-48). The numbering does not use them; a scan that "
+                        "contradicts the hint "
                         "gets a warning in the result (`warnings`), not a silent override.",
                         "example": "18,28",
                     },
                     "dentition": {
                         "type": "string",
                         "enum": ["permanent", "mixed"],
-                        "description": "Hint: `mixed` for a child's mixed dentition (second / third molars "
+                        "description": "Hint: `mixed` for a child's mixed dentition (second / "
+                        "third molars "
                         "improbable; deciduous molars numbered 4 and 5 as the annotations do).",
                     },
                 },
@@ -95,9 +100,12 @@ def prefer_parameter(thing: str) -> dict[str, Any]:
         "in": "header",
         "required": False,
         "schema": {"type": "string"},
-        "description": f"`wait=N` (seconds, at most {MAX_WAIT_S}; larger values are capped): answer as soon "
-        f"as the {thing} is terminal (succeeded, failed or canceled), or after N seconds with its current "
-        "state. The answer then carries `Preference-Applied: wait=N`. Other preferences are ignored.",
+        "description": f"`wait=N` (seconds, at most {MAX_WAIT_S}; larger values are capped): "
+        "answer as soon "
+        f"as the {thing} is terminal (succeeded, failed or canceled), or after N "
+        "seconds with its current "
+        "state. The answer then carries `Preference-Applied: wait=N`. Other preferences "
+        "are ignored.",
         "example": "wait=30",
     }
 
@@ -107,7 +115,8 @@ def waited_headers() -> dict[str, Any]:
     return {
         "Preference-Applied": {
             "schema": {"type": "string"},
-            "description": "`wait=N` when the request's `Prefer: wait=N` was honoured (N capped at 60).",
+            "description": "`wait=N` when the request's `Prefer: wait=N` was honoured (N capped "
+            "at 60).",
         },
     }
 
@@ -129,13 +138,16 @@ def problem_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
 
 
 def idempotency_parameter(thing: str, example: str) -> dict[str, Any]:
-    """OpenAPI of the ``Idempotency-Key`` header every upload route takes (see ``accept_upload``)."""
+    """OpenAPI of the ``Idempotency-Key`` header every upload route takes (see
+    ``accept_upload``).
+    """
     return {
         "name": "Idempotency-Key",
         "in": "header",
         "required": False,
         "schema": {"type": "string", "maxLength": 255},
-        "description": f"Same key + same payload returns the same {thing}; a different payload gets 422.",
+        "description": f"Same key + same payload returns the same {thing}; a different payload "
+        "gets 422.",
         "example": example,
     }
 

@@ -54,7 +54,8 @@ router = APIRouter(prefix="/v1", tags=["jobs"])
     responses={
         201: {
             "model": Job,
-            "description": "With `Prefer: wait=N`: the job reached a terminal state within N seconds "
+            "description": "With `Prefer: wait=N`: the job reached a terminal state within N "
+            "seconds "
             "(succeeded, failed with `error`, or canceled).",
             "headers": {"Location": accepted_headers("job")["Location"], **waited_headers()},
         },
@@ -105,7 +106,8 @@ def list_jobs(
     openapi_extra={"parameters": [prefer_parameter("job")]},
     responses={
         200: {
-            "description": "The job (with `Prefer: wait=N`: once terminal, or its state after N seconds).",
+            "description": "The job (with `Prefer: wait=N`: once terminal, or its state after N "
+            "seconds).",
             "headers": {
                 **waited_headers(),
                 "Retry-After": {
@@ -139,7 +141,8 @@ async def get_job(
     response_class=Response,
     responses={
         200: {
-            "description": "The result. `ETag` is the sha256 of the file; gzip on `Accept-Encoding: gzip`.",
+            "description": "The result. `ETag` is the sha256 of the file; gzip on "
+            "`Accept-Encoding: gzip`.",
             "content": {
                 "application/json": {
                     "schema": {"$ref": "#/components/schemas/ResultDocument"},

@@ -69,12 +69,14 @@ _MESH_CONTENT = {"application/json": {"example": _MESH_EXAMPLE}}
     responses={
         201: {
             "model": Job,
-            "description": "With `Prefer: wait=N`: the mesh reached a terminal state within N seconds.",
+            "description": "With `Prefer: wait=N`: the mesh reached a terminal state within N "
+            "seconds.",
             "content": _MESH_CONTENT,
             "headers": {"Location": accepted_headers("mesh")["Location"], **waited_headers()},
         },
         202: {
-            "description": "Accepted; poll the Location until `succeeded` (or wait with `Prefer: wait=N`), "
+            "description": "Accepted; poll the Location until `succeeded` (or wait with "
+            "`Prefer: wait=N`), "
             "then send clicks.",
             "content": _MESH_CONTENT,
             "headers": {**accepted_headers("mesh"), **waited_headers()},
@@ -101,7 +103,8 @@ async def submit_mesh(
     responses={
         200: {
             "content": _MESH_CONTENT,
-            "description": "The mesh job (with `Prefer: wait=N`: once terminal, or after N seconds).",
+            "description": "The mesh job (with `Prefer: wait=N`: once terminal, or after N "
+            "seconds).",
             "headers": waited_headers(),
         },
         **problem_responses(401, 404, 422),
@@ -180,7 +183,8 @@ async def put_labels(
     response_class=FileResponse,
     responses={
         200: {
-            "description": "`{id_patient, jaw, labels, instances, teeth, ...}`, one label per vertex of the upload.",
+            "description": "`{id_patient, jaw, labels, instances, teeth, ...}`, one label per "
+            "vertex of the upload.",
             "content": {
                 "application/json": {
                     "schema": {"$ref": "#/components/schemas/SavedLabels"},

@@ -25,7 +25,8 @@ router = APIRouter(tags=["health"], dependencies=[Depends(require_key_unless_ope
                     "toothseg_queue_depth 3.0\n"
                 }
             },
-            "description": "Jobs by state, queue depth, stage durations, upload bytes, HTTP requests.",
+            "description": "Jobs by state, queue depth, stage durations, upload bytes, HTTP "
+            "requests.",
         }
     },
 )

@@ -1,8 +1,10 @@
-"""``/viewer``: the static viewer page (toothseg_service/viewer/) and the FDI legend it colours with.
+"""``/viewer``: the static viewer page (toothseg_service/viewer/) and the FDI legend it colours
+with.
 
 The page and its files are public (the guard asks for a key only under ``/v1/``); every API
 call the page makes carries the key typed into it.  Only the files shipped in
-``toothseg_service/viewer/`` are served, from a list fixed at import time, with a strict CSP: scripts,
+``toothseg_service/viewer/`` are served, from a list fixed at import time, with a strict CSP:
+scripts,
 styles and requests from this origin only, no inline script.
 """
 
@@ -44,7 +46,8 @@ router = APIRouter(include_in_schema=False)
 
 
 def legend() -> dict[str, Any]:
-    """The colours of every FDI code (0 = gum, 11-48) as 8-bit sRGB, from ``toothseg.auto.fdi.fdi_color``
+    """The colours of every FDI code (0 = gum, 11-48) as 8-bit sRGB, from
+    ``toothseg.auto.fdi.fdi_color``
     (the GLB's ``COLOR_0`` and ``extras.fdi_legend`` use the same function)."""
     from toothseg.auto.fdi import fdi_color
 
