@@ -180,9 +180,28 @@ def test_library_reaches_the_server_only_through_its_launcher():
             offenders.append(f"{mod}: {sorted(bad)}")
     assert not offenders, offenders
     importers_of_serve = {m for m, deps in graph.items() if "toothseg.serve" in deps}
-    assert importers_of_serve <= {"toothseg.cli"}, importers_of_serve
-    importers_of_cli = {m for m, deps in graph.items() if "toothseg.cli" in deps}
+    assert importers_of_serve <= {"toothseg.cli.entry"}, importers_of_serve
+    # the CLI package (one module per sub-command group) is imported only by itself and
+    # by ``python -m toothseg``
+    importers_of_cli = {
+        m
+        for m, deps in graph.items()
+        if not _in_package(m, "toothseg.cli") and any(_in_package(d, "toothseg.cli") for d in deps)
+    }
     assert importers_of_cli <= {"toothseg.__main__"}, importers_of_cli
+
+
+def _in_package(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
+
+
+def test_subpackages_that_split_a_module_are_found():
+    """The checker sees the CLI and client packages' modules (a split module stays checked)."""
+    graph = _graph()
+    for mod in ("toothseg.cli.entry", "toothseg.cli.segment", "toothseg.client.sync"):
+        assert mod in graph, mod
+        assert _layer(mod) == "app"
+    assert "toothseg.serve" in graph["toothseg.cli.entry"]
 
 
 def test_the_checker_sees_a_violation(tmp_path):
@@ -198,7 +217,8 @@ def test_the_checker_sees_a_violation(tmp_path):
 
 def test_import_toothseg_pulls_no_torch_or_server():
     code = (
-        "import sys, toothseg, toothseg.auto.pipeline, toothseg.cli, toothseg.auto.inference;"
+        "import sys, toothseg, toothseg.auto.pipeline, toothseg.cli, toothseg.client,"
+        " toothseg.auto.inference;"
         "bad=[m for m in "
         "('torch','fastapi','celery','toothseg_service','toothseg_worker','toothseg_jobs')"
         " if m in sys.modules];"

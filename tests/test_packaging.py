@@ -75,7 +75,9 @@ def test_wheel_ships_the_openapi_document(tmp_path):
             zf.read("toothseg_openapi/openapi.json")
             == (ROOT / "openapi" / "openapi.json").read_bytes()
         )
-        assert "toothseg/client.py" in names
+        assert "toothseg/client/__init__.py" in names
+        assert "toothseg/client/sync.py" in names
+        assert "toothseg/cli/entry.py" in names
         site = tmp_path / "site"
         zf.extractall(site)
     code = (
