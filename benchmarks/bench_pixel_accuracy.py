@@ -33,7 +33,8 @@ DATA = ROOT.parent / "shared" / "data" / "iosseg-train"
 def main() -> None:
     from toothseg.auto.inference import OnnxSegmenter
     from toothseg.training.cv import add_fold_model_arguments, patient_folds, saved_fold_models
-    from toothseg.training.dataset import build_cache, list_scans, load_arrays
+    from toothseg.training.dataset import build_cache, list_scans
+    from toothseg.training.dataset_targets import load_arrays
     from toothseg.training.pixel_metrics import pixel_accuracy
 
     ap = argparse.ArgumentParser()

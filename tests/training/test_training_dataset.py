@@ -12,16 +12,13 @@ from scipy import ndimage
 
 from toothseg.errors import DatasetError
 from toothseg.training.dataset import (
-    Arrays,
-    TargetConfig,
     build_cache,
     cache_scan,
     list_scans,
-    make_targets,
-    pixel_fdi,
     read_labels,
     validate_folder,
 )
+from toothseg.training.dataset_targets import Arrays, TargetConfig, make_targets, pixel_fdi
 from toothseg.training.pixel_metrics import instance_scores, pixel_accuracy
 
 
@@ -156,7 +153,7 @@ def test_build_cache_through_prepare_scan(tmp_path, jaw) -> None:
 
 
 def test_variant_cache_goes_through_the_proxy_and_keeps_the_patient(tmp_path, jaw) -> None:
-    from toothseg.training.dataset import build_variant_cache
+    from toothseg.training.dataset_variants import build_variant_cache
 
     _write_scan(tmp_path / "data", "007_L", jaw)
     cdir = tmp_path / "cache"

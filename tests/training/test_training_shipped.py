@@ -36,7 +36,7 @@ def test_shipped_model_separates_teeth_of_a_synthetic_jaw() -> None:
     from toothseg.auto.decode import decode_logits
     from toothseg.auto.pipeline import prepare_scan
     from toothseg.eval.synthetic import make_jaw
-    from toothseg.training.dataset import TargetConfig, make_targets, pixel_fdi
+    from toothseg.training.dataset_targets import TargetConfig, make_targets, pixel_fdi
     from toothseg.training.pixel_metrics import instance_scores
 
     sj = make_jaw("upper", n_faces=16000, missing=(24,), seed=11)

@@ -28,16 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from toothseg.training.dataset import (
-    Arrays,
-    build_cache,
-    build_synthetic_cache,
-    build_variant_cache,
-    default_cache_dir,
-    list_scans,
-    load_arrays,
-    read_labels,
-)
+from toothseg.training.dataset import build_cache, default_cache_dir, list_scans, read_labels
+from toothseg.training.dataset_targets import Arrays, load_arrays
+from toothseg.training.dataset_variants import build_synthetic_cache, build_variant_cache
 from toothseg.training.train import TrainConfig, train_arrays
 
 

@@ -8,7 +8,7 @@ Entry points
 ``run_training(data_dir, out, ...)``
     The same as a function; returns a summary dict.
 ``train_arrays(train, val, cfg)``
-    Core loop on in-memory :class:`~toothseg.training.dataset.Arrays` (used by CV).
+    Core loop on in-memory :class:`~toothseg.training.dataset_targets.Arrays` (used by CV).
 """
 
 from __future__ import annotations
@@ -29,14 +29,9 @@ import torch
 from toothseg.auto.decode import decode_probs
 from toothseg.errors import DatasetError
 from toothseg.training.augment import AugmentConfig, augment_batch
-from toothseg.training.dataset import (
-    Arrays,
-    build_cache,
-    build_synthetic_cache,
-    build_variant_cache,
-    default_cache_dir,
-    load_arrays,
-)
+from toothseg.training.dataset import build_cache, default_cache_dir
+from toothseg.training.dataset_targets import Arrays, load_arrays
+from toothseg.training.dataset_variants import build_synthetic_cache, build_variant_cache
 from toothseg.training.loss import boundary_weighted_loss
 from toothseg.training.pixel_metrics import instance_scores, pixel_accuracy
 from toothseg.training.unet import UNet, count_parameters
@@ -368,7 +363,7 @@ def run_training(
         (:func:`cpu_bf16_is_fast`).
     variants : int
         Resolution / noise variants per real scan to add
-        (:func:`toothseg.training.dataset.build_variant_cache`: Loop or midpoint
+        (:func:`toothseg.training.dataset_variants.build_variant_cache`: Loop or midpoint
         subdivision to 64k-256k faces, 0-25 µm noise, decimated back to the training
         scale exactly as the pipeline does for a fine scan).
 
