@@ -186,7 +186,7 @@ def label_map_phantoms() -> list[dict]:
     import nibabel as nib
 
     from toothseg.ct.evaluate import dice
-    from toothseg.ct.phantom import phantom_from_label_map
+    from toothseg.ct.label_phantom import phantom_from_label_map
     from toothseg.ct.pipeline import reconstruct
 
     rows = []

@@ -60,7 +60,7 @@ def third_click(v, labels_true, pred, tooth):
 
 def _tooth_scores(v, f, labels, tf, pf, area, cent, tooth):
     """``{"acc", "iou", "dcd"}`` of one tooth's answer ``pf`` (faces) against the truth ``tf``."""
-    from toothseg.eval.metrics import dcd
+    from toothseg.eval.boundary import dcd
 
     tv = labels == tooth
     c = v[tv].mean(axis=0)
@@ -73,8 +73,9 @@ def _tooth_scores(v, f, labels, tf, pf, area, cent, tooth):
 
 
 def score_scan(name, mesh, labels, face_labels, params, refine, model=None, third=False):
+    from toothseg.eval.boundary import dcd
     from toothseg.eval.click_simulation import simulated_clicks
-    from toothseg.eval.metrics import area_accuracy, dcd
+    from toothseg.eval.metrics import area_accuracy
     from toothseg.geometry.topology import face_areas
     from toothseg.interactive.partition import partition_tooth, prepare_partition
 

@@ -57,7 +57,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from toothseg.auto.refine import refine_faces  # noqa: E402
-from toothseg.eval.metrics import area_accuracy, dcd  # noqa: E402
+from toothseg.eval.boundary import dcd  # noqa: E402
+from toothseg.eval.metrics import area_accuracy  # noqa: E402
 from toothseg.eval.vertex_level import refine  # noqa: E402
 from toothseg.geometry.curvature import mean_curvature  # noqa: E402
 from toothseg.geometry.labels import (  # noqa: E402

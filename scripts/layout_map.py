@@ -158,6 +158,23 @@ SYMBOLS: dict[str, str] = {
     "worker.celery.QUEUE": "toothseg_jobs.queue",
     # the embedded pool is handed to the app by the launcher (toothseg.serve)
     "service.app.app_factory": "toothseg.serve",
+    # the modules over 500 lines split along their seams (toothseg.cli, toothseg.client and
+    # toothseg.eval.metrics re-export what moved; these do not)
+    **{
+        f"toothseg.training.dataset.{name}": "toothseg.training.dataset_targets"
+        for name in (
+            "pixel_fdi",
+            "downsample_labels",
+            "downsample_image",
+            "TargetConfig",
+            "make_targets",
+            "Arrays",
+            "load_arrays",
+        )
+    },
+    "toothseg.training.dataset.build_synthetic_cache": "toothseg.training.dataset_variants",
+    "toothseg.training.dataset.build_variant_cache": "toothseg.training.dataset_variants",
+    "toothseg.ct.phantom.phantom_from_label_map": "toothseg.ct.label_phantom",
 }
 
 #: old ``module.name`` -> new ``module.name``, for names that were renamed (the importing code

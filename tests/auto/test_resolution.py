@@ -253,7 +253,7 @@ def test_loop_rim_spikes_are_not_cut(iosseg_dir):
     faces at 256k faces, some on tooth 32).  The full-resolution cut used to run through
     those spikes on a meaningless curvature; the oracle's DCD was 0.19 mm then, 0.10 mm
     with the spikes left out of the cut (midpoint subdivision of the same scan: 0.07 mm)."""
-    from toothseg.eval.metrics import dcd
+    from toothseg.eval.boundary import dcd
     from toothseg.training.dataset import load_scan_mesh, read_labels
 
     mesh = load_scan_mesh(iosseg_dir / "067_L.ply")

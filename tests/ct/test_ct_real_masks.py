@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from toothseg.ct.evaluate import dice
-from toothseg.ct.phantom import phantom_from_label_map
+from toothseg.ct.label_phantom import phantom_from_label_map
 from toothseg.ct.pipeline import reconstruct
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -7,10 +7,9 @@ import pytest
 from meshes import grid_faces
 
 from toothseg.errors import ToothSegError
+from toothseg.eval.boundary import cut_edges, dcd
 from toothseg.eval.metrics import (
     area_accuracy,
-    cut_edges,
-    dcd,
     evaluate_labels,
     match_instances,
     teeth3ds_scores,
