@@ -353,8 +353,7 @@ def main() -> None:
         ]
         print(
             f"{s['name']} fold {fold[si]} ok {r['n_ok']}/{len(r['truth'])} "
-            f"nc={r['numbering_confidence']:.3f} "
-            f"{' '.join(bad)}",
+            f"nc={r['numbering_confidence']:.3f} {' '.join(bad)}",
             flush=True,
         )
     S, H, D, W = summary(rows), summary(rows_hint), summary(rows_drop), summary(rows_width)
@@ -410,8 +409,7 @@ def main() -> None:
         "Rerun: `OMP_NUM_THREADS=1 .venv/bin/python "
         f"benchmarks/bench_fdi.py{' --ship' if args.ship else ''}` "
         f"({args.folds} patient folds, seed 0; {args.aug} augmented copies per scan "
-        "with 1-3 teeth removed, "
-        "lengths x 0.9/1.0/1.1; structured model: tooth MLP "
+        "with 1-3 teeth removed, lengths x 0.9/1.0/1.1; structured model: tooth MLP "
         f"{args.hidden}-{args.hidden}, pair MLP {args.pair_hidden}, "
         f"weight decay {args.wd}, auxiliary per-tooth loss {args.aux}, {args.epochs} epochs; "
         f"{time.time() - t0:.0f} s on this machine).",

@@ -74,8 +74,7 @@ def main() -> None:
         rows.append(r)
         print(
             f"{rec.name} acc={r['accuracy']:.4f} inst={r['accuracy_instances']:.4f} "
-            f"TIR={r['TIR']:.3f} "
-            f"nc={seg.numbering_confidence:.3f} ({time.time() - t0:.0f} s)",
+            f"TIR={r['TIR']:.3f} nc={seg.numbering_confidence:.3f} ({time.time() - t0:.0f} s)",
             flush=True,
         )
     acc = np.array([r["accuracy"] for r in rows])

@@ -86,8 +86,7 @@ def main() -> None:
         f"- scans: {len(rows)}; teeth numbered as annotated: {n_ok}/{n_teeth} "
         f"({n_ok / n_teeth * 100:.1f} %)",
         f"- Eq. 14 accuracy with our codes: mean {acc.mean() * 100:.2f} %, worst "
-        f"{acc.min() * 100:.2f} %;"
-        f" scans < 93 %: {int((acc < 0.93).sum())}",
+        f"{acc.min() * 100:.2f} %; scans < 93 %: {int((acc < 0.93).sum())}",
         f"- jaw detected correctly: {n_jaw_ok}/{len(rows)}",
         "",
         "Every scan where a code differs. Teeth are listed in the annotators' order with their",

@@ -232,8 +232,7 @@ def main(argv: list[str] | None = None) -> int:
         f"- command: `{' '.join(['benchmarks/bench_fuzz_parsers.py', *command_args])}`",
         f"- wall time {wall:.0f} s; targets per execution: `load_mesh` (max_faces={MAX_FACES}) and "
         "`toothseg_service.sniff.inspect_upload`; a crash is a non-ToothSegError "
-        "exception, a non-4xx upload "
-        "problem, or an upload count below the parser's triangles",
+        "exception, a non-4xx upload problem, or an upload count below the parser's triangles",
         "",
         f"| seed | executions | exec/s | unique crashes | hangs > {a.hang_s:g}s | "
         "slowest exec s | peak RSS MB |",

@@ -317,8 +317,7 @@ def main() -> None:
             f"# Interactive partition, simulated clicks ({time.strftime('%Y-%m-%d')})",
             "",
             "Command: `.venv/bin/python benchmarks/bench_partition.py --limit "
-            f"{a.limit} --offset {a.offset} --synthetic "
-            f"{a.synthetic} --faces {a.faces}"
+            f"{a.limit} --offset {a.offset} --synthetic {a.synthetic} --faces {a.faces}"
             + (" --literal-weights" if a.literal_weights else "")
             + (" --no-snap" if a.no_snap else "")
             + (" --refine-lingual" if a.refine_lingual else "")

@@ -273,8 +273,7 @@ def main() -> int:
         "",
         f"Command: `OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_service.py` "
         f"({time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} CPUs ({cpu}) shared with "
-        "other jobs, "
-        f"embedded mode, 1 worker, onnx threads 1, model `{model.name}`).",
+        f"other jobs, embedded mode, 1 worker, onnx threads 1, model `{model.name}`).",
         "",
         "## Upload to result: `examples/lower_jaw.ply` "
         f"({job['input']['n_vertices']} vertices, {job['input']['n_faces']} faces), "
@@ -287,8 +286,7 @@ def main() -> int:
         "| HTTP service: POST with `Prefer: wait=60` (201) → GET result.json | "
         f"{wait_m:.3f} | {100 * (wait_m / warm_m - 1):+.1f} % |",
         "| `toothseg.client.Client.segment()` (JSON only, local mesh parsed, "
-        f"Segmentation built) | {client_m:.3f} | {100 * (client_m / warm_m - 1):+.1f} % "
-        "|",
+        f"Segmentation built) | {client_m:.3f} | {100 * (client_m / warm_m - 1):+.1f} % |",
         f"| CLI `toothseg segment` (fresh process) | {cli_m:.3f} | |",
         f"| warm in-process `segment()` + JSON + GLB export | {warm_m:.3f} | |",
         "",

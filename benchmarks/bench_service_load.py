@@ -159,8 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         for phase, m, done in run_mode(mode, a, tmp, scan, model):
             rows.append(
                 f"| {mode} | {phase} | {m['n']} | {m['errors']} | {m['p50']:.1f} | "
-                f"{m['p99']:.1f} | "
-                f"{m['s99']:.1f} | {done} |"
+                f"{m['p99']:.1f} | {m['s99']:.1f} | {done} |"
             )
             print(rows[-1], flush=True)
     text = "\n".join(
@@ -168,8 +167,7 @@ def main(argv: list[str] | None = None) -> int:
             "# Service load (benchmarks/bench_service_load.py)",
             "",
             f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} "
-            "CPUs shared with other work; "
-            f"Python {platform.python_version()}",
+            f"CPUs shared with other work; Python {platform.python_version()}",
             f"- {a.rate:g} status polls/s for {a.seconds:g} s per phase (4 keep-alive "
             "clients, open loop); "
             f"{a.workers} worker processes; jobs segment a {a.faces}-face synthetic scan",

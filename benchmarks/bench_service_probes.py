@@ -286,8 +286,7 @@ def main(argv: list[str] | None = None) -> int:
             f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} "
             "CPUs shared with other work; "
             f"Python {platform.python_version()}; default limits (header timeout 10 s, "
-            "body timeout 10 s, "
-            "8192 B/s minimum, 1000 connections, 1 MiB JSON bodies, 2M faces)",
+            "body timeout 10 s, 8192 B/s minimum, 1000 connections, 1 MiB JSON bodies, 2M faces)",
             "",
             "| probe | result |",
             "|---|---|",

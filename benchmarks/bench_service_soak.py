@@ -121,11 +121,9 @@ def main(argv: list[str] | None = None) -> int:
         "# Service soak (benchmarks/bench_service_soak.py)",
         "",
         f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} "
-        "CPUs shared with other work; "
-        f"Python {platform.python_version()}",
+        f"CPUs shared with other work; Python {platform.python_version()}",
         f"- {a.jobs} jobs ({a.faces}-face synthetic scans) through `toothseg serve` "
-        f"(embedded, {a.workers} worker), "
-        f"{a.inflight} in flight; {last['t']:.0f} s",
+        f"(embedded, {a.workers} worker), {a.inflight} in flight; {last['t']:.0f} s",
         f"- final states: {counts}; every job terminal: "
         f"{counts['queued'] + counts['running'] == 0}",
         f"- growth from {first['jobs']} to {last['jobs']} jobs: API RSS "

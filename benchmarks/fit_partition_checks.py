@@ -268,15 +268,13 @@ def rank(paths: list[Path], threshold: float) -> None:
         )
     print(
         f"| all folds held out | {len(rows)} | {(held < 0.8).sum()} "
-        f"({100 * (held < 0.8).mean():.2f} %) "
-        f"| {held.mean():.4f} | {100 * second.mean():.1f} % |"
+        f"({100 * (held < 0.8).mean():.2f} %) | {held.mean():.4f} | {100 * second.mean():.1f} % |"
     )
     w = fitw(allidx)
     ins = np.array([answer(i, w)[0] for i in allidx])
     print(
         f"| fit on all (shipped), in sample | {len(rows)} | {(ins < 0.8).sum()} "
-        f"({100 * (ins < 0.8).mean():.2f} %) "
-        f"| {ins.mean():.4f} | |"
+        f"({100 * (ins < 0.8).mean():.2f} %) | {ins.mean():.4f} | |"
     )
     print("RANK_WEIGHTS =", np.round(w, 4).tolist())
 

@@ -27,8 +27,7 @@ def main(out_dir: Path = HERE) -> None:
     (out_dir / "lower_jaw.json").write_text(json.dumps(doc, separators=(",", ":")))
     print(
         f"wrote {out_dir}/lower_jaw.ply ({mesh.vertices.shape[0]} vertices, "
-        f"{mesh.faces.shape[0]} faces)"
-        f" and lower_jaw.json (teeth {list(jaw.teeth)})"
+        f"{mesh.faces.shape[0]} faces) and lower_jaw.json (teeth {list(jaw.teeth)})"
     )
 
 

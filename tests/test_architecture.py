@@ -218,11 +218,9 @@ def test_the_checker_sees_a_violation(tmp_path):
 def test_import_toothseg_pulls_no_torch_or_server():
     code = (
         "import sys, toothseg, toothseg.auto.pipeline, toothseg.cli, toothseg.client,"
-        " toothseg.auto.inference;"
-        "bad=[m for m in "
+        " toothseg.auto.inference;bad=[m for m in "
         "('torch','fastapi','celery','toothseg_service','toothseg_worker','toothseg_jobs')"
-        " if m in sys.modules];"
-        "print(','.join(bad))"
+        " if m in sys.modules];print(','.join(bad))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""

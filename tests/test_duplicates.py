@@ -24,8 +24,7 @@ def test_the_finder_sees_a_planted_copy(tmp_path: Path):
         "def f(v, f):\n"
         "    tri = v[f]\n"
         "    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - "
-        "tri[:, 0]), axis=1)\n"
-        "    key = np.minimum(a, b) * n + np.maximum(a, b)\n",
+        "tri[:, 0]), axis=1)\n    key = np.minimum(a, b) * n + np.maximum(a, b)\n",
         encoding="utf-8",
     )
     found = duplicates.findings(tmp_path)

@@ -59,8 +59,7 @@ class ServiceSettings(PipelineSettings):
     store_url: str | None = Field(
         default=None,
         description="Job store: sqlite:///path or redis://host:port/db. Default: SQLite in "
-        "data_dir "
-        "(embedded) or the broker's Redis (scale-out).",
+        "data_dir (embedded) or the broker's Redis (scale-out).",
     )
     redis_prefix: str = Field(default="toothseg:", description="Key prefix of the Redis job store.")
 
@@ -79,8 +78,7 @@ class ServiceSettings(PipelineSettings):
         default=1024 * 1024,
         ge=1024,
         description="Body limit of the JSON routes (partitions, everything but uploads and "
-        "labels); "
-        "checked against Content-Length and while the body streams.",
+        "labels); checked against Content-Length and while the body streams.",
     )
     max_labels_bytes: int = Field(
         default=16 * 1024 * 1024, ge=1024, description="Body limit of PUT /v1/meshes/{id}/labels."
@@ -94,8 +92,7 @@ class ServiceSettings(PipelineSettings):
         default=10.0,
         gt=0,
         description="A request body that sends no byte for this long gets 408; also the grace "
-        "period "
-        "before min_upload_bytes_per_s applies.",
+        "period before min_upload_bytes_per_s applies.",
     )
     min_upload_bytes_per_s: int = Field(
         default=8192,

@@ -166,8 +166,7 @@ class RequestGuard:
                     ProblemError(
                         408,
                         f"the request body arrives at {state['received'] / elapsed:.0f} "
-                        "bytes/s, below the "
-                        f"server's minimum of {rate} bytes/s",
+                        f"bytes/s, below the server's minimum of {rate} bytes/s",
                         code="request-timeout",
                     )
                 )

@@ -209,13 +209,11 @@ class InputSummary(BaseModel):
     sha256: str
     n_vertices: int | None = Field(
         description="Vertices of the scan: from the header at upload where the format declares "
-        "them "
-        "(not STL), exact once a worker has parsed it."
+        "them (not STL), exact once a worker has parsed it."
     )
     n_faces: int = Field(
         description="Triangles: counted at upload (polygons count as their triangles), exact "
-        "once a "
-        "worker has parsed the scan."
+        "once a worker has parsed the scan."
     )
 
 
@@ -506,8 +504,7 @@ class LabelsRequest(BaseModel):
     keep_automatic: StrictBool = Field(
         default=True,
         description="Start from the automatic labels (each given tooth replaces the automatic "
-        "tooth of its "
-        "number); false starts from all gum.",
+        "tooth of its number); false starts from all gum.",
     )
 
 

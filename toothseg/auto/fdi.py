@@ -741,8 +741,7 @@ def assign_fdi_details(
     if other_jaw:
         warnings.append(
             f"missing_teeth lists {', '.join(map(str, other_jaw))}, not teeth of this "
-            f"{chosen} jaw; "
-            "those codes were ignored"
+            f"{chosen} jaw; those codes were ignored"
         )
     base_codes = {
         code(int(lb)): float(c)

@@ -90,8 +90,7 @@ def segmentation_from_document(doc: Mapping[str, Any], mesh: Any) -> Segmentatio
     if labels.shape[0] != mesh.n_vertices or face_labels.shape[0] != mesh.n_faces:
         raise ServiceError(
             f"the result labels {labels.shape[0]} vertices and {face_labels.shape[0]} "
-            "faces; the local "
-            f"scan has {mesh.n_vertices} and {mesh.n_faces}"
+            f"faces; the local scan has {mesh.n_vertices} and {mesh.n_faces}"
         )
     return Segmentation(
         mesh=mesh,

@@ -279,7 +279,6 @@ def register(
         raise RegistrationError(
             f"the CT teeth do not match the optical scan: {100 * frac:.0f} % of the crown points "
             f"within {INLIER_MM} mm (need {100 * min_inliers:.0f} %), RMS {rms:.3f} mm "
-            f"(limit {max_rms_mm} mm); another "
-            "patient, the other jaw or a scan without these teeth"
+            f"(limit {max_rms_mm} mm); another patient, the other jaw or a scan without these teeth"
         )
     return reg

@@ -118,8 +118,7 @@ def click_frame(ctx: PartitionContext, points: np.ndarray) -> ClickFrame:
         if dist[k] > tol:
             raise ClickError(
                 f"click {k + 1} at {p[k].round(3).tolist()} is off the mesh: "
-                f"{dist[k]:.2f} mm from the "
-                f"nearest vertex (tolerance {tol:.2f} mm)"
+                f"{dist[k]:.2f} mm from the nearest vertex (tolerance {tol:.2f} mm)"
             )
     z = ctx.occlusal
     d = p[1] - p[0]

@@ -437,8 +437,7 @@ def _extra_click(ctx: PartitionContext, point: Any, name: str) -> int:
     if dist > tol:
         raise ClickError(
             f"the {name} click at {p.round(3).tolist()} is off the mesh: {dist:.2f} mm "
-            "from the nearest "
-            f"vertex (tolerance {tol:.2f} mm)"
+            f"from the nearest vertex (tolerance {tol:.2f} mm)"
         )
     return int(idx)
 

@@ -242,8 +242,7 @@ def _safe_zip_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
             if total > max_bytes or ratio > MAX_COMPRESSION_RATIO:
                 raise ArchiveError(
                     f"{path}: unpacks to more than {max_bytes} bytes or member "
-                    f"{info.filename!r} is "
-                    f"compressed {ratio:.0f}:1 (a zip bomb?)"
+                    f"{info.filename!r} is compressed {ratio:.0f}:1 (a zip bomb?)"
                 )
         read = 0
         for info in infos:
@@ -352,8 +351,7 @@ def read_dicom_series(
         kind = "missing" if steps[worst] > 1.5 * step else "unevenly spaced"
         raise VolumeSlicesError(
             f"{what}: {kind} slices: gap of {steps[worst]:.3f} mm after slice "
-            f"{worst + 1} where the "
-            f"series steps {step:.3f} mm"
+            f"{worst + 1} where the series steps {step:.3f} mm"
         )
     off_axis = positions[order] - positions[order[0]] - np.outer(depth - depth[0], normal)
     if np.abs(off_axis).max() > max(0.05 * step, 0.01):

@@ -300,8 +300,7 @@ def recipe_string(cfg: TrainConfig, n_real: int, n_syn: int, summary: dict[str, 
         f"UNet base{cfg.base} depth{cfg.depth} at {h}x{w}, {summary.get('steps')} steps "
         f"x batch {cfg.batch} "
         f"({summary.get('minutes')} min CPU{' bf16' if cfg.bf16 else ''}), AdamW lr "
-        f"{cfg.lr} cosine, "
-        f"Eq.7 CE rho=20 + {cfg.core_weight} core BCE, paper-000 aug + "
+        f"{cfg.lr} cosine, Eq.7 CE rho=20 + {cfg.core_weight} core BCE, paper-000 aug + "
         "contrast/blur/noise/holes/islands, "
         f"{n_real} real + {n_syn} synthetic scans, seed {cfg.seed}"
     )

@@ -51,10 +51,8 @@ SUBMIT_BODY = {
                         "type": "string",
                         "format": "uri",
                         "description": "POSTed the job when it finishes (host must be in the "
-                        "allowlist); "
-                        "signed with X-ToothSeg-Signature: sha256=HMAC(secret, "
-                        "timestamp + '.' + body), "
-                        "X-ToothSeg-Timestamp: timestamp.",
+                        "allowlist); signed with X-ToothSeg-Signature: sha256=HMAC(secret, "
+                        "timestamp + '.' + body), X-ToothSeg-Timestamp: timestamp.",
                     },
                     "missing_teeth": {
                         "type": "string",
@@ -101,8 +99,7 @@ def prefer_parameter(thing: str) -> dict[str, Any]:
         "required": False,
         "schema": {"type": "string"},
         "description": f"`wait=N` (seconds, at most {MAX_WAIT_S}; larger values are capped): "
-        "answer as soon "
-        f"as the {thing} is terminal (succeeded, failed or canceled), or after N "
+        f"answer as soon as the {thing} is terminal (succeeded, failed or canceled), or after N "
         "seconds with its current "
         "state. The answer then carries `Preference-Applied: wait=N`. Other preferences "
         "are ignored.",

@@ -55,8 +55,7 @@ router = APIRouter(prefix="/v1", tags=["jobs"])
         201: {
             "model": Job,
             "description": "With `Prefer: wait=N`: the job reached a terminal state within N "
-            "seconds "
-            "(succeeded, failed with `error`, or canceled).",
+            "seconds (succeeded, failed with `error`, or canceled).",
             "headers": {"Location": accepted_headers("job")["Location"], **waited_headers()},
         },
         202: {

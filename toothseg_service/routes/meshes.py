@@ -76,8 +76,7 @@ _MESH_CONTENT = {"application/json": {"example": _MESH_EXAMPLE}}
         },
         202: {
             "description": "Accepted; poll the Location until `succeeded` (or wait with "
-            "`Prefer: wait=N`), "
-            "then send clicks.",
+            "`Prefer: wait=N`), then send clicks.",
             "content": _MESH_CONTENT,
             "headers": {**accepted_headers("mesh"), **waited_headers()},
         },
