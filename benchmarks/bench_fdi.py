@@ -199,9 +199,7 @@ PREVIOUS_CALIBRATION = (
 
 
 def chain_nll(clf, recs: list[dict], temps: np.ndarray) -> np.ndarray:
-    """Summed NLL of the true labels' marginals (the ``fdi_confidence`` of the truth) per
-    temperature.
-    """
+    """Summed NLL of the true labels' marginals (their ``fdi_confidence``) per temperature."""
     from toothseg.auto.fdi_model import (
         chain_assignment,
         chain_drop_probs,

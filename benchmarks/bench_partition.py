@@ -347,9 +347,7 @@ def main() -> None:
 
 
 def resolution_part(n, prm):
-    """The same teeth on N scans at 16k faces and Loop-subdivided to 256k faces with 10 µm of
-    noise.
-    """
+    """The same teeth on N scans at 16k faces and Loop-subdivided to 256k faces, 10 µm noise."""
     from toothseg.eval.variants import make_variant
     from toothseg.geometry.labels import vertex_labels_from_face_labels
     from toothseg.io.mesh_io import load_mesh

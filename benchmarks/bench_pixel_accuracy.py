@@ -1,5 +1,4 @@
-"""Held-out pixel accuracy of the CV fold models at 128×512 and at 256×1024, with and without flip
-TTA.
+"""Held-out pixel accuracy of the CV fold models at 128×512 and 256×1024, with and without flip TTA.
 
 The training loop scores pixels at the training resolution (128×512) against masks
 shrunk at that resolution. The shipped ONNX graph takes and returns 256×1024 (it

@@ -1,5 +1,6 @@
-"""Why does the interactive partition miss a tooth?  Per tooth, every candidate and the pick (issue
-17).
+"""Why does the interactive partition miss a tooth?  Per tooth, every candidate and the pick.
+
+Issue 17.
 
 For every tooth of the scans (simulated clicks at its gaps), the partition is run with
 the shipped parameters and each judged candidate is recorded with its true vertex IoU,

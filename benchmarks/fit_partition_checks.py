@@ -1,5 +1,6 @@
-"""Fit the partition checks' limits (``toothseg.interactive.checks.LIMITS``) by patient fold (issue
-17).
+"""Fit the partition checks' limits (``toothseg.interactive.checks.LIMITS``) by patient fold.
+
+Issue 17.
 
 ``collect`` partitions every tooth of the 120 scans with simulated clicks and limits
 no candidate can pass, so every candidate (first solve, wider snap, second solve) is

@@ -8,9 +8,7 @@ import pytest
 
 
 def redis_or_skip(db: int) -> Any:
-    """A client for database ``db`` of the Redis on 127.0.0.1:6379; skips the test if none
-    answers.
-    """
+    """A client for database ``db`` of the Redis on 127.0.0.1:6379; skips the test without one."""
     import redis
 
     r = redis.Redis(host="127.0.0.1", port=6379, db=db, socket_connect_timeout=1)

@@ -128,9 +128,7 @@ class NoTeethError(ToothSegError):
 
 
 class HintError(ToothSegError):
-    """A numbering hint is malformed (unknown FDI code in ``missing_teeth``, unknown
-    ``dentition``).
-    """
+    """A numbering hint is malformed (an unknown FDI code or ``dentition``)."""
 
     code = "invalid-hint"
 

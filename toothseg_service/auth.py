@@ -3,8 +3,8 @@
 Hash a key for ``TOOTHSEG_API_KEYS`` (tenants) or ``TOOTHSEG_ADMIN_API_KEYS`` (ops)::
 
     python -m toothseg_service.auth hash-key 'my-secret-key'
-    # or: python -c "import hashlib,sys; print(hashlib.sha256(sys.argv[1].encode()).hexdigest())"
-    KEY
+    # or, without the package:
+    python -c "import hashlib,sys; print(hashlib.sha256(sys.argv[1].encode()).hexdigest())" KEY
 
 Authentication runs in :class:`toothseg_service.guard.RequestGuard`, before any byte of the body
 is read; the routes get the :class:`Principal` it found from ``request.scope["state"]``.

@@ -74,9 +74,7 @@ async def wait_for_job(
 def polled_job_response(
     ctx: ServiceContext, waited: dict[str, Any], extra: dict[str, str]
 ) -> JSONResponse:
-    """200 with a polled job (or mesh): ``Vary: Prefer``, ``Retry-After`` while it is not
-    terminal.
-    """
+    """200 with a polled job (or mesh): ``Vary: Prefer``, ``Retry-After`` until terminal."""
     headers = {"Vary": "Prefer", **extra}
     if waited["state"] in ("queued", "running"):
         headers["Retry-After"] = str(ctx.settings.retry_after_s)

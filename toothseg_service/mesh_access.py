@@ -24,9 +24,7 @@ if TYPE_CHECKING:
 def mesh_job(
     ctx: ServiceContext, mesh_id: str, status: int, principal: Principal
 ) -> dict[str, Any]:
-    """The mesh job ``mesh_id``; ``status`` (404 or 422) if there is none or it is another
-    tenant's.
-    """
+    """The mesh job ``mesh_id``; ``status`` (404 or 422) if none or another tenant's."""
     job = ctx.store.get(mesh_id) if ID_RE.match(mesh_id) else None
     if job is None or not principal.owns(job):
         raise ProblemError(

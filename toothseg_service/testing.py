@@ -269,9 +269,7 @@ def model_for_tests(tmp_dir: Path) -> Path:
 
 
 class CallbackSink:
-    """A loopback HTTP server recording POSTs; answers the statuses in ``script`` in turn, then
-    200.
-    """
+    """A loopback HTTP server recording POSTs; answers ``script``'s statuses in turn, then 200."""
 
     def __init__(self, script: list[int] | None = None) -> None:
         import http.server

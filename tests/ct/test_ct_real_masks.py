@@ -30,9 +30,7 @@ def _load(name: str):
 
 
 def test_dbt1_label_map_phantom_union_dice():
-    """DBT1_0002 (0.25 mm, LAS): resampled to 0.5 mm here to stay fast; the benchmark runs 0.25
-    mm.
-    """
+    """DBT1_0002 (0.25 mm, LAS): resampled to 0.5 mm here to stay fast (the benchmark: 0.25)."""
     lab, aff = _load("DBT1_0002.nii.gz")
     # 0.5 mm, and the patient's left half only (x index beyond the middle is patient left in LAS)
     lab = (lab[::2, ::2, ::2] > 0).astype(np.int16)

@@ -238,7 +238,8 @@ def test_third_click_steers_and_is_checked(jaw, ctx) -> None:
 def test_checks_flag_a_wrong_region() -> None:
     """The checks judge the measurements: a region twice the click distance long, a click
     off its rim, too little area or depth, a ridge crossed, disagreement with the automatic
-    tooth."""
+    tooth.
+    """
     from toothseg.interactive.checks import (
         LIMITS,
         CandidateFeatures,

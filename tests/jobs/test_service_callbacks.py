@@ -91,9 +91,7 @@ def test_deliver_retries_then_succeeds() -> None:
 
 @pytest.mark.parametrize("status", [301, 302, 303, 307, 308])
 def test_redirects_are_final_not_retried(status: int) -> None:
-    """Item 8: a redirect is neither followed nor retried (only transport errors, 5xx, 408, 429
-    are).
-    """
+    """Item 8: a redirect is neither followed nor retried (transport errors, 5xx, 408, 429 are)."""
     sink = CallbackSink(script=[status, status, status])
     try:
         out = deliver(

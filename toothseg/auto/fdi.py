@@ -773,9 +773,9 @@ def assign_fdi_details(
             )
         elif strong:
             warnings.append(
-                f"dentition=mixed, but {', '.join(map(str, strong))} look like "
-                "permanent second/third "
-                "molars (confidence >= 0.9 without the hint); numbered as a mixed dentition"
+                f"dentition=mixed, but {', '.join(map(str, strong))} look like permanent "
+                "second/third molars (confidence >= 0.9 without the hint); numbered as a mixed "
+                "dentition"
             )
     fdi = {}
     confidence: dict[int, float] = {}

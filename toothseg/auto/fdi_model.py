@@ -683,8 +683,7 @@ def hint_prior(missing_positions: set[tuple[int, int]], dentition: str | None) -
     return pr
 
 
-# ----------------------------------------------------------------------------- structured (chain)
-# model
+# ----------------------------------------------------------------------- structured (chain) model
 
 #: names of the pair features (:func:`pair_features`) of two teeth ``a`` before ``b`` in arch order
 PAIR_FEATURE_NAMES: tuple[str, ...] = (

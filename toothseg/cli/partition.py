@@ -107,9 +107,8 @@ def cmd_partition(args: argparse.Namespace) -> int:
             try:
                 seg = segment(mesh, model=model)
                 auto_labels, jaw = seg.labels, seg.jaw
-            except (
-                ToothSegError
-            ) as exc:  # the partition may still work; the scan check below decides
+            except ToothSegError as exc:
+                # the partition may still work; the scan check below decides
                 print(
                     f"toothseg: note: no FDI suggestion (automatic segmentation failed: {exc})",
                     file=sys.stderr,

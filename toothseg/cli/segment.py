@@ -126,9 +126,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    """`toothseg evaluate`: score a segmentation against Teeth3DS labels; returns the exit
-    status.
-    """
+    """`toothseg evaluate`: score a prediction against Teeth3DS labels; returns the exit status."""
     from toothseg.eval.metrics import evaluate_labels
     from toothseg.io.mesh_io import load_mesh
 

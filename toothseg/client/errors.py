@@ -34,9 +34,7 @@ class ServiceError(Exception):
 
     @property
     def code(self) -> str:
-        """The problem's code: the last part of its ``type`` (``mesh-format``, ``queue-full``,
-        ...).
-        """
+        """The problem's code: the last part of its ``type`` (``mesh-format``, ...)."""
         return str(self.problem.get("type", "")).rsplit("/", 1)[-1]
 
     @property

@@ -212,9 +212,7 @@ def feature_points(ctx: PartitionContext, frame: ClickFrame, depth: float = 0.25
 def _line_hits(
     ctx: PartitionContext, frame: ClickFrame, xk: float, zk: float, slab: np.ndarray
 ) -> np.ndarray:
-    """(q, 2): ``(y, face)`` where the line ``x = xk, z = zk`` (along ``y``) meets faces of
-    ``slab``.
-    """
+    """(q, 2): ``(y, face)`` where the line ``x = xk, z = zk`` (along ``y``) meets ``slab``."""
     f = ctx.faces[slab]
     loc = frame.local(ctx.vertices[f.ravel()]).reshape(-1, 3, 3)
     ax, az = loc[:, :, 0], loc[:, :, 2]

@@ -144,8 +144,8 @@ class Loop:
 
 
 def maximin_paths(edges: np.ndarray, vals: np.ndarray, sources: np.ndarray) -> np.ndarray:
-    """(r,) for each vertex the best, over paths from any source, of the lowest ``vals`` on the
-    path.
+    """(r,) for each vertex the best, over paths from any source, of the lowest ``vals`` on
+    the path.
 
     ``maximin >= t`` is the set of vertices joined to a source inside ``{vals >= t}``, for
     every ``t`` at once: read off the maximum spanning tree of the edges weighted by

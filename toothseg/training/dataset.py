@@ -184,9 +184,7 @@ def face_labels_from_vertices(faces: np.ndarray, labels: np.ndarray) -> np.ndarr
 
 
 def load_scan_mesh(path: Path) -> Any:
-    """Load a scan as :class:`toothseg.types.Mesh` (through ``toothseg.io.mesh_io`` when
-    present).
-    """
+    """Load a scan as :class:`toothseg.types.Mesh` (``toothseg.io.mesh_io``, else trimesh)."""
     try:
         from toothseg.io.mesh_io import load_mesh
     except ImportError:  # pragma: no cover - before mesh_io lands
