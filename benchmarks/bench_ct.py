@@ -186,7 +186,7 @@ def label_map_phantoms() -> list[dict]:
     import nibabel as nib
 
     from toothseg.ct.evaluate import dice
-    from toothseg.ct.phantom import phantom_from_label_map
+    from toothseg.ct.label_phantom import phantom_from_label_map
     from toothseg.ct.pipeline import reconstruct
 
     rows = []
@@ -241,7 +241,8 @@ from toothseg.ct.pipeline import reconstruct
 res = reconstruct(sys.argv[1])
 el = time.perf_counter() - t
 ru = resource.getrusage(resource.RUSAGE_SELF)
-print(json.dumps({"seconds": el, "cpu_seconds": ru.ru_utime + ru.ru_stime, "peak_rss_mb": ru.ru_maxrss / 1024,
+print(json.dumps({"seconds": el, "cpu_seconds": ru.ru_utime + ru.ru_stime,
+                  "peak_rss_mb": ru.ru_maxrss / 1024,
                   "teeth": len(res.teeth), "timings_ms": res.timings_ms}))
 """
 

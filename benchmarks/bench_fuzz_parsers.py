@@ -8,8 +8,9 @@ target: ``toothseg.io.volume.load_volume``).  Each parser's executions are split
 its seeds:
 
 - small synthetic seeds of :func:`toothseg_service.testing.fuzz_seeds` (a 48-triangle cap,
-  quad grids) and :func:`toothseg_service.testing.volume_fuzz_seeds` (an 8x8x3 CT block in NIfTI, NIfTI-gz, NRRD raw and
-  gzip, and a DICOM series as a zip and as a folder with one slice mutated);
+  quad grids) and :func:`toothseg_service.testing.volume_fuzz_seeds` (an 8x8x3 CT block in
+  NIfTI, NIfTI-gz, NRRD raw and gzip, and a DICOM series as a zip and as a folder with one
+  slice mutated);
 - with ``--real``, a 120-face patch of the real scan examples/lower_jaw.ply in every mesh
   format, and the VTP files VTK's own writer made (tests/data/vtp, every data mode and
   compressor).  Whole real scans are kept out of the loop: one OBJ execution on the 16k scan
@@ -428,9 +429,9 @@ def main(argv: list[str] | None = None) -> int:
         f"- mesh targets per execution: `load_mesh` (max_faces={MAX_FACES}) and "
         "`toothseg_service.sniff.inspect_upload`; volume target: `toothseg.io.volume.load_volume` "
         "(default voxel and unpacked-size limits)",
-        "- a crash is a non-`ToothSegError` exception, a non-4xx upload problem, or an upload count "
-        f"below the parser's triangles; a hang is one execution over {a.hang_s:g} s; a blow-up is "
-        f"the worker's peak RSS passing {BLOWUP_MB:g} MB",
+        "- a crash is a non-`ToothSegError` exception, a non-4xx upload problem, or an upload "
+        f"count below the parser's triangles; a hang is one execution over {a.hang_s:g} s; "
+        f"a blow-up is the worker's peak RSS passing {BLOWUP_MB:g} MB",
         "",
         "| parser | seeds | executions | unique crashes | hangs | memory blow-ups | slowest exec s "
         "| peak RSS MB |",

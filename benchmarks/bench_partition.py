@@ -60,7 +60,7 @@ def third_click(v, labels_true, pred, tooth):
 
 def _tooth_scores(v, f, labels, tf, pf, area, cent, tooth):
     """``{"acc", "iou", "dcd"}`` of one tooth's answer ``pf`` (faces) against the truth ``tf``."""
-    from toothseg.eval.metrics import dcd
+    from toothseg.eval.boundary import dcd
 
     tv = labels == tooth
     c = v[tv].mean(axis=0)
@@ -73,8 +73,9 @@ def _tooth_scores(v, f, labels, tf, pf, area, cent, tooth):
 
 
 def score_scan(name, mesh, labels, face_labels, params, refine, model=None, third=False):
+    from toothseg.eval.boundary import dcd
     from toothseg.eval.click_simulation import simulated_clicks
-    from toothseg.eval.metrics import area_accuracy, dcd
+    from toothseg.eval.metrics import area_accuracy
     from toothseg.geometry.topology import face_areas
     from toothseg.interactive.partition import partition_tooth, prepare_partition
 
@@ -225,7 +226,8 @@ def main() -> None:
     ap.add_argument(
         "--auto",
         action="store_true",
-        help="run the shipped model first, for the suggested FDI numbers (in-sample on these scans)",
+        help="run the shipped model first, for the suggested FDI numbers (in-sample on these "
+        "scans)",
     )
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument(
@@ -314,8 +316,8 @@ def main() -> None:
         lines = [
             f"# Interactive partition, simulated clicks ({time.strftime('%Y-%m-%d')})",
             "",
-            f"Command: `.venv/bin/python benchmarks/bench_partition.py --limit {a.limit} --offset {a.offset} --synthetic "
-            f"{a.synthetic} --faces {a.faces}"
+            "Command: `.venv/bin/python benchmarks/bench_partition.py --limit "
+            f"{a.limit} --offset {a.offset} --synthetic {a.synthetic} --faces {a.faces}"
             + (" --literal-weights" if a.literal_weights else "")
             + (" --no-snap" if a.no_snap else "")
             + (" --refine-lingual" if a.refine_lingual else "")
@@ -345,7 +347,7 @@ def main() -> None:
 
 
 def resolution_part(n, prm):
-    """The same teeth on N scans at 16k faces and Loop-subdivided to 256k faces with 10 µm of noise."""
+    """The same teeth on N scans at 16k faces and Loop-subdivided to 256k faces, 10 µm noise."""
     from toothseg.eval.variants import make_variant
     from toothseg.geometry.labels import vertex_labels_from_face_labels
     from toothseg.io.mesh_io import load_mesh

@@ -57,7 +57,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from toothseg.auto.refine import refine_faces  # noqa: E402
-from toothseg.eval.metrics import area_accuracy, dcd  # noqa: E402
+from toothseg.eval.boundary import dcd  # noqa: E402
+from toothseg.eval.metrics import area_accuracy  # noqa: E402
 from toothseg.eval.vertex_level import refine  # noqa: E402
 from toothseg.geometry.curvature import mean_curvature  # noqa: E402
 from toothseg.geometry.labels import (  # noqa: E402
@@ -280,7 +281,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {k:22s} accuracy {acc:6.2f}%  DCD {dc:.3f} mm  refine {s:.3f} s/scan")
     print(f"  preliminary (vertices) accuracy {np.mean([r['pre_acc'] for r in rows]) * 100:6.2f}%")
     print(
-        f"  preliminary (faces)    accuracy {np.mean([r['pre_face_acc'] for r in rows]) * 100:6.2f}%"
+        "  preliminary (faces)    accuracy "
+        f"{np.mean([r['pre_face_acc'] for r in rows]) * 100:6.2f}%"
     )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

@@ -2,8 +2,9 @@
 benchmarks/bench_fuzz_parsers.py).
 
 Each example takes a valid seed file (STL binary/ASCII, PLY binary/ASCII/polygons, OBJ, OFF,
-GLB, VTP ASCII/binary) and applies a few mutations that hit structure: byte flips, truncation, insertions,
-deletions, duplicated spans and numbers in the text replaced by extreme ones.  Properties:
+GLB, VTP ASCII/binary) and applies a few mutations that hit structure: byte flips,
+truncation, insertions, deletions, duplicated spans and numbers in the text replaced by
+extreme ones.  Properties:
 
 - ``toothseg.io.mesh_io.load_mesh`` returns a mesh or raises a ``ToothSegError`` (never anything
   else, never a hang);

@@ -208,7 +208,8 @@ def _zlib_vtp(points_raw: bytes, declared: int) -> bytes:
         '<?xml version="1.0"?>\n<VTKFile type="PolyData" version="1.0" byte_order="LittleEndian" '
         'header_type="UInt64" compressor="vtkZLibDataCompressor"><PolyData>'
         '<Piece NumberOfPoints="3" NumberOfPolys="1"><Points>'
-        f'<DataArray type="Float64" NumberOfComponents="3" format="appended" offset="{offsets[0]}"/>'
+        '<DataArray type="Float64" NumberOfComponents="3" format="appended" '
+        f'offset="{offsets[0]}"/>'
         "</Points><Polys>"
         f'<DataArray type="Int64" Name="connectivity" format="appended" offset="{offsets[1]}"/>'
         f'<DataArray type="Int64" Name="offsets" format="appended" offset="{offsets[2]}"/>'

@@ -222,7 +222,8 @@ def _inflate(decompressor: Any, data: bytes, expect: int) -> bytes:
     out: bytes = decompressor.decompress(data, expect + 1)
     if len(out) > expect:
         raise MeshFormatError(
-            f"VTP compressed block inflates past its declared {expect} bytes (a decompression bomb?)"
+            f"VTP compressed block inflates past its declared {expect} bytes "
+            "(a decompression bomb?)"
         )
     return out
 
