@@ -47,14 +47,18 @@ def check_transition(old: str, new: str) -> None:
 
 
 class JobInput(BaseModel):
-    """What the upload held (from the bounded-memory sniff of the file)."""
+    """What the upload held (from the bounded-memory sniff of the file): a scan's vertex and
+    triangle counts, or a CT volume's grid (``shape``, ``n_voxels``; no vertices or faces).
+    """
 
     filename: str | None
     format: str
     bytes: int = Field(ge=0)
     sha256: str
-    n_vertices: int = Field(ge=0)
-    n_faces: int = Field(ge=0)
+    n_vertices: int | None = Field(default=None, ge=0)
+    n_faces: int | None = Field(default=None, ge=0)
+    shape: list[int] | None = None
+    n_voxels: int | None = Field(default=None, ge=0)
 
 
 class JobRecord(BaseModel):
@@ -65,7 +69,7 @@ class JobRecord(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     id: str
-    kind: Literal["segment", "mesh"] | str = "segment"
+    kind: Literal["segment", "mesh", "ct"] | str = "segment"
     state: State = "queued"
     stage: str | None = None
     progress: float = Field(default=0.0, ge=0.0, le=1.0)
@@ -81,6 +85,8 @@ class JobRecord(BaseModel):
     #: numbering hints of a segment job (issue 12): FDI numbers known absent, "permanent" / "mixed"
     missing_teeth: list[int] = Field(default_factory=list)
     dentition: str | None = None
+    #: tooth threshold override of a CT job (HU; None: from the volume's histogram)
+    threshold_hu: float | None = None
     attempts: int = Field(default=0, ge=0)
     owner: str | None = None
     principal: str
@@ -115,7 +121,7 @@ def new_job(
     Parameters
     ----------
     job_id, kind, principal, scan_file : str
-        ``kind`` is ``"segment"`` or ``"mesh"``; ``scan_file`` is relative to the storage root.
+        ``kind`` is ``"segment"``, ``"mesh"`` or ``"ct"``; ``scan_file`` is relative to the storage root.
     input : dict
         :class:`JobInput` fields.
     ttl_s : float
@@ -147,4 +153,8 @@ def new_job(
         else {"url": callback_url, "state": "pending", "attempts": 0},
         **extra,
     )
-    return record.model_dump(mode="json")
+    doc = record.model_dump(mode="json")
+    for key in ("shape", "n_voxels"):  # a volume's grid: absent from a scan's input
+        if doc["input"].get(key) is None:
+            doc["input"].pop(key, None)
+    return doc

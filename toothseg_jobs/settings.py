@@ -73,6 +73,17 @@ class ServiceSettings(PipelineSettings):
         ge=1024,
         description="Larger request bodies get 413 while streaming.",
     )
+    max_volume_upload_bytes: int = Field(
+        default=1024 * 1024 * 1024,
+        ge=1024,
+        description="Body limit of POST /v1/ct (a CT volume); larger bodies get 413 while streaming.",
+    )
+    max_volume_voxels: int = Field(
+        default=180_000_000,
+        ge=1,
+        description="CT volumes with more voxels are refused: at upload from the header "
+        "(422 volume-too-large), and again by the worker when it reads the volume.",
+    )
     max_json_bytes: int = Field(
         default=1024 * 1024,
         ge=1024,

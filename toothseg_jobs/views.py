@@ -49,6 +49,14 @@ def public_job(job: Job, base_url: str = "") -> dict[str, Any]:
         "error": job.get("error"),
         "callback": job.get("callback"),
     }
+    if kind == "ct":
+        out["threshold_hu"] = job.get("threshold_hu")
+        links = {"self": f"{base_url}/v1/ct/{jid}", "job": f"{base_url}/v1/jobs/{jid}"}
+        if state == "succeeded":
+            for fmt in out["formats"]:
+                links[f"result_{fmt}"] = f"{base_url}/v1/ct/{jid}/result?format={fmt}"
+        out["links"] = links
+        return out
     if kind == "mesh":
         links = {"self": f"{base_url}/v1/meshes/{jid}", "job": f"{base_url}/v1/jobs/{jid}"}
         if state == "succeeded":

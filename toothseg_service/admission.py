@@ -1,8 +1,9 @@
 """Admission of an uploaded scan as a job: form fields, hints, callback URL, format sniff,
 ``Idempotency-Key``, queue limits, then the store and the dispatcher.
 
-:func:`accept_upload` is the whole of ``POST /v1/jobs`` and ``POST /v1/meshes``; the routes
-only declare them.
+:func:`accept_upload` is the whole of ``POST /v1/jobs``, ``POST /v1/meshes`` and ``POST /v1/ct``
+(a CT volume: its fields and header checks are :mod:`toothseg_service.volume_upload`); the
+routes only declare them.
 """
 
 from __future__ import annotations
@@ -30,9 +31,22 @@ from toothseg_service.upload import Upload, parse_upload
 JAWS = ("auto", "upper", "lower")
 ALLOWED_FIELDS = {"jaw", "formats", "callback_url", "missing_teeth", "dentition"}
 #: form fields (besides ``file``) each kind of job takes
-ALLOWED_FIELDS_OF_KIND = {"segment": ALLOWED_FIELDS, "mesh": {"jaw", "callback_url"}}
+ALLOWED_FIELDS_OF_KIND = {
+    "segment": ALLOWED_FIELDS,
+    "mesh": {"jaw", "callback_url"},
+    "ct": {"jaw", "formats", "callback_url", "threshold_hu"},
+}
 #: the collection each kind of job is submitted to (and found at)
-COLLECTION_OF_KIND = {"segment": "jobs", "mesh": "meshes"}
+COLLECTION_OF_KIND = {"segment": "jobs", "mesh": "meshes", "ct": "ct"}
+_FIELD_ORDER = (
+    "file",
+    "jaw",
+    "formats",
+    "callback_url",
+    "missing_teeth",
+    "dentition",
+    "threshold_hu",
+)
 _IDEM_RE = re.compile(r"^[\x21-\x7e]{1,255}$")
 
 
@@ -80,15 +94,13 @@ def _hints(up: Upload) -> tuple[list[int], str | None]:
 
 def _validate_fields(
     ctx: ServiceContext, up: Upload, kind: str = "segment"
-) -> tuple[str, list[str], str | None]:
+) -> tuple[str, list[str], str | None, dict[str, Any]]:
+    """jaw, result formats, callback URL and the further job keys of ``kind`` (a CT job's
+    ``threshold_hu``) of an upload; 422 problems for unknown or invalid fields."""
     allowed = ALLOWED_FIELDS_OF_KIND[kind]
     unknown = sorted(set(up.fields) - allowed)
     if unknown:
-        shown = ", ".join(
-            f
-            for f in ("file", "jaw", "formats", "callback_url", "missing_teeth", "dentition")
-            if f == "file" or f in allowed
-        )
+        shown = ", ".join(f for f in _FIELD_ORDER if f == "file" or f in allowed)
         raise ProblemError(
             422,
             f"unknown form field(s) {', '.join(map(repr, unknown))}; allowed: {shown}",
@@ -101,15 +113,24 @@ def _validate_fields(
             code="validation-error",
         )
     if up.size == 0:
-        raise ProblemError(422, "the uploaded file is empty", code="mesh-format")
-    jaw = _one(up, "jaw", "auto").lower() or "auto"
-    if jaw not in JAWS:
+        code = "volume-format" if kind == "ct" else "mesh-format"
+        raise ProblemError(422, "the uploaded file is empty", code=code)
+    extra: dict[str, Any] = {}
+    jaw: str
+    if kind == "ct":
+        from toothseg_service.volume_upload import ct_parameters
+
+        params = ct_parameters(up.fields)
+        jaw, extra = params.jaw, {"threshold_hu": params.threshold_hu}
+    else:
+        jaw = _one(up, "jaw", "auto").lower() or "auto"
+    if kind != "ct" and jaw not in JAWS:
         raise ProblemError(
             422, f"jaw must be one of {', '.join(JAWS)}, got {jaw!r}", code="validation-error"
         )
     formats: list[str] = []
     if kind == "mesh":  # a mesh job writes its partition context, no result files
-        return jaw, formats, _callback(ctx, up)
+        return jaw, formats, _callback(ctx, up), extra
     for raw in up.fields.get("formats", ["json,glb"]):
         for f in raw.split(","):
             f = f.strip().lower()
@@ -125,7 +146,7 @@ def _validate_fields(
                 formats.append(f)
     if not formats:
         formats = list(RESULT_FORMATS)
-    return jaw, formats, _callback(ctx, up)
+    return jaw, formats, _callback(ctx, up), extra
 
 
 def _callback(ctx: ServiceContext, up: Upload) -> str | None:
@@ -166,8 +187,9 @@ def _inspect(path: str, ext: str, filename: str, max_faces: int) -> dict[str, An
 async def accept_upload(
     request: Request, ctx: ServiceContext, principal: Principal, kind: str
 ) -> JSONResponse:
-    """Stream, check and queue an uploaded scan as a job of ``kind`` (``segment`` or ``mesh``):
-    the whole of ``POST /v1/jobs`` and ``POST /v1/meshes`` (limits, Idempotency-Key, 202)."""
+    """Stream, check and queue an uploaded scan (or CT volume) as a job of ``kind``
+    (``segment``, ``mesh`` or ``ct``): the whole of ``POST /v1/jobs``, ``POST /v1/meshes``
+    and ``POST /v1/ct`` (limits, Idempotency-Key, 202)."""
     settings = ctx.settings
     collection = COLLECTION_OF_KIND[kind]
     idem = request.headers.get("idempotency-key")
@@ -177,21 +199,32 @@ async def accept_upload(
         )
     if idem is None:
         await run_in_threadpool(_queue_full, ctx)
-    up = await parse_upload(request, ctx.storage, settings.max_upload_bytes)
+    limit = settings.max_volume_upload_bytes if kind == "ct" else settings.max_upload_bytes
+    up = await parse_upload(request, ctx.storage, limit)
     try:
         ctx.metrics.upload_bytes.inc(up.size)
-        jaw, formats, callback = _validate_fields(ctx, up, kind)
+        jaw, formats, callback, extra = _validate_fields(ctx, up, kind)
         missing, dentition = _hints(up) if kind == "segment" else ([], None)
-        ext = _extension(up)
         assert up.path is not None
-        summary = await run_in_threadpool(
-            _inspect, str(up.path), ext, up.filename or f"upload.{ext}", settings.max_faces
-        )
+        if kind == "ct":
+            from toothseg_service.volume_upload import inspect_volume, volume_extension
+
+            ext = volume_extension(up)
+            summary = await run_in_threadpool(
+                inspect_volume, str(up.path), up.filename or "", settings.max_volume_voxels
+            )
+        else:
+            ext = _extension(up)
+            summary = await run_in_threadpool(
+                _inspect, str(up.path), ext, up.filename or f"upload.{ext}", settings.max_faces
+            )
         payload: list[Any] = [up.sha256, jaw, formats, callback]
         if missing or dentition:  # (no hints: the same payload hash as before hints existed)
             payload += [missing, dentition]
         if kind != "segment":  # the same key on another collection is another payload
             payload.append(kind)
+        if extra:
+            payload.append(extra)
         payload_hash = hashlib.sha256(json.dumps(payload).encode()).hexdigest()
         job_id = new_job_id()
         headers = {"Retry-After": str(settings.retry_after_s)}
@@ -238,14 +271,7 @@ async def accept_upload(
             kind=kind,
             principal=principal.id,
             scan_file=str(scan.relative_to(ctx.storage.root)),
-            input={
-                "filename": up.filename,
-                "format": summary["format"],
-                "bytes": up.size,
-                "sha256": up.sha256,
-                "n_vertices": summary["n_vertices"],
-                "n_faces": summary["n_faces"],
-            },
+            input={"filename": up.filename, "bytes": up.size, "sha256": up.sha256, **summary},
             ttl_s=settings.result_ttl_s,
             jaw=jaw,
             formats=formats,
@@ -253,6 +279,7 @@ async def accept_upload(
             dentition=dentition,
             callback_url=callback,
             idempotency_key=idem,
+            **extra,
         )
         try:
             await run_in_threadpool(ctx.store.create, job, settings.max_queue_depth)

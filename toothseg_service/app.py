@@ -24,7 +24,7 @@ from toothseg_service.dispatch import PoolFactory, make_dispatcher
 from toothseg_service.guard import RequestGuard
 from toothseg_service.metrics import ServiceMetrics
 from toothseg_service.problems import install_handlers
-from toothseg_service.routes import health, jobs, meshes, metrics, viewer
+from toothseg_service.routes import ct, health, jobs, meshes, metrics, viewer
 from toothseg_service.sweeper import Sweeper
 from toothseg_service.waiting import JobWaiters
 
@@ -39,6 +39,10 @@ Flow: `POST /v1/jobs` (multipart) → 202 + `Location` → poll `GET /v1/jobs/{i
 
 Interactive partition: `POST /v1/meshes` (multipart) → poll `GET /v1/meshes/{id}` → two clicks per
 tooth with `POST /v1/meshes/{id}/partitions` → save with `PUT /v1/meshes/{id}/labels`.
+
+CT / CBCT: `POST /v1/ct` (multipart: NIfTI, NRRD or a zip of a DICOM series) → poll
+`GET /v1/ct/{id}` → `GET /v1/ct/{id}/result?format=glb|json` (one closed mesh per tooth,
+node `tooth_NN`; per-tooth measurements in RAS+ mm).
 Every error is RFC 9457 `application/problem+json`.
 """
 
@@ -160,6 +164,10 @@ def create_app(
                 "name": "meshes",
                 "description": "Interactive partition: upload a scan once, then cut teeth off with two clicks each.",
             },
+            {
+                "name": "ct",
+                "description": "CT / CBCT volumes: every tooth, crown and root, as its own closed mesh.",
+            },
             {"name": "health", "description": "Liveness, readiness and Prometheus metrics."},
         ],
     )
@@ -167,6 +175,7 @@ def create_app(
     app.state.partition_contexts = ContextCache()
     app.include_router(jobs.router)
     app.include_router(meshes.router)
+    app.include_router(ct.router)
     app.include_router(health.router)
     app.include_router(metrics.router)
     app.include_router(
@@ -188,15 +197,17 @@ def finish_openapi(schema: dict[str, Any], bearer: bool) -> dict[str, Any]:
     - Every error response (4xx, 5xx) is ``application/problem+json`` with the ``Problem``
       schema (except the 503 of ``/readyz``, which is its ``Health`` document), and every operation that takes parameters or a body documents its 422 as a
       ``Problem`` (``validation-error``): FastAPI's ``HTTPValidationError`` is gone.
-    - The named document schemas (``ResultDocument``, ``SavedLabels``) are in the components.
+    - The named document schemas (``ResultDocument``, ``SavedLabels``, ``CTResultDocument``) are
+      in the components.
     - With ``bearer``, the ``/v1/`` operations require ``bearerAuth``.
     """
     from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, problem
+    from toothseg_service.ct_schemas import CTResultDocument
     from toothseg_service.schemas import Problem, ResultDocument, SavedLabels, ValidationIssue
 
     components = schema.setdefault("components", {})
     schemas = components.setdefault("schemas", {})
-    for model in (Problem, ValidationIssue, ResultDocument, SavedLabels):
+    for model in (Problem, ValidationIssue, ResultDocument, SavedLabels, CTResultDocument):
         js = model.model_json_schema(
             ref_template="#/components/schemas/{model}", mode="serialization"
         )

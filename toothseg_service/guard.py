@@ -5,7 +5,8 @@ the request body:
 
 1. **Authentication.** ``/v1/*`` (and the health routes when ``open_health`` is off) need
    a valid bearer key; a request without one gets 401 at once, its body unread.
-2. **Body limit per route** (:func:`body_limit`): uploads ``max_upload_bytes``,
+2. **Body limit per route** (:func:`body_limit`): uploads ``max_upload_bytes`` (a CT volume
+   ``max_volume_upload_bytes``),
    ``PUT /v1/meshes/{id}/labels`` ``max_labels_bytes``, everything else ``max_json_bytes``.
    A ``Content-Length`` above it gets 413 before the body is read; a body that streams
    past it (chunked, or lying about its length) gets 413 the moment it crosses it.
@@ -39,6 +40,8 @@ _DIGITS = re.compile(rb"^[0-9]{1,19}$")
 
 def body_limit(method: str, path: str, settings: ServiceSettings) -> int:
     """The largest request body (bytes) accepted on ``method path``."""
+    if (method, path.rstrip("/") or "/") == ("POST", "/v1/ct"):
+        return int(settings.max_volume_upload_bytes)
     if (method, path.rstrip("/") or "/") in _UPLOAD_ROUTES:
         return int(settings.max_upload_bytes)
     if method == "PUT" and _LABELS_RE.match(path):

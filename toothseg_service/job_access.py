@@ -1,5 +1,6 @@
-"""Reading, waiting on, serving and cancelling jobs: the logic behind the ``/v1/jobs`` and
-``/v1/meshes`` routes that is not the upload (that is :mod:`toothseg_service.admission`)."""
+"""Reading, waiting on, serving and cancelling jobs: the logic behind the ``/v1/jobs``,
+``/v1/meshes`` and ``/v1/ct`` routes that is not the upload (that is
+:mod:`toothseg_service.admission`)."""
 
 from __future__ import annotations
 
@@ -38,12 +39,17 @@ def job_response(
     )
 
 
-def owned_job(ctx: ServiceContext, job_id: str, principal: Principal) -> dict[str, Any]:
-    """The job, if it exists and ``principal`` may see it; 404 otherwise (another tenant's job
-    is indistinguishable from a job that does not exist)."""
+def owned_job(
+    ctx: ServiceContext, job_id: str, principal: Principal, kind: str | None = None
+) -> dict[str, Any]:
+    """The job, if it exists and ``principal`` may see it (and, given ``kind``, it is of that
+    kind: ``/v1/ct/{id}`` finds CT jobs only); 404 otherwise (another tenant's job is
+    indistinguishable from a job that does not exist)."""
     job = ctx.store.get(job_id) if ID_RE.match(job_id) else None
     if job is None or not principal.owns(job):
         raise ProblemError(404, f"no job {job_id}", code="job-not-found")
+    if kind is not None and job.get("kind", "segment") != kind:
+        raise ProblemError(404, f"no {kind} job {job_id}", code="job-not-found")
     return job
 
 
@@ -134,11 +140,17 @@ def accepts_gzip(header: str | None) -> bool:
 
 
 def result_response(
-    ctx: ServiceContext, request: Request, job_id: str, format: str, principal: Principal
+    ctx: ServiceContext,
+    request: Request,
+    job_id: str,
+    format: str,
+    principal: Principal,
+    kind: str | None = None,
 ) -> Response:
-    """The ``format`` result file of a succeeded job: ETag / If-None-Match (304), gzip on
-    ``Accept-Encoding: gzip`` (compressed once, kept beside the file), 409 while not finished."""
-    job = owned_job(ctx, job_id, principal)
+    """The ``format`` result file of a succeeded job (of ``kind``, if given): ETag /
+    If-None-Match (304), gzip on ``Accept-Encoding: gzip`` (compressed once, kept beside the
+    file), 409 while not finished."""
+    job = owned_job(ctx, job_id, principal, kind)
     if job["state"] != "succeeded":
         extra: dict[str, Any] = {"state": job["state"]}
         if job["state"] == "failed" and job.get("error"):
@@ -191,10 +203,13 @@ def result_response(
     )
 
 
-def cancel_or_delete(ctx: ServiceContext, job_id: str, principal: Principal) -> Response:
-    """``DELETE`` of a job: cancel a queued one (200), ask a running one to stop (202), delete
-    a finished one with its files (204); a canceled one answers 200 again (idempotent)."""
-    job = owned_job(ctx, job_id, principal)
+def cancel_or_delete(
+    ctx: ServiceContext, job_id: str, principal: Principal, kind: str | None = None
+) -> Response:
+    """``DELETE`` of a job (of ``kind``, if given): cancel a queued one (200), ask a running one
+    to stop (202), delete a finished one with its files (204); a canceled one answers 200
+    again (idempotent)."""
+    job = owned_job(ctx, job_id, principal, kind)
     store = ctx.store
     now = time.time()
     if job["state"] == "queued":
@@ -211,14 +226,14 @@ def cancel_or_delete(ctx: ServiceContext, job_id: str, principal: Principal) -> 
         if done is not None:
             ctx.storage.delete_scan(job_id)
             return job_response(public_job(done, base_url(ctx)), 200)
-        job = owned_job(ctx, job_id, principal)
+        job = owned_job(ctx, job_id, principal, kind)
     if job["state"] == "running":
         done = store.update(
             job_id, {"cancel_requested": True, "updated_at": now}, expect_states=("running",)
         )
         if done is not None:
             return job_response(public_job(done, base_url(ctx)), 202)
-        job = owned_job(ctx, job_id, principal)
+        job = owned_job(ctx, job_id, principal, kind)
     if job["state"] == "canceled":
         # nothing left to delete (no scan, no results); the record expires with its TTL, so a
         # DELETE retried after a lost 200 gets the same answer instead of a 404

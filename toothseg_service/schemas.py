@@ -15,7 +15,7 @@ from pydantic import (
 )
 
 JobState = Literal["queued", "running", "succeeded", "failed", "canceled"]
-JobKind = Literal["segment", "mesh"]
+JobKind = Literal["segment", "mesh", "ct"]
 
 _JOB_EXAMPLE: dict[str, Any] = {
     "id": "18f0b6ad6958a3fb0331592b",
@@ -210,10 +210,14 @@ class InputSummary(BaseModel):
         description="Vertices of the scan: from the header at upload where the format declares them "
         "(not STL), exact once a worker has parsed it."
     )
-    n_faces: int = Field(
+    n_faces: int | None = Field(
         description="Triangles: counted at upload (polygons count as their triangles), exact once a "
-        "worker has parsed the scan."
+        "worker has parsed the scan (null for a CT volume)."
     )
+    shape: list[int] | None = Field(
+        default=None, description="A CT volume's voxels along i, j, k (from its header at upload)."
+    )
+    n_voxels: int | None = Field(default=None, description="A CT volume's voxel count.")
 
 
 class ResultFile(BaseModel):
@@ -266,6 +270,20 @@ class MeshResultSummary(BaseModel):
     )
 
 
+class CTResultSummary(BaseModel):
+    """What a CT job (``kind: ct``, ``POST /v1/ct``) reconstructed."""
+
+    jaw: Literal["both", "upper", "lower"]
+    n_teeth: int
+    fdi: list[int] = Field(description="FDI numbers of the teeth found.")
+    threshold_hu: float = Field(description="The tooth threshold used (HU).")
+    spacing: list[float] = Field(description="Voxel size along i, j, k (mm).")
+    frame: Literal["RAS"] = Field(description="Every coordinate of the results is RAS+ mm.")
+    watertight: bool = Field(description="Whether every tooth mesh is closed.")
+    version: str
+    files: dict[str, ResultFile]
+
+
 class CallbackStatus(BaseModel):
     url: str
     state: Literal["pending", "delivered", "failed"]
@@ -275,25 +293,31 @@ class CallbackStatus(BaseModel):
 
 
 class Job(BaseModel):
-    """A job: a segmentation (``kind: segment``) or a mesh prepared for interactive partition
-    (``kind: mesh``)."""
+    """A job: a segmentation (``kind: segment``), a mesh prepared for interactive partition
+    (``kind: mesh``) or the teeth of a CT volume (``kind: ct``)."""
 
     model_config = ConfigDict(json_schema_extra={"examples": [_JOB_EXAMPLE]})
     id: str
     kind: JobKind = Field(
-        default="segment", description="segment (POST /v1/jobs) or mesh (POST /v1/meshes)."
+        default="segment",
+        description="segment (POST /v1/jobs), mesh (POST /v1/meshes) or ct (POST /v1/ct).",
     )
     state: JobState
     stage: str | None = Field(description="Current pipeline stage while running.")
     progress: float = Field(ge=0.0, le=1.0)
     cancel_requested: bool
-    jaw: Literal["auto", "upper", "lower"]
+    jaw: Literal["auto", "upper", "lower", "both"] = Field(
+        description="The jaw asked for: auto, upper or lower (a CT job: both, upper or lower)."
+    )
     formats: list[Literal["json", "glb"]]
     missing_teeth: list[int] = Field(
         default_factory=list, description="The missing_teeth hint given (FDI numbers)."
     )
     dentition: Literal["permanent", "mixed"] | None = Field(
         default=None, description="The dentition hint given."
+    )
+    threshold_hu: float | None = Field(
+        default=None, description="A CT job's tooth threshold override (HU), if one was given."
     )
     created_at: str | None
     updated_at: str | None
@@ -302,7 +326,7 @@ class Job(BaseModel):
     expires_at: str | None = Field(description="When the job and its files are deleted.")
     attempts: int = Field(description="How many times a worker started the job.")
     input: InputSummary | None
-    result: ResultSummary | MeshResultSummary | None
+    result: ResultSummary | MeshResultSummary | CTResultSummary | None
     repairs: list[dict[str, Any]]
     timings_ms: dict[str, float] = Field(description="Per-stage wall time in milliseconds.")
     error: Problem | None = Field(description="Why the job failed.")

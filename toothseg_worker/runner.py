@@ -2,7 +2,9 @@
 
 A job of ``kind`` ``"segment"`` (the default) goes through :func:`toothseg.auto.pipeline.segment`
 and writes the result files; a ``"mesh"`` job pre-computes the interactive partition
-(:func:`toothseg.interactive.context.prepare_partition`) and writes its context file.
+(:func:`toothseg.interactive.context.prepare_partition`) and writes its context file; a
+``"ct"`` job reconstructs the teeth of a CT volume (:func:`toothseg.ct.pipeline.reconstruct`)
+and writes its GLB and JSON as result files.
 
 The runner owns every transition out of ``running``: it claims a job, reports stage and
 progress to the store, honours a cancel request at the next stage boundary, writes the
@@ -36,8 +38,13 @@ class JobLost(Exception):
     """The job is no longer ours (deleted, or reassigned after we were presumed dead)."""
 
 
-def _stage_order() -> list[str]:
+def _stage_order(kind: str = "segment") -> list[str]:
+    """The progress stages of a job of ``kind``, in order (a CT job: the reconstruction's)."""
     try:
+        if kind == "ct":
+            from toothseg.ct.pipeline import STAGES as CT_STAGES
+
+            return [s for s, _ in CT_STAGES]
         from toothseg.auto.pipeline import STAGES
 
         return [s for s, _ in STAGES]
@@ -82,7 +89,8 @@ def run_job(
     Returns the final job document, or None when the job stopped being ours.
     """
     jid = job["id"]
-    order = _stage_order()
+    kind = job.get("kind", "segment")
+    order = _stage_order(kind)
     last_write = [0.0]
 
     def report(stage: str, fraction: float) -> None:
@@ -110,8 +118,11 @@ def run_job(
     final: dict[str, Any]
     started = time.time()
     try:
-        if job.get("kind", "segment") == "mesh":
+        if kind == "mesh":
             final = _run_mesh(job, storage, settings, model, model_error, progress, report)
+        elif kind == "ct":
+            report(order[0] if order else "load", 0.0)
+            final = _run_ct(job, storage, settings, progress)
         else:
             final = _run_segment(job, storage, settings, model, model_error, progress)
     except JobLost:
@@ -142,7 +153,10 @@ def run_job(
     storage.delete_scan(jid)
     if done["state"] == "succeeded" and done.get("timings_ms"):
         try:
-            store.record_stage_timings(done["timings_ms"])
+            timings = done["timings_ms"]
+            if kind == "ct":  # the reconstruction's stages are not the segmentation's
+                timings = {f"ct_{k}": v for k, v in timings.items()}
+            store.record_stage_timings(timings)
         except Exception:
             log.exception("could not record stage timings")
     if on_finished is not None:
@@ -312,6 +326,58 @@ def _run_mesh(
             "context": {"bytes": len(data), "sha256": sha},
         },
         "repairs": list(ctx.repairs),
+        "timings_ms": timings,
+    }
+
+
+def _run_ct(
+    job: Job,
+    storage: Storage,
+    settings: ServiceSettings,
+    progress: Callable[[str, float], None],
+) -> dict[str, Any]:
+    """The reconstruction of a ``kind: ct`` job (``POST /v1/ct``): every tooth of the uploaded
+    volume as its own closed mesh (:func:`toothseg.ct.pipeline.reconstruct`, what ``toothseg
+    ct`` runs), written as ``result.glb`` (one node ``tooth_NN`` per tooth) and ``result.json``."""
+    from toothseg import __version__
+    from toothseg.ct.pipeline import CTSettings, reconstruct
+
+    jid = job["id"]
+    threshold = job.get("threshold_hu")
+    cfg = CTSettings(
+        threshold_hu=None if threshold is None else float(threshold),
+        max_voxels=settings.max_volume_voxels,
+    )
+    res = reconstruct(
+        storage.root / job["scan_file"], jaw=job.get("jaw", "both"), settings=cfg, progress=progress
+    )
+    t0 = time.perf_counter()
+    files = {}
+    for fmt in job.get("formats") or ["json", "glb"]:
+        data = res.to_json_bytes() if fmt == "json" else res.to_glb_bytes()
+        sha = storage.write_atomic(storage.result_path(jid, fmt), data)
+        files[fmt] = {"bytes": len(data), "sha256": sha}
+    timings = {k: round(float(v), 3) for k, v in res.timings_ms.items()}
+    timings["export"] = round((time.perf_counter() - t0) * 1e3, 3)
+    teeth = sorted(res.teeth, key=lambda t: t.fdi)
+    return {
+        "state": "succeeded",
+        "input": {
+            **(job.get("input") or {}),
+            "shape": [int(s) for s in res.shape],
+            "n_voxels": int(res.shape[0]) * int(res.shape[1]) * int(res.shape[2]),
+        },
+        "result": {
+            "jaw": job.get("jaw", "both"),
+            "n_teeth": len(teeth),
+            "fdi": [int(t.fdi) for t in teeth],
+            "threshold_hu": round(float(res.threshold_hu), 2),
+            "spacing": [round(float(s), 6) for s in res.spacing],
+            "frame": "RAS",
+            "watertight": all(t.watertight for t in teeth),
+            "version": __version__,
+            "files": files,
+        },
         "timings_ms": timings,
     }
 

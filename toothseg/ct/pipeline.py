@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,24 @@ from toothseg.ct import surface, teeth
 from toothseg.ct.numbering import assign_fdi
 from toothseg.errors import NoTeethError, ToothSegError, VolumeDimensionError, VolumeTooLargeError
 from toothseg.io.volume import MAX_VOXELS, Volume, load_volume
+
+#: the stages of :func:`reconstruct` in order, with the fraction of a typical run done when
+#: each one ends (measured on the phantoms of ``benchmarks/bench_ct.py``): what a progress
+#: callback is told
+STAGES: tuple[tuple[str, float], ...] = (
+    ("load", 0.05),
+    ("smooth", 0.08),
+    ("threshold", 0.1),
+    ("crop", 0.12),
+    ("mask", 0.15),
+    ("separate", 0.3),
+    ("level_set", 0.45),
+    ("meshes", 0.9),
+    ("measure", 0.93),
+    ("numbering", 0.96),
+    ("checks", 1.0),
+)
+_DONE_AFTER = dict(STAGES)
 
 
 @dataclass
@@ -203,7 +222,10 @@ def _tooth_mesh(
 
 
 def reconstruct(
-    source: Volume | str | Path, jaw: str = "both", settings: CTSettings | None = None
+    source: Volume | str | Path,
+    jaw: str = "both",
+    settings: CTSettings | None = None,
+    progress: Callable[[str, float], None] | None = None,
 ) -> CTResult:
     """Segment every tooth of a CT volume into its own closed mesh, numbered in FDI.
 
@@ -212,6 +234,9 @@ def reconstruct(
     source : Volume or path (DICOM folder / zip, NIfTI, NRRD).
     jaw : ``"both"``, ``"upper"`` or ``"lower"``: which teeth to return.
     settings : CTSettings
+    progress : callable ``(stage, fraction)``, optional
+        Called after each stage of :data:`STAGES` with its name and the fraction (0..1) of
+        the work done; an exception it raises (a canceled job) stops the reconstruction.
 
     Returns
     -------
@@ -233,6 +258,8 @@ def reconstruct(
         now = time.perf_counter()
         timings[name] = (now - t0) * 1000.0
         t0 = now
+        if progress is not None:
+            progress(name, _DONE_AFTER[name])
 
     vol = source if isinstance(source, Volume) else load_volume(source, max_voxels=cfg.max_voxels)
     if vol.data.ndim != 3 or min(vol.data.shape) < 2:

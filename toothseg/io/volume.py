@@ -289,6 +289,34 @@ def write_nrrd(volume: Volume, path: str | Path) -> None:
 
 
 # --------------------------------------------------------------------------- DICOM
+def zip_member_infos(zf: zipfile.ZipFile, what: str, max_bytes: int) -> list[zipfile.ZipInfo]:
+    """The file members of an open zip, checked from its directory alone (nothing unpacked).
+
+    Refused (:class:`~toothseg.errors.ArchiveError`): more than :data:`MAX_MEMBERS` members, a
+    member path that escapes the archive's folder (absolute, ``..``, a drive letter), more
+    than ``max_bytes`` declared unpacked, a member compressed more than
+    :data:`MAX_COMPRESSION_RATIO`:1 (a zip bomb).  The service checks an upload with this
+    before queueing it; :func:`read_dicom_series` then also bounds what it really unpacks.
+    """
+    infos = [i for i in zf.infolist() if not i.is_dir()]
+    if len(infos) > MAX_MEMBERS:
+        raise ArchiveError(f"{what}: {len(infos)} members, more than {MAX_MEMBERS}")
+    total = 0
+    for info in infos:
+        name = info.filename.replace("\\", "/")
+        norm = posixpath.normpath(name)
+        if name.startswith("/") or norm.startswith("..") or (len(name) > 1 and name[1] == ":"):
+            raise ArchiveError(f"{what}: member {info.filename!r} escapes the archive's folder")
+        total += info.file_size
+        ratio = info.file_size / max(info.compress_size, 1)
+        if total > max_bytes or ratio > MAX_COMPRESSION_RATIO:
+            raise ArchiveError(
+                f"{what}: unpacks to more than {max_bytes} bytes or member {info.filename!r} is "
+                f"compressed {ratio:.0f}:1 (a zip bomb?)"
+            )
+    return infos
+
+
 def _safe_zip_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
     """The members of a zip, refused when any would escape the folder or it unpacks too big."""
     try:
@@ -305,22 +333,7 @@ def _zip_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
     zf = zipfile.ZipFile(path)
     out: list[tuple[str, bytes]] = []
     with zf:
-        infos = [i for i in zf.infolist() if not i.is_dir()]
-        if len(infos) > MAX_MEMBERS:
-            raise ArchiveError(f"{path}: {len(infos)} members, more than {MAX_MEMBERS}")
-        total = 0
-        for info in infos:
-            name = info.filename.replace("\\", "/")
-            norm = posixpath.normpath(name)
-            if name.startswith("/") or norm.startswith("..") or (len(name) > 1 and name[1] == ":"):
-                raise ArchiveError(f"{path}: member {info.filename!r} escapes the archive's folder")
-            total += info.file_size
-            ratio = info.file_size / max(info.compress_size, 1)
-            if total > max_bytes or ratio > MAX_COMPRESSION_RATIO:
-                raise ArchiveError(
-                    f"{path}: unpacks to more than {max_bytes} bytes or member {info.filename!r} is "
-                    f"compressed {ratio:.0f}:1 (a zip bomb?)"
-                )
+        infos = zip_member_infos(zf, str(path), max_bytes)
         read = 0
         for info in infos:
             with zf.open(info) as fh:
