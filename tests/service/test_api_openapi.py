@@ -37,6 +37,10 @@ def test_every_endpoint_documented_with_examples() -> None:
         ("/v1/jobs/{job_id}", "get"),
         ("/v1/jobs/{job_id}", "delete"),
         ("/v1/jobs/{job_id}/result", "get"),
+        ("/v1/ct", "post"),
+        ("/v1/ct/{job_id}", "get"),
+        ("/v1/ct/{job_id}", "delete"),
+        ("/v1/ct/{job_id}/result", "get"),
         ("/livez", "get"),
         ("/readyz", "get"),
         ("/metrics", "get"),
@@ -74,6 +78,10 @@ OPERATION_IDS = {
     ("/v1/meshes/{mesh_id}/partitions", "post"): "createPartition",
     ("/v1/meshes/{mesh_id}/labels", "put"): "saveLabels",
     ("/v1/meshes/{mesh_id}/labels", "get"): "getLabels",
+    ("/v1/ct", "post"): "submitCtJob",
+    ("/v1/ct/{job_id}", "get"): "getCtJob",
+    ("/v1/ct/{job_id}", "delete"): "cancelCtJob",
+    ("/v1/ct/{job_id}/result", "get"): "getCtJobResult",
     ("/livez", "get"): "getLiveness",
     ("/readyz", "get"): "getReadiness",
     ("/metrics", "get"): "getMetrics",
@@ -128,6 +136,16 @@ def test_result_route_has_a_schema_per_media_type() -> None:
     assert content["model/gltf-binary"]["schema"] == {"type": "string", "format": "binary"}
     result = doc["components"]["schemas"]["ResultDocument"]
     assert {"id_patient", "jaw", "labels", "instances", "face_labels"} <= set(result["required"])
+    ct = doc["paths"]["/v1/ct/{job_id}/result"]["get"]["responses"]["200"]["content"]
+    assert ct["application/json"]["schema"] == {"$ref": "#/components/schemas/CTResultDocument"}
+    assert ct["model/gltf-binary"]["schema"] == {"type": "string", "format": "binary"}
+    ct_doc = doc["components"]["schemas"]["CTResultDocument"]
+    assert {"frame", "teeth", "threshold_hu", "spacing", "timings_ms"} <= set(ct_doc["required"])
+    ct_post = doc["paths"]["/v1/ct"]["post"]
+    body = ct_post["requestBody"]["content"]["multipart/form-data"]["schema"]
+    assert {"file", "jaw", "threshold_hu"} <= set(body["properties"])
+    assert body["properties"]["jaw"]["enum"] == ["both", "upper", "lower"]
+    assert {"413", "415", "422", "503"} <= set(ct_post["responses"])
     labels = doc["paths"]["/v1/meshes/{mesh_id}/labels"]["get"]["responses"]["200"]["content"]
     assert labels["application/json"]["schema"] == {"$ref": "#/components/schemas/SavedLabels"}
 
@@ -139,6 +157,8 @@ def test_prefer_wait_is_documented() -> None:
         ("/v1/jobs/{job_id}", "get"),
         ("/v1/meshes", "post"),
         ("/v1/meshes/{mesh_id}", "get"),
+        ("/v1/ct", "post"),
+        ("/v1/ct/{job_id}", "get"),
     ):
         op = doc["paths"][path][method]
         names = {p["name"] for p in op["parameters"]}
