@@ -147,7 +147,7 @@ class Job:
     Attributes
     ----------
     id, kind, state : str
-        ``kind`` is ``segment`` or ``mesh``; ``state`` one of queued, running, succeeded,
+        ``kind`` is ``segment``, ``mesh`` or ``ct``; ``state`` one of queued, running, succeeded,
         failed, canceled.
     stage : str or None
         Pipeline stage while running.

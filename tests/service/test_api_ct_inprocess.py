@@ -205,3 +205,25 @@ def test_volume_body_limit_is_its_own_setting(tmp_path: Path, volumes: dict[str,
             c.post("/v1/jobs", files={"file": ("a.stl", b"x" * 5000)}), 413, "payload-too-large"
         )
         assert doc["max_body_bytes"] == 4096
+
+
+def test_idempotency_key_covers_the_ct_parameters(
+    client: TestClient, volumes: dict[str, Path]
+) -> None:
+    data = volumes["nii.gz"].read_bytes()
+
+    def post(**fields: str):  # noqa: ANN202 - httpx.Response
+        return client.post(
+            "/v1/ct",
+            files={"file": ("a.nii.gz", io.BytesIO(data))},
+            data=fields,
+            headers={"Idempotency-Key": "cbct-0001"},
+        )
+
+    first = post(threshold_hu="1400")
+    assert first.status_code == 202, first.text
+    again = post(threshold_hu="1400")
+    assert again.status_code == 202 and again.headers["idempotent-replayed"] == "true"
+    assert again.json()["id"] == first.json()["id"]
+    _problem(post(threshold_hu="1500"), 422, "idempotency-key-reused")
+    assert len(client.get("/v1/jobs").json()["items"]) == 1
