@@ -20,7 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from toothseg.errors import ArchiveError, UnsupportedFormatError, VolumeFormatError
+from toothseg.errors import ArchiveError, ToothSegError, UnsupportedFormatError, VolumeFormatError
+from toothseg.io._common import _one_line
 from toothseg.io.volume import MAX_UNPACKED_BYTES, MAX_VOXELS, _check_shape, zip_member_infos
 
 #: file name ending -> (stored extension, format)
@@ -105,15 +106,22 @@ def peek_volume(path: str | Path, filename: str, max_voxels: int = MAX_VOXELS) -
     """
     ext, fmt = volume_extension(filename)
     p = Path(path)
-    with open(p, "rb") as fh:
-        head = fh.read(8)
-    if fmt == "nifti":
-        shape = _nifti_shape(p, filename, gz=ext == "nii.gz", head=head)
-    elif fmt == "nrrd":
-        shape = _nrrd_shape(p, filename, head)
-    else:
-        shape = _dicom_zip_shape(p, filename, head)
-    return VolumeHeader(fmt, ext, _check_shape(shape, max_voxels, filename))
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(8)
+        if fmt == "nifti":
+            shape = _nifti_shape(p, filename, gz=ext == "nii.gz", head=head)
+        elif fmt == "nrrd":
+            shape = _nrrd_shape(p, filename, head)
+        else:
+            shape = _dicom_zip_shape(p, filename, head)
+        return VolumeHeader(fmt, ext, _check_shape(shape, max_voxels, filename))
+    except ToothSegError:
+        raise
+    except Exception as exc:  # the parsers' own errors on malformed headers: one line
+        raise VolumeFormatError(
+            f"{filename}: malformed {fmt} header ({type(exc).__name__}: {_one_line(exc)})"
+        ) from None
 
 
 def _nifti_shape(path: Path, name: str, gz: bool, head: bytes) -> tuple[int, ...]:
@@ -132,11 +140,11 @@ def _nifti_shape(path: Path, name: str, gz: bool, head: bytes) -> tuple[int, ...
         with opener(path, "rb") as fh:
             hdr = klass.from_fileobj(fh, check=True)
     except (OSError, EOFError, gzip.BadGzipFile) as exc:
-        raise VolumeFormatError(f"{name}: not a readable NIfTI file ({exc})") from None
+        raise VolumeFormatError(f"{name}: not a readable NIfTI file ({_one_line(exc)})") from None
     except VolumeFormatError:
         raise
     except Exception as exc:  # nibabel's HeaderDataError and friends
-        raise VolumeFormatError(f"{name}: malformed NIfTI header ({exc})") from None
+        raise VolumeFormatError(f"{name}: malformed NIfTI header ({_one_line(exc)})") from None
     magic = bytes(hdr["magic"])[:3]
     if magic not in (b"n+1", b"n+2"):
         raise VolumeFormatError(
@@ -175,7 +183,7 @@ def _nrrd_shape(path: Path, name: str, head: bytes) -> tuple[int, ...]:
     try:
         header = nrrd.read_header(lines)
     except Exception as exc:  # pynrrd's NRRDError and parse errors
-        raise VolumeFormatError(f"{name}: malformed NRRD header ({exc})") from None
+        raise VolumeFormatError(f"{name}: malformed NRRD header ({_one_line(exc)})") from None
     if "data file" in header or "datafile" in header:
         raise VolumeFormatError(
             f"{name}: an NRRD header that keeps its data in another file; send one .nrrd file "
@@ -192,7 +200,7 @@ def _dicom_zip_shape(path: Path, name: str, head: bytes) -> tuple[int, ...]:
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError) as exc:
-        raise ArchiveError(f"{name}: not a readable zip archive ({exc})") from None
+        raise ArchiveError(f"{name}: not a readable zip archive ({_one_line(exc)})") from None
     with zf:
         infos = zip_member_infos(zf, name, MAX_UNPACKED_BYTES)
         members = [
