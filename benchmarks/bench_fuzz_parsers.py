@@ -214,9 +214,10 @@ def _on_alarm(*_: object) -> None:
 
 
 def fuzz_chunk(
-    args: tuple[str, bytes, list[bytes], bytes, int, float, float, int, str, float],
+    args: tuple[str, bytes, list[bytes], bytes, int, float, float, int, str, float, bool],
 ) -> dict:
-    name, seed, corpus, extra, executions, hang_s, kill_s, rng_seed, crash_dir, rlimit_gb = args
+    (name, seed, corpus, extra, executions, hang_s, kill_s, rng_seed, crash_dir, rlimit_gb,
+     header_only) = args  # fmt: skip
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import warnings
 
@@ -228,6 +229,7 @@ def fuzz_chunk(
     from toothseg.errors import MeshTooLargeError, ToothSegError
     from toothseg.io.mesh_io import load_mesh
     from toothseg.io.volume import load_volume
+    from toothseg.io.volume_header import peek_volume
     from toothseg_jobs.problems import ProblemError
     from toothseg_service.sniff import inspect_upload
 
@@ -294,14 +296,27 @@ def fuzz_chunk(
 
     def run_volume(data: bytes) -> None:
         path.write_bytes(data)
-        try:
-            load_volume(target_path)
-        except ToothSegError:
-            pass
-        except (_Killed, KeyboardInterrupt):
-            raise
-        except Exception as exc:  # noqa: BLE001
-            crash(_signature("load_volume", exc), data)
+        vol = header = None
+        if not header_only:
+            try:
+                vol = load_volume(target_path)
+            except ToothSegError:
+                pass
+            except (_Killed, KeyboardInterrupt):
+                raise
+            except Exception as exc:  # noqa: BLE001
+                crash(_signature("load_volume", exc), data)
+        if kind == "volume":  # the API's upload check (it takes files, not folders)
+            try:
+                header = peek_volume(path, f"upload.{suffix}")
+            except ToothSegError:
+                pass
+            except (_Killed, KeyboardInterrupt):
+                raise
+            except Exception as exc:  # noqa: BLE001
+                crash(_signature("peek_volume", exc), data)
+        if vol is not None and header is not None and header.n_voxels < vol.data.size:
+            crash("peek_volume: declares fewer voxels than load_volume reads", data)
 
     run = run_mesh if kind == "mesh" else run_volume
     try:  # warm up (lazy imports inside the parsers) so the first execution is timed like the rest
@@ -333,6 +348,7 @@ def fuzz_chunk(
     shutil.rmtree(tmp, ignore_errors=True)
     return {
         "name": name,
+        "parser": parser_of(name)[0] + (" upload check" if header_only else ""),
         "rng_seed": rng_seed,
         "executions": n,
         "crashes": crashes,
@@ -354,6 +370,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rlimit-gb", type=float, default=4.0)
     p.add_argument("--real", action="store_true", help="add the real-scan patch and VTK's files")
     p.add_argument("--only", default="", help="comma separated parsers (e.g. OBJ,NIfTI)")
+    p.add_argument(
+        "--volume-header-only",
+        action="store_true",
+        help="fuzz only the API's volume upload check (peek_volume) on the NIfTI, NRRD and "
+        "DICOM zip seeds; reported as '<format> header'",
+    )
     p.add_argument("--crash-dir", default=str(ROOT / "benchmarks" / "results" / "fuzz-crashes"))
     p.add_argument("--progress", default="/tmp/toothseg-fuzz-progress.jsonl")
     p.add_argument("--resume", action="store_true")
@@ -363,6 +385,8 @@ def main(argv: list[str] | None = None) -> int:
     extra = corpus.pop("_dicomdir-others")
     by_parser: dict[str, list[str]] = {}
     for n in corpus:
+        if a.volume_header_only and parser_of(n)[2] != "volume":
+            continue
         by_parser.setdefault(parser_of(n)[0], []).append(n)
     only = {s.strip() for s in a.only.split(",") if s.strip()}
     by_fmt: dict[str, list[bytes]] = {}
@@ -383,13 +407,14 @@ def main(argv: list[str] | None = None) -> int:
         for n in sorted(names):
             for c in range(-(-per_seed // CHUNK)):
                 count = min(CHUNK, per_seed - c * CHUNK)
-                rng_seed = int(hashlib.sha256(f"{n}:{c}".encode()).hexdigest()[:8], 16)
+                tag = f"{n}:{c}" + (":header" if a.volume_header_only else "")
+                rng_seed = int(hashlib.sha256(tag.encode()).hexdigest()[:8], 16)
                 if (n, rng_seed) in done:
                     continue
                 fmt = parser_of(n)[1]
                 jobs.append(
                     (n, corpus[n], by_fmt[fmt], extra, count, a.hang_s, a.kill_s, rng_seed,
-                     a.crash_dir, a.rlimit_gb)
+                     a.crash_dir, a.rlimit_gb, a.volume_header_only)
                 )  # fmt: skip
     random.Random(0).shuffle(jobs)  # interleave parsers, so a cut-short run covers all of them
     t0 = time.monotonic()
@@ -403,7 +428,7 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.monotonic() - t0
     rows: dict[str, dict[str, Any]] = {}
     for r in results:
-        parser = parser_of(r["name"])[0]
+        parser = r.get("parser", parser_of(r["name"])[0])
         row = rows.setdefault(
             parser, {"seeds": set(), "executions": 0, "crashes": {}, "hangs": 0, "blowups": 0,
                      "slowest_s": 0.0, "max_rss_mb": 0.0}
@@ -427,8 +452,9 @@ def main(argv: list[str] | None = None) -> int:
         f"- command: `{cmd}`",
         f"- wall time of this invocation {wall:.0f} s with {a.jobs} worker processes",
         f"- mesh targets per execution: `load_mesh` (max_faces={MAX_FACES}) and "
-        "`toothseg_service.sniff.inspect_upload`; volume target: `toothseg.io.volume.load_volume` "
-        "(default voxel and unpacked-size limits)",
+        "`toothseg_service.sniff.inspect_upload`; volume targets: `toothseg.io.volume.load_volume` "
+        "(default voxel and unpacked-size limits) and, on files, the API's upload check "
+        "`toothseg.io.volume_header.peek_volume` (rows '... upload check': that check alone)",
         "- a crash is a non-`ToothSegError` exception, a non-4xx upload problem, or an upload "
         f"count below the parser's triangles; a hang is one execution over {a.hang_s:g} s; "
         f"a blow-up is the worker's peak RSS passing {BLOWUP_MB:g} MB",

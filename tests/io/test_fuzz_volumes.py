@@ -1,9 +1,11 @@
 """Short structure-aware fuzz of the CT volume readers, in CI (the long run is
 benchmarks/bench_fuzz_parsers.py), and the defects the long run found, one test each.
 
-Property: ``toothseg.io.volume.load_volume`` returns a volume or raises a ``ToothSegError``
-with one line, never anything else and never a hang, on mutated NIfTI, NIfTI-gz, NRRD (raw
-and gzip), DICOM zips (stored and deflated) and a DICOM folder with one mutated slice.
+Property: ``toothseg.io.volume.load_volume`` and the API's upload check
+``toothseg.io.volume_header.peek_volume`` return or raise a ``ToothSegError`` with one
+line, never anything else and never a hang, on mutated NIfTI, NIfTI-gz, NRRD (raw and
+gzip), DICOM zips (stored and deflated) and a DICOM folder with one mutated slice; where
+both succeed, the check declares at least the voxels the reader reads.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from hypothesis import strategies as st
 
 from toothseg.errors import ArchiveError, ToothSegError, VolumeFormatError
 from toothseg.io.volume import load_volume
+from toothseg.io.volume_header import peek_volume
 from toothseg_service.testing import volume_fuzz_seeds
 
 SEEDS = volume_fuzz_seeds()
@@ -88,15 +91,24 @@ def check(name: str, data: bytes, tmp: Path) -> None:
     path = _place(name, data, tmp)
     old = signal.signal(signal.SIGALRM, _alarm)
     signal.alarm(HANG_S)
+    vol = header = None
     try:
-        vol = load_volume(path)
-    except ToothSegError as exc:
-        assert "\n" not in str(exc), str(exc)
-        return
+        try:
+            vol = load_volume(path)
+        except ToothSegError as exc:
+            assert "\n" not in str(exc), str(exc)
+        if path.is_file():  # the API's upload check sees files only
+            try:
+                header = peek_volume(path, path.name)
+            except ToothSegError as exc:
+                assert "\n" not in str(exc), str(exc)
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, old)
-    assert vol.data.ndim == 3 and vol.affine.shape == (4, 4)
+    if vol is not None:
+        assert vol.data.ndim == 3 and vol.affine.shape == (4, 4)
+        if header is not None:  # the upload check's voxel limit cannot be fooled
+            assert header.n_voxels >= vol.data.size, (header.shape, vol.shape)
 
 
 def test_volume_seeds_read(tmp_path: Path) -> None:
