@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from toothseg.geometry.topology import face_areas
+
 __all__ = [
     "CandidateFeatures",
     "candidate_features",
@@ -229,8 +231,7 @@ def candidate_features(
     xs = d @ frame.x
     extent = float(xs.max() - xs.min()) / span
     depth = float(top - (p @ frame.z).min())
-    p0, p1, p2 = vloc[tri[fi, 0]], vloc[tri[fi, 1]], vloc[tri[fi, 2]]
-    area_mm2 = float(0.5 * np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=1).sum())
+    area_mm2 = float(face_areas(vloc, tri[fi]).sum())
     cut = fi[graph.fa] != fi[graph.fb]
     if cut.any():
         ea, eb = graph.ea[cut], graph.eb[cut]
