@@ -28,6 +28,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from toothseg.io.glb import gltf_index
 from toothseg_jobs.problems import ProblemError
 
 #: read size of the streaming scans (bytes)
@@ -475,20 +476,29 @@ def _glb(
             for prim in mesh.get("primitives", []):
                 if prim.get("mode", 4) != 4:
                     continue
+                attributes = prim.get("attributes", {})
                 pos = (
-                    accessors[prim["attributes"]["POSITION"]]
-                    if "POSITION" in prim.get("attributes", {})
+                    gltf_index(attributes["POSITION"], accessors, "POSITION accessor")
+                    if "POSITION" in attributes
                     else None
                 )
                 if pos is not None:
                     n_vert += int(pos["count"])
-                acc = accessors[prim["indices"]] if "indices" in prim else pos
+                acc = (
+                    gltf_index(prim["indices"], accessors, "indices accessor")
+                    if "indices" in prim
+                    else pos
+                )
                 if acc is None:
                     continue
                 count = int(acc["count"])
                 if count < 0:
                     raise ValueError("negative count")
-                view = views[acc["bufferView"]] if "bufferView" in acc else None
+                view = (
+                    gltf_index(acc["bufferView"], views, "buffer view")
+                    if "bufferView" in acc
+                    else None
+                )
                 if view is not None and int(view.get("byteLength", 0)) > size:
                     raise ValueError("buffer view larger than the file")
                 n_tri += count // 3

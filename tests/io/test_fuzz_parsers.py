@@ -18,13 +18,15 @@ from __future__ import annotations
 
 import re
 import signal
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from toothseg.errors import MeshTooLargeError, ToothSegError
+from toothseg.errors import MeshFormatError, MeshTooLargeError, ToothSegError
 from toothseg.io.mesh_io import load_mesh
 from toothseg_jobs.problems import ProblemError
 from toothseg_service.sniff import inspect_upload
@@ -125,3 +127,39 @@ def test_fuzz_parser(name: str, tmp_path_factory: pytest.TempPathFactory) -> Non
         check(name, data, tmp)
 
     run()
+
+
+def _glb_with_json(data: bytes, edit: Callable[[dict[str, Any]], None]) -> bytes:
+    import json
+    import struct
+
+    n = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20 : 20 + n])
+    edit(doc)
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    rest = data[20 + n :]
+    body = struct.pack("<II", len(text), 0x4E4F534A) + text + rest
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
+
+
+@pytest.mark.parametrize("bad", [-1, True, 1.0, "0", 99])
+def test_glb_accessor_index_must_be_a_glTF_index(bad: object, tmp_path: Path) -> None:
+    """The long fuzz run found ``"indices": -1``: Python's negative index made the upload
+    check count the POSITION accessor (14 triangles) while the parser made 42."""
+
+    def edit(doc: dict[str, Any]) -> None:
+        doc["meshes"][0]["primitives"][0]["indices"] = bad
+
+    data = _glb_with_json(SEEDS["glb-tri"], edit)
+    with pytest.raises(MeshFormatError, match="malformed"):
+        load_mesh(data, file_type="glb")
+    (tmp_path / "bad.glb").write_bytes(data)
+    with pytest.raises(ProblemError) as info:
+        inspect_upload(tmp_path / "bad.glb", "glb", "bad.glb", MAX_FACES)
+    assert info.value.status == 422
+
+
+def test_glb_helper_keeps_a_valid_file_valid() -> None:
+    data = _glb_with_json(SEEDS["glb-tri"], lambda doc: None)
+    assert load_mesh(data, file_type="glb").n_faces == load_mesh(SEEDS["glb-tri"], "glb").n_faces

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import struct
+from typing import Any
 
 import numpy as np
 
@@ -19,6 +20,16 @@ from toothseg.io._common import (
     _import_trimesh,
 )
 from toothseg.types import Mesh
+
+
+def gltf_index(value: object, items: list[Any], what: str) -> Any:
+    """``items[value]`` for a glTF index: a JSON integer in range (Python's negative
+    indices and booleans are not glTF indices; ``"indices": -1`` once counted the wrong
+    accessor).
+    """
+    if type(value) is not int or not 0 <= value < len(items):
+        raise ValueError(f"{what} index {value!r} is not one of the {len(items)} items")
+    return items[value]
 
 
 def _glb_face_count(data: bytes) -> int:
@@ -43,10 +54,14 @@ def _glb_face_count(data: bytes) -> int:
             for prim in mesh.get("primitives", []):
                 if prim.get("mode", 4) != 4:
                     continue
+                attributes = prim.get("attributes", {})
+                if "POSITION" in attributes:
+                    gltf_index(attributes["POSITION"], accessors, "POSITION accessor")
                 if "indices" in prim:
-                    total += int(accessors[prim["indices"]]["count"]) // 3
-                elif "POSITION" in prim.get("attributes", {}):
-                    total += int(accessors[prim["attributes"]["POSITION"]]["count"]) // 3
+                    acc = gltf_index(prim["indices"], accessors, "indices accessor")
+                    total += int(acc["count"]) // 3
+                elif "POSITION" in attributes:
+                    total += int(accessors[attributes["POSITION"]]["count"]) // 3
     except (ValueError, KeyError, IndexError, TypeError, AttributeError):
         raise MeshFormatError("GLB JSON chunk is malformed") from None
     return total
