@@ -55,13 +55,18 @@ def _glb_face_count(data: bytes) -> int:
                 if prim.get("mode", 4) != 4:
                     continue
                 attributes = prim.get("attributes", {})
-                if "POSITION" in attributes:
+                pos = (
                     gltf_index(attributes["POSITION"], accessors, "POSITION accessor")
-                if "indices" in prim:
-                    acc = gltf_index(prim["indices"], accessors, "indices accessor")
+                    if "POSITION" in attributes
+                    else None
+                )
+                acc = (
+                    gltf_index(prim["indices"], accessors, "indices accessor")
+                    if "indices" in prim
+                    else pos
+                )
+                if acc is not None:
                     total += int(acc["count"]) // 3
-                elif "POSITION" in attributes:
-                    total += int(accessors[attributes["POSITION"]]["count"]) // 3
     except (ValueError, KeyError, IndexError, TypeError, AttributeError):
         raise MeshFormatError("GLB JSON chunk is malformed") from None
     return total
