@@ -325,6 +325,9 @@ async function submit(file) {
   try {
     const job = await (await api('/v1/jobs', { method: 'POST', body: form })).json();
     history.replaceState(null, '', `/viewer?job=${encodeURIComponent(job.id)}`);
+    // the state the job was created in (queued), shown before the first poll: a small scan
+    // may be done by then, and the user still sees that it went through the queue
+    if (job.state === 'queued' || job.state === 'running') setPhase(job.state, `${job.state} · 0%`);
     await follow(job.id);
   } catch (err) {
     setPhase('error', explain(err));
