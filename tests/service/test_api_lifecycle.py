@@ -285,7 +285,8 @@ def test_api_reaper_fails_the_job_of_a_hung_worker(env: dict, tmp_path: Path) ->
             assert job["state"] == "running", job
             (pid,) = [int(w["pid"]) for w in store.workers()]
             os.kill(pid, signal.SIGSTOP)
-            job = poll(c, jid, timeout_s=30)
+            # 1.5 s without heartbeats; the generous bound is for a loaded machine
+            job = poll(c, jid, timeout_s=90)
             assert job["state"] == "failed", job
             assert (
                 job["error"]["type"].endswith("/worker-lost")

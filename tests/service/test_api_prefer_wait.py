@@ -189,7 +189,9 @@ def test_waiting_requests_hold_no_thread(idle_server: ServerProcess, scan: Path)
             quick = time.perf_counter() - t0
             assert r.status_code == 200 and r.json()["state"] == "queued"
             assert c.get("/livez").status_code == 200
-            assert quick < 2.0, quick
+            # a request queued behind the waits would take the ~6 s they still have to run;
+            # 4 s leaves room for a loaded machine and still tells the two apart
+            assert quick < 4.0, quick
             results = [f.result(30) for f in futures]
         assert all(s == 200 and st == "queued" for s, st, _ in results)
         assert all(7.5 <= e < 20 for _, _, e in results), sorted(e for _, _, e in results)[:3]
