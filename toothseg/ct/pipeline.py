@@ -356,6 +356,32 @@ def reconstruct(
         np.array([r.volume_mm3 for r in regions]),
         jaw="both",
     )
+    orphans = [r.label for r, c in zip(regions, fdi, strict=True) if c == 0]
+    if orphans:
+        # a region left without a number that is cut from a tooth's body joins that tooth
+        labels, grown = teeth.absorb_regions(
+            labels, spacing, orphans, [r.label for r, c in zip(regions, fdi, strict=True) if c]
+        )
+        if grown:
+            for lab in orphans:
+                if not (labels == lab).any():
+                    del meshes[lab]
+            objs = ndi.find_objects(labels)
+            for lab in grown:
+                sl = tuple(
+                    slice(max(s.start - pad1, 0), min(s.stop + pad1, n))
+                    for s, n in zip(objs[lab - 1], labels.shape, strict=True)
+                )
+                meshes[lab] = _tooth_mesh(smc, labels, lab, sl, threshold, vol.affine, lo, cfg)
+            regions = teeth.measure_teeth(
+                labels, smc, vol.affine, enamel, lo, vertices={k: v[0] for k, v in meshes.items()}
+            )
+            fdi = assign_fdi(
+                np.array([r.centroid for r in regions]),
+                np.array([r.axis for r in regions]),
+                np.array([r.volume_mm3 for r in regions]),
+                jaw="both",
+            )
     lap("numbering")
     out = []
     for r, code in zip(regions, fdi, strict=True):

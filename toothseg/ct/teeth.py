@@ -169,6 +169,86 @@ def clean_regions(
     return result
 
 
+#: an unnumbered region is part of the tooth it touches when their interface area is at
+#: least this fraction of the region's volume to the power 2/3 (a cut through a tooth's body
+#: is about its cross-section, ratio ~1-1.5; a contact between two crowns is a few mm²)
+ABSORB_INTERFACE_RATIO = 0.5
+
+
+def interface_areas(labels: np.ndarray, spacing: np.ndarray) -> dict[tuple[int, int], float]:
+    """Area (mm²) of the interface between every pair of touching labels.
+
+    Parameters
+    ----------
+    labels : (I, J, K) int, 0 = background.
+    spacing : (3,) float voxel size in mm.
+
+    Returns
+    -------
+    dict ``(a, b) -> mm²`` with ``0 < a < b``: the summed areas of the voxel faces between
+    a voxel of ``a`` and a face-adjacent voxel of ``b`` (a staircase estimate).
+    """
+    sp = np.asarray(spacing, np.float64)
+    keys, areas = [], []
+    for ax in range(3):
+        a = np.moveaxis(labels, ax, 0)
+        x, y = a[:-1], a[1:]
+        m = (x > 0) & (y > 0) & (x != y)
+        lo = np.minimum(x[m], y[m]).astype(np.int64)
+        hi = np.maximum(x[m], y[m]).astype(np.int64)
+        keys.append(lo * (1 << 31) + hi)
+        areas.append(np.full(lo.size, float(np.prod(np.delete(sp, ax)))))
+    k = np.concatenate(keys)
+    if k.size == 0:
+        return {}
+    u, inv = np.unique(k, return_inverse=True)
+    tot = np.bincount(inv, weights=np.concatenate(areas))
+    return {(int(q >> 31), int(q & ((1 << 31) - 1))): float(t) for q, t in zip(u, tot, strict=True)}
+
+
+def absorb_regions(
+    labels: np.ndarray,
+    spacing: np.ndarray,
+    orphans: list[int],
+    keep: list[int],
+    ratio: float = ABSORB_INTERFACE_RATIO,
+) -> tuple[np.ndarray, set[int]]:
+    """Give each orphan region to the kept region it shares the largest interface with.
+
+    An orphan is a region the numbering left without a number (a ninth tooth in a
+    quadrant). When its interface with a kept region is a cut through one tooth's body
+    (area ``>= ratio * volume ** (2/3)``, both in mm), it is that tooth's over-split part
+    and joins it; otherwise it stays out (a separate object, dropped as before).
+
+    Parameters
+    ----------
+    labels : (I, J, K) int32 regions.
+    spacing : (3,) float mm.
+    orphans, keep : region labels.
+
+    Returns
+    -------
+    labels : (I, J, K) int32, the orphans that joined a tooth relabelled to it.
+    grown : set of int, the kept labels that received an orphan.
+    """
+    vox = float(np.prod(spacing))
+    areas = interface_areas(labels, spacing)
+    sizes = np.bincount(labels.ravel()) * vox
+    keep_set = set(keep)
+    out = labels.copy()
+    grown: set[int] = set()
+    for o in orphans:
+        best, best_a = 0, 0.0
+        for (a, b), ar in areas.items():
+            other = b if a == o else a if b == o else 0
+            if other in keep_set and ar > best_a:
+                best, best_a = other, ar
+        if best and best_a >= ratio * sizes[o] ** (2.0 / 3.0):
+            out[labels == o] = best
+            grown.add(best)
+    return out, grown
+
+
 def level_set_roots(
     smoothed: np.ndarray,
     labels: np.ndarray,
