@@ -1,9 +1,11 @@
 """File layout of the storage directory shared by the API and the workers.
 
 ``<data_dir>/jobs/<id>/scan.<ext>``        the upload (deleted when the job finishes)
+``<data_dir>/jobs/<id>/optical.<ext>``     a reconstruction's optical scan (deleted with it)
 ``<data_dir>/jobs/<id>/result.json``       Teeth3DS-compatible labels
 ``<data_dir>/jobs/<id>/result.json.gz``    cached gzip of it (made on first gzip request)
 ``<data_dir>/jobs/<id>/result.glb``        coloured GLB
+``<data_dir>/jobs/<id>/result.stl.zip``    a reconstruction's per-tooth STL files
 ``<data_dir>/jobs/<id>/partition.npz``     pre-computed partition context of a mesh job
 ``<data_dir>/jobs/<id>/labels.json``       labels saved with PUT /v1/meshes/<id>/labels
 ``<data_dir>/tmp/``                        uploads while they stream
@@ -17,8 +19,13 @@ import shutil
 import tempfile
 from pathlib import Path
 
+#: the result formats of a segmentation or CT job
 RESULT_FORMATS = ("json", "glb")
-MEDIA_TYPES = {"json": "application/json", "glb": "model/gltf-binary"}
+#: the result formats of a reconstruction job (``POST /v1/reconstructions``)
+RECONSTRUCTION_FORMATS = ("json", "glb", "stl-zip")
+MEDIA_TYPES = {"json": "application/json", "glb": "model/gltf-binary", "stl-zip": "application/zip"}
+#: the file extension of each result format
+FILE_EXTENSIONS = {"json": "json", "glb": "glb", "stl-zip": "stl.zip"}
 
 
 class Storage:
@@ -38,9 +45,13 @@ class Storage:
         return self.job_dir(job_id) / f"scan.{ext}"
 
     def result_path(self, job_id: str, fmt: str) -> Path:
-        if fmt not in RESULT_FORMATS:
+        if fmt not in FILE_EXTENSIONS:
             raise ValueError(f"unknown result format {fmt!r}")
-        return self.job_dir(job_id) / f"result.{fmt}"
+        return self.job_dir(job_id) / f"result.{FILE_EXTENSIONS[fmt]}"
+
+    def optical_path(self, job_id: str, ext: str) -> Path:
+        """The optical scan of a reconstruction job (deleted with the volume)."""
+        return self.job_dir(job_id) / f"optical.{ext}"
 
     def partition_path(self, job_id: str) -> Path:
         """The serialised :class:`~toothseg.interactive.context.PartitionContext` of a mesh job."""
@@ -54,9 +65,9 @@ class Storage:
         fd, name = tempfile.mkstemp(prefix="upload-", dir=self.tmp)
         return fd, Path(name)
 
-    def adopt_upload(self, tmp: Path, job_id: str, ext: str) -> Path:
-        """Move a streamed upload into the job's folder."""
-        dest = self.scan_path(job_id, ext)
+    def adopt_upload(self, tmp: Path, job_id: str, ext: str, dest: Path | None = None) -> Path:
+        """Move a streamed upload into the job's folder (to ``dest``, default its scan path)."""
+        dest = dest or self.scan_path(job_id, ext)
         dest.parent.mkdir(parents=True, exist_ok=True)
         os.replace(tmp, dest)
         return dest
@@ -79,7 +90,7 @@ class Storage:
 
     def delete_scan(self, job_id: str) -> None:
         d = self.job_dir(job_id)
-        for p in d.glob("scan.*"):
+        for p in [*d.glob("scan.*"), *d.glob("optical.*")]:
             p.unlink(missing_ok=True)
 
     def check_writable(self) -> None:

@@ -7,7 +7,16 @@ from typing import Any
 
 from toothseg_jobs.store.base import Job
 
-_INTERNAL = {"owner", "idempotency_key", "scan_file", "payload_hash", "principal"}
+_INTERNAL = {
+    "owner",
+    "idempotency_key",
+    "scan_file",
+    "optical_file",
+    "payload_hash",
+    "principal",
+}
+#: the collection (``/v1/<collection>/{id}``) of each job kind with its own routes
+_COLLECTION = {"ct": "ct", "reconstruction": "reconstructions"}
 
 
 def iso(ts: float | None) -> str | None:
@@ -49,12 +58,17 @@ def public_job(job: Job, base_url: str = "") -> dict[str, Any]:
         "error": job.get("error"),
         "callback": job.get("callback"),
     }
-    if kind == "ct":
-        out["threshold_hu"] = job.get("threshold_hu")
-        links = {"self": f"{base_url}/v1/ct/{jid}", "job": f"{base_url}/v1/jobs/{jid}"}
+    if kind in _COLLECTION:  # a CT job, a reconstruction
+        if kind == "ct":
+            out["threshold_hu"] = job.get("threshold_hu")
+        else:
+            out["optical"] = job.get("optical")
+            out["landmarks"] = job.get("landmarks")
+        base = f"{base_url}/v1/{_COLLECTION[kind]}/{jid}"
+        links = {"self": base, "job": f"{base_url}/v1/jobs/{jid}"}
         if state == "succeeded":
             for fmt in out["formats"]:
-                links[f"result_{fmt}"] = f"{base_url}/v1/ct/{jid}/result?format={fmt}"
+                links[f"result_{fmt.replace('-', '_')}"] = f"{base}/result?format={fmt}"
         out["links"] = links
         return out
     if kind == "mesh":

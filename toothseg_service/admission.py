@@ -1,9 +1,10 @@
 """Admission of an uploaded scan as a job: form fields, hints, callback URL, format sniff,
 ``Idempotency-Key``, queue limits, then the store and the dispatcher.
 
-:func:`accept_upload` is the whole of ``POST /v1/jobs``, ``POST /v1/meshes`` and ``POST /v1/ct``
-(a CT volume: its fields and header checks are :mod:`toothseg_service.volume_upload`); the
-routes only declare them.
+:func:`accept_upload` is the whole of ``POST /v1/jobs``, ``POST /v1/meshes``, ``POST /v1/ct``
+(a CT volume: its fields and header checks are :mod:`toothseg_service.volume_upload`) and
+``POST /v1/reconstructions`` (a volume and an optical scan:
+:mod:`toothseg_service.reconstruction_upload`); the routes only declare them.
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ from fastapi.responses import JSONResponse
 
 from toothseg_jobs.job import new_job
 from toothseg_jobs.problems import ProblemError
-from toothseg_jobs.storage import RESULT_FORMATS
+from toothseg_jobs.settings import ServiceSettings
+from toothseg_jobs.storage import RECONSTRUCTION_FORMATS, RESULT_FORMATS
 from toothseg_jobs.store import QueueFull, new_job_id
 from toothseg_jobs.views import public_job
 from toothseg_service.auth import Principal
@@ -35,12 +37,27 @@ ALLOWED_FIELDS_OF_KIND = {
     "segment": ALLOWED_FIELDS,
     "mesh": {"jaw", "callback_url"},
     "ct": {"jaw", "formats", "callback_url", "threshold_hu"},
+    "reconstruction": {"jaw", "formats", "callback_url", "segmentation_job", "landmarks"},
 }
 #: the collection each kind of job is submitted to (and found at)
-COLLECTION_OF_KIND = {"segment": "jobs", "mesh": "meshes", "ct": "ct"}
+COLLECTION_OF_KIND = {
+    "segment": "jobs",
+    "mesh": "meshes",
+    "ct": "ct",
+    "reconstruction": "reconstructions",
+}
+#: the kinds whose ``file`` is a CT volume
+VOLUME_KINDS = ("ct", "reconstruction")
+#: the result formats each kind of job may be asked for (default: all of them)
+FORMATS_OF_KIND = {"reconstruction": RECONSTRUCTION_FORMATS}
+#: file parts besides ``file`` each kind of job takes
+FILE_PARTS_OF_KIND = {"reconstruction": ("optical",)}
 _FIELD_ORDER = (
     "file",
+    "optical",
+    "segmentation_job",
     "jaw",
+    "landmarks",
     "formats",
     "callback_url",
     "missing_teeth",
@@ -48,6 +65,16 @@ _FIELD_ORDER = (
     "threshold_hu",
 )
 _IDEM_RE = re.compile(r"^[\x21-\x7e]{1,255}$")
+
+
+def upload_limit(settings: ServiceSettings, kind: str) -> int:
+    """The body limit of an upload of ``kind`` (bytes): a volume's, plus a scan's for a
+    reconstruction (volume and optical scan in one body), else a scan's."""
+    if kind == "reconstruction":
+        return int(settings.max_volume_upload_bytes) + int(settings.max_upload_bytes)
+    if kind == "ct":
+        return int(settings.max_volume_upload_bytes)
+    return int(settings.max_upload_bytes)
 
 
 def _queue_full_problem(ctx: ServiceContext, queued: int) -> ProblemError:
@@ -99,9 +126,10 @@ def _validate_fields(
     """jaw, result formats, callback URL and the further job keys of ``kind`` (a CT job's
     ``threshold_hu``) of an upload; 422 problems for unknown or invalid fields."""
     allowed = ALLOWED_FIELDS_OF_KIND[kind]
-    unknown = sorted(set(up.fields) - allowed)
+    parts = FILE_PARTS_OF_KIND.get(kind, ())
+    unknown = sorted(set(up.fields) - allowed - set(parts))
     if unknown:
-        shown = ", ".join(f for f in _FIELD_ORDER if f == "file" or f in allowed)
+        shown = ", ".join(f for f in _FIELD_ORDER if f == "file" or f in allowed or f in parts)
         raise ProblemError(
             422,
             f"unknown form field(s) {', '.join(map(repr, unknown))}; allowed: {shown}",
@@ -114,7 +142,7 @@ def _validate_fields(
             code="validation-error",
         )
     if up.size == 0:
-        code = "volume-format" if kind == "ct" else "mesh-format"
+        code = "volume-format" if kind in VOLUME_KINDS else "mesh-format"
         raise ProblemError(422, "the uploaded file is empty", code=code)
     extra: dict[str, Any] = {}
     jaw: str
@@ -123,30 +151,39 @@ def _validate_fields(
 
         params = ct_parameters(up.fields)
         jaw, extra = params.jaw, {"threshold_hu": params.threshold_hu}
+    elif kind == "reconstruction":
+        from toothseg_service.reconstruction_upload import reconstruction_parameters
+
+        recon = reconstruction_parameters(up.fields)
+        jaw = recon.jaw or "auto"
+        extra = {"landmarks": recon.landmarks, "segmentation_job": recon.segmentation_job}
     else:
         jaw = _one(up, "jaw", "auto").lower() or "auto"
-    if kind != "ct" and jaw not in JAWS:
+    if kind not in VOLUME_KINDS and jaw not in JAWS:
         raise ProblemError(
             422, f"jaw must be one of {', '.join(JAWS)}, got {jaw!r}", code="validation-error"
         )
     formats: list[str] = []
     if kind == "mesh":  # a mesh job writes its partition context, no result files
         return jaw, formats, _callback(ctx, up), extra
-    for raw in up.fields.get("formats", ["json,glb"]):
+    known = FORMATS_OF_KIND.get(kind, RESULT_FORMATS)
+    for raw in up.fields.get("formats", [",".join(known)]):
         for f in raw.split(","):
             f = f.strip().lower()
             if not f:
                 continue
-            if f not in RESULT_FORMATS:
+            if f not in known:
                 raise ProblemError(
                     422,
-                    f"unknown result format {f!r}; use json and/or glb",
+                    f"unknown result format {f!r}; use "
+                    + ", ".join(known[:-1])
+                    + f" and/or {known[-1]}",
                     code="validation-error",
                 )
             if f not in formats:
                 formats.append(f)
     if not formats:
-        formats = list(RESULT_FORMATS)
+        formats = list(known)
     return jaw, formats, _callback(ctx, up), extra
 
 
@@ -161,23 +198,25 @@ def _callback(ctx: ServiceContext, up: Upload) -> str | None:
     return callback
 
 
-def _extension(up: Upload) -> str:
+def scan_extension(filename: str | None) -> str:
+    """The extension of a scan upload named ``filename``; 415 ``unsupported-format`` unless
+    it is a mesh format the library reads."""
     from toothseg.io.mesh_io import SUPPORTED_FORMATS
 
-    name = (up.filename or "").lower()
+    name = (filename or "").lower()
     ext = name.rsplit(".", 1)[-1] if "." in name else ""
     if ext not in SUPPORTED_FORMATS:
         shown = f"'.{ext}'" if ext else "(no extension)"
         raise ProblemError(
             415,
-            f"unsupported file type {shown} of {up.filename!r}; send "
+            f"unsupported file type {shown} of {filename!r}; send "
             + ", ".join(f.upper() for f in SUPPORTED_FORMATS),
             code="unsupported-format",
         )
     return ext
 
 
-def _inspect(path: str, ext: str, filename: str, max_faces: int) -> dict[str, Any]:
+def inspect_scan(path: str, ext: str, filename: str, max_faces: int) -> dict[str, Any]:
     """Format and triangle count of the upload, in bounded memory (:mod:`toothseg_service.sniff`);
     the worker parses it."""
     from toothseg_service.sniff import inspect_upload
@@ -189,8 +228,9 @@ async def accept_upload(
     request: Request, ctx: ServiceContext, principal: Principal, kind: str
 ) -> JSONResponse:
     """Stream, check and queue an uploaded scan (or CT volume) as a job of ``kind``
-    (``segment``, ``mesh`` or ``ct``): the whole of ``POST /v1/jobs``, ``POST /v1/meshes``
-    and ``POST /v1/ct`` (limits, Idempotency-Key, 202)."""
+    (``segment``, ``mesh``, ``ct`` or ``reconstruction``): the whole of ``POST /v1/jobs``,
+    ``POST /v1/meshes``, ``POST /v1/ct`` and ``POST /v1/reconstructions`` (limits,
+    Idempotency-Key, 202)."""
     settings = ctx.settings
     collection = COLLECTION_OF_KIND[kind]
     idem = request.headers.get("idempotency-key")
@@ -200,14 +240,18 @@ async def accept_upload(
         )
     if idem is None:
         await run_in_threadpool(_queue_full, ctx)
-    limit = settings.max_volume_upload_bytes if kind == "ct" else settings.max_upload_bytes
-    up = await parse_upload(request, ctx.storage, limit)
+    up = await parse_upload(
+        request,
+        ctx.storage,
+        upload_limit(settings, kind),
+        extra_files=FILE_PARTS_OF_KIND.get(kind, ()),
+    )
     try:
-        ctx.metrics.upload_bytes.inc(up.size)
+        ctx.metrics.upload_bytes.inc(up.size + sum(p.size for p in up.parts.values()))
         jaw, formats, callback, extra = _validate_fields(ctx, up, kind)
         missing, dentition = _hints(up) if kind == "segment" else ([], None)
         assert up.path is not None
-        if kind == "ct":
+        if kind in VOLUME_KINDS:
             from toothseg_service.volume_upload import inspect_volume, volume_extension
 
             ext = volume_extension(up)
@@ -215,10 +259,17 @@ async def accept_upload(
                 inspect_volume, str(up.path), up.filename or "", settings.max_volume_voxels
             )
         else:
-            ext = _extension(up)
+            ext = scan_extension(up.filename)
             summary = await run_in_threadpool(
-                _inspect, str(up.path), ext, up.filename or f"upload.{ext}", settings.max_faces
+                inspect_scan, str(up.path), ext, up.filename or f"upload.{ext}", settings.max_faces
             )
+        optical = None
+        if kind == "reconstruction":
+            from toothseg_service.reconstruction_upload import optical_source
+
+            named = extra.pop("segmentation_job")
+            optical = await run_in_threadpool(optical_source, ctx, up, named, principal)
+            extra["optical"] = optical.summary
         payload: list[Any] = [up.sha256, jaw, formats, callback]
         if missing or dentition:  # (no hints: the same payload hash as before hints existed)
             payload += [missing, dentition]
@@ -267,6 +318,17 @@ async def accept_upload(
                 raise
         scan = ctx.storage.adopt_upload(up.path, job_id, ext)
         up.path = None
+        if optical is not None:
+            from toothseg_service.reconstruction_upload import adopt_optical
+
+            try:
+                dest = await run_in_threadpool(adopt_optical, ctx, up, optical, job_id)
+            except ProblemError:
+                ctx.storage.delete_job_files(job_id)
+                if idem is not None:
+                    await run_in_threadpool(ctx.store.idempotency_drop, f"{principal.id}:{idem}")
+                raise
+            extra["optical_file"] = str(dest.relative_to(ctx.storage.root))
         job = new_job(
             job_id=job_id,
             kind=kind,

@@ -24,7 +24,15 @@ from toothseg_service.dispatch import PoolFactory, make_dispatcher
 from toothseg_service.guard import RequestGuard
 from toothseg_service.metrics import ServiceMetrics
 from toothseg_service.problems import install_handlers
-from toothseg_service.routes import ct, health, jobs, meshes, metrics, viewer
+from toothseg_service.routes import (
+    ct,
+    health,
+    jobs,
+    meshes,
+    metrics,
+    reconstructions,
+    viewer,
+)
 from toothseg_service.sweeper import Sweeper
 from toothseg_service.waiting import JobWaiters
 
@@ -170,6 +178,11 @@ def create_app(
                 "description": "CT / CBCT volumes: every tooth, crown and root, as its own "
                 "closed mesh.",
             },
+            {
+                "name": "reconstructions",
+                "description": "A CT volume and an intraoral scan: complete teeth (the scan's "
+                "crown, the CT's root) in the scan's frame.",
+            },
             {"name": "health", "description": "Liveness, readiness and Prometheus metrics."},
         ],
     )
@@ -178,6 +191,7 @@ def create_app(
     app.include_router(jobs.router)
     app.include_router(meshes.router)
     app.include_router(ct.router)
+    app.include_router(reconstructions.router)
     app.include_router(health.router)
     app.include_router(metrics.router)
     app.include_router(
@@ -206,11 +220,19 @@ def finish_openapi(schema: dict[str, Any], bearer: bool) -> dict[str, Any]:
     """
     from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, problem
     from toothseg_service.ct_schemas import CTResultDocument
+    from toothseg_service.recon_schemas import ReconstructionResultDocument
     from toothseg_service.schemas import Problem, ResultDocument, SavedLabels, ValidationIssue
 
     components = schema.setdefault("components", {})
     schemas = components.setdefault("schemas", {})
-    for model in (Problem, ValidationIssue, ResultDocument, SavedLabels, CTResultDocument):
+    for model in (
+        Problem,
+        ValidationIssue,
+        ResultDocument,
+        SavedLabels,
+        CTResultDocument,
+        ReconstructionResultDocument,
+    ):
         js = model.model_json_schema(
             ref_template="#/components/schemas/{model}", mode="serialization"
         )

@@ -6,7 +6,7 @@ the request body:
 1. **Authentication.** ``/v1/*`` (and the health routes when ``open_health`` is off) need
    a valid bearer key; a request without one gets 401 at once, its body unread.
 2. **Body limit per route** (:func:`body_limit`): uploads ``max_upload_bytes`` (a CT volume
-   ``max_volume_upload_bytes``),
+   ``max_volume_upload_bytes``; a reconstruction's volume and scan, both),
    ``PUT /v1/meshes/{id}/labels`` ``max_labels_bytes``, everything else ``max_json_bytes``.
    A ``Content-Length`` above it gets 413 before the body is read; a body that streams
    past it (chunked, or lying about its length) gets 413 the moment it crosses it.
@@ -33,6 +33,8 @@ from toothseg_jobs.settings import ServiceSettings
 from toothseg_service.auth import authenticate
 
 _UPLOAD_ROUTES = {("POST", "/v1/jobs"), ("POST", "/v1/meshes")}
+#: the upload routes of a CT volume, and the job kind each one queues
+_VOLUME_ROUTES = {"/v1/ct": "ct", "/v1/reconstructions": "reconstruction"}
 _LABELS_RE = re.compile(r"^/v1/meshes/[^/]+/labels/?$")
 _HEALTH = {"/livez", "/readyz", "/metrics"}
 _DIGITS = re.compile(rb"^[0-9]{1,19}$")
@@ -40,8 +42,10 @@ _DIGITS = re.compile(rb"^[0-9]{1,19}$")
 
 def body_limit(method: str, path: str, settings: ServiceSettings) -> int:
     """The largest request body (bytes) accepted on ``method path``."""
-    if (method, path.rstrip("/") or "/") == ("POST", "/v1/ct"):
-        return int(settings.max_volume_upload_bytes)
+    if method == "POST" and (path.rstrip("/") or "/") in _VOLUME_ROUTES:
+        from toothseg_service.admission import upload_limit
+
+        return upload_limit(settings, _VOLUME_ROUTES[path.rstrip("/")])
     if (method, path.rstrip("/") or "/") in _UPLOAD_ROUTES:
         return int(settings.max_upload_bytes)
     if method == "PUT" and _LABELS_RE.match(path):

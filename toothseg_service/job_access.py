@@ -1,5 +1,5 @@
 """Reading, waiting on, serving and cancelling jobs: the logic behind the ``/v1/jobs``,
-``/v1/meshes`` and ``/v1/ct`` routes that is not the upload (that is
+``/v1/meshes``, ``/v1/ct`` and ``/v1/reconstructions`` routes that is not the upload (that is
 :mod:`toothseg_service.admission`)."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse
 
 from toothseg_jobs.problems import ProblemError
-from toothseg_jobs.storage import MEDIA_TYPES
+from toothseg_jobs.storage import FILE_EXTENSIONS, MEDIA_TYPES
 from toothseg_jobs.views import public_job
 from toothseg_service.auth import Principal
 from toothseg_service.context import ServiceContext
@@ -188,7 +188,7 @@ def result_response(
     etag = f'W/"{sha}-gzip"' if use_gzip else f'"{sha}"'
     if etag_matches(request.headers.get("if-none-match"), etag):
         return Response(status_code=304, headers={"ETag": etag, **cache})
-    filename = f"{job_id}.{format}"
+    filename = f"{job_id}.{FILE_EXTENSIONS[format]}"
     if use_gzip:
         gz = path.with_name(path.name + ".gz")
         if not gz.exists():

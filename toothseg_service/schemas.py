@@ -15,7 +15,7 @@ from pydantic import (
 )
 
 JobState = Literal["queued", "running", "succeeded", "failed", "canceled"]
-JobKind = Literal["segment", "mesh", "ct"]
+JobKind = Literal["segment", "mesh", "ct", "reconstruction"]
 
 _JOB_EXAMPLE: dict[str, Any] = {
     "id": "18f0b6ad6958a3fb0331592b",
@@ -285,6 +285,48 @@ class CTResultSummary(BaseModel):
     files: dict[str, ResultFile]
 
 
+class OpticalInput(BaseModel):
+    """The optical scan of a reconstruction: an upload, or a segmentation job's scan."""
+
+    filename: str | None
+    format: str
+    bytes: int
+    sha256: str
+    n_vertices: int | None = Field(
+        default=None, description="From the header at upload, exact once a worker parsed it."
+    )
+    n_faces: int | None = None
+    segmentation_job: str | None = Field(
+        default=None, description="The segmentation job whose scan this is, if one was named."
+    )
+
+
+class Registration(BaseModel):
+    """The 7-DOF registration of the CT to the optical scan."""
+
+    model_config = ConfigDict(extra="allow")
+    matrix: list[list[float]] = Field(
+        description="4x4 row-major similarity: CT world RAS+ mm -> optical scan mm."
+    )
+    scale: float
+    rms_mm: float = Field(description="RMS distance of the inlier crown points (mm).")
+    inlier_fraction: float = Field(ge=0.0, le=1.0)
+    method: str
+
+
+class ReconstructionResultSummary(BaseModel):
+    """What a reconstruction job (``kind: reconstruction``) produced."""
+
+    jaw: Literal["upper", "lower"] = Field(description="The jaw registered to the scan.")
+    n_teeth: int
+    fdi: list[int] = Field(description="FDI numbers of the complete teeth.")
+    registration: Registration
+    frame: Literal["optical"] = Field(description="Results are in the optical scan's frame.")
+    watertight: bool = Field(description="Whether every tooth mesh is closed.")
+    version: str
+    files: dict[str, ResultFile]
+
+
 class CallbackStatus(BaseModel):
     url: str
     state: Literal["pending", "delivered", "failed"]
@@ -295,22 +337,27 @@ class CallbackStatus(BaseModel):
 
 class Job(BaseModel):
     """A job: a segmentation (``kind: segment``), a mesh prepared for interactive partition
-    (``kind: mesh``) or the teeth of a CT volume (``kind: ct``)."""
+    (``kind: mesh``), the teeth of a CT volume (``kind: ct``) or complete teeth from a CT
+    volume and an optical scan (``kind: reconstruction``)."""
 
     model_config = ConfigDict(json_schema_extra={"examples": [_JOB_EXAMPLE]})
     id: str
     kind: JobKind = Field(
         default="segment",
-        description="segment (POST /v1/jobs), mesh (POST /v1/meshes) or ct (POST /v1/ct).",
+        description="segment (POST /v1/jobs), mesh (POST /v1/meshes), ct (POST /v1/ct) or "
+        "reconstruction (POST /v1/reconstructions).",
     )
     state: JobState
     stage: str | None = Field(description="Current pipeline stage while running.")
     progress: float = Field(ge=0.0, le=1.0)
     cancel_requested: bool
     jaw: Literal["auto", "upper", "lower", "both"] = Field(
-        description="The jaw asked for: auto, upper or lower (a CT job: both, upper or lower)."
+        description="The jaw asked for: auto, upper or lower (a CT job: both, upper or lower; "
+        "a reconstruction: auto is the better fit)."
     )
-    formats: list[Literal["json", "glb"]]
+    formats: list[Literal["json", "glb", "stl-zip"]] = Field(
+        description="The result files asked for (stl-zip: reconstructions only)."
+    )
     missing_teeth: list[int] = Field(
         default_factory=list, description="The missing_teeth hint given (FDI numbers)."
     )
@@ -320,6 +367,12 @@ class Job(BaseModel):
     threshold_hu: float | None = Field(
         default=None, description="A CT job's tooth threshold override (HU), if one was given."
     )
+    optical: OpticalInput | None = Field(
+        default=None, description="A reconstruction's optical scan (`input` is its volume)."
+    )
+    landmarks: list[dict[str, list[float]]] | None = Field(
+        default=None, description="A reconstruction's CT/optical landmark pairs, if given."
+    )
     created_at: str | None
     updated_at: str | None
     started_at: str | None
@@ -327,7 +380,7 @@ class Job(BaseModel):
     expires_at: str | None = Field(description="When the job and its files are deleted.")
     attempts: int = Field(description="How many times a worker started the job.")
     input: InputSummary | None
-    result: ResultSummary | MeshResultSummary | CTResultSummary | None
+    result: ResultSummary | MeshResultSummary | CTResultSummary | ReconstructionResultSummary | None
     repairs: list[dict[str, Any]]
     timings_ms: dict[str, float] = Field(description="Per-stage wall time in milliseconds.")
     error: Problem | None = Field(description="Why the job failed.")

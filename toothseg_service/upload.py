@@ -24,8 +24,25 @@ MAX_PARTS = 16
 
 
 @dataclass
+class FilePart:
+    """A further file part of an upload (a reconstruction's ``optical`` scan)."""
+
+    path: Path | None = None
+    filename: str | None = None
+    content_type: str | None = None
+    size: int = 0
+    sha256: str = ""
+
+    def discard(self) -> None:
+        if self.path is not None:
+            self.path.unlink(missing_ok=True)
+            self.path = None
+
+
+@dataclass
 class Upload:
-    """What a multipart upload carried."""
+    """What a multipart upload carried: the ``file`` part, the form fields and any further
+    file parts the route takes (``parts``)."""
 
     path: Path | None = None
     filename: str | None = None
@@ -34,11 +51,14 @@ class Upload:
     sha256: str = ""
     fields: dict[str, list[str]] = field(default_factory=dict)
     body_bytes: int = 0
+    parts: dict[str, FilePart] = field(default_factory=dict)
 
     def discard(self) -> None:
         if self.path is not None:
             self.path.unlink(missing_ok=True)
             self.path = None
+        for part in self.parts.values():
+            part.discard()
 
 
 def _too_large(limit: int) -> ProblemError:
@@ -51,9 +71,17 @@ def _too_large(limit: int) -> ProblemError:
 
 
 async def parse_upload(
-    request: Request, storage: Storage, limit: int, file_field: str = "file"
+    request: Request,
+    storage: Storage,
+    limit: int,
+    file_field: str = "file",
+    extra_files: tuple[str, ...] = (),
 ) -> Upload:
     """Parse a ``multipart/form-data`` body with at most ``limit`` bytes.
+
+    The file part ``file_field`` becomes the upload's own file; the file parts named in
+    ``extra_files`` go to ``Upload.parts`` (each to its own temp file, hashed as it streams);
+    any other file part is refused.
 
     Raises
     ------
@@ -81,7 +109,7 @@ async def parse_upload(
             raise ProblemError(400, "invalid Content-Length", code="bad-request") from None
 
     up = Upload()
-    hasher = hashlib.sha256()
+    hashers: dict[str, hashlib._Hash] = {file_field: hashlib.sha256()}
     cur: dict[str, object] = {}
     header_field = bytearray()
     header_value = bytearray()
@@ -119,36 +147,46 @@ async def parse_upload(
         cur["name"] = name
         cur["is_file"] = fname is not None
         if fname is not None:
-            if name != file_field:
+            if name != file_field and name not in extra_files:
+                shown = " or ".join(repr(n) for n in (file_field, *extra_files))
                 errors.append(
                     ProblemError(
                         422,
-                        f"unexpected file part {name!r}; send the scan as 'file'",
+                        f"unexpected file part {name!r}; send the scan as {shown}",
                         code="validation-error",
                     )
                 )
                 cur["is_file"] = False
                 cur["skip"] = True
                 return
-            if up.path is not None:
+            if (up.path is not None) if name == file_field else (name in up.parts):
                 errors.append(
-                    ProblemError(422, "more than one 'file' part", code="validation-error")
+                    ProblemError(422, f"more than one {name!r} part", code="validation-error")
                 )
                 cur["skip"] = True
                 return
-            up.filename = os.path.basename(fname.decode("utf-8", "replace").replace("\\", "/"))
-            up.content_type = headers.get("content-type", b"").decode("latin-1") or None
+            filename = os.path.basename(fname.decode("utf-8", "replace").replace("\\", "/"))
+            ctype = headers.get("content-type", b"").decode("latin-1") or None
             handle, path = storage.temp_file()
             fd[0] = handle
-            up.path = path
+            if name == file_field:
+                up.filename, up.content_type, up.path = filename, ctype, path
+            else:
+                up.parts[name] = FilePart(path, filename, ctype)
+                hashers[name] = hashlib.sha256()
+            cur["file"] = name
 
     def on_part_data(data: bytes, start: int, end: int) -> None:
         if cur.get("skip"):
             return
         chunk = data[start:end]
         if cur.get("is_file"):
-            hasher.update(chunk)
-            up.size += len(chunk)
+            name = str(cur["file"])
+            hashers[name].update(chunk)
+            if name == file_field:
+                up.size += len(chunk)
+            else:
+                up.parts[name].size += len(chunk)
             assert fd[0] is not None
             os.write(fd[0], chunk)
         else:
@@ -209,7 +247,9 @@ async def parse_upload(
         up.discard()
         raise ProblemError(400, f"malformed multipart body: {exc}", code="bad-multipart") from None
     _close(fd)
-    up.sha256 = hasher.hexdigest()
+    up.sha256 = hashers[file_field].hexdigest()
+    for name, part in up.parts.items():
+        part.sha256 = hashers[name].hexdigest()
     return up
 
 

@@ -4,7 +4,9 @@ A job of ``kind`` ``"segment"`` (the default) goes through :func:`toothseg.auto.
 and writes the result files; a ``"mesh"`` job pre-computes the interactive partition
 (:func:`toothseg.interactive.context.prepare_partition`) and writes its context file; a
 ``"ct"`` job reconstructs the teeth of a CT volume (:func:`toothseg.ct.pipeline.reconstruct`)
-and writes its GLB and JSON as result files.
+and writes its GLB and JSON as result files; a ``"reconstruction"`` job completes them with
+the crowns of an optical scan (:func:`toothseg.ct.complete.complete_teeth`) and writes GLB,
+JSON and a zip of STL files.
 
 The runner owns every transition out of ``running``: it claims a job, reports stage and
 progress to the store, honours a cancel request at the next stage boundary, writes the
@@ -45,6 +47,10 @@ def _stage_order(kind: str = "segment") -> list[str]:
             from toothseg.ct.pipeline import STAGES as CT_STAGES
 
             return [s for s, _ in CT_STAGES]
+        if kind == "reconstruction":
+            from toothseg.ct.complete import STAGES as COMPLETE_STAGES
+
+            return [s for s, _ in COMPLETE_STAGES]
         from toothseg.auto.pipeline import STAGES
 
         return [s for s, _ in STAGES]
@@ -123,6 +129,17 @@ def run_job(
         elif kind == "ct":
             report(order[0] if order else "load", 0.0)
             final = _run_ct(job, storage, settings, progress)
+        elif kind == "reconstruction":
+            report(order[0] if order else "load_optical", 0.0)
+
+            def recon_progress(stage: str, fraction: float) -> None:
+                # the CT pipeline's own stages report within the reconstruction's "ct"
+                if stage.startswith("ct/"):
+                    report("ct", fraction)
+                else:
+                    progress(stage, fraction)
+
+            final = _run_reconstruction(job, storage, settings, recon_progress)
         else:
             final = _run_segment(job, storage, settings, model, model_error, progress)
     except JobLost:
@@ -154,8 +171,8 @@ def run_job(
     if done["state"] == "succeeded" and done.get("timings_ms"):
         try:
             timings = done["timings_ms"]
-            if kind == "ct":  # the reconstruction's stages are not the segmentation's
-                timings = {f"ct_{k}": v for k, v in timings.items()}
+            if kind in _TIMING_PREFIX:  # their stages are not the segmentation's
+                timings = {f"{_TIMING_PREFIX[kind]}{k}": v for k, v in timings.items()}
             store.record_stage_timings(timings)
         except Exception:
             log.exception("could not record stage timings")
@@ -234,6 +251,9 @@ def _run_segment(
         "timings_ms": timings,
     }
 
+
+#: the prefix of the stage timings each kind with its own stages records
+_TIMING_PREFIX = {"ct": "ct_", "reconstruction": "reconstruction_"}
 
 #: share of the progress bar a mesh job gives the automatic segmentation
 _MESH_SEGMENT_SHARE = 0.8
@@ -382,14 +402,97 @@ def _run_ct(
     }
 
 
+def _run_reconstruction(
+    job: Job,
+    storage: Storage,
+    settings: ServiceSettings,
+    progress: Callable[[str, float], None],
+) -> dict[str, Any]:
+    """The complete teeth of a ``kind: reconstruction`` job (``POST /v1/reconstructions``):
+    :func:`toothseg.ct.complete.complete_teeth` (what ``toothseg reconstruct`` runs) on the
+    volume and the optical scan, written as ``result.glb`` (nodes ``tooth_NN`` and ``gum``),
+    ``result.json`` and ``result.stl.zip`` in the optical scan's frame.  A failed inlier
+    test, a CT without teeth or a scan of the other jaw raise the library's error (the job
+    fails with its problem)."""
+    import numpy as np
+
+    from toothseg import __version__
+    from toothseg.ct.complete import complete_teeth
+    from toothseg.ct.pipeline import CTSettings
+    from toothseg.io.mesh_io import load_mesh
+
+    jid = job["id"]
+    optical = job.get("optical") or {}
+    scan = load_mesh(
+        str(storage.root / job["optical_file"]),
+        file_type=optical.get("format"),
+        max_faces=settings.max_faces,
+    )
+    pairs = job.get("landmarks")
+    landmarks = None
+    if pairs:
+        landmarks = (
+            np.array([p["ct"] for p in pairs], np.float64),
+            np.array([p["optical"] for p in pairs], np.float64),
+        )
+    jaw = job.get("jaw", "auto")
+    res = complete_teeth(
+        storage.root / job["scan_file"],
+        scan,
+        jaw=None if jaw == "auto" else jaw,
+        landmarks=landmarks,
+        settings=CTSettings(max_voxels=settings.max_volume_voxels),
+        progress=progress,
+    )
+    t0 = time.perf_counter()
+    writers = {
+        "json": res.to_json_bytes,
+        "glb": res.to_glb_bytes,
+        "stl-zip": res.to_stl_zip_bytes,
+    }
+    files = {}
+    for fmt in job.get("formats") or list(writers):
+        data = writers[fmt]()
+        sha = storage.write_atomic(storage.result_path(jid, fmt), data)
+        files[fmt] = {"bytes": len(data), "sha256": sha}
+    timings = {k: round(float(v), 3) for k, v in res.timings_ms.items()}
+    timings["export"] = round((time.perf_counter() - t0) * 1e3, 3)
+    teeth = sorted(res.teeth, key=lambda t: t.fdi)
+    done: dict[str, Any] = {
+        "state": "succeeded",
+        "optical": {**optical, "n_vertices": int(scan.n_vertices), "n_faces": int(scan.n_faces)},
+        "result": {
+            "jaw": res.jaw,
+            "n_teeth": len(teeth),
+            "fdi": [int(t.fdi) for t in teeth],
+            "registration": res.registration.to_dict(),
+            "frame": "optical",
+            "watertight": all(t.watertight for t in teeth),
+            "version": __version__,
+            "files": files,
+        },
+        "timings_ms": timings,
+    }
+    if res.ct is not None:
+        shape = [int(s) for s in res.ct.shape]
+        done["input"] = {
+            **(job.get("input") or {}),
+            "shape": shape,
+            "n_voxels": shape[0] * shape[1] * shape[2],
+        }
+    return done
+
+
 def _user_facing(message: str, job: Job) -> str:
-    """``message`` with the stored scan's path and name replaced by the user's file name."""
-    stored = str(job.get("scan_file") or "")
-    filename = str((job.get("input") or {}).get("filename") or "")
-    if not stored or not filename:
-        return message
-    for internal in sorted({stored, stored.rsplit("/", 1)[-1]}, key=len, reverse=True):
-        message = message.replace(internal, filename)
+    """``message`` with the stored scan's (and optical scan's) path and name replaced by the
+    user's file name."""
+    for file_key, summary_key in (("scan_file", "input"), ("optical_file", "optical")):
+        stored = str(job.get(file_key) or "")
+        filename = str((job.get(summary_key) or {}).get("filename") or "")
+        if not stored or not filename:
+            continue
+        for internal in sorted({stored, stored.rsplit("/", 1)[-1]}, key=len, reverse=True):
+            message = message.replace(internal, filename)
     return message
 
 

@@ -25,7 +25,7 @@ import io
 import json
 import time
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,18 @@ from toothseg.io.volume import Volume
 
 #: crown points: CT vertices this far above the crown-root junction (the gum covers the rest)
 CROWN_OFFSET_MM = 1.5
+
+#: the stages of :func:`complete_teeth` in order, with the fraction of a typical run done when
+#: each one ends (what a progress callback is told; the CT pipeline's own stages report
+#: within ``ct`` as ``ct/<stage>``)
+STAGES: tuple[tuple[str, float], ...] = (
+    ("load_optical", 0.02),
+    ("ct", 0.4),
+    ("registration", 0.65),
+    ("cosegment", 0.7),
+    ("fusion", 1.0),
+)
+_DONE_AFTER = dict(STAGES)
 
 
 @dataclass
@@ -163,18 +175,35 @@ def crown_points(
     return np.concatenate(pts), np.concatenate(nrm)
 
 
-def load_landmarks(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Landmark pairs from JSON: ``{"pairs": [{"ct": [x, y, z], "optical": [x, y, z]}, ...]}``
-    or ``[[[ct xyz], [optical xyz]], ...]``. Returns (k, 3) CT and (k, 3) optical points.
+def parse_landmarks(doc: Any, source: str = "landmarks") -> tuple[np.ndarray, np.ndarray]:
+    """Landmark pairs from a parsed JSON document: ``{"pairs": [{"ct": [x, y, z], "optical":
+    [x, y, z]}, ...]}`` or ``[[[ct xyz], [optical xyz]], ...]``.
+
+    Parameters
+    ----------
+    doc : the parsed JSON (a dict with ``pairs``, or the list of pairs itself).
+    source : what the error message names (a file path, a form field).
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        (k, 3) CT RAS mm and (k, 3) optical points, k >= 3.
+
+    Raises
+    ------
+    ToothSegError
+        Not a list of CT/optical point pairs, fewer than 3 pairs, or a point that is not 3
+        finite numbers.
     """
     try:
-        doc = json.loads(Path(path).read_text())
         pairs = doc["pairs"] if isinstance(doc, dict) else doc
+        if not isinstance(pairs, list):
+            raise TypeError("no list of pairs")
         ct = np.array([p["ct"] if isinstance(p, dict) else p[0] for p in pairs], np.float64)
         op = np.array([p["optical"] if isinstance(p, dict) else p[1] for p in pairs], np.float64)
-    except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
+    except (ValueError, KeyError, TypeError, IndexError) as exc:
         raise ToothSegError(
-            f"landmarks {path}: not a JSON list of CT/optical point pairs ({exc})"
+            f"{source}: not a JSON list of CT/optical point pairs ({exc})"
         ) from None
     if (
         ct.shape != op.shape
@@ -184,8 +213,21 @@ def load_landmarks(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         or not np.isfinite(ct).all()
         or not np.isfinite(op).all()
     ):
-        raise ToothSegError(f"landmarks {path}: need at least 3 pairs of finite 3-D points")
+        raise ToothSegError(f"{source}: need at least 3 pairs of finite 3-D points")
     return ct, op
+
+
+def load_landmarks(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Landmark pairs from a JSON file (the format of :func:`parse_landmarks`). Returns (k, 3)
+    CT and (k, 3) optical points.
+    """
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise ToothSegError(
+            f"landmarks {path}: not a JSON list of CT/optical point pairs ({exc})"
+        ) from None
+    return parse_landmarks(doc, f"landmarks {path}")
 
 
 def _local_crossings(ft: fusion.FusedTooth, reach_mm: float = 2.0) -> np.ndarray:
@@ -269,6 +311,7 @@ def complete_teeth(
     landmarks: tuple[np.ndarray, np.ndarray] | None = None,
     settings: CTSettings | None = None,
     seed: int = 0,
+    progress: Callable[[str, float], None] | None = None,
 ) -> CompleteResult:
     """Register a CT's teeth to an optical scan and fuse crowns with roots.
 
@@ -281,6 +324,10 @@ def complete_teeth(
     landmarks : optional ((k, 3) CT RAS mm, (k, 3) optical) point pairs for the start.
     settings : CT pipeline settings.
     seed : random subsampling seed of the registration.
+    progress : callable ``(stage, fraction)``, optional
+        Called after each stage of :data:`STAGES` with its name and the fraction (0..1) of
+        the work done, and within ``ct`` after each stage of the CT pipeline as
+        ``("ct/<stage>", fraction)``; an exception it raises (a canceled job) stops the run.
 
     Returns
     -------
@@ -301,6 +348,13 @@ def complete_teeth(
         now = time.perf_counter()
         timings[name] = (now - t0) * 1000.0
         t0 = now
+        if progress is not None:
+            progress(name, _DONE_AFTER[name])
+
+    def ct_progress(name: str, fraction: float) -> None:
+        if progress is not None:
+            lo = _DONE_AFTER["load_optical"]
+            progress(f"ct/{name}", lo + (_DONE_AFTER["ct"] - lo) * float(fraction))
 
     if jaw not in (None, "upper", "lower"):
         raise ToothSegError(f"jaw must be 'upper' or 'lower', not {jaw!r}")
@@ -331,7 +385,7 @@ def complete_teeth(
     ct = (
         volume
         if isinstance(volume, CTResult)
-        else reconstruct(volume, jaw="both", settings=settings)
+        else reconstruct(volume, jaw="both", settings=settings, progress=ct_progress)
     )
     lap("ct")
     from toothseg.errors import NoTeethError

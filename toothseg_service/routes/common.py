@@ -7,12 +7,15 @@ import copy
 from typing import Any
 
 from fastapi import Depends, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
 
-from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, problem
+from toothseg_jobs.problems import PROBLEM_MEDIA_TYPE, ProblemError, problem
 from toothseg_service.admission import JAWS
 from toothseg_service.auth import ANONYMOUS, Principal, principal_of
 from toothseg_service.context import ServiceContext, get_ctx
-from toothseg_service.schemas import Problem
+from toothseg_service.job_access import owned_job, polled_job_response, wait_for_job
+from toothseg_service.schemas import Job, Problem
 from toothseg_service.waiting import MAX_WAIT_S
 
 _EXAMPLE_DETAIL = {
@@ -169,3 +172,62 @@ def require_key_unless_open(request: Request, ctx: ServiceContext = Depends(get_
     if ctx.settings.open_health:
         return Principal(ANONYMOUS)
     return principal_of(request, ctx.settings)
+
+
+def submit_responses(thing: str, content: dict[str, Any], next_step: str) -> dict[int | str, Any]:
+    """OpenAPI answers of a volume upload route (``POST /v1/ct``, ``POST
+    /v1/reconstructions``): 201 after ``Prefer: wait=N`` and 202 (the problems are the
+    route's own)."""
+    return {
+        201: {
+            "model": Job,
+            "description": "With `Prefer: wait=N`: the job reached a terminal state within "
+            "N seconds.",
+            "content": content,
+            "headers": {"Location": accepted_headers(thing)["Location"], **waited_headers()},
+        },
+        202: {
+            "description": "Accepted; poll the Location (or wait with `Prefer: wait=N`), then "
+            + next_step,
+            "content": content,
+            "headers": {**accepted_headers(thing), **waited_headers()},
+        },
+    }
+
+
+def get_responses(thing: str, content: dict[str, Any]) -> dict[int | str, Any]:
+    """OpenAPI answers of ``GET /v1/<collection>/{id}`` of a job kind with its own routes."""
+    return {
+        200: {
+            "content": content,
+            "description": f"The {thing} (with `Prefer: wait=N`: once terminal, or after N "
+            "seconds).",
+            "headers": waited_headers(),
+        },
+        **problem_responses(401, 404, 422),
+    }
+
+
+def delete_responses(thing: str) -> dict[int | str, Any]:
+    """OpenAPI answers of ``DELETE /v1/<collection>/{id}`` of a job kind with its own routes."""
+    return {
+        200: {"model": Job, "description": "A queued job was canceled."},
+        202: {
+            "model": Job,
+            "description": f"A running {thing} will stop at its next stage boundary.",
+        },
+        204: {"description": "The finished job and its files were deleted."},
+        **problem_responses(401, 404),
+    }
+
+
+async def polled_kind_job(
+    request: Request, ctx: ServiceContext, job_id: str, principal: Principal, kind: str
+) -> JSONResponse:
+    """``GET /v1/<collection>/{id}`` of a job of ``kind``: the job (404 unless the caller owns
+    one of that kind), after ``Prefer: wait=N``."""
+    job = await run_in_threadpool(owned_job, ctx, job_id, principal, kind)
+    waited, extra = await wait_for_job(request, ctx, job)
+    if waited is None:
+        raise ProblemError(404, f"no {kind} job {job_id}", code="job-not-found")
+    return polled_job_response(ctx, waited, extra)

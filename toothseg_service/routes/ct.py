@@ -12,29 +12,23 @@ from __future__ import annotations
 from typing import Literal
 
 from fastapi import APIRouter, Depends, Query, Request, Response
-from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
-from toothseg_jobs.problems import ProblemError
 from toothseg_service.admission import accept_upload
 from toothseg_service.auth import Principal
 from toothseg_service.context import ServiceContext, get_ctx
 from toothseg_service.ct_schemas import _CT_EXAMPLE, CT_JAWS
-from toothseg_service.job_access import (
-    cancel_or_delete,
-    owned_job,
-    polled_job_response,
-    result_response,
-    wait_for_job,
-)
+from toothseg_service.job_access import cancel_or_delete, result_response
 from toothseg_service.routes.common import (
     SUBMIT_BODY,
-    accepted_headers,
+    delete_responses,
+    get_responses,
     idempotency_parameter,
+    polled_kind_job,
     prefer_parameter,
     problem_responses,
     require_key,
-    waited_headers,
+    submit_responses,
 )
 from toothseg_service.schemas import Job
 
@@ -97,19 +91,7 @@ CT_BODY = {
         ],
     },
     responses={
-        201: {
-            "model": Job,
-            "description": "With `Prefer: wait=N`: the job reached a terminal state within "
-            "N seconds.",
-            "content": _CT_CONTENT,
-            "headers": {"Location": accepted_headers("CT job")["Location"], **waited_headers()},
-        },
-        202: {
-            "description": "Accepted; poll the Location (or wait with `Prefer: wait=N`), then "
-            "download the GLB and the JSON.",
-            "content": _CT_CONTENT,
-            "headers": {**accepted_headers("CT job"), **waited_headers()},
-        },
+        **submit_responses("CT job", _CT_CONTENT, "download the GLB and the JSON."),
         **problem_responses(400, 401, 413, 415, 422, 503),
     },
 )
@@ -130,14 +112,7 @@ async def submit_ct(
     operation_id="getCtJob",
     summary="CT job state, progress per stage, timings, error",
     openapi_extra={"parameters": [prefer_parameter("CT job")]},
-    responses={
-        200: {
-            "content": _CT_CONTENT,
-            "description": "The CT job (with `Prefer: wait=N`: once terminal, or after N seconds).",
-            "headers": waited_headers(),
-        },
-        **problem_responses(401, 404, 422),
-    },
+    responses=get_responses("CT job", _CT_CONTENT),
 )
 async def get_ct(
     job_id: str,
@@ -145,11 +120,7 @@ async def get_ct(
     ctx: ServiceContext = Depends(get_ctx),
     principal: Principal = Depends(require_key),
 ) -> JSONResponse:
-    job = await run_in_threadpool(owned_job, ctx, job_id, principal, "ct")
-    waited, extra = await wait_for_job(request, ctx, job)
-    if waited is None:
-        raise ProblemError(404, f"no ct job {job_id}", code="job-not-found")
-    return polled_job_response(ctx, waited, extra)
+    return await polled_kind_job(request, ctx, job_id, principal, "ct")
 
 
 @router.get(
@@ -201,12 +172,7 @@ def get_ct_result(
     operation_id="cancelCtJob",
     summary="Cancel a queued or running CT job; delete a finished one with its files",
     status_code=204,
-    responses={
-        200: {"model": Job, "description": "A queued job was canceled."},
-        202: {"model": Job, "description": "A running job will stop at its next stage boundary."},
-        204: {"description": "The finished job and its files were deleted."},
-        **problem_responses(401, 404),
-    },
+    responses=delete_responses("job"),
 )
 def delete_ct(
     job_id: str, ctx: ServiceContext = Depends(get_ctx), principal: Principal = Depends(require_key)

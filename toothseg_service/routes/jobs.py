@@ -136,7 +136,7 @@ async def get_job(
 @router.get(
     "/jobs/{job_id}/result",
     operation_id="getJobResult",
-    summary="The segmentation as Teeth3DS JSON or GLB",
+    summary="The segmentation as Teeth3DS JSON or GLB (any job kind's result files)",
     response_class=Response,
     responses={
         200: {
@@ -156,6 +156,10 @@ async def get_job(
                     "schema": {"type": "string", "format": "binary"},
                     "example": "(binary glTF 2.0: magic 'glTF', version 2)",
                 },
+                "application/zip": {
+                    "schema": {"type": "string", "format": "binary"},
+                    "example": "(a reconstruction's zip of STL files tooth_NN.stl)",
+                },
             },
             "headers": {"ETag": {"schema": {"type": "string"}}},
         },
@@ -166,8 +170,10 @@ async def get_job(
 def get_result(
     job_id: str,
     request: Request,
-    format: Literal["json", "glb"] = Query(
-        "json", description="json (Teeth3DS labels) or glb (coloured mesh)."
+    format: Literal["json", "glb", "stl-zip"] = Query(
+        "json",
+        description="json (Teeth3DS labels) or glb (coloured mesh); a CT job's or a "
+        "reconstruction's own json and glb, a reconstruction's stl-zip.",
     ),
     ctx: ServiceContext = Depends(get_ctx),
     principal: Principal = Depends(require_key),
