@@ -44,12 +44,11 @@ def write_scan_ply(pair: PhantomPair, path: Path) -> Path:
 
 def write_pair_files(d: Path) -> dict[str, Any]:
     """The files the reconstruction tests upload: ``ct`` (NIfTI of the pair's CT), ``scan``
-    (its optical scan, PLY), ``other`` (another patient's upper scan), ``lower`` (a lower
-    jaw's scan), ``empty`` (a volume without teeth), and ``pair`` itself."""
+    (its optical scan, PLY), ``lower`` (a lower jaw's scan), ``empty`` (a volume without
+    teeth), and ``pair`` itself."""
     pair = small_pair()
     write_nifti(pair.ct.volume, d / "ct.nii.gz")
     write_scan_ply(pair, d / "scan.ply")
-    write_scan_ply(small_pair(seed=2, pose_seed=4), d / "other.ply")
     write_scan_ply(small_pair(seed=5, pose_seed=6, jaw="lower"), d / "lower.ply")
     rng = np.random.default_rng(0)
     empty = Volume(
@@ -60,7 +59,6 @@ def write_pair_files(d: Path) -> dict[str, Any]:
         "pair": pair,
         "ct": d / "ct.nii.gz",
         "scan": d / "scan.ply",
-        "other": d / "other.ply",
         "lower": d / "lower.ply",
         "empty": d / "empty.nii.gz",
     }
