@@ -21,9 +21,11 @@ from toothseg.client.transport import (
     RETRY_STATUSES,
     PathLike,
     _Base,
+    _ct_upload,
     _form,
     _httpx,
     _load_mesh,
+    _reconstruction_upload,
     _retry_delay,
     _retryable_exceptions,
     _scan_bytes,
@@ -121,6 +123,66 @@ class AsyncClient(_Base):
         )
         return Job.from_dict(r.json())
 
+    async def submit_ct(
+        self,
+        volume: PathLike | bytes,
+        *,
+        jaw: str = "both",
+        threshold_hu: float | None = None,
+        formats: Iterable[str] | str = ("json", "glb"),
+        filename: str | None = None,
+        callback_url: str | None = None,
+        idempotency_key: str | None = None,
+        wait_s: float = 0.0,
+    ) -> Job:
+        """See :meth:`Client.submit_ct`."""
+        upload = _ct_upload(
+            volume,
+            jaw=jaw,
+            threshold_hu=threshold_hu,
+            formats=formats,
+            filename=filename,
+            callback_url=callback_url,
+        )
+        headers = {"Idempotency-Key": idempotency_key or str(uuid.uuid4()), **_wait_header(wait_s)}
+        r = await self._request(
+            "POST", "/v1/ct", wait_s=wait_s, ok=(201, 202), headers=headers, **upload
+        )
+        return Job.from_dict(r.json())
+
+    async def submit_reconstruction(
+        self,
+        volume: PathLike | bytes,
+        *,
+        optical: PathLike | bytes | None = None,
+        segmentation_job: str | None = None,
+        jaw: str | None = None,
+        landmarks: Any = None,
+        formats: Iterable[str] | str = ("json", "glb", "stl-zip"),
+        filename: str | None = None,
+        optical_filename: str | None = None,
+        callback_url: str | None = None,
+        idempotency_key: str | None = None,
+        wait_s: float = 0.0,
+    ) -> Job:
+        """See :meth:`Client.submit_reconstruction`."""
+        upload = _reconstruction_upload(
+            volume,
+            optical=optical,
+            segmentation_job=segmentation_job,
+            jaw=jaw,
+            landmarks=landmarks,
+            formats=formats,
+            filename=filename,
+            optical_filename=optical_filename,
+            callback_url=callback_url,
+        )
+        headers = {"Idempotency-Key": idempotency_key or str(uuid.uuid4()), **_wait_header(wait_s)}
+        r = await self._request(
+            "POST", "/v1/reconstructions", wait_s=wait_s, ok=(201, 202), headers=headers, **upload
+        )
+        return Job.from_dict(r.json())
+
     async def job(self, job_id: str, *, wait_s: float = 0.0) -> Job:
         """See :meth:`Client.job`."""
         r = await self._request(
@@ -147,7 +209,15 @@ class AsyncClient(_Base):
 
     async def result_glb(self, job_id: str) -> bytes:
         """See :meth:`Client.result_glb`."""
-        r = await self._request("GET", f"/v1/jobs/{job_id}/result", params={"format": "glb"})
+        return await self.result_bytes(job_id, "glb")
+
+    async def result_stl_zip(self, job_id: str) -> bytes:
+        """See :meth:`Client.result_stl_zip`."""
+        return await self.result_bytes(job_id, "stl-zip")
+
+    async def result_bytes(self, job_id: str, format: str) -> bytes:
+        """See :meth:`Client.result_bytes`."""
+        r = await self._request("GET", f"/v1/jobs/{job_id}/result", params={"format": format})
         return r.content
 
     async def cancel(self, job_id: str) -> Job | None:

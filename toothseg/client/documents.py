@@ -24,8 +24,8 @@ class Job:
     Attributes
     ----------
     id, kind, state : str
-        ``kind`` is ``segment``, ``mesh`` or ``ct``; ``state`` one of queued, running,
-        succeeded, failed, canceled.
+        ``kind`` is ``segment``, ``mesh``, ``ct`` or ``reconstruction``; ``state`` one of
+        queued, running, succeeded, failed, canceled.
     stage : str or None
         Pipeline stage while running.
     progress : float

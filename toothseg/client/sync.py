@@ -18,9 +18,11 @@ from toothseg.client.transport import (
     RETRY_STATUSES,
     PathLike,
     _Base,
+    _ct_upload,
     _form,
     _httpx,
     _load_mesh,
+    _reconstruction_upload,
     _retry_delay,
     _retryable_exceptions,
     _scan_bytes,
@@ -130,6 +132,128 @@ class Client(_Base):
         )
         return Job.from_dict(r.json())
 
+    def submit_ct(
+        self,
+        volume: PathLike | bytes,
+        *,
+        jaw: str = "both",
+        threshold_hu: float | None = None,
+        formats: Iterable[str] | str = ("json", "glb"),
+        filename: str | None = None,
+        callback_url: str | None = None,
+        idempotency_key: str | None = None,
+        wait_s: float = 0.0,
+    ) -> Job:
+        """``POST /v1/ct``: upload a CT / CBCT volume; every tooth as its own closed mesh.
+
+        Parameters
+        ----------
+        volume : str, Path or bytes
+            A NIfTI (``.nii``, ``.nii.gz``), NRRD (``.nrrd``) file or a zip of one DICOM
+            series (or its bytes, with ``filename`` naming its format).
+        jaw : {"both", "upper", "lower"}
+            Which teeth to return.
+        threshold_hu : float, optional
+            Tooth threshold in HU (default: from the volume's histogram).
+        formats : iterable of str or str
+            ``json`` and / or ``glb``.
+        callback_url, idempotency_key, wait_s
+            As for :meth:`submit`.
+
+        Returns
+        -------
+        Job
+            ``kind`` ``ct``; :meth:`wait` for it, then :meth:`result` (the JSON) and
+            :meth:`result_glb`.
+
+        Raises
+        ------
+        ServiceError
+            The service refused the upload (``volume-format``, ``volume-too-large``, ...).
+        """
+        upload = _ct_upload(
+            volume,
+            jaw=jaw,
+            threshold_hu=threshold_hu,
+            formats=formats,
+            filename=filename,
+            callback_url=callback_url,
+        )
+        headers = {"Idempotency-Key": idempotency_key or str(uuid.uuid4()), **_wait_header(wait_s)}
+        r = self._request("POST", "/v1/ct", wait_s=wait_s, ok=(201, 202), headers=headers, **upload)
+        return Job.from_dict(r.json())
+
+    def submit_reconstruction(
+        self,
+        volume: PathLike | bytes,
+        *,
+        optical: PathLike | bytes | None = None,
+        segmentation_job: str | None = None,
+        jaw: str | None = None,
+        landmarks: Any = None,
+        formats: Iterable[str] | str = ("json", "glb", "stl-zip"),
+        filename: str | None = None,
+        optical_filename: str | None = None,
+        callback_url: str | None = None,
+        idempotency_key: str | None = None,
+        wait_s: float = 0.0,
+    ) -> Job:
+        """``POST /v1/reconstructions``: complete teeth (optical crown, CT root) from a CT
+        volume and an intraoral scan, in the scan's frame.
+
+        Parameters
+        ----------
+        volume : str, Path or bytes
+            The CT volume, as for :meth:`submit_ct` (``filename`` names the format of bytes).
+        optical : str, Path or bytes, optional
+            The intraoral scan (STL, PLY, OBJ, OFF, GLB, VTP; bytes need
+            ``optical_filename``).  Exactly one of ``optical`` and ``segmentation_job``.
+        segmentation_job : str, optional
+            The id of a succeeded segmentation job of the same API key (submitted with the
+            ``glb`` format): its scan is the optical scan.
+        jaw : {"upper", "lower"}, optional
+            The scanned jaw (default: the CT jaw that fits better).
+        landmarks : optional
+            Start of the registration, at least 3 CT/optical point pairs: JSON text, a
+            :class:`~pathlib.Path` of a JSON file, ``{"pairs": [{"ct": [x, y, z],
+            "optical": [x, y, z]}, ...]}``, a list of pairs, or a ``(ct, optical)`` pair of
+            (k, 3) arrays (what :func:`toothseg.ct.complete.load_landmarks` returns).
+        formats : iterable of str or str
+            Any of ``json``, ``glb`` and ``stl-zip``.
+        callback_url, idempotency_key, wait_s
+            As for :meth:`submit`.
+
+        Returns
+        -------
+        Job
+            ``kind`` ``reconstruction``; :meth:`wait` for it, then :meth:`result` (the JSON:
+            registration, teeth, timings), :meth:`result_glb` and :meth:`result_stl_zip`.
+
+        Raises
+        ------
+        ValueError
+            Both or neither of ``optical`` and ``segmentation_job``.
+        ServiceError
+            The service refused the upload (``validation-error`` for bad landmarks,
+            ``job-not-found`` for a segmentation job it does not know for this key, ...).
+        """
+        upload = _reconstruction_upload(
+            volume,
+            optical=optical,
+            segmentation_job=segmentation_job,
+            jaw=jaw,
+            landmarks=landmarks,
+            formats=formats,
+            filename=filename,
+            optical_filename=optical_filename,
+            callback_url=callback_url,
+        )
+        headers = {"Idempotency-Key": idempotency_key or str(uuid.uuid4()), **_wait_header(wait_s)}
+        r = self._request(
+            "POST", "/v1/reconstructions", wait_s=wait_s, ok=(201, 202), headers=headers, **upload
+        )
+        return Job.from_dict(r.json())
+
     def job(self, job_id: str, *, wait_s: float = 0.0) -> Job:
         """``GET /v1/jobs/{id}``; with ``wait_s`` > 0 it answers once the job is terminal or
         after ``wait_s`` (at most 60) seconds.
@@ -155,14 +279,39 @@ class Client(_Base):
         return current
 
     def result(self, job_id: str) -> dict[str, Any]:
-        """``GET /v1/jobs/{id}/result?format=json``: the Teeth3DS document."""
+        """``GET /v1/jobs/{id}/result?format=json``: the Teeth3DS document of a segmentation
+        (a CT job's measurements, a reconstruction's registration and teeth).
+        """
         r = self._request("GET", f"/v1/jobs/{job_id}/result", params={"format": "json"})
         doc: dict[str, Any] = r.json()
         return doc
 
     def result_glb(self, job_id: str) -> bytes:
-        """``GET /v1/jobs/{id}/result?format=glb``: the coloured mesh (binary glTF)."""
-        return self._request("GET", f"/v1/jobs/{job_id}/result", params={"format": "glb"}).content
+        """``GET /v1/jobs/{id}/result?format=glb``: the coloured mesh (binary glTF) of a
+        segmentation (a CT job's or a reconstruction's teeth, nodes ``tooth_NN``).
+        """
+        return self.result_bytes(job_id, "glb")
+
+    def result_stl_zip(self, job_id: str) -> bytes:
+        """``GET /v1/jobs/{id}/result?format=stl-zip``: a reconstruction's zip of
+        ``tooth_NN.stl`` files.
+        """
+        return self.result_bytes(job_id, "stl-zip")
+
+    def result_bytes(self, job_id: str, format: str) -> bytes:
+        """``GET /v1/jobs/{id}/result?format=...``: any result file of a job, as bytes.
+
+        Parameters
+        ----------
+        job_id : str
+        format : {"json", "glb", "stl-zip"}
+
+        Raises
+        ------
+        ServiceError
+            409 ``job-not-finished`` / ``job-has-no-result``, 404 ``format-not-requested``.
+        """
+        return self._request("GET", f"/v1/jobs/{job_id}/result", params={"format": format}).content
 
     def cancel(self, job_id: str) -> Job | None:
         """``DELETE /v1/jobs/{id}``: cancel a queued or running job (its new state), or delete a

@@ -110,3 +110,94 @@ class _Base:
         if response.status_code not in ok:
             raise ServiceError.from_response(response)
         return response
+
+
+def _volume_bytes(volume: PathLike | bytes, filename: str | None) -> tuple[bytes, str]:
+    """The bytes and file name of a CT volume (a DICOM series must be a zip of it)."""
+    if not isinstance(volume, bytes | bytearray | memoryview) and Path(volume).is_dir():
+        raise ValueError(
+            f"{volume} is a folder: send a DICOM series as a zip of it (or NIfTI / NRRD)"
+        )
+    if isinstance(volume, bytes | bytearray | memoryview) and not filename:
+        raise ValueError(
+            "filename is required when the volume is given as bytes (its extension names "
+            "the format: .nii, .nii.gz, .nrrd or .zip)"
+        )
+    return _scan_bytes(volume, filename)
+
+
+def _formats(formats: Iterable[str] | str) -> str:
+    return formats if isinstance(formats, str) else ",".join(formats)
+
+
+def _landmarks_json(landmarks: Any) -> str:
+    """The ``landmarks`` form field: JSON text as it is, a path's file content, a mapping or
+    list of pairs as JSON, or a ``(ct, optical)`` pair of (k, 3) arrays as ``{"pairs": ...}``.
+    """
+    import json
+
+    if isinstance(landmarks, str):
+        return landmarks
+    if isinstance(landmarks, Path):
+        return landmarks.read_text()
+    if (
+        isinstance(landmarks, tuple)
+        and len(landmarks) == 2
+        and all(hasattr(a, "tolist") for a in landmarks)
+    ):
+        ct, optical = (a.tolist() for a in landmarks)
+        pairs = [{"ct": c, "optical": o} for c, o in zip(ct, optical, strict=True)]
+        return json.dumps({"pairs": pairs})
+    return json.dumps(landmarks)
+
+
+def _ct_upload(
+    volume: PathLike | bytes,
+    *,
+    jaw: str,
+    threshold_hu: float | None,
+    formats: Iterable[str] | str,
+    filename: str | None,
+    callback_url: str | None,
+) -> dict[str, Any]:
+    """The ``files`` and ``data`` of ``POST /v1/ct``."""
+    data, name = _volume_bytes(volume, filename)
+    form = {"jaw": jaw, "formats": _formats(formats)}
+    if threshold_hu is not None:
+        form["threshold_hu"] = repr(float(threshold_hu))
+    if callback_url:
+        form["callback_url"] = callback_url
+    return {"files": {"file": (name, data, "application/octet-stream")}, "data": form}
+
+
+def _reconstruction_upload(
+    volume: PathLike | bytes,
+    *,
+    optical: PathLike | bytes | None,
+    segmentation_job: str | None,
+    jaw: str | None,
+    landmarks: Any,
+    formats: Iterable[str] | str,
+    filename: str | None,
+    optical_filename: str | None,
+    callback_url: str | None,
+) -> dict[str, Any]:
+    """The ``files`` and ``data`` of ``POST /v1/reconstructions``."""
+    if (optical is None) == (segmentation_job is None):
+        raise ValueError("give exactly one of optical (a scan) and segmentation_job (a job id)")
+    data, name = _volume_bytes(volume, filename)
+    files: dict[str, Any] = {"file": (name, data, "application/octet-stream")}
+    form = {"formats": _formats(formats)}
+    if optical is not None:
+        scan, scan_name = _scan_bytes(optical, optical_filename)
+        files["optical"] = (scan_name, scan, "application/octet-stream")
+    else:
+        assert segmentation_job is not None
+        form["segmentation_job"] = segmentation_job
+    if jaw is not None:
+        form["jaw"] = jaw
+    if landmarks is not None:
+        form["landmarks"] = _landmarks_json(landmarks)
+    if callback_url:
+        form["callback_url"] = callback_url
+    return {"files": files, "data": form}
