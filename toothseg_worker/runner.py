@@ -6,7 +6,7 @@ and writes the result files; a ``"mesh"`` job pre-computes the interactive parti
 ``"ct"`` job reconstructs the teeth of a CT volume (:func:`toothseg.ct.pipeline.reconstruct`)
 and writes its GLB and JSON as result files; a ``"reconstruction"`` job completes them with
 the crowns of an optical scan (:func:`toothseg.ct.complete.complete_teeth`) and writes GLB,
-JSON and a zip of STL files.
+JSON and a zip of STL files (those two: :mod:`toothseg_worker.volume_jobs`).
 
 The runner owns every transition out of ``running``: it claims a job, reports stage and
 progress to the store, honours a cancel request at the next stage boundary, writes the
@@ -28,6 +28,7 @@ from toothseg_jobs.problems import problem, problem_of_error
 from toothseg_jobs.settings import ServiceSettings
 from toothseg_jobs.storage import Storage
 from toothseg_jobs.store.base import Job, JobStore
+from toothseg_worker.volume_jobs import run_ct, run_reconstruction
 
 log = logging.getLogger("toothseg.worker")
 
@@ -128,7 +129,7 @@ def run_job(
             final = _run_mesh(job, storage, settings, model, model_error, progress, report)
         elif kind == "ct":
             report(order[0] if order else "load", 0.0)
-            final = _run_ct(job, storage, settings, progress)
+            final = run_ct(job, storage, settings, progress)
         elif kind == "reconstruction":
             report(order[0] if order else "load_optical", 0.0)
 
@@ -139,7 +140,7 @@ def run_job(
                 else:
                     progress(stage, fraction)
 
-            final = _run_reconstruction(job, storage, settings, recon_progress)
+            final = run_reconstruction(job, storage, settings, recon_progress)
         else:
             final = _run_segment(job, storage, settings, model, model_error, progress)
     except JobLost:
@@ -348,139 +349,6 @@ def _run_mesh(
         "repairs": list(ctx.repairs),
         "timings_ms": timings,
     }
-
-
-def _run_ct(
-    job: Job,
-    storage: Storage,
-    settings: ServiceSettings,
-    progress: Callable[[str, float], None],
-) -> dict[str, Any]:
-    """The reconstruction of a ``kind: ct`` job (``POST /v1/ct``): every tooth of the uploaded
-    volume as its own closed mesh (:func:`toothseg.ct.pipeline.reconstruct`, what ``toothseg
-    ct`` runs), written as ``result.glb`` (one node ``tooth_NN`` per tooth) and ``result.json``."""
-    from toothseg import __version__
-    from toothseg.ct.pipeline import CTSettings, reconstruct
-
-    jid = job["id"]
-    threshold = job.get("threshold_hu")
-    cfg = CTSettings(
-        threshold_hu=None if threshold is None else float(threshold),
-        max_voxels=settings.max_volume_voxels,
-    )
-    res = reconstruct(
-        storage.root / job["scan_file"], jaw=job.get("jaw", "both"), settings=cfg, progress=progress
-    )
-    t0 = time.perf_counter()
-    files = {}
-    for fmt in job.get("formats") or ["json", "glb"]:
-        data = res.to_json_bytes() if fmt == "json" else res.to_glb_bytes()
-        sha = storage.write_atomic(storage.result_path(jid, fmt), data)
-        files[fmt] = {"bytes": len(data), "sha256": sha}
-    timings = {k: round(float(v), 3) for k, v in res.timings_ms.items()}
-    timings["export"] = round((time.perf_counter() - t0) * 1e3, 3)
-    teeth = sorted(res.teeth, key=lambda t: t.fdi)
-    return {
-        "state": "succeeded",
-        "input": {
-            **(job.get("input") or {}),
-            "shape": [int(s) for s in res.shape],
-            "n_voxels": int(res.shape[0]) * int(res.shape[1]) * int(res.shape[2]),
-        },
-        "result": {
-            "jaw": job.get("jaw", "both"),
-            "n_teeth": len(teeth),
-            "fdi": [int(t.fdi) for t in teeth],
-            "threshold_hu": round(float(res.threshold_hu), 2),
-            "spacing": [round(float(s), 6) for s in res.spacing],
-            "frame": "RAS",
-            "watertight": all(t.watertight for t in teeth),
-            "version": __version__,
-            "files": files,
-        },
-        "timings_ms": timings,
-    }
-
-
-def _run_reconstruction(
-    job: Job,
-    storage: Storage,
-    settings: ServiceSettings,
-    progress: Callable[[str, float], None],
-) -> dict[str, Any]:
-    """The complete teeth of a ``kind: reconstruction`` job (``POST /v1/reconstructions``):
-    :func:`toothseg.ct.complete.complete_teeth` (what ``toothseg reconstruct`` runs) on the
-    volume and the optical scan, written as ``result.glb`` (nodes ``tooth_NN`` and ``gum``),
-    ``result.json`` and ``result.stl.zip`` in the optical scan's frame.  A failed inlier
-    test, a CT without teeth or a scan of the other jaw raise the library's error (the job
-    fails with its problem)."""
-    import numpy as np
-
-    from toothseg import __version__
-    from toothseg.ct.complete import complete_teeth
-    from toothseg.ct.pipeline import CTSettings
-    from toothseg.io.mesh_io import load_mesh
-
-    jid = job["id"]
-    optical = job.get("optical") or {}
-    scan = load_mesh(
-        str(storage.root / job["optical_file"]),
-        file_type=optical.get("format"),
-        max_faces=settings.max_faces,
-    )
-    pairs = job.get("landmarks")
-    landmarks = None
-    if pairs:
-        landmarks = (
-            np.array([p["ct"] for p in pairs], np.float64),
-            np.array([p["optical"] for p in pairs], np.float64),
-        )
-    jaw = job.get("jaw", "auto")
-    res = complete_teeth(
-        storage.root / job["scan_file"],
-        scan,
-        jaw=None if jaw == "auto" else jaw,
-        landmarks=landmarks,
-        settings=CTSettings(max_voxels=settings.max_volume_voxels),
-        progress=progress,
-    )
-    t0 = time.perf_counter()
-    writers = {
-        "json": res.to_json_bytes,
-        "glb": res.to_glb_bytes,
-        "stl-zip": res.to_stl_zip_bytes,
-    }
-    files = {}
-    for fmt in job.get("formats") or list(writers):
-        data = writers[fmt]()
-        sha = storage.write_atomic(storage.result_path(jid, fmt), data)
-        files[fmt] = {"bytes": len(data), "sha256": sha}
-    timings = {k: round(float(v), 3) for k, v in res.timings_ms.items()}
-    timings["export"] = round((time.perf_counter() - t0) * 1e3, 3)
-    teeth = sorted(res.teeth, key=lambda t: t.fdi)
-    done: dict[str, Any] = {
-        "state": "succeeded",
-        "optical": {**optical, "n_vertices": int(scan.n_vertices), "n_faces": int(scan.n_faces)},
-        "result": {
-            "jaw": res.jaw,
-            "n_teeth": len(teeth),
-            "fdi": [int(t.fdi) for t in teeth],
-            "registration": res.registration.to_dict(),
-            "frame": "optical",
-            "watertight": all(t.watertight for t in teeth),
-            "version": __version__,
-            "files": files,
-        },
-        "timings_ms": timings,
-    }
-    if res.ct is not None:
-        shape = [int(s) for s in res.ct.shape]
-        done["input"] = {
-            **(job.get("input") or {}),
-            "shape": shape,
-            "n_voxels": shape[0] * shape[1] * shape[2],
-        }
-    return done
 
 
 def _user_facing(message: str, job: Job) -> str:
