@@ -73,8 +73,12 @@ def reconstruction_parameters(fields: dict[str, list[str]]) -> ReconstructionPar
     if "landmarks" in raw:
         try:
             ct, optical = parse_landmarks(json.loads(raw["landmarks"]), "landmarks")
-        except ValueError as exc:  # JSONDecodeError, ToothSegError
-            detail = str(exc) if isinstance(exc, ToothSegError) else f"landmarks: not JSON ({exc})"
+        except (ValueError, RecursionError) as exc:  # JSONDecodeError, ToothSegError, nesting
+            detail = (
+                str(exc)
+                if isinstance(exc, ToothSegError)
+                else f"landmarks: not JSON ({type(exc).__name__}: {exc})"
+            )
             raise ProblemError(
                 422,
                 detail,

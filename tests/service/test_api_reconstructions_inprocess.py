@@ -160,6 +160,8 @@ def test_exactly_one_optical_scan(client: TestClient, files: dict[str, Any]) -> 
         (json.dumps({"points": []}), "not a JSON list of CT/optical point pairs"),
         (json.dumps([[[0, 0, 0], [1, 1, "x"]]] * 3), "not a JSON list"),
         (json.dumps({"pairs": [{"ct": [0, 0, 1e999], "optical": [0, 0, 0]}] * 3}), "finite"),
+        ('{"pairs": [{"ct": [1' + "0" * 400 + ', 0, 0], "optical": [0, 0, 0]}]}', "pairs"),
+        ("[" * 4000 + "]" * 4000, "not JSON"),
     ],
 )
 def test_bad_landmarks_are_refused(

@@ -201,7 +201,7 @@ def parse_landmarks(doc: Any, source: str = "landmarks") -> tuple[np.ndarray, np
             raise TypeError("no list of pairs")
         ct = np.array([p["ct"] if isinstance(p, dict) else p[0] for p in pairs], np.float64)
         op = np.array([p["optical"] if isinstance(p, dict) else p[1] for p in pairs], np.float64)
-    except (ValueError, KeyError, TypeError, IndexError) as exc:
+    except (ValueError, KeyError, TypeError, IndexError, OverflowError) as exc:
         raise ToothSegError(
             f"{source}: not a JSON list of CT/optical point pairs ({exc})"
         ) from None
