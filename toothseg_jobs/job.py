@@ -69,7 +69,7 @@ class JobRecord(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     id: str
-    kind: Literal["segment", "mesh", "ct"] | str = "segment"
+    kind: Literal["segment", "mesh", "ct", "reconstruction"] | str = "segment"
     state: State = "queued"
     stage: str | None = None
     progress: float = Field(default=0.0, ge=0.0, le=1.0)
@@ -121,8 +121,9 @@ def new_job(
     Parameters
     ----------
     job_id, kind, principal, scan_file : str
-        ``kind`` is ``"segment"``, ``"mesh"`` or ``"ct"``; ``scan_file`` is relative to the
-        storage root.
+        ``kind`` is ``"segment"``, ``"mesh"``, ``"ct"`` or ``"reconstruction"`` (whose extra
+        keys are ``optical_file``, ``optical`` and ``landmarks``); ``scan_file`` is relative
+        to the storage root.
     input : dict
         :class:`JobInput` fields.
     ttl_s : float

@@ -25,6 +25,7 @@ from services import redis_or_skip
 
 from toothseg.ct.recon_eval import registration_errors
 from toothseg_jobs.settings import hash_api_key
+from toothseg_service.recon_schemas import ReconstructionResultDocument
 from toothseg_service.testing import CeleryWorkerProcess, ServerProcess, model_for_tests
 
 KEY_A, KEY_B = "recon-tenant-a-0123456789", "recon-tenant-b-0123456789"
@@ -137,6 +138,7 @@ def check_results(c: httpx.Client, job: dict[str, Any], pair: Any) -> dict[str, 
             assert 0.2 < on_scan.mean() < 1.0, (node, on_scan.mean())
     # the JSON: the registration (close to the phantom's true pose) and the teeth
     doc = json.loads(raw["json"])
+    ReconstructionResultDocument.model_validate(doc)  # the schema the OpenAPI document names
     reg = doc["registration"]
     m = np.array(reg["matrix"])
     assert m.shape == (4, 4) and np.allclose(m[3], [0, 0, 0, 1])
