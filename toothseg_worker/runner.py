@@ -4,7 +4,9 @@ A job of ``kind`` ``"segment"`` (the default) goes through :func:`toothseg.auto.
 and writes the result files; a ``"mesh"`` job pre-computes the interactive partition
 (:func:`toothseg.interactive.context.prepare_partition`) and writes its context file; a
 ``"ct"`` job reconstructs the teeth of a CT volume (:func:`toothseg.ct.pipeline.reconstruct`)
-and writes its GLB and JSON as result files.
+and writes its GLB and JSON as result files; a ``"reconstruction"`` job completes them with
+the crowns of an optical scan (:func:`toothseg.ct.complete.complete_teeth`) and writes GLB,
+JSON and a zip of STL files (those two: :mod:`toothseg_worker.volume_jobs`).
 
 The runner owns every transition out of ``running``: it claims a job, reports stage and
 progress to the store, honours a cancel request at the next stage boundary, writes the
@@ -26,6 +28,7 @@ from toothseg_jobs.problems import problem, problem_of_error
 from toothseg_jobs.settings import ServiceSettings
 from toothseg_jobs.storage import Storage
 from toothseg_jobs.store.base import Job, JobStore
+from toothseg_worker.volume_jobs import run_ct, run_reconstruction
 
 log = logging.getLogger("toothseg.worker")
 
@@ -45,6 +48,10 @@ def _stage_order(kind: str = "segment") -> list[str]:
             from toothseg.ct.pipeline import STAGES as CT_STAGES
 
             return [s for s, _ in CT_STAGES]
+        if kind == "reconstruction":
+            from toothseg.ct.complete import STAGES as COMPLETE_STAGES
+
+            return [s for s, _ in COMPLETE_STAGES]
         from toothseg.auto.pipeline import STAGES
 
         return [s for s, _ in STAGES]
@@ -122,7 +129,18 @@ def run_job(
             final = _run_mesh(job, storage, settings, model, model_error, progress, report)
         elif kind == "ct":
             report(order[0] if order else "load", 0.0)
-            final = _run_ct(job, storage, settings, progress)
+            final = run_ct(job, storage, settings, progress)
+        elif kind == "reconstruction":
+            report(order[0] if order else "load_optical", 0.0)
+
+            def recon_progress(stage: str, fraction: float) -> None:
+                # the CT pipeline's own stages report within the reconstruction's "ct"
+                if stage.startswith("ct/"):
+                    report("ct", fraction)
+                else:
+                    progress(stage, fraction)
+
+            final = run_reconstruction(job, storage, settings, recon_progress)
         else:
             final = _run_segment(job, storage, settings, model, model_error, progress)
     except JobLost:
@@ -154,8 +172,8 @@ def run_job(
     if done["state"] == "succeeded" and done.get("timings_ms"):
         try:
             timings = done["timings_ms"]
-            if kind == "ct":  # the reconstruction's stages are not the segmentation's
-                timings = {f"ct_{k}": v for k, v in timings.items()}
+            if kind in _TIMING_PREFIX:  # their stages are not the segmentation's
+                timings = {f"{_TIMING_PREFIX[kind]}{k}": v for k, v in timings.items()}
             store.record_stage_timings(timings)
         except Exception:
             log.exception("could not record stage timings")
@@ -234,6 +252,9 @@ def _run_segment(
         "timings_ms": timings,
     }
 
+
+#: the prefix of the stage timings each kind with its own stages records
+_TIMING_PREFIX = {"ct": "ct_", "reconstruction": "reconstruction_"}
 
 #: share of the progress bar a mesh job gives the automatic segmentation
 _MESH_SEGMENT_SHARE = 0.8
@@ -330,66 +351,16 @@ def _run_mesh(
     }
 
 
-def _run_ct(
-    job: Job,
-    storage: Storage,
-    settings: ServiceSettings,
-    progress: Callable[[str, float], None],
-) -> dict[str, Any]:
-    """The reconstruction of a ``kind: ct`` job (``POST /v1/ct``): every tooth of the uploaded
-    volume as its own closed mesh (:func:`toothseg.ct.pipeline.reconstruct`, what ``toothseg
-    ct`` runs), written as ``result.glb`` (one node ``tooth_NN`` per tooth) and ``result.json``."""
-    from toothseg import __version__
-    from toothseg.ct.pipeline import CTSettings, reconstruct
-
-    jid = job["id"]
-    threshold = job.get("threshold_hu")
-    cfg = CTSettings(
-        threshold_hu=None if threshold is None else float(threshold),
-        max_voxels=settings.max_volume_voxels,
-    )
-    res = reconstruct(
-        storage.root / job["scan_file"], jaw=job.get("jaw", "both"), settings=cfg, progress=progress
-    )
-    t0 = time.perf_counter()
-    files = {}
-    for fmt in job.get("formats") or ["json", "glb"]:
-        data = res.to_json_bytes() if fmt == "json" else res.to_glb_bytes()
-        sha = storage.write_atomic(storage.result_path(jid, fmt), data)
-        files[fmt] = {"bytes": len(data), "sha256": sha}
-    timings = {k: round(float(v), 3) for k, v in res.timings_ms.items()}
-    timings["export"] = round((time.perf_counter() - t0) * 1e3, 3)
-    teeth = sorted(res.teeth, key=lambda t: t.fdi)
-    return {
-        "state": "succeeded",
-        "input": {
-            **(job.get("input") or {}),
-            "shape": [int(s) for s in res.shape],
-            "n_voxels": int(res.shape[0]) * int(res.shape[1]) * int(res.shape[2]),
-        },
-        "result": {
-            "jaw": job.get("jaw", "both"),
-            "n_teeth": len(teeth),
-            "fdi": [int(t.fdi) for t in teeth],
-            "threshold_hu": round(float(res.threshold_hu), 2),
-            "spacing": [round(float(s), 6) for s in res.spacing],
-            "frame": "RAS",
-            "watertight": all(t.watertight for t in teeth),
-            "version": __version__,
-            "files": files,
-        },
-        "timings_ms": timings,
-    }
-
-
 def _user_facing(message: str, job: Job) -> str:
-    """``message`` with the stored scan's path and name replaced by the user's file name."""
-    stored = str(job.get("scan_file") or "")
-    filename = str((job.get("input") or {}).get("filename") or "")
-    if not stored or not filename:
-        return message
-    for internal in sorted({stored, stored.rsplit("/", 1)[-1]}, key=len, reverse=True):
-        message = message.replace(internal, filename)
+    """``message`` with the stored scan's (and optical scan's) path and name replaced by the
+    user's file name."""
+    for file_key, summary_key in (("scan_file", "input"), ("optical_file", "optical")):
+        stored = str(job.get(file_key) or "")
+        filename = str((job.get(summary_key) or {}).get("filename") or "")
+        if not stored or not filename:
+            continue
+        for internal in sorted({stored, stored.rsplit("/", 1)[-1]}, key=len, reverse=True):
+            message = message.replace(internal, filename)
     return message
 
 
