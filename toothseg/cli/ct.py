@@ -65,7 +65,12 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     landmarks = load_landmarks(args.landmarks) if args.landmarks else None
     settings = CTSettings(max_voxels=args.max_voxels)
     res = complete_teeth(
-        args.volume, args.optical, jaw=args.jaw, landmarks=landmarks, settings=settings
+        args.volume,
+        args.optical,
+        jaw=args.jaw,
+        landmarks=landmarks,
+        settings=settings,
+        crowns=args.crowns,
     )
     out = Path(args.output) if args.output else Path(str(args.optical) + ".complete.glb")
     out.write_bytes(res.to_glb_bytes())
@@ -114,5 +119,12 @@ def add_reconstruct_parser(sub: argparse._SubParsersAction[_Parser]) -> None:
         "--landmarks",
         metavar="PAIRS.json",
         help='optional start: {"pairs": [{"ct": [x,y,z], "optical": [x,y,z]}, ...]} (>= 3)',
+    )
+    r.add_argument(
+        "--crowns",
+        choices=["bending", "cosegment"],
+        default="bending",
+        help="crowns on the optical scan: CT co-segmentation refined by paper 002's Eq. 6 "
+        "region growing (default), or the co-segmentation alone",
     )
     r.add_argument("--max-voxels", type=int, default=MAX_VOXELS, help="refuse bigger volumes")

@@ -8,15 +8,19 @@
    asked for) to the optical scan, 7 DOF from any pose; the jaw with the most inliers wins
    and must pass the inlier test;
 3. co-segmentation (:func:`toothseg.ct.fusion.cosegment`): the optical vertices of each
-   tooth, from the registered CT teeth; the rest of the scan is the gum;
+   tooth, from the registered CT teeth; the rest of the scan is the gum. By default
+   (``crowns="bending"``) its cores then seed paper 002's bending-function region growing
+   (Eq. 6, :mod:`toothseg.ct.bending`), which moves each crown-gum and crown-crown border
+   onto the scan's own concave crease;
 4. fusion (:func:`toothseg.ct.fusion.fuse_tooth`): optical crown + CT root, one closed mesh
    per tooth, the crown's vertices unchanged;
 5. outputs in the optical scan's frame: GLB nodes ``tooth_NN`` and ``gum``, per-tooth STL
    zip, JSON (registration, teeth, timings_ms).
 
-The crown and gum come from the CT-guided co-segmentation; paper 002's bending-function
-region growing and our own optical segmentation pipeline are not used here (see
-``docs/RECONSTRUCT.md``).
+The three ways to find the crowns on the optical scan (co-segmentation alone, Eq. 6 region
+growing seeded by it, our own U-Net segmentation) are compared on the same phantom pairs by
+``benchmarks/bench_crowns.py``; the region growing scored best and is
+the default (``docs/RECONSTRUCT.md``).
 """
 
 from __future__ import annotations
@@ -312,6 +316,7 @@ def complete_teeth(
     settings: CTSettings | None = None,
     seed: int = 0,
     progress: Callable[[str, float], None] | None = None,
+    crowns: str = "bending",
 ) -> CompleteResult:
     """Register a CT's teeth to an optical scan and fuse crowns with roots.
 
@@ -328,6 +333,10 @@ def complete_teeth(
         Called after each stage of :data:`STAGES` with its name and the fraction (0..1) of
         the work done, and within ``ct`` after each stage of the CT pipeline as
         ``("ct/<stage>", fraction)``; an exception it raises (a canceled job) stops the run.
+    crowns : ``"bending"`` (default) or ``"cosegment"``
+        How the optical crowns are found: the CT-guided co-segmentation refined by Eq. 6
+        region growing (:func:`toothseg.ct.bending.bending_segmentation`), or the
+        co-segmentation alone.
 
     Returns
     -------
@@ -358,6 +367,8 @@ def complete_teeth(
 
     if jaw not in (None, "upper", "lower"):
         raise ToothSegError(f"jaw must be 'upper' or 'lower', not {jaw!r}")
+    if crowns not in ("bending", "cosegment"):
+        raise ToothSegError(f"crowns must be 'bending' or 'cosegment', not {crowns!r}")
     if isinstance(optical, tuple):
         ov, of = (np.asarray(x) for x in optical)
     else:
@@ -433,6 +444,10 @@ def complete_teeth(
         v = _apply(m, t.vertices)
         reg_teeth.append((t, v))
     lab = fusion.cosegment(ov, [(t.fdi, v, vertex_normals(v, t.faces)) for t, v in reg_teeth], on)
+    if crowns == "bending":
+        from toothseg.ct.bending import bending_segmentation
+
+        lab = bending_segmentation(ov, of, lab)
     lap("cosegment")
     out = []
     for t, v in reg_teeth:
