@@ -44,3 +44,46 @@ def test_dbt1_label_map_phantom_union_dice():
     assert len(res.teeth) >= 8
     assert dice(truth, res.fdi_volume() > 0) > 0.85
     assert all(t.watertight and t.manifold for t in res.teeth)
+
+
+def test_a_scan_pair_on_the_real_label_map_has_the_jaws_crowns_above_its_gum():
+    """Issue 14's pairs on real anatomy: the scan of the lower jaw of PostDentalSurgery."""
+    from toothseg.ct.label_pair import pair_from_label_map
+
+    lab, aff = _load("PostDentalSurgery_Segmentation.nii.gz")
+    lab = np.asarray(lab).astype(np.int16)
+    teeth = np.isin(lab, [3, 4])
+    idx = np.argwhere(teeth)
+    lo, hi = np.maximum(idx.min(0) - 24, 0), np.minimum(idx.max(0) + 25, lab.shape)
+    lab = lab[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    aff = aff.copy()
+    aff[:3, 3] = aff[:3, :3] @ lo + aff[:3, 3]
+    classes = {1: "bone", 2: "bone", 3: "tooth", 4: "tooth", 5: "canal"}
+    pair = pair_from_label_map(
+        lab, aff, classes, jaw="lower", jaw_labels={3: "upper", 4: "lower"}, res_mm=0.4
+    )
+    assert pair.jaw == "lower"
+    # the truth: this jaw's teeth are 1, the other jaw's 2, and they do not overlap
+    assert ((pair.ct.labels == 1) == (lab == 4)).all()
+    assert ((pair.ct.labels == 2) == (lab == 3)).all()
+    # a similarity: R^T R = s^2 I
+    r = pair.matrix[:3, :3]
+    assert np.allclose(r.T @ r, pair.scale**2 * np.eye(3), atol=1e-9)
+    assert abs(pair.scale - 1.0) <= 0.05
+    # crowns and gum both present; the crown vertices lie on the lower teeth's surface
+    crown = pair.vertex_fdi == 1
+    assert 0.15 < crown.mean() < 0.85
+    from scipy import ndimage as ndi
+
+    inv = np.linalg.inv(pair.matrix)
+    world = pair.clean_vertices @ inv[:3, :3].T + inv[:3, 3]
+    sp = np.linalg.norm(aff[:3, :3], axis=0)
+    sdf = ndi.distance_transform_edt(lab != 4, sampling=sp) - ndi.distance_transform_edt(
+        lab == 4, sampling=sp
+    )
+    ijk = (world - aff[:3, 3]) @ np.linalg.inv(aff[:3, :3]).T
+    d = ndi.map_coordinates(sdf, ijk.T, order=1)
+    assert np.percentile(np.abs(d[crown]), 95) < 0.5  # mm, on the lower crowns
+    assert np.percentile(d[~crown], 50) > 0.5  # the gum stands off the teeth
+    # the lower crowns point up (+S): the crown vertices lie above the gum's
+    assert np.median(world[crown, 2]) > np.median(world[~crown, 2])

@@ -139,20 +139,34 @@ def grow_regions(
     m = len(faces)
     if seeds.shape != (m,):
         raise ValueError(f"seeds must have one entry per face ({m}), not shape {seeds.shape}")
-    src = np.flatnonzero(seeds >= 0)
-    if src.size == 0:
+    if not (seeds >= 0).any():
         return np.full(m, -1, np.int64)
     g, h = bending(vertices, faces, graph, smooth_mm)
-    theta = np.arccos(np.clip(1.0 - 2.0 * np.abs(h), -1.0, 1.0))
-    fold = np.where(h > 0, np.maximum(theta - crease_rad_per_mm * g.step, 0.0), 0.0)
-    w = g.step + crease_mm * fold + 1e-9
-    adj = sparse.coo_matrix((np.r_[w, w], (np.r_[g.fa, g.fb], np.r_[g.fb, g.fa])), shape=(m, m))
+    # only the unmarked faces and the markers at their rim take part: a marker's label is
+    # final, so the rest of the mesh never enters the shortest-path search
+    free = seeds < 0
+    arc = free[g.fa] | free[g.fb]
+    fa, fb = g.fa[arc], g.fb[arc]
+    nodes = np.unique(np.r_[fa, fb])
+    out = seeds.copy()
+    if nodes.size == 0:
+        return out
+    local = np.full(m, -1, np.int64)
+    local[nodes] = np.arange(nodes.size)
+    theta = np.arccos(np.clip(1.0 - 2.0 * np.abs(h[arc]), -1.0, 1.0))
+    fold = np.where(h[arc] > 0, np.maximum(theta - crease_rad_per_mm * g.step[arc], 0.0), 0.0)
+    w = g.step[arc] + crease_mm * fold + 1e-9
+    la, lb = local[fa], local[fb]
+    k = nodes.size
+    adj = sparse.coo_matrix((np.r_[w, w], (np.r_[la, lb], np.r_[lb, la])), shape=(k, k))
+    src = np.flatnonzero(seeds[nodes] >= 0)
+    if src.size == 0:
+        return out
     _, _, sources = dijkstra(
         adj.tocsr(), directed=False, indices=src, min_only=True, return_predecessors=True
     )
-    out = np.full(m, -1, np.int64)
     ok = sources >= 0
-    out[ok] = seeds[sources[ok]]
+    out[nodes[ok]] = seeds[nodes[sources[ok]]]
     return out
 
 

@@ -11,6 +11,20 @@ from scipy import ndimage as ndi
 from toothseg.io.volume import Volume
 
 
+def occlusal_level(teeth: np.ndarray, z: np.ndarray) -> float:
+    """World S (mm) of the occlusal level: the least tooth area along S between the jaws.
+
+    Parameters
+    ----------
+    teeth : (I, J, K) bool tooth mask; z : (I, J, K) float world S of each voxel (mm).
+    """
+    zt = z[teeth]
+    bins = np.arange(zt.min(), zt.max() + 0.5, 0.5)
+    hist, _ = np.histogram(zt, bins)
+    mid = slice(len(hist) // 4, 3 * len(hist) // 4)
+    return float(bins[mid][np.argmin(hist[mid])] if len(hist) > 8 else np.median(zt))
+
+
 def phantom_from_label_map(
     labels: np.ndarray,
     affine: np.ndarray,
@@ -68,12 +82,7 @@ def phantom_from_label_map(
         # along the world S axis between the two jaws) stays soft tissue
         zw = (np.indices(lab.shape[:3]).reshape(3, -1).T @ np.asarray(affine)[:3, :3].T)[:, 2]
         zw = zw.reshape(lab.shape) + affine[2, 3]
-        zt = zw[teeth]
-        bins = np.arange(zt.min(), zt.max() + 0.5, 0.5)
-        hist, _ = np.histogram(zt, bins)
-        mid = slice(len(hist) // 4, 3 * len(hist) // 4)
-        z_occ = bins[mid][np.argmin(hist[mid])] if len(hist) > 8 else np.median(zt)
-        bone &= np.abs(zw - z_occ) > 9.0
+        bone &= np.abs(zw - occlusal_level(teeth, zw)) > 9.0
     in_dist = ndi.distance_transform_edt(teeth, sampling=spacing)
     vol = np.full(lab.shape, mats["soft"], np.float32)
     bdist = ndi.distance_transform_edt(bone, sampling=spacing)

@@ -182,6 +182,93 @@ def _compact(
     return v[used], remap[f], used
 
 
+def finish_scan(
+    v: np.ndarray,
+    f: np.ndarray,
+    lab: np.ndarray,
+    jaw: str,
+    gum_top: float,
+    rng: np.random.Generator,
+    pose_r: np.ndarray,
+    posed: bool,
+    border_mm: float,
+    holes: int,
+    noise_mm: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """A closed surface in anatomy mm made a scanner's mesh (shared by the phantom pairs).
+
+    The border is cut ``border_mm`` below ``gum_top`` (occlusal height, mm) along a ragged
+    line, ``holes`` discs are punched, the largest piece is kept, the anatomy is turned by
+    ``pose_r`` into the CT's world and, when ``posed``, by a random similarity, and normal
+    noise of ``noise_mm`` is added (faces it makes cross are dropped).
+
+    Returns
+    -------
+    noisy : (n, 3) float64, f : (m, 3) int64, lab : (n,) per-vertex truth,
+    clean : (n, 3) float64 (before the noise), matrix : (4, 4), scale : float
+    """
+    sign = -1.0 if jaw == "upper" else 1.0
+    # ragged border: drop faces below the gum top - border_mm +- 1 mm waves and jitter
+    ang = np.arctan2(v[:, 1] - v[:, 1].mean(), v[:, 0] - v[:, 0].mean())
+    waves = sum(
+        rng.uniform(0.2, 0.5) * np.sin(k * ang + rng.uniform(0, 2 * np.pi)) for k in (7, 13, 23)
+    )
+    cut = gum_top - border_mm + waves + rng.normal(0.0, 0.15, len(v))
+    vkeep = sign * v[:, 2] > cut
+    fkeep = vkeep[f].all(1)
+    # holes: discs around random surface points
+    if holes:
+        centers = v[rng.choice(np.flatnonzero(vkeep), holes, replace=False)]
+        radii = rng.uniform(0.4, 1.2, holes)
+        cen = v[f].mean(1)
+        d = np.linalg.norm(cen[:, None, :] - centers[None], axis=2)
+        fkeep &= ~(d < radii[None]).any(1)
+    v, f, used = _compact(v, f, fkeep)
+    lab = lab[used]
+    # the scan is one piece: keep the largest connected component
+    import trimesh
+
+    comp = trimesh.graph.connected_component_labels(
+        trimesh.Trimesh(v, f, process=False).face_adjacency, node_count=len(f)
+    )
+    big = comp == np.bincount(comp).argmax()
+    v, f, used = _compact(v, f, big)
+    lab = lab[used]
+    n = vertex_normals(v, f)
+    # anatomy -> CT world (the phantom's head pose), then the random similarity
+    clean_world = v @ pose_r.T
+    if not posed:
+        m = np.eye(4)
+    else:
+        center = clean_world.mean(0)
+        m = random_similarity(rng, center)
+    scale = float(np.cbrt(np.linalg.det(m[:3, :3])))
+    clean = clean_world @ m[:3, :3].T + m[:3, 3]
+    nrm = (n @ pose_r.T) @ (m[:3, :3].T / scale)
+    # scanner noise along the normal: white noise averaged over each vertex's ring twice (a
+    # scanner's fused range images are locally correlated), rescaled to ``noise_mm``
+    from toothseg.ct.surface import umbrella_matrix
+
+    u = umbrella_matrix(len(v), f)
+    z = rng.normal(0.0, 1.0, len(v))
+    z = u @ (u @ z)
+    z *= noise_mm / max(float(z.std()), 1e-12)
+    noisy = clean + nrm * z[:, None]
+    # marching cubes leaves slivers that the noise can fold through a neighbour; a scanner's
+    # mesh has none: drop the faces that cross (they become tiny holes)
+    from toothseg.ct.surface import self_intersections
+
+    for _ in range(3):
+        bad = np.asarray(self_intersections(noisy, f, return_pairs=True))
+        if len(bad) == 0:
+            break
+        keep = np.ones(len(f), bool)
+        keep[bad.ravel()] = False
+        noisy, f, used = _compact(noisy, f, keep)
+        clean, lab = clean[used], lab[used]
+    return noisy, f, lab, clean, m, scale
+
+
 def make_pair(
     jaw: str = "upper",
     ct_jaws: Sequence[str] | None = None,
@@ -243,66 +330,21 @@ def make_pair(
     rng = np.random.default_rng(None if pose_seed is None else 10_000 + pose_seed)
     v, f, lab = optical_surface(teeth, jaw, optical_res_mm, gum_margin_mm)
     sign = -1.0 if jaw == "upper" else 1.0
-    # ragged border: drop faces below the gum top - border_mm +- 1 mm waves and jitter
     tops = np.array([sign * t.origin[2] + gum_margin_mm for t in teeth])
-    ang = np.arctan2(v[:, 1] - v[:, 1].mean(), v[:, 0] - v[:, 0].mean())
-    waves = sum(
-        rng.uniform(0.2, 0.5) * np.sin(k * ang + rng.uniform(0, 2 * np.pi)) for k in (7, 13, 23)
-    )
-    cut = tops.min() - border_mm + waves + rng.normal(0.0, 0.15, len(v))
-    vkeep = sign * v[:, 2] > cut
-    fkeep = vkeep[f].all(1)
-    # holes: discs around random surface points
-    if holes:
-        centers = v[rng.choice(np.flatnonzero(vkeep), holes, replace=False)]
-        radii = rng.uniform(0.4, 1.2, holes)
-        cen = v[f].mean(1)
-        d = np.linalg.norm(cen[:, None, :] - centers[None], axis=2)
-        fkeep &= ~(d < radii[None]).any(1)
-    v, f, used = _compact(v, f, fkeep)
-    lab = lab[used]
-    # the scan is one piece: keep the largest connected component
-    import trimesh
-
-    comp = trimesh.graph.connected_component_labels(
-        trimesh.Trimesh(v, f, process=False).face_adjacency, node_count=len(f)
-    )
-    big = comp == np.bincount(comp).argmax()
-    v, f, used = _compact(v, f, big)
-    lab = lab[used]
-    n = vertex_normals(v, f)
-    # anatomy -> CT world (the phantom's head pose), then the random similarity
     pose_r = rotation(*ct_kwargs.get("pose", (0.0, 0.0, 0.0)))
-    clean_world = v @ pose_r.T
-    if pose_seed is None:
-        m = np.eye(4)
-    else:
-        center = clean_world.mean(0)
-        m = random_similarity(rng, center)
-    scale = float(np.cbrt(np.linalg.det(m[:3, :3])))
-    clean = clean_world @ m[:3, :3].T + m[:3, 3]
-    nrm = (n @ pose_r.T) @ (m[:3, :3].T / scale)
-    # scanner noise along the normal: white noise averaged over each vertex's ring twice (a
-    # scanner's fused range images are locally correlated), rescaled to ``noise_mm``
-    from toothseg.ct.surface import umbrella_matrix
-
-    u = umbrella_matrix(len(v), f)
-    z = rng.normal(0.0, 1.0, len(v))
-    z = u @ (u @ z)
-    z *= noise_mm / max(float(z.std()), 1e-12)
-    noisy = clean + nrm * z[:, None]
-    # marching cubes leaves slivers that the noise can fold through a neighbour; a scanner's
-    # mesh has none: drop the faces that cross (they become tiny holes)
-    from toothseg.ct.surface import self_intersections
-
-    for _ in range(3):
-        bad = np.asarray(self_intersections(noisy, f, return_pairs=True))
-        if len(bad) == 0:
-            break
-        keep = np.ones(len(f), bool)
-        keep[bad.ravel()] = False
-        noisy, f, used = _compact(noisy, f, keep)
-        clean, lab = clean[used], lab[used]
+    noisy, f, lab, clean, m, scale = finish_scan(
+        v,
+        f,
+        lab,
+        jaw,
+        float(tops.min()),
+        rng,
+        pose_r,
+        pose_seed is not None,
+        border_mm,
+        holes,
+        noise_mm,
+    )
     return PhantomPair(ct, noisy, f, lab, clean, m, scale, jaw)
 
 
