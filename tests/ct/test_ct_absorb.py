@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from toothseg.ct.teeth import absorb_regions, interface_areas
+from toothseg.ct.teeth import absorb_regions, interface_areas, merge_split_teeth
 
 
 @pytest.mark.parametrize("spacing", [(0.3, 0.3, 0.3), (0.25, 0.4, 0.5)])
@@ -58,3 +58,22 @@ def test_a_half_tooth_joins_its_tooth_and_a_touching_neighbour_does_not() -> Non
     lab2[(lab == 2)] = 5  # ... and region 5 is the neighbour ball
     out2, grown2 = absorb_regions(lab2, np.full(3, sp), orphans=[5], keep=[2])
     assert grown2 == set() and (out2 == lab2).all()
+
+
+def test_a_tooth_cut_in_two_is_joined_and_two_touching_teeth_are_not() -> None:
+    sp = 0.3
+    shape = (90, 50, 50)
+    c1, c2 = np.array([7.5, 7.5, 7.5]), np.array([16.9, 7.5, 7.5])  # 5 mm balls, 0.6 mm overlap
+    a, b = _ball(shape, c1, 5.0, sp), _ball(shape, c2, 5.0, sp)
+    lab = np.zeros(shape, np.int32)
+    lab[a] = 1
+    lab[b & ~a] = 2
+    x = np.indices(shape)[0] * sp
+    lab[(lab == 1) & (x < c1[0])] = 3  # tooth 1's far half
+    out = merge_split_teeth(lab, np.full(3, sp))
+    assert out.max() == 2  # three regions, two teeth
+    assert len(np.unique(out[(lab == 1) | (lab == 3)])) == 1  # the halves are one
+    assert (out[lab == 2] != out[lab == 1][0]).all()  # the neighbour stays apart
+    untouched = lab.copy()
+    untouched[untouched == 3] = 1
+    assert (merge_split_teeth(untouched, np.full(3, sp)) == untouched).all()

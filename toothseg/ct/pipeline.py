@@ -320,6 +320,7 @@ def reconstruct(
     lap("mask")
     labels = teeth.separate_teeth(mask, spacing, h_mm=cfg.h_mm)
     labels = teeth.clean_regions(labels, spacing)
+    labels = teeth.merge_split_teeth(labels, spacing)
     del mask
     lap("separate")
     if cfg.level_set not in ("slices", "gac", "none"):

@@ -206,6 +206,55 @@ def interface_areas(labels: np.ndarray, spacing: np.ndarray) -> dict[tuple[int, 
     return {(int(q >> 31), int(q & ((1 << 31) - 1))): float(t) for q, t in zip(u, tot, strict=True)}
 
 
+#: two regions are one tooth cut in two when their interface area is at least this
+#: fraction of the smaller one's volume to the power 2/3. Measured (staircase areas): real
+#: contacts 0.4-0.91 on every phantom, broad 0.8 mm contacts and 0.5 mm voxels included; a
+#: third molar cut by the watershed 1.44, a central incisor cut at 0.5 mm 2.47
+SPLIT_INTERFACE_RATIO = 1.2
+
+
+def merge_split_teeth(
+    labels: np.ndarray, spacing: np.ndarray, ratio: float = SPLIT_INTERFACE_RATIO
+) -> np.ndarray:
+    """Join regions that share a cut through a tooth's body (before numbering).
+
+    The watershed seeds one region per distance maximum; a broad crown can hold two, and
+    the cut between their regions is the tooth's whole cross-section, far broader than any
+    contact between two teeth. Pairs whose interface is at least
+    ``ratio * min(volume) ** (2/3)`` (mm², mm³) are joined, transitively.
+
+    Parameters
+    ----------
+    labels : (I, J, K) int32 regions 1..n; spacing : (3,) mm.
+
+    Returns
+    -------
+    (I, J, K) int32 regions relabelled 1..n' (n' <= n).
+    """
+    vox = float(np.prod(spacing))
+    sizes = np.bincount(labels.ravel()) * vox
+    pairs = [
+        (a, b)
+        for (a, b), ar in interface_areas(labels, spacing).items()
+        if ar >= ratio * min(sizes[a], sizes[b]) ** (2.0 / 3.0)
+    ]
+    if not pairs:
+        return labels
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = int(labels.max()) + 1
+    pa = np.array(pairs, np.int64)
+    graph = coo_matrix((np.ones(len(pa)), (pa[:, 0], pa[:, 1])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    comp[0] = -1
+    uniq = np.unique(comp[1:])
+    lut = np.zeros(n, np.int32)
+    lut[1:] = np.searchsorted(uniq, comp[1:]) + 1
+    result: np.ndarray = lut[labels]
+    return result
+
+
 def absorb_regions(
     labels: np.ndarray,
     spacing: np.ndarray,
