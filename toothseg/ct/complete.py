@@ -189,17 +189,28 @@ def load_landmarks(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _local_crossings(ft: fusion.FusedTooth, reach_mm: float = 2.0) -> np.ndarray:
-    """(p, 2) crossing face pairs near the seams (holes and band), where fusion adds faces."""
+    """(p, 2) crossing face pairs near the seams (holes and band), where fusion adds faces.
+
+    Only pairs that fusion can have made are tested: an added face against any face, and a
+    crown face against a root face; the crown's faces among themselves are the scan's and
+    the root's are the CT mesh's, both checked in full once the tooth is final.
+    """
     from scipy.spatial import cKDTree
 
     from toothseg.ct.surface import self_intersections
 
     n_crown = ft.parts["crown"]
-    added = np.arange(n_crown, n_crown + ft.parts["holes"] + ft.parts["band"])
+    n_added = ft.parts["holes"] + ft.parts["band"]
+    added = np.arange(n_crown, n_crown + n_added)
     seam_v = np.unique(ft.faces[added])
     d, _ = cKDTree(ft.vertices[seam_v]).query(ft.vertices, distance_upper_bound=reach_mm)
     near = np.flatnonzero((d[ft.faces] < reach_mm).any(1))
-    pairs = np.asarray(self_intersections(ft.vertices, ft.faces[near], return_pairs=True))
+    groups = np.ones(len(ft.faces), np.int64)  # root
+    groups[:n_crown] = 0
+    groups[n_crown : n_crown + n_added] = -1
+    pairs = np.asarray(
+        self_intersections(ft.vertices, ft.faces[near], return_pairs=True, groups=groups[near])
+    )
     result: np.ndarray = near[pairs]
     return result
 

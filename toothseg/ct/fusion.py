@@ -488,6 +488,7 @@ def fuse_tooth(
     extra_f: list[np.ndarray] = []
     n_extra = 0
     ct_tree = cKDTree(root_v)
+    crown_c = crown_v[crown_f].mean(1)  # face centres
     for k, hole in enumerate(loops):
         if k == outer:
             continue
@@ -499,13 +500,16 @@ def fuse_tooth(
             apex = root_v[ct_tree.query(c)[1]]
             fan = np.stack([np.roll(hole, -1), hole, np.full(len(hole), -1)], 1)
             near = np.flatnonzero(
-                np.linalg.norm(crown_v[crown_f].mean(1) - c, axis=1)
+                np.linalg.norm(crown_c - c, axis=1)
                 < np.linalg.norm(crown_v[hole] - c, axis=1).max() + 1.0
             )
             vv = np.concatenate([crown_v, apex[None]])
             fan_l = np.where(fan < 0, nc, fan)
-            n_cap = self_intersections(vv, np.concatenate([crown_f[near], cap]))
-            n_fan = self_intersections(vv, np.concatenate([crown_f[near], fan_l]))
+            # the crown's own faces are not tested against each other
+            g_cap = np.concatenate([np.zeros(len(near), np.int64), np.full(len(cap), -1)])
+            g_fan = np.concatenate([np.zeros(len(near), np.int64), np.full(len(fan_l), -1)])
+            n_cap = self_intersections(vv, np.concatenate([crown_f[near], cap]), groups=g_cap)
+            n_fan = self_intersections(vv, np.concatenate([crown_f[near], fan_l]), groups=g_fan)
             if n_fan < n_cap:
                 extra_v.append(apex[None])
                 cap = np.where(fan < 0, nc + n_extra, fan)

@@ -5,14 +5,20 @@ x_opt = s R x_ct + t, seven degrees of freedom, from any starting pose:
 1. **Global start.** Without landmarks, hypotheses come from the principal axes of the
    CT crown points and of the optical scan: the smallest axis is the occlusal direction
    (both are flat arches), both of its signs, and 12 turns of 30° about it, so a nearly
-   round arch (two close eigenvalues) is covered too. Each hypothesis is refined by a short
-   trimmed point-to-point ICP (Umeyama similarity, the closest 70 % of pairs) on 1200
-   random crown points; the one with the most points within 0.5 mm wins. Landmark pairs
+   round arch (two close eigenvalues) is covered too. Every hypothesis is tried on a coarse
+   copy of the scan (one point per 1 mm voxel, :func:`voxel_subsample`) with 600 random
+   crown points: a short trimmed point-to-point ICP (Umeyama similarity, the closest 70 %
+   of pairs, stopped when no point moves by 1 µm) and a short point-to-plane ICP, ranked by
+   the points within 0.5 mm of the coarse surface. The best 3 are refined on the full scan
+   (point-to-plane, 1200 points) and the one with the most points within 0.5 mm wins. (Far
+   from the scan, a nearest-neighbour query in a k-d tree of the full 100k-700k vertices
+   visits most of the tree; on the coarse copy it costs a few per cent of that.) Landmark pairs
    (``--landmarks``), when given, replace the hypotheses by their Umeyama fit.
 2. **Refinement.** Trimmed point-to-plane ICP with scale on up to 6000 random crown points
    (new ones every iteration), pairs kept when closer than 3 robust sigmas (at least
    0.15 mm) and their normals agree within 45°; gum, the CT's other jaw and streaks find no
-   partner that close and drop out. Nearest neighbours from a scipy ``cKDTree``.
+   partner that close and drop out. Nearest neighbours from a scipy ``cKDTree``, the queries
+   bounded at 2 mm (no pair farther is used).
 3. **Inlier test.** Over all crown points: a point is an inlier when its plane distance is
    under 0.3 mm. Fewer than ``min_inliers`` (default 60 %) or an RMS over ``max_rms_mm`` (0.11 mm)
    raises :class:`~toothseg.errors.RegistrationError` (other jaw, other patient).
@@ -35,6 +41,8 @@ from toothseg.errors import RegistrationError
 INLIER_MM = 0.3
 MIN_INLIERS = 0.6
 MAX_RMS_MM = 0.11  # same patient 0.07-0.08 mm on the phantoms, another patient 0.14
+#: voxel size of the coarse scan copy the global starts are tried on
+COARSE_MM = 1.0
 
 
 @dataclass
@@ -91,6 +99,29 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return m
 
 
+def voxel_subsample(p: np.ndarray, n: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """One point per occupied ``voxel_mm`` cube: the mean of its points and their mean normal.
+
+    Parameters
+    ----------
+    p, n : (m, 3) float64 points and unit normals.
+    voxel_mm : edge of the cubes (mm).
+
+    Returns
+    -------
+    (k, 3) points and (k, 3) unit normals, k <= m.
+    """
+    c = np.floor((p - p.min(0)) / voxel_mm).astype(np.int64)
+    dims = c.max(0) + 1
+    _, inv = np.unique((c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2], return_inverse=True)
+    inv = inv.ravel()
+    cnt = np.bincount(inv).astype(np.float64)
+    q = np.stack([np.bincount(inv, p[:, i]) for i in range(3)], 1) / cnt[:, None]
+    qn = np.stack([np.bincount(inv, n[:, i]) for i in range(3)], 1)
+    ln = np.linalg.norm(qn, axis=1, keepdims=True)
+    return q, qn / np.where(ln > 0, ln, 1.0)
+
+
 def _apply(m: np.ndarray, p: np.ndarray) -> np.ndarray:
     result: np.ndarray = p @ m[:3, :3].T + m[:3, 3]
     return result
@@ -113,10 +144,20 @@ def _pca(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _icp_point(
-    src: np.ndarray, tree: cKDTree, tgt: np.ndarray, m: np.ndarray, iters: int, keep: float = 0.7
+    src: np.ndarray,
+    tree: cKDTree,
+    tgt: np.ndarray,
+    m: np.ndarray,
+    iters: int,
+    keep: float = 0.7,
+    tol_mm: float = 1e-3,
 ) -> np.ndarray:
+    x_prev = None
     for _ in range(iters):
         x = _apply(m, src)
+        if x_prev is not None and np.abs(x - x_prev).max() < tol_mm:
+            break  # converged: no point moved by more than tol_mm
+        x_prev = x
         d, j = tree.query(x, workers=1)
         sel = d <= np.quantile(d, keep)
         m = umeyama(src[sel], tgt[j[sel]])
@@ -140,7 +181,9 @@ def _icp_plane(
         x = _apply(m, src[idx])
         xn = src_n[idx] @ m[:3, :3].T
         xn /= np.linalg.norm(xn, axis=1, keepdims=True)
-        dist, j = tree.query(x, workers=1)
+        # pairs farther than 2 mm are never used; the bound also keeps far queries cheap
+        dist, j = tree.query(x, workers=1, distance_upper_bound=2.0)
+        j = np.minimum(j, len(tgt) - 1)
         q, qn = tgt[j], tgt_n[j]
         r = np.einsum("ij,ij->i", x - q, qn)
         ok = (
@@ -179,7 +222,8 @@ def score(
     x = _apply(m, src)
     xn = src_n @ m[:3, :3].T
     xn /= np.linalg.norm(xn, axis=1, keepdims=True)
-    dist, j = tree.query(x, workers=1)
+    dist, j = tree.query(x, workers=1, distance_upper_bound=2 * INLIER_MM)
+    j = np.minimum(j, len(tgt) - 1)
     r = np.einsum("ij,ij->i", x - tgt[j], tgt_n[j])
     inl = (
         (np.abs(r) < INLIER_MM)
@@ -201,6 +245,9 @@ def register(
     min_inliers: float = MIN_INLIERS,
     max_rms_mm: float = MAX_RMS_MM,
     check: bool = True,
+    coarse_mm: float = COARSE_MM,
+    n_start: int = 600,
+    refine: int = 3,
 ) -> Registration:
     """Register CT crown points to an optical scan.
 
@@ -211,6 +258,9 @@ def register(
     landmarks : optional ((k, 3) CT points, (k, 3) optical points), k >= 3.
     seed : random subsampling seed.
     min_inliers, max_rms_mm : the inlier test; ``check=False`` returns a failing fit too.
+    coarse_mm : voxel size (mm) of the coarse copy of the scan on which every start is tried.
+    n_start : crown points each start is tried with on the coarse scan.
+    refine : how many of the best starts are refined on the full scan.
 
     Returns
     -------
@@ -255,22 +305,35 @@ def register(
                 m[:3, 3] = ct_ - r @ cs
                 starts.append(m)
         method = "PCA arch hypotheses + trimmed point-to-plane ICP (7 DOF)"
-    best, best_key = None, (-1.0, 0.0)
+    # every start on a coarse copy of the scan (one point per coarse_mm voxel): far from the
+    # scan, a nearest-neighbour query in the full tree visits most of it
+    cv, cn = voxel_subsample(tgt, tgt_n, coarse_mm)
+    ctree = cKDTree(cv)
+    ranked: list[tuple[tuple[float, float], np.ndarray]] = []
+    few, few_n = coarse[:n_start], coarse_n[:n_start]  # coarse is a random sample already
     for m0 in starts:
-        m = _icp_point(coarse, tree, tgt, m0, 15)
+        m = _icp_point(few, ctree, cv, m0, 15)
         s = float(np.cbrt(np.linalg.det(m[:3, :3])))
         if not 0.7 < s < 1.4:
             continue
-        m = _icp_plane(coarse, coarse_n, tree, tgt, tgt_n, m, 10, rng, 1200)
-        x = _apply(m, coarse)
-        d, _ = tree.query(x, workers=1)
+        m = _icp_plane(few, few_n, ctree, cv, cn, m, 10, rng, len(few))
+        x = _apply(m, few)
+        xn = few_n @ m[:3, :3].T
+        d, j = ctree.query(x, workers=1)
+        r = np.abs(np.einsum("ij,ij->i", x - cv[j], cn[j]))
+        near = (r < 0.5) & (d < 2.0 * coarse_mm) & (np.einsum("ij,ij->i", xn, cn[j]) > 0.0)
+        ranked.append(((float(near.mean()), -float(np.median(r))), m))
+    if not ranked:
+        raise RegistrationError("registration found no plausible start (scale out of range)")
+    ranked.sort(key=lambda x: x[0], reverse=True)
+    # the best few on the full scan, as before: short point-to-plane ICP, most points within 0.5 mm
+    best, best_key = ranked[0][1], (-1.0, 0.0)
+    for _, m in ranked[:refine]:
+        m = _icp_plane(coarse, coarse_n, tree, tgt, tgt_n, m, 10, rng, len(coarse))
+        d, _ = tree.query(_apply(m, coarse), workers=1, distance_upper_bound=5.0)
         key = (float((d < 0.5).mean()), -float(np.median(d)))
         if key > best_key:
             best, best_key = m, key
-        if best_key[0] > 0.85:  # a clear fit: the remaining hypotheses cannot do better
-            break
-    if best is None:
-        raise RegistrationError("registration found no plausible start (scale out of range)")
     m = _icp_plane(src, src_n, tree, tgt, tgt_n, best, 40, rng, 6000)
     frac, rms = score(m, src, src_n, tree, tgt, tgt_n)
     scale = float(np.cbrt(np.linalg.det(m[:3, :3])))

@@ -287,17 +287,74 @@ def mesh_checks(vertices: np.ndarray, faces: np.ndarray) -> dict[str, bool | flo
     }
 
 
-def _aabb_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """(p, 2) int64 index pairs i < j of boxes ``lo[i]..hi[i]`` that overlap (a pair may repeat):
-    a uniform grid of cells (the median box size), every box entered into each cell it covers.
+def _aabb_pairs(
+    lo: np.ndarray, hi: np.ndarray, groups: np.ndarray | None = None, max_span: int = 4
+) -> np.ndarray:
+    """(p, 2) int64 unique index pairs i < j of boxes ``lo[i]..hi[i]`` that overlap.
+
+    A uniform grid of cells of the median box size holds every box that spans at most
+    ``max_span`` cells along each axis (nearly all faces of a mesh); a pair is reported by
+    the one cell that holds the lower corner of the two boxes' overlap, so no pair repeats.
+    The few larger boxes (long band or cap faces) are matched through a k-d tree of box
+    centres instead of the thousands of cells they would cover. With ``groups``, pairs of
+    boxes with the same label >= 0 are left out.
     """
+    from scipy.spatial import cKDTree
+
     size = float(np.median((hi - lo).max(1)))
     size = size if size > 0 else 1.0
-    c0 = np.floor(lo / size).astype(np.int64)
-    c1 = np.floor(hi / size).astype(np.int64)
+    base = lo.min(0)
+    c0 = np.floor((lo - base) / size).astype(np.int64)
+    c1 = np.floor((hi - base) / size).astype(np.int64)
     span = c1 - c0 + 1
+    big = (span > max_span).any(1)
+    small = np.flatnonzero(~big)
+    dims = c1.max(0) + 2
+    out = [_grid_pairs(lo, hi, c0[small], span[small], small, base, size, dims, groups)]
+    big_i = np.flatnonzero(big)
+    if len(big_i):
+        # each large box against the small boxes whose centres lie within the two half
+        # diagonals (a k-d tree), and against the other large boxes directly
+        cen = (lo + hi) / 2.0
+        rad = np.linalg.norm(hi - lo, axis=1) / 2.0
+        a_l, b_l = [], []
+        if len(small):
+            near = cKDTree(cen[small]).query_ball_point(
+                cen[big_i], rad[big_i] + rad[small].max() + 1e-9
+            )
+            cnt = np.fromiter((len(x) for x in near), np.int64, len(big_i))
+            if cnt.sum():
+                a_l.append(np.repeat(big_i, cnt))
+                b_l.append(small[np.concatenate(near).astype(np.int64)])
+        bb_a, bb_b = np.triu_indices(len(big_i), 1)
+        a_l.append(big_i[bb_a])
+        b_l.append(big_i[bb_b])
+        a, b = np.concatenate(a_l), np.concatenate(b_l)
+        i, j = np.minimum(a, b), np.maximum(a, b)
+        ok = np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)
+        if groups is not None:
+            ok &= (groups[i] != groups[j]) | (groups[i] < 0)
+        out.append(np.stack([i[ok], j[ok]], 1))
+    result: np.ndarray = np.concatenate(out).astype(np.int64)
+    return result
+
+
+def _grid_pairs(
+    lo: np.ndarray,
+    hi: np.ndarray,
+    c0: np.ndarray,
+    span: np.ndarray,
+    ids: np.ndarray,
+    base: np.ndarray,
+    size: float,
+    dims: np.ndarray,
+    groups: np.ndarray | None,
+) -> np.ndarray:
+    """(p, 2) unique overlapping pairs i < j among the boxes ``ids`` entered in a grid."""
+    if len(ids) < 2:
+        return np.zeros((0, 2), np.int64)
     count = span.prod(1)
-    box = np.repeat(np.arange(len(lo)), count)
+    box = np.repeat(np.arange(len(ids)), count)
     # the k-th covered cell of each box
     start = np.repeat(np.cumsum(count) - count, count)
     k = np.arange(len(box)) - start
@@ -305,34 +362,40 @@ def _aabb_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     cell = c0[box] + np.stack(
         [k % sp[:, 0], (k // sp[:, 0]) % sp[:, 1], k // (sp[:, 0] * sp[:, 1])], 1
     )
-    cell -= cell.min(0)
-    dims = cell.max(0) + 1
     key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
     order = np.argsort(key, kind="stable")
-    key, box = key[order], box[order]
+    key, box = key[order], ids[box[order]]
     bounds = np.flatnonzero(np.diff(key)) + 1
     gstart = np.concatenate([[0], bounds])
     gsize = np.diff(np.concatenate([gstart, [len(key)]]))
-    # all ordered pairs within each cell: member m with every later member of its cell
+    # all pairs within each cell: member m with every later member of its cell
     gid = np.repeat(np.arange(len(gstart)), gsize)
     pos = np.arange(len(key)) - gstart[gid]
     later = gsize[gid] - pos - 1
     first = np.repeat(np.arange(len(key)), later)
     off = np.arange(len(first)) - np.repeat(np.cumsum(later) - later, later) + 1
-    second = first + off
-    i, j = box[first], box[second]
-    both = np.stack([np.minimum(i, j), np.maximum(i, j)], 1)
-    pairs: np.ndarray = both[both[:, 0] != both[:, 1]]
-    if len(pairs) == 0:
-        return np.asarray(pairs, np.int64)
-    a, b = pairs[:, 0], pairs[:, 1]
-    overlap = np.all((lo[a] <= hi[b]) & (lo[b] <= hi[a]), axis=1)
-    result: np.ndarray = pairs[overlap]
+    i, j = box[first], box[first + off]
+    pair_key = key[first]
+    if groups is not None:
+        ok = (groups[i] != groups[j]) | (groups[i] < 0)
+        i, j, pair_key = i[ok], j[ok], pair_key[ok]
+    ok = np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)
+    i, j, pair_key = i[ok], j[ok], pair_key[ok]
+    # report each pair only from the cell of its overlap's lower corner
+    corner = np.floor((np.maximum(lo[i], lo[j]) - base) / size).astype(np.int64)
+    ck = (corner[:, 0] * dims[1] + corner[:, 1]) * dims[2] + corner[:, 2]
+    ok = ck == pair_key
+    i, j = i[ok], j[ok]
+    result: np.ndarray = np.stack([np.minimum(i, j), np.maximum(i, j)], 1)
     return result
 
 
 def self_intersections(
-    vertices: np.ndarray, faces: np.ndarray, tol: float = 1e-9, return_pairs: bool = False
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    tol: float = 1e-9,
+    return_pairs: bool = False,
+    groups: np.ndarray | None = None,
 ) -> int | np.ndarray:
     """Number of pairs of faces that share no vertex and cross each other
     (with ``return_pairs``: the (p, 2) int64 face index pairs instead).
@@ -341,6 +404,10 @@ def self_intersections(
     tested with Möller's interval test (vectorised):
     each triangle must straddle the other's plane and their intervals on the planes'
     intersection line must overlap. Coplanar pairs are not counted.
+
+    ``groups`` : optional (m,) int labels; two faces with the same label >= 0 are not
+    tested against each other (parts already known to be free of crossings, such as the
+    crown and the root of a fused tooth); label -1 is tested against every face.
     """
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
@@ -348,7 +415,7 @@ def self_intersections(
     if len(f) < 2:
         return none
     tri = v[f]
-    pairs = _aabb_pairs(tri.min(1), tri.max(1))
+    pairs = _aabb_pairs(tri.min(1), tri.max(1), None if groups is None else np.asarray(groups))
     if len(pairs) == 0:
         return none
     a, b = pairs[:, 0], pairs[:, 1]
@@ -356,9 +423,9 @@ def self_intersections(
     a, b = a[~share], b[~share]
     if len(a) == 0:
         return none
+    fn = face_normals(v, f, unit=False)
     t1, t2 = tri[a], tri[b]
-    n1 = face_normals(v, f[a], unit=False)
-    n2 = face_normals(v, f[b], unit=False)
+    n1, n2 = fn[a], fn[b]
     d1 = np.einsum("pij,pj->pi", t1 - t2[:, :1], n2)  # T1's vertices against T2's plane
     d2 = np.einsum("pij,pj->pi", t2 - t1[:, :1], n1)
     scale = np.maximum(np.linalg.norm(n1, axis=1), np.linalg.norm(n2, axis=1))[:, None]
