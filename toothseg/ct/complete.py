@@ -248,6 +248,8 @@ def _fuse(
                 note = str(exc)
                 break
             pairs = _local_crossings(ft)
+            if len(pairs):
+                ft, pairs = fusion.untangle_band(ft, pairs)
             if best_n is None or len(pairs) < best_n:
                 best, best_n = ft, len(pairs)
             if len(pairs) == 0:

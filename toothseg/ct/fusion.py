@@ -323,6 +323,26 @@ def _cap(v: np.ndarray, loop: np.ndarray) -> np.ndarray:
     return _orient_against(loop[tri], loop)
 
 
+def _closes(cap: np.ndarray, loop: np.ndarray, crown_keys: np.ndarray, n: int) -> bool:
+    """Whether ``cap`` (faces on the loop's vertices) closes the hole ``loop`` of a patch
+    whose sorted half-edge keys (``tail * n + head``) are ``crown_keys``: its border is the
+    loop reversed, and none of its half-edges or inner edges is already in the patch.
+    """
+    he = half_edges(cap)
+    key = he[:, 0] * n + he[:, 1]
+    rkey = he[:, 1] * n + he[:, 0]
+    if np.unique(key).size != key.size:
+        return False
+    pos = np.clip(np.searchsorted(crown_keys, np.concatenate([key, rkey])), 0, len(crown_keys) - 1)
+    in_crown = crown_keys[pos] == np.concatenate([key, rkey])
+    inner = np.isin(key, rkey)
+    # a cap half-edge may only meet the patch as the twin of a border half-edge
+    if in_crown[: len(key)].any() or (in_crown[len(key) :] & inner).any():
+        return False
+    want = np.sort(np.roll(loop, -1) * n + loop)
+    return bool(np.array_equal(np.sort(key[~inner]), want))
+
+
 def _orient_against(faces: np.ndarray, loop: np.ndarray) -> np.ndarray:
     """Flip ``faces`` as a whole so that they hold the loop's edges reversed (b -> a for each
     loop edge a -> b), which joins them consistently to the patch the loop bounds.
@@ -489,31 +509,48 @@ def fuse_tooth(
     n_extra = 0
     ct_tree = cKDTree(root_v)
     crown_c = crown_v[crown_f].mean(1)  # face centres
+    he = half_edges(crown_f)
+    crown_keys = np.sort(he[:, 0] * nc + he[:, 1])
     for k, hole in enumerate(loops):
         if k == outer:
             continue
+        c = crown_v[hole].mean(0)
+        fan = np.stack([np.roll(hole, -1), hole, np.full(len(hole), -1)], 1)
         cap = _cap(crown_v, hole)
+        # (faces with -1 for the new vertex, the new vertex or None)
+        options: list[tuple[np.ndarray, np.ndarray | None]] = []
+        if _closes(cap, hole, crown_keys, nc):
+            options.append((cap, None))
+        else:
+            # the loop is not a simple polygon in its plane and ear cutting left it open:
+            # a fan to its centre closes any loop
+            options.append((fan, c))
         if len(hole) >= 20:
             # a large hole may be curved: a fan to the CT surface below its centre instead,
             # when that crosses the crown less often than the flat cap
-            c = crown_v[hole].mean(0)
-            apex = root_v[ct_tree.query(c)[1]]
-            fan = np.stack([np.roll(hole, -1), hole, np.full(len(hole), -1)], 1)
+            options.append((fan, root_v[ct_tree.query(c)[1]]))
+        if len(options) > 1:
             near = np.flatnonzero(
                 np.linalg.norm(crown_c - c, axis=1)
                 < np.linalg.norm(crown_v[hole] - c, axis=1).max() + 1.0
             )
-            vv = np.concatenate([crown_v, apex[None]])
-            fan_l = np.where(fan < 0, nc, fan)
-            # the crown's own faces are not tested against each other
-            g_cap = np.concatenate([np.zeros(len(near), np.int64), np.full(len(cap), -1)])
-            g_fan = np.concatenate([np.zeros(len(near), np.int64), np.full(len(fan_l), -1)])
-            n_cap = self_intersections(vv, np.concatenate([crown_f[near], cap]), groups=g_cap)
-            n_fan = self_intersections(vv, np.concatenate([crown_f[near], fan_l]), groups=g_fan)
-            if n_fan < n_cap:
-                extra_v.append(apex[None])
-                cap = np.where(fan < 0, nc + n_extra, fan)
-                n_extra += 1
+            counts = []
+            for fo, apex in options:
+                vv = crown_v if apex is None else np.concatenate([crown_v, apex[None]])
+                fl = np.where(fo < 0, nc, fo)
+                # the crown's own faces are not tested against each other
+                g = np.concatenate([np.zeros(len(near), np.int64), np.full(len(fl), -1)])
+                counts.append(
+                    int(self_intersections(vv, np.concatenate([crown_f[near], fl]), groups=g))
+                )
+            choice = options[int(np.argmin(counts))]  # the first of equals: the cap
+        else:
+            choice = options[0]
+        cap, apex = choice
+        if apex is not None:
+            extra_v.append(apex[None])
+            cap = np.where(cap < 0, nc + n_extra, cap)
+            n_extra += 1
         extra_f.append(cap)
     lp = loops[outer]
     rel = crown_v[lp] - axis_origin
@@ -567,3 +604,97 @@ def fuse_tooth(
         "root": len(rf),
     }
     return FusedTooth(fdi, verts, faces, nc, crown_ids, checks, parts)
+
+
+def untangle_band(
+    ft: FusedTooth, pairs: np.ndarray, rounds: int = 4
+) -> tuple[FusedTooth, np.ndarray]:
+    """Flip edges of the transition band to remove crossing face pairs.
+
+    A band face in a crossing pair and its neighbour across one of its edges form a
+    quadrilateral; the shared edge is flipped to the other diagonal when that lowers the
+    number of crossings of the two faces with every face near them, the new diagonal is
+    not an edge yet and both new faces keep facing the way the two old ones did. Only the
+    band's faces change: the crown's and the root's vertices and faces stay as they are.
+
+    Parameters
+    ----------
+    ft : a fused tooth from :func:`fuse_tooth` (``parts`` gives the band's face range).
+    pairs : (p, 2) crossing face pairs of ``ft``.
+    rounds : passes over the band faces still crossing.
+
+    Returns
+    -------
+    The tooth with the new band faces (a copy), and its remaining crossing pairs among
+    those that involve a band face (the other pairs of ``pairs`` are passed on as they were).
+    """
+    from toothseg.ct.surface import self_intersections
+    from toothseg.geometry.topology import face_normals
+
+    v = ft.vertices
+    f = ft.faces.copy()
+    b0 = ft.parts["crown"] + ft.parts["holes"]
+    b1 = b0 + ft.parts["band"]
+    in_band = (np.arange(len(f)) >= b0) & (np.arange(len(f)) < b1)
+    tri = v[f]
+    flo, fhi = tri.min(1), tri.max(1)
+
+    def crossings(sel: np.ndarray) -> int:
+        lo, hi = flo[sel].min(0), fhi[sel].max(0)
+        near = np.flatnonzero(np.all((flo <= hi) & (fhi >= lo), axis=1))
+        near = near[~np.isin(near, sel)]
+        g = np.concatenate([np.zeros(len(near), np.int64), np.full(len(sel), -1)])
+        return int(self_intersections(v, f[np.concatenate([near, sel])], groups=g))
+
+    other = pairs[~(in_band[pairs[:, 0]] | in_band[pairs[:, 1]])] if len(pairs) else pairs
+    cur = pairs[in_band[pairs[:, 0]] | in_band[pairs[:, 1]]] if len(pairs) else pairs
+    for _ in range(rounds):
+        if len(cur) == 0:
+            break
+        bad = np.unique(cur.ravel())
+        changed = False
+        for fi in bad[in_band[bad]]:
+            for e in range(3):
+                a, b, c = f[fi, e], f[fi, (e + 1) % 3], f[fi, (e + 2) % 3]
+                # the band neighbour across a -> b holds b -> a
+                gi = np.flatnonzero(
+                    in_band
+                    & (
+                        ((f[:, 0] == b) & (f[:, 1] == a))
+                        | ((f[:, 1] == b) & (f[:, 2] == a))
+                        | ((f[:, 2] == b) & (f[:, 0] == a))
+                    )
+                )
+                if len(gi) != 1:
+                    continue
+                gj = int(gi[0])
+                d = int(np.setdiff1d(f[gj], [a, b])[0])
+                if d == c or ((f == c).any(1) & (f == d).any(1)).any():
+                    continue
+                old = f[[fi, gj]].copy()
+                n_old = face_normals(v, old).sum(0)
+                new = np.array([[a, d, c], [b, c, d]])
+                n_new = face_normals(v, new, unit=False)
+                area = np.linalg.norm(n_new, axis=1)
+                if (area < 1e-12).any() or (n_new @ n_old <= 0).any():
+                    continue
+                sel = np.array([fi, gj])
+                before = crossings(sel)
+                f[sel] = new
+                flo[sel], fhi[sel] = v[new].min(1), v[new].max(1)
+                if crossings(sel) < before:
+                    changed = True
+                    break
+                f[sel] = old
+                flo[sel], fhi[sel] = v[old].min(1), v[old].max(1)
+        if not changed:
+            break
+        # the crossings of the band faces, anew
+        band_i = np.flatnonzero(in_band)
+        lo, hi = flo[band_i].min(0), fhi[band_i].max(0)
+        near = np.flatnonzero(np.all((flo <= hi) & (fhi >= lo), axis=1))
+        g = np.where(in_band[near], -1, 0)
+        p = np.asarray(self_intersections(v, f[near], return_pairs=True, groups=g))
+        cur = near[p] if len(p) else np.zeros((0, 2), np.int64)
+    out = FusedTooth(ft.fdi, v, f, ft.n_crown, ft.crown_ids, ft.checks, dict(ft.parts))
+    return out, np.concatenate([other, cur]).astype(np.int64)
