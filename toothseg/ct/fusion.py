@@ -611,90 +611,85 @@ def untangle_band(
 ) -> tuple[FusedTooth, np.ndarray]:
     """Flip edges of the transition band to remove crossing face pairs.
 
-    A band face in a crossing pair and its neighbour across one of its edges form a
+    A band face in a crossing pair and its band neighbour across one of its edges form a
     quadrilateral; the shared edge is flipped to the other diagonal when that lowers the
-    number of crossings of the two faces with every face near them, the new diagonal is
-    not an edge yet and both new faces keep facing the way the two old ones did. Only the
-    band's faces change: the crown's and the root's vertices and faces stay as they are.
+    number of crossings of the two faces with every other face, the new diagonal is not an
+    edge yet and both new faces keep facing the way the two old ones did. Only the band's
+    faces change: the crown's and the root's vertices and faces stay as they are.
 
     Parameters
     ----------
     ft : a fused tooth from :func:`fuse_tooth` (``parts`` gives the band's face range).
-    pairs : (p, 2) crossing face pairs of ``ft``.
+    pairs : (p, 2) crossing face pairs of ``ft`` (all those that involve a band face).
     rounds : passes over the band faces still crossing.
 
     Returns
     -------
-    The tooth with the new band faces (a copy), and its remaining crossing pairs among
-    those that involve a band face (the other pairs of ``pairs`` are passed on as they were).
+    The tooth with the new band faces (a copy) and its crossing pairs: ``pairs`` updated
+    for every flip.
     """
-    from toothseg.ct.surface import self_intersections
+    from toothseg.ct.surface import crossing_pairs
     from toothseg.geometry.topology import face_normals
 
     v = ft.vertices
     f = ft.faces.copy()
     b0 = ft.parts["crown"] + ft.parts["holes"]
-    b1 = b0 + ft.parts["band"]
-    in_band = (np.arange(len(f)) >= b0) & (np.arange(len(f)) < b1)
+    band = np.arange(b0, b0 + ft.parts["band"])
+    # faces that can hold an edge between two band vertices
+    touch = np.flatnonzero(np.isin(f, np.unique(f[band])).any(1))
     tri = v[f]
     flo, fhi = tri.min(1), tri.max(1)
 
-    def crossings(sel: np.ndarray) -> int:
-        lo, hi = flo[sel].min(0), fhi[sel].max(0)
-        near = np.flatnonzero(np.all((flo <= hi) & (fhi >= lo), axis=1))
-        near = near[~np.isin(near, sel)]
-        g = np.concatenate([np.zeros(len(near), np.int64), np.full(len(sel), -1)])
-        return int(self_intersections(v, f[np.concatenate([near, sel])], groups=g))
+    def hits(sel: np.ndarray) -> np.ndarray:
+        """Crossing pairs of the faces ``sel`` with every face."""
+        cand = [np.flatnonzero(np.all((flo <= fhi[s]) & (fhi >= flo[s]), axis=1)) for s in sel]
+        a = np.concatenate([np.full(len(c), s) for s, c in zip(sel, cand, strict=True)])
+        b = np.concatenate(cand)
+        ok = (a != b) & ~(np.isin(b, sel) & (b < a))  # the pair of the two once
+        return crossing_pairs(v, f, np.stack([a[ok], b[ok]], 1))
 
-    other = pairs[~(in_band[pairs[:, 0]] | in_band[pairs[:, 1]])] if len(pairs) else pairs
-    cur = pairs[in_band[pairs[:, 0]] | in_band[pairs[:, 1]]] if len(pairs) else pairs
+    cur = np.asarray(pairs, np.int64).reshape(-1, 2)
     for _ in range(rounds):
-        if len(cur) == 0:
-            break
-        bad = np.unique(cur.ravel())
         changed = False
-        for fi in bad[in_band[bad]]:
+        bad = np.unique(cur.ravel())
+        for fi in bad[(bad >= band[0]) & (bad <= band[-1])] if len(band) else []:
+            if not (cur == fi).any():
+                continue  # an earlier flip cleared it
             for e in range(3):
                 a, b, c = f[fi, e], f[fi, (e + 1) % 3], f[fi, (e + 2) % 3]
+                fb = f[band]
                 # the band neighbour across a -> b holds b -> a
-                gi = np.flatnonzero(
-                    in_band
-                    & (
-                        ((f[:, 0] == b) & (f[:, 1] == a))
-                        | ((f[:, 1] == b) & (f[:, 2] == a))
-                        | ((f[:, 2] == b) & (f[:, 0] == a))
-                    )
-                )
+                gi = band[
+                    ((fb[:, 0] == b) & (fb[:, 1] == a))
+                    | ((fb[:, 1] == b) & (fb[:, 2] == a))
+                    | ((fb[:, 2] == b) & (fb[:, 0] == a))
+                ]
                 if len(gi) != 1:
                     continue
                 gj = int(gi[0])
                 d = int(np.setdiff1d(f[gj], [a, b])[0])
-                if d == c or ((f == c).any(1) & (f == d).any(1)).any():
+                ft_ = f[touch]
+                if d == c or ((ft_ == c).any(1) & (ft_ == d).any(1)).any():
                     continue
                 old = f[[fi, gj]].copy()
-                n_old = face_normals(v, old).sum(0)
                 new = np.array([[a, d, c], [b, c, d]])
                 n_new = face_normals(v, new, unit=False)
-                area = np.linalg.norm(n_new, axis=1)
-                if (area < 1e-12).any() or (n_new @ n_old <= 0).any():
+                if (np.linalg.norm(n_new, axis=1) < 1e-12).any() or (
+                    n_new @ face_normals(v, old).sum(0) <= 0
+                ).any():
                     continue
                 sel = np.array([fi, gj])
-                before = crossings(sel)
+                before = int(np.isin(cur, sel).any(1).sum())
                 f[sel] = new
                 flo[sel], fhi[sel] = v[new].min(1), v[new].max(1)
-                if crossings(sel) < before:
+                after = hits(sel)
+                if len(after) < before:
+                    cur = np.concatenate([cur[~np.isin(cur, sel).any(1)], after])
                     changed = True
                     break
                 f[sel] = old
                 flo[sel], fhi[sel] = v[old].min(1), v[old].max(1)
-        if not changed:
+        if not changed or len(cur) == 0:
             break
-        # the crossings of the band faces, anew
-        band_i = np.flatnonzero(in_band)
-        lo, hi = flo[band_i].min(0), fhi[band_i].max(0)
-        near = np.flatnonzero(np.all((flo <= hi) & (fhi >= lo), axis=1))
-        g = np.where(in_band[near], -1, 0)
-        p = np.asarray(self_intersections(v, f[near], return_pairs=True, groups=g))
-        cur = near[p] if len(p) else np.zeros((0, 2), np.int64)
     out = FusedTooth(ft.fdi, v, f, ft.n_crown, ft.crown_ids, ft.checks, dict(ft.parts))
-    return out, np.concatenate([other, cur]).astype(np.int64)
+    return out, cur

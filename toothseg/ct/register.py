@@ -199,7 +199,8 @@ def _icp_plane(
         jac = np.concatenate(
             [np.cross(a, qn[ok]), np.einsum("ij,ij->i", a, qn[ok])[:, None], qn[ok]], 1
         )
-        sol, *_ = np.linalg.lstsq(jac, -r[ok], rcond=None)
+        # normal equations (7 x 7): lstsq on the (n, 7) Jacobian costs 15 ms at n = 6000
+        sol, *_ = np.linalg.lstsq(jac.T @ jac, jac.T @ -r[ok], rcond=None)
         w, ds, t = sol[:3], sol[3], sol[4:]
         up = np.eye(4)
         up[:3, :3] = (1.0 + ds) * _rodrigues(w)

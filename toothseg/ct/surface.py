@@ -18,7 +18,7 @@ import scipy.sparse as sp
 from scipy import ndimage as ndi
 
 from toothseg.errors import NoTeethError
-from toothseg.geometry.topology import edge_topology, face_normals, half_edge_ends
+from toothseg.geometry.topology import edge_topology, half_edge_ends
 
 #: the smallest HU that counts as tooth-dense (dentin is 1500-2000 HU, enamel above)
 TOOTH_MIN_HU = 1200.0
@@ -418,14 +418,32 @@ def self_intersections(
     pairs = _aabb_pairs(tri.min(1), tri.max(1), None if groups is None else np.asarray(groups))
     if len(pairs) == 0:
         return none
+    hit = crossing_pairs(v, f, pairs, tol)
+    if len(hit) == 0:
+        return none
+    u = np.unique(hit[:, 0] * len(f) + hit[:, 1])
+    if return_pairs:
+        return np.stack([u // len(f), u % len(f)], 1)
+    return int(u.size)
+
+
+def crossing_pairs(
+    vertices: np.ndarray, faces: np.ndarray, pairs: np.ndarray, tol: float = 1e-9
+) -> np.ndarray:
+    """The rows of the candidate face pairs ``pairs`` (p, 2) that share no vertex and cross
+    (the narrow phase of :func:`self_intersections`: Möller's interval test, vectorised).
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     a, b = pairs[:, 0], pairs[:, 1]
     share = (f[a][:, :, None] == f[b][:, None, :]).any(axis=(1, 2))
     a, b = a[~share], b[~share]
     if len(a) == 0:
-        return none
-    fn = face_normals(v, f, unit=False)
-    t1, t2 = tri[a], tri[b]
-    n1, n2 = fn[a], fn[b]
+        return np.zeros((0, 2), np.int64)
+    t1, t2 = v[f[a]], v[f[b]]
+    n1 = np.cross(t1[:, 1] - t1[:, 0], t1[:, 2] - t1[:, 0])
+    n2 = np.cross(t2[:, 1] - t2[:, 0], t2[:, 2] - t2[:, 0])
     d1 = np.einsum("pij,pj->pi", t1 - t2[:, :1], n2)  # T1's vertices against T2's plane
     d2 = np.einsum("pij,pj->pi", t2 - t1[:, :1], n1)
     scale = np.maximum(np.linalg.norm(n1, axis=1), np.linalg.norm(n2, axis=1))[:, None]
@@ -436,7 +454,7 @@ def self_intersections(
     coplanar = (d1 == 0).all(1)
     keep = straddle & ~coplanar
     if not keep.any():
-        return none
+        return np.zeros((0, 2), np.int64)
     t1, t2, d1, d2, n1, n2 = t1[keep], t2[keep], d1[keep], d2[keep], n1[keep], n2[keep]
     direction = np.cross(n1, n2)
 
@@ -459,10 +477,5 @@ def self_intersections(
         lo2, hi2 = interval(t2, d2)
     eps = 1e-9 * np.linalg.norm(direction, axis=1) * (1.0 + np.abs(lo1) + np.abs(lo2))
     hit = (np.minimum(hi1, hi2) - np.maximum(lo1, lo2)) > eps
-    if not hit.any():
-        return none
-    ha, hb = a[keep][hit], b[keep][hit]
-    u = np.unique(ha * len(f) + hb)
-    if return_pairs:
-        return np.stack([u // len(f), u % len(f)], 1)
-    return int(u.size)
+    result: np.ndarray = np.stack([a[keep][hit], b[keep][hit]], 1)
+    return result
