@@ -267,3 +267,54 @@ def test_clip_and_fuse_on_a_sphere():
         abs(ins.sum() * 0.25**3 - mesh_checks(ft.vertices, ft.faces)["volume_mm3"])
         < 0.03 * ins.sum() * 0.25**3
     )
+
+
+def test_untangle_band_removes_crossings_and_keeps_the_crown(pair, ct, result):
+    """A band laid out with crossings (the first fusion pass of the worst tooth of the
+    unit-test pair) loses them by edge flips; the mesh stays closed and the crown's faces
+    stay as they were."""
+    from toothseg.ct import fusion
+    from toothseg.ct.complete import _apply, _local_crossings
+
+    res_lab = result.optical_labels
+    m = result.registration.matrix
+    rot = m[:3, :3] / result.registration.scale
+    worst = None
+    for t in ct.teeth:
+        v = _apply(m, t.vertices)
+        origin, axis = _apply(m, t.cej[None])[0], rot @ t.axis_direction
+        cv, cf, ids = fusion.crown_patch(pair.vertices, pair.faces, res_lab, t.fdi, origin, axis)
+        ft = fusion.fuse_tooth(t.fdi, cv, cf, ids, v, t.faces, origin, axis, check=False)
+        pairs = _local_crossings(ft)
+        if worst is None or len(pairs) > len(worst[1]):
+            worst = (ft, pairs)
+    assert worst is not None
+    ft, pairs = worst
+    assert len(pairs) > 0  # the layout does cross somewhere on this pair
+    out, left = fusion.untangle_band(ft, pairs)
+    assert len(left) < len(pairs)
+    # the pairs it reports are the tooth's crossings near the seams
+    assert len(_local_crossings(out)) == len(left)
+    c = mesh_checks(out.vertices, out.faces)
+    assert c["watertight"] and c["manifold"]
+    n = ft.parts["crown"] + ft.parts["holes"]
+    assert np.array_equal(out.faces[:n], ft.faces[:n])
+    assert np.array_equal(out.vertices, ft.vertices)
+
+
+def test_hole_cap_must_close_its_loop():
+    """A cap is kept only when its border is the hole's loop reversed and it reuses no edge of
+    the patch; otherwise the hole gets a fan to its centre."""
+    from toothseg.ct.fusion import _closes
+
+    # a square patch ring around the hole 0-1-2-3 (patch faces hold the loop's edges a -> b)
+    loop = np.array([0, 1, 2, 3])
+    patch = np.array([[0, 1, 4], [1, 2, 5], [2, 3, 6], [3, 0, 7]])
+    he = np.concatenate([patch[:, [0, 1]], patch[:, [1, 2]], patch[:, [2, 0]]])
+    n = 8
+    keys = np.sort(he[:, 0] * n + he[:, 1])
+    good = np.array([[1, 0, 3], [2, 1, 3]])  # runs against the loop
+    assert _closes(good, loop, keys, n)
+    assert not _closes(good[:, ::-1], loop, keys, n)  # same direction as the patch
+    assert not _closes(good[:1], loop, keys, n)  # leaves part of the hole open
+    assert not _closes(np.array([[1, 0, 2], [2, 0, 3], [3, 0, 2]]), loop, keys, n)

@@ -126,3 +126,30 @@ def test_self_intersections_counts_crossing_faces():
         )
         == 0
     )
+
+
+def _brute_crossings(v, f):
+    """Every face pair tested by the narrow phase: the reference for the broad phase."""
+    i, j = np.triu_indices(len(f), 1)
+    hit = surface.crossing_pairs(v, f, np.stack([i, j], 1))
+    return hit[np.lexsort((hit[:, 1], hit[:, 0]))]
+
+
+def test_self_intersections_broad_phase_long_faces_and_groups():
+    """Faces of very different sizes (long band faces beside fine crown faces) find the same
+    crossing pairs as a test of every pair; ``groups`` leaves out pairs within a group."""
+    rng = np.random.default_rng(3)
+    n = 300
+    c = rng.uniform(0, 5, (n, 3))
+    size = np.exp(rng.normal(-1.5, 1.0, n))
+    size[:10] = 4.0  # a few faces 20-50 times the median
+    v = (c[:, None, :] + rng.normal(0, 1, (n, 3, 3)) * size[:, None, None]).reshape(-1, 3)
+    f = np.arange(3 * n).reshape(-1, 3)
+    ref = _brute_crossings(v, f)
+    assert len(ref) > 20
+    got = surface.self_intersections(v, f, return_pairs=True)
+    assert np.array_equal(got, ref)
+    groups = rng.integers(-1, 2, n)
+    ga, gb = groups[ref[:, 0]], groups[ref[:, 1]]
+    want = ref[(ga != gb) | (ga < 0)]
+    assert np.array_equal(surface.self_intersections(v, f, return_pairs=True, groups=groups), want)
