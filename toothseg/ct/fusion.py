@@ -13,15 +13,17 @@ construction:
 
 1. the crown patch: the optical faces whose three vertices belong to the tooth, its largest
    piece, non-manifold boundary vertices shaved off; holes inside it (scanner holes, the
-   contact with a neighbour) are closed by a fan to the hole's centroid (one new vertex
-   each, the optical vertices do not move);
+   contact with a neighbour) are closed by ear cutting in their plane, or by a fan to the
+   CT surface (large holes) or to the hole's centre (a loop that ear cutting cannot close),
+   the optical vertices do not move;
 2. the root: the registered CT tooth mesh clipped (edges split, no resampling) by the surface
    that lies ``band_mm`` below the crown patch's border, measured along the tooth's axis
    as a function of the angle around it;
 3. the transition band: the crown border and the root's cut border are joined by a strip of
    triangles, the two loops merged by angle around the axis (a zipper); the strip is
    ``band_mm`` wide and, because the two surfaces were registered to within a tenth of a
-   millimetre, it continues both without a step.
+   millimetre, it continues both without a step; band faces that cross another face are
+   untangled by edge flips (:func:`untangle_band`).
 
 Every result is checked: closed, manifold, outward and free of self-intersections
 (:func:`toothseg.ct.surface.mesh_checks` and :func:`~toothseg.ct.surface.self_intersections`).
@@ -113,7 +115,8 @@ def _boundary_edges(f: np.ndarray, n: int) -> np.ndarray:
     he = half_edges(f)
     key = he[:, 0] * n + he[:, 1]
     rkey = he[:, 1] * n + he[:, 0]
-    return he[~_isin(rkey, key)]
+    result: np.ndarray = he[~_isin(rkey, key)]
+    return result
 
 
 def _isin(x: np.ndarray, y: np.ndarray) -> np.ndarray:
