@@ -1,6 +1,6 @@
 """Issue 14 bars: CT teeth registered to an intraoral scan, crowns fused with roots.
 
-Rerun: ``OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_reconstruct.py``
+Rerun: ``OMP_NUM_THREADS=2 nice -n 10 .venv/bin/python benchmarks/bench_reconstruct.py``
 (writes ``benchmarks/results/reconstruct_raw.json``; phantom pairs are cached in
 ``/tmp/toothseg_bench_reconstruct``). ``--poses N`` (default 20), ``--quick`` (one quadrant).
 
