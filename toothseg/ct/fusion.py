@@ -13,15 +13,17 @@ construction:
 
 1. the crown patch: the optical faces whose three vertices belong to the tooth, its largest
    piece, non-manifold boundary vertices shaved off; holes inside it (scanner holes, the
-   contact with a neighbour) are closed by a fan to the hole's centroid (one new vertex
-   each, the optical vertices do not move);
+   contact with a neighbour) are closed by ear cutting in their plane, or by a fan to the
+   CT surface (large holes) or to the hole's centre (a loop that ear cutting cannot close),
+   the optical vertices do not move;
 2. the root: the registered CT tooth mesh clipped (edges split, no resampling) by the surface
    that lies ``band_mm`` below the crown patch's border, measured along the tooth's axis
    as a function of the angle around it;
 3. the transition band: the crown border and the root's cut border are joined by a strip of
    triangles, the two loops merged by angle around the axis (a zipper); the strip is
    ``band_mm`` wide and, because the two surfaces were registered to within a tenth of a
-   millimetre, it continues both without a step.
+   millimetre, it continues both without a step; band faces that cross another face are
+   untangled by edge flips (:func:`untangle_band`).
 
 Every result is checked: closed, manifold, outward and free of self-intersections
 (:func:`toothseg.ct.surface.mesh_checks` and :func:`~toothseg.ct.surface.self_intersections`).
@@ -113,7 +115,22 @@ def _boundary_edges(f: np.ndarray, n: int) -> np.ndarray:
     he = half_edges(f)
     key = he[:, 0] * n + he[:, 1]
     rkey = he[:, 1] * n + he[:, 0]
-    return he[~np.isin(key, rkey)]
+    result: np.ndarray = he[~_isin(rkey, key)]
+    return result
+
+
+def _isin(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``np.isin(x, y)`` for int64 keys, by one sort of ``y`` and a binary search.
+
+    About 3x faster than ``np.isin`` on the 10^4-10^5 half-edge keys of a crown.
+    """
+    if len(y) == 0:
+        return np.zeros(len(x), bool)
+    s = np.sort(y)
+    p = np.searchsorted(s, x)
+    p[p == len(s)] = 0
+    result: np.ndarray = s[p] == x
+    return result
 
 
 def _cycle_order(verts: np.ndarray, nxt: np.ndarray) -> np.ndarray:
@@ -323,6 +340,26 @@ def _cap(v: np.ndarray, loop: np.ndarray) -> np.ndarray:
     return _orient_against(loop[tri], loop)
 
 
+def _closes(cap: np.ndarray, loop: np.ndarray, crown_keys: np.ndarray, n: int) -> bool:
+    """Whether ``cap`` (faces on the loop's vertices) closes the hole ``loop`` of a patch
+    whose sorted half-edge keys (``tail * n + head``) are ``crown_keys``: its border is the
+    loop reversed, and none of its half-edges or inner edges is already in the patch.
+    """
+    he = half_edges(cap)
+    key = he[:, 0] * n + he[:, 1]
+    rkey = he[:, 1] * n + he[:, 0]
+    if np.unique(key).size != key.size:
+        return False
+    pos = np.clip(np.searchsorted(crown_keys, np.concatenate([key, rkey])), 0, len(crown_keys) - 1)
+    in_crown = crown_keys[pos] == np.concatenate([key, rkey])
+    inner = np.isin(key, rkey)
+    # a cap half-edge may only meet the patch as the twin of a border half-edge
+    if in_crown[: len(key)].any() or (in_crown[len(key) :] & inner).any():
+        return False
+    want = np.sort(np.roll(loop, -1) * n + loop)
+    return bool(np.array_equal(np.sort(key[~inner]), want))
+
+
 def _orient_against(faces: np.ndarray, loop: np.ndarray) -> np.ndarray:
     """Flip ``faces`` as a whole so that they hold the loop's edges reversed (b -> a for each
     loop edge a -> b), which joins them consistently to the patch the loop bounds.
@@ -467,7 +504,7 @@ def fuse_tooth(
         The crown's border does not go once around the axis, or the cut root has no single
         border.
     """
-    from toothseg.ct.surface import mesh_checks, self_intersections
+    from toothseg.ct.surface import crossing_pairs, mesh_checks, self_intersections
 
     a = axis_dir / np.linalg.norm(axis_dir)
     e1, e2 = _frame(a)
@@ -488,28 +525,56 @@ def fuse_tooth(
     extra_f: list[np.ndarray] = []
     n_extra = 0
     ct_tree = cKDTree(root_v)
+    crown_t = crown_v[crown_f]
+    crown_c, crown_lo, crown_hi = crown_t.mean(1), crown_t.min(1), crown_t.max(1)
+    crown_tree = cKDTree(crown_c)
+    he = half_edges(crown_f)
+    crown_keys = np.sort(he[:, 0] * nc + he[:, 1])
     for k, hole in enumerate(loops):
         if k == outer:
             continue
+        c = crown_v[hole].mean(0)
+        fan = np.stack([np.roll(hole, -1), hole, np.full(len(hole), -1)], 1)
         cap = _cap(crown_v, hole)
+        # (faces with -1 for the new vertex, the new vertex or None)
+        options: list[tuple[np.ndarray, np.ndarray | None]] = []
+        if _closes(cap, hole, crown_keys, nc):
+            options.append((cap, None))
+        else:
+            # the loop is not a simple polygon in its plane and ear cutting left it open:
+            # a fan to its centre closes any loop
+            options.append((fan, c))
         if len(hole) >= 20:
             # a large hole may be curved: a fan to the CT surface below its centre instead,
             # when that crosses the crown less often than the flat cap
-            c = crown_v[hole].mean(0)
-            apex = root_v[ct_tree.query(c)[1]]
-            fan = np.stack([np.roll(hole, -1), hole, np.full(len(hole), -1)], 1)
-            near = np.flatnonzero(
-                np.linalg.norm(crown_v[crown_f].mean(1) - c, axis=1)
-                < np.linalg.norm(crown_v[hole] - c, axis=1).max() + 1.0
-            )
-            vv = np.concatenate([crown_v, apex[None]])
-            fan_l = np.where(fan < 0, nc, fan)
-            n_cap = self_intersections(vv, np.concatenate([crown_f[near], cap]))
-            n_fan = self_intersections(vv, np.concatenate([crown_f[near], fan_l]))
-            if n_fan < n_cap:
-                extra_v.append(apex[None])
-                cap = np.where(fan < 0, nc + n_extra, fan)
-                n_extra += 1
+            options.append((fan, root_v[ct_tree.query(c)[1]]))
+        if len(options) > 1:
+            r_hole = float(np.linalg.norm(crown_v[hole] - c, axis=1).max())
+            near = np.sort(np.asarray(crown_tree.query_ball_point(c, r_hole + 1.0), np.int64))
+            counts = []
+            nlo, nhi = crown_lo[near], crown_hi[near]
+            for fo, apex in options:
+                vv = crown_v if apex is None else np.concatenate([crown_v, apex[None]])
+                fl = np.where(fo < 0, nc, fo)
+                # the new faces against the crown near the hole and against each other
+                # (the crown's own faces are the scan's and are not tested here)
+                tl = vv[fl]
+                flo, fhi = tl.min(1), tl.max(1)
+                ov = np.all((flo[:, None] <= nhi[None]) & (nlo[None] <= fhi[:, None]), axis=2)
+                ia, ib = np.nonzero(ov)
+                ca, cb = np.triu_indices(len(fl), 1)
+                allf = np.concatenate([crown_f[near], fl])
+                k0 = len(near)
+                cand = np.concatenate([np.stack([k0 + ia, ib], 1), np.stack([k0 + ca, k0 + cb], 1)])
+                counts.append(len(crossing_pairs(vv, allf, cand)))
+            choice = options[int(np.argmin(counts))]  # the first of equals: the cap
+        else:
+            choice = options[0]
+        cap, apex = choice
+        if apex is not None:
+            extra_v.append(apex[None])
+            cap = np.where(cap < 0, nc + n_extra, cap)
+            n_extra += 1
         extra_f.append(cap)
     lp = loops[outer]
     rel = crown_v[lp] - axis_origin
@@ -563,3 +628,92 @@ def fuse_tooth(
         "root": len(rf),
     }
     return FusedTooth(fdi, verts, faces, nc, crown_ids, checks, parts)
+
+
+def untangle_band(
+    ft: FusedTooth, pairs: np.ndarray, rounds: int = 4
+) -> tuple[FusedTooth, np.ndarray]:
+    """Flip edges of the transition band to remove crossing face pairs.
+
+    A band face in a crossing pair and its band neighbour across one of its edges form a
+    quadrilateral; the shared edge is flipped to the other diagonal when that lowers the
+    number of crossings of the two faces with every other face, the new diagonal is not an
+    edge yet and both new faces keep facing the way the two old ones did. Only the band's
+    faces change: the crown's and the root's vertices and faces stay as they are.
+
+    Parameters
+    ----------
+    ft : a fused tooth from :func:`fuse_tooth` (``parts`` gives the band's face range).
+    pairs : (p, 2) crossing face pairs of ``ft`` (all those that involve a band face).
+    rounds : passes over the band faces still crossing.
+
+    Returns
+    -------
+    The tooth with the new band faces (a copy) and its crossing pairs: ``pairs`` updated
+    for every flip.
+    """
+    from toothseg.ct.surface import crossing_pairs
+    from toothseg.geometry.topology import face_normals
+
+    v = ft.vertices
+    f = ft.faces.copy()
+    b0 = ft.parts["crown"] + ft.parts["holes"]
+    band = np.arange(b0, b0 + ft.parts["band"])
+    # faces that can hold an edge between two band vertices
+    touch = np.flatnonzero(np.isin(f, np.unique(f[band])).any(1))
+    tri = v[f]
+    flo, fhi = tri.min(1), tri.max(1)
+
+    def hits(sel: np.ndarray) -> np.ndarray:
+        """Crossing pairs of the faces ``sel`` with every face."""
+        cand = [np.flatnonzero(np.all((flo <= fhi[s]) & (fhi >= flo[s]), axis=1)) for s in sel]
+        a = np.concatenate([np.full(len(c), s) for s, c in zip(sel, cand, strict=True)])
+        b = np.concatenate(cand)
+        ok = (a != b) & ~(np.isin(b, sel) & (b < a))  # the pair of the two once
+        return crossing_pairs(v, f, np.stack([a[ok], b[ok]], 1))
+
+    cur = np.asarray(pairs, np.int64).reshape(-1, 2)
+    for _ in range(rounds):
+        changed = False
+        bad = np.unique(cur.ravel())
+        for fi in bad[(bad >= band[0]) & (bad <= band[-1])] if len(band) else []:
+            if not (cur == fi).any():
+                continue  # an earlier flip cleared it
+            for e in range(3):
+                a, b, c = f[fi, e], f[fi, (e + 1) % 3], f[fi, (e + 2) % 3]
+                fb = f[band]
+                # the band neighbour across a -> b holds b -> a
+                gi = band[
+                    ((fb[:, 0] == b) & (fb[:, 1] == a))
+                    | ((fb[:, 1] == b) & (fb[:, 2] == a))
+                    | ((fb[:, 2] == b) & (fb[:, 0] == a))
+                ]
+                if len(gi) != 1:
+                    continue
+                gj = int(gi[0])
+                d = int(np.setdiff1d(f[gj], [a, b])[0])
+                ft_ = f[touch]
+                if d == c or ((ft_ == c).any(1) & (ft_ == d).any(1)).any():
+                    continue
+                old = f[[fi, gj]].copy()
+                new = np.array([[a, d, c], [b, c, d]])
+                n_new = face_normals(v, new, unit=False)
+                if (np.linalg.norm(n_new, axis=1) < 1e-12).any() or (
+                    n_new @ face_normals(v, old).sum(0) <= 0
+                ).any():
+                    continue
+                sel = np.array([fi, gj])
+                before = int(np.isin(cur, sel).any(1).sum())
+                f[sel] = new
+                flo[sel], fhi[sel] = v[new].min(1), v[new].max(1)
+                after = hits(sel)
+                if len(after) < before:
+                    cur = np.concatenate([cur[~np.isin(cur, sel).any(1)], after])
+                    changed = True
+                    break
+                f[sel] = old
+                flo[sel], fhi[sel] = v[old].min(1), v[old].max(1)
+        if not changed or len(cur) == 0:
+            break
+    out = FusedTooth(ft.fdi, v, f, ft.n_crown, ft.crown_ids, ft.checks, dict(ft.parts))
+    return out, cur
