@@ -8,9 +8,11 @@ of :func:`toothseg.ct.optical_phantom.finish_scan`.
 * Jaws: the map's own upper / lower tooth labels where it has them, else the teeth on either
   side of the occlusal level (the plane of least tooth area along the world S axis between
   the jaws, as the label phantom finds it).
-* Gum: a sleeve ``gum_mm`` thick around the jaw's teeth, up to ``crown_mm`` below the local
-  crown tip (the highest occlusal point of the teeth within ``3 mm``, smoothed along the
-  arch), so real crowns of real heights stand out of it.
+* Crowns: the teeth within ``crown_mm`` of the local crown tip (the highest occlusal point
+  of the jaw's teeth within 3 mm, smoothed along the arch). The CT's enamel is their outer
+  1.2 mm (the label map has no enamel), so the CT shows a crown-root junction there.
+* Gum: a sleeve ``gum_mm`` thick around the jaw's teeth, up to the crowns' lower end, so
+  the crowns stand out of it as the scanner sees them.
 * Surface: the zero level of ``min(tooth SDF, gum SDF)``, the SDFs from distance transforms
   in mm on the label map's grid, sampled trilinearly on the scan's own grid (``res_mm``,
   shifted a third of a cell against the CT's) and triangulated by marching cubes.
@@ -27,6 +29,27 @@ from scipy import ndimage as ndi
 from toothseg.ct.label_phantom import occlusal_level, phantom_from_label_map
 from toothseg.ct.optical_phantom import PhantomPair, finish_scan
 from toothseg.ct.phantom import Phantom
+
+
+def _local_tip(
+    mask: np.ndarray, z: np.ndarray, sign: float, s_ax: int, spacing: np.ndarray
+) -> np.ndarray:
+    """Occlusal height (mm) of the local crown tip over each column across the S axis: the
+    highest point of ``mask`` within 3 mm, smoothed over 3 mm (2-D, the S axis removed).
+    """
+    occl = np.where(mask, sign * z, -np.inf)
+    tip = occl.max(axis=s_ax)
+    sp2 = np.delete(spacing, s_ax)
+    r = np.maximum(1, np.round(3.0 / sp2).astype(int))
+    tip = ndi.maximum_filter(tip, size=tuple(2 * r + 1))
+    has = np.isfinite(tip)
+    if not has.any():
+        return np.zeros_like(tip)
+    if not has.all():  # columns without a tooth nearby: the nearest column's tip
+        _, nearest = ndi.distance_transform_edt(~has, return_indices=True)
+        tip = tip[tuple(nearest)]
+    result: np.ndarray = ndi.gaussian_filter(tip, 3.0 / sp2)
+    return result
 
 
 def pair_from_label_map(
@@ -57,7 +80,7 @@ def pair_from_label_map(
     noise_mm, holes, border_mm : scanner noise, holes and the border's depth below the gum,
         as in :func:`~toothseg.ct.optical_phantom.make_pair`.
     gum_mm : thickness of the gum around the teeth, mm.
-    crown_mm : how far below the local crown tip the gum ends, mm.
+    crown_mm : the crowns' height below the local crown tip (where enamel and gum end), mm.
     jaw_labels : label value -> ``"upper"`` / ``"lower"`` where the map tells the jaws'
         teeth apart; otherwise they are split at the occlusal level.
 
@@ -72,34 +95,36 @@ def pair_from_label_map(
     from skimage.measure import marching_cubes
 
     affine = np.asarray(affine, np.float64)
-    vol, teeth = phantom_from_label_map(labels, affine, classes, seed=seed)
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    teeth = np.isin(labels, [k for k, v in classes.items() if v == "tooth"])
     z = (np.indices(teeth.shape).reshape(3, -1).T @ affine[:3, :3].T)[:, 2].reshape(teeth.shape)
     z = z + affine[2, 3]
-    sign = -1.0 if jaw == "upper" else 1.0  # occlusal height = sign * z
-    if jaw_labels:
-        mine = np.isin(labels, [k for k, j in jaw_labels.items() if j == jaw])
-    else:
-        z_occ = occlusal_level(teeth, z)
-        mine = teeth & ((z > z_occ) if jaw == "upper" else (z < z_occ))
+    s_ax = int(np.argmax(np.abs(affine[2, :3])))
+    jaws = {}
+    for j in ("upper", "lower"):
+        if jaw_labels:
+            jaws[j] = np.isin(labels, [k for k, v in jaw_labels.items() if v == j])
+        else:
+            z_occ = occlusal_level(teeth, z)
+            jaws[j] = teeth & ((z > z_occ) if j == "upper" else (z < z_occ))
+    mine = jaws[jaw]
     if mine.sum() * np.prod(spacing) < 100.0:
         raise ValueError(f"the label map has no {jaw} teeth")
+    # crowns: within crown_mm of the local crown tip, in both jaws (the enamel of the CT)
+    tips = {
+        j: _local_tip(m, z, -1.0 if j == "upper" else 1.0, s_ax, spacing) for j, m in jaws.items()
+    }
+    crowns = np.zeros(teeth.shape, bool)
+    for j, m in jaws.items():
+        sg = -1.0 if j == "upper" else 1.0
+        crowns |= m & (sg * z > np.expand_dims(tips[j], s_ax) - crown_mm)
+    vol, _ = phantom_from_label_map(labels, affine, classes, seed=seed, crowns=crowns)
+    sign = -1.0 if jaw == "upper" else 1.0  # occlusal height = sign * z
     tooth_sdf = (
         ndi.distance_transform_edt(~mine, sampling=spacing)
         - ndi.distance_transform_edt(mine, sampling=spacing)
     ).astype(np.float32)
-    # local crown tip: the highest occlusal point of the teeth within 3 mm, across the S axis
-    occl = np.where(mine, sign * z, -np.inf)
-    s_ax = int(np.argmax(np.abs(affine[2, :3])))
-    tip = occl.max(axis=s_ax)
-    r = np.maximum(1, np.round(3.0 / np.delete(spacing, s_ax)).astype(int))
-    tip = ndi.maximum_filter(tip, size=tuple(2 * r + 1))
-    has = np.isfinite(tip)
-    if not has.all():  # columns without a tooth nearby: the nearest column's tip
-        _, nearest = ndi.distance_transform_edt(~has, return_indices=True)
-        tip = tip[tuple(nearest)]
-    tip = ndi.gaussian_filter(tip, 3.0 / np.delete(spacing, s_ax))
-    gum_top = np.expand_dims(tip, s_ax) - crown_mm  # occlusal height of the gum's top
+    gum_top = np.expand_dims(tips[jaw], s_ax) - crown_mm  # occlusal height of the gum's top
     outside = ndi.distance_transform_edt(~mine, sampling=spacing)
     gum_sdf = np.maximum(outside - gum_mm, sign * z - gum_top).astype(np.float32)
     # the scan's grid: the jaw's teeth and gum, from above the crowns to below the border

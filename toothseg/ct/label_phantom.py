@@ -33,6 +33,7 @@ def phantom_from_label_map(
     psf_mm: float = 0.3,
     seed: int = 0,
     hu: dict[str, float] | None = None,
+    crowns: np.ndarray | None = None,
 ) -> tuple[Volume, np.ndarray]:
     """CT-like volume from a real label map (no intensities in it).
 
@@ -45,6 +46,10 @@ def phantom_from_label_map(
         dilated by 3 mm, outside the crowns' slab (2.5 mm either side of the plane of least
         tooth area between the jaws), behind a 0.2 mm periodontal gap.
     noise_hu, psf_mm, seed, hu : as in :func:`toothseg.ct.phantom.make_phantom`.
+    crowns : (I, J, K) bool, optional
+        Where the teeth are crowns: enamel is then the outer 1.2 mm of the crowns only.
+        Without it, enamel is the outer 1.2 mm wherever the tooth is not next to bone,
+        which runs down the roots where a map's bone does not wrap them.
 
     Returns
     -------
@@ -90,8 +95,11 @@ def phantom_from_label_map(
     vol[canal] = mats["canal"]
     vol[(out_dist > 0) & (out_dist <= 0.2) & bone] = mats["pdl"]
     # enamel: the outer millimetre of the tooth that is not in bone (crowns)
-    near_bone = ndi.binary_dilation(bone, iterations=2)
-    enamel = teeth & (in_dist < 1.2) & ~near_bone
+    if crowns is None:
+        near_bone = ndi.binary_dilation(bone, iterations=2)
+        enamel = teeth & (in_dist < 1.2) & ~near_bone
+    else:
+        enamel = teeth & (in_dist < 1.2) & np.asarray(crowns, bool)
     vol[teeth] = mats["dentin"]
     vol[enamel] = mats["enamel"]
     if psf_mm > 0:

@@ -77,8 +77,9 @@ class Registration:
         }
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """(4, 4) least-squares similarity mapping src (n, 3) onto dst (n, 3) (Umeyama 1991)."""
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> np.ndarray:
+    """(4, 4) least-squares similarity mapping src (n, 3) onto dst (n, 3) (Umeyama 1991);
+    a rigid motion when ``with_scale`` is False."""
     src = np.asarray(src, np.float64)
     dst = np.asarray(dst, np.float64)
     if len(src) < 3:
@@ -92,7 +93,7 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
         e[2] = -1.0
     r = u @ np.diag(e) @ vt
     var = (a**2).sum() / len(src)
-    s = float((d * e).sum() / var) if var > 0 else 1.0
+    s = float((d * e).sum() / var) if var > 0 and with_scale else 1.0
     m = np.eye(4)
     m[:3, :3] = s * r
     m[:3, 3] = md - s * r @ ms
@@ -151,6 +152,7 @@ def _icp_point(
     iters: int,
     keep: float = 0.7,
     tol_mm: float = 1e-3,
+    with_scale: bool = True,
 ) -> np.ndarray:
     x_prev = None
     for _ in range(iters):
@@ -160,7 +162,7 @@ def _icp_point(
         x_prev = x
         d, j = tree.query(x, workers=1)
         sel = d <= np.quantile(d, keep)
-        m = umeyama(src[sel], tgt[j[sel]])
+        m = umeyama(src[sel], tgt[j[sel]], with_scale)
     return m
 
 
@@ -174,6 +176,7 @@ def _icp_plane(
     iters: int,
     rng: np.random.Generator,
     n_sample: int,
+    with_scale: bool = True,
 ) -> np.ndarray:
     sigma = 1.0
     for it in range(iters):
@@ -199,8 +202,12 @@ def _icp_plane(
         jac = np.concatenate(
             [np.cross(a, qn[ok]), np.einsum("ij,ij->i", a, qn[ok])[:, None], qn[ok]], 1
         )
+        if not with_scale:  # rigid: no scale column
+            jac = jac[:, [0, 1, 2, 4, 5, 6]]
         # normal equations (7 x 7): lstsq on the (n, 7) Jacobian costs 15 ms at n = 6000
         sol, *_ = np.linalg.lstsq(jac.T @ jac, jac.T @ -r[ok], rcond=None)
+        if not with_scale:
+            sol = np.r_[sol[:3], 0.0, sol[3:]]
         w, ds, t = sol[:3], sol[3], sol[4:]
         up = np.eye(4)
         up[:3, :3] = (1.0 + ds) * _rodrigues(w)
@@ -313,11 +320,15 @@ def register(
     ranked: list[tuple[tuple[float, float], np.ndarray]] = []
     few, few_n = coarse[:n_start], coarse_n[:n_start]  # coarse is a random sample already
     for m0 in starts:
-        m = _icp_point(few, ctree, cv, m0, 15)
+        # rigid on the coarse copy (the scale is a few per cent: left to the refinement, it
+        # cannot shrink or grow a wrong start into a fit)
+        m = _icp_point(few, ctree, cv, m0, 15, with_scale=landmarks is not None)
         s = float(np.cbrt(np.linalg.det(m[:3, :3])))
         if not 0.7 < s < 1.4:
             continue
-        m = _icp_plane(few, few_n, ctree, cv, cn, m, 10, rng, len(few))
+        m = _icp_plane(
+            few, few_n, ctree, cv, cn, m, 10, rng, len(few), with_scale=landmarks is not None
+        )
         x = _apply(m, few)
         xn = few_n @ m[:3, :3].T
         d, j = ctree.query(x, workers=1)
