@@ -2,7 +2,8 @@
 
 Rerun: ``OMP_NUM_THREADS=2 nice -n 10 .venv/bin/python benchmarks/bench_reconstruct.py``
 (writes ``benchmarks/results/reconstruct_raw.json``; phantom pairs are cached in
-``/tmp/toothseg_bench_reconstruct``). ``--poses N`` (default 20), ``--quick`` (one quadrant).
+``/tmp/toothseg_bench_reconstruct``). ``--poses N`` (default 20), ``--quick`` (one quadrant),
+``--jaw``, ``--seed``, ``--optical-res-mm`` (another full pair; default upper, 5, 0.15).
 
 Parts:
 
@@ -63,6 +64,11 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--poses", type=int, default=20)
     ap.add_argument("--quick", action="store_true", help="one upper quadrant at 0.5 mm")
+    ap.add_argument("--jaw", default="upper", help="the scanned jaw of the full pair")
+    ap.add_argument("--seed", type=int, default=5, help="phantom patient of the full pair")
+    ap.add_argument(
+        "--optical-res-mm", type=float, default=0.15, help="scan grid of the full pair (mm)"
+    )
     ap.add_argument(
         "--parts", default="pipeline,poses,bad", help="comma list of pipeline, poses, bad"
     )
@@ -86,16 +92,18 @@ def main() -> int:
     else:
         # both jaws in the CT, mouth closed, 0.4 mm; the scan of the upper jaw at 0.15 mm
         spec = dict(
-            jaw="upper",
+            jaw=args.jaw,
             ct_jaws=("upper", "lower"),
             spacing=(0.4, 0.4, 0.4),
-            seed=5,
-            pose_seed=1,
-            optical_res_mm=0.15,
+            seed=args.seed,
+            pose_seed=1 if args.seed == 5 else args.seed + 1,
+            optical_res_mm=args.optical_res_mm,
             fillings=(16,),
             missing=(18, 28, 38, 48),
         )
         name = "full"
+        if (args.jaw, args.seed, args.optical_res_mm) != ("upper", 5, 0.15):
+            name = f"full_{args.jaw}_{args.seed}_{args.optical_res_mm}"
     pair = cached(name, lambda: make_pair(**spec))
     report: dict[str, Any] = {
         "spec": {k: (list(v) if isinstance(v, tuple) else v) for k, v in spec.items()},

@@ -224,19 +224,23 @@ def _fuse(
     root_f: np.ndarray,
     origin: np.ndarray,
     axis: np.ndarray,
-    passes: int = 4,
+    schedule: tuple[tuple[float, int], ...] = ((0.8, 4), (1.2, 4), (0.8, 8)),
 ) -> tuple[fusion.FusedTooth | None, str]:
-    """Fuse crown and root; where the seams cross the crown, shave the crown's optical
-    vertices there off (they become gum) and fuse again, up to ``passes`` times.
+    """Fuse crown and root; untangle crossing band faces; where the seams still cross the
+    crown, shave the crown's optical vertices there off (they become gum, 0.3 mm around the
+    crossings in the first pass, 0.3 mm more in every further pass) and fuse again.
 
-    Returns the fused tooth (None when the crown and root cannot be joined) and a note.
+    ``schedule``: (band width mm, passes) tried in turn until a pass has no crossing; the
+    last entry goes on shaving wider (up to 2.4 mm) for the rare tooth the first two leave
+    crossing. Returns the fused tooth with the fewest crossings (None when the crown and
+    root cannot be joined) and a note.
     """
     from toothseg.ct.surface import mesh_checks, self_intersections
 
     lab = lab.copy()
     note = ""
     best, best_n = None, None
-    for band in (0.8, 1.2):
+    for band, passes in schedule:
         lab_b = lab.copy()
         for k in range(passes):
             try:
