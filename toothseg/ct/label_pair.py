@@ -44,7 +44,8 @@ def _local_tip(
     tip = ndi.maximum_filter(tip, size=tuple(2 * r + 1))
     has = np.isfinite(tip)
     if not has.any():
-        return np.zeros_like(tip)
+        zero: np.ndarray = np.zeros(tip.shape)
+        return zero
     if not has.all():  # columns without a tooth nearby: the nearest column's tip
         _, nearest = ndi.distance_transform_edt(~has, return_indices=True)
         tip = tip[tuple(nearest)]

@@ -12,7 +12,12 @@ from toothseg.io.volume import Volume
 
 
 def occlusal_level(teeth: np.ndarray, z: np.ndarray) -> float:
-    """World S (mm) of the occlusal level: the least tooth area along S between the jaws.
+    """World S (mm) of the occlusal level: the deepest valley of tooth area along S.
+
+    The tooth area per 0.5 mm of S, smoothed over 1 mm, has one peak per jaw (crowns and
+    roots) and a valley where the crowns meet. Unerupted teeth above or below add shallower
+    valleys, so the valley taken is the most prominent one (the lower of its two flanking
+    peaks minus its own value), not the deepest nor the middle one.
 
     Parameters
     ----------
@@ -20,9 +25,17 @@ def occlusal_level(teeth: np.ndarray, z: np.ndarray) -> float:
     """
     zt = z[teeth]
     bins = np.arange(zt.min(), zt.max() + 0.5, 0.5)
-    hist, _ = np.histogram(zt, bins)
-    mid = slice(len(hist) // 4, 3 * len(hist) // 4)
-    return float(bins[mid][np.argmin(hist[mid])] if len(hist) > 8 else np.median(zt))
+    if len(bins) < 9:
+        return float(np.median(zt))
+    hist = ndi.gaussian_filter1d(np.histogram(zt, bins)[0].astype(np.float64), 2.0)
+    inner = np.arange(1, len(hist) - 1)
+    minima = inner[(hist[inner] <= hist[inner - 1]) & (hist[inner] < hist[inner + 1])]
+    if minima.size == 0:
+        return float(np.median(zt))
+    left = np.array([hist[: i + 1].max() for i in minima])
+    right = np.array([hist[i:].max() for i in minima])
+    prominence = np.minimum(left, right) - hist[minima]
+    return float(bins[minima[int(np.argmax(prominence))]])
 
 
 def phantom_from_label_map(

@@ -9,8 +9,11 @@ x_opt = s R x_ct + t, seven degrees of freedom, from any starting pose:
    copy of the scan (one point per 1 mm voxel, :func:`voxel_subsample`) with 600 random
    crown points: a short trimmed point-to-point ICP (Umeyama similarity, the closest 70 %
    of pairs, stopped when no point moves by 1 µm) and a short point-to-plane ICP, ranked by
-   the points within 0.5 mm of the coarse surface. The best 3 are refined on the full scan
-   (point-to-plane, 1200 points) and the one with the most points within 0.5 mm wins. (Far
+   the points within 0.5 mm of the coarse surface; both ICPs are rigid there (the scale, a
+   few per cent, is left to the refinement, so a wrong start cannot grow into a fit). The
+   best 6 get a short point-to-plane ICP on the full scan (1200 points); the two with the
+   most points within 0.5 mm get the full refinement, and the inlier test picks; when
+   neither passes, the next 6 starts are tried (``max_starts``, 12). (Far
    from the scan, a nearest-neighbour query in a k-d tree of the full 100k-700k vertices
    visits most of the tree; on the coarse copy it costs a few per cent of that.) Landmark pairs
    (``--landmarks``), when given, replace the hypotheses by their Umeyama fit.
@@ -79,7 +82,8 @@ class Registration:
 
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> np.ndarray:
     """(4, 4) least-squares similarity mapping src (n, 3) onto dst (n, 3) (Umeyama 1991);
-    a rigid motion when ``with_scale`` is False."""
+    a rigid motion when ``with_scale`` is False.
+    """
     src = np.asarray(src, np.float64)
     dst = np.asarray(dst, np.float64)
     if len(src) < 3:
@@ -255,7 +259,8 @@ def register(
     check: bool = True,
     coarse_mm: float = COARSE_MM,
     n_start: int = 600,
-    refine: int = 3,
+    refine: int = 6,
+    max_starts: int = 12,
 ) -> Registration:
     """Register CT crown points to an optical scan.
 
@@ -268,7 +273,8 @@ def register(
     min_inliers, max_rms_mm : the inlier test; ``check=False`` returns a failing fit too.
     coarse_mm : voxel size (mm) of the coarse copy of the scan on which every start is tried.
     n_start : crown points each start is tried with on the coarse scan.
-    refine : how many of the best starts are refined on the full scan.
+    refine : how many of the best starts are refined on the full scan at a time.
+    max_starts : how far down the ranking of starts to go while no fit passes the test.
 
     Returns
     -------
@@ -338,16 +344,28 @@ def register(
     if not ranked:
         raise RegistrationError("registration found no plausible start (scale out of range)")
     ranked.sort(key=lambda x: x[0], reverse=True)
-    # the best few on the full scan, as before: short point-to-plane ICP, most points within 0.5 mm
-    best, best_key = ranked[0][1], (-1.0, 0.0)
-    for _, m in ranked[:refine]:
-        m = _icp_plane(coarse, coarse_n, tree, tgt, tgt_n, m, 10, rng, len(coarse))
-        d, _ = tree.query(_apply(m, coarse), workers=1, distance_upper_bound=5.0)
-        key = (float((d < 0.5).mean()), -float(np.median(d)))
-        if key > best_key:
-            best, best_key = m, key
-    m = _icp_plane(src, src_n, tree, tgt, tgt_n, best, 40, rng, 6000)
-    frac, rms = score(m, src, src_n, tree, tgt, tgt_n)
+    # the best few on the full scan: a short point-to-plane ICP each, the two with the most
+    # points within 0.5 mm get the full refinement and the inlier test decides; when neither
+    # passes, the next few starts of the ranking are tried (up to ``max_starts``)
+    best: tuple[float, float, np.ndarray] | None = None
+    for b0 in range(0, min(len(ranked), max_starts), refine):
+        short = []
+        for _, m in ranked[b0 : b0 + refine]:
+            m = _icp_plane(coarse, coarse_n, tree, tgt, tgt_n, m, 10, rng, len(coarse))
+            d, _ = tree.query(_apply(m, coarse), workers=1, distance_upper_bound=5.0)
+            short.append(((float((d < 0.5).mean()), -float(np.median(d))), m))
+        short.sort(key=lambda x: x[0], reverse=True)
+        for _, m in short[:2]:
+            m = _icp_plane(src, src_n, tree, tgt, tgt_n, m, 40, rng, 6000)
+            frac, rms = score(m, src, src_n, tree, tgt, tgt_n)
+            if best is None or frac > best[0]:
+                best = (frac, rms, m)
+            if frac >= min_inliers and rms <= max_rms_mm:
+                break
+        if best is not None and best[0] >= min_inliers and best[1] <= max_rms_mm:
+            break
+    assert best is not None
+    frac, rms, m = best
     scale = float(np.cbrt(np.linalg.det(m[:3, :3])))
     reg = Registration(m, scale, rms, frac, method, len(starts))
     if check and (frac < min_inliers or rms > max_rms_mm):
