@@ -427,23 +427,38 @@ def complete_teeth(
     if not cands:
         raise NoTeethError(f"the CT holds no {jaw or ''} teeth to register".replace("  ", " "))
     on = vertex_normals(ov, of)
-    fits = []
-    for j in cands:
-        src, src_n = crown_points(by_jaw[j])
-        if len(src) < 50:
-            continue
-        fits.append(
-            (
-                register(src, src_n, ov, on, landmarks=landmarks, seed=seed, check=False),
-                j,
+    from toothseg.ct.register import MAX_RMS_MM, MIN_INLIERS
+
+    def fit_jaws(max_starts: int) -> list[tuple[Registration, str, np.ndarray, np.ndarray]]:
+        out = []
+        for j in cands:
+            src, src_n = crown_points(by_jaw[j])
+            if len(src) < 50:
+                continue
+            reg = register(
                 src,
                 src_n,
+                ov,
+                on,
+                landmarks=landmarks,
+                seed=seed,
+                check=False,
+                max_starts=max_starts,
             )
-        )
+            out.append((reg, j, src, src_n))
+        return out
+
+    def passes(r: Registration) -> bool:
+        return r.inlier_fraction >= MIN_INLIERS and r.rms_mm <= MAX_RMS_MM
+
+    # the best 6 starts of each jaw first; only when no jaw passes, the next 6 too (the wrong
+    # jaw of the CT never passes, so a second pass for it every time would cost seconds)
+    fits = fit_jaws(6)
+    if fits and not any(passes(f[0]) for f in fits):
+        fits = fit_jaws(12)
     if not fits:
         raise NoTeethError("the CT's teeth have no crowns to register")
     reg, jaw_used, src, src_n = max(fits, key=lambda x: (x[0].inlier_fraction, -x[0].rms_mm))
-    from toothseg.ct.register import MAX_RMS_MM, MIN_INLIERS
 
     if reg.inlier_fraction < MIN_INLIERS or reg.rms_mm > MAX_RMS_MM:
         raise RegistrationError(
