@@ -18,7 +18,7 @@ import scipy.sparse as sp
 from scipy import ndimage as ndi
 
 from toothseg.errors import NoTeethError
-from toothseg.geometry.topology import edge_topology, half_edge_ends
+from toothseg.geometry.topology import edge_topology, face_normals, half_edge_ends
 
 #: the smallest HU that counts as tooth-dense (dentin is 1500-2000 HU, enamel above)
 TOOTH_MIN_HU = 1200.0
@@ -442,8 +442,8 @@ def crossing_pairs(
     if len(a) == 0:
         return np.zeros((0, 2), np.int64)
     t1, t2 = v[f[a]], v[f[b]]
-    n1 = np.cross(t1[:, 1] - t1[:, 0], t1[:, 2] - t1[:, 0])
-    n2 = np.cross(t2[:, 1] - t2[:, 0], t2[:, 2] - t2[:, 0])
+    n1 = face_normals(v, f[a], unit=False)
+    n2 = face_normals(v, f[b], unit=False)
     d1 = np.einsum("pij,pj->pi", t1 - t2[:, :1], n2)  # T1's vertices against T2's plane
     d2 = np.einsum("pij,pj->pi", t2 - t1[:, :1], n1)
     scale = np.maximum(np.linalg.norm(n1, axis=1), np.linalg.norm(n2, axis=1))[:, None]
