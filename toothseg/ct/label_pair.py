@@ -101,13 +101,14 @@ def pair_from_label_map(
     z = (np.indices(teeth.shape).reshape(3, -1).T @ affine[:3, :3].T)[:, 2].reshape(teeth.shape)
     z = z + affine[2, 3]
     s_ax = int(np.argmax(np.abs(affine[2, :3])))
-    jaws = {}
-    for j in ("upper", "lower"):
-        if jaw_labels:
-            jaws[j] = np.isin(labels, [k for k, v in jaw_labels.items() if v == j])
-        else:
-            z_occ = occlusal_level(teeth, z)
-            jaws[j] = teeth & ((z > z_occ) if j == "upper" else (z < z_occ))
+    if jaw_labels:
+        jaws = {
+            j: np.isin(labels, [k for k, v in jaw_labels.items() if v == j])
+            for j in ("upper", "lower")
+        }
+    else:
+        z_occ = occlusal_level(teeth, z)
+        jaws = {"upper": teeth & (z > z_occ), "lower": teeth & (z < z_occ)}
     mine = jaws[jaw]
     if mine.sum() * np.prod(spacing) < 100.0:
         raise ValueError(f"the label map has no {jaw} teeth")
@@ -121,12 +122,9 @@ def pair_from_label_map(
         crowns |= m & (sg * z > np.expand_dims(tips[j], s_ax) - crown_mm)
     vol, _ = phantom_from_label_map(labels, affine, classes, seed=seed, crowns=crowns)
     sign = -1.0 if jaw == "upper" else 1.0  # occlusal height = sign * z
-    tooth_sdf = (
-        ndi.distance_transform_edt(~mine, sampling=spacing)
-        - ndi.distance_transform_edt(mine, sampling=spacing)
-    ).astype(np.float32)
-    gum_top = np.expand_dims(tips[jaw], s_ax) - crown_mm  # occlusal height of the gum's top
     outside = ndi.distance_transform_edt(~mine, sampling=spacing)
+    tooth_sdf = (outside - ndi.distance_transform_edt(mine, sampling=spacing)).astype(np.float32)
+    gum_top = np.expand_dims(tips[jaw], s_ax) - crown_mm  # occlusal height of the gum's top
     gum_sdf = np.maximum(outside - gum_mm, sign * z - gum_top).astype(np.float32)
     # the scan's grid: the jaw's teeth and gum, from above the crowns to below the border
     keep = (tooth_sdf < 1.0) | (gum_sdf < 1.0)

@@ -337,26 +337,34 @@ def reconstruct(
     if labels.max() == 0:
         raise NoTeethError("no tooth-sized object in the volume above the tooth threshold")
     meshes: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-    pad1 = 2
-    for lab_i, sl in enumerate(ndi.find_objects(labels)):
-        if sl is None:
-            continue
+
+    def mesh_of(lab: int, box: tuple[slice, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sl = tuple(
-            slice(max(s.start - pad1, 0), min(s.stop + pad1, n))
-            for s, n in zip(sl, labels.shape, strict=True)
+            slice(max(s.start - 2, 0), min(s.stop + 2, n))
+            for s, n in zip(box, labels.shape, strict=True)
         )
-        meshes[lab_i + 1] = _tooth_mesh(smc, labels, lab_i + 1, sl, threshold, vol.affine, lo, cfg)
+        return _tooth_mesh(smc, labels, lab, sl, threshold, vol.affine, lo, cfg)
+
+    def measure() -> list[teeth.ToothRegion]:
+        return teeth.measure_teeth(
+            labels, smc, vol.affine, enamel, lo, vertices={k: v[0] for k, v in meshes.items()}
+        )
+
+    def number(regions: list[teeth.ToothRegion]) -> np.ndarray:
+        return assign_fdi(
+            np.array([r.centroid for r in regions]),
+            np.array([r.axis for r in regions]),
+            np.array([r.volume_mm3 for r in regions]),
+            jaw="both",
+        )
+
+    for lab_i, box in enumerate(ndi.find_objects(labels)):
+        if box is not None:
+            meshes[lab_i + 1] = mesh_of(lab_i + 1, box)
     lap("meshes")
-    regions = teeth.measure_teeth(
-        labels, smc, vol.affine, enamel, lo, vertices={k: v[0] for k, v in meshes.items()}
-    )
+    regions = measure()
     lap("measure")
-    fdi = assign_fdi(
-        np.array([r.centroid for r in regions]),
-        np.array([r.axis for r in regions]),
-        np.array([r.volume_mm3 for r in regions]),
-        jaw="both",
-    )
+    fdi = number(regions)
     orphans = [r.label for r, c in zip(regions, fdi, strict=True) if c == 0]
     if orphans:
         # a region left without a number that is cut from a tooth's body joins that tooth
@@ -364,25 +372,14 @@ def reconstruct(
             labels, spacing, orphans, [r.label for r, c in zip(regions, fdi, strict=True) if c]
         )
         if grown:
+            objs = ndi.find_objects(labels, max_label=max(meshes))
             for lab in orphans:
-                if not (labels == lab).any():
+                if objs[lab - 1] is None:
                     del meshes[lab]
-            objs = ndi.find_objects(labels)
             for lab in grown:
-                sl = tuple(
-                    slice(max(s.start - pad1, 0), min(s.stop + pad1, n))
-                    for s, n in zip(objs[lab - 1], labels.shape, strict=True)
-                )
-                meshes[lab] = _tooth_mesh(smc, labels, lab, sl, threshold, vol.affine, lo, cfg)
-            regions = teeth.measure_teeth(
-                labels, smc, vol.affine, enamel, lo, vertices={k: v[0] for k, v in meshes.items()}
-            )
-            fdi = assign_fdi(
-                np.array([r.centroid for r in regions]),
-                np.array([r.axis for r in regions]),
-                np.array([r.volume_mm3 for r in regions]),
-                jaw="both",
-            )
+                meshes[lab] = mesh_of(lab, objs[lab - 1])
+            regions = measure()
+            fdi = number(regions)
     lap("numbering")
     out = []
     for r, code in zip(regions, fdi, strict=True):
