@@ -22,7 +22,6 @@ the full pair takes minutes to build). Writes ``benchmarks/results/crowns.md``.
 from __future__ import annotations
 
 import argparse
-import pickle
 import sys
 import time
 from pathlib import Path
@@ -39,7 +38,8 @@ from toothseg.ct.optical_phantom import make_pair  # noqa: E402
 from toothseg.ct.pipeline import reconstruct  # noqa: E402
 from toothseg.geometry.topology import vertex_normals  # noqa: E402
 
-CACHE = Path("/tmp/toothseg_bench_reconstruct")
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from bench_reconstruct import cached  # noqa: E402
 
 #: the pairs: the full pair of bench_reconstruct.py (its spec, verbatim) and two more
 PAIRS: dict[str, dict[str, Any]] = {
@@ -75,18 +75,6 @@ PAIRS: dict[str, dict[str, Any]] = {
         missing=(15, 28),
     ),
 }
-
-
-def cached(name: str, build: Any) -> Any:
-    CACHE.mkdir(exist_ok=True)
-    f = CACHE / f"{name}.pkl"
-    if f.exists():
-        return pickle.loads(f.read_bytes())
-    t = time.perf_counter()
-    obj = build()
-    print(f"built {name} in {time.perf_counter() - t:.0f} s", flush=True)
-    f.write_bytes(pickle.dumps(obj))
-    return obj
 
 
 def score(lab: np.ndarray, truth: np.ndarray) -> dict[str, float]:

@@ -182,9 +182,25 @@ def smoothing_volume_change(ph, res) -> list[dict]:
     return out
 
 
-def label_map_phantoms() -> list[dict]:
+def load_label_map(path: Path, classes: dict[int, str]) -> tuple[np.ndarray, np.ndarray]:
+    """A label map (int16) and its affine, cropped to its teeth + 12 mm."""
     import nibabel as nib
 
+    img = nib.load(str(path))
+    lab = np.asarray(img.dataobj).astype(np.int16)
+    aff = img.affine.copy()
+    teeth = np.isin(lab, [k for k, v in classes.items() if v == "tooth"])
+    idx = np.argwhere(teeth)
+    sp = np.linalg.norm(aff[:3, :3], axis=0)
+    pad = np.ceil(12.0 / sp).astype(int)
+    lo = np.maximum(idx.min(0) - pad, 0)
+    hi = np.minimum(idx.max(0) + pad + 1, lab.shape)
+    lab = lab[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    aff[:3, 3] = aff[:3, :3] @ lo + aff[:3, 3]
+    return lab, aff
+
+
+def label_map_phantoms() -> list[dict]:
     from toothseg.ct.evaluate import dice
     from toothseg.ct.label_phantom import phantom_from_label_map
     from toothseg.ct.pipeline import reconstruct
@@ -202,17 +218,8 @@ def label_map_phantoms() -> list[dict]:
         if not path.exists():
             rows.append({"case": fname, "skipped": f"{path} absent"})
             continue
-        img = nib.load(str(path))
-        lab = np.asarray(img.dataobj).astype(np.int16)
-        aff = img.affine.copy()
-        teeth = np.isin(lab, [k for k, v in classes.items() if v == "tooth"])
-        idx = np.argwhere(teeth)
+        lab, aff = load_label_map(path, classes)
         sp = np.linalg.norm(aff[:3, :3], axis=0)
-        pad = np.ceil(12.0 / sp).astype(int)
-        lo = np.maximum(idx.min(0) - pad, 0)
-        hi = np.minimum(idx.max(0) + pad + 1, lab.shape)
-        lab = lab[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
-        aff[:3, 3] = aff[:3, :3] @ lo + aff[:3, 3]
         vol, truth = phantom_from_label_map(lab, aff, classes, seed=0)
         t = time.perf_counter()
         res = reconstruct(vol)

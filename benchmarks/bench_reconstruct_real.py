@@ -16,13 +16,12 @@ ragged border and holes), each in ``--poses`` random similarity poses (uniform r
     OMP_NUM_THREADS=2 nice -n 10 .venv/bin/python benchmarks/bench_reconstruct_real.py
 
 Writes ``benchmarks/results/reconstruct_real.md``; pairs and CT results are cached in
-``/tmp/toothseg_bench_reconstruct``.
+``/tmp/toothseg_bench_reconstruct`` (bench_reconstruct.cached).
 """
 
 from __future__ import annotations
 
 import argparse
-import pickle
 import sys
 import time
 from pathlib import Path
@@ -39,8 +38,11 @@ from toothseg.ct.optical_phantom import random_similarity  # noqa: E402
 from toothseg.ct.pipeline import reconstruct  # noqa: E402
 from toothseg.ct.recon_eval import registration_errors, voxelize  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from bench_ct import load_label_map  # noqa: E402
+from bench_reconstruct import cached  # noqa: E402
+
 MASKS = ROOT.parent / "shared" / "data" / "ct-masks"
-CACHE = Path("/tmp/toothseg_bench_reconstruct")
 MAPS = {
     "PostDentalSurgery": (
         "PostDentalSurgery_Segmentation.nii.gz",
@@ -51,39 +53,9 @@ MAPS = {
 }
 
 
-def load_map(fname: str, classes: dict[int, str]) -> tuple[np.ndarray, np.ndarray]:
-    """The label map cropped to its teeth + 12 mm (as bench_ct.py does)."""
-    import nibabel as nib
-
-    img = nib.load(str(MASKS / fname))
-    lab = np.asarray(img.dataobj).astype(np.int16)
-    aff = img.affine.copy()
-    teeth = np.isin(lab, [k for k, v in classes.items() if v == "tooth"])
-    idx = np.argwhere(teeth)
-    sp = np.linalg.norm(aff[:3, :3], axis=0)
-    pad = np.ceil(12.0 / sp).astype(int)
-    lo = np.maximum(idx.min(0) - pad, 0)
-    hi = np.minimum(idx.max(0) + pad + 1, lab.shape)
-    lab = lab[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
-    aff[:3, 3] = aff[:3, :3] @ lo + aff[:3, 3]
-    return lab, aff
-
-
-def cached(name: str, build: Any) -> Any:
-    CACHE.mkdir(exist_ok=True)
-    f = CACHE / f"{name}.pkl"
-    if f.exists():
-        return pickle.loads(f.read_bytes())
-    t = time.perf_counter()
-    obj = build()
-    print(f"built {name} in {time.perf_counter() - t:.0f} s", flush=True)
-    f.write_bytes(pickle.dumps(obj))
-    return obj
-
-
 def run(name: str, jaw: str, poses: int) -> list[dict[str, Any]]:
     fname, classes, jaw_labels = MAPS[name]
-    lab, aff = load_map(fname, classes)
+    lab, aff = load_label_map(MASKS / fname, classes)
     pair = cached(
         f"real_{name}_{jaw}",
         lambda: pair_from_label_map(lab, aff, classes, jaw=jaw, jaw_labels=jaw_labels),
