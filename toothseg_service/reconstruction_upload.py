@@ -26,6 +26,7 @@ from toothseg_service.auth import Principal
 from toothseg_service.context import ServiceContext
 from toothseg_service.recon_schemas import ReconstructionParams
 from toothseg_service.upload import Upload
+from toothseg_service.volume_upload import form_problem
 
 #: the file part of the optical scan
 OPTICAL_PART = "optical"
@@ -92,16 +93,7 @@ def reconstruction_parameters(fields: dict[str, list[str]]) -> ReconstructionPar
     try:
         return ReconstructionParams.model_validate(raw)
     except ValidationError as exc:
-        errors = [
-            {
-                "loc": ["body", *(str(p) for p in e.get("loc", ()))],
-                "msg": str(e.get("msg", "")),
-                "type": str(e.get("type", "")),
-            }
-            for e in exc.errors()
-        ]
-        detail = "; ".join(f"{e['loc'][1]}: {e['msg']}" for e in errors)
-        raise ProblemError(422, detail, code="validation-error", errors=errors) from None
+        raise form_problem(exc, 1) from None
 
 
 def optical_source(

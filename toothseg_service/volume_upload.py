@@ -42,16 +42,25 @@ def ct_parameters(fields: dict[str, list[str]]) -> CTParams:
     try:
         return CTParams.model_validate(raw)
     except ValidationError as exc:
-        errors = [
-            {
-                "loc": ["body", *(str(p) for p in e.get("loc", ()))],
-                "msg": str(e.get("msg", "")),
-                "type": str(e.get("type", "")),
-            }
-            for e in exc.errors()
-        ]
-        detail = "; ".join(f"{e['loc'][-1]}: {e['msg']}" for e in errors)
-        raise ProblemError(422, detail, code="validation-error", errors=errors) from None
+        raise form_problem(exc, -1) from None
+
+
+def form_problem(exc: ValidationError, name_at: int) -> ProblemError:
+    """422 ``validation-error`` for a form's fields that failed their pydantic model.
+
+    ``errors`` lists each failure (``loc`` from ``body``, ``msg``, ``type``); the detail
+    names each by ``loc[name_at]`` (``-1``: the innermost key, ``1``: the form field).
+    """
+    errors = [
+        {
+            "loc": ["body", *(str(p) for p in e.get("loc", ()))],
+            "msg": str(e.get("msg", "")),
+            "type": str(e.get("type", "")),
+        }
+        for e in exc.errors()
+    ]
+    detail = "; ".join(f"{e['loc'][name_at]}: {e['msg']}" for e in errors)
+    return ProblemError(422, detail, code="validation-error", errors=errors)
 
 
 def volume_extension(up: Upload) -> str:
