@@ -109,6 +109,9 @@ class EmbeddedPool:
         self.events = _CTX.SimpleQueue()
         self._relay: threading.Thread | None = None
         self.children: dict[str, Any] = {}
+        #: children whose heartbeat was seen, and those killed for going silent
+        self._seen: set[str] = set()
+        self._silent: set[str] = set()
         self._supervisor: threading.Thread | None = None
         self._halt = threading.Event()
         self.recovered: list[dict[str, Any]] = []
@@ -187,6 +190,24 @@ class EmbeddedPool:
         proc.start()
         self.children[wid] = proc
 
+    def _kill_silent(self) -> None:
+        """Kill a child that stopped sending heartbeats (hung, or stopped by a signal).
+
+        Alive, it would keep its job running for ever; stopped inside a write, it holds the
+        SQLite store's lock, so that no other process (the reaper included) can write. Killed,
+        its lock goes with it, and the next tick fails or requeues its job as worker-lost and
+        spawns a new child. A child counts only once its first heartbeat was seen (loading
+        the model takes a while).
+        """
+        live = {w["id"] for w in self.store.workers()}
+        for wid, proc in self.children.items():
+            if wid in live:
+                self._seen.add(wid)
+            elif wid in self._seen and wid not in self._silent and proc.is_alive():
+                log.error("worker %s stopped sending heartbeats: killing it", wid)
+                self._silent.add(wid)
+                proc.kill()
+
     def _relay_events(self) -> None:
         while True:
             try:
@@ -237,17 +258,28 @@ class EmbeddedPool:
                 self._enforce_time_limit()
             except Exception:
                 log.exception("time-limit check failed")
+            try:
+                self._kill_silent()
+            except Exception:
+                log.exception("heartbeat check failed")
             for wid, proc in list(self.children.items()):
                 if proc.is_alive():
                     continue
                 proc.join(0)
                 code = proc.exitcode
                 del self.children[wid]
+                self._seen.discard(wid)
+                silent = wid in self._silent
+                self._silent.discard(wid)
                 self.store.forget_worker(wid)
                 for jid in self.store.ids_in_state("running"):
                     job = self.store.get(jid)
                     if job is not None and job.get("owner") == wid:
-                        reason = f"worker process exited with code {code}"
+                        reason = (
+                            f"worker {wid} stopped sending heartbeats and was killed"
+                            if silent
+                            else f"worker process exited with code {code}"
+                        )
                         done = recover_dead_job(self.store, job, reason, self.settings.max_attempts)
                         log.warning("job %s: %s -> %s", jid, reason, done and done["state"])
                 if not self._halt.is_set():

@@ -3,6 +3,7 @@ job, retention (TTL + sweeper), and restarts that lose no job (queued and runnin
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -293,13 +294,17 @@ def test_api_reaper_fails_the_job_of_a_hung_worker(env: dict, tmp_path: Path) ->
                 and "heartbeats" in job["error"]["detail"]
             )
             wait_callback(c, sink, jid, "failed")
-            os.kill(pid, signal.SIGCONT)  # the worker wakes up: its late writes are refused (CAS)
+            # the worker wakes up (its late writes are refused: CAS), unless the pool killed it
+            # first for its silence (stopped inside a write, it held the store's lock)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
             pid = None
             time.sleep(2.0)
             assert c.get(f"/v1/jobs/{jid}").json()["state"] == "failed"
     finally:
         if pid is not None:
-            os.kill(pid, signal.SIGCONT)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
         store.close()
         srv.stop()
         sink.close()
