@@ -10,6 +10,7 @@ import pytest
 
 from toothseg.ct.evaluate import dice
 from toothseg.ct.label_phantom import phantom_from_label_map
+from toothseg.ct.numbering import occlusal_plane
 from toothseg.ct.pipeline import reconstruct
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -44,6 +45,29 @@ def test_dbt1_label_map_phantom_union_dice():
     assert len(res.teeth) >= 8
     assert dice(truth, res.fdi_volume() > 0) > 0.85
     assert all(t.watertight and t.manifold for t in res.teeth)
+
+
+def test_dbt1_teeth_lie_in_the_jaw_their_number_says():
+    """DBT1_0002's head is pitched by ~18°: each tooth lies on the side of the map's occlusal
+    plane (found on the truth mask) that its number says, its crown facing the other jaw.
+
+    The patient's right half at the map's own 0.25 mm: there the enamel turned two molars'
+    axes the wrong way, and the axes put them in the wrong jaw, before the pipeline split
+    the jaws at its own occlusal plane.
+    """
+    lab, aff = _load("DBT1_0002.nii.gz")
+    lab = (lab[: lab.shape[0] // 2 + 16] > 0).astype(np.int16)  # LAS: low x index = right
+    vol, truth = phantom_from_label_map(lab, aff, {1: "tooth"}, seed=1)
+    res = reconstruct(vol)
+    assert len(res.teeth) >= 12
+    normal, level, strength = occlusal_plane(np.argwhere(truth) @ aff[:3, :3].T + aff[:3, 3])
+    assert strength > 0.5 and np.degrees(np.arccos(normal[2])) > 10.0
+    for t in res.teeth:
+        vox = np.argwhere(res.labels == t.label) + res.offset
+        above = float(((vox @ aff[:3, :3].T + aff[:3, 3]) @ normal > level).mean())
+        upper = t.fdi // 10 in (1, 2)
+        assert (above if upper else 1.0 - above) > 0.75, (t.fdi, above)
+        assert (t.axis_direction @ normal < 0) == upper, (t.fdi, t.axis_direction)
 
 
 def test_a_scan_pair_on_the_real_label_map_has_the_jaws_crowns_above_its_gum():

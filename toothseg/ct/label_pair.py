@@ -5,14 +5,20 @@ bone shapes, assigned intensities). The optical scan is the surface a scanner wo
 one jaw: the crowns of that jaw's teeth above a gum, with the border, holes, pose and noise
 of :func:`toothseg.ct.optical_phantom.finish_scan`.
 
+* Frame: where the map does not tell the jaws apart, heights are measured along the normal
+  of the occlusal plane (the plane of least tooth area between the jaws, tilted with the
+  head: :func:`~toothseg.ct.numbering.occlusal_plane`), and the scan is built in that
+  levelled frame, then turned back; otherwise along the world S axis.
 * Jaws: the map's own upper / lower tooth labels where it has them, else the teeth on either
-  side of the occlusal level (the plane of least tooth area along the world S axis between
-  the jaws, as the label phantom finds it).
+  side of the occlusal plane.
 * Crowns: the teeth within ``crown_mm`` of the local crown tip (the highest occlusal point
   of the jaw's teeth within 3 mm, smoothed along the arch). The CT's enamel is their outer
   1.2 mm (the label map has no enamel), so the CT shows a crown-root junction there.
 * Gum: a sleeve ``gum_mm`` thick around the jaw's teeth, up to the crowns' lower end, so
-  the crowns stand out of it as the scanner sees them.
+  the crowns stand out of it as the scanner sees them. Where that would leave the scan in
+  pieces (missing teeth), the sleeve is drawn round the teeth closed over ``bridge_mm`` (a
+  morphological closing, by distance transforms), so that it is one ridge along the arch
+  across the gaps, as a real gum is.
 * Surface: the zero level of ``min(tooth SDF, gum SDF)``, the SDFs from distance transforms
   in mm on the label map's grid, sampled trilinearly on the scan's own grid (``res_mm``,
   shifted a third of a cell against the CT's) and triangulated by marching cubes.
@@ -26,7 +32,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage as ndi
 
-from toothseg.ct.label_phantom import occlusal_level, phantom_from_label_map
+from toothseg.ct.label_phantom import phantom_from_label_map
+from toothseg.ct.numbering import occlusal_plane
 from toothseg.ct.optical_phantom import PhantomPair, finish_scan
 from toothseg.ct.phantom import Phantom
 
@@ -65,6 +72,7 @@ def pair_from_label_map(
     holes: int = 8,
     border_mm: float = 5.0,
     gum_mm: float = 2.0,
+    bridge_mm: float | None = None,
     crown_mm: float = 6.5,
     jaw_labels: dict[int, str] | None = None,
 ) -> PhantomPair:
@@ -81,6 +89,9 @@ def pair_from_label_map(
     noise_mm, holes, border_mm : scanner noise, holes and the border's depth below the gum,
         as in :func:`~toothseg.ct.optical_phantom.make_pair`.
     gum_mm : thickness of the gum around the teeth, mm.
+    bridge_mm : radius of the closing of the teeth the gum is drawn round, mm; None: none
+        where the sleeve is one piece (with the crowns), else the first of 6, 9, 12 mm that
+        makes it one.
     crown_mm : the crowns' height below the local crown tip (where enamel and gum end), mm.
     jaw_labels : label value -> ``"upper"`` / ``"lower"`` where the map tells the jaws'
         teeth apart; otherwise they are split at the occlusal level.
@@ -98,17 +109,30 @@ def pair_from_label_map(
     affine = np.asarray(affine, np.float64)
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
     teeth = np.isin(labels, [k for k, v in classes.items() if v == "tooth"])
-    z = (np.indices(teeth.shape).reshape(3, -1).T @ affine[:3, :3].T)[:, 2].reshape(teeth.shape)
-    z = z + affine[2, 3]
-    s_ax = int(np.argmax(np.abs(affine[2, :3])))
+    # the levelled frame: rows x (towards R), y, n (the occlusal plane's normal, towards S);
+    # a map whose labels tell the jaws apart keeps the world S axis (the crowns' column-wise
+    # tips below are measured along the grid's S columns: tilted by 10° on PostDentalSurgery,
+    # they put its proclined incisors' enamel 5 mm too deep)
+    if jaw_labels:
+        normal, level = np.array([0.0, 0.0, 1.0]), 0.0
+    else:
+        pts = np.argwhere(teeth) @ affine[:3, :3].T + affine[:3, 3]
+        normal, level, _ = occlusal_plane(pts)
+    ex = np.array([1.0, 0.0, 0.0]) - normal * normal[0]
+    ex /= np.linalg.norm(ex)
+    frame = np.stack([ex, np.cross(normal, ex), normal])
+    # z: the height of each voxel above the occlusal plane (mm)
+    z = (np.indices(teeth.shape).reshape(3, -1).T @ (affine[:3, :3].T @ normal)).reshape(
+        teeth.shape
+    ) + (float(affine[:3, 3] @ normal) - level)
+    s_ax = int(np.argmax(np.abs(affine[:3, :3].T @ normal)))
     if jaw_labels:
         jaws = {
             j: np.isin(labels, [k for k, v in jaw_labels.items() if v == j])
             for j in ("upper", "lower")
         }
     else:
-        z_occ = occlusal_level(teeth, z)
-        jaws = {"upper": teeth & (z > z_occ), "lower": teeth & (z < z_occ)}
+        jaws = {"upper": teeth & (z > 0.0), "lower": teeth & (z < 0.0)}
     mine = jaws[jaw]
     if mine.sum() * np.prod(spacing) < 100.0:
         raise ValueError(f"the label map has no {jaw} teeth")
@@ -125,7 +149,24 @@ def pair_from_label_map(
     outside = ndi.distance_transform_edt(~mine, sampling=spacing)
     tooth_sdf = (outside - ndi.distance_transform_edt(mine, sampling=spacing)).astype(np.float32)
     gum_top = np.expand_dims(tips[jaw], s_ax) - crown_mm  # occlusal height of the gum's top
-    gum_sdf = np.maximum(outside - gum_mm, sign * z - gum_top).astype(np.float32)
+    # the gum: a sleeve round the teeth, or round the teeth closed over a bridge (dilated,
+    # then eroded, by distances) where the sleeve alone would leave the scan in pieces
+    tried = (0.0, 6.0, 9.0, 12.0) if bridge_mm is None else (float(bridge_mm),)
+    scanned = sign * z > gum_top - border_mm
+    for bridge in tried:
+        if bridge > 0:
+            ridge = ndi.distance_transform_edt(outside < bridge, sampling=spacing) > bridge
+            ridge_out = ndi.distance_transform_edt(~(ridge | mine), sampling=spacing)
+            del ridge
+        else:
+            ridge_out = outside
+        gum_sdf = np.maximum(ridge_out - gum_mm, sign * z - gum_top).astype(np.float32)
+        del ridge_out
+        pieces, n = ndi.label(((gum_sdf < 0) | mine) & scanned)
+        sizes = np.bincount(pieces.ravel())[1:]
+        del pieces
+        if n and (sizes >= 0.05 * sizes.sum()).sum() == 1:
+            break
     # the scan's grid: the jaw's teeth and gum, from above the crowns to below the border
     keep = (tooth_sdf < 1.0) | (gum_sdf < 1.0)
     keep &= sign * z > gum_top - border_mm - 4.0
@@ -143,7 +184,7 @@ def pair_from_label_map(
     ft = ndi.map_coordinates(tooth_sdf, ijk.T, order=1, mode="constant", cval=far)
     fg = ndi.map_coordinates(gum_sdf, ijk.T, order=1, mode="constant", cval=far)
     del ijk
-    hz = sign * g[:, 2]
+    hz = sign * (g @ normal - level)
     floor = float(gum_top.min()) - border_mm - 3.0
     field = np.maximum(np.minimum(ft, fg), floor - hz).reshape(shape).astype(np.float32)
     field = np.pad(field, 1, constant_values=far)
@@ -156,8 +197,20 @@ def pair_from_label_map(
     lab = (dt <= dg).astype(np.int16)
     rng = np.random.default_rng(None if pose_seed is None else 20_000 + pose_seed)
     top_min = float(np.percentile(gum_top[np.isfinite(gum_top)], 5.0))
+    # finish_scan works in the levelled frame (its z is the height + level) and turns the
+    # scan back into the CT's world
     noisy, fc, lab, clean, m, scale = finish_scan(
-        v, fc, lab, jaw, top_min, rng, np.eye(3), pose_seed is not None, border_mm, holes, noise_mm
+        v @ frame.T,
+        fc,
+        lab,
+        jaw,
+        top_min + sign * level,
+        rng,
+        frame.T,
+        pose_seed is not None,
+        border_mm,
+        holes,
+        noise_mm,
     )
     truth = np.where(mine, 1, np.where(teeth, 2, 0)).astype(np.int16)
     ct = Phantom(vol, truth, {})

@@ -8,34 +8,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage as ndi
 
+from toothseg.ct.numbering import occlusal_plane
 from toothseg.io.volume import Volume
-
-
-def occlusal_level(teeth: np.ndarray, z: np.ndarray) -> float:
-    """World S (mm) of the occlusal level: the deepest valley of tooth area along S.
-
-    The tooth area per 0.5 mm of S, smoothed over 1 mm, has one peak per jaw (crowns and
-    roots) and a valley where the crowns meet. Unerupted teeth above or below add shallower
-    valleys, so the valley taken is the most prominent one (the lower of its two flanking
-    peaks minus its own value), not the deepest nor the middle one.
-
-    Parameters
-    ----------
-    teeth : (I, J, K) bool tooth mask; z : (I, J, K) float world S of each voxel (mm).
-    """
-    zt = z[teeth]
-    bins = np.arange(zt.min(), zt.max() + 0.5, 0.5)
-    if len(bins) < 9:
-        return float(np.median(zt))
-    hist = ndi.gaussian_filter1d(np.histogram(zt, bins)[0].astype(np.float64), 2.0)
-    inner = np.arange(1, len(hist) - 1)
-    minima = inner[(hist[inner] <= hist[inner - 1]) & (hist[inner] < hist[inner + 1])]
-    if minima.size == 0:
-        return float(np.median(zt))
-    left = np.array([hist[: i + 1].max() for i in minima])
-    right = np.array([hist[i:].max() for i in minima])
-    prominence = np.minimum(left, right) - hist[minima]
-    return float(bins[minima[int(np.argmax(prominence))]])
 
 
 def phantom_from_label_map(
@@ -56,8 +30,8 @@ def phantom_from_label_map(
     affine : (4, 4) voxel to RAS mm.
     classes : label value -> ``"tooth"``, ``"bone"``, ``"canal"`` (others: soft tissue).
         Without any ``"bone"`` label, bone is synthesised around the roots: the tooth mask
-        dilated by 3 mm, outside the crowns' slab (2.5 mm either side of the plane of least
-        tooth area between the jaws), behind a 0.2 mm periodontal gap.
+        dilated by 3 mm, outside the crowns' slab (9 mm either side of the occlusal plane,
+        :func:`~toothseg.ct.numbering.occlusal_plane`), behind a 0.2 mm periodontal gap.
     noise_hu, psf_mm, seed, hu : as in :func:`toothseg.ct.phantom.make_phantom`.
     crowns : (I, J, K) bool, optional
         Where the teeth are crowns: enamel is then the outer 1.2 mm of the crowns only.
@@ -97,10 +71,12 @@ def phantom_from_label_map(
     if not bone.any():
         bone = (out_dist > 0.2) & (out_dist < 3.0)
         # keep bone off the crowns: the slab around the occlusal plane (least tooth area
-        # along the world S axis between the two jaws) stays soft tissue
-        zw = (np.indices(lab.shape[:3]).reshape(3, -1).T @ np.asarray(affine)[:3, :3].T)[:, 2]
-        zw = zw.reshape(lab.shape) + affine[2, 3]
-        bone &= np.abs(zw - occlusal_level(teeth, zw)) > 9.0
+        # between the two jaws, tilted with the head) stays soft tissue
+        idx = np.argwhere(teeth)
+        normal, level, _ = occlusal_plane(idx @ np.asarray(affine)[:3, :3].T + affine[:3, 3])
+        hw = np.indices(lab.shape[:3]).reshape(3, -1).T @ (np.asarray(affine)[:3, :3].T @ normal)
+        hw = hw.reshape(lab.shape) + float(np.asarray(affine)[:3, 3] @ normal)
+        bone &= np.abs(hw - level) > 9.0
     in_dist = ndi.distance_transform_edt(teeth, sampling=spacing)
     vol = np.full(lab.shape, mats["soft"], np.float32)
     bdist = ndi.distance_transform_edt(bone, sampling=spacing)

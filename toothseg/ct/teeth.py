@@ -382,6 +382,7 @@ def measure_teeth(
     enamel_hu: float,
     offset: np.ndarray,
     vertices: dict[int, np.ndarray] | None = None,
+    occlusal: tuple[np.ndarray, float] | None = None,
 ) -> list[ToothRegion]:
     """Axis, apex, crown-root junction, root length and crown height of every label.
 
@@ -393,6 +394,11 @@ def measure_teeth(
     enamel_hu : HU above which a surface voxel counts as enamel.
     vertices : optional label -> (n, 3) world mesh vertices; apex and crown tip are taken
         from them (sub-voxel) when given, else from voxel centres.
+    occlusal : optional (normal (3,), level) of the occlusal plane
+        (:func:`toothseg.ct.numbering.occlusal_plane`): each axis then points from the apex
+        towards the plane (a tooth's crown faces the other jaw), whatever the enamel says.
+        Without it, the axis points towards the tooth's enamel, or else towards the centre
+        of all the teeth.
     """
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
     vox = float(np.prod(spacing))
@@ -422,6 +428,11 @@ def measure_teeth(
             en_pts = (np.argwhere(en) + np.array([s.start for s in sl]) + offset) @ affine[
                 :3, :3
             ].T + affine[:3, 3]
+        if occlusal is not None:
+            towards = 1.0 if float(c @ occlusal[0]) < occlusal[1] else -1.0
+            if towards * float(axis @ occlusal[0]) < 0:
+                axis = -axis
+        elif has_enamel:
             if ((en_pts - c) @ axis).mean() < 0:
                 axis = -axis
         elif np.dot(center_all - c, axis) < 0:
