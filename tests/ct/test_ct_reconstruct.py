@@ -13,6 +13,8 @@ import zipfile
 import numpy as np
 import pytest
 import trimesh
+from gltf_validator import problems as _problems
+from gltf_validator import validate
 
 from toothseg.cli import main
 from toothseg.ct.complete import complete_teeth, crown_points, load_landmarks
@@ -100,6 +102,23 @@ def test_registration_from_a_random_pose(pair, ct, pose):
     assert err["rotation_deg"] < 1.0  # four teeth: a short lever arm (whole jaws: benchmark)
     assert err["scale_pct"] < 1.0
     assert reg.inlier_fraction > 0.8
+
+
+def test_tilted_starts_are_five_times_the_hypotheses_and_still_find_the_pose(pair, ct):
+    """The third round of complete_teeth: the PCA starts also tilted by ±15° about the
+    crowns' first two axes."""
+    rng = np.random.default_rng(13)
+    m = random_similarity(rng, pair.vertices.mean(0))
+    v = pair.vertices @ m[:3, :3].T + m[:3, 3]
+    src, src_n = crown_points(ct.teeth)
+    n = vertex_normals(v, pair.faces)
+    plain = register(src, src_n, v, n, seed=1)
+    tilted = register(src, src_n, v, n, seed=1, tilts_deg=(15.0,))
+    assert tilted.hypotheses == 5 * plain.hypotheses == 120
+    err = registration_errors(
+        tilted.matrix, m @ pair.matrix, np.concatenate([t.vertices for t in ct.teeth])
+    )
+    assert err["rms_mm"] < 0.2 and err["rotation_deg"] < 1.0 and err["scale_pct"] < 1.0
 
 
 def test_landmarks_start(pair, ct, tmp_path):
@@ -197,33 +216,47 @@ def test_ct_without_teeth_is_refused(pair):
 
 
 def test_cli_reconstruct(pair, tmp_path, capsys):
-    vol = tmp_path / "ct.nii.gz"
-    write_nifti(pair.ct.volume, vol)
+    vol_path = tmp_path / "ct.nii.gz"
+    write_nifti(pair.ct.volume, vol_path)
     scan = tmp_path / "scan.ply"
     trimesh.Trimesh(pair.vertices, pair.faces, process=False).export(scan)
     out, js, zp = tmp_path / "out.glb", tmp_path / "out.json", tmp_path / "out.zip"
-    rc = main(
-        [
-            "reconstruct",
-            str(vol),
-            str(scan),
-            "-o",
-            str(out),
-            "--json",
-            str(js),
-            "--stl-zip",
-            str(zp),
-            "--jaw",
-            "upper",
-        ]
-    )
+    args = ["reconstruct", str(vol_path), str(scan), "-o", str(out), "--json", str(js)]
+    args += ["--jaw", "upper"]
+    rc = main([*args, "--stl-zip", str(zp)])
     assert rc == 0
     doc = json.loads(js.read_text())
     assert sorted(t["fdi"] for t in doc["teeth"]) == list(KEEP)
     assert out.stat().st_size > 1000 and zp.stat().st_size > 1000
+    # the bone layer, in the optical frame: taken back to the CT by the true transform, its
+    # vertices sit on the bone's iso-surface of the CT (the registration's frame, not the CT's)
+    assert doc["bone"]["faces"] > 1000
+    scene = trimesh.load(out, file_type="glb")
+    assert set(scene.graph.nodes_geometry) == {f"tooth_{c}" for c in KEEP} | {"gum", "bone"}
+    bone = scene.geometry["bone"]
+    vol = pair.ct.volume
+    from scipy import ndimage as ndi
+
+    sm = ndi.gaussian_filter(vol.data, 0.25 / vol.spacing)
+
+    def hu_at(world: np.ndarray) -> float:
+        ijk = (world - vol.affine[:3, 3]) @ np.linalg.inv(vol.affine[:3, :3]).T
+        return float(np.median(ndi.map_coordinates(sm, ijk.T, order=1)))
+
+    inv = np.linalg.inv(pair.matrix)
+    optical = np.asarray(bone.vertices)
+    level = doc["bone"]["threshold_hu"]
+    assert abs(hu_at(optical @ inv[:3, :3].T + inv[:3, 3]) - level) < 150.0
+    assert abs(hu_at(optical) - level) > 150.0  # as the CT frame, they would miss it
+    assert not _problems(validate(tmp_path, out.read_bytes()))
+    # without it
+    rc = main([*args, "--no-bone"])
+    assert rc == 0 and json.loads(js.read_text())["bone"] is None
+    scene = trimesh.load(out, file_type="glb")
+    assert "bone" not in scene.graph.nodes_geometry
     # the other jaw: one line, no traceback
     capsys.readouterr()
-    rc = main(["reconstruct", str(vol), str(scan), "--jaw", "lower"])
+    rc = main(["reconstruct", str(vol_path), str(scan), "--jaw", "lower"])
     err = capsys.readouterr().err.strip()
     assert rc != 0
     assert len(err.splitlines()) == 1 and "lower" in err
@@ -318,3 +351,29 @@ def test_hole_cap_must_close_its_loop():
     assert not _closes(good[:, ::-1], loop, keys, n)  # same direction as the patch
     assert not _closes(good[:1], loop, keys, n)  # leaves part of the hole open
     assert not _closes(np.array([[1, 0, 2], [2, 0, 3], [3, 0, 2]]), loop, keys, n)
+
+
+def test_a_fusion_that_still_crosses_itself_gives_the_ct_tooth(pair, ct, result):
+    """A root that crosses itself away from the seams (one vertex 3 mm above the apex pushed
+    through the root's far wall, where no band or shave reaches): the fused tooth would cross
+    itself, so ``_fuse`` gives it up with a note and complete_teeth gives the CT tooth."""
+    from toothseg.ct.complete import _apply, _fuse
+
+    m = result.registration.matrix
+    rot = m[:3, :3] / result.registration.scale
+    t = max(ct.teeth, key=lambda x: x.root_length_mm)
+    v = _apply(m, t.vertices)
+    origin, axis = _apply(m, t.cej[None])[0], rot @ t.axis_direction
+    ok, note = _fuse(
+        t.fdi, pair.vertices, pair.faces, result.optical_labels, v, t.faces, origin, axis
+    )
+    assert ok is not None and note == "" and ok.checks["self_intersections"] == 0
+    apex = v[np.argmin((v - origin) @ axis)]
+    i = int(np.argmin(np.linalg.norm(v - (apex + 3.0 * axis), axis=1)))
+    rv = v.copy()
+    rv[i] -= 4.0 * vertex_normals(v, t.faces)[i]
+    rf = t.faces
+    assert self_intersections(rv, rf) > 0
+    got, note = _fuse(t.fdi, pair.vertices, pair.faces, result.optical_labels, rv, rf, origin, axis)
+    assert got is None
+    assert "crossing face pairs" in note and "CT tooth is given" in note

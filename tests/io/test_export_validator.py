@@ -9,14 +9,13 @@ missing validator fails these tests; elsewhere they skip with the command to ins
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import struct
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
+from gltf_validator import problems as _problems
+from gltf_validator import validate
 
 from toothseg.auto.fdi import fdi_color
 from toothseg.export import linear_to_srgb, srgb_to_linear, to_glb_bytes, vertex_normals
@@ -25,41 +24,7 @@ from toothseg.segmentation import Segmentation
 from toothseg.types import Mesh
 
 ROOT = Path(__file__).resolve().parents[2]
-TOOL = ROOT / "tools" / "gltf-validator"
 EXAMPLE = ROOT / "examples" / "lower_jaw.ply"
-
-
-def _validator() -> list[str]:
-    node = shutil.which("node")
-    installed = (TOOL / "node_modules" / "gltf-validator" / "package.json").exists()
-    if node and installed:
-        return [node, str(TOOL / "validate.mjs")]
-    why = ("no 'node' on PATH" if not node else "gltf-validator is not installed") + (
-        f" (install with: npm ci --prefix {TOOL.relative_to(ROOT)})"
-    )
-    if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-        pytest.fail(f"the glTF-Validator must run in CI: {why}")
-    pytest.skip(why)
-
-
-def validate(tmp_path: Path, data: bytes) -> dict:
-    """The validator's JSON report on ``data``."""
-    cmd = _validator()
-    path = tmp_path / "scan.glb"
-    path.write_bytes(data)
-    proc = subprocess.run([*cmd, str(path)], capture_output=True, text=True, timeout=120)
-    assert proc.returncode in (0, 1), proc.stderr
-    report = json.loads(proc.stdout)
-    assert report["validatorVersion"] == "2.0.0-dev.3.10"  # the pinned version ran
-    return report
-
-
-def _problems(report: dict) -> list[str]:
-    return [
-        f"{m['code']} at {m.get('pointer')}: {m['message']}"
-        for m in report["issues"]["messages"]
-        if m["severity"] <= 1
-    ]
 
 
 def _seg(mesh: Mesh, labels: np.ndarray, face_labels: np.ndarray) -> Segmentation:

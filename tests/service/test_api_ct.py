@@ -140,7 +140,8 @@ def test_ct_job_end_to_end_embedded(env: dict[str, Any]) -> None:
             assert job["state"] == "succeeded", (job, srv.log())
             # progress went through the reconstruction's stages, in order
             order = ["load", "smooth", "threshold", "crop", "mask", "separate", "level_set",
-                     "meshes", "measure", "numbering", "checks"]  # fmt: skip
+                     "meshes", "measure", "occlusal_plane", "numbering", "bone",
+                     "checks"]  # fmt: skip
             stages = [s for s in stages if s != "starting"]  # (the claim's stage)
             assert stages and all(s in order for s in stages), stages
             assert [order.index(s) for s in stages] == sorted(order.index(s) for s in stages)

@@ -123,9 +123,10 @@ def check_results(c: httpx.Client, job: dict[str, Any], pair: Any) -> dict[str, 
         # the same file at /v1/jobs/{id}/result
         assert c.get(f"/v1/jobs/{jid}/result", params={"format": fmt}).content == r.content
         raw[fmt] = r.content
-    # GLB in the optical frame: one closed tooth per FDI number, and the gum
+    # GLB in the optical frame: one closed tooth per FDI number, the gum and the CT's bone
     scene = trimesh.load(io.BytesIO(raw["glb"]), file_type="glb", process=False)
-    assert sorted(scene.graph.nodes_geometry) == sorted([f"tooth_{n:02d}" for n in fdi] + ["gum"])
+    want = sorted([f"tooth_{n:02d}" for n in fdi] + ["gum", "bone"])
+    assert sorted(scene.graph.nodes_geometry) == want
     scan = cKDTree(pair.vertices)
     for node in scene.graph.nodes_geometry:
         _, geom = scene.graph[node]
@@ -133,6 +134,8 @@ def check_results(c: httpx.Client, job: dict[str, Any], pair: Any) -> dict[str, 
         on_scan = scan.query(np.asarray(mesh.vertices))[0] < 1e-4
         if node == "gum":  # the rest of the scan, as it is
             assert on_scan.all() and len(mesh.vertices) > 1000
+        elif node == "bone":  # the CT's, moved into the scan's frame: around the teeth
+            assert not on_scan.any() and len(mesh.faces) > 1000
         else:  # a closed tooth whose crown is the scan's own vertices, its root the CT's
             assert mesh.is_watertight and mesh.volume > 20.0, node
             assert 0.2 < on_scan.mean() < 1.0, (node, on_scan.mean())
@@ -333,8 +336,8 @@ def test_reconstruction_through_celery_and_its_ttl(files: dict[str, Any], tmp_pa
             )
             glb = c.get(f"/v1/reconstructions/{job['id']}/result?format=glb").content
             scene = trimesh.load(io.BytesIO(glb), file_type="glb", process=False)
-            assert "gum" in scene.graph.nodes_geometry
-            assert len(scene.graph.nodes_geometry) == job["result"]["n_teeth"] + 1 == 4
+            assert {"gum", "bone"} <= set(scene.graph.nodes_geometry)
+            assert len(scene.graph.nodes_geometry) == job["result"]["n_teeth"] + 2 == 5
             folder = tmp_path / "data" / "jobs" / job["id"]
             assert (folder / "result.stl.zip").exists()
             assert not list(folder.glob("scan.*")) and not list(folder.glob("optical.*"))

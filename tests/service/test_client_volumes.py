@@ -95,7 +95,8 @@ def test_submit_reconstruction_sync(server: ServerProcess, files: dict[str, Any]
         assert np.array(doc["registration"]["matrix"]).shape == (4, 4)
         assert abs(doc["registration"]["scale"] - pair.scale) < 0.01
         assert [t["fdi"] for t in doc["teeth"]] == fdi and len(fdi) == 3
-        assert _nodes(ts.result_glb(job.id)) == sorted([f"tooth_{n:02d}" for n in fdi] + ["gum"])
+        want = sorted([f"tooth_{n:02d}" for n in fdi] + ["gum", "bone"])
+        assert _nodes(ts.result_glb(job.id)) == want
         with zipfile.ZipFile(io.BytesIO(ts.result_stl_zip(job.id))) as z:
             assert sorted(z.namelist()) == [f"tooth_{n:02d}.stl" for n in fdi]
         assert json.loads(ts.result_bytes(job.id, "json")) == doc

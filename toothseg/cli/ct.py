@@ -71,6 +71,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         landmarks=landmarks,
         settings=settings,
         crowns=args.crowns,
+        bone=not args.no_bone,
     )
     out = Path(args.output) if args.output else Path(str(args.optical) + ".complete.glb")
     out.write_bytes(res.to_glb_bytes())
@@ -106,7 +107,9 @@ def add_reconstruct_parser(sub: argparse._SubParsersAction[_Parser]) -> None:
         "optical", help="what 'toothseg segment' reads: STL, PLY, OBJ, OFF, GLB or VTP, in mm"
     )
     r.add_argument(
-        "-o", "--output", help="OUT.glb (default OPTICAL.complete.glb): nodes tooth_NN and gum"
+        "-o",
+        "--output",
+        help="OUT.glb (default OPTICAL.complete.glb): nodes tooth_NN, gum and bone",
     )
     r.add_argument(
         "--json", metavar="OUT.json", help="registration, per-tooth measurements, timings_ms"
@@ -126,5 +129,8 @@ def add_reconstruct_parser(sub: argparse._SubParsersAction[_Parser]) -> None:
         default="bending",
         help="crowns on the optical scan: CT co-segmentation refined by paper 002's Eq. 6 "
         "region growing (default), or the co-segmentation alone",
+    )
+    r.add_argument(
+        "--no-bone", action="store_true", help="leave the CT's bone surface (the bone node) out"
     )
     r.add_argument("--max-voxels", type=int, default=MAX_VOXELS, help="refuse bigger volumes")

@@ -30,7 +30,7 @@ import json
 import time
 import zipfile
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +95,10 @@ class CompleteResult:
     optical_labels: np.ndarray  # (n,) int16 FDI per optical vertex, 0 gum
     ct: CTResult | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
+    #: the CT's bone surface in the optical frame ((n, 3) float64, (m, 3) int64), when the
+    #: CT result carries one (:attr:`CTSettings.bone <toothseg.ct.pipeline.CTSettings>`)
+    bone_vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    bone_faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
 
     def to_dict(self) -> dict[str, Any]:
         def r(a: Any, n: int = 4) -> Any:
@@ -123,6 +127,16 @@ class CompleteResult:
                 }
                 for t in sorted(self.teeth, key=lambda t: t.fdi)
             ],
+            "bone": (
+                {
+                    "faces": int(len(self.bone_faces)),
+                    "threshold_hu": None
+                    if self.ct is None or self.ct.bone_hu is None
+                    else round(float(self.ct.bone_hu), 1),
+                }
+                if len(self.bone_faces)
+                else None
+            ),
             "timings_ms": {k: round(v, 1) for k, v in self.timings_ms.items()},
         }
 
@@ -130,7 +144,9 @@ class CompleteResult:
         return json.dumps(self.to_dict(), indent=1).encode()
 
     def to_glb_bytes(self) -> bytes:
-        """GLB in the optical frame: nodes ``tooth_NN`` (FDI) and ``gum``."""
+        """GLB in the optical frame: nodes ``tooth_NN`` (FDI), ``gum`` and ``bone`` (when the
+        CT's bone surface was taken), each a layer a viewer can hide.
+        """
         import trimesh
 
         scene = trimesh.Scene()
@@ -144,6 +160,12 @@ class CompleteResult:
                 trimesh.Trimesh(self.gum_vertices, self.gum_faces, process=False),
                 node_name="gum",
                 geom_name="gum",
+            )
+        if len(self.bone_faces):
+            scene.add_geometry(
+                trimesh.Trimesh(self.bone_vertices, self.bone_faces, process=False),
+                node_name="bone",
+                geom_name="bone",
             )
         return bytes(scene.export(file_type="glb"))
 
@@ -278,8 +300,9 @@ def _fuse(
 
     ``schedule``: (band width mm, passes) tried in turn until a pass has no crossing; the
     last entry goes on shaving wider (up to 2.4 mm) for the rare tooth the first two leave
-    crossing. Returns the fused tooth with the fewest crossings (None when the crown and
-    root cannot be joined) and a note.
+    crossing. Returns the fused tooth with the fewest crossings and a note, or None (and
+    why) when the crown and root cannot be joined, or when even that tooth still crosses
+    itself or is not closed and manifold.
     """
     from toothseg.ct.surface import mesh_checks, self_intersections
 
@@ -322,6 +345,14 @@ def _fuse(
     c: dict[str, Any] = dict(mesh_checks(ft.vertices, ft.faces))
     c["self_intersections"] = self_intersections(ft.vertices, ft.faces)
     ft.checks = c
+    if c["self_intersections"] or not (c["watertight"] and c["manifold"]):
+        # a mesh that crosses itself breaks a CAD client's booleans and collision checks:
+        # the caller gives the registered CT tooth (closed, crossing-free) instead
+        return None, (
+            f"fusion left {c['self_intersections']} crossing face pairs"
+            + ("" if c["watertight"] and c["manifold"] else " and an open or non-manifold seam")
+            + " after every band and shave; the registered CT tooth is given"
+        )
     return ft, ""
 
 
@@ -334,6 +365,7 @@ def complete_teeth(
     seed: int = 0,
     progress: Callable[[str, float], None] | None = None,
     crowns: str = "bending",
+    bone: bool = True,
 ) -> CompleteResult:
     """Register a CT's teeth to an optical scan and fuse crowns with roots.
 
@@ -354,6 +386,8 @@ def complete_teeth(
         How the optical crowns are found: the CT-guided co-segmentation refined by Eq. 6
         region growing (:func:`toothseg.ct.bending.bending_segmentation`), or the
         co-segmentation alone.
+    bone : take the CT's bone surface too (the GLB's ``bone`` layer), when the CT is
+        reconstructed here; a given CTResult brings its own (or none).
 
     Returns
     -------
@@ -413,7 +447,12 @@ def complete_teeth(
     ct = (
         volume
         if isinstance(volume, CTResult)
-        else reconstruct(volume, jaw="both", settings=settings, progress=ct_progress)
+        else reconstruct(
+            volume,
+            jaw="both",
+            settings=replace(settings or CTSettings(), bone=bone),
+            progress=ct_progress,
+        )
     )
     lap("ct")
     from toothseg.errors import NoTeethError
@@ -429,7 +468,9 @@ def complete_teeth(
     on = vertex_normals(ov, of)
     from toothseg.ct.register import MAX_RMS_MM, MIN_INLIERS
 
-    def fit_jaws(max_starts: int) -> list[tuple[Registration, str, np.ndarray, np.ndarray]]:
+    def fit_jaws(
+        max_starts: int, tilts_deg: tuple[float, ...] = ()
+    ) -> list[tuple[Registration, str, np.ndarray, np.ndarray]]:
         out = []
         for j in cands:
             src, src_n = crown_points(by_jaw[j])
@@ -444,6 +485,7 @@ def complete_teeth(
                 seed=seed,
                 check=False,
                 max_starts=max_starts,
+                tilts_deg=tilts_deg,
             )
             out.append((reg, j, src, src_n))
         return out
@@ -452,10 +494,13 @@ def complete_teeth(
         return r.inlier_fraction >= MIN_INLIERS and r.rms_mm <= MAX_RMS_MM
 
     # the best 6 starts of each jaw first; only when no jaw passes, the next 6 too (the wrong
-    # jaw of the CT never passes, so a second pass for it every time would cost seconds)
+    # jaw of the CT never passes, so a second pass for it every time would cost seconds), and
+    # then the starts tilted by 15° (a scan whose gum and palate tilt its axes)
     fits = fit_jaws(6)
     if fits and not any(passes(f[0]) for f in fits):
         fits = fit_jaws(12)
+    if fits and not any(passes(f[0]) for f in fits) and landmarks is None:
+        fits = fit_jaws(12, (15.0,))
     if not fits:
         raise NoTeethError("the CT's teeth have no crowns to register")
     reg, jaw_used, src, src_n = max(fits, key=lambda x: (x[0].inlier_fraction, -x[0].rms_mm))
@@ -486,7 +531,7 @@ def complete_teeth(
         origin = _apply(m, t.cej[None])[0]
         axis = rot @ t.axis_direction
         ft, note = _fuse(t.fdi, ov, of, lab, v, t.faces, origin, axis)
-        if ft is None:  # no optical crown: the registered CT tooth alone
+        if ft is None:  # no optical crown, or no crossing-free fusion: the CT tooth alone
             from toothseg.ct.surface import mesh_checks, self_intersections
 
             cc: dict[str, Any] = dict(mesh_checks(v, t.faces))
@@ -526,4 +571,15 @@ def complete_teeth(
     remap = np.full(len(ov), -1, np.int64)
     remap[used] = np.arange(len(used))
     timings["total"] = float(sum(timings.values()))
-    return CompleteResult(out, reg, jaw_used, ov[used], remap[of[gum_sel]], lab, ct, timings)
+    return CompleteResult(
+        out,
+        reg,
+        jaw_used,
+        ov[used],
+        remap[of[gum_sel]],
+        lab,
+        ct,
+        timings,
+        _apply(m, ct.bone_vertices) if len(ct.bone_faces) else np.zeros((0, 3)),
+        ct.bone_faces,
+    )

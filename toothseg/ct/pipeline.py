@@ -22,7 +22,7 @@ import numpy as np
 from scipy import ndimage as ndi
 
 from toothseg.ct import surface, teeth
-from toothseg.ct.numbering import assign_fdi
+from toothseg.ct.numbering import assign_fdi, occlusal_plane
 from toothseg.errors import NoTeethError, ToothSegError, VolumeDimensionError, VolumeTooLargeError
 from toothseg.io.volume import MAX_VOXELS, Volume, load_volume
 
@@ -39,10 +39,16 @@ STAGES: tuple[tuple[str, float], ...] = (
     ("level_set", 0.45),
     ("meshes", 0.9),
     ("measure", 0.93),
+    ("occlusal_plane", 0.94),
     ("numbering", 0.96),
+    ("bone", 0.98),
     ("checks", 1.0),
 )
 _DONE_AFTER = dict(STAGES)
+#: the occlusal plane splits the jaws where its valley is at least this strong (the
+#: prominence over the lower of the two jaws' peaks; 0.25 for a closed mouth, 0.02 for one
+#: jaw on the phantoms; see :func:`occlusal_plane`)
+OCCLUSAL_MIN_STRENGTH = 0.1
 
 
 @dataclass
@@ -58,6 +64,10 @@ class CTSettings:
     smoothing_iterations: int = 10
     target_faces: int = 12000  # per tooth; 0 keeps every face
     max_voxels: int = MAX_VOXELS
+    bone: bool = False  # also the bone's surface (CTResult.bone_vertices / bone_faces)
+    bone_margin_mm: float = 10.0  # around the teeth
+    bone_voxel_mm: float = 0.6  # the bone's surface is taken on a grid about this coarse
+    bone_faces: int = 60000
 
 
 @dataclass
@@ -93,6 +103,11 @@ class CTResult:
     jaw: str
     timings_ms: dict[str, float] = field(default_factory=dict)
     threshold_detail: dict[str, float] = field(default_factory=dict)
+    #: (n, 3) float64 world RAS mm and (m, 3) int64 outward faces of the bone's surface
+    #: (mineral that is not tooth, within ``bone_margin_mm`` of the teeth), when asked for
+    bone_vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    bone_faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    bone_hu: float | None = None
 
     def fdi_volume(self) -> np.ndarray:
         """(I, J, K) int16 FDI number of every voxel of the input volume (0 = not a tooth)."""
@@ -221,6 +236,61 @@ def _tooth_mesh(
     return v, fc, n
 
 
+def bone_surface(
+    field: np.ndarray,
+    start: np.ndarray,
+    step: np.ndarray,
+    labels: np.ndarray,
+    offset: np.ndarray,
+    level: float,
+    affine: np.ndarray,
+    target_faces: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The bone's surface: mineral above ``level`` that is not tooth, one closed mesh.
+
+    Parameters
+    ----------
+    field : (I, J, K) float32 smoothed HU on a coarse grid: voxel ``start + step * (i, j, k)``
+        of the volume.
+    start, step : (3,) int, where the coarse grid lies in the volume.
+    labels : (I', J', K') int teeth of the volume's crop starting at voxel ``offset``; their
+        voxels (grown by one coarse voxel) are cut out, so the sockets stay open.
+    level : float, the mineral iso-value (HU): the soft tissue / mineral split.
+    affine : (4, 4) voxel -> world RAS mm of the volume.
+    target_faces : about how many faces to decimate to.
+
+    Returns
+    -------
+    vertices : (n, 3) float64 world RAS mm; faces : (m, 3) int64, outward (the pieces of
+    at least 1 % of the largest one's voxels; decimated, so not always closed).
+    """
+    # the teeth on the coarse grid: is there a tooth voxel at each coarse voxel's position
+    axes = [start[d] + step[d] * np.arange(field.shape[d]) - offset[d] for d in range(3)]
+    inside = [(a >= 0) & (a < labels.shape[d]) for d, a in enumerate(axes)]
+    tooth = np.zeros(field.shape, bool)
+    sub = np.ix_(*[np.flatnonzero(m) for m in inside])
+    tooth[sub] = labels[np.ix_(*[a[m] for a, m in zip(axes, inside, strict=True)])] > 0
+    tooth = ndi.binary_dilation(tooth)
+    low = np.float32(level - 500.0)
+    mineral = (field > level) & ~tooth
+    # the pieces of bone, not the specks of noise and streaks: those of >= 1 % of the largest
+    pieces, n = ndi.label(mineral)
+    if n == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    sizes = np.bincount(pieces.ravel())
+    sizes[0] = 0
+    keep = sizes >= 0.01 * sizes.max()
+    f = np.where(keep[pieces], field, np.minimum(field, low)).astype(np.float32)
+    del pieces, mineral
+    f = np.pad(f, 1, mode="constant", constant_values=low)
+    coarse = np.asarray(affine, np.float64).copy()
+    coarse[:3, :3] = coarse[:3, :3] * step
+    origin = np.asarray(start, np.float64) - step  # the pad
+    coarse[:3, 3] = affine[:3, :3] @ origin + affine[:3, 3]
+    v, fc = surface.marching_cubes_mm(f, level, coarse)
+    return surface.decimate(v, fc.astype(np.int64), target_faces)
+
+
 def reconstruct(
     source: Volume | str | Path,
     jaw: str = "both",
@@ -314,6 +384,15 @@ def reconstruct(
     del idx
     crop = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
     smc = np.ascontiguousarray(sm[crop])
+    bone_src: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    if cfg.bone:
+        # the bone around the teeth, on a coarser grid (every ``step``-th voxel per axis)
+        step = np.maximum(1, np.round(cfg.bone_voxel_mm / spacing)).astype(int)
+        margin = np.ceil(cfg.bone_margin_mm / spacing).astype(int)
+        b_lo = np.maximum(lo + pad - margin, 0)
+        b_hi = np.minimum(hi - pad + margin, np.array(vol.shape))
+        box = tuple(slice(a, b, k) for a, b, k in zip(b_lo, b_hi, step, strict=True))
+        bone_src = (np.ascontiguousarray(sm[box]), b_lo, step)
     del sm
     lap("crop")
     mask = teeth.tooth_mask(smc, threshold, spacing, fill_axis=_axis_towards_s(vol.affine))
@@ -336,6 +415,7 @@ def reconstruct(
     lap("level_set")
     if labels.max() == 0:
         raise NoTeethError("no tooth-sized object in the volume above the tooth threshold")
+    occlusal: tuple[np.ndarray, float] | None = None
     meshes: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def mesh_of(lab: int, box: tuple[slice, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -347,7 +427,13 @@ def reconstruct(
 
     def measure() -> list[teeth.ToothRegion]:
         return teeth.measure_teeth(
-            labels, smc, vol.affine, enamel, lo, vertices={k: v[0] for k, v in meshes.items()}
+            labels,
+            smc,
+            vol.affine,
+            enamel,
+            lo,
+            vertices={k: v[0] for k, v in meshes.items()},
+            occlusal=occlusal,
         )
 
     def number(regions: list[teeth.ToothRegion]) -> np.ndarray:
@@ -356,6 +442,7 @@ def reconstruct(
             np.array([r.axis for r in regions]),
             np.array([r.volume_mm3 for r in regions]),
             jaw="both",
+            occlusal=occlusal,
         )
 
     for lab_i, box in enumerate(ndi.find_objects(labels)):
@@ -364,6 +451,19 @@ def reconstruct(
     lap("meshes")
     regions = measure()
     lap("measure")
+    # the occlusal plane, where the volume shows both jaws: it splits the jaws and turns every
+    # axis towards the other jaw (the enamel can mislead: buds, molars, streaks)
+    normal, level, strength = occlusal_plane(
+        (np.argwhere(labels > 0) + lo) @ vol.affine[:3, :3].T + vol.affine[:3, 3],
+        np.array([r.axis for r in regions]),
+        np.array([r.volume_mm3 for r in regions]),
+    )
+    if strength >= OCCLUSAL_MIN_STRENGTH:
+        occlusal = (normal, level)
+        towards = np.where(np.array([r.centroid @ normal for r in regions]) < level, 1.0, -1.0)
+        if (towards * np.array([r.axis @ normal for r in regions]) < 0).any():
+            regions = measure()
+    lap("occlusal_plane")
     fdi = number(regions)
     orphans = [r.label for r, c in zip(regions, fdi, strict=True) if c == 0]
     if orphans:
@@ -381,6 +481,13 @@ def reconstruct(
             regions = measure()
             fdi = number(regions)
     lap("numbering")
+    bone_v, bone_f = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    bone_hu = None
+    if bone_src is not None:
+        bone_hu = float(detail.get("hard_tissue", surface.hard_tissue_level(bone_src[0])))
+        bone_v, bone_f = bone_surface(*bone_src, labels, lo, bone_hu, vol.affine, cfg.bone_faces)
+        del bone_src
+    lap("bone")  # (a stage of every run, as the progress reports it: ~0 ms without the bone)
     out = []
     for r, code in zip(regions, fdi, strict=True):
         if code == 0:
@@ -410,5 +517,17 @@ def reconstruct(
     lap("checks")
     timings["total"] = float(sum(timings.values()))
     return CTResult(
-        out, threshold, spacing, vol.shape, vol.affine, labels, lo, jaw, timings, detail
+        out,
+        threshold,
+        spacing,
+        vol.shape,
+        vol.affine,
+        labels,
+        lo,
+        jaw,
+        timings,
+        detail,
+        bone_v,
+        bone_f,
+        bone_hu,
     )

@@ -13,7 +13,10 @@ x_opt = s R x_ct + t, seven degrees of freedom, from any starting pose:
    few per cent, is left to the refinement, so a wrong start cannot grow into a fit). The
    best 6 get a short point-to-plane ICP on the full scan (1200 points); the two with the
    most points within 0.5 mm get the full refinement, and the inlier test picks; when
-   neither passes, the next 6 starts are tried (``max_starts``, 12). (Far
+   neither passes, the next 6 starts are tried (``max_starts``, 12); with ``tilts_deg``
+   every hypothesis is also tilted by those angles about the crown points' first and
+   second axes (complete_teeth's last round: a scan's gum and palate can tilt its smallest
+   axis by 15° from the crowns'). (Far
    from the scan, a nearest-neighbour query in a k-d tree of the full 100k-700k vertices
    visits most of the tree; on the coarse copy it costs a few per cent of that.) Landmark pairs
    (``--landmarks``), when given, replace the hypotheses by their Umeyama fit.
@@ -261,6 +264,7 @@ def register(
     n_start: int = 600,
     refine: int = 6,
     max_starts: int = 12,
+    tilts_deg: tuple[float, ...] = (),
 ) -> Registration:
     """Register CT crown points to an optical scan.
 
@@ -275,6 +279,9 @@ def register(
     n_start : crown points each start is tried with on the coarse scan.
     refine : how many of the best starts are refined on the full scan at a time.
     max_starts : how far down the ranking of starts to go while no fit passes the test.
+    tilts_deg : the PCA hypotheses are also tilted by these angles (each sign) about the
+        source's first and second axes (5 times the starts for one angle): a scan's gum and
+        palate can tilt its least axis away from the crowns' (by 14° on a real-anatomy pair).
 
     Returns
     -------
@@ -305,6 +312,12 @@ def register(
     else:
         cs, es = _pca(src)
         ct_, et = _pca(tgt)
+        tilts = [np.eye(3)]
+        for t in tilts_deg:
+            if t:
+                tilts += [
+                    _rodrigues(np.deg2rad(t) * sg * ax) for ax in np.eye(3)[:2] for sg in (1, -1)
+                ]
         for flip in (1.0, -1.0):
             for k in range(12):
                 ang = np.deg2rad(30.0 * k)
@@ -313,11 +326,12 @@ def register(
                 rz = np.array(
                     [[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]]
                 )
-                r = et @ rz @ d @ es.T
-                m = np.eye(4)
-                m[:3, :3] = r
-                m[:3, 3] = ct_ - r @ cs
-                starts.append(m)
+                for tilt in tilts:
+                    r = et @ rz @ d @ tilt @ es.T
+                    m = np.eye(4)
+                    m[:3, :3] = r
+                    m[:3, 3] = ct_ - r @ cs
+                    starts.append(m)
         method = "PCA arch hypotheses + trimmed point-to-plane ICP (7 DOF)"
     # every start on a coarse copy of the scan (one point per coarse_mm voxel): far from the
     # scan, a nearest-neighbour query in the full tree visits most of it

@@ -47,6 +47,22 @@ class Threshold:
     enamel: float  # Otsu between dentin and enamel among tooth voxels
 
 
+def _tissue_samples(smoothed: np.ndarray, max_samples: int) -> np.ndarray:
+    """Step 1 of :func:`tooth_threshold`: clipped, subsampled voxels above -500 HU."""
+    flat = smoothed.reshape(-1)
+    v = np.clip(flat[:: max(1, flat.size // max_samples)], *_CLIP)
+    result: np.ndarray = v[v > -500.0]
+    return result
+
+
+def hard_tissue_level(smoothed: np.ndarray, max_samples: int = 4_000_000) -> float:
+    """The soft tissue / mineral split (HU): Otsu over the voxels above -500 HU, at most
+    :data:`HARD_TISSUE_HU` (step 2 of :func:`tooth_threshold`).
+    """
+    v = _tissue_samples(smoothed, max_samples)
+    return min(_otsu(v), HARD_TISSUE_HU) if v.size > 100 else HARD_TISSUE_HU
+
+
 def tooth_threshold(smoothed: np.ndarray, max_samples: int = 4_000_000) -> Threshold:
     """Tooth iso-value from the volume's histogram.
 
@@ -68,10 +84,7 @@ def tooth_threshold(smoothed: np.ndarray, max_samples: int = 4_000_000) -> Thres
     NoTeethError
         Fewer than two mineral classes, or the tooth class lies below 1200 HU.
     """
-    flat = smoothed.reshape(-1)
-    step = max(1, flat.size // max_samples)
-    v = np.clip(flat[::step], *_CLIP)
-    v = v[v > -500.0]
+    v = _tissue_samples(smoothed, max_samples)
     if v.size < 100 or float(v.max()) < TOOTH_MIN_HU:
         raise NoTeethError(
             f"no tooth-dense material in the volume (nothing above {TOOTH_MIN_HU:.0f} HU)"
