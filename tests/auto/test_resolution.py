@@ -19,6 +19,7 @@ from toothseg.eval.metrics import area_accuracy
 from toothseg.eval.synthetic import make_jaw
 from toothseg.eval.variants import add_noise, make_variant, subdivide_labelled
 from toothseg.geometry.curvature import mean_curvature
+from toothseg.geometry.labels import closest_faces
 from toothseg.geometry.topology import face_areas
 from toothseg.io.mesh_io import load_mesh
 from toothseg.types import Mesh
@@ -48,6 +49,37 @@ def test_variant_keeps_label_areas(small_jaw, method):
     share0, share1 = a0 / a0.sum(), a1 / a1.sum()
     assert np.abs(share1 - share0).max() < 0.02
     assert set(np.unique(var.face_labels)) == set(np.unique(lab))
+
+
+def test_closest_faces_finds_the_face_a_point_lies_on(small_jaw):
+    # points sampled on the faces of a decimated (irregular, sliver-rich) mesh: each must
+    # come back to the face it was drawn on, where the nearest centroid often does not
+    mesh = trimesh.Trimesh(small_jaw.mesh.vertices, small_jaw.mesh.faces, process=False)
+    pts, drawn = trimesh.sample.sample_surface(mesh, 20000, seed=0)
+    got = closest_faces(mesh.vertices, mesh.faces, pts)
+    assert got.shape == (20000,) and got.dtype == np.int64
+    assert np.array_equal(got, drawn)
+    assert (px.nearest_face(mesh.vertices, mesh.faces, pts) == drawn).mean() < 0.9
+    # a point off the surface gets the face of its closest surface point
+    off = pts[:500] + 0.05 * mesh.face_normals[drawn[:500]]
+    assert (closest_faces(mesh.vertices, mesh.faces, off) == drawn[:500]).mean() > 0.98
+    with pytest.raises(ValueError, match="faces must have shape"):
+        closest_faces(mesh.vertices, np.zeros((0, 3), np.int64), pts)
+
+
+def test_remesh_truth_is_the_label_under_each_face(small_jaw):
+    # the remeshed scan's truth: each new face takes the label of the source surface under
+    # its centroid; checked against an exhaustive search over every source face
+    v, f, lab = small_jaw.mesh.vertices, small_jaw.mesh.faces, small_jaw.face_labels
+    var = make_variant(v, f, lab, 4 * len(f), "remesh")
+    cen = var.vertices[var.faces].mean(axis=1)
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(cen), 300, replace=False)
+    tri = v[f]
+    q = np.repeat(cen[pick], len(f), axis=0)
+    near = trimesh.triangles.closest_point(np.tile(tri, (len(pick), 1, 1)), q)
+    d = np.linalg.norm(near - q, axis=1).reshape(len(pick), len(f))
+    assert np.array_equal(var.face_labels[pick], lab[d.argmin(axis=1)])
 
 
 def test_loop_children_lie_on_their_parent(small_jaw):

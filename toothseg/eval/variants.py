@@ -17,8 +17,11 @@ Methods (:data:`METHODS`)
 ``"remesh"``
     Midpoint subdivision one level finer than asked, then quadric decimation
     (``fast_simplification``) down to the target: a tessellation that does not nest in
-    the original at all.  Labels go to each new face from the original face nearest
-    to its centroid, so the truth boundary is the original one, resampled.
+    the original at all.  Each new face takes the label of the original face its centroid
+    lies on (:func:`toothseg.geometry.labels.closest_faces`), so the truth boundary is the
+    original one, resampled.  (Until 24 Dec 2026 it took the label of the original face
+    with the nearest *centroid*, which left 0.8-1 % of the faces of a 256k-face remesh
+    on the wrong side: a ragged truth that cost the remesh rows 0.04-0.06 mm of DCD.)
 
 Noise is isotropic Gaussian per vertex coordinate, ``sigma_um`` micrometres.
 """
@@ -152,15 +155,15 @@ def subdivide_labelled(
         return np.asarray(mesh.vertices, np.float64), out_f, lab[parent].astype(np.int32)
     # remesh: one level finer, then decimate to the target with quadrics
     import fast_simplification
-    from scipy.spatial import cKDTree
+
+    from toothseg.geometry.labels import closest_faces
 
     fine_v, fine_f, _ = _midpoint(v, f, levels + 1)
     reduction = float(np.clip(1.0 - target_faces / len(fine_f), 0.0, 0.99))
     out_v, out_f = fast_simplification.simplify(fine_v, fine_f.astype(np.int32), reduction)
     out_v = np.asarray(out_v, np.float64)
     out_f = np.asarray(out_f, np.int64)
-    cen_src = v[f].mean(axis=1)
-    _, near = cKDTree(cen_src).query(out_v[out_f].mean(axis=1))
+    near = closest_faces(v, f, out_v[out_f].mean(axis=1))
     return out_v, out_f, lab[near].astype(np.int32)
 
 

@@ -4,7 +4,9 @@
   corners, tooth wins a three-way tie;
 * :func:`vertex_labels_from_face_labels`: the Teeth3DS rule, majority of the incident
   faces, tooth wins a tie;
-* :func:`propagate_labels`: labels of the repaired working copy back to every input vertex.
+* :func:`propagate_labels`: labels of the repaired working copy back to every input vertex;
+* :func:`closest_faces`: the face of another tessellation of the same surface that each point
+  lies on, for carrying face labels exactly between tessellations that do not nest.
 """
 
 from __future__ import annotations
@@ -15,7 +17,12 @@ from scipy.spatial import cKDTree
 from toothseg.errors import InvalidMeshError
 from toothseg.types import Mesh, WorkMesh
 
-__all__ = ["face_labels_from_vertex_labels", "propagate_labels", "vertex_labels_from_face_labels"]
+__all__ = [
+    "closest_faces",
+    "face_labels_from_vertex_labels",
+    "propagate_labels",
+    "vertex_labels_from_face_labels",
+]
 
 
 def face_labels_from_vertex_labels(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
@@ -146,3 +153,70 @@ def propagate_labels(mesh: Mesh, work: WorkMesh, work_labels: np.ndarray) -> np.
         _, nn = cKDTree(mesh.vertices[src]).query(mesh.vertices[rest])
         labels[rest] = labels[src[nn]]
     return labels
+
+
+def closest_faces(
+    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, k: int = 32, chunk: int = 262144
+) -> np.ndarray:
+    """The face of a mesh nearest to each point, by the exact point-triangle distance.
+
+    The nearest face *centroid* is not the face a point lies on: next to a long or
+    large face it is often a smaller neighbour's, so labels carried by centroid come
+    out ragged along their boundaries (0.8-1 % of the faces of a 256k-face remesh of a
+    16k-face scan, 0.04-0.06 mm of DCD).  Here the faces with the ``k`` nearest
+    centroids are candidates and the one at the smallest distance
+    (``trimesh.triangles.closest_point``) wins.  The answer is certain when that
+    distance is at most ``d_k - r``, where ``d_k`` is the k-th candidate's centroid
+    distance and ``r`` the largest distance of any face's corner from its centroid
+    (no face left out can come nearer); points without that certificate are searched
+    again with 4 ``k`` candidates, up to 256.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int
+    points : (p, 3) float64
+    k : int
+        Candidates per point in the first round (clipped to ``m``).
+    chunk : int
+        Points per batch (memory ~ 200 bytes x candidates x ``chunk``).
+
+    Returns
+    -------
+    (p,) int64
+        Index into ``faces``.
+    """
+    import trimesh
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise ValueError(f"faces must have shape (m, 3) with m > 0, got {f.shape}")
+    tri = v[f]
+    cen = tri.mean(axis=1)
+    radius = float(np.sqrt(((tri - cen[:, None, :]) ** 2).sum(axis=2).max()))
+    tree = cKDTree(cen)
+    out = np.empty(len(pts), np.int64)
+    todo = np.arange(len(pts))
+    kk = int(max(k, 1))
+    while todo.size:
+        kk = min(kk, len(f))
+        dk, cand = tree.query(pts[todo], k=kk, workers=-1)
+        dk = np.asarray(dk).reshape(len(todo), kk)
+        cand = np.asarray(cand, np.int64).reshape(len(todo), kk)
+        best = np.empty(len(todo))
+        for a in range(0, len(todo), max(chunk // kk, 1)):
+            b = min(a + max(chunk // kk, 1), len(todo))
+            c = cand[a:b]
+            q = np.repeat(pts[todo[a:b]], kk, axis=0)
+            near = trimesh.triangles.closest_point(tri[c.reshape(-1)], q)
+            d = np.sqrt(np.einsum("ij,ij->i", near - q, near - q)).reshape(-1, kk)
+            j = d.argmin(axis=1)
+            out[todo[a:b]] = c[np.arange(len(c)), j]
+            best[a:b] = d[np.arange(len(c)), j]
+        if kk >= min(256, len(f)):
+            break
+        todo = todo[best > dk[:, -1] - radius]
+        kk *= 4
+    return out

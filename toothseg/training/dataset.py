@@ -217,7 +217,7 @@ PIPELINE_MODULES = (
     "io.mesh_io",
 )
 #: the modules that make a training variant and its proxy
-VARIANT_MODULES = ("auto.proxy", "eval.variants")
+VARIANT_MODULES = ("auto.proxy", "eval.variants", "geometry.labels")
 
 
 def pipeline_fingerprint(modules: Iterable[str] = PIPELINE_MODULES) -> str:
