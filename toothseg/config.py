@@ -70,6 +70,13 @@ class PipelineSettings(BaseSettings):
         gt=0,
         description="Median edge of the proxy (mm); the training scans' scale.",
     )
+    proxy_smooth_mm: float = Field(
+        default=_px.PROXY_SMOOTH_MM,
+        ge=0,
+        description="Relief finer than this (mm) is smoothed away before a fine scan is "
+        "decimated to its proxy (anti-aliasing; 0 = off, the default; see "
+        "toothseg.auto.proxy.PROXY_SMOOTH_MM for what 0.4 measured).",
+    )
     crease_scale_mm: float = Field(
         default=_px.CREASE_SCALE_MM,
         gt=0,

@@ -15,6 +15,7 @@ from tests.conftest import ROOT
 from toothseg.auto import proxy as px
 from toothseg.auto.inference import default_model_path
 from toothseg.auto.pipeline import load_model, segment
+from toothseg.config import PipelineSettings
 from toothseg.eval.metrics import area_accuracy
 from toothseg.eval.synthetic import make_jaw
 from toothseg.eval.variants import add_noise, make_variant, subdivide_labelled
@@ -191,6 +192,29 @@ def test_curvature_at_scale_sees_the_sphere_not_the_noise():
     assert max(err) < 0.15 and max(err) < 1.5 * min(err)
 
 
+def test_antialias_removes_scanner_noise_not_the_shape():
+    # a 10 mm sphere with 12 µm of noise and a 0.1 mm bump 1 mm wide, at two resolutions
+    for sub, most in ((5, 0.8), (6, 0.5)):
+        s = trimesh.creation.icosphere(subdivisions=sub, radius=10.0)
+        clean = np.asarray(s.vertices)
+        d = np.linalg.norm(clean - [0.0, 0.0, 10.0], axis=1)
+        clean = clean * (1.0 + 0.01 * np.exp(-0.5 * d**2))[:, None]  # the bump: 0.1 mm high
+        v = add_noise(clean, 12.0, seed=sub)
+        f = np.asarray(s.faces)
+        out = px.antialias(v, f, 0.4)
+        assert out.shape == v.shape and not np.shares_memory(out, v)
+        far = d > 4.0
+        before = np.linalg.norm(v[far], axis=1) - 10.0
+        after = np.linalg.norm(out[far], axis=1) - 10.0
+        assert after.std() < most * before.std()  # finer meshes average more vertices
+        assert abs(after.mean()) < 0.002  # Taubin does not shrink the sphere
+        top = np.argmin(d)
+        assert np.linalg.norm(out[top]) - 10.0 > 0.08  # the 1 mm bump keeps 80 % of its height
+    assert np.array_equal(px.antialias(v, f, 0.0), v)
+    with pytest.raises(ValueError, match="scale_mm"):
+        px.antialias(v, f, -1.0)
+
+
 def test_transfer_face_labels_between_tessellations(small_jaw):
     v, f, lab = small_jaw.mesh.vertices, small_jaw.mesh.faces, small_jaw.face_labels
     var = make_variant(v, f, lab, 4 * len(f), "midpoint")
@@ -218,6 +242,7 @@ def test_oracle_segmentation_of_a_fine_noisy_scan():
     assert seg.scale["crease_scale_mm"] == px.CREASE_SCALE_MM
     assert 0.6 < seg.scale["image_median_edge_mm"] < 1.0
     assert seg.scale["input_median_edge_mm"] < 0.4
+    assert seg.scale["proxy_smooth_mm"] == px.PROXY_SMOOTH_MM
     assert {"proxy", "full_resolution"} <= set(seg.timings_ms)
     assert seg.to_dict()["scale"] == seg.scale
 
@@ -278,6 +303,20 @@ def test_numbering_does_not_change_at_320k_faces_with_noise(example):
     assert set(np.unique(seg.face_labels)) == set(np.unique(coarse.face_labels))
     agree = area_accuracy(fine.vertices, fine.faces, coarse.face_labels[parent], seg.face_labels)
     assert agree >= 0.98
+
+
+@needs_model
+def test_antialiased_proxy_keeps_a_noisy_last_molar_off_the_gum(example):
+    # synthetic upper jaw, 200k faces, 12 µm: without anti-aliasing the noise speckles the
+    # proxy's curvature image and 17 spills ~80 mm^2 onto the gum behind it (98.4 %)
+    _, net, _ = example
+    jaw = make_jaw("upper", n_faces=200_000, seed=12, rotate=True, crowding=0.5)
+    mesh = Mesh(add_noise(jaw.mesh.vertices, 12.0, seed=12), jaw.mesh.faces)
+    seg = segment(mesh, model=net, settings=PipelineSettings(proxy_smooth_mm=0.4))
+    assert seg.scale["proxy_smooth_mm"] == 0.4
+    fa = face_areas(mesh.vertices, mesh.faces)
+    assert fa[(jaw.face_labels == 0) & (seg.face_labels == 17)].sum() < 10.0  # mm^2
+    assert area_accuracy(mesh.vertices, mesh.faces, jaw.face_labels, seg.face_labels) > 0.99
 
 
 def test_loop_rim_spikes_are_not_cut(iosseg_dir):

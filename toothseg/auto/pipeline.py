@@ -301,7 +301,12 @@ def segment(
             # spikes at the rim (meshing artefacts) would pull the arch ends into the gum;
             # the faces peeled off take their labels from the nearest proxy face below
             pv, pf, oracle_image, kept = px.make_proxy(
-                mesh.vertices, mesh.faces, settings.proxy_edge_mm, med_edge, oracle_face_labels
+                mesh.vertices,
+                mesh.faces,
+                settings.proxy_edge_mm,
+                med_edge,
+                oracle_face_labels,
+                smooth_mm=settings.proxy_smooth_mm,
             )
             image_mesh = Mesh(pv, pf, mesh.source_format, mesh.vertex_order)
     prep = prepare_scan(image_mesh, settings, _clock=clock)
@@ -401,6 +406,7 @@ def segment(
         else med_edge,
         proxy_faces=image_mesh.n_faces,
         crease_scale_mm=crease_scale,
+        smooth_mm=settings.proxy_smooth_mm if use_proxy else None,
     )
     timings = dict(clock.timings)
     timings["total"] = round(sum(timings.values()), 3)

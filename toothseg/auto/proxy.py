@@ -43,12 +43,14 @@ if TYPE_CHECKING:
 __all__ = [
     "PROXY_EDGE_MM",
     "PROXY_TRIGGER_MM",
+    "PROXY_SMOOTH_MM",
     "CREASE_SCALE_MM",
     "FULL_BAND_MM",
     "FULL_INWARD_MM",
     "ScaleInfo",
     "median_edge_mm",
     "needs_proxy",
+    "antialias",
     "decimate_to_edge",
     "peel_boundary_spikes",
     "make_proxy",
@@ -63,6 +65,15 @@ PROXY_EDGE_MM = 0.8
 #: mean face area / median edge**2 of the training scans (0.254 mm^2 / (0.80 mm)^2): the
 #: proxy gets the training scans' face area at that edge, whatever the input's tessellation
 AREA_PER_EDGE2 = 0.397
+#: scale below which a fine scan's relief is smoothed away before it is decimated to the proxy,
+#: mm (:func:`antialias`); 0 = off, the default.  0.4 mm (half the proxy's edge, the finest
+#: relief the proxy can carry) was measured on 24 Dec 2026 with the shipped model, which was
+#: trained without it: synthetic upper jaw seed 12 at 200k faces + 12 µm, 98.41 -> 99.46 %
+#: (the last molar had spilled 83 mm^2 onto the gum), the other five synthetic jaws unchanged;
+#: on 6 real scans x 7 finer / noisier variants neutral to slightly worse (mean DCD +0.004 mm,
+#: in-sample).  Whether to turn it on is for a retraining with it (the training variants use
+#: the same setting) to decide.
+PROXY_SMOOTH_MM = 0.0
 #: a boundary face whose longest edge is this many median edges long is a spike
 SPIKE_EDGE_FACTOR = 5.0
 #: scans whose median edge is below this are segmented on a proxy, mm
@@ -90,6 +101,9 @@ class ScaleInfo:
         Faces of that mesh (the input's own count without a proxy).
     crease_scale_mm : float or None
         Radius of the curvature the full-resolution cut used (``None``: no second cut).
+    smooth_mm : float or None
+        Scale of the anti-aliasing before decimation (:func:`antialias`; 0 = none,
+        ``None``: no proxy).
     """
 
     input_median_edge_mm: float
@@ -97,6 +111,7 @@ class ScaleInfo:
     image_median_edge_mm: float
     proxy_faces: int
     crease_scale_mm: float | None
+    smooth_mm: float | None = None
 
     def to_dict(self) -> dict[str, object]:
         return {
@@ -105,6 +120,7 @@ class ScaleInfo:
             "image_median_edge_mm": round(self.image_median_edge_mm, 4),
             "image_faces": int(self.proxy_faces),
             "crease_scale_mm": self.crease_scale_mm,
+            "proxy_smooth_mm": self.smooth_mm,
         }
 
 
@@ -135,6 +151,58 @@ def median_edge_mm(vertices: np.ndarray, faces: np.ndarray) -> float:
 def needs_proxy(median_edge: float, trigger_mm: float = PROXY_TRIGGER_MM) -> bool:
     """Whether a scan with this median edge is segmented on a proxy."""
     return 0.0 < median_edge < trigger_mm
+
+
+def antialias(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    scale_mm: float,
+    median_edge: float | None = None,
+    max_iterations: int = 64,
+) -> np.ndarray:
+    """The scan's vertices low-passed at ``scale_mm``, before decimation to the proxy (off
+    by default, see :data:`PROXY_SMOOTH_MM`).
+
+    Taubin smoothing (``trimesh.smoothing.filter_taubin``, lambda 0.5, mu -0.53, which
+    does not shrink) with ``ceil((scale_mm / median_edge) ** 2)`` iterations: a diffusion
+    spreads over about the square root of its iteration count in edges, so the scale is
+    the same in millimetres at every resolution (2 iterations at 0.25 mm edges, 5 at
+    0.17 mm).  Relief finer than the proxy's edge cannot be represented on it; left in,
+    scanner noise aliases into its curvature.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int
+    scale_mm : float
+        0 returns a copy unchanged.
+    median_edge : float, optional
+        :func:`median_edge_mm` of the input, when the caller has it.
+    max_iterations : int
+
+    Returns
+    -------
+    (n, 3) float64
+        Vertices in no face are returned as they are.
+    """
+    import trimesh
+
+    v = np.array(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if scale_mm < 0:
+        raise ValueError(f"scale_mm must be >= 0, got {scale_mm}")
+    if scale_mm == 0 or len(f) == 0:
+        return v
+    med = median_edge_mm(v, f) if median_edge is None else float(median_edge)
+    if not med > 0:
+        raise ValueError(f"the median edge must be positive, got {med}")
+    n_it = int(min(max_iterations, np.ceil((scale_mm / med) ** 2)))
+    used, inv = np.unique(f, return_inverse=True)
+    tm = trimesh.Trimesh(v[used], inv.reshape(-1, 3), process=False)
+    lap = trimesh.smoothing.laplacian_calculation(tm, equal_weight=True)
+    trimesh.smoothing.filter_taubin(tm, lamb=0.5, nu=0.53, iterations=n_it, laplacian_operator=lap)
+    v[used] = np.asarray(tm.vertices, np.float64)
+    return v
 
 
 def decimate_to_edge(
@@ -279,11 +347,12 @@ def make_proxy(
     edge_mm: float = PROXY_EDGE_MM,
     median_edge: float | None = None,
     face_labels: np.ndarray | None = None,
+    smooth_mm: float = PROXY_SMOOTH_MM,
 ) -> Proxy:
-    """The proxy a fine scan is segmented on: spikes peeled, then decimated.
+    """The proxy a fine scan is segmented on: spikes peeled, low-passed, then decimated.
 
     The one recipe for the pipeline and the training variants
-    (:func:`peel_boundary_spikes`, then :func:`decimate_to_edge`).
+    (:func:`peel_boundary_spikes`, :func:`antialias`, then :func:`decimate_to_edge`).
 
     Parameters
     ----------
@@ -293,6 +362,8 @@ def make_proxy(
     median_edge : float, optional
     face_labels : (m,) int, optional
         Labels of ``faces``, carried to the proxy (:func:`transfer_face_labels`).
+    smooth_mm : float
+        Scale of :func:`antialias` (0: none).
 
     Returns
     -------
@@ -301,7 +372,7 @@ def make_proxy(
     med = median_edge_mm(vertices, faces) if median_edge is None else float(median_edge)
     rim = peel_boundary_spikes(vertices, faces, med)
     src = np.asarray(faces, np.int64)[rim]
-    pv, pf = decimate_to_edge(vertices, src, edge_mm, med)
+    pv, pf = decimate_to_edge(antialias(vertices, src, smooth_mm, med), src, edge_mm, med)
     plab = None
     if face_labels is not None:
         plab = transfer_face_labels(vertices, src, np.asarray(face_labels)[rim], pv, pf)

@@ -145,7 +145,11 @@ def build_variant_cache(
                     seed=int(rng.integers(1 << 30)),
                 )
                 pv, pf, plab, _ = px.make_proxy(
-                    var.vertices, var.faces, settings.proxy_edge_mm, face_labels=var.face_labels
+                    var.vertices,
+                    var.faces,
+                    settings.proxy_edge_mm,
+                    face_labels=var.face_labels,
+                    smooth_mm=settings.proxy_smooth_mm,
                 )
                 assert plab is not None  # labels were given
                 try:
