@@ -663,10 +663,29 @@ def untangle_band(
     touch = np.flatnonzero(np.isin(f, np.unique(f[band])).any(1))
     tri = v[f]
     flo, fhi = tri.min(1), tri.max(1)
+    # broad phase: two triangles that cross have overlapping bounding balls. The faces
+    # outside the band never change: a k-d tree of their centres finds those within
+    # reach; the band's faces (flipped here) and the few largest faces are tested directly
+    cen = tri.mean(1)
+    rad = np.sqrt(((tri - cen[:, None, :]) ** 2).sum(2).max(1))
+    fixed = np.ones(len(f), bool)
+    fixed[band] = False
+    reach = float(np.percentile(rad[fixed], 99.5)) if fixed.any() else 0.0
+    in_tree = np.flatnonzero(fixed & (rad <= reach))
+    direct = np.flatnonzero(~fixed | (rad > reach))
+    tree = cKDTree(cen[in_tree]) if len(in_tree) else None
 
     def hits(sel: np.ndarray) -> np.ndarray:
         """Crossing pairs of the faces ``sel`` with every face."""
-        cand = [np.flatnonzero(np.all((flo <= fhi[s]) & (fhi >= flo[s]), axis=1)) for s in sel]
+        cand = []
+        for s in sel:
+            t = v[f[s]]
+            c_s = t.mean(0)
+            r_s = float(np.sqrt(((t - c_s) ** 2).sum(1).max()))
+            near = in_tree[tree.query_ball_point(c_s, r_s + reach)] if tree is not None else []
+            idx = np.concatenate([np.asarray(near, np.int64), direct])
+            box = np.all((flo[idx] <= fhi[s]) & (fhi[idx] >= flo[s]), axis=1)
+            cand.append(np.sort(idx[box]))
         a = np.concatenate([np.full(len(c), s) for s, c in zip(sel, cand, strict=True)])
         b = np.concatenate(cand)
         ok = (a != b) & ~(np.isin(b, sel) & (b < a))  # the pair of the two once
