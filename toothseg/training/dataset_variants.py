@@ -128,6 +128,8 @@ def build_variant_cache(
                 f"{_sha([rec.mesh_path, rec.label_path])}-{pipeline_fingerprint(VARIANT_MODULES)}"
                 f"-{method}-{faces}-{sigma}-{settings.proxy_edge_mm}"
             )
+            if settings.proxy_smooth_mm:  # (keys made without it stay valid)
+                tag += f"-smooth{settings.proxy_smooth_mm}"
             path = cdir / f"{vname}-{hashlib.sha256(tag.encode()).hexdigest()[:16]}.npz"
             if not path.exists():
                 mesh = load_scan_mesh(rec.mesh_path)
