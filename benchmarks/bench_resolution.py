@@ -17,13 +17,18 @@ Three parts (each can be run alone):
     Per-stage time (best of ``--repeat``) and peak RSS, each case in a fresh process,
     at 16k, 100k, 250k and 500k faces, real-derived (a real scan remeshed to that
     size, 10 µm noise) and synthetic.
+``--part antialias``
+    ``proxy_smooth_mm`` 0 against ``--smooth-mm`` with the shipped model: the synthetic
+    jaws, and ``--limit`` real scans in every finer / noisier condition (in-sample).
 
     .venv/bin/python benchmarks/bench_resolution.py --part heldout --models DIR [--run 0]
     .venv/bin/python benchmarks/bench_resolution.py --part synthetic
     .venv/bin/python benchmarks/bench_resolution.py --part speed
+    .venv/bin/python benchmarks/bench_resolution.py --part antialias --smooth-mm 0.4 --limit 6
 
 Each part writes its own section file under ``benchmarks/results/``
-(``resolution_heldout.md``, ``resolution_synthetic.md``, ``resolution_speed.md``).
+(``resolution_heldout.md``, ``resolution_synthetic.md``, ``resolution_speed.md``,
+``resolution_antialias.md``).
 """
 
 from __future__ import annotations
@@ -201,6 +206,92 @@ def synthetic(args: argparse.Namespace) -> str:
     return "\n".join(lines) + "\n"
 
 
+def antialias(args: argparse.Namespace) -> str:
+    """A/B of ``proxy_smooth_mm`` (0 against ``--smooth-mm``) with the shipped model.
+
+    The synthetic jaws of :func:`synthetic`, and ``--limit`` real scans (every 20th from the
+    4th) in the finer / noisier conditions. The real rows are **in-sample**: the shipped model
+    was trained on all 120 scans (without anti-aliasing), so they only say whether the option
+    breaks what the model knows.
+    """
+    from toothseg.auto.pipeline import load_model, segment
+    from toothseg.config import PipelineSettings
+    from toothseg.eval.synthetic import make_jaw
+    from toothseg.eval.variants import add_noise, make_variant
+    from toothseg.training.dataset import list_scans, load_scan_mesh, read_labels
+    from toothseg.types import Mesh
+
+    net = load_model()
+    sm = float(args.smooth_mm)
+    both = (PipelineSettings(proxy_smooth_mm=0.0), PipelineSettings(proxy_smooth_mm=sm))
+    lines = [
+        f"# Anti-aliasing before the proxy: `proxy_smooth_mm` 0 against {sm:g} (shipped model)",
+        "",
+        f"CPU: {_cpu()}. Rerun: `.venv/bin/python benchmarks/bench_resolution.py --part "
+        f"antialias --smooth-mm {sm:g} --limit {args.limit}`",
+        "",
+        "## Synthetic jaws, 12 µm noise",
+        "",
+        "| faces | jaw | Eq. 14 off -> on | DCD mm off -> on | teeth found off -> on |",
+        "|---|---|---|---|---|",
+    ]
+    for n in (200_000, 500_000):
+        for jaw, seed in (("lower", 11), ("upper", 12), ("lower", 13)):
+            sj = make_jaw(jaw, n_faces=n, seed=seed, rotate=True, crowding=0.5)
+            v = add_noise(sj.mesh.vertices, 12.0, seed)
+            a, b = (
+                _score(
+                    v,
+                    sj.mesh.faces,
+                    sj.face_labels,
+                    segment(Mesh(v, sj.mesh.faces), model=net, settings=st),
+                )
+                for st in both
+            )
+            lines.append(
+                f"| {sj.mesh.n_faces} | {jaw} (seed {seed}) | {a['accuracy'] * 100:.2f} -> "
+                f"{b['accuracy'] * 100:.2f} % | {a['dcd_mm']:.3f} -> {b['dcd_mm']:.3f} | "
+                f"{a['teeth_found_iou50'] * 100:.0f} -> {b['teeth_found_iou50'] * 100:.0f} % |"
+            )
+            print(lines[-1], flush=True)
+    recs = list_scans(Path(args.data))[3::20][: args.limit or 6]
+    conds = [c for c in CONDITIONS if c[1]]
+    rows: dict[tuple[str, int, float], list[tuple[dict[str, float], dict[str, float]]]] = {}
+    for rec in recs:
+        mesh = load_scan_mesh(rec.mesh_path)
+        fl = np.asarray(read_labels(rec.label_path, mesh.n_vertices, mesh.n_faces)["face_labels"])
+        for c in conds:
+            var = make_variant(
+                mesh.vertices, mesh.faces, fl, c[1], c[0], c[2], seed=CONDITIONS.index(c)
+            )
+            m = Mesh(var.vertices, var.faces)
+            ab = tuple(
+                _score(var.vertices, var.faces, var.face_labels, segment(m, model=net, settings=st))
+                for st in both
+            )
+            rows.setdefault(c, []).append(ab)  # type: ignore[arg-type]
+            print(rec.name, c, [round(x["dcd_mm"], 3) for x in ab], flush=True)
+    lines += [
+        "",
+        f"## Real scans made finer / noisier, in-sample ({', '.join(r.name for r in recs)})",
+        "",
+        "| condition | teeth matched off -> on | teeth found off -> on | DCD mm off -> on |",
+        "|---|---|---|---|",
+    ]
+    for c, ab in rows.items():
+
+        def mean(k: str, i: int, ab: list = ab) -> float:
+            return float(np.mean([x[i][k] for x in ab]))
+
+        acc0, acc1 = mean("accuracy_instances", 0) * 100, mean("accuracy_instances", 1) * 100
+        fd0, fd1 = mean("teeth_found_iou50", 0) * 100, mean("teeth_found_iou50", 1) * 100
+        lines.append(
+            f"| {c[0]} {c[1] // 1000}k {c[2]:g} µm | {acc0:.2f} -> {acc1:.2f} % | "
+            f"{fd0:.1f} -> {fd1:.1f} % | {mean('dcd_mm', 0):.3f} -> {mean('dcd_mm', 1):.3f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 SPEED_CHILD = r"""
 import json, resource, sys, time
 from pathlib import Path
@@ -321,7 +412,8 @@ def main() -> None:
     from toothseg.training.cv import add_fold_model_arguments
 
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=["heldout", "synthetic", "speed"], required=True)
+    ap.add_argument("--part", choices=["heldout", "synthetic", "speed", "antialias"], required=True)
+    ap.add_argument("--smooth-mm", type=float, default=0.4, help="--part antialias: the scale")
     add_fold_model_arguments(ap, str(DATA))
     ap.add_argument("--limit", type=int, default=0, help="held-out scans at most (0 = all)")
     ap.add_argument(
@@ -331,7 +423,8 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    text = {"heldout": heldout, "synthetic": synthetic, "speed": speed}[args.part](args)
+    parts = {"heldout": heldout, "synthetic": synthetic, "speed": speed, "antialias": antialias}
+    text = parts[args.part](args)
     out = Path(args.out) if args.out else RESULTS / f"resolution_{args.part}.md"
     out.write_text(text)
     print(text)
