@@ -353,6 +353,68 @@ def test_hole_cap_must_close_its_loop():
     assert not _closes(np.array([[1, 0, 2], [2, 0, 3], [3, 0, 2]]), loop, keys, n)
 
 
+def _registered(ct, result, fdi):
+    from toothseg.ct.complete import _apply
+
+    m = result.registration.matrix
+    t = next(x for x in ct.teeth if x.fdi == fdi)
+    axis = m[:3, :3] / result.registration.scale @ t.axis_direction
+    return t, _apply(m, t.vertices), _apply(m, t.cej[None])[0], axis / np.linalg.norm(axis)
+
+
+def _exact_closed_crown(ft, pair):
+    assert ft.checks["watertight"] and ft.checks["manifold"]
+    assert ft.checks["self_intersections"] == 0
+    assert np.array_equal(ft.vertices[: ft.n_crown], pair.vertices[ft.crown_ids])
+
+
+def test_a_crown_beside_the_ct_axis_is_fused_about_its_own_centre(pair, ct, result):
+    """The CT axis 8 mm beside the crown (as a thin, tilted incisor's neck can lie beside its
+    PCA axis): the crown's border does not go around it, and ``_fuse`` takes the angles about
+    the axis line through the crown instead."""
+    from toothseg.ct import fusion
+    from toothseg.ct.complete import _fuse
+
+    t, v, origin, axis = _registered(ct, result, 12)
+    e1, _ = fusion._frame(axis)
+    beside = origin + 8.0 * e1
+    lab = result.optical_labels
+    cv, cf, ids = fusion.crown_patch(pair.vertices, pair.faces, lab, 12, beside, axis)
+    with pytest.raises(fusion.CrownBorderError, match="around the tooth's axis"):
+        fuse_tooth(12, cv, cf, ids, v, t.faces, beside, axis, check=False)
+    ft, note = _fuse(12, pair.vertices, pair.faces, lab, v, t.faces, beside, axis)
+    assert ft is not None and note == ""
+    _exact_closed_crown(ft, pair)
+    assert ft.n_crown > 0.8 * (lab == 12).sum()
+
+
+def test_a_crown_below_the_furcation_is_lowered_until_the_root_cuts_clean(pair, ct, result):
+    """Tooth 14 (two roots) moved up so that its furcation lies 0.6 mm above the crown's
+    lowest border: the cut under the border runs between the roots; ``_fuse`` turns the
+    crown's lowest part to gum until the cut root is one tube."""
+    from toothseg.ct import fusion
+    from toothseg.ct.complete import _fuse
+
+    t, v, origin, axis = _registered(ct, result, 14)
+    tm = trimesh.Trimesh(v, t.faces, process=False)
+    heights = np.arange(2.0, -12.0, -0.25)
+    sections = [tm.section(plane_origin=origin + axis * h, plane_normal=axis) for h in heights]
+    furcation = next(h for h, s in zip(heights, sections, strict=True) if len(s.discrete) >= 2)
+    lab = result.optical_labels
+    cv, cf, ids = fusion.crown_patch(pair.vertices, pair.faces, lab, 14, origin, axis)
+    lowest = float(((cv - origin) @ axis).min())
+    up = lowest + 0.6 - furcation
+    v_up, o_up = v + axis * up, origin + axis * up
+    with pytest.raises(fusion.RootCutError):
+        fuse_tooth(14, cv, cf, ids, v_up, t.faces, o_up, axis, check=False)
+    ft, note = _fuse(14, pair.vertices, pair.faces, lab, v_up, t.faces, o_up, axis)
+    assert ft is not None and note == ""
+    _exact_closed_crown(ft, pair)
+    kept = ((ft.vertices[: ft.n_crown] - origin) @ axis).min()
+    assert kept >= lowest + 0.5  # the crown's lowest part went to the gum ...
+    assert ft.n_crown > 0.5 * len(cv)  # ... and no more than that
+
+
 def test_a_fusion_that_still_crosses_itself_gives_the_ct_tooth(pair, ct, result):
     """A root that crosses itself away from the seams (one vertex 3 mm above the apex pushed
     through the root's far wall, where no band or shave reaches): the fused tooth would cross

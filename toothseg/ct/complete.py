@@ -300,26 +300,53 @@ def _fuse(
 
     ``schedule``: (band width mm, passes) tried in turn until a pass has no crossing; the
     last entry goes on shaving wider (up to 2.4 mm) for the rare tooth the first two leave
-    crossing. Returns the fused tooth with the fewest crossings and a note, or None (and
-    why) when the crown and root cannot be joined, or when even that tooth still crosses
-    itself or is not closed and manifold.
+    crossing. Two failures are met on the way: a crown border that does not go around the
+    CT axis (a thin, tilted incisor whose neck the axis passes beside) is tried once more
+    with the angles taken about the axis line through the crown's centre; a cut root that is
+    not one tube (the crown's border reaches below the CT tooth's furcation) has the crown's
+    lowest 0.5 mm turned to gum, up to 6 times. Returns the fused tooth with the fewest
+    crossings and a note, or None (and why) when the crown and root cannot be joined, or
+    when even that tooth still crosses itself or is not closed and manifold.
     """
     from toothseg.ct.surface import mesh_checks, self_intersections
 
     lab = lab.copy()
     note = ""
     best, best_n = None, None
+    a = axis / np.linalg.norm(axis)
+    centre = origin  # the point on the axis line that angles about the axis are taken from
     for band, passes in schedule:
         lab_b = lab.copy()
-        for k in range(passes):
+        k = lowered = 0
+        while k < passes:
             try:
-                cv, cf, ids = fusion.crown_patch(opt_v, opt_f, lab_b, fdi, origin, axis)
+                cv, cf, ids = fusion.crown_patch(opt_v, opt_f, lab_b, fdi, centre, axis)
                 ft = fusion.fuse_tooth(
-                    fdi, cv, cf, ids, root_v, root_f, origin, axis, band_mm=band, check=False
+                    fdi, cv, cf, ids, root_v, root_f, centre, axis, band_mm=band, check=False
                 )
+            except fusion.CrownBorderError as exc:
+                note = str(exc)
+                if centre is not origin:
+                    break
+                # the CT axis passes beside a thin, tilted crown's neck (lower incisors):
+                # take the angles about the axis line through the crown's own centre
+                rel = opt_v[lab_b == fdi].mean(0) - origin
+                centre = origin + rel - (rel @ a) * a
+                continue
+            except fusion.RootCutError as exc:
+                note = str(exc)
+                lowered += 1
+                if lowered > 6:
+                    break
+                # the optical crown reaches below the CT tooth's furcation (the cut under
+                # its border runs between the roots): its lowest 0.5 mm become gum, again
+                h = (cv - origin) @ a
+                lab_b[ids[h < h.min() + 0.5]] = 0
+                continue
             except ToothSegError as exc:
                 note = str(exc)
                 break
+            k += 1
             pairs = _local_crossings(ft)
             if len(pairs):
                 ft, pairs = fusion.untangle_band(ft, pairs)
@@ -330,7 +357,7 @@ def _fuse(
             from scipy.spatial import cKDTree
 
             # shave the crown near the crossing faces, wider with every pass
-            reach = 0.3 * (k + 1)
+            reach = 0.3 * k
             cen = ft.vertices[ft.faces[np.unique(pairs.ravel())]].mean(1)
             d, _ = cKDTree(cen).query(ft.vertices[: ft.n_crown], distance_upper_bound=reach)
             bad_v = np.flatnonzero(d < reach)

@@ -47,6 +47,17 @@ class FusionError(ToothSegError):
     code = "fusion-failed"
 
 
+class CrownBorderError(FusionError):
+    """The optical crown's border does not go once around the tooth's axis."""
+
+
+class RootCutError(FusionError):
+    """The CT tooth cut below the crown's border is not one tube around the axis.
+
+    The cut runs through the furcation of a tooth with several roots.
+    """
+
+
 def cosegment(
     opt_v: np.ndarray,
     teeth: list[tuple[int, np.ndarray, np.ndarray]],
@@ -500,9 +511,12 @@ def fuse_tooth(
 
     Raises
     ------
+    CrownBorderError
+        The crown's border does not go once around the axis.
+    RootCutError
+        The cut root has no single border around the axis.
     FusionError
-        The crown's border does not go once around the axis, or the cut root has no single
-        border.
+        Any other reason the two cannot be joined.
     """
     from toothseg.ct.surface import crossing_pairs, mesh_checks, self_intersections
 
@@ -516,7 +530,7 @@ def fuse_tooth(
     # the others are holes: scanner holes and the contacts with the neighbours
     winds = np.array([abs(_turn(crown_v[lp] - axis_origin, e1, e2)) > np.pi for lp in loops])
     if not winds.any():
-        raise FusionError(
+        raise CrownBorderError(
             f"tooth {fdi}: the crown's border does not go around the tooth's axis once"
         )
     h_loop = np.array([float(((crown_v[lp] - axis_origin) @ a).mean()) for lp in loops])
@@ -604,10 +618,10 @@ def fuse_tooth(
     rv, rf, _ = _compact(rv, rf)
     rloops = boundary_loops(rf, len(rv))
     if len(rloops) != 1:
-        raise FusionError(f"tooth {fdi}: the cut root has {len(rloops)} borders, not one")
+        raise RootCutError(f"tooth {fdi}: the cut root has {len(rloops)} borders, not one")
     rl = rloops[0][::-1]  # the root's border runs the other way; reverse it to increasing angle
     if abs(abs(_turn(rv[rl] - axis_origin, e1, e2)) - 2 * np.pi) > 0.5:
-        raise FusionError(f"tooth {fdi}: the root's cut border does not go around the axis once")
+        raise RootCutError(f"tooth {fdi}: the root's cut border does not go around the axis once")
     band = _band(crown_v, lp, rv, rl, axis_origin, a, e1, e2)
     base_r = nc + n_extra
     band = np.where(
