@@ -372,7 +372,8 @@ def make_proxy(
     med = median_edge_mm(vertices, faces) if median_edge is None else float(median_edge)
     rim = peel_boundary_spikes(vertices, faces, med)
     src = np.asarray(faces, np.int64)[rim]
-    pv, pf = decimate_to_edge(antialias(vertices, src, smooth_mm, med), src, edge_mm, med)
+    smooth = antialias(vertices, src, smooth_mm, med) if smooth_mm > 0 else vertices
+    pv, pf = decimate_to_edge(smooth, src, edge_mm, med)
     plab = None
     if face_labels is not None:
         plab = transfer_face_labels(vertices, src, np.asarray(face_labels)[rim], pv, pf)
