@@ -171,10 +171,20 @@ def heldout(args: argparse.Namespace) -> str:
     return "\n".join(lines) + "\n"
 
 
-def synthetic(args: argparse.Namespace) -> str:
-    from toothseg.auto.pipeline import load_model, segment
+def _synthetic_jaws() -> Any:
+    """The synthetic cases of ``--part synthetic`` / ``antialias``: (jaw, seed, labelled jaw,
+    its vertices with 12 µm of noise) at 200k and 500k faces."""
     from toothseg.eval.synthetic import make_jaw
     from toothseg.eval.variants import add_noise
+
+    for n in (200_000, 500_000):
+        for jaw, seed in (("lower", 11), ("upper", 12), ("lower", 13)):
+            sj = make_jaw(jaw, n_faces=n, seed=seed, rotate=True, crowding=0.5)
+            yield jaw, seed, sj, add_noise(sj.mesh.vertices, 12.0, seed)
+
+
+def synthetic(args: argparse.Namespace) -> str:
+    from toothseg.auto.pipeline import load_model, segment
     from toothseg.types import Mesh
 
     net = load_model()
@@ -188,21 +198,18 @@ def synthetic(args: argparse.Namespace) -> str:
         "| faces | jaw | Eq. 14 | teeth matched | teeth found | DCD mm | FDI correct | s |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for n in (200_000, 500_000):
-        for jaw, seed in (("lower", 11), ("upper", 12), ("lower", 13)):
-            sj = make_jaw(jaw, n_faces=n, seed=seed, rotate=True, crowding=0.5)
-            v = add_noise(sj.mesh.vertices, 12.0, seed)
-            t0 = time.perf_counter()
-            seg = segment(Mesh(v, sj.mesh.faces), model=net)
-            dt = time.perf_counter() - t0
-            s = _score(v, sj.mesh.faces, sj.face_labels, seg)
-            lines.append(
-                f"| {sj.mesh.n_faces} | {jaw} (seed {seed}) | {s['accuracy'] * 100:.2f} "
-                f"% | {s['accuracy_instances'] * 100:.2f} % | "
-                f"{s['teeth_found_iou50'] * 100:.0f} % | {s['dcd_mm']:.3f} | "
-                f"{s['fdi_correct'] * 100:.0f} % | {dt:.1f} |"
-            )
-            print(lines[-1], flush=True)
+    for jaw, seed, sj, v in _synthetic_jaws():
+        t0 = time.perf_counter()
+        seg = segment(Mesh(v, sj.mesh.faces), model=net)
+        dt = time.perf_counter() - t0
+        s = _score(v, sj.mesh.faces, sj.face_labels, seg)
+        lines.append(
+            f"| {sj.mesh.n_faces} | {jaw} (seed {seed}) | {s['accuracy'] * 100:.2f} "
+            f"% | {s['accuracy_instances'] * 100:.2f} % | "
+            f"{s['teeth_found_iou50'] * 100:.0f} % | {s['dcd_mm']:.3f} | "
+            f"{s['fdi_correct'] * 100:.0f} % | {dt:.1f} |"
+        )
+        print(lines[-1], flush=True)
     return "\n".join(lines) + "\n"
 
 
@@ -216,8 +223,7 @@ def antialias(args: argparse.Namespace) -> str:
     """
     from toothseg.auto.pipeline import load_model, segment
     from toothseg.config import PipelineSettings
-    from toothseg.eval.synthetic import make_jaw
-    from toothseg.eval.variants import add_noise, make_variant
+    from toothseg.eval.variants import make_variant
     from toothseg.training.dataset import list_scans, load_scan_mesh, read_labels
     from toothseg.types import Mesh
 
@@ -235,25 +241,22 @@ def antialias(args: argparse.Namespace) -> str:
         "| faces | jaw | Eq. 14 off -> on | DCD mm off -> on | teeth found off -> on |",
         "|---|---|---|---|---|",
     ]
-    for n in (200_000, 500_000):
-        for jaw, seed in (("lower", 11), ("upper", 12), ("lower", 13)):
-            sj = make_jaw(jaw, n_faces=n, seed=seed, rotate=True, crowding=0.5)
-            v = add_noise(sj.mesh.vertices, 12.0, seed)
-            a, b = (
-                _score(
-                    v,
-                    sj.mesh.faces,
-                    sj.face_labels,
-                    segment(Mesh(v, sj.mesh.faces), model=net, settings=st),
-                )
-                for st in both
+    for jaw, seed, sj, v in _synthetic_jaws():
+        a, b = (
+            _score(
+                v,
+                sj.mesh.faces,
+                sj.face_labels,
+                segment(Mesh(v, sj.mesh.faces), model=net, settings=st),
             )
-            lines.append(
-                f"| {sj.mesh.n_faces} | {jaw} (seed {seed}) | {a['accuracy'] * 100:.2f} -> "
-                f"{b['accuracy'] * 100:.2f} % | {a['dcd_mm']:.3f} -> {b['dcd_mm']:.3f} | "
-                f"{a['teeth_found_iou50'] * 100:.0f} -> {b['teeth_found_iou50'] * 100:.0f} % |"
-            )
-            print(lines[-1], flush=True)
+            for st in both
+        )
+        lines.append(
+            f"| {sj.mesh.n_faces} | {jaw} (seed {seed}) | {a['accuracy'] * 100:.2f} -> "
+            f"{b['accuracy'] * 100:.2f} % | {a['dcd_mm']:.3f} -> {b['dcd_mm']:.3f} | "
+            f"{a['teeth_found_iou50'] * 100:.0f} -> {b['teeth_found_iou50'] * 100:.0f} % |"
+        )
+        print(lines[-1], flush=True)
     recs = list_scans(Path(args.data))[3::20][: args.limit or 6]
     conds = [c for c in CONDITIONS if c[1]]
     rows: dict[tuple[str, int, float], list[tuple[dict[str, float], dict[str, float]]]] = {}
